@@ -1,0 +1,203 @@
+// The on-disk layout of a GVX brick store (`.gvx`), version 1, and the level/brick arithmetic
+// that every reader and writer shares. Plain PODs, little-endian, no pointers; header-only and
+// safe to include from host and device code. docs/brick-format.md is the prose specification.
+//
+// File layout (all offsets absolute, little-endian):
+//
+//   0        512                       payload area                     index        meta
+//   +--------+--------+-------+-------+---------------------+---------+------------+------+
+//   | Header | pad to |brick  |brick  |  ...  each payload  |  ...    | BrickEntry | JSON |
+//   | 512 B  | align  |payload|payload|  starts on `align`  |         | x count    | UTF-8|
+//   +--------+--------+-------+-------+---------------------+---------+------------+------+
+//
+// Header (512 bytes):
+//   off  size  field
+//     0     8  magic            "GVXBRICK"
+//     8     4  version          1
+//    12     4  header_bytes     512
+//    16     4  dtype            1=uint8 2=int16 3=uint16 4=float32
+//    20     4  brick_size       N: interior voxels per brick side (same at every level)
+//    24     4  apron            A: border voxels on each side (stored side = N + 2A)
+//    28     4  num_levels       level 0 = full resolution; the last level is one brick
+//    32    12  dims[3]          level-0 size in voxels (x, y, z)
+//    44     4  alignment        payload alignment in bytes (power of two)
+//    48     8  index_offset     byte offset of the brick index
+//    56     8  index_count      number of BrickEntry records (all levels)
+//    64     8  meta_offset      byte offset of the JSON metadata
+//    72     8  meta_bytes       its length
+//    80   128  patient_matrix   16 x float64, row-major: (i, j, k, 1) voxel index -> LPS mm
+//   208     8  value_min        float64, over all level-0 voxels
+//   216     8  value_max        float64
+//   224     8  window_center    float64 (default display window)
+//   232     8  window_width     float64 (0: none given)
+//   240     4  index_crc32c     CRC-32C of the index bytes
+//   244     4  meta_crc32c      CRC-32C of the JSON bytes
+//   248   260  reserved         zero
+//   508     4  header_crc32c    CRC-32C of bytes [0, 508)
+//
+// BrickEntry (32 bytes), index order: level 0 first; within a level z, then y, then x (x fastest):
+//   off  size  field
+//     0     8  offset           payload byte offset (0 when the brick is constant)
+//     8     4  stored_bytes     payload length as stored (after compression)
+//    12     1  codec            0=none 1=lz4 2=zstd
+//    13     1  flags            bit0 kConstant: every stored voxel equals `value`, no payload
+//                               bit1 kSubtreeConstant: min == max, the whole subtree is `value`
+//    14     2  reserved         zero
+//    16     4  min              float32: min over this brick's stored voxels and its subtree
+//    20     4  max              float32: max, likewise (bounds every finer sample under it)
+//    24     4  value            float32: the constant value when kConstant
+//    28     4  crc32c           CRC-32C of the stored payload bytes (0 when constant)
+//
+// A decoded payload is (N+2A)^3 voxels of dtype, x fastest. Stored voxel (i, j, k) of brick
+// (bx, by, bz) at level l holds level-l voxel (bx*N - A + i, ...) clamped to the level's dims.
+// Level l+1 voxel v is the mean of the level-l voxels 2v and 2v+1 on each axis that exist
+// (rounded half away from zero for integer types).
+#pragma once
+
+#include <cstdint>
+#include <cstring>
+
+namespace gvx {
+
+constexpr char kStoreMagic[8] = {'G', 'V', 'X', 'B', 'R', 'I', 'C', 'K'};
+constexpr uint32_t kStoreVersion = 1;
+constexpr uint32_t kHeaderBytes = 512;
+constexpr uint32_t kMaxLevels = 24;
+
+enum class Codec : uint8_t { kNone = 0, kLz4 = 1, kZstd = 2 };
+
+inline const char* CodecName(Codec c) {
+  switch (c) {
+    case Codec::kNone: return "none";
+    case Codec::kLz4: return "lz4";
+    case Codec::kZstd: return "zstd";
+  }
+  return "invalid";
+}
+
+enum BrickFlags : uint8_t { kConstant = 1, kSubtreeConstant = 2 };
+
+#pragma pack(push, 1)
+struct StoreHeader {
+  char magic[8];
+  uint32_t version;
+  uint32_t header_bytes;
+  uint32_t dtype;
+  uint32_t brick_size;
+  uint32_t apron;
+  uint32_t num_levels;
+  uint32_t dims[3];
+  uint32_t alignment;
+  uint64_t index_offset;
+  uint64_t index_count;
+  uint64_t meta_offset;
+  uint64_t meta_bytes;
+  double patient_matrix[16];
+  double value_min;
+  double value_max;
+  double window_center;
+  double window_width;
+  uint32_t index_crc32c;
+  uint32_t meta_crc32c;
+  uint8_t reserved[260];
+  uint32_t header_crc32c;
+};
+
+struct BrickEntry {
+  uint64_t offset;
+  uint32_t stored_bytes;
+  uint8_t codec;
+  uint8_t flags;
+  uint16_t reserved;
+  float min;
+  float max;
+  float value;
+  uint32_t crc32c;
+};
+#pragma pack(pop)
+
+static_assert(sizeof(StoreHeader) == kHeaderBytes, "StoreHeader must be 512 bytes");
+static_assert(sizeof(BrickEntry) == 32, "BrickEntry must be 32 bytes");
+
+struct BrickKey {
+  uint32_t level = 0, x = 0, y = 0, z = 0;
+  bool operator==(const BrickKey& o) const {
+    return level == o.level && x == o.x && y == o.y && z == o.z;
+  }
+};
+
+inline uint32_t CeilDiv(uint32_t a, uint32_t b) { return (a + b - 1) / b; }
+
+// The level geometry derived from dims and brick size; identical for writer and readers.
+struct LevelGeometry {
+  uint32_t dims[3];     // voxels at this level
+  uint32_t bricks[3];   // bricks per axis
+  uint64_t first;       // index of this level's first BrickEntry
+  uint64_t count() const { return uint64_t(bricks[0]) * bricks[1] * bricks[2]; }
+};
+
+struct PyramidGeometry {
+  uint32_t brick_size = 0;
+  uint32_t apron = 0;
+  uint32_t num_levels = 0;
+  LevelGeometry levels[kMaxLevels];
+  uint64_t total_bricks = 0;
+
+  uint32_t stored_side() const { return brick_size + 2 * apron; }
+  uint64_t stored_voxels() const {
+    uint64_t s = stored_side();
+    return s * s * s;
+  }
+  uint64_t IndexOf(const BrickKey& k) const {
+    const LevelGeometry& g = levels[k.level];
+    return g.first + (uint64_t(k.z) * g.bricks[1] + k.y) * g.bricks[0] + k.x;
+  }
+  bool IsValid(const BrickKey& k) const {
+    if (k.level >= num_levels) return false;
+    const LevelGeometry& g = levels[k.level];
+    return k.x < g.bricks[0] && k.y < g.bricks[1] && k.z < g.bricks[2];
+  }
+  BrickKey KeyOf(uint64_t index) const {
+    uint32_t l = 0;
+    while (l + 1 < num_levels && index >= levels[l + 1].first) ++l;
+    const LevelGeometry& g = levels[l];
+    uint64_t r = index - g.first;
+    BrickKey k;
+    k.level = l;
+    k.x = uint32_t(r % g.bricks[0]);
+    k.y = uint32_t((r / g.bricks[0]) % g.bricks[1]);
+    k.z = uint32_t(r / (uint64_t(g.bricks[0]) * g.bricks[1]));
+    return k;
+  }
+};
+
+// Computes the pyramid for level-0 dims and interior brick size N: level l has ceil(d / 2^l)
+// voxels per axis, and levels continue until one brick covers the level. Returns false if
+// the inputs are degenerate or need more than kMaxLevels levels.
+inline bool ComputePyramid(const uint32_t dims[3], uint32_t brick_size, uint32_t apron,
+                           PyramidGeometry* out) {
+  if (brick_size < 2 || dims[0] == 0 || dims[1] == 0 || dims[2] == 0) return false;
+  PyramidGeometry p;
+  p.brick_size = brick_size;
+  p.apron = apron;
+  uint32_t d[3] = {dims[0], dims[1], dims[2]};
+  uint64_t first = 0;
+  for (uint32_t l = 0;; ++l) {
+    if (l >= kMaxLevels) return false;
+    LevelGeometry& g = p.levels[l];
+    for (int a = 0; a < 3; ++a) {
+      g.dims[a] = d[a];
+      g.bricks[a] = CeilDiv(d[a], brick_size);
+    }
+    g.first = first;
+    first += g.count();
+    p.num_levels = l + 1;
+    if (g.bricks[0] == 1 && g.bricks[1] == 1 && g.bricks[2] == 1) break;
+    for (int a = 0; a < 3; ++a) d[a] = (d[a] + 1) / 2;
+  }
+  p.total_bricks = first;
+  *out = p;
+  return true;
+}
+
+}  // namespace gvx

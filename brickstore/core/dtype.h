@@ -1,0 +1,44 @@
+// Voxel data types of GVX stores and their properties. Header-only, host and device safe.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+
+namespace gvx {
+
+enum class DType : uint32_t { kUInt8 = 1, kInt16 = 2, kUInt16 = 3, kFloat32 = 4 };
+
+inline size_t DTypeSize(DType t) {
+  switch (t) {
+    case DType::kUInt8: return 1;
+    case DType::kInt16:
+    case DType::kUInt16: return 2;
+    case DType::kFloat32: return 4;
+  }
+  return 0;
+}
+
+inline const char* DTypeName(DType t) {
+  switch (t) {
+    case DType::kUInt8: return "uint8";
+    case DType::kInt16: return "int16";
+    case DType::kUInt16: return "uint16";
+    case DType::kFloat32: return "float32";
+  }
+  return "invalid";
+}
+
+// Parses "uint8", "int16", "uint16", "float32" (also "u8", "i16", "u16", "f32"). Returns false
+// for anything else.
+inline bool ParseDType(const std::string& s, DType* out) {
+  if (s == "uint8" || s == "u8") { *out = DType::kUInt8; return true; }
+  if (s == "int16" || s == "i16") { *out = DType::kInt16; return true; }
+  if (s == "uint16" || s == "u16") { *out = DType::kUInt16; return true; }
+  if (s == "float32" || s == "f32" || s == "float") { *out = DType::kFloat32; return true; }
+  return false;
+}
+
+inline bool IsValidDType(uint32_t v) { return v >= 1 && v <= 4; }
+
+}  // namespace gvx

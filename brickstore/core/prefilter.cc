@@ -1,0 +1,437 @@
+// Pre-filter engine. Each level keeps a window of z-slices; a new slice at level l (1) pairs
+// with its even neighbour to make the next slice of level l+1 (2x2x2 mean) and (2) completes
+// brick rows of level l, which are cut into bricks with aprons, summarised (min, max,
+// constant), compressed and appended to the store in parallel. Ranges are closed over
+// subtrees at the end, bottom-up, so that every brick bounds all finer data below it.
+#include "brickstore/core/prefilter.h"
+
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <limits>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <vector>
+
+#include "brickstore/core/codec.h"
+#include "brickstore/core/json_writer.h"
+#include "brickstore/core/store_writer.h"
+#include "brickstore/core/thread_pool.h"
+
+namespace gvx {
+namespace {
+
+template <typename T>
+struct Mean {
+  // Mean of n values whose sum is s, rounded half away from zero.
+  static T Of(int64_t s, int n) {
+    if (s >= 0) return T((2 * s + n) / (2 * n));
+    return T(-((-2 * s + n) / (2 * n)));
+  }
+};
+template <>
+struct Mean<float> {
+  static float Of(double s, int n) { return float(s / n); }
+};
+
+template <typename T>
+using Acc = typename std::conditional<std::is_same<T, float>::value, double, int64_t>::type;
+
+class Progress {
+ public:
+  explicit Progress(bool on) : on_(on && isatty(2)) {}
+  void Update(double frac) {
+    if (!on_) return;
+    int pct = int(frac * 100);
+    if (pct == last_) return;
+    last_ = pct;
+    int bar = pct / 4;
+    std::fprintf(stderr, "\r  pre-filter [%.*s%*s] %3d%%", bar,
+                 "#########################", 25 - bar, "", pct);
+    std::fflush(stderr);
+  }
+  void Done() {
+    if (on_) std::fprintf(stderr, "\n");
+  }
+
+ private:
+  bool on_;
+  int last_ = -1;
+};
+
+template <typename T>
+class Pyramid {
+ public:
+  Pyramid(const PyramidGeometry& pyr, const PrefilterOptions& opt, StoreWriter* writer,
+          DType dtype)
+      : pyr_(pyr), opt_(opt), writer_(writer), dtype_(dtype), levels_(pyr.num_levels) {
+    for (uint32_t l = 0; l < pyr.num_levels; ++l) levels_[l].geo = &pyr.levels[l];
+    const uint64_t budget = uint64_t(opt.memory_gb * (1ull << 30));
+    const uint64_t per_brick = pyr.stored_voxels() * sizeof(T) * 3;
+    batch_ = std::max<uint64_t>(4, std::min<uint64_t>(4096, budget / 4 / per_brick));
+  }
+
+  Status Push(uint32_t level, uint32_t z, std::shared_ptr<std::vector<T>> slice) {
+    Level& L = levels_[level];
+    const LevelGeometry& g = *L.geo;
+    // (1) the next level's slice, from the pair (z-1, z) or the last, odd one alone.
+    if (level + 1 < pyr_.num_levels) {
+      if (z % 2 == 0 && z + 1 < g.dims[2]) {
+        L.pending = slice;
+      } else {
+        const std::vector<T>* a = (z % 2 == 1) ? L.pending.get() : slice.get();
+        auto up = Reduce(g, *a, *slice, z % 2 == 1);
+        L.pending.reset();
+        GVX_RETURN_IF_ERROR(Push(level + 1, z / 2, std::move(up)));
+      }
+    }
+    // (2) brick rows of this level that are now complete.
+    L.slices[z] = std::move(slice);
+    const uint32_t N = pyr_.brick_size, A = pyr_.apron;
+    while (L.next_row < g.bricks[2]) {
+      uint32_t need = std::min<uint32_t>((L.next_row + 1) * N + A - 1, g.dims[2] - 1);
+      if (z < need) break;
+      GVX_RETURN_IF_ERROR(EmitRow(level, L.next_row));
+      ++L.next_row;
+      int64_t keep_from = int64_t(L.next_row) * N - A;
+      while (!L.slices.empty() && int64_t(L.slices.begin()->first) < keep_from)
+        L.slices.erase(L.slices.begin());
+    }
+    return Status::Ok();
+  }
+
+  bool Complete() const {
+    for (const Level& L : levels_)
+      if (L.next_row != L.geo->bricks[2]) return false;
+    return true;
+  }
+
+  uint64_t constant_bricks() const { return constant_.load(); }
+
+ private:
+  struct Level {
+    const LevelGeometry* geo;
+    std::map<uint32_t, std::shared_ptr<std::vector<T>>> slices;
+    std::shared_ptr<std::vector<T>> pending;
+    uint32_t next_row = 0;
+  };
+
+  std::shared_ptr<std::vector<T>> Reduce(const LevelGeometry& g, const std::vector<T>& a,
+                                         const std::vector<T>& b, bool pair) {
+    const uint32_t dx = g.dims[0], dy = g.dims[1];
+    const uint32_t ux = (dx + 1) / 2, uy = (dy + 1) / 2;
+    auto out = std::make_shared<std::vector<T>>(size_t(ux) * uy);
+    ParallelFor(0, uy, [&](int64_t y) {
+      const uint32_t y0 = uint32_t(2 * y), y1 = std::min<uint32_t>(y0 + 1, dy - 1);
+      const int ny = (y1 != y0) ? 2 : 1;
+      for (uint32_t x = 0; x < ux; ++x) {
+        const uint32_t x0 = 2 * x, x1 = std::min<uint32_t>(x0 + 1, dx - 1);
+        const int nx = (x1 != x0) ? 2 : 1;
+        Acc<T> s = 0;
+        const std::vector<T>* planes[2] = {&a, &b};
+        const int nz = pair ? 2 : 1;
+        for (int p = 0; p < nz; ++p) {
+          const std::vector<T>& v = *planes[pair ? p : 1];
+          s += Acc<T>(v[size_t(y0) * dx + x0]);
+          if (nx == 2) s += Acc<T>(v[size_t(y0) * dx + x1]);
+          if (ny == 2) {
+            s += Acc<T>(v[size_t(y1) * dx + x0]);
+            if (nx == 2) s += Acc<T>(v[size_t(y1) * dx + x1]);
+          }
+        }
+        (*out)[size_t(y) * ux + x] = Mean<T>::Of(s, nx * ny * nz);
+      }
+    }, 8);
+    return out;
+  }
+
+  Status EmitRow(uint32_t level, uint32_t bz) {
+    Level& L = levels_[level];
+    const LevelGeometry& g = *L.geo;
+    const int64_t N = pyr_.brick_size, A = pyr_.apron, S = pyr_.stored_side();
+    // Slice pointers for stored z = 0..S-1 (clamped to the level).
+    std::vector<const T*> zs(static_cast<size_t>(S));
+    for (int64_t k = 0; k < S; ++k) {
+      int64_t z = std::clamp<int64_t>(int64_t(bz) * N - A + k, 0, int64_t(g.dims[2]) - 1);
+      auto it = L.slices.find(uint32_t(z));
+      if (it == L.slices.end()) return Status::Error("internal: slice missing in pre-filter");
+      zs[size_t(k)] = it->second->data();
+    }
+    const int64_t per_row = int64_t(g.bricks[0]) * g.bricks[1];
+    std::mutex err_mu;
+    Status err;
+    for (int64_t b0 = 0; b0 < per_row; b0 += int64_t(batch_)) {
+      const int64_t b1 = std::min<int64_t>(per_row, b0 + int64_t(batch_));
+      ParallelFor(b0, b1, [&](int64_t b) {
+        const uint32_t bx = uint32_t(b % g.bricks[0]), by = uint32_t(b / g.bricks[0]);
+        Status s = EmitBrick(level, bx, by, bz, zs);
+        if (!s.ok()) {
+          std::lock_guard<std::mutex> lock(err_mu);
+          if (err.ok()) err = s;
+        }
+      });
+      if (!err.ok()) return err;
+    }
+    return Status::Ok();
+  }
+
+  Status EmitBrick(uint32_t level, uint32_t bx, uint32_t by, uint32_t bz,
+                   const std::vector<const T*>& zs) {
+    const LevelGeometry& g = pyr_.levels[level];
+    const int64_t N = pyr_.brick_size, A = pyr_.apron, S = pyr_.stored_side();
+    thread_local std::vector<T> brick;
+    thread_local std::vector<uint8_t> packed;
+    thread_local std::vector<uint32_t> xs;
+    brick.resize(size_t(S * S * S));
+    xs.resize(size_t(S));
+    for (int64_t i = 0; i < S; ++i)
+      xs[size_t(i)] = uint32_t(std::clamp<int64_t>(int64_t(bx) * N - A + i, 0, g.dims[0] - 1));
+    const bool interior_x = int64_t(bx) * N - A >= 0 && int64_t(bx) * N - A + S <= g.dims[0];
+    T lo = std::numeric_limits<T>::max(), hi = std::numeric_limits<T>::lowest();
+    T* dst = brick.data();
+    for (int64_t k = 0; k < S; ++k) {
+      const T* plane = zs[size_t(k)];
+      for (int64_t j = 0; j < S; ++j) {
+        const int64_t y = std::clamp<int64_t>(int64_t(by) * N - A + j, 0, g.dims[1] - 1);
+        const T* row = plane + size_t(y) * g.dims[0];
+        if (interior_x) {
+          std::memcpy(dst, row + xs[0], size_t(S) * sizeof(T));
+        } else {
+          for (int64_t i = 0; i < S; ++i) dst[i] = row[xs[size_t(i)]];
+        }
+        for (int64_t i = 0; i < S; ++i) {
+          lo = std::min(lo, dst[i]);
+          hi = std::max(hi, dst[i]);
+        }
+        dst += S;
+      }
+    }
+    const uint64_t index = pyr_.IndexOf(BrickKey{level, bx, by, bz});
+    BrickEntry& e = writer_->entry(index);
+    e.min = float(lo);
+    e.max = float(hi);
+    if (lo == hi) {
+      e.flags = kConstant;
+      e.value = float(lo);
+      e.codec = uint8_t(Codec::kNone);
+      constant_.fetch_add(1);
+      return Status::Ok();
+    }
+    const size_t raw = brick.size() * sizeof(T);
+    Codec c = opt_.codec;
+    if (c != Codec::kNone) {
+      if (!Compress(c, opt_.codec_level, brick.data(), raw, &packed) || packed.size() >= raw)
+        c = Codec::kNone;
+    }
+    e.codec = uint8_t(c);
+    if (c == Codec::kNone)
+      return writer_->PutPayload(index, reinterpret_cast<const uint8_t*>(brick.data()), raw);
+    return writer_->PutPayload(index, packed.data(), packed.size());
+  }
+
+  const PyramidGeometry& pyr_;
+  const PrefilterOptions& opt_;
+  StoreWriter* writer_;
+  DType dtype_;
+  std::vector<Level> levels_;
+  uint64_t batch_ = 64;
+  std::atomic<uint64_t> constant_{0};
+};
+
+// Closes ranges over subtrees, bottom-up, and marks subtree-constant bricks.
+void CloseRanges(const PyramidGeometry& pyr, StoreWriter* w) {
+  for (uint32_t l = 1; l < pyr.num_levels; ++l) {
+    const LevelGeometry& g = pyr.levels[l];
+    const LevelGeometry& c = pyr.levels[l - 1];
+    for (uint32_t z = 0; z < g.bricks[2]; ++z)
+      for (uint32_t y = 0; y < g.bricks[1]; ++y)
+        for (uint32_t x = 0; x < g.bricks[0]; ++x) {
+          BrickEntry& e = w->entry(pyr.IndexOf({l, x, y, z}));
+          for (uint32_t dz = 0; dz < 2; ++dz)
+            for (uint32_t dy = 0; dy < 2; ++dy)
+              for (uint32_t dx = 0; dx < 2; ++dx) {
+                uint32_t cx = 2 * x + dx, cy = 2 * y + dy, cz = 2 * z + dz;
+                if (cx >= c.bricks[0] || cy >= c.bricks[1] || cz >= c.bricks[2]) continue;
+                const BrickEntry& ce = w->entry(pyr.IndexOf({l - 1, cx, cy, cz}));
+                e.min = std::min(e.min, ce.min);
+                e.max = std::max(e.max, ce.max);
+              }
+        }
+  }
+  for (uint64_t i = 0; i < pyr.total_bricks; ++i) {
+    BrickEntry& e = w->entry(i);
+    if (e.min == e.max) e.flags |= kSubtreeConstant;
+  }
+}
+
+template <typename T>
+Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& opt,
+           StoreWriter* writer, Progress* progress, uint64_t* constant) {
+  const VolumeInfo& info = src.info();
+  Pyramid<T> pyramid(pyr, opt, writer, info.dtype);
+  const size_t slice_voxels = size_t(info.dims[0]) * info.dims[1];
+  // Read a few slices per call: fewer system calls, same bounded memory.
+  const uint32_t chunk = std::max<uint32_t>(1, std::min<uint32_t>(8, uint32_t((64u << 20) /
+                                                   (slice_voxels * sizeof(T) + 1))));
+  std::vector<T> buf(slice_voxels * chunk);
+  for (uint32_t z0 = 0; z0 < info.dims[2]; z0 += chunk) {
+    const uint32_t n = std::min(chunk, info.dims[2] - z0);
+    GVX_RETURN_IF_ERROR(src.ReadSlices(z0, n, buf.data()));
+    for (uint32_t k = 0; k < n; ++k) {
+      auto slice = std::make_shared<std::vector<T>>(buf.begin() + size_t(k) * slice_voxels,
+                                                    buf.begin() + size_t(k + 1) * slice_voxels);
+      if (std::is_same<T, float>::value) {
+        for (T v : *slice)
+          if (!std::isfinite(double(v)))
+            return Status::Error("input contains NaN or infinite values at slice " +
+                                 std::to_string(z0 + k));
+      }
+      GVX_RETURN_IF_ERROR(pyramid.Push(0, z0 + k, std::move(slice)));
+    }
+    progress->Update(double(z0 + n) / info.dims[2]);
+  }
+  if (!pyramid.Complete()) return Status::Error("internal: pyramid incomplete after input");
+  *constant = pyramid.constant_bricks();
+  return Status::Ok();
+}
+
+}  // namespace
+
+uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& opt) {
+  PyramidGeometry pyr;
+  if (!ComputePyramid(info.dims, opt.brick_size, opt.apron, &pyr)) return 0;
+  const uint64_t bpv = DTypeSize(info.dtype);
+  uint64_t total = 0;
+  for (uint32_t l = 0; l < pyr.num_levels; ++l) {
+    const LevelGeometry& g = pyr.levels[l];
+    // window of N + 2A + 2 slices plus the pending one
+    total += uint64_t(g.dims[0]) * g.dims[1] * bpv * (opt.brick_size + 2 * opt.apron + 3);
+  }
+  const uint64_t slice0 = uint64_t(info.dims[0]) * info.dims[1] * bpv;
+  total += slice0 * 8;  // read buffer
+  total += uint64_t(opt.memory_gb * (1ull << 30)) / 4;  // in-flight bricks, at most
+  return total;
+}
+
+std::string BuildMetadataJson(const VolumeInfo& info, const PyramidGeometry& pyr,
+                              const PrefilterOptions& opt, const PrefilterStats& stats,
+                              const std::vector<std::pair<std::string, std::string>>& extra) {
+  JsonWriter j;
+  j.BeginObject();
+  j.Key("format").String("gvx-brick-store");
+  j.Key("version").UInt(kStoreVersion);
+  j.Key("dims").BeginArray().UInt(info.dims[0]).UInt(info.dims[1]).UInt(info.dims[2]).EndArray();
+  j.Key("dtype").String(DTypeName(info.dtype));
+  j.Key("spacing").BeginArray();
+  for (int a = 0; a < 3; ++a) j.Number(info.Spacing(a));
+  j.EndArray();
+  j.Key("origin").BeginArray();
+  for (int a = 0; a < 3; ++a) j.Number(info.Origin(a));
+  j.EndArray();
+  j.Key("direction").BeginArray();  // row-major 3x3, columns are the voxel axes in LPS
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) j.Number(info.Direction(r, c));
+  j.EndArray();
+  j.Key("patient_matrix").BeginArray();
+  for (double v : info.patient_matrix) j.Number(v);
+  j.EndArray();
+  j.Key("coordinate_system").String("LPS");
+  j.Key("brick_size").UInt(pyr.brick_size);
+  j.Key("apron").UInt(pyr.apron);
+  j.Key("codec").String(CodecName(opt.codec));
+  j.Key("levels").BeginArray();
+  for (uint32_t l = 0; l < pyr.num_levels; ++l) {
+    const LevelGeometry& g = pyr.levels[l];
+    j.BeginObject();
+    j.Key("dims").BeginArray().UInt(g.dims[0]).UInt(g.dims[1]).UInt(g.dims[2]).EndArray();
+    j.Key("bricks").BeginArray().UInt(g.bricks[0]).UInt(g.bricks[1]).UInt(g.bricks[2]).EndArray();
+    j.EndObject();
+  }
+  j.EndArray();
+  j.Key("value_range").BeginArray().Number(info.value_min).Number(info.value_max).EndArray();
+  if (info.has_window) {
+    j.Key("window").BeginObject();
+    j.Key("center").Number(info.window_center);
+    j.Key("width").Number(info.window_width);
+    j.EndObject();
+  }
+  j.Key("modality").String(info.modality);
+  j.Key("description").String(info.description);
+  j.Key("source_format").String(info.source_format);
+  j.Key("brick_counts").BeginObject();
+  j.Key("total").UInt(stats.total_bricks);
+  j.Key("constant").UInt(stats.constant_bricks);
+  j.Key("stored").UInt(stats.total_bricks - stats.constant_bricks);
+  j.Key("stored_bytes").UInt(stats.stored_bytes);
+  j.EndObject();
+  if (!extra.empty()) {
+    j.Key("extra").BeginObject();
+    for (const auto& kv : extra) j.Key(kv.first).String(kv.second);
+    j.EndObject();
+  }
+  j.EndObject();
+  return j.str();
+}
+
+Status Prefilter(SlabSource& source, const std::string& out_path, const PrefilterOptions& opt,
+                 PrefilterStats* stats_out) {
+  auto t0 = std::chrono::steady_clock::now();
+  VolumeInfo info = source.info();
+  if (!CodecAvailable(opt.codec))
+    return Status::Error(std::string("codec '") + CodecName(opt.codec) +
+                         "' is not available in this build");
+  if (opt.brick_size < 4 || opt.brick_size > 256)
+    return Status::Error("brick size must be between 4 and 256");
+  PrefilterStats stats;
+  stats.planned_memory_bytes = PrefilterMemoryBytes(info, opt);
+  const uint64_t budget = uint64_t(opt.memory_gb * (1ull << 30));
+  if (stats.planned_memory_bytes > budget + budget / 4 + (64ull << 20)) {
+    char buf[160];
+    std::snprintf(buf, sizeof buf,
+                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %.2f",
+                  double(stats.planned_memory_bytes) / (1ull << 30), opt.memory_gb);
+    return Status::Error(buf);
+  }
+  std::unique_ptr<StoreWriter> writer;
+  GVX_RETURN_IF_ERROR(
+      StoreWriter::Create(out_path, info, opt.brick_size, opt.apron, opt.alignment, &writer));
+  const PyramidGeometry pyr = writer->pyramid();
+  Progress progress(opt.progress);
+  Status s;
+  uint64_t constant = 0;
+  switch (info.dtype) {
+    case DType::kUInt8: s = Run<uint8_t>(source, pyr, opt, writer.get(), &progress, &constant); break;
+    case DType::kInt16: s = Run<int16_t>(source, pyr, opt, writer.get(), &progress, &constant); break;
+    case DType::kUInt16: s = Run<uint16_t>(source, pyr, opt, writer.get(), &progress, &constant); break;
+    case DType::kFloat32: s = Run<float>(source, pyr, opt, writer.get(), &progress, &constant); break;
+  }
+  progress.Done();
+  if (!s.ok()) return s;  // writer's destructor removes the temporary file
+  CloseRanges(pyr, writer.get());
+  const BrickEntry& root = writer->entry(pyr.total_bricks - 1);
+  info.value_min = root.min;
+  info.value_max = root.max;
+  stats.input_bytes = info.VoxelCount() * DTypeSize(info.dtype);
+  stats.total_bricks = pyr.total_bricks;
+  stats.constant_bricks = constant;
+  stats.stored_bytes = writer->payload_bytes();
+  std::string meta = BuildMetadataJson(info, pyr, opt, stats, source.ExtraMetadata());
+  GVX_RETURN_IF_ERROR(writer->Commit(info, meta));
+  stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  stats.file_bytes = 0;
+  if (FILE* f = std::fopen(out_path.c_str(), "rb")) {
+    std::fseek(f, 0, SEEK_END);
+    stats.file_bytes = uint64_t(std::ftell(f));
+    std::fclose(f);
+  }
+  if (stats_out) *stats_out = stats;
+  return Status::Ok();
+}
+
+}  // namespace gvx

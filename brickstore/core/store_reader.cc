@@ -1,0 +1,157 @@
+// StoreReader implementation.
+#include "brickstore/core/store_reader.h"
+
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cerrno>
+#include <cmath>
+#include <cstring>
+
+#include "brickstore/core/codec.h"
+#include "brickstore/core/crc32c.h"
+
+namespace gvx {
+namespace {
+
+Status ReadAll(int fd, void* dst, size_t n, uint64_t offset, const std::string& path) {
+  uint8_t* p = static_cast<uint8_t*>(dst);
+  while (n > 0) {
+    ssize_t r = pread(fd, p, n, off_t(offset));
+    if (r < 0) {
+      if (errno == EINTR) continue;
+      return Status::Error(path + ": read failed: " + std::strerror(errno));
+    }
+    if (r == 0) return Status::Error(path + ": unexpected end of file (truncated store?)");
+    p += r;
+    n -= size_t(r);
+    offset += uint64_t(r);
+  }
+  return Status::Ok();
+}
+
+std::string KeyString(const BrickKey& k) {
+  return "brick (level " + std::to_string(k.level) + ", " + std::to_string(k.x) + ", " +
+         std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
+}
+
+}  // namespace
+
+StoreReader::~StoreReader() {
+  if (fd_ >= 0) close(fd_);
+}
+
+Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* out) {
+  std::unique_ptr<StoreReader> r(new StoreReader());
+  r->path_ = path;
+  r->fd_ = open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (r->fd_ < 0) return Status::Error(path + ": cannot open: " + std::strerror(errno));
+  struct stat st;
+  if (fstat(r->fd_, &st) != 0) return Status::Error(path + ": cannot stat");
+  r->file_bytes_ = uint64_t(st.st_size);
+  if (r->file_bytes_ < kHeaderBytes)
+    return Status::Error(path + ": not a GVX store (file is shorter than the header)");
+  StoreHeader& h = r->header_;
+  GVX_RETURN_IF_ERROR(ReadAll(r->fd_, &h, sizeof h, 0, path));
+  if (std::memcmp(h.magic, kStoreMagic, 8) != 0)
+    return Status::Error(path + ": not a GVX store (bad magic)");
+  if (h.version != kStoreVersion)
+    return Status::Error(path + ": unsupported store version " + std::to_string(h.version));
+  if (Crc32c(&h, offsetof(StoreHeader, header_crc32c)) != h.header_crc32c)
+    return Status::Error(path + ": header checksum mismatch (corrupt store)");
+  if (!IsValidDType(h.dtype)) return Status::Error(path + ": invalid dtype in header");
+  if (!ComputePyramid(h.dims, h.brick_size, h.apron, &r->pyramid_) ||
+      r->pyramid_.num_levels != h.num_levels || r->pyramid_.total_bricks != h.index_count)
+    return Status::Error(path + ": inconsistent pyramid geometry in header");
+  const uint64_t index_bytes = h.index_count * sizeof(BrickEntry);
+  if (h.index_offset + index_bytes > r->file_bytes_ ||
+      h.meta_offset + h.meta_bytes > r->file_bytes_)
+    return Status::Error(path + ": truncated store (index or metadata past end of file)");
+  r->entries_.resize(h.index_count);
+  GVX_RETURN_IF_ERROR(ReadAll(r->fd_, r->entries_.data(), index_bytes, h.index_offset, path));
+  if (Crc32c(r->entries_.data(), index_bytes) != h.index_crc32c)
+    return Status::Error(path + ": brick index checksum mismatch (corrupt store)");
+  r->meta_.resize(h.meta_bytes);
+  GVX_RETURN_IF_ERROR(ReadAll(r->fd_, &r->meta_[0], h.meta_bytes, h.meta_offset, path));
+  if (Crc32c(r->meta_.data(), r->meta_.size()) != h.meta_crc32c)
+    return Status::Error(path + ": metadata checksum mismatch (corrupt store)");
+  for (uint64_t i = 0; i < h.index_count; ++i) {
+    const BrickEntry& e = r->entries_[i];
+    if (e.codec > uint8_t(Codec::kZstd))
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " has unknown codec");
+    if (!(e.flags & kConstant) && e.offset + e.stored_bytes > h.index_offset)
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
+                           " points past the payload area");
+  }
+  VolumeInfo& v = r->info_;
+  v.dtype = DType(h.dtype);
+  for (int a = 0; a < 3; ++a) v.dims[a] = h.dims[a];
+  std::memcpy(v.patient_matrix, h.patient_matrix, sizeof v.patient_matrix);
+  v.value_min = h.value_min;
+  v.value_max = h.value_max;
+  v.has_window = h.window_width > 0;
+  v.window_center = h.window_center;
+  v.window_width = h.window_width;
+  r->bytes_per_voxel_ = DTypeSize(v.dtype);
+  *out = std::move(r);
+  return Status::Ok();
+}
+
+Status StoreReader::ReadStored(const BrickKey& k, std::vector<uint8_t>* bytes) const {
+  if (!pyramid_.IsValid(k)) return Status::Error(path_ + ": invalid " + KeyString(k));
+  const BrickEntry& e = entry(k);
+  if (e.flags & kConstant) {
+    bytes->clear();
+    return Status::Ok();
+  }
+  bytes->resize(e.stored_bytes);
+  GVX_RETURN_IF_ERROR(ReadAll(fd_, bytes->data(), e.stored_bytes, e.offset, path_));
+  if (Crc32c(bytes->data(), bytes->size()) != e.crc32c)
+    return Status::Error(path_ + ": " + KeyString(k) + " checksum mismatch (corrupt payload)");
+  return Status::Ok();
+}
+
+Status StoreReader::DecodeStored(const BrickEntry& e, const uint8_t* stored, size_t n,
+                                 void* dst) const {
+  if (e.flags & kConstant) {
+    FillConstant(info_.dtype, e.value, dst, size_t(pyramid_.stored_voxels()));
+    return Status::Ok();
+  }
+  return Decompress(Codec(e.codec), stored, n, dst, brick_bytes());
+}
+
+Status StoreReader::ReadBrick(const BrickKey& k, void* dst) const {
+  std::vector<uint8_t> bytes;
+  GVX_RETURN_IF_ERROR(ReadStored(k, &bytes));
+  return DecodeStored(entry(k), bytes.data(), bytes.size(), dst)
+      .WithContext(path_ + ": " + KeyString(k));
+}
+
+void FillConstant(DType dtype, float value, void* dst, size_t n) {
+  switch (dtype) {
+    case DType::kUInt8: {
+      auto* p = static_cast<uint8_t*>(dst);
+      std::fill(p, p + n, uint8_t(value));
+      break;
+    }
+    case DType::kInt16: {
+      auto* p = static_cast<int16_t*>(dst);
+      std::fill(p, p + n, int16_t(value));
+      break;
+    }
+    case DType::kUInt16: {
+      auto* p = static_cast<uint16_t*>(dst);
+      std::fill(p, p + n, uint16_t(value));
+      break;
+    }
+    case DType::kFloat32: {
+      auto* p = static_cast<float*>(dst);
+      std::fill(p, p + n, value);
+      break;
+    }
+  }
+}
+
+}  // namespace gvx

@@ -1,0 +1,63 @@
+// StoreReader: random access to the bricks of one `.gvx` store by (level, x, y, z). Open()
+// validates the header, the index and the metadata (magic, version, CRCs, offsets inside the
+// file) so that a damaged store is refused up front; ReadBrick() verifies each payload's CRC.
+//
+// Thread-safety: after Open(), every const method may be called from any number of threads
+// (reads use pread on one descriptor; no shared mutable state).
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "brickstore/core/brick_format.h"
+#include "brickstore/core/status.h"
+#include "brickstore/core/volume_info.h"
+
+namespace gvx {
+
+class StoreReader {
+ public:
+  static Status Open(const std::string& path, std::unique_ptr<StoreReader>* out);
+  ~StoreReader();
+
+  const std::string& path() const { return path_; }
+  const StoreHeader& header() const { return header_; }
+  const PyramidGeometry& pyramid() const { return pyramid_; }
+  // Geometry, dtype, range and window from the header (descriptors live in metadata_json()).
+  const VolumeInfo& info() const { return info_; }
+  const std::string& metadata_json() const { return meta_; }
+  uint64_t file_bytes() const { return file_bytes_; }
+
+  const BrickEntry& entry(uint64_t index) const { return entries_[index]; }
+  const BrickEntry& entry(const BrickKey& k) const { return entries_[pyramid_.IndexOf(k)]; }
+  const std::vector<BrickEntry>& entries() const { return entries_; }
+
+  // Bytes of one decoded brick: (N+2A)^3 voxels of dtype.
+  size_t brick_bytes() const { return size_t(pyramid_.stored_voxels()) * bytes_per_voxel_; }
+
+  // The payload as stored (possibly compressed), CRC verified. Empty for constant bricks.
+  Status ReadStored(const BrickKey& k, std::vector<uint8_t>* bytes) const;
+  // The decoded brick into dst (brick_bytes()); constant bricks are filled with their value.
+  Status ReadBrick(const BrickKey& k, void* dst) const;
+  // Decodes a stored payload (as returned by ReadStored, e.g. received over the network).
+  Status DecodeStored(const BrickEntry& e, const uint8_t* stored, size_t n, void* dst) const;
+
+ private:
+  StoreReader() = default;
+  std::string path_;
+  int fd_ = -1;
+  uint64_t file_bytes_ = 0;
+  StoreHeader header_{};
+  PyramidGeometry pyramid_;
+  VolumeInfo info_;
+  std::string meta_;
+  std::vector<BrickEntry> entries_;
+  size_t bytes_per_voxel_ = 0;
+};
+
+// Fills `n` voxels of dtype at dst with `value` (converted to the dtype).
+void FillConstant(DType dtype, float value, void* dst, size_t n);
+
+}  // namespace gvx

@@ -1,0 +1,193 @@
+// StoreWriter implementation: pwrite-based appends, one fsync at commit, rename for atomicity.
+#include "brickstore/core/store_writer.h"
+
+#include <fcntl.h>
+#include <signal.h>
+#include <unistd.h>
+
+#include <cerrno>
+#include <cstdio>
+#include <cstring>
+
+#include "brickstore/core/crc32c.h"
+
+namespace gvx {
+namespace {
+
+// Temporary paths the signal handler must unlink; fixed-size so the handler stays
+// async-signal-safe (no allocation, no locks).
+constexpr int kMaxCleanup = 16;
+char g_cleanup_paths[kMaxCleanup][4096];
+volatile sig_atomic_t g_cleanup_used[kMaxCleanup];
+std::mutex g_cleanup_mu;
+
+int RegisterCleanup(const std::string& p) {
+  std::lock_guard<std::mutex> lock(g_cleanup_mu);
+  for (int i = 0; i < kMaxCleanup; ++i) {
+    if (!g_cleanup_used[i] && p.size() < sizeof g_cleanup_paths[i]) {
+      std::memcpy(g_cleanup_paths[i], p.c_str(), p.size() + 1);
+      g_cleanup_used[i] = 1;
+      return i;
+    }
+  }
+  return -1;
+}
+
+void UnregisterCleanup(int slot) {
+  if (slot < 0) return;
+  std::lock_guard<std::mutex> lock(g_cleanup_mu);
+  g_cleanup_used[slot] = 0;
+}
+
+void CleanupSignal(int sig) {
+  for (int i = 0; i < kMaxCleanup; ++i)
+    if (g_cleanup_used[i]) unlink(g_cleanup_paths[i]);
+  signal(sig, SIG_DFL);
+  raise(sig);
+}
+
+Status WriteAll(int fd, const void* data, size_t n, uint64_t offset, const std::string& path) {
+  const uint8_t* p = static_cast<const uint8_t*>(data);
+  while (n > 0) {
+    ssize_t w = pwrite(fd, p, n, off_t(offset));
+    if (w < 0) {
+      if (errno == EINTR) continue;
+      return Status::Error(path + ": write failed: " + std::strerror(errno));
+    }
+    p += w;
+    n -= size_t(w);
+    offset += uint64_t(w);
+  }
+  return Status::Ok();
+}
+
+std::string TempPathFor(const std::string& path) {
+  size_t slash = path.find_last_of('/');
+  std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);
+  std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
+  return dir + "." + base + ".tmp-" + std::to_string(getpid());
+}
+
+}  // namespace
+
+void StoreWriter::InstallCleanupHandlers() {
+  struct sigaction sa;
+  std::memset(&sa, 0, sizeof sa);
+  sa.sa_handler = CleanupSignal;
+  sigaction(SIGINT, &sa, nullptr);
+  sigaction(SIGTERM, &sa, nullptr);
+  sigaction(SIGHUP, &sa, nullptr);
+}
+
+Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
+                           uint32_t apron, uint32_t alignment,
+                           std::unique_ptr<StoreWriter>* out) {
+  if (alignment < 8 || (alignment & (alignment - 1)) != 0)
+    return Status::Error("alignment must be a power of two >= 8");
+  std::unique_ptr<StoreWriter> w(new StoreWriter());
+  if (!ComputePyramid(info.dims, brick_size, apron, &w->pyramid_))
+    return Status::Error(path + ": cannot build a pyramid for these dims and brick size");
+  w->path_ = path;
+  w->tmp_path_ = TempPathFor(path);
+  w->alignment_ = alignment;
+  w->entries_.assign(w->pyramid_.total_bricks, BrickEntry{});
+  w->cleanup_slot_ = RegisterCleanup(w->tmp_path_);
+  w->fd_ = open(w->tmp_path_.c_str(), O_CREAT | O_TRUNC | O_WRONLY | O_CLOEXEC, 0644);
+  if (w->fd_ < 0) {
+    UnregisterCleanup(w->cleanup_slot_);
+    return Status::Error(path + ": cannot create output: " + std::strerror(errno));
+  }
+  w->end_ = kHeaderBytes;
+  *out = std::move(w);
+  return Status::Ok();
+}
+
+StoreWriter::~StoreWriter() {
+  if (!committed_) Abort();
+}
+
+void StoreWriter::Abort() {
+  if (fd_ >= 0) {
+    close(fd_);
+    fd_ = -1;
+  }
+  if (!committed_ && !tmp_path_.empty()) unlink(tmp_path_.c_str());
+  UnregisterCleanup(cleanup_slot_);
+  cleanup_slot_ = -1;
+}
+
+Status StoreWriter::PutPayload(uint64_t index, const uint8_t* data, size_t n) {
+  uint32_t crc = Crc32c(data, n);
+  uint64_t offset;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    offset = (end_ + alignment_ - 1) & ~uint64_t(alignment_ - 1);
+    end_ = offset + n;
+    payload_bytes_ += n;
+  }
+  GVX_RETURN_IF_ERROR(WriteAll(fd_, data, n, offset, tmp_path_));
+  BrickEntry& e = entries_[index];
+  e.offset = offset;
+  e.stored_bytes = uint32_t(n);
+  e.crc32c = crc;
+  return Status::Ok();
+}
+
+Status StoreWriter::Commit(const VolumeInfo& info, const std::string& meta_json) {
+  if (fd_ < 0) return Status::Error(path_ + ": writer is closed");
+  StoreHeader h;
+  std::memset(&h, 0, sizeof h);
+  std::memcpy(h.magic, kStoreMagic, 8);
+  h.version = kStoreVersion;
+  h.header_bytes = kHeaderBytes;
+  h.dtype = uint32_t(info.dtype);
+  h.brick_size = pyramid_.brick_size;
+  h.apron = pyramid_.apron;
+  h.num_levels = pyramid_.num_levels;
+  for (int a = 0; a < 3; ++a) h.dims[a] = info.dims[a];
+  h.alignment = alignment_;
+  std::memcpy(h.patient_matrix, info.patient_matrix, sizeof h.patient_matrix);
+  h.value_min = info.value_min;
+  h.value_max = info.value_max;
+  h.window_center = info.window_center;
+  h.window_width = info.has_window ? info.window_width : 0.0;
+  h.index_offset = (end_ + 7) & ~uint64_t(7);
+  h.index_count = entries_.size();
+  const size_t index_bytes = entries_.size() * sizeof(BrickEntry);
+  h.meta_offset = h.index_offset + index_bytes;
+  h.meta_bytes = meta_json.size();
+  h.index_crc32c = Crc32c(entries_.data(), index_bytes);
+  h.meta_crc32c = Crc32c(meta_json.data(), meta_json.size());
+  h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+
+  Status s = WriteAll(fd_, entries_.data(), index_bytes, h.index_offset, tmp_path_);
+  if (s.ok()) s = WriteAll(fd_, meta_json.data(), meta_json.size(), h.meta_offset, tmp_path_);
+  if (s.ok()) s = WriteAll(fd_, &h, sizeof h, 0, tmp_path_);
+  if (s.ok() && fsync(fd_) != 0)
+    s = Status::Error(path_ + ": fsync failed: " + std::strerror(errno));
+  if (!s.ok()) {
+    Abort();
+    return s;
+  }
+  close(fd_);
+  fd_ = -1;
+  if (rename(tmp_path_.c_str(), path_.c_str()) != 0) {
+    s = Status::Error(path_ + ": rename failed: " + std::strerror(errno));
+    Abort();
+    return s;
+  }
+  committed_ = true;
+  UnregisterCleanup(cleanup_slot_);
+  cleanup_slot_ = -1;
+  // Make the rename durable too.
+  size_t slash = path_.find_last_of('/');
+  std::string dir = slash == std::string::npos ? "." : (slash == 0 ? "/" : path_.substr(0, slash));
+  int dfd = open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (dfd >= 0) {
+    fsync(dfd);
+    close(dfd);
+  }
+  return Status::Ok();
+}
+
+}  // namespace gvx

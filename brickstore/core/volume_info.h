@@ -1,0 +1,52 @@
+// VolumeInfo: what GVX knows about a scan apart from its voxels: size, type, the voxel-to-patient
+// matrix (LPS millimetres), value range and display window, and de-identified descriptors.
+// Readers fill it; the pre-filter writes it into the store; the render core reads it back.
+// A plain value type; no patient identifiers ever live here.
+#pragma once
+
+#include <cmath>
+#include <cstdint>
+#include <string>
+
+#include "brickstore/core/dtype.h"
+
+namespace gvx {
+
+struct VolumeInfo {
+  DType dtype = DType::kUInt16;
+  uint32_t dims[3] = {0, 0, 0};
+  // Row-major 4x4: (i, j, k, 1) voxel index -> (L, P, S, 1) in millimetres.
+  double patient_matrix[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  double value_min = 0, value_max = 0;  // filled by the pre-filter when unknown
+  bool has_window = false;
+  double window_center = 0, window_width = 0;
+  std::string modality;      // "CT", "MR", ... or empty
+  std::string description;   // de-identified study/series description
+  std::string source_format; // "raw", "nifti", "dicom", ...
+
+  // Column norms of the matrix: the voxel spacing in mm along i, j, k.
+  double Spacing(int axis) const {
+    double s = 0;
+    for (int r = 0; r < 3; ++r) s += patient_matrix[r * 4 + axis] * patient_matrix[r * 4 + axis];
+    return std::sqrt(s);
+  }
+  double Origin(int axis) const { return patient_matrix[axis * 4 + 3]; }
+  // Unit direction cosine of voxel axis `axis`, component `row` (L, P or S).
+  double Direction(int row, int axis) const {
+    double s = Spacing(axis);
+    return s > 0 ? patient_matrix[row * 4 + axis] / s : 0.0;
+  }
+  uint64_t VoxelCount() const { return uint64_t(dims[0]) * dims[1] * dims[2]; }
+
+  // Sets the matrix from spacing, origin and direction cosines (columns = voxel axes).
+  void SetGeometry(const double spacing[3], const double origin[3], const double direction[9]) {
+    for (int r = 0; r < 3; ++r) {
+      for (int c = 0; c < 3; ++c) patient_matrix[r * 4 + c] = direction[r * 3 + c] * spacing[c];
+      patient_matrix[r * 4 + 3] = origin[r];
+    }
+    patient_matrix[12] = patient_matrix[13] = patient_matrix[14] = 0;
+    patient_matrix[15] = 1;
+  }
+};
+
+}  // namespace gvx

@@ -1,0 +1,33 @@
+// Opening an input scan for the pre-filter: picks the reader by what INPUT is (a folder: DICOM;
+// .nii/.nii.gz: NIfTI; .nrrd/.nhdr: NRRD; .mha/.mhd: MetaImage; .vdb: OpenVDB; anything else:
+// raw with its JSON sidecar INPUT.json) and returns a SlabSource. Readers built without their
+// library report that clearly. Each reader lives in its own file and registers in input.cc.
+#pragma once
+
+#include <memory>
+#include <string>
+
+#include "brickstore/core/slab_source.h"
+#include "brickstore/core/status.h"
+
+namespace gvx {
+
+struct InputOptions {
+  bool keep_phi = false;  // keep patient name/ID in the store's metadata
+  std::string vdb_grid;   // OpenVDB: grid name (default: the first float grid)
+};
+
+Status OpenInput(const std::string& path, const InputOptions& opt,
+                 std::unique_ptr<SlabSource>* out);
+
+// The individual readers (each returns a clear error when its library is not built in).
+Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* out);
+Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out);
+Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out);
+Status OpenMetaImage(const std::string& path, const InputOptions& opt,
+                     std::unique_ptr<SlabSource>* out);
+Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
+                       std::unique_ptr<SlabSource>* out);
+Status OpenVdb(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out);
+
+}  // namespace gvx

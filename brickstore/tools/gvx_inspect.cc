@@ -1,0 +1,159 @@
+// gvx-inspect STORE [--json] [--extract LEVEL -o level.raw] [--verify]
+// Prints a store's metadata (human or JSON), extracts one level as raw voxels (x fastest,
+// native dtype, written atomically), or verifies every payload's checksum.
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <mutex>
+#include <vector>
+
+#include "brickstore/core/store_reader.h"
+#include "brickstore/core/store_writer.h"
+#include "brickstore/core/thread_pool.h"
+
+namespace {
+
+int Usage() {
+  std::fprintf(stderr,
+               "usage: gvx-inspect STORE [--json] [--verify] [--extract LEVEL -o OUT.raw]\n");
+  return 2;
+}
+
+nlohmann::json Describe(const gvx::StoreReader& r) {
+  nlohmann::json meta = nlohmann::json::parse(r.metadata_json(), nullptr, false);
+  if (meta.is_discarded()) meta = nlohmann::json::object();
+  const gvx::PyramidGeometry& p = r.pyramid();
+  nlohmann::json j = meta;
+  const gvx::VolumeInfo& v = r.info();
+  j["dims"] = {v.dims[0], v.dims[1], v.dims[2]};
+  j["dtype"] = gvx::DTypeName(v.dtype);
+  j["spacing"] = {v.Spacing(0), v.Spacing(1), v.Spacing(2)};
+  j["patient_matrix"] = std::vector<double>(v.patient_matrix, v.patient_matrix + 16);
+  j["brick_size"] = p.brick_size;
+  j["apron"] = p.apron;
+  j["levels"] = nlohmann::json::array();
+  for (uint32_t l = 0; l < p.num_levels; ++l) {
+    const auto& g = p.levels[l];
+    j["levels"].push_back({{"dims", {g.dims[0], g.dims[1], g.dims[2]}},
+                           {"bricks", {g.bricks[0], g.bricks[1], g.bricks[2]}}});
+  }
+  uint64_t constant = 0, stored = 0, stored_bytes = 0;
+  for (const auto& e : r.entries()) {
+    if (e.flags & gvx::kConstant) ++constant;
+    else { ++stored; stored_bytes += e.stored_bytes; }
+  }
+  j["brick_counts"] = {{"total", r.entries().size()}, {"constant", constant},
+                       {"stored", stored}, {"stored_bytes", stored_bytes}};
+  j["file_bytes"] = r.file_bytes();
+  j["value_range"] = {v.value_min, v.value_max};
+  return j;
+}
+
+int Extract(const gvx::StoreReader& r, uint32_t level, const std::string& out) {
+  const gvx::PyramidGeometry& p = r.pyramid();
+  if (level >= p.num_levels) {
+    std::fprintf(stderr, "gvx-inspect: level %u out of range (store has %u levels)\n", level,
+                 p.num_levels);
+    return 1;
+  }
+  const auto& g = p.levels[level];
+  const size_t bpv = gvx::DTypeSize(r.info().dtype);
+  const uint32_t N = p.brick_size, A = p.apron, S = p.stored_side();
+  std::string tmp = out + ".tmp-" + std::to_string(getpid());
+  int fd = open(tmp.c_str(), O_CREAT | O_TRUNC | O_WRONLY, 0644);
+  if (fd < 0) { std::perror(out.c_str()); return 1; }
+  const size_t row_bytes = size_t(g.dims[0]) * bpv;
+  // One brick row (in z) at a time: N slices of the level.
+  std::vector<uint8_t> slab(size_t(g.dims[0]) * g.dims[1] * N * bpv);
+  for (uint32_t bz = 0; bz < g.bricks[2]; ++bz) {
+    const uint32_t z0 = bz * N, nz = std::min(N, g.dims[2] - z0);
+    std::string err;
+    std::mutex mu;
+    gvx::ParallelFor(0, int64_t(g.bricks[0]) * g.bricks[1], [&](int64_t b) {
+      uint32_t bx = uint32_t(b % g.bricks[0]), by = uint32_t(b / g.bricks[0]);
+      std::vector<uint8_t> brick(r.brick_bytes());
+      gvx::Status s = r.ReadBrick({level, bx, by, bz}, brick.data());
+      if (!s.ok()) { std::lock_guard<std::mutex> l(mu); err = s.message(); return; }
+      const uint32_t x0 = bx * N, y0 = by * N;
+      const uint32_t nx = std::min(N, g.dims[0] - x0), ny = std::min(N, g.dims[1] - y0);
+      for (uint32_t k = 0; k < nz; ++k)
+        for (uint32_t j = 0; j < ny; ++j) {
+          const uint8_t* src = brick.data() + ((size_t(k + A) * S + (j + A)) * S + A) * bpv;
+          uint8_t* dst = slab.data() + ((size_t(k) * g.dims[1] + (y0 + j)) * g.dims[0] + x0) * bpv;
+          std::memcpy(dst, src, nx * bpv);
+        }
+    });
+    if (!err.empty()) {
+      std::fprintf(stderr, "gvx-inspect: %s\n", err.c_str());
+      close(fd); unlink(tmp.c_str());
+      return 1;
+    }
+    size_t n = row_bytes * g.dims[1] * nz;
+    if (write(fd, slab.data(), n) != ssize_t(n)) {
+      std::perror(out.c_str()); close(fd); unlink(tmp.c_str());
+      return 1;
+    }
+  }
+  fsync(fd);
+  close(fd);
+  if (rename(tmp.c_str(), out.c_str()) != 0) { std::perror(out.c_str()); unlink(tmp.c_str()); return 1; }
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string store, out;
+  bool json = false, verify = false;
+  int extract = -1;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    if (a == "--json") json = true;
+    else if (a == "--verify") verify = true;
+    else if (a == "--extract" && i + 1 < argc) extract = std::atoi(argv[++i]);
+    else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
+    else if (a == "-h" || a == "--help") { Usage(); return 0; }
+    else if (!a.empty() && a[0] == '-') return Usage();
+    else if (store.empty()) store = a;
+    else return Usage();
+  }
+  if (store.empty()) return Usage();
+  std::unique_ptr<gvx::StoreReader> r;
+  gvx::Status s = gvx::StoreReader::Open(store, &r);
+  if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
+  if (extract >= 0) {
+    if (out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
+    return Extract(*r, uint32_t(extract), out);
+  }
+  if (verify) {
+    std::vector<uint8_t> buf;
+    for (uint64_t i = 0; i < r->entries().size(); ++i) {
+      s = r->ReadStored(r->pyramid().KeyOf(i), &buf);
+      if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
+    }
+    std::printf("%s: %zu bricks verified\n", store.c_str(), r->entries().size());
+    return 0;
+  }
+  nlohmann::json j = Describe(*r);
+  if (json) {
+    std::printf("%s\n", j.dump(2).c_str());
+  } else {
+    const auto& v = r->info();
+    std::printf("%s\n  dims %ux%ux%u %s, spacing %.4g x %.4g x %.4g mm\n", store.c_str(),
+                v.dims[0], v.dims[1], v.dims[2], gvx::DTypeName(v.dtype), v.Spacing(0),
+                v.Spacing(1), v.Spacing(2));
+    std::printf("  %u levels, brick %u (+%u apron), %s bricks (%s constant), %.1f MB\n",
+                r->pyramid().num_levels, r->pyramid().brick_size, r->pyramid().apron,
+                j["brick_counts"]["total"].dump().c_str(),
+                j["brick_counts"]["constant"].dump().c_str(), r->file_bytes() / 1e6);
+    std::printf("  value range [%g, %g]%s\n", v.value_min, v.value_max,
+                v.has_window ? (", window " + std::to_string(v.window_center) + "/" +
+                                std::to_string(v.window_width)).c_str() : "");
+  }
+  return 0;
+}

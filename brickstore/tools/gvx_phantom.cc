@@ -1,0 +1,118 @@
+// gvx-phantom --dims X,Y,Z [--dtype uint16] [--fov-mm F] [--seed S] -o NAME.raw
+// Generates the CT-like torso phantom out-of-core (a few slices at a time) into NAME.raw and
+// its sidecar NAME.raw.json, both written atomically (temporary file, then rename).
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "brickstore/core/json_writer.h"
+#include "brickstore/core/phantom.h"
+#include "brickstore/core/store_writer.h"
+
+namespace {
+
+int Usage() {
+  std::fprintf(stderr,
+               "usage: gvx-phantom --dims X,Y,Z [--dtype uint8|int16|uint16|float32]\n"
+               "         [--fov-mm F] [--seed S] [--quiet] -o NAME.raw\n");
+  return 2;
+}
+
+bool WriteFileAtomic(const std::string& path, const std::string& data) {
+  std::string tmp = path + ".tmp-" + std::to_string(getpid());
+  FILE* f = std::fopen(tmp.c_str(), "wb");
+  if (!f) return false;
+  bool ok = std::fwrite(data.data(), 1, data.size(), f) == data.size();
+  ok = (std::fflush(f) == 0) && ok;
+  fsync(fileno(f));
+  std::fclose(f);
+  if (!ok || std::rename(tmp.c_str(), path.c_str()) != 0) {
+    unlink(tmp.c_str());
+    return false;
+  }
+  return true;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  gvx::PhantomOptions opt;
+  std::string out;
+  bool quiet = false, have_dims = false;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    if (a == "--dims" && i + 1 < argc) {
+      unsigned x, y, z;
+      if (std::sscanf(argv[++i], "%u,%u,%u", &x, &y, &z) != 3 || !x || !y || !z) {
+        std::fprintf(stderr, "gvx-phantom: --dims wants X,Y,Z positive integers\n");
+        return 2;
+      }
+      opt.dims[0] = x; opt.dims[1] = y; opt.dims[2] = z;
+      have_dims = true;
+    } else if (a == "--dtype" && i + 1 < argc) {
+      if (!gvx::ParseDType(argv[++i], &opt.dtype)) {
+        std::fprintf(stderr, "gvx-phantom: unsupported dtype '%s'\n", argv[i]);
+        return 2;
+      }
+    } else if (a == "--fov-mm" && i + 1 < argc) opt.fov_mm = std::atof(argv[++i]);
+    else if (a == "--seed" && i + 1 < argc) opt.seed = uint32_t(std::atoi(argv[++i]));
+    else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
+    else if (a == "--quiet" || a == "-q") quiet = true;
+    else return Usage();
+  }
+  if (!have_dims || out.empty()) return Usage();
+  gvx::PhantomSource src(opt);
+  const gvx::VolumeInfo& info = src.info();
+  gvx::StoreWriter::InstallCleanupHandlers();
+  const std::string tmp = out + ".tmp-" + std::to_string(getpid());
+  int fd = open(tmp.c_str(), O_CREAT | O_TRUNC | O_WRONLY, 0644);
+  if (fd < 0) { std::perror(out.c_str()); return 1; }
+  const size_t slice = size_t(info.dims[0]) * info.dims[1] * gvx::DTypeSize(info.dtype);
+  const uint32_t chunk = uint32_t(std::max<size_t>(1, std::min<size_t>(16, (256u << 20) / slice)));
+  std::vector<uint8_t> buf(slice * chunk);
+  const bool bar = !quiet && isatty(2);
+  for (uint32_t z = 0; z < info.dims[2]; z += chunk) {
+    uint32_t n = std::min(chunk, info.dims[2] - z);
+    src.ReadSlices(z, n, buf.data());
+    size_t bytes = slice * n, done = 0;
+    while (done < bytes) {
+      ssize_t w = write(fd, buf.data() + done, bytes - done);
+      if (w <= 0) { std::perror(out.c_str()); close(fd); unlink(tmp.c_str()); return 1; }
+      done += size_t(w);
+    }
+    if (bar) std::fprintf(stderr, "\r  phantom %3d%%", int(100.0 * (z + n) / info.dims[2]));
+  }
+  if (bar) std::fprintf(stderr, "\n");
+  fsync(fd);
+  close(fd);
+  gvx::JsonWriter j;
+  j.BeginObject();
+  j.Key("dims").BeginArray().UInt(info.dims[0]).UInt(info.dims[1]).UInt(info.dims[2]).EndArray();
+  j.Key("dtype").String(gvx::DTypeName(info.dtype));
+  j.Key("spacing").BeginArray().Number(info.Spacing(0)).Number(info.Spacing(1)).Number(info.Spacing(2)).EndArray();
+  j.Key("origin").BeginArray().Number(info.Origin(0)).Number(info.Origin(1)).Number(info.Origin(2)).EndArray();
+  j.Key("direction").BeginArray();
+  for (int k = 0; k < 9; ++k) j.Number(k % 4 == 0 ? 1 : 0);
+  j.EndArray();
+  j.Key("byte_order").String("little");
+  j.Key("modality").String(info.modality);
+  j.Key("description").String(info.description);
+  j.Key("window").BeginObject().Key("center").Number(info.window_center).Key("width").Number(info.window_width).EndObject();
+  j.EndObject();
+  if (!WriteFileAtomic(out + ".json", j.str() + "\n") ||
+      std::rename(tmp.c_str(), out.c_str()) != 0) {
+    std::fprintf(stderr, "gvx-phantom: cannot write %s\n", out.c_str());
+    unlink(tmp.c_str());
+    return 1;
+  }
+  if (!quiet)
+    std::fprintf(stderr, "gvx-phantom: wrote %s (%ux%ux%u %s) and %s.json\n", out.c_str(),
+                 info.dims[0], info.dims[1], info.dims[2], gvx::DTypeName(info.dtype), out.c_str());
+  return 0;
+}

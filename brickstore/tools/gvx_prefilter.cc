@@ -1,0 +1,89 @@
+// gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd] [--level L]
+//                [--memory-gb X] [--threads N] [--keep-phi] [--vdb-grid NAME] [--quiet]
+// Pre-filters a scan into a brick store. Exit 0 on success; 1 on bad input (message names the
+// file and the problem, nothing is left behind); 2 on bad usage.
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+
+#include "brickstore/core/prefilter.h"
+#include "brickstore/core/store_writer.h"
+#include "brickstore/core/thread_pool.h"
+#include "brickstore/readers/input.h"
+
+namespace {
+
+int Usage() {
+  std::fprintf(stderr,
+               "usage: gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd]\n"
+               "         [--level L] [--memory-gb X] [--threads N] [--keep-phi]\n"
+               "         [--vdb-grid NAME] [--quiet]\n"
+               "INPUT: a raw file with INPUT.json, .nii/.nii.gz, .nrrd/.nhdr, .mha/.mhd,\n"
+               "       .vdb, or a DICOM folder\n");
+  return 2;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string input, output;
+  gvx::PrefilterOptions opt;
+  gvx::InputOptions in_opt;
+  opt.progress = true;
+  int threads = 0;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    auto next = [&]() -> const char* {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "gvx-prefilter: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      return argv[++i];
+    };
+    if (a == "-o" || a == "--output") output = next();
+    else if (a == "--brick") opt.brick_size = uint32_t(std::atoi(next()));
+    else if (a == "--codec") {
+      std::string c = next();
+      if (c == "none") opt.codec = gvx::Codec::kNone;
+      else if (c == "lz4") opt.codec = gvx::Codec::kLz4;
+      else if (c == "zstd") opt.codec = gvx::Codec::kZstd;
+      else { std::fprintf(stderr, "gvx-prefilter: unknown codec '%s'\n", c.c_str()); return 2; }
+    } else if (a == "--level") opt.codec_level = std::atoi(next());
+    else if (a == "--memory-gb") opt.memory_gb = std::atof(next());
+    else if (a == "--threads") threads = std::atoi(next());
+    else if (a == "--keep-phi") in_opt.keep_phi = true;
+    else if (a == "--vdb-grid") in_opt.vdb_grid = next();
+    else if (a == "--quiet" || a == "-q") opt.progress = false;
+    else if (a == "-h" || a == "--help") { Usage(); return 0; }
+    else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-prefilter: unknown option %s\n", a.c_str()); return Usage(); }
+    else if (input.empty()) input = a;
+    else return Usage();
+  }
+  if (input.empty() || output.empty()) return Usage();
+  if (opt.memory_gb <= 0) { std::fprintf(stderr, "gvx-prefilter: --memory-gb must be > 0\n"); return 2; }
+  if (threads > 0) gvx::ThreadPool::SetDefaultThreads(threads);
+  gvx::StoreWriter::InstallCleanupHandlers();
+
+  std::unique_ptr<gvx::SlabSource> src;
+  gvx::Status s = gvx::OpenInput(input, in_opt, &src);
+  if (!s.ok()) {
+    std::fprintf(stderr, "gvx-prefilter: %s\n", s.message().c_str());
+    return 1;
+  }
+  gvx::PrefilterStats stats;
+  s = gvx::Prefilter(*src, output, opt, &stats);
+  if (!s.ok()) {
+    std::fprintf(stderr, "gvx-prefilter: %s\n", s.message().c_str());
+    return 1;
+  }
+  const gvx::VolumeInfo& info = src->info();
+  std::fprintf(stderr,
+               "gvx-prefilter: %ux%ux%u %s -> %s: %llu bricks (%llu constant), %.1f MB stored, "
+               "%.2f s, %.0f MB/s\n",
+               info.dims[0], info.dims[1], info.dims[2], gvx::DTypeName(info.dtype),
+               output.c_str(), (unsigned long long)stats.total_bricks,
+               (unsigned long long)stats.constant_bricks, stats.file_bytes / 1e6, stats.seconds,
+               stats.input_bytes / 1e6 / (stats.seconds > 0 ? stats.seconds : 1));
+  return 0;
+}

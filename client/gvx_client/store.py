@@ -1,0 +1,175 @@
+"""Pure-Python reader of GVX brick stores (``.gvx``), written from ``docs/brick-format.md``.
+
+It shares no code with the C++ reader, so tests use it as an independent check of what the
+pre-filter wrote. Reads are by (level, x, y, z); ``level_array`` reassembles a whole level.
+Compressed bricks need the optional ``zstandard`` / ``lz4`` packages.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+_HEADER = struct.Struct("<8s6I3II4Q16d4d2I260sI")
+_ENTRY = np.dtype(
+    [
+        ("offset", "<u8"),
+        ("stored_bytes", "<u4"),
+        ("codec", "u1"),
+        ("flags", "u1"),
+        ("reserved", "<u2"),
+        ("min", "<f4"),
+        ("max", "<f4"),
+        ("value", "<f4"),
+        ("crc32c", "<u4"),
+    ]
+)
+_DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
+CONSTANT = 1
+SUBTREE_CONSTANT = 2
+
+
+def _crc32c_table():
+    table = []
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0x82F63B78 if c & 1 else c >> 1
+        table.append(c)
+    return table
+
+
+_TABLE = _crc32c_table()
+
+
+def crc32c(data: bytes) -> int:
+    """CRC-32C of ``data`` (slow, pure Python; fine for tests)."""
+    crc = 0xFFFFFFFF
+    for b in data:
+        crc = _TABLE[(crc ^ b) & 0xFF] ^ (crc >> 8)
+    return crc ^ 0xFFFFFFFF
+
+
+@dataclass
+class Level:
+    dims: tuple
+    bricks: tuple
+    first: int
+
+
+class Store:
+    """An open ``.gvx`` store. ``verify=True`` checks every CRC it reads (slow in Python)."""
+
+    def __init__(self, path: str, verify: bool = False):
+        self.path = path
+        self.verify = verify
+        with open(path, "rb") as f:
+            raw = f.read(512)
+            if len(raw) < 512:
+                raise ValueError(f"{path}: shorter than a GVX header")
+            fields = _HEADER.unpack(raw)
+            if fields[0] != b"GVXBRICK":
+                raise ValueError(f"{path}: not a GVX store")
+            (self.version, _, dtype, self.brick_size, self.apron, self.num_levels) = fields[1:7]
+            self.dims = tuple(fields[7:10])
+            self.alignment = fields[10]
+            self.index_offset, self.index_count, self.meta_offset, self.meta_bytes = fields[11:15]
+            self.patient_matrix = np.array(fields[15:31], dtype=np.float64).reshape(4, 4)
+            self.value_min, self.value_max, self.window_center, self.window_width = fields[31:35]
+            if verify and crc32c(raw[:508]) != fields[-1]:
+                raise ValueError(f"{path}: header checksum mismatch")
+            self.dtype = np.dtype(_DTYPES[dtype])
+            f.seek(self.index_offset)
+            self.entries = np.frombuffer(f.read(self.index_count * 32), dtype=_ENTRY)
+            f.seek(self.meta_offset)
+            self.meta = json.loads(f.read(self.meta_bytes).decode("utf-8"))
+        self.levels = []
+        d = list(self.dims)
+        first = 0
+        while True:
+            b = [-(-x // self.brick_size) for x in d]
+            self.levels.append(Level(tuple(d), tuple(b), first))
+            first += b[0] * b[1] * b[2]
+            if b == [1, 1, 1]:
+                break
+            d = [(x + 1) // 2 for x in d]
+        if len(self.levels) != self.num_levels or first != self.index_count:
+            raise ValueError(f"{path}: pyramid geometry disagrees with the header")
+
+    @property
+    def side(self) -> int:
+        return self.brick_size + 2 * self.apron
+
+    def index(self, level: int, x: int, y: int, z: int) -> int:
+        lv = self.levels[level]
+        return lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+
+    def entry(self, level, x, y, z):
+        return self.entries[self.index(level, x, y, z)]
+
+    def brick(self, level: int, x: int, y: int, z: int) -> np.ndarray:
+        """The decoded brick as an array indexed [k, j, i] (z, y, x), apron included."""
+        e = self.entry(level, x, y, z)
+        s = self.side
+        if e["flags"] & CONSTANT:
+            return np.full((s, s, s), e["value"], dtype=self.dtype)
+        with open(self.path, "rb") as f:
+            f.seek(int(e["offset"]))
+            data = f.read(int(e["stored_bytes"]))
+        if self.verify and crc32c(data) != int(e["crc32c"]):
+            raise ValueError(f"{self.path}: brick {(level, x, y, z)} checksum mismatch")
+        codec = int(e["codec"])
+        if codec == 1:
+            import lz4.block
+
+            data = lz4.block.decompress(data, uncompressed_size=s**3 * self.dtype.itemsize)
+        elif codec == 2:
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompress(
+                data, max_output_size=s**3 * self.dtype.itemsize
+            )
+        return np.frombuffer(data, dtype=self.dtype).reshape(s, s, s)
+
+    def level_array(self, level: int) -> np.ndarray:
+        """The whole level as an array [z, y, x] of the store's dtype."""
+        lv = self.levels[level]
+        n, a = self.brick_size, self.apron
+        out = np.empty(lv.dims[::-1], dtype=self.dtype)
+        for bz in range(lv.bricks[2]):
+            for by in range(lv.bricks[1]):
+                for bx in range(lv.bricks[0]):
+                    b = self.brick(level, bx, by, bz)
+                    z0, y0, x0 = bz * n, by * n, bx * n
+                    z1 = min(z0 + n, lv.dims[2])
+                    y1 = min(y0 + n, lv.dims[1])
+                    x1 = min(x0 + n, lv.dims[0])
+                    out[z0:z1, y0:y1, x0:x1] = b[a : a + z1 - z0, a : a + y1 - y0, a : a + x1 - x0]
+        return out
+
+
+def reduce2(a: np.ndarray) -> np.ndarray:
+    """One 2x2x2 mean level, as the format specifies: the mean of the existing voxels 2v, 2v+1
+    on each axis, rounded half away from zero for integer types. ``a`` is [z, y, x]."""
+    acc = a.astype(np.float64)
+    for axis in range(3):
+        n = acc.shape[axis]
+        even = np.take(acc, np.arange(0, n, 2), axis=axis)
+        odd_idx = np.arange(1, n, 2)
+        odd = np.take(acc, odd_idx, axis=axis)
+        count_shape = [1, 1, 1]
+        count_shape[axis] = even.shape[axis]
+        counts = np.ones(count_shape)
+        pad = [(0, 0)] * 3
+        pad[axis] = (0, even.shape[axis] - odd.shape[axis])
+        odd_full = np.pad(odd, pad)
+        c = np.ones(even.shape[axis])
+        c[: odd.shape[axis]] = 2
+        counts = c.reshape(count_shape)
+        acc = (even + odd_full) / counts
+    if np.issubdtype(a.dtype, np.integer):
+        acc = np.sign(acc) * np.floor(np.abs(acc) + 0.5)
+    return acc.astype(a.dtype)
