@@ -32,7 +32,9 @@
 //   232     8  window_width     float64 (0: none given)
 //   240     4  index_crc32c     CRC-32C of the index bytes
 //   244     4  meta_crc32c      CRC-32C of the JSON bytes
-//   248   260  reserved         zero
+//   248     8  rescale_slope    float64: modality value = stored * slope + intercept (0: 1)
+//   256     8  rescale_intercept float64 (e.g. HU for CT stored as unsigned HU + 1024)
+//   264   244  reserved         zero
 //   508     4  header_crc32c    CRC-32C of bytes [0, 508)
 //
 // BrickEntry (32 bytes), index order: level 0 first; within a level z, then y, then x (x fastest):
@@ -99,7 +101,9 @@ struct StoreHeader {
   double window_width;
   uint32_t index_crc32c;
   uint32_t meta_crc32c;
-  uint8_t reserved[260];
+  double rescale_slope;
+  double rescale_intercept;
+  uint8_t reserved[244];
   uint32_t header_crc32c;
 };
 

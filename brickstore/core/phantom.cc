@@ -40,10 +40,15 @@ PhantomSource::PhantomSource(const PhantomOptions& opt) : opt_(opt) {
   info_.has_window = true;
   info_.window_center = 40;
   info_.window_width = 400;
-  if (opt.dtype == DType::kUInt16) info_.window_center += 1024;
+  if (opt.dtype == DType::kUInt16) {
+    info_.window_center += 1024;
+    info_.rescale_intercept = -1024;
+  }
   if (opt.dtype == DType::kUInt8) {
     info_.window_center = (40 + 1024) / 8.0;
     info_.window_width = 400 / 8.0;
+    info_.rescale_slope = 8;
+    info_.rescale_intercept = -1024;
   }
   auto make = [&](Noise* g, uint32_t n, double freq, uint32_t salt) {
     g->n = n;

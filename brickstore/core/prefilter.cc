@@ -361,6 +361,10 @@ std::string BuildMetadataJson(const VolumeInfo& info, const PyramidGeometry& pyr
     j.Key("width").Number(info.window_width);
     j.EndObject();
   }
+  j.Key("rescale").BeginObject();
+  j.Key("slope").Number(info.rescale_slope);
+  j.Key("intercept").Number(info.rescale_intercept);
+  j.EndObject();
   j.Key("modality").String(info.modality);
   j.Key("description").String(info.description);
   j.Key("source_format").String(info.source_format);

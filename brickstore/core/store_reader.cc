@@ -94,6 +94,8 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   v.has_window = h.window_width > 0;
   v.window_center = h.window_center;
   v.window_width = h.window_width;
+  v.rescale_slope = h.rescale_slope != 0 ? h.rescale_slope : 1.0;
+  v.rescale_intercept = h.rescale_intercept;
   r->bytes_per_voxel_ = DTypeSize(v.dtype);
   *out = std::move(r);
   return Status::Ok();

@@ -151,6 +151,8 @@ Status StoreWriter::Commit(const VolumeInfo& info, const std::string& meta_json)
   h.value_max = info.value_max;
   h.window_center = info.window_center;
   h.window_width = info.has_window ? info.window_width : 0.0;
+  h.rescale_slope = info.rescale_slope;
+  h.rescale_intercept = info.rescale_intercept;
   h.index_offset = (end_ + 7) & ~uint64_t(7);
   h.index_count = entries_.size();
   const size_t index_bytes = entries_.size() * sizeof(BrickEntry);

@@ -20,6 +20,8 @@ struct VolumeInfo {
   double value_min = 0, value_max = 0;  // filled by the pre-filter when unknown
   bool has_window = false;
   double window_center = 0, window_width = 0;
+  // Stored value -> modality value (HU for CT); the window is in stored units.
+  double rescale_slope = 1, rescale_intercept = 0;
   std::string modality;      // "CT", "MR", ... or empty
   std::string description;   // de-identified study/series description
   std::string source_format; // "raw", "nifti", "dicom", ...

@@ -1,7 +1,8 @@
 // Raw input with a JSON sidecar (INPUT.json, or INPUT with its extension replaced by .json):
 //   {"dims": [x, y, z], "dtype": "uint16", "spacing": [sx, sy, sz], "origin": [L, P, S],
 //    "direction": [9 numbers, row-major, columns = voxel axes in LPS], "byte_order": "little",
-//    "header_bytes": 0, "modality": "CT", "window": {"center": c, "width": w}}
+//    "header_bytes": 0, "modality": "CT", "window": {"center": c, "width": w},
+//    "rescale": {"slope": 1, "intercept": -1024}}   (stored value -> modality units, e.g. HU)
 // dims and dtype are required; spacing defaults to 1, origin to 0, direction to identity.
 #include <fstream>
 #include <nlohmann/json.hpp>
@@ -71,6 +72,12 @@ Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* 
     if (j.contains("header_bytes")) header_bytes = j["header_bytes"].get<uint64_t>();
     if (j.contains("modality")) info.modality = j["modality"].get<std::string>();
     if (j.contains("description")) info.description = j["description"].get<std::string>();
+    if (j.contains("rescale")) {
+      info.rescale_slope = j["rescale"].value("slope", 1.0);
+      info.rescale_intercept = j["rescale"].value("intercept", 0.0);
+      if (info.rescale_slope == 0)
+        return Status::Error(sidecar + ": \"rescale\".slope must be non-zero");
+    }
     if (j.contains("window")) {
       info.has_window = true;
       info.window_center = j["window"].at("center").get<double>();

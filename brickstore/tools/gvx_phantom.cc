@@ -103,6 +103,7 @@ int main(int argc, char** argv) {
   j.Key("byte_order").String("little");
   j.Key("modality").String(info.modality);
   j.Key("description").String(info.description);
+  j.Key("rescale").BeginObject().Key("slope").Number(info.rescale_slope).Key("intercept").Number(info.rescale_intercept).EndObject();
   j.Key("window").BeginObject().Key("center").Number(info.window_center).Key("width").Number(info.window_width).EndObject();
   j.EndObject();
   if (!WriteFileAtomic(out + ".json", j.str() + "\n") ||

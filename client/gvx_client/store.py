@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_HEADER = struct.Struct("<8s6I3II4Q16d4d2I260sI")
+_HEADER = struct.Struct("<8s6I3II4Q16d4d2I2d244sI")
 _ENTRY = np.dtype(
     [
         ("offset", "<u8"),
@@ -79,6 +79,8 @@ class Store:
             self.index_offset, self.index_count, self.meta_offset, self.meta_bytes = fields[11:15]
             self.patient_matrix = np.array(fields[15:31], dtype=np.float64).reshape(4, 4)
             self.value_min, self.value_max, self.window_center, self.window_width = fields[31:35]
+            self.rescale_slope = fields[37] or 1.0
+            self.rescale_intercept = fields[38]
             if verify and crc32c(raw[:508]) != fields[-1]:
                 raise ValueError(f"{path}: header checksum mismatch")
             self.dtype = np.dtype(_DTYPES[dtype])
