@@ -1,14 +1,17 @@
 // gvx-phantom --dims X,Y,Z [--dtype uint16] [--fov-mm F] [--seed S] -o NAME.raw
 // Generates the CT-like torso phantom out-of-core (a few slices at a time) into NAME.raw and
-// its sidecar NAME.raw.json, both written atomically (temporary file, then rename).
+// its sidecar NAME.raw.json, both written atomically (temporary file, then rename). The
+// thread pool generates the next chunk of slices while a writer thread writes the last one.
 #include <fcntl.h>
 #include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <string>
+#include <thread>
 #include <vector>
 
 #include "brickstore/core/json_writer.h"
@@ -74,20 +77,33 @@ int main(int argc, char** argv) {
   int fd = open(tmp.c_str(), O_CREAT | O_TRUNC | O_WRONLY, 0644);
   if (fd < 0) { std::perror(out.c_str()); return 1; }
   const size_t slice = size_t(info.dims[0]) * info.dims[1] * gvx::DTypeSize(info.dtype);
-  const uint32_t chunk = uint32_t(std::max<size_t>(1, std::min<size_t>(16, (256u << 20) / slice)));
-  std::vector<uint8_t> buf(slice * chunk);
+  const uint32_t chunk = uint32_t(std::max<size_t>(1, std::min<size_t>(16, (128u << 20) / slice)));
+  // Two buffers: the pool generates chunk i+1 while this writer thread writes chunk i.
+  std::vector<uint8_t> bufs[2] = {std::vector<uint8_t>(slice * chunk),
+                                  std::vector<uint8_t>(slice * chunk)};
   const bool bar = !quiet && isatty(2);
-  for (uint32_t z = 0; z < info.dims[2]; z += chunk) {
-    uint32_t n = std::min(chunk, info.dims[2] - z);
-    src.ReadSlices(z, n, buf.data());
-    size_t bytes = slice * n, done = 0;
-    while (done < bytes) {
-      ssize_t w = write(fd, buf.data() + done, bytes - done);
-      if (w <= 0) { std::perror(out.c_str()); close(fd); unlink(tmp.c_str()); return 1; }
-      done += size_t(w);
-    }
+  bool write_ok = true;
+  std::thread writer;
+  int cur = 0;
+  for (uint32_t z = 0; z < info.dims[2] && write_ok; z += chunk) {
+    const uint32_t n = std::min(chunk, info.dims[2] - z);
+    src.ReadSlices(z, n, bufs[cur].data());
+    if (writer.joinable()) writer.join();
+    if (!write_ok) break;
+    writer = std::thread([&, b = cur, bytes = slice * n] {
+      size_t done = 0;
+      while (done < bytes) {
+        ssize_t w = write(fd, bufs[b].data() + done, bytes - done);
+        if (w < 0 && errno == EINTR) continue;
+        if (w <= 0) { write_ok = false; return; }
+        done += size_t(w);
+      }
+    });
+    cur ^= 1;
     if (bar) std::fprintf(stderr, "\r  phantom %3d%%", int(100.0 * (z + n) / info.dims[2]));
   }
+  if (writer.joinable()) writer.join();
+  if (!write_ok) { std::perror(out.c_str()); close(fd); unlink(tmp.c_str()); return 1; }
   if (bar) std::fprintf(stderr, "\n");
   fsync(fd);
   close(fd);
