@@ -1,0 +1,58 @@
+// Unit tests of the server's security helpers: loopback detection and the token check.
+#include "brickstore/server/auth.h"
+
+#include <gtest/gtest.h>
+
+#include <cstdio>
+#include <fstream>
+
+namespace gvx {
+namespace {
+
+TEST(Auth, Loopback) {
+  EXPECT_TRUE(IsLoopbackAddress("127.0.0.1:50051"));
+  EXPECT_TRUE(IsLoopbackAddress("127.1.2.3:1"));
+  EXPECT_TRUE(IsLoopbackAddress("localhost:50051"));
+  EXPECT_TRUE(IsLoopbackAddress("[::1]:50051"));
+  EXPECT_TRUE(IsLoopbackAddress("unix:/tmp/x.sock"));
+  EXPECT_FALSE(IsLoopbackAddress("0.0.0.0:50051"));
+  EXPECT_FALSE(IsLoopbackAddress("[::]:50051"));
+  EXPECT_FALSE(IsLoopbackAddress("10.0.0.1:50051"));
+  EXPECT_FALSE(IsLoopbackAddress("128.0.0.1:50051"));
+  EXPECT_FALSE(IsLoopbackAddress("example.org:50051"));
+  EXPECT_FALSE(IsLoopbackAddress("::1:50051"));  // ambiguous without brackets
+  EXPECT_FALSE(IsLoopbackAddress("[::ffff:10.0.0.1]:1"));
+}
+
+TEST(Auth, Bearer) {
+  const std::string t = "0123456789abcdef0123";
+  EXPECT_TRUE(BearerMatches("Bearer " + t, t));
+  EXPECT_FALSE(BearerMatches("Bearer " + t + "x", t));
+  EXPECT_FALSE(BearerMatches("Bearer " + t.substr(1), t));
+  EXPECT_FALSE(BearerMatches("bearer " + t, t));
+  EXPECT_FALSE(BearerMatches(t, t));
+  EXPECT_FALSE(BearerMatches("Bearer ", ""));
+  EXPECT_TRUE(ConstantTimeEquals("", ""));
+  EXPECT_FALSE(ConstantTimeEquals("a", ""));
+  EXPECT_FALSE(ConstantTimeEquals("ab", "ac"));
+}
+
+TEST(Auth, TokenFile) {
+  std::string path = ::testing::TempDir() + "/gvx_token_test";
+  std::string token;
+  {
+    std::ofstream(path) << "  short\n";
+  }
+  Status s = ReadTokenFile(path, &token);
+  EXPECT_FALSE(s.ok());
+  EXPECT_EQ(s.message().find("short\n"), std::string::npos);
+  {
+    std::ofstream(path) << "  abcdefghijklmnopqrstu \nsecond line\n";
+  }
+  ASSERT_TRUE(ReadTokenFile(path, &token).ok());
+  EXPECT_EQ(token, "abcdefghijklmnopqrstu");
+  std::remove(path.c_str());
+}
+
+}  // namespace
+}  // namespace gvx

@@ -1,0 +1,232 @@
+// BrickStoreService implementation.
+#include "brickstore/server/brickstore_service.h"
+
+#include <chrono>
+#include <cstdio>
+#include <deque>
+#include <future>
+
+#include "brickstore/core/crc32c.h"
+#include "brickstore/server/auth.h"
+
+namespace gvx {
+namespace pb = gvx::brickstore::v1;
+namespace {
+
+// Decrements a counter when the scope ends.
+struct CounterGuard {
+  std::atomic<uint32_t>* c;
+  ~CounterGuard() { c->fetch_sub(1); }
+};
+
+void FillSummary(const std::string& id, const StoreReader& r, pb::VolumeSummary* s) {
+  const StoreHeader& h = r.header();
+  s->set_volume_id(id);
+  for (int a = 0; a < 3; ++a) s->add_dims(h.dims[a]);
+  s->set_dtype(pb::DType(h.dtype));
+  s->set_brick_size(h.brick_size);
+  s->set_num_levels(h.num_levels);
+  s->set_brick_count(h.index_count);
+  s->set_file_bytes(r.file_bytes());
+  s->set_modality(r.info().modality);
+}
+
+pb::BrickPayload ReadPayload(const StoreReader& r, const BrickKey& k, uint32_t ordinal) {
+  pb::BrickPayload p;
+  pb::BrickKey* key = p.mutable_key();
+  key->set_level(k.level);
+  key->set_x(k.x);
+  key->set_y(k.y);
+  key->set_z(k.z);
+  p.set_ordinal(ordinal);
+  const BrickEntry& e = r.entry(k);
+  p.set_codec(pb::Codec(e.codec));
+  p.set_flags(e.flags);
+  p.set_value(e.value);
+  p.set_decoded_bytes(uint32_t(r.brick_bytes()));
+  if (e.flags & kConstant) return p;
+  std::vector<uint8_t> bytes;
+  Status s = r.ReadStored(k, &bytes);
+  if (!s.ok()) {
+    // ReadStored's message names the file and brick; CRC failures are data loss, the rest I/O.
+    bool crc = s.message().find("checksum") != std::string::npos ||
+               s.message().find("CRC") != std::string::npos;
+    p.set_error_code(crc ? grpc::StatusCode::DATA_LOSS : grpc::StatusCode::INTERNAL);
+    p.set_error_message(crc ? "stored brick failed its CRC-32C check" : "brick read failed");
+    return p;
+  }
+  p.set_data(bytes.data(), bytes.size());
+  p.set_crc32c(e.crc32c);
+  return p;
+}
+
+double MsSince(std::chrono::steady_clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
+}
+
+}  // namespace
+
+BrickStoreService::BrickStoreService(VolumeCatalog* catalog, TaskPool* pool,
+                                     BrickStoreLimits limits, std::string token,
+                                     bool log_requests)
+    : catalog_(catalog),
+      pool_(pool),
+      limits_(limits),
+      token_(std::move(token)),
+      log_requests_(log_requests) {}
+
+grpc::Status BrickStoreService::CheckAuth(grpc::ServerContext* ctx) const {
+  if (token_.empty()) return grpc::Status::OK;
+  const auto& md = ctx->client_metadata();
+  bool ok = false;
+  auto range = md.equal_range("authorization");
+  for (auto it = range.first; it != range.second; ++it)
+    ok |= BearerMatches(std::string(it->second.data(), it->second.size()), token_);
+  if (!ok) return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "missing or invalid bearer token");
+  return grpc::Status::OK;
+}
+
+grpc::Status BrickStoreService::Resolve(const std::string& id,
+                                        std::shared_ptr<const StoreReader>* out) {
+  if (!IsValidVolumeId(id))
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                        "volume id must match [A-Za-z0-9_-][A-Za-z0-9._-]{0,127}");
+  *out = catalog_->Find(id);
+  if (!*out) return grpc::Status(grpc::StatusCode::NOT_FOUND, "no such volume: " + id);
+  return grpc::Status::OK;
+}
+
+grpc::Status BrickStoreService::ListVolumes(grpc::ServerContext* ctx,
+                                            const pb::ListVolumesRequest*,
+                                            pb::ListVolumesResponse* resp) {
+  grpc::Status auth = CheckAuth(ctx);
+  if (!auth.ok()) return auth;
+  catalog_->Rescan();
+  for (const auto& kv : catalog_->List()) FillSummary(kv.first, *kv.second, resp->add_volumes());
+  return grpc::Status::OK;
+}
+
+grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
+                                          const pb::GetVolumeRequest* req, pb::Volume* v) {
+  grpc::Status st = CheckAuth(ctx);
+  if (!st.ok()) return st;
+  std::shared_ptr<const StoreReader> r;
+  st = Resolve(req->volume_id(), &r);
+  if (!st.ok()) return st;
+  const StoreHeader& h = r->header();
+  const PyramidGeometry& p = r->pyramid();
+  v->set_volume_id(req->volume_id());
+  v->set_format_version(h.version);
+  v->set_dtype(pb::DType(h.dtype));
+  for (int a = 0; a < 3; ++a) v->add_dims(h.dims[a]);
+  for (int i = 0; i < 16; ++i) v->add_patient_matrix(h.patient_matrix[i]);
+  v->set_brick_size(h.brick_size);
+  v->set_apron(h.apron);
+  for (uint32_t l = 0; l < p.num_levels; ++l) {
+    pb::Level* lv = v->add_levels();
+    for (int a = 0; a < 3; ++a) {
+      lv->add_dims(p.levels[l].dims[a]);
+      lv->add_bricks(p.levels[l].bricks[a]);
+    }
+    lv->set_first(p.levels[l].first);
+  }
+  v->set_brick_count(h.index_count);
+  v->set_value_min(h.value_min);
+  v->set_value_max(h.value_max);
+  v->set_window_center(h.window_center);
+  v->set_window_width(h.window_width);
+  v->set_metadata_json(r->metadata_json());
+  v->set_file_bytes(r->file_bytes());
+  v->set_decoded_brick_bytes(uint32_t(r->brick_bytes()));
+  v->set_index_crc32c(h.index_crc32c);
+  size_t index_bytes = r->entries().size() * sizeof(BrickEntry);
+  bool inline_index = !req->omit_index() && index_bytes <= limits_.max_inline_index_bytes;
+  v->set_index_inline(inline_index);
+  if (inline_index) v->set_index_entries(r->entries().data(), index_bytes);
+  return grpc::Status::OK;
+}
+
+grpc::Status BrickStoreService::GetBrickIndex(grpc::ServerContext* ctx,
+                                              const pb::GetBrickIndexRequest* req,
+                                              grpc::ServerWriter<pb::BrickIndexChunk>* writer) {
+  grpc::Status st = CheckAuth(ctx);
+  if (!st.ok()) return st;
+  std::shared_ptr<const StoreReader> r;
+  st = Resolve(req->volume_id(), &r);
+  if (!st.ok()) return st;
+  const size_t per_chunk = std::max<size_t>(1, limits_.index_chunk_bytes / sizeof(BrickEntry));
+  const auto& entries = r->entries();
+  for (size_t first = 0; first < entries.size(); first += per_chunk) {
+    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    size_t n = std::min(per_chunk, entries.size() - first);
+    pb::BrickIndexChunk chunk;
+    chunk.set_first(first);
+    chunk.set_index_entries(&entries[first], n * sizeof(BrickEntry));
+    if (!writer->Write(chunk)) break;
+  }
+  return grpc::Status::OK;
+}
+
+grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
+                                            const pb::FetchBricksRequest* req,
+                                            grpc::ServerWriter<pb::BrickPayload>* writer) {
+  const auto t0 = std::chrono::steady_clock::now();
+  grpc::Status st = CheckAuth(ctx);
+  if (!st.ok()) return st;
+  if (active_streams_.fetch_add(1) >= limits_.max_streams) {
+    active_streams_.fetch_sub(1);
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                        "too many concurrent FetchBricks streams (limit " +
+                            std::to_string(limits_.max_streams) + ")");
+  }
+  CounterGuard guard{&active_streams_};
+  std::shared_ptr<const StoreReader> r;
+  st = Resolve(req->volume_id(), &r);
+  if (!st.ok()) return st;
+  const int n = req->keys_size();
+  if (uint32_t(n) > limits_.max_keys)
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                        "too many keys: " + std::to_string(n) + " > limit " +
+                            std::to_string(limits_.max_keys));
+  std::vector<BrickKey> keys(n);
+  for (int i = 0; i < n; ++i) {
+    const pb::BrickKey& k = req->keys(i);
+    keys[i] = BrickKey{k.level(), k.x(), k.y(), k.z()};
+    if (!r->pyramid().IsValid(keys[i]))
+      return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                          "key " + std::to_string(i) + " (level " + std::to_string(k.level()) +
+                              ", " + std::to_string(k.x()) + ", " + std::to_string(k.y()) + ", " +
+                              std::to_string(k.z()) + ") is outside the volume");
+  }
+
+  // Reads run on the pool up to read_window bricks ahead; writes go out in request order.
+  std::deque<std::future<pb::BrickPayload>> window;
+  int next = 0;
+  uint64_t bytes = 0;
+  uint32_t errors = 0;
+  bool client_gone = false;
+  auto submit = [&] {
+    BrickKey k = keys[next];
+    uint32_t ordinal = uint32_t(next);
+    window.push_back(pool_->Submit([r, k, ordinal] { return ReadPayload(*r, k, ordinal); }));
+    ++next;
+  };
+  while (next < n && window.size() < limits_.read_window) submit();
+  while (!window.empty()) {
+    pb::BrickPayload p = window.front().get();
+    window.pop_front();
+    if (next < n && !client_gone) submit();
+    if (client_gone) continue;  // drain what is in flight, send nothing more
+    bytes += p.data().size();
+    errors += p.error_code() != 0;
+    if (ctx->IsCancelled() || !writer->Write(p)) client_gone = true;
+  }
+  if (log_requests_)
+    std::fprintf(stderr, "gvx-brickstore: FetchBricks %s: %d keys, %llu bytes, %u errors, %.1f ms%s\n",
+                 req->volume_id().c_str(), n, (unsigned long long)bytes, errors, MsSince(t0),
+                 client_gone ? " (client went away)" : "");
+  if (client_gone) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
+  return grpc::Status::OK;
+}
+
+}  // namespace gvx

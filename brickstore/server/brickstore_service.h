@@ -1,0 +1,63 @@
+// BrickStoreService: the gvx.brickstore.v1.BrickStore gRPC service over a VolumeCatalog.
+// FetchBricks checks the whole request first (auth, id, key count, every key in range), then
+// reads bricks on a shared TaskPool a bounded window ahead of the stream and writes them in
+// the order asked, as stored (compressed bytes pass through; StoreReader::ReadStored verifies
+// each CRC). Concurrent FetchBricks streams are capped; beyond the cap a call gets
+// RESOURCE_EXHAUSTED at once instead of queueing.
+//
+// Thread-safety: gRPC calls the handlers from many threads; the service's own state is the
+// catalog (thread-safe), the pool (thread-safe) and atomic counters. Logs carry volume ids,
+// counts and durations only: never tokens, metadata or voxel data.
+#pragma once
+
+#include <atomic>
+#include <cstdint>
+#include <memory>
+#include <string>
+
+#include "brickstore/server/task_pool.h"
+#include "brickstore/server/volume_catalog.h"
+#include "gvx/brickstore/v1/brickstore.grpc.pb.h"
+
+namespace gvx {
+
+struct BrickStoreLimits {
+  uint32_t max_keys = 4096;          // keys per FetchBricks request
+  uint32_t max_streams = 16;         // concurrent FetchBricks streams
+  uint32_t read_window = 32;         // bricks read ahead of the stream, per stream
+  size_t max_inline_index_bytes = 16u << 20;  // GetVolume inlines smaller indices
+  size_t index_chunk_bytes = 1u << 20;        // GetBrickIndex chunk size
+};
+
+class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service {
+ public:
+  // `token` empty: no authentication. `pool` does the reads; both must outlive the service.
+  BrickStoreService(VolumeCatalog* catalog, TaskPool* pool, BrickStoreLimits limits,
+                    std::string token, bool log_requests);
+
+  grpc::Status ListVolumes(grpc::ServerContext* ctx,
+                           const gvx::brickstore::v1::ListVolumesRequest* req,
+                           gvx::brickstore::v1::ListVolumesResponse* resp) override;
+  grpc::Status GetVolume(grpc::ServerContext* ctx, const gvx::brickstore::v1::GetVolumeRequest* req,
+                         gvx::brickstore::v1::Volume* resp) override;
+  grpc::Status GetBrickIndex(
+      grpc::ServerContext* ctx, const gvx::brickstore::v1::GetBrickIndexRequest* req,
+      grpc::ServerWriter<gvx::brickstore::v1::BrickIndexChunk>* writer) override;
+  grpc::Status FetchBricks(grpc::ServerContext* ctx,
+                           const gvx::brickstore::v1::FetchBricksRequest* req,
+                           grpc::ServerWriter<gvx::brickstore::v1::BrickPayload>* writer) override;
+
+ private:
+  grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
+  // Resolves an id: INVALID_ARGUMENT for a malformed id, NOT_FOUND for an unknown one.
+  grpc::Status Resolve(const std::string& id, std::shared_ptr<const StoreReader>* out);
+
+  VolumeCatalog* catalog_;
+  TaskPool* pool_;
+  BrickStoreLimits limits_;
+  std::string token_;
+  bool log_requests_;
+  std::atomic<uint32_t> active_streams_{0};
+};
+
+}  // namespace gvx

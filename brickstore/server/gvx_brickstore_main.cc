@@ -1,0 +1,209 @@
+// gvx-brickstore --root DIR [--listen 127.0.0.1:PORT] [--tls-cert F --tls-key F]
+//   [--token-file F] [--require-auth] [--insecure] [--max-keys N] [--max-streams N]
+//   [--max-message-mb N] [--read-threads N] [--rescan-seconds S] [--log-requests]
+// Serves the `.gvx` stores under DIR over gRPC (gvx.brickstore.v1 + grpc.health.v1).
+//
+// Security policy, checked before listening: a non-loopback address (or --require-auth) needs
+// TLS (cert + key) and a bearer token file, unless --insecure is given explicitly; otherwise
+// the process exits with status 2 and says why. The token is never printed.
+// The main thread waits for SIGINT/SIGTERM (rescanning the root every --rescan-seconds), then
+// marks health NOT_SERVING and shuts down with a grace period.
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/resource_quota.h>
+#include <signal.h>
+#include <sys/stat.h>
+
+#include <cerrno>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <thread>
+
+#include "brickstore/server/auth.h"
+#include "brickstore/server/brickstore_service.h"
+#include "brickstore/server/task_pool.h"
+#include "brickstore/server/volume_catalog.h"
+
+namespace {
+
+int Usage(int rc) {
+  std::fprintf(rc ? stderr : stdout,
+               "usage: gvx-brickstore --root DIR [--listen HOST:PORT (127.0.0.1:50051)]\n"
+               "         [--tls-cert FILE --tls-key FILE] [--token-file FILE] [--require-auth]\n"
+               "         [--insecure] [--max-keys N (4096)] [--max-streams N (16)]\n"
+               "         [--max-message-mb N (64)] [--read-threads N] [--rescan-seconds S (5)]\n"
+               "         [--log-requests]\n"
+               "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
+               "--token-file, unless --insecure is given.\n");
+  return rc;
+}
+
+bool ReadFile(const std::string& path, std::string* out) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return false;
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  *out = ss.str();
+  return true;
+}
+
+bool ParseUint(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
+  char* end = nullptr;
+  errno = 0;
+  unsigned long v = std::strtoul(s, &end, 10);
+  if (errno || !end || *end || v < lo || v > hi) return false;
+  *out = uint32_t(v);
+  return true;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string root, listen = "127.0.0.1:50051", cert_file, key_file, token_file;
+  bool insecure = false, require_auth = false, log_requests = false;
+  gvx::BrickStoreLimits limits;
+  uint32_t max_message_mb = 64, rescan_seconds = 5;
+  uint32_t read_threads = std::max(4u, 2 * std::thread::hardware_concurrency());
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    auto value = [&](const char* name) -> const char* {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "gvx-brickstore: %s needs a value\n", name);
+        std::exit(Usage(2));
+      }
+      return argv[++i];
+    };
+    auto number = [&](const char* name, uint32_t lo, uint32_t hi, uint32_t* out) {
+      if (!ParseUint(value(name), lo, hi, out)) {
+        std::fprintf(stderr, "gvx-brickstore: %s wants an integer in [%u, %u]\n", name, lo, hi);
+        std::exit(2);
+      }
+    };
+    if (a == "--root") root = value("--root");
+    else if (a == "--listen") listen = value("--listen");
+    else if (a == "--tls-cert") cert_file = value("--tls-cert");
+    else if (a == "--tls-key") key_file = value("--tls-key");
+    else if (a == "--token-file") token_file = value("--token-file");
+    else if (a == "--insecure") insecure = true;
+    else if (a == "--require-auth") require_auth = true;
+    else if (a == "--log-requests") log_requests = true;
+    else if (a == "--max-keys") number("--max-keys", 1, 1 << 20, &limits.max_keys);
+    else if (a == "--max-streams") number("--max-streams", 1, 4096, &limits.max_streams);
+    else if (a == "--max-message-mb") number("--max-message-mb", 4, 2047, &max_message_mb);
+    else if (a == "--read-threads") number("--read-threads", 1, 1024, &read_threads);
+    else if (a == "--rescan-seconds") number("--rescan-seconds", 1, 86400, &rescan_seconds);
+    else if (a == "-h" || a == "--help") return Usage(0);
+    else {
+      std::fprintf(stderr, "gvx-brickstore: unknown argument '%s'\n", a.c_str());
+      return Usage(2);
+    }
+  }
+  if (root.empty()) {
+    std::fprintf(stderr, "gvx-brickstore: --root is required\n");
+    return Usage(2);
+  }
+  struct stat st;
+  if (stat(root.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) {
+    std::fprintf(stderr, "gvx-brickstore: --root %s is not a folder\n", root.c_str());
+    return 2;
+  }
+  if (cert_file.empty() != key_file.empty()) {
+    std::fprintf(stderr, "gvx-brickstore: --tls-cert and --tls-key go together\n");
+    return 2;
+  }
+
+  // --- the security policy ---------------------------------------------------------------------
+  const bool loopback = gvx::IsLoopbackAddress(listen);
+  const bool tls = !cert_file.empty();
+  const bool have_token = !token_file.empty();
+  if ((!loopback || require_auth) && !(tls && have_token)) {
+    if (!insecure) {
+      std::fprintf(stderr,
+                   "gvx-brickstore: refusing to listen on %s without TLS and a bearer token: "
+                   "%s needs --tls-cert, --tls-key and --token-file (or --insecure to accept "
+                   "the risk explicitly)\n",
+                   listen.c_str(), loopback ? "--require-auth" : "a non-loopback address");
+      return 2;
+    }
+    std::fprintf(stderr,
+                 "gvx-brickstore: WARNING: --insecure: serving %s without %s%s%s\n",
+                 listen.c_str(), tls ? "" : "TLS", (!tls && !have_token) ? " and " : "",
+                 have_token ? "" : "a token");
+  }
+  std::string token;
+  if (have_token) {
+    gvx::Status s = gvx::ReadTokenFile(token_file, &token);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-brickstore: %s\n", s.message().c_str());
+      return 2;
+    }
+  }
+  std::shared_ptr<grpc::ServerCredentials> creds;
+  if (tls) {
+    grpc::SslServerCredentialsOptions opts;
+    grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
+    if (!ReadFile(key_file, &pair.private_key) || !ReadFile(cert_file, &pair.cert_chain)) {
+      std::fprintf(stderr, "gvx-brickstore: cannot read the TLS key or certificate file\n");
+      return 2;
+    }
+    opts.pem_key_cert_pairs.push_back(pair);
+    creds = grpc::SslServerCredentials(opts);
+  } else {
+    creds = grpc::InsecureServerCredentials();
+  }
+
+  // Signals are taken by sigwait in the main thread; block them before any thread starts.
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGTERM);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  gvx::VolumeCatalog catalog(root);
+  size_t served = catalog.Rescan();
+  gvx::TaskPool pool{int(read_threads)};
+  const int max_message = int(max_message_mb) << 20;
+  limits.max_inline_index_bytes = std::min<size_t>(limits.max_inline_index_bytes,
+                                                   size_t(max_message) / 2);
+  gvx::BrickStoreService service(&catalog, &pool, limits, token, log_requests);
+
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort(listen, creds, &port);
+  builder.RegisterService(&service);
+  builder.SetMaxReceiveMessageSize(4 << 20);  // requests are small: 4096 keys are ~50 KB
+  builder.SetMaxSendMessageSize(max_message);
+  grpc::ResourceQuota quota("gvx-brickstore");
+  quota.SetMaxThreads(int(limits.max_streams) * 2 + 16);
+  builder.SetResourceQuota(quota);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (!server || port == 0) {
+    std::fprintf(stderr, "gvx-brickstore: cannot listen on %s\n", listen.c_str());
+    return 1;
+  }
+  server->GetHealthCheckService()->SetServingStatus("gvx.brickstore.v1.BrickStore", true);
+  // The "listening" line is what scripts wait for; the port is the real one (for :0).
+  std::fprintf(stderr,
+               "gvx-brickstore: listening on %s port %d (%s%s), %zu volumes, %u read threads, "
+               "max %u keys, %u streams\n",
+               listen.c_str(), port, tls ? "TLS" : "plaintext",
+               token.empty() ? "" : ", bearer token required", served, read_threads,
+               limits.max_keys, limits.max_streams);
+  std::fflush(stderr);
+
+  for (;;) {
+    timespec timeout{time_t(rescan_seconds), 0};
+    int sig = sigtimedwait(&signals, nullptr, &timeout);
+    if (sig == SIGINT || sig == SIGTERM) break;
+    catalog.Rescan();  // picks up new stores, drops removed ones
+  }
+  std::fprintf(stderr, "gvx-brickstore: shutting down\n");
+  server->GetHealthCheckService()->Shutdown();
+  server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+  return 0;
+}

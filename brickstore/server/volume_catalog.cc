@@ -1,0 +1,118 @@
+// VolumeCatalog implementation.
+#include "brickstore/server/volume_catalog.h"
+
+#include <dirent.h>
+#include <fcntl.h>
+#include <sys/stat.h>
+
+#include <cstdio>
+
+namespace gvx {
+namespace {
+
+constexpr char kSuffix[] = ".gvx";
+constexpr size_t kSuffixLen = sizeof(kSuffix) - 1;
+
+bool IsIdChar(char c, bool first) {
+  if ((c >= 'A' && c <= 'Z') || (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9')) return true;
+  if (c == '_' || c == '-') return true;
+  return c == '.' && !first;
+}
+
+}  // namespace
+
+bool IsValidVolumeId(const std::string& id) {
+  if (id.empty() || id.size() > 128) return false;
+  for (size_t i = 0; i < id.size(); ++i)
+    if (!IsIdChar(id[i], i == 0)) return false;
+  return true;
+}
+
+VolumeCatalog::VolumeCatalog(std::string root, std::chrono::milliseconds min_rescan_interval)
+    : root_(std::move(root)), min_interval_(min_rescan_interval) {}
+
+size_t VolumeCatalog::Rescan() {
+  std::lock_guard<std::mutex> scan_lock(scan_mu_);
+  std::map<std::string, Entry> old;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    old = entries_;
+  }
+  std::map<std::string, Entry> next;
+  DIR* dir = opendir(root_.c_str());
+  if (!dir) {
+    std::fprintf(stderr, "gvx-brickstore: cannot read the root folder\n");
+  } else {
+    int dfd = dirfd(dir);
+    while (struct dirent* de = readdir(dir)) {
+      std::string name = de->d_name;
+      if (name.empty() || name[0] == '.') continue;  // dotfiles: temporaries, ".", ".."
+      if (name.size() <= kSuffixLen ||
+          name.compare(name.size() - kSuffixLen, kSuffixLen, kSuffix) != 0)
+        continue;
+      std::string id = name.substr(0, name.size() - kSuffixLen);
+      if (!IsValidVolumeId(id)) continue;
+      struct stat st;
+      if (fstatat(dfd, name.c_str(), &st, AT_SYMLINK_NOFOLLOW) != 0) continue;
+      if (!S_ISREG(st.st_mode)) continue;  // no symlinks (they could lead outside the root)
+      FileStamp stamp;
+      stamp.inode = st.st_ino;
+      stamp.size = st.st_size;
+      stamp.mtime_ns = int64_t(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+      auto it = old.find(id);
+      if (it != old.end() && it->second.stamp == stamp) {
+        next[id] = it->second;
+        continue;
+      }
+      Entry e;
+      e.stamp = stamp;
+      std::unique_ptr<StoreReader> reader;
+      Status s = StoreReader::Open(root_ + "/" + name, &reader);
+      if (s.ok()) {
+        e.reader = std::shared_ptr<const StoreReader>(std::move(reader));
+        std::fprintf(stderr, "gvx-brickstore: serving volume %s (%llu bricks)\n", id.c_str(),
+                     (unsigned long long)e.reader->pyramid().total_bricks);
+      } else {
+        std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
+      }
+      next[id] = std::move(e);
+    }
+    closedir(dir);
+  }
+  for (const auto& kv : old)
+    if (kv.second.reader && !next.count(kv.first))
+      std::fprintf(stderr, "gvx-brickstore: volume %s removed\n", kv.first.c_str());
+  size_t served = 0;
+  for (const auto& kv : next) served += kv.second.reader ? 1 : 0;
+  std::lock_guard<std::mutex> lock(mu_);
+  entries_ = std::move(next);
+  last_scan_ = std::chrono::steady_clock::now();
+  return served;
+}
+
+std::shared_ptr<const StoreReader> VolumeCatalog::Find(const std::string& id) {
+  if (!IsValidVolumeId(id)) return nullptr;
+  bool rescan = false;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = entries_.find(id);
+    if (it != entries_.end() && it->second.reader) return it->second.reader;
+    rescan = std::chrono::steady_clock::now() - last_scan_ >= min_interval_;
+  }
+  if (!rescan) return nullptr;
+  Rescan();
+  std::lock_guard<std::mutex> lock(mu_);
+  auto it = entries_.find(id);
+  return it != entries_.end() ? it->second.reader : nullptr;
+}
+
+std::vector<std::pair<std::string, std::shared_ptr<const StoreReader>>> VolumeCatalog::List()
+    const {
+  std::vector<std::pair<std::string, std::shared_ptr<const StoreReader>>> out;
+  std::lock_guard<std::mutex> lock(mu_);
+  for (const auto& kv : entries_)
+    if (kv.second.reader) out.emplace_back(kv.first, kv.second.reader);
+  return out;
+}
+
+}  // namespace gvx

@@ -1,0 +1,71 @@
+// VolumeCatalog: the `.gvx` stores under one root folder, by volume id. The id is the file name
+// without `.gvx` and must match [A-Za-z0-9_-][A-Za-z0-9._-]{0,127}; requests are answered only
+// by looking the id up in the scanned map, never by building a path from it, so no request can
+// reach a file outside the root. Skipped: dotfiles (the writer's `.NAME.gvx.tmp-PID`), names
+// that break the pattern, anything that is not a regular file (symlinks included), and files
+// that StoreReader refuses (remembered by inode/size/mtime so a bad file is not re-opened on
+// every scan, and retried once it changes). A file replaced by rename gets a fresh reader; a
+// removed one disappears, while streams holding its reader finish undisturbed.
+//
+// Thread-safety: all methods are thread-safe; readers are shared_ptr and immutable.
+#pragma once
+
+#include <sys/types.h>
+
+#include <chrono>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include "brickstore/core/store_reader.h"
+
+namespace gvx {
+
+// True when `id` is a well-formed volume id (see above).
+bool IsValidVolumeId(const std::string& id);
+
+class VolumeCatalog {
+ public:
+  // `min_rescan_interval`: a lookup miss rescans at most this often (bounds the work a client
+  // can cause by asking for unknown ids).
+  explicit VolumeCatalog(std::string root,
+                         std::chrono::milliseconds min_rescan_interval = std::chrono::milliseconds(200));
+
+  const std::string& root() const { return root_; }
+
+  // Rescans the root now. Returns the number of volumes served afterwards. Logs (to stderr)
+  // ids that appear, vanish or are skipped as invalid; never paths' contents or patient data.
+  size_t Rescan();
+
+  // The reader of `id`, or null. A miss triggers a rate-limited rescan, then looks again.
+  std::shared_ptr<const StoreReader> Find(const std::string& id);
+
+  // Every served volume, sorted by id.
+  std::vector<std::pair<std::string, std::shared_ptr<const StoreReader>>> List() const;
+
+ private:
+  struct FileStamp {
+    ino_t inode = 0;
+    off_t size = 0;
+    int64_t mtime_ns = 0;
+    bool operator==(const FileStamp& o) const {
+      return inode == o.inode && size == o.size && mtime_ns == o.mtime_ns;
+    }
+  };
+  struct Entry {
+    FileStamp stamp;
+    std::shared_ptr<const StoreReader> reader;  // null: the file was refused
+  };
+
+  std::string root_;
+  std::chrono::milliseconds min_interval_;
+  std::mutex scan_mu_;  // one scan at a time
+  mutable std::mutex mu_;
+  std::map<std::string, Entry> entries_;
+  std::chrono::steady_clock::time_point last_scan_{};
+};
+
+}  // namespace gvx

@@ -1,0 +1,47 @@
+// Unit tests of VolumeCatalog: the id pattern, what a scan serves and what it skips.
+#include "brickstore/server/volume_catalog.h"
+
+#include <gtest/gtest.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <cstdio>
+#include <fstream>
+
+namespace gvx {
+namespace {
+
+TEST(VolumeCatalog, IdPattern) {
+  EXPECT_TRUE(IsValidVolumeId("ct_chest-01.v2"));
+  EXPECT_TRUE(IsValidVolumeId(std::string(128, 'a')));
+  EXPECT_FALSE(IsValidVolumeId(std::string(129, 'a')));
+  EXPECT_FALSE(IsValidVolumeId(""));
+  EXPECT_FALSE(IsValidVolumeId(".."));
+  EXPECT_FALSE(IsValidVolumeId(".hidden"));
+  EXPECT_FALSE(IsValidVolumeId("../x"));
+  EXPECT_FALSE(IsValidVolumeId("a/b"));
+  EXPECT_FALSE(IsValidVolumeId("a\\b"));
+  EXPECT_FALSE(IsValidVolumeId("a b"));
+  EXPECT_FALSE(IsValidVolumeId(std::string("a\0b", 3)));
+}
+
+TEST(VolumeCatalog, SkipsJunk) {
+  std::string root = ::testing::TempDir() + "/gvx_catalog_test_" + std::to_string(getpid());
+  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  std::ofstream(root + "/bad.gvx") << "not a store";
+  std::ofstream(root + "/.x.gvx.tmp-1") << "GVXBRICK";
+  ASSERT_EQ(symlink("/etc/passwd", (root + "/link.gvx").c_str()), 0);
+  VolumeCatalog catalog(root, std::chrono::milliseconds(0));
+  EXPECT_EQ(catalog.Rescan(), 0u);
+  EXPECT_TRUE(catalog.List().empty());
+  EXPECT_EQ(catalog.Find("bad"), nullptr);
+  EXPECT_EQ(catalog.Find("link"), nullptr);
+  EXPECT_EQ(catalog.Find("../etc/passwd"), nullptr);
+  std::remove((root + "/bad.gvx").c_str());
+  std::remove((root + "/.x.gvx.tmp-1").c_str());
+  std::remove((root + "/link.gvx").c_str());
+  rmdir(root.c_str());
+}
+
+}  // namespace
+}  // namespace gvx

@@ -1,0 +1,202 @@
+"""Client of the GVX brick store service (``gvx.brickstore.v1``), for tests, scripts and
+benchmarks. No VTK.
+
+>>> bs = connect("127.0.0.1:50051")                        # doctest: +SKIP
+>>> vol = bs.get_volume(bs.list_volumes()[0].volume_id)    # doctest: +SKIP
+>>> for key, codec, data in bs.fetch_bricks(vol.volume_id, [(0, 0, 0, 0)]):  # doctest: +SKIP
+...     pass
+
+``fetch_bricks`` yields the payloads exactly as stored (``codec`` 0 none, 1 lz4, 2 zstd; empty
+``data`` for constant bricks, whose value is in the index); ``decode`` turns one into voxels.
+A client object is thread-safe (one gRPC channel, shared by threads).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Iterator, List, Optional, Sequence, Tuple
+
+import grpc
+import numpy as np
+
+from gvx_client._proto import brickstore_pb2 as pb
+from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
+from gvx_client.store import _ENTRY, CONSTANT, Level
+
+MAX_MESSAGE_BYTES = 256 << 20
+_DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
+
+Key = Tuple[int, int, int, int]
+
+
+class BrickFetchError(RuntimeError):
+    """One brick could not be read by the server (``code`` is a grpc.StatusCode)."""
+
+    def __init__(self, key: Key, code: grpc.StatusCode, message: str):
+        super().__init__(f"brick {key}: {code.name}: {message}")
+        self.key, self.code = key, code
+
+
+@dataclass
+class VolumeInfo:
+    """What GetVolume says about one volume; ``entries`` uses the dtype of ``store.Store``."""
+
+    volume_id: str
+    dtype: np.dtype
+    dims: tuple
+    patient_matrix: np.ndarray
+    brick_size: int
+    apron: int
+    levels: List[Level]
+    brick_count: int
+    value_min: float
+    value_max: float
+    window_center: float
+    window_width: float
+    metadata_json: str
+    decoded_brick_bytes: int
+    index_crc32c: int
+    entries: Optional[np.ndarray] = field(default=None, repr=False)
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.levels)
+
+    @property
+    def side(self) -> int:
+        return self.brick_size + 2 * self.apron
+
+    def index(self, level: int, x: int, y: int, z: int) -> int:
+        lv = self.levels[level]
+        return lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+
+
+_CODE_BY_VALUE = {c.value[0]: c for c in grpc.StatusCode}
+
+
+class BrickStoreClient:
+    """A connection to one gvx-brickstore. Use :func:`connect`."""
+
+    def __init__(self, channel: grpc.Channel, token: Optional[str] = None, timeout: float = 30.0):
+        self.channel = channel
+        self.stub = pb_grpc.BrickStoreStub(channel)
+        self.timeout = timeout
+        self._md = (("authorization", f"Bearer {token}"),) if token else None
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def list_volumes(self) -> list:
+        """Every volume served, as ``VolumeSummary`` messages sorted by id."""
+        resp = self.stub.ListVolumes(pb.ListVolumesRequest(), timeout=self.timeout, metadata=self._md)
+        return list(resp.volumes)
+
+    def get_volume_message(self, volume_id: str, omit_index: bool = False):
+        return self.stub.GetVolume(
+            pb.GetVolumeRequest(volume_id=volume_id, omit_index=omit_index),
+            timeout=self.timeout,
+            metadata=self._md,
+        )
+
+    def get_volume(self, volume_id: str) -> VolumeInfo:
+        """Geometry and the whole brick index (fetched in chunks if it was not inlined)."""
+        v = self.get_volume_message(volume_id)
+        if v.index_inline:
+            raw = v.index_entries
+        else:
+            chunks = self.stub.GetBrickIndex(
+                pb.GetBrickIndexRequest(volume_id=volume_id), timeout=self.timeout, metadata=self._md
+            )
+            raw = b"".join(c.index_entries for c in chunks)
+        entries = np.frombuffer(raw, dtype=_ENTRY)
+        if len(entries) != v.brick_count:
+            raise RuntimeError(f"{volume_id}: index has {len(entries)} entries, expected {v.brick_count}")
+        return VolumeInfo(
+            volume_id=v.volume_id,
+            dtype=np.dtype(_DTYPES[v.dtype]),
+            dims=tuple(v.dims),
+            patient_matrix=np.array(v.patient_matrix, dtype=np.float64).reshape(4, 4),
+            brick_size=v.brick_size,
+            apron=v.apron,
+            levels=[Level(tuple(l.dims), tuple(l.bricks), l.first) for l in v.levels],
+            brick_count=v.brick_count,
+            value_min=v.value_min,
+            value_max=v.value_max,
+            window_center=v.window_center,
+            window_width=v.window_width,
+            metadata_json=v.metadata_json,
+            decoded_brick_bytes=v.decoded_brick_bytes,
+            index_crc32c=v.index_crc32c,
+            entries=entries,
+        )
+
+    def fetch_payloads(self, volume_id: str, keys: Iterable[Sequence[int]], timeout: Optional[float] = None):
+        """The raw ``BrickPayload`` stream, in the order of ``keys`` (errors left in place)."""
+        req = pb.FetchBricksRequest(
+            volume_id=volume_id,
+            keys=[pb.BrickKey(level=k[0], x=k[1], y=k[2], z=k[3]) for k in keys],
+        )
+        return self.stub.FetchBricks(req, timeout=timeout or self.timeout, metadata=self._md)
+
+    def fetch_bricks(self, volume_id: str, keys: Iterable[Sequence[int]],
+                     timeout: Optional[float] = None) -> Iterator[Tuple[Key, int, bytes]]:
+        """Yields ``(key, codec, stored_bytes)`` in the order asked; raises
+        :class:`BrickFetchError` at a brick the server could not read, ``grpc.RpcError`` when
+        the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...)."""
+        for p in self.fetch_payloads(volume_id, keys, timeout):
+            key = (p.key.level, p.key.x, p.key.y, p.key.z)
+            if p.error_code:
+                raise BrickFetchError(key, _CODE_BY_VALUE.get(p.error_code, grpc.StatusCode.UNKNOWN),
+                                      p.error_message)
+            yield key, int(p.codec), p.data
+
+    def health(self, service: str = "") -> str:
+        """The grpc.health.v1 status name ("SERVING", ...) of ``service`` ("" = the server)."""
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        stub = health_pb2_grpc.HealthStub(self.channel)
+        resp = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=self.timeout)
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+
+
+def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes) -> np.ndarray:
+    """One fetched brick as voxels [z, y, x] (apron included); constant bricks from the index."""
+    s = volume.side
+    e = volume.entries[volume.index(*key)]
+    if int(e["flags"]) & CONSTANT:
+        return np.full((s, s, s), e["value"], dtype=volume.dtype)
+    if codec == 1:
+        import lz4.block
+
+        data = lz4.block.decompress(data, uncompressed_size=volume.decoded_brick_bytes)
+    elif codec == 2:
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=volume.decoded_brick_bytes)
+    return np.frombuffer(data, dtype=volume.dtype).reshape(s, s, s)
+
+
+def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None,
+            tls_server_name: Optional[str] = None, timeout: float = 30.0) -> BrickStoreClient:
+    """Opens a channel to ``addr`` ("host:port"). ``tls_ca``: a PEM file of the CA (or the
+    self-signed certificate) to trust, which turns TLS on; ``token``: the bearer token sent as
+    ``authorization`` metadata on every call."""
+    options = [
+        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+        ("grpc.max_send_message_length", 16 << 20),
+    ]
+    if tls_server_name:
+        options.append(("grpc.ssl_target_name_override", tls_server_name))
+    if tls_ca:
+        with open(tls_ca, "rb") as f:
+            creds = grpc.ssl_channel_credentials(root_certificates=f.read())
+        channel = grpc.secure_channel(addr, creds, options=options)
+    else:
+        channel = grpc.insecure_channel(addr, options=options)
+    return BrickStoreClient(channel, token=token, timeout=timeout)

@@ -1,0 +1,341 @@
+"""The brick store server end to end: the real gvx-brickstore process on a free loopback port,
+serving stores made by gvx-phantom + gvx-prefilter, checked against ``gvx_client.store.Store``
+reading the same files (an independent reader). Covers listing, geometry, in-order fetches
+with bytes equal to the file's, health, error codes, path traversal, hot-added stores, temp
+files, the start-up security policy, TLS + bearer tokens, and that tokens never reach the log.
+Every server is killed at the end of its test; every call has a deadline."""
+
+import datetime
+import ipaddress
+import os
+import random
+import re
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from conftest import run, tool
+from gvx_client import brickstore
+from gvx_client.store import Store
+
+TOKEN = "s3cr3t-token-0123456789abcdef"
+
+
+class Server:
+    """One gvx-brickstore process; stderr goes to a file so tests can read the log."""
+
+    def __init__(self, root, *args, expect_start=True):
+        self.log = Path(root).parent / f"server-{os.getpid()}-{time.monotonic_ns()}.log"
+        self.logf = open(self.log, "wb")
+        argv = [tool("gvx-brickstore"), "--root", str(root)]
+        if not any(str(a) == "--listen" for a in args):
+            argv += ["--listen", "127.0.0.1:0"]
+        self.proc = subprocess.Popen(argv + [str(a) for a in args], stdout=subprocess.DEVNULL,
+                                     stderr=self.logf)
+        self.port = None
+        if not expect_start:
+            return
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            m = re.search(r"listening on \S+ port (\d+)", self.stderr())
+            if m:
+                self.port = int(m.group(1))
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        self.stop()
+        raise RuntimeError(f"gvx-brickstore did not start:\n{self.stderr()}")
+
+    @property
+    def addr(self):
+        return f"127.0.0.1:{self.port}"
+
+    def stderr(self):
+        return self.log.read_text(errors="replace")
+
+    def wait(self, timeout=10):
+        return self.proc.wait(timeout=timeout)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self.logf.close()
+
+
+@pytest.fixture
+def server_factory():
+    servers = []
+
+    def make(root, *args, **kw):
+        s = Server(root, *args, **kw)
+        servers.append(s)
+        return s
+
+    yield make
+    for s in servers:
+        s.stop()
+
+
+def make_store(tmp, name, codec, dims=(64, 64, 64), brick=16):
+    raw = tmp / f"{name}.raw"
+    run([tool("gvx-phantom"), "--dims", ",".join(map(str, dims)), "--quiet", "-o", raw])
+    out = tmp / f"{name}.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, "--codec", codec, "--quiet"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    """A root with a zstd and an uncompressed store, and a valid store outside the root."""
+    work = tmp_path_factory.mktemp("brickstore")
+    root = work / "root"
+    root.mkdir()
+    src = work / "src"
+    src.mkdir()
+    z = make_store(src, "ct_z", "zstd")
+    n = make_store(src, "ct_n", "none", dims=(64, 48, 40))
+    shutil.copy(z, root / "ct_z.gvx")
+    shutil.copy(n, root / "ct_n.gvx")
+    shutil.copy(z, work / "outside.gvx")  # reachable only by traversal
+    return root
+
+
+@pytest.fixture
+def served(stores, server_factory):
+    s = server_factory(stores, "--max-keys", 64)
+    c = brickstore.connect(s.addr, timeout=10)
+    yield s, c
+    c.close()
+
+
+def all_keys(store):
+    keys = []
+    for l, lv in enumerate(store.levels):
+        for z in range(lv.bricks[2]):
+            for y in range(lv.bricks[1]):
+                for x in range(lv.bricks[0]):
+                    keys.append((l, x, y, z))
+    return keys
+
+
+def test_list_volumes(served, stores):
+    _, c = served
+    vols = c.list_volumes()
+    assert [v.volume_id for v in vols] == ["ct_n", "ct_z"]
+    for v in vols:
+        st = Store(str(stores / f"{v.volume_id}.gvx"))
+        assert tuple(v.dims) == st.dims
+        assert v.brick_count == st.index_count
+        assert v.num_levels == st.num_levels
+        assert v.file_bytes == (stores / f"{v.volume_id}.gvx").stat().st_size
+
+
+@pytest.mark.parametrize("vid", ["ct_z", "ct_n"])
+def test_get_volume_matches_store(served, stores, vid):
+    _, c = served
+    st = Store(str(stores / f"{vid}.gvx"))
+    v = c.get_volume(vid)
+    assert v.dims == st.dims and v.dtype == st.dtype
+    assert v.brick_size == st.brick_size == 16 and v.apron == st.apron
+    np.testing.assert_array_equal(v.patient_matrix, st.patient_matrix)
+    assert [(l.dims, l.bricks, l.first) for l in v.levels] == \
+           [(l.dims, l.bricks, l.first) for l in st.levels]
+    assert v.entries.tobytes() == st.entries.tobytes()
+    assert (v.value_min, v.value_max) == (st.value_min, st.value_max)
+    assert (v.window_center, v.window_width) == (st.window_center, st.window_width)
+    import json
+    assert json.loads(v.metadata_json) == st.meta
+    assert v.decoded_brick_bytes == st.side ** 3 * st.dtype.itemsize
+    # The chunked index path returns the same bytes.
+    chunks = c.stub.GetBrickIndex(brickstore.pb.GetBrickIndexRequest(volume_id=vid), timeout=10)
+    assert b"".join(ch.index_entries for ch in chunks) == st.entries.tobytes()
+
+
+@pytest.mark.parametrize("vid", ["ct_z", "ct_n"])
+def test_fetch_in_order_bytes_as_stored(served, stores, vid):
+    _, c = served
+    path = stores / f"{vid}.gvx"
+    st = Store(str(path))
+    vol = c.get_volume(vid)
+    keys = all_keys(st)
+    random.Random(3).shuffle(keys)
+    keys = keys[:60] + keys[:4]  # duplicates are served again, in place
+    got = list(c.fetch_bricks(vid, keys))
+    assert [g[0] for g in got] == keys
+    raw = path.read_bytes()
+    n_payload = 0
+    for key, codec, data in got:
+        e = st.entry(*key)
+        assert codec == int(e["codec"])
+        stored = raw[int(e["offset"]):int(e["offset"]) + int(e["stored_bytes"])] \
+            if not (int(e["flags"]) & 1) else b""
+        assert data == stored
+        n_payload += bool(data)
+        np.testing.assert_array_equal(brickstore.decode(vol, key, codec, data), st.brick(*key))
+    assert n_payload > 0
+    if vid == "ct_z":
+        assert any(c_ == 2 for _, c_, _ in got)  # compressed bytes really passed through
+    # The payload's crc32c is the entry's, and ordinals count the request.
+    pays = list(c.fetch_payloads(vid, keys[:5]))
+    assert [p.ordinal for p in pays] == list(range(5))
+    for p in pays:
+        e = st.entry(p.key.level, p.key.x, p.key.y, p.key.z)
+        assert p.crc32c == int(e["crc32c"]) and p.flags == int(e["flags"])
+
+
+def test_health(served):
+    _, c = served
+    assert c.health() == "SERVING"
+    assert c.health("gvx.brickstore.v1.BrickStore") == "SERVING"
+
+
+def test_invalid_keys(served):
+    _, c = served
+    v = c.get_volume("ct_z")
+    bad = [(v.num_levels, 0, 0, 0), (0, v.levels[0].bricks[0], 0, 0), (0, 0, 0, 1 << 30)]
+    for k in bad:
+        with pytest.raises(grpc.RpcError) as e:
+            list(c.fetch_bricks("ct_z", [(0, 0, 0, 0), k]))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+
+
+def test_too_many_keys(served):
+    _, c = served
+    keys = [(0, 0, 0, 0)] * 65  # the fixture's --max-keys is 64
+    with pytest.raises(grpc.RpcError) as e:
+        list(c.fetch_bricks("ct_z", keys))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "too many keys" in e.value.details()
+    assert len(list(c.fetch_bricks("ct_z", keys[:64]))) == 64
+
+
+@pytest.mark.parametrize("vid", ["nope", "../outside", "a/b", "", ".", "..", ".ct_z",
+                                 "../root/ct_z", "ct_z.gvx/..", "/etc/passwd", "x" * 129])
+def test_unknown_and_traversal_ids(served, vid):
+    _, c = served
+    for call in (lambda: c.get_volume(vid), lambda: list(c.fetch_bricks(vid, [(0, 0, 0, 0)]))):
+        with pytest.raises(grpc.RpcError) as e:
+            call()
+        assert e.value.code() in (grpc.StatusCode.NOT_FOUND, grpc.StatusCode.INVALID_ARGUMENT)
+    if vid == "nope":
+        assert e.value.code() == grpc.StatusCode.NOT_FOUND
+
+
+def test_hot_add_and_temp_files(stores, tmp_path, server_factory):
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(stores / "ct_n.gvx", root / "ct_n.gvx")
+    s = server_factory(root)
+    c = brickstore.connect(s.addr, timeout=10)
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_n"]
+    data = (stores / "ct_z.gvx").read_bytes()
+    # A half-written temporary of the atomic writer, and a truncated non-dot file.
+    (root / ".x.gvx.tmp-1").write_bytes(data[: len(data) // 2])
+    (root / "trunc.gvx").write_bytes(data[: len(data) // 2])
+    (root / "notes.txt").write_text("not a store")
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_n"]
+    for vid in ("trunc", ".x", ".x.gvx.tmp-1"):
+        with pytest.raises(grpc.RpcError):
+            c.get_volume(vid)
+    # Copied in atomically (temporary name, then rename): appears without restart, first via
+    # a lookup miss, then in the list.
+    tmp = root / ".fresh.gvx.tmp-99"
+    tmp.write_bytes(data)
+    os.rename(tmp, root / "fresh.gvx")
+    time.sleep(0.25)  # the miss-rescan rate limit is 200 ms
+    assert c.get_volume("fresh").brick_count == Store(str(stores / "ct_z.gvx")).index_count
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_n", "fresh"]
+    assert len(list(c.fetch_bricks("fresh", [(0, 1, 1, 1)]))) == 1
+    # A removed store disappears.
+    os.remove(root / "ct_n.gvx")
+    assert [v.volume_id for v in c.list_volumes()] == ["fresh"]
+    c.close()
+
+
+@pytest.mark.parametrize("args", [
+    ["--listen", "0.0.0.0:0"],
+    ["--listen", "[::]:0"],
+    ["--require-auth"],
+    ["--require-auth", "--token-file", "TOKEN"],
+])
+def test_refuses_insecure_exposure(stores, tmp_path, server_factory, args):
+    tok = tmp_path / "token"
+    tok.write_text(TOKEN + "\n")
+    args = [str(tok) if a == "TOKEN" else a for a in args]
+    s = server_factory(stores, *args, expect_start=False)
+    assert s.wait(timeout=10) == 2
+    err = s.stderr()
+    assert "refusing" in err and "TLS" in err
+    assert TOKEN not in err
+
+
+def self_signed(tmp_path):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name).issuer_name(name).public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.SubjectAlternativeName(
+            [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(key, hashes.SHA256())
+    )
+    cert_f, key_f = tmp_path / "cert.pem", tmp_path / "key.pem"
+    cert_f.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_f.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                        serialization.PrivateFormat.PKCS8,
+                                        serialization.NoEncryption()))
+    return cert_f, key_f
+
+
+def test_tls_and_token(stores, tmp_path, server_factory):
+    cert, key = self_signed(tmp_path)
+    tok = tmp_path / "token"
+    tok.write_text(TOKEN + "\n")
+    s = server_factory(stores, "--require-auth", "--tls-cert", cert, "--tls-key", key,
+                       "--token-file", tok, "--log-requests")
+    assert "TLS" in s.stderr() and "bearer token required" in s.stderr()
+    for token in (None, "wrong-token-0123456789", TOKEN[:-1], TOKEN + "x", "Bearer " + TOKEN):
+        c = brickstore.connect(s.addr, token=token, tls_ca=str(cert), timeout=10)
+        for call in (c.list_volumes, lambda: c.get_volume("ct_z"),
+                     lambda: list(c.fetch_bricks("ct_z", [(0, 0, 0, 0)]))):
+            with pytest.raises(grpc.RpcError) as e:
+                call()
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        c.close()
+    c = brickstore.connect(s.addr, token=TOKEN, tls_ca=str(cert), timeout=10)
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_n", "ct_z"]
+    assert len(list(c.fetch_bricks("ct_z", [(0, 0, 0, 0), (1, 1, 1, 1)]))) == 2
+    assert c.health() == "SERVING"  # health needs no token (for probes); it reveals nothing
+    c.close()
+    # A plaintext client cannot talk to the TLS port.
+    p = brickstore.connect(s.addr, token=TOKEN, timeout=3)
+    with pytest.raises(grpc.RpcError) as e:
+        p.list_volumes()
+    assert e.value.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+    p.close()
+    s.stop()
+    log = s.stderr()
+    assert "FetchBricks ct_z" in log  # the request log is there, and carries no secret
+    assert TOKEN not in log and TOKEN[:12] not in log
