@@ -1,0 +1,432 @@
+// NIfTI-1/2, NRRD and MetaImage readers: VTK 9.1's readers decode the voxels; the geometry comes
+// from the header fields themselves, because VTK 9.1 drops or reshapes it (vtkNIFTIImageReader
+// factors spacing out of its matrices and flips slices when qfac = -1; vtkNrrdReader and
+// vtkMetaImageReader keep no direction cosines). Axis order: voxel (i, j, k) of the store is
+// voxel (i, j, k) of the file (NIfTI dim[1..3], the NRRD/MetaImage axes in file order), i fastest.
+//
+// Geometry:
+//   NIfTI: nibabel's rules (get_best_affine): sform when sform_code > 0, else qform when
+//          qform_code > 0, else the base affine diag(-dx, dy, dz) centred on the volume. The
+//          result maps into RAS; GVX negates its first two rows to get LPS.
+//   NRRD:  "space directions" (columns, spacing included) and "space origin", converted from the
+//          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal.
+//   MetaImage: ITK's convention: world is LPS; TransformMatrix lists the direction cosine of each
+//          voxel axis in turn (three numbers per axis); Offset is the first voxel's position.
+// Not thread-safe (one reader per source).
+#include <sys/stat.h>
+#include <vtkMetaImageReader.h>
+#include <vtkNIFTIImageHeader.h>
+#include <vtkNIFTIImageReader.h>
+#include <vtkNrrdReader.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <map>
+#include <sstream>
+
+#include "brickstore/readers/input.h"
+#include "brickstore/readers/vtk/vtk_slab_source.h"
+
+namespace gvx {
+namespace {
+
+bool EndsWithCI(std::string s, const std::string& suffix) {
+  std::transform(s.begin(), s.end(), s.begin(), ::tolower);
+  return s.size() >= suffix.size() && s.compare(s.size() - suffix.size(), suffix.size(), suffix) == 0;
+}
+
+int64_t FileSize(const std::string& path) {
+  struct stat st;
+  if (stat(path.c_str(), &st) != 0) return -1;
+  return int64_t(st.st_size);
+}
+
+std::string Trim(const std::string& s) {
+  size_t a = s.find_first_not_of(" \t\r\n");
+  if (a == std::string::npos) return "";
+  size_t b = s.find_last_not_of(" \t\r\n");
+  return s.substr(a, b - a + 1);
+}
+
+std::string Lower(std::string s) {
+  std::transform(s.begin(), s.end(), s.begin(), ::tolower);
+  return s;
+}
+
+std::string Dirname(const std::string& p) {
+  size_t slash = p.find_last_of('/');
+  return slash == std::string::npos ? "." : p.substr(0, slash);
+}
+
+std::string DimsText(const uint32_t d[3]) {
+  return std::to_string(d[0]) + "x" + std::to_string(d[1]) + "x" + std::to_string(d[2]);
+}
+
+// Checks a raw (uncompressed) voxel block: `path` must hold exactly offset + need bytes.
+Status CheckRawSize(const std::string& path, int64_t offset, int64_t need, const uint32_t d[3],
+                    InType t) {
+  int64_t size = FileSize(path);
+  if (size < 0) return Status::Error(path + ": cannot open the voxel data file");
+  if (size < offset + need)
+    return Status::Error(path + ": truncated: the file has " + std::to_string(size) +
+                         " bytes but dims " + DimsText(d) + " of " + InTypeName(t) + " need " +
+                         std::to_string(offset + need) + " (dims disagree with the file size)");
+  if (size > offset + need)
+    return Status::Error(path + ": dims " + DimsText(d) + " of " + InTypeName(t) +
+                         " disagree with the file size: " + std::to_string(offset + need) +
+                         " bytes expected, the file has " + std::to_string(size));
+  return Status::Ok();
+}
+
+// ---------------------------------------------------------------- NIfTI
+bool NiftiType(int code, InType* t) {
+  switch (code) {
+    case 2: *t = InType::kUInt8; return true;
+    case 4: *t = InType::kInt16; return true;
+    case 8: *t = InType::kInt32; return true;
+    case 16: *t = InType::kFloat32; return true;
+    case 64: *t = InType::kFloat64; return true;
+    case 256: *t = InType::kInt8; return true;
+    case 512: *t = InType::kUInt16; return true;
+    case 768: *t = InType::kUInt32; return true;
+    default: return false;
+  }
+}
+
+// The nibabel affine (RAS) of the header, row-major 4x4.
+void NiftiAffine(vtkNIFTIImageHeader* h, double a[16]) {
+  for (int i = 0; i < 16; ++i) a[i] = (i % 5 == 0) ? 1.0 : 0.0;
+  double dx = h->GetPixDim(1), dy = h->GetPixDim(2), dz = h->GetPixDim(3);
+  if (h->GetSFormCode() > 0) {
+    double r[3][4];
+    h->GetSRowX(r[0]);
+    h->GetSRowY(r[1]);
+    h->GetSRowZ(r[2]);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 4; ++j) a[i * 4 + j] = r[i][j];
+  } else if (h->GetQFormCode() > 0) {
+    double b = h->GetQuaternB(), c = h->GetQuaternC(), d = h->GetQuaternD();
+    double w2 = 1.0 - (b * b + c * c + d * d);
+    double w = w2 > 0 ? std::sqrt(w2) : 0.0;
+    double R[3][3] = {{w * w + b * b - c * c - d * d, 2 * (b * c - w * d), 2 * (b * d + w * c)},
+                      {2 * (b * c + w * d), w * w + c * c - b * b - d * d, 2 * (c * d - w * b)},
+                      {2 * (b * d - w * c), 2 * (c * d + w * b), w * w + d * d - c * c - b * b}};
+    double qfac = h->GetPixDim(0) < 0 ? -1.0 : 1.0;
+    double z[3] = {dx, dy, dz * qfac};
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) a[i * 4 + j] = R[i][j] * z[j];
+    a[3] = h->GetQOffsetX();
+    a[7] = h->GetQOffsetY();
+    a[11] = h->GetQOffsetZ();
+  } else {
+    double z[3] = {-dx, dy, dz};
+    for (int i = 0; i < 3; ++i) {
+      double n = i == 0 ? double(h->GetDim(1)) : i == 1 ? double(h->GetDim(2)) : double(h->GetDim(3));
+      if (n < 1) n = 1;
+      a[i * 5] = z[i];
+      a[i * 4 + 3] = -(n - 1) / 2.0 * z[i];
+    }
+  }
+}
+
+// ---------------------------------------------------------------- NRRD / MetaImage headers
+// Reads "key<sep>value" header lines. NRRD: until the blank line; MetaImage: until
+// ElementDataFile. *data_offset is the byte offset right after the header.
+Status ReadKeyValues(const std::string& path, bool nrrd, std::map<std::string, std::string>* kv,
+                     int64_t* data_offset) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) return Status::Error(path + ": cannot open");
+  std::string line;
+  int64_t pos = 0;
+  bool first = true;
+  while (std::getline(f, line)) {
+    pos += int64_t(line.size()) + 1;
+    if (!f.eof() && line.size() > 4096) return Status::Error(path + ": header line too long");
+    std::string t = Trim(line);
+    if (nrrd && first) {
+      first = false;
+      if (t.rfind("NRRD", 0) != 0) return Status::Error(path + ": not a NRRD file (no NRRD magic)");
+      continue;
+    }
+    if (nrrd && t.empty()) break;
+    if (nrrd && t[0] == '#') continue;
+    size_t sep = nrrd ? t.find(':') : t.find('=');
+    if (sep == std::string::npos) {
+      if (nrrd) return Status::Error(path + ": malformed NRRD header line '" + t + "'");
+      continue;
+    }
+    std::string key = Trim(t.substr(0, sep)), value = Trim(t.substr(sep + 1));
+    if (nrrd && !value.empty() && value[0] == '=') value = Trim(value.substr(1));  // key:=value
+    (*kv)[nrrd ? Lower(key) : key] = value;
+    if (!nrrd && key == "ElementDataFile") break;
+  }
+  *data_offset = pos;
+  return Status::Ok();
+}
+
+std::vector<double> Numbers(const std::string& s) {
+  std::vector<double> v;
+  std::string t = s;
+  for (char& c : t)
+    if (c == '(' || c == ')' || c == ',') c = ' ';
+  std::istringstream is(t);
+  double x;
+  while (is >> x) v.push_back(x);
+  return v;
+}
+
+Status OpenVtkImage(VtkVolumeSetup* s, vtkImageAlgorithm* reader) {
+  s->catcher = vtkSmartPointer<VtkErrorCatcher>::New();
+  s->catcher->Watch(reader);
+  s->reader = reader;
+  reader->UpdateInformation();
+  if (s->catcher->failed() || reader->GetErrorCode() != 0)
+    return Status::Error(s->path + ": cannot read the header: " + s->catcher->errors);
+  return Status::Ok();
+}
+
+}  // namespace
+
+Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out) {
+  auto reader = vtkSmartPointer<vtkNIFTIImageReader>::New();
+  if (!reader->CanReadFile(path.c_str()))
+    return Status::Error(path + ": not a readable NIfTI-1/NIfTI-2 file (bad or truncated header)");
+  reader->SetFileName(path.c_str());
+  VtkVolumeSetup s;
+  s.path = path;
+  GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
+  vtkNIFTIImageHeader* h = reader->GetNIFTIHeader();
+  const int64_t ndim = h->GetDim(0);
+  if (ndim < 1 || ndim > 7) return Status::Error(path + ": invalid NIfTI dim[0] = " + std::to_string(ndim));
+  int64_t d[8];
+  for (int i = 1; i <= 7; ++i) d[i] = i <= ndim ? h->GetDim(i) : 1;
+  for (int i = 1; i <= 7; ++i)
+    if (d[i] < 1) return Status::Error(path + ": invalid NIfTI dimension dim[" + std::to_string(i) + "]");
+  for (int i = 4; i <= 7; ++i)
+    if (d[i] > 1)
+      return Status::Error(path + ": unsupported: a " + std::to_string(ndim) +
+                           "-D NIfTI (dim[" + std::to_string(i) + "] = " + std::to_string(d[i]) +
+                           "); only 3-D scalar volumes are supported");
+  for (int i = 1; i <= 3; ++i)
+    if (d[i] > (1 << 20)) return Status::Error(path + ": NIfTI dimension too large");
+  if (!NiftiType(h->GetDataType(), &s.in_type))
+    return Status::Error(path + ": unsupported data type: NIfTI datatype code " +
+                         std::to_string(h->GetDataType()) +
+                         " (supported: uint8, int8, int16, uint16, int32, uint32, float32, float64)");
+  s.info.dims[0] = uint32_t(d[1]);
+  s.info.dims[1] = uint32_t(d[2]);
+  s.info.dims[2] = uint32_t(d[3]);
+  const int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+  s.read_whole = EndsWithCI(path, ".gz");
+  if (!s.read_whole) {
+    // An uncompressed .nii: voxels from vox_offset to the end, exactly.
+    GVX_RETURN_IF_ERROR(CheckRawSize(path, h->GetVoxOffset(), need, s.info.dims, s.in_type));
+  }
+  // .nii.gz: gzip streams cannot seek backwards cheaply, so the whole image is decoded once at
+  // open (not out-of-core); truncation then shows up as a read error before anything is written.
+  s.flip_z = reader->GetQFac() < 0;
+  double a[16];
+  NiftiAffine(h, a);
+  for (int c = 0; c < 4; ++c) {
+    a[0 * 4 + c] = -a[0 * 4 + c];
+    a[1 * 4 + c] = -a[1 * 4 + c];
+  }
+  std::copy(a, a + 16, s.info.patient_matrix);
+  double slope = h->GetSclSlope(), inter = h->GetSclInter();
+  if (!std::isfinite(slope) || slope == 0.0) { slope = 1.0; inter = 0.0; }
+  if (!std::isfinite(inter)) inter = 0.0;
+  s.slope = slope;
+  s.inter = inter;
+  if (h->GetCalMax() > h->GetCalMin()) {
+    s.info.has_window = true;
+    s.info.window_center = 0.5 * (h->GetCalMax() + h->GetCalMin());
+    s.info.window_width = h->GetCalMax() - h->GetCalMin();
+  }
+  std::string magic = h->GetMagic();
+  s.info.source_format = magic.rfind("n+2", 0) == 0 || magic.rfind("ni2", 0) == 0 ? "nifti2" : "nifti1";
+  // descrip is free text that may carry identifiers: it is not copied.
+  return VtkVolumeSource::Open(std::move(s), out);
+}
+
+Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out) {
+  std::map<std::string, std::string> kv;
+  int64_t offset = 0;
+  GVX_RETURN_IF_ERROR(ReadKeyValues(path, true, &kv, &offset));
+  VtkVolumeSetup s;
+  s.path = path;
+  if (kv.count("dimension") == 0 || std::stoi(kv["dimension"]) != 3)
+    return Status::Error(path + ": unsupported: NRRD dimension must be 3 (a scalar volume)");
+  std::vector<double> sizes = Numbers(kv["sizes"]);
+  if (sizes.size() != 3) return Status::Error(path + ": NRRD \"sizes\" must list 3 numbers");
+  for (int i = 0; i < 3; ++i) {
+    if (!(sizes[i] >= 1 && sizes[i] <= (1 << 20))) return Status::Error(path + ": invalid NRRD sizes");
+    s.info.dims[i] = uint32_t(sizes[i]);
+  }
+  std::string type = Lower(kv["type"]);
+  static const std::map<std::string, InType> kTypes = {
+      {"signed char", InType::kInt8}, {"int8", InType::kInt8}, {"int8_t", InType::kInt8},
+      {"uchar", InType::kUInt8}, {"unsigned char", InType::kUInt8}, {"uint8", InType::kUInt8},
+      {"uint8_t", InType::kUInt8}, {"short", InType::kInt16}, {"short int", InType::kInt16},
+      {"signed short", InType::kInt16}, {"signed short int", InType::kInt16},
+      {"int16", InType::kInt16}, {"int16_t", InType::kInt16}, {"ushort", InType::kUInt16},
+      {"unsigned short", InType::kUInt16}, {"unsigned short int", InType::kUInt16},
+      {"uint16", InType::kUInt16}, {"uint16_t", InType::kUInt16}, {"int", InType::kInt32},
+      {"signed int", InType::kInt32}, {"int32", InType::kInt32}, {"int32_t", InType::kInt32},
+      {"uint", InType::kUInt32}, {"unsigned int", InType::kUInt32}, {"uint32", InType::kUInt32},
+      {"uint32_t", InType::kUInt32}, {"float", InType::kFloat32}, {"double", InType::kFloat64}};
+  auto it = kTypes.find(type);
+  if (it == kTypes.end())
+    return Status::Error(path + ": unsupported data type: NRRD type '" + kv["type"] + "'");
+  s.in_type = it->second;
+  std::string enc = Lower(kv["encoding"]);
+  if (enc != "raw" && enc != "ascii" && enc != "text" && enc != "txt")
+    return Status::Error(path + ": unsupported NRRD encoding '" + kv["encoding"] +
+                         "' (VTK 9.1 reads raw and ascii)");
+  // Geometry into LPS.
+  double m[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+  if (kv.count("space directions")) {
+    std::string sd = kv["space directions"];
+    if (Lower(sd).find("none") != std::string::npos)
+      return Status::Error(path + ": unsupported: a non-spatial NRRD axis ('none' direction)");
+    std::vector<double> v = Numbers(sd);
+    if (v.size() != 9) return Status::Error(path + ": NRRD \"space directions\" needs 3 vectors of 3");
+    for (int axis = 0; axis < 3; ++axis)
+      for (int r = 0; r < 3; ++r) m[r * 4 + axis] = v[axis * 3 + r];
+    if (kv.count("space origin")) {
+      std::vector<double> o = Numbers(kv["space origin"]);
+      if (o.size() != 3) return Status::Error(path + ": NRRD \"space origin\" needs 3 numbers");
+      for (int r = 0; r < 3; ++r) m[r * 4 + 3] = o[r];
+    }
+    std::string space = Lower(kv.count("space") ? kv["space"] : "left-posterior-superior");
+    double flip[3] = {1, 1, 1};
+    if (space == "right-anterior-superior" || space == "ras") flip[0] = flip[1] = -1;
+    else if (space == "left-anterior-superior" || space == "las") flip[1] = -1;
+    else if (space != "left-posterior-superior" && space != "lps")
+      return Status::Error(path + ": unsupported NRRD space '" + kv["space"] +
+                           "' (use RAS, LAS or LPS)");
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 4; ++c) m[r * 4 + c] *= flip[r];
+  } else if (kv.count("spacings")) {
+    std::vector<double> sp = Numbers(kv["spacings"]);
+    if (sp.size() != 3) return Status::Error(path + ": NRRD \"spacings\" needs 3 numbers");
+    for (int i = 0; i < 3; ++i) m[i * 5] = sp[i];
+  }
+  std::copy(m, m + 16, s.info.patient_matrix);
+  if (enc == "raw") {
+    std::string data = path;
+    int64_t off = offset;
+    std::string df = kv.count("data file") ? kv["data file"] : kv.count("datafile") ? kv["datafile"] : "";
+    if (!df.empty()) {
+      if (df.find(' ') != std::string::npos || Lower(df).rfind("list", 0) == 0)
+        return Status::Error(path + ": unsupported: multi-file NRRD data");
+      data = df[0] == '/' ? df : Dirname(path) + "/" + df;
+      off = 0;
+    }
+    int64_t skip = kv.count("byte skip") ? std::stoll(kv["byte skip"]) : 0;
+    int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+    if (skip == -1) {
+      int64_t size = FileSize(data);
+      if (size < need)
+        return Status::Error(data + ": truncated: dims " + DimsText(s.info.dims) + " need " +
+                             std::to_string(need) + " bytes, the file has " + std::to_string(size));
+    } else {
+      GVX_RETURN_IF_ERROR(CheckRawSize(data, off + skip, need, s.info.dims, s.in_type));
+    }
+  }
+  auto reader = vtkSmartPointer<vtkNrrdReader>::New();
+  reader->SetFileName(path.c_str());
+  GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
+  s.info.source_format = "nrrd";
+  return VtkVolumeSource::Open(std::move(s), out);
+}
+
+Status OpenMetaImage(const std::string& path, const InputOptions& opt,
+                     std::unique_ptr<SlabSource>* out) {
+  std::map<std::string, std::string> kv;
+  int64_t offset = 0;
+  GVX_RETURN_IF_ERROR(ReadKeyValues(path, false, &kv, &offset));
+  VtkVolumeSetup s;
+  s.path = path;
+  if (kv.count("NDims") == 0 || kv.count("DimSize") == 0 || kv.count("ElementDataFile") == 0)
+    return Status::Error(path + ": not a MetaImage header (NDims, DimSize, ElementDataFile needed)");
+  if (std::stoi(kv["NDims"]) != 3) return Status::Error(path + ": unsupported: MetaImage NDims must be 3");
+  std::vector<double> dims = Numbers(kv["DimSize"]);
+  if (dims.size() != 3) return Status::Error(path + ": MetaImage DimSize needs 3 numbers");
+  for (int i = 0; i < 3; ++i) {
+    if (!(dims[i] >= 1 && dims[i] <= (1 << 20))) return Status::Error(path + ": invalid MetaImage DimSize");
+    s.info.dims[i] = uint32_t(dims[i]);
+  }
+  if (kv.count("ElementNumberOfChannels") && std::stoi(kv["ElementNumberOfChannels"]) != 1)
+    return Status::Error(path + ": unsupported data type: " + kv["ElementNumberOfChannels"] +
+                         " channels per voxel (only scalar volumes)");
+  static const std::map<std::string, InType> kTypes = {
+      {"MET_CHAR", InType::kInt8}, {"MET_UCHAR", InType::kUInt8}, {"MET_SHORT", InType::kInt16},
+      {"MET_USHORT", InType::kUInt16}, {"MET_INT", InType::kInt32}, {"MET_UINT", InType::kUInt32},
+      {"MET_LONG", InType::kInt32}, {"MET_ULONG", InType::kUInt32},
+      {"MET_FLOAT", InType::kFloat32}, {"MET_DOUBLE", InType::kFloat64}};
+  auto it = kTypes.find(kv["ElementType"]);
+  if (it == kTypes.end())
+    return Status::Error(path + ": unsupported data type: MetaImage ElementType '" +
+                         kv["ElementType"] + "'");
+  s.in_type = it->second;
+  double spacing[3] = {1, 1, 1}, origin[3] = {0, 0, 0}, dir[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+  std::string sp_key = kv.count("ElementSpacing") ? "ElementSpacing" : "ElementSize";
+  if (kv.count(sp_key)) {
+    std::vector<double> v = Numbers(kv[sp_key]);
+    if (v.size() != 3) return Status::Error(path + ": MetaImage " + sp_key + " needs 3 numbers");
+    std::copy(v.begin(), v.end(), spacing);
+  }
+  for (const char* k : {"Offset", "Position", "Origin"}) {
+    if (kv.count(k)) {
+      std::vector<double> v = Numbers(kv[k]);
+      if (v.size() != 3) return Status::Error(path + ": MetaImage " + k + " needs 3 numbers");
+      std::copy(v.begin(), v.end(), origin);
+      break;
+    }
+  }
+  for (const char* k : {"TransformMatrix", "Rotation", "Orientation"}) {
+    if (kv.count(k)) {
+      std::vector<double> v = Numbers(kv[k]);
+      if (v.size() != 9) return Status::Error(path + ": MetaImage " + k + " needs 9 numbers");
+      // v[3*axis + r] is component r of voxel axis `axis`; SetGeometry wants columns = axes.
+      for (int axis = 0; axis < 3; ++axis)
+        for (int r = 0; r < 3; ++r) dir[r * 3 + axis] = v[axis * 3 + r];
+      break;
+    }
+  }
+  s.info.SetGeometry(spacing, origin, dir);
+  bool compressed = Lower(kv["CompressedData"]) == "true";
+  std::string edf = kv["ElementDataFile"];
+  if (!compressed) {
+    if (edf == "LOCAL" || edf == "Local" || edf == "local") {
+      GVX_RETURN_IF_ERROR(CheckRawSize(path, offset,
+                                       int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type)),
+                                       s.info.dims, s.in_type));
+    } else if (edf.find(' ') == std::string::npos && Lower(edf) != "list") {
+      std::string data = edf[0] == '/' ? edf : Dirname(path) + "/" + edf;
+      int64_t hs = kv.count("HeaderSize") ? std::stoll(kv["HeaderSize"]) : 0;
+      if (hs >= 0)
+        GVX_RETURN_IF_ERROR(CheckRawSize(data, hs,
+                                         int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type)),
+                                         s.info.dims, s.in_type));
+    } else {
+      return Status::Error(path + ": unsupported: multi-file MetaImage data");
+    }
+  }
+  // Compressed MetaImage data is one zlib stream: decoded whole at open (not out-of-core).
+  s.read_whole = compressed;
+  auto reader = vtkSmartPointer<vtkMetaImageReader>::New();
+  reader->SetFileName(path.c_str());
+  GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
+  s.info.source_format = "metaimage";
+  if (kv.count("Modality")) {
+    std::string mod = kv["Modality"];
+    if (mod.rfind("MET_MOD_", 0) == 0) mod = mod.substr(8);
+    if (mod != "UNKNOWN") s.info.modality = mod;
+  }
+  return VtkVolumeSource::Open(std::move(s), out);
+}
+
+}  // namespace gvx

@@ -1,0 +1,431 @@
+"""The input readers of gvx-prefilter checked against independent Python readers.
+
+Each test writes (or takes) a file with known voxels and geometry, runs ``gvx-prefilter``, and
+reads the store back with ``gvx_client.store.Store``. Axis convention checked here: store voxel
+(i, j, k) is file voxel (i, j, k) (NIfTI dim[1..3], the NRRD/MetaImage axes in file order, VDB
+index from the active bbox minimum); for DICOM, i runs along the row direction (columns), j down
+the rows, k along the slice normal. ``Store.level_array(0)`` is indexed [k, j, i]. Matrices are
+compared with nibabel's affine (RAS -> LPS by negating the first two rows), SimpleITK/pynrrd
+headers, and pydicom's positions and orientations.
+"""
+
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from conftest import run, tool
+from gvx_client.store import Store
+
+nib = pytest.importorskip("nibabel")
+pydicom = pytest.importorskip("pydicom")
+
+LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
+
+
+def prefilter(src, out, *extra):
+    r = run([tool("gvx-prefilter"), src, "-o", out, "--brick", "8", "--quiet", *extra], check=False)
+    assert r.returncode == 0, r.stderr
+    return Store(str(out))
+
+
+def as_kji(arr_ijk):
+    return np.ascontiguousarray(np.asarray(arr_ijk).transpose(2, 1, 0))
+
+
+# ------------------------------------------------------------------ NIfTI
+
+
+def oblique_affine(spacing=(0.9, 1.1, 2.5), origin=(-40.0, 12.0, 7.5), angles=(0.3, -0.2, 0.45)):
+    a, b, c = angles
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+    aff = np.eye(4)
+    aff[:3, :3] = rz @ ry @ rx @ np.diag(spacing)
+    aff[:3, 3] = origin
+    return aff
+
+
+def random_volume(shape, dtype, rng, lo=0, hi=200):
+    return rng.integers(lo, hi, size=shape).astype(dtype)
+
+
+NIFTI_CASES = {
+    "qform_only": dict(q=oblique_affine(), s=None),
+    "sform_only": dict(q=None, s=oblique_affine(angles=(-0.1, 0.5, 0.2))),
+    "both_sform_wins": dict(q=np.diag([2.0, 2.0, 3.0, 1.0]), s=oblique_affine(origin=(5, 6, 7))),
+    "qfac_minus_one": dict(q=np.array([[1.5, 0, 0, -10], [0, 1.2, 0, 20], [0, 0, -2.0, 30], [0, 0, 0, 1]]), s=None),
+    "oblique_flipped_sform_qform": dict(q=oblique_affine() @ np.diag([1, 1, -1, 1]), s=oblique_affine() @ np.diag([1, 1, -1, 1])),
+    "neither": dict(q=None, s=None),
+}
+
+
+@pytest.mark.parametrize("case", sorted(NIFTI_CASES))
+@pytest.mark.parametrize("version", [1, 2])
+def test_nifti_geometry_matches_nibabel(tmp_path, case, version):
+    rng = np.random.default_rng(3)
+    data = random_volume((13, 10, 7), np.int16, rng, -300, 900)
+    cls = nib.Nifti1Image if version == 1 else nib.Nifti2Image
+    img = cls(data, None)
+    c = NIFTI_CASES[case]
+    if c["q"] is not None:
+        img.set_qform(c["q"], code=1)
+    else:
+        img.set_qform(None, code=0)
+    if c["s"] is not None:
+        img.set_sform(c["s"], code=2)
+    else:
+        img.set_sform(None, code=0)
+    path = tmp_path / "v.nii"
+    nib.save(img, path)
+    back = nib.load(path)
+    s = prefilter(path, tmp_path / "v.gvx")
+    assert s.meta is not None
+    assert s.dims == (13, 10, 7)
+    np.testing.assert_allclose(s.patient_matrix, LPS @ back.affine, atol=1e-4)
+    np.testing.assert_array_equal(s.level_array(0), as_kji(np.asanyarray(back.dataobj)))
+
+
+@pytest.mark.parametrize("dtype,expect", [(np.uint8, np.uint8), (np.int16, np.int16), (np.uint16, np.uint16),
+                                           (np.float32, np.float32), (np.int8, np.int16), (np.int32, np.int16),
+                                           (np.uint32, np.uint16), (np.float64, np.float32)])
+def test_nifti_types(tmp_path, dtype, expect):
+    rng = np.random.default_rng(4)
+    lo = -100 if np.issubdtype(dtype, np.signedinteger) or np.issubdtype(dtype, np.floating) else 0
+    data = rng.integers(lo, 120, size=(9, 8, 6)).astype(dtype)
+    if dtype == np.uint32:
+        data = data + np.uint32(40000)  # beyond int16, inside uint16
+    if np.issubdtype(dtype, np.floating):
+        data = data * dtype(0.25)
+    img = nib.Nifti1Image(data, oblique_affine())
+    img.header.set_data_dtype(dtype)
+    path = tmp_path / "t.nii"
+    nib.save(img, path)
+    s = prefilter(path, tmp_path / "t.gvx")
+    assert s.dtype == np.dtype(expect)
+    np.testing.assert_array_equal(s.level_array(0), as_kji(data).astype(expect))
+
+
+def test_nifti_gz_and_scaling(tmp_path):
+    rng = np.random.default_rng(5)
+    data = rng.integers(0, 1000, size=(11, 9, 8)).astype(np.int16)
+    img = nib.Nifti1Image(data, oblique_affine())
+    img.header.set_slope_inter(0.5, -20.0)
+    path = tmp_path / "s.nii.gz"
+    nib.save(img, path)
+    back = nib.load(path)
+    s = prefilter(path, tmp_path / "s.gvx")
+    assert s.dtype == np.float32
+    np.testing.assert_allclose(s.level_array(0), as_kji(back.get_fdata()), rtol=1e-6)
+    np.testing.assert_allclose(s.patient_matrix, LPS @ back.affine, atol=1e-4)
+
+
+def test_nilearn_mni152_template(tmp_path, monkeypatch):
+    monkeypatch.setenv("NILEARN_DATA", str(tmp_path / "nilearn"))
+    datasets = pytest.importorskip("nilearn.datasets")
+    tpl = datasets.load_mni152_template()
+    path = tmp_path / "mni.nii.gz"
+    nib.save(tpl, path)  # the packaged template, as NIfTI on disk
+    back = nib.load(path)
+    s = prefilter(path, tmp_path / "mni.gvx")
+    np.testing.assert_allclose(s.patient_matrix, LPS @ back.affine, atol=1e-4)
+    want = np.asanyarray(back.dataobj)
+    got = s.level_array(0)
+    assert got.shape == want.shape[::-1]
+    np.testing.assert_allclose(got, as_kji(back.get_fdata()).astype(got.dtype), rtol=1e-6)
+    # MNI: voxel (0,0,0) lies right-posterior-inferior, i.e. L < 0 ... in LPS, L = -x(RAS).
+    assert np.sign(s.patient_matrix[0, 3]) == -np.sign(back.affine[0, 3])
+
+
+# ------------------------------------------------------------------ NRRD / MetaImage
+
+
+def test_nrrd_ras_oblique(tmp_path):
+    nrrd = pytest.importorskip("nrrd")
+    rng = np.random.default_rng(6)
+    data = random_volume((12, 9, 5), np.uint16, rng, 0, 4000)
+    aff = oblique_affine()
+    header = {"space": "right-anterior-superior", "space directions": aff[:3, :3].T,
+              "space origin": aff[:3, 3], "encoding": "raw"}
+    path = tmp_path / "v.nrrd"
+    nrrd.write(str(path), data, header)  # pynrrd writes axis 0 fastest (Fortran order)
+    s = prefilter(path, tmp_path / "v.gvx")
+    np.testing.assert_allclose(s.patient_matrix, LPS @ aff, atol=1e-9)
+    np.testing.assert_array_equal(s.level_array(0), as_kji(data))
+
+
+def test_nrrd_detached_header(tmp_path):
+    rng = np.random.default_rng(7)
+    data = random_volume((10, 8, 6), np.float32, rng, -5, 5) * np.float32(0.1)
+    as_kji(data).tofile(tmp_path / "v.raw")
+    (tmp_path / "v.nhdr").write_text(
+        "NRRD0004\ntype: float\ndimension: 3\nspace: left-posterior-superior\nsizes: 10 8 6\n"
+        "space directions: (0.5,0,0) (0,0.6,0) (0,0,1.7)\nspace origin: (1,2,3)\nendian: little\n"
+        "encoding: raw\ndata file: v.raw\n\n")
+    s = prefilter(tmp_path / "v.nhdr", tmp_path / "v.gvx")
+    want = np.array([[0.5, 0, 0, 1], [0, 0.6, 0, 2], [0, 0, 1.7, 3], [0, 0, 0, 1]])
+    np.testing.assert_allclose(s.patient_matrix, want)
+    np.testing.assert_array_equal(s.level_array(0), as_kji(data))
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_metaimage_matches_simpleitk(tmp_path, compress):
+    sitk = pytest.importorskip("SimpleITK")
+    rng = np.random.default_rng(8)
+    kji = rng.integers(-1000, 2000, size=(6, 9, 11)).astype(np.int16)
+    img = sitk.GetImageFromArray(kji)
+    img.SetSpacing((0.7, 0.8, 2.0))
+    img.SetOrigin((-12.0, 30.0, 44.0))
+    rot = oblique_affine(spacing=(1, 1, 1))[:3, :3]
+    img.SetDirection(tuple(rot.flatten()))
+    path = tmp_path / "v.mha"
+    sitk.WriteImage(img, str(path), compress)
+    s = prefilter(path, tmp_path / "v.gvx")
+    want = np.eye(4)
+    want[:3, :3] = np.array(img.GetDirection()).reshape(3, 3) @ np.diag(img.GetSpacing())
+    want[:3, 3] = img.GetOrigin()  # ITK world is LPS
+    np.testing.assert_allclose(s.patient_matrix, want, atol=1e-9)
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
+def test_metaimage_detached_mhd(tmp_path):
+    rng = np.random.default_rng(9)
+    kji = rng.integers(0, 255, size=(5, 7, 9)).astype(np.uint8)
+    kji.tofile(tmp_path / "v.raw")
+    (tmp_path / "v.mhd").write_text(
+        "ObjectType = Image\nNDims = 3\nBinaryData = True\nBinaryDataByteOrderMSB = False\n"
+        "TransformMatrix = 0 1 0 -1 0 0 0 0 1\nOffset = 5 6 7\nElementSpacing = 1.5 2 3\n"
+        "DimSize = 9 7 5\nElementType = MET_UCHAR\nElementDataFile = v.raw\n")
+    s = prefilter(tmp_path / "v.mhd", tmp_path / "v.gvx")
+    # Axis i points along (0, 1, 0) (1.5 mm), axis j along (-1, 0, 0) (2 mm).
+    want = np.array([[0, -2, 0, 5], [1.5, 0, 0, 6], [0, 0, 3, 7], [0, 0, 0, 1]])
+    np.testing.assert_allclose(s.patient_matrix, want)
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
+# ------------------------------------------------------------------ DICOM
+
+
+def write_series(folder, positions, iop, pixels, *, slope=1.0, intercept=0.0, series_number=3,
+                 series_uid=None, description="CHEST 1.0 B31f", modality="CT", spacing=(0.7, 0.6),
+                 compress=False, name="Doe^Jane", pid="PID-12345", window=(40, 400), signed=True):
+    """Writes one synthetic DICOM slice per position (pixels[k] is rows x cols)."""
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, RLELossless, generate_uid
+
+    os.makedirs(folder, exist_ok=True)
+    study_uid = "1.2.826.0.1.3680043.8.498.1"
+    series_uid = series_uid or generate_uid()
+    paths = []
+    for k, (pos, px) in enumerate(zip(positions, pixels)):
+        meta = FileMetaDataset()
+        meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2"
+        meta.MediaStorageSOPInstanceUID = generate_uid()
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        ds = Dataset()
+        ds.file_meta = meta
+        ds.SOPClassUID = meta.MediaStorageSOPClassUID
+        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+        ds.PatientName = name
+        ds.PatientID = pid
+        ds.StudyInstanceUID = study_uid
+        ds.SeriesInstanceUID = series_uid
+        ds.StudyDescription = "CT THORAX"
+        ds.SeriesDescription = description
+        ds.SeriesNumber = series_number
+        ds.InstanceNumber = k + 1
+        ds.Modality = modality
+        ds.ImagePositionPatient = [float(v) for v in pos]
+        ds.ImageOrientationPatient = [float(v) for v in iop]
+        ds.PixelSpacing = [spacing[0], spacing[1]]
+        ds.SliceThickness = 99.0  # deliberately wrong: spacing must come from positions
+        ds.Rows, ds.Columns = px.shape
+        ds.SamplesPerPixel = 1
+        ds.PhotometricInterpretation = "MONOCHROME2"
+        ds.BitsAllocated = 16
+        ds.BitsStored = 12 if not signed else 16
+        ds.HighBit = ds.BitsStored - 1
+        ds.PixelRepresentation = 1 if signed else 0
+        ds.RescaleSlope = slope
+        ds.RescaleIntercept = intercept
+        if window:
+            ds.WindowCenter, ds.WindowWidth = window
+        ds.PixelData = px.astype(np.int16 if signed else np.uint16).tobytes()
+        if compress:
+            ds.compress(RLELossless, px.astype(np.int16 if signed else np.uint16))
+        p = os.path.join(folder, f"img{k:03d}.dcm")
+        ds.save_as(p, enforce_file_format=True)
+        paths.append(p)
+    return paths
+
+
+def series_geometry(n=6, step=(0, 0, 2.5), origin=(-100, -80, 40), iop=(1, 0, 0, 0, 1, 0)):
+    return [np.array(origin) + k * np.array(step) for k in range(n)], iop
+
+
+def expected_from_pydicom(paths):
+    dss = [pydicom.dcmread(p) for p in paths]
+    row = np.array(dss[0].ImageOrientationPatient[:3], float)
+    col = np.array(dss[0].ImageOrientationPatient[3:], float)
+    nrm = np.cross(row, col)
+    dss.sort(key=lambda d: float(np.dot(nrm, np.array(d.ImagePositionPatient, float))))
+    p0 = np.array(dss[0].ImagePositionPatient, float)
+    p1 = np.array(dss[-1].ImagePositionPatient, float)
+    step = (p1 - p0) / (len(dss) - 1)
+    dy, dx = (float(v) for v in dss[0].PixelSpacing)
+    m = np.eye(4)
+    m[:3, 0] = row * dx
+    m[:3, 1] = col * dy
+    m[:3, 2] = step
+    m[:3, 3] = p0
+    vol = np.stack([d.pixel_array * float(d.RescaleSlope) + float(d.RescaleIntercept) for d in dss])
+    return m, vol
+
+
+@pytest.mark.parametrize("kind", ["axial", "oblique", "reversed_order", "compressed", "fractional_slope"])
+def test_dicom_series_geometry(tmp_path, kind):
+    rng = np.random.default_rng(10)
+    n, rows, cols = 7, 12, 10
+    if kind == "oblique":
+        r = oblique_affine(spacing=(1, 1, 1))[:3, :3]
+        iop = list(r[:, 0]) + list(r[:, 1])
+        nrm = np.cross(r[:, 0], r[:, 1])
+        positions = [np.array([10.0, -5.0, 3.0]) + k * 1.25 * nrm for k in range(n)]
+    elif kind == "reversed_order":
+        positions, iop = series_geometry(n, step=(0, 0, -3.0))
+    else:
+        positions, iop = series_geometry(n)
+    px = rng.integers(-1000, 1500, size=(n, rows, cols))
+    slope, inter = (0.25, -10.5) if kind == "fractional_slope" else (1.0, -1024.0)
+    paths = write_series(tmp_path / "dcm", positions, iop, list(px), slope=slope, intercept=inter,
+                         compress=kind == "compressed", signed=True)
+    shuffled = tmp_path / "dcm"
+    s = prefilter(shuffled, tmp_path / "d.gvx")
+    want_m, want_v = expected_from_pydicom(paths)
+    np.testing.assert_allclose(s.patient_matrix, want_m, atol=1e-4)
+    assert s.dims == (cols, rows, n)
+    got = s.level_array(0)
+    if kind == "fractional_slope":
+        assert s.dtype == np.float32
+        np.testing.assert_allclose(got, want_v, rtol=1e-6)
+    else:
+        assert s.dtype == np.int16 or s.dtype == np.float32
+        np.testing.assert_array_equal(got, want_v)
+    assert (s.window_center, s.window_width) == (40.0, 400.0)
+    assert s.meta.get("modality", "CT") == "CT"
+    raw = open(tmp_path / "d.gvx", "rb").read()
+    assert b"Doe" not in raw and b"PID-12345" not in raw
+
+
+def test_dicom_ct_hu_int16_from_12bit(tmp_path):
+    rng = np.random.default_rng(11)
+    positions, iop = series_geometry(5)
+    px = rng.integers(0, 4095, size=(5, 8, 9))
+    paths = write_series(tmp_path / "dcm", positions, iop, list(px), slope=1, intercept=-1024, signed=False)
+    s = prefilter(tmp_path / "dcm", tmp_path / "d.gvx")
+    assert s.dtype == np.int16
+    m, v = expected_from_pydicom(paths)
+    np.testing.assert_array_equal(s.level_array(0), v)
+    np.testing.assert_allclose(s.patient_matrix, m, atol=1e-6)
+
+
+def test_dicom_phi_only_with_keep_phi(tmp_path):
+    positions, iop = series_geometry(4)
+    px = np.arange(4 * 6 * 5).reshape(4, 6, 5)
+    write_series(tmp_path / "dcm", positions, iop, list(px), description="Doe liver")
+    s = prefilter(tmp_path / "dcm", tmp_path / "a.gvx")
+    raw = open(tmp_path / "a.gvx", "rb").read()
+    assert b"Doe" not in raw and b"Jane" not in raw and b"PID-12345" not in raw
+    assert b"liver" in raw  # the rest of the description survives
+    prefilter(tmp_path / "dcm", tmp_path / "b.gvx", "--keep-phi")
+    raw = open(tmp_path / "b.gvx", "rb").read()
+    assert b"PID-12345" in raw
+
+
+def test_dicom_select_series_by_file(tmp_path):
+    positions, iop = series_geometry(4)
+    a = write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 7)] * 4, series_number=1)
+    for p in a:
+        os.rename(p, p.replace("img", "a_img"))
+    write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 9)] * 4, series_number=2)
+    s = prefilter(tmp_path / "dcm" / "a_img000.dcm", tmp_path / "s.gvx")
+    assert (s.level_array(0) == 7 - 0).all() or (s.level_array(0) == 7).all()
+
+
+UNCOMPRESSED = {"MR_small_RLE.dcm": "MR_small.dcm", "MR_small_jpeg_ls_lossless.dcm": "MR_small.dcm",
+                "emri_small_RLE.dcm": "emri_small.dcm",
+                "emri_small_jpeg_2k_lossless.dcm": "emri_small.dcm"}
+
+
+def pydicom_sample(name):
+    from pydicom.data import get_testdata_file
+
+    p = get_testdata_file(name)
+    if p is None:
+        pytest.skip(f"{name} not in pydicom-data")
+    return p
+
+
+@pytest.mark.parametrize("name", ["CT_small.dcm", "MR_small.dcm", "MR_small_RLE.dcm",
+                                  "MR_small_jpeg_ls_lossless.dcm"])
+def test_pydicom_single_slices(tmp_path, name):
+    src = pydicom_sample(name)
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(src, folder / name)
+    s = prefilter(folder, tmp_path / "o.gvx")
+    # Compressed samples are compared with their uncompressed twin (lossless, same pixels), so
+    # pydicom needs no JPEG plugin.
+    ds = pydicom.dcmread(pydicom_sample(UNCOMPRESSED.get(name, name)))
+    want = ds.pixel_array * float(ds.get("RescaleSlope", 1)) + float(ds.get("RescaleIntercept", 0))
+    np.testing.assert_array_equal(s.level_array(0)[0], want)
+    row = np.array(ds.ImageOrientationPatient[:3], float)
+    col = np.array(ds.ImageOrientationPatient[3:], float)
+    dy, dx = (float(v) for v in ds.PixelSpacing)
+    np.testing.assert_allclose(s.patient_matrix[:3, 0], row * dx, atol=1e-5)
+    np.testing.assert_allclose(s.patient_matrix[:3, 1], col * dy, atol=1e-5)
+    np.testing.assert_allclose(s.patient_matrix[:3, 3], np.array(ds.ImagePositionPatient, float), atol=1e-4)
+    if "WindowCenter" in ds:
+        wc = ds.WindowCenter[0] if ds["WindowCenter"].VM > 1 else ds.WindowCenter
+        assert s.window_center == pytest.approx(float(wc))
+    raw = open(tmp_path / "o.gvx", "rb").read()
+    assert str(ds.PatientName).encode() not in raw or not str(ds.PatientName)
+
+
+@pytest.mark.parametrize("name", ["emri_small.dcm", "emri_small_RLE.dcm", "emri_small_jpeg_2k_lossless.dcm"])
+def test_pydicom_multiframe(tmp_path, name):
+    src = pydicom_sample(name)
+    s = prefilter(src, tmp_path / "o.gvx")
+    ds = pydicom.dcmread(pydicom_sample(UNCOMPRESSED.get(name, name)))
+    want = ds.pixel_array
+    assert s.dims == (ds.Columns, ds.Rows, int(ds.NumberOfFrames))
+    np.testing.assert_array_equal(s.level_array(0), want)
+    # No per-frame positions: frames stack along the normal at SpacingBetweenSlices.
+    assert np.linalg.norm(s.patient_matrix[:3, 2]) == pytest.approx(float(ds.SpacingBetweenSlices))
+
+
+# ------------------------------------------------------------------ OpenVDB
+
+
+def test_openvdb_grid(tmp_path):
+    """A .vdb made by a tiny C++-free route: pyopenvdb if present, else skip."""
+    vdb = pytest.importorskip("pyopenvdb")
+    grid = vdb.FloatGrid(background=-3.0)
+    acc = grid.getAccessor()
+    rng = np.random.default_rng(12)
+    vals = {}
+    for _ in range(200):
+        c = tuple(int(v) for v in rng.integers([-4, 2, 5], [6, 9, 12]))
+        vals[c] = float(rng.normal())
+        acc.setValueOn(c, vals[c])
+    grid.name = "density"
+    grid.transform = vdb.createLinearTransform(voxelSize=0.5)
+    vdb.write(str(tmp_path / "g.vdb"), grids=[grid])
+    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx")
+    lo = np.min(np.array(list(vals)), axis=0)
+    got = s.level_array(0)
+    for c, v in vals.items():
+        i, j, k = np.array(c) - lo
+        assert got[k, j, i] == pytest.approx(v, rel=1e-6)
