@@ -65,10 +65,15 @@ PhantomSource::PhantomSource(const PhantomOptions& opt) : opt_(opt) {
   info_.has_window = true;
   info_.window_center = 40;
   info_.window_width = 400;
-  if (opt.dtype == DType::kUInt16) info_.window_center += 1024;
+  if (opt.dtype == DType::kUInt16) {
+    info_.window_center += 1024;
+    info_.rescale_intercept = -1024;
+  }
   if (opt.dtype == DType::kUInt8) {
     info_.window_center = (40 + 1024) / 8.0;
     info_.window_width = 400 / 8.0;
+    info_.rescale_slope = 8;
+    info_.rescale_intercept = -1024;
   }
   const uint32_t dx = opt.dims[0];
   u_.resize(dx);

@@ -16,7 +16,10 @@
 #include <limits>
 #include <map>
 #include <memory>
+#include <condition_variable>
+#include <deque>
 #include <mutex>
+#include <thread>
 #include <vector>
 
 #include "brickstore/core/codec.h"
@@ -26,6 +29,8 @@
 
 namespace gvx {
 namespace {
+
+constexpr uint32_t kReadAheadSlices = 8;
 
 template <typename T>
 struct Mean {
@@ -42,6 +47,34 @@ struct Mean<float> {
 
 template <typename T>
 using Acc = typename std::conditional<std::is_same<T, float>::value, double, int64_t>::type;
+
+// Min and max of a contiguous buffer: one long loop the compiler vectorises; built twice, for
+// the baseline ISA and for AVX2 (unsigned 16-bit min/max need SSE4.1 or later), picked once at
+// run time.
+template <typename T>
+inline void MinMaxLoop(const T* p, size_t n, T* lo, T* hi) {
+  T a = *lo, b = *hi;
+  for (size_t i = 0; i < n; ++i) {
+    a = p[i] < a ? p[i] : a;
+    b = p[i] > b ? p[i] : b;
+  }
+  *lo = a;
+  *hi = b;
+}
+#if defined(__x86_64__) && defined(__GNUC__)
+template <typename T>
+__attribute__((target("avx2"))) void MinMaxAvx2(const T* p, size_t n, T* lo, T* hi) {
+  MinMaxLoop(p, n, lo, hi);
+}
+#endif
+template <typename T>
+void MinMax(const T* p, size_t n, T* lo, T* hi) {
+#if defined(__x86_64__) && defined(__GNUC__)
+  static const bool avx2 = __builtin_cpu_supports("avx2");
+  if (avx2) return MinMaxAvx2(p, n, lo, hi);
+#endif
+  MinMaxLoop(p, n, lo, hi);
+}
 
 class Progress {
  public:
@@ -205,13 +238,10 @@ class Pyramid {
         } else {
           for (int64_t i = 0; i < S; ++i) dst[i] = row[xs[size_t(i)]];
         }
-        for (int64_t i = 0; i < S; ++i) {
-          lo = std::min(lo, dst[i]);
-          hi = std::max(hi, dst[i]);
-        }
         dst += S;
       }
     }
+    MinMax(brick.data(), brick.size(), &lo, &hi);
     const uint64_t index = pyr_.IndexOf(BrickKey{level, bx, by, bz});
     BrickEntry& e = writer_->entry(index);
     e.min = float(lo);
@@ -270,31 +300,88 @@ void CloseRanges(const PyramidGeometry& pyr, StoreWriter* w) {
   }
 }
 
+// Slices read ahead of the pyramid by a reader thread, each into its own buffer (handed to the
+// pyramid without a copy), so that input I/O overlaps brick cutting and compression.
+template <typename T>
+class SliceReader {
+ public:
+  SliceReader(SlabSource& src, uint32_t ahead) : src_(src), ahead_(ahead) {
+    thread_ = std::thread([this] { Loop(); });
+  }
+  ~SliceReader() {
+    {
+      std::lock_guard<std::mutex> lock(mu_);
+      stop_ = true;
+    }
+    cv_.notify_all();
+    thread_.join();
+  }
+  // The next slice in z order, or null with *err set when reading failed.
+  std::shared_ptr<std::vector<T>> Next(Status* err) {
+    std::unique_lock<std::mutex> lock(mu_);
+    cv_.wait(lock, [&] { return !queue_.empty() || !err_.ok(); });
+    if (queue_.empty()) {
+      *err = err_;
+      return nullptr;
+    }
+    auto s = std::move(queue_.front());
+    queue_.pop_front();
+    cv_.notify_all();
+    return s;
+  }
+
+ private:
+  void Loop() {
+    const VolumeInfo& info = src_.info();
+    const size_t slice_voxels = size_t(info.dims[0]) * info.dims[1];
+    for (uint32_t z = 0; z < info.dims[2]; ++z) {
+      {
+        std::unique_lock<std::mutex> lock(mu_);
+        cv_.wait(lock, [&] { return stop_ || queue_.size() < ahead_; });
+        if (stop_) return;
+      }
+      auto slice = std::make_shared<std::vector<T>>(slice_voxels);
+      Status s = src_.ReadSlices(z, 1, slice->data());
+      std::lock_guard<std::mutex> lock(mu_);
+      if (!s.ok()) {
+        err_ = s;
+        cv_.notify_all();
+        return;
+      }
+      queue_.push_back(std::move(slice));
+      cv_.notify_all();
+    }
+  }
+
+  SlabSource& src_;
+  const uint32_t ahead_;
+  std::mutex mu_;
+  std::condition_variable cv_;
+  std::deque<std::shared_ptr<std::vector<T>>> queue_;
+  Status err_;
+  bool stop_ = false;
+  std::thread thread_;
+};
+
 template <typename T>
 Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& opt,
            StoreWriter* writer, Progress* progress, uint64_t* constant) {
   const VolumeInfo& info = src.info();
   Pyramid<T> pyramid(pyr, opt, writer, info.dtype);
   const size_t slice_voxels = size_t(info.dims[0]) * info.dims[1];
-  // Read a few slices per call: fewer system calls, same bounded memory.
-  const uint32_t chunk = std::max<uint32_t>(1, std::min<uint32_t>(8, uint32_t((64u << 20) /
-                                                   (slice_voxels * sizeof(T) + 1))));
-  std::vector<T> buf(slice_voxels * chunk);
-  for (uint32_t z0 = 0; z0 < info.dims[2]; z0 += chunk) {
-    const uint32_t n = std::min(chunk, info.dims[2] - z0);
-    GVX_RETURN_IF_ERROR(src.ReadSlices(z0, n, buf.data()));
-    for (uint32_t k = 0; k < n; ++k) {
-      auto slice = std::make_shared<std::vector<T>>(buf.begin() + size_t(k) * slice_voxels,
-                                                    buf.begin() + size_t(k + 1) * slice_voxels);
-      if (std::is_same<T, float>::value) {
-        for (T v : *slice)
-          if (!std::isfinite(double(v)))
-            return Status::Error("input contains NaN or infinite values at slice " +
-                                 std::to_string(z0 + k));
-      }
-      GVX_RETURN_IF_ERROR(pyramid.Push(0, z0 + k, std::move(slice)));
+  SliceReader<T> reader(src, kReadAheadSlices);
+  for (uint32_t z = 0; z < info.dims[2]; ++z) {
+    Status err;
+    auto slice = reader.Next(&err);
+    if (!slice) return err;
+    if (std::is_same<T, float>::value) {
+      for (size_t i = 0; i < slice_voxels; ++i)
+        if (!std::isfinite(double((*slice)[i])))
+          return Status::Error("input contains NaN or infinite values at slice " +
+                               std::to_string(z));
     }
-    progress->Update(double(z0 + n) / info.dims[2]);
+    GVX_RETURN_IF_ERROR(pyramid.Push(0, z, std::move(slice)));
+    progress->Update(double(z + 1) / info.dims[2]);
   }
   if (!pyramid.Complete()) return Status::Error("internal: pyramid incomplete after input");
   *constant = pyramid.constant_bricks();
@@ -314,7 +401,7 @@ uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& op
     total += uint64_t(g.dims[0]) * g.dims[1] * bpv * (opt.brick_size + 2 * opt.apron + 3);
   }
   const uint64_t slice0 = uint64_t(info.dims[0]) * info.dims[1] * bpv;
-  total += slice0 * 8;  // read buffer
+  total += slice0 * (kReadAheadSlices + 1);  // slices read ahead
   total += uint64_t(opt.memory_gb * (1ull << 30)) / 4;  // in-flight bricks, at most
   return total;
 }
