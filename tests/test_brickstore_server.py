@@ -157,6 +157,10 @@ def test_get_volume_matches_store(served, stores, vid):
     import json
     assert json.loads(v.metadata_json) == st.meta
     assert v.decoded_brick_bytes == st.side ** 3 * st.dtype.itemsize
+    import struct
+    with open(stores / f"{vid}.gvx", "rb") as f:
+        slope, intercept = struct.unpack_from("<2d", f.read(512), 248)
+    assert (v.rescale_slope, v.rescale_intercept) == (slope or 1.0, intercept)
     # The chunked index path returns the same bytes.
     chunks = c.stub.GetBrickIndex(brickstore.pb.GetBrickIndexRequest(volume_id=vid), timeout=10)
     assert b"".join(ch.index_entries for ch in chunks) == st.entries.tobytes()

@@ -139,6 +139,8 @@ grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
   v->set_file_bytes(r->file_bytes());
   v->set_decoded_brick_bytes(uint32_t(r->brick_bytes()));
   v->set_index_crc32c(h.index_crc32c);
+  v->set_rescale_slope(r->info().rescale_slope);
+  v->set_rescale_intercept(r->info().rescale_intercept);
   size_t index_bytes = r->entries().size() * sizeof(BrickEntry);
   bool inline_index = !req->omit_index() && index_bytes <= limits_.max_inline_index_bytes;
   v->set_index_inline(inline_index);

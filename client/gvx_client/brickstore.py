@@ -56,6 +56,8 @@ class VolumeInfo:
     metadata_json: str
     decoded_brick_bytes: int
     index_crc32c: int
+    rescale_slope: float = 1.0
+    rescale_intercept: float = 0.0
     entries: Optional[np.ndarray] = field(default=None, repr=False)
 
     @property
@@ -133,6 +135,8 @@ class BrickStoreClient:
             metadata_json=v.metadata_json,
             decoded_brick_bytes=v.decoded_brick_bytes,
             index_crc32c=v.index_crc32c,
+            rescale_slope=v.rescale_slope,
+            rescale_intercept=v.rescale_intercept,
             entries=entries,
         )
 
