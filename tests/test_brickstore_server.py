@@ -343,3 +343,26 @@ def test_tls_and_token(stores, tmp_path, server_factory):
     log = s.stderr()
     assert "FetchBricks ct_z" in log  # the request log is there, and carries no secret
     assert TOKEN not in log and TOKEN[:12] not in log
+
+
+def test_corrupt_payload_is_a_per_key_error(stores, tmp_path, server_factory):
+    root = tmp_path / "root"
+    root.mkdir()
+    path = root / "bad.gvx"
+    shutil.copy(stores / "ct_n.gvx", path)
+    st = Store(str(path))
+    keys = [k for k in all_keys(st) if not (int(st.entry(*k)["flags"]) & 1)][:3]
+    e = st.entry(*keys[1])
+    data = bytearray(path.read_bytes())
+    data[int(e["offset"]) + 5] ^= 0xFF  # payload only: header and index CRCs still hold
+    path.write_bytes(bytes(data))
+    s = server_factory(root)
+    c = brickstore.connect(s.addr, timeout=10)
+    pays = list(c.fetch_payloads("bad", keys))
+    assert [p.ordinal for p in pays] == [0, 1, 2]
+    assert pays[0].error_code == 0 and pays[2].error_code == 0 and pays[0].data
+    assert pays[1].error_code == grpc.StatusCode.DATA_LOSS.value[0] and not pays[1].data
+    with pytest.raises(brickstore.BrickFetchError) as err:
+        list(c.fetch_bricks("bad", keys))
+    assert err.value.key == keys[1] and err.value.code == grpc.StatusCode.DATA_LOSS
+    c.close()
