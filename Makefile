@@ -12,7 +12,7 @@ DATA ?= data
 APT_PACKAGES := cmake ninja-build g++ pkg-config libzstd-dev liblz4-dev nlohmann-json3-dev \
   libgtest-dev libvtk9-dev libvtk-dicom-dev libopenvdb-dev libtbb-dev libgrpc++-dev \
   protobuf-compiler-grpc libprotobuf-dev protobuf-compiler libturbojpeg0-dev xvfb \
-  fonts-dejavu-core
+  fonts-dejavu-core libpng-dev
 CMAKE_FLAGS ?=
 
 .PHONY: all deps apt venv build test test-cpp test-py run bench-prefilter format clean

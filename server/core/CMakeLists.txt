@@ -1,0 +1,45 @@
+# The render core: dependency-free C++17 (CPU back end), plus the CUDA back end when nvcc is
+# found. gvx-snap and gvx-bench link it; so do the tests.
+set(GVX_RENDER_SOURCES
+  ${CMAKE_SOURCE_DIR}/server/core/brick_source.cc
+  ${CMAKE_SOURCE_DIR}/server/core/camera.cc
+  ${CMAKE_SOURCE_DIR}/server/core/cpu_backend.cc
+  ${CMAKE_SOURCE_DIR}/server/core/reference.cc
+  ${CMAKE_SOURCE_DIR}/server/core/renderer.cc
+  ${CMAKE_SOURCE_DIR}/server/core/transfer_function.cc)
+if(GVX_HAVE_CUDA)
+  list(APPEND GVX_RENDER_SOURCES ${CMAKE_SOURCE_DIR}/server/cuda/cuda_backend.cu)
+else()
+  list(APPEND GVX_RENDER_SOURCES ${CMAKE_SOURCE_DIR}/server/core/cuda_stub.cc)
+endif()
+add_library(gvx_render STATIC ${GVX_RENDER_SOURCES})
+target_link_libraries(gvx_render PUBLIC gvx_store)
+if(GVX_HAVE_CUDA)
+  target_link_libraries(gvx_render PUBLIC CUDA::cudart)
+  set_target_properties(gvx_render PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)
+  target_compile_options(gvx_render PRIVATE $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo>)
+endif()
+
+find_package(PNG QUIET)
+add_executable(gvx-snap ${CMAKE_SOURCE_DIR}/server/tools/gvx_snap.cc
+                        ${CMAKE_SOURCE_DIR}/server/tools/image_io.cc)
+target_link_libraries(gvx-snap gvx_render)
+if(PNG_FOUND)
+  target_compile_definitions(gvx-snap PRIVATE GVX_HAVE_PNG=1)
+  target_link_libraries(gvx-snap PNG::PNG)
+endif()
+
+# A CPU-vs-CUDA parity and reference check that needs no test framework (runs on the GPU
+# machine, where GoogleTest is absent).
+add_executable(gvx-render-check ${CMAKE_SOURCE_DIR}/server/tools/gvx_render_check.cc)
+target_link_libraries(gvx-render-check gvx_render)
+add_test(NAME gvx_render_check COMMAND gvx-render-check --quick)
+
+find_package(GTest QUIET)
+if(GTest_FOUND AND NOT GVX_CORE_ONLY)
+  add_executable(gvx_render_test
+    ${CMAKE_SOURCE_DIR}/server/core/lru_test.cc
+    ${CMAKE_SOURCE_DIR}/server/core/renderer_test.cc)
+  target_link_libraries(gvx_render_test gvx_render GTest::gtest_main)
+  add_test(NAME gvx_render_test COMMAND gvx_render_test)
+endif()

@@ -1,0 +1,63 @@
+// Backend: the device that holds the pools and runs the ray marcher and the LRU. The CPU back
+// end (threads) and the CUDA back end (kernels, 3D texture atlas, CUB) implement the same
+// steps over the same GVX_HOSTDEV functions, so the host-side Renderer drives both alike:
+//
+//   Render(params)  -> image; rays set usage stamps and request flags
+//   EndFrame(frame) -> LRU update (flag pass + order-preserving split) and the compact miss
+//                      list; only the miss count, the list and the unused count reach the host
+//   Upload(bricks)  -> bricks into the LRU head slots, node pointers fixed, list rotated
+//   WriteNodes()    -> new node tiles (refinement) written into the node pool
+//
+// Thread-safety: a Backend is used by one thread at a time.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "brickstore/core/status.h"
+#include "server/core/render_types.h"
+#include "server/core/transfer_function.h"
+
+namespace gvx {
+
+struct PoolConfig {
+  uint32_t node_capacity = 0;
+  uint32_t slot_count = 0;
+  uint32_t slots[3] = {0, 0, 0};  // slot grid of the atlas
+  uint32_t side = 0;              // stored brick side S
+  PoolFormat format = PoolFormat::kU16;
+  uint32_t max_misses = 16384;    // miss-list capacity (entries of 4 bytes)
+  uint32_t max_uploads = 2048;    // bricks per Upload call
+};
+
+struct EndFrameResult {
+  uint32_t n_unused = 0;     // slots not used this frame (may be replaced)
+  uint32_t miss_count = 0;   // total requests (the list holds min(count, max_misses))
+  double lru_ms = 0;         // LRU update + miss compaction, device time
+};
+
+class Backend {
+ public:
+  virtual ~Backend() = default;
+  virtual std::string name() const = 0;
+  virtual Status Init(const PoolConfig& cfg) = 0;
+  virtual void WriteNodes(const std::vector<uint32_t>& index, const std::vector<Node>& nodes) = 0;
+  virtual void SetTransferFunction(const TfTable& table) = 0;
+  // Fills in the pool/stamp/request/TF pointers of `p` and renders; rgba (and depth if not
+  // null) receive the image on the host.
+  virtual Status Render(RenderParams p, uint32_t* rgba, float* depth, double* ms) = 0;
+  // misses: host array of cfg.max_misses entries.
+  virtual EndFrameResult EndFrame(uint32_t frame, uint32_t* misses) = 0;
+  // REQUIRES: m <= the last EndFrame's n_unused and m <= cfg.max_uploads.
+  virtual Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
+                        double* ms) = 0;
+};
+
+std::unique_ptr<Backend> MakeCpuBackend();
+// Null when GVX was built without CUDA or no CUDA device is present.
+std::unique_ptr<Backend> MakeCudaBackend();
+bool CudaDeviceAvailable();
+
+}  // namespace gvx

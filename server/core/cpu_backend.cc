@@ -1,0 +1,164 @@
+// The CPU back end: pools in host memory, the ray marcher and the LRU steps run on the CPU
+// thread pool over the same GVX_HOSTDEV functions as the CUDA kernels.
+#include <chrono>
+#include <cstring>
+#include <numeric>
+
+#include "brickstore/core/thread_pool.h"
+#include "server/core/backend.h"
+#include "server/core/lru.h"
+#include "server/core/ray_marcher.h"
+
+namespace gvx {
+namespace {
+
+size_t FormatBytes(PoolFormat f) {
+  switch (f) {
+    case PoolFormat::kU8: return 1;
+    case PoolFormat::kI16:
+    case PoolFormat::kU16: return 2;
+    case PoolFormat::kF32: return 4;
+  }
+  return 1;
+}
+
+double Ms(std::chrono::steady_clock::time_point a) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count();
+}
+
+class CpuBackend : public Backend {
+ public:
+  std::string name() const override { return "cpu"; }
+
+  Status Init(const PoolConfig& cfg) override {
+    cfg_ = cfg;
+    nodes_.assign(cfg.node_capacity, Node{kLeaf, kInfoOutside, 0, 0});
+    node_brick_.assign(cfg.node_capacity, kNoBrick);
+    request_.assign(cfg.node_capacity, 0);
+    stamp_.assign(cfg.slot_count, 0);
+    owner_.assign(cfg.slot_count, kNoBrick);
+    list_.resize(cfg.slot_count);
+    std::iota(list_.begin(), list_.end(), 0u);
+    tmp_.resize(cfg.slot_count);
+    used_.resize(cfg.slot_count);
+    scan_.resize(cfg.slot_count);
+    for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
+    bpv_ = FormatBytes(cfg.format);
+    const size_t bytes = size_t(atlas_[0]) * atlas_[1] * atlas_[2] * bpv_;
+    try {
+      atlas_data_.assign(bytes, 0);
+    } catch (const std::bad_alloc&) {
+      return Status::Error("cannot allocate a " + std::to_string(bytes >> 20) +
+                           " MiB brick pool on the CPU (lower --cache-gb)");
+    }
+    return Status::Ok();
+  }
+
+  void WriteNodes(const std::vector<uint32_t>& index, const std::vector<Node>& nodes) override {
+    for (size_t i = 0; i < index.size(); ++i) nodes_[index[i]] = nodes[i];
+  }
+
+  void SetTransferFunction(const TfTable& t) override { tf_ = t; }
+
+  Status Render(RenderParams p, uint32_t* rgba, float* depth, double* ms) override {
+    auto t0 = std::chrono::steady_clock::now();
+    p.nodes = nodes_.data();
+    p.node_brick = node_brick_.data();
+    p.request = request_.data();
+    p.slot_stamp = stamp_.data();
+    p.pool = Pool();
+    p.tf = tf_.View();
+    p.color = rgba;
+    p.depth = depth;
+    const uint32_t tile = 8;
+    const uint32_t tx = (p.width + tile - 1) / tile, ty = (p.height + tile - 1) / tile;
+    ParallelFor(0, int64_t(tx) * ty, [&](int64_t t) {
+      const uint32_t x0 = uint32_t(t % tx) * tile, y0 = uint32_t(t / tx) * tile;
+      for (uint32_t y = y0; y < y0 + tile && y < p.height; ++y)
+        for (uint32_t x = x0; x < x0 + tile && x < p.width; ++x) RenderPixel(p, x, y);
+    });
+    if (ms) *ms = Ms(t0);
+    return Status::Ok();
+  }
+
+  EndFrameResult EndFrame(uint32_t frame, uint32_t* misses) override {
+    auto t0 = std::chrono::steady_clock::now();
+    const uint32_t n = cfg_.slot_count;
+    ParallelFor(0, n, [&](int64_t i) { LruFlag(list_.data(), stamp_.data(), frame, used_.data(), uint32_t(i)); }, 4096);
+    uint32_t total = 0;
+    for (uint32_t i = 0; i < n; ++i) {
+      scan_[i] = total;
+      total += used_[i];
+    }
+    EndFrameResult r;
+    r.n_unused = n - total;
+    ParallelFor(0, n, [&](int64_t i) {
+      LruScatter(list_.data(), used_.data(), scan_.data(), r.n_unused, tmp_.data(), uint32_t(i));
+    }, 4096);
+    list_.swap(tmp_);
+    uint32_t count = 0;
+    for (uint32_t i = 0; i < cfg_.node_capacity; ++i) {
+      if (request_[i]) {
+        if (count < cfg_.max_misses) misses[count] = MissWord(i, request_[i]);
+        ++count;
+        request_[i] = 0;
+      }
+    }
+    r.miss_count = count;
+    r.lru_ms = Ms(t0);
+    return r;
+  }
+
+  Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
+                double* ms) override {
+    auto t0 = std::chrono::steady_clock::now();
+    const uint32_t S = cfg_.side;
+    const size_t brick_bytes = size_t(S) * S * S * bpv_;
+    const BrickPoolView pool = Pool();
+    ParallelFor(0, m, [&](int64_t j) {
+      const Vec3 o = SlotOrigin(pool, list_[size_t(j)]);
+      const uint8_t* src = bricks + size_t(j) * brick_bytes;
+      for (uint32_t k = 0; k < S; ++k)
+        for (uint32_t y = 0; y < S; ++y) {
+          const size_t dst = ((size_t(o.z) + k) * atlas_[1] + size_t(o.y) + y) * atlas_[0] + size_t(o.x);
+          std::memcpy(&atlas_data_[dst * bpv_], src + (size_t(k) * S + y) * S * bpv_, S * bpv_);
+        }
+    });
+    for (uint32_t j = 0; j < m; ++j)
+      LruAssign(list_.data(), nodes, node_brick_.data(), owner_.data(), stamp_.data(), frame, j);
+    const uint32_t n = cfg_.slot_count;
+    for (uint32_t i = 0; i < n; ++i) LruRotate(list_.data(), n, m, tmp_.data(), i);
+    list_.swap(tmp_);
+    if (ms) *ms = Ms(t0);
+    return Status::Ok();
+  }
+
+ private:
+  BrickPoolView Pool() const {
+    BrickPoolView v{};
+    v.texture = 0;
+    v.host = atlas_data_.data();
+    for (int a = 0; a < 3; ++a) {
+      v.atlas[a] = atlas_[a];
+      v.slots[a] = cfg_.slots[a];
+    }
+    v.side = cfg_.side;
+    v.format = cfg_.format;
+    return v;
+  }
+
+  PoolConfig cfg_;
+  std::vector<Node> nodes_;
+  std::vector<uint32_t> node_brick_, stamp_, owner_, list_, tmp_, used_, scan_;
+  std::vector<uint8_t> request_;
+  std::vector<uint8_t> atlas_data_;
+  uint32_t atlas_[3] = {0, 0, 0};
+  size_t bpv_ = 1;
+  TfTable tf_;
+};
+
+}  // namespace
+
+std::unique_ptr<Backend> MakeCpuBackend() { return std::unique_ptr<Backend>(new CpuBackend()); }
+
+}  // namespace gvx

@@ -1,0 +1,399 @@
+// The GigaVoxels ray marcher: one source for the CPU and CUDA back ends (GVX_HOSTDEV).
+//
+// Per pixel: a ray through the volume box in patient space (anisotropic spacing and direction
+// cosines via world_to_voxel), clipped by the clip box and plane. Along the ray, each step
+// descends the node pool to the node whose voxel size matches the pixel footprint (a cone
+// from the pixel aperture, scaled by lod_scale), marks the usage stamp of the brick it samples
+// and sets a request flag where the brick is missing or finer data is needed; meanwhile it
+// samples the nearest resident ancestor, so every frame is a complete image. Inside the node's
+// cell it samples on a regular grid tied to the level; nodes whose value range is invisible
+// under the current mode (summed-opacity test for DVR, range tests for MIP/MinIP/iso) are
+// skipped whole. Writes are plain stores (no atomics): racing rays write the same values.
+#pragma once
+
+#include <cstdint>
+
+#include "server/core/render_types.h"
+#include "server/core/sampler.h"
+
+namespace gvx {
+
+constexpr float kInf = 3.0e38f;
+
+struct Ray {
+  Vec3 origin, dir;  // world, dir unit length
+};
+
+GVX_HOSTDEV GVX_INLINE Ray GenerateRay(const RenderParams& P, float px, float py) {
+  // px, py: pixel coordinates of the sample point (x right, y down).
+  const float ndc_x = (2.0f * px / float(P.width) - 1.0f);
+  const float ndc_y = (1.0f - 2.0f * py / float(P.height));
+  const float aspect = float(P.width) / float(P.height);
+  Ray r;
+  if (P.ortho_half_height > 0) {
+    r.origin = P.eye + P.right * (ndc_x * P.ortho_half_height * aspect) +
+               P.up * (ndc_y * P.ortho_half_height);
+    r.dir = P.forward;
+  } else {
+    r.origin = P.eye;
+    r.dir = Normalize(P.forward + P.right * (ndc_x * P.tan_half_fov * aspect) +
+                      P.up * (ndc_y * P.tan_half_fov));
+  }
+  return r;
+}
+
+// Slab test of the ray o + t d against [lo, hi]; returns false when it misses.
+GVX_HOSTDEV GVX_INLINE bool IntersectBox(Vec3 o, Vec3 d, Vec3 lo, Vec3 hi, float* t0, float* t1) {
+  float a = -kInf, b = kInf;
+  for (int i = 0; i < 3; ++i) {
+    const float oi = Comp(o, i), di = Comp(d, i), l = Comp(lo, i), h = Comp(hi, i);
+    if (fabsf(di) < 1e-12f) {
+      if (oi < l || oi > h) return false;
+      continue;
+    }
+    const float inv = 1.0f / di;
+    float ta = (l - oi) * inv, tb = (h - oi) * inv;
+    if (ta > tb) {
+      float s = ta;
+      ta = tb;
+      tb = s;
+    }
+    a = ta > a ? ta : a;
+    b = tb < b ? tb : b;
+  }
+  *t0 = a;
+  *t1 = b;
+  return a < b;
+}
+
+// Exit distance of the ray from the axis-aligned cell [lo, lo + size].
+GVX_HOSTDEV GVX_INLINE float CellExit(Vec3 o, Vec3 d, Vec3 lo, float size) {
+  float b = kInf;
+  for (int i = 0; i < 3; ++i) {
+    const float di = Comp(d, i);
+    if (fabsf(di) < 1e-12f) continue;
+    const float bound = di > 0 ? Comp(lo, i) + size : Comp(lo, i);
+    const float t = (bound - Comp(o, i)) / di;
+    b = t < b ? t : b;
+  }
+  return b;
+}
+
+// The node reached for a point, and the brick used to sample it.
+struct Descent {
+  uint32_t node;
+  uint32_t info;
+  float vmin, vmax;
+  int level;          // node level
+  Vec3 cell_lo;       // node cell, level-0 voxels
+  float cell_size;
+  uint32_t slot;      // brick sampled (node's own or nearest resident ancestor's), or kNoBrick
+  int slot_level;
+  Vec3 slot_lo;       // that brick's cell origin, level-0 voxels
+};
+
+GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target_level) {
+  Descent h;
+  uint32_t n = 0;
+  int level = int(P.num_levels) - 1;
+  Vec3 lo = V3(0, 0, 0);
+  float size = P.root_size;
+  h.slot = kNoBrick;
+  h.slot_level = level;
+  h.slot_lo = lo;
+  for (;;) {
+    const Node node = P.nodes[n];
+    const uint32_t b = P.node_brick[n];
+    if (b != kNoBrick) {
+      h.slot = b;
+      h.slot_level = level;
+      h.slot_lo = lo;
+      P.slot_stamp[b] = P.frame;
+    }
+    const bool solid = (node.info & (kInfoOutside | kInfoConstant)) != 0;
+    const bool at_target = level <= target_level || node.child == kLeaf || solid;
+    if (at_target || node.child == kNoChild) {
+      if (!solid) {
+        if (b == kNoBrick) P.request[n] = kNeedBrick;
+        else if (!at_target) P.request[n] = kNeedChildren;
+      }
+      h.node = n;
+      h.info = node.info;
+      h.vmin = node.vmin;
+      h.vmax = node.vmax;
+      h.level = level;
+      h.cell_lo = lo;
+      h.cell_size = size;
+      return h;
+    }
+    size *= 0.5f;
+    const int ox = p.x >= lo.x + size ? 1 : 0;
+    const int oy = p.y >= lo.y + size ? 1 : 0;
+    const int oz = p.z >= lo.z + size ? 1 : 0;
+    lo = lo + V3(ox * size, oy * size, oz * size);
+    n = node.child + uint32_t(ox + 2 * oy + 4 * oz);
+    --level;
+  }
+}
+
+// Value (stored units) at level-0 point p from the brick in `slot`, whose cell starts at
+// slot_lo (level-0 voxels) at level slot_level.
+GVX_HOSTDEV GVX_INLINE float SampleBrick(const RenderParams& P, uint32_t slot, int slot_level,
+                                         Vec3 slot_lo, Vec3 p) {
+  const float inv = 1.0f / float(1u << slot_level);
+  const Vec3 o = SlotOrigin(P.pool, slot);
+  const float a = float(P.apron);
+  const Vec3 c = (p - slot_lo) * inv;
+  return SampleAtlas(P.pool, o.x + a + c.x, o.y + a + c.y, o.z + a + c.z) * P.value_scale;
+}
+
+GVX_HOSTDEV GVX_INLINE int LodLevel(const RenderParams& P, float t) {
+  const float footprint = P.ortho_half_height > 0
+                              ? 2.0f * P.ortho_half_height / float(P.height)
+                              : 2.0f * t * P.tan_half_fov / float(P.height);
+  const float ratio = footprint * P.lod_scale / P.min_spacing;
+  int l = ratio > 1.0f ? int(floorf(log2f(ratio))) : 0;
+  const int top = int(P.num_levels) - 1;
+  return l > top ? top : l;
+}
+
+struct TfValue {
+  float r, g, b, a;
+};
+
+GVX_HOSTDEV GVX_INLINE float TfIndex(const TransferFunctionView& tf, float v) {
+  float f = (v - tf.value_lo) / (tf.value_hi - tf.value_lo) * float(tf.size - 1);
+  return f < 0 ? 0 : (f > float(tf.size - 1) ? float(tf.size - 1) : f);
+}
+
+GVX_HOSTDEV GVX_INLINE TfValue LookupTf(const TransferFunctionView& tf, float v) {
+  const float f = TfIndex(tf, v);
+  const uint32_t i = uint32_t(f);
+  const uint32_t j = i + 1 < tf.size ? i + 1 : i;
+  const float w = f - float(i);
+  const float* a = tf.rgba + 4 * i;
+  const float* b = tf.rgba + 4 * j;
+  return TfValue{a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]),
+                 a[3] + w * (b[3] - a[3])};
+}
+
+// True when no value in [vmin, vmax] has any opacity (the whole node can be skipped).
+GVX_HOSTDEV GVX_INLINE bool TfInvisible(const TransferFunctionView& tf, float vmin, float vmax) {
+  const uint32_t lo = uint32_t(floorf(TfIndex(tf, vmin)));
+  uint32_t hi = uint32_t(ceilf(TfIndex(tf, vmax)));
+  if (hi >= tf.size) hi = tf.size - 1;
+  return tf.alpha_sum[hi + 1] - tf.alpha_sum[lo] <= 0.0f;
+}
+
+GVX_HOSTDEV GVX_INLINE float Window(const RenderParams& P, float v) {
+  float g = (v - P.window_lo) / (P.window_hi - P.window_lo);
+  return g < 0 ? 0 : (g > 1 ? 1 : g);
+}
+
+GVX_HOSTDEV GVX_INLINE uint32_t PackRgba(float r, float g, float b, float a) {
+  auto q = [](float x) -> uint32_t {
+    x = x < 0 ? 0 : (x > 1 ? 1 : x);
+    return uint32_t(x * 255.0f + 0.5f);
+  };
+  return q(r) | (q(g) << 8) | (q(b) << 16) | (q(a) << 24);
+}
+
+// Blinn-Phong with a headlight; `grad` is the value gradient in level-0 voxel space.
+GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_dir) {
+  Vec3 n = P.world_to_voxel.TransposeVector(grad);
+  const float len = Length(n);
+  if (len < 1e-12f) return 1.0f;
+  n = n * (1.0f / len);
+  const float ndl = fabsf(Dot(n, view_dir));
+  const float spec = powf(ndl, 32.0f);
+  return 0.25f + 0.65f * ndl + 0.35f * spec;
+}
+
+GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Vec3 p) {
+  const float e = 0.5f * float(1u << h.slot_level);
+  const float gx = SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p + V3(e, 0, 0)) -
+                   SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p - V3(e, 0, 0));
+  const float gy = SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p + V3(0, e, 0)) -
+                   SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p - V3(0, e, 0));
+  const float gz = SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p + V3(0, 0, e)) -
+                   SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p - V3(0, 0, e));
+  return V3(gx, gy, gz) * (0.5f / e);
+}
+
+// The t range of the ray inside the volume, the clip box and the clip plane (false if empty).
+GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float* t0, float* t1) {
+  Vec3 lo = P.clip_lo, hi = P.clip_hi;
+  lo = V3(lo.x > 0 ? lo.x : 0, lo.y > 0 ? lo.y : 0, lo.z > 0 ? lo.z : 0);
+  hi = V3(hi.x < P.dims.x ? hi.x : P.dims.x, hi.y < P.dims.y ? hi.y : P.dims.y,
+          hi.z < P.dims.z ? hi.z : P.dims.z);
+  if (!IntersectBox(o, d, lo, hi, t0, t1)) return false;
+  if (P.clip_plane_on) {
+    const float dn = Dot(P.clip_n, d), on = Dot(P.clip_n, o) + P.clip_d;
+    if (fabsf(dn) < 1e-12f) {
+      if (on < 0) return false;
+    } else {
+      const float tc = -on / dn;
+      if (dn > 0) *t0 = tc > *t0 ? tc : *t0;
+      else *t1 = tc < *t1 ? tc : *t1;
+    }
+  }
+  if (*t0 < 0) *t0 = 0;
+  return *t0 < *t1;
+}
+
+GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint32_t y) {
+  const uint32_t pix = y * P.width + x;
+  const Ray ray = GenerateRay(P, float(x) + 0.5f, float(y) + 0.5f);
+  const Vec3 o = P.world_to_voxel.Point(ray.origin);
+  const Vec3 d = P.world_to_voxel.Vector(ray.dir);  // per mm of travel
+  float t0, t1;
+  const bool is_slice = P.mode == RenderMode::kSlice;
+  bool hit = ClipRay(P, o, d, &t0, &t1);
+  if (hit && is_slice) {
+    // The slab around the plane through the look-at point, orthogonal to the view.
+    const float tp = P.slice_t;
+    if (P.slab_half_mm <= 0) {
+      hit = tp >= t0 && tp < t1;
+      t0 = tp;
+      t1 = tp + 1e-3f;
+    } else {
+      t0 = tp - P.slab_half_mm > t0 ? tp - P.slab_half_mm : t0;
+      t1 = tp + P.slab_half_mm < t1 ? tp + P.slab_half_mm : t1;
+      hit = t0 < t1;
+    }
+  }
+  float depth = kInf;
+  if (!hit) {
+    P.color[pix] = 0;
+    if (P.depth) P.depth[pix] = depth;
+    return;
+  }
+  // Accumulators.
+  float cr = 0, cg = 0, cb = 0, ca = 0;        // DVR / iso colour, opacity
+  float extreme = P.mode == RenderMode::kMinIp ? kInf : -kInf;
+  float sum = 0;
+  uint32_t count = 0;
+  if (is_slice) extreme = P.slab_mode == SlabMode::kMinIp ? kInf : -kInf;
+  float prev_v = 0;
+  bool have_prev = false, done = false;
+  const Vec3 view_dir = ray.dir * -1.0f;
+
+  // Samples lie on one grid, t0 + idx * dt0 (dt0: the level-0 step); a node of level l
+  // advances idx by 2^l, so converged level-0 rendering samples exactly where the reference
+  // renderer does, and coarser levels sample a subset of the same positions.
+  const float dt0 = P.step_factor * P.min_spacing;
+  uint32_t idx = 0;
+  uint32_t guard = 0;
+  while (!done && guard++ < (1u << 20)) {
+    const float t = t0 + float(idx) * dt0;
+    if (t >= t1) break;
+    const int want = LodLevel(P, t);
+    const Vec3 p = o + d * t;
+    const Descent h = Descend(P, p, want);
+    const uint32_t stride = 1u << h.level;
+    const float dt = dt0 * float(stride);
+    float t_exit = CellExit(o, d, h.cell_lo, h.cell_size);
+    if (t_exit > t1) t_exit = t1;
+    const bool constant = (h.info & kInfoConstant) != 0;
+    bool skip = (h.info & kInfoOutside) != 0 || (!constant && h.slot == kNoBrick);
+    if (!skip && !is_slice) {
+      switch (P.mode) {
+        case RenderMode::kDvr: skip = TfInvisible(P.tf, h.vmin, h.vmax); break;
+        case RenderMode::kMip: skip = h.vmax <= extreme; break;
+        case RenderMode::kMinIp: skip = h.vmin >= extreme; break;
+        case RenderMode::kIso: skip = h.vmax < P.iso_value; break;
+        default: break;
+      }
+    }
+    if (skip) {
+      // Everything skipped in iso mode lies below the iso value: a valid "previous" sample.
+      have_prev = P.mode == RenderMode::kIso && (h.info & kInfoOutside) == 0 && h.vmax < P.iso_value;
+      prev_v = h.vmax;
+      const float kn = ceilf((t_exit - t0) / dt0);
+      const uint32_t nk = kn > 0 ? uint32_t(kn) : 0;
+      idx = nk > idx ? nk : idx + 1;
+      continue;
+    }
+    const float alpha_scale = dt / P.min_spacing;
+    uint32_t steps = 0;
+    for (;; idx += stride, ++steps) {
+      const float ts = t0 + float(idx) * dt0;
+      if (ts >= t_exit && steps > 0) break;
+      if (ts >= t1) { done = true; break; }
+      const Vec3 ps = o + d * ts;
+      const float v = constant ? h.vmin : SampleBrick(P, h.slot, h.slot_level, h.slot_lo, ps);
+      if (is_slice) {
+        if (P.slab_mode == SlabMode::kMip) extreme = v > extreme ? v : extreme;
+        else if (P.slab_mode == SlabMode::kMinIp) extreme = v < extreme ? v : extreme;
+        sum += v;
+        ++count;
+        if (P.slab_half_mm <= 0) { done = true; break; }
+        continue;
+      }
+      switch (P.mode) {
+        case RenderMode::kDvr: {
+          const TfValue c = LookupTf(P.tf, v);
+          if (c.a > 1e-6f) {
+            float a = 1.0f - powf(1.0f - (c.a < 0.9999f ? c.a : 0.9999f), alpha_scale);
+            float lit = 1.0f;
+            if (P.shading && !constant) lit = Shade(P, Gradient(P, h, ps), view_dir);
+            const float w = (1.0f - ca) * a;
+            cr += w * c.r * lit;
+            cg += w * c.g * lit;
+            cb += w * c.b * lit;
+            ca += w;
+            if (depth == kInf && ca >= P.depth_alpha) depth = ts;
+            if (ca >= 0.99f) done = true;
+          }
+          break;
+        }
+        case RenderMode::kMip:
+          if (v > extreme) { extreme = v; depth = ts; }
+          break;
+        case RenderMode::kMinIp:
+          if (v < extreme) { extreme = v; depth = ts; }
+          break;
+        case RenderMode::kIso:
+          if (v >= P.iso_value) {
+            float th = ts;
+            if (have_prev && v != prev_v) th = ts - dt * (v - P.iso_value) / (v - prev_v);
+            const float tg = th > ts - dt ? th : ts - dt;
+            const Vec3 ph = o + d * tg;
+            float lit = 1.0f;
+            if (P.shading && !constant) lit = Shade(P, Gradient(P, h, ph), view_dir);
+            cr = P.iso_color.x * lit;
+            cg = P.iso_color.y * lit;
+            cb = P.iso_color.z * lit;
+            ca = 1.0f;
+            depth = th;
+            done = true;
+          }
+          prev_v = v;
+          have_prev = true;
+          break;
+        default: break;
+      }
+      if (done) break;
+    }
+  }
+  uint32_t out = 0;
+  if (is_slice) {
+    float v = P.slab_mode == SlabMode::kAverage ? (count ? sum / float(count) : 0) : extreme;
+    if (count) {
+      const float g = Window(P, v);
+      out = PackRgba(g, g, g, 1.0f);
+      depth = P.slice_t;
+    }
+  } else if (P.mode == RenderMode::kMip || P.mode == RenderMode::kMinIp) {
+    if (depth != kInf) {
+      const float g = Window(P, extreme);
+      out = PackRgba(g, g, g, 1.0f);
+    }
+  } else {
+    out = PackRgba(cr, cg, cb, ca);
+  }
+  P.color[pix] = out;
+  if (P.depth) P.depth[pix] = depth;
+}
+
+}  // namespace gvx

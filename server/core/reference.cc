@@ -1,0 +1,220 @@
+// Reference renderer implementation (double precision throughout).
+#include "server/core/reference.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstring>
+#include <limits>
+
+#include "brickstore/core/thread_pool.h"
+#include "server/core/ray_marcher.h"
+
+namespace gvx {
+
+double DenseVolume::At(int64_t x, int64_t y, int64_t z) const {
+  x = std::clamp<int64_t>(x, 0, dims[0] - 1);
+  y = std::clamp<int64_t>(y, 0, dims[1] - 1);
+  z = std::clamp<int64_t>(z, 0, dims[2] - 1);
+  return v[(size_t(z) * dims[1] + size_t(y)) * dims[0] + size_t(x)];
+}
+
+double DenseVolume::Sample(double x, double y, double z) const {
+  x -= 0.5; y -= 0.5; z -= 0.5;
+  const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
+  const int64_t ix = int64_t(fx), iy = int64_t(fy), iz = int64_t(fz);
+  const double ax = x - fx, ay = y - fy, az = z - fz;
+  double r = 0;
+  for (int c = 0; c < 8; ++c) {
+    const int dx = c & 1, dy = (c >> 1) & 1, dz = c >> 2;
+    const double w = (dx ? ax : 1 - ax) * (dy ? ay : 1 - ay) * (dz ? az : 1 - az);
+    if (w != 0) r += w * At(ix + dx, iy + dy, iz + dz);
+  }
+  return r;
+}
+
+Status LoadDense(BrickSource* source, DenseVolume* out) {
+  const PyramidGeometry& pyr = source->pyramid();
+  const VolumeInfo& info = source->info();
+  const LevelGeometry& g = pyr.levels[0];
+  for (int a = 0; a < 3; ++a) out->dims[a] = info.dims[a];
+  out->v.assign(info.VoxelCount(), 0.0);
+  const uint32_t N = pyr.brick_size, A = pyr.apron, S = pyr.stored_side();
+  std::vector<BrickKey> keys;
+  for (uint32_t z = 0; z < g.bricks[2]; ++z)
+    for (uint32_t y = 0; y < g.bricks[1]; ++y)
+      for (uint32_t x = 0; x < g.bricks[0]; ++x) keys.push_back({0, x, y, z});
+  const size_t bb = source->brick_bytes();
+  const size_t batch = 256;
+  std::vector<uint8_t> buf(batch * bb);
+  for (size_t b0 = 0; b0 < keys.size(); b0 += batch) {
+    std::vector<BrickKey> part(keys.begin() + b0, keys.begin() + std::min(keys.size(), b0 + batch));
+    std::vector<bool> ok;
+    GVX_RETURN_IF_ERROR(source->Fetch(part, buf.data(), &ok));
+    for (size_t i = 0; i < part.size(); ++i) {
+      if (!ok[i]) return Status::Error("reference: a level-0 brick could not be read");
+      const BrickKey& k = part[i];
+      const uint8_t* src = buf.data() + i * bb;
+      for (uint32_t kz = 0; kz < N && k.z * N + kz < g.dims[2]; ++kz)
+        for (uint32_t ky = 0; ky < N && k.y * N + ky < g.dims[1]; ++ky)
+          for (uint32_t kx = 0; kx < N && k.x * N + kx < g.dims[0]; ++kx) {
+            const size_t si = (size_t(kz + A) * S + (ky + A)) * S + (kx + A);
+            double v = 0;
+            switch (info.dtype) {
+              case DType::kUInt8: v = src[si]; break;
+              case DType::kInt16: { int16_t t; std::memcpy(&t, src + 2 * si, 2); v = t; break; }
+              case DType::kUInt16: { uint16_t t; std::memcpy(&t, src + 2 * si, 2); v = t; break; }
+              case DType::kFloat32: { float t; std::memcpy(&t, src + 4 * si, 4); v = t; break; }
+            }
+            out->v[(size_t(k.z * N + kz) * g.dims[1] + (k.y * N + ky)) * g.dims[0] + (k.x * N + kx)] = v;
+          }
+    }
+  }
+  return Status::Ok();
+}
+
+namespace {
+
+struct D3 { double x, y, z; };
+D3 Add(D3 a, D3 b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+D3 Mul(D3 a, double s) { return {a.x * s, a.y * s, a.z * s}; }
+D3 FromV(Vec3 v) { return {v.x, v.y, v.z}; }
+
+uint32_t Pack(double r, double g, double b, double a) {
+  auto q = [](double x) -> uint32_t {
+    x = std::clamp(x, 0.0, 1.0);
+    return uint32_t(x * 255.0 + 0.5);
+  };
+  return q(r) | (q(g) << 8) | (q(b) << 16) | (q(a) << 24);
+}
+
+}  // namespace
+
+void RenderReference(const Renderer& renderer, const DenseVolume& vol, const ViewParams& view,
+                     Image* out) {
+  const RenderParams P = renderer.BuildParams(view);
+  const VolumeInfo& info = renderer.source()->info();
+  const double slope = info.rescale_slope, icpt = info.rescale_intercept;
+  out->width = view.width;
+  out->height = view.height;
+  out->rgba.assign(size_t(view.width) * view.height, 0);
+  out->depth.assign(view.want_depth ? out->rgba.size() : 0, std::numeric_limits<float>::infinity());
+  // Double-precision world -> voxel map from the patient matrix.
+  Mat4d m, inv;
+  std::memcpy(m.m, info.patient_matrix, sizeof m.m);
+  m.InverseAffine(&inv);
+  const double dt = P.step_factor * P.min_spacing;
+  const double alpha_scale = dt / P.min_spacing;
+  ParallelFor(0, int64_t(view.width) * view.height, [&](int64_t pix) {
+    const uint32_t x = uint32_t(pix % view.width), y = uint32_t(pix / view.width);
+    const Ray ray = GenerateRay(P, float(x) + 0.5f, float(y) + 0.5f);
+    double ow[3] = {ray.origin.x, ray.origin.y, ray.origin.z}, dw[3] = {ray.dir.x, ray.dir.y, ray.dir.z};
+    double oc[3], dc[3];
+    inv.Apply(ow, oc);
+    inv.ApplyVector(dw, dc);
+    for (double& c : oc) c += 0.5;
+    const D3 o{oc[0], oc[1], oc[2]}, d{dc[0], dc[1], dc[2]};
+    float t0f, t1f;
+    // The same clipping as the marcher (in float: decides which samples exist).
+    if (!ClipRay(P, V3(float(o.x), float(o.y), float(o.z)), V3(float(d.x), float(d.y), float(d.z)), &t0f, &t1f)) return;
+    double t0 = t0f, t1 = t1f;
+    if (P.mode == RenderMode::kSlice) {
+      const double tp = P.slice_t;
+      if (P.slab_half_mm <= 0) {
+        if (!(tp >= t0 && tp < t1)) return;
+        t0 = tp;
+        t1 = tp + 1e-3;
+      } else {
+        t0 = std::max(t0, tp - P.slab_half_mm);
+        t1 = std::min(t1, tp + P.slab_half_mm);
+        if (t0 >= t1) return;
+      }
+    }
+    const D3 view_dir = Mul(FromV(ray.dir), -1);
+    auto value = [&](double t) {
+      const D3 p = Add(o, Mul(d, t));
+      return vol.Sample(p.x, p.y, p.z);
+    };
+    auto shade = [&](double t) {
+      const D3 p = Add(o, Mul(d, t));
+      const double e = 0.5;
+      D3 g{(vol.Sample(p.x + e, p.y, p.z) - vol.Sample(p.x - e, p.y, p.z)) / (2 * e),
+           (vol.Sample(p.x, p.y + e, p.z) - vol.Sample(p.x, p.y - e, p.z)) / (2 * e),
+           (vol.Sample(p.x, p.y, p.z + e) - vol.Sample(p.x, p.y, p.z - e)) / (2 * e)};
+      // n = (M^-1)^T g
+      D3 n{inv.m[0] * g.x + inv.m[4] * g.y + inv.m[8] * g.z, inv.m[1] * g.x + inv.m[5] * g.y + inv.m[9] * g.z,
+           inv.m[2] * g.x + inv.m[6] * g.y + inv.m[10] * g.z};
+      const double len = std::sqrt(n.x * n.x + n.y * n.y + n.z * n.z);
+      if (len < 1e-12) return 1.0;
+      const double ndl = std::fabs((n.x * view_dir.x + n.y * view_dir.y + n.z * view_dir.z) / len);
+      return 0.25 + 0.65 * ndl + 0.35 * std::pow(ndl, 32.0);
+    };
+    double cr = 0, cg = 0, cb = 0, ca = 0, extreme = 0, sum = 0, depth = std::numeric_limits<double>::infinity();
+    bool any = false;
+    double prev = 0;
+    bool have_prev = false;
+    uint32_t count = 0;
+    const uint32_t n = uint32_t(std::ceil((t1 - t0) / dt));
+    for (uint32_t k = 0; k < n + 1; ++k) {
+      const double t = t0 + k * dt;
+      if (t >= t1) break;
+      const double v = value(t);
+      if (P.mode == RenderMode::kSlice) {
+        if (!any) extreme = v;
+        if (P.slab_mode == SlabMode::kMip) extreme = std::max(extreme, v);
+        if (P.slab_mode == SlabMode::kMinIp) extreme = std::min(extreme, v);
+        sum += v;
+        ++count;
+        any = true;
+        if (P.slab_half_mm <= 0) break;
+        continue;
+      }
+      if (P.mode == RenderMode::kMip || P.mode == RenderMode::kMinIp) {
+        const bool better = !any || (P.mode == RenderMode::kMip ? v > extreme : v < extreme);
+        if (better) { extreme = v; depth = t; }
+        any = true;
+        continue;
+      }
+      if (P.mode == RenderMode::kIso) {
+        if (v >= P.iso_value) {
+          double th = t;
+          if (have_prev && v != prev) th = t - dt * (v - P.iso_value) / (v - prev);
+          const double lit = view.shading ? shade(std::max(th, t - dt)) : 1.0;
+          cr = P.iso_color.x * lit; cg = P.iso_color.y * lit; cb = P.iso_color.z * lit; ca = 1;
+          depth = th;
+          break;
+        }
+        prev = v;
+        have_prev = true;
+        continue;
+      }
+      double rgba[4];
+      view.tf.Eval(v * slope + icpt, rgba);
+      if (rgba[3] > 1e-6) {
+        const double a = 1 - std::pow(1 - std::min(rgba[3], 0.9999), alpha_scale);
+        const double lit = view.shading ? shade(t) : 1.0;
+        const double w = (1 - ca) * a;
+        cr += w * rgba[0] * lit; cg += w * rgba[1] * lit; cb += w * rgba[2] * lit;
+        ca += w;
+        if (!std::isfinite(depth) && ca >= P.depth_alpha) depth = t;
+        if (ca >= 0.99) break;
+      }
+    }
+    uint32_t c = 0;
+    auto window = [&](double v) { return std::clamp((v - P.window_lo) / (double(P.window_hi) - P.window_lo), 0.0, 1.0); };
+    if (P.mode == RenderMode::kSlice) {
+      if (any) {
+        const double g = window(P.slab_mode == SlabMode::kAverage ? sum / std::max(1u, count) : extreme);
+        c = Pack(g, g, g, 1);
+        depth = P.slice_t;
+      }
+    } else if (P.mode == RenderMode::kMip || P.mode == RenderMode::kMinIp) {
+      if (any) { const double g = window(extreme); c = Pack(g, g, g, 1); }
+    } else {
+      c = Pack(cr, cg, cb, ca);
+    }
+    out->rgba[size_t(pix)] = c;
+    if (view.want_depth) out->depth[size_t(pix)] = float(depth);
+  });
+}
+
+}  // namespace gvx

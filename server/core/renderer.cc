@@ -1,0 +1,350 @@
+// Renderer implementation: pool sizing from the budget, the node tree mirror on the host,
+// request handling and the synchronous streaming loop.
+#include "server/core/renderer.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+
+#include "server/core/vec.h"
+
+namespace gvx {
+namespace {
+
+double Ms(std::chrono::steady_clock::time_point a) {
+  return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count();
+}
+
+Vec3 ToVec(const double v[3]) { return V3(float(v[0]), float(v[1]), float(v[2])); }
+
+}  // namespace
+
+Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
+                        std::unique_ptr<Renderer>* out) {
+  std::unique_ptr<Renderer> r(new Renderer());
+  r->source_ = source;
+  r->opt_ = opt;
+  const PyramidGeometry& pyr = source->pyramid();
+  const VolumeInfo& info = source->info();
+  if (opt.device == "cuda") {
+    r->backend_ = MakeCudaBackend();
+    if (!r->backend_) return Status::Error("--device cuda: no CUDA device (or GVX built without CUDA)");
+  } else if (opt.device == "auto") {
+    r->backend_ = MakeCudaBackend();
+    if (!r->backend_) r->backend_ = MakeCpuBackend();
+  } else if (opt.device == "cpu") {
+    r->backend_ = MakeCpuBackend();
+  } else {
+    return Status::Error("unknown device '" + opt.device + "' (auto, cuda or cpu)");
+  }
+  // Node pool: room for every node the tree can have (one per brick plus the unused corners
+  // of tiles at the borders). Small next to the bricks: 16 + 4 + 1 bytes per node.
+  uint64_t nodes = 1;
+  for (uint32_t l = 1; l < pyr.num_levels; ++l) nodes += 8 * pyr.levels[l].count();
+  if (nodes >= (1ull << 31)) return Status::Error("volume needs more than 2^31 octree nodes");
+  PoolConfig& cfg = r->cfg_;
+  cfg.node_capacity = uint32_t(nodes);
+  cfg.side = pyr.stored_side();
+  cfg.format = PoolFormat(uint32_t(info.dtype));
+  const uint64_t slot_bytes = uint64_t(pyr.stored_voxels()) * DTypeSize(info.dtype);
+  const uint64_t budget = uint64_t(opt.cache_gb * double(1ull << 30));
+  uint64_t slots = budget / slot_bytes;
+  // Never more slots than bricks that are not constant, never fewer than 8.
+  uint64_t needed = 0;
+  for (uint64_t i = 0; i < pyr.total_bricks; ++i)
+    if (!(source->entry(i).flags & kSubtreeConstant)) ++needed;
+  slots = std::min<uint64_t>(slots, std::max<uint64_t>(needed, 8));
+  slots = std::max<uint64_t>(slots, 8);
+  uint32_t s = uint32_t(std::ceil(std::cbrt(double(slots))));
+  const uint32_t max_side = 16384 / cfg.side;
+  s = std::min(s, max_side);
+  cfg.slots[0] = cfg.slots[1] = s;
+  cfg.slots[2] = std::min<uint32_t>(max_side, uint32_t((slots + uint64_t(s) * s - 1) / (uint64_t(s) * s)));
+  cfg.slot_count = uint32_t(std::min<uint64_t>(slots, uint64_t(cfg.slots[0]) * cfg.slots[1] * cfg.slots[2]));
+  cfg.max_misses = opt.max_misses;
+  cfg.max_uploads = opt.max_uploads_per_frame;
+  GVX_RETURN_IF_ERROR(r->backend_->Init(cfg));
+  r->keys_.assign(cfg.node_capacity, BrickKey{});
+  r->child_.assign(cfg.node_capacity, kLeaf);
+  r->misses_.resize(cfg.max_misses);
+  // The root: the single brick of the top level.
+  BrickKey root{pyr.num_levels - 1, 0, 0, 0};
+  r->keys_[0] = root;
+  Node n = r->MakeNode(root);
+  r->child_[0] = n.child;
+  r->backend_->WriteNodes({0}, {n});
+  *out = std::move(r);
+  return Status::Ok();
+}
+
+Node Renderer::MakeNode(const BrickKey& key) const {
+  const PyramidGeometry& pyr = source_->pyramid();
+  Node n;
+  n.info = key.level & kInfoLevelMask;
+  if (!pyr.IsValid(key)) {
+    n.child = kLeaf;
+    n.info |= kInfoOutside;
+    n.vmin = n.vmax = 0;
+    return n;
+  }
+  const BrickEntry& e = source_->entry(pyr.IndexOf(key));
+  n.vmin = e.min;
+  n.vmax = e.max;
+  const bool constant = (e.flags & kSubtreeConstant) != 0;
+  if (constant) n.info |= kInfoConstant;
+  n.child = (key.level == 0 || constant) ? kLeaf : kNoChild;
+  return n;
+}
+
+double Renderer::ToStored(double modality) const {
+  const VolumeInfo& info = source_->info();
+  return (modality - info.rescale_intercept) / info.rescale_slope;
+}
+
+Status Renderer::RefineNode(uint32_t node, std::vector<uint32_t>* idx, std::vector<Node>* nodes) {
+  if (child_[node] != kNoChild) return Status::Ok();  // already refined (duplicate request)
+  if (next_tile_ + 8 > cfg_.node_capacity) return Status::Error("node pool full");
+  const uint32_t first = next_tile_;
+  next_tile_ += 8;
+  const BrickKey k = keys_[node];
+  for (uint32_t c = 0; c < 8; ++c) {
+    BrickKey ck{k.level - 1, 2 * k.x + (c & 1), 2 * k.y + ((c >> 1) & 1), 2 * k.z + (c >> 2)};
+    keys_[first + c] = ck;
+    Node cn = MakeNode(ck);
+    child_[first + c] = cn.child;
+    idx->push_back(first + c);
+    nodes->push_back(cn);
+  }
+  // The parent, now pointing at its tile.
+  Node pn = MakeNode(k);
+  pn.child = first;
+  child_[node] = first;
+  idx->push_back(node);
+  nodes->push_back(pn);
+  return Status::Ok();
+}
+
+RenderParams Renderer::BuildParams(const ViewParams& v) const {
+  const VolumeInfo& info = source_->info();
+  const PyramidGeometry& pyr = source_->pyramid();
+  RenderParams p;
+  std::memset(&p, 0, sizeof p);
+  p.width = v.width;
+  p.height = v.height;
+  // Camera basis.
+  double f[3], up[3], r[3];
+  for (int i = 0; i < 3; ++i) f[i] = v.camera.center[i] - v.camera.eye[i];
+  double fl = std::sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
+  for (double& x : f) x /= fl;
+  r[0] = f[1] * v.camera.up[2] - f[2] * v.camera.up[1];
+  r[1] = f[2] * v.camera.up[0] - f[0] * v.camera.up[2];
+  r[2] = f[0] * v.camera.up[1] - f[1] * v.camera.up[0];
+  double rl = std::sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+  for (double& x : r) x /= rl;
+  up[0] = r[1] * f[2] - r[2] * f[1];
+  up[1] = r[2] * f[0] - r[0] * f[2];
+  up[2] = r[0] * f[1] - r[1] * f[0];
+  p.eye = ToVec(v.camera.eye);
+  p.forward = ToVec(f);
+  p.right = ToVec(r);
+  p.up = ToVec(up);
+  p.tan_half_fov = float(std::tan(v.camera.fov_deg * M_PI / 360.0));
+  if (v.camera.ortho) {
+    double h = v.camera.ortho_height;
+    if (h <= 0) {
+      double c[3], rad;
+      VolumeBounds(info, c, &rad);
+      h = 2.1 * rad;
+    }
+    p.ortho_half_height = float(h / 2);
+  }
+  // World -> level-0 continuous voxel coordinates: inverse patient matrix, plus 0.5.
+  Mat4d m;
+  std::memcpy(m.m, info.patient_matrix, sizeof m.m);
+  Mat4d inv;
+  if (!m.InverseAffine(&inv)) inv = Mat4d::Identity();
+  for (int i = 0; i < 3; ++i) inv.m[i * 4 + 3] += 0.5;
+  p.world_to_voxel = inv.ToAffine();
+  p.dims = V3(float(info.dims[0]), float(info.dims[1]), float(info.dims[2]));
+  p.num_levels = pyr.num_levels;
+  p.brick_size = pyr.brick_size;
+  p.apron = pyr.apron;
+  p.root_size = float(pyr.brick_size) * float(1u << (pyr.num_levels - 1));
+  p.min_spacing = float(std::min({info.Spacing(0), info.Spacing(1), info.Spacing(2)}));
+  p.step_factor = float(v.step_factor);
+  p.lod_scale = float(1.0 / std::max(1e-3, v.quality));
+  switch (info.dtype) {
+    case DType::kUInt8: p.value_scale = 255.0f; break;
+    case DType::kInt16: p.value_scale = 32767.0f; break;
+    case DType::kUInt16: p.value_scale = 65535.0f; break;
+    case DType::kFloat32: p.value_scale = 1.0f; break;
+  }
+  p.mode = v.mode;
+  p.slab_mode = v.slab_mode;
+  double wc = v.window_center, ww = v.window_width;
+  if (!v.has_window) {
+    if (info.has_window) {
+      wc = info.window_center * info.rescale_slope + info.rescale_intercept;
+      ww = info.window_width * info.rescale_slope;
+    } else {
+      const double lo = info.value_min * info.rescale_slope + info.rescale_intercept;
+      const double hi = info.value_max * info.rescale_slope + info.rescale_intercept;
+      wc = 0.5 * (lo + hi);
+      ww = std::max(1e-6, hi - lo);
+    }
+  }
+  p.window_lo = float(ToStored(wc - ww / 2));
+  p.window_hi = float(ToStored(wc + ww / 2));
+  if (p.window_hi <= p.window_lo) p.window_hi = p.window_lo + 1e-6f;
+  p.iso_value = float(ToStored(v.iso_value));
+  p.iso_color = V3(v.iso_color[0], v.iso_color[1], v.iso_color[2]);
+  p.shading = v.shading ? 1 : 0;
+  p.slab_half_mm = float(v.slab_mm / 2);
+  p.slice_t = float(fl);
+  p.depth_alpha = v.depth_alpha;
+  p.clip_lo = V3(float(v.clip_lo[0] * info.dims[0]), float(v.clip_lo[1] * info.dims[1]),
+                 float(v.clip_lo[2] * info.dims[2]));
+  p.clip_hi = V3(float(v.clip_hi[0] * info.dims[0]), float(v.clip_hi[1] * info.dims[1]),
+                 float(v.clip_hi[2] * info.dims[2]));
+  if (v.clip_plane) {
+    // World plane n.w + d >= 0 to voxel space: w = M (c - 0.5), so n.M c + (d - n.M 0.5) >= 0.
+    double nv[3] = {0, 0, 0};
+    for (int c = 0; c < 3; ++c)
+      for (int rr = 0; rr < 3; ++rr) nv[c] += v.clip_normal[rr] * info.patient_matrix[rr * 4 + c];
+    double d = v.clip_offset;
+    for (int rr = 0; rr < 3; ++rr) d += v.clip_normal[rr] * info.patient_matrix[rr * 4 + 3];
+    for (int c = 0; c < 3; ++c) d -= nv[c] * 0.5;
+    p.clip_n = V3(float(nv[0]), float(nv[1]), float(nv[2]));
+    p.clip_d = float(d);
+    p.clip_plane_on = 1;
+  }
+  p.frame = frame_;
+  return p;
+}
+
+Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) {
+  *st = FrameStats{};
+  st->frame = frame_;
+  // Re-tabulate the transfer function only when it changes.
+  std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
+  for (const TfPoint& q : view.tf.points)
+    key += "/" + std::to_string(q.value) + "," + std::to_string(q.r) + "," + std::to_string(q.g) +
+           "," + std::to_string(q.b) + "," + std::to_string(q.a);
+  if (key != tf_key_) {
+    tf_table_ = Tabulate(view.tf, source_->info());
+    backend_->SetTransferFunction(tf_table_);
+    tf_key_ = key;
+  }
+  out->width = view.width;
+  out->height = view.height;
+  out->rgba.resize(size_t(view.width) * view.height);
+  if (view.want_depth) out->depth.resize(out->rgba.size());
+  else out->depth.clear();
+  RenderParams p = BuildParams(view);
+  GVX_RETURN_IF_ERROR(backend_->Render(p, out->rgba.data(),
+                                       view.want_depth ? out->depth.data() : nullptr,
+                                       &st->render_ms));
+  EndFrameResult r = backend_->EndFrame(frame_, misses_.data());
+  st->lru_ms = r.lru_ms;
+  st->misses = r.miss_count;
+  st->miss_list_bytes = uint32_t(std::min(r.miss_count, cfg_.max_misses) * 4 + 8);
+  miss_count_ = r.miss_count;
+  n_unused_ = r.n_unused;
+  ++frame_;
+  return Status::Ok();
+}
+
+std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit,
+                                                                 FrameStats* st) {
+  std::vector<std::pair<uint32_t, BrickKey>> out;
+  std::vector<uint32_t> idx;
+  std::vector<Node> nodes;
+  const uint32_t listed = std::min(miss_count_, cfg_.max_misses);
+  limit = std::min({limit, n_unused_, cfg_.max_uploads});
+  for (uint32_t i = 0; i < listed; ++i) {
+    const uint32_t word = misses_[i];
+    const uint32_t node = word & ~kMissRefineBit;
+    if (word & kMissRefineBit) {
+      if (RefineNode(node, &idx, &nodes).ok()) ++st->refined;
+      else ++st->deferred;
+      continue;
+    }
+    if (in_flight_.count(node)) continue;
+    auto f = failed_.find(node);
+    if (f != failed_.end() && f->second > frame_) { ++st->deferred; continue; }
+    if (out.size() >= limit) { ++st->deferred; continue; }
+    in_flight_[node] = frame_;
+    out.emplace_back(node, keys_[node]);
+  }
+  st->deferred += miss_count_ - listed;
+  if (!idx.empty()) backend_->WriteNodes(idx, nodes);
+  return out;
+}
+
+Status Renderer::Deliver(const std::vector<uint32_t>& nodes, const uint8_t* bricks,
+                         const std::vector<bool>& ok, FrameStats* st) {
+  const size_t bb = brick_bytes();
+  std::vector<uint32_t> up_nodes;
+  std::vector<uint8_t> packed;
+  const uint8_t* src = bricks;
+  bool all_ok = true;
+  for (size_t i = 0; i < nodes.size(); ++i) all_ok = all_ok && ok[i];
+  if (!all_ok) packed.reserve(nodes.size() * bb);
+  for (size_t i = 0; i < nodes.size(); ++i) {
+    in_flight_.erase(nodes[i]);
+    if (!ok[i]) {
+      failed_[nodes[i]] = frame_ + 8;  // retry later; coarser data meanwhile
+      ++st->failed;
+      continue;
+    }
+    failed_.erase(nodes[i]);
+    up_nodes.push_back(nodes[i]);
+    if (!all_ok) packed.insert(packed.end(), bricks + i * bb, bricks + (i + 1) * bb);
+  }
+  if (!all_ok) src = packed.data();
+  if (up_nodes.empty()) return Status::Ok();
+  double ms = 0;
+  GVX_RETURN_IF_ERROR(backend_->Upload(src, up_nodes.data(), uint32_t(up_nodes.size()), frame_ - 1, &ms));
+  st->upload_ms += ms;
+  st->uploaded += uint32_t(up_nodes.size());
+  st->bytes_uploaded += up_nodes.size() * bb;
+  resident_ = std::min<uint32_t>(cfg_.slot_count, resident_ + uint32_t(up_nodes.size()));
+  // n_unused_ shrinks by what we used, so a second Deliver before the next frame stays safe.
+  n_unused_ -= std::min<uint32_t>(n_unused_, uint32_t(up_nodes.size()));
+  return Status::Ok();
+}
+
+Status Renderer::RenderFrame(const ViewParams& view, Image* out, FrameStats* st) {
+  GVX_RETURN_IF_ERROR(RenderOnly(view, out, st));
+  auto req = TakeRequests(cfg_.max_uploads, st);
+  if (!req.empty()) {
+    std::vector<BrickKey> keys;
+    std::vector<uint32_t> nodes;
+    for (auto& r : req) {
+      nodes.push_back(r.first);
+      keys.push_back(r.second);
+    }
+    std::vector<uint8_t> buf(keys.size() * brick_bytes());
+    std::vector<bool> ok;
+    auto t0 = std::chrono::steady_clock::now();
+    Status s = source_->Fetch(keys, buf.data(), &ok);
+    st->fetch_ms = Ms(t0);
+    st->source_ok = s.ok();
+    GVX_RETURN_IF_ERROR(Deliver(nodes, buf.data(), ok, st));
+  }
+  st->cache_fill = double(resident_) / cfg_.slot_count;
+  st->converged = st->misses == 0;
+  return Status::Ok();
+}
+
+Status Renderer::RenderConverged(const ViewParams& view, Image* out, FrameStats* st,
+                                 int max_frames) {
+  for (int i = 0; i < max_frames; ++i) {
+    GVX_RETURN_IF_ERROR(RenderFrame(view, out, st));
+    if (st->converged) return Status::Ok();
+  }
+  return Status::Ok();
+}
+
+}  // namespace gvx

@@ -1,0 +1,130 @@
+// Renderer: the host side of the GigaVoxels loop on one volume. Each frame it renders with the
+// back end, reads the compact miss list, creates node tiles where refinement was requested,
+// fetches the missing bricks from the BrickSource and uploads them in one batch into the LRU
+// head. Repeating until a frame has no misses gives the converged image. The cache size comes
+// from a memory budget (cache_gb), never from the data size.
+//
+// Brick residency, per node (see server/core/README.md):
+//   absent -> requested (miss list) -> fetching (in flight) -> resident (slot) -> evicted
+//   (slot reused by the LRU; the node falls back to its nearest resident ancestor).
+//
+// Thread-safety: one thread drives a Renderer. The BrickSource may be shared.
+#pragma once
+
+#include <cstdint>
+#include <memory>
+#include <string>
+#include <unordered_map>
+#include <vector>
+
+#include "brickstore/core/status.h"
+#include "server/core/backend.h"
+#include "server/core/brick_source.h"
+#include "server/core/camera.h"
+#include "server/core/transfer_function.h"
+
+namespace gvx {
+
+struct RendererOptions {
+  double cache_gb = 1.0;            // brick pool budget
+  std::string device = "auto";      // auto | cuda | cpu
+  uint32_t max_uploads_per_frame = 2048;
+  uint32_t max_misses = 16384;      // 64 KiB miss list
+};
+
+struct ViewParams {
+  Camera camera;
+  uint32_t width = 512, height = 512;
+  RenderMode mode = RenderMode::kDvr;
+  SlabMode slab_mode = SlabMode::kMip;
+  TransferFunction tf;               // DVR
+  bool has_window = false;           // MIP/MinIP/slice window in modality units (HU)
+  double window_center = 0, window_width = 0;
+  double iso_value = 300;            // modality units
+  float iso_color[3] = {0.95f, 0.9f, 0.82f};
+  double quality = 1.0;              // LOD: larger picks finer levels
+  double step_factor = 0.5;          // step = factor x voxel size of the level
+  bool shading = true;
+  double slab_mm = 0;                // slice mode: slab thickness (0: the plane only)
+  double clip_lo[3] = {0, 0, 0}, clip_hi[3] = {1, 1, 1};  // fraction of the volume box
+  bool clip_plane = false;
+  double clip_normal[3] = {0, 0, 1}, clip_offset = 0;      // world: keep n.p + d >= 0
+  bool want_depth = false;
+  float depth_alpha = 0.5f;
+};
+
+struct Image {
+  uint32_t width = 0, height = 0;
+  std::vector<uint32_t> rgba;  // RGBA8 packed (R in the low byte), row 0 at the top
+  std::vector<float> depth;    // mm from the eye, +inf where nothing (when requested)
+};
+
+struct FrameStats {
+  uint32_t frame = 0;
+  bool converged = false;
+  uint32_t misses = 0;          // requests this frame (refine + brick)
+  uint32_t miss_list_bytes = 0; // bytes of the miss list that crossed to the host
+  uint32_t refined = 0;         // node tiles created
+  uint32_t uploaded = 0;        // bricks uploaded
+  uint32_t failed = 0;          // bricks the source could not deliver
+  uint32_t deferred = 0;        // requests left for later frames (batch or LRU limit)
+  double render_ms = 0, lru_ms = 0, fetch_ms = 0, upload_ms = 0;
+  uint64_t bytes_uploaded = 0;
+  double cache_fill = 0;        // resident slots / slots
+  bool source_ok = true;        // false while the brick source fails
+};
+
+class Renderer {
+ public:
+  static Status Create(BrickSource* source, const RendererOptions& opt,
+                       std::unique_ptr<Renderer>* out);
+
+  // One frame plus one streaming step (synchronous fetch).
+  Status RenderFrame(const ViewParams& view, Image* out, FrameStats* stats);
+  // Frames until one has no misses (or max_frames); the last frame's stats.
+  Status RenderConverged(const ViewParams& view, Image* out, FrameStats* stats,
+                         int max_frames = 400);
+
+  // Split of RenderFrame for callers that fetch asynchronously (the render service):
+  Status RenderOnly(const ViewParams& view, Image* out, FrameStats* stats);
+  // Brick requests of the last frame that are neither resident nor in flight, at most
+  // `limit`, marked in flight. Refinement requests are applied here.
+  std::vector<std::pair<uint32_t, BrickKey>> TakeRequests(uint32_t limit, FrameStats* stats);
+  // Uploads fetched bricks (ok[i] false: give up on that node for a while).
+  Status Deliver(const std::vector<uint32_t>& nodes, const uint8_t* bricks,
+                 const std::vector<bool>& ok, FrameStats* stats);
+
+  std::string device_name() const { return backend_->name(); }
+  const PoolConfig& pool_config() const { return cfg_; }
+  BrickSource* source() const { return source_; }
+  size_t brick_bytes() const { return source_->brick_bytes(); }
+  uint32_t frame() const { return frame_; }
+  // Converts a modality value (HU) to stored units.
+  double ToStored(double modality) const;
+  // Builds the device-independent render parameters (no pool pointers).
+  RenderParams BuildParams(const ViewParams& view) const;
+  Backend* backend() { return backend_.get(); }
+
+ private:
+  Renderer() = default;
+  Status RefineNode(uint32_t node, std::vector<uint32_t>* idx, std::vector<Node>* nodes);
+  Node MakeNode(const BrickKey& key) const;
+
+  BrickSource* source_ = nullptr;
+  RendererOptions opt_;
+  PoolConfig cfg_;
+  std::unique_ptr<Backend> backend_;
+  std::vector<BrickKey> keys_;    // per node
+  std::vector<uint32_t> child_;   // host mirror of Node::child
+  uint32_t next_tile_ = 1;        // next free node index (tiles of 8)
+  uint32_t frame_ = 1;
+  uint32_t resident_ = 0;
+  std::vector<uint32_t> misses_;
+  uint32_t miss_count_ = 0, n_unused_ = 0;
+  std::unordered_map<uint32_t, uint32_t> in_flight_;   // node -> frame asked
+  std::unordered_map<uint32_t, uint32_t> failed_;      // node -> retry after frame
+  std::string tf_key_;
+  TfTable tf_table_;
+};
+
+}  // namespace gvx

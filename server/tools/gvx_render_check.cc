@@ -1,0 +1,185 @@
+// gvx-render-check [--quick] [--size N] [--dtype uint16|int16|uint8|float32]
+// Correctness of the render core without a test framework (so it also runs on the GPU machine):
+// renders a generated phantom store converged on every back end present and compares
+//   - DVR against the double-precision reference renderer (PSNR >= 40 dB),
+//   - MIP and MinIP on voxel-aligned orthographic views against the reference (max error
+//     <= 1/255),
+//   - iso and slice against the reference (PSNR),
+//   - CUDA against CPU on the same scenes (RMS <= 1/255), when CUDA is present.
+// Prints a table; exits 1 if any check fails.
+#include <unistd.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "brickstore/core/phantom.h"
+#include "brickstore/core/prefilter.h"
+#include "server/core/reference.h"
+#include "server/core/renderer.h"
+
+namespace {
+
+struct Diff {
+  double rms = 0, max = 0, psnr = 0;
+};
+
+Diff Compare(const gvx::Image& a, const gvx::Image& b) {
+  Diff d;
+  double se = 0;
+  size_t n = 0;
+  for (size_t i = 0; i < a.rgba.size(); ++i)
+    for (int c = 0; c < 4; ++c) {
+      const double x = ((a.rgba[i] >> (8 * c)) & 255) / 255.0, y = ((b.rgba[i] >> (8 * c)) & 255) / 255.0;
+      se += (x - y) * (x - y);
+      d.max = std::fmax(d.max, std::fabs(x - y));
+      ++n;
+    }
+  d.rms = std::sqrt(se / n);
+  d.psnr = d.rms > 0 ? 20 * std::log10(1.0 / d.rms) : 99.0;
+  return d;
+}
+
+struct Scene {
+  std::string name;
+  gvx::ViewParams view;
+  double psnr_min = 40;      // against the reference
+  double max_err = -1;       // if >= 0: max abs error bound against the reference
+};
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  uint32_t size = 64;
+  gvx::DType dtype = gvx::DType::kUInt16;
+  bool quick = false;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    if (a == "--quick") { quick = true; size = 40; }
+    else if (a == "--size" && i + 1 < argc) size = uint32_t(std::atoi(argv[++i]));
+    else if (a == "--dtype" && i + 1 < argc) gvx::ParseDType(argv[++i], &dtype);
+  }
+  // A phantom with a non-cubic, anisotropic grid so that spacing handling is exercised.
+  gvx::PhantomOptions po;
+  po.dims[0] = size;
+  po.dims[1] = size * 3 / 4;
+  po.dims[2] = size + 8;
+  po.dtype = dtype;
+  po.fov_mm = 300;
+  gvx::PhantomSource phantom(po);
+  const std::string path = "/tmp/gvx_render_check_" + std::to_string(getpid()) + ".gvx";
+  gvx::PrefilterOptions pf;
+  pf.brick_size = 8;
+  gvx::Status s = gvx::Prefilter(phantom, path, pf, nullptr);
+  if (!s.ok()) { std::fprintf(stderr, "prefilter: %s\n", s.message().c_str()); return 1; }
+  std::unique_ptr<gvx::StoreBrickSource> src;
+  s = gvx::StoreBrickSource::Open(path, &src);
+  std::remove(path.c_str());  // the reader keeps its descriptor
+  if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+  const gvx::VolumeInfo& info = src->info();
+  gvx::DenseVolume dense;
+  s = gvx::LoadDense(src.get(), &dense);
+  if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+
+  std::vector<Scene> scenes;
+  {
+    Scene sc;
+    sc.name = "dvr-bone-persp";
+    gvx::NamedView("anterior", info, &sc.view.camera);
+    sc.view.width = sc.view.height = quick ? 96 : 192;
+    sc.view.quality = 8;
+    gvx::GetPreset("ct-bone", info, &sc.view.tf);
+    scenes.push_back(sc);
+    sc.name = "dvr-soft-left";
+    gvx::NamedView("left", info, &sc.view.camera);
+    gvx::GetPreset("ct-soft-tissue", info, &sc.view.tf);
+    scenes.push_back(sc);
+  }
+  // Voxel-aligned orthographic views: one pixel per voxel column.
+  for (gvx::RenderMode mode : {gvx::RenderMode::kMip, gvx::RenderMode::kMinIp}) {
+    Scene sc;
+    sc.name = mode == gvx::RenderMode::kMip ? "mip-ortho-aligned" : "minip-ortho-aligned";
+    sc.view.camera.ortho = true;
+    gvx::NamedView("anterior", info, &sc.view.camera);
+    sc.view.camera.ortho_height = info.dims[2] * info.Spacing(2);
+    sc.view.width = info.dims[0];
+    sc.view.height = info.dims[2];
+    sc.view.mode = mode;
+    sc.view.has_window = true;
+    sc.view.window_center = mode == gvx::RenderMode::kMip ? 500 : -300;
+    sc.view.window_width = 1600;
+    gvx::GetPreset("ct-bone", info, &sc.view.tf);
+    sc.max_err = 1.0 / 255 + 1e-9;
+    scenes.push_back(sc);
+  }
+  {
+    Scene sc;
+    sc.name = "iso-300";
+    gvx::NamedView("posterior", info, &sc.view.camera);
+    sc.view.width = sc.view.height = quick ? 96 : 192;
+    sc.view.quality = 8;
+    sc.view.mode = gvx::RenderMode::kIso;
+    sc.view.iso_value = 300;
+    gvx::GetPreset("ct-bone", info, &sc.view.tf);
+    sc.psnr_min = 30;  // first-hit surfaces: a sample either side of the edge flips a pixel
+    scenes.push_back(sc);
+    sc.name = "slab-mip-10mm";
+    sc.view.mode = gvx::RenderMode::kSlice;
+    sc.view.camera.ortho = true;
+    gvx::NamedView("anterior", info, &sc.view.camera);
+    sc.view.slab_mm = 10;
+    sc.psnr_min = 40;
+    scenes.push_back(sc);
+  }
+
+  std::vector<std::string> devices = {"cpu"};
+  if (gvx::CudaDeviceAvailable()) devices.push_back("cuda");
+  bool ok = true;
+  std::printf("%-22s %-6s %8s %10s %10s %7s %s\n", "scene", "device", "frames", "PSNR(dB)",
+              "max err", "status", "vs cpu RMS");
+  for (const Scene& sc : scenes) {
+    gvx::Image ref;
+    std::unique_ptr<gvx::Renderer> any;
+    gvx::RendererOptions ro;
+    ro.device = "cpu";
+    ro.cache_gb = 0.25;
+    gvx::Renderer::Create(src.get(), ro, &any);
+    gvx::RenderReference(*any, dense, sc.view, &ref);
+    gvx::Image cpu_img;
+    for (const std::string& dev : devices) {
+      gvx::RendererOptions o;
+      o.device = dev;
+      o.cache_gb = 0.25;
+      std::unique_ptr<gvx::Renderer> r;
+      s = gvx::Renderer::Create(src.get(), o, &r);
+      if (!s.ok()) { std::fprintf(stderr, "%s: %s\n", dev.c_str(), s.message().c_str()); return 1; }
+      gvx::Image img;
+      gvx::FrameStats st;
+      int frames = 0;
+      for (frames = 1; frames <= 400; ++frames) {
+        s = r->RenderFrame(sc.view, &img, &st);
+        if (!s.ok() || st.converged) break;
+      }
+      if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+      const Diff d = Compare(img, ref);
+      bool pass = st.converged && d.psnr >= sc.psnr_min && (sc.max_err < 0 || d.max <= sc.max_err);
+      std::string parity = "-";
+      if (dev == "cpu") cpu_img = img;
+      else {
+        const Diff p = Compare(img, cpu_img);
+        char buf[64];
+        std::snprintf(buf, sizeof buf, "%.5f (%s)", p.rms, p.rms <= 1.0 / 255 ? "ok" : "FAIL");
+        parity = buf;
+        pass = pass && p.rms <= 1.0 / 255;
+      }
+      ok = ok && pass;
+      std::printf("%-22s %-6s %8d %10.2f %10.5f %7s %s\n", sc.name.c_str(), dev.c_str(), frames,
+                  d.psnr, d.max, pass ? "ok" : "FAIL", parity.c_str());
+    }
+  }
+  std::printf("%s\n", ok ? "all render checks passed" : "RENDER CHECKS FAILED");
+  return ok ? 0 : 1;
+}

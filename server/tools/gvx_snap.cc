@@ -1,0 +1,168 @@
+// gvx-snap STORE -o out.png [--device auto|cuda|cpu] [--size WxH]
+//          [--view anterior|posterior|left|right|superior|inferior] [--camera EYE,CENTER,UP]
+//          [--ortho] [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]
+//          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
+//          [--depth OUT.raw] [--reference] [--max-frames N] [--stats]
+// Renders one converged image of a store, without any server. --reference uses the
+// double-precision brute-force renderer instead of the octree ray marcher.
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+
+#include "server/core/reference.h"
+#include "server/core/renderer.h"
+#include "server/tools/image_io.h"
+
+namespace {
+
+int Usage() {
+  std::fprintf(stderr,
+               "usage: gvx-snap STORE -o OUT.png [--device auto|cuda|cpu] [--size WxH]\n"
+               "  [--view anterior|posterior|left|right|superior|inferior]\n"
+               "  [--camera EX,EY,EZ,CX,CY,CZ,UX,UY,UZ] [--ortho]\n"
+               "  [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]\n"
+               "  [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q]\n"
+               "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n");
+  return 2;
+}
+
+bool ParseMode(const std::string& s, gvx::RenderMode* m) {
+  if (s == "dvr") *m = gvx::RenderMode::kDvr;
+  else if (s == "mip") *m = gvx::RenderMode::kMip;
+  else if (s == "minip") *m = gvx::RenderMode::kMinIp;
+  else if (s == "iso") *m = gvx::RenderMode::kIso;
+  else if (s == "slice") *m = gvx::RenderMode::kSlice;
+  else return false;
+  return true;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string store, out, view_name = "anterior", preset, depth_path, device = "auto";
+  gvx::ViewParams view;
+  gvx::RendererOptions ropt;
+  bool reference = false, stats_json = false, have_camera = false, have_level = false;
+  int max_frames = 400;
+  double window = 0, level = 0;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    auto next = [&]() -> std::string {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "gvx-snap: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      return argv[++i];
+    };
+    if (a == "-o" || a == "--output") out = next();
+    else if (a == "--device") device = next();
+    else if (a == "--size") {
+      unsigned w, h;
+      if (std::sscanf(next().c_str(), "%ux%u", &w, &h) != 2 || !w || !h || w > 8192 || h > 8192) {
+        std::fprintf(stderr, "gvx-snap: --size wants WxH (at most 8192x8192)\n");
+        return 2;
+      }
+      view.width = w;
+      view.height = h;
+    } else if (a == "--view") view_name = next();
+    else if (a == "--camera") {
+      double v[9];
+      if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf", &v[0], &v[1], &v[2],
+                      &v[3], &v[4], &v[5], &v[6], &v[7], &v[8]) != 9) {
+        std::fprintf(stderr, "gvx-snap: --camera wants 9 numbers EYE,CENTER,UP\n");
+        return 2;
+      }
+      for (int k = 0; k < 3; ++k) {
+        view.camera.eye[k] = v[k];
+        view.camera.center[k] = v[3 + k];
+        view.camera.up[k] = v[6 + k];
+      }
+      have_camera = true;
+    } else if (a == "--ortho") view.camera.ortho = true;
+    else if (a == "--mode") {
+      if (!ParseMode(next(), &view.mode)) { std::fprintf(stderr, "gvx-snap: unknown mode\n"); return 2; }
+    } else if (a == "--preset") preset = next();
+    else if (a == "--window") { window = std::atof(next().c_str()); }
+    else if (a == "--level") { level = std::atof(next().c_str()); have_level = true; }
+    else if (a == "--iso") view.iso_value = std::atof(next().c_str());
+    else if (a == "--slab") view.slab_mm = std::atof(next().c_str());
+    else if (a == "--slab-mode") {
+      std::string m = next();
+      if (m == "mip") view.slab_mode = gvx::SlabMode::kMip;
+      else if (m == "minip") view.slab_mode = gvx::SlabMode::kMinIp;
+      else if (m == "avg") view.slab_mode = gvx::SlabMode::kAverage;
+      else { std::fprintf(stderr, "gvx-snap: unknown slab mode\n"); return 2; }
+    } else if (a == "--quality") view.quality = std::atof(next().c_str());
+    else if (a == "--cache-gb") ropt.cache_gb = std::atof(next().c_str());
+    else if (a == "--depth") { depth_path = next(); view.want_depth = true; }
+    else if (a == "--reference") reference = true;
+    else if (a == "--max-frames") max_frames = std::atoi(next().c_str());
+    else if (a == "--stats") stats_json = true;
+    else if (a == "--no-shading") view.shading = false;
+    else if (a == "-h" || a == "--help") { Usage(); return 0; }
+    else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
+    else if (store.empty()) store = a;
+    else return Usage();
+  }
+  if (store.empty() || out.empty()) return Usage();
+  if (ropt.cache_gb <= 0) { std::fprintf(stderr, "gvx-snap: --cache-gb must be > 0\n"); return 2; }
+  ropt.device = device;
+  std::unique_ptr<gvx::StoreBrickSource> src;
+  gvx::Status s = gvx::StoreBrickSource::Open(store, &src);
+  if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
+  const gvx::VolumeInfo& info = src->info();
+  if (!have_camera && !gvx::NamedView(view_name, info, &view.camera)) {
+    std::fprintf(stderr, "gvx-snap: unknown view '%s'\n", view_name.c_str());
+    return 2;
+  }
+  if (window > 0 || have_level) {
+    if (!(window > 0)) { std::fprintf(stderr, "gvx-snap: --level needs --window W > 0\n"); return 2; }
+    view.has_window = true;
+    view.window_width = window;
+    view.window_center = level;
+  }
+  if (preset.empty()) preset = info.rescale_intercept != 0 || info.value_min < 0 ? "ct-bone" : "grayscale";
+  if (!gvx::GetPreset(preset, info, &view.tf)) {
+    std::string names;
+    for (auto& n : gvx::PresetNames()) names += " " + n;
+    std::fprintf(stderr, "gvx-snap: unknown preset '%s' (known:%s)\n", preset.c_str(), names.c_str());
+    return 2;
+  }
+  std::unique_ptr<gvx::Renderer> r;
+  s = gvx::Renderer::Create(src.get(), ropt, &r);
+  if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
+  gvx::Image img;
+  gvx::FrameStats st;
+  auto t0 = std::chrono::steady_clock::now();
+  int frames = 0;
+  if (reference) {
+    gvx::DenseVolume vol;
+    s = gvx::LoadDense(src.get(), &vol);
+    if (s.ok()) gvx::RenderReference(*r, vol, view, &img);
+    st.converged = true;
+  } else {
+    for (frames = 1; frames <= max_frames; ++frames) {
+      s = r->RenderFrame(view, &img, &st);
+      if (!s.ok() || st.converged) break;
+    }
+  }
+  if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
+  const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  s = gvx::WriteImage(img, out);
+  if (s.ok() && !depth_path.empty()) s = gvx::WriteDepth(img, depth_path);
+  if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
+  if (stats_json) {
+    std::printf("{\"device\": \"%s\", \"frames\": %d, \"converged\": %s, \"seconds\": %.3f, "
+                "\"last_render_ms\": %.3f, \"slots\": %u, \"reference\": %s}\n",
+                reference ? "reference" : r->device_name().c_str(), frames,
+                st.converged ? "true" : "false", secs, st.render_ms, r->pool_config().slot_count,
+                reference ? "true" : "false");
+  } else {
+    std::fprintf(stderr, "gvx-snap: %s (%ux%u) on %s, %d frames, %s, %.2f s\n", out.c_str(),
+                 img.width, img.height, reference ? "reference" : r->device_name().c_str(),
+                 frames, st.converged ? "converged" : "NOT converged", secs);
+  }
+  return st.converged ? 0 : 3;
+}
