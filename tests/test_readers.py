@@ -409,23 +409,32 @@ def test_pydicom_multiframe(tmp_path, name):
 # ------------------------------------------------------------------ OpenVDB
 
 
-def test_openvdb_grid(tmp_path):
-    """A .vdb made by a tiny C++-free route: pyopenvdb if present, else skip."""
-    vdb = pytest.importorskip("pyopenvdb")
-    grid = vdb.FloatGrid(background=-3.0)
-    acc = grid.getAccessor()
-    rng = np.random.default_rng(12)
+def vdb_expected():
     vals = {}
-    for _ in range(200):
-        c = tuple(int(v) for v in rng.integers([-4, 2, 5], [6, 9, 12]))
-        vals[c] = float(rng.normal())
-        acc.setValueOn(c, vals[c])
-    grid.name = "density"
-    grid.transform = vdb.createLinearTransform(voxelSize=0.5)
-    vdb.write(str(tmp_path / "g.vdb"), grids=[grid])
-    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx")
-    lo = np.min(np.array(list(vals)), axis=0)
-    got = s.level_array(0)
-    for c, v in vals.items():
-        i, j, k = np.array(c) - lo
-        assert got[k, j, i] == pytest.approx(v, rel=1e-6)
+    for x in range(-4, 6):
+        for y in range(2, 9):
+            for z in range(5, 12):
+                if (x + 2 * y + 3 * z) % 3 == 0:
+                    vals[(x, y, z)] = 0.25 * x + 0.5 * y - 0.125 * z
+    return vals
+
+
+@pytest.mark.parametrize("grid", ["", "density", "dens64"])
+def test_openvdb_grid(tmp_path, grid):
+    """Grids written by gvx-vdb-testgen (see vdb_testgen.cc): active bbox, background, transform."""
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    extra = ["--vdb-grid", grid] if grid else []
+    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx", *extra)
+    vals = vdb_expected()
+    coords = np.array(list(vals))
+    lo, hi = coords.min(axis=0), coords.max(axis=0)
+    assert s.dims == tuple(int(v) for v in hi - lo + 1)
+    want = np.full(tuple((hi - lo + 1)[::-1]), -3.0, np.float32)
+    for (x, y, z), v in vals.items():
+        want[z - lo[2], y - lo[1], x - lo[0]] = v
+    assert s.dtype == np.float32
+    np.testing.assert_array_equal(s.level_array(0), want)
+    m = np.eye(4)
+    m[:3, :3] *= 0.5
+    m[:3, 3] = 0.5 * lo + np.array([10, -20, 30])
+    np.testing.assert_allclose(s.patient_matrix, m)

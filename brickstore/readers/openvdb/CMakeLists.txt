@@ -25,3 +25,12 @@ target_link_libraries(gvx_readers PRIVATE ${GVX_OPENVDB_LIBRARY} TBB::tbb)
 if(GVX_IMATH_LIBRARY)
   target_link_libraries(gvx_readers PRIVATE ${GVX_IMATH_LIBRARY})
 endif()
+
+# Writes the known grids the Python tests check the reader against.
+add_executable(gvx-vdb-testgen ${CMAKE_CURRENT_SOURCE_DIR}/vdb_testgen.cc)
+set_target_properties(gvx-vdb-testgen PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR})
+target_include_directories(gvx-vdb-testgen PRIVATE ${GVX_OPENVDB_INCLUDE_DIR})
+target_link_libraries(gvx-vdb-testgen PRIVATE ${GVX_OPENVDB_LIBRARY} TBB::tbb)
+if(GVX_IMATH_LIBRARY)
+  target_link_libraries(gvx-vdb-testgen PRIVATE ${GVX_IMATH_LIBRARY})
+endif()

@@ -262,6 +262,16 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   vtkStringArray* names = dir->GetFileNamesForSeries(pick);
   for (vtkIdType i = 0; i < names->GetNumberOfValues(); ++i) src->files_.push_back(names->GetValue(i));
 
+  // A file cut short fails here, named, before the series-wide header read below.
+  for (const std::string& f : src->files_) {
+    auto p = vtkSmartPointer<vtkDICOMParser>::New();
+    auto one = vtkSmartPointer<vtkDICOMMetaData>::New();
+    p->SetFileName(f.c_str());
+    p->SetMetaData(one);
+    p->Update();
+    if (p->GetErrorCode() != 0 || !p->GetPixelDataFound())
+      return Status::Error(f + ": truncated or damaged DICOM file (no complete pixel data element)");
+  }
   // Headers of every file (no pixels yet): vtkDICOMReader parses them and enumerates frames.
   auto info_reader = vtkSmartPointer<vtkDICOMReader>::New();
   auto icatch = vtkSmartPointer<VtkErrorCatcher>::New();

@@ -39,6 +39,8 @@ class VtkErrorCatcher : public vtkCommand {
     }
   }
   void Watch(vtkObject* o) {
+    // Errors reach the user as Status messages; VTK's own console log would only repeat them.
+    vtkObject::GlobalWarningDisplayOff();
     o->AddObserver(vtkCommand::ErrorEvent, this);
     o->AddObserver(vtkCommand::WarningEvent, this);
   }

@@ -1,0 +1,148 @@
+"""Bad input to the readers: each case must fail with a non-zero exit, a message that names the
+file (or folder) and the problem, and leave nothing (no store, no temporary file) behind."""
+
+import os
+
+import numpy as np
+import pytest
+
+from conftest import run, tool
+from test_readers import series_geometry, write_series
+
+nib = pytest.importorskip("nibabel")
+
+
+def fails(tmp_path, src, *words):
+    outdir = tmp_path / "out"
+    outdir.mkdir(exist_ok=True)
+    r = run([tool("gvx-prefilter"), src, "-o", outdir / "x.gvx", "--quiet"], check=False)
+    assert r.returncode != 0
+    msg = r.stderr
+    for w in words:
+        assert w.lower() in msg.lower(), msg
+    assert os.listdir(outdir) == [], "output folder not empty"
+    return msg
+
+
+def dicom(tmp_path, n=6, step=(0, 0, 2.0), positions=None, **kw):
+    pos, iop = series_geometry(n, step=step)
+    if positions is not None:
+        pos = positions
+    px = [np.full((6, 5), k, np.int16) for k in range(len(pos))]
+    return write_series(tmp_path / "dcm", pos, iop, px, **kw)
+
+
+def test_dicom_mixed_series_lists_them_without_phi(tmp_path):
+    paths = dicom(tmp_path, series_number=4, description="Doe AXIAL")
+    for p in paths:
+        os.rename(p, p.replace("img", "b_img"))
+    dicom(tmp_path, series_number=7, description="CORONAL")
+    msg = fails(tmp_path, tmp_path / "dcm", str(tmp_path / "dcm"), "mixed series", "series number 4",
+                "series number 7", "CORONAL")
+    assert "Doe" not in msg and "Jane" not in msg and "PID-12345" not in msg
+    assert "1.2.826" not in msg  # no UIDs
+
+
+def test_dicom_missing_slice(tmp_path):
+    paths = dicom(tmp_path, n=7)
+    os.remove(paths[3])
+    fails(tmp_path, tmp_path / "dcm", "missing slice", "img002.dcm")
+
+
+def test_dicom_varying_spacing(tmp_path):
+    pos = [np.array([0, 0, z], float) for z in (0, 2, 4, 6, 7.1, 9.1)]
+    dicom(tmp_path, positions=pos)
+    fails(tmp_path, tmp_path / "dcm", "varying slice spacing", str(tmp_path / "dcm"))
+
+
+def test_dicom_tilted_gantry(tmp_path):
+    pos = [np.array([0, 0.5 * k, 2.0 * k], float) for k in range(6)]
+    dicom(tmp_path, positions=pos)
+    fails(tmp_path, tmp_path / "dcm", "tilted gantry", ".dcm")
+
+
+def test_dicom_non_orthogonal_orientation(tmp_path):
+    pos, _ = series_geometry(4)
+    write_series(tmp_path / "dcm", pos, (1, 0, 0, 0.3, 0.95, 0), [np.zeros((6, 5))] * 4)
+    fails(tmp_path, tmp_path / "dcm", "orthogonal", ".dcm")
+
+
+def test_dicom_truncated_file(tmp_path):
+    paths = dicom(tmp_path, n=5)
+    size = os.path.getsize(paths[2])
+    with open(paths[2], "r+b") as f:
+        f.truncate(size - 20)
+    fails(tmp_path, tmp_path / "dcm", "img002.dcm", "truncated")
+
+
+def test_nifti_truncated(tmp_path):
+    p = tmp_path / "t.nii"
+    nib.save(nib.Nifti1Image(np.zeros((10, 10, 10), np.int16), np.eye(4)), p)
+    with open(p, "r+b") as f:
+        f.truncate(os.path.getsize(p) - 100)
+    fails(tmp_path, p, "t.nii", "truncated")
+
+
+def test_nifti_gz_truncated(tmp_path):
+    p = tmp_path / "t.nii.gz"
+    rng = np.random.default_rng(1)
+    nib.save(nib.Nifti1Image(rng.integers(0, 100, (20, 20, 20)).astype(np.int16), np.eye(4)), p)
+    with open(p, "r+b") as f:
+        f.truncate(os.path.getsize(p) // 2)
+    fails(tmp_path, p, "t.nii.gz")
+
+
+def test_nifti_unsupported_type(tmp_path):
+    p = tmp_path / "c.nii"
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.complex64), np.eye(4)), p)
+    fails(tmp_path, p, "c.nii", "unsupported data type")
+
+
+def test_nifti_int32_out_of_range(tmp_path):
+    p = tmp_path / "big.nii"
+    a = np.zeros((4, 4, 4), np.int32)
+    a[0, 0, 0] = 1 << 30
+    nib.save(nib.Nifti1Image(a, np.eye(4)), p)
+    fails(tmp_path, p, "big.nii", "unsupported data type")
+
+
+def test_nifti_4d_unsupported(tmp_path):
+    p = tmp_path / "t4.nii"
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4, 3), np.int16), np.eye(4)), p)
+    fails(tmp_path, p, "t4.nii", "unsupported")
+
+
+def test_metaimage_dims_disagree_with_file_size(tmp_path):
+    np.zeros((5, 7, 9), np.uint8).tofile(tmp_path / "v.raw")
+    (tmp_path / "v.mhd").write_text("NDims = 3\nDimSize = 9 7 6\nElementType = MET_UCHAR\n"
+                                    "ElementDataFile = v.raw\n")
+    fails(tmp_path, tmp_path / "v.mhd", "v.raw", "disagree")
+
+
+def test_nrrd_dims_disagree_with_file_size(tmp_path):
+    (tmp_path / "v.nrrd").write_bytes(b"NRRD0004\ntype: short\ndimension: 3\nsizes: 4 4 4\n"
+                                      b"encoding: raw\nendian: little\n\n" + bytes(4 * 4 * 4 * 2 + 10))
+    fails(tmp_path, tmp_path / "v.nrrd", "v.nrrd", "disagree")
+
+
+def test_nrrd_truncated(tmp_path):
+    (tmp_path / "v.nrrd").write_bytes(b"NRRD0004\ntype: short\ndimension: 3\nsizes: 4 4 4\n"
+                                      b"encoding: raw\nendian: little\n\n" + bytes(100))
+    fails(tmp_path, tmp_path / "v.nrrd", "v.nrrd", "truncated")
+
+
+def test_vdb_unsupported_grid_type(tmp_path):
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    outdir = tmp_path / "out"
+    outdir.mkdir()
+    r = run([tool("gvx-prefilter"), tmp_path / "g.vdb", "-o", outdir / "x.gvx", "--vdb-grid", "labels"],
+            check=False)
+    assert r.returncode != 0 and "g.vdb" in r.stderr and "unsupported data type" in r.stderr
+    assert os.listdir(outdir) == []
+
+
+def test_vdb_truncated(tmp_path):
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    with open(tmp_path / "g.vdb", "r+b") as f:
+        f.truncate(os.path.getsize(tmp_path / "g.vdb") // 2)
+    fails(tmp_path, tmp_path / "g.vdb", "g.vdb")
