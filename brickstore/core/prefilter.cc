@@ -45,6 +45,28 @@ struct Mean<float> {
   static float Of(double s, int n) { return float(s / n); }
 };
 
+// Slice buffers are filled completely right after allocation: skip vector's zero-fill.
+template <typename T>
+struct NoInitAllocator : std::allocator<T> {
+  template <typename U>
+  struct rebind {
+    using other = NoInitAllocator<U>;
+  };
+  NoInitAllocator() = default;
+  template <typename U>
+  NoInitAllocator(const NoInitAllocator<U>&) {}
+  template <typename U>
+  void construct(U* p) noexcept {
+    ::new (static_cast<void*>(p)) U;
+  }
+  template <typename U, typename... Args>
+  void construct(U* p, Args&&... args) {
+    ::new (static_cast<void*>(p)) U(std::forward<Args>(args)...);
+  }
+};
+template <typename T>
+using Plane = std::vector<T, NoInitAllocator<T>>;
+
 template <typename T>
 using Acc = typename std::conditional<std::is_same<T, float>::value, double, int64_t>::type;
 
@@ -67,6 +89,18 @@ __attribute__((target("avx2"))) void MinMaxAvx2(const T* p, size_t n, T* lo, T* 
   MinMaxLoop(p, n, lo, hi);
 }
 #endif
+// Copies one stored row; the common stored sides get a fixed-size copy the compiler inlines
+// (a libc call per 68-byte row was the largest single cost).
+template <typename T>
+inline void CopyRow(T* dst, const T* src, int64_t n) {
+  switch (n) {
+    case 18: std::memcpy(dst, src, 18 * sizeof(T)); break;
+    case 34: std::memcpy(dst, src, 34 * sizeof(T)); break;
+    case 66: std::memcpy(dst, src, 66 * sizeof(T)); break;
+    default: std::memcpy(dst, src, size_t(n) * sizeof(T)); break;
+  }
+}
+
 template <typename T>
 void MinMax(const T* p, size_t n, T* lo, T* hi) {
 #if defined(__x86_64__) && defined(__GNUC__)
@@ -110,7 +144,7 @@ class Pyramid {
     batch_ = std::max<uint64_t>(4, std::min<uint64_t>(4096, budget / 4 / per_brick));
   }
 
-  Status Push(uint32_t level, uint32_t z, std::shared_ptr<std::vector<T>> slice) {
+  Status Push(uint32_t level, uint32_t z, std::shared_ptr<Plane<T>> slice) {
     Level& L = levels_[level];
     const LevelGeometry& g = *L.geo;
     // (1) the next level's slice, from the pair (z-1, z) or the last, odd one alone.
@@ -118,7 +152,7 @@ class Pyramid {
       if (z % 2 == 0 && z + 1 < g.dims[2]) {
         L.pending = slice;
       } else {
-        const std::vector<T>* a = (z % 2 == 1) ? L.pending.get() : slice.get();
+        const Plane<T>* a = (z % 2 == 1) ? L.pending.get() : slice.get();
         auto up = Reduce(g, *a, *slice, z % 2 == 1);
         L.pending.reset();
         GVX_RETURN_IF_ERROR(Push(level + 1, z / 2, std::move(up)));
@@ -150,27 +184,43 @@ class Pyramid {
  private:
   struct Level {
     const LevelGeometry* geo;
-    std::map<uint32_t, std::shared_ptr<std::vector<T>>> slices;
-    std::shared_ptr<std::vector<T>> pending;
+    std::map<uint32_t, std::shared_ptr<Plane<T>>> slices;
+    std::shared_ptr<Plane<T>> pending;
     uint32_t next_row = 0;
   };
 
-  std::shared_ptr<std::vector<T>> Reduce(const LevelGeometry& g, const std::vector<T>& a,
-                                         const std::vector<T>& b, bool pair) {
+  std::shared_ptr<Plane<T>> Reduce(const LevelGeometry& g, const Plane<T>& a,
+                                         const Plane<T>& b, bool pair) {
     const uint32_t dx = g.dims[0], dy = g.dims[1];
     const uint32_t ux = (dx + 1) / 2, uy = (dy + 1) / 2;
-    auto out = std::make_shared<std::vector<T>>(size_t(ux) * uy);
+    auto out = std::make_shared<Plane<T>>(size_t(ux) * uy);
     ParallelFor(0, uy, [&](int64_t y) {
       const uint32_t y0 = uint32_t(2 * y), y1 = std::min<uint32_t>(y0 + 1, dy - 1);
       const int ny = (y1 != y0) ? 2 : 1;
-      for (uint32_t x = 0; x < ux; ++x) {
+      uint32_t x = 0;
+      if constexpr (std::is_unsigned<T>::value) {
+        if (pair && ny == 2) {
+        // All eight voxels exist for x < dx / 2: a branch-free loop the compiler vectorises.
+        // For s >= 0 and n = 8 the rounding rule (2s + n) / (2n) is (s + 4) / 8.
+        const T *a0 = a.data() + size_t(y0) * dx, *a1 = a.data() + size_t(y1) * dx;
+        const T *b0 = b.data() + size_t(y0) * dx, *b1 = b.data() + size_t(y1) * dx;
+        T* o = out->data() + size_t(y) * ux;
+        const uint32_t full = dx / 2;
+        for (; x < full; ++x) {
+          const uint32_t s = uint32_t(a0[2 * x]) + a0[2 * x + 1] + a1[2 * x] + a1[2 * x + 1] +
+                             b0[2 * x] + b0[2 * x + 1] + b1[2 * x] + b1[2 * x + 1];
+          o[x] = T((s + 4) >> 3);
+        }
+        }
+      }
+      for (; x < ux; ++x) {
         const uint32_t x0 = 2 * x, x1 = std::min<uint32_t>(x0 + 1, dx - 1);
         const int nx = (x1 != x0) ? 2 : 1;
         Acc<T> s = 0;
-        const std::vector<T>* planes[2] = {&a, &b};
+        const Plane<T>* planes[2] = {&a, &b};
         const int nz = pair ? 2 : 1;
         for (int p = 0; p < nz; ++p) {
-          const std::vector<T>& v = *planes[pair ? p : 1];
+          const Plane<T>& v = *planes[pair ? p : 1];
           s += Acc<T>(v[size_t(y0) * dx + x0]);
           if (nx == 2) s += Acc<T>(v[size_t(y0) * dx + x1]);
           if (ny == 2) {
@@ -234,7 +284,7 @@ class Pyramid {
         const int64_t y = std::clamp<int64_t>(int64_t(by) * N - A + j, 0, g.dims[1] - 1);
         const T* row = plane + size_t(y) * g.dims[0];
         if (interior_x) {
-          std::memcpy(dst, row + xs[0], size_t(S) * sizeof(T));
+          CopyRow(dst, row + xs[0], S);
         } else {
           for (int64_t i = 0; i < S; ++i) dst[i] = row[xs[size_t(i)]];
         }
@@ -317,7 +367,7 @@ class SliceReader {
     thread_.join();
   }
   // The next slice in z order, or null with *err set when reading failed.
-  std::shared_ptr<std::vector<T>> Next(Status* err) {
+  std::shared_ptr<Plane<T>> Next(Status* err) {
     std::unique_lock<std::mutex> lock(mu_);
     cv_.wait(lock, [&] { return !queue_.empty() || !err_.ok(); });
     if (queue_.empty()) {
@@ -340,7 +390,7 @@ class SliceReader {
         cv_.wait(lock, [&] { return stop_ || queue_.size() < ahead_; });
         if (stop_) return;
       }
-      auto slice = std::make_shared<std::vector<T>>(slice_voxels);
+      auto slice = std::make_shared<Plane<T>>(slice_voxels);
       Status s = src_.ReadSlices(z, 1, slice->data());
       std::lock_guard<std::mutex> lock(mu_);
       if (!s.ok()) {
@@ -357,7 +407,7 @@ class SliceReader {
   const uint32_t ahead_;
   std::mutex mu_;
   std::condition_variable cv_;
-  std::deque<std::shared_ptr<std::vector<T>>> queue_;
+  std::deque<std::shared_ptr<Plane<T>>> queue_;
   Status err_;
   bool stop_ = false;
   std::thread thread_;
