@@ -1,0 +1,286 @@
+// The CUDA back end: node pool and stamps in device memory, the brick pool as one 3D cudaArray
+// atlas read through a texture object (hardware trilinear filtering, normalised 8/16-bit or
+// float texels) and written through a surface object, the ray marcher as a kernel over the
+// same RenderPixel as the CPU, the LRU and miss compaction with CUB (device_lru.cuh).
+// Uploads are batched: one pinned staging copy, one host-to-device copy, one scatter kernel.
+#include <cuda_runtime.h>
+
+#include <cstring>
+#include <string>
+#include <vector>
+
+#include "server/core/backend.h"
+#include "server/core/ray_marcher.h"
+#include "server/cuda/device_lru.cuh"
+
+namespace gvx {
+namespace {
+
+using cuda::Blocks;
+
+__global__ void RenderKernel(RenderParams p) {
+  const uint32_t x = blockIdx.x * blockDim.x + threadIdx.x;
+  const uint32_t y = blockIdx.y * blockDim.y + threadIdx.y;
+  if (x < p.width && y < p.height) RenderPixel(p, x, y);
+}
+
+__global__ void WriteNodesKernel(const uint32_t* index, const Node* nodes, uint32_t n, Node* pool) {
+  const uint32_t i = blockIdx.x * blockDim.x + threadIdx.x;
+  if (i < n) pool[index[i]] = nodes[i];
+}
+
+// One block per brick: voxels of staging brick j into atlas slot list[j].
+template <typename T>
+__global__ void ScatterBricksKernel(const T* staging, const uint32_t* list, uint32_t side,
+                                    uint32_t sx, uint32_t sy, cudaSurfaceObject_t surf) {
+  const uint32_t j = blockIdx.x;
+  const uint32_t slot = list[j];
+  const uint32_t ox = (slot % sx) * side, oy = (slot / sx % sy) * side, oz = (slot / (sx * sy)) * side;
+  const uint32_t n = side * side * side;
+  const T* src = staging + size_t(j) * n;
+  for (uint32_t i = threadIdx.x; i < n; i += blockDim.x) {
+    const uint32_t x = i % side, y = (i / side) % side, z = i / (side * side);
+    surf3Dwrite(src[i], surf, int((ox + x) * sizeof(T)), int(oy + y), int(oz + z));
+  }
+}
+
+size_t FormatBytes(PoolFormat f) {
+  switch (f) {
+    case PoolFormat::kU8: return 1;
+    case PoolFormat::kI16:
+    case PoolFormat::kU16: return 2;
+    case PoolFormat::kF32: return 4;
+  }
+  return 1;
+}
+
+class CudaBackend : public Backend {
+ public:
+  ~CudaBackend() override { Free(); }
+  std::string name() const override { return "cuda"; }
+
+  Status Init(const PoolConfig& cfg) override {
+    cfg_ = cfg;
+    bpv_ = FormatBytes(cfg.format);
+    GVX_CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
+    GVX_CUDA_CHECK(cudaEventCreate(&ev0_));
+    GVX_CUDA_CHECK(cudaEventCreate(&ev1_));
+    GVX_CUDA_CHECK(cudaMalloc(&nodes_, size_t(cfg.node_capacity) * sizeof(Node)));
+    GVX_CUDA_CHECK(cudaMalloc(&node_brick_, size_t(cfg.node_capacity) * 4));
+    GVX_CUDA_CHECK(cudaMalloc(&request_, cfg.node_capacity));
+    GVX_CUDA_CHECK(cudaMemset(node_brick_, 0xFF, size_t(cfg.node_capacity) * 4));
+    GVX_CUDA_CHECK(cudaMemset(request_, 0, cfg.node_capacity));
+    GVX_RETURN_IF_ERROR(lru_.Init(cfg.slot_count, cfg.node_capacity, cfg.max_misses));
+    // The atlas.
+    cudaChannelFormatDesc desc;
+    switch (cfg.format) {
+      case PoolFormat::kU8: desc = cudaCreateChannelDesc<uint8_t>(); break;
+      case PoolFormat::kI16: desc = cudaCreateChannelDesc<int16_t>(); break;
+      case PoolFormat::kU16: desc = cudaCreateChannelDesc<uint16_t>(); break;
+      case PoolFormat::kF32: desc = cudaCreateChannelDesc<float>(); break;
+    }
+    for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
+    cudaExtent ext = make_cudaExtent(atlas_[0], atlas_[1], atlas_[2]);
+    GVX_CUDA_CHECK(cudaMalloc3DArray(&array_, &desc, ext, cudaArraySurfaceLoadStore));
+    cudaResourceDesc res;
+    std::memset(&res, 0, sizeof res);
+    res.resType = cudaResourceTypeArray;
+    res.res.array.array = array_;
+    cudaTextureDesc tex;
+    std::memset(&tex, 0, sizeof tex);
+    tex.addressMode[0] = tex.addressMode[1] = tex.addressMode[2] = cudaAddressModeClamp;
+    tex.filterMode = cudaFilterModeLinear;
+    tex.readMode = cfg.format == PoolFormat::kF32 ? cudaReadModeElementType : cudaReadModeNormalizedFloat;
+    tex.normalizedCoords = 0;
+    GVX_CUDA_CHECK(cudaCreateTextureObject(&texture_, &res, &tex, nullptr));
+    GVX_CUDA_CHECK(cudaCreateSurfaceObject(&surface_, &res));
+    // Upload staging: pinned host and device, max_uploads bricks.
+    brick_bytes_ = size_t(cfg.side) * cfg.side * cfg.side * bpv_;
+    GVX_CUDA_CHECK(cudaMallocHost(&h_staging_, brick_bytes_ * cfg.max_uploads));
+    GVX_CUDA_CHECK(cudaMalloc(&d_staging_, brick_bytes_ * cfg.max_uploads));
+    GVX_CUDA_CHECK(cudaMalloc(&d_upload_nodes_, size_t(cfg.max_uploads) * 4));
+    return Status::Ok();
+  }
+
+  void WriteNodes(const std::vector<uint32_t>& index, const std::vector<Node>& nodes) override {
+    if (index.empty()) return;
+    const uint32_t n = uint32_t(index.size());
+    if (n > write_cap_) {
+      if (d_write_idx_) cudaFree(d_write_idx_);
+      if (d_write_nodes_) cudaFree(d_write_nodes_);
+      write_cap_ = n * 2;
+      cudaMalloc(&d_write_idx_, size_t(write_cap_) * 4);
+      cudaMalloc(&d_write_nodes_, size_t(write_cap_) * sizeof(Node));
+    }
+    cudaMemcpyAsync(d_write_idx_, index.data(), size_t(n) * 4, cudaMemcpyHostToDevice, stream_);
+    cudaMemcpyAsync(d_write_nodes_, nodes.data(), size_t(n) * sizeof(Node), cudaMemcpyHostToDevice, stream_);
+    WriteNodesKernel<<<Blocks(n), 256, 0, stream_>>>(d_write_idx_, d_write_nodes_, n, nodes_);
+    cudaStreamSynchronize(stream_);  // the host vectors may go away
+  }
+
+  void SetTransferFunction(const TfTable& t) override {
+    if (d_tf_) cudaFree(d_tf_);
+    if (d_tf_sum_) cudaFree(d_tf_sum_);
+    cudaMalloc(&d_tf_, t.rgba.size() * 4);
+    cudaMalloc(&d_tf_sum_, t.alpha_sum.size() * 4);
+    cudaMemcpy(d_tf_, t.rgba.data(), t.rgba.size() * 4, cudaMemcpyHostToDevice);
+    cudaMemcpy(d_tf_sum_, t.alpha_sum.data(), t.alpha_sum.size() * 4, cudaMemcpyHostToDevice);
+    tf_ = t.View();
+    tf_.rgba = d_tf_;
+    tf_.alpha_sum = d_tf_sum_;
+  }
+
+  Status Render(RenderParams p, uint32_t* rgba, float* depth, double* ms) override {
+    const size_t px = size_t(p.width) * p.height;
+    if (px > pixels_) {
+      if (d_color_) cudaFree(d_color_);
+      if (d_depth_) cudaFree(d_depth_);
+      if (h_color_) cudaFreeHost(h_color_);
+      if (h_depth_) cudaFreeHost(h_depth_);
+      GVX_CUDA_CHECK(cudaMalloc(&d_color_, px * 4));
+      GVX_CUDA_CHECK(cudaMalloc(&d_depth_, px * 4));
+      GVX_CUDA_CHECK(cudaMallocHost(&h_color_, px * 4));
+      GVX_CUDA_CHECK(cudaMallocHost(&h_depth_, px * 4));
+      pixels_ = px;
+    }
+    p.nodes = nodes_;
+    p.node_brick = node_brick_;
+    p.request = request_;
+    p.slot_stamp = lru_.stamp;
+    p.pool = Pool();
+    p.tf = tf_;
+    p.color = d_color_;
+    p.depth = depth ? d_depth_ : nullptr;
+    dim3 block(16, 8), grid((p.width + 15) / 16, (p.height + 7) / 8);
+    GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
+    RenderKernel<<<grid, block, 0, stream_>>>(p);
+    GVX_CUDA_CHECK(cudaGetLastError());
+    GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
+    if (rgba) GVX_CUDA_CHECK(cudaMemcpyAsync(h_color_, d_color_, px * 4, cudaMemcpyDeviceToHost, stream_));
+    if (depth) GVX_CUDA_CHECK(cudaMemcpyAsync(h_depth_, d_depth_, px * 4, cudaMemcpyDeviceToHost, stream_));
+    GVX_CUDA_CHECK(cudaStreamSynchronize(stream_));
+    float t = 0;
+    cudaEventElapsedTime(&t, ev0_, ev1_);
+    if (ms) *ms = t;
+    if (rgba) std::memcpy(rgba, h_color_, px * 4);
+    if (depth) std::memcpy(depth, h_depth_, px * 4);
+    return Status::Ok();
+  }
+
+  EndFrameResult EndFrame(uint32_t frame, uint32_t* misses) override {
+    EndFrameResult r;
+    cudaEventRecord(ev0_, stream_);
+    Status s = lru_.Update(frame, stream_);
+    if (s.ok()) s = lru_.CompactMisses(request_, stream_);
+    cudaEventRecord(ev1_, stream_);
+    if (s.ok()) s = lru_.ReadBack(stream_, &r.n_unused, &r.miss_count, misses);
+    float t = 0;
+    cudaEventElapsedTime(&t, ev0_, ev1_);
+    r.lru_ms = t;
+    last_error_ = s;
+    return r;
+  }
+
+  Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
+                double* ms) override {
+    if (m == 0) return Status::Ok();
+    if (m > cfg_.max_uploads) return Status::Error("upload batch larger than max_uploads");
+    GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
+    std::memcpy(h_staging_, bricks, brick_bytes_ * m);
+    GVX_CUDA_CHECK(cudaMemcpyAsync(d_staging_, h_staging_, brick_bytes_ * m, cudaMemcpyHostToDevice, stream_));
+    GVX_CUDA_CHECK(cudaMemcpyAsync(d_upload_nodes_, nodes, size_t(m) * 4, cudaMemcpyHostToDevice, stream_));
+    const uint32_t sx = cfg_.slots[0], sy = cfg_.slots[1], S = cfg_.side;
+    switch (cfg_.format) {
+      case PoolFormat::kU8:
+        ScatterBricksKernel<uint8_t><<<m, 256, 0, stream_>>>((const uint8_t*)d_staging_, lru_.list, S, sx, sy, surface_);
+        break;
+      case PoolFormat::kI16:
+        ScatterBricksKernel<int16_t><<<m, 256, 0, stream_>>>((const int16_t*)d_staging_, lru_.list, S, sx, sy, surface_);
+        break;
+      case PoolFormat::kU16:
+        ScatterBricksKernel<uint16_t><<<m, 256, 0, stream_>>>((const uint16_t*)d_staging_, lru_.list, S, sx, sy, surface_);
+        break;
+      case PoolFormat::kF32:
+        ScatterBricksKernel<float><<<m, 256, 0, stream_>>>((const float*)d_staging_, lru_.list, S, sx, sy, surface_);
+        break;
+    }
+    GVX_CUDA_CHECK(cudaGetLastError());
+    lru_.Assign(d_upload_nodes_, node_brick_, m, frame, stream_);
+    GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
+    GVX_CUDA_CHECK(cudaStreamSynchronize(stream_));
+    float t = 0;
+    cudaEventElapsedTime(&t, ev0_, ev1_);
+    if (ms) *ms = t;
+    return Status::Ok();
+  }
+
+ private:
+  BrickPoolView Pool() const {
+    BrickPoolView v{};
+    v.texture = uint64_t(texture_);
+    v.host = nullptr;
+    for (int a = 0; a < 3; ++a) {
+      v.atlas[a] = atlas_[a];
+      v.slots[a] = cfg_.slots[a];
+    }
+    v.side = cfg_.side;
+    v.format = cfg_.format;
+    return v;
+  }
+
+  void Free() {
+    if (texture_) cudaDestroyTextureObject(texture_);
+    if (surface_) cudaDestroySurfaceObject(surface_);
+    if (array_) cudaFreeArray(array_);
+    for (void* p : {(void*)nodes_, (void*)node_brick_, (void*)request_, (void*)d_staging_,
+                    (void*)d_upload_nodes_, (void*)d_color_, (void*)d_depth_, (void*)d_tf_,
+                    (void*)d_tf_sum_, (void*)d_write_idx_, (void*)d_write_nodes_})
+      if (p) cudaFree(p);
+    if (h_staging_) cudaFreeHost(h_staging_);
+    if (h_color_) cudaFreeHost(h_color_);
+    if (h_depth_) cudaFreeHost(h_depth_);
+    lru_.Free();
+    if (stream_) cudaStreamDestroy(stream_);
+  }
+
+  PoolConfig cfg_;
+  size_t bpv_ = 1, brick_bytes_ = 0, pixels_ = 0;
+  uint32_t atlas_[3] = {0, 0, 0};
+  cudaStream_t stream_ = nullptr;
+  cudaEvent_t ev0_ = nullptr, ev1_ = nullptr;
+  Node* nodes_ = nullptr;
+  uint32_t* node_brick_ = nullptr;
+  uint8_t* request_ = nullptr;
+  cuda::DeviceLru lru_;
+  cudaArray_t array_ = nullptr;
+  cudaTextureObject_t texture_ = 0;
+  cudaSurfaceObject_t surface_ = 0;
+  uint8_t* h_staging_ = nullptr;
+  uint8_t* d_staging_ = nullptr;
+  uint32_t* d_upload_nodes_ = nullptr;
+  uint32_t* d_color_ = nullptr;
+  float* d_depth_ = nullptr;
+  uint32_t* h_color_ = nullptr;
+  float* h_depth_ = nullptr;
+  float* d_tf_ = nullptr;
+  float* d_tf_sum_ = nullptr;
+  uint32_t* d_write_idx_ = nullptr;
+  Node* d_write_nodes_ = nullptr;
+  uint32_t write_cap_ = 0;
+  TransferFunctionView tf_{};
+  Status last_error_;
+};
+
+}  // namespace
+
+bool CudaDeviceAvailable() {
+  int n = 0;
+  return cudaGetDeviceCount(&n) == cudaSuccess && n > 0;
+}
+
+std::unique_ptr<Backend> MakeCudaBackend() {
+  if (!CudaDeviceAvailable()) return nullptr;
+  return std::unique_ptr<Backend>(new CudaBackend());
+}
+
+}  // namespace gvx
