@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# What the GPU machine runs (through the device tool): build the core, the CUDA back end and
+# gvx-bench with the CUDA toolkit alone, run the render checks (reference + CPU-vs-CUDA
+# parity), compute-sanitizer memcheck and racecheck on a small scene, then the benchmark.
+#   bench/gpu_run.sh [PHANTOM_N] [extra gvx-bench args...]
+set -uo pipefail
+N=${1:-2048}; shift || true
+OUT=${OUT:-/tmp/gvx_out}
+mkdir -p "$OUT"
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+cmake -S . -B build-gpu -G Ninja -DGVX_CORE_ONLY=ON -DCMAKE_CUDA_ARCHITECTURES=90 >"$OUT/cmake.log" 2>&1 || { tail -30 "$OUT/cmake.log"; exit 1; }
+cmake --build build-gpu -j 16 >"$OUT/build.log" 2>&1 || { grep -E "error" "$OUT/build.log" | head -30; exit 1; }
+echo "== render checks (reference, CPU vs CUDA)"
+./build-gpu/gvx-render-check --size 64 2>&1 | tee "$OUT/render_check.txt"
+echo "== compute-sanitizer memcheck"
+compute-sanitizer --tool memcheck --error-exitcode 9 ./build-gpu/gvx-render-check --quick >"$OUT/memcheck.txt" 2>&1; echo "memcheck rc=$?"; tail -3 "$OUT/memcheck.txt"
+echo "== compute-sanitizer racecheck"
+compute-sanitizer --tool racecheck --error-exitcode 9 ./build-gpu/gvx-render-check --quick >"$OUT/racecheck.txt" 2>&1; echo "racecheck rc=$?"; tail -3 "$OUT/racecheck.txt"
+echo "== gvx-bench"
+./build-gpu/gvx-bench --phantom "$N" --store /tmp/gvx_bench_$N.gvx --out "$OUT" "$@" 2>&1 | tee "$OUT/bench.txt"
