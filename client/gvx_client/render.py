@@ -1,0 +1,303 @@
+"""Client of the GVX render node (``gvx.render.v1``): list volumes, open a session, set the
+view, iterate frames (decoded to numpy RGBA with Pillow), render one image. No VTK.
+
+>>> rc = connect("127.0.0.1:50052")                           # doctest: +SKIP
+>>> s = rc.open_session(rc.list_volumes()[0].volume_id)       # doctest: +SKIP
+>>> s.set_view(size=(256, 256), view="left", mode="mip")      # doctest: +SKIP
+>>> for f in s.frames(timeout=30):                             # doctest: +SKIP
+...     if f.converged:
+...         break
+>>> rgba, depth = rc.render_image("ct", size=(512, 512), depth=True)  # doctest: +SKIP
+
+Views are described with the options of ``gvx-snap`` (``make_view``): named views and presets
+travel by name and the node resolves them with the render core's own functions, so
+``python -m gvx_client snap`` and ``gvx-snap`` render the same image. Window, level and iso
+values are in modality units (HU for CT), as in gvx-snap.
+
+A ``RenderClient`` is thread-safe (one channel). A ``Session`` belongs to one thread, except
+``set_view``, which may be called from any thread while another iterates ``frames``.
+"""
+
+from __future__ import annotations
+
+import io
+import queue
+import threading
+from dataclasses import dataclass
+from typing import Iterator, Optional, Sequence, Tuple
+
+import grpc
+import numpy as np
+
+from gvx_client._proto import brickstore_pb2 as bpb
+from gvx_client._proto import render_pb2 as pb
+from gvx_client._proto import render_pb2_grpc as pb_grpc
+
+MAX_MESSAGE_BYTES = 256 << 20
+VIEWS = ("anterior", "posterior", "left", "right", "superior", "inferior")
+MODES = {"dvr": pb.RENDER_MODE_DVR, "mip": pb.RENDER_MODE_MIP, "minip": pb.RENDER_MODE_MINIP,
+         "iso": pb.RENDER_MODE_ISO, "slice": pb.RENDER_MODE_SLICE}
+SLAB_MODES = {"mip": pb.RENDER_MODE_MIP, "minip": pb.RENDER_MODE_MINIP, "avg": pb.RENDER_MODE_DVR}
+QUALITIES = {None: pb.QUALITY_UNSPECIFIED, "auto": pb.QUALITY_UNSPECIFIED,
+             "interactive": pb.QUALITY_INTERACTIVE, "full": pb.QUALITY_FULL}
+ENCODINGS = {None: pb.IMAGE_ENCODING_UNSPECIFIED, "jpeg": pb.IMAGE_ENCODING_JPEG,
+             "png": pb.IMAGE_ENCODING_PNG, "raw": pb.IMAGE_ENCODING_RAW}
+
+
+def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterior",
+              camera: Optional[Sequence[float]] = None, ortho: bool = False, fov: float = 30.0,
+              mode: str = "dvr", preset: Optional[str] = None, window: Optional[float] = None,
+              level: Optional[float] = None, iso: float = 300.0, slab: float = 0.0,
+              slab_mode: str = "mip", quality: Optional[float] = None, depth: bool = False,
+              shading: bool = True, delivery: Optional[str] = None,
+              encoding: Optional[str] = None, jpeg_quality: int = 0,
+              sequence: int = 0) -> "pb.ViewUpdate":
+    """A ``ViewUpdate`` from gvx-snap's options. ``camera``: 9 numbers eye, center, up (LPS mm);
+    otherwise the named ``view``. ``quality`` is gvx-snap's LOD factor; ``delivery`` the
+    stream's quality mode (None/"auto", "interactive", "full")."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}")
+    u = pb.ViewUpdate(sequence=sequence, width=int(size[0]), height=int(size[1]), mode=MODES[mode],
+                      iso_value=float(iso), want_depth=bool(depth), modality_units=True,
+                      no_shading=not shading, quality=QUALITIES[delivery],
+                      encoding=ENCODINGS[encoding], jpeg_quality=int(jpeg_quality))
+    if camera is not None:
+        c = [float(x) for x in camera]
+        if len(c) != 9:
+            raise ValueError("camera wants 9 numbers: eye, center, up")
+        u.camera.eye.x, u.camera.eye.y, u.camera.eye.z = c[0:3]
+        u.camera.center.x, u.camera.center.y, u.camera.center.z = c[3:6]
+        u.camera.up.x, u.camera.up.y, u.camera.up.z = c[6:9]
+    else:
+        u.named_view = view or "anterior"
+    if camera is not None or ortho or fov != 30.0:
+        u.camera.fov_y_deg = 0.0 if ortho else float(fov)
+    if preset:
+        u.transfer_function.preset = preset
+    if window is not None or level is not None:
+        if window is None or window <= 0:
+            raise ValueError("level needs window > 0")
+        u.window.width = float(window)
+        u.window.center = float(level or 0.0)
+    if slab or slab_mode != "mip":
+        u.slice.slab_thickness_mm = float(slab)
+        u.slice.slab_mode = SLAB_MODES[slab_mode]
+    if quality is not None:
+        u.lod_quality = float(quality)
+    return u
+
+
+@dataclass
+class Frame:
+    """One received frame: ``rgba`` is (height, width, 4) uint8 (JPEG frames: alpha 255),
+    ``depth`` (height, width) float32 mm or None; ``message`` the raw ``Frame``."""
+
+    number: int
+    sequence: int
+    converged: bool
+    rgba: np.ndarray
+    depth: Optional[np.ndarray]
+    stats: "pb.FrameStats"
+    encoding: int
+    nbytes: int
+    view_size: Tuple[int, int]
+    message: "pb.Frame"
+
+
+def decode_frame(f: "pb.Frame") -> Frame:
+    """Decodes a ``Frame`` message (JPEG/PNG with Pillow, RAW by its pixel format)."""
+    w, h = f.width, f.height
+    if f.encoding in (pb.IMAGE_ENCODING_JPEG, pb.IMAGE_ENCODING_PNG):
+        from PIL import Image
+
+        im = Image.open(io.BytesIO(f.image))
+        rgba = np.asarray(im.convert("RGBA"))
+    elif f.pixel_format in (pb.PIXEL_FORMAT_RGBA8, pb.PIXEL_FORMAT_UNSPECIFIED):
+        rgba = np.frombuffer(f.image, np.uint8).reshape(h, w, 4)
+    elif f.pixel_format == pb.PIXEL_FORMAT_GRAY8:
+        g = np.frombuffer(f.image, np.uint8).reshape(h, w)
+        rgba = np.dstack([g, g, g, np.full_like(g, 255)])
+    elif f.pixel_format == pb.PIXEL_FORMAT_RGBA_FLOAT32:
+        rgba = np.frombuffer(f.image, "<f4").reshape(h, w, 4)
+    else:
+        raise ValueError(f"unsupported pixel format {f.pixel_format}")
+    depth = np.frombuffer(f.depth, "<f4").reshape(h, w) if f.depth else None
+    return Frame(number=f.frame_number, sequence=f.sequence, converged=f.converged, rgba=rgba,
+                 depth=depth, stats=f.stats, encoding=f.encoding, nbytes=len(f.image) + len(f.depth),
+                 view_size=(f.view_width or w, f.view_height or h), message=f)
+
+
+_END = object()
+
+
+class Session:
+    """An open session. ``set_view`` sends a view (the first call opens the Interact stream);
+    ``frames`` yields decoded frames; ``end_stream`` half-closes (the node finishes the current
+    view, then ends the stream); ``close`` frees the session on the node."""
+
+    def __init__(self, client: "RenderClient", resp: "pb.OpenSessionResponse"):
+        self.client = client
+        self.info = resp
+        self.session_id = resp.session_id
+        self._q: "queue.Queue" = queue.Queue()
+        self._seq = 0
+        self._call = None
+        self._box: "queue.Queue" = queue.Queue()
+        self._done = None
+        self._lock = threading.Lock()
+
+    def _requests(self):
+        while True:
+            u = self._q.get()
+            if u is _END:
+                return
+            yield u
+
+    def set_view(self, update: Optional["pb.ViewUpdate"] = None, **kw) -> int:
+        """Sends a view (a ``ViewUpdate`` or ``make_view`` keywords); returns its sequence."""
+        u = pb.ViewUpdate()
+        u.CopyFrom(update if update is not None else make_view(**kw))
+        with self._lock:
+            self._seq += 1
+            u.sequence = self._seq
+            u.session_id = self.session_id
+            if self._call is None:
+                self._start()
+        self._q.put(u)
+        return u.sequence
+
+    def send_raw(self, u: "pb.ViewUpdate") -> None:
+        """Sends a message as is (tests: malformed updates)."""
+        with self._lock:
+            if self._call is None:
+                self._start()
+        self._q.put(u)
+
+    def _start(self) -> None:
+        # REQUIRES: self._lock held. One pump thread per stream reads the responses.
+        self._call = self.client.stub.Interact(self._requests(), metadata=self.client._md)
+        call, box = self._call, self._box
+
+        def pump():
+            try:
+                for f in call:
+                    box.put(f)
+                box.put(_END)
+            except grpc.RpcError as e:
+                box.put(e)
+
+        threading.Thread(target=pump, daemon=True).start()
+
+    def frames(self, timeout: Optional[float] = None) -> Iterator[Frame]:
+        """Decoded frames as they come. ``timeout``: seconds without a frame before
+        ``TimeoutError`` (None: wait forever). Ends when the node ends the stream; raises
+        ``grpc.RpcError`` with the node's status on failure. May be called again to go on."""
+        if self._call is None:
+            raise RuntimeError("set_view first")
+        while True:
+            if self._done is not None:
+                if isinstance(self._done, grpc.RpcError):
+                    raise self._done
+                return
+            try:
+                item = self._box.get(timeout=timeout)
+            except queue.Empty:
+                raise TimeoutError(f"no frame for {timeout} s")
+            if item is _END or isinstance(item, grpc.RpcError):
+                self._done = item
+                continue
+            yield decode_frame(item)
+
+    def end_stream(self) -> None:
+        self._q.put(_END)
+
+    def cancel(self) -> None:
+        """Drops the stream as a crashed client would (the node frees the session)."""
+        if self._call is not None:
+            self._call.cancel()
+        self._q.put(_END)
+
+    def close(self) -> None:
+        self._q.put(_END)
+        if self._call is not None:
+            self._call.cancel()
+        try:
+            self.client.stub.CloseSession(pb.CloseSessionRequest(session_id=self.session_id),
+                                          timeout=self.client.timeout, metadata=self.client._md)
+        except grpc.RpcError:
+            pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class RenderClient:
+    """A connection to one gvx-render. Use :func:`connect`."""
+
+    def __init__(self, channel: grpc.Channel, token: Optional[str] = None, timeout: float = 60.0):
+        self.channel = channel
+        self.stub = pb_grpc.RenderStub(channel)
+        self.timeout = timeout
+        self._md = (("authorization", f"Bearer {token}"),) if token else None
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def list_volumes(self) -> list:
+        resp = self.stub.ListVolumes(bpb.ListVolumesRequest(), timeout=self.timeout, metadata=self._md)
+        return list(resp.volumes)
+
+    def open_session(self, volume: str, client_name: str = "gvx_client") -> Session:
+        resp = self.stub.OpenSession(pb.OpenSessionRequest(volume_id=volume, client_name=client_name),
+                                     timeout=self.timeout, metadata=self._md)
+        return Session(self, resp)
+
+    def render_image_frame(self, volume: str, update: Optional["pb.ViewUpdate"] = None,
+                           pixel_format: int = pb.PIXEL_FORMAT_RGBA8,
+                           encoding: int = pb.IMAGE_ENCODING_PNG, timeout_ms: int = 0,
+                           timeout: Optional[float] = None, **kw) -> Frame:
+        req = pb.RenderImageRequest(volume_id=volume, pixel_format=pixel_format, encoding=encoding,
+                                    timeout_ms=timeout_ms)
+        req.view.CopyFrom(update if update is not None else make_view(**kw))
+        resp = self.stub.RenderImage(req, timeout=timeout or self.timeout, metadata=self._md)
+        return decode_frame(resp.frame)
+
+    def render_image(self, volume: str, update: Optional["pb.ViewUpdate"] = None, **kw):
+        """One converged image: ``(rgba, depth)``, rgba (h, w, 4) uint8, depth (h, w) float32
+        mm (None unless ``depth=True``). ``update``: a ``ViewUpdate``, else ``make_view``
+        keywords (``pixel_format``, ``encoding``, ``timeout_ms``, ``timeout`` go to the call)."""
+        f = self.render_image_frame(volume, update, **kw)
+        return f.rgba, f.depth
+
+    def health(self, service: str = "") -> str:
+        from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+        stub = health_pb2_grpc.HealthStub(self.channel)
+        resp = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=self.timeout)
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
+
+
+def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None,
+            tls_server_name: Optional[str] = None, timeout: float = 60.0) -> RenderClient:
+    """Opens a channel to a render node at ``addr`` ("host:port"). ``tls_ca``: PEM file of the
+    CA (or self-signed certificate) to trust, which turns TLS on; ``token``: bearer token."""
+    options = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
+               ("grpc.max_send_message_length", 16 << 20)]
+    if tls_server_name:
+        options.append(("grpc.ssl_target_name_override", tls_server_name))
+    if tls_ca:
+        with open(tls_ca, "rb") as f:
+            creds = grpc.ssl_channel_credentials(root_certificates=f.read())
+        channel = grpc.secure_channel(addr, creds, options=options)
+    else:
+        channel = grpc.insecure_channel(addr, options=options)
+    return RenderClient(channel, token=token, timeout=timeout)

@@ -1,0 +1,237 @@
+// gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
+//   [--cache-gb X] [--max-sessions N] [--max-pixels N] [--settle-ms MS] [--session-idle-s S]
+//   [--tls-cert F --tls-key F] [--token-file F] [--require-auth] [--insecure]
+//   [--brickstore-ca F] [--brickstore-token-file F] [--log-requests]
+// The render node: serves gvx.render.v1 (+ grpc.health.v1), fetching bricks from gvx-brickstore.
+//
+// Security policy, checked before listening (as gvx-brickstore's): a non-loopback --listen (or
+// --require-auth) needs TLS (cert + key) and a bearer token file, unless --insecure is given
+// explicitly; otherwise the process exits with status 2 and says why. Tokens are never
+// printed; logs carry volume ids, counts and durations only.
+#include <grpcpp/grpcpp.h>
+#include <grpcpp/health_check_service_interface.h>
+#include <grpcpp/resource_quota.h>
+#include <signal.h>
+
+#include <cerrno>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <sstream>
+#include <string>
+#include <thread>
+
+#include "brickstore/server/auth.h"
+#include "server/service/remote_brick_source.h"
+#include "server/service/render_service.h"
+
+namespace {
+
+int Usage(int rc) {
+  std::fprintf(rc ? stderr : stdout,
+               "usage: gvx-render --brickstore HOST:PORT [--listen HOST:PORT (127.0.0.1:50052)]\n"
+               "         [--device auto|cuda|cpu] [--cache-gb X (1)] [--max-sessions N (16)]\n"
+               "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
+               "         [--tls-cert FILE --tls-key FILE] [--token-file FILE] [--require-auth]\n"
+               "         [--insecure] [--brickstore-ca FILE] [--brickstore-token-file FILE]\n"
+               "         [--log-requests]\n"
+               "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
+               "--token-file, unless --insecure is given.\n");
+  return rc;
+}
+
+bool ReadFile(const std::string& path, std::string* out) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return false;
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  *out = ss.str();
+  return true;
+}
+
+bool ParseUint(const char* s, uint64_t lo, uint64_t hi, uint64_t* out) {
+  char* end = nullptr;
+  errno = 0;
+  unsigned long long v = std::strtoull(s, &end, 10);
+  if (errno || !end || *end || v < lo || v > hi) return false;
+  *out = v;
+  return true;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::string brickstore, listen = "127.0.0.1:50052", cert_file, key_file, token_file, bs_ca,
+                          bs_token_file;
+  bool insecure = false, require_auth = false;
+  gvx::RenderNodeOptions opt;
+  opt.limits.max_pixels = 3840ull * 2160;
+  for (int i = 1; i < argc; ++i) {
+    std::string a = argv[i];
+    auto value = [&](const char* name) -> const char* {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "gvx-render: %s needs a value\n", name);
+        std::exit(Usage(2));
+      }
+      return argv[++i];
+    };
+    auto number = [&](const char* name, uint64_t lo, uint64_t hi) -> uint64_t {
+      uint64_t v;
+      if (!ParseUint(value(name), lo, hi, &v)) {
+        std::fprintf(stderr, "gvx-render: %s wants an integer in [%llu, %llu]\n", name,
+                     (unsigned long long)lo, (unsigned long long)hi);
+        std::exit(2);
+      }
+      return v;
+    };
+    if (a == "--brickstore") brickstore = value("--brickstore");
+    else if (a == "--listen") listen = value("--listen");
+    else if (a == "--device") opt.renderer.device = value("--device");
+    else if (a == "--cache-gb") {
+      char* end = nullptr;
+      const char* v = value("--cache-gb");
+      opt.renderer.cache_gb = std::strtod(v, &end);
+      if (!end || *end || !(opt.renderer.cache_gb > 0) || opt.renderer.cache_gb > 4096) {
+        std::fprintf(stderr, "gvx-render: --cache-gb wants a number in (0, 4096]\n");
+        return 2;
+      }
+    } else if (a == "--max-sessions") opt.max_sessions = uint32_t(number("--max-sessions", 1, 4096));
+    else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, 1ull << 28);
+    else if (a == "--settle-ms") opt.settle_ms = int(number("--settle-ms", 0, 10000));
+    else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
+    else if (a == "--tls-cert") cert_file = value("--tls-cert");
+    else if (a == "--tls-key") key_file = value("--tls-key");
+    else if (a == "--token-file") token_file = value("--token-file");
+    else if (a == "--brickstore-ca") bs_ca = value("--brickstore-ca");
+    else if (a == "--brickstore-token-file") bs_token_file = value("--brickstore-token-file");
+    else if (a == "--insecure") insecure = true;
+    else if (a == "--require-auth") require_auth = true;
+    else if (a == "--log-requests") opt.log_requests = true;
+    else if (a == "-h" || a == "--help") return Usage(0);
+    else {
+      std::fprintf(stderr, "gvx-render: unknown argument '%s'\n", a.c_str());
+      return Usage(2);
+    }
+  }
+  if (brickstore.empty()) {
+    std::fprintf(stderr, "gvx-render: --brickstore HOST:PORT is required\n");
+    return Usage(2);
+  }
+  if (opt.renderer.device != "auto" && opt.renderer.device != "cuda" && opt.renderer.device != "cpu") {
+    std::fprintf(stderr, "gvx-render: --device wants auto, cuda or cpu\n");
+    return 2;
+  }
+  if (opt.renderer.device != "cpu" && !gvx::CudaDeviceAvailable()) {
+    if (opt.renderer.device == "cuda") {
+      std::fprintf(stderr, "gvx-render: --device cuda: no CUDA device (or built without CUDA)\n");
+      return 2;
+    }
+  }
+  if (cert_file.empty() != key_file.empty()) {
+    std::fprintf(stderr, "gvx-render: --tls-cert and --tls-key go together\n");
+    return 2;
+  }
+
+  // --- the security policy ---------------------------------------------------------------------
+  const bool loopback = gvx::IsLoopbackAddress(listen);
+  const bool tls = !cert_file.empty();
+  const bool have_token = !token_file.empty();
+  if ((!loopback || require_auth) && !(tls && have_token)) {
+    if (!insecure) {
+      std::fprintf(stderr,
+                   "gvx-render: refusing to listen on %s without TLS and a bearer token: %s "
+                   "needs --tls-cert, --tls-key and --token-file (or --insecure to accept the "
+                   "risk explicitly)\n",
+                   listen.c_str(), loopback ? "--require-auth" : "a non-loopback address");
+      return 2;
+    }
+    std::fprintf(stderr, "gvx-render: WARNING: --insecure: serving %s without %s%s%s\n",
+                 listen.c_str(), tls ? "" : "TLS", (!tls && !have_token) ? " and " : "",
+                 have_token ? "" : "a token");
+  }
+  if (have_token) {
+    gvx::Status s = gvx::ReadTokenFile(token_file, &opt.token);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-render: %s\n", s.message().c_str());
+      return 2;
+    }
+  }
+  std::string bs_token;
+  if (!bs_token_file.empty()) {
+    gvx::Status s = gvx::ReadTokenFile(bs_token_file, &bs_token);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-render: brick store token: %s\n", s.message().c_str());
+      return 2;
+    }
+  }
+  std::shared_ptr<grpc::ServerCredentials> creds;
+  if (tls) {
+    grpc::SslServerCredentialsOptions opts;
+    grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
+    if (!ReadFile(key_file, &pair.private_key) || !ReadFile(cert_file, &pair.cert_chain)) {
+      std::fprintf(stderr, "gvx-render: cannot read the TLS key or certificate file\n");
+      return 2;
+    }
+    opts.pem_key_cert_pairs.push_back(pair);
+    creds = grpc::SslServerCredentials(opts);
+  } else {
+    creds = grpc::InsecureServerCredentials();
+  }
+  std::shared_ptr<grpc::ChannelCredentials> bs_creds = grpc::InsecureChannelCredentials();
+  if (!bs_ca.empty()) {
+    grpc::SslCredentialsOptions o;
+    if (!ReadFile(bs_ca, &o.pem_root_certs)) {
+      std::fprintf(stderr, "gvx-render: cannot read --brickstore-ca\n");
+      return 2;
+    }
+    bs_creds = grpc::SslCredentials(o);
+  }
+
+  sigset_t signals;
+  sigemptyset(&signals);
+  sigaddset(&signals, SIGINT);
+  sigaddset(&signals, SIGTERM);
+  pthread_sigmask(SIG_BLOCK, &signals, nullptr);
+
+  gvx::BrickStoreConnection conn(brickstore, bs_creds, bs_token);
+  conn.Probe();
+  gvx::RenderService service(&conn, opt);
+
+  grpc::EnableDefaultHealthCheckService(true);
+  grpc::ServerBuilder builder;
+  int port = 0;
+  builder.AddListeningPort(listen, creds, &port);
+  builder.RegisterService(&service);
+  builder.SetMaxReceiveMessageSize(4 << 20);
+  builder.SetMaxSendMessageSize(256 << 20);
+  grpc::ResourceQuota quota("gvx-render");
+  quota.SetMaxThreads(int(opt.max_sessions) * 3 + 32);
+  builder.SetResourceQuota(quota);
+  std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
+  if (!server || port == 0) {
+    std::fprintf(stderr, "gvx-render: cannot listen on %s\n", listen.c_str());
+    return 1;
+  }
+  server->GetHealthCheckService()->SetServingStatus("gvx.render.v1.Render", true);
+  std::fprintf(stderr,
+               "gvx-render: listening on %s port %d (%s%s), device %s, cache %.2f GB per volume, "
+               "max %u sessions, max %llu pixels, brick store %s\n",
+               listen.c_str(), port, tls ? "TLS" : "plaintext",
+               opt.token.empty() ? "" : ", bearer token required", opt.renderer.device.c_str(),
+               opt.renderer.cache_gb, opt.max_sessions, (unsigned long long)opt.limits.max_pixels,
+               conn.connected() ? "connected" : "unreachable");
+  std::fflush(stderr);
+
+  for (;;) {
+    timespec timeout{1, 0};
+    int sig = sigtimedwait(&signals, nullptr, &timeout);
+    if (sig == SIGINT || sig == SIGTERM) break;
+    service.ExpireIdle();
+  }
+  std::fprintf(stderr, "gvx-render: shutting down\n");
+  server->GetHealthCheckService()->Shutdown();
+  server->Shutdown(std::chrono::system_clock::now() + std::chrono::seconds(2));
+  service.Shutdown();
+  return 0;
+}

@@ -1,0 +1,211 @@
+// RemoteBrickSource and BrickStoreConnection implementation.
+#include "server/service/remote_brick_source.h"
+
+#include <algorithm>
+#include <cstdio>
+#include <cstring>
+
+#include "brickstore/core/codec.h"
+#include "brickstore/core/crc32c.h"
+#include "brickstore/core/store_reader.h"
+
+namespace gvx {
+namespace pb = gvx::brickstore::v1;
+
+namespace {
+bool IsTransportFailure(grpc::StatusCode c) {
+  return c == grpc::StatusCode::UNAVAILABLE || c == grpc::StatusCode::DEADLINE_EXCEEDED ||
+         c == grpc::StatusCode::UNAUTHENTICATED || c == grpc::StatusCode::RESOURCE_EXHAUSTED ||
+         c == grpc::StatusCode::CANCELLED || c == grpc::StatusCode::UNKNOWN;
+}
+}  // namespace
+
+BrickStoreConnection::BrickStoreConnection(const std::string& target,
+                                           std::shared_ptr<grpc::ChannelCredentials> creds,
+                                           std::string token)
+    : token_(std::move(token)) {
+  grpc::ChannelArguments args;
+  args.SetMaxReceiveMessageSize(256 << 20);
+  // gRPC's own reconnect backoff defaults to 1 s .. 120 s; keep it close to ours so a brick
+  // store that comes back is seen within a second or two.
+  args.SetInt(GRPC_ARG_INITIAL_RECONNECT_BACKOFF_MS, 100);
+  args.SetInt(GRPC_ARG_MIN_RECONNECT_BACKOFF_MS, 100);
+  args.SetInt(GRPC_ARG_MAX_RECONNECT_BACKOFF_MS, 2000);
+  channel_ = grpc::CreateCustomChannel(target, creds, args);
+  stub_ = pb::BrickStore::NewStub(channel_);
+}
+
+void BrickStoreConnection::Prepare(grpc::ClientContext* ctx,
+                                   std::chrono::milliseconds deadline) const {
+  ctx->set_deadline(std::chrono::system_clock::now() + deadline);
+  if (!token_.empty()) ctx->AddMetadata("authorization", "Bearer " + token_);
+}
+
+bool BrickStoreConnection::MayTry() {
+  if (connected_.load()) return true;
+  std::lock_guard<std::mutex> l(mu_);
+  return Clock::now() >= next_try_;
+}
+
+void BrickStoreConnection::Report(const grpc::Status& s) {
+  std::lock_guard<std::mutex> l(mu_);
+  const bool failed = !s.ok() && IsTransportFailure(s.error_code());
+  const bool was = connected_.load();
+  if (failed) {
+    next_try_ = Clock::now() + backoff_;
+    backoff_ = std::min(backoff_ * 2, std::chrono::milliseconds(5000));
+    connected_ = false;
+    if (was || !ever_reported_)
+      std::fprintf(stderr, "gvx-render: brick store unreachable (%s); retrying with backoff\n",
+                   s.error_code() == grpc::StatusCode::UNAUTHENTICATED ? "UNAUTHENTICATED"
+                   : s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED ? "DEADLINE_EXCEEDED"
+                                                                            : "UNAVAILABLE");
+  } else {
+    backoff_ = std::chrono::milliseconds(100);
+    connected_ = true;
+    if (!was) std::fprintf(stderr, "gvx-render: brick store connected\n");
+  }
+  ever_reported_ = true;
+  std::fflush(stderr);
+}
+
+bool BrickStoreConnection::Probe() {
+  if (connected_.load() || !MayTry()) return connected_.load();
+  grpc::ClientContext ctx;
+  Prepare(&ctx, std::chrono::milliseconds(1000));
+  pb::ListVolumesResponse resp;
+  Report(stub_->ListVolumes(&ctx, pb::ListVolumesRequest(), &resp));
+  return connected_.load();
+}
+
+Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& volume_id,
+                               std::unique_ptr<RemoteBrickSource>* out,
+                               grpc::StatusCode* code) {
+  *code = grpc::StatusCode::INTERNAL;
+  pb::Volume v;
+  {
+    grpc::ClientContext ctx;
+    conn->Prepare(&ctx, std::chrono::milliseconds(30000));
+    pb::GetVolumeRequest req;
+    req.set_volume_id(volume_id);
+    grpc::Status s = conn->stub()->GetVolume(&ctx, req, &v);
+    conn->Report(s);
+    if (!s.ok()) {
+      *code = s.error_code();
+      return Status::Error("GetVolume: " + s.error_message());
+    }
+  }
+  std::string index = v.index_entries();
+  if (!v.index_inline()) {
+    grpc::ClientContext ctx;
+    conn->Prepare(&ctx, std::chrono::milliseconds(60000));
+    pb::GetBrickIndexRequest req;
+    req.set_volume_id(volume_id);
+    auto reader = conn->stub()->GetBrickIndex(&ctx, req);
+    pb::BrickIndexChunk chunk;
+    index.clear();
+    while (reader->Read(&chunk)) {
+      if (chunk.first() * 32 != index.size()) return Status::Error("index chunks out of order");
+      index += chunk.index_entries();
+    }
+    grpc::Status s = reader->Finish();
+    conn->Report(s);
+    if (!s.ok()) {
+      *code = s.error_code();
+      return Status::Error("GetBrickIndex: " + s.error_message());
+    }
+  }
+  std::unique_ptr<RemoteBrickSource> r(new RemoteBrickSource());
+  r->conn_ = conn;
+  r->id_ = volume_id;
+  VolumeInfo& info = r->info_;
+  if (v.dtype() < 1 || v.dtype() > 4 || v.dims_size() != 3 || v.patient_matrix_size() != 16)
+    return Status::Error("malformed Volume message");
+  info.dtype = DType(v.dtype());
+  for (int a = 0; a < 3; ++a) info.dims[a] = v.dims(a);
+  for (int i = 0; i < 16; ++i) info.patient_matrix[i] = v.patient_matrix(i);
+  info.value_min = v.value_min();
+  info.value_max = v.value_max();
+  info.has_window = v.window_width() > 0;
+  info.window_center = v.window_center();
+  info.window_width = v.window_width();
+  info.rescale_slope = v.rescale_slope() != 0 ? v.rescale_slope() : 1.0;
+  info.rescale_intercept = v.rescale_intercept();
+  if (!ComputePyramid(info.dims, v.brick_size(), v.apron(), &r->pyr_))
+    return Status::Error("degenerate volume geometry");
+  const PyramidGeometry& p = r->pyr_;
+  if (uint32_t(v.levels_size()) != p.num_levels || v.brick_count() != p.total_bricks)
+    return Status::Error("volume levels do not match its dims and brick size");
+  for (uint32_t l = 0; l < p.num_levels; ++l)
+    if (v.levels(int(l)).first() != p.levels[l].first)
+      return Status::Error("volume level offsets do not match its geometry");
+  if (index.size() != p.total_bricks * sizeof(BrickEntry))
+    return Status::Error("brick index has the wrong size");
+  if (Crc32c(index.data(), index.size()) != v.index_crc32c())
+    return Status::Error("brick index fails its CRC-32C");
+  if (v.decoded_brick_bytes() != r->brick_bytes())
+    return Status::Error("decoded brick size does not match the geometry");
+  r->entries_.resize(p.total_bricks);
+  std::memcpy(r->entries_.data(), index.data(), index.size());
+  pb::VolumeSummary& sm = r->summary_;
+  sm.set_volume_id(volume_id);
+  for (int a = 0; a < 3; ++a) sm.add_dims(info.dims[a]);
+  sm.set_dtype(v.dtype());
+  sm.set_brick_size(v.brick_size());
+  sm.set_num_levels(p.num_levels);
+  sm.set_brick_count(v.brick_count());
+  sm.set_file_bytes(v.file_bytes());
+  *out = std::move(r);
+  *code = grpc::StatusCode::OK;
+  return Status::Ok();
+}
+
+Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
+                                std::vector<bool>* ok) {
+  ok->assign(keys.size(), false);
+  if (keys.empty()) return Status::Ok();
+  if (!conn_->MayTry()) return Status::Error("brick store unreachable (backing off)");
+  const size_t bb = brick_bytes();
+  grpc::ClientContext ctx;
+  conn_->Prepare(&ctx, std::chrono::milliseconds(10000));
+  pb::FetchBricksRequest req;
+  req.set_volume_id(id_);
+  for (const BrickKey& k : keys) {
+    pb::BrickKey* pk = req.add_keys();
+    pk->set_level(k.level);
+    pk->set_x(k.x);
+    pk->set_y(k.y);
+    pk->set_z(k.z);
+  }
+  auto reader = conn_->stub()->FetchBricks(&ctx, req);
+  pb::BrickPayload p;
+  size_t arrived = 0;
+  while (reader->Read(&p)) {
+    const uint32_t i = p.ordinal();
+    if (i >= keys.size() || p.error_code() != 0) continue;
+    const BrickKey& k = keys[i];
+    if (p.key().level() != k.level || p.key().x() != k.x || p.key().y() != k.y ||
+        p.key().z() != k.z)
+      continue;
+    uint8_t* dst = out + size_t(i) * bb;
+    const BrickEntry& e = entries_[pyr_.IndexOf(k)];
+    bytes_ += p.data().size();
+    if ((p.flags() & kConstant) || (e.flags & kConstant)) {
+      FillConstant(info_.dtype, (e.flags & kConstant) ? e.value : p.value(), dst,
+                   size_t(pyr_.stored_voxels()));
+    } else {
+      const std::string& d = p.data();
+      if (Crc32c(d.data(), d.size()) != e.crc32c) continue;  // damaged in transit
+      if (p.codec() > 2) continue;
+      if (!Decompress(Codec(p.codec()), d.data(), d.size(), dst, bb).ok()) continue;
+    }
+    (*ok)[i] = true;
+    ++arrived;
+  }
+  grpc::Status s = reader->Finish();
+  conn_->Report(s);
+  if (!s.ok() && arrived == 0) return Status::Error("FetchBricks failed: " + s.error_message());
+  return Status::Ok();
+}
+
+}  // namespace gvx

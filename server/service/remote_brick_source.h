@@ -1,0 +1,87 @@
+// RemoteBrickSource: a gvx::BrickSource backed by a gvx-brickstore over gRPC. Open() reads the
+// volume's geometry and whole brick index once (GetVolume, or GetBrickIndex when the index is
+// not inlined) and checks it (pyramid, counts, index CRC-32C); Fetch() sends one FetchBricks per
+// call and decodes the payloads (constant fill, CRC-32C check, lz4/zstd).
+//
+// BrickStoreConnection holds the channel shared by every volume of a render node and the
+// connection state: a call that fails with UNAVAILABLE/DEADLINE_EXCEEDED marks the store
+// disconnected, and further calls are refused without touching the network until an
+// exponential backoff (100 ms doubling to 5 s) has passed; the first call that succeeds marks it
+// connected again. Probe() is that first call when nothing else is asking.
+//
+// Thread-safety: BrickStoreConnection is thread-safe. A RemoteBrickSource's info()/pyramid()/
+// entry() are immutable after Open(); Fetch() may run on a background thread (one at a time
+// per source is the intended use, concurrent calls are safe).
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <atomic>
+#include <chrono>
+#include <memory>
+#include <mutex>
+#include <string>
+#include <vector>
+
+#include "gvx/brickstore/v1/brickstore.grpc.pb.h"
+#include "server/core/brick_source.h"
+
+namespace gvx {
+
+class BrickStoreConnection {
+ public:
+  using Clock = std::chrono::steady_clock;
+  BrickStoreConnection(const std::string& target, std::shared_ptr<grpc::ChannelCredentials> creds,
+                       std::string token);
+
+  brickstore::v1::BrickStore::Stub* stub() { return stub_.get(); }
+  // Adds the bearer token (if any) and a deadline.
+  void Prepare(grpc::ClientContext* ctx, std::chrono::milliseconds deadline) const;
+  bool connected() const { return connected_.load(); }
+  // False while the backoff after a failure has not yet passed: do not call now.
+  bool MayTry();
+  // Records the outcome of a call. Only transport failures count as "disconnected".
+  void Report(const grpc::Status& s);
+  // A cheap ListVolumes when disconnected and the backoff allows; returns connected().
+  bool Probe();
+
+ private:
+  std::shared_ptr<grpc::Channel> channel_;
+  std::unique_ptr<brickstore::v1::BrickStore::Stub> stub_;
+  std::string token_;
+  std::atomic<bool> connected_{false};
+  std::mutex mu_;
+  bool ever_reported_ = false;
+  Clock::time_point next_try_{};
+  std::chrono::milliseconds backoff_{100};
+};
+
+class RemoteBrickSource : public BrickSource {
+ public:
+  // Reads the volume's description. On failure `*grpc_code` is the status code of the call (or
+  // INTERNAL for a malformed answer) and the Status says why (no patient data).
+  static Status Open(BrickStoreConnection* conn, const std::string& volume_id,
+                     std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* grpc_code);
+
+  const VolumeInfo& info() const override { return info_; }
+  const PyramidGeometry& pyramid() const override { return pyr_; }
+  const BrickEntry& entry(uint64_t index) const override { return entries_[index]; }
+  Status Fetch(const std::vector<BrickKey>& keys, uint8_t* out, std::vector<bool>* ok) override;
+
+  const std::string& volume_id() const { return id_; }
+  const brickstore::v1::VolumeSummary& summary() const { return summary_; }
+  // Payload bytes received so far (as stored, i.e. compressed).
+  uint64_t bytes_fetched() const { return bytes_.load(); }
+  bool connected() const { return conn_->connected(); }
+
+ private:
+  BrickStoreConnection* conn_ = nullptr;
+  std::string id_;
+  VolumeInfo info_;
+  PyramidGeometry pyr_;
+  std::vector<BrickEntry> entries_;
+  brickstore::v1::VolumeSummary summary_;
+  std::atomic<uint64_t> bytes_{0};
+};
+
+}  // namespace gvx

@@ -1,0 +1,734 @@
+// RenderService implementation: sessions, the per-volume render and fetch threads, frame
+// encoding and the gRPC methods.
+#include "server/service/render_service.h"
+
+#include <algorithm>
+#include <atomic>
+#include <chrono>
+#include <condition_variable>
+#include <cstdio>
+#include <cstring>
+#include <deque>
+#include <random>
+#include <thread>
+#include <vector>
+
+#include "brickstore/server/auth.h"
+#include "server/core/transfer_function.h"
+#include "server/service/image_encode.h"
+
+namespace gvx {
+namespace pb = gvx::render::v1;
+namespace bpb = gvx::brickstore::v1;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+double MsSince(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+std::string NewSessionId() {
+  std::random_device rd;
+  static const char* hex = "0123456789abcdef";
+  std::string s;
+  for (int i = 0; i < 4; ++i) {
+    uint32_t v = rd();
+    for (int k = 0; k < 8; ++k) s += hex[(v >> (4 * k)) & 15];
+  }
+  return s;
+}
+}  // namespace
+
+// A rendered frame waiting for its stream's writer (encoding happens there, off the render
+// thread).
+struct OutFrame {
+  Image img;
+  uint64_t seq = 0;
+  bool converged = false;
+  pb::ImageEncoding encoding = pb::IMAGE_ENCODING_UNSPECIFIED;
+  int jpeg_quality = 80;
+  uint32_t view_w = 0, view_h = 0;
+  pb::FrameStats stats;
+};
+
+enum class Phase { kIdle, kMoving, kRefining };
+
+struct Session {
+  std::string id, volume_id;
+  std::shared_ptr<VolumeRt> vol;
+  bool oneshot = false;  // a RenderImage call
+  // --- guarded by vol->mu ---
+  bool has_pending = false;
+  ViewRequest pending;
+  ViewRequest cur;
+  Phase phase = Phase::kIdle;
+  Clock::time_point last_update{}, last_render{};
+  bool new_data = false;
+  uint64_t bytes_mark = 0;
+  Clock::time_point last_emit{};
+  bool last_connected = true;
+  // --- guarded by out_mu ---
+  std::mutex out_mu;
+  std::condition_variable out_cv;
+  std::deque<OutFrame> out;
+  bool work_done = true;  // no pending view and the current one finished
+  bool has_error = false;
+  grpc::Status error;
+  // --- atomics ---
+  std::atomic<bool> streaming{false}, reader_done{false}, closed{false};
+  // --- guarded by RenderService::mu_ ---
+  Clock::time_point last_active = Clock::now();
+
+  void Push(OutFrame f, bool finished) {
+    std::lock_guard<std::mutex> l(out_mu);
+    // Latest wins on the way out too: an unsent frame that is not converged is replaced.
+    if (!out.empty() && !out.back().converged) out.pop_back();
+    out.push_back(std::move(f));
+    while (out.size() > 3) out.pop_front();
+    if (finished) work_done = true;
+    out_cv.notify_all();
+  }
+  void Fail(grpc::Status s) {
+    std::lock_guard<std::mutex> l(out_mu);
+    if (!has_error) {
+      has_error = true;
+      error = std::move(s);
+    }
+    out_cv.notify_all();
+  }
+  void Wake() {
+    std::lock_guard<std::mutex> l(out_mu);
+    out_cv.notify_all();
+  }
+};
+
+struct VolumeRt {
+  std::string id;
+  BrickStoreConnection* conn = nullptr;
+  std::unique_ptr<RemoteBrickSource> src;
+  std::unique_ptr<Renderer> renderer;
+  bool reduce = false;  // CPU device: half resolution while moving
+  int settle_ms = 120;
+  std::mutex mu;
+  std::condition_variable cv, fetch_cv;
+  std::vector<std::shared_ptr<Session>> sessions;
+  size_t rr = 0;
+  bool stop = false;
+  // Fetch hand-off.
+  bool job_ready = false, fetch_busy = false, result_ready = false;
+  std::vector<uint32_t> job_nodes, res_nodes;
+  std::vector<BrickKey> job_keys;
+  std::vector<uint8_t> res_buf;
+  std::vector<bool> res_ok;
+  uint32_t resident = 0;
+  std::thread render_thread, fetch_thread;
+
+  void Start() {
+    render_thread = std::thread([this] { RenderLoop(); });
+    fetch_thread = std::thread([this] { FetchLoop(); });
+  }
+  void Stop() {
+    {
+      std::lock_guard<std::mutex> l(mu);
+      stop = true;
+      cv.notify_all();
+      fetch_cv.notify_all();
+    }
+    if (render_thread.joinable()) render_thread.join();
+    if (fetch_thread.joinable()) fetch_thread.join();
+  }
+  void Detach(const Session* s) {
+    std::lock_guard<std::mutex> l(mu);
+    sessions.erase(std::remove_if(sessions.begin(), sessions.end(),
+                                  [&](const std::shared_ptr<Session>& p) { return p.get() == s; }),
+                   sessions.end());
+  }
+
+  void FetchLoop() {
+    std::unique_lock<std::mutex> l(mu);
+    while (!stop) {
+      fetch_cv.wait_for(l, std::chrono::milliseconds(200), [&] { return stop || job_ready; });
+      if (stop) break;
+      if (!job_ready) {
+        if (!conn->connected()) {
+          l.unlock();
+          conn->Probe();
+          l.lock();
+        }
+        continue;
+      }
+      std::vector<uint32_t> nodes = std::move(job_nodes);
+      std::vector<BrickKey> keys = std::move(job_keys);
+      job_ready = false;
+      l.unlock();
+      std::vector<uint8_t> buf(keys.size() * src->brick_bytes());
+      std::vector<bool> ok;
+      src->Fetch(keys, buf.data(), &ok);  // failures are per brick in `ok`
+      l.lock();
+      res_nodes = std::move(nodes);
+      res_buf = std::move(buf);
+      res_ok = std::move(ok);
+      result_ready = true;
+      cv.notify_all();
+    }
+  }
+
+  // Is session s due for a frame now? Otherwise lowers *wake to when it will be.
+  bool Due(Session* s, Clock::time_point now, Clock::time_point* wake) {
+    if (s->has_pending) return true;
+    if (s->phase == Phase::kMoving) {
+      const auto settle = s->last_update + std::chrono::milliseconds(settle_ms);
+      if (now >= settle || s->new_data) return true;
+      *wake = std::min(*wake, settle);
+      return false;
+    }
+    if (s->phase == Phase::kRefining) {
+      if (s->new_data) return true;
+      if (fetch_busy) return false;  // the result will wake us
+      const auto t = s->last_render + std::chrono::milliseconds(conn->connected() ? 20 : 200);
+      if (now >= t) return true;
+      *wake = std::min(*wake, t);
+    }
+    return false;
+  }
+
+  void RenderLoop() {
+    std::unique_lock<std::mutex> l(mu);
+    Image img;
+    while (!stop) {
+      if (result_ready) {
+        std::vector<uint32_t> nodes = std::move(res_nodes);
+        std::vector<uint8_t> buf = std::move(res_buf);
+        std::vector<bool> ok = std::move(res_ok);
+        result_ready = false;
+        l.unlock();
+        FrameStats ds;
+        Status s = renderer->Deliver(nodes, buf.data(), ok, &ds);
+        if (!s.ok()) std::fprintf(stderr, "gvx-render: %s: upload failed: %s\n", id.c_str(), s.message().c_str());
+        l.lock();
+        resident = std::min(renderer->pool_config().slot_count, resident + ds.uploaded);
+        fetch_busy = false;
+        for (auto& ss : sessions) ss->new_data = true;
+        continue;
+      }
+      const auto now = Clock::now();
+      auto wake = now + std::chrono::seconds(1);
+      std::shared_ptr<Session> pick;
+      const size_t n = sessions.size();
+      // Newest views first, then refinement, round robin among sessions.
+      for (int pass = 0; pass < 2 && !pick; ++pass)
+        for (size_t k = 0; k < n && !pick; ++k) {
+          auto& s = sessions[(rr + k) % n];
+          if (pass == 0 ? s->has_pending : Due(s.get(), now, &wake)) {
+            pick = s;
+            rr = (rr + k + 1) % std::max<size_t>(n, 1);
+          }
+        }
+      if (!pick) {
+        cv.wait_until(l, wake);
+        continue;
+      }
+      Session* s = pick.get();
+      // A frame that shows nothing new (no new view, no new bricks, same connection state) is
+      // sent at most once a second: a heartbeat while the brick store is down.
+      bool fresh = s->new_data || s->has_pending;
+      if (s->has_pending) {
+        s->cur = std::move(s->pending);
+        s->has_pending = false;
+        s->last_update = now;
+        s->phase = (s->oneshot || s->cur.quality == pb::QUALITY_FULL) ? Phase::kRefining
+                                                                      : Phase::kMoving;
+      } else if (s->phase == Phase::kMoving && s->cur.quality != pb::QUALITY_INTERACTIVE &&
+                 now >= s->last_update + std::chrono::milliseconds(settle_ms)) {
+        s->phase = Phase::kRefining;
+        fresh = true;
+      }
+      s->new_data = false;
+      ViewParams v = s->cur.view;
+      const bool reduced = s->phase == Phase::kMoving && reduce;
+      if (reduced) {
+        v.width = std::max(1u, v.width / 2);
+        v.height = std::max(1u, v.height / 2);
+      }
+      const uint64_t seq = s->cur.sequence;
+      l.unlock();
+
+      FrameStats st;
+      Status rs = renderer->RenderOnly(v, &img, &st);
+      std::vector<std::pair<uint32_t, BrickKey>> req;
+      if (rs.ok() && !fetch_busy) req = renderer->TakeRequests(renderer->pool_config().max_uploads, &st);
+
+      l.lock();
+      if (!req.empty()) {
+        job_nodes.clear();
+        job_keys.clear();
+        for (auto& q : req) {
+          job_nodes.push_back(q.first);
+          job_keys.push_back(q.second);
+        }
+        job_ready = true;
+        fetch_busy = true;
+        fetch_cv.notify_all();
+      }
+      if (!rs.ok()) {
+        s->phase = Phase::kIdle;
+        s->Fail(grpc::Status(grpc::StatusCode::INTERNAL, "render failed"));
+        std::fprintf(stderr, "gvx-render: %s: render failed: %s\n", id.c_str(), rs.message().c_str());
+        continue;
+      }
+      s->last_render = Clock::now();
+      if (st.refined > 0) s->new_data = true;  // new children: the next frame asks for them
+      const bool full = s->phase == Phase::kRefining;
+      const bool converged = full && st.misses == 0;
+      bool finished = false;
+      if (converged || (s->phase == Phase::kMoving && s->cur.quality == pb::QUALITY_INTERACTIVE)) {
+        s->phase = Phase::kIdle;
+        finished = !s->has_pending;
+      }
+      const bool connected = conn->connected();
+      fresh = fresh || connected != s->last_connected ||
+              Clock::now() - s->last_emit >= std::chrono::seconds(1);
+      const bool emit = converged || s->oneshot ||
+                        (s->cur.quality != pb::QUALITY_FULL && fresh);
+      if (emit) {
+        s->last_emit = Clock::now();
+        s->last_connected = connected;
+      }
+      if (emit || finished) {
+        OutFrame f;
+        f.seq = seq;
+        f.converged = converged;
+        f.encoding = s->cur.encoding;
+        f.jpeg_quality = s->cur.jpeg_quality;
+        f.view_w = s->cur.view.width;
+        f.view_h = s->cur.view.height;
+        f.stats.set_render_ms(st.render_ms);
+        f.stats.set_misses(st.misses);
+        f.stats.set_cache_fill(double(resident) / renderer->pool_config().slot_count);
+        const uint64_t total = src->bytes_fetched();
+        f.stats.set_bytes_fetched(total - s->bytes_mark);
+        s->bytes_mark = total;
+        f.stats.set_brickstore_connected(connected);
+        if (emit) {
+          f.img = img;  // keep `img`'s buffer for the next frame
+          s->Push(std::move(f), finished);
+        } else {
+          std::lock_guard<std::mutex> ol(s->out_mu);
+          s->work_done = true;
+          s->out_cv.notify_all();
+        }
+      }
+    }
+  }
+};
+
+// --- frames on the wire -------------------------------------------------------------------------
+
+namespace {
+
+grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, pb::Frame* out) {
+  auto t0 = Clock::now();
+  out->set_frame_number(number);
+  out->set_sequence(f.seq);
+  out->set_converged(f.converged);
+  out->set_width(f.img.width);
+  out->set_height(f.img.height);
+  out->set_view_width(f.view_w);
+  out->set_view_height(f.view_h);
+  pb::ImageEncoding enc = f.encoding;
+  if (enc == pb::IMAGE_ENCODING_UNSPECIFIED)
+    enc = f.converged ? pb::IMAGE_ENCODING_PNG : pb::IMAGE_ENCODING_JPEG;
+  if (pf == pb::PIXEL_FORMAT_UNSPECIFIED) pf = pb::PIXEL_FORMAT_RGBA8;
+  if (enc == pb::IMAGE_ENCODING_JPEG) pf = pb::PIXEL_FORMAT_RGBA8;  // decodes to RGB(A)
+  out->set_encoding(enc);
+  out->set_pixel_format(pf);
+  const uint32_t* px = f.img.rgba.data();
+  const size_t n = f.img.rgba.size();
+  std::string* bytes = out->mutable_image();
+  Status s = Status::Ok();
+  if (enc == pb::IMAGE_ENCODING_JPEG) {
+    s = EncodeJpeg(px, f.img.width, f.img.height, f.jpeg_quality, bytes);
+  } else if (enc == pb::IMAGE_ENCODING_PNG) {
+    if (pf == pb::PIXEL_FORMAT_RGBA_FLOAT32)
+      return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "RGBA_FLOAT32 needs RAW encoding");
+    s = EncodePng(px, f.img.width, f.img.height, pf == pb::PIXEL_FORMAT_GRAY8 ? 1 : 4, bytes);
+  } else {  // RAW
+    if (pf == pb::PIXEL_FORMAT_RGBA8) {
+      bytes->assign(reinterpret_cast<const char*>(px), n * 4);
+    } else if (pf == pb::PIXEL_FORMAT_GRAY8) {
+      bytes->resize(n);
+      for (size_t i = 0; i < n; ++i) (*bytes)[i] = char(uint8_t(px[i]));
+    } else {  // RGBA_FLOAT32: the 8-bit colours as floats (the core renders 8-bit colour)
+      std::vector<float> fl(n * 4);
+      for (size_t i = 0; i < n; ++i)
+        for (int c = 0; c < 4; ++c) fl[i * 4 + c] = float((px[i] >> (8 * c)) & 255) / 255.0f;
+      bytes->assign(reinterpret_cast<const char*>(fl.data()), fl.size() * 4);
+    }
+  }
+  if (!s.ok()) return grpc::Status(grpc::StatusCode::INTERNAL, "encoding failed");
+  if (!f.img.depth.empty())
+    out->set_depth(reinterpret_cast<const char*>(f.img.depth.data()), f.img.depth.size() * 4);
+  *out->mutable_stats() = f.stats;
+  out->mutable_stats()->set_encode_ms(MsSince(t0));
+  return grpc::Status::OK;
+}
+
+}  // namespace
+
+// --- the service ----------------------------------------------------------------------------------
+
+RenderService::RenderService(BrickStoreConnection* conn, RenderNodeOptions opt)
+    : conn_(conn), opt_(std::move(opt)) {}
+
+RenderService::~RenderService() { Shutdown(); }
+
+void RenderService::Shutdown() {
+  std::map<std::string, std::shared_ptr<VolumeRt>> vols;
+  {
+    std::lock_guard<std::mutex> l(vol_mu_);
+    vols.swap(volumes_);
+  }
+  for (auto& v : vols) v.second->Stop();
+}
+
+grpc::Status RenderService::CheckAuth(grpc::ServerContext* ctx) const {
+  if (opt_.token.empty()) return grpc::Status::OK;
+  const auto& md = ctx->client_metadata();
+  bool ok = false;
+  auto range = md.equal_range("authorization");
+  for (auto it = range.first; it != range.second; ++it)
+    ok |= BearerMatches(std::string(it->second.data(), it->second.size()), opt_.token);
+  if (!ok) return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "missing or invalid bearer token");
+  return grpc::Status::OK;
+}
+
+grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
+                                        const bpb::ListVolumesRequest* req,
+                                        bpb::ListVolumesResponse* resp) {
+  grpc::Status a = CheckAuth(ctx);
+  if (!a.ok()) return a;
+  grpc::ClientContext cctx;
+  conn_->Prepare(&cctx, std::chrono::milliseconds(10000));
+  grpc::Status s = conn_->stub()->ListVolumes(&cctx, *req, resp);
+  conn_->Report(s);
+  if (!s.ok() && (s.error_code() == grpc::StatusCode::UNAVAILABLE ||
+                  s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED))
+    return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
+  return s;
+}
+
+grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out) {
+  std::lock_guard<std::mutex> l(vol_mu_);
+  auto it = volumes_.find(id);
+  if (it != volumes_.end()) {
+    *out = it->second;
+    return grpc::Status::OK;
+  }
+  auto v = std::make_shared<VolumeRt>();
+  v->id = id;
+  v->conn = conn_;
+  v->settle_ms = opt_.settle_ms;
+  grpc::StatusCode code;
+  Status s = RemoteBrickSource::Open(conn_, id, &v->src, &code);
+  if (!s.ok()) {
+    if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
+      return grpc::Status(code, "unknown volume");
+    if (code == grpc::StatusCode::UNAVAILABLE || code == grpc::StatusCode::DEADLINE_EXCEEDED)
+      return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
+    std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
+    return grpc::Status(grpc::StatusCode::INTERNAL, "cannot load the volume's index");
+  }
+  s = Renderer::Create(v->src.get(), opt_.renderer, &v->renderer);
+  if (!s.ok()) {
+    std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
+    return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION, "cannot create a renderer: " + s.message());
+  }
+  v->reduce = v->renderer->device_name().find("cpu") != std::string::npos ||
+              v->renderer->device_name().find("CPU") != std::string::npos;
+  v->Start();
+  std::fprintf(stderr, "gvx-render: volume %s loaded on %s (%u brick slots)\n", id.c_str(),
+               v->renderer->device_name().c_str(), v->renderer->pool_config().slot_count);
+  std::fflush(stderr);
+  volumes_[id] = v;
+  *out = v;
+  return grpc::Status::OK;
+}
+
+grpc::Status RenderService::NewSession(const std::string& volume_id, bool oneshot,
+                                       std::shared_ptr<Session>* out) {
+  {
+    std::lock_guard<std::mutex> l(mu_);
+    if (sessions_.size() >= opt_.max_sessions)
+      return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                          "the node holds its maximum of " + std::to_string(opt_.max_sessions) +
+                              " sessions");
+  }
+  std::shared_ptr<VolumeRt> vol;
+  grpc::Status st = GetVolumeRt(volume_id, &vol);
+  if (!st.ok()) return st;
+  auto s = std::make_shared<Session>();
+  s->id = NewSessionId();
+  s->volume_id = volume_id;
+  s->vol = vol;
+  s->oneshot = oneshot;
+  {
+    std::lock_guard<std::mutex> l(mu_);
+    if (sessions_.size() >= opt_.max_sessions)
+      return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED, "the node is full");
+    sessions_[s->id] = s;
+  }
+  {
+    std::lock_guard<std::mutex> l(vol->mu);
+    s->bytes_mark = vol->src->bytes_fetched();
+    vol->sessions.push_back(s);
+  }
+  *out = s;
+  return grpc::Status::OK;
+}
+
+std::shared_ptr<Session> RenderService::FindSession(const std::string& id) {
+  std::lock_guard<std::mutex> l(mu_);
+  auto it = sessions_.find(id);
+  return it == sessions_.end() ? nullptr : it->second;
+}
+
+void RenderService::FreeSession(const std::string& id, const char* why) {
+  std::shared_ptr<Session> s;
+  size_t left;
+  {
+    std::lock_guard<std::mutex> l(mu_);
+    auto it = sessions_.find(id);
+    if (it == sessions_.end()) return;
+    s = it->second;
+    sessions_.erase(it);
+    left = sessions_.size();
+  }
+  s->vol->Detach(s.get());
+  s->closed = true;
+  s->Wake();
+  if (!s->oneshot || opt_.log_requests) {
+    std::fprintf(stderr, "gvx-render: session on %s closed (%s), %zu open\n", s->volume_id.c_str(),
+                 why, left);
+    std::fflush(stderr);
+  }
+}
+
+grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
+                                        const pb::OpenSessionRequest* req,
+                                        pb::OpenSessionResponse* resp) {
+  grpc::Status a = CheckAuth(ctx);
+  if (!a.ok()) return a;
+  std::shared_ptr<Session> s;
+  grpc::Status st = NewSession(req->volume_id(), false, &s);
+  if (!st.ok()) return st;
+  const RemoteBrickSource& src = *s->vol->src;
+  const VolumeInfo& info = src.info();
+  resp->set_session_id(s->id);
+  *resp->mutable_volume() = src.summary();
+  for (double m : info.patient_matrix) resp->add_patient_matrix(m);
+  resp->set_value_min(info.value_min);
+  resp->set_value_max(info.value_max);
+  resp->set_window_center(info.window_center);
+  resp->set_window_width(info.has_window ? info.window_width : 0);
+  for (const std::string& p : PresetNames()) resp->add_presets(p);
+  resp->set_rescale_slope(info.rescale_slope);
+  resp->set_rescale_intercept(info.rescale_intercept);
+  size_t open;
+  {
+    std::lock_guard<std::mutex> l(mu_);
+    open = sessions_.size();
+  }
+  std::fprintf(stderr, "gvx-render: session opened on %s, %zu open\n", req->volume_id().c_str(), open);
+  std::fflush(stderr);
+  return grpc::Status::OK;
+}
+
+grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u) {
+  ViewRequest r;
+  grpc::Status st = ConvertView(u, s->vol->src->info(), opt_.limits, &r);
+  if (!st.ok()) return st;
+  if (s->oneshot) r.quality = pb::QUALITY_FULL;
+  VolumeRt* v = s->vol.get();
+  std::lock_guard<std::mutex> l(v->mu);
+  s->pending = std::move(r);  // latest wins: an older pending view is dropped here
+  s->has_pending = true;
+  {
+    std::lock_guard<std::mutex> ol(s->out_mu);
+    s->work_done = false;
+  }
+  v->cv.notify_all();
+  return grpc::Status::OK;
+}
+
+grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
+                                     grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream) {
+  grpc::Status a = CheckAuth(ctx);
+  if (!a.ok()) return a;
+  pb::ViewUpdate first;
+  if (!stream->Read(&first)) return grpc::Status::OK;
+  if (first.session_id().empty())
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                        "the first ViewUpdate of a stream must carry session_id");
+  std::shared_ptr<Session> s = FindSession(first.session_id());
+  if (!s || s->oneshot) return grpc::Status(grpc::StatusCode::NOT_FOUND, "unknown session");
+  bool expected = false;
+  if (!s->streaming.compare_exchange_strong(expected, true))
+    return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION,
+                        "the session already has an Interact stream");
+  {
+    std::lock_guard<std::mutex> l(s->out_mu);
+    s->has_error = false;
+    s->out.clear();
+  }
+  s->reader_done = false;
+  grpc::Status st = ApplyUpdate(s.get(), first);
+  if (!st.ok()) {
+    s->streaming = false;
+    return st;
+  }
+  std::thread reader([&] {
+    pb::ViewUpdate u;
+    while (stream->Read(&u)) {
+      if (!u.session_id().empty() && u.session_id() != s->id) {
+        s->Fail(grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                             "a stream drives one session; session_id changed"));
+        break;
+      }
+      grpc::Status e = ApplyUpdate(s.get(), u);
+      if (!e.ok()) {
+        s->Fail(e);
+        break;
+      }
+    }
+    s->reader_done = true;
+    s->Wake();
+  });
+  grpc::Status result = grpc::Status::OK;
+  uint64_t number = 0;
+  bool client_gone = false;
+  for (;;) {
+    OutFrame f;
+    {
+      std::unique_lock<std::mutex> l(s->out_mu);
+      s->out_cv.wait_for(l, std::chrono::milliseconds(100), [&] {
+        return !s->out.empty() || s->has_error || s->closed.load() ||
+               (s->reader_done.load() && s->work_done);
+      });
+      if (ctx->IsCancelled()) {
+        client_gone = true;
+        break;
+      }
+      if (s->has_error) {
+        result = s->error;
+        break;
+      }
+      if (s->out.empty()) {
+        if (s->closed) {
+          result = grpc::Status(grpc::StatusCode::CANCELLED, "session closed");
+          break;
+        }
+        if (s->reader_done && s->work_done) break;
+        continue;
+      }
+      f = std::move(s->out.front());
+      s->out.pop_front();
+    }
+    pb::Frame frame;
+    grpc::Status e = BuildFrame(f, ++number, pb::PIXEL_FORMAT_RGBA8, &frame);
+    if (!e.ok()) {
+      result = e;
+      break;
+    }
+    if (!stream->Write(frame)) {
+      client_gone = true;
+      break;
+    }
+  }
+  if (!s->reader_done) ctx->TryCancel();
+  reader.join();
+  s->streaming = false;
+  {
+    std::lock_guard<std::mutex> l(mu_);
+    s->last_active = Clock::now();
+  }
+  if (client_gone || ctx->IsCancelled()) FreeSession(s->id, "client gone");
+  return result;
+}
+
+grpc::Status RenderService::CloseSession(grpc::ServerContext* ctx,
+                                         const pb::CloseSessionRequest* req,
+                                         pb::CloseSessionResponse*) {
+  grpc::Status a = CheckAuth(ctx);
+  if (!a.ok()) return a;
+  FreeSession(req->session_id(), "CloseSession");
+  return grpc::Status::OK;
+}
+
+grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::RenderImageRequest* req,
+                                        pb::RenderImageResponse* resp) {
+  grpc::Status a = CheckAuth(ctx);
+  if (!a.ok()) return a;
+  if (req->encoding() == pb::IMAGE_ENCODING_JPEG)
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "RenderImage is lossless: PNG or RAW");
+  if (!pb::ImageEncoding_IsValid(req->encoding()) || !pb::PixelFormat_IsValid(req->pixel_format()))
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "unknown encoding or pixel format");
+  const pb::PixelFormat pf = req->pixel_format();
+  if (pf == pb::PIXEL_FORMAT_GRAY16 || pf == pb::PIXEL_FORMAT_GRAY_FLOAT32)
+    return grpc::Status(grpc::StatusCode::UNIMPLEMENTED,
+                        "GRAY16/GRAY_FLOAT32 need value output from the render core (not yet)");
+  const pb::ImageEncoding enc =
+      req->encoding() == pb::IMAGE_ENCODING_RAW ? pb::IMAGE_ENCODING_RAW : pb::IMAGE_ENCODING_PNG;
+  if (enc == pb::IMAGE_ENCODING_PNG && pf == pb::PIXEL_FORMAT_RGBA_FLOAT32)
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "RGBA_FLOAT32 needs RAW encoding");
+  std::shared_ptr<Session> s;
+  grpc::Status st = NewSession(req->volume_id(), true, &s);
+  if (!st.ok()) return st;
+  pb::ViewUpdate view = req->view();
+  view.set_encoding(enc);
+  st = ApplyUpdate(s.get(), view);
+  if (!st.ok()) {
+    FreeSession(s->id, "bad view");
+    return st;
+  }
+  auto deadline = std::chrono::system_clock::now() + std::chrono::seconds(300);
+  if (req->timeout_ms()) deadline = std::min(deadline, std::chrono::system_clock::now() +
+                                                           std::chrono::milliseconds(req->timeout_ms()));
+  deadline = std::min(deadline, ctx->deadline());
+  OutFrame best;
+  bool have = false, converged = false;
+  {
+    std::unique_lock<std::mutex> l(s->out_mu);
+    for (;;) {
+      while (!s->out.empty()) {
+        best = std::move(s->out.front());
+        s->out.pop_front();
+        have = true;
+        converged = best.converged;
+      }
+      if (converged || s->has_error || ctx->IsCancelled() ||
+          std::chrono::system_clock::now() >= deadline)
+        break;
+      s->out_cv.wait_for(l, std::chrono::milliseconds(50));
+    }
+    if (s->has_error) st = s->error;
+  }
+  FreeSession(s->id, "RenderImage done");
+  if (!st.ok()) return st;
+  if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+  if (!converged && (!req->timeout_ms() || !have))
+    return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, "refinement did not finish in time");
+  return BuildFrame(best, 1, pf, resp->mutable_frame());
+}
+
+void RenderService::ExpireIdle() {
+  std::vector<std::string> ids;
+  {
+    std::lock_guard<std::mutex> l(mu_);
+    const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
+    for (auto& kv : sessions_)
+      if (!kv.second->oneshot && !kv.second->streaming && kv.second->last_active < limit)
+        ids.push_back(kv.first);
+  }
+  for (auto& id : ids) FreeSession(id, "idle");
+}
+
+}  // namespace gvx

@@ -1,0 +1,85 @@
+// RenderService: gvx.render.v1.Render on top of the render core. One gvx::Renderer per volume,
+// shared by every session on that volume (so they share its brick cache), driven by that
+// volume's render thread; a fetch thread per volume runs the FetchBricks calls in the
+// background, one batch (one frame's miss list) at a time, and hands the decoded bricks back
+// to the render thread, which delivers them before its next frame. Rendering never waits on
+// the network.
+//
+// Per session (see docs/protocol.md, "Render service behaviour"):
+//   idle --ViewUpdate--> moving (JPEG; half resolution on the CPU device)
+//        --no update for settle_ms--> refining (full size, JPEG while misses remain)
+//        --a full-size frame with no misses--> converged PNG frame --> idle
+// A reader thread per Interact stream keeps only the newest ViewUpdate (latest wins); the
+// stream's handler thread encodes and writes frames (the newest unsent frame replaces an older
+// unsent one, a converged frame is never dropped).
+//
+// Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
+// RenderService::mu_ -> a volume's mu -> a session's out_mu.
+#pragma once
+
+#include <grpcpp/grpcpp.h>
+
+#include <map>
+#include <memory>
+#include <mutex>
+#include <string>
+
+#include "gvx/render/v1/render.grpc.pb.h"
+#include "server/core/renderer.h"
+#include "server/service/remote_brick_source.h"
+#include "server/service/view_convert.h"
+
+namespace gvx {
+
+struct RenderNodeOptions {
+  RendererOptions renderer;      // device and cache_gb (per volume)
+  uint32_t max_sessions = 16;    // sessions (and running RenderImage calls) per node
+  ViewLimits limits;
+  std::string token;             // bearer token clients must send ("" = none)
+  int settle_ms = 120;           // no update for this long: the view is still, refine
+  int session_idle_s = 600;      // sessions without a stream expire after this long
+  bool log_requests = false;
+};
+
+struct VolumeRt;
+struct Session;
+
+class RenderService final : public render::v1::Render::Service {
+ public:
+  RenderService(BrickStoreConnection* conn, RenderNodeOptions opt);
+  ~RenderService() override;
+
+  grpc::Status ListVolumes(grpc::ServerContext* ctx, const brickstore::v1::ListVolumesRequest* req,
+                           brickstore::v1::ListVolumesResponse* resp) override;
+  grpc::Status OpenSession(grpc::ServerContext* ctx, const render::v1::OpenSessionRequest* req,
+                           render::v1::OpenSessionResponse* resp) override;
+  grpc::Status Interact(grpc::ServerContext* ctx,
+                        grpc::ServerReaderWriter<render::v1::Frame, render::v1::ViewUpdate>* stream)
+      override;
+  grpc::Status CloseSession(grpc::ServerContext* ctx, const render::v1::CloseSessionRequest* req,
+                            render::v1::CloseSessionResponse* resp) override;
+  grpc::Status RenderImage(grpc::ServerContext* ctx, const render::v1::RenderImageRequest* req,
+                           render::v1::RenderImageResponse* resp) override;
+
+  // Frees sessions that have had no stream for session_idle_s. Called periodically by main.
+  void ExpireIdle();
+  // Stops every volume's threads (after the gRPC server has shut down).
+  void Shutdown();
+
+ private:
+  grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
+  grpc::Status GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out);
+  grpc::Status NewSession(const std::string& volume_id, bool oneshot, std::shared_ptr<Session>* out);
+  std::shared_ptr<Session> FindSession(const std::string& id);
+  void FreeSession(const std::string& id, const char* why);
+  grpc::Status ApplyUpdate(Session* s, const render::v1::ViewUpdate& u);
+
+  BrickStoreConnection* conn_;
+  RenderNodeOptions opt_;
+  std::mutex mu_;  // sessions_
+  std::map<std::string, std::shared_ptr<Session>> sessions_;
+  std::mutex vol_mu_;  // volumes_ (held while a volume is loaded)
+  std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
+};
+
+}  // namespace gvx

@@ -1,0 +1,239 @@
+// ViewUpdate conversion.
+#include "server/service/view_convert.h"
+
+#include <cmath>
+#include <string>
+
+#include "server/core/camera.h"
+#include "server/core/transfer_function.h"
+
+namespace gvx {
+namespace pb = gvx::render::v1;
+namespace {
+
+grpc::Status Bad(const std::string& m) { return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, m); }
+
+bool Finite(const pb::Vec3& v) {
+  return std::isfinite(v.x()) && std::isfinite(v.y()) && std::isfinite(v.z());
+}
+void Set(double d[3], const pb::Vec3& v) {
+  d[0] = v.x();
+  d[1] = v.y();
+  d[2] = v.z();
+}
+double Norm(const double v[3]) { return std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]); }
+double CrossNorm(const double a[3], const double b[3]) {
+  double c[3] = {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]};
+  return Norm(c);
+}
+
+// Patient point -> fraction of the volume box along each voxel axis.
+void ToFraction(const VolumeInfo& info, const double inv[16], const double p[3], double f[3]) {
+  for (int i = 0; i < 3; ++i) {
+    const double* m = inv + i * 4;
+    const double idx = m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3];
+    f[i] = (idx + 0.5) / double(info.dims[i]);
+  }
+}
+
+// Inverse of the affine patient matrix (rotation/scale part by cofactors).
+bool InverseAffine(const double* m, double* inv) {
+  const double a = m[0], b = m[1], c = m[2], d = m[4], e = m[5], f = m[6], g = m[8], h = m[9],
+               k = m[10];
+  const double det = a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g);
+  if (std::fabs(det) < 1e-300) return false;
+  double r[9] = {(e * k - f * h), -(b * k - c * h), (b * f - c * e),
+                 -(d * k - f * g), (a * k - c * g), -(a * f - c * d),
+                 (d * h - e * g), -(a * h - b * g), (a * e - b * d)};
+  for (double& x : r) x /= det;
+  for (int i = 0; i < 3; ++i) {
+    for (int j = 0; j < 3; ++j) inv[i * 4 + j] = r[i * 3 + j];
+    inv[i * 4 + 3] = -(r[i * 3] * m[3] + r[i * 3 + 1] * m[7] + r[i * 3 + 2] * m[11]);
+  }
+  inv[12] = inv[13] = inv[14] = 0;
+  inv[15] = 1;
+  return true;
+}
+
+}  // namespace
+
+std::string DefaultPreset(const VolumeInfo& info) {
+  return info.rescale_intercept != 0 || info.value_min < 0 ? "ct-bone" : "grayscale";
+}
+
+grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
+                         const ViewLimits& limits, ViewRequest* out) {
+  ViewRequest r;
+  ViewParams& v = r.view;
+  r.sequence = u.sequence();
+  // Size.
+  v.width = u.width() ? u.width() : 512;
+  v.height = u.height() ? u.height() : 512;
+  if (v.width > limits.max_side || v.height > limits.max_side ||
+      uint64_t(v.width) * v.height > limits.max_pixels)
+    return Bad("image size " + std::to_string(v.width) + "x" + std::to_string(v.height) +
+               " exceeds the node's limit (" + std::to_string(limits.max_pixels) + " pixels, " +
+               std::to_string(limits.max_side) + " per side)");
+  // Mode.
+  switch (u.mode()) {
+    case pb::RENDER_MODE_UNSPECIFIED:
+    case pb::RENDER_MODE_DVR: v.mode = RenderMode::kDvr; break;
+    case pb::RENDER_MODE_MIP: v.mode = RenderMode::kMip; break;
+    case pb::RENDER_MODE_MINIP: v.mode = RenderMode::kMinIp; break;
+    case pb::RENDER_MODE_ISO: v.mode = RenderMode::kIso; break;
+    case pb::RENDER_MODE_SLICE: v.mode = RenderMode::kSlice; break;
+    default: return Bad("unknown render mode");
+  }
+  // Units.
+  const double slope = info.rescale_slope, icpt = info.rescale_intercept;
+  auto to_modality = [&](double x) { return u.modality_units() ? x : x * slope + icpt; };
+  // Camera: projection first (NamedView's distance depends on it), then placement.
+  Camera& cam = v.camera;
+  if (u.has_camera()) {
+    const pb::Camera& c = u.camera();
+    if (!std::isfinite(c.fov_y_deg()) || c.fov_y_deg() < 0 || c.fov_y_deg() >= 170)
+      return Bad("camera.fov_y_deg must be in [0, 170)");
+    if (!std::isfinite(c.ortho_height_mm()) || c.ortho_height_mm() < 0)
+      return Bad("camera.ortho_height_mm must be >= 0");
+    if (c.fov_y_deg() > 0) {
+      cam.fov_deg = c.fov_y_deg();
+      cam.ortho = false;
+    } else {
+      cam.ortho = true;
+      cam.ortho_height = c.ortho_height_mm();
+    }
+  }
+  if (!u.named_view().empty() || !u.has_camera()) {
+    const std::string name = u.named_view().empty() ? "anterior" : u.named_view();
+    if (!NamedView(name, info, &cam)) return Bad("unknown named_view '" + name.substr(0, 32) + "'");
+  } else {
+    const pb::Camera& c = u.camera();
+    if (!Finite(c.eye()) || !Finite(c.center()) || !Finite(c.up()))
+      return Bad("camera vectors must be finite");
+    Set(cam.eye, c.eye());
+    Set(cam.center, c.center());
+    Set(cam.up, c.up());
+    double f[3] = {cam.center[0] - cam.eye[0], cam.center[1] - cam.eye[1],
+                   cam.center[2] - cam.eye[2]};
+    if (Norm(f) < 1e-9) return Bad("camera.eye equals camera.center");
+    if (Norm(cam.up) < 1e-9 || CrossNorm(f, cam.up) < 1e-9 * Norm(f) * Norm(cam.up))
+      return Bad("camera.up is zero or parallel to the view direction");
+  }
+  // Slice / slab.
+  if (u.has_slice()) {
+    const pb::Slice& s = u.slice();
+    if (!std::isfinite(s.slab_thickness_mm()) || s.slab_thickness_mm() < 0)
+      return Bad("slice.slab_thickness_mm must be >= 0");
+    v.slab_mm = s.slab_thickness_mm();
+    switch (s.slab_mode()) {
+      case pb::RENDER_MODE_UNSPECIFIED:
+      case pb::RENDER_MODE_MIP: v.slab_mode = SlabMode::kMip; break;
+      case pb::RENDER_MODE_MINIP: v.slab_mode = SlabMode::kMinIp; break;
+      case pb::RENDER_MODE_DVR: v.slab_mode = SlabMode::kAverage; break;
+      default: return Bad("slice.slab_mode must be MIP, MINIP or DVR (average)");
+    }
+    double n[3];
+    Set(n, s.normal());
+    if (Finite(s.normal()) && Norm(n) > 1e-9) {
+      // The plane through `origin`, seen along +normal from a distance that frames the volume.
+      if (!Finite(s.origin()) || !Finite(s.up())) return Bad("slice vectors must be finite");
+      double c[3], radius, up[3];
+      VolumeBounds(info, c, &radius);
+      const double dist = radius / std::sin(cam.fov_deg * M_PI / 360.0) * 1.05;
+      const double nl = Norm(n);
+      Set(up, s.up());
+      if (Norm(up) < 1e-9 || CrossNorm(n, up) < 1e-9 * nl * Norm(up))
+        return Bad("slice.up is zero or parallel to slice.normal");
+      for (int i = 0; i < 3; ++i) {
+        cam.center[i] = (i == 0 ? s.origin().x() : i == 1 ? s.origin().y() : s.origin().z());
+        cam.eye[i] = cam.center[i] - n[i] / nl * dist;
+        cam.up[i] = up[i];
+      }
+    }
+  }
+  // Transfer function.
+  const pb::TransferFunction& tf = u.transfer_function();
+  if (tf.points_size() > 0) {
+    if (tf.points_size() > 1024) return Bad("transfer_function: at most 1024 points");
+    v.tf.name = tf.preset().empty() ? "custom" : tf.preset().substr(0, 64);
+    double last = -INFINITY;
+    for (const pb::TransferPoint& p : tf.points()) {
+      const double val = to_modality(p.value());
+      if (!std::isfinite(val) || val < last) return Bad("transfer_function.points must be finite and sorted");
+      for (float c : {p.r(), p.g(), p.b(), p.a()})
+        if (!(c >= 0 && c <= 1)) return Bad("transfer_function colours and opacities must be in [0, 1]");
+      last = val;
+      v.tf.points.push_back(TfPoint{val, p.r(), p.g(), p.b(), p.a()});
+    }
+  } else {
+    const std::string name = tf.preset().empty() ? DefaultPreset(info) : tf.preset();
+    if (!GetPreset(name, info, &v.tf)) return Bad("unknown preset '" + name.substr(0, 32) + "'");
+  }
+  // Window.
+  if (u.has_window()) {
+    const double c = u.window().center(), w = u.window().width();
+    if (!std::isfinite(c) || !std::isfinite(w) || w < 0) return Bad("window must be finite with width >= 0");
+    if (w > 0) {
+      v.has_window = true;
+      v.window_center = to_modality(c);
+      v.window_width = u.modality_units() ? w : w * std::fabs(slope);
+    }
+  }
+  if (!std::isfinite(u.iso_value())) return Bad("iso_value must be finite");
+  v.iso_value = to_modality(u.iso_value());
+  // Level of detail, shading, depth.
+  if (u.lod_quality() != 0) {
+    if (!std::isfinite(u.lod_quality()) || u.lod_quality() < 0.01 || u.lod_quality() > 64)
+      return Bad("lod_quality must be in [0.01, 64]");
+    v.quality = u.lod_quality();
+  }
+  v.shading = !u.no_shading();
+  v.want_depth = u.want_depth();
+  // Clipping.
+  double inv[16];
+  if (u.has_clip_box()) {
+    if (!Finite(u.clip_box().min()) || !Finite(u.clip_box().max())) return Bad("clip_box must be finite");
+    if (!InverseAffine(info.patient_matrix, inv)) return Bad("volume matrix is singular");
+    double lo[3], hi[3];
+    Set(lo, u.clip_box().min());
+    Set(hi, u.clip_box().max());
+    for (int a = 0; a < 3; ++a) {
+      v.clip_lo[a] = 1e300;
+      v.clip_hi[a] = -1e300;
+    }
+    for (int c = 0; c < 8; ++c) {
+      double p[3] = {(c & 1) ? hi[0] : lo[0], (c & 2) ? hi[1] : lo[1], (c & 4) ? hi[2] : lo[2]}, f[3];
+      ToFraction(info, inv, p, f);
+      for (int a = 0; a < 3; ++a) {
+        v.clip_lo[a] = std::fmin(v.clip_lo[a], f[a]);
+        v.clip_hi[a] = std::fmax(v.clip_hi[a], f[a]);
+      }
+    }
+    for (int a = 0; a < 3; ++a) {
+      v.clip_lo[a] = std::fmax(0.0, v.clip_lo[a]);
+      v.clip_hi[a] = std::fmin(1.0, v.clip_hi[a]);
+    }
+  }
+  if (u.clip_planes_size() > 1) return Bad("this node supports one clip plane");
+  if (u.clip_planes_size() == 1) {
+    const pb::ClipPlane& cp = u.clip_planes(0);
+    double n[3];
+    Set(n, cp.normal());
+    if (!Finite(cp.normal()) || !std::isfinite(cp.offset_mm()) || Norm(n) < 1e-12)
+      return Bad("clip plane needs a finite non-zero normal");
+    v.clip_plane = true;
+    for (int i = 0; i < 3; ++i) v.clip_normal[i] = n[i];
+    v.clip_offset = -cp.offset_mm();  // keep n.p >= offset  <=>  n.p + (-offset) >= 0
+  }
+  // Delivery.
+  if (!pb::Quality_IsValid(u.quality())) return Bad("unknown quality");
+  r.quality = u.quality();
+  if (!pb::ImageEncoding_IsValid(u.encoding())) return Bad("unknown encoding");
+  r.encoding = u.encoding();
+  if (u.jpeg_quality() > 100) return Bad("jpeg_quality must be 1..100 (0: default)");
+  if (u.jpeg_quality()) r.jpeg_quality = int(u.jpeg_quality());
+  *out = std::move(r);
+  return grpc::Status::OK;
+}
+
+}  // namespace gvx
