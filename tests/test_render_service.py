@@ -1,0 +1,592 @@
+"""The render node end to end: real gvx-brickstore and gvx-render (--device cpu) processes on
+loopback ports, serving small phantom stores made by gvx-phantom + gvx-prefilter, driven by
+``gvx_client.render``. Converged frames are checked against images computed another way: the
+render core's double-precision brute-force reference (``gvx-snap --reference``, PSNR) and the
+same core run without any service (``gvx-snap --device cpu``, RMS within 1/255). Also: the
+JPEG-then-PNG sequence and reduced size while moving, latest wins, a brick store killed and
+restarted mid-stream, two sessions on two volumes at once, TLS + bearer token (accepted and
+refused), the start-up security policy, bad requests, limits and client disconnects. Every
+process is killed at the end of its test; every wait is bounded."""
+
+import datetime
+import ipaddress
+import os
+import re
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+from PIL import Image
+
+from conftest import ROOT, run, tool
+from gvx_client import render
+from gvx_client._proto import render_pb2 as pb
+
+TOKEN = "render-t0ken-0123456789abcdef"
+SIZE = (128, 128)
+
+
+class Proc:
+    """A server process whose stderr goes to a file; waits for its "listening ... port N"."""
+
+    def __init__(self, argv, log, expect_start=True):
+        self.log = Path(log)
+        self.logf = open(self.log, "ab")
+        self.proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=self.logf)
+        self.port = None
+        if not expect_start:
+            return
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            m = re.findall(r"listening on \S+ port (\d+)", self.stderr())
+            if m:
+                self.port = int(m[-1])
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        self.stop()
+        raise RuntimeError(f"{argv[0]} did not start:\n{self.stderr()}")
+
+    @property
+    def addr(self):
+        return f"127.0.0.1:{self.port}"
+
+    def stderr(self):
+        return self.log.read_text(errors="replace")
+
+    def wait(self, timeout=10):
+        return self.proc.wait(timeout=timeout)
+
+    def alive(self):
+        return self.proc.poll() is None
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        if not self.logf.closed:
+            self.logf.close()
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def procs(tmp_path):
+    started = []
+
+    def brickstore(root, port=0, *args):
+        p = Proc([tool("gvx-brickstore"), "--root", root, "--listen", f"127.0.0.1:{port}", *args],
+                 tmp_path / f"bs-{len(started)}.log")
+        started.append(p)
+        return p
+
+    def node(bs_addr, *args, expect_start=True):
+        argv = [tool("gvx-render"), "--brickstore", bs_addr, "--device", "cpu"]
+        if not any(str(a) == "--listen" for a in args):
+            argv += ["--listen", "127.0.0.1:0"]
+        p = Proc(argv + list(args), tmp_path / f"rn-{len(started)}.log", expect_start=expect_start)
+        started.append(p)
+        return p
+
+    yield brickstore, node
+    for p in started:
+        p.stop()
+
+
+def make_store(work, name, dims=(64, 64, 64), codec="zstd", brick=16, seed=1):
+    raw = work / f"{name}.raw"
+    run([tool("gvx-phantom"), "--dims", ",".join(map(str, dims)), "--seed", seed, "--quiet", "-o", raw])
+    out = work / f"{name}.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, "--codec", codec, "--quiet"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    work = tmp_path_factory.mktemp("render")
+    root = work / "root"
+    root.mkdir()
+    for name, dims, codec, seed in [("ct_a", (64, 64, 64), "zstd", 1),
+                                    ("ct_b", (64, 48, 40), "lz4", 2),
+                                    ("ct_c", (64, 64, 64), "none", 3)]:
+        shutil.copy(make_store(work, name, dims, codec, seed=seed), root / f"{name}.gvx")
+    return root
+
+
+def snap(stores, vid, out, *args):
+    """gvx-snap of the same store: the render core without any service."""
+    run([tool("gvx-snap"), stores / f"{vid}.gvx", "-o", out, *args])
+    return np.asarray(Image.open(out).convert("RGB")).astype(np.float64)
+
+
+def rgb(a):
+    return np.asarray(a)[:, :, :3].astype(np.float64)
+
+
+def rms(a, b):
+    return float(np.sqrt(np.mean((a - b) ** 2)))
+
+
+def psnr(a, b):
+    mse = np.mean((a - b) ** 2)
+    return float("inf") if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
+
+
+def stream_until_converged(session, timeout=30):
+    frames = []
+    deadline = time.monotonic() + timeout
+    for f in session.frames(timeout=timeout):
+        frames.append(f)
+        if f.converged or time.monotonic() > deadline:
+            break
+    assert frames and frames[-1].converged, "no converged frame"
+    return frames
+
+
+@pytest.fixture
+def node(stores, procs):
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    yield bs, rn, rc
+    rc.close()
+
+
+def test_list_volumes(node, stores):
+    bs, rn, rc = node
+    assert [v.volume_id for v in rc.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+    assert rc.health() == "SERVING"
+    assert rc.health("gvx.render.v1.Render") == "SERVING"
+
+
+def test_stream_converges_and_matches_core(node, stores, tmp_path):
+    bs, rn, rc = node
+    with rc.open_session("ct_a") as s:
+        assert s.info.volume.volume_id == "ct_a" and list(s.info.volume.dims) == [64, 64, 64]
+        assert "ct-bone" in s.info.presets and len(s.info.patient_matrix) == 16
+        seq = s.set_view(size=SIZE, view="anterior", quality=2.0)
+        frames = stream_until_converged(s)
+    last = frames[-1]
+    # JPEG at half size while moving (CPU node), then exactly one lossless PNG at full size.
+    assert frames[0].encoding == pb.IMAGE_ENCODING_JPEG and not frames[0].converged
+    assert frames[0].rgba.shape[:2] == (SIZE[1] // 2, SIZE[0] // 2)
+    assert frames[0].view_size == SIZE
+    assert last.encoding == pb.IMAGE_ENCODING_PNG and last.rgba.shape == (SIZE[1], SIZE[0], 4)
+    assert sum(f.converged for f in frames) == 1
+    assert all(f.sequence == seq for f in frames)
+    assert [f.number for f in frames] == sorted({f.number for f in frames})
+    assert last.stats.misses == 0 and last.stats.brickstore_connected
+    assert 0 < last.stats.cache_fill <= 1
+    assert sum(f.stats.bytes_fetched for f in frames) > 0  # cold cache: bricks came over gRPC
+    core = snap(stores, "ct_a", tmp_path / "core.png", "--size", "128x128", "--device", "cpu",
+                "--quality", "2")
+    assert rms(rgb(last.rgba), core) <= 1.0
+    ref = snap(stores, "ct_a", tmp_path / "ref.png", "--size", "128x128", "--reference")
+    assert psnr(rgb(last.rgba), ref) >= 40.0
+    assert core.mean() > 5  # not an empty picture
+
+
+SNAP_CASES = [
+    ["--view", "anterior"],
+    ["--view", "left", "--mode", "mip", "--window", "800", "--level", "200"],
+    ["--view", "superior", "--mode", "iso", "--iso", "200", "--ortho"],
+    ["--view", "posterior", "--preset", "ct-soft-tissue", "--quality", "2"],
+    ["--mode", "slice", "--slab", "6", "--slab-mode", "avg", "--view", "right"],
+    ["--camera", "CAM", "--mode", "mip"],
+    ["--camera", "CAM", "--ortho", "--preset", "ct-vessels", "--window", "400", "--level", "40"],
+    ["--mode", "slice", "--slab", "4", "--slab-mode", "minip", "--window", "2000", "--level", "0"],
+]
+
+
+def oblique_camera(path):
+    """An oblique camera 400 mm from the store's centre (EYE,CENTER,UP as gvx-snap wants)."""
+    from gvx_client.store import Store
+
+    st = Store(str(path))
+    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
+    c = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
+    eye = c + 400 * np.array([0.6, -0.7, 0.38]) / np.linalg.norm([0.6, -0.7, 0.38])
+    return ",".join(f"{v:.6f}" for v in [*eye, *c, 0, 0, 1])
+
+
+@pytest.mark.parametrize("opts", SNAP_CASES, ids=lambda o: "_".join(x.strip("-") for x in o)[:40])
+def test_snap_cli_equals_gvx_snap(node, stores, tmp_path, opts):
+    bs, rn, rc = node
+    size = ["--size", "96x80"]
+    opts = [oblique_camera(stores / "ct_b.gvx") if o == "CAM" else o for o in opts]
+    out = tmp_path / "svc.png"
+    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                        "--volume", "ct_b", "-o", out, *size, *opts],
+                       capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    assert r.returncode == 0, r.stderr
+    got = np.asarray(Image.open(out).convert("RGB")).astype(np.float64)
+    want = snap(stores, "ct_b", tmp_path / "core.png", *size, "--device", "cpu", *opts)
+    assert got.shape == want.shape == (80, 96, 3)
+    assert rms(got, want) <= 1.0, opts
+    assert want.std() > 0
+
+
+def test_render_image_depth(node, stores, tmp_path):
+    bs, rn, rc = node
+    f = rc.render_image_frame("ct_c", size=(64, 64), view="left", mode="iso", iso=200, depth=True)
+    assert f.converged and f.depth.shape == (64, 64) and f.rgba.shape == (64, 64, 4)
+    run([tool("gvx-snap"), stores / "ct_c.gvx", "-o", tmp_path / "d.png", "--size", "64x64",
+         "--view", "left", "--mode", "iso", "--iso", "200", "--device", "cpu",
+         "--depth", tmp_path / "d.raw"])
+    want = np.fromfile(tmp_path / "d.raw", "<f4").reshape(64, 64)
+    hit = np.isfinite(want)
+    assert hit.any() and np.ptp(want[hit]) > 1.0  # a surface, not a constant
+    np.testing.assert_array_equal(np.isfinite(f.depth), hit)
+    np.testing.assert_allclose(f.depth[hit], want[hit], rtol=1e-5, atol=1e-3)
+    # RAW RGBA8 is the PNG's pixels.
+    raw = rc.render_image_frame("ct_c", size=(64, 64), view="left", mode="iso", iso=200,
+                                encoding=pb.IMAGE_ENCODING_RAW)
+    assert raw.encoding == pb.IMAGE_ENCODING_RAW
+    np.testing.assert_array_equal(raw.rgba, f.rgba)
+
+
+def test_latest_wins(node, stores):
+    bs, rn, rc = node
+    with rc.open_session("ct_a") as s:
+        n = 40
+        for i in range(n):  # far faster than the CPU node renders
+            seq = s.set_view(size=(192, 192), camera=[400 * np.cos(i / 6), 400 * np.sin(i / 6), 50,
+                                                      0, 0, 0, 0, 0, 1])
+        s.end_stream()
+        frames = list(s.frames(timeout=30))
+    answered = {f.sequence for f in frames}
+    assert frames[-1].converged and frames[-1].sequence == seq
+    assert sum(f.converged for f in frames) == 1  # superseded views never converge
+    assert len(answered) < n / 2, f"stale views were queued: {sorted(answered)}"
+
+
+def test_two_sessions_two_volumes(node, stores, tmp_path):
+    bs, rn, rc = node
+    results = {}
+
+    def drive(vid, view):
+        with rc.open_session(vid) as s:
+            s.set_view(size=SIZE, view=view)
+            results[vid] = stream_until_converged(s)[-1]
+
+    ts = [threading.Thread(target=drive, args=a) for a in (("ct_a", "left"), ("ct_c", "posterior"))]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(timeout=60)
+    assert set(results) == {"ct_a", "ct_c"}
+    for vid, view in (("ct_a", "left"), ("ct_c", "posterior")):
+        want = snap(stores, vid, tmp_path / f"{vid}.png", "--size", "128x128", "--view", view,
+                    "--device", "cpu")
+        assert rms(rgb(results[vid].rgba), want) <= 1.0
+
+
+def test_brickstore_killed_and_restarted(stores, procs, tmp_path):
+    brickstore, node = procs
+    port = free_port()
+    bs = brickstore(stores, port)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    s = rc.open_session("ct_a")
+    # A small view converges with coarse levels only...
+    s.set_view(size=(32, 32), view="anterior")
+    stream_until_converged(s)
+    bs.kill()
+    # ...then a large one needs level 0, which is not cached: frames keep coming from the
+    # cache, coarser, and say the brick store is gone.
+    seq = s.set_view(size=(160, 160), view="anterior", quality=2.0)
+    down = []
+    t0 = time.monotonic()
+    frames = s.frames(timeout=15)
+    for f in frames:
+        assert not f.converged, "converged without the brick store"
+        if f.sequence == seq and not f.stats.brickstore_connected:
+            down.append(f)
+        if len(down) >= 3 and time.monotonic() - t0 > 1.0:
+            break
+    assert rn.alive()
+    bs2 = brickstore(stores, port)
+    assert bs2.port == port
+    back = []
+    for f in frames:
+        back.append(f)
+        if f.converged:
+            break
+    assert back[-1].converged and back[-1].stats.brickstore_connected
+    assert sum(f.stats.bytes_fetched for f in back) > 0
+    want = snap(stores, "ct_a", tmp_path / "w.png", "--size", "160x160", "--device", "cpu",
+                "--quality", "2")
+    assert rms(rgb(back[-1].rgba), want) <= 1.0
+    s.close()
+    rc.close()
+    assert "brick store unreachable" in rn.stderr() and "brick store connected" in rn.stderr()
+
+
+def test_disconnect_frees_session_and_limits(stores, procs):
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "2", "--max-pixels", "40000")
+    rc = render.connect(rn.addr, timeout=20)
+    a = rc.open_session("ct_a")
+    b = rc.open_session("ct_b")
+    with pytest.raises(grpc.RpcError) as e:
+        rc.open_session("ct_c")
+    assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    # RenderImage counts against the limit too.
+    with pytest.raises(grpc.RpcError) as e:
+        rc.render_image("ct_a", size=(32, 32))
+    assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    # A client that goes away frees its session.
+    a.set_view(size=(64, 64))
+    next(iter(a.frames(timeout=20)))
+    a.cancel()
+    deadline = time.monotonic() + 10
+    c = None
+    while time.monotonic() < deadline:
+        try:
+            c = rc.open_session("ct_c")
+            break
+        except grpc.RpcError as err:
+            assert err.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            time.sleep(0.1)
+    assert c is not None, "the disconnected client's session was not freed"
+    # Its id is gone.
+    ghost = render.Session(rc, pb.OpenSessionResponse(session_id=a.session_id))
+    ghost.set_view(size=(32, 32))
+    with pytest.raises(grpc.RpcError) as e:
+        list(ghost.frames(timeout=10))
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND
+    # Image size limit (40000 pixels): refused with a status, the session stays usable.
+    b.set_view(size=(400, 400))
+    with pytest.raises(grpc.RpcError) as e:
+        list(b.frames(timeout=10))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "exceeds" in e.value.details()
+    b2 = render.Session(rc, pb.OpenSessionResponse(session_id=b.session_id))
+    b2.set_view(size=(100, 100))
+    b2.end_stream()
+    assert list(b2.frames(timeout=20))[-1].converged
+    for s in (b, c):
+        s.close()
+    rc.close()
+    assert rn.alive()
+
+
+def test_bad_requests(node, stores):
+    bs, rn, rc = node
+    for vid in ("nope", "../ct_a", ""):
+        with pytest.raises(grpc.RpcError) as e:
+            rc.open_session(vid)
+        assert e.value.code() in (grpc.StatusCode.NOT_FOUND, grpc.StatusCode.INVALID_ARGUMENT)
+        with pytest.raises(grpc.RpcError) as e:
+            rc.render_image(vid, size=(32, 32))
+        assert e.value.code() in (grpc.StatusCode.NOT_FOUND, grpc.StatusCode.INVALID_ARGUMENT)
+    # Interact: unknown session, missing session id.
+    for sid in ("0123456789abcdef0123456789abcdef", ""):
+        ghost = render.Session(rc, pb.OpenSessionResponse(session_id=sid))
+        ghost.send_raw(pb.ViewUpdate(session_id=sid, width=32, height=32))
+        with pytest.raises(grpc.RpcError) as e:
+            list(ghost.frames(timeout=10))
+        assert e.value.code() in (grpc.StatusCode.NOT_FOUND, grpc.StatusCode.INVALID_ARGUMENT)
+    # Malformed views, each on a fresh stream of one session.
+    s = rc.open_session("ct_a")
+    bad = [
+        pb.ViewUpdate(width=100000, height=100000),
+        pb.ViewUpdate(width=32, height=32, mode=77),
+        pb.ViewUpdate(width=32, height=32, named_view="sideways"),
+        pb.ViewUpdate(width=32, height=32, transfer_function=pb.TransferFunction(preset="nope")),
+        pb.ViewUpdate(width=32, height=32, camera=pb.Camera(fov_y_deg=30)),  # eye == center
+        pb.ViewUpdate(width=32, height=32, window=pb.WindowLevel(center=0, width=-5)),
+        pb.ViewUpdate(width=32, height=32, jpeg_quality=1000),
+        pb.ViewUpdate(width=32, height=32, transfer_function=pb.TransferFunction(
+            points=[pb.TransferPoint(value=5, a=0.5), pb.TransferPoint(value=1, a=0.5)])),
+    ]
+    for u in bad:
+        st = render.Session(rc, s.info)
+        u.session_id = s.session_id
+        st.send_raw(u)
+        with pytest.raises(grpc.RpcError) as e:
+            list(st.frames(timeout=10))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, u
+    # RenderImage: JPEG refused, a too-large image refused, unimplemented formats say so.
+    with pytest.raises(grpc.RpcError) as e:
+        rc.render_image("ct_a", size=(32, 32), encoding=pb.IMAGE_ENCODING_JPEG)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as e:
+        rc.render_image("ct_a", size=(8192, 8192))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(grpc.RpcError) as e:
+        rc.render_image("ct_a", size=(32, 32), pixel_format=pb.PIXEL_FORMAT_GRAY16)
+    assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED
+    # Garbage bytes instead of a message.
+    for method in ("OpenSession", "RenderImage", "CloseSession"):
+        call = rc.channel.unary_unary(f"/gvx.render.v1.Render/{method}",
+                                      request_serializer=lambda b: b,
+                                      response_deserializer=lambda b: b)
+        with pytest.raises(grpc.RpcError) as e:
+            call(b"\xff\xff\xff\xff\x0f garbage \x00\x01", timeout=10)
+        assert e.value.code() != grpc.StatusCode.OK
+    stream = rc.channel.stream_stream("/gvx.render.v1.Render/Interact",
+                                      request_serializer=lambda b: b,
+                                      response_deserializer=lambda b: b)
+    # gRPC C++'s sync stream reports an unparsable message as the end of the stream: the node
+    # sends nothing and ends the call (or fails it); it never renders garbage.
+    try:
+        assert list(stream(iter([b"\x0a\xff\xff\xff\xff\xff"]), timeout=10)) == []
+    except grpc.RpcError as err:
+        assert err.code() != grpc.StatusCode.OK
+    # CloseSession is idempotent; the node survived all of it.
+    rc.stub.CloseSession(pb.CloseSessionRequest(session_id=s.session_id), timeout=10)
+    rc.stub.CloseSession(pb.CloseSessionRequest(session_id=s.session_id), timeout=10)
+    assert rn.alive()
+    rgba, _ = rc.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+
+
+def self_signed(tmp_path):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name).issuer_name(name).public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.SubjectAlternativeName(
+            [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .sign(key, hashes.SHA256())
+    )
+    cert_f, key_f = tmp_path / "cert.pem", tmp_path / "key.pem"
+    cert_f.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    key_f.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                        serialization.PrivateFormat.PKCS8,
+                                        serialization.NoEncryption()))
+    return cert_f, key_f
+
+
+@pytest.mark.parametrize("args", [
+    ["--listen", "0.0.0.0:0"],
+    ["--listen", "[::]:0"],
+    ["--require-auth"],
+    ["--require-auth", "--token-file", "TOKEN"],
+    ["--listen", "0.0.0.0:0", "--tls-cert", "CERT", "--tls-key", "KEY"],
+])
+def test_refuses_insecure_exposure(stores, procs, tmp_path, args):
+    brickstore, node = procs
+    tok = tmp_path / "token"
+    tok.write_text(TOKEN + "\n")
+    cert, key = self_signed(tmp_path)
+    args = [{"TOKEN": str(tok), "CERT": str(cert), "KEY": str(key)}.get(a, a) for a in args]
+    rn = node("127.0.0.1:1", *args, expect_start=False)
+    assert rn.wait(timeout=10) == 2
+    err = rn.stderr()
+    assert "refusing" in err and "TLS" in err and TOKEN not in err
+
+
+def test_tls_and_token(stores, procs, tmp_path):
+    brickstore, node = procs
+    bs = brickstore(stores)
+    cert, key = self_signed(tmp_path)
+    tok = tmp_path / "token"
+    tok.write_text(TOKEN + "\n")
+    rn = node(bs.addr, "--require-auth", "--tls-cert", cert, "--tls-key", key, "--token-file", tok,
+              "--log-requests")
+    assert "TLS" in rn.stderr() and "bearer token required" in rn.stderr()
+    for token in (None, "wrong-token-0123456789", TOKEN[:-1], TOKEN + "x"):
+        c = render.connect(rn.addr, token=token, tls_ca=str(cert), timeout=10)
+        for call in (c.list_volumes, lambda: c.open_session("ct_a"),
+                     lambda: c.render_image("ct_a", size=(32, 32))):
+            with pytest.raises(grpc.RpcError) as e:
+                call()
+            assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        ghost = render.Session(c, pb.OpenSessionResponse(session_id="x"))
+        ghost.set_view(size=(32, 32))
+        with pytest.raises(grpc.RpcError) as e:
+            list(ghost.frames(timeout=10))
+        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        c.close()
+    c = render.connect(rn.addr, token=TOKEN, tls_ca=str(cert), timeout=30)
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+    with c.open_session("ct_b") as s:
+        s.set_view(size=(64, 64))
+        assert stream_until_converged(s)[-1].rgba.shape == (64, 64, 4)
+    rgba, _ = c.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+    c.close()
+    # A plaintext client cannot talk to the TLS port.
+    p = render.connect(rn.addr, token=TOKEN, timeout=3)
+    with pytest.raises(grpc.RpcError) as e:
+        p.list_volumes()
+    assert e.value.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+    p.close()
+    rn.stop()
+    log = rn.stderr()
+    assert "session opened on ct_b" in log
+    assert TOKEN not in log and TOKEN[:12] not in log
+
+
+def test_insecure_flag_is_explicit(stores, procs):
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--require-auth", "--insecure")
+    assert "WARNING: --insecure" in rn.stderr()
+    c = render.connect(rn.addr, timeout=10)
+    assert len(c.list_volumes()) == 3
+    c.close()
+
+
+def test_brickstore_down_at_start(stores, procs):
+    brickstore, node = procs
+    port = free_port()
+    rn = node(f"127.0.0.1:{port}")
+    assert "unreachable" in rn.stderr()
+    c = render.connect(rn.addr, timeout=10)
+    with pytest.raises(grpc.RpcError) as e:
+        c.open_session("ct_a")
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+    with pytest.raises(grpc.RpcError) as e:
+        c.list_volumes()
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+    brickstore(stores, port)
+    deadline = time.monotonic() + 15
+    while True:
+        try:
+            vols = c.list_volumes()
+            break
+        except grpc.RpcError:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+    assert len(vols) == 3
+    rgba, _ = c.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+    c.close()
