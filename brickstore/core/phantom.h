@@ -37,6 +37,7 @@ class PhantomSource : public SlabSource {
   explicit PhantomSource(const PhantomOptions& opt);
   const VolumeInfo& info() const override { return info_; }
   Status ReadSlices(uint32_t z0, uint32_t count, void* dst) override;
+  bool ReadAheadSafe() const override { return true; }
 
   // Hounsfield units of one row (fixed y, z) into hu[0..dims[0]).
   void RowHU(uint32_t y, uint32_t z, float* hu) const;

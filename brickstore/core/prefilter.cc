@@ -356,9 +356,10 @@ template <typename T>
 class SliceReader {
  public:
   SliceReader(SlabSource& src, uint32_t ahead) : src_(src), ahead_(ahead) {
-    thread_ = std::thread([this] { Loop(); });
+    if (src.ReadAheadSafe()) thread_ = std::thread([this] { Loop(); });
   }
   ~SliceReader() {
+    if (!thread_.joinable()) return;
     {
       std::lock_guard<std::mutex> lock(mu_);
       stop_ = true;
@@ -368,6 +369,16 @@ class SliceReader {
   }
   // The next slice in z order, or null with *err set when reading failed.
   std::shared_ptr<Plane<T>> Next(Status* err) {
+    if (!thread_.joinable()) {  // a source that must be read on this thread
+      const VolumeInfo& info = src_.info();
+      auto slice = std::make_shared<Plane<T>>(size_t(info.dims[0]) * info.dims[1]);
+      Status s = src_.ReadSlices(next_z_++, 1, slice->data());
+      if (!s.ok()) {
+        *err = s;
+        return nullptr;
+      }
+      return slice;
+    }
     std::unique_lock<std::mutex> lock(mu_);
     cv_.wait(lock, [&] { return !queue_.empty() || !err_.ok(); });
     if (queue_.empty()) {
@@ -410,6 +421,7 @@ class SliceReader {
   std::deque<std::shared_ptr<Plane<T>>> queue_;
   Status err_;
   bool stop_ = false;
+  uint32_t next_z_ = 0;
   std::thread thread_;
 };
 

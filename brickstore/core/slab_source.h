@@ -25,6 +25,10 @@ class SlabSource {
   // Extra metadata key/value strings for the store's JSON (never patient identifiers unless
   // the user asked for them with --keep-phi).
   virtual std::vector<std::pair<std::string, std::string>> ExtraMetadata() const { return {}; }
+  // True if ReadSlices may be called from a thread other than the one that opened the source
+  // (the pre-filter then reads ahead on a thread of its own). Library-backed readers (VTK)
+  // keep the default.
+  virtual bool ReadAheadSafe() const { return false; }
 };
 
 // A raw file of dims[0]*dims[1]*dims[2] voxels, x fastest, starting at `header_bytes`.
@@ -36,6 +40,7 @@ class RawSlabSource : public SlabSource {
   ~RawSlabSource() override;
   const VolumeInfo& info() const override { return info_; }
   Status ReadSlices(uint32_t z0, uint32_t count, void* dst) override;
+  bool ReadAheadSafe() const override { return true; }
 
  private:
   RawSlabSource() = default;

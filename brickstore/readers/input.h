@@ -15,6 +15,7 @@ namespace gvx {
 struct InputOptions {
   bool keep_phi = false;  // keep patient name/ID in the store's metadata
   std::string vdb_grid;   // OpenVDB: grid name (default: the first float grid)
+  std::string dicom_series;  // DICOM: SeriesNumber to take when a folder holds several
 };
 
 Status OpenInput(const std::string& path, const InputOptions& opt,

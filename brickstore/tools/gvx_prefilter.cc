@@ -1,5 +1,6 @@
 // gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd] [--level L]
-//                [--memory-gb X] [--threads N] [--keep-phi] [--vdb-grid NAME] [--quiet]
+//                [--memory-gb X] [--threads N] [--keep-phi] [--vdb-grid NAME]
+//                [--series NUMBER] [--quiet]
 // Pre-filters a scan into a brick store. Exit 0 on success; 1 on bad input (message names the
 // file and the problem, nothing is left behind); 2 on bad usage.
 #include <cstdio>
@@ -18,7 +19,7 @@ int Usage() {
   std::fprintf(stderr,
                "usage: gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd]\n"
                "         [--level L] [--memory-gb X] [--threads N] [--keep-phi]\n"
-               "         [--vdb-grid NAME] [--quiet]\n"
+               "         [--vdb-grid NAME] [--series NUMBER] [--quiet]\n"
                "INPUT: a raw file with INPUT.json, .nii/.nii.gz, .nrrd/.nhdr, .mha/.mhd,\n"
                "       .vdb, or a DICOM folder\n");
   return 2;
@@ -54,6 +55,7 @@ int main(int argc, char** argv) {
     else if (a == "--threads") threads = std::atoi(next());
     else if (a == "--keep-phi") in_opt.keep_phi = true;
     else if (a == "--vdb-grid") in_opt.vdb_grid = next();
+    else if (a == "--series") in_opt.dicom_series = next();
     else if (a == "--quiet" || a == "-q") opt.progress = false;
     else if (a == "-h" || a == "--help") { Usage(); return 0; }
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-prefilter: unknown option %s\n", a.c_str()); return Usage(); }

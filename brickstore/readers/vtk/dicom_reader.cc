@@ -3,8 +3,7 @@
 // INPUT is a folder, or one file of the wanted series (its folder is scanned and the series that
 // holds the file is taken). vtkDICOMDirectory groups the files into series; with several series
 // and no choice, the error lists them by number, modality, description and image count (never
-// UIDs or patient data). The environment variable GVX_DICOM_SERIES=<SeriesNumber> also selects
-// one (until gvx-prefilter grows a --series flag).
+// UIDs or patient data). gvx-prefilter --series <SeriesNumber> selects one (InputOptions).
 //
 // Geometry: every image (file, frame) gives ImagePositionPatient / ImageOrientationPatient (per
 // frame for enhanced multi-frame files, through the functional groups). Images are sorted by
@@ -227,7 +226,7 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     return Status::Error(path + ": no DICOM images found" +
                          (dcatch->failed() ? " (" + dcatch->errors + ")" : std::string()));
   int pick = -1;
-  const char* env = std::getenv("GVX_DICOM_SERIES");
+  const char* series = opt.dicom_series.c_str();
   if (!chosen.empty()) {
     for (int s = 0; s < nseries && pick < 0; ++s) {
       vtkStringArray* f = dir->GetFileNamesForSeries(s);
@@ -235,13 +234,13 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
         if (Real(f->GetValue(i)) == chosen) { pick = s; break; }
     }
     if (pick < 0) return Status::Error(path + ": not a readable DICOM image");
-  } else if (env && *env) {
+  } else if (*series) {
     for (int s = 0; s < nseries; ++s) {
       vtkDICOMMetaData* md = dir->GetMetaDataForSeries(s);
       std::string num = md ? Str(md->Get(DC::SeriesNumber)) : "";
-      if (num == env) {
+      if (num == series) {
         if (pick >= 0)
-          return Status::Error(folder + ": GVX_DICOM_SERIES=" + env +
+          return Status::Error(folder + ": --series " + series +
                                " matches several series; pass one file of the series instead");
         pick = s;
       }

@@ -227,6 +227,9 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
   // .nii.gz: gzip streams cannot seek backwards cheaply, so the whole image is decoded once at
   // open (not out-of-core); truncation then shows up as a read error before anything is written.
   s.flip_z = reader->GetQFac() < 0;
+  // VTK 9.1's NIfTI reader returns wrong voxels for sub-extents when it flips slices (qfac = -1):
+  // such files are decoded whole at open (not out-of-core).
+  if (s.flip_z) s.read_whole = true;
   double a[16];
   NiftiAffine(h, a);
   for (int c = 0; c < 4; ++c) {
@@ -415,8 +418,10 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
       return Status::Error(path + ": unsupported: multi-file MetaImage data");
     }
   }
-  // Compressed MetaImage data is one zlib stream: decoded whole at open (not out-of-core).
-  s.read_whole = compressed;
+  // Compressed MetaImage data is one zlib stream, and VTK 9.1's MetaImage reader crashes on
+  // repeated sub-extent updates: MetaImage is decoded whole at open (not out-of-core).
+  s.read_whole = true;
+  (void)compressed;
   auto reader = vtkSmartPointer<vtkMetaImageReader>::New();
   reader->SetFileName(path.c_str());
   GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
