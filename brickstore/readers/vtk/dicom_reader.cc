@@ -226,7 +226,7 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     return Status::Error(path + ": no DICOM images found" +
                          (dcatch->failed() ? " (" + dcatch->errors + ")" : std::string()));
   int pick = -1;
-  const char* series = opt.dicom_series.c_str();
+  const char* wanted = opt.dicom_series.c_str();
   if (!chosen.empty()) {
     for (int s = 0; s < nseries && pick < 0; ++s) {
       vtkStringArray* f = dir->GetFileNamesForSeries(s);
@@ -234,18 +234,18 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
         if (Real(f->GetValue(i)) == chosen) { pick = s; break; }
     }
     if (pick < 0) return Status::Error(path + ": not a readable DICOM image");
-  } else if (*series) {
+  } else if (*wanted) {
     for (int s = 0; s < nseries; ++s) {
       vtkDICOMMetaData* md = dir->GetMetaDataForSeries(s);
       std::string num = md ? Str(md->Get(DC::SeriesNumber)) : "";
-      if (num == series) {
+      if (num == wanted) {
         if (pick >= 0)
-          return Status::Error(folder + ": --series " + series +
+          return Status::Error(folder + ": --series " + wanted +
                                " matches several series; pass one file of the series instead");
         pick = s;
       }
     }
-    if (pick < 0) return Status::Error(folder + ": no series with number " + env);
+    if (pick < 0) return Status::Error(folder + ": no series with number " + wanted);
   } else if (nseries == 1) {
     pick = 0;
   } else {
