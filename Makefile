@@ -64,3 +64,7 @@ format:
 
 clean:
 	rm -rf $(BUILD)
+
+.PHONY: bench-render
+bench-render: build venv
+	GVX_BUILD=$(abspath $(BUILD)) $(PY) bench/render_service_bench.py

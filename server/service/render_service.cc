@@ -3,6 +3,7 @@
 #include "server/service/render_service.h"
 
 #include <algorithm>
+#include <cmath>
 #include <atomic>
 #include <chrono>
 #include <condition_variable>
@@ -120,6 +121,8 @@ struct VolumeRt {
   std::vector<uint8_t> res_buf;
   std::vector<bool> res_ok;
   uint32_t resident = 0;
+  // CPU device: milliseconds per pixel of recent moving frames, to pick the reduction.
+  double ms_per_px = 0;
   std::thread render_thread, fetch_thread;
 
   void Start() {
@@ -176,7 +179,9 @@ struct VolumeRt {
   bool Due(Session* s, Clock::time_point now, Clock::time_point* wake) {
     if (s->has_pending) return true;
     if (s->phase == Phase::kMoving) {
-      const auto settle = s->last_update + std::chrono::milliseconds(settle_ms);
+      // Still for settle_ms after the update was taken and after its frame went out (a client
+      // answering each frame with the next update never waits behind a full-size frame).
+      const auto settle = std::max(s->last_update, s->last_render) + std::chrono::milliseconds(settle_ms);
       if (now >= settle || s->new_data) return true;
       *wake = std::min(*wake, settle);
       return false;
@@ -238,7 +243,7 @@ struct VolumeRt {
         s->phase = (s->oneshot || s->cur.quality == pb::QUALITY_FULL) ? Phase::kRefining
                                                                       : Phase::kMoving;
       } else if (s->phase == Phase::kMoving && s->cur.quality != pb::QUALITY_INTERACTIVE &&
-                 now >= s->last_update + std::chrono::milliseconds(settle_ms)) {
+                 now >= std::max(s->last_update, s->last_render) + std::chrono::milliseconds(settle_ms)) {
         s->phase = Phase::kRefining;
         fresh = true;
       }
@@ -246,8 +251,17 @@ struct VolumeRt {
       ViewParams v = s->cur.view;
       const bool reduced = s->phase == Phase::kMoving && reduce;
       if (reduced) {
-        v.width = std::max(1u, v.width / 2);
-        v.height = std::max(1u, v.height / 2);
+        // At least half size; smaller when the last moving frames say half size would take
+        // longer than kMovingTargetMs (at most 1/8).
+        constexpr double kMovingTargetMs = 40;
+        double div = 2;
+        if (ms_per_px > 0)
+          div = std::sqrt(double(v.width) * v.height * ms_per_px / kMovingTargetMs);
+        // Steps, so the size does not jitter from frame to frame.
+        for (double step : {2.0, 3.0, 4.0, 6.0, 8.0})
+          if (step >= div || step == 8.0) { div = step; break; }
+        v.width = std::max(1u, uint32_t(v.width / div));
+        v.height = std::max(1u, uint32_t(v.height / div));
       }
       const uint64_t seq = s->cur.sequence;
       l.unlock();
@@ -276,6 +290,10 @@ struct VolumeRt {
         continue;
       }
       s->last_render = Clock::now();
+      if (reduced) {
+        const double m = st.render_ms / (double(v.width) * v.height);
+        ms_per_px = ms_per_px > 0 ? 0.5 * (ms_per_px + m) : m;
+      }
       if (st.refined > 0) s->new_data = true;  // new children: the next frame asks for them
       const bool full = s->phase == Phase::kRefining;
       const bool converged = full && st.misses == 0;
