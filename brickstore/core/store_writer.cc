@@ -14,6 +14,8 @@
 namespace gvx {
 namespace {
 
+constexpr uint64_t kWritebackChunk = 64ull << 20;
+
 // Temporary paths the signal handler must unlink; fixed-size so the handler stays
 // async-signal-safe (no allocation, no locks).
 constexpr int kMaxCleanup = 16;
@@ -126,6 +128,18 @@ Status StoreWriter::PutPayload(uint64_t index, const uint8_t* data, size_t n) {
     payload_bytes_ += n;
   }
   GVX_RETURN_IF_ERROR(WriteAll(fd_, data, n, offset, tmp_path_));
+  // Start write-back of what is behind us in large chunks, so the final fsync has little left
+  // to do (and dirty pages do not pile up). Asynchronous: SYNC_FILE_RANGE_WRITE only queues.
+  uint64_t from = 0, to = 0;
+  {
+    std::lock_guard<std::mutex> lock(mu_);
+    if (offset > flushed_ + kWritebackChunk) {
+      from = flushed_;
+      to = offset;
+      flushed_ = offset;
+    }
+  }
+  if (to > from) sync_file_range(fd_, off_t(from), off_t(to - from), SYNC_FILE_RANGE_WRITE);
   BrickEntry& e = entries_[index];
   e.offset = offset;
   e.stored_bytes = uint32_t(n);

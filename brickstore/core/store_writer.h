@@ -54,6 +54,7 @@ class StoreWriter {
   std::vector<BrickEntry> entries_;
   uint64_t end_ = 0;
   uint64_t payload_bytes_ = 0;
+  uint64_t flushed_ = 0;  // payload bytes handed to write-back so far
   std::mutex mu_;
   int cleanup_slot_ = -1;
   bool committed_ = false;

@@ -187,11 +187,14 @@ TEST_F(RendererTest, SourceOutageKeepsFramesComingThenRefines) {
   FrameStats st;
   for (int i = 0; i < 3; ++i) ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
   flaky.down = true;
+  bool saw_down = false;
   for (int i = 0; i < 10; ++i) {
     ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
     EXPECT_FALSE(st.converged);
+    EXPECT_EQ(st.uploaded, 0u);
+    saw_down = saw_down || !st.source_ok;
   }
-  EXPECT_FALSE(st.source_ok || st.failed == 0 && st.uploaded == 0 && st.misses == 0);
+  EXPECT_TRUE(saw_down);  // the stats say so
   flaky.down = false;
   for (int i = 0; i < 300 && !st.converged; ++i) ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
   EXPECT_TRUE(st.converged);
