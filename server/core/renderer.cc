@@ -299,6 +299,15 @@ Status Renderer::Deliver(const std::vector<uint32_t>& nodes, const uint8_t* bric
       continue;
     }
     failed_.erase(nodes[i]);
+    // Never more than the slots the last frame left unused: a brick used by that frame must
+    // not be evicted. What does not fit is asked for again by a later frame.
+    if (up_nodes.size() >= n_unused_) {
+      ++st->deferred;
+      if (!all_ok) continue;
+      all_ok = false;
+      packed.assign(bricks, bricks + up_nodes.size() * bb);
+      continue;
+    }
     up_nodes.push_back(nodes[i]);
     if (!all_ok) packed.insert(packed.end(), bricks + i * bb, bricks + (i + 1) * bb);
   }
