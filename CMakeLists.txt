@@ -56,6 +56,7 @@ find_path(LZ4_INCLUDE_DIR lz4.h)
 find_library(LZ4_LIBRARY NAMES lz4 liblz4.so.1)
 
 include_directories(${CMAKE_SOURCE_DIR})
+enable_testing()
 
 # --- the dependency-free store core -----------------------------------------------------------
 add_library(gvx_store STATIC
@@ -87,8 +88,6 @@ target_link_libraries(gvx-phantom gvx_store)
 if(EXISTS ${CMAKE_SOURCE_DIR}/server/core/CMakeLists.txt)
   add_subdirectory(server/core)
 endif()
-
-enable_testing()
 
 if(NOT GVX_CORE_ONLY)
   find_package(nlohmann_json 3 REQUIRED)
