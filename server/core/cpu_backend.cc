@@ -68,6 +68,10 @@ class CpuBackend : public Backend {
     p.slot_stamp = stamp_.data();
     p.pool = Pool();
     p.tf = tf_.View();
+    if (!rgba) {  // the caller does not want the image back: render into our own buffer
+      scratch_.resize(size_t(p.width) * p.height);
+      rgba = scratch_.data();
+    }
     p.color = rgba;
     p.depth = depth;
     const uint32_t tile = 8;
@@ -152,6 +156,7 @@ class CpuBackend : public Backend {
   std::vector<uint32_t> node_brick_, stamp_, owner_, list_, tmp_, used_, scan_;
   std::vector<uint8_t> request_;
   std::vector<uint8_t> atlas_data_;
+  std::vector<uint32_t> scratch_;
   uint32_t atlas_[3] = {0, 0, 0};
   size_t bpv_ = 1;
   TfTable tf_;

@@ -242,7 +242,7 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   if (view.want_depth) out->depth.resize(out->rgba.size());
   else out->depth.clear();
   RenderParams p = BuildParams(view);
-  GVX_RETURN_IF_ERROR(backend_->Render(p, out->rgba.data(),
+  GVX_RETURN_IF_ERROR(backend_->Render(p, view.image_to_host ? out->rgba.data() : nullptr,
                                        view.want_depth ? out->depth.data() : nullptr,
                                        &st->render_ms));
   EndFrameResult r = backend_->EndFrame(frame_, misses_.data());

@@ -51,6 +51,7 @@ struct ViewParams {
   double clip_normal[3] = {0, 0, 1}, clip_offset = 0;      // world: keep n.p + d >= 0
   bool want_depth = false;
   float depth_alpha = 0.5f;
+  bool image_to_host = true;         // false: leave the frame on the device (benchmarks)
 };
 
 struct Image {
