@@ -30,6 +30,9 @@ struct PoolConfig {
   PoolFormat format = PoolFormat::kU16;
   uint32_t max_misses = 16384;    // miss-list capacity (entries of 4 bytes)
   uint32_t max_uploads = 2048;    // bricks per Upload call
+  uint32_t apron = 1;
+  uint32_t sub_k = 1;             // sub-blocks per brick axis (see sub_blocks.h)
+  uint32_t sub_size = 0;
 };
 
 struct EndFrameResult {

@@ -8,6 +8,7 @@
 #include "server/core/backend.h"
 #include "server/core/lru.h"
 #include "server/core/ray_marcher.h"
+#include "server/core/sub_blocks.h"
 
 namespace gvx {
 namespace {
@@ -40,6 +41,7 @@ class CpuBackend : public Backend {
     list_.resize(cfg.slot_count);
     std::iota(list_.begin(), list_.end(), 0u);
     tmp_.resize(cfg.slot_count);
+    sub_range_.assign(size_t(cfg.slot_count) * cfg.sub_k * cfg.sub_k * cfg.sub_k * 2, 0.0f);
     used_.resize(cfg.slot_count);
     scan_.resize(cfg.slot_count);
     for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
@@ -66,6 +68,9 @@ class CpuBackend : public Backend {
     p.node_brick = node_brick_.data();
     p.request = request_.data();
     p.slot_stamp = stamp_.data();
+    p.sub_range = sub_range_.data();
+    p.sub_k = cfg_.sub_k;
+    p.sub_size = cfg_.sub_size;
     p.pool = Pool();
     p.tf = tf_.View();
     if (!rgba) {  // the caller does not want the image back: render into our own buffer
@@ -127,6 +132,16 @@ class CpuBackend : public Backend {
           const size_t dst = ((size_t(o.z) + k) * atlas_[1] + size_t(o.y) + y) * atlas_[0] + size_t(o.x);
           std::memcpy(&atlas_data_[dst * bpv_], src + (size_t(k) * S + y) * S * bpv_, S * bpv_);
         }
+      const uint32_t kk = cfg_.sub_k, nsub = kk * kk * kk;
+      float* out = sub_range_.data() + size_t(list_[size_t(j)]) * nsub * 2;
+      for (uint32_t b = 0; b < nsub; ++b) {
+        switch (cfg_.format) {
+          case PoolFormat::kU8: SubBlockRange(reinterpret_cast<const uint8_t*>(src), S, cfg_.apron, cfg_.sub_size, kk, b, out + 2 * b); break;
+          case PoolFormat::kI16: SubBlockRange(reinterpret_cast<const int16_t*>(src), S, cfg_.apron, cfg_.sub_size, kk, b, out + 2 * b); break;
+          case PoolFormat::kU16: SubBlockRange(reinterpret_cast<const uint16_t*>(src), S, cfg_.apron, cfg_.sub_size, kk, b, out + 2 * b); break;
+          case PoolFormat::kF32: SubBlockRange(reinterpret_cast<const float*>(src), S, cfg_.apron, cfg_.sub_size, kk, b, out + 2 * b); break;
+        }
+      }
     });
     for (uint32_t j = 0; j < m; ++j)
       LruAssign(list_.data(), nodes, node_brick_.data(), owner_.data(), stamp_.data(), frame, j);
@@ -157,6 +172,7 @@ class CpuBackend : public Backend {
   std::vector<uint8_t> request_;
   std::vector<uint8_t> atlas_data_;
   std::vector<uint32_t> scratch_;
+  std::vector<float> sub_range_;
   uint32_t atlas_[3] = {0, 0, 0};
   size_t bpv_ = 1;
   TfTable tf_;

@@ -90,6 +90,8 @@ struct Descent {
   uint32_t slot;      // brick sampled (node's own or nearest resident ancestor's), or kNoBrick
   int slot_level;
   Vec3 slot_lo;       // that brick's cell origin, level-0 voxels
+  float inv;          // 2^-slot_level
+  Vec3 tex_base;      // atlas coordinate = p * inv + tex_base
 };
 
 GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target_level) {
@@ -124,6 +126,11 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
       h.level = level;
       h.cell_lo = lo;
       h.cell_size = size;
+      h.inv = 1.0f / float(1u << h.slot_level);
+      if (h.slot != kNoBrick) {
+        const float a = float(P.apron);
+        h.tex_base = SlotOrigin(P.pool, h.slot) + V3(a, a, a) - h.slot_lo * h.inv;
+      }
       return h;
     }
     size *= 0.5f;
@@ -136,15 +143,10 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
   }
 }
 
-// Value (stored units) at level-0 point p from the brick in `slot`, whose cell starts at
-// slot_lo (level-0 voxels) at level slot_level.
-GVX_HOSTDEV GVX_INLINE float SampleBrick(const RenderParams& P, uint32_t slot, int slot_level,
-                                         Vec3 slot_lo, Vec3 p) {
-  const float inv = 1.0f / float(1u << slot_level);
-  const Vec3 o = SlotOrigin(P.pool, slot);
-  const float a = float(P.apron);
-  const Vec3 c = (p - slot_lo) * inv;
-  return SampleAtlas(P.pool, o.x + a + c.x, o.y + a + c.y, o.z + a + c.z) * P.value_scale;
+// Value (stored units) at level-0 point p from the brick the descent chose.
+GVX_HOSTDEV GVX_INLINE float SampleAt(const RenderParams& P, const Descent& h, Vec3 p) {
+  const Vec3 c = p * h.inv + h.tex_base;
+  return SampleAtlas(P.pool, c.x, c.y, c.z) * P.value_scale;
 }
 
 GVX_HOSTDEV GVX_INLINE int LodLevel(const RenderParams& P, float t) {
@@ -211,13 +213,21 @@ GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_d
 
 GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Vec3 p) {
   const float e = 0.5f * float(1u << h.slot_level);
-  const float gx = SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p + V3(e, 0, 0)) -
-                   SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p - V3(e, 0, 0));
-  const float gy = SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p + V3(0, e, 0)) -
-                   SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p - V3(0, e, 0));
-  const float gz = SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p + V3(0, 0, e)) -
-                   SampleBrick(P, h.slot, h.slot_level, h.slot_lo, p - V3(0, 0, e));
+  const float gx = SampleAt(P, h, p + V3(e, 0, 0)) - SampleAt(P, h, p - V3(e, 0, 0));
+  const float gy = SampleAt(P, h, p + V3(0, e, 0)) - SampleAt(P, h, p - V3(0, e, 0));
+  const float gz = SampleAt(P, h, p + V3(0, 0, e)) - SampleAt(P, h, p - V3(0, 0, e));
   return V3(gx, gy, gz) * (0.5f / e);
+}
+
+// True when nothing in [lo, hi] can change the result of the current mode.
+GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, float hi, float extreme) {
+  switch (P.mode) {
+    case RenderMode::kDvr: return TfInvisible(P.tf, lo, hi);
+    case RenderMode::kMip: return hi <= extreme;
+    case RenderMode::kMinIp: return lo >= extreme;
+    case RenderMode::kIso: return hi < P.iso_value;
+    default: return false;
+  }
 }
 
 // The t range of the ray inside the volume, the clip box and the clip plane (false if empty).
@@ -296,15 +306,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
     if (t_exit > t1) t_exit = t1;
     const bool constant = (h.info & kInfoConstant) != 0;
     bool skip = (h.info & kInfoOutside) != 0 || (!constant && h.slot == kNoBrick);
-    if (!skip && !is_slice) {
-      switch (P.mode) {
-        case RenderMode::kDvr: skip = TfInvisible(P.tf, h.vmin, h.vmax); break;
-        case RenderMode::kMip: skip = h.vmax <= extreme; break;
-        case RenderMode::kMinIp: skip = h.vmin >= extreme; break;
-        case RenderMode::kIso: skip = h.vmax < P.iso_value; break;
-        default: break;
-      }
-    }
+    if (!skip && !is_slice) skip = RangeInvisible(P, h.vmin, h.vmax, extreme);
     if (skip) {
       // Everything skipped in iso mode lies below the iso value: a valid "previous" sample.
       have_prev = P.mode == RenderMode::kIso && (h.info & kInfoOutside) == 0 && h.vmax < P.iso_value;
@@ -315,13 +317,46 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
       continue;
     }
     const float alpha_scale = dt / P.min_spacing;
+    // Sub-blocks of the sampled brick (a finer occupancy grid): skip the invisible ones.
+    const bool use_sub = P.sub_k > 1 && !constant && !is_slice;
+    const float sub_world = float(P.sub_size) / h.inv;  // sub-block side, level-0 voxels
+    const float* sub_r = use_sub ? P.sub_range + size_t(h.slot) * P.sub_k * P.sub_k * P.sub_k * 2 : nullptr;
+    int last_sb = -1;
+    bool sb_skip = false;
     uint32_t steps = 0;
     for (;; idx += stride, ++steps) {
       const float ts = t0 + float(idx) * dt0;
       if (ts >= t_exit && steps > 0) break;
       if (ts >= t1) { done = true; break; }
       const Vec3 ps = o + d * ts;
-      const float v = constant ? h.vmin : SampleBrick(P, h.slot, h.slot_level, h.slot_lo, ps);
+      if (use_sub) {
+        const Vec3 q = (ps - h.slot_lo) * (1.0f / sub_world);
+        const int kmax = int(P.sub_k) - 1;
+        int sx = int(floorf(q.x)), sy = int(floorf(q.y)), sz = int(floorf(q.z));
+        sx = sx < 0 ? 0 : (sx > kmax ? kmax : sx);
+        sy = sy < 0 ? 0 : (sy > kmax ? kmax : sy);
+        sz = sz < 0 ? 0 : (sz > kmax ? kmax : sz);
+        const int sb = (sz * int(P.sub_k) + sy) * int(P.sub_k) + sx;
+        if (sb != last_sb) {
+          last_sb = sb;
+          sb_skip = RangeInvisible(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme);
+          if (sb_skip && P.mode == RenderMode::kIso) {
+            have_prev = true;
+            prev_v = sub_r[2 * sb + 1];
+          }
+        }
+        if (sb_skip) {
+          const Vec3 clo = h.slot_lo + V3(float(sx), float(sy), float(sz)) * sub_world;
+          float te = CellExit(o, d, clo, sub_world);
+          te = te < t_exit ? te : t_exit;
+          const float kn = ceilf((te - t0) / dt0);
+          uint32_t nk = kn > 0 ? uint32_t(kn) : 0;
+          if (nk <= idx) nk = idx + 1;
+          idx = nk - stride;  // the loop adds stride back
+          continue;
+        }
+      }
+      const float v = constant ? h.vmin : SampleAt(P, h, ps);
       if (is_slice) {
         if (P.slab_mode == SlabMode::kMip) extreme = v > extreme ? v : extreme;
         else if (P.slab_mode == SlabMode::kMinIp) extreme = v < extreme ? v : extreme;

@@ -101,6 +101,9 @@ struct RenderParams {
   float clip_d;
   uint32_t clip_plane_on;
   // Pools and streaming state.
+  const float* sub_range;        // per slot, sub_k^3 (min, max) pairs of its sub-blocks
+  uint32_t sub_k;                // sub-blocks per brick axis (1: none)
+  uint32_t sub_size;             // interior voxels per sub-block axis
   const Node* nodes;
   const uint32_t* node_brick;
   uint8_t* request;

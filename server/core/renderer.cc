@@ -62,6 +62,13 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   cfg.slots[0] = cfg.slots[1] = s;
   cfg.slots[2] = std::min<uint32_t>(max_side, uint32_t((slots + uint64_t(s) * s - 1) / (uint64_t(s) * s)));
   cfg.slot_count = uint32_t(std::min<uint64_t>(slots, uint64_t(cfg.slots[0]) * cfg.slots[1] * cfg.slots[2]));
+  cfg.apron = pyr.apron;
+  {
+    const uint32_t n = pyr.brick_size;
+    const uint32_t sub = n >= 64 ? n / 8 : 8;
+    cfg.sub_size = sub;
+    cfg.sub_k = (n % sub == 0 && n / sub >= 2) ? n / sub : 1;
+  }
   cfg.max_misses = opt.max_misses;
   cfg.max_uploads = opt.max_uploads_per_frame;
   GVX_RETURN_IF_ERROR(r->backend_->Init(cfg));

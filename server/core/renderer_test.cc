@@ -24,7 +24,7 @@ class RendererTest : public ::testing::Test {
     PhantomSource ph(po);
     path_ = new std::string(::testing::TempDir() + "/gvx_rt_" + std::to_string(getpid()) + ".gvx");
     PrefilterOptions pf;
-    pf.brick_size = 8;
+    pf.brick_size = 16;  // sub-blocks on
     ASSERT_TRUE(Prefilter(ph, *path_, pf, nullptr).ok());
   }
   static void TearDownTestSuite() { std::remove(path_->c_str()); delete path_; }

@@ -11,6 +11,7 @@
 
 #include "server/core/backend.h"
 #include "server/core/ray_marcher.h"
+#include "server/core/sub_blocks.h"
 #include "server/cuda/device_lru.cuh"
 
 namespace gvx {
@@ -42,6 +43,16 @@ __global__ void ScatterBricksKernel(const T* staging, const uint32_t* list, uint
     const uint32_t x = i % side, y = (i / side) % side, z = i / (side * side);
     surf3Dwrite(src[i], surf, int((ox + x) * sizeof(T)), int(oy + y), int(oz + z));
   }
+}
+
+// One block per brick, one thread per sub-block: the brick's occupancy grid.
+template <typename T>
+__global__ void SubRangeKernel(const T* staging, const uint32_t* list, uint32_t side, uint32_t apron,
+                               uint32_t sub, uint32_t k, float* sub_range) {
+  const uint32_t j = blockIdx.x, nsub = k * k * k;
+  const T* src = staging + size_t(j) * side * side * side;
+  float* out = sub_range + size_t(list[j]) * nsub * 2;
+  for (uint32_t b = threadIdx.x; b < nsub; b += blockDim.x) SubBlockRange(src, side, apron, sub, k, b, out + 2 * b);
 }
 
 size_t FormatBytes(PoolFormat f) {
@@ -99,6 +110,7 @@ class CudaBackend : public Backend {
     GVX_CUDA_CHECK(cudaMallocHost(&h_staging_, brick_bytes_ * cfg.max_uploads));
     GVX_CUDA_CHECK(cudaMalloc(&d_staging_, brick_bytes_ * cfg.max_uploads));
     GVX_CUDA_CHECK(cudaMalloc(&d_upload_nodes_, size_t(cfg.max_uploads) * 4));
+    GVX_CUDA_CHECK(cudaMalloc(&d_sub_range_, size_t(cfg.slot_count) * cfg.sub_k * cfg.sub_k * cfg.sub_k * 8));
     return Status::Ok();
   }
 
@@ -147,6 +159,9 @@ class CudaBackend : public Backend {
     p.node_brick = node_brick_;
     p.request = request_;
     p.slot_stamp = lru_.stamp;
+    p.sub_range = d_sub_range_;
+    p.sub_k = cfg_.sub_k;
+    p.sub_size = cfg_.sub_size;
     p.pool = Pool();
     p.tf = tf_;
     p.color = d_color_;
@@ -190,6 +205,15 @@ class CudaBackend : public Backend {
     GVX_CUDA_CHECK(cudaMemcpyAsync(d_staging_, h_staging_, brick_bytes_ * m, cudaMemcpyHostToDevice, stream_));
     GVX_CUDA_CHECK(cudaMemcpyAsync(d_upload_nodes_, nodes, size_t(m) * 4, cudaMemcpyHostToDevice, stream_));
     const uint32_t sx = cfg_.slots[0], sy = cfg_.slots[1], S = cfg_.side;
+    const uint32_t nsub = cfg_.sub_k * cfg_.sub_k * cfg_.sub_k, sub_threads = nsub < 256 ? nsub : 256;
+#define GVX_SUBRANGE(T) SubRangeKernel<T><<<m, sub_threads, 0, stream_>>>((const T*)d_staging_, lru_.list, S, cfg_.apron, cfg_.sub_size, cfg_.sub_k, d_sub_range_)
+    switch (cfg_.format) {
+      case PoolFormat::kU8: GVX_SUBRANGE(uint8_t); break;
+      case PoolFormat::kI16: GVX_SUBRANGE(int16_t); break;
+      case PoolFormat::kU16: GVX_SUBRANGE(uint16_t); break;
+      case PoolFormat::kF32: GVX_SUBRANGE(float); break;
+    }
+#undef GVX_SUBRANGE
     switch (cfg_.format) {
       case PoolFormat::kU8:
         ScatterBricksKernel<uint8_t><<<m, 256, 0, stream_>>>((const uint8_t*)d_staging_, lru_.list, S, sx, sy, surface_);
@@ -233,7 +257,7 @@ class CudaBackend : public Backend {
     if (surface_) cudaDestroySurfaceObject(surface_);
     if (array_) cudaFreeArray(array_);
     for (void* p : {(void*)nodes_, (void*)node_brick_, (void*)request_, (void*)d_staging_,
-                    (void*)d_upload_nodes_, (void*)d_color_, (void*)d_depth_, (void*)d_tf_,
+                    (void*)d_upload_nodes_, (void*)d_sub_range_, (void*)d_color_, (void*)d_depth_, (void*)d_tf_,
                     (void*)d_tf_sum_, (void*)d_write_idx_, (void*)d_write_nodes_})
       if (p) cudaFree(p);
     if (h_staging_) cudaFreeHost(h_staging_);
@@ -258,6 +282,7 @@ class CudaBackend : public Backend {
   uint8_t* h_staging_ = nullptr;
   uint8_t* d_staging_ = nullptr;
   uint32_t* d_upload_nodes_ = nullptr;
+  float* d_sub_range_ = nullptr;
   uint32_t* d_color_ = nullptr;
   float* d_depth_ = nullptr;
   uint32_t* h_color_ = nullptr;

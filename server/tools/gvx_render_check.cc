@@ -72,7 +72,7 @@ int main(int argc, char** argv) {
   gvx::PhantomSource phantom(po);
   const std::string path = "/tmp/gvx_render_check_" + std::to_string(getpid()) + ".gvx";
   gvx::PrefilterOptions pf;
-  pf.brick_size = 8;
+  pf.brick_size = 16;  // 2x2x2 sub-blocks of 8^3 per brick: the finer skipping is exercised
   gvx::Status s = gvx::Prefilter(phantom, path, pf, nullptr);
   if (!s.ok()) { std::fprintf(stderr, "prefilter: %s\n", s.message().c_str()); return 1; }
   std::unique_ptr<gvx::StoreBrickSource> src;
