@@ -13,6 +13,8 @@ APT_PACKAGES := cmake ninja-build g++ pkg-config libzstd-dev liblz4-dev nlohmann
   libgtest-dev libvtk9-dev libvtk-dicom-dev libopenvdb-dev libtbb-dev libgrpc++-dev \
   protobuf-compiler-grpc libprotobuf-dev protobuf-compiler libturbojpeg0-dev xvfb \
   fonts-dejavu-core libpng-dev
+# Containers (tests/test_containers.py, docker/): podman with runc, CNI DNS, a base image by debootstrap.
+APT_PACKAGES += podman podman-compose runc debootstrap golang-github-containernetworking-plugin-dnsname
 CMAKE_FLAGS ?=
 
 .PHONY: all deps apt venv build test test-cpp test-py run bench-prefilter format clean
@@ -68,3 +70,8 @@ clean:
 .PHONY: bench-render
 bench-render: build venv
 	GVX_BUILD=$(abspath $(BUILD)) $(PY) bench/render_service_bench.py
+
+# Container images of the brick store and the CPU render node (podman; see docker/README.md).
+.PHONY: docker
+docker: build
+	bash docker/build_images.sh $(abspath $(BUILD))
