@@ -156,6 +156,8 @@ def _wait_healthy(stack, deadline_s=90):
         ok = True
         for svc in ("brickstore", "render"):
             r = stack.podman("healthcheck", "run", stack.container(svc), check=False, timeout=20)
+            if "is not running" in r.stderr:  # it exited: no point in waiting
+                raise AssertionError(f"{svc} container exited:\n{stack.logs()}")
             if r.returncode != 0:
                 ok, last = False, f"{svc} health check: {r.stdout}{r.stderr}"
         if ok:
@@ -201,6 +203,7 @@ def stack(tmp_path_factory):
         t2 = time.monotonic()
         s.down()
         TIMINGS["down"] = time.monotonic() - t2
+        shutil.rmtree(work / "secrets", ignore_errors=True)  # the throwaway key and token
         print("\ntest_containers timings (s): "
               + ", ".join(f"{k} {v:.1f}" for k, v in TIMINGS.items()))
         assert not s.containers(), "containers left behind"
