@@ -25,6 +25,11 @@ set(GVX_WITH_GRPC AUTO CACHE STRING "Build the gRPC services (AUTO, ON, OFF)")
 
 add_compile_options($<$<COMPILE_LANGUAGE:CXX>:-Wall> $<$<COMPILE_LANGUAGE:CXX>:-Wextra>
                     $<$<COMPILE_LANGUAGE:CXX>:-Wno-unused-parameter>)
+# x86-64-v2 (SSE4.2, 2009 and later): floorf and the fixed-point texel weights of the CPU
+# sampler become single instructions. Every machine GVX targets has it.
+if(CMAKE_SYSTEM_PROCESSOR MATCHES "x86_64|AMD64")
+  add_compile_options($<$<COMPILE_LANGUAGE:CXX>:-march=x86-64-v2>)
+endif()
 if(GVX_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer)
   add_link_options(-fsanitize=address,undefined)

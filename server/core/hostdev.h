@@ -8,5 +8,5 @@
 #define GVX_INLINE __forceinline__
 #else
 #define GVX_HOSTDEV
-#define GVX_INLINE inline
+#define GVX_INLINE inline __attribute__((always_inline))
 #endif

@@ -220,8 +220,9 @@ GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Ve
 }
 
 // True when nothing in [lo, hi] can change the result of the current mode.
+template <RenderMode M>
 GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, float hi, float extreme) {
-  switch (P.mode) {
+  switch (M) {
     case RenderMode::kDvr: return TfInvisible(P.tf, lo, hi);
     case RenderMode::kMip: return hi <= extreme;
     case RenderMode::kMinIp: return lo >= extreme;
@@ -251,13 +252,15 @@ GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float
   return *t0 < *t1;
 }
 
-GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint32_t y) {
+// The marcher for one mode (a template, so each mode compiles to its own tight loop).
+template <RenderMode M>
+GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, uint32_t y) {
   const uint32_t pix = y * P.width + x;
   const Ray ray = GenerateRay(P, float(x) + 0.5f, float(y) + 0.5f);
   const Vec3 o = P.world_to_voxel.Point(ray.origin);
   const Vec3 d = P.world_to_voxel.Vector(ray.dir);  // per mm of travel
   float t0, t1;
-  const bool is_slice = P.mode == RenderMode::kSlice;
+  constexpr bool is_slice = M == RenderMode::kSlice;
   bool hit = ClipRay(P, o, d, &t0, &t1);
   if (hit && is_slice) {
     // The slab around the plane through the look-at point, orthogonal to the view.
@@ -280,7 +283,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
   }
   // Accumulators.
   float cr = 0, cg = 0, cb = 0, ca = 0;        // DVR / iso colour, opacity
-  float extreme = P.mode == RenderMode::kMinIp ? kInf : -kInf;
+  float extreme = M == RenderMode::kMinIp ? kInf : -kInf;
   float sum = 0;
   uint32_t count = 0;
   if (is_slice) extreme = P.slab_mode == SlabMode::kMinIp ? kInf : -kInf;
@@ -306,10 +309,10 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
     if (t_exit > t1) t_exit = t1;
     const bool constant = (h.info & kInfoConstant) != 0;
     bool skip = (h.info & kInfoOutside) != 0 || (!constant && h.slot == kNoBrick);
-    if (!skip && !is_slice) skip = RangeInvisible(P, h.vmin, h.vmax, extreme);
+    if (!skip && !is_slice) skip = RangeInvisible<M>(P, h.vmin, h.vmax, extreme);
     if (skip) {
       // Everything skipped in iso mode lies below the iso value: a valid "previous" sample.
-      have_prev = P.mode == RenderMode::kIso && (h.info & kInfoOutside) == 0 && h.vmax < P.iso_value;
+      have_prev = M == RenderMode::kIso && (h.info & kInfoOutside) == 0 && h.vmax < P.iso_value;
       prev_v = h.vmax;
       const float kn = ceilf((t_exit - t0) / dt0);
       const uint32_t nk = kn > 0 ? uint32_t(kn) : 0;
@@ -339,8 +342,8 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
         const int sb = (sz * int(P.sub_k) + sy) * int(P.sub_k) + sx;
         if (sb != last_sb) {
           last_sb = sb;
-          sb_skip = RangeInvisible(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme);
-          if (sb_skip && P.mode == RenderMode::kIso) {
+          sb_skip = RangeInvisible<M>(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme);
+          if (sb_skip && M == RenderMode::kIso) {
             have_prev = true;
             prev_v = sub_r[2 * sb + 1];
           }
@@ -365,7 +368,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
         if (P.slab_half_mm <= 0) { done = true; break; }
         continue;
       }
-      switch (P.mode) {
+      switch (M) {
         case RenderMode::kDvr: {
           const TfValue c = LookupTf(P.tf, v);
           if (c.a > 1e-6f) {
@@ -419,7 +422,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
       out = PackRgba(g, g, g, 1.0f);
       depth = P.slice_t;
     }
-  } else if (P.mode == RenderMode::kMip || P.mode == RenderMode::kMinIp) {
+  } else if (M == RenderMode::kMip || M == RenderMode::kMinIp) {
     if (depth != kInf) {
       const float g = Window(P, extreme);
       out = PackRgba(g, g, g, 1.0f);
@@ -429,6 +432,16 @@ GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint3
   }
   P.color[pix] = out;
   if (P.depth) P.depth[pix] = depth;
+}
+
+GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint32_t y) {
+  switch (P.mode) {
+    case RenderMode::kDvr: RenderPixelMode<RenderMode::kDvr>(P, x, y); break;
+    case RenderMode::kMip: RenderPixelMode<RenderMode::kMip>(P, x, y); break;
+    case RenderMode::kMinIp: RenderPixelMode<RenderMode::kMinIp>(P, x, y); break;
+    case RenderMode::kIso: RenderPixelMode<RenderMode::kIso>(P, x, y); break;
+    case RenderMode::kSlice: RenderPixelMode<RenderMode::kSlice>(P, x, y); break;
+  }
 }
 
 }  // namespace gvx
