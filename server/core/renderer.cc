@@ -356,10 +356,29 @@ Status Renderer::RenderFrame(const ViewParams& view, Image* out, FrameStats* st)
 
 Status Renderer::RenderConverged(const ViewParams& view, Image* out, FrameStats* st,
                                  int max_frames) {
-  for (int i = 0; i < max_frames; ++i) {
-    GVX_RETURN_IF_ERROR(RenderFrame(view, out, st));
-    if (st->converged) return Status::Ok();
+  int frames = 0;
+  // Stream the working set with sparse rays first: a quarter-size image whose LOD matches the
+  // full size asks for nearly the same bricks at a sixteenth of the rays; full-size frames then
+  // fetch what the sparse rays missed.
+  if (uint64_t(view.width) * view.height > 256u * 256u) {
+    ViewParams coarse = view;
+    coarse.width = std::max(1u, view.width / 4);
+    coarse.height = std::max(1u, view.height / 4);
+    coarse.quality = view.quality * 4;
+    coarse.want_depth = false;
+    Image tmp;
+    while (frames < max_frames) {
+      GVX_RETURN_IF_ERROR(RenderFrame(coarse, &tmp, st));
+      ++frames;
+      if (st->converged) break;
+    }
   }
+  while (frames < max_frames) {
+    GVX_RETURN_IF_ERROR(RenderFrame(view, out, st));
+    ++frames;
+    if (st->converged) break;
+  }
+  st->frames_rendered = uint32_t(frames);
   return Status::Ok();
 }
 

@@ -73,6 +73,7 @@ struct FrameStats {
   uint64_t bytes_uploaded = 0;
   double cache_fill = 0;        // resident slots / slots
   bool source_ok = true;        // false while the brick source fails
+  uint32_t frames_rendered = 0; // RenderConverged: frames it took (sparse ones included)
 };
 
 class Renderer {
@@ -82,7 +83,8 @@ class Renderer {
 
   // One frame plus one streaming step (synchronous fetch).
   Status RenderFrame(const ViewParams& view, Image* out, FrameStats* stats);
-  // Frames until one has no misses (or max_frames); the last frame's stats.
+  // Frames until one has no misses (or max_frames); the last frame's stats. Large images first
+  // stream their working set with quarter-size frames of the same level of detail.
   Status RenderConverged(const ViewParams& view, Image* out, FrameStats* stats,
                          int max_frames = 400);
 

@@ -143,10 +143,8 @@ int main(int argc, char** argv) {
     if (s.ok()) gvx::RenderReference(*r, vol, view, &img);
     st.converged = true;
   } else {
-    for (frames = 1; frames <= max_frames; ++frames) {
-      s = r->RenderFrame(view, &img, &st);
-      if (!s.ok() || st.converged) break;
-    }
+    s = r->RenderConverged(view, &img, &st, max_frames);
+    frames = int(st.frames_rendered);
   }
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
