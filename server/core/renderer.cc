@@ -65,7 +65,7 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   cfg.apron = pyr.apron;
   {
     const uint32_t n = pyr.brick_size;
-    const uint32_t sub = n >= 64 ? n / 8 : 8;
+    const uint32_t sub = n >= 64 ? n / 16 : 4;
     cfg.sub_size = sub;
     cfg.sub_k = (n % sub == 0 && n / sub >= 2) ? n / sub : 1;
   }
