@@ -262,7 +262,7 @@ int main(int argc, char** argv) {
   std::string store = "/tmp/gvx_bench_2048.gvx", out_dir;
   uint32_t phantom = 2048, orbit = 12;
   double cache_gb = 4;
-  bool dense = true;
+  bool dense = true, prepare_only = false;
   std::vector<std::pair<uint32_t, uint32_t>> sizes = {{1920, 1080}, {1024, 768}};
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
@@ -271,6 +271,7 @@ int main(int argc, char** argv) {
     else if (a == "--cache-gb" && i + 1 < argc) cache_gb = std::atof(argv[++i]);
     else if (a == "--orbit" && i + 1 < argc) orbit = uint32_t(std::atoi(argv[++i]));
     else if (a == "--no-dense") dense = false;
+    else if (a == "--prepare-only") prepare_only = true;
     else if (a == "--out" && i + 1 < argc) out_dir = argv[++i];
     else if (a == "--sizes" && i + 1 < argc) {
       sizes.clear();
@@ -286,7 +287,7 @@ int main(int argc, char** argv) {
       }
     } else {
       std::fprintf(stderr, "usage: gvx-bench [--store PATH] [--phantom N] [--cache-gb X] "
-                           "[--sizes WxH,...] [--orbit K] [--no-dense] [--out DIR]\n");
+                           "[--sizes WxH,...] [--orbit K] [--no-dense] [--prepare-only] [--out DIR]\n");
       return 2;
     }
   }
@@ -311,6 +312,7 @@ int main(int argc, char** argv) {
     std::printf("generated %u^3 uint16 phantom store in %.1f s (%.1f GB)\n", phantom, Now() - t,
                 ps.file_bytes / 1e9);
   }
+  if (prepare_only) return 0;
   std::unique_ptr<StoreBrickSource> src;
   Status s = StoreBrickSource::Open(store, &src);
   if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }

@@ -134,6 +134,7 @@ def main():
     ap.add_argument("--latency-samples", type=int, default=20)
     ap.add_argument("--dims", type=int, default=128)
     ap.add_argument("--brick", type=int, default=32)
+    ap.add_argument("--store", default="", help="serve this existing .gvx instead of a new phantom")
     args = ap.parse_args()
     build = Path(os.environ.get("GVX_BUILD", ROOT / "build"))
     work = Path(tempfile.mkdtemp(prefix="gvx-render-bench-"))
@@ -142,10 +143,17 @@ def main():
         root = work / "root"
         root.mkdir()
         d = args.dims
-        subprocess.run([build / "gvx-phantom", "--dims", f"{d},{d},{d}", "--quiet", "-o", work / "ph.raw"], check=True)
-        vid = f"ph{d}"
-        subprocess.run([build / "gvx-prefilter", work / "ph.raw", "-o", root / f"{vid}.gvx", "--brick",
-                        str(args.brick), "--codec", "zstd", "--quiet"], check=True)
+        if args.store:
+            vid = Path(args.store).stem
+            try:  # the brick store serves regular files only (no symlinks)
+                os.link(Path(args.store).resolve(), root / f"{vid}.gvx")
+            except OSError:
+                shutil.copy(args.store, root / f"{vid}.gvx")
+        else:
+            subprocess.run([build / "gvx-phantom", "--dims", f"{d},{d},{d}", "--quiet", "-o", work / "ph.raw"], check=True)
+            vid = f"ph{d}"
+            subprocess.run([build / "gvx-prefilter", work / "ph.raw", "-o", root / f"{vid}.gvx", "--brick",
+                            str(args.brick), "--codec", "zstd", "--quiet"], check=True)
         bs, bs_port = start([build / "gvx-brickstore", "--root", root, "--listen", "127.0.0.1:0"], work / "bs.log")
         procs.append(bs)
         rn, rn_port = start([build / "gvx-render", "--brickstore", f"127.0.0.1:{bs_port}", "--listen",
