@@ -13,15 +13,6 @@
 namespace gvx {
 namespace {
 
-size_t FormatBytes(PoolFormat f) {
-  switch (f) {
-    case PoolFormat::kU8: return 1;
-    case PoolFormat::kI16:
-    case PoolFormat::kU16: return 2;
-    case PoolFormat::kF32: return 4;
-  }
-  return 1;
-}
 
 double Ms(std::chrono::steady_clock::time_point a) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - a).count();
@@ -45,7 +36,7 @@ class CpuBackend : public Backend {
     used_.resize(cfg.slot_count);
     scan_.resize(cfg.slot_count);
     for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
-    bpv_ = FormatBytes(cfg.format);
+    bpv_ = PoolFormatBytes(cfg.format);
     const size_t bytes = size_t(atlas_[0]) * atlas_[1] * atlas_[2] * bpv_;
     try {
       atlas_data_.assign(bytes, 0);

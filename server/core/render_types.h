@@ -53,6 +53,10 @@ enum class SlabMode : uint32_t { kMip = 0, kMinIp = 1, kAverage = 2 };
 // Texel formats of the brick pool (same as the store's dtype values).
 enum class PoolFormat : uint32_t { kU8 = 1, kI16 = 2, kU16 = 3, kF32 = 4 };
 
+GVX_HOSTDEV GVX_INLINE uint32_t PoolFormatBytes(PoolFormat f) {
+  return f == PoolFormat::kU8 ? 1u : (f == PoolFormat::kF32 ? 4u : 2u);
+}
+
 struct BrickPoolView {
   uint64_t texture;        // CUDA: cudaTextureObject_t of the atlas (filtering, clamp)
   const void* host;        // CPU: the atlas voxels, x fastest

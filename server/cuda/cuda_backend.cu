@@ -55,15 +55,6 @@ __global__ void SubRangeKernel(const T* staging, const uint32_t* list, uint32_t 
   for (uint32_t b = threadIdx.x; b < nsub; b += blockDim.x) SubBlockRange(src, side, apron, sub, k, b, out + 2 * b);
 }
 
-size_t FormatBytes(PoolFormat f) {
-  switch (f) {
-    case PoolFormat::kU8: return 1;
-    case PoolFormat::kI16:
-    case PoolFormat::kU16: return 2;
-    case PoolFormat::kF32: return 4;
-  }
-  return 1;
-}
 
 class CudaBackend : public Backend {
  public:
@@ -72,7 +63,7 @@ class CudaBackend : public Backend {
 
   Status Init(const PoolConfig& cfg) override {
     cfg_ = cfg;
-    bpv_ = FormatBytes(cfg.format);
+    bpv_ = PoolFormatBytes(cfg.format);
     GVX_CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
     GVX_CUDA_CHECK(cudaEventCreate(&ev0_));
     GVX_CUDA_CHECK(cudaEventCreate(&ev1_));
