@@ -15,7 +15,9 @@ endif()
 add_library(gvx_render STATIC ${GVX_RENDER_SOURCES})
 target_link_libraries(gvx_render PUBLIC gvx_store)
 if(GVX_HAVE_CUDA)
-  target_link_libraries(gvx_render PUBLIC CUDA::cudart)
+  # Static CUDA runtime: the same binaries run on machines without a GPU or driver (the CUDA
+  # back end then reports no device and the CPU back end renders), e.g. the CPU containers.
+  target_link_libraries(gvx_render PUBLIC CUDA::cudart_static)
   set_target_properties(gvx_render PROPERTIES CUDA_SEPARABLE_COMPILATION OFF)
   target_compile_options(gvx_render PRIVATE $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo>)
 endif()
