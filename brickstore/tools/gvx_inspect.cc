@@ -151,9 +151,10 @@ int main(int argc, char** argv) {
                 r->pyramid().num_levels, r->pyramid().brick_size, r->pyramid().apron,
                 j["brick_counts"]["total"].dump().c_str(),
                 j["brick_counts"]["constant"].dump().c_str(), r->file_bytes() / 1e6);
-    std::printf("  value range [%g, %g]%s\n", v.value_min, v.value_max,
-                v.has_window ? (", window " + std::to_string(v.window_center) + "/" +
-                                std::to_string(v.window_width)).c_str() : "");
+    char window[96] = "";
+    if (v.has_window) std::snprintf(window, sizeof window, ", window %g/%g", v.window_center, v.window_width);
+    std::printf("  value range [%g, %g]%s (stored units; x %g %+g gives modality units)\n",
+                v.value_min, v.value_max, window, v.rescale_slope, v.rescale_intercept);
   }
   return 0;
 }
