@@ -174,16 +174,13 @@ ViewParams OrbitView(const VolumeInfo& info, uint32_t w, uint32_t h, double azim
   return v;
 }
 
-// A close-up of the upper thorax from the left: a different working set.
+// The jump: from the last orbit view to the far side (posterior-left oblique, from above): most
+// of its working set is not resident.
 ViewParams JumpView(const VolumeInfo& info, uint32_t w, uint32_t h, const TransferFunction& tf) {
-  ViewParams v = OrbitView(info, w, h, 90, tf);
+  ViewParams v = OrbitView(info, w, h, 220, tf);
   double c[3], rad;
   VolumeBounds(info, c, &rad);
-  for (int i = 0; i < 3; ++i) v.camera.center[i] = c[i];
-  v.camera.center[2] += rad * 0.3;
-  v.camera.eye[0] = c[0] + rad * 1.3;
-  v.camera.eye[1] = c[1] - rad * 0.4;
-  v.camera.eye[2] = c[2] + rad * 0.45;
+  v.camera.eye[2] += rad * 0.8;
   return v;
 }
 

@@ -164,7 +164,8 @@ def main():
                         args.latency_samples) for sz in args.sizes.split(",")]
         rc.close()
         print(f"machine: {platform.node()} {platform.platform()}, {os.cpu_count()} cores; "
-              f"gvx-render --device {args.device}; {d}^3 uint16 phantom, {args.brick}^3 bricks, zstd; "
+              f"gvx-render --device {args.device}; "
+              f"{('store ' + Path(args.store).name) if args.store else f'{d}^3 uint16 phantom, {args.brick}^3 bricks, zstd'}; "
               f"loopback; orbit at {args.rate:.0f} updates/s for {args.seconds:.0f} s")
         print(f"{'view size':>10} {'sent':>6} {'latency p50 ms':>15} {'p90 ms':>7} {'frames/s':>9} "
               f"{'wire size':>10} {'KB/frame':>9} {'views answered':>15} {'PNG KB':>7} {'converge s':>11}")

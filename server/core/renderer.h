@@ -29,7 +29,7 @@ struct RendererOptions {
   double cache_gb = 1.0;            // brick pool budget
   std::string device = "auto";      // auto | cuda | cpu
   uint32_t max_uploads_per_frame = 2048;
-  uint32_t max_misses = 16384;      // 64 KiB miss list
+  uint32_t max_misses = 16382;      // list + its two counters: at most 64 KiB to the host
 };
 
 struct ViewParams {

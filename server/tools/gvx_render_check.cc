@@ -25,19 +25,25 @@ namespace {
 
 struct Diff {
   double rms = 0, max = 0, psnr = 0;
+  double far_fraction = 0;  // fraction of pixels with a channel off by more than 2/255
 };
 
 Diff Compare(const gvx::Image& a, const gvx::Image& b) {
   Diff d;
   double se = 0;
-  size_t n = 0;
-  for (size_t i = 0; i < a.rgba.size(); ++i)
+  size_t n = 0, far = 0;
+  for (size_t i = 0; i < a.rgba.size(); ++i) {
+    bool off = false;
     for (int c = 0; c < 4; ++c) {
       const double x = ((a.rgba[i] >> (8 * c)) & 255) / 255.0, y = ((b.rgba[i] >> (8 * c)) & 255) / 255.0;
       se += (x - y) * (x - y);
       d.max = std::fmax(d.max, std::fabs(x - y));
+      off = off || std::fabs(x - y) > 2.0 / 255;
       ++n;
     }
+    far += off;
+  }
+  d.far_fraction = a.rgba.empty() ? 0 : double(far) / a.rgba.size();
   d.rms = std::sqrt(se / n);
   d.psnr = d.rms > 0 ? 20 * std::log10(1.0 / d.rms) : 99.0;
   return d;
@@ -48,6 +54,10 @@ struct Scene {
   gvx::ViewParams view;
   double psnr_min = 40;      // against the reference
   double max_err = -1;       // if >= 0: max abs error bound against the reference
+  // First-hit surfaces: a grazing ray whose largest sample is within rounding of the iso value
+  // hits on one device and misses on the other, flipping that pixel whole; parity is then
+  // judged by the share of such pixels (<= 0.1%), not by RMS.
+  bool parity_by_pixels = false;
 };
 
 }  // namespace
@@ -125,7 +135,9 @@ int main(int argc, char** argv) {
     sc.view.iso_value = 300;
     gvx::GetPreset("ct-bone", info, &sc.view.tf);
     sc.psnr_min = 30;  // first-hit surfaces: a sample either side of the edge flips a pixel
+    sc.parity_by_pixels = true;
     scenes.push_back(sc);
+    sc.parity_by_pixels = false;
     sc.name = "slab-mip-10mm";
     sc.view.mode = gvx::RenderMode::kSlice;
     sc.view.camera.ortho = true;
@@ -170,10 +182,15 @@ int main(int argc, char** argv) {
       if (dev == "cpu") cpu_img = img;
       else {
         const Diff p = Compare(img, cpu_img);
-        char buf[64];
-        std::snprintf(buf, sizeof buf, "%.5f (%s)", p.rms, p.rms <= 1.0 / 255 ? "ok" : "FAIL");
+        const bool par = sc.parity_by_pixels ? p.far_fraction <= 0.001 : p.rms <= 1.0 / 255;
+        char buf[96];
+        if (sc.parity_by_pixels)
+          std::snprintf(buf, sizeof buf, "%.5f, %.3f%% pixels off (%s)", p.rms, 100 * p.far_fraction,
+                        par ? "ok" : "FAIL");
+        else
+          std::snprintf(buf, sizeof buf, "%.5f (%s)", p.rms, par ? "ok" : "FAIL");
         parity = buf;
-        pass = pass && p.rms <= 1.0 / 255;
+        pass = pass && par;
       }
       ok = ok && pass;
       std::printf("%-22s %-6s %8d %10.2f %10.5f %7s %s\n", sc.name.c_str(), dev.c_str(), frames,
