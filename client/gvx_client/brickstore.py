@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 from typing import Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import grpc
+
+from gvx_client._channel import GrpcClient, open_channel
 import numpy as np
 
 from gvx_client._proto import brickstore_pb2 as pb
@@ -76,23 +78,11 @@ class VolumeInfo:
 _CODE_BY_VALUE = {c.value[0]: c for c in grpc.StatusCode}
 
 
-class BrickStoreClient:
+class BrickStoreClient(GrpcClient):
     """A connection to one gvx-brickstore. Use :func:`connect`."""
 
     def __init__(self, channel: grpc.Channel, token: Optional[str] = None, timeout: float = 30.0):
-        self.channel = channel
-        self.stub = pb_grpc.BrickStoreStub(channel)
-        self.timeout = timeout
-        self._md = (("authorization", f"Bearer {token}"),) if token else None
-
-    def close(self) -> None:
-        self.channel.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+        super().__init__(channel, pb_grpc.BrickStoreStub(channel), token, timeout)
 
     def list_volumes(self) -> list:
         """Every volume served, as ``VolumeSummary`` messages sorted by id."""
@@ -191,16 +181,5 @@ def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None
     """Opens a channel to ``addr`` ("host:port"). ``tls_ca``: a PEM file of the CA (or the
     self-signed certificate) to trust, which turns TLS on; ``token``: the bearer token sent as
     ``authorization`` metadata on every call."""
-    options = [
-        ("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-        ("grpc.max_send_message_length", 16 << 20),
-    ]
-    if tls_server_name:
-        options.append(("grpc.ssl_target_name_override", tls_server_name))
-    if tls_ca:
-        with open(tls_ca, "rb") as f:
-            creds = grpc.ssl_channel_credentials(root_certificates=f.read())
-        channel = grpc.secure_channel(addr, creds, options=options)
-    else:
-        channel = grpc.insecure_channel(addr, options=options)
+    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name)
     return BrickStoreClient(channel, token=token, timeout=timeout)

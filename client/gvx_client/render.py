@@ -27,6 +27,8 @@ from dataclasses import dataclass
 from typing import Iterator, Optional, Sequence, Tuple
 
 import grpc
+
+from gvx_client._channel import GrpcClient, open_channel
 import numpy as np
 
 from gvx_client._proto import brickstore_pb2 as bpb
@@ -234,23 +236,11 @@ class Session:
         self.close()
 
 
-class RenderClient:
+class RenderClient(GrpcClient):
     """A connection to one gvx-render. Use :func:`connect`."""
 
     def __init__(self, channel: grpc.Channel, token: Optional[str] = None, timeout: float = 60.0):
-        self.channel = channel
-        self.stub = pb_grpc.RenderStub(channel)
-        self.timeout = timeout
-        self._md = (("authorization", f"Bearer {token}"),) if token else None
-
-    def close(self) -> None:
-        self.channel.close()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
+        super().__init__(channel, pb_grpc.RenderStub(channel), token, timeout)
 
     def list_volumes(self) -> list:
         resp = self.stub.ListVolumes(bpb.ListVolumesRequest(), timeout=self.timeout, metadata=self._md)
@@ -290,14 +280,5 @@ def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None
             tls_server_name: Optional[str] = None, timeout: float = 60.0) -> RenderClient:
     """Opens a channel to a render node at ``addr`` ("host:port"). ``tls_ca``: PEM file of the
     CA (or self-signed certificate) to trust, which turns TLS on; ``token``: bearer token."""
-    options = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
-               ("grpc.max_send_message_length", 16 << 20)]
-    if tls_server_name:
-        options.append(("grpc.ssl_target_name_override", tls_server_name))
-    if tls_ca:
-        with open(tls_ca, "rb") as f:
-            creds = grpc.ssl_channel_credentials(root_certificates=f.read())
-        channel = grpc.secure_channel(addr, creds, options=options)
-    else:
-        channel = grpc.insecure_channel(addr, options=options)
+    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name)
     return RenderClient(channel, token=token, timeout=timeout)
