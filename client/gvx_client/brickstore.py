@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 from typing import Iterable, Iterator, List, Optional, Sequence, Tuple
 
 import grpc
-
-from gvx_client._channel import GrpcClient, open_channel
 import numpy as np
 
+from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
 from gvx_client.store import _ENTRY, CONSTANT, Level

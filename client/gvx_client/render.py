@@ -27,10 +27,9 @@ from dataclasses import dataclass
 from typing import Iterator, Optional, Sequence, Tuple
 
 import grpc
-
-from gvx_client._channel import GrpcClient, open_channel
 import numpy as np
 
+from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as bpb
 from gvx_client._proto import render_pb2 as pb
 from gvx_client._proto import render_pb2_grpc as pb_grpc
