@@ -73,4 +73,29 @@ Status ReadTokenFile(const std::string& path, std::string* token) {
   return Status::Ok();
 }
 
+Status CheckListenPolicy(const std::string& listen, bool require_auth, bool tls, bool have_token,
+                         bool insecure, std::string* warning) {
+  warning->clear();
+  const bool loopback = IsLoopbackAddress(listen);
+  if (!((!loopback || require_auth) && !(tls && have_token))) return Status::Ok();
+  if (!insecure)
+    return Status::Error("refusing to listen on " + listen +
+                         " without TLS and a bearer token: " +
+                         (loopback ? "--require-auth" : "a non-loopback address") +
+                         " needs --tls-cert, --tls-key and --token-file (or --insecure to "
+                         "accept the risk explicitly)");
+  *warning = "WARNING: --insecure: serving " + listen + " without " + (tls ? "" : "TLS") +
+             ((!tls && !have_token) ? " and " : "") + (have_token ? "" : "a token");
+  return Status::Ok();
+}
+
+bool ReadWholeFile(const std::string& path, std::string* out) {
+  std::ifstream in(path, std::ios::binary);
+  if (!in) return false;
+  std::ostringstream ss;
+  ss << in.rdbuf();
+  *out = ss.str();
+  return true;
+}
+
 }  // namespace gvx

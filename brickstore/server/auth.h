@@ -1,5 +1,6 @@
-// Security helpers of the brick store server: is a listen address loopback-only, the
-// constant-time bearer-token check, and reading a token file. Pure functions; thread-safe.
+// Security helpers of the brick store server and the render node: is a listen address
+// loopback-only, the listening policy both apply, the constant-time bearer-token check, and
+// reading token and key files. Pure functions; thread-safe.
 #pragma once
 
 #include <string>
@@ -23,5 +24,14 @@ bool BearerMatches(const std::string& header_value, const std::string& token);
 // Reads a token file: its first line, surrounding whitespace removed. Refuses an empty token,
 // and one shorter than 16 characters (too easy to guess). The token never enters the message.
 Status ReadTokenFile(const std::string& path, std::string* token);
+
+// The listening policy: a non-loopback address, or require_auth, needs TLS and a bearer token
+// unless `insecure` accepts the risk explicitly. Returns the refusal (the server then exits);
+// sets *warning (else clears it) when --insecure lets an unprotected listen through.
+Status CheckListenPolicy(const std::string& listen, bool require_auth, bool tls, bool have_token,
+                         bool insecure, std::string* warning);
+
+// The whole of a file (TLS keys and certificates). False if it cannot be read.
+bool ReadWholeFile(const std::string& path, std::string* out);
 
 }  // namespace gvx

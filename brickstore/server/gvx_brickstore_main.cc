@@ -42,15 +42,6 @@ int Usage(int rc) {
   return rc;
 }
 
-bool ReadFile(const std::string& path, std::string* out) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return false;
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  *out = ss.str();
-  return true;
-}
-
 bool ParseUint(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
   char* end = nullptr;
   errno = 0;
@@ -117,22 +108,16 @@ int main(int argc, char** argv) {
   }
 
   // --- the security policy ---------------------------------------------------------------------
-  const bool loopback = gvx::IsLoopbackAddress(listen);
   const bool tls = !cert_file.empty();
   const bool have_token = !token_file.empty();
-  if ((!loopback || require_auth) && !(tls && have_token)) {
-    if (!insecure) {
-      std::fprintf(stderr,
-                   "gvx-brickstore: refusing to listen on %s without TLS and a bearer token: "
-                   "%s needs --tls-cert, --tls-key and --token-file (or --insecure to accept "
-                   "the risk explicitly)\n",
-                   listen.c_str(), loopback ? "--require-auth" : "a non-loopback address");
+  {
+    std::string warning;
+    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token, insecure, &warning);
+    if (!policy.ok()) {
+      std::fprintf(stderr, "gvx-brickstore: %s\n", policy.message().c_str());
       return 2;
     }
-    std::fprintf(stderr,
-                 "gvx-brickstore: WARNING: --insecure: serving %s without %s%s%s\n",
-                 listen.c_str(), tls ? "" : "TLS", (!tls && !have_token) ? " and " : "",
-                 have_token ? "" : "a token");
+    if (!warning.empty()) std::fprintf(stderr, "gvx-brickstore: %s\n", warning.c_str());
   }
   std::string token;
   if (have_token) {
@@ -146,7 +131,7 @@ int main(int argc, char** argv) {
   if (tls) {
     grpc::SslServerCredentialsOptions opts;
     grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
-    if (!ReadFile(key_file, &pair.private_key) || !ReadFile(cert_file, &pair.cert_chain)) {
+    if (!gvx::ReadWholeFile(key_file, &pair.private_key) || !gvx::ReadWholeFile(cert_file, &pair.cert_chain)) {
       std::fprintf(stderr, "gvx-brickstore: cannot read the TLS key or certificate file\n");
       return 2;
     }

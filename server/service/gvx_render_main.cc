@@ -41,15 +41,6 @@ int Usage(int rc) {
   return rc;
 }
 
-bool ReadFile(const std::string& path, std::string* out) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return false;
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  *out = ss.str();
-  return true;
-}
-
 bool ParseUint(const char* s, uint64_t lo, uint64_t hi, uint64_t* out) {
   char* end = nullptr;
   errno = 0;
@@ -134,21 +125,16 @@ int main(int argc, char** argv) {
   }
 
   // --- the security policy ---------------------------------------------------------------------
-  const bool loopback = gvx::IsLoopbackAddress(listen);
   const bool tls = !cert_file.empty();
   const bool have_token = !token_file.empty();
-  if ((!loopback || require_auth) && !(tls && have_token)) {
-    if (!insecure) {
-      std::fprintf(stderr,
-                   "gvx-render: refusing to listen on %s without TLS and a bearer token: %s "
-                   "needs --tls-cert, --tls-key and --token-file (or --insecure to accept the "
-                   "risk explicitly)\n",
-                   listen.c_str(), loopback ? "--require-auth" : "a non-loopback address");
+  {
+    std::string warning;
+    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token, insecure, &warning);
+    if (!policy.ok()) {
+      std::fprintf(stderr, "gvx-render: %s\n", policy.message().c_str());
       return 2;
     }
-    std::fprintf(stderr, "gvx-render: WARNING: --insecure: serving %s without %s%s%s\n",
-                 listen.c_str(), tls ? "" : "TLS", (!tls && !have_token) ? " and " : "",
-                 have_token ? "" : "a token");
+    if (!warning.empty()) std::fprintf(stderr, "gvx-render: %s\n", warning.c_str());
   }
   if (have_token) {
     gvx::Status s = gvx::ReadTokenFile(token_file, &opt.token);
@@ -169,7 +155,7 @@ int main(int argc, char** argv) {
   if (tls) {
     grpc::SslServerCredentialsOptions opts;
     grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
-    if (!ReadFile(key_file, &pair.private_key) || !ReadFile(cert_file, &pair.cert_chain)) {
+    if (!gvx::ReadWholeFile(key_file, &pair.private_key) || !gvx::ReadWholeFile(cert_file, &pair.cert_chain)) {
       std::fprintf(stderr, "gvx-render: cannot read the TLS key or certificate file\n");
       return 2;
     }
@@ -181,7 +167,7 @@ int main(int argc, char** argv) {
   std::shared_ptr<grpc::ChannelCredentials> bs_creds = grpc::InsecureChannelCredentials();
   if (!bs_ca.empty()) {
     grpc::SslCredentialsOptions o;
-    if (!ReadFile(bs_ca, &o.pem_root_certs)) {
+    if (!gvx::ReadWholeFile(bs_ca, &o.pem_root_certs)) {
       std::fprintf(stderr, "gvx-render: cannot read --brickstore-ca\n");
       return 2;
     }
