@@ -5,8 +5,6 @@ with bytes equal to the file's, health, error codes, path traversal, hot-added s
 files, the start-up security policy, TLS + bearer tokens, and that tokens never reach the log.
 Every server is killed at the end of its test; every call has a deadline."""
 
-import datetime
-import ipaddress
 import os
 import random
 import re
@@ -19,7 +17,7 @@ import grpc
 import numpy as np
 import pytest
 
-from conftest import run, tool
+from conftest import run, self_signed, tool
 from gvx_client import brickstore
 from gvx_client.store import Store
 
@@ -282,35 +280,6 @@ def test_refuses_insecure_exposure(stores, tmp_path, server_factory, args):
     err = s.stderr()
     assert "refusing" in err and "TLS" in err
     assert TOKEN not in err
-
-
-def self_signed(tmp_path):
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
-    now = datetime.datetime.now(datetime.timezone.utc)
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name).issuer_name(name).public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5))
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .add_extension(x509.SubjectAlternativeName(
-            [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-            critical=False)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .sign(key, hashes.SHA256())
-    )
-    cert_f, key_f = tmp_path / "cert.pem", tmp_path / "key.pem"
-    cert_f.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    key_f.write_bytes(key.private_bytes(serialization.Encoding.PEM,
-                                        serialization.PrivateFormat.PKCS8,
-                                        serialization.NoEncryption()))
-    return cert_f, key_f
 
 
 def test_tls_and_token(stores, tmp_path, server_factory):

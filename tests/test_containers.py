@@ -11,8 +11,6 @@ Skipped (with the reason) when podman, podman-compose or debootstrap is missing,
 GVX_REQUIRE_CONTAINERS=1, which makes that a failure. Every wait is bounded; containers,
 network and temporary files go away at the end even when a test fails."""
 
-import datetime
-import ipaddress
 import json
 import os
 import shutil
@@ -26,7 +24,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import BUILD, ROOT, run, tool
+from conftest import BUILD, ROOT, run, self_signed_pem, tool
 from gvx_client import render
 
 DOCKER = ROOT / "docker"
@@ -55,33 +53,11 @@ def _free_port():
 def _secrets(folder: Path):
     """A self-signed certificate for the names the services are reached by, its key, and a
     random bearer token; readable by the containers' unprivileged user."""
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
     folder.mkdir(mode=0o755)
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "gvx-test")])
-    now = datetime.datetime.now(datetime.timezone.utc)
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name).issuer_name(name).public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5))
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .add_extension(x509.SubjectAlternativeName(
-            [x509.DNSName("brickstore"), x509.DNSName("render"), x509.DNSName("localhost"),
-             x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .sign(key, hashes.SHA256())
-    )
-    pem = cert.public_bytes(serialization.Encoding.PEM)
+    pem, key = self_signed_pem(("brickstore", "render", "localhost"), common_name="gvx-test")
     (folder / "tls.crt").write_bytes(pem)
     (folder / "ca.crt").write_bytes(pem)
-    (folder / "tls.key").write_bytes(key.private_bytes(
-        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-        serialization.NoEncryption()))
+    (folder / "tls.key").write_bytes(key)
     token = os.urandom(TOKEN_LEN // 2).hex()
     (folder / "token").write_text(token + "\n")
     for f in folder.iterdir():

@@ -8,8 +8,6 @@ restarted mid-stream, two sessions on two volumes at once, TLS + bearer token (a
 refused), the start-up security policy, bad requests, limits and client disconnects. Every
 process is killed at the end of its test; every wait is bounded."""
 
-import datetime
-import ipaddress
 import os
 import re
 import shutil
@@ -25,7 +23,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import ROOT, run, tool
+from conftest import ROOT, run, self_signed, tool
 from gvx_client import render
 from gvx_client._proto import render_pb2 as pb
 
@@ -463,35 +461,6 @@ def test_bad_requests(node, stores):
     assert rn.alive()
     rgba, _ = rc.render_image("ct_a", size=(32, 32))
     assert rgba.shape == (32, 32, 4)
-
-
-def self_signed(tmp_path):
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import NameOID
-
-    key = ec.generate_private_key(ec.SECP256R1())
-    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "localhost")])
-    now = datetime.datetime.now(datetime.timezone.utc)
-    cert = (
-        x509.CertificateBuilder()
-        .subject_name(name).issuer_name(name).public_key(key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(now - datetime.timedelta(minutes=5))
-        .not_valid_after(now + datetime.timedelta(days=1))
-        .add_extension(x509.SubjectAlternativeName(
-            [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
-            critical=False)
-        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
-        .sign(key, hashes.SHA256())
-    )
-    cert_f, key_f = tmp_path / "cert.pem", tmp_path / "key.pem"
-    cert_f.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-    key_f.write_bytes(key.private_bytes(serialization.Encoding.PEM,
-                                        serialization.PrivateFormat.PKCS8,
-                                        serialization.NoEncryption()))
-    return cert_f, key_f
 
 
 @pytest.mark.parametrize("args", [
