@@ -18,7 +18,6 @@ import argparse
 import math
 import os
 import platform
-import re
 import shutil
 import subprocess
 import sys
@@ -29,23 +28,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "client"))
+sys.path.insert(0, str(ROOT / "tests"))
 
 from gvx_client import render  # noqa: E402
-
-
-def start(argv, log):
-    f = open(log, "wb")
-    p = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=f)
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        m = re.findall(r"listening on \S+ port (\d+)", Path(log).read_text(errors="replace"))
-        if m:
-            return p, int(m[-1])
-        if p.poll() is not None:
-            break
-        time.sleep(0.02)
-    p.kill()
-    raise RuntimeError(Path(log).read_text())
+from run_stack import start  # noqa: E402  (starts a server, waits for its "listening" line)
 
 
 def orbit_camera(info, angle):
