@@ -48,9 +48,10 @@ class Backend {
   virtual Status Init(const PoolConfig& cfg) = 0;
   virtual void WriteNodes(const std::vector<uint32_t>& index, const std::vector<Node>& nodes) = 0;
   virtual void SetTransferFunction(const TfTable& table) = 0;
-  // Fills in the pool/stamp/request/TF pointers of `p` and renders; rgba (and depth if not
-  // null) receive the image on the host.
-  virtual Status Render(RenderParams p, uint32_t* rgba, float* depth, double* ms) = 0;
+  // Fills in the pool/stamp/request/TF pointers of `p` and renders; rgba (and depth and value
+  // if not null) receive the image on the host.
+  virtual Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value,
+                        double* ms) = 0;
   // misses: host array of cfg.max_misses entries.
   virtual EndFrameResult EndFrame(uint32_t frame, uint32_t* misses) = 0;
   // REQUIRES: m <= the last EndFrame's n_unused and m <= cfg.max_uploads.

@@ -53,7 +53,7 @@ class CpuBackend : public Backend {
 
   void SetTransferFunction(const TfTable& t) override { tf_ = t; }
 
-  Status Render(RenderParams p, uint32_t* rgba, float* depth, double* ms) override {
+  Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
     auto t0 = std::chrono::steady_clock::now();
     p.nodes = nodes_.data();
     p.node_brick = node_brick_.data();
@@ -70,6 +70,7 @@ class CpuBackend : public Backend {
     }
     p.color = rgba;
     p.depth = depth;
+    p.value = value;
     const uint32_t tile = 8;
     const uint32_t tx = (p.width + tile - 1) / tile, ty = (p.height + tile - 1) / tile;
     ParallelFor(0, int64_t(tx) * ty, [&](int64_t t) {

@@ -279,6 +279,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
   if (!hit) {
     P.color[pix] = 0;
     if (P.depth) P.depth[pix] = depth;
+    if (P.value) P.value[pix] = 0;
     return;
   }
   // Accumulators.
@@ -415,23 +416,27 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     }
   }
   uint32_t out = 0;
+  float value = 0;
   if (is_slice) {
     float v = P.slab_mode == SlabMode::kAverage ? (count ? sum / float(count) : 0) : extreme;
     if (count) {
       const float g = Window(P, v);
       out = PackRgba(g, g, g, 1.0f);
       depth = P.slice_t;
+      value = v;
     }
   } else if (M == RenderMode::kMip || M == RenderMode::kMinIp) {
     if (depth != kInf) {
       const float g = Window(P, extreme);
       out = PackRgba(g, g, g, 1.0f);
+      value = extreme;
     }
   } else {
     out = PackRgba(cr, cg, cb, ca);
   }
   P.color[pix] = out;
   if (P.depth) P.depth[pix] = depth;
+  if (P.value) P.value[pix] = value;
 }
 
 GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint32_t y) {

@@ -98,6 +98,7 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
   out->height = view.height;
   out->rgba.assign(size_t(view.width) * view.height, 0);
   out->depth.assign(view.want_depth ? out->rgba.size() : 0, std::numeric_limits<float>::infinity());
+  out->value.assign(view.want_value ? out->rgba.size() : 0, 0.0f);
   // Double-precision world -> voxel map from the patient matrix.
   Mat4d m, inv;
   std::memcpy(m.m, info.patient_matrix, sizeof m.m);
@@ -200,20 +201,27 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
       }
     }
     uint32_t c = 0;
+    double value_out = 0;
     auto window = [&](double v) { return std::clamp((v - P.window_lo) / (double(P.window_hi) - P.window_lo), 0.0, 1.0); };
     if (P.mode == RenderMode::kSlice) {
       if (any) {
-        const double g = window(P.slab_mode == SlabMode::kAverage ? sum / std::max(1u, count) : extreme);
+        value_out = P.slab_mode == SlabMode::kAverage ? sum / std::max(1u, count) : extreme;
+        const double g = window(value_out);
         c = Pack(g, g, g, 1);
         depth = P.slice_t;
       }
     } else if (P.mode == RenderMode::kMip || P.mode == RenderMode::kMinIp) {
-      if (any) { const double g = window(extreme); c = Pack(g, g, g, 1); }
+      if (any) {
+        const double g = window(extreme);
+        c = Pack(g, g, g, 1);
+        value_out = extreme;
+      }
     } else {
       c = Pack(cr, cg, cb, ca);
     }
     out->rgba[size_t(pix)] = c;
     if (view.want_depth) out->depth[size_t(pix)] = float(depth);
+    if (view.want_value) out->value[size_t(pix)] = float(value_out);
   });
 }
 

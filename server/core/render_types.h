@@ -118,6 +118,7 @@ struct RenderParams {
   // Outputs.
   uint32_t* color;               // RGBA8 packed, row-major, y = 0 at the top
   float* depth;                  // mm from the eye, +inf where nothing
+  float* value;                  // MIP/MinIP/slice: the value in stored units, 0 where nothing
 };
 
 }  // namespace gvx

@@ -248,9 +248,12 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   out->rgba.resize(size_t(view.width) * view.height);
   if (view.want_depth) out->depth.resize(out->rgba.size());
   else out->depth.clear();
+  if (view.want_value) out->value.resize(out->rgba.size());
+  else out->value.clear();
   RenderParams p = BuildParams(view);
   GVX_RETURN_IF_ERROR(backend_->Render(p, view.image_to_host ? out->rgba.data() : nullptr,
                                        view.want_depth ? out->depth.data() : nullptr,
+                                       view.want_value ? out->value.data() : nullptr,
                                        &st->render_ms));
   EndFrameResult r = backend_->EndFrame(frame_, misses_.data());
   st->lru_ms = r.lru_ms;
@@ -366,6 +369,7 @@ Status Renderer::RenderConverged(const ViewParams& view, Image* out, FrameStats*
     coarse.height = std::max(1u, view.height / 4);
     coarse.quality = view.quality * 4;
     coarse.want_depth = false;
+    coarse.want_value = false;
     Image tmp;
     while (frames < max_frames) {
       GVX_RETURN_IF_ERROR(RenderFrame(coarse, &tmp, st));

@@ -50,6 +50,7 @@ struct ViewParams {
   bool clip_plane = false;
   double clip_normal[3] = {0, 0, 1}, clip_offset = 0;      // world: keep n.p + d >= 0
   bool want_depth = false;
+  bool want_value = false;           // MIP/MinIP/slice: the pixel's value (stored units)
   float depth_alpha = 0.5f;
   bool image_to_host = true;         // false: leave the frame on the device (benchmarks)
 };
@@ -58,6 +59,7 @@ struct Image {
   uint32_t width = 0, height = 0;
   std::vector<uint32_t> rgba;  // RGBA8 packed (R in the low byte), row 0 at the top
   std::vector<float> depth;    // mm from the eye, +inf where nothing (when requested)
+  std::vector<float> value;    // MIP/MinIP/slice value, stored units, 0 where nothing (when requested)
 };
 
 struct FrameStats {

@@ -128,6 +128,38 @@ TEST_F(RendererTest, ConvergedMatchesReference) {
   EXPECT_GT(20 * std::log10(1 / std::max(rms, 1e-9)), 40.0);
 }
 
+TEST_F(RendererTest, ValueOutputMatchesReferenceForMipMinIpAndSlab) {
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+  DenseVolume vol;
+  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  const double span = src_->info().value_max - src_->info().value_min;
+  for (RenderMode mode : {RenderMode::kMip, RenderMode::kMinIp, RenderMode::kSlice}) {
+    ViewParams v = View("left", 64);
+    v.mode = mode;
+    v.slab_mm = mode == RenderMode::kSlice ? 20 : 0;
+    v.want_value = true;
+    v.want_depth = true;
+    Image img, ref;
+    FrameStats st;
+    ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+    ASSERT_TRUE(st.converged);
+    RenderReference(*r, vol, v, &ref);
+    ASSERT_EQ(img.value.size(), img.rgba.size());
+    ASSERT_EQ(ref.value.size(), ref.rgba.size());
+    size_t hits = 0;
+    for (size_t i = 0; i < img.value.size(); ++i) {
+      if (!std::isfinite(img.depth[i]) || !std::isfinite(ref.depth[i])) continue;
+      ++hits;
+      EXPECT_NEAR(img.value[i], ref.value[i], 0.01 * span + 1.0) << "pixel " << i;
+      if (::testing::Test::HasFailure()) return;
+    }
+    EXPECT_GT(hits, img.value.size() / 4);
+  }
+}
+
 TEST_F(RendererTest, SmallCacheConvergesWhenTheWorkingSetFits) {
   // A zoomed view of one corner needs a fraction of the bricks.
   ViewParams v = View("anterior", 64);

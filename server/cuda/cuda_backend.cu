@@ -133,14 +133,19 @@ class CudaBackend : public Backend {
     tf_.alpha_sum = d_tf_sum_;
   }
 
-  Status Render(RenderParams p, uint32_t* rgba, float* depth, double* ms) override {
+  Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
     const size_t px = size_t(p.width) * p.height;
     if (px > pixels_) {
       if (d_color_) cudaFree(d_color_);
       if (d_depth_) cudaFree(d_depth_);
       if (h_color_) cudaFreeHost(h_color_);
+    if (h_value_) cudaFreeHost(h_value_);
       if (h_depth_) cudaFreeHost(h_depth_);
+      if (d_value_) cudaFree(d_value_);
+      if (h_value_) cudaFreeHost(h_value_);
       GVX_CUDA_CHECK(cudaMalloc(&d_color_, px * 4));
+      GVX_CUDA_CHECK(cudaMalloc(&d_value_, px * 4));
+      GVX_CUDA_CHECK(cudaMallocHost(&h_value_, px * 4));
       GVX_CUDA_CHECK(cudaMalloc(&d_depth_, px * 4));
       GVX_CUDA_CHECK(cudaMallocHost(&h_color_, px * 4));
       GVX_CUDA_CHECK(cudaMallocHost(&h_depth_, px * 4));
@@ -157,6 +162,7 @@ class CudaBackend : public Backend {
     p.tf = tf_;
     p.color = d_color_;
     p.depth = depth ? d_depth_ : nullptr;
+    p.value = value ? d_value_ : nullptr;
     dim3 block(16, 8), grid((p.width + 15) / 16, (p.height + 7) / 8);
     GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
     RenderKernel<<<grid, block, 0, stream_>>>(p);
@@ -164,12 +170,14 @@ class CudaBackend : public Backend {
     GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
     if (rgba) GVX_CUDA_CHECK(cudaMemcpyAsync(h_color_, d_color_, px * 4, cudaMemcpyDeviceToHost, stream_));
     if (depth) GVX_CUDA_CHECK(cudaMemcpyAsync(h_depth_, d_depth_, px * 4, cudaMemcpyDeviceToHost, stream_));
+    if (value) GVX_CUDA_CHECK(cudaMemcpyAsync(h_value_, d_value_, px * 4, cudaMemcpyDeviceToHost, stream_));
     GVX_CUDA_CHECK(cudaStreamSynchronize(stream_));
     float t = 0;
     cudaEventElapsedTime(&t, ev0_, ev1_);
     if (ms) *ms = t;
     if (rgba) std::memcpy(rgba, h_color_, px * 4);
     if (depth) std::memcpy(depth, h_depth_, px * 4);
+    if (value) std::memcpy(value, h_value_, px * 4);
     return Status::Ok();
   }
 
@@ -248,7 +256,7 @@ class CudaBackend : public Backend {
     if (surface_) cudaDestroySurfaceObject(surface_);
     if (array_) cudaFreeArray(array_);
     for (void* p : {(void*)nodes_, (void*)node_brick_, (void*)request_, (void*)d_staging_,
-                    (void*)d_upload_nodes_, (void*)d_sub_range_, (void*)d_color_, (void*)d_depth_, (void*)d_tf_,
+                    (void*)d_upload_nodes_, (void*)d_sub_range_, (void*)d_color_, (void*)d_depth_, (void*)d_value_, (void*)d_tf_,
                     (void*)d_tf_sum_, (void*)d_write_idx_, (void*)d_write_nodes_})
       if (p) cudaFree(p);
     if (h_staging_) cudaFreeHost(h_staging_);
@@ -278,6 +286,8 @@ class CudaBackend : public Backend {
   float* d_depth_ = nullptr;
   uint32_t* h_color_ = nullptr;
   float* h_depth_ = nullptr;
+  float* d_value_ = nullptr;
+  float* h_value_ = nullptr;
   float* d_tf_ = nullptr;
   float* d_tf_sum_ = nullptr;
   uint32_t* d_write_idx_ = nullptr;
