@@ -10,7 +10,9 @@
 
 #include <cstdint>
 #include <memory>
+#include <mutex>
 #include <string>
+#include <unordered_map>
 #include <vector>
 
 #include "brickstore/core/brick_format.h"
@@ -71,6 +73,65 @@ class FaultInjectingSource : public BrickSource {
 
  private:
   BrickSource* inner_;
+};
+
+// The host-memory tier between the GPU brick pool and a slower source (store file with its
+// decompression, remote brick store): keeps decoded bricks of `inner` in RAM under a byte
+// budget, least-recently used out first. A Fetch copies the cached bricks out and asks `inner`
+// only for the others, in one batch; bricks that fail are not cached. Several renderers (GPU
+// pools) may share one cache.
+//
+// Thread-safety: every method may be called from any thread at once. Bricks being copied in or
+// out are pinned, so a concurrent Fetch never evicts them; copies run outside the lock.
+class HostBrickCache : public BrickSource {
+ public:
+  // REQUIRES: inner outlives the cache. budget_bytes / brick_bytes() slots (0 caches nothing).
+  HostBrickCache(BrickSource* inner, uint64_t budget_bytes);
+  const VolumeInfo& info() const override { return inner_->info(); }
+  const PyramidGeometry& pyramid() const override { return inner_->pyramid(); }
+  const BrickEntry& entry(uint64_t index) const override { return inner_->entry(index); }
+  Status Fetch(const std::vector<BrickKey>& keys, uint8_t* out, std::vector<bool>* ok) override;
+
+  // Brings keys into the cache without copying them out (warming); batches of at most
+  // `batch` bricks go to the inner source.
+  Status Prefetch(const std::vector<BrickKey>& keys, size_t batch = 4096);
+  bool Contains(const BrickKey& key) const;
+
+  struct Stats {
+    uint64_t hits = 0, misses = 0;   // bricks asked for, found / not found in the cache
+    uint64_t inserted = 0, evicted = 0;
+    uint64_t not_cached = 0;         // fetched but not kept (failed, or every slot pinned)
+    uint64_t resident = 0;           // bricks held now
+    uint64_t capacity = 0;           // slots (budget / brick_bytes)
+    uint64_t resident_bytes = 0;     // resident x brick_bytes(), never above the budget
+  };
+  Stats stats() const;
+  void ResetCounters();  // hits, misses, inserted, evicted, not_cached
+
+ private:
+  static constexpr uint32_t kNil = 0xFFFFFFFFu;
+  struct Slot {
+    uint64_t index = 0;     // brick index (PyramidGeometry::IndexOf) while in use
+    uint32_t prev = kNil, next = kNil;  // LRU list, head = most recent
+    uint32_t pins = 0;
+    bool in_map = false;
+  };
+  uint8_t* SlotData(uint32_t s) { return data_.get() + size_t(s) * bb_; }
+  void Unlink(uint32_t s);
+  void PushFront(uint32_t s);
+  uint32_t TakeSlotLocked();  // a free slot or the least-recently used unpinned one; kNil if none
+  void UnpinLocked(uint32_t s);
+
+  BrickSource* inner_;
+  size_t bb_;
+  uint32_t capacity_ = 0;
+  std::unique_ptr<uint8_t[]> data_;  // capacity_ x bb_ bytes, touched only when used
+  mutable std::mutex mu_;
+  std::vector<Slot> slots_;
+  std::vector<uint32_t> free_;
+  std::unordered_map<uint64_t, uint32_t> map_;  // brick index -> slot
+  uint32_t head_ = kNil, tail_ = kNil;
+  Stats st_;
 };
 
 }  // namespace gvx

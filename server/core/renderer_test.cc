@@ -1,11 +1,15 @@
 // Renderer behaviour on the CPU back end: convergence, the miss list, small caches that still
 // converge when the working set fits, graceful degradation when it does not or the source
-// fails, and agreement with the reference renderer.
+// fails, agreement with the reference renderer, and the host-memory brick cache (hits and
+// misses, budget, bytes, failures, concurrent use) under a renderer.
 #include <gtest/gtest.h>
 #include <unistd.h>
 
 #include <cmath>
 #include <cstdio>
+#include <cstring>
+#include <random>
+#include <thread>
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
@@ -230,6 +234,200 @@ TEST_F(RendererTest, SourceOutageKeepsFramesComingThenRefines) {
   flaky.down = false;
   for (int i = 0; i < 300 && !st.converged; ++i) ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
   EXPECT_TRUE(st.converged);
+}
+
+// ---- the host-memory brick cache ----------------------------------------------------------
+
+std::vector<BrickKey> KeysOf(const BrickSource& s, size_t first, size_t n) {
+  std::vector<BrickKey> k;
+  for (size_t i = first; i < first + n && i < s.pyramid().total_bricks; ++i)
+    k.push_back(s.pyramid().KeyOf(i));
+  return k;
+}
+
+std::vector<uint8_t> Direct(BrickSource* s, const std::vector<BrickKey>& keys) {
+  std::vector<uint8_t> b(keys.size() * s->brick_bytes());
+  std::vector<bool> ok;
+  EXPECT_TRUE(s->Fetch(keys, b.data(), &ok).ok());
+  for (bool o : ok) EXPECT_TRUE(o);
+  return b;
+}
+
+TEST_F(RendererTest, HostCacheCountsHitsAndMissesAndReturnsTheSameBytes) {
+  FaultInjectingSource counting(src_.get());
+  HostBrickCache cache(&counting, 1ull << 30);
+  const size_t bb = src_->brick_bytes();
+  std::vector<BrickKey> a = KeysOf(*src_, 0, 20);
+  std::vector<uint8_t> want = Direct(src_.get(), a);
+  std::vector<uint8_t> got(a.size() * bb, 0xAB);
+  std::vector<bool> ok;
+  ASSERT_TRUE(cache.Fetch(a, got.data(), &ok).ok());
+  EXPECT_EQ(got, want);
+  HostBrickCache::Stats st = cache.stats();
+  EXPECT_EQ(st.misses, 20u);
+  EXPECT_EQ(st.hits, 0u);
+  EXPECT_EQ(st.resident, 20u);
+  EXPECT_EQ(counting.fetched, 20u);
+  // All hits: the inner source is not asked again.
+  std::fill(got.begin(), got.end(), 0);
+  ASSERT_TRUE(cache.Fetch(a, got.data(), &ok).ok());
+  EXPECT_EQ(got, want);
+  EXPECT_EQ(cache.stats().hits, 20u);
+  EXPECT_EQ(counting.fetched, 20u);
+  // Mixed, out of order: ten cached, five new, interleaved.
+  std::vector<BrickKey> mixed;
+  std::vector<BrickKey> fresh = KeysOf(*src_, 40, 5);
+  for (int i = 0; i < 10; ++i) {
+    mixed.push_back(a[size_t(19 - 2 * i)]);
+    if (i < 5) mixed.push_back(fresh[size_t(i)]);
+  }
+  std::vector<uint8_t> want_mixed = Direct(src_.get(), mixed);
+  std::vector<uint8_t> got_mixed(mixed.size() * bb, 0);
+  ASSERT_TRUE(cache.Fetch(mixed, got_mixed.data(), &ok).ok());
+  EXPECT_EQ(got_mixed, want_mixed);
+  st = cache.stats();
+  EXPECT_EQ(st.hits, 30u);
+  EXPECT_EQ(st.misses, 25u);
+  EXPECT_EQ(counting.fetched, 25u);
+  for (const BrickKey& k : fresh) EXPECT_TRUE(cache.Contains(k));
+}
+
+TEST_F(RendererTest, HostCacheKeepsToItsBudgetLeastRecentlyUsedOut) {
+  const size_t bb = src_->brick_bytes();
+  const uint64_t budget = 5 * bb + bb / 2;  // room for 5 bricks, not 6
+  HostBrickCache cache(src_.get(), budget);
+  EXPECT_EQ(cache.stats().capacity, 5u);
+  std::vector<BrickKey> k = KeysOf(*src_, 0, 12);
+  std::vector<uint8_t> buf(bb);
+  std::vector<bool> ok;
+  for (size_t i = 0; i < 5; ++i) ASSERT_TRUE(cache.Fetch({k[i]}, buf.data(), &ok).ok());
+  ASSERT_TRUE(cache.Fetch({k[0]}, buf.data(), &ok).ok());  // k0 is now the most recent
+  ASSERT_TRUE(cache.Fetch({k[5]}, buf.data(), &ok).ok());  // evicts k1, the least recent
+  EXPECT_TRUE(cache.Contains(k[0]));
+  EXPECT_FALSE(cache.Contains(k[1]));
+  EXPECT_TRUE(cache.Contains(k[5]));
+  // A batch larger than the whole cache: every brick still arrives, the cache stays in budget.
+  std::vector<uint8_t> all(k.size() * bb);
+  ASSERT_TRUE(cache.Fetch(k, all.data(), &ok).ok());
+  EXPECT_EQ(all, Direct(src_.get(), k));
+  const HostBrickCache::Stats st = cache.stats();
+  EXPECT_EQ(st.resident, 5u);
+  EXPECT_LE(st.resident_bytes, budget);
+  EXPECT_GE(st.evicted, 1u);
+  // No budget at all: a pass-through.
+  HostBrickCache none(src_.get(), 0);
+  ASSERT_TRUE(none.Fetch(k, all.data(), &ok).ok());
+  EXPECT_EQ(all, Direct(src_.get(), k));
+  EXPECT_EQ(none.stats().resident, 0u);
+}
+
+TEST_F(RendererTest, HostCacheDoesNotCacheFailures) {
+  FaultInjectingSource flaky(src_.get());
+  HostBrickCache cache(&flaky, 1ull << 30);
+  const size_t bb = src_->brick_bytes();
+  // Level-0 bricks (the first in index order) fail, a coarser one arrives.
+  std::vector<BrickKey> k = KeysOf(*src_, 0, 3);
+  const BrickKey coarse = src_->pyramid().KeyOf(src_->pyramid().total_bricks - 1);
+  ASSERT_EQ(k[0].level, 0u);
+  ASSERT_GT(coarse.level, 0u);
+  k.push_back(coarse);
+  flaky.fail_level_below = 1;
+  std::vector<uint8_t> buf(k.size() * bb);
+  std::vector<bool> ok;
+  ASSERT_TRUE(cache.Fetch(k, buf.data(), &ok).ok());
+  EXPECT_FALSE(ok[0]);
+  EXPECT_TRUE(ok[3]);
+  EXPECT_FALSE(cache.Contains(k[0]));
+  EXPECT_TRUE(cache.Contains(coarse));
+  EXPECT_EQ(cache.stats().not_cached, 3u);
+  // Source down: a batch with nothing cached is an error, one with a hit delivers the hit.
+  flaky.down = true;
+  EXPECT_FALSE(cache.Fetch({k[0]}, buf.data(), &ok).ok());
+  ASSERT_TRUE(cache.Fetch({k[0], coarse}, buf.data(), &ok).ok());
+  EXPECT_FALSE(ok[0]);
+  EXPECT_TRUE(ok[1]);
+  // Back up: the failed bricks are fetched now (they were never cached as failures).
+  flaky.down = false;
+  flaky.fail_level_below = 0;
+  ASSERT_TRUE(cache.Fetch(k, buf.data(), &ok).ok());
+  for (bool o : ok) EXPECT_TRUE(o);
+  EXPECT_EQ(buf, Direct(src_.get(), k));
+  EXPECT_TRUE(cache.Contains(k[0]));
+}
+
+TEST_F(RendererTest, HostCacheSharedByThreadsStaysCorrect) {
+  const size_t bb = src_->brick_bytes();
+  const size_t n = std::min<size_t>(60, src_->pyramid().total_bricks);
+  std::vector<BrickKey> keys = KeysOf(*src_, 0, n);
+  const std::vector<uint8_t> want = Direct(src_.get(), keys);
+  HostBrickCache cache(src_.get(), 16 * bb);  // far smaller than the keys: evictions race fetches
+  std::vector<int> bad(4, 0);
+  std::vector<std::thread> th;
+  for (int t = 0; t < 4; ++t)
+    th.emplace_back([&, t] {
+      std::mt19937 rng(uint32_t(t) + 1);
+      std::vector<uint8_t> buf(8 * bb);
+      std::vector<bool> ok;
+      for (int it = 0; it < 40; ++it) {
+        std::vector<size_t> pick;
+        std::vector<BrickKey> k;
+        for (int j = 0; j < 8; ++j) {
+          pick.push_back(rng() % n);
+          k.push_back(keys[pick.back()]);
+        }
+        if (!cache.Fetch(k, buf.data(), &ok).ok()) { ++bad[size_t(t)]; continue; }
+        for (size_t j = 0; j < k.size(); ++j)
+          if (!ok[j] || std::memcmp(buf.data() + j * bb, want.data() + pick[j] * bb, bb) != 0)
+            ++bad[size_t(t)];
+      }
+    });
+  for (auto& x : th) x.join();
+  for (int b : bad) EXPECT_EQ(b, 0);
+  const HostBrickCache::Stats st = cache.stats();
+  EXPECT_LE(st.resident, 16u);
+  EXPECT_EQ(st.hits + st.misses, 4u * 40u * 8u);
+}
+
+TEST_F(RendererTest, RendererOverAWarmHostCacheNeedsNothingFromTheStore) {
+  FaultInjectingSource counting(src_.get());
+  HostBrickCache cache(&counting, 1ull << 30);
+  RendererOptions o;
+  o.device = "cpu";
+  ViewParams v = View("anterior", 80);
+  Image direct, first, second;
+  FrameStats st;
+  {
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    ASSERT_TRUE(r->RenderConverged(v, &direct, &st).ok());
+    ASSERT_TRUE(st.converged);
+  }
+  {
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(&cache, o, &r).ok());
+    ASSERT_TRUE(r->RenderConverged(v, &first, &st).ok());
+    ASSERT_TRUE(st.converged);
+  }
+  const uint64_t from_store = counting.fetched;
+  EXPECT_GT(from_store, 0u);
+  cache.ResetCounters();
+  uint64_t uploaded = 0;
+  {
+    // A second GPU pool (here a second CPU one) on the same cache: every brick from RAM.
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(&cache, o, &r).ok());
+    st = FrameStats{};
+    for (int i = 0; i < 200 && !st.converged; ++i) {
+      ASSERT_TRUE(r->RenderFrame(v, &second, &st).ok());
+      uploaded += st.uploaded;
+    }
+    ASSERT_TRUE(st.converged);
+  }
+  EXPECT_EQ(counting.fetched, from_store);
+  EXPECT_EQ(cache.stats().misses, 0u);
+  EXPECT_EQ(cache.stats().hits, uploaded);
+  EXPECT_LT(Rms(first, direct), 0.1 / 255);
+  EXPECT_LT(Rms(second, direct), 0.1 / 255);
 }
 
 }  // namespace
