@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstring>
 
+#include "server/core/ray_marcher.h"
 #include "server/core/vec.h"
 
 namespace gvx {
@@ -74,6 +75,10 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   GVX_RETURN_IF_ERROR(r->backend_->Init(cfg));
   r->keys_.assign(cfg.node_capacity, BrickKey{});
   r->child_.assign(cfg.node_capacity, kLeaf);
+  r->is_masked_.assign(cfg.node_capacity, 0);
+  r->write_pos_.assign(cfg.node_capacity, 0);
+  r->write_stamp_.assign(cfg.node_capacity, 0);
+  r->max_spacing_ = std::max({info.Spacing(0), info.Spacing(1), info.Spacing(2)});
   r->misses_.resize(cfg.max_misses);
   // The root: the single brick of the top level.
   BrickKey root{pyr.num_levels - 1, 0, 0, 0};
@@ -109,7 +114,18 @@ double Renderer::ToStored(double modality) const {
   return (modality - info.rescale_intercept) / info.rescale_slope;
 }
 
-Status Renderer::RefineNode(uint32_t node, std::vector<uint32_t>* idx, std::vector<Node>* nodes) {
+void Renderer::Put(uint32_t node, const Node& n) {
+  if (write_stamp_[node] == write_batch_) {
+    write_nodes_[write_pos_[node]] = n;
+    return;
+  }
+  write_stamp_[node] = write_batch_;
+  write_pos_[node] = uint32_t(write_idx_.size());
+  write_idx_.push_back(node);
+  write_nodes_.push_back(n);
+}
+
+Status Renderer::RefineNode(uint32_t node) {
   if (child_[node] != kNoChild) return Status::Ok();  // already refined (duplicate request)
   if (next_tile_ + 8 > cfg_.node_capacity) return Status::Error("node pool full");
   const uint32_t first = next_tile_;
@@ -120,16 +136,134 @@ Status Renderer::RefineNode(uint32_t node, std::vector<uint32_t>* idx, std::vect
     keys_[first + c] = ck;
     Node cn = MakeNode(ck);
     child_[first + c] = cn.child;
-    idx->push_back(first + c);
-    nodes->push_back(cn);
+    if (Invisible(first + c)) {  // never asked for: rays skip it without a request
+      cn.info |= kInfoConstant;
+      is_masked_[first + c] = 1;
+      masked_.push_back(first + c);
+    }
+    Put(first + c, cn);
   }
   // The parent, now pointing at its tile.
   Node pn = MakeNode(k);
   pn.child = first;
   child_[node] = first;
-  idx->push_back(node);
-  nodes->push_back(pn);
+  Put(node, pn);
   return Status::Ok();
+}
+
+void Renderer::WantedLevels(const BrickKey& k, int* finest, int* coarsest) const {
+  const RenderParams& P = last_params_;
+  if (P.ortho_half_height > 0) {
+    *finest = *coarsest = LodLevel(P, 0.0f);
+    return;
+  }
+  const float size = float(source_->pyramid().brick_size) * float(1u << k.level);
+  const float lo[3] = {float(k.x) * size, float(k.y) * size, float(k.z) * size};
+  const float dims[3] = {P.dims.x, P.dims.y, P.dims.z};
+  const float e[3] = {eye_voxel_.x, eye_voxel_.y, eye_voxel_.z};
+  double near2 = 0, far2 = 0;
+  for (int i = 0; i < 3; ++i) {
+    const double a = lo[i], b = std::min(lo[i] + size, std::max(dims[i], lo[i]));
+    const double nd = e[i] < a ? a - e[i] : (e[i] > b ? e[i] - b : 0.0);
+    const double fd = std::max(std::fabs(e[i] - a), std::fabs(e[i] - b));
+    near2 += nd * nd;
+    far2 += fd * fd;
+  }
+  // Voxel distance to mm: at least the smallest spacing, at most the largest (exact bounds for
+  // orthonormal direction cosines; a sheared matrix can only cost an extra frame).
+  *finest = LodLevel(P, float(std::sqrt(near2) * P.min_spacing));
+  *coarsest = LodLevel(P, float(std::sqrt(far2) * max_spacing_));
+}
+
+bool Renderer::InFrustum(const BrickKey& k) const {
+  const RenderParams& P = last_params_;
+  const float size = float(source_->pyramid().brick_size) * float(1u << k.level);
+  const double aspect = double(P.width) / double(std::max(1u, P.height));
+  const bool ortho = P.ortho_half_height > 0;
+  const double tx = ortho ? P.ortho_half_height * aspect : P.tan_half_fov * aspect;
+  const double ty = ortho ? P.ortho_half_height : P.tan_half_fov;
+  // Per frustum plane, whether every corner lies outside it.
+  bool out[5] = {true, true, true, true, true};
+  for (int c = 0; c < 8; ++c) {
+    const double v[3] = {k.x * double(size) + ((c & 1) ? size : 0) - eye_voxel_.x,
+                         k.y * double(size) + ((c & 2) ? size : 0) - eye_voxel_.y,
+                         k.z * double(size) + ((c & 4) ? size : 0) - eye_voxel_.z};
+    double q[3];
+    for (int i = 0; i < 3; ++i)
+      q[i] = frustum_inv_[3 * i] * v[0] + frustum_inv_[3 * i + 1] * v[1] + frustum_inv_[3 * i + 2] * v[2];
+    const double x = q[0], y = q[1], z = q[2];
+    const double sx = ortho ? tx : tx * z, sy = ortho ? ty : ty * z;
+    const double m = 1e-3 * (std::fabs(sx) + std::fabs(sy)) + 1e-3;  // rounding slack
+    out[0] = out[0] && x > sx + m;
+    out[1] = out[1] && x < -sx - m;
+    out[2] = out[2] && y > sy + m;
+    out[3] = out[3] && y < -sy - m;
+    out[4] = out[4] && z < -m;
+  }
+  return !(out[0] || out[1] || out[2] || out[3] || out[4]);
+}
+
+bool Renderer::Invisible(uint32_t node) const {
+  if (mask_key_.empty()) return false;
+  const PyramidGeometry& pyr = source_->pyramid();
+  const BrickKey& k = keys_[node];
+  if (!pyr.IsValid(k)) return false;
+  const BrickEntry& e = source_->entry(pyr.IndexOf(k));
+  const TransferFunctionView tf = tf_table_.View();
+  if (tf.size < 2) return false;
+  // One table entry of margin each side: the device's rounding of the index must not see a
+  // visible entry the host missed.
+  const float d = (tf.value_hi - tf.value_lo) / float(tf.size - 1);
+  return TfInvisible(tf, e.min - d, e.max + d);
+}
+
+void Renderer::Mask(uint32_t node) {
+  if (is_masked_[node]) return;
+  Node n = MakeNode(keys_[node]);
+  n.child = child_[node];
+  n.info |= kInfoConstant;  // solid: rays stop here, skip the (invisible) range, ask nothing
+  is_masked_[node] = 1;
+  masked_.push_back(node);
+  Put(node, n);
+}
+
+void Renderer::UnmaskAll() {
+  if (masked_.empty()) return;
+  ++write_batch_;
+  write_idx_.clear();
+  write_nodes_.clear();
+  for (uint32_t node : masked_) {
+    Node n = MakeNode(keys_[node]);
+    n.child = child_[node];
+    is_masked_[node] = 0;
+    Put(node, n);
+  }
+  masked_.clear();
+  backend_->WriteNodes(write_idx_, write_nodes_);
+}
+
+uint32_t Renderer::RefineToTarget(uint32_t node) {
+  uint32_t created = 0;
+  std::vector<uint32_t> stack{node};
+  while (!stack.empty()) {
+    const uint32_t m = stack.back();
+    stack.pop_back();
+    if (child_[m] == kLeaf || is_masked_[m] || keys_[m].level == 0) continue;
+    if (Invisible(m)) {
+      Mask(m);
+      continue;
+    }
+    if (!InFrustum(keys_[m])) continue;
+    int finest, coarsest;
+    WantedLevels(keys_[m], &finest, &coarsest);
+    if (finest >= int(keys_[m].level)) continue;  // no sample in this cell wants finer
+    if (child_[m] == kNoChild) {
+      if (!RefineNode(m).ok()) break;  // node pool full: rays keep asking, coarser meanwhile
+      ++created;
+    }
+    for (uint32_t c = 0; c < 8; ++c) stack.push_back(child_[m] + c);
+  }
+  return created;
 }
 
 RenderParams Renderer::BuildParams(const ViewParams& v) const {
@@ -251,6 +385,35 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   if (view.want_value) out->value.resize(out->rgba.size());
   else out->value.clear();
   RenderParams p = BuildParams(view);
+  // What the host needs of this view to answer its requests (refine_to_target, skip_invisible).
+  last_params_ = p;
+  have_params_ = true;
+  eye_voxel_ = p.world_to_voxel.Point(p.eye);
+  {
+    const Vec3 cols[3] = {p.world_to_voxel.Vector(p.right), p.world_to_voxel.Vector(p.up),
+                          p.world_to_voxel.Vector(p.forward)};
+    double a[9];  // columns: right, up, forward in voxel units
+    for (int r = 0; r < 3; ++r)
+      for (int c = 0; c < 3; ++c) a[3 * r + c] = Comp(cols[c], r);
+    const double det = a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6]) +
+                       a[2] * (a[3] * a[7] - a[4] * a[6]);
+    const double id = std::fabs(det) > 1e-30 ? 1.0 / det : 0.0;
+    frustum_inv_[0] = (a[4] * a[8] - a[5] * a[7]) * id;
+    frustum_inv_[1] = (a[2] * a[7] - a[1] * a[8]) * id;
+    frustum_inv_[2] = (a[1] * a[5] - a[2] * a[4]) * id;
+    frustum_inv_[3] = (a[5] * a[6] - a[3] * a[8]) * id;
+    frustum_inv_[4] = (a[0] * a[8] - a[2] * a[6]) * id;
+    frustum_inv_[5] = (a[2] * a[3] - a[0] * a[5]) * id;
+    frustum_inv_[6] = (a[3] * a[7] - a[4] * a[6]) * id;
+    frustum_inv_[7] = (a[1] * a[6] - a[0] * a[7]) * id;
+    frustum_inv_[8] = (a[0] * a[4] - a[1] * a[3]) * id;
+  }
+  const std::string mask_key =
+      opt_.skip_invisible && view.mode == RenderMode::kDvr ? "dvr/" + tf_key_ : std::string();
+  if (mask_key != mask_key_) {
+    UnmaskAll();  // before this frame renders: masks belong to one transfer function
+    mask_key_ = mask_key;
+  }
   GVX_RETURN_IF_ERROR(backend_->Render(p, view.image_to_host ? out->rgba.data() : nullptr,
                                        view.want_depth ? out->depth.data() : nullptr,
                                        view.want_value ? out->value.data() : nullptr,
@@ -268,17 +431,42 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
 std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit,
                                                                  FrameStats* st) {
   std::vector<std::pair<uint32_t, BrickKey>> out;
-  std::vector<uint32_t> idx;
-  std::vector<Node> nodes;
+  ++write_batch_;
+  write_idx_.clear();
+  write_nodes_.clear();
   const uint32_t listed = std::min(miss_count_, cfg_.max_misses);
+  const bool direct = opt_.refine_to_target && have_params_;
+  const uint32_t top = source_->pyramid().num_levels - 1;
   limit = std::min({limit, n_unused_, cfg_.max_uploads});
   for (uint32_t i = 0; i < listed; ++i) {
     const uint32_t word = misses_[i];
     const uint32_t node = word & ~kMissRefineBit;
-    if (word & kMissRefineBit) {
-      if (RefineNode(node, &idx, &nodes).ok()) ++st->refined;
-      else ++st->deferred;
+    if (is_masked_[node]) continue;  // written solid earlier in this batch
+    if (Invisible(node)) {
+      Mask(node);
+      ++st->masked;
       continue;
+    }
+    if (word & kMissRefineBit) {
+      // The ray wants finer data than this node: always refine it, then (direct descent) its
+      // subtree down to what the view can ask for.
+      if (!RefineNode(node).ok()) { ++st->deferred; continue; }
+      ++st->refined;
+      if (direct)
+        for (uint32_t c = 0; c < 8; ++c) st->refined += RefineToTarget(child_[node] + c);
+      continue;
+    }
+    if (direct && child_[node] == kNoChild) {
+      st->refined += RefineToTarget(node);
+      // Every sample in the cell wants finer data and the node is refined now: its brick would
+      // only be a fallback, so the next frame's rays ask for the finer bricks instead.
+      int finest, coarsest;
+      WantedLevels(keys_[node], &finest, &coarsest);
+      if (child_[node] != kNoChild && coarsest < int(keys_[node].level) &&
+          keys_[node].level < top) {
+        ++st->passed_over;
+        continue;
+      }
     }
     if (in_flight_.count(node)) continue;
     auto f = failed_.find(node);
@@ -288,7 +476,7 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
     out.emplace_back(node, keys_[node]);
   }
   st->deferred += miss_count_ - listed;
-  if (!idx.empty()) backend_->WriteNodes(idx, nodes);
+  if (!write_idx_.empty()) backend_->WriteNodes(write_idx_, write_nodes_);
   return out;
 }
 
@@ -344,13 +532,16 @@ Status Renderer::RenderFrame(const ViewParams& view, Image* out, FrameStats* st)
       nodes.push_back(r.first);
       keys.push_back(r.second);
     }
-    std::vector<uint8_t> buf(keys.size() * brick_bytes());
+    // Kept between frames: a fresh buffer of up to max_uploads bricks per frame would be
+    // zeroed and page-faulted every time.
+    const size_t need = keys.size() * brick_bytes();
+    if (fetch_buf_.size() < need) fetch_buf_.resize(need);
     std::vector<bool> ok;
     auto t0 = std::chrono::steady_clock::now();
-    Status s = source_->Fetch(keys, buf.data(), &ok);
+    Status s = source_->Fetch(keys, fetch_buf_.data(), &ok);
     st->fetch_ms = Ms(t0);
     st->source_ok = s.ok();
-    GVX_RETURN_IF_ERROR(Deliver(nodes, buf.data(), ok, st));
+    GVX_RETURN_IF_ERROR(Deliver(nodes, fetch_buf_.data(), ok, st));
   }
   st->cache_fill = double(resident_) / cfg_.slot_count;
   st->converged = st->misses == 0;

@@ -30,6 +30,19 @@ struct RendererOptions {
   std::string device = "auto";      // auto | cuda | cpu
   uint32_t max_uploads_per_frame = 2048;
   uint32_t max_misses = 16382;      // list + its two counters: at most 64 KiB to the host
+  // Descent. true: when a ray asks for a node's children or brick, the host refines the node's
+  // subtree down to the finest level the view's footprint can ask for there (inside the
+  // frustum, visible parts only), so the next frame's rays reach their target level at once
+  // and ask for the target bricks only (bricks of levels every ray passes through are not
+  // fetched; the root is). A jump then converges in ~2 frames + the upload batches instead of
+  // 2 frames per level. false: one level per request (the paper's coarse-to-fine descent, with
+  // every intermediate brick as a fallback).
+  bool refine_to_target = true;
+  // DVR: a node whose range (which bounds its whole subtree) has no opacity under the current
+  // transfer function is written to the node pool as solid (rays skip it, as they would, but
+  // no longer ask for its brick or children); undone when the transfer function or mode
+  // changes. The image is unchanged; bricks of invisible tissue are never fetched.
+  bool skip_invisible = true;
 };
 
 struct ViewParams {
@@ -71,6 +84,8 @@ struct FrameStats {
   uint32_t uploaded = 0;        // bricks uploaded
   uint32_t failed = 0;          // bricks the source could not deliver
   uint32_t deferred = 0;        // requests left for later frames (batch or LRU limit)
+  uint32_t masked = 0;          // invisible nodes written as solid (skip_invisible)
+  uint32_t passed_over = 0;     // brick requests not fetched: every ray wants finer there
   double render_ms = 0, lru_ms = 0, fetch_ms = 0, upload_ms = 0;
   uint64_t bytes_uploaded = 0;
   double cache_fill = 0;        // resident slots / slots
@@ -112,8 +127,21 @@ class Renderer {
 
  private:
   Renderer() = default;
-  Status RefineNode(uint32_t node, std::vector<uint32_t>* idx, std::vector<Node>* nodes);
+  // Node writes are collected per TakeRequests call and sent in one WriteNodes; a node written
+  // twice in one batch keeps its last value (the device applies a batch in no set order).
+  void Put(uint32_t node, const Node& n);
+  Status RefineNode(uint32_t node);
+  // refine_to_target: refines the subtree below `node` where the last frame's view can ask for
+  // finer data (frustum, footprint, visibility); returns the tiles created.
+  uint32_t RefineToTarget(uint32_t node);
   Node MakeNode(const BrickKey& key) const;
+  // From the last frame's camera: the finest and coarsest level any sample in the node's cell
+  // can want (bounds on the eye distance), and whether the cell meets the view frustum.
+  void WantedLevels(const BrickKey& key, int* finest, int* coarsest) const;
+  bool InFrustum(const BrickKey& key) const;
+  bool Invisible(uint32_t node) const;  // skip_invisible, DVR: no opacity in the node's range
+  void Mask(uint32_t node);
+  void UnmaskAll();
 
   BrickSource* source_ = nullptr;
   RendererOptions opt_;
@@ -130,6 +158,20 @@ class Renderer {
   std::unordered_map<uint32_t, uint32_t> failed_;      // node -> retry after frame
   std::string tf_key_;
   TfTable tf_table_;
+  RenderParams last_params_{};        // the last frame's view (host-side LOD and frustum)
+  bool have_params_ = false;
+  double max_spacing_ = 1;
+  double frustum_inv_[9] = {0};       // voxel offset from the eye -> (right, up, forward) coords
+  Vec3 eye_voxel_{};
+  std::vector<uint32_t> masked_;      // nodes written as solid under mask_key_
+  std::vector<uint8_t> is_masked_;    // per node
+  std::string mask_key_;
+  std::vector<uint8_t> fetch_buf_;    // RenderFrame's fetch buffer, kept between frames
+  std::vector<uint32_t> write_idx_;   // the node-write batch (see Put)
+  std::vector<Node> write_nodes_;
+  std::vector<uint32_t> write_pos_;   // per node: position in the batch, valid if stamped
+  std::vector<uint32_t> write_stamp_;
+  uint32_t write_batch_ = 1;
 };
 
 }  // namespace gvx

@@ -221,7 +221,8 @@ TEST_F(RendererTest, SourceOutageKeepsFramesComingThenRefines) {
   ViewParams v = View("anterior");
   Image img;
   FrameStats st;
-  for (int i = 0; i < 3; ++i) ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
+  // One frame brings the root; the view's own bricks are asked for from the next one on.
+  ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
   flaky.down = true;
   bool saw_down = false;
   for (int i = 0; i < 10; ++i) {
@@ -428,6 +429,106 @@ TEST_F(RendererTest, RendererOverAWarmHostCacheNeedsNothingFromTheStore) {
   EXPECT_EQ(cache.stats().hits, uploaded);
   EXPECT_LT(Rms(first, direct), 0.1 / 255);
   EXPECT_LT(Rms(second, direct), 0.1 / 255);
+}
+
+// ---- descent and invisible-node skipping --------------------------------------------------
+
+struct Converged {
+  Image img;
+  int frames = 0;
+  uint64_t uploaded = 0, masked = 0, passed_over = 0;
+  bool converged = false;
+};
+
+Converged RenderUntilConverged(Renderer* r, const ViewParams& v) {
+  Converged c;
+  FrameStats st;
+  for (int i = 0; i < 300 && !st.converged; ++i) {
+    if (!r->RenderFrame(v, &c.img, &st).ok()) break;
+    ++c.frames;
+    c.uploaded += st.uploaded;
+    c.masked += st.masked;
+    c.passed_over += st.passed_over;
+  }
+  c.converged = st.converged;
+  return c;
+}
+
+TEST_F(RendererTest, DirectDescentGivesTheSameImageInFewerFramesWithFewerBricks) {
+  for (const char* name : {"anterior", "left", "superior"}) {
+    ViewParams v = View(name, 96);
+    v.quality = 4;
+    RendererOptions o;
+    o.device = "cpu";
+    o.skip_invisible = false;
+    o.refine_to_target = false;
+    std::unique_ptr<Renderer> paper, direct;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &paper).ok());
+    o.refine_to_target = true;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &direct).ok());
+    const Converged a = RenderUntilConverged(paper.get(), v);
+    const Converged b = RenderUntilConverged(direct.get(), v);
+    ASSERT_TRUE(a.converged && b.converged) << name;
+    EXPECT_LT(Rms(a.img, b.img), 0.1 / 255) << name;
+    EXPECT_LT(b.frames, a.frames) << name;
+    EXPECT_LE(b.frames, 4) << name;  // root, target bricks, converged (+1 for a late ask)
+    EXPECT_LT(b.uploaded, a.uploaded) << name;  // no bricks of levels every ray passes through
+    std::printf("  %s: coarse-to-fine %d frames %llu bricks, direct %d frames %llu bricks\n", name,
+                a.frames, (unsigned long long)a.uploaded, b.frames, (unsigned long long)b.uploaded);
+  }
+  // Orthographic: one target level for the whole view.
+  ViewParams v = View("anterior", 64);
+  v.camera.ortho = true;
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> paper, direct;
+  o.refine_to_target = false;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &paper).ok());
+  o.refine_to_target = true;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &direct).ok());
+  const Converged a = RenderUntilConverged(paper.get(), v);
+  const Converged b = RenderUntilConverged(direct.get(), v);
+  ASSERT_TRUE(a.converged && b.converged);
+  EXPECT_LT(Rms(a.img, b.img), 0.1 / 255);
+  EXPECT_LT(b.frames, a.frames);
+}
+
+TEST_F(RendererTest, SkippingInvisibleNodesKeepsTheImageAndUndoesOnANewTransferFunction) {
+  ViewParams bone = View("anterior", 96);
+  ViewParams soft = bone;
+  GetPreset("ct-soft-tissue", src_->info(), &soft.tf);
+  RendererOptions o;
+  o.device = "cpu";
+  o.skip_invisible = false;
+  std::unique_ptr<Renderer> plain, skip;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &plain).ok());
+  o.skip_invisible = true;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &skip).ok());
+  const Converged a = RenderUntilConverged(plain.get(), bone);
+  const Converged b = RenderUntilConverged(skip.get(), bone);
+  ASSERT_TRUE(a.converged && b.converged);
+  EXPECT_LT(Rms(a.img, b.img), 0.1 / 255);
+  EXPECT_LT(b.uploaded, a.uploaded);  // the bone preset hides soft tissue: its bricks stay away
+  // Another transfer function on the same renderer: what was hidden is shown again.
+  const Converged c = RenderUntilConverged(skip.get(), soft);
+  std::unique_ptr<Renderer> fresh;
+  o.skip_invisible = false;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &fresh).ok());
+  const Converged d = RenderUntilConverged(fresh.get(), soft);
+  ASSERT_TRUE(c.converged && d.converged);
+  EXPECT_LT(Rms(c.img, d.img), 0.1 / 255);
+  // And against the reference renderer, with skipping on.
+  DenseVolume vol;
+  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  Image ref;
+  RenderReference(*skip, vol, soft, &ref);
+  EXPECT_GT(20 * std::log10(1 / std::max(Rms(c.img, ref), 1e-9)), 40.0);
+  // MIP is never masked (a node's visibility depends on the ray there).
+  ViewParams mip = bone;
+  mip.mode = RenderMode::kMip;
+  const Converged m = RenderUntilConverged(skip.get(), mip);
+  EXPECT_TRUE(m.converged);
+  EXPECT_EQ(m.masked, 0u);
 }
 
 }  // namespace
