@@ -34,15 +34,33 @@ if(NOT gvx_svc_have_grpc OR NOT GVX_PROTOC OR NOT GVX_GRPC_CPP_PLUGIN OR NOT GVX
 endif()
 message(STATUS "GVX: building gvx-render")
 
+# The frame encoders on their own, so their tests and benchmark need nothing of the service.
+add_library(gvx_image_encode STATIC image_encode.cc)
+target_include_directories(gvx_image_encode PRIVATE ${GVX_TURBOJPEG_INCLUDE})
+target_link_libraries(gvx_image_encode PUBLIC gvx_store ${GVX_TURBOJPEG_LIBRARY} PNG::PNG)
+
 add_library(gvx_render_service STATIC
   remote_brick_source.cc
-  image_encode.cc
   view_convert.cc
   render_service.cc)
 target_include_directories(gvx_render_service PRIVATE ${GVX_TURBOJPEG_INCLUDE})
 target_link_libraries(gvx_render_service PUBLIC gvx_render gvx_proto gvx_brickstore_service
-                      ${GVX_TURBOJPEG_LIBRARY} PNG::PNG)
+                      gvx_image_encode ${GVX_TURBOJPEG_LIBRARY} PNG::PNG)
 
 add_executable(gvx-render gvx_render_main.cc)
 target_link_libraries(gvx-render gvx_render_service)
 set_target_properties(gvx-render PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR})
+
+# The JPEG encoder's benchmark (a program that prints a table) and its tests.
+add_executable(gvx-jpeg-bench image_encode_bench.cc)
+target_link_libraries(gvx-jpeg-bench gvx_image_encode)
+set_target_properties(gvx-jpeg-bench PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR})
+if(NOT TARGET GTest::gtest_main)
+  find_package(GTest QUIET)
+endif()
+if(TARGET GTest::gtest_main)
+  add_executable(gvx_image_encode_test image_encode_test.cc)
+  target_include_directories(gvx_image_encode_test PRIVATE ${GVX_TURBOJPEG_INCLUDE})
+  target_link_libraries(gvx_image_encode_test gvx_image_encode GTest::gtest_main)
+  add_test(NAME gvx_image_encode_test COMMAND gvx_image_encode_test)
+endif()
