@@ -145,8 +145,8 @@ int main(int argc, char** argv) {
                 t.p50, t.min, out.size() / 1024.0);
   }
   if (!out_dir.empty()) {
-    if (joined.empty())
-      gvx::EncodeJpegStrips(px.data(), w, h, quality, gvx::JpegStripsFor(w, h, 4), nullptr, &joined);
+    if (joined.empty())  // too small for the policy to cut: 4 strips anyway (MCU rows allowing)
+      gvx::EncodeJpegStrips(px.data(), w, h, quality, 4, nullptr, &joined);
     if (!WriteFile(out_dir + "/one_strip.jpg", one) || !WriteFile(out_dir + "/strips.jpg", joined)) {
       std::fprintf(stderr, "gvx-jpeg-bench: cannot write into %s\n", out_dir.c_str());
       return 1;
