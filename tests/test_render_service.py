@@ -255,7 +255,9 @@ def test_render_image_depth(node, stores, tmp_path):
          "--view", "left", "--mode", "iso", "--iso", "200", "--device", "cpu",
          "--depth", tmp_path / "d.raw"])
     want = np.fromfile(tmp_path / "d.raw", "<f4").reshape(64, 64)
-    hit = np.isfinite(want)
+    # gvx-snap's file keeps the render core's "nothing hit" marker (3e38); the wire sends +inf.
+    hit = want < 1e38
+    assert not hit.all()
     assert hit.any() and np.ptp(want[hit]) > 1.0  # a surface, not a constant
     np.testing.assert_array_equal(np.isfinite(f.depth), hit)
     np.testing.assert_allclose(f.depth[hit], want[hit], rtol=1e-5, atol=1e-3)
@@ -435,9 +437,14 @@ def test_bad_requests(node, stores):
     with pytest.raises(grpc.RpcError) as e:
         rc.render_image("ct_a", size=(8192, 8192))
     assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-    with pytest.raises(grpc.RpcError) as e:
-        rc.render_image("ct_a", size=(32, 32), pixel_format=pb.PIXEL_FORMAT_GRAY16)
-    assert e.value.code() == grpc.StatusCode.UNIMPLEMENTED
+    # Value formats: only MIP, MinIP and slice views have values; floats need RAW.
+    for kw in (dict(pixel_format="gray16"), dict(pixel_format="gray16", mode="dvr"),
+               dict(pixel_format="float32", mode="iso"),
+               dict(pixel_format="float32", mode="mip", encoding="png"),
+               dict(pixel_format="gray16", mode="mip", encoding="jpeg")):
+        with pytest.raises(grpc.RpcError) as e:
+            rc.render_image("ct_a", size=(32, 32), **kw)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, kw
     # Garbage bytes instead of a message.
     for method in ("OpenSession", "RenderImage", "CloseSession"):
         call = rc.channel.unary_unary(f"/gvx.render.v1.Render/{method}",
@@ -559,3 +566,202 @@ def test_brickstore_down_at_start(stores, procs):
     rgba, _ = c.render_image("ct_a", size=(32, 32))
     assert rgba.shape == (32, 32, 4)
     c.close()
+
+
+# --- value images (RenderImage GRAY16 / GRAY_FLOAT32) ------------------------------------------
+
+VALUE_DIMS = (40, 35, 30)  # x, y, z; y odd, so the centre plane passes through voxel centres
+VALUE_ORIGIN = (-19.5, -17.0, 3.25)
+
+
+def value_volume(dtype, seed):
+    """Structured test data [z, y, x]: smooth waves, a bright ball, a dark box and noise."""
+    rng = np.random.default_rng(seed)
+    x, y, z = VALUE_DIMS
+    zz, yy, xx = np.meshgrid(np.arange(z), np.arange(y), np.arange(x), indexing="ij")
+    v = 900 + 400 * np.sin(xx / 5.0) * np.cos(yy / 7.0) + 30 * zz
+    v += 2500 * (((xx - 25) ** 2 + (yy - 12) ** 2 + (zz - 18) ** 2) < 36)
+    v[4:9, 20:30, 5:15] = 40
+    v += rng.integers(0, 200, size=v.shape)
+    if dtype == "int16":
+        v -= 1500  # negative values, as HU stored directly
+    return v.astype(dtype)
+
+
+@pytest.fixture(scope="module")
+def value_stores(tmp_path_factory):
+    """A uint16 and an int16 store (1 mm isotropic, so orthographic pixels of 1 mm fall on voxel
+    centres), made from known arrays through gvx-prefilter."""
+    import json
+
+    work = tmp_path_factory.mktemp("values")
+    root = work / "root"
+    root.mkdir()
+    for name, dtype, seed in (("val_u16", "uint16", 5), ("val_i16", "int16", 6)):
+        raw = work / f"{name}.raw"
+        value_volume(dtype, seed).astype("<" + np.dtype(dtype).str[1:]).tofile(raw)
+        (work / f"{name}.json").write_text(json.dumps({
+            "dims": list(VALUE_DIMS), "dtype": dtype, "spacing": [1, 1, 1],
+            "origin": list(VALUE_ORIGIN), "modality": "CT",
+            "rescale": {"slope": 1, "intercept": -1024 if dtype == "uint16" else 0}}))
+        run([tool("gvx-prefilter"), raw, "-o", root / f"{name}.gvx", "--brick", 16, "--codec",
+             "zstd", "--quiet"])
+    return root
+
+
+@pytest.fixture
+def value_node(value_stores, procs):
+    brickstore, node = procs
+    bs = brickstore(value_stores)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    yield rn, rc
+    rc.close()
+
+
+MARGIN = 2  # pixels of empty border around the volume in the value views
+
+
+def aligned_view(mode, **kw):
+    """An anterior orthographic view (looking along +y, LPS) with one pixel per voxel, pixel
+    centres on voxel centres, and a MARGIN-pixel empty border: image column c is voxel
+    x = c - MARGIN, row r is z = dims_z - 1 - (r - MARGIN) (superior at the top)."""
+    x, y, z = VALUE_DIMS
+    c = [VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]
+    cam = [c[0], c[1] - 200, c[2], *c, 0, 0, 1]
+    return render.make_view(size=(x + 2 * MARGIN, z + 2 * MARGIN), camera=cam,
+                            ortho_height=z + 2 * MARGIN, mode=mode, quality=2.0, **kw)
+
+
+def as_image(proj_zx):
+    """A [z, x] projection in image orientation, with the empty border."""
+    return np.pad(proj_zx[::-1, :], MARGIN)
+
+
+def inside():
+    m = np.zeros((VALUE_DIMS[2] + 2 * MARGIN, VALUE_DIMS[0] + 2 * MARGIN), bool)
+    m[MARGIN:-MARGIN, MARGIN:-MARGIN] = True
+    return m
+
+
+def slab_samples(vol, y_lo, y_hi):
+    """What the ray marcher samples along y in [y_lo, y_hi) (continuous voxel coordinates,
+    voxel j's centre at j + 0.5): every half voxel from y_lo, linearly interpolated between
+    the two nearest voxel centres along y, edges clamped (the store's apron rule)."""
+    ys = np.arange(y_lo, y_hi - 1e-9, 0.5)
+    f = ys - 0.5
+    i0 = np.floor(f).astype(int)
+    a = (f - i0)[None, :, None]
+    n = vol.shape[1]
+    lo = vol[:, np.clip(i0, 0, n - 1), :].astype(np.float64)
+    hi = vol[:, np.clip(i0 + 1, 0, n - 1), :].astype(np.float64)
+    return lo * (1 - a) + hi * a  # [z, sample, x]
+
+
+def test_value_images_mip_minip_match_numpy(value_node, value_stores):
+    """GRAY16 and GRAY_FLOAT32 MIP/MinIP of a voxel-aligned orthographic view equal numpy's
+    max/min over y of level 0 as read by the independent reader (gvx_client.store). Exact for
+    GRAY16: the samples fall on voxel centres (exact values) and half-way between them
+    (averages, never beyond the pair's max/min), so the extreme sample is a voxel value; the
+    float path may differ from it by float rounding of the 16-bit texel normalisation only."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    ins = inside()
+    for vid in ("val_u16", "val_i16"):
+        st = Store(str(value_stores / f"{vid}.gvx"))
+        vol = st.level_array(0)
+        np.testing.assert_array_equal(vol, value_volume(str(st.dtype), 5 if vid == "val_u16" else 6))
+        for mode, proj in (("mip", vol.max(axis=1)), ("minip", vol.min(axis=1))):
+            want = as_image(proj.astype(np.float64))
+            f16 = rc.render_image_frame(vid, aligned_view(mode, depth=True), pixel_format="gray16")
+            assert f16.converged and f16.value.dtype == np.uint16
+            assert f16.value.shape == want.shape
+            assert np.array_equal(np.isfinite(f16.depth), ins)
+            m = f16.message
+            assert m.pixel_format == pb.PIXEL_FORMAT_GRAY16 and m.encoding == pb.IMAGE_ENCODING_PNG
+            assert (m.value_slope, m.value_intercept) == ((1, 0) if vid == "val_u16" else (1, -32768))
+            assert (m.rescale_slope, m.rescale_intercept) == ((1, -1024) if vid == "val_u16" else (1, 0))
+            np.testing.assert_array_equal(f16.stored()[ins], want[ins])
+            assert np.isnan(f16.stored()[~ins]).all() and (f16.value[~ins] == 0).all()
+            np.testing.assert_array_equal(f16.modality()[ins], want[ins] + m.rescale_intercept)
+            # RAW GRAY16 carries the same pixels as the 16-bit PNG.
+            raw = rc.render_image_frame(vid, aligned_view(mode), pixel_format="gray16",
+                                        encoding="raw")
+            assert raw.message.encoding == pb.IMAGE_ENCODING_RAW
+            np.testing.assert_array_equal(raw.value, f16.value)
+            # GRAY_FLOAT32 (RAW by default): stored units, NaN where nothing was hit.
+            v32, depth = rc.render_image(vid, aligned_view(mode), pixel_format="float32")
+            assert v32.dtype == np.float32 and depth is None
+            assert np.isnan(v32[~ins]).all() and np.isfinite(v32[ins]).all()
+            np.testing.assert_allclose(v32[ins], want[ins], rtol=0, atol=0.05)
+            assert np.ptp(want[ins]) > 1000  # a real image, not a constant
+
+
+def test_value_images_slice_and_slab(value_node, value_stores):
+    """SLICE through the volume's centre plane (voxel row y = 17) and 8 mm slabs around it,
+    compared with a numpy model of the marcher's samples: the thin slice is voxel row 17,
+    exactly; a slab takes the half-voxel samples in [13.5, 21.5) (continuous voxel
+    coordinates, voxel j's centre at j + 0.5), the last of which lies half-way between voxels
+    20 and 21, so its MIP/MinIP may be such a mean and its average is the mean of the
+    interpolated samples. GRAY_FLOAT32 agrees with the model to float rounding (0.05); GRAY16
+    to one unit, since a mean of two voxels can end in .5, where rounding the float result and
+    the exact model may go different ways."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
+    ins = inside()
+    thin = rc.render_image_frame("val_u16", aligned_view("slice", depth=True), pixel_format="gray16")
+    np.testing.assert_array_equal(thin.stored()[ins], as_image(vol[:, 17, :].astype(float))[ins])
+    s = slab_samples(vol, 13.5, 21.5)
+    assert s.shape[1] == 16
+    for slab_mode, want in (("mip", s.max(axis=1)), ("minip", s.min(axis=1)), ("avg", s.mean(axis=1))):
+        view = aligned_view("slice", slab=8.0, slab_mode=slab_mode)
+        want = as_image(want)
+        v32, _ = rc.render_image("val_u16", view, pixel_format="float32")
+        np.testing.assert_allclose(v32[ins], want[ins], rtol=0, atol=0.05, err_msg=slab_mode)
+        assert np.isnan(v32[~ins]).all()
+        g16, _ = rc.render_image("val_u16", view, pixel_format="gray16")
+        diff = np.abs(g16[ins].astype(np.float64) - np.round(want[ins]))
+        assert diff.max() <= 1, slab_mode
+
+
+def test_snap_cli_value_formats(value_node, value_stores, tmp_path):
+    """python -m gvx_client snap --format gray16 / float32 write a 16-bit PNG / .npy of the
+    values with a JSON sidecar of the mapping; DVR with a value format is a usage error."""
+    import json
+
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_i16.gvx")).level_array(0)
+    want = vol.max(axis=1)[::-1, :].astype(np.float64)
+    x, y, z = VALUE_DIMS
+    c = [VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]
+    cam = ",".join(str(v) for v in [c[0], c[1] - 200, c[2], *c, 0, 0, 1])
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "client")}
+
+    def cli(out, *opts):
+        return subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                               "--volume", "val_i16", "-o", out, "--size", f"{x}x{z}", "--camera",
+                               cam, "--ortho-height", str(z), "--quality", "2", *opts],
+                              capture_output=True, text=True, timeout=120, env=env)
+
+    png = tmp_path / "mip16.png"
+    r = cli(png, "--mode", "mip", "--format", "gray16")
+    assert r.returncode == 0, r.stderr
+    meta = json.loads(Path(str(png) + ".json").read_text())
+    assert meta["value_intercept"] == -32768 and meta["units"] == "stored"
+    im = Image.open(png)
+    assert im.mode in ("I;16", "I") and im.size == (x, z)
+    got = np.asarray(im).astype(np.float64) * meta["value_slope"] + meta["value_intercept"]
+    np.testing.assert_array_equal(got, want)
+    npy = tmp_path / "mip32.npy"
+    r = cli(npy, "--mode", "mip", "--format", "float32")
+    assert r.returncode == 0, r.stderr
+    arr = np.load(npy)
+    assert arr.dtype == np.float32 and arr.shape == (z, x)
+    np.testing.assert_allclose(arr, want, rtol=0, atol=0.05)
+    r = cli(tmp_path / "dvr.png", "--mode", "dvr", "--format", "gray16")
+    assert r.returncode == 2 and "mip, minip or slice" in r.stderr

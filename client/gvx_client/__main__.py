@@ -1,7 +1,11 @@
 """``python -m gvx_client snap --render HOST:PORT --volume ID -o out.png [gvx-snap's options]``:
 one converged image through the render node (RenderImage), written like gvx-snap writes it
-(RGB PNG; ``--depth OUT.raw`` float32 with a JSON sidecar). Exit status 0 on success, 2 for a
-usage error, 1 when the node refuses or fails."""
+(RGB PNG; ``--depth OUT.raw`` float32 with a JSON sidecar). ``--format gray16`` (MIP, MinIP,
+slice) writes the values as a 16-bit grey PNG, ``--format float32`` as a ``.npy`` array
+(float32, NaN where nothing was hit), both in stored units with ``OUT.json`` giving the mapping
+(``stored = pixel * value_slope + value_intercept``, ``modality = stored * rescale_slope +
+rescale_intercept``). Exit status 0 on success, 2 for a usage error, 1 when the node refuses or
+fails, 3 when the image did not converge."""
 
 from __future__ import annotations
 
@@ -40,6 +44,8 @@ def snap_parser() -> argparse.ArgumentParser:
                    choices=["anterior", "posterior", "left", "right", "superior", "inferior"])
     p.add_argument("--camera", type=_camera)
     p.add_argument("--ortho", action="store_true")
+    p.add_argument("--ortho-height", type=float, metavar="MM",
+                   help="orthographic view height in mm (implies --ortho; default: fitted)")
     p.add_argument("--mode", default="dvr", choices=["dvr", "mip", "minip", "iso", "slice"])
     p.add_argument("--preset")
     p.add_argument("--window", type=float)
@@ -50,8 +56,13 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--quality", type=float)
     p.add_argument("--no-shading", action="store_true")
     p.add_argument("--depth", metavar="OUT.raw")
+    p.add_argument("--format", default="rgb", choices=["rgb", "gray16", "float32"],
+                   help="rgb: RGB PNG (default); gray16: 16-bit PNG of the values; float32: .npy "
+                        "of the values (gray16/float32: mip, minip, slice; stored units)")
     p.add_argument("--token-file")
-    p.add_argument("--tls-ca")
+    p.add_argument("--tls-ca", help="PEM file of the CA to trust (turns TLS on)")
+    p.add_argument("--tls-client-cert", help="PEM client certificate (mutual TLS)")
+    p.add_argument("--tls-client-key", help="PEM key of --tls-client-cert")
     p.add_argument("--timeout", type=float, default=120.0, help="seconds (default 120)")
     p.add_argument("--stats", action="store_true")
     return p
@@ -61,6 +72,13 @@ def snap(argv) -> int:
     args = snap_parser().parse_args(argv)
     if args.level is not None and not (args.window and args.window > 0):
         print("gvx_client snap: --level needs --window W > 0", file=sys.stderr)
+        return 2
+    if args.format != "rgb" and args.mode not in ("mip", "minip", "slice"):
+        print(f"gvx_client snap: --format {args.format} needs --mode mip, minip or slice",
+              file=sys.stderr)
+        return 2
+    if bool(args.tls_client_cert) != bool(args.tls_client_key):
+        print("gvx_client snap: --tls-client-cert and --tls-client-key go together", file=sys.stderr)
         return 2
     import grpc
     import numpy as np
@@ -72,22 +90,46 @@ def snap(argv) -> int:
     if args.token_file:
         with open(args.token_file) as f:
             token = f.readline().strip()
+    if args.ortho_height is not None and not args.ortho_height > 0:
+        print("gvx_client snap: --ortho-height wants a positive number of mm", file=sys.stderr)
+        return 2
     view = render.make_view(size=args.size, view=args.view, camera=args.camera, ortho=args.ortho,
+                            ortho_height=args.ortho_height,
                             mode=args.mode, preset=args.preset, window=args.window,
                             level=args.level, iso=args.iso, slab=args.slab,
                             slab_mode=args.slab_mode, quality=args.quality,
                             depth=bool(args.depth), shading=not args.no_shading)
     t0 = time.monotonic()
-    with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout) as rc:
+    with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout,
+                        tls_cert=args.tls_client_cert, tls_key=args.tls_client_key) as rc:
         try:
-            f = rc.render_image_frame(args.volume, view)
+            f = rc.render_image_frame(args.volume, view,
+                                      pixel_format="rgba8" if args.format == "rgb" else args.format)
         except grpc.RpcError as e:
             print(f"gvx_client snap: {e.code().name}: {e.details()}", file=sys.stderr)
             return 1
-    rgb = np.ascontiguousarray(f.rgba[:, :, :3])
     tmp = f"{args.output}.tmp-{os.getpid()}"
-    Image.fromarray(rgb, "RGB").save(tmp, format="PNG")
+    if args.format == "rgb":
+        img = np.ascontiguousarray(f.rgba[:, :, :3])
+        Image.fromarray(img, "RGB").save(tmp, format="PNG")
+    elif args.format == "gray16":
+        img = np.ascontiguousarray(f.value, dtype=np.uint16)
+        Image.fromarray(img).save(tmp, format="PNG")
+    else:
+        img = np.ascontiguousarray(f.value, dtype="<f4")
+        with open(tmp, "wb") as out:
+            np.save(out, img)
     os.replace(tmp, args.output)
+    if args.format != "rgb":
+        m = f.message
+        meta = {"dims": [img.shape[1], img.shape[0]], "format": args.format,
+                "units": "stored", "value_slope": m.value_slope,
+                "value_intercept": m.value_intercept, "rescale_slope": m.rescale_slope,
+                "rescale_intercept": m.rescale_intercept,
+                "no_hit": "0" if args.format == "gray16" else "NaN"}
+        with open(f"{args.output}.json.tmp-{os.getpid()}", "w") as j:
+            json.dump(meta, j)
+        os.replace(f"{args.output}.json.tmp-{os.getpid()}", args.output + ".json")
     if args.depth:
         f.depth.astype("<f4").tofile(args.depth)
         with open(args.depth + ".json", "w") as j:
@@ -98,7 +140,7 @@ def snap(argv) -> int:
         print(json.dumps({"converged": f.converged, "seconds": round(secs, 3),
                           "render_ms": f.stats.render_ms, "bytes": f.nbytes}))
     else:
-        print(f"gvx_client snap: {args.output} ({rgb.shape[1]}x{rgb.shape[0]}) via {args.render}, "
+        print(f"gvx_client snap: {args.output} ({img.shape[1]}x{img.shape[0]}) via {args.render}, "
               f"{'converged' if f.converged else 'NOT converged'}, {secs:.2f} s", file=sys.stderr)
     return 0 if f.converged else 3
 

@@ -8,6 +8,7 @@ view, iterate frames (decoded to numpy RGBA with Pillow), render one image. No V
 ...     if f.converged:
 ...         break
 >>> rgba, depth = rc.render_image("ct", size=(512, 512), depth=True)  # doctest: +SKIP
+>>> mip, _ = rc.render_image("ct", mode="mip", pixel_format="gray16")   # doctest: +SKIP
 
 Views are described with the options of ``gvx-snap`` (``make_view``): named views and presets
 travel by name and the node resolves them with the render core's own functions, so
@@ -43,10 +44,26 @@ QUALITIES = {None: pb.QUALITY_UNSPECIFIED, "auto": pb.QUALITY_UNSPECIFIED,
              "interactive": pb.QUALITY_INTERACTIVE, "full": pb.QUALITY_FULL}
 ENCODINGS = {None: pb.IMAGE_ENCODING_UNSPECIFIED, "jpeg": pb.IMAGE_ENCODING_JPEG,
              "png": pb.IMAGE_ENCODING_PNG, "raw": pb.IMAGE_ENCODING_RAW}
+# RenderImage's pixel formats by name. "gray16" and "float32" are the values of MIP, MinIP and
+# slice views in stored units (see Frame.value and render.proto's PixelFormat).
+PIXEL_FORMATS = {None: pb.PIXEL_FORMAT_RGBA8, "rgba8": pb.PIXEL_FORMAT_RGBA8,
+                 "gray8": pb.PIXEL_FORMAT_GRAY8, "gray16": pb.PIXEL_FORMAT_GRAY16,
+                 "float32": pb.PIXEL_FORMAT_GRAY_FLOAT32,
+                 "rgba_float32": pb.PIXEL_FORMAT_RGBA_FLOAT32}
+VALUE_FORMATS = (pb.PIXEL_FORMAT_GRAY16, pb.PIXEL_FORMAT_GRAY_FLOAT32)
+
+
+def _enum(table, value, what):
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if value not in table:
+        raise ValueError(f"unknown {what} {value!r} (known: {', '.join(k for k in table if k)})")
+    return table[value]
 
 
 def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterior",
               camera: Optional[Sequence[float]] = None, ortho: bool = False, fov: float = 30.0,
+              ortho_height: Optional[float] = None,
               mode: str = "dvr", preset: Optional[str] = None, window: Optional[float] = None,
               level: Optional[float] = None, iso: float = 300.0, slab: float = 0.0,
               slab_mode: str = "mip", quality: Optional[float] = None, depth: bool = False,
@@ -54,8 +71,9 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
               encoding: Optional[str] = None, jpeg_quality: int = 0,
               sequence: int = 0) -> "pb.ViewUpdate":
     """A ``ViewUpdate`` from gvx-snap's options. ``camera``: 9 numbers eye, center, up (LPS mm);
-    otherwise the named ``view``. ``quality`` is gvx-snap's LOD factor; ``delivery`` the
-    stream's quality mode (None/"auto", "interactive", "full")."""
+    otherwise the named ``view``. ``ortho_height``: the orthographic view's height in mm
+    (implies ``ortho``; None: fitted to the volume). ``quality`` is gvx-snap's LOD factor;
+    ``delivery`` the stream's quality mode (None/"auto", "interactive", "full")."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}")
     u = pb.ViewUpdate(sequence=sequence, width=int(size[0]), height=int(size[1]), mode=MODES[mode],
@@ -71,6 +89,9 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
         u.camera.up.x, u.camera.up.y, u.camera.up.z = c[6:9]
     else:
         u.named_view = view or "anterior"
+    if ortho_height is not None:
+        ortho = True
+        u.camera.ortho_height_mm = float(ortho_height)
     if camera is not None or ortho or fov != 30.0:
         u.camera.fov_y_deg = 0.0 if ortho else float(fov)
     if preset:
@@ -90,8 +111,10 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
 
 @dataclass
 class Frame:
-    """One received frame: ``rgba`` is (height, width, 4) uint8 (JPEG frames: alpha 255),
-    ``depth`` (height, width) float32 mm or None; ``message`` the raw ``Frame``."""
+    """One received frame: ``rgba`` is (height, width, 4) uint8 (JPEG frames: alpha 255; None
+    for the value formats), ``depth`` (height, width) float32 mm or None; ``value`` (height,
+    width) for GRAY16 (uint16) and GRAY_FLOAT32 (float32, NaN where nothing was hit) frames,
+    else None; ``message`` the raw ``Frame``."""
 
     number: int
     sequence: int
@@ -103,12 +126,41 @@ class Frame:
     nbytes: int
     view_size: Tuple[int, int]
     message: "pb.Frame"
+    value: Optional[np.ndarray] = None
+
+    def stored(self) -> np.ndarray:
+        """The value image in stored units (float64), NaN where the ray hit nothing (GRAY16:
+        known only with ``depth=True``; without it a miss reads as the mapping of pixel 0)."""
+        if self.value is None:
+            raise ValueError("not a GRAY16/GRAY_FLOAT32 frame")
+        m = self.message
+        v = self.value.astype(np.float64) * (m.value_slope or 1.0) + m.value_intercept
+        if self.depth is not None:
+            v[~np.isfinite(self.depth)] = np.nan
+        return v
+
+    def modality(self) -> np.ndarray:
+        """The value image in modality units (HU for CT): ``stored() * rescale_slope +
+        rescale_intercept``."""
+        m = self.message
+        return self.stored() * (m.rescale_slope or 1.0) + m.rescale_intercept
 
 
 def decode_frame(f: "pb.Frame") -> Frame:
     """Decodes a ``Frame`` message (JPEG/PNG with Pillow, RAW by its pixel format)."""
     w, h = f.width, f.height
-    if f.encoding in (pb.IMAGE_ENCODING_JPEG, pb.IMAGE_ENCODING_PNG):
+    value = None
+    rgba = None
+    if f.pixel_format == pb.PIXEL_FORMAT_GRAY16:
+        if f.encoding == pb.IMAGE_ENCODING_PNG:
+            from PIL import Image
+
+            value = np.asarray(Image.open(io.BytesIO(f.image))).astype(np.uint16)
+        else:
+            value = np.frombuffer(f.image, "<u2").reshape(h, w)
+    elif f.pixel_format == pb.PIXEL_FORMAT_GRAY_FLOAT32:
+        value = np.frombuffer(f.image, "<f4").reshape(h, w)
+    elif f.encoding in (pb.IMAGE_ENCODING_JPEG, pb.IMAGE_ENCODING_PNG):
         from PIL import Image
 
         im = Image.open(io.BytesIO(f.image))
@@ -125,7 +177,7 @@ def decode_frame(f: "pb.Frame") -> Frame:
     depth = np.frombuffer(f.depth, "<f4").reshape(h, w) if f.depth else None
     return Frame(number=f.frame_number, sequence=f.sequence, converged=f.converged, rgba=rgba,
                  depth=depth, stats=f.stats, encoding=f.encoding, nbytes=len(f.image) + len(f.depth),
-                 view_size=(f.view_width or w, f.view_height or h), message=f)
+                 view_size=(f.view_width or w, f.view_height or h), message=f, value=value)
 
 
 _END = object()
@@ -251,21 +303,29 @@ class RenderClient(GrpcClient):
         return Session(self, resp)
 
     def render_image_frame(self, volume: str, update: Optional["pb.ViewUpdate"] = None,
-                           pixel_format: int = pb.PIXEL_FORMAT_RGBA8,
-                           encoding: int = pb.IMAGE_ENCODING_PNG, timeout_ms: int = 0,
-                           timeout: Optional[float] = None, **kw) -> Frame:
-        req = pb.RenderImageRequest(volume_id=volume, pixel_format=pixel_format, encoding=encoding,
+                           pixel_format=pb.PIXEL_FORMAT_RGBA8, encoding=None,
+                           timeout_ms: int = 0, timeout: Optional[float] = None, **kw) -> Frame:
+        """One converged frame (RenderImage). ``pixel_format``: a ``PixelFormat`` or a name of
+        ``PIXEL_FORMATS`` ("rgba8", "gray8", "gray16", "float32", "rgba_float32");
+        ``encoding``: an ``ImageEncoding`` or "png"/"raw" (None: the node's default, PNG, or RAW
+        for the float formats)."""
+        req = pb.RenderImageRequest(volume_id=volume,
+                                    pixel_format=_enum(PIXEL_FORMATS, pixel_format, "pixel format"),
+                                    encoding=_enum(ENCODINGS, encoding, "encoding"),
                                     timeout_ms=timeout_ms)
         req.view.CopyFrom(update if update is not None else make_view(**kw))
         resp = self.stub.RenderImage(req, timeout=timeout or self.timeout, metadata=self._md)
         return decode_frame(resp.frame)
 
     def render_image(self, volume: str, update: Optional["pb.ViewUpdate"] = None, **kw):
-        """One converged image: ``(rgba, depth)``, rgba (h, w, 4) uint8, depth (h, w) float32
-        mm (None unless ``depth=True``). ``update``: a ``ViewUpdate``, else ``make_view``
-        keywords (``pixel_format``, ``encoding``, ``timeout_ms``, ``timeout`` go to the call)."""
+        """One converged image: ``(image, depth)``. ``image`` is rgba (h, w, 4) uint8, or for
+        ``pixel_format="gray16"`` / ``"float32"`` (MIP, MinIP, slice) the values (h, w) as
+        uint16 / float32 in stored units (``render_image_frame(...).stored()`` applies the
+        GRAY16 mapping, ``.modality()`` the rescale to HU); depth (h, w) float32 mm (None unless
+        ``depth=True``). ``update``: a ``ViewUpdate``, else ``make_view`` keywords
+        (``pixel_format``, ``encoding``, ``timeout_ms``, ``timeout`` go to the call)."""
         f = self.render_image_frame(volume, update, **kw)
-        return f.rgba, f.depth
+        return (f.value if f.value is not None else f.rgba), f.depth
 
     def health(self, service: str = "") -> str:
         from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -276,8 +336,11 @@ class RenderClient(GrpcClient):
 
 
 def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None,
-            tls_server_name: Optional[str] = None, timeout: float = 60.0) -> RenderClient:
+            tls_server_name: Optional[str] = None, timeout: float = 60.0,
+            tls_cert: Optional[str] = None, tls_key: Optional[str] = None) -> RenderClient:
     """Opens a channel to a render node at ``addr`` ("host:port"). ``tls_ca``: PEM file of the
-    CA (or self-signed certificate) to trust, which turns TLS on; ``token``: bearer token."""
-    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name)
+    CA (or self-signed certificate) to trust, which turns TLS on; ``token``: bearer token;
+    ``tls_cert``/``tls_key``: PEM files of a client certificate for a node that requires
+    mutual TLS (``gvx-render --tls-client-ca``)."""
+    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name, tls_cert, tls_key)
     return RenderClient(channel, token=token, timeout=timeout)

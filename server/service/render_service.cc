@@ -2,9 +2,11 @@
 // encoding and the gRPC methods.
 #include "server/service/render_service.h"
 
+#include <png.h>
+
 #include <algorithm>
-#include <cmath>
 #include <atomic>
+#include <cmath>
 #include <chrono>
 #include <condition_variable>
 #include <cstdio>
@@ -343,7 +345,107 @@ struct VolumeRt {
 
 namespace {
 
-grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, pb::Frame* out) {
+bool IsValueFormat(pb::PixelFormat pf) {
+  return pf == pb::PIXEL_FORMAT_GRAY16 || pf == pb::PIXEL_FORMAT_GRAY_FLOAT32;
+}
+
+// GRAY16's mapping from the stored value: stored = pixel * slope + intercept (render.proto,
+// PixelFormat). Integer stores map exactly; a float store spreads its value range.
+void Gray16Mapping(const VolumeInfo& info, double* slope, double* intercept) {
+  *slope = 1;
+  *intercept = 0;
+  if (info.dtype == DType::kInt16) {
+    *intercept = -32768;
+  } else if (info.dtype == DType::kFloat32) {
+    const double span = info.value_max - info.value_min;
+    *intercept = std::isfinite(info.value_min) ? info.value_min : 0;
+    if (std::isfinite(span) && span > 0) *slope = span / 65535.0;
+  }
+}
+
+// A 16-bit grey PNG (big-endian samples, as PNG stores them). Here rather than beside
+// EncodePng because only RenderImage's value output needs it.
+Status EncodePngGray16(const uint16_t* px, uint32_t w, uint32_t h, std::string* out) {
+  out->clear();
+  png_structp png = png_create_write_struct(PNG_LIBPNG_VER_STRING, nullptr, nullptr, nullptr);
+  if (!png) return Status::Error("png_create_write_struct failed");
+  png_infop info = png_create_info_struct(png);
+  std::vector<uint8_t> row(size_t(w) * 2);
+  if (setjmp(png_jmpbuf(png))) {
+    png_destroy_write_struct(&png, &info);
+    return Status::Error("PNG encoding failed");
+  }
+  png_set_write_fn(
+      png, out,
+      [](png_structp p, png_bytep data, png_size_t n) {
+        static_cast<std::string*>(png_get_io_ptr(p))->append(reinterpret_cast<const char*>(data), n);
+      },
+      [](png_structp) {});
+  png_set_IHDR(png, info, w, h, 16, PNG_COLOR_TYPE_GRAY, PNG_INTERLACE_NONE,
+               PNG_COMPRESSION_TYPE_DEFAULT, PNG_FILTER_TYPE_DEFAULT);
+  png_set_compression_level(png, 1);
+  png_write_info(png, info);
+  for (uint32_t y = 0; y < h; ++y) {
+    const uint16_t* src = px + size_t(y) * w;
+    for (uint32_t x = 0; x < w; ++x) {
+      row[2 * x] = uint8_t(src[x] >> 8);
+      row[2 * x + 1] = uint8_t(src[x]);
+    }
+    png_write_row(png, row.data());
+  }
+  png_write_end(png, nullptr);
+  png_destroy_write_struct(&png, &info);
+  return Status::Ok();
+}
+
+// The value image of a MIP/MinIP/slice frame. A pixel was hit when its colour is opaque (the
+// marcher writes alpha 1 exactly where it took a value, 0 elsewhere).
+grpc::Status BuildValueImage(const OutFrame& f, pb::ImageEncoding enc, pb::PixelFormat pf,
+                             const VolumeInfo& info, pb::Frame* out) {
+  const size_t n = f.img.rgba.size();
+  if (f.img.value.size() != n)
+    return grpc::Status(grpc::StatusCode::INTERNAL, "the render core returned no values");
+  std::string* bytes = out->mutable_image();
+  out->set_rescale_slope(info.rescale_slope);
+  out->set_rescale_intercept(info.rescale_intercept);
+  auto hit = [&](size_t i) { return (f.img.rgba[i] >> 24) != 0; };
+  if (pf == pb::PIXEL_FORMAT_GRAY_FLOAT32) {
+    out->set_value_slope(1);
+    out->set_value_intercept(0);
+    std::vector<float> v(n);
+    for (size_t i = 0; i < n; ++i) v[i] = hit(i) ? f.img.value[i] : std::nanf("");
+    bytes->assign(reinterpret_cast<const char*>(v.data()), n * 4);  // little-endian hosts
+    return grpc::Status::OK;
+  }
+  double slope, icpt;
+  Gray16Mapping(info, &slope, &icpt);
+  out->set_value_slope(slope);
+  out->set_value_intercept(icpt);
+  std::vector<uint16_t> g(n);
+  for (size_t i = 0; i < n; ++i) {
+    if (!hit(i)) {
+      g[i] = 0;
+      continue;
+    }
+    const double q = std::nearbyint((double(f.img.value[i]) - icpt) / slope);
+    g[i] = uint16_t(std::isfinite(q) ? std::min(65535.0, std::max(0.0, q)) : 0.0);
+  }
+  if (enc == pb::IMAGE_ENCODING_PNG) {
+    if (!EncodePngGray16(g.data(), f.img.width, f.img.height, bytes).ok())
+      return grpc::Status(grpc::StatusCode::INTERNAL, "encoding failed");
+  } else {
+    bytes->resize(n * 2);
+    for (size_t i = 0; i < n; ++i) {
+      (*bytes)[2 * i] = char(g[i] & 255);
+      (*bytes)[2 * i + 1] = char(g[i] >> 8);
+    }
+  }
+  return grpc::Status::OK;
+}
+
+// `info`: the volume, for the value formats (GRAY16, GRAY_FLOAT32); may be null otherwise.
+grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, const VolumeInfo* info,
+                        pb::Frame* out) {
   auto t0 = Clock::now();
   out->set_frame_number(number);
   out->set_sequence(f.seq);
@@ -363,7 +465,15 @@ grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, pb::Fr
   const size_t n = f.img.rgba.size();
   std::string* bytes = out->mutable_image();
   Status s = Status::Ok();
-  if (enc == pb::IMAGE_ENCODING_JPEG) {
+  if (IsValueFormat(pf)) {
+    if (!info || enc == pb::IMAGE_ENCODING_JPEG)
+      return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                          "GRAY16/GRAY_FLOAT32 are for RenderImage, PNG or RAW");
+    if (pf == pb::PIXEL_FORMAT_GRAY_FLOAT32 && enc != pb::IMAGE_ENCODING_RAW)
+      return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "GRAY_FLOAT32 needs RAW encoding");
+    grpc::Status vs = BuildValueImage(f, enc, pf, *info, out);
+    if (!vs.ok()) return vs;
+  } else if (enc == pb::IMAGE_ENCODING_JPEG) {
     s = EncodeJpeg(px, f.img.width, f.img.height, f.jpeg_quality, bytes);
   } else if (enc == pb::IMAGE_ENCODING_PNG) {
     if (pf == pb::PIXEL_FORMAT_RGBA_FLOAT32)
@@ -383,8 +493,13 @@ grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, pb::Fr
     }
   }
   if (!s.ok()) return grpc::Status(grpc::StatusCode::INTERNAL, "encoding failed");
-  if (!f.img.depth.empty())
-    out->set_depth(reinterpret_cast<const char*>(f.img.depth.data()), f.img.depth.size() * 4);
+  if (!f.img.depth.empty()) {
+    // The marcher marks "nothing hit" with its kInf (3e38); the wire says +inf (render.proto).
+    std::vector<float> d(f.img.depth);
+    for (float& x : d)
+      if (!(x < 1e38f)) x = INFINITY;
+    out->set_depth(reinterpret_cast<const char*>(d.data()), d.size() * 4);
+  }
   *out->mutable_stats() = f.stats;
   out->mutable_stats()->set_encode_ms(MsSince(t0));
   return grpc::Status::OK;
@@ -560,10 +675,11 @@ grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
   return grpc::Status::OK;
 }
 
-grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u) {
+grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u, bool want_value) {
   ViewRequest r;
   grpc::Status st = ConvertView(u, s->vol->src->info(), opt_.limits, &r);
   if (!st.ok()) return st;
+  r.view.want_value = want_value;
   if (s->oneshot) r.quality = pb::QUALITY_FULL;
   VolumeRt* v = s->vol.get();
   std::lock_guard<std::mutex> l(v->mu);
@@ -651,7 +767,7 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
       s->out.pop_front();
     }
     pb::Frame frame;
-    grpc::Status e = BuildFrame(f, ++number, pb::PIXEL_FORMAT_RGBA8, &frame);
+    grpc::Status e = BuildFrame(f, ++number, pb::PIXEL_FORMAT_RGBA8, nullptr, &frame);
     if (!e.ok()) {
       result = e;
       break;
@@ -690,19 +806,26 @@ grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::Rend
   if (!pb::ImageEncoding_IsValid(req->encoding()) || !pb::PixelFormat_IsValid(req->pixel_format()))
     return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "unknown encoding or pixel format");
   const pb::PixelFormat pf = req->pixel_format();
-  if (pf == pb::PIXEL_FORMAT_GRAY16 || pf == pb::PIXEL_FORMAT_GRAY_FLOAT32)
-    return grpc::Status(grpc::StatusCode::UNIMPLEMENTED,
-                        "GRAY16/GRAY_FLOAT32 need value output from the render core (not yet)");
-  const pb::ImageEncoding enc =
-      req->encoding() == pb::IMAGE_ENCODING_RAW ? pb::IMAGE_ENCODING_RAW : pb::IMAGE_ENCODING_PNG;
-  if (enc == pb::IMAGE_ENCODING_PNG && pf == pb::PIXEL_FORMAT_RGBA_FLOAT32)
-    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT, "RGBA_FLOAT32 needs RAW encoding");
+  const bool want_value = IsValueFormat(pf);
+  const pb::RenderMode mode = req->view().mode();
+  if (want_value && mode != pb::RENDER_MODE_MIP && mode != pb::RENDER_MODE_MINIP &&
+      mode != pb::RENDER_MODE_SLICE)
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                        "GRAY16 and GRAY_FLOAT32 are the values of MIP, MINIP and SLICE views "
+                        "(DVR and ISO have colours only)");
+  const bool is_float = pf == pb::PIXEL_FORMAT_GRAY_FLOAT32 || pf == pb::PIXEL_FORMAT_RGBA_FLOAT32;
+  pb::ImageEncoding enc = req->encoding();
+  if (enc == pb::IMAGE_ENCODING_UNSPECIFIED)
+    enc = is_float ? pb::IMAGE_ENCODING_RAW : pb::IMAGE_ENCODING_PNG;
+  if (enc == pb::IMAGE_ENCODING_PNG && is_float)
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                        "RGBA_FLOAT32 and GRAY_FLOAT32 need RAW encoding (PNG holds no floats)");
   std::shared_ptr<Session> s;
   grpc::Status st = NewSession(req->volume_id(), true, &s);
   if (!st.ok()) return st;
   pb::ViewUpdate view = req->view();
   view.set_encoding(enc);
-  st = ApplyUpdate(s.get(), view);
+  st = ApplyUpdate(s.get(), view, want_value);
   if (!st.ok()) {
     FreeSession(s->id, "bad view");
     return st;
@@ -734,7 +857,7 @@ grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::Rend
   if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
   if (!converged && (!req->timeout_ms() || !have))
     return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, "refinement did not finish in time");
-  return BuildFrame(best, 1, pf, resp->mutable_frame());
+  return BuildFrame(best, 1, pf, &s->vol->src->info(), resp->mutable_frame());
 }
 
 void RenderService::ExpireIdle() {

@@ -72,7 +72,8 @@ class RenderService final : public render::v1::Render::Service {
   grpc::Status NewSession(const std::string& volume_id, bool oneshot, std::shared_ptr<Session>* out);
   std::shared_ptr<Session> FindSession(const std::string& id);
   void FreeSession(const std::string& id, const char* why);
-  grpc::Status ApplyUpdate(Session* s, const render::v1::ViewUpdate& u);
+  // want_value: also the per-pixel value (RenderImage's GRAY16 / GRAY_FLOAT32).
+  grpc::Status ApplyUpdate(Session* s, const render::v1::ViewUpdate& u, bool want_value = false);
 
   BrickStoreConnection* conn_;
   RenderNodeOptions opt_;
