@@ -438,13 +438,13 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
   const bool direct = opt_.refine_to_target && have_params_;
   const uint32_t top = source_->pyramid().num_levels - 1;
   limit = std::min({limit, n_unused_, cfg_.max_uploads});
+  const size_t masked_before = masked_.size();
   for (uint32_t i = 0; i < listed; ++i) {
     const uint32_t word = misses_[i];
     const uint32_t node = word & ~kMissRefineBit;
     if (is_masked_[node]) continue;  // written solid earlier in this batch
     if (Invisible(node)) {
       Mask(node);
-      ++st->masked;
       continue;
     }
     if (word & kMissRefineBit) {
@@ -476,6 +476,7 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
     out.emplace_back(node, keys_[node]);
   }
   st->deferred += miss_count_ - listed;
+  st->masked += uint32_t(masked_.size() - masked_before);
   if (!write_idx_.empty()) backend_->WriteNodes(write_idx_, write_nodes_);
   return out;
 }

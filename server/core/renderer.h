@@ -84,7 +84,7 @@ struct FrameStats {
   uint32_t uploaded = 0;        // bricks uploaded
   uint32_t failed = 0;          // bricks the source could not deliver
   uint32_t deferred = 0;        // requests left for later frames (batch or LRU limit)
-  uint32_t masked = 0;          // invisible nodes written as solid (skip_invisible)
+  uint32_t masked = 0;          // invisible nodes written as solid (skip_invisible), new ones
   uint32_t passed_over = 0;     // brick requests not fetched: every ray wants finer there
   double render_ms = 0, lru_ms = 0, fetch_ms = 0, upload_ms = 0;
   uint64_t bytes_uploaded = 0;

@@ -3,6 +3,7 @@
 //          [--ortho] [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]
 //          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
 //          [--depth OUT.raw] [--reference] [--max-frames N] [--stats]
+//          [--descent direct|paper] [--no-skip-invisible]
 // Renders one converged image of a store, without any server. --reference uses the
 // double-precision brute-force renderer instead of the octree ray marcher.
 #include <chrono>
@@ -24,7 +25,8 @@ int Usage() {
                "  [--camera EX,EY,EZ,CX,CY,CZ,UX,UY,UZ] [--ortho]\n"
                "  [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]\n"
                "  [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q]\n"
-               "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n");
+               "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n"
+               "  [--descent direct|paper] [--no-skip-invisible]\n");
   return 2;
 }
 
@@ -96,6 +98,11 @@ int main(int argc, char** argv) {
       else { std::fprintf(stderr, "gvx-snap: unknown slab mode\n"); return 2; }
     } else if (a == "--quality") view.quality = std::atof(next().c_str());
     else if (a == "--cache-gb") ropt.cache_gb = std::atof(next().c_str());
+    else if (a == "--descent") {
+      const std::string d = next();
+      if (d != "direct" && d != "paper") return Usage();
+      ropt.refine_to_target = d == "direct";
+    } else if (a == "--no-skip-invisible") ropt.skip_invisible = false;
     else if (a == "--depth") { depth_path = next(); view.want_depth = true; }
     else if (a == "--reference") reference = true;
     else if (a == "--max-frames") max_frames = std::atoi(next().c_str());
