@@ -765,3 +765,47 @@ def test_snap_cli_value_formats(value_node, value_stores, tmp_path):
     np.testing.assert_allclose(arr, want, rtol=0, atol=0.05)
     r = cli(tmp_path / "dvr.png", "--mode", "dvr", "--format", "gray16")
     assert r.returncode == 2 and "mip, minip or slice" in r.stderr
+
+
+def test_node_cache_budget_over_volumes(stores, procs):
+    """--cache-gb is the node's budget: at most --max-volumes volumes are loaded, each with its
+    share; a volume whose sessions are all closed gives its share to the next volume; with
+    every share held by open sessions, another volume is refused with RESOURCE_EXHAUSTED."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--cache-gb", "0.5", "--max-volumes", "2")
+    assert "cache 0.50 GB for at most 2 volumes (0.25 GB each)" in rn.stderr()
+    rc = render.connect(rn.addr, timeout=30)
+    a = rc.open_session("ct_a")
+    b = rc.open_session("ct_b")
+    for call in (lambda: rc.open_session("ct_c"), lambda: rc.render_image("ct_c", size=(32, 32))):
+        with pytest.raises(grpc.RpcError) as e:
+            call()
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "--max-volumes" in e.value.details() and "2 volumes" in e.value.details()
+    # A loaded volume takes more sessions and RenderImage calls.
+    rgba, _ = rc.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+    a2 = rc.open_session("ct_a")
+    # ct_a's sessions closed: its share goes to ct_c.
+    a.close()
+    a2.close()
+    c = rc.open_session("ct_c")
+    log = rn.stderr()
+    assert "volume ct_a freed" in log
+    assert re.search(r"volume ct_c loaded on .*0\.25 GB\), 2 of 2 loaded", log), log
+    with pytest.raises(grpc.RpcError) as e:
+        rc.open_session("ct_a")
+    assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    # The volumes that stayed loaded still render, and converge.
+    c.set_view(size=(48, 48))
+    c.end_stream()
+    assert list(c.frames(timeout=30))[-1].converged
+    b.close()
+    c.close()
+    # Nothing open: any volume loads again (the least recently used idle one is freed).
+    rgba, _ = rc.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+    assert rn.stderr().count("volume ct_b freed") == 1
+    rc.close()
+    assert rn.alive()

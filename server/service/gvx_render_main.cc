@@ -1,5 +1,6 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
-//   [--cache-gb X] [--max-sessions N] [--max-pixels N] [--settle-ms MS] [--session-idle-s S]
+//   [--cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
+//   [--session-idle-s S]
 //   [--tls-cert F --tls-key F] [--token-file F] [--require-auth] [--insecure]
 //   [--brickstore-ca F] [--brickstore-token-file F] [--log-requests]
 // The render node: serves gvx.render.v1 (+ grpc.health.v1), fetching bricks from gvx-brickstore.
@@ -31,11 +32,16 @@ namespace {
 int Usage(int rc) {
   std::fprintf(rc ? stderr : stdout,
                "usage: gvx-render --brickstore HOST:PORT [--listen HOST:PORT (127.0.0.1:50052)]\n"
-               "         [--device auto|cuda|cpu] [--cache-gb X (1)] [--max-sessions N (16)]\n"
+               "         [--device auto|cuda|cpu] [--cache-gb X (4)] [--max-volumes N (4)]\n"
+               "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--token-file FILE] [--require-auth]\n"
                "         [--insecure] [--brickstore-ca FILE] [--brickstore-token-file FILE]\n"
                "         [--log-requests]\n"
+               "--cache-gb is the node's brick cache over all volumes: at most --max-volumes are\n"
+               "loaded at once, each with cache-gb / max-volumes GB. A volume without sessions stays\n"
+               "loaded until its share is needed for another volume (or --session-idle-s passes);\n"
+               "when all max-volumes have sessions, opening another volume is RESOURCE_EXHAUSTED.\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
                "--token-file, unless --insecure is given.\n");
   return rc;
@@ -82,12 +88,13 @@ int main(int argc, char** argv) {
     else if (a == "--cache-gb") {
       char* end = nullptr;
       const char* v = value("--cache-gb");
-      opt.renderer.cache_gb = std::strtod(v, &end);
-      if (!end || *end || !(opt.renderer.cache_gb > 0) || opt.renderer.cache_gb > 4096) {
+      opt.cache_gb = std::strtod(v, &end);
+      if (!end || *end || !(opt.cache_gb > 0) || opt.cache_gb > 4096) {
         std::fprintf(stderr, "gvx-render: --cache-gb wants a number in (0, 4096]\n");
         return 2;
       }
-    } else if (a == "--max-sessions") opt.max_sessions = uint32_t(number("--max-sessions", 1, 4096));
+    } else if (a == "--max-volumes") opt.max_volumes = uint32_t(number("--max-volumes", 1, 1024));
+    else if (a == "--max-sessions") opt.max_sessions = uint32_t(number("--max-sessions", 1, 4096));
     else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, 1ull << 28);
     else if (a == "--settle-ms") opt.settle_ms = int(number("--settle-ms", 0, 10000));
     else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
@@ -204,11 +211,12 @@ int main(int argc, char** argv) {
   }
   server->GetHealthCheckService()->SetServingStatus("gvx.render.v1.Render", true);
   std::fprintf(stderr,
-               "gvx-render: listening on %s port %d (%s%s), device %s, cache %.2f GB per volume, "
-               "max %u sessions, max %llu pixels, brick store %s\n",
+               "gvx-render: listening on %s port %d (%s%s), device %s, cache %.2f GB for at most %u "
+               "volumes (%.2f GB each), max %u sessions, max %llu pixels, brick store %s\n",
                listen.c_str(), port, tls ? "TLS" : "plaintext",
                opt.token.empty() ? "" : ", bearer token required", opt.renderer.device.c_str(),
-               opt.renderer.cache_gb, opt.max_sessions, (unsigned long long)opt.limits.max_pixels,
+               opt.cache_gb, opt.max_volumes, opt.cache_gb / opt.max_volumes, opt.max_sessions,
+               (unsigned long long)opt.limits.max_pixels,
                conn.connected() ? "connected" : "unreachable");
   std::fflush(stderr);
 

@@ -111,6 +111,9 @@ struct VolumeRt {
   std::unique_ptr<Renderer> renderer;
   bool reduce = false;  // CPU device: half resolution while moving
   int settle_ms = 120;
+  // --- guarded by RenderService::vol_mu_ ---
+  uint32_t users = 0;                // sessions (and RenderImage calls) holding the volume
+  Clock::time_point last_used = Clock::now();  // when `users` last dropped to 0
   std::mutex mu;
   std::condition_variable cv, fetch_cv;
   std::vector<std::shared_ptr<Session>> sessions;
@@ -510,7 +513,10 @@ grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, const 
 // --- the service ----------------------------------------------------------------------------------
 
 RenderService::RenderService(BrickStoreConnection* conn, RenderNodeOptions opt)
-    : conn_(conn), opt_(std::move(opt)) {}
+    : conn_(conn), opt_(std::move(opt)) {
+  opt_.max_volumes = std::max(1u, opt_.max_volumes);
+  opt_.renderer.cache_gb = opt_.cache_gb / opt_.max_volumes;  // each volume's share
+}
 
 RenderService::~RenderService() { Shutdown(); }
 
@@ -553,8 +559,23 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
   std::lock_guard<std::mutex> l(vol_mu_);
   auto it = volumes_.find(id);
   if (it != volumes_.end()) {
+    ++it->second->users;
     *out = it->second;
     return grpc::Status::OK;
+  }
+  if (volumes_.size() >= opt_.max_volumes) {
+    // A slot is needed: free the volume unused the longest, if one has no sessions.
+    auto victim = volumes_.end();
+    for (auto i = volumes_.begin(); i != volumes_.end(); ++i)
+      if (i->second->users == 0 &&
+          (victim == volumes_.end() || i->second->last_used < victim->second->last_used))
+        victim = i;
+    if (victim == volumes_.end())
+      return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                          "the node has its maximum of " + std::to_string(opt_.max_volumes) +
+                              " volumes open (--max-volumes), each with sessions; close the "
+                              "sessions of another volume first");
+    FreeVolumeLocked(victim, "its cache share was needed for another volume");
   }
   auto v = std::make_shared<VolumeRt>();
   v->id = id;
@@ -578,12 +599,29 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
   v->reduce = v->renderer->device_name().find("cpu") != std::string::npos ||
               v->renderer->device_name().find("CPU") != std::string::npos;
   v->Start();
-  std::fprintf(stderr, "gvx-render: volume %s loaded on %s (%u brick slots)\n", id.c_str(),
-               v->renderer->device_name().c_str(), v->renderer->pool_config().slot_count);
+  std::fprintf(stderr, "gvx-render: volume %s loaded on %s (%u brick slots, %.2f GB), %zu of %u loaded\n",
+               id.c_str(), v->renderer->device_name().c_str(), v->renderer->pool_config().slot_count,
+               opt_.renderer.cache_gb, volumes_.size() + 1, opt_.max_volumes);
   std::fflush(stderr);
+  v->users = 1;
   volumes_[id] = v;
   *out = v;
   return grpc::Status::OK;
+}
+
+void RenderService::FreeVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it,
+                                     const char* why) {
+  std::shared_ptr<VolumeRt> v = it->second;
+  volumes_.erase(it);
+  v->Stop();  // its threads are idle: no session is left to render for
+  std::fprintf(stderr, "gvx-render: volume %s freed (%s), %zu loaded\n", v->id.c_str(), why,
+               volumes_.size());
+  std::fflush(stderr);
+}
+
+void RenderService::ReleaseVolume(VolumeRt* v) {
+  std::lock_guard<std::mutex> l(vol_mu_);
+  if (v->users > 0 && --v->users == 0) v->last_used = Clock::now();
 }
 
 grpc::Status RenderService::NewSession(const std::string& volume_id, bool oneshot,
@@ -603,11 +641,15 @@ grpc::Status RenderService::NewSession(const std::string& volume_id, bool onesho
   s->volume_id = volume_id;
   s->vol = vol;
   s->oneshot = oneshot;
+  bool full;
   {
     std::lock_guard<std::mutex> l(mu_);
-    if (sessions_.size() >= opt_.max_sessions)
-      return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED, "the node is full");
-    sessions_[s->id] = s;
+    full = sessions_.size() >= opt_.max_sessions;
+    if (!full) sessions_[s->id] = s;
+  }
+  if (full) {
+    ReleaseVolume(vol.get());
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED, "the node is full");
   }
   {
     std::lock_guard<std::mutex> l(vol->mu);
@@ -636,6 +678,7 @@ void RenderService::FreeSession(const std::string& id, const char* why) {
     left = sessions_.size();
   }
   s->vol->Detach(s.get());
+  ReleaseVolume(s->vol.get());
   s->closed = true;
   s->Wake();
   if (!s->oneshot || opt_.log_requests) {
@@ -870,6 +913,15 @@ void RenderService::ExpireIdle() {
         ids.push_back(kv.first);
   }
   for (auto& id : ids) FreeSession(id, "idle");
+  // Volumes without sessions keep their cache for the next one, until a slot is needed or
+  // they have been unused for session_idle_s.
+  std::lock_guard<std::mutex> l(vol_mu_);
+  const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
+  for (auto it = volumes_.begin(); it != volumes_.end();) {
+    auto next = std::next(it);
+    if (it->second->users == 0 && it->second->last_used < limit) FreeVolumeLocked(it, "idle");
+    it = next;
+  }
 }
 
 }  // namespace gvx

@@ -1,5 +1,8 @@
-// RenderService: gvx.render.v1.Render on top of the render core. One gvx::Renderer per volume,
-// shared by every session on that volume (so they share its brick cache), driven by that
+// RenderService: gvx.render.v1.Render on top of the render core. One gvx::Renderer per loaded
+// volume, shared by every session on that volume (so they share its brick cache); at most
+// max_volumes are loaded, each with cache_gb / max_volumes of the node's budget; a volume
+// without sessions stays loaded (warm) until its slot is needed or it has been unused for
+// session_idle_s. Each volume's Renderer is driven by that
 // volume's render thread; a fetch thread per volume runs the FetchBricks calls in the
 // background, one batch (one frame's miss list) at a time, and hands the decoded bricks back
 // to the render thread, which delivers them before its next frame. Rendering never waits on
@@ -14,7 +17,8 @@
 // unsent one, a converged frame is never dropped).
 //
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
-// RenderService::mu_ -> a volume's mu -> a session's out_mu.
+// RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
+// volume's mu (vol_mu_ and mu_ are never held together).
 #pragma once
 
 #include <grpcpp/grpcpp.h>
@@ -32,7 +36,9 @@
 namespace gvx {
 
 struct RenderNodeOptions {
-  RendererOptions renderer;      // device and cache_gb (per volume)
+  RendererOptions renderer;      // device; its cache_gb is set to cache_gb / max_volumes
+  double cache_gb = 4.0;         // the node's brick cache budget, over all volumes
+  uint32_t max_volumes = 4;      // volumes loaded at once; each gets cache_gb / max_volumes
   uint32_t max_sessions = 16;    // sessions (and running RenderImage calls) per node
   ViewLimits limits;
   std::string token;             // bearer token clients must send ("" = none)
@@ -68,7 +74,14 @@ class RenderService final : public render::v1::Render::Service {
 
  private:
   grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
+  // The volume's runtime, loaded if needed (freeing an unused one when max_volumes are
+  // loaded; RESOURCE_EXHAUSTED when every loaded volume has sessions). Counts one user: the
+  // caller owes a ReleaseVolume.
   grpc::Status GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out);
+  void ReleaseVolume(VolumeRt* v);
+  // REQUIRES: vol_mu_ held, the volume has no users.
+  void FreeVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it,
+                        const char* why);
   grpc::Status NewSession(const std::string& volume_id, bool oneshot, std::shared_ptr<Session>* out);
   std::shared_ptr<Session> FindSession(const std::string& id);
   void FreeSession(const std::string& id, const char* why);
@@ -79,7 +92,7 @@ class RenderService final : public render::v1::Render::Service {
   RenderNodeOptions opt_;
   std::mutex mu_;  // sessions_
   std::map<std::string, std::shared_ptr<Session>> sessions_;
-  std::mutex vol_mu_;  // volumes_ (held while a volume is loaded)
+  std::mutex vol_mu_;  // volumes_ and their users/last_used (held while a volume is loaded)
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
 };
 
