@@ -1,7 +1,7 @@
 // gvx-bench: the render core's benchmark (a program that prints tables, not a test).
 //
-//   gvx-bench [--store PATH] [--phantom N] [--cache-gb X] [--sizes WxH,...] [--orbit K]
-//             [--no-dense] [--out DIR]
+//   gvx-bench [--store PATH] [--phantom N] [--cache-gb X] [--host-cache-gb X] [--sizes WxH,...]
+//             [--orbit K] [--max-uploads N] [--no-dense] [--no-cold-jump] [--out DIR]
 //
 // Renders a store (by default a generated N^3 uint16 CT phantom, N = 2048) with the CUDA back
 // end along a scripted orbit and after a camera jump, and prints: fps p50/p95 when converged,
@@ -9,6 +9,19 @@
 // time, upload GB/s. Side by side in the same run: a plain dense 3D-texture ray marcher (whole
 // level 0 resident, no octree, same step, transfer function and shading), and the LRU the paper
 // improves on (read the whole usage buffer back and sort it on the host), at 1M slots.
+//
+// Every renderer reads bricks through one HostBrickCache (--host-cache-gb, the host-memory
+// tier). The jump table times, per size:
+//   - "after orbit": the orbit's renderer jumps to a far-side view; part of that view's
+//     working set is still on the GPU from the orbit;
+//   - "GPU cold, bricks in host memory": a renderer with an empty GPU pool (only the root node;
+//     one frame looking away from the volume first, so that CUDA buffers and the transfer
+//     function are set up) jumps to the same view, whose bricks were put into the host cache
+//     beforehand by another renderer (freed since). Timed from the jump's first frame to the
+//     first frame with no misses (wall time: render, LRU, miss list, refinement, fetch from the
+//     host cache, upload). Once with the direct descent (the default) and, side by side, once
+//     with the paper's coarse-to-fine descent and no invisible-node skipping (the previous
+//     behaviour).
 // Builds with the CUDA toolkit alone (GVX_CORE_ONLY=ON).
 #include <cuda_runtime.h>
 #include <sys/stat.h>
@@ -184,6 +197,55 @@ ViewParams JumpView(const VolumeInfo& info, uint32_t w, uint32_t h, const Transf
   return v;
 }
 
+// A camera outside the volume looking away from it: a frame with no rays in the box.
+ViewParams AwayView(const VolumeInfo& info, uint32_t w, uint32_t h, const TransferFunction& tf) {
+  ViewParams v = OrbitView(info, w, h, 0, tf);
+  double c[3], rad;
+  VolumeBounds(info, c, &rad);
+  for (int i = 0; i < 3; ++i) {
+    const double away = v.camera.eye[i] - c[i];
+    v.camera.center[i] = v.camera.eye[i] + away;
+  }
+  return v;
+}
+
+struct JumpResult {
+  bool converged = false;
+  uint32_t frames = 0, uploaded = 0, refined = 0, masked = 0;
+  double wall_ms = 0, render_ms = 0, lru_ms = 0, fetch_ms = 0, upload_ms = 0, mb = 0;
+  uint64_t host_hits = 0, host_misses = 0;
+  uint32_t miss_bytes_max = 0;
+};
+
+// Frames of `v` until one has no misses (at most max_frames), timed from the first.
+JumpResult TimeConvergence(Renderer* r, HostBrickCache* cache, const ViewParams& v,
+                           int max_frames = 300) {
+  JumpResult j;
+  Image img;
+  FrameStats fs;
+  cache->ResetCounters();
+  const double t = Now();
+  for (int f = 0; f < max_frames; ++f) {
+    if (!r->RenderFrame(v, &img, &fs).ok()) break;
+    ++j.frames;
+    j.uploaded += fs.uploaded;
+    j.refined += fs.refined;
+    j.masked += fs.masked;
+    j.render_ms += fs.render_ms;
+    j.lru_ms += fs.lru_ms;
+    j.fetch_ms += fs.fetch_ms;
+    j.upload_ms += fs.upload_ms;
+    j.mb += fs.bytes_uploaded / 1e6;
+    j.miss_bytes_max = std::max(j.miss_bytes_max, fs.miss_list_bytes);
+    if (fs.converged) { j.converged = true; break; }
+  }
+  j.wall_ms = (Now() - t) * 1e3;
+  const HostBrickCache::Stats cs = cache->stats();
+  j.host_hits = cs.hits;
+  j.host_misses = cs.misses;
+  return j;
+}
+
 // ---- LRU micro-benchmark at n slots --------------------------------------------------------
 
 void BenchLru(uint32_t n) {
@@ -257,9 +319,9 @@ void BenchLru(uint32_t n) {
 int main(int argc, char** argv) {
   using namespace gvx;
   std::string store = "/tmp/gvx_bench_2048.gvx", out_dir;
-  uint32_t phantom = 2048, orbit = 12;
-  double cache_gb = 4;
-  bool dense = true, prepare_only = false;
+  uint32_t phantom = 2048, orbit = 12, max_uploads = 8192;
+  double cache_gb = 4, host_cache_gb = 16;
+  bool dense = true, prepare_only = false, cold_jump = true;
   std::vector<std::pair<uint32_t, uint32_t>> sizes = {{1920, 1080}, {1024, 768}};
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
@@ -268,6 +330,9 @@ int main(int argc, char** argv) {
     else if (a == "--cache-gb" && i + 1 < argc) cache_gb = std::atof(argv[++i]);
     else if (a == "--orbit" && i + 1 < argc) orbit = uint32_t(std::atoi(argv[++i]));
     else if (a == "--no-dense") dense = false;
+    else if (a == "--no-cold-jump") cold_jump = false;
+    else if (a == "--host-cache-gb" && i + 1 < argc) host_cache_gb = std::atof(argv[++i]);
+    else if (a == "--max-uploads" && i + 1 < argc) max_uploads = uint32_t(std::atoi(argv[++i]));
     else if (a == "--prepare-only") prepare_only = true;
     else if (a == "--out" && i + 1 < argc) out_dir = argv[++i];
     else if (a == "--sizes" && i + 1 < argc) {
@@ -284,7 +349,8 @@ int main(int argc, char** argv) {
       }
     } else {
       std::fprintf(stderr, "usage: gvx-bench [--store PATH] [--phantom N] [--cache-gb X] "
-                           "[--sizes WxH,...] [--orbit K] [--no-dense] [--prepare-only] [--out DIR]\n");
+                           "[--host-cache-gb X] [--sizes WxH,...] [--orbit K] [--max-uploads N] "
+                           "[--no-dense] [--no-cold-jump] [--prepare-only] [--out DIR]\n");
       return 2;
     }
   }
@@ -314,6 +380,8 @@ int main(int argc, char** argv) {
   Status s = StoreBrickSource::Open(store, &src);
   if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
   const VolumeInfo& info = src->info();
+  // The host-memory tier: every renderer below reads through it.
+  HostBrickCache cache(src.get(), uint64_t(host_cache_gb * double(1ull << 30)));
   TransferFunction tf;
   GetPreset("ct-bone", info, &tf);
   std::printf("store: %ux%ux%u %s, brick %u, %llu bricks\n", info.dims[0], info.dims[1],
@@ -327,14 +395,19 @@ int main(int argc, char** argv) {
     double p50_host, kernel_ms;
   };
   std::vector<Row> rows;
+  struct JumpRow {
+    std::string size, kind;
+    JumpResult j;
+  };
+  std::vector<JumpRow> jumps;
   std::vector<std::pair<std::string, double>> dense_rows;
   for (auto [w, h] : sizes) {
     RendererOptions ro;
     ro.device = "cuda";
     ro.cache_gb = cache_gb;
-    ro.max_uploads_per_frame = 8192;
+    ro.max_uploads_per_frame = max_uploads;
     std::unique_ptr<Renderer> r;
-    s = Renderer::Create(src.get(), ro, &r);
+    s = Renderer::Create(&cache, ro, &r);
     if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
     std::vector<double> frame_ms, frame_ms_host, lru_us, render_ms;
     double miss_max = 0, up_bytes = 0, up_ms = 0;
@@ -371,19 +444,50 @@ int main(int argc, char** argv) {
         }
       }
     }
-    // The jump.
+    // The jump after the orbit (part of its working set may still be resident).
     ViewParams jv = JumpView(info, w, h, tf);
-    double t = Now();
-    uint32_t frames = 0;
-    for (int f = 0; f < 300; ++f) {
-      r->RenderFrame(jv, &img, &fs);
-      ++frames;
-      up_bytes += fs.bytes_uploaded;
-      up_ms += fs.upload_ms;
-      miss_max = std::max<double>(miss_max, fs.miss_list_bytes);
-      if (fs.converged) break;
+    const std::string size_name = std::to_string(w) + "x" + std::to_string(h);
+    const JumpResult warm = TimeConvergence(r.get(), &cache, jv);
+    jumps.push_back({size_name, "after orbit (partly GPU-resident)", warm});
+    up_bytes += warm.mb * 1e6;
+    up_ms += warm.upload_ms;
+    miss_max = std::max<double>(miss_max, warm.miss_bytes_max);
+    const double converge_ms = warm.wall_ms;
+    const uint32_t frames = warm.frames;
+    if (cold_jump) {
+      // Put the jump view's bricks into the host cache with a renderer of its own (the paper's
+      // descent without skipping asks for a superset of what the others ask for), then free
+      // its GPU pool.
+      RendererOptions co = ro;
+      co.refine_to_target = false;
+      co.skip_invisible = false;
+      {
+        std::unique_ptr<Renderer> warmer;
+        s = Renderer::Create(&cache, co, &warmer);
+        if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+        const JumpResult wj = TimeConvergence(warmer.get(), &cache, jv);
+        std::printf("%s: host cache warmed for the jump view: %u frames, %u bricks, %.0f ms "
+                    "(%llu from the store)\n", size_name.c_str(), wj.frames, wj.uploaded,
+                    wj.wall_ms, (unsigned long long)wj.host_misses);
+      }
+      for (int variant = 0; variant < 2; ++variant) {
+        RendererOptions vo = ro;
+        if (variant == 1) {
+          vo.refine_to_target = false;
+          vo.skip_invisible = false;
+        }
+        std::unique_ptr<Renderer> cold;
+        s = Renderer::Create(&cache, vo, &cold);
+        if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+        Image away_img;
+        FrameStats away_st;
+        cold->RenderFrame(AwayView(info, w, h, tf), &away_img, &away_st);
+        const JumpResult cj = TimeConvergence(cold.get(), &cache, jv);
+        jumps.push_back({size_name, variant == 0 ? "GPU cold, bricks in host memory"
+                                                 : "same, paper descent, no skipping",
+                         cj});
+      }
     }
-    const double converge_ms = (Now() - t) * 1e3;
     const double mem = (r->pool_config().slot_count * double(src->brick_bytes()) +
                         r->pool_config().node_capacity * 21.0) / double(1ull << 30);
     // Converged fps uses the time of a whole frame: render, LRU update, miss read-back and the
@@ -406,6 +510,26 @@ int main(int argc, char** argv) {
     std::printf("| %s | %.0f | %.0f | %.0f | %.2f ms | %.0f ms | %u | %.0f B | %.1f us | %.1f GB/s | %.2f GiB |\n",
                 r.name.c_str(), r.p50, r.p95, r.p50_host, r.kernel_ms, r.converge_ms,
                 r.converge_frames, r.miss_bytes_max, r.lru_us, r.upload_gbs, r.mem_gib);
+
+  std::printf("\nJump to a far-side view (azimuth 220, from above), DVR ct-bone, GPU cache %.1f GiB, "
+              "host cache %.1f GiB, at most %u uploads a frame\n", cache_gb, host_cache_gb, max_uploads);
+  std::printf("converged: first frame with no misses; wall: from the jump's first frame to that one "
+              "(render + LRU + miss list + refinement + fetch from the host cache + upload)\n");
+  std::printf("| size | jump | converged after | frames | bricks uploaded | MB uploaded | upload ms | "
+              "fetch ms | render ms | host cache hits / misses |\n");
+  std::printf("|---|---|---|---|---|---|---|---|---|---|\n");
+  for (const JumpRow& j : jumps)
+    std::printf("| %s | %s | %s%.0f ms | %u | %u | %.0f | %.0f | %.0f | %.1f | %llu / %llu |\n",
+                j.size.c_str(), j.kind.c_str(), j.j.converged ? "" : "NOT converged, ",
+                j.j.wall_ms, j.j.frames, j.j.uploaded, j.j.mb, j.j.upload_ms, j.j.fetch_ms,
+                j.j.render_ms, (unsigned long long)j.j.host_hits,
+                (unsigned long long)j.j.host_misses);
+  {
+    const HostBrickCache::Stats cs = cache.stats();
+    std::printf("host cache at the end: %llu of %llu slots used (%.2f GiB)\n",
+                (unsigned long long)cs.resident, (unsigned long long)cs.capacity,
+                cs.resident_bytes / double(1ull << 30));
+  }
 
   if (dense) {
     Dense d;
