@@ -1,6 +1,11 @@
 // The CPU back end: pools in host memory, the ray marcher and the LRU steps run on the CPU
-// thread pool over the same GVX_HOSTDEV functions as the CUDA kernels.
+// thread pool over the same GVX_HOSTDEV functions as the CUDA kernels. The brick pool keeps
+// each slot's texels contiguous (see sampler.h), in memory the kernel is asked to back with
+// huge pages, so that a ray's samples touch few pages.
+#include <sys/mman.h>
+
 #include <chrono>
+#include <cstdlib>
 #include <cstring>
 #include <numeric>
 
@@ -37,13 +42,17 @@ class CpuBackend : public Backend {
     scan_.resize(cfg.slot_count);
     for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
     bpv_ = PoolFormatBytes(cfg.format);
-    const size_t bytes = size_t(atlas_[0]) * atlas_[1] * atlas_[2] * bpv_;
-    try {
-      atlas_data_.assign(bytes, 0);
-    } catch (const std::bad_alloc&) {
+    brick_bytes_ = size_t(cfg.side) * cfg.side * cfg.side * bpv_;
+    const size_t huge = size_t(2) << 20;
+    const size_t bytes = (size_t(cfg.slot_count) * brick_bytes_ + huge - 1) / huge * huge;
+    pool_.reset(static_cast<uint8_t*>(std::aligned_alloc(huge, bytes)));
+    if (!pool_)
       return Status::Error("cannot allocate a " + std::to_string(bytes >> 20) +
                            " MiB brick pool on the CPU (lower --cache-gb)");
-    }
+#ifdef MADV_HUGEPAGE
+    madvise(pool_.get(), bytes, MADV_HUGEPAGE);  // a hint; ignored where unsupported
+#endif
+    // Left untouched: a slot is read only after a brick was uploaded into it.
     return Status::Ok();
   }
 
@@ -51,7 +60,10 @@ class CpuBackend : public Backend {
     for (size_t i = 0; i < index.size(); ++i) nodes_[index[i]] = nodes[i];
   }
 
-  void SetTransferFunction(const TfTable& t) override { tf_ = t; }
+  void SetTransferFunction(const TfTable& t) override {
+    tf_ = t;
+    corr_step_ = -1;  // the corrected opacity follows on the next Render
+  }
 
   Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
     auto t0 = std::chrono::steady_clock::now();
@@ -63,7 +75,13 @@ class CpuBackend : public Backend {
     p.sub_k = cfg_.sub_k;
     p.sub_size = cfg_.sub_size;
     p.pool = Pool();
+    if (p.step_factor != corr_step_) {
+      CorrectedAlpha(tf_, p.step_factor, kCorrectedLevels, &alpha_corr_);
+      corr_step_ = p.step_factor;
+    }
     p.tf = tf_.View();
+    p.tf.alpha_corr = alpha_corr_.data();
+    p.tf.corr_levels = kCorrectedLevels;
     if (!rgba) {  // the caller does not want the image back: render into our own buffer
       scratch_.resize(size_t(p.width) * p.height);
       rgba = scratch_.data();
@@ -114,16 +132,10 @@ class CpuBackend : public Backend {
                 double* ms) override {
     auto t0 = std::chrono::steady_clock::now();
     const uint32_t S = cfg_.side;
-    const size_t brick_bytes = size_t(S) * S * S * bpv_;
-    const BrickPoolView pool = Pool();
+    const size_t brick_bytes = brick_bytes_;
     ParallelFor(0, m, [&](int64_t j) {
-      const Vec3 o = SlotOrigin(pool, list_[size_t(j)]);
       const uint8_t* src = bricks + size_t(j) * brick_bytes;
-      for (uint32_t k = 0; k < S; ++k)
-        for (uint32_t y = 0; y < S; ++y) {
-          const size_t dst = ((size_t(o.z) + k) * atlas_[1] + size_t(o.y) + y) * atlas_[0] + size_t(o.x);
-          std::memcpy(&atlas_data_[dst * bpv_], src + (size_t(k) * S + y) * S * bpv_, S * bpv_);
-        }
+      std::memcpy(pool_.get() + size_t(list_[size_t(j)]) * brick_bytes, src, brick_bytes);
       const uint32_t kk = cfg_.sub_k, nsub = kk * kk * kk;
       float* out = sub_range_.data() + size_t(list_[size_t(j)]) * nsub * 2;
       for (uint32_t b = 0; b < nsub; ++b) {
@@ -148,7 +160,7 @@ class CpuBackend : public Backend {
   BrickPoolView Pool() const {
     BrickPoolView v{};
     v.texture = 0;
-    v.host = atlas_data_.data();
+    v.host = pool_.get();
     for (int a = 0; a < 3; ++a) {
       v.atlas[a] = atlas_[a];
       v.slots[a] = cfg_.slots[a];
@@ -162,12 +174,18 @@ class CpuBackend : public Backend {
   std::vector<Node> nodes_;
   std::vector<uint32_t> node_brick_, stamp_, owner_, list_, tmp_, used_, scan_;
   std::vector<uint8_t> request_;
-  std::vector<uint8_t> atlas_data_;
+  struct FreeDeleter {
+    void operator()(uint8_t* p) const { std::free(p); }
+  };
+  std::unique_ptr<uint8_t, FreeDeleter> pool_;  // slot s at s * brick_bytes_
+  size_t brick_bytes_ = 0;
   std::vector<uint32_t> scratch_;
   std::vector<float> sub_range_;
   uint32_t atlas_[3] = {0, 0, 0};
   size_t bpv_ = 1;
   TfTable tf_;
+  std::vector<float> alpha_corr_;
+  float corr_step_ = -1;
 };
 
 }  // namespace

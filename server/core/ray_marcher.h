@@ -18,6 +18,14 @@
 
 namespace gvx {
 
+#ifdef GVX_PROFILE_COUNTERS
+struct MarchCounters { uint64_t rays, descents, node_skips, sub_visits, sub_skips, samples, lit; };
+inline MarchCounters& Counters() { static thread_local MarchCounters c; return c; }
+#define GVX_COUNT(f) (++Counters().f)
+#else
+#define GVX_COUNT(f) ((void)0)
+#endif
+
 constexpr float kInf = 3.0e38f;
 
 struct Ray {
@@ -91,7 +99,7 @@ struct Descent {
   int slot_level;
   Vec3 slot_lo;       // that brick's cell origin, level-0 voxels
   float inv;          // 2^-slot_level
-  Vec3 tex_base;      // atlas coordinate = p * inv + tex_base
+  Vec3 tex_base;      // texture coordinate = p * inv + tex_base (see sampler.h)
 };
 
 GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target_level) {
@@ -129,7 +137,7 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
       h.inv = 1.0f / float(1u << h.slot_level);
       if (h.slot != kNoBrick) {
         const float a = float(P.apron);
-        h.tex_base = SlotOrigin(P.pool, h.slot) + V3(a, a, a) - h.slot_lo * h.inv;
+        h.tex_base = SlotTexOrigin(P.pool, h.slot) + V3(a, a, a) - h.slot_lo * h.inv;
       }
       return h;
     }
@@ -146,7 +154,18 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
 // Value (stored units) at level-0 point p from the brick the descent chose.
 GVX_HOSTDEV GVX_INLINE float SampleAt(const RenderParams& P, const Descent& h, Vec3 p) {
   const Vec3 c = p * h.inv + h.tex_base;
-  return SampleAtlas(P.pool, c.x, c.y, c.z) * P.value_scale;
+  return SampleAtlas(P.pool, h.slot, c.x, c.y, c.z) * P.value_scale;
+}
+
+// floor(log2(x)) for x >= 1, exactly, from the float's exponent bits (same on both devices).
+GVX_HOSTDEV GVX_INLINE int FloorLog2(float x) {
+#if defined(__CUDA_ARCH__)
+  const uint32_t bits = uint32_t(__float_as_int(x));
+#else
+  uint32_t bits;
+  __builtin_memcpy(&bits, &x, 4);
+#endif
+  return int((bits >> 23) & 0xFFu) - 127;
 }
 
 GVX_HOSTDEV GVX_INLINE int LodLevel(const RenderParams& P, float t) {
@@ -154,7 +173,7 @@ GVX_HOSTDEV GVX_INLINE int LodLevel(const RenderParams& P, float t) {
                               ? 2.0f * P.ortho_half_height / float(P.height)
                               : 2.0f * t * P.tan_half_fov / float(P.height);
   const float ratio = footprint * P.lod_scale / P.min_spacing;
-  int l = ratio > 1.0f ? int(floorf(log2f(ratio))) : 0;
+  int l = ratio >= 2.0f ? FloorLog2(ratio) : 0;
   const int top = int(P.num_levels) - 1;
   return l > top ? top : l;
 }
@@ -164,7 +183,7 @@ struct TfValue {
 };
 
 GVX_HOSTDEV GVX_INLINE float TfIndex(const TransferFunctionView& tf, float v) {
-  float f = (v - tf.value_lo) / (tf.value_hi - tf.value_lo) * float(tf.size - 1);
+  float f = (v - tf.value_lo) * tf.index_scale;
   return f < 0 ? 0 : (f > float(tf.size - 1) ? float(tf.size - 1) : f);
 }
 
@@ -177,6 +196,27 @@ GVX_HOSTDEV GVX_INLINE TfValue LookupTf(const TransferFunctionView& tf, float v)
   const float* b = tf.rgba + 4 * j;
   return TfValue{a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]),
                  a[3] + w * (b[3] - a[3])};
+}
+
+// Colour and step-corrected opacity at value v for a step of level `level` (alpha_scale =
+// step_factor * 2^level): from the corrected table where the back end has one, else per sample.
+GVX_HOSTDEV GVX_INLINE TfValue LookupTfCorrected(const TransferFunctionView& tf, float v,
+                                                 int level, float alpha_scale) {
+  const float f = TfIndex(tf, v);
+  const uint32_t i = uint32_t(f);
+  const uint32_t j = i + 1 < tf.size ? i + 1 : i;
+  const float w = f - float(i);
+  const float* a = tf.rgba + 4 * i;
+  const float* b = tf.rgba + 4 * j;
+  TfValue c{a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]), 0.0f};
+  if (uint32_t(level) < tf.corr_levels) {
+    const float* k = tf.alpha_corr + size_t(level) * tf.size;
+    c.a = k[i] + w * (k[j] - k[i]);
+  } else {
+    const float raw = a[3] + w * (b[3] - a[3]);
+    c.a = raw > 0 ? 1.0f - powf(1.0f - (raw < 0.9999f ? raw : 0.9999f), alpha_scale) : 0.0f;
+  }
+  return c;
 }
 
 // True when no value in [vmin, vmax] has any opacity (the whole node can be skipped).
@@ -207,16 +247,28 @@ GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_d
   if (len < 1e-12f) return 1.0f;
   n = n * (1.0f / len);
   const float ndl = fabsf(Dot(n, view_dir));
-  const float spec = powf(ndl, 32.0f);
+  float spec = ndl * ndl;  // ndl^32 by five squarings
+  spec *= spec;
+  spec *= spec;
+  spec *= spec;
+  spec *= spec;
   return 0.25f + 0.65f * ndl + 0.35f * spec;
 }
 
+// Central differences of the filtered value at +-half a texel of the sampled brick (the apron
+// keeps every tap inside the slot). On the CPU the six taps share one neighbourhood fetch
+// (CentralDifferences); the arithmetic is the same trilinear interpolation with 8-bit weights.
 GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Vec3 p) {
   const float e = 0.5f * float(1u << h.slot_level);
+#if defined(__CUDA_ARCH__)
   const float gx = SampleAt(P, h, p + V3(e, 0, 0)) - SampleAt(P, h, p - V3(e, 0, 0));
   const float gy = SampleAt(P, h, p + V3(0, e, 0)) - SampleAt(P, h, p - V3(0, e, 0));
   const float gz = SampleAt(P, h, p + V3(0, 0, e)) - SampleAt(P, h, p - V3(0, 0, e));
   return V3(gx, gy, gz) * (0.5f / e);
+#else
+  const Vec3 c = p * h.inv + h.tex_base;
+  return CentralDifferences(P.pool, h.slot, c.x, c.y, c.z) * (P.value_scale * 0.5f / e);
+#endif
 }
 
 // True when nothing in [lo, hi] can change the result of the current mode.
@@ -276,6 +328,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     }
   }
   float depth = kInf;
+  GVX_COUNT(rays);
   if (!hit) {
     P.color[pix] = 0;
     if (P.depth) P.depth[pix] = depth;
@@ -296,124 +349,167 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
   // advances idx by 2^l, so converged level-0 rendering samples exactly where the reference
   // renderer does, and coarser levels sample a subset of the same positions.
   const float dt0 = P.step_factor * P.min_spacing;
+  const float inv_dt0 = 1.0f / dt0;
+  // Per-axis reciprocal direction for the sub-block walk (0 where the ray is parallel).
+  const float inv_d[3] = {fabsf(d.x) < 1e-12f ? 0.0f : 1.0f / d.x,
+                          fabsf(d.y) < 1e-12f ? 0.0f : 1.0f / d.y,
+                          fabsf(d.z) < 1e-12f ? 0.0f : 1.0f / d.z};
   uint32_t idx = 0;
   uint32_t guard = 0;
+  // First grid index at or after t.
+  auto first_at = [&](float t) -> uint32_t {
+    const float kn = ceilf((t - t0) * inv_dt0);
+    return kn > 0 ? uint32_t(kn) : 0u;
+  };
   while (!done && guard++ < (1u << 20)) {
     const float t = t0 + float(idx) * dt0;
     if (t >= t1) break;
+    const uint32_t idx_start = idx;
     const int want = LodLevel(P, t);
     const Vec3 p = o + d * t;
     const Descent h = Descend(P, p, want);
+    GVX_COUNT(descents);
     const uint32_t stride = 1u << h.level;
     const float dt = dt0 * float(stride);
     float t_exit = CellExit(o, d, h.cell_lo, h.cell_size);
     if (t_exit > t1) t_exit = t1;
+    // The point is in this cell by the descent: sample it even where rounding puts the exit
+    // at or before t, so that every node visited advances the ray.
+    if (t_exit <= t) t_exit = t + 0.5f * dt0;
     const bool constant = (h.info & kInfoConstant) != 0;
     bool skip = (h.info & kInfoOutside) != 0 || (!constant && h.slot == kNoBrick);
     if (!skip && !is_slice) skip = RangeInvisible<M>(P, h.vmin, h.vmax, extreme);
     if (skip) {
+      GVX_COUNT(node_skips);
       // Everything skipped in iso mode lies below the iso value: a valid "previous" sample.
       have_prev = M == RenderMode::kIso && (h.info & kInfoOutside) == 0 && h.vmax < P.iso_value;
       prev_v = h.vmax;
-      const float kn = ceilf((t_exit - t0) / dt0);
-      const uint32_t nk = kn > 0 ? uint32_t(kn) : 0;
+      const uint32_t nk = first_at(t_exit);
       idx = nk > idx ? nk : idx + 1;
       continue;
     }
     const float alpha_scale = dt / P.min_spacing;
-    // Sub-blocks of the sampled brick (a finer occupancy grid): skip the invisible ones.
+    // Samples on the grid from idx while before t_end (the ray's end sets done).
+    auto march = [&](float t_end) {
+      for (;; idx += stride) {
+        const float ts = t0 + float(idx) * dt0;
+        if (ts >= t_end) break;
+        if (ts >= t1) { done = true; break; }
+        const Vec3 ps = o + d * ts;
+        const float v = constant ? h.vmin : SampleAt(P, h, ps);
+        GVX_COUNT(samples);
+        if (is_slice) {
+          if (P.slab_mode == SlabMode::kMip) extreme = v > extreme ? v : extreme;
+          else if (P.slab_mode == SlabMode::kMinIp) extreme = v < extreme ? v : extreme;
+          sum += v;
+          ++count;
+          if (P.slab_half_mm <= 0) { done = true; break; }
+          continue;
+        }
+        switch (M) {
+          case RenderMode::kDvr: {
+            const TfValue c = LookupTfCorrected(P.tf, v, h.level, alpha_scale);
+            if (c.a > 0.0f) {
+              float lit = 1.0f;
+              if (P.shading && !constant) {
+                lit = Shade(P, Gradient(P, h, ps), view_dir);
+                GVX_COUNT(lit);
+              }
+              const float w = (1.0f - ca) * c.a;
+              cr += w * c.r * lit;
+              cg += w * c.g * lit;
+              cb += w * c.b * lit;
+              ca += w;
+              if (depth == kInf && ca >= P.depth_alpha) depth = ts;
+              if (ca >= 0.99f) done = true;
+            }
+            break;
+          }
+          case RenderMode::kMip:
+            if (v > extreme) { extreme = v; depth = ts; }
+            break;
+          case RenderMode::kMinIp:
+            if (v < extreme) { extreme = v; depth = ts; }
+            break;
+          case RenderMode::kIso:
+            if (v >= P.iso_value) {
+              float th = ts;
+              if (have_prev && v != prev_v) th = ts - dt * (v - P.iso_value) / (v - prev_v);
+              const float tg = th > ts - dt ? th : ts - dt;
+              const Vec3 ph = o + d * tg;
+              float lit = 1.0f;
+              if (P.shading && !constant) lit = Shade(P, Gradient(P, h, ph), view_dir);
+              cr = P.iso_color.x * lit;
+              cg = P.iso_color.y * lit;
+              cb = P.iso_color.z * lit;
+              ca = 1.0f;
+              depth = th;
+              done = true;
+            }
+            prev_v = v;
+            have_prev = true;
+            break;
+          default: break;
+        }
+        if (done) break;
+      }
+    };
     const bool use_sub = P.sub_k > 1 && !constant && !is_slice;
-    const float sub_world = float(P.sub_size) / h.inv;  // sub-block side, level-0 voxels
-    const float* sub_r = use_sub ? P.sub_range + size_t(h.slot) * P.sub_k * P.sub_k * P.sub_k * 2 : nullptr;
-    int last_sb = -1;
-    bool sb_skip = false;
-    uint32_t steps = 0;
-    for (;; idx += stride, ++steps) {
-      const float ts = t0 + float(idx) * dt0;
-      if (ts >= t_exit && steps > 0) break;
-      if (ts >= t1) { done = true; break; }
-      const Vec3 ps = o + d * ts;
-      if (use_sub) {
-        const Vec3 q = (ps - h.slot_lo) * (1.0f / sub_world);
-        const int kmax = int(P.sub_k) - 1;
-        int sx = int(floorf(q.x)), sy = int(floorf(q.y)), sz = int(floorf(q.z));
-        sx = sx < 0 ? 0 : (sx > kmax ? kmax : sx);
-        sy = sy < 0 ? 0 : (sy > kmax ? kmax : sy);
-        sz = sz < 0 ? 0 : (sz > kmax ? kmax : sz);
-        const int sb = (sz * int(P.sub_k) + sy) * int(P.sub_k) + sx;
-        if (sb != last_sb) {
-          last_sb = sb;
-          sb_skip = RangeInvisible<M>(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme);
-          if (sb_skip && M == RenderMode::kIso) {
+    if (!use_sub) {
+      march(t_exit);
+    } else {
+      // Walk the sub-blocks of the sampled brick along the ray (3D DDA), skipping invisible
+      // ones and sampling the grid points inside visible ones, until the node cell's exit.
+      const float sub_world = float(P.sub_size) / h.inv;  // sub-block side, level-0 voxels
+      const float* sub_r = P.sub_range + size_t(h.slot) * P.sub_k * P.sub_k * P.sub_k * 2;
+      const int k = int(P.sub_k), kmax = k - 1;
+      const Vec3 pe = o + d * t;
+      const float lo[3] = {h.slot_lo.x, h.slot_lo.y, h.slot_lo.z};
+      const float pp[3] = {pe.x, pe.y, pe.z};
+      const float oo[3] = {o.x, o.y, o.z};
+      int s[3], step[3];
+      float tmax[3], tdelta[3];
+      for (int a = 0; a < 3; ++a) {
+        int c = int(floorf((pp[a] - lo[a]) / sub_world));
+        c = c < 0 ? 0 : (c > kmax ? kmax : c);
+        s[a] = c;
+        if (inv_d[a] > 0) {
+          step[a] = 1;
+          tmax[a] = (lo[a] + float(c + 1) * sub_world - oo[a]) * inv_d[a];
+          tdelta[a] = sub_world * inv_d[a];
+        } else if (inv_d[a] < 0) {
+          step[a] = -1;
+          tmax[a] = (lo[a] + float(c) * sub_world - oo[a]) * inv_d[a];
+          tdelta[a] = -sub_world * inv_d[a];
+        } else {
+          step[a] = 0;
+          tmax[a] = kInf;
+          tdelta[a] = kInf;
+        }
+      }
+      for (;;) {
+        const int sb = (s[2] * k + s[1]) * k + s[0];
+        const int ax = tmax[0] <= tmax[1] ? (tmax[0] <= tmax[2] ? 0 : 2) : (tmax[1] <= tmax[2] ? 1 : 2);
+        const float tb = tmax[ax] < t_exit ? tmax[ax] : t_exit;
+        GVX_COUNT(sub_visits);
+        if (RangeInvisible<M>(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme)) {
+          GVX_COUNT(sub_skips);
+          if (M == RenderMode::kIso) {
             have_prev = true;
             prev_v = sub_r[2 * sb + 1];
           }
+          const uint32_t nk = first_at(tb);
+          if (nk > idx) idx = nk;
+        } else {
+          march(tb);
         }
-        if (sb_skip) {
-          const Vec3 clo = h.slot_lo + V3(float(sx), float(sy), float(sz)) * sub_world;
-          float te = CellExit(o, d, clo, sub_world);
-          te = te < t_exit ? te : t_exit;
-          const float kn = ceilf((te - t0) / dt0);
-          uint32_t nk = kn > 0 ? uint32_t(kn) : 0;
-          if (nk <= idx) nk = idx + 1;
-          idx = nk - stride;  // the loop adds stride back
-          continue;
-        }
+        if (done || tmax[ax] >= t_exit) break;
+        s[ax] += step[ax];
+        if (s[ax] < 0 || s[ax] > kmax) break;
+        tmax[ax] += tdelta[ax];
       }
-      const float v = constant ? h.vmin : SampleAt(P, h, ps);
-      if (is_slice) {
-        if (P.slab_mode == SlabMode::kMip) extreme = v > extreme ? v : extreme;
-        else if (P.slab_mode == SlabMode::kMinIp) extreme = v < extreme ? v : extreme;
-        sum += v;
-        ++count;
-        if (P.slab_half_mm <= 0) { done = true; break; }
-        continue;
-      }
-      switch (M) {
-        case RenderMode::kDvr: {
-          const TfValue c = LookupTf(P.tf, v);
-          if (c.a > 1e-6f) {
-            float a = 1.0f - powf(1.0f - (c.a < 0.9999f ? c.a : 0.9999f), alpha_scale);
-            float lit = 1.0f;
-            if (P.shading && !constant) lit = Shade(P, Gradient(P, h, ps), view_dir);
-            const float w = (1.0f - ca) * a;
-            cr += w * c.r * lit;
-            cg += w * c.g * lit;
-            cb += w * c.b * lit;
-            ca += w;
-            if (depth == kInf && ca >= P.depth_alpha) depth = ts;
-            if (ca >= 0.99f) done = true;
-          }
-          break;
-        }
-        case RenderMode::kMip:
-          if (v > extreme) { extreme = v; depth = ts; }
-          break;
-        case RenderMode::kMinIp:
-          if (v < extreme) { extreme = v; depth = ts; }
-          break;
-        case RenderMode::kIso:
-          if (v >= P.iso_value) {
-            float th = ts;
-            if (have_prev && v != prev_v) th = ts - dt * (v - P.iso_value) / (v - prev_v);
-            const float tg = th > ts - dt ? th : ts - dt;
-            const Vec3 ph = o + d * tg;
-            float lit = 1.0f;
-            if (P.shading && !constant) lit = Shade(P, Gradient(P, h, ph), view_dir);
-            cr = P.iso_color.x * lit;
-            cg = P.iso_color.y * lit;
-            cb = P.iso_color.z * lit;
-            ca = 1.0f;
-            depth = th;
-            done = true;
-          }
-          prev_v = v;
-          have_prev = true;
-          break;
-        default: break;
-      }
-      if (done) break;
     }
+    if (idx == idx_start) ++idx;
   }
   uint32_t out = 0;
   float value = 0;

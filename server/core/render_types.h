@@ -71,6 +71,11 @@ struct TransferFunctionView {
   const float* alpha_sum;    // size + 1 prefix sums of alpha (empty-space test)
   uint32_t size;
   float value_lo, value_hi;  // stored value mapped to entry 0 and entry size-1
+  float index_scale;         // (size - 1) / (value_hi - value_lo)
+  // Opacity corrected for the step of level l (1 - (1 - a)^(step_factor * 2^l)), per entry,
+  // for the levels below corr_levels (level-major); other levels correct per sample.
+  const float* alpha_corr;
+  uint32_t corr_levels;
 };
 
 struct RenderParams {

@@ -1,14 +1,17 @@
-// Trilinear sampling of the brick atlas, one call for both devices. On CUDA it is the hardware
-// texture unit (normalised integer or float texels, clamp addressing, linear filtering); on
-// the CPU it is a software equivalent that reproduces the texture unit's arithmetic, including
-// its 8-bit fixed-point interpolation weights, so that the two back ends agree closely.
-// Coordinates are atlas voxel coordinates with texel centres at +0.5 (CUDA's unnormalised
-// convention).
+// Trilinear sampling of the brick pool, one call for both devices. On CUDA it is the hardware
+// texture unit over the 3D atlas (normalised integer or float texels, clamp addressing, linear
+// filtering). On the CPU the pool stores each slot's S^3 texels contiguously (a brick is one
+// 4 KiB-aligned run of memory, so a ray's samples stay in few pages) and a software filter
+// reproduces the texture unit's arithmetic, including its 8-bit fixed-point interpolation
+// weights, so that the two back ends agree closely. Coordinates are "texture coordinates":
+// atlas voxels on CUDA, slot-local voxels on the CPU (SlotTexOrigin gives the slot's origin in
+// them), texel centres at +0.5 (CUDA's unnormalised convention).
 #pragma once
 
 #include <cstdint>
 
 #include "server/core/render_types.h"
+#include "server/core/vec.h"
 
 namespace gvx {
 
@@ -37,20 +40,27 @@ inline uint32_t ClampIndex(int v, uint32_t n) {
 inline float Frac8(float f) { return float(int(f * 256.0f + 0.5f)) * (1.0f / 256.0f); }
 
 template <typename T>
-inline float Trilinear(const BrickPoolView& p, float x, float y, float z) {
-  const T* data = static_cast<const T*>(p.host);
+inline const T* SlotTexels(const BrickPoolView& p, uint32_t slot) {
+  return static_cast<const T*>(p.host) + size_t(slot) * p.side * p.side * p.side;
+}
+
+// Trilinear in slot `slot` at slot-local (x, y, z), clamped to the slot.
+template <typename T>
+inline float Trilinear(const BrickPoolView& p, uint32_t slot, float x, float y, float z) {
+  const T* data = SlotTexels<T>(p, slot);
+  const uint32_t S = p.side;
   const float fx = x - 0.5f, fy = y - 0.5f, fz = z - 0.5f;
   const float flx = floorf(fx), fly = floorf(fy), flz = floorf(fz);
   const int ix = int(flx), iy = int(fly), iz = int(flz);
   const float ax = Frac8(fx - flx), ay = Frac8(fy - fly), az = Frac8(fz - flz);
-  const uint32_t x0 = ClampIndex(ix, p.atlas[0]), x1 = ClampIndex(ix + 1, p.atlas[0]);
-  const uint32_t y0 = ClampIndex(iy, p.atlas[1]), y1 = ClampIndex(iy + 1, p.atlas[1]);
-  const uint32_t z0 = ClampIndex(iz, p.atlas[2]), z1 = ClampIndex(iz + 1, p.atlas[2]);
-  const size_t sx = p.atlas[0], sxy = size_t(p.atlas[0]) * p.atlas[1];
-  const T* r00 = data + z0 * sxy + y0 * sx;
-  const T* r10 = data + z0 * sxy + y1 * sx;
-  const T* r01 = data + z1 * sxy + y0 * sx;
-  const T* r11 = data + z1 * sxy + y1 * sx;
+  const uint32_t x0 = ClampIndex(ix, S), x1 = ClampIndex(ix + 1, S);
+  const uint32_t y0 = ClampIndex(iy, S), y1 = ClampIndex(iy + 1, S);
+  const uint32_t z0 = ClampIndex(iz, S), z1 = ClampIndex(iz + 1, S);
+  const size_t sxy = size_t(S) * S;
+  const T* r00 = data + z0 * sxy + y0 * S;
+  const T* r10 = data + z0 * sxy + y1 * S;
+  const T* r01 = data + z1 * sxy + y0 * S;
+  const T* r11 = data + z1 * sxy + y1 * S;
   const float c000 = Norm<T>(r00[x0]), c100 = Norm<T>(r00[x1]);
   const float c010 = Norm<T>(r10[x0]), c110 = Norm<T>(r10[x1]);
   const float c001 = Norm<T>(r01[x0]), c101 = Norm<T>(r01[x1]);
@@ -61,28 +71,104 @@ inline float Trilinear(const BrickPoolView& p, float x, float y, float z) {
   return c0 + az * (c1 - c0);
 }
 
+// The three differences tap(+0.5) - tap(-0.5) along x, y and z of the filter above at
+// (x, y, z), from one 4x4x4 neighbourhood. Along the differenced axis both taps share the
+// fraction b of (f - 0.5) and use the cells j and j + 1 (j = floor(f - 0.5)); along the other
+// axes they use the centre's cell and weights. Equal to six Trilinear calls in exact arithmetic.
+template <typename T>
+inline Vec3 CentralDifferences(const BrickPoolView& p, uint32_t slot, float x, float y, float z) {
+  const T* data = SlotTexels<T>(p, slot);
+  const uint32_t S = p.side;
+  const float f[3] = {x - 0.5f, y - 0.5f, z - 0.5f};
+  // Centre cell (c0, c0 + 1) with weight a, and the half-shifted cells (j, j + 1, j + 2) with b.
+  uint32_t c[3][2], j[3][3];
+  float a[3], b[3];
+  for (int k = 0; k < 3; ++k) {
+    const float fl = floorf(f[k]);
+    const int i = int(fl);
+    a[k] = Frac8(f[k] - fl);
+    c[k][0] = ClampIndex(i, S);
+    c[k][1] = ClampIndex(i + 1, S);
+    const float h = f[k] - 0.5f;
+    const float hl = floorf(h);
+    const int m = int(hl);
+    b[k] = Frac8(h - hl);
+    j[k][0] = ClampIndex(m, S);
+    j[k][1] = ClampIndex(m + 1, S);
+    j[k][2] = ClampIndex(m + 2, S);
+  }
+  const size_t sxy = size_t(S) * S;
+  auto at = [&](uint32_t xi, uint32_t yi, uint32_t zi) {
+    return Norm<T>(data[zi * sxy + yi * S + xi]);
+  };
+  auto lerp = [](float u, float v, float w) { return u + w * (v - u); };
+  // Along one axis: tap(+) - tap(-) over cells j..j+2 with weight bb.
+  auto diff = [](float v0, float v1, float v2, float bb) {
+    return (v1 + bb * (v2 - v1)) - (v0 + bb * (v1 - v0));
+  };
+  float dx[2][2], dy[2][2], dz[2][2];
+  for (int u = 0; u < 2; ++u)
+    for (int v = 0; v < 2; ++v) {
+      dx[u][v] = diff(at(j[0][0], c[1][u], c[2][v]), at(j[0][1], c[1][u], c[2][v]),
+                      at(j[0][2], c[1][u], c[2][v]), b[0]);
+      dy[u][v] = diff(at(c[0][u], j[1][0], c[2][v]), at(c[0][u], j[1][1], c[2][v]),
+                      at(c[0][u], j[1][2], c[2][v]), b[1]);
+      dz[u][v] = diff(at(c[0][u], c[1][v], j[2][0]), at(c[0][u], c[1][v], j[2][1]),
+                      at(c[0][u], c[1][v], j[2][2]), b[2]);
+    }
+  // dx[y][z], dy[x][z], dz[x][y]: bilinear over the two other axes with the centre weights.
+  const float gx = lerp(lerp(dx[0][0], dx[1][0], a[1]), lerp(dx[0][1], dx[1][1], a[1]), a[2]);
+  const float gy = lerp(lerp(dy[0][0], dy[1][0], a[0]), lerp(dy[0][1], dy[1][1], a[0]), a[2]);
+  const float gz = lerp(lerp(dz[0][0], dz[1][0], a[0]), lerp(dz[0][1], dz[1][1], a[0]), a[1]);
+  return V3(gx, gy, gz);
+}
+
 }  // namespace detail
+
+inline Vec3 CentralDifferences(const BrickPoolView& p, uint32_t slot, float x, float y, float z) {
+  switch (p.format) {
+    case PoolFormat::kU8: return detail::CentralDifferences<uint8_t>(p, slot, x, y, z);
+    case PoolFormat::kI16: return detail::CentralDifferences<int16_t>(p, slot, x, y, z);
+    case PoolFormat::kU16: return detail::CentralDifferences<uint16_t>(p, slot, x, y, z);
+    case PoolFormat::kF32: return detail::CentralDifferences<float>(p, slot, x, y, z);
+  }
+  return V3(0, 0, 0);
+}
 #endif
 
-GVX_HOSTDEV GVX_INLINE float SampleAtlas(const BrickPoolView& p, float x, float y, float z) {
+// Filtered value (normalised units) of slot `slot` at texture coordinates (x, y, z).
+GVX_HOSTDEV GVX_INLINE float SampleAtlas(const BrickPoolView& p, uint32_t slot, float x, float y,
+                                         float z) {
 #if defined(__CUDA_ARCH__)
+  (void)slot;
   return tex3D<float>(cudaTextureObject_t(p.texture), x, y, z);
 #else
   switch (p.format) {
-    case PoolFormat::kU8: return detail::Trilinear<uint8_t>(p, x, y, z);
-    case PoolFormat::kI16: return detail::Trilinear<int16_t>(p, x, y, z);
-    case PoolFormat::kU16: return detail::Trilinear<uint16_t>(p, x, y, z);
-    case PoolFormat::kF32: return detail::Trilinear<float>(p, x, y, z);
+    case PoolFormat::kU8: return detail::Trilinear<uint8_t>(p, slot, x, y, z);
+    case PoolFormat::kI16: return detail::Trilinear<int16_t>(p, slot, x, y, z);
+    case PoolFormat::kU16: return detail::Trilinear<uint16_t>(p, slot, x, y, z);
+    case PoolFormat::kF32: return detail::Trilinear<float>(p, slot, x, y, z);
   }
   return 0.0f;
 #endif
 }
 
-// Atlas origin (voxels) of slot s.
+// Atlas origin (voxels) of slot s in the 3D atlas (the CUDA layout).
 GVX_HOSTDEV GVX_INLINE Vec3 SlotOrigin(const BrickPoolView& p, uint32_t s) {
   const uint32_t sx = s % p.slots[0], sy = (s / p.slots[0]) % p.slots[1],
                  sz = s / (p.slots[0] * p.slots[1]);
   return V3(float(sx * p.side), float(sy * p.side), float(sz * p.side));
+}
+
+// Origin of slot s in texture coordinates: its atlas origin on CUDA, 0 on the CPU.
+GVX_HOSTDEV GVX_INLINE Vec3 SlotTexOrigin(const BrickPoolView& p, uint32_t s) {
+#if defined(__CUDA_ARCH__)
+  return SlotOrigin(p, s);
+#else
+  (void)p;
+  (void)s;
+  return V3(0, 0, 0);
+#endif
 }
 
 }  // namespace gvx

@@ -2,6 +2,7 @@
 #include "server/core/transfer_function.h"
 
 #include <algorithm>
+#include <cmath>
 
 namespace gvx {
 
@@ -92,6 +93,17 @@ TfTable Tabulate(const TransferFunction& tf, const VolumeInfo& info, uint32_t si
     t.alpha_sum[i + 1] = t.alpha_sum[i] + float(rgba[3]);
   }
   return t;
+}
+
+void CorrectedAlpha(const TfTable& t, float step_factor, uint32_t levels, std::vector<float>* out) {
+  out->resize(size_t(levels) * t.size);
+  for (uint32_t l = 0; l < levels; ++l) {
+    const double scale = double(step_factor) * double(1u << l);
+    for (uint32_t i = 0; i < t.size; ++i) {
+      const double a = std::min(double(t.rgba[4 * size_t(i) + 3]), 0.9999);
+      (*out)[size_t(l) * t.size + i] = a > 0 ? float(1.0 - std::pow(1.0 - a, scale)) : 0.0f;
+    }
+  }
 }
 
 }  // namespace gvx

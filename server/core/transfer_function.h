@@ -36,10 +36,17 @@ struct TfTable {
   uint32_t size = 0;
   float value_lo = 0, value_hi = 1;
   TransferFunctionView View() const {
-    return TransferFunctionView{rgba.data(), alpha_sum.data(), size, value_lo, value_hi};
+    const float scale = value_hi > value_lo ? float(size - 1) / (value_hi - value_lo) : 0.0f;
+    return TransferFunctionView{rgba.data(), alpha_sum.data(), size, value_lo, value_hi, scale,
+                                nullptr, 0};
   }
 };
 
 TfTable Tabulate(const TransferFunction& tf, const VolumeInfo& info, uint32_t size = 4096);
+
+// The step-corrected opacity of every entry for levels [0, levels): level-major, levels * size
+// floats (see TransferFunctionView::alpha_corr). The back ends keep one per (table, step).
+constexpr uint32_t kCorrectedLevels = 8;
+void CorrectedAlpha(const TfTable& t, float step_factor, uint32_t levels, std::vector<float>* out);
 
 }  // namespace gvx

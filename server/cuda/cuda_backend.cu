@@ -131,6 +131,8 @@ class CudaBackend : public Backend {
     tf_ = t.View();
     tf_.rgba = d_tf_;
     tf_.alpha_sum = d_tf_sum_;
+    tf_host_ = t;
+    corr_step_ = -1;  // the corrected opacity follows on the next Render
   }
 
   Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
@@ -159,7 +161,17 @@ class CudaBackend : public Backend {
     p.sub_k = cfg_.sub_k;
     p.sub_size = cfg_.sub_size;
     p.pool = Pool();
+    if (p.step_factor != corr_step_) {
+      std::vector<float> corr;
+      CorrectedAlpha(tf_host_, p.step_factor, kCorrectedLevels, &corr);
+      if (d_alpha_corr_) cudaFree(d_alpha_corr_);
+      GVX_CUDA_CHECK(cudaMalloc(&d_alpha_corr_, corr.size() * 4));
+      GVX_CUDA_CHECK(cudaMemcpy(d_alpha_corr_, corr.data(), corr.size() * 4, cudaMemcpyHostToDevice));
+      corr_step_ = p.step_factor;
+    }
     p.tf = tf_;
+    p.tf.alpha_corr = d_alpha_corr_;
+    p.tf.corr_levels = kCorrectedLevels;
     p.color = d_color_;
     p.depth = depth ? d_depth_ : nullptr;
     p.value = value ? d_value_ : nullptr;
@@ -257,7 +269,7 @@ class CudaBackend : public Backend {
     if (array_) cudaFreeArray(array_);
     for (void* p : {(void*)nodes_, (void*)node_brick_, (void*)request_, (void*)d_staging_,
                     (void*)d_upload_nodes_, (void*)d_sub_range_, (void*)d_color_, (void*)d_depth_, (void*)d_value_, (void*)d_tf_,
-                    (void*)d_tf_sum_, (void*)d_write_idx_, (void*)d_write_nodes_})
+                    (void*)d_tf_sum_, (void*)d_alpha_corr_, (void*)d_write_idx_, (void*)d_write_nodes_})
       if (p) cudaFree(p);
     if (h_staging_) cudaFreeHost(h_staging_);
     if (h_color_) cudaFreeHost(h_color_);
@@ -290,6 +302,9 @@ class CudaBackend : public Backend {
   float* h_value_ = nullptr;
   float* d_tf_ = nullptr;
   float* d_tf_sum_ = nullptr;
+  float* d_alpha_corr_ = nullptr;  // kCorrectedLevels * table size
+  TfTable tf_host_;
+  float corr_step_ = -1;
   uint32_t* d_write_idx_ = nullptr;
   Node* d_write_nodes_ = nullptr;
   uint32_t write_cap_ = 0;
