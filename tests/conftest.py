@@ -1,5 +1,5 @@
-"""Shared fixtures: where the C++ build is, a helper to run its tools, and a self-signed
-certificate for the TLS tests."""
+"""Shared fixtures: where the C++ build is, a helper to run its tools, a self-signed
+certificate for the TLS tests and a small certificate authority (``Pki``) for mutual TLS."""
 
 import datetime
 import ipaddress
@@ -64,3 +64,92 @@ def self_signed(tmp_path):
     cert_f.write_bytes(cert)
     key_f.write_bytes(key)
     return cert_f, key_f
+
+
+class Pki:
+    """A small certificate authority for the mutual-TLS tests: ``ca`` (the CA certificate that
+    servers trust for client certificates and clients trust for servers), ``server_cert`` /
+    ``server_key`` (localhost, 127.0.0.1), ``client_cert`` / ``client_key`` (a client
+    certificate it signed) and ``rogue_cert`` / ``rogue_key`` (a client certificate of another,
+    untrusted CA). All are PEM file paths under the folder given."""
+
+    def __init__(self, folder):
+        folder.mkdir(parents=True, exist_ok=True)
+        ca_cert, ca_key = _make_ca("gvx-test-ca")
+        rogue_ca, rogue_ca_key = _make_ca("gvx-rogue-ca")
+        self.ca = _write(folder / "ca.pem", _pem_cert(ca_cert))
+        items = {
+            "server": _issue(ca_cert, ca_key, "localhost", server=True),
+            "client": _issue(ca_cert, ca_key, "gvx-test-client", server=False),
+            "rogue": _issue(rogue_ca, rogue_ca_key, "gvx-rogue-client", server=False),
+        }
+        for name, (cert, key) in items.items():
+            setattr(self, f"{name}_cert", _write(folder / f"{name}.pem", cert))
+            setattr(self, f"{name}_key", _write(folder / f"{name}-key.pem", key))
+
+
+def _write(path, data):
+    path.write_bytes(data)
+    return path
+
+
+def _pem_cert(cert):
+    from cryptography.hazmat.primitives import serialization
+
+    return cert.public_bytes(serialization.Encoding.PEM)
+
+
+def _make_ca(common_name):
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)])
+    now = datetime.datetime.now(datetime.timezone.utc)
+    cert = (
+        x509.CertificateBuilder()
+        .subject_name(name).issuer_name(name).public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                     content_commitment=False, key_encipherment=False,
+                                     data_encipherment=False, key_agreement=False,
+                                     encipher_only=False, decipher_only=False), critical=True)
+        .sign(key, hashes.SHA256())
+    )
+    return cert, key
+
+
+def _issue(ca_cert, ca_key, common_name, server):
+    """A leaf certificate signed by the CA: for a server (localhost, 127.0.0.1, serverAuth) or
+    a client (clientAuth); returns PEM (cert, key)."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = datetime.datetime.now(datetime.timezone.utc)
+    b = (
+        x509.CertificateBuilder()
+        .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
+        .issuer_name(ca_cert.subject).public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+        .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH if server
+                                              else ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+    )
+    if server:
+        b = b.add_extension(x509.SubjectAlternativeName(
+            [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+            critical=False)
+    cert = b.sign(ca_key, hashes.SHA256())
+    return (_pem_cert(cert),
+            key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                              serialization.NoEncryption()))

@@ -809,3 +809,116 @@ def test_node_cache_budget_over_volumes(stores, procs):
     assert rn.stderr().count("volume ct_b freed") == 1
     rc.close()
     assert rn.alive()
+
+
+# --- mutual TLS ---------------------------------------------------------------------------------
+
+def test_mutual_tls_instead_of_token(stores, procs, tmp_path):
+    """--tls-client-ca: a client certificate signed by that CA is accepted without a token;
+    no certificate, or one of another CA, is refused at the handshake (UNAVAILABLE). The node
+    reaches a brick store that itself requires client certificates with its own
+    (--brickstore-client-cert/--brickstore-client-key); without one it cannot load volumes."""
+    from gvx_client import brickstore as bsc
+    from gvx_client._channel import open_channel
+
+    from conftest import Pki
+
+    pki = Pki(tmp_path / "pki")
+    brickstore, node = procs
+    bs = brickstore(stores, 0, "--require-auth", "--tls-cert", pki.server_cert, "--tls-key",
+                    pki.server_key, "--tls-client-ca", pki.ca)
+    assert "TLS, client certificate required" in bs.stderr()
+    assert "bearer token" not in bs.stderr()
+    # The brick store itself: cert accepted without a token, none / a rogue one refused.
+    ok = bsc.BrickStoreClient(open_channel(bs.addr, 64 << 20, str(pki.ca), None,
+                                           str(pki.client_cert), str(pki.client_key)), timeout=10)
+    assert [v.volume_id for v in ok.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+    ok.close()
+    for cert, key in ((None, None), (pki.rogue_cert, pki.rogue_key)):
+        c = bsc.BrickStoreClient(open_channel(bs.addr, 64 << 20, str(pki.ca), None,
+                                              cert and str(cert), key and str(key)), timeout=5)
+        with pytest.raises(grpc.RpcError) as e:
+            c.list_volumes()
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+        c.close()
+
+    rn = node(bs.addr, "--require-auth", "--tls-cert", pki.server_cert, "--tls-key", pki.server_key,
+              "--tls-client-ca", pki.ca, "--brickstore-ca", pki.ca, "--brickstore-client-cert",
+              pki.client_cert, "--brickstore-client-key", pki.client_key)
+    assert "TLS, client certificate required" in rn.stderr() and "brick store connected" in rn.stderr()
+    c = render.connect(rn.addr, tls_ca=str(pki.ca), tls_cert=str(pki.client_cert),
+                       tls_key=str(pki.client_key), timeout=30)
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+    with c.open_session("ct_b") as s:
+        s.set_view(size=(64, 64))
+        assert stream_until_converged(s)[-1].rgba.shape == (64, 64, 4)
+    rgba, _ = c.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+    c.close()
+    for cert, key in ((None, None), (pki.rogue_cert, pki.rogue_key)):
+        c = render.connect(rn.addr, token=TOKEN, tls_ca=str(pki.ca), timeout=5,
+                           tls_cert=cert and str(cert), tls_key=key and str(key))
+        for call in (c.list_volumes, lambda: c.render_image("ct_a", size=(32, 32))):
+            with pytest.raises(grpc.RpcError) as e:
+                call()
+            assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+        c.close()
+    # The CLI presents a client certificate too.
+    out = tmp_path / "cli.png"
+    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr, "--volume",
+                        "ct_a", "-o", out, "--size", "32x32", "--tls-ca", pki.ca,
+                        "--tls-client-cert", pki.client_cert, "--tls-client-key", pki.client_key],
+                       capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    assert r.returncode == 0, r.stderr
+    assert Image.open(out).size == (32, 32)
+    # A node without a client certificate cannot load volumes from that brick store.
+    rn2 = node(bs.addr, "--brickstore-ca", pki.ca)
+    c = render.connect(rn2.addr, timeout=10)
+    with pytest.raises(grpc.RpcError) as e:
+        c.open_session("ct_a")
+    assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+    c.close()
+
+
+def test_mutual_tls_and_token_both_required(stores, procs, tmp_path):
+    """With --tls-client-ca and --token-file, each is required: a certificate without the token
+    gets UNAUTHENTICATED, with it the call goes through; the token never enters the log."""
+    from conftest import Pki
+
+    pki = Pki(tmp_path / "pki")
+    brickstore, node = procs
+    bs = brickstore(stores)
+    tok = tmp_path / "token"
+    tok.write_text(TOKEN + "\n")
+    rn = node(bs.addr, "--listen", "127.0.0.1:0", "--require-auth", "--tls-cert", pki.server_cert,
+              "--tls-key", pki.server_key, "--tls-client-ca", pki.ca, "--token-file", tok)
+    assert "client certificate required, bearer token required" in rn.stderr()
+    kw = dict(tls_ca=str(pki.ca), tls_cert=str(pki.client_cert), tls_key=str(pki.client_key),
+              timeout=10)
+    c = render.connect(rn.addr, **kw)
+    with pytest.raises(grpc.RpcError) as e:
+        c.list_volumes()
+    assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    c.close()
+    c = render.connect(rn.addr, token=TOKEN, **kw)
+    assert len(c.list_volumes()) == 3
+    c.close()
+    rn.stop()
+    assert TOKEN not in rn.stderr()
+
+
+@pytest.mark.parametrize("args,why", [
+    (["--tls-client-ca", "CA"], "needs --tls-cert"),
+    (["--listen", "0.0.0.0:0", "--tls-client-ca", "CA"], "needs --tls-cert"),
+    (["--brickstore-client-cert", "CERT"], "go together"),
+])
+def test_mutual_tls_bad_flags(stores, procs, tmp_path, args, why):
+    from conftest import Pki
+
+    pki = Pki(tmp_path / "pki")
+    brickstore, node = procs
+    args = [{"CA": str(pki.ca), "CERT": str(pki.client_cert)}.get(a, a) for a in args]
+    rn = node("127.0.0.1:1", *args, expect_start=False)
+    assert rn.wait(timeout=10) == 2
+    assert why in rn.stderr()

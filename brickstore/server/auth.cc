@@ -74,18 +74,78 @@ Status ReadTokenFile(const std::string& path, std::string* token) {
 }
 
 Status CheckListenPolicy(const std::string& listen, bool require_auth, bool tls, bool have_token,
-                         bool insecure, std::string* warning) {
+                         bool have_client_ca, bool insecure, std::string* warning) {
   warning->clear();
   const bool loopback = IsLoopbackAddress(listen);
-  if (!((!loopback || require_auth) && !(tls && have_token))) return Status::Ok();
+  const bool clients_known = have_token || (tls && have_client_ca);
+  if (!((!loopback || require_auth) && !(tls && clients_known))) return Status::Ok();
   if (!insecure)
     return Status::Error("refusing to listen on " + listen +
-                         " without TLS and a bearer token: " +
+                         " without TLS and client authentication: " +
                          (loopback ? "--require-auth" : "a non-loopback address") +
-                         " needs --tls-cert, --tls-key and --token-file (or --insecure to "
-                         "accept the risk explicitly)");
+                         " needs --tls-cert, --tls-key and --token-file or --tls-client-ca "
+                         "(mutual TLS), or --insecure to accept the risk explicitly");
   *warning = "WARNING: --insecure: serving " + listen + " without " + (tls ? "" : "TLS") +
-             ((!tls && !have_token) ? " and " : "") + (have_token ? "" : "a token");
+             ((!tls && !clients_known) ? " and " : "") +
+             (clients_known ? "" : "a token or client certificates");
+  return Status::Ok();
+}
+
+grpc::Status CheckCallAuth(const grpc::ServerContext* ctx, const std::string& token,
+                           bool require_client_cert) {
+  if (require_client_cert) {
+    std::shared_ptr<const grpc::AuthContext> auth = ctx->auth_context();
+    if (!auth || !auth->IsPeerAuthenticated())
+      return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "a verified client certificate is required");
+  }
+  if (token.empty()) return grpc::Status::OK;
+  const auto& md = ctx->client_metadata();
+  bool ok = false;
+  auto range = md.equal_range("authorization");
+  for (auto it = range.first; it != range.second; ++it)
+    ok |= BearerMatches(std::string(it->second.data(), it->second.size()), token);
+  if (!ok) return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "missing or invalid bearer token");
+  return grpc::Status::OK;
+}
+
+Status ServerCredentialsFromFiles(const std::string& cert_file, const std::string& key_file,
+                                  const std::string& client_ca_file,
+                                  std::shared_ptr<grpc::ServerCredentials>* out) {
+  if (cert_file.empty()) {
+    if (!client_ca_file.empty()) return Status::Error("--tls-client-ca needs --tls-cert and --tls-key");
+    *out = grpc::InsecureServerCredentials();
+    return Status::Ok();
+  }
+  grpc::SslServerCredentialsOptions opts;
+  grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
+  if (!ReadWholeFile(key_file, &pair.private_key) || !ReadWholeFile(cert_file, &pair.cert_chain))
+    return Status::Error("cannot read the TLS key or certificate file");
+  opts.pem_key_cert_pairs.push_back(pair);
+  if (!client_ca_file.empty()) {
+    if (!ReadWholeFile(client_ca_file, &opts.pem_root_certs) || opts.pem_root_certs.empty())
+      return Status::Error("cannot read --tls-client-ca " + client_ca_file);
+    opts.client_certificate_request = GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY;
+  }
+  *out = grpc::SslServerCredentials(opts);
+  return Status::Ok();
+}
+
+Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string& cert_file,
+                                   const std::string& key_file,
+                                   std::shared_ptr<grpc::ChannelCredentials>* out) {
+  if (cert_file.empty() != key_file.empty())
+    return Status::Error("a client certificate needs both its certificate and its key file");
+  if (ca_file.empty() && cert_file.empty()) {
+    *out = grpc::InsecureChannelCredentials();
+    return Status::Ok();
+  }
+  grpc::SslCredentialsOptions o;
+  if (!ca_file.empty() && !ReadWholeFile(ca_file, &o.pem_root_certs))
+    return Status::Error("cannot read the CA file " + ca_file);
+  if (!cert_file.empty() &&
+      (!ReadWholeFile(cert_file, &o.pem_cert_chain) || !ReadWholeFile(key_file, &o.pem_private_key)))
+    return Status::Error("cannot read the client certificate or key file");
+  *out = grpc::SslCredentials(o);
   return Status::Ok();
 }
 

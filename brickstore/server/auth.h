@@ -1,8 +1,13 @@
 // Security helpers of the brick store server and the render node: is a listen address
-// loopback-only, the listening policy both apply, the constant-time bearer-token check, and
+// loopback-only, the listening policy both apply, the constant-time bearer-token check, the
+// per-call check (token and/or verified client certificate), TLS credentials from PEM files
+// (server side with optional mutual TLS, client side with an optional client certificate), and
 // reading token and key files. Pure functions; thread-safe.
 #pragma once
 
+#include <grpcpp/grpcpp.h>
+
+#include <memory>
 #include <string>
 
 #include "brickstore/core/status.h"
@@ -25,11 +30,34 @@ bool BearerMatches(const std::string& header_value, const std::string& token);
 // and one shorter than 16 characters (too easy to guess). The token never enters the message.
 Status ReadTokenFile(const std::string& path, std::string* token);
 
-// The listening policy: a non-loopback address, or require_auth, needs TLS and a bearer token
-// unless `insecure` accepts the risk explicitly. Returns the refusal (the server then exits);
-// sets *warning (else clears it) when --insecure lets an unprotected listen through.
+// The listening policy: a non-loopback address, or require_auth, needs TLS and a way to
+// authenticate clients: a bearer token, or client certificates (mutual TLS, have_client_ca),
+// or both; unless `insecure` accepts the risk explicitly. Returns the refusal (the server then
+// exits); sets *warning (else clears it) when --insecure lets an unprotected listen through.
 Status CheckListenPolicy(const std::string& listen, bool require_auth, bool tls, bool have_token,
-                         bool insecure, std::string* warning);
+                         bool have_client_ca, bool insecure, std::string* warning);
+
+// The per-call check of both servers. Each configured credential is required: with
+// require_client_cert the TLS handshake must have verified a client certificate (gRPC already
+// refuses the connection otherwise; this re-checks the call's peer), with a non-empty token the
+// call must carry `authorization: Bearer <token>`. UNAUTHENTICATED otherwise (the message
+// names what is missing, never the token).
+grpc::Status CheckCallAuth(const grpc::ServerContext* ctx, const std::string& token,
+                           bool require_client_cert);
+
+// Server credentials from PEM files: plaintext when cert_file is empty; TLS with the
+// certificate chain and key otherwise; with client_ca_file also mutual TLS (every client must
+// present a certificate that verifies against that CA, or the handshake fails).
+Status ServerCredentialsFromFiles(const std::string& cert_file, const std::string& key_file,
+                                  const std::string& client_ca_file,
+                                  std::shared_ptr<grpc::ServerCredentials>* out);
+
+// Client channel credentials from PEM files: plaintext when all three are empty; otherwise TLS
+// trusting ca_file (the system's roots when empty) and, with cert_file and key_file, presenting
+// that client certificate (for a server with mutual TLS).
+Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string& cert_file,
+                                   const std::string& key_file,
+                                   std::shared_ptr<grpc::ChannelCredentials>* out);
 
 // The whole of a file (TLS keys and certificates). False if it cannot be read.
 bool ReadWholeFile(const std::string& path, std::string* out);

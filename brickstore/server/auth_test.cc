@@ -54,5 +54,26 @@ TEST(Auth, TokenFile) {
   std::remove(path.c_str());
 }
 
+TEST(Auth, ListenPolicy) {
+  std::string w;
+  // Loopback without --require-auth: anything goes.
+  EXPECT_TRUE(CheckListenPolicy("127.0.0.1:1", false, false, false, false, false, &w).ok());
+  EXPECT_TRUE(w.empty());
+  // Exposed: TLS and a way to know clients (token, client CA, or both).
+  EXPECT_FALSE(CheckListenPolicy("0.0.0.0:1", false, false, false, false, false, &w).ok());
+  EXPECT_FALSE(CheckListenPolicy("0.0.0.0:1", false, true, false, false, false, &w).ok());
+  EXPECT_FALSE(CheckListenPolicy("0.0.0.0:1", false, false, true, false, false, &w).ok());
+  EXPECT_FALSE(CheckListenPolicy("0.0.0.0:1", false, false, false, true, false, &w).ok());
+  EXPECT_TRUE(CheckListenPolicy("0.0.0.0:1", false, true, true, false, false, &w).ok());
+  EXPECT_TRUE(CheckListenPolicy("0.0.0.0:1", false, true, false, true, false, &w).ok());
+  EXPECT_TRUE(CheckListenPolicy("0.0.0.0:1", false, true, true, true, false, &w).ok());
+  EXPECT_TRUE(CheckListenPolicy("127.0.0.1:1", true, true, false, true, false, &w).ok());
+  const Status s = CheckListenPolicy("[::]:1", false, true, false, false, false, &w);
+  EXPECT_NE(s.message().find("--tls-client-ca"), std::string::npos) << s.message();
+  // --insecure lets it through with a warning that names what is missing.
+  EXPECT_TRUE(CheckListenPolicy("0.0.0.0:1", false, true, false, false, true, &w).ok());
+  EXPECT_NE(w.find("client certificates"), std::string::npos) << w;
+}
+
 }  // namespace
 }  // namespace gvx

@@ -68,22 +68,16 @@ double MsSince(std::chrono::steady_clock::time_point t0) {
 
 BrickStoreService::BrickStoreService(VolumeCatalog* catalog, TaskPool* pool,
                                      BrickStoreLimits limits, std::string token,
-                                     bool log_requests)
+                                     bool log_requests, bool require_client_cert)
     : catalog_(catalog),
       pool_(pool),
       limits_(limits),
       token_(std::move(token)),
-      log_requests_(log_requests) {}
+      log_requests_(log_requests),
+      require_client_cert_(require_client_cert) {}
 
 grpc::Status BrickStoreService::CheckAuth(grpc::ServerContext* ctx) const {
-  if (token_.empty()) return grpc::Status::OK;
-  const auto& md = ctx->client_metadata();
-  bool ok = false;
-  auto range = md.equal_range("authorization");
-  for (auto it = range.first; it != range.second; ++it)
-    ok |= BearerMatches(std::string(it->second.data(), it->second.size()), token_);
-  if (!ok) return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "missing or invalid bearer token");
-  return grpc::Status::OK;
+  return CheckCallAuth(ctx, token_, require_client_cert_);
 }
 
 grpc::Status BrickStoreService::Resolve(const std::string& id,

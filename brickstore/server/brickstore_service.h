@@ -31,9 +31,11 @@ struct BrickStoreLimits {
 
 class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service {
  public:
-  // `token` empty: no authentication. `pool` does the reads; both must outlive the service.
+  // `token` empty: no token needed. require_client_cert: every call's peer must have presented
+  // a verified client certificate (mutual TLS). `pool` does the reads; both must outlive the
+  // service.
   BrickStoreService(VolumeCatalog* catalog, TaskPool* pool, BrickStoreLimits limits,
-                    std::string token, bool log_requests);
+                    std::string token, bool log_requests, bool require_client_cert = false);
 
   grpc::Status ListVolumes(grpc::ServerContext* ctx,
                            const gvx::brickstore::v1::ListVolumesRequest* req,
@@ -57,6 +59,7 @@ class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service 
   BrickStoreLimits limits_;
   std::string token_;
   bool log_requests_;
+  bool require_client_cert_;
   std::atomic<uint32_t> active_streams_{0};
 };
 

@@ -1,11 +1,13 @@
 // gvx-brickstore --root DIR [--listen 127.0.0.1:PORT] [--tls-cert F --tls-key F]
-//   [--token-file F] [--require-auth] [--insecure] [--max-keys N] [--max-streams N]
+//   [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure] [--max-keys N] [--max-streams N]
 //   [--max-message-mb N] [--read-threads N] [--rescan-seconds S] [--log-requests]
 // Serves the `.gvx` stores under DIR over gRPC (gvx.brickstore.v1 + grpc.health.v1).
 //
 // Security policy, checked before listening: a non-loopback address (or --require-auth) needs
-// TLS (cert + key) and a bearer token file, unless --insecure is given explicitly; otherwise
-// the process exits with status 2 and says why. The token is never printed.
+// TLS (cert + key) and client authentication: a bearer token file, or client certificates
+// verified against --tls-client-ca (mutual TLS), or both (then both are required); unless
+// --insecure is given explicitly; otherwise the process exits with status 2 and says why. The
+// token is never printed.
 // The main thread waits for SIGINT/SIGTERM (rescanning the root every --rescan-seconds), then
 // marks health NOT_SERVING and shuts down with a grace period.
 #include <grpcpp/grpcpp.h>
@@ -33,12 +35,15 @@ namespace {
 int Usage(int rc) {
   std::fprintf(rc ? stderr : stdout,
                "usage: gvx-brickstore --root DIR [--listen HOST:PORT (127.0.0.1:50051)]\n"
-               "         [--tls-cert FILE --tls-key FILE] [--token-file FILE] [--require-auth]\n"
+               "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
+               "         [--require-auth]\n"
                "         [--insecure] [--max-keys N (4096)] [--max-streams N (16)]\n"
                "         [--max-message-mb N (64)] [--read-threads N] [--rescan-seconds S (5)]\n"
                "         [--log-requests]\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
-               "--token-file, unless --insecure is given.\n");
+               "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
+               "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
+               "file as well, both are required.\n");
   return rc;
 }
 
@@ -54,7 +59,7 @@ bool ParseUint(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  std::string root, listen = "127.0.0.1:50051", cert_file, key_file, token_file;
+  std::string root, listen = "127.0.0.1:50051", cert_file, key_file, client_ca_file, token_file;
   bool insecure = false, require_auth = false, log_requests = false;
   gvx::BrickStoreLimits limits;
   uint32_t max_message_mb = 64, rescan_seconds = 5;
@@ -78,6 +83,7 @@ int main(int argc, char** argv) {
     else if (a == "--listen") listen = value("--listen");
     else if (a == "--tls-cert") cert_file = value("--tls-cert");
     else if (a == "--tls-key") key_file = value("--tls-key");
+    else if (a == "--tls-client-ca") client_ca_file = value("--tls-client-ca");
     else if (a == "--token-file") token_file = value("--token-file");
     else if (a == "--insecure") insecure = true;
     else if (a == "--require-auth") require_auth = true;
@@ -106,13 +112,18 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-brickstore: --tls-cert and --tls-key go together\n");
     return 2;
   }
+  if (!client_ca_file.empty() && cert_file.empty()) {
+    std::fprintf(stderr, "gvx-brickstore: --tls-client-ca needs --tls-cert and --tls-key\n");
+    return 2;
+  }
 
   // --- the security policy ---------------------------------------------------------------------
   const bool tls = !cert_file.empty();
   const bool have_token = !token_file.empty();
   {
     std::string warning;
-    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token, insecure, &warning);
+    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token,
+                                                !client_ca_file.empty(), insecure, &warning);
     if (!policy.ok()) {
       std::fprintf(stderr, "gvx-brickstore: %s\n", policy.message().c_str());
       return 2;
@@ -128,18 +139,14 @@ int main(int argc, char** argv) {
     }
   }
   std::shared_ptr<grpc::ServerCredentials> creds;
-  if (tls) {
-    grpc::SslServerCredentialsOptions opts;
-    grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
-    if (!gvx::ReadWholeFile(key_file, &pair.private_key) || !gvx::ReadWholeFile(cert_file, &pair.cert_chain)) {
-      std::fprintf(stderr, "gvx-brickstore: cannot read the TLS key or certificate file\n");
+  {
+    gvx::Status s = gvx::ServerCredentialsFromFiles(cert_file, key_file, client_ca_file, &creds);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-brickstore: %s\n", s.message().c_str());
       return 2;
     }
-    opts.pem_key_cert_pairs.push_back(pair);
-    creds = grpc::SslServerCredentials(opts);
-  } else {
-    creds = grpc::InsecureServerCredentials();
   }
+  const bool mtls = !client_ca_file.empty();
 
   // Signals are taken by sigwait in the main thread; block them before any thread starts.
   sigset_t signals;
@@ -154,7 +161,7 @@ int main(int argc, char** argv) {
   const int max_message = int(max_message_mb) << 20;
   limits.max_inline_index_bytes = std::min<size_t>(limits.max_inline_index_bytes,
                                                    size_t(max_message) / 2);
-  gvx::BrickStoreService service(&catalog, &pool, limits, token, log_requests);
+  gvx::BrickStoreService service(&catalog, &pool, limits, token, log_requests, mtls);
 
   grpc::EnableDefaultHealthCheckService(true);
   grpc::ServerBuilder builder;
@@ -177,9 +184,10 @@ int main(int argc, char** argv) {
   server->GetHealthCheckService()->SetServingStatus("gvx.brickstore.v1.BrickStore", true);
   // The "listening" line is what scripts wait for; the port is the real one (for :0).
   std::fprintf(stderr,
-               "gvx-brickstore: listening on %s port %d (%s%s), %zu volumes, %u read threads, "
+               "gvx-brickstore: listening on %s port %d (%s%s%s), %zu volumes, %u read threads, "
                "max %u keys, %u streams\n",
                listen.c_str(), port, tls ? "TLS" : "plaintext",
+               mtls ? ", client certificate required" : "",
                token.empty() ? "" : ", bearer token required", served, read_threads,
                limits.max_keys, limits.max_streams);
   std::fflush(stderr);

@@ -1,12 +1,14 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
 //   [--cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
 //   [--session-idle-s S]
-//   [--tls-cert F --tls-key F] [--token-file F] [--require-auth] [--insecure]
-//   [--brickstore-ca F] [--brickstore-token-file F] [--log-requests]
+//   [--tls-cert F --tls-key F] [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure]
+//   [--brickstore-ca F] [--brickstore-client-cert F --brickstore-client-key F]
+//   [--brickstore-token-file F] [--log-requests]
 // The render node: serves gvx.render.v1 (+ grpc.health.v1), fetching bricks from gvx-brickstore.
 //
 // Security policy, checked before listening (as gvx-brickstore's): a non-loopback --listen (or
-// --require-auth) needs TLS (cert + key) and a bearer token file, unless --insecure is given
+// --require-auth) needs TLS (cert + key) and client authentication (a bearer token file, or
+// client certificates verified against --tls-client-ca, or both), unless --insecure is given
 // explicitly; otherwise the process exits with status 2 and says why. Tokens are never
 // printed; logs carry volume ids, counts and durations only.
 #include <grpcpp/grpcpp.h>
@@ -35,15 +37,20 @@ int Usage(int rc) {
                "         [--device auto|cuda|cpu] [--cache-gb X (4)] [--max-volumes N (4)]\n"
                "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
-               "         [--tls-cert FILE --tls-key FILE] [--token-file FILE] [--require-auth]\n"
-               "         [--insecure] [--brickstore-ca FILE] [--brickstore-token-file FILE]\n"
-               "         [--log-requests]\n"
+               "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
+               "         [--require-auth] [--insecure] [--brickstore-ca FILE]\n"
+               "         [--brickstore-client-cert FILE --brickstore-client-key FILE]\n"
+               "         [--brickstore-token-file FILE] [--log-requests]\n"
                "--cache-gb is the node's brick cache over all volumes: at most --max-volumes are\n"
                "loaded at once, each with cache-gb / max-volumes GB. A volume without sessions stays\n"
                "loaded until its share is needed for another volume (or --session-idle-s passes);\n"
                "when all max-volumes have sessions, opening another volume is RESOURCE_EXHAUSTED.\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
-               "--token-file, unless --insecure is given.\n");
+               "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
+               "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
+               "file as well, both are required. --brickstore-ca / --brickstore-client-cert /\n"
+               "--brickstore-client-key / --brickstore-token-file: TLS, client certificate and\n"
+               "token for a brick store that requires them.\n");
   return rc;
 }
 
@@ -59,8 +66,8 @@ bool ParseUint(const char* s, uint64_t lo, uint64_t hi, uint64_t* out) {
 }  // namespace
 
 int main(int argc, char** argv) {
-  std::string brickstore, listen = "127.0.0.1:50052", cert_file, key_file, token_file, bs_ca,
-                          bs_token_file;
+  std::string brickstore, listen = "127.0.0.1:50052", cert_file, key_file, client_ca_file,
+                          token_file, bs_ca, bs_cert, bs_key, bs_token_file;
   bool insecure = false, require_auth = false;
   gvx::RenderNodeOptions opt;
   opt.limits.max_pixels = 3840ull * 2160;
@@ -100,6 +107,9 @@ int main(int argc, char** argv) {
     else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
     else if (a == "--tls-cert") cert_file = value("--tls-cert");
     else if (a == "--tls-key") key_file = value("--tls-key");
+    else if (a == "--tls-client-ca") client_ca_file = value("--tls-client-ca");
+    else if (a == "--brickstore-client-cert") bs_cert = value("--brickstore-client-cert");
+    else if (a == "--brickstore-client-key") bs_key = value("--brickstore-client-key");
     else if (a == "--token-file") token_file = value("--token-file");
     else if (a == "--brickstore-ca") bs_ca = value("--brickstore-ca");
     else if (a == "--brickstore-token-file") bs_token_file = value("--brickstore-token-file");
@@ -130,13 +140,22 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-render: --tls-cert and --tls-key go together\n");
     return 2;
   }
+  if (bs_cert.empty() != bs_key.empty()) {
+    std::fprintf(stderr, "gvx-render: --brickstore-client-cert and --brickstore-client-key go together\n");
+    return 2;
+  }
+  if (!client_ca_file.empty() && cert_file.empty()) {
+    std::fprintf(stderr, "gvx-render: --tls-client-ca needs --tls-cert and --tls-key\n");
+    return 2;
+  }
 
   // --- the security policy ---------------------------------------------------------------------
   const bool tls = !cert_file.empty();
   const bool have_token = !token_file.empty();
   {
     std::string warning;
-    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token, insecure, &warning);
+    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token,
+                                                !client_ca_file.empty(), insecure, &warning);
     if (!policy.ok()) {
       std::fprintf(stderr, "gvx-render: %s\n", policy.message().c_str());
       return 2;
@@ -159,26 +178,21 @@ int main(int argc, char** argv) {
     }
   }
   std::shared_ptr<grpc::ServerCredentials> creds;
-  if (tls) {
-    grpc::SslServerCredentialsOptions opts;
-    grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
-    if (!gvx::ReadWholeFile(key_file, &pair.private_key) || !gvx::ReadWholeFile(cert_file, &pair.cert_chain)) {
-      std::fprintf(stderr, "gvx-render: cannot read the TLS key or certificate file\n");
+  {
+    gvx::Status s = gvx::ServerCredentialsFromFiles(cert_file, key_file, client_ca_file, &creds);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-render: %s\n", s.message().c_str());
       return 2;
     }
-    opts.pem_key_cert_pairs.push_back(pair);
-    creds = grpc::SslServerCredentials(opts);
-  } else {
-    creds = grpc::InsecureServerCredentials();
   }
-  std::shared_ptr<grpc::ChannelCredentials> bs_creds = grpc::InsecureChannelCredentials();
-  if (!bs_ca.empty()) {
-    grpc::SslCredentialsOptions o;
-    if (!gvx::ReadWholeFile(bs_ca, &o.pem_root_certs)) {
-      std::fprintf(stderr, "gvx-render: cannot read --brickstore-ca\n");
+  opt.require_client_cert = !client_ca_file.empty();
+  std::shared_ptr<grpc::ChannelCredentials> bs_creds;
+  {
+    gvx::Status s = gvx::ChannelCredentialsFromFiles(bs_ca, bs_cert, bs_key, &bs_creds);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-render: brick store credentials: %s\n", s.message().c_str());
       return 2;
     }
-    bs_creds = grpc::SslCredentials(o);
   }
 
   sigset_t signals;
@@ -211,9 +225,10 @@ int main(int argc, char** argv) {
   }
   server->GetHealthCheckService()->SetServingStatus("gvx.render.v1.Render", true);
   std::fprintf(stderr,
-               "gvx-render: listening on %s port %d (%s%s), device %s, cache %.2f GB for at most %u "
+               "gvx-render: listening on %s port %d (%s%s%s), device %s, cache %.2f GB for at most %u "
                "volumes (%.2f GB each), max %u sessions, max %llu pixels, brick store %s\n",
                listen.c_str(), port, tls ? "TLS" : "plaintext",
+               opt.require_client_cert ? ", client certificate required" : "",
                opt.token.empty() ? "" : ", bearer token required", opt.renderer.device.c_str(),
                opt.cache_gb, opt.max_volumes, opt.cache_gb / opt.max_volumes, opt.max_sessions,
                (unsigned long long)opt.limits.max_pixels,

@@ -530,14 +530,7 @@ void RenderService::Shutdown() {
 }
 
 grpc::Status RenderService::CheckAuth(grpc::ServerContext* ctx) const {
-  if (opt_.token.empty()) return grpc::Status::OK;
-  const auto& md = ctx->client_metadata();
-  bool ok = false;
-  auto range = md.equal_range("authorization");
-  for (auto it = range.first; it != range.second; ++it)
-    ok |= BearerMatches(std::string(it->second.data(), it->second.size()), opt_.token);
-  if (!ok) return grpc::Status(grpc::StatusCode::UNAUTHENTICATED, "missing or invalid bearer token");
-  return grpc::Status::OK;
+  return CheckCallAuth(ctx, opt_.token, opt_.require_client_cert);
 }
 
 grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,

@@ -42,6 +42,7 @@ struct RenderNodeOptions {
   uint32_t max_sessions = 16;    // sessions (and running RenderImage calls) per node
   ViewLimits limits;
   std::string token;             // bearer token clients must send ("" = none)
+  bool require_client_cert = false;  // mutual TLS: calls need a verified client certificate
   int settle_ms = 120;           // no update for this long: the view is still, refine
   int session_idle_s = 600;      // sessions without a stream expire after this long
   bool log_requests = false;
