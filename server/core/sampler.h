@@ -39,6 +39,28 @@ inline uint32_t ClampIndex(int v, uint32_t n) {
 // The texture unit quantises the fractional position to 8 bits (1/256 steps).
 inline float Frac8(float f) { return float(int(f * 256.0f + 0.5f)) * (1.0f / 256.0f); }
 
+// Cell and 8-bit weight of texture coordinate x along an axis of n texels: the filter blends
+// texels i and i + 1 with weight w, i = floor(x - 0.5). The coordinate is clamped to
+// [0.5, n - 0.5] first, which gives clamp-to-edge addressing with i + 1 always inside, and then
+// quantised to 1/256 in one rounding (a fraction that rounds up to 1 moves to the next cell
+// with weight 0: the same value).
+struct Tap {
+  uint32_t i;
+  float w;
+};
+inline Tap CellOf(float x, uint32_t n) {
+  const float hi = float(n) - 0.5f;
+  x = x < 0.5f ? 0.5f : (x > hi ? hi : x);
+  const int q = int((x - 0.5f) * 256.0f + 0.5f);  // >= 0
+  int i = q >> 8;
+  float w = float(q & 255) * (1.0f / 256.0f);
+  if (uint32_t(i) >= n - 1) {  // at the upper edge: the last texel, whole
+    i = int(n) - 2;
+    w = 1.0f;
+  }
+  return Tap{uint32_t(i), w};
+}
+
 template <typename T>
 inline const T* SlotTexels(const BrickPoolView& p, uint32_t slot) {
   return static_cast<const T*>(p.host) + size_t(slot) * p.side * p.side * p.side;
@@ -49,13 +71,9 @@ template <typename T>
 inline float Trilinear(const BrickPoolView& p, uint32_t slot, float x, float y, float z) {
   const T* data = SlotTexels<T>(p, slot);
   const uint32_t S = p.side;
-  const float fx = x - 0.5f, fy = y - 0.5f, fz = z - 0.5f;
-  const float flx = floorf(fx), fly = floorf(fy), flz = floorf(fz);
-  const int ix = int(flx), iy = int(fly), iz = int(flz);
-  const float ax = Frac8(fx - flx), ay = Frac8(fy - fly), az = Frac8(fz - flz);
-  const uint32_t x0 = ClampIndex(ix, S), x1 = ClampIndex(ix + 1, S);
-  const uint32_t y0 = ClampIndex(iy, S), y1 = ClampIndex(iy + 1, S);
-  const uint32_t z0 = ClampIndex(iz, S), z1 = ClampIndex(iz + 1, S);
+  const Tap tx = CellOf(x, S), ty = CellOf(y, S), tz = CellOf(z, S);
+  const float ax = tx.w, ay = ty.w, az = tz.w;
+  const uint32_t x0 = tx.i, x1 = tx.i + 1, y0 = ty.i, y1 = ty.i + 1, z0 = tz.i, z1 = tz.i + 1;
   const size_t sxy = size_t(S) * S;
   const T* r00 = data + z0 * sxy + y0 * S;
   const T* r10 = data + z0 * sxy + y1 * S;
