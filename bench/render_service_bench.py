@@ -214,35 +214,38 @@ def jpeg_breakdown(build, png, reps):
     out = Path(tempfile.mkdtemp(prefix="gvx-jpeg-"))
     try:
         subprocess.run([build / "gvx-jpeg-bench", png, "--reps", str(reps), "--out-dir", out], check=True)
-        print(f"\nPillow {Image.__version__} (libjpeg-turbo {features.version('jpg')}) on the same frame, "
-              f"median of {reps}:")
+        print(f"\nPillow {Image.__version__} (libjpeg-turbo {features.version('libjpeg_turbo')}) on the same frame, "
+              f"median of {reps}; Pillow decode as gvx_client does it (to an RGBA ndarray) and the JPEG decode alone:")
         print(f"{'JPEG':>10} {'KB':>6} {'Frame msg KB':>12} {'parse ms':>8} {'decode ms':>9} "
-              f"{'to RGBA ndarray ms':>18}")
-        pixels = {}
-        for name in ("one_strip", "strips"):
-            data = (out / f"{name}.jpg").read_bytes()
-            im = Image.open(io.BytesIO(data))
+              f"{'decode to RGBA ndarray ms':>25}")
+        names = ("one_strip", "strips")
+        data = {n: (out / f"{n}.jpg").read_bytes() for n in names}
+        wire, times = {}, {n: ([], [], []) for n in names}
+        for n in names:
+            im = Image.open(io.BytesIO(data[n]))
             msg = pb.Frame(frame_number=1, sequence=1, encoding=pb.IMAGE_ENCODING_JPEG,
                            pixel_format=pb.PIXEL_FORMAT_RGBA8, width=im.width, height=im.height,
-                           image=data, view_width=im.width, view_height=im.height)
+                           image=data[n], view_width=im.width, view_height=im.height)
             msg.stats.render_ms = 3.0
-            wire = msg.SerializeToString()
-            parse, dec, full = [], [], []
-            for _ in range(reps):
+            wire[n] = msg.SerializeToString()
+        pixels = {}
+        for _ in range(reps):  # interleaved, so both files see the same machine
+            for n in names:
+                parse, dec, full = times[n]
                 t = time.perf_counter()
-                pb.Frame.FromString(wire)
+                pb.Frame.FromString(wire[n])
                 t1 = time.perf_counter()
-                im = Image.open(io.BytesIO(data))
-                im.load()
+                Image.open(io.BytesIO(data[n])).load()
                 t2 = time.perf_counter()
-                rgba = np.asarray(Image.open(io.BytesIO(data)).convert("RGBA"))
+                pixels[n] = np.asarray(Image.open(io.BytesIO(data[n])).convert("RGBA"))
                 t3 = time.perf_counter()
                 parse.append((t1 - t) * 1e3)
                 dec.append((t2 - t1) * 1e3)
                 full.append((t3 - t2) * 1e3)
-            pixels[name] = rgba
-            print(f"{name:>10} {len(data) / 1024:>6.1f} {len(wire) / 1024:>12.1f} {pct(parse, 0.5):>8.3f} "
-                  f"{pct(dec, 0.5):>9.2f} {pct(full, 0.5):>18.2f}")
+        for n in names:
+            parse, dec, full = times[n]
+            print(f"{n:>10} {len(data[n]) / 1024:>6.1f} {len(wire[n]) / 1024:>12.1f} {pct(parse, 0.5):>8.3f} "
+                  f"{pct(dec, 0.5):>9.2f} {pct(full, 0.5):>25.2f}")
         same = np.array_equal(pixels["one_strip"], pixels["strips"])
         print(f"Pillow decodes the strip-joined JPEG to the same pixels as the one-strip JPEG: {same}")
         if not same:

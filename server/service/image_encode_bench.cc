@@ -12,6 +12,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <ctime>
 #include <fstream>
 #include <string>
 #include <thread>
@@ -44,20 +45,31 @@ bool WriteFile(const std::string& path, const std::string& data) {
   return bool(f);
 }
 
+double CpuMs() {
+  timespec t;
+  clock_gettime(CLOCK_PROCESS_CPUTIME_ID, &t);
+  return t.tv_sec * 1e3 + t.tv_nsec * 1e-6;
+}
+
+// Wall-clock median and minimum, and the CPU time of all threads per call (mean): on a
+// machine whose cores are busy with other work the wall clock cannot show the parallel gain,
+// the CPU time still shows what the strips cost in all.
 struct Timing {
-  double p50 = 0, min = 0;
+  double p50 = 0, min = 0, cpu = 0;
 };
 template <class F>
 Timing Time(int reps, F&& f) {
   std::vector<double> ms;
   f();  // warm: thread-local compressors, page faults
+  const double c0 = CpuMs();
   for (int i = 0; i < reps; ++i) {
     const auto t0 = Clock::now();
     f();
     ms.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
   }
+  const double cpu = (CpuMs() - c0) / reps;
   std::sort(ms.begin(), ms.end());
-  return {ms[ms.size() / 2], ms[0]};
+  return {ms[ms.size() / 2], ms[0], cpu};
 }
 
 }  // namespace
@@ -114,35 +126,35 @@ int main(int argc, char** argv) {
 
   std::printf("frame %s: %ux%u, quality %d, 4:2:0, fast DCT; %d hardware threads; median of %d\n",
               in, w, h, quality, hw, reps);
-  std::printf("%-34s %8s %7s %10s %9s %8s\n", "step", "threads", "strips", "p50 ms", "min ms",
-              "KB");
+  std::printf("%-34s %8s %7s %10s %9s %8s %8s\n", "step", "threads", "strips", "p50 ms", "min ms",
+              "cpu ms", "KB");
   {
     std::vector<uint32_t> copy;
     Timing t = Time(reps, [&] { std::vector<uint32_t>(px).swap(copy); });
-    std::printf("%-34s %8d %7s %10.2f %9.2f %8.0f\n", "copy RGBA frame (new vector)", 1, "-",
-                t.p50, t.min, px.size() * 4 / 1024.0);
+    std::printf("%-34s %8d %7s %10.2f %9.2f %8.2f %8.0f\n", "copy RGBA frame (new vector)", 1, "-",
+                t.p50, t.min, t.cpu, px.size() * 4 / 1024.0);
   }
   std::string one, joined;
   {
     gvx::ThreadPool pool(1);
     Timing t = Time(reps, [&] { gvx::EncodeJpegStrips(px.data(), w, h, quality, 1, &pool, &one); });
-    std::printf("%-34s %8d %7d %10.2f %9.2f %8.1f\n", "JPEG one strip (before)", 1, 1, t.p50,
-                t.min, one.size() / 1024.0);
+    std::printf("%-34s %8d %7d %10.2f %9.2f %8.2f %8.1f\n", "JPEG one strip (before)", 1, 1, t.p50,
+                t.min, t.cpu, one.size() / 1024.0);
   }
   for (int n : threads) {
     gvx::ThreadPool pool(n);
     const int strips = gvx::JpegStripsFor(w, h, n);
     std::string out;
     Timing t = Time(reps, [&] { gvx::EncodeJpegStrips(px.data(), w, h, quality, strips, &pool, &out); });
-    std::printf("%-34s %8d %7d %10.2f %9.2f %8.1f\n", "JPEG strips + restart markers", n, strips,
-                t.p50, t.min, out.size() / 1024.0);
+    std::printf("%-34s %8d %7d %10.2f %9.2f %8.2f %8.1f\n", "JPEG strips + restart markers", n,
+                strips, t.p50, t.min, t.cpu, out.size() / 1024.0);
     if (strips > 1) joined = out;
   }
   {
     std::string out;
     Timing t = Time(reps, [&] { gvx::EncodePng(px.data(), w, h, 4, &out); });
-    std::printf("%-34s %8d %7s %10.2f %9.2f %8.1f\n", "PNG (converged frame, zlib 1)", 1, "-",
-                t.p50, t.min, out.size() / 1024.0);
+    std::printf("%-34s %8d %7s %10.2f %9.2f %8.2f %8.1f\n", "PNG (converged frame, zlib 1)", 1, "-",
+                t.p50, t.min, t.cpu, out.size() / 1024.0);
   }
   if (!out_dir.empty()) {
     if (joined.empty())  // too small for the policy to cut: 4 strips anyway (MCU rows allowing)
