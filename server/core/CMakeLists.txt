@@ -8,7 +8,8 @@ set(GVX_RENDER_SOURCES
   ${CMAKE_SOURCE_DIR}/server/core/renderer.cc
   ${CMAKE_SOURCE_DIR}/server/core/transfer_function.cc)
 if(GVX_HAVE_CUDA)
-  list(APPEND GVX_RENDER_SOURCES ${CMAKE_SOURCE_DIR}/server/cuda/cuda_backend.cu)
+  list(APPEND GVX_RENDER_SOURCES ${CMAKE_SOURCE_DIR}/server/cuda/cuda_backend.cu
+                                 ${CMAKE_SOURCE_DIR}/server/cuda/texture_probe.cu)
 else()
   list(APPEND GVX_RENDER_SOURCES ${CMAKE_SOURCE_DIR}/server/core/cuda_stub.cc)
 endif()

@@ -18,8 +18,10 @@
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
+#include "server/core/backend.h"
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
+#include "server/core/sampler.h"
 
 namespace {
 
@@ -59,6 +61,83 @@ struct Scene {
   // judged by the share of such pixels (<= 0.1%), not by RMS.
   bool parity_by_pixels = false;
 };
+
+// The texture unit against software filters, point by point on random uint16 texels: the CPU
+// sampler (8-bit weights by one rounding) and variants (truncated weights, exact weights, the
+// (1-w)a + wb blend instead of a + w(b-a)). Printed for diagnosis; it fails nothing.
+void ProbeTextureUnit() {
+  const uint32_t n = 8;
+  std::vector<uint16_t> texels(n * n * n);
+  uint32_t seed = 12345;
+  auto rnd = [&]() { seed = seed * 1664525u + 1013904223u; return seed; };
+  for (uint16_t& t : texels) t = uint16_t(rnd() >> 16);
+  std::vector<float> xyz;
+  for (int i = 0; i < 200000; ++i)
+    for (int a = 0; a < 3; ++a) {
+      // Half the points on 1/512 steps (where weight rounding decides), half anywhere.
+      const float u = (rnd() >> 8) * (1.0f / 16777216.0f) * float(n);
+      xyz.push_back(i % 2 ? std::floor(u * 512.0f) / 512.0f : u);
+    }
+  std::vector<float> hw;
+  std::string err;
+  if (!gvx::ProbeTexture(gvx::PoolFormat::kU16, n, texels.data(), xyz, &hw, &err)) {
+    std::printf("texture probe: %s\n", err.c_str());
+    return;
+  }
+  auto texel = [&](int x, int y, int z) {
+    auto c = [&](int v) { return v < 0 ? 0 : (v >= int(n) ? int(n) - 1 : v); };
+    return texels[(size_t(c(z)) * n + c(y)) * n + c(x)] * (1.0f / 65535.0f);
+  };
+  struct Variant { const char* name; int weights; bool blend; };  // weights: 0 round, 1 trunc, 2 exact
+  const Variant variants[] = {{"round, a+w(b-a)", 0, false}, {"round, (1-w)a+wb", 0, true},
+                              {"trunc, a+w(b-a)", 1, false}, {"trunc, (1-w)a+wb", 1, true},
+                              {"exact, a+w(b-a)", 2, false}};
+  std::printf("\ntexture unit vs software filters (uint16, %zu points)\n", hw.size());
+  std::printf("%-20s %12s %16s\n", "software filter", "bit-exact %", "max |d| x65535");
+  for (const Variant& v : variants) {
+    size_t exact = 0;
+    double maxd = 0;
+    for (size_t i = 0; i < hw.size(); ++i) {
+      int c[3];
+      float w[3];
+      for (int a = 0; a < 3; ++a) {
+        const float f = xyz[3 * i + a] - 0.5f;
+        if (v.weights == 2) {
+          const float fl = std::floor(f);
+          c[a] = int(fl);
+          w[a] = f - fl;
+        } else {
+          const float s = f * 256.0f;
+          const int q = v.weights == 0 ? int(std::floor(s + 0.5f)) : int(std::floor(s));
+          c[a] = q >> 8;  // arithmetic shift: floor for negatives
+          w[a] = float(q & 255) * (1.0f / 256.0f);
+        }
+      }
+      auto mix = [&](float a, float b, float t) { return v.blend ? (1 - t) * a + t * b : a + t * (b - a); };
+      float s[2][2];
+      for (int z = 0; z < 2; ++z)
+        for (int y = 0; y < 2; ++y)
+          s[z][y] = mix(texel(c[0], c[1] + y, c[2] + z), texel(c[0] + 1, c[1] + y, c[2] + z), w[0]);
+      const float r = mix(mix(s[0][0], s[0][1], w[1]), mix(s[1][0], s[1][1], w[1]), w[2]);
+      exact += r == hw[i];
+      maxd = std::fmax(maxd, std::fabs(double(r) - hw[i]) * 65535.0);
+    }
+    std::printf("%-20s %12.3f %16.4f\n", v.name, 100.0 * exact / hw.size(), maxd);
+  }
+  // The CPU sampler itself (slot 0 of a one-slot pool).
+  gvx::BrickPoolView pool{};
+  pool.host = texels.data();
+  pool.side = n;
+  pool.format = gvx::PoolFormat::kU16;
+  size_t exact = 0;
+  double maxd = 0;
+  for (size_t i = 0; i < hw.size(); ++i) {
+    const float r = gvx::SampleAtlas(pool, 0, xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2]);
+    exact += r == hw[i];
+    maxd = std::fmax(maxd, std::fabs(double(r) - hw[i]) * 65535.0);
+  }
+  std::printf("%-20s %12.3f %16.4f\n\n", "gvx CPU sampler", 100.0 * exact / hw.size(), maxd);
+}
 
 }  // namespace
 
@@ -148,7 +227,10 @@ int main(int argc, char** argv) {
   }
 
   std::vector<std::string> devices = {"cpu"};
-  if (gvx::CudaDeviceAvailable()) devices.push_back("cuda");
+  if (gvx::CudaDeviceAvailable()) {
+    devices.push_back("cuda");
+    ProbeTextureUnit();
+  }
   bool ok = true;
   std::printf("%-22s %-6s %8s %10s %10s %7s %s\n", "scene", "device", "frames", "PSNR(dB)",
               "max err", "status", "vs cpu RMS");
