@@ -255,8 +255,8 @@ def test_render_image_depth(node, stores, tmp_path):
          "--view", "left", "--mode", "iso", "--iso", "200", "--device", "cpu",
          "--depth", tmp_path / "d.raw"])
     want = np.fromfile(tmp_path / "d.raw", "<f4").reshape(64, 64)
-    # gvx-snap's file keeps the render core's "nothing hit" marker (3e38); the wire sends +inf.
-    hit = want < 1e38
+    # +inf where nothing was hit, in gvx-snap's file as on the wire.
+    hit = np.isfinite(want)
     assert not hit.all()
     assert hit.any() and np.ptp(want[hit]) > 1.0  # a surface, not a constant
     np.testing.assert_array_equal(np.isfinite(f.depth), hit)

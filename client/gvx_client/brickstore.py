@@ -176,9 +176,11 @@ def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes) -> np.ndarray:
 
 
 def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None,
-            tls_server_name: Optional[str] = None, timeout: float = 30.0) -> BrickStoreClient:
+            tls_server_name: Optional[str] = None, timeout: float = 30.0,
+            tls_cert: Optional[str] = None, tls_key: Optional[str] = None) -> BrickStoreClient:
     """Opens a channel to ``addr`` ("host:port"). ``tls_ca``: a PEM file of the CA (or the
     self-signed certificate) to trust, which turns TLS on; ``token``: the bearer token sent as
-    ``authorization`` metadata on every call."""
-    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name)
+    ``authorization`` metadata on every call; ``tls_cert``/``tls_key``: a client certificate
+    for servers that require mutual TLS."""
+    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name, tls_cert, tls_key)
     return BrickStoreClient(channel, token=token, timeout=timeout)

@@ -74,14 +74,15 @@ GVX_HOSTDEV GVX_INLINE bool IntersectBox(Vec3 o, Vec3 d, Vec3 lo, Vec3 hi, float
   return a < b;
 }
 
-// Exit distance of the ray from the axis-aligned cell [lo, lo + size].
-GVX_HOSTDEV GVX_INLINE float CellExit(Vec3 o, Vec3 d, Vec3 lo, float size) {
+// Exit distance of the ray from the axis-aligned cell [lo, lo + size]; inv_d holds 1 / d per
+// axis, 0 where the ray is parallel to it.
+GVX_HOSTDEV GVX_INLINE float CellExit(Vec3 o, const float inv_d[3], Vec3 lo, float size) {
   float b = kInf;
   for (int i = 0; i < 3; ++i) {
-    const float di = Comp(d, i);
-    if (fabsf(di) < 1e-12f) continue;
-    const float bound = di > 0 ? Comp(lo, i) + size : Comp(lo, i);
-    const float t = (bound - Comp(o, i)) / di;
+    const float k = inv_d[i];
+    if (k == 0.0f) continue;
+    const float bound = k > 0 ? Comp(lo, i) + size : Comp(lo, i);
+    const float t = (bound - Comp(o, i)) * k;
     b = t < b ? t : b;
   }
   return b;
@@ -331,7 +332,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
   GVX_COUNT(rays);
   if (!hit) {
     P.color[pix] = 0;
-    if (P.depth) P.depth[pix] = depth;
+    if (P.depth) P.depth[pix] = INFINITY;
     if (P.value) P.value[pix] = 0;
     return;
   }
@@ -371,7 +372,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     GVX_COUNT(descents);
     const uint32_t stride = 1u << h.level;
     const float dt = dt0 * float(stride);
-    float t_exit = CellExit(o, d, h.cell_lo, h.cell_size);
+    float t_exit = CellExit(o, inv_d, h.cell_lo, h.cell_size);
     if (t_exit > t1) t_exit = t1;
     // The point is in this cell by the descent: sample it even where rounding puts the exit
     // at or before t, so that every node visited advances the ray.
@@ -531,7 +532,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     out = PackRgba(cr, cg, cb, ca);
   }
   P.color[pix] = out;
-  if (P.depth) P.depth[pix] = depth;
+  if (P.depth) P.depth[pix] = depth < kInf ? depth : INFINITY;
   if (P.value) P.value[pix] = value;
 }
 

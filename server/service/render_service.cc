@@ -497,11 +497,8 @@ grpc::Status BuildFrame(OutFrame& f, uint64_t number, pb::PixelFormat pf, const 
   }
   if (!s.ok()) return grpc::Status(grpc::StatusCode::INTERNAL, "encoding failed");
   if (!f.img.depth.empty()) {
-    // The marcher marks "nothing hit" with its kInf (3e38); the wire says +inf (render.proto).
-    std::vector<float> d(f.img.depth);
-    for (float& x : d)
-      if (!(x < 1e38f)) x = INFINITY;
-    out->set_depth(reinterpret_cast<const char*>(d.data()), d.size() * 4);
+    // +inf where nothing was hit, as the render core writes it and render.proto says.
+    out->set_depth(reinterpret_cast<const char*>(f.img.depth.data()), f.img.depth.size() * 4);
   }
   *out->mutable_stats() = f.stats;
   out->mutable_stats()->set_encode_ms(MsSince(t0));
