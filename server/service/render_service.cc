@@ -204,8 +204,16 @@ struct VolumeRt {
   void RenderLoop() {
     std::unique_lock<std::mutex> l(mu);
     Image img;
+    Clock::time_point result_since{};
     while (!stop) {
-      if (result_ready) {
+      // Fetched bricks are uploaded between frames, but a new view from a client goes first
+      // (its frame should not wait behind an upload), unless the bricks have waited 50 ms.
+      bool view_waiting = false;
+      for (auto& ss : sessions) view_waiting = view_waiting || ss->has_pending;
+      if (result_ready && result_since == Clock::time_point{}) result_since = Clock::now();
+      if (result_ready &&
+          (!view_waiting || Clock::now() - result_since > std::chrono::milliseconds(50))) {
+        result_since = Clock::time_point{};
         std::vector<uint32_t> nodes = std::move(res_nodes);
         std::vector<uint8_t> buf = std::move(res_buf);
         std::vector<bool> ok = std::move(res_ok);
@@ -273,21 +281,7 @@ struct VolumeRt {
 
       FrameStats st;
       Status rs = renderer->RenderOnly(v, &img, &st);
-      std::vector<std::pair<uint32_t, BrickKey>> req;
-      if (rs.ok() && !fetch_busy) req = renderer->TakeRequests(renderer->pool_config().max_uploads, &st);
-
       l.lock();
-      if (!req.empty()) {
-        job_nodes.clear();
-        job_keys.clear();
-        for (auto& q : req) {
-          job_nodes.push_back(q.first);
-          job_keys.push_back(q.second);
-        }
-        job_ready = true;
-        fetch_busy = true;
-        fetch_cv.notify_all();
-      }
       if (!rs.ok()) {
         s->phase = Phase::kIdle;
         s->Fail(grpc::Status(grpc::StatusCode::INTERNAL, "render failed"));
@@ -299,7 +293,6 @@ struct VolumeRt {
         const double m = st.render_ms / (double(v.width) * v.height);
         ms_per_px = ms_per_px > 0 ? 0.5 * (ms_per_px + m) : m;
       }
-      if (st.refined > 0) s->new_data = true;  // new children: the next frame asks for them
       const bool full = s->phase == Phase::kRefining;
       const bool converged = full && st.misses == 0;
       bool finished = false;
@@ -339,6 +332,24 @@ struct VolumeRt {
           s->work_done = true;
           s->out_cv.notify_all();
         }
+      }
+      // The frame is on its way; now the miss list: refinement and the upstream request.
+      if (fetch_busy) continue;
+      l.unlock();
+      std::vector<std::pair<uint32_t, BrickKey>> req =
+          renderer->TakeRequests(renderer->pool_config().max_uploads, &st);
+      l.lock();
+      if (st.refined > 0) s->new_data = true;  // new children: the next frame asks for them
+      if (!req.empty()) {
+        job_nodes.clear();
+        job_keys.clear();
+        for (auto& q : req) {
+          job_nodes.push_back(q.first);
+          job_keys.push_back(q.second);
+        }
+        job_ready = true;
+        fetch_busy = true;
+        fetch_cv.notify_all();
       }
     }
   }
