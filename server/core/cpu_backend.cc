@@ -44,7 +44,8 @@ class CpuBackend : public Backend {
     bpv_ = PoolFormatBytes(cfg.format);
     brick_bytes_ = size_t(cfg.side) * cfg.side * cfg.side * bpv_;
     const size_t huge = size_t(2) << 20;
-    const size_t bytes = (size_t(cfg.slot_count) * brick_bytes_ + huge - 1) / huge * huge;
+    // 64 bytes of padding after the last slot: the AVX2 gathers read 4 bytes per 2-byte texel.
+    const size_t bytes = (size_t(cfg.slot_count) * brick_bytes_ + 64 + huge - 1) / huge * huge;
     pool_.reset(static_cast<uint8_t*>(std::aligned_alloc(huge, bytes)));
     if (!pool_)
       return Status::Error("cannot allocate a " + std::to_string(bytes >> 20) +
@@ -167,6 +168,9 @@ class CpuBackend : public Backend {
     }
     v.side = cfg_.side;
     v.format = cfg_.format;
+#if defined(GVX_HAVE_CPU_SIMD)
+    v.cpu_simd = simd_ ? 1u : 0u;
+#endif
     return v;
   }
 
@@ -179,6 +183,11 @@ class CpuBackend : public Backend {
   };
   std::unique_ptr<uint8_t, FreeDeleter> pool_;  // slot s at s * brick_bytes_
   size_t brick_bytes_ = 0;
+#if defined(GVX_HAVE_CPU_SIMD)
+  // AVX2 spans unless the CPU lacks AVX2 or GVX_CPU_SIMD=0 (for comparisons).
+  bool simd_ = simd::CpuHasAvx2() && !(std::getenv("GVX_CPU_SIMD") &&
+                                       std::string(std::getenv("GVX_CPU_SIMD")) == "0");
+#endif
   std::vector<uint32_t> scratch_;
   std::vector<float> sub_range_;
   uint32_t atlas_[3] = {0, 0, 0};
@@ -189,6 +198,10 @@ class CpuBackend : public Backend {
 };
 
 }  // namespace
+
+#if defined(GVX_HAVE_CPU_SIMD)
+bool simd::CpuHasAvx2() { return __builtin_cpu_supports("avx2"); }
+#endif
 
 std::unique_ptr<Backend> MakeCpuBackend() { return std::unique_ptr<Backend>(new CpuBackend()); }
 

@@ -13,6 +13,7 @@
 
 #include <cstdint>
 
+#include "server/core/cpu_simd.h"
 #include "server/core/render_types.h"
 #include "server/core/sampler.h"
 
@@ -391,7 +392,73 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     }
     const float alpha_scale = dt / P.min_spacing;
     // Samples on the grid from idx while before t_end (the ray's end sets done).
+    // DVR: one sample of value v at ts (colour, shading, compositing, termination).
+    auto dvr_sample = [&](float ts, const Vec3& ps, float v) {
+      const TfValue c = LookupTfCorrected(P.tf, v, h.level, alpha_scale);
+      if (c.a > 0.0f) {
+        float lit = 1.0f;
+        if (P.shading && !constant) {
+          lit = Shade(P, Gradient(P, h, ps), view_dir);
+          GVX_COUNT(lit);
+        }
+        const float w = (1.0f - ca) * c.a;
+        cr += w * c.r * lit;
+        cg += w * c.g * lit;
+        cb += w * c.b * lit;
+        ca += w;
+        if (depth == kInf && ca >= P.depth_alpha) depth = ts;
+        if (ca >= 0.99f) done = true;
+      }
+    };
     auto march = [&](float t_end) {
+#if defined(GVX_HAVE_CPU_SIMD)
+      // Eight samples at a time where the CPU can (same values as the scalar loop below).
+      if (M == RenderMode::kDvr && !constant && P.pool.cpu_simd &&
+          P.pool.format == PoolFormat::kU16 && uint32_t(h.level) < P.tf.corr_levels) {
+        const uint16_t* data = detail::SlotTexels<uint16_t>(P.pool, h.slot);
+        for (;;) {
+          float tsv[8], cx[8], cy[8], cz[8], vv[8], av[8];
+          int n = 0;
+          bool ray_end = false;
+          for (; n < 8; ++n) {
+            const float ts = t0 + float(idx + uint32_t(n) * stride) * dt0;
+            if (ts >= t_end) break;
+            if (ts >= t1) { ray_end = true; break; }
+            const Vec3 c = (o + d * ts) * h.inv + h.tex_base;
+            tsv[n] = ts;
+            cx[n] = c.x;
+            cy[n] = c.y;
+            cz[n] = c.z;
+          }
+          if (n == 0) {
+            done = done || ray_end;
+            return;
+          }
+          for (int k = n; k < 8; ++k) {
+            cx[k] = cx[0];
+            cy[k] = cy[0];
+            cz[k] = cz[0];
+          }
+          simd::TrilinearU16x8(data, P.pool.side, cx, cy, cz, P.value_scale, vv);
+          const int visible = simd::CorrectedAlphaX8(P.tf, h.level, vv, av) & ((1 << n) - 1);
+#ifdef GVX_PROFILE_COUNTERS
+          Counters().samples += uint64_t(n);
+#endif
+          if (visible) {
+            for (int k = 0; k < n; ++k) {
+              if (!((visible >> k) & 1)) continue;
+              dvr_sample(tsv[k], o + d * tsv[k], vv[k]);
+              if (done) return;
+            }
+          }
+          idx += uint32_t(n) * stride;
+          if (n < 8) {
+            done = done || ray_end;
+            return;
+          }
+        }
+      }
+#endif
       for (;; idx += stride) {
         const float ts = t0 + float(idx) * dt0;
         if (ts >= t_end) break;
@@ -408,24 +475,9 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
           continue;
         }
         switch (M) {
-          case RenderMode::kDvr: {
-            const TfValue c = LookupTfCorrected(P.tf, v, h.level, alpha_scale);
-            if (c.a > 0.0f) {
-              float lit = 1.0f;
-              if (P.shading && !constant) {
-                lit = Shade(P, Gradient(P, h, ps), view_dir);
-                GVX_COUNT(lit);
-              }
-              const float w = (1.0f - ca) * c.a;
-              cr += w * c.r * lit;
-              cg += w * c.g * lit;
-              cb += w * c.b * lit;
-              ca += w;
-              if (depth == kInf && ca >= P.depth_alpha) depth = ts;
-              if (ca >= 0.99f) done = true;
-            }
+          case RenderMode::kDvr:
+            dvr_sample(ts, ps, v);
             break;
-          }
           case RenderMode::kMip:
             if (v > extreme) { extreme = v; depth = ts; }
             break;

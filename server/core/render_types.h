@@ -64,6 +64,7 @@ struct BrickPoolView {
   uint32_t slots[3];       // slot grid
   uint32_t side;           // S = N + 2A
   PoolFormat format;
+  uint32_t cpu_simd;       // CPU: 1 where the AVX2 spans of cpu_simd.h may be used
 };
 
 struct TransferFunctionView {
