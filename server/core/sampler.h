@@ -90,49 +90,48 @@ inline float Trilinear(const BrickPoolView& p, uint32_t slot, float x, float y, 
 }
 
 // The three differences tap(+0.5) - tap(-0.5) along x, y and z of the filter above at
-// (x, y, z), from one 4x4x4 neighbourhood. Along the differenced axis both taps share the
-// fraction b of (f - 0.5) and use the cells j and j + 1 (j = floor(f - 0.5)); along the other
-// axes they use the centre's cell and weights. Equal to six Trilinear calls in exact arithmetic.
+// (x, y, z). Along the differenced axis both taps share the fraction b of (f - 0.5) and use the
+// cells j and j + 1 (j = floor(f - 0.5)); along the other axes they use the centre's cell
+// i = floor(f) (i = j or j + 1) and weight. All of it lies in the 3x3x3 texels from j per axis,
+// fetched once. Equal to six Trilinear calls in exact arithmetic.
 template <typename T>
 inline Vec3 CentralDifferences(const BrickPoolView& p, uint32_t slot, float x, float y, float z) {
   const T* data = SlotTexels<T>(p, slot);
   const uint32_t S = p.side;
   const float f[3] = {x - 0.5f, y - 0.5f, z - 0.5f};
-  // Centre cell (c0, c0 + 1) with weight a, and the half-shifted cells (j, j + 1, j + 2) with b.
-  uint32_t c[3][2], j[3][3];
+  uint32_t idx[3][3];  // clamped texel index j + 0..2 per axis
+  int oc[3];           // centre cell within the block: i - j (0 or 1)
   float a[3], b[3];
   for (int k = 0; k < 3; ++k) {
     const float fl = floorf(f[k]);
     const int i = int(fl);
     a[k] = Frac8(f[k] - fl);
-    c[k][0] = ClampIndex(i, S);
-    c[k][1] = ClampIndex(i + 1, S);
     const float h = f[k] - 0.5f;
     const float hl = floorf(h);
     const int m = int(hl);
     b[k] = Frac8(h - hl);
-    j[k][0] = ClampIndex(m, S);
-    j[k][1] = ClampIndex(m + 1, S);
-    j[k][2] = ClampIndex(m + 2, S);
+    oc[k] = i - m;
+    for (int q = 0; q < 3; ++q) idx[k][q] = ClampIndex(m + q, S);
   }
-  const size_t sxy = size_t(S) * S;
-  auto at = [&](uint32_t xi, uint32_t yi, uint32_t zi) {
-    return Norm<T>(data[zi * sxy + yi * S + xi]);
-  };
+  float B[3][3][3];  // [z][y][x]
+  for (int zz = 0; zz < 3; ++zz)
+    for (int yy = 0; yy < 3; ++yy) {
+      const T* row = data + (size_t(idx[2][zz]) * S + idx[1][yy]) * S;
+      for (int xx = 0; xx < 3; ++xx) B[zz][yy][xx] = Norm<T>(row[idx[0][xx]]);
+    }
   auto lerp = [](float u, float v, float w) { return u + w * (v - u); };
   // Along one axis: tap(+) - tap(-) over cells j..j+2 with weight bb.
   auto diff = [](float v0, float v1, float v2, float bb) {
     return (v1 + bb * (v2 - v1)) - (v0 + bb * (v1 - v0));
   };
+  const int cx = oc[0], cy = oc[1], cz = oc[2];
   float dx[2][2], dy[2][2], dz[2][2];
   for (int u = 0; u < 2; ++u)
     for (int v = 0; v < 2; ++v) {
-      dx[u][v] = diff(at(j[0][0], c[1][u], c[2][v]), at(j[0][1], c[1][u], c[2][v]),
-                      at(j[0][2], c[1][u], c[2][v]), b[0]);
-      dy[u][v] = diff(at(c[0][u], j[1][0], c[2][v]), at(c[0][u], j[1][1], c[2][v]),
-                      at(c[0][u], j[1][2], c[2][v]), b[1]);
-      dz[u][v] = diff(at(c[0][u], c[1][v], j[2][0]), at(c[0][u], c[1][v], j[2][1]),
-                      at(c[0][u], c[1][v], j[2][2]), b[2]);
+      const float* rx = B[cz + v][cy + u];
+      dx[u][v] = diff(rx[0], rx[1], rx[2], b[0]);
+      dy[u][v] = diff(B[cz + v][0][cx + u], B[cz + v][1][cx + u], B[cz + v][2][cx + u], b[1]);
+      dz[u][v] = diff(B[0][cy + v][cx + u], B[1][cy + v][cx + u], B[2][cy + v][cx + u], b[2]);
     }
   // dx[y][z], dy[x][z], dz[x][y]: bilinear over the two other axes with the centre weights.
   const float gx = lerp(lerp(dx[0][0], dx[1][0], a[1]), lerp(dx[0][1], dx[1][1], a[1]), a[2]);
