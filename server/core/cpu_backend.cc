@@ -38,6 +38,8 @@ class CpuBackend : public Backend {
     std::iota(list_.begin(), list_.end(), 0u);
     tmp_.resize(cfg.slot_count);
     sub_range_.assign(size_t(cfg.slot_count) * cfg.sub_k * cfg.sub_k * cfg.sub_k * 2, 0.0f);
+    vis_words_ = (cfg.sub_k * cfg.sub_k * cfg.sub_k + 63) / 64;
+    vis_valid_ = false;
     used_.resize(cfg.slot_count);
     scan_.resize(cfg.slot_count);
     for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
@@ -63,7 +65,8 @@ class CpuBackend : public Backend {
 
   void SetTransferFunction(const TfTable& t) override {
     tf_ = t;
-    corr_step_ = -1;  // the corrected opacity follows on the next Render
+    corr_step_ = -1;     // the corrected opacity follows on the next Render
+    vis_valid_ = false;  // and so do the sub-block visibility bits
   }
 
   Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
@@ -76,6 +79,15 @@ class CpuBackend : public Backend {
     p.sub_k = cfg_.sub_k;
     p.sub_size = cfg_.sub_size;
     p.pool = Pool();
+    if (p.mode == RenderMode::kDvr && cfg_.sub_k > 1) {
+      if (!vis_valid_) {
+        vis_.assign(size_t(cfg_.slot_count) * vis_words_, 0);
+        ParallelFor(0, cfg_.slot_count, [&](int64_t s) { SlotVisibility(uint32_t(s)); }, 64);
+        vis_valid_ = true;
+      }
+      p.sub_visible = vis_.data();
+      p.sub_words = vis_words_;
+    }
     if (p.step_factor != corr_step_) {
       CorrectedAlpha(tf_, p.step_factor, kCorrectedLevels, &alpha_corr_);
       corr_step_ = p.step_factor;
@@ -147,6 +159,7 @@ class CpuBackend : public Backend {
           case PoolFormat::kF32: SubBlockRange(reinterpret_cast<const float*>(src), S, cfg_.apron, cfg_.sub_size, kk, b, out + 2 * b); break;
         }
       }
+      if (vis_valid_) SlotVisibility(list_[size_t(j)]);
     });
     for (uint32_t j = 0; j < m; ++j)
       LruAssign(list_.data(), nodes, node_brick_.data(), owner_.data(), stamp_.data(), frame, j);
@@ -158,6 +171,17 @@ class CpuBackend : public Backend {
   }
 
  private:
+  // The DVR visibility bits of slot s's sub-blocks under the current transfer function.
+  void SlotVisibility(uint32_t s) {
+    const uint32_t nsub = cfg_.sub_k * cfg_.sub_k * cfg_.sub_k;
+    const float* r = sub_range_.data() + size_t(s) * nsub * 2;
+    uint64_t* bits = vis_.data() + size_t(s) * vis_words_;
+    const TransferFunctionView tf = tf_.View();
+    for (uint32_t w = 0; w < vis_words_; ++w) bits[w] = 0;
+    for (uint32_t b = 0; b < nsub; ++b)
+      if (!TfInvisible(tf, r[2 * b], r[2 * b + 1])) bits[b >> 6] |= uint64_t(1) << (b & 63);
+  }
+
   BrickPoolView Pool() const {
     BrickPoolView v{};
     v.texture = 0;
@@ -190,6 +214,9 @@ class CpuBackend : public Backend {
 #endif
   std::vector<uint32_t> scratch_;
   std::vector<float> sub_range_;
+  std::vector<uint64_t> vis_;  // SlotVisibility bits, vis_words_ per slot
+  uint32_t vis_words_ = 1;
+  bool vis_valid_ = false;
   uint32_t atlas_[3] = {0, 0, 0};
   size_t bpv_ = 1;
   TfTable tf_;

@@ -545,7 +545,11 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         const int ax = tmax[0] <= tmax[1] ? (tmax[0] <= tmax[2] ? 0 : 2) : (tmax[1] <= tmax[2] ? 1 : 2);
         const float tb = tmax[ax] < t_exit ? tmax[ax] : t_exit;
         GVX_COUNT(sub_visits);
-        if (RangeInvisible<M>(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme)) {
+        const bool invisible =
+            M == RenderMode::kDvr && P.sub_visible
+                ? ((P.sub_visible[size_t(h.slot) * P.sub_words + (uint32_t(sb) >> 6)] >> (sb & 63)) & 1u) == 0
+                : RangeInvisible<M>(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme);
+        if (invisible) {
           GVX_COUNT(sub_skips);
           if (M == RenderMode::kIso) {
             have_prev = true;

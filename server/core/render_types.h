@@ -112,6 +112,10 @@ struct RenderParams {
   uint32_t clip_plane_on;
   // Pools and streaming state.
   const float* sub_range;        // per slot, sub_k^3 (min, max) pairs of its sub-blocks
+  // DVR, optional (CPU): per slot, sub_words 64-bit words, bit b set where sub-block b has
+  // opacity under the current transfer function (the range test, precomputed); null: test.
+  const uint64_t* sub_visible;
+  uint32_t sub_words;
   uint32_t sub_k;                // sub-blocks per brick axis (1: none)
   uint32_t sub_size;             // interior voxels per sub-block axis
   const Node* nodes;
