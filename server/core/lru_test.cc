@@ -83,7 +83,9 @@ TEST(Lru, UploadsTakeTheHeadAndEvictOwners) {
   for (uint32_t i = 5; i < 10; ++i) evicted += node_brick[i] == kNoBrick;
   EXPECT_EQ(evicted, 5u);  // 6 free slots first, then the 5 unused old ones
   std::set<uint32_t> slots;
-  for (uint32_t b : node_brick) if (b != kNoBrick) EXPECT_TRUE(slots.insert(b).second) << "slot shared";
+  for (uint32_t b : node_brick) {
+    if (b != kNoBrick) EXPECT_TRUE(slots.insert(b).second) << "slot shared";
+  }
 }
 
 }  // namespace
