@@ -159,6 +159,17 @@ GVX_HOSTDEV GVX_INLINE float SampleAt(const RenderParams& P, const Descent& h, V
   return SampleAtlas(P.pool, h.slot, c.x, c.y, c.z) * P.value_scale;
 }
 
+// The same value through the software filter on both devices (sampler.h, TrilinearExact), from
+// slot-local coordinates computed without contraction: where a threshold decides (iso), the
+// CPU and CUDA back ends then decide alike.
+GVX_HOSTDEV GVX_INLINE float SampleAtExact(const RenderParams& P, const Descent& h, Vec3 p) {
+  const float a = float(P.apron);
+  const float cx = AddRn(MulRn(p.x, h.inv), SubRn(a, MulRn(h.slot_lo.x, h.inv)));
+  const float cy = AddRn(MulRn(p.y, h.inv), SubRn(a, MulRn(h.slot_lo.y, h.inv)));
+  const float cz = AddRn(MulRn(p.z, h.inv), SubRn(a, MulRn(h.slot_lo.z, h.inv)));
+  return MulRn(SampleAtlasExact(P.pool, h.slot, cx, cy, cz), P.value_scale);
+}
+
 // floor(log2(x)) for x >= 1, exactly, from the float's exponent bits (same on both devices).
 GVX_HOSTDEV GVX_INLINE int FloorLog2(float x) {
 #if defined(__CUDA_ARCH__)
@@ -464,7 +475,8 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         if (ts >= t_end) break;
         if (ts >= t1) { done = true; break; }
         const Vec3 ps = o + d * ts;
-        const float v = constant ? h.vmin : SampleAt(P, h, ps);
+        const float v = constant ? h.vmin
+                                 : (M == RenderMode::kIso ? SampleAtExact(P, h, ps) : SampleAt(P, h, ps));
         GVX_COUNT(samples);
         if (is_slice) {
           if (P.slab_mode == SlabMode::kMip) extreme = v > extreme ? v : extreme;

@@ -59,6 +59,7 @@ GVX_HOSTDEV GVX_INLINE uint32_t PoolFormatBytes(PoolFormat f) {
 
 struct BrickPoolView {
   uint64_t texture;        // CUDA: cudaTextureObject_t of the atlas (filtering, clamp)
+  uint64_t texture_point;  // CUDA: the same atlas, point sampled, texel values as stored
   const void* host;        // CPU: the atlas voxels, x fastest
   uint32_t atlas[3];       // atlas size in voxels
   uint32_t slots[3];       // slot grid

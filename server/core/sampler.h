@@ -15,6 +15,54 @@
 
 namespace gvx {
 
+// Float arithmetic that is never contracted into a fused multiply-add (nvcc contracts a * b + c
+// by default; the CPU build targets x86-64-v2, which has no FMA): the software filter below
+// gives the same bits on both devices.
+GVX_HOSTDEV GVX_INLINE float MulRn(float a, float b) {
+#if defined(__CUDA_ARCH__)
+  return __fmul_rn(a, b);
+#else
+  return a * b;
+#endif
+}
+GVX_HOSTDEV GVX_INLINE float AddRn(float a, float b) {
+#if defined(__CUDA_ARCH__)
+  return __fadd_rn(a, b);
+#else
+  return a + b;
+#endif
+}
+GVX_HOSTDEV GVX_INLINE float SubRn(float a, float b) {
+#if defined(__CUDA_ARCH__)
+  return __fsub_rn(a, b);
+#else
+  return a - b;
+#endif
+}
+GVX_HOSTDEV GVX_INLINE float LerpRn(float a, float b, float w) { return AddRn(a, MulRn(w, SubRn(b, a))); }
+
+// Cell and 8-bit weight of texture coordinate x along an axis of n texels: the filter blends
+// texels i and i + 1 with weight w, i = floor(x - 0.5). The coordinate is clamped to
+// [0.5, n - 0.5] first, which gives clamp-to-edge addressing with i + 1 always inside, and then
+// quantised to 1/256 in one rounding (a fraction that rounds up to 1 moves to the next cell
+// with weight 0: the same value).
+struct Tap {
+  uint32_t i;
+  float w;
+};
+GVX_HOSTDEV GVX_INLINE Tap CellOf(float x, uint32_t n) {
+  const float hi = float(n) - 0.5f;
+  x = x < 0.5f ? 0.5f : (x > hi ? hi : x);
+  const int q = int(AddRn(MulRn(SubRn(x, 0.5f), 256.0f), 0.5f));  // >= 0
+  int i = q >> 8;
+  float w = MulRn(float(q & 255), 1.0f / 256.0f);
+  if (uint32_t(i) >= n - 1) {  // at the upper edge: the last texel, whole
+    i = int(n) - 2;
+    w = 1.0f;
+  }
+  return Tap{uint32_t(i), w};
+}
+
 #if !defined(__CUDA_ARCH__)
 namespace detail {
 
@@ -39,27 +87,6 @@ inline uint32_t ClampIndex(int v, uint32_t n) {
 // The texture unit quantises the fractional position to 8 bits (1/256 steps).
 inline float Frac8(float f) { return float(int(f * 256.0f + 0.5f)) * (1.0f / 256.0f); }
 
-// Cell and 8-bit weight of texture coordinate x along an axis of n texels: the filter blends
-// texels i and i + 1 with weight w, i = floor(x - 0.5). The coordinate is clamped to
-// [0.5, n - 0.5] first, which gives clamp-to-edge addressing with i + 1 always inside, and then
-// quantised to 1/256 in one rounding (a fraction that rounds up to 1 moves to the next cell
-// with weight 0: the same value).
-struct Tap {
-  uint32_t i;
-  float w;
-};
-inline Tap CellOf(float x, uint32_t n) {
-  const float hi = float(n) - 0.5f;
-  x = x < 0.5f ? 0.5f : (x > hi ? hi : x);
-  const int q = int((x - 0.5f) * 256.0f + 0.5f);  // >= 0
-  int i = q >> 8;
-  float w = float(q & 255) * (1.0f / 256.0f);
-  if (uint32_t(i) >= n - 1) {  // at the upper edge: the last texel, whole
-    i = int(n) - 2;
-    w = 1.0f;
-  }
-  return Tap{uint32_t(i), w};
-}
 
 template <typename T>
 inline const T* SlotTexels(const BrickPoolView& p, uint32_t slot) {
@@ -168,6 +195,68 @@ GVX_HOSTDEV GVX_INLINE float SampleAtlas(const BrickPoolView& p, uint32_t slot, 
   }
   return 0.0f;
 #endif
+}
+
+#if defined(__CUDA_ARCH__)
+namespace detail {
+template <typename T>
+__device__ GVX_INLINE float PointNorm(const BrickPoolView& p, float x, float y, float z);
+template <>
+__device__ GVX_INLINE float PointNorm<uint8_t>(const BrickPoolView& p, float x, float y, float z) {
+  return MulRn(float(tex3D<unsigned char>(cudaTextureObject_t(p.texture_point), x, y, z)), 1.0f / 255.0f);
+}
+template <>
+__device__ GVX_INLINE float PointNorm<int16_t>(const BrickPoolView& p, float x, float y, float z) {
+  const float f = MulRn(float(tex3D<short>(cudaTextureObject_t(p.texture_point), x, y, z)), 1.0f / 32767.0f);
+  return f < -1.0f ? -1.0f : f;
+}
+template <>
+__device__ GVX_INLINE float PointNorm<uint16_t>(const BrickPoolView& p, float x, float y, float z) {
+  return MulRn(float(tex3D<unsigned short>(cudaTextureObject_t(p.texture_point), x, y, z)), 1.0f / 65535.0f);
+}
+template <>
+__device__ GVX_INLINE float PointNorm<float>(const BrickPoolView& p, float x, float y, float z) {
+  return tex3D<float>(cudaTextureObject_t(p.texture_point), x, y, z);
+}
+}  // namespace detail
+#endif
+
+// The software filter on both devices: the CPU's Trilinear, and on CUDA the same arithmetic
+// over eight point-sampled texels (no contraction), so that both give the same bits for the
+// same slot-local coordinates. Used where a threshold decides (the iso surface's first hit).
+template <typename T>
+GVX_HOSTDEV GVX_INLINE float TrilinearExact(const BrickPoolView& p, uint32_t slot, float x, float y,
+                                            float z) {
+#if defined(__CUDA_ARCH__)
+  const uint32_t S = p.side;
+  const uint32_t sx = slot % p.slots[0], sy = (slot / p.slots[0]) % p.slots[1],
+                 sz = slot / (p.slots[0] * p.slots[1]);
+  const Tap tx = CellOf(x, S), ty = CellOf(y, S), tz = CellOf(z, S);
+  // Texel centres in the atlas (integers + 0.5: exact in float).
+  const float x0 = float(sx * S + tx.i) + 0.5f, y0 = float(sy * S + ty.i) + 0.5f,
+              z0 = float(sz * S + tz.i) + 0.5f;
+  const float c000 = detail::PointNorm<T>(p, x0, y0, z0), c100 = detail::PointNorm<T>(p, x0 + 1, y0, z0);
+  const float c010 = detail::PointNorm<T>(p, x0, y0 + 1, z0), c110 = detail::PointNorm<T>(p, x0 + 1, y0 + 1, z0);
+  const float c001 = detail::PointNorm<T>(p, x0, y0, z0 + 1), c101 = detail::PointNorm<T>(p, x0 + 1, y0, z0 + 1);
+  const float c011 = detail::PointNorm<T>(p, x0, y0 + 1, z0 + 1), c111 = detail::PointNorm<T>(p, x0 + 1, y0 + 1, z0 + 1);
+  const float c00 = LerpRn(c000, c100, tx.w), c10 = LerpRn(c010, c110, tx.w);
+  const float c01 = LerpRn(c001, c101, tx.w), c11 = LerpRn(c011, c111, tx.w);
+  const float c0 = LerpRn(c00, c10, ty.w), c1 = LerpRn(c01, c11, ty.w);
+  return LerpRn(c0, c1, tz.w);
+#else
+  return detail::Trilinear<T>(p, slot, x, y, z);
+#endif
+}
+
+GVX_HOSTDEV GVX_INLINE float SampleAtlasExact(const BrickPoolView& p, uint32_t slot, float x,
+                                              float y, float z) {
+  switch (p.format) {
+    case PoolFormat::kU8: return TrilinearExact<uint8_t>(p, slot, x, y, z);
+    case PoolFormat::kI16: return TrilinearExact<int16_t>(p, slot, x, y, z);
+    case PoolFormat::kU16: return TrilinearExact<uint16_t>(p, slot, x, y, z);
+    case PoolFormat::kF32: return TrilinearExact<float>(p, slot, x, y, z);
+  }
+  return 0.0f;
 }
 
 // Atlas origin (voxels) of slot s in the 3D atlas (the CUDA layout).

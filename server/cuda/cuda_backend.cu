@@ -95,6 +95,10 @@ class CudaBackend : public Backend {
     tex.readMode = cfg.format == PoolFormat::kF32 ? cudaReadModeElementType : cudaReadModeNormalizedFloat;
     tex.normalizedCoords = 0;
     GVX_CUDA_CHECK(cudaCreateTextureObject(&texture_, &res, &tex, nullptr));
+    // The same array point sampled, texels as stored (the software filter of sampler.h).
+    tex.filterMode = cudaFilterModePoint;
+    tex.readMode = cudaReadModeElementType;
+    GVX_CUDA_CHECK(cudaCreateTextureObject(&texture_point_, &res, &tex, nullptr));
     GVX_CUDA_CHECK(cudaCreateSurfaceObject(&surface_, &res));
     // Upload staging: pinned host and device, max_uploads bricks.
     brick_bytes_ = size_t(cfg.side) * cfg.side * cfg.side * bpv_;
@@ -253,6 +257,7 @@ class CudaBackend : public Backend {
   BrickPoolView Pool() const {
     BrickPoolView v{};
     v.texture = uint64_t(texture_);
+    v.texture_point = uint64_t(texture_point_);
     v.host = nullptr;
     for (int a = 0; a < 3; ++a) {
       v.atlas[a] = atlas_[a];
@@ -265,6 +270,7 @@ class CudaBackend : public Backend {
 
   void Free() {
     if (texture_) cudaDestroyTextureObject(texture_);
+    if (texture_point_) cudaDestroyTextureObject(texture_point_);
     if (surface_) cudaDestroySurfaceObject(surface_);
     if (array_) cudaFreeArray(array_);
     for (void* p : {(void*)nodes_, (void*)node_brick_, (void*)request_, (void*)d_staging_,
@@ -289,6 +295,7 @@ class CudaBackend : public Backend {
   cuda::DeviceLru lru_;
   cudaArray_t array_ = nullptr;
   cudaTextureObject_t texture_ = 0;
+  cudaTextureObject_t texture_point_ = 0;
   cudaSurfaceObject_t surface_ = 0;
   uint8_t* h_staging_ = nullptr;
   uint8_t* d_staging_ = nullptr;
