@@ -57,6 +57,12 @@ class Backend {
   // REQUIRES: m <= the last EndFrame's n_unused and m <= cfg.max_uploads.
   virtual Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
                         double* ms) = 0;
+  // A host buffer of *bytes bytes (pinned on CUDA) that Upload reads in place when `bricks`
+  // points to it: fetching into it saves a copy. Null where the back end has none.
+  virtual uint8_t* StagingBuffer(size_t* bytes) {
+    *bytes = 0;
+    return nullptr;
+  }
 };
 
 std::unique_ptr<Backend> MakeCpuBackend();

@@ -284,6 +284,17 @@ GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Ve
 #endif
 }
 
+// The same differences from the software filter on both devices (iso: the surface's shading
+// then agrees between CPU and CUDA as its hits do); once per pixel.
+GVX_HOSTDEV GVX_INLINE Vec3 GradientExact(const RenderParams& P, const Descent& h, Vec3 p) {
+  const float e = 0.5f * float(1u << h.slot_level);
+  auto at = [&](float x, float y, float z) { return SampleAtExact(P, h, V3(x, y, z)); };
+  const float gx = SubRn(at(AddRn(p.x, e), p.y, p.z), at(SubRn(p.x, e), p.y, p.z));
+  const float gy = SubRn(at(p.x, AddRn(p.y, e), p.z), at(p.x, SubRn(p.y, e), p.z));
+  const float gz = SubRn(at(p.x, p.y, AddRn(p.z, e)), at(p.x, p.y, SubRn(p.z, e)));
+  return V3(gx, gy, gz) * (0.5f / e);
+}
+
 // True when nothing in [lo, hi] can change the result of the current mode.
 template <RenderMode M>
 GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, float hi, float extreme) {
@@ -503,7 +514,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
               const float tg = th > ts - dt ? th : ts - dt;
               const Vec3 ph = o + d * tg;
               float lit = 1.0f;
-              if (P.shading && !constant) lit = Shade(P, Gradient(P, h, ph), view_dir);
+              if (P.shading && !constant) lit = Shade(P, GradientExact(P, h, ph), view_dir);
               cr = P.iso_color.x * lit;
               cg = P.iso_color.y * lit;
               cb = P.iso_color.z * lit;

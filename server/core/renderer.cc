@@ -533,16 +533,22 @@ Status Renderer::RenderFrame(const ViewParams& view, Image* out, FrameStats* st)
       nodes.push_back(r.first);
       keys.push_back(r.second);
     }
-    // Kept between frames: a fresh buffer of up to max_uploads bricks per frame would be
-    // zeroed and page-faulted every time.
+    // Straight into the back end's (pinned) upload staging where it has one, so the bricks
+    // are copied once; else into a buffer kept between frames (a fresh one of up to
+    // max_uploads bricks would be zeroed and page-faulted every time).
     const size_t need = keys.size() * brick_bytes();
-    if (fetch_buf_.size() < need) fetch_buf_.resize(need);
+    size_t staging_bytes = 0;
+    uint8_t* dst = backend_->StagingBuffer(&staging_bytes);
+    if (!dst || staging_bytes < need) {
+      if (fetch_buf_.size() < need) fetch_buf_.resize(need);
+      dst = fetch_buf_.data();
+    }
     std::vector<bool> ok;
     auto t0 = std::chrono::steady_clock::now();
-    Status s = source_->Fetch(keys, fetch_buf_.data(), &ok);
+    Status s = source_->Fetch(keys, dst, &ok);
     st->fetch_ms = Ms(t0);
     st->source_ok = s.ok();
-    GVX_RETURN_IF_ERROR(Deliver(nodes, fetch_buf_.data(), ok, st));
+    GVX_RETURN_IF_ERROR(Deliver(nodes, dst, ok, st));
   }
   st->cache_fill = double(resident_) / cfg_.slot_count;
   st->converged = st->misses == 0;

@@ -211,12 +211,17 @@ class CudaBackend : public Backend {
     return r;
   }
 
+  uint8_t* StagingBuffer(size_t* bytes) override {
+    *bytes = brick_bytes_ * cfg_.max_uploads;
+    return h_staging_;
+  }
+
   Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
                 double* ms) override {
     if (m == 0) return Status::Ok();
     if (m > cfg_.max_uploads) return Status::Error("upload batch larger than max_uploads");
     GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
-    std::memcpy(h_staging_, bricks, brick_bytes_ * m);
+    if (bricks != h_staging_) std::memcpy(h_staging_, bricks, brick_bytes_ * m);
     GVX_CUDA_CHECK(cudaMemcpyAsync(d_staging_, h_staging_, brick_bytes_ * m, cudaMemcpyHostToDevice, stream_));
     GVX_CUDA_CHECK(cudaMemcpyAsync(d_upload_nodes_, nodes, size_t(m) * 4, cudaMemcpyHostToDevice, stream_));
     const uint32_t sx = cfg_.slots[0], sy = cfg_.slots[1], S = cfg_.side;
