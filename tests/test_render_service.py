@@ -922,3 +922,23 @@ def test_mutual_tls_bad_flags(stores, procs, tmp_path, args, why):
     rn = node("127.0.0.1:1", *args, expect_start=False)
     assert rn.wait(timeout=10) == 2
     assert why in rn.stderr()
+
+
+def test_host_cache_on_and_off_render_alike(stores, procs, tmp_path):
+    brickstore, node = procs
+    bs = brickstore(stores)
+    images = []
+    for args in (["--host-cache-gb", "0.25"], ["--host-cache-gb", "0"]):
+        rn = node(bs.addr, *args)
+        assert f"host cache {float(args[1]):.2f} GB" in rn.stderr()
+        rc = render.connect(rn.addr, timeout=30)
+        s = rc.open_session("ct_a")
+        s.set_view(size=(64, 64), view="left", quality=2.0)
+        f = stream_until_converged(s)[-1]
+        assert f.converged
+        images.append(rgb(f.rgba))
+        s.close()
+        rc.close()
+    assert rms(images[0], images[1]) == 0
+    bad = node(bs.addr, "--host-cache-gb", "-1", expect_start=False)
+    assert bad.wait() == 2 and "--host-cache-gb" in bad.stderr()

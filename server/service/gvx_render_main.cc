@@ -1,5 +1,5 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
-//   [--cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
+//   [--cache-gb X] [--host-cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
 //   [--session-idle-s S]
 //   [--tls-cert F --tls-key F] [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure]
 //   [--brickstore-ca F] [--brickstore-client-cert F --brickstore-client-key F]
@@ -35,6 +35,7 @@ int Usage(int rc) {
   std::fprintf(rc ? stderr : stdout,
                "usage: gvx-render --brickstore HOST:PORT [--listen HOST:PORT (127.0.0.1:50052)]\n"
                "         [--device auto|cuda|cpu] [--cache-gb X (4)] [--max-volumes N (4)]\n"
+               "         [--host-cache-gb X (2)]\n"
                "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
@@ -45,6 +46,8 @@ int Usage(int rc) {
                "loaded at once, each with cache-gb / max-volumes GB. A volume without sessions stays\n"
                "loaded until its share is needed for another volume (or --session-idle-s passes);\n"
                "when all max-volumes have sessions, opening another volume is RESOURCE_EXHAUSTED.\n"
+               "--host-cache-gb keeps decoded bricks in host memory (shared the same way), so a\n"
+               "brick evicted from the device cache comes back without a brick store fetch; 0: off.\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
                "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
                "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
@@ -98,6 +101,14 @@ int main(int argc, char** argv) {
       opt.cache_gb = std::strtod(v, &end);
       if (!end || *end || !(opt.cache_gb > 0) || opt.cache_gb > 4096) {
         std::fprintf(stderr, "gvx-render: --cache-gb wants a number in (0, 4096]\n");
+        return 2;
+      }
+    } else if (a == "--host-cache-gb") {
+      char* end = nullptr;
+      const char* v = value("--host-cache-gb");
+      opt.host_cache_gb = std::strtod(v, &end);
+      if (!end || *end || !(opt.host_cache_gb >= 0) || opt.host_cache_gb > 65536) {
+        std::fprintf(stderr, "gvx-render: --host-cache-gb wants a number in [0, 65536]\n");
         return 2;
       }
     } else if (a == "--max-volumes") opt.max_volumes = uint32_t(number("--max-volumes", 1, 1024));
@@ -226,11 +237,13 @@ int main(int argc, char** argv) {
   server->GetHealthCheckService()->SetServingStatus("gvx.render.v1.Render", true);
   std::fprintf(stderr,
                "gvx-render: listening on %s port %d (%s%s%s), device %s, cache %.2f GB for at most %u "
-               "volumes (%.2f GB each), max %u sessions, max %llu pixels, brick store %s\n",
+               "volumes (%.2f GB each), host cache %.2f GB, max %u sessions, max %llu pixels, "
+               "brick store %s\n",
                listen.c_str(), port, tls ? "TLS" : "plaintext",
                opt.require_client_cert ? ", client certificate required" : "",
                opt.token.empty() ? "" : ", bearer token required", opt.renderer.device.c_str(),
-               opt.cache_gb, opt.max_volumes, opt.cache_gb / opt.max_volumes, opt.max_sessions,
+               opt.cache_gb, opt.max_volumes, opt.cache_gb / opt.max_volumes, opt.host_cache_gb,
+               opt.max_sessions,
                (unsigned long long)opt.limits.max_pixels,
                conn.connected() ? "connected" : "unreachable");
   std::fflush(stderr);

@@ -108,7 +108,9 @@ struct VolumeRt {
   std::string id;
   BrickStoreConnection* conn = nullptr;
   std::unique_ptr<RemoteBrickSource> src;
+  std::unique_ptr<HostBrickCache> host;  // decoded bricks in host memory, before `src`
   std::unique_ptr<Renderer> renderer;
+  BrickSource* bricks() { return host ? static_cast<BrickSource*>(host.get()) : src.get(); }
   bool reduce = false;  // CPU device: half resolution while moving
   int settle_ms = 120;
   // --- guarded by RenderService::vol_mu_ ---
@@ -170,7 +172,7 @@ struct VolumeRt {
       l.unlock();
       std::vector<uint8_t> buf(keys.size() * src->brick_bytes());
       std::vector<bool> ok;
-      src->Fetch(keys, buf.data(), &ok);  // failures are per brick in `ok`
+      bricks()->Fetch(keys, buf.data(), &ok);  // failures are per brick in `ok`
       l.lock();
       res_nodes = std::move(nodes);
       res_buf = std::move(buf);
@@ -592,7 +594,10 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
     std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
     return grpc::Status(grpc::StatusCode::INTERNAL, "cannot load the volume's index");
   }
-  s = Renderer::Create(v->src.get(), opt_.renderer, &v->renderer);
+  if (opt_.host_cache_gb > 0)
+    v->host.reset(new HostBrickCache(
+        v->src.get(), uint64_t(opt_.host_cache_gb / opt_.max_volumes * double(1ull << 30))));
+  s = Renderer::Create(v->bricks(), opt_.renderer, &v->renderer);
   if (!s.ok()) {
     std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
     return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION, "cannot create a renderer: " + s.message());

@@ -39,6 +39,9 @@ struct RenderNodeOptions {
   RendererOptions renderer;      // device; its cache_gb is set to cache_gb / max_volumes
   double cache_gb = 4.0;         // the node's brick cache budget, over all volumes
   uint32_t max_volumes = 4;      // volumes loaded at once; each gets cache_gb / max_volumes
+  // Decoded bricks kept in host memory over all volumes (HostBrickCache between the renderer and
+  // the brick store; each volume gets host_cache_gb / max_volumes); 0: none.
+  double host_cache_gb = 2.0;
   uint32_t max_sessions = 16;    // sessions (and running RenderImage calls) per node
   ViewLimits limits;
   std::string token;             // bearer token clients must send ("" = none)
