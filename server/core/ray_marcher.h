@@ -414,13 +414,14 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     }
     const float alpha_scale = dt / P.min_spacing;
     // Samples on the grid from idx while before t_end (the ray's end sets done).
-    // DVR: one sample of value v at ts (colour, shading, compositing, termination).
-    auto dvr_sample = [&](float ts, const Vec3& ps, float v) {
+    // DVR: one sample of value v at ts (colour, shading, compositing, termination); `grad`:
+    // its gradient when already computed (the SIMD span), else null.
+    auto dvr_sample = [&](float ts, const Vec3& ps, float v, const Vec3* grad) {
       const TfValue c = LookupTfCorrected(P.tf, v, h.level, alpha_scale);
       if (c.a > 0.0f) {
         float lit = 1.0f;
         if (P.shading && !constant) {
-          lit = Shade(P, Gradient(P, h, ps), view_dir);
+          lit = Shade(P, grad ? *grad : Gradient(P, h, ps), view_dir);
           GVX_COUNT(lit);
         }
         const float w = (1.0f - ca) * c.a;
@@ -467,9 +468,15 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
           Counters().samples += uint64_t(n);
 #endif
           if (visible) {
+            // The gradients of all lanes in one go where more than one lane is lit.
+            float g[24];
+            const bool vec_grad = P.shading && (visible & (visible - 1)) != 0;
+            if (vec_grad) simd::CentralDifferencesU16x8(data, P.pool.side, cx, cy, cz, g);
+            const float gs = P.value_scale * 0.5f / (0.5f * float(1u << h.slot_level));
             for (int k = 0; k < n; ++k) {
               if (!((visible >> k) & 1)) continue;
-              dvr_sample(tsv[k], o + d * tsv[k], vv[k]);
+              const Vec3 gk = vec_grad ? V3(g[k], g[8 + k], g[16 + k]) * gs : V3(0, 0, 0);
+              dvr_sample(tsv[k], o + d * tsv[k], vv[k], vec_grad ? &gk : nullptr);
               if (done) return;
             }
           }
@@ -499,7 +506,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         }
         switch (M) {
           case RenderMode::kDvr:
-            dvr_sample(ts, ps, v);
+            dvr_sample(ts, ps, v, nullptr);
             break;
           case RenderMode::kMip:
             if (v > extreme) { extreme = v; depth = ts; }
