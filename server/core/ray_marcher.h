@@ -200,13 +200,22 @@ GVX_HOSTDEV GVX_INLINE float TfIndex(const TransferFunctionView& tf, float v) {
   return f < 0 ? 0 : (f > float(tf.size - 1) ? float(tf.size - 1) : f);
 }
 
-GVX_HOSTDEV GVX_INLINE TfValue LookupTf(const TransferFunctionView& tf, float v) {
+// The two table entries around value v and the weight between them.
+struct TfCell {
+  uint32_t i, j;
+  float w;
+};
+GVX_HOSTDEV GVX_INLINE TfCell TfCellOf(const TransferFunctionView& tf, float v) {
   const float f = TfIndex(tf, v);
   const uint32_t i = uint32_t(f);
-  const uint32_t j = i + 1 < tf.size ? i + 1 : i;
-  const float w = f - float(i);
-  const float* a = tf.rgba + 4 * i;
-  const float* b = tf.rgba + 4 * j;
+  return TfCell{i, i + 1 < tf.size ? i + 1 : i, f - float(i)};
+}
+
+GVX_HOSTDEV GVX_INLINE TfValue LookupTf(const TransferFunctionView& tf, float v) {
+  const TfCell k = TfCellOf(tf, v);
+  const float* a = tf.rgba + 4 * k.i;
+  const float* b = tf.rgba + 4 * k.j;
+  const float w = k.w;
   return TfValue{a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]),
                  a[3] + w * (b[3] - a[3])};
 }
@@ -215,18 +224,13 @@ GVX_HOSTDEV GVX_INLINE TfValue LookupTf(const TransferFunctionView& tf, float v)
 // step_factor * 2^level): from the corrected table where the back end has one, else per sample.
 GVX_HOSTDEV GVX_INLINE TfValue LookupTfCorrected(const TransferFunctionView& tf, float v,
                                                  int level, float alpha_scale) {
-  const float f = TfIndex(tf, v);
-  const uint32_t i = uint32_t(f);
-  const uint32_t j = i + 1 < tf.size ? i + 1 : i;
-  const float w = f - float(i);
-  const float* a = tf.rgba + 4 * i;
-  const float* b = tf.rgba + 4 * j;
-  TfValue c{a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]), 0.0f};
+  TfValue c = LookupTf(tf, v);
   if (uint32_t(level) < tf.corr_levels) {
-    const float* k = tf.alpha_corr + size_t(level) * tf.size;
-    c.a = k[i] + w * (k[j] - k[i]);
+    const TfCell k = TfCellOf(tf, v);
+    const float* t = tf.alpha_corr + size_t(level) * tf.size;
+    c.a = t[k.i] + k.w * (t[k.j] - t[k.i]);
   } else {
-    const float raw = a[3] + w * (b[3] - a[3]);
+    const float raw = c.a;
     c.a = raw > 0 ? 1.0f - powf(1.0f - (raw < 0.9999f ? raw : 0.9999f), alpha_scale) : 0.0f;
   }
   return c;
