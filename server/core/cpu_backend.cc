@@ -42,7 +42,6 @@ class CpuBackend : public Backend {
     vis_valid_ = false;
     used_.resize(cfg.slot_count);
     scan_.resize(cfg.slot_count);
-    for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
     bpv_ = PoolFormatBytes(cfg.format);
     brick_bytes_ = size_t(cfg.side) * cfg.side * cfg.side * bpv_;
     const size_t huge = size_t(2) << 20;
@@ -186,10 +185,6 @@ class CpuBackend : public Backend {
     BrickPoolView v{};
     v.texture = 0;
     v.host = pool_.get();
-    for (int a = 0; a < 3; ++a) {
-      v.atlas[a] = atlas_[a];
-      v.slots[a] = cfg_.slots[a];
-    }
     v.side = cfg_.side;
     v.format = cfg_.format;
 #if defined(GVX_HAVE_CPU_SIMD)
@@ -217,7 +212,6 @@ class CpuBackend : public Backend {
   std::vector<uint64_t> vis_;  // SlotVisibility bits, vis_words_ per slot
   uint32_t vis_words_ = 1;
   bool vis_valid_ = false;
-  uint32_t atlas_[3] = {0, 0, 0};
   size_t bpv_ = 1;
   TfTable tf_;
   std::vector<float> alpha_corr_;

@@ -84,7 +84,8 @@ TEST(Lru, UploadsTakeTheHeadAndEvictOwners) {
   EXPECT_EQ(evicted, 5u);  // 6 free slots first, then the 5 unused old ones
   std::set<uint32_t> slots;
   for (uint32_t b : node_brick) {
-    if (b != kNoBrick) EXPECT_TRUE(slots.insert(b).second) << "slot shared";
+    if (b == kNoBrick) continue;
+    EXPECT_TRUE(slots.insert(b).second) << "slot shared";
   }
 }
 

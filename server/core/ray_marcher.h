@@ -275,16 +275,25 @@ GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_d
 // Central differences of the filtered value at +-half a texel of the sampled brick (the apron
 // keeps every tap inside the slot). On the CPU the six taps share one neighbourhood fetch
 // (CentralDifferences); the arithmetic is the same trilinear interpolation with 8-bit weights.
-GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Vec3 p) {
+#if !defined(__CUDA_ARCH__)
+// The factor from CentralDifferences' (tap+ - tap-), normalised texels, to the gradient in stored
+// units per level-0 voxel: the taps lie +-e = half a texel of the sampled brick apart.
+GVX_INLINE float CentralDifferenceScale(const RenderParams& P, const Descent& h) {
   const float e = 0.5f * float(1u << h.slot_level);
+  return P.value_scale * 0.5f / e;
+}
+#endif
+
+GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Vec3 p) {
 #if defined(__CUDA_ARCH__)
+  const float e = 0.5f * float(1u << h.slot_level);
   const float gx = SampleAt(P, h, p + V3(e, 0, 0)) - SampleAt(P, h, p - V3(e, 0, 0));
   const float gy = SampleAt(P, h, p + V3(0, e, 0)) - SampleAt(P, h, p - V3(0, e, 0));
   const float gz = SampleAt(P, h, p + V3(0, 0, e)) - SampleAt(P, h, p - V3(0, 0, e));
   return V3(gx, gy, gz) * (0.5f / e);
 #else
   const Vec3 c = p * h.inv + h.tex_base;
-  return CentralDifferences(P.pool, h.slot, c.x, c.y, c.z) * (P.value_scale * 0.5f / e);
+  return CentralDifferences(P.pool, h.slot, c.x, c.y, c.z) * CentralDifferenceScale(P, h);
 #endif
 }
 
@@ -417,7 +426,6 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
       continue;
     }
     const float alpha_scale = dt / P.min_spacing;
-    // Samples on the grid from idx while before t_end (the ray's end sets done).
     // DVR: one sample of value v at ts (colour, shading, compositing, termination); `grad`:
     // its gradient when already computed (the SIMD span), else null.
     auto dvr_sample = [&](float ts, const Vec3& ps, float v, const Vec3* grad) {
@@ -437,6 +445,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         if (ca >= 0.99f) done = true;
       }
     };
+    // Samples on the grid from idx while before t_end (the ray's end sets done).
     auto march = [&](float t_end) {
 #if defined(GVX_HAVE_CPU_SIMD)
       // Eight samples at a time where the CPU can (same values as the scalar loop below).
@@ -476,7 +485,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
             float g[24];
             const bool vec_grad = P.shading && (visible & (visible - 1)) != 0;
             if (vec_grad) simd::CentralDifferencesU16x8(data, P.pool.side, cx, cy, cz, g);
-            const float gs = P.value_scale * 0.5f / (0.5f * float(1u << h.slot_level));
+            const float gs = CentralDifferenceScale(P, h);
             for (int k = 0; k < n; ++k) {
               if (!((visible >> k) & 1)) continue;
               const Vec3 gk = vec_grad ? V3(g[k], g[8 + k], g[16 + k]) * gs : V3(0, 0, 0);

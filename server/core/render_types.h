@@ -13,7 +13,8 @@
 //   brick     | slot or kNoBrick per node            |   written only by the upload step
 //   request   | kNeedBrick | kNeedChildren per node  |   written by rays, cleared per frame
 //
-// Brick pool: slot s sits at atlas voxel ((s % sx) * S, (s / sx % sy) * S, (s / (sx*sy)) * S),
+// Brick pool: on CUDA slot s sits at atlas voxel ((s % sx) * S, (s / sx % sy) * S,
+// (s / (sx*sy)) * S); on the CPU its S^3 texels are contiguous at s * S^3 (sampler.h);
 // S = N + 2A; `slot_stamp[s]` is the last frame whose rays sampled it.
 #pragma once
 
@@ -60,9 +61,9 @@ GVX_HOSTDEV GVX_INLINE uint32_t PoolFormatBytes(PoolFormat f) {
 struct BrickPoolView {
   uint64_t texture;        // CUDA: cudaTextureObject_t of the atlas (filtering, clamp)
   uint64_t texture_point;  // CUDA: the same atlas, point sampled, texel values as stored
-  const void* host;        // CPU: the atlas voxels, x fastest
-  uint32_t atlas[3];       // atlas size in voxels
-  uint32_t slots[3];       // slot grid
+  const void* host;        // CPU: slot s's S^3 texels at s * S^3 (x fastest), no atlas
+  uint32_t atlas[3];       // CUDA: atlas size in voxels
+  uint32_t slots[3];       // CUDA: slot grid of the atlas
   uint32_t side;           // S = N + 2A
   PoolFormat format;
   uint32_t cpu_simd;       // CPU: 1 where the AVX2 spans of cpu_simd.h may be used
