@@ -158,4 +158,19 @@ bool ReadWholeFile(const std::string& path, std::string* out) {
   return true;
 }
 
+Status SetUpServerSecurity(const ServerSecurityFlags& f, ServerSecurity* out) {
+  if (f.cert_file.empty() != f.key_file.empty())
+    return Status::Error("--tls-cert and --tls-key go together");
+  if (!f.client_ca_file.empty() && f.cert_file.empty())
+    return Status::Error("--tls-client-ca needs --tls-cert and --tls-key");
+  out->tls = !f.cert_file.empty();
+  out->client_cert = !f.client_ca_file.empty();
+  const bool have_token = !f.token_file.empty();
+  GVX_RETURN_IF_ERROR(CheckListenPolicy(f.listen, f.require_auth, out->tls, have_token,
+                                        out->client_cert, f.insecure, &out->warning));
+  out->token.clear();
+  if (have_token) GVX_RETURN_IF_ERROR(ReadTokenFile(f.token_file, &out->token));
+  return ServerCredentialsFromFiles(f.cert_file, f.key_file, f.client_ca_file, &out->creds);
+}
+
 }  // namespace gvx

@@ -59,6 +59,23 @@ Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string
                                    const std::string& key_file,
                                    std::shared_ptr<grpc::ChannelCredentials>* out);
 
+// The security flags both servers take, and what they come to.
+struct ServerSecurityFlags {
+  std::string listen, cert_file, key_file, client_ca_file, token_file;
+  bool require_auth = false, insecure = false;
+};
+struct ServerSecurity {
+  std::shared_ptr<grpc::ServerCredentials> creds;
+  std::string token;         // "" = no bearer token
+  bool tls = false;
+  bool client_cert = false;  // mutual TLS: calls need a verified client certificate
+  std::string warning;       // set when --insecure lets an unprotected listen through
+};
+// Checks the flags together (--tls-cert with --tls-key, --tls-client-ca only with TLS, the
+// listening policy), reads the token file and builds the credentials. The error is the message
+// for the user (the server then exits with 2).
+Status SetUpServerSecurity(const ServerSecurityFlags& flags, ServerSecurity* out);
+
 // The whole of a file (TLS keys and certificates). False if it cannot be read.
 bool ReadWholeFile(const std::string& path, std::string* out);
 

@@ -108,45 +108,19 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-brickstore: --root %s is not a folder\n", root.c_str());
     return 2;
   }
-  if (cert_file.empty() != key_file.empty()) {
-    std::fprintf(stderr, "gvx-brickstore: --tls-cert and --tls-key go together\n");
-    return 2;
-  }
-  if (!client_ca_file.empty() && cert_file.empty()) {
-    std::fprintf(stderr, "gvx-brickstore: --tls-client-ca needs --tls-cert and --tls-key\n");
-    return 2;
-  }
 
   // --- the security policy ---------------------------------------------------------------------
-  const bool tls = !cert_file.empty();
-  const bool have_token = !token_file.empty();
+  gvx::ServerSecurity sec;
   {
-    std::string warning;
-    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token,
-                                                !client_ca_file.empty(), insecure, &warning);
-    if (!policy.ok()) {
-      std::fprintf(stderr, "gvx-brickstore: %s\n", policy.message().c_str());
-      return 2;
-    }
-    if (!warning.empty()) std::fprintf(stderr, "gvx-brickstore: %s\n", warning.c_str());
-  }
-  std::string token;
-  if (have_token) {
-    gvx::Status s = gvx::ReadTokenFile(token_file, &token);
+    gvx::Status s = gvx::SetUpServerSecurity(
+        {listen, cert_file, key_file, client_ca_file, token_file, require_auth, insecure}, &sec);
     if (!s.ok()) {
       std::fprintf(stderr, "gvx-brickstore: %s\n", s.message().c_str());
       return 2;
     }
+    if (!sec.warning.empty()) std::fprintf(stderr, "gvx-brickstore: %s\n", sec.warning.c_str());
   }
-  std::shared_ptr<grpc::ServerCredentials> creds;
-  {
-    gvx::Status s = gvx::ServerCredentialsFromFiles(cert_file, key_file, client_ca_file, &creds);
-    if (!s.ok()) {
-      std::fprintf(stderr, "gvx-brickstore: %s\n", s.message().c_str());
-      return 2;
-    }
-  }
-  const bool mtls = !client_ca_file.empty();
+  const bool tls = sec.tls, mtls = sec.client_cert;
 
   // Signals are taken by sigwait in the main thread; block them before any thread starts.
   sigset_t signals;
@@ -161,7 +135,7 @@ int main(int argc, char** argv) {
   const int max_message = int(max_message_mb) << 20;
   limits.max_inline_index_bytes = std::min<size_t>(limits.max_inline_index_bytes,
                                                    size_t(max_message) / 2);
-  gvx::BrickStoreService service(&catalog, &pool, limits, token, log_requests, mtls);
+  gvx::BrickStoreService service(&catalog, &pool, limits, sec.token, log_requests, mtls);
 
   grpc::EnableDefaultHealthCheckService(true);
   grpc::ServerBuilder builder;
@@ -169,7 +143,7 @@ int main(int argc, char** argv) {
   // No SO_REUSEPORT (gRPC's default is on): a second server on a port already taken, even
   // one bound with port 0, would silently share that port's connections with the first.
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
-  builder.AddListeningPort(listen, creds, &port);
+  builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
   builder.SetMaxReceiveMessageSize(4 << 20);  // requests are small: 4096 keys are ~50 KB
   builder.SetMaxSendMessageSize(max_message);
@@ -188,7 +162,7 @@ int main(int argc, char** argv) {
                "max %u keys, %u streams\n",
                listen.c_str(), port, tls ? "TLS" : "plaintext",
                mtls ? ", client certificate required" : "",
-               token.empty() ? "" : ", bearer token required", served, read_threads,
+               sec.token.empty() ? "" : ", bearer token required", served, read_threads,
                limits.max_keys, limits.max_streams);
   std::fflush(stderr);
 

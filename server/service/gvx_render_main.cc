@@ -147,39 +147,25 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
-  if (cert_file.empty() != key_file.empty()) {
-    std::fprintf(stderr, "gvx-render: --tls-cert and --tls-key go together\n");
-    return 2;
-  }
   if (bs_cert.empty() != bs_key.empty()) {
     std::fprintf(stderr, "gvx-render: --brickstore-client-cert and --brickstore-client-key go together\n");
     return 2;
   }
-  if (!client_ca_file.empty() && cert_file.empty()) {
-    std::fprintf(stderr, "gvx-render: --tls-client-ca needs --tls-cert and --tls-key\n");
-    return 2;
-  }
 
   // --- the security policy ---------------------------------------------------------------------
-  const bool tls = !cert_file.empty();
-  const bool have_token = !token_file.empty();
+  gvx::ServerSecurity sec;
   {
-    std::string warning;
-    gvx::Status policy = gvx::CheckListenPolicy(listen, require_auth, tls, have_token,
-                                                !client_ca_file.empty(), insecure, &warning);
-    if (!policy.ok()) {
-      std::fprintf(stderr, "gvx-render: %s\n", policy.message().c_str());
-      return 2;
-    }
-    if (!warning.empty()) std::fprintf(stderr, "gvx-render: %s\n", warning.c_str());
-  }
-  if (have_token) {
-    gvx::Status s = gvx::ReadTokenFile(token_file, &opt.token);
+    gvx::Status s = gvx::SetUpServerSecurity(
+        {listen, cert_file, key_file, client_ca_file, token_file, require_auth, insecure}, &sec);
     if (!s.ok()) {
       std::fprintf(stderr, "gvx-render: %s\n", s.message().c_str());
       return 2;
     }
+    if (!sec.warning.empty()) std::fprintf(stderr, "gvx-render: %s\n", sec.warning.c_str());
   }
+  const bool tls = sec.tls;
+  opt.token = sec.token;
+  opt.require_client_cert = sec.client_cert;
   std::string bs_token;
   if (!bs_token_file.empty()) {
     gvx::Status s = gvx::ReadTokenFile(bs_token_file, &bs_token);
@@ -188,15 +174,6 @@ int main(int argc, char** argv) {
       return 2;
     }
   }
-  std::shared_ptr<grpc::ServerCredentials> creds;
-  {
-    gvx::Status s = gvx::ServerCredentialsFromFiles(cert_file, key_file, client_ca_file, &creds);
-    if (!s.ok()) {
-      std::fprintf(stderr, "gvx-render: %s\n", s.message().c_str());
-      return 2;
-    }
-  }
-  opt.require_client_cert = !client_ca_file.empty();
   std::shared_ptr<grpc::ChannelCredentials> bs_creds;
   {
     gvx::Status s = gvx::ChannelCredentialsFromFiles(bs_ca, bs_cert, bs_key, &bs_creds);
@@ -222,7 +199,7 @@ int main(int argc, char** argv) {
   // No SO_REUSEPORT (gRPC's default is on): a second server on a port already taken, even
   // one bound with port 0, would silently share that port's connections with the first.
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
-  builder.AddListeningPort(listen, creds, &port);
+  builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
   builder.SetMaxReceiveMessageSize(4 << 20);
   builder.SetMaxSendMessageSize(256 << 20);
