@@ -1,10 +1,13 @@
-"""Shared fixtures: where the C++ build is, a helper to run its tools, a self-signed
-certificate for the TLS tests and a small certificate authority (``Pki``) for mutual TLS."""
+"""Shared fixtures: where the C++ build is, a helper to run its tools, a server process that
+waits for its "listening" line (``Proc``), a self-signed certificate for the TLS tests and a small
+certificate authority (``Pki``) for mutual TLS."""
 
 import datetime
 import ipaddress
 import os
+import re
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -23,6 +26,58 @@ def tool(name: str) -> str:
 def run(args, check=True, **kw):
     """Runs a tool, returning CompletedProcess with text output."""
     return subprocess.run([str(a) for a in args], capture_output=True, text=True, check=check, **kw)
+
+
+class Proc:
+    """A server process whose stderr goes to a file; waits for its "listening ... port N"."""
+
+    def __init__(self, argv, log, expect_start=True):
+        self.log = Path(log)
+        self.logf = open(self.log, "ab")
+        self.proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=self.logf)
+        self.port = None
+        if not expect_start:
+            return
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            m = re.findall(r"listening on \S+ port (\d+)", self.stderr())
+            if m:
+                self.port = int(m[-1])
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.02)
+        self.stop()
+        raise RuntimeError(f"{argv[0]} did not start:\n{self.stderr()}")
+
+    @property
+    def addr(self):
+        return f"127.0.0.1:{self.port}"
+
+    def stderr(self):
+        return self.log.read_text(errors="replace")
+
+    def wait(self, timeout=10):
+        return self.proc.wait(timeout=timeout)
+
+    def alive(self):
+        return self.proc.poll() is None
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(timeout=5)
+
+    def stop(self):
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        if not self.logf.closed:
+            self.logf.close()
 
 
 @pytest.fixture

@@ -7,9 +7,7 @@ Every server is killed at the end of its test; every call has a deadline."""
 
 import os
 import random
-import re
 import shutil
-import subprocess
 import time
 from pathlib import Path
 
@@ -17,58 +15,22 @@ import grpc
 import numpy as np
 import pytest
 
-from conftest import run, self_signed, tool
+from conftest import Proc, run, self_signed, tool
 from gvx_client import brickstore
 from gvx_client.store import Store
 
 TOKEN = "s3cr3t-token-0123456789abcdef"
 
 
-class Server:
+class Server(Proc):
     """One gvx-brickstore process; stderr goes to a file so tests can read the log."""
 
     def __init__(self, root, *args, expect_start=True):
-        self.log = Path(root).parent / f"server-{os.getpid()}-{time.monotonic_ns()}.log"
-        self.logf = open(self.log, "wb")
         argv = [tool("gvx-brickstore"), "--root", str(root)]
         if not any(str(a) == "--listen" for a in args):
             argv += ["--listen", "127.0.0.1:0"]
-        self.proc = subprocess.Popen(argv + [str(a) for a in args], stdout=subprocess.DEVNULL,
-                                     stderr=self.logf)
-        self.port = None
-        if not expect_start:
-            return
-        deadline = time.monotonic() + 15
-        while time.monotonic() < deadline:
-            m = re.search(r"listening on \S+ port (\d+)", self.stderr())
-            if m:
-                self.port = int(m.group(1))
-                return
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.02)
-        self.stop()
-        raise RuntimeError(f"gvx-brickstore did not start:\n{self.stderr()}")
-
-    @property
-    def addr(self):
-        return f"127.0.0.1:{self.port}"
-
-    def stderr(self):
-        return self.log.read_text(errors="replace")
-
-    def wait(self, timeout=10):
-        return self.proc.wait(timeout=timeout)
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        self.logf.close()
+        log = Path(root).parent / f"server-{os.getpid()}-{time.monotonic_ns()}.log"
+        super().__init__(argv + list(args), log, expect_start=expect_start)
 
 
 @pytest.fixture

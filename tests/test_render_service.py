@@ -23,64 +23,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import ROOT, run, self_signed, tool
+from conftest import ROOT, Proc, run, self_signed, tool
 from gvx_client import render
 from gvx_client._proto import render_pb2 as pb
 
 TOKEN = "render-t0ken-0123456789abcdef"
 SIZE = (128, 128)
-
-
-class Proc:
-    """A server process whose stderr goes to a file; waits for its "listening ... port N"."""
-
-    def __init__(self, argv, log, expect_start=True):
-        self.log = Path(log)
-        self.logf = open(self.log, "ab")
-        self.proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=self.logf)
-        self.port = None
-        if not expect_start:
-            return
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            m = re.findall(r"listening on \S+ port (\d+)", self.stderr())
-            if m:
-                self.port = int(m[-1])
-                return
-            if self.proc.poll() is not None:
-                break
-            time.sleep(0.02)
-        self.stop()
-        raise RuntimeError(f"{argv[0]} did not start:\n{self.stderr()}")
-
-    @property
-    def addr(self):
-        return f"127.0.0.1:{self.port}"
-
-    def stderr(self):
-        return self.log.read_text(errors="replace")
-
-    def wait(self, timeout=10):
-        return self.proc.wait(timeout=timeout)
-
-    def alive(self):
-        return self.proc.poll() is None
-
-    def kill(self):
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(timeout=5)
-
-    def stop(self):
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=5)
-        if not self.logf.closed:
-            self.logf.close()
 
 
 def free_port():
