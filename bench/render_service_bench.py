@@ -46,7 +46,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 
 from gvx_client import render  # noqa: E402
 from gvx_client.render import pb  # noqa: E402
-from run_stack import start  # noqa: E402  (starts a server, waits for its "listening" line)
+from run_stack import start, stop  # noqa: E402  (servers: start waits for "listening")
 
 
 def orbit_camera(info, angle):
@@ -328,12 +328,7 @@ def main():
         if args.jpeg_breakdown:
             jpeg_breakdown(build, args.jpeg_breakdown, 30)
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop(procs, timeout=5)
         shutil.rmtree(work, ignore_errors=True)
 
 

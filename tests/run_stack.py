@@ -30,6 +30,16 @@ def start(argv, log):
     raise SystemExit(f"{argv[0]} did not start:\n{Path(log).read_text(errors='replace')}")
 
 
+def stop(procs, timeout=10):
+    """Terminates the processes, newest first; kills what does not end within `timeout` s."""
+    for p in reversed(procs):
+        p.terminate()
+        try:
+            p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 def main():
     build, store, out = Path(sys.argv[1]), Path(sys.argv[2]), Path(sys.argv[3])
     work = Path(tempfile.mkdtemp(prefix="gvx-stack-"))
@@ -54,12 +64,7 @@ def main():
                         "--mode", "dvr", "--preset", "ct-bone"], check=True, timeout=300)
         print(f"rendered {out} through the services in {time.monotonic() - t:.2f} s")
     finally:
-        for p in reversed(procs):
-            p.terminate()
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop(procs)
         shutil.rmtree(work, ignore_errors=True)
 
 
