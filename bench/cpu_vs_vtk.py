@@ -70,6 +70,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mdtable import table  # bench/mdtable.py, next to this script
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # GVX's ct-bone preset (server/core/transfer_function.cc): HU, r, g, b, opacity per voxel length.
@@ -353,18 +355,6 @@ def compare_images(a_png: Path, b_png: Path, side_by_side: Path | None, labels=(
 
 
 # ---------------------------------------------------------------------------------------------
-
-
-def fmt_row(cells):
-    return "| " + " | ".join(str(c) for c in cells) + " |"
-
-
-def table(header, rows):
-    print(fmt_row(header))
-    print(fmt_row(["---"] * len(header)))
-    for r in rows:
-        print(fmt_row(r))
-    print()
 
 
 def machine_line(build: Path) -> str:

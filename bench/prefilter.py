@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mdtable import table  # bench/mdtable.py, next to this script
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "client"))
 
@@ -77,18 +79,6 @@ def prefilter(build, raw, out, codec="none", brick=32, extra=()):
     wall, rss, _ = run_measured(cmd)
     size = out.stat().st_size
     return wall, rss, size
-
-
-def fmt_row(cells):
-    return "| " + " | ".join(str(c) for c in cells) + " |"
-
-
-def table(header, rows):
-    print(fmt_row(header))
-    print(fmt_row(["---"] * len(header)))
-    for r in rows:
-        print(fmt_row(r))
-    print()
 
 
 def codecs_available(build, data):
