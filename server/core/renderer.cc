@@ -189,8 +189,7 @@ bool Renderer::InFrustum(const BrickKey& k) const {
                          k.y * double(size) + ((c & 2) ? size : 0) - eye_voxel_.y,
                          k.z * double(size) + ((c & 4) ? size : 0) - eye_voxel_.z};
     double q[3];
-    for (int i = 0; i < 3; ++i)
-      q[i] = frustum_inv_[3 * i] * v[0] + frustum_inv_[3 * i + 1] * v[1] + frustum_inv_[3 * i + 2] * v[2];
+    frustum_inv_.ApplyVector(v, q);
     const double x = q[0], y = q[1], z = q[2];
     const double sx = ortho ? tx : tx * z, sy = ortho ? ty : ty * z;
     const double m = 1e-3 * (std::fabs(sx) + std::fabs(sy)) + 1e-3;  // rounding slack
@@ -392,21 +391,11 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   {
     const Vec3 cols[3] = {p.world_to_voxel.Vector(p.right), p.world_to_voxel.Vector(p.up),
                           p.world_to_voxel.Vector(p.forward)};
-    double a[9];  // columns: right, up, forward in voxel units
+    Mat4d basis = Mat4d::Identity();  // columns: right, up, forward in voxel units
     for (int r = 0; r < 3; ++r)
-      for (int c = 0; c < 3; ++c) a[3 * r + c] = Comp(cols[c], r);
-    const double det = a[0] * (a[4] * a[8] - a[5] * a[7]) - a[1] * (a[3] * a[8] - a[5] * a[6]) +
-                       a[2] * (a[3] * a[7] - a[4] * a[6]);
-    const double id = std::fabs(det) > 1e-30 ? 1.0 / det : 0.0;
-    frustum_inv_[0] = (a[4] * a[8] - a[5] * a[7]) * id;
-    frustum_inv_[1] = (a[2] * a[7] - a[1] * a[8]) * id;
-    frustum_inv_[2] = (a[1] * a[5] - a[2] * a[4]) * id;
-    frustum_inv_[3] = (a[5] * a[6] - a[3] * a[8]) * id;
-    frustum_inv_[4] = (a[0] * a[8] - a[2] * a[6]) * id;
-    frustum_inv_[5] = (a[2] * a[3] - a[0] * a[5]) * id;
-    frustum_inv_[6] = (a[3] * a[7] - a[4] * a[6]) * id;
-    frustum_inv_[7] = (a[1] * a[6] - a[0] * a[7]) * id;
-    frustum_inv_[8] = (a[0] * a[4] - a[1] * a[3]) * id;
+      for (int c = 0; c < 3; ++c) basis.m[4 * r + c] = Comp(cols[c], r);
+    // Singular (never for a camera basis): all zeros, so every cell counts as in view.
+    if (!basis.InverseAffine(&frustum_inv_)) frustum_inv_ = Mat4d{};
   }
   const std::string mask_key =
       opt_.skip_invisible && view.mode == RenderMode::kDvr ? "dvr/" + tf_key_ : std::string();

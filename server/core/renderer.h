@@ -161,7 +161,7 @@ class Renderer {
   RenderParams last_params_{};        // the last frame's view (host-side LOD and frustum)
   bool have_params_ = false;
   double max_spacing_ = 1;
-  double frustum_inv_[9] = {0};       // voxel offset from the eye -> (right, up, forward) coords
+  Mat4d frustum_inv_{};               // voxel offset from the eye -> (right, up, forward) coords
   Vec3 eye_voxel_{};
   std::vector<uint32_t> masked_;      // nodes written as solid under mask_key_
   std::vector<uint8_t> is_masked_;    // per node
