@@ -1,6 +1,8 @@
 """The pre-filter checked by an independent reader and a numpy brute force: the level-0 round
 trip is exact, each level equals ``reduce2`` of the one below, ``gvx-inspect --extract`` equals
-the same, and per-brick ranges and aprons are right."""
+the same, and per-brick ranges and aprons are right; the max and min pyramids equal a numpy
+max/min pool of level 0, bricks with their aprons, and ``--no-extremes`` writes a version-1
+store with the mean only."""
 
 import json
 
@@ -8,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import run, tool
-from gvx_client.store import Store, reduce2
+from gvx_client.store import Store, pool2, reduce2
 
 
 def write_raw(path, arr, spacing=(0.7, 0.8, 1.5)):
@@ -73,7 +75,7 @@ def test_aprons_and_ranges(tmp_path):
                 assert e["min"] == b.min() and e["max"] == b.max()
     del padded
     # The root's range is the volume's range.
-    root = s.entries[-1]
+    root = s.entry(s.num_levels - 1, 0, 0, 0)
     assert root["min"] == arr.min() and root["max"] == arr.max()
 
 
@@ -93,3 +95,94 @@ def test_inspect_json_fields(tmp_path):
     assert j["brick_counts"]["constant"] > 0
     assert j["brick_counts"]["total"] == j["brick_counts"]["constant"] + j["brick_counts"]["stored"]
     assert j["levels"][0]["dims"] == [10, 9, 8]
+
+
+def block_pool(a, f, op):
+    """Level log2(f) of the max/min pyramid straight from level 0: the extreme over each
+    f x f x f block of ``a`` [z, y, x], blocks clipped at the volume's edge."""
+    pad = [(0, -(-n // f) * f - n) for n in a.shape]
+    p = np.pad(a, pad, mode="edge")  # repeating an edge voxel leaves a max or min unchanged
+    z, y, x = (n // f for n in p.shape)
+    return op.reduce(op.reduce(op.reduce(p.reshape(z, f, y, f, x, f), axis=5), axis=3), axis=1)
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint16, np.float32])
+def test_extremes_pyramids_match_numpy_pool(tmp_path, dtype):
+    rng = np.random.default_rng(11)
+    arr = rng.integers(0, 250, size=(23, 30, 37)).astype(dtype)  # odd sizes on every axis
+    if dtype == np.int16:
+        arr -= 120
+    if dtype == np.float32:
+        arr = arr * np.float32(0.61)
+    arr[5:17, 3:20, 4:30] = arr.flat[0]  # constant regions make constant bricks at coarse levels
+    raw = tmp_path / "x.raw"
+    write_raw(raw, arr)
+    out = tmp_path / "x.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", "4", "--quiet"])
+    s = Store(str(out), verify=True)
+    assert s.version == 2 and s.variants == 3
+    assert s.variant_names == ("mean", "max", "min")
+    assert s.index_count == 3 * s.bricks_per_variant
+    assert s.meta["variants"] == ["mean", "max", "min"]
+    n, a = s.brick_size, s.apron
+    for name, op in (("max", np.maximum), ("min", np.minimum)):
+        level = arr
+        for l in range(s.num_levels):
+            # Iterated 2x2x2 pools with the mean's edge rule equal one pool of 2^l blocks.
+            np.testing.assert_array_equal(level, block_pool(arr, 2**l, op))
+            np.testing.assert_array_equal(s.level_array(l, name), level)
+            lv = s.levels[l]
+            for bz in range(lv.bricks[2]):
+                for by in range(lv.bricks[1]):
+                    for bx in range(lv.bricks[0]):
+                        b = s.brick(l, bx, by, bz, name)
+                        zi = np.clip(np.arange(bz * n - a, bz * n - a + s.side), 0, lv.dims[2] - 1)
+                        yi = np.clip(np.arange(by * n - a, by * n - a + s.side), 0, lv.dims[1] - 1)
+                        xi = np.clip(np.arange(bx * n - a, bx * n - a + s.side), 0, lv.dims[0] - 1)
+                        np.testing.assert_array_equal(b, level[np.ix_(zi, yi, xi)])  # aprons too
+                        e = s.entry(l, bx, by, bz, name)
+                        assert e["min"] <= b.min() and e["max"] >= b.max()
+                        assert bool(e["flags"] & 1) == bool(b.min() == b.max())
+                        if l == 0:  # level 0 is the mean's: the same entry, the same payload
+                            assert e.tobytes() == s.entry(0, bx, by, bz).tobytes()
+            ext = tmp_path / f"{name}{l}.raw"
+            run([tool("gvx-inspect"), out, "--extract", l, "--variant", name, "-o", ext])
+            np.testing.assert_array_equal(np.fromfile(ext, dtype=dtype).reshape(level.shape), level)
+            level = pool2(level, op)
+    # The max pyramid bounds the mean from above and the min from below, level by level.
+    for l in range(1, s.num_levels):
+        mean = s.level_array(l)
+        assert (s.level_array(l, "max") >= mean).all() and (s.level_array(l, "min") <= mean).all()
+    # Every root's range is the volume's range.
+    for name in s.variant_names:
+        root = s.entry(s.num_levels - 1, 0, 0, 0, name)
+        assert root["min"] == arr.min() and root["max"] == arr.max()
+
+
+def test_no_extremes_writes_version_1(tmp_path):
+    rng = np.random.default_rng(3)
+    arr = rng.integers(0, 4000, size=(17, 20, 22)).astype(np.uint16)
+    raw = tmp_path / "m.raw"
+    write_raw(raw, arr)
+    with_x, without = tmp_path / "with.gvx", tmp_path / "without.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", with_x, "--brick", "8", "--quiet"])
+    run([tool("gvx-prefilter"), raw, "-o", without, "--brick", "8", "--quiet", "--no-extremes"])
+    s1, s2 = Store(str(without), verify=True), Store(str(with_x), verify=True)
+    assert (s1.version, s1.variants, s1.variant_names) == (1, 1, ("mean",))
+    assert s1.index_count == s1.bricks_per_variant == s2.bricks_per_variant
+    raw_header = open(without, "rb").read(512)
+    assert raw_header[264:508] == bytes(244)  # version 1: the reserved bytes stay zero
+    for l in range(s1.num_levels):
+        np.testing.assert_array_equal(s1.level_array(l), s2.level_array(l))
+    with pytest.raises(KeyError):
+        s1.brick(1, 0, 0, 0, "max")
+    j = json.loads(run([tool("gvx-inspect"), without, "--json"]).stdout)
+    assert j["version"] == 1 and j["variants"] == ["mean"] and "extreme_brick_counts" not in j
+    j = json.loads(run([tool("gvx-inspect"), with_x, "--json"]).stdout)
+    assert j["version"] == 2 and j["variants"] == ["mean", "max", "min"]
+    x = j["extreme_brick_counts"]
+    assert x["total"] == 2 * (s2.bricks_per_variant - np.prod(s2.levels[0].bricks))
+    assert x["total"] == x["constant"] + x["stored"]
+    bad = run([tool("gvx-inspect"), without, "--extract", "1", "--variant", "max", "-o",
+               tmp_path / "no.raw"], check=False)
+    assert bad.returncode == 1 and "no max pyramid" in bad.stderr

@@ -1,6 +1,14 @@
-// The on-disk layout of a GVX brick store (`.gvx`), version 1, and the level/brick arithmetic
-// that every reader and writer shares. Plain PODs, little-endian, no pointers; header-only and
-// safe to include from host and device code. docs/brick-format.md is the prose specification.
+// The on-disk layout of a GVX brick store (`.gvx`), versions 1 and 2, and the level/brick
+// arithmetic that every reader and writer shares. Plain PODs, little-endian, no pointers;
+// header-only and safe to include from host and device code. docs/brick-format.md is the prose
+// specification.
+//
+// Version 2 adds brick variants: besides the MEAN pyramid (version 1's only one) a store may
+// carry a MAX and a MIN pyramid for levels >= 1 (level l+1 voxel = max / min of the 2x2x2
+// level-l voxels of the same pyramid), so that MIP and MinIP keep thin extremes at coarse
+// levels. Level 0 is shared: the max/min entries of level 0 repeat the mean entries (same
+// payload offsets, no extra payload bytes). The index is variant-major: `variants` copies of
+// the per-variant index (mean first, exactly version 1's index; then max, then min).
 //
 // File layout (all offsets absolute, little-endian):
 //
@@ -13,7 +21,7 @@
 // Header (512 bytes):
 //   off  size  field
 //     0     8  magic            "GVXBRICK"
-//     8     4  version          1
+//     8     4  version          1, or 2 (then `variants` is meaningful)
 //    12     4  header_bytes     512
 //    16     4  dtype            1=uint8 2=int16 3=uint16 4=float32
 //    20     4  brick_size       N: interior voxels per brick side (same at every level)
@@ -22,7 +30,7 @@
 //    32    12  dims[3]          level-0 size in voxels (x, y, z)
 //    44     4  alignment        payload alignment in bytes (power of two)
 //    48     8  index_offset     byte offset of the brick index
-//    56     8  index_count      number of BrickEntry records (all levels)
+//    56     8  index_count      number of BrickEntry records (all levels, all variants)
 //    64     8  meta_offset      byte offset of the JSON metadata
 //    72     8  meta_bytes       its length
 //    80   128  patient_matrix   16 x float64, row-major: (i, j, k, 1) voxel index -> LPS mm
@@ -34,10 +42,12 @@
 //   244     4  meta_crc32c      CRC-32C of the JSON bytes
 //   248     8  rescale_slope    float64: modality value = stored * slope + intercept (0: 1)
 //   256     8  rescale_intercept float64 (e.g. HU for CT stored as unsigned HU + 1024)
-//   264   244  reserved         zero
+//   264     4  variants         version 2: 1 (mean) or 3 (mean, max, min); version 1: 0
+//   268   240  reserved         zero
 //   508     4  header_crc32c    CRC-32C of bytes [0, 508)
 //
-// BrickEntry (32 bytes), index order: level 0 first; within a level z, then y, then x (x fastest):
+// BrickEntry (32 bytes), index order: variant (mean, max, min), then level 0 first; within a
+// level z, then y, then x (x fastest):
 //   off  size  field
 //     0     8  offset           payload byte offset (0 when the brick is constant)
 //     8     4  stored_bytes     payload length as stored (after compression)
@@ -46,14 +56,16 @@
 //                               bit1 kSubtreeConstant: min == max, the whole subtree is `value`
 //    14     2  reserved         zero
 //    16     4  min              float32: min over this brick's stored voxels and its subtree
-//    20     4  max              float32: max, likewise (bounds every finer sample under it)
+//    20     4  max              float32: max, likewise (bounds every finer sample under it);
+//                               both over the entry's own variant (its subtree in that pyramid)
 //    24     4  value            float32: the constant value when kConstant
 //    28     4  crc32c           CRC-32C of the stored payload bytes (0 when constant)
 //
 // A decoded payload is (N+2A)^3 voxels of dtype, x fastest. Stored voxel (i, j, k) of brick
 // (bx, by, bz) at level l holds level-l voxel (bx*N - A + i, ...) clamped to the level's dims.
 // Level l+1 voxel v is the mean of the level-l voxels 2v and 2v+1 on each axis that exist
-// (rounded half away from zero for integer types).
+// (rounded half away from zero for integer types); in the max and min pyramids, their max and
+// min (exact, no rounding).
 #pragma once
 
 #include <cstdint>
@@ -62,7 +74,8 @@
 namespace gvx {
 
 constexpr char kStoreMagic[8] = {'G', 'V', 'X', 'B', 'R', 'I', 'C', 'K'};
-constexpr uint32_t kStoreVersion = 1;
+constexpr uint32_t kStoreVersion = 2;          // written when a store has extremes
+constexpr uint32_t kStoreVersionMeanOnly = 1;  // written for mean-only stores (--no-extremes)
 constexpr uint32_t kHeaderBytes = 512;
 constexpr uint32_t kMaxLevels = 24;
 
@@ -78,6 +91,20 @@ inline const char* CodecName(Codec c) {
 }
 
 enum BrickFlags : uint8_t { kConstant = 1, kSubtreeConstant = 2 };
+
+// Which pyramid a brick belongs to. The numbers are the variant's position in the index.
+enum class BrickVariant : uint32_t { kMean = 0, kMax = 1, kMin = 2 };
+constexpr uint32_t kVariantsMeanOnly = 1;
+constexpr uint32_t kVariantsWithExtremes = 3;
+
+inline const char* VariantName(BrickVariant v) {
+  switch (v) {
+    case BrickVariant::kMean: return "mean";
+    case BrickVariant::kMax: return "max";
+    case BrickVariant::kMin: return "min";
+  }
+  return "invalid";
+}
 
 #pragma pack(push, 1)
 struct StoreHeader {
@@ -103,7 +130,8 @@ struct StoreHeader {
   uint32_t meta_crc32c;
   double rescale_slope;
   double rescale_intercept;
-  uint8_t reserved[244];
+  uint32_t variants;  // version 2 only (0 in version 1 files)
+  uint8_t reserved[240];
   uint32_t header_crc32c;
 };
 
@@ -123,10 +151,19 @@ struct BrickEntry {
 static_assert(sizeof(StoreHeader) == kHeaderBytes, "StoreHeader must be 512 bytes");
 static_assert(sizeof(BrickEntry) == 32, "BrickEntry must be 32 bytes");
 
+// A brick of one variant's pyramid. Level-0 bricks are the same in every variant; code that
+// caches or fetches them uses the mean key (Canonical()).
 struct BrickKey {
   uint32_t level = 0, x = 0, y = 0, z = 0;
+  BrickVariant variant = BrickVariant::kMean;
   bool operator==(const BrickKey& o) const {
-    return level == o.level && x == o.x && y == o.y && z == o.z;
+    return level == o.level && x == o.x && y == o.y && z == o.z && variant == o.variant;
+  }
+  // The key under which this brick is stored: level 0 is the mean's in every variant.
+  BrickKey Canonical() const {
+    BrickKey k = *this;
+    if (k.level == 0) k.variant = BrickVariant::kMean;
+    return k;
   }
 };
 
@@ -145,28 +182,40 @@ struct PyramidGeometry {
   uint32_t apron = 0;
   uint32_t num_levels = 0;
   LevelGeometry levels[kMaxLevels];
-  uint64_t total_bricks = 0;
+  uint64_t total_bricks = 0;  // bricks of one variant, all levels
+  uint32_t variants = 1;      // pyramids in the index (1: mean; 3: mean, max, min)
+
+  uint64_t entry_count() const { return total_bricks * variants; }
 
   uint32_t stored_side() const { return brick_size + 2 * apron; }
   uint64_t stored_voxels() const {
     uint64_t s = stored_side();
     return s * s * s;
   }
+  // The brick's position within one variant's index, [0, total_bricks): the variant is ignored.
   uint64_t IndexOf(const BrickKey& k) const {
     const LevelGeometry& g = levels[k.level];
     return g.first + (uint64_t(k.z) * g.bricks[1] + k.y) * g.bricks[0] + k.x;
   }
+  // The key's entry in the whole (variant-major) index, [0, entry_count()).
+  uint64_t EntryIndex(const BrickKey& k) const {
+    return uint64_t(k.variant) * total_bricks + IndexOf(k);
+  }
   bool IsValid(const BrickKey& k) const {
-    if (k.level >= num_levels) return false;
+    if (k.level >= num_levels || uint32_t(k.variant) >= variants) return false;
     const LevelGeometry& g = levels[k.level];
     return k.x < g.bricks[0] && k.y < g.bricks[1] && k.z < g.bricks[2];
   }
+  // The key of entry `index` of the whole index (EntryIndex(KeyOf(i)) == i); for i below
+  // total_bricks that is a mean key and IndexOf(KeyOf(i)) == i too.
   BrickKey KeyOf(uint64_t index) const {
+    BrickKey k;
+    k.variant = BrickVariant(uint32_t(index / total_bricks));
+    index %= total_bricks;
     uint32_t l = 0;
     while (l + 1 < num_levels && index >= levels[l + 1].first) ++l;
     const LevelGeometry& g = levels[l];
     uint64_t r = index - g.first;
-    BrickKey k;
     k.level = l;
     k.x = uint32_t(r % g.bricks[0]);
     k.y = uint32_t((r / g.bricks[0]) % g.bricks[1]);
@@ -176,8 +225,9 @@ struct PyramidGeometry {
 };
 
 // Computes the pyramid for level-0 dims and interior brick size N: level l has ceil(d / 2^l)
-// voxels per axis, and levels continue until one brick covers the level. Returns false if
-// the inputs are degenerate or need more than kMaxLevels levels.
+// voxels per axis, and levels continue until one brick covers the level. One variant (set
+// `variants` after the call for a store with extremes). Returns false if the inputs are
+// degenerate or need more than kMaxLevels levels.
 inline bool ComputePyramid(const uint32_t dims[3], uint32_t brick_size, uint32_t apron,
                            PyramidGeometry* out) {
   if (brick_size < 2 || dims[0] == 0 || dims[1] == 0 || dims[2] == 0) return false;

@@ -137,25 +137,41 @@ class Pyramid {
  public:
   Pyramid(const PyramidGeometry& pyr, const PrefilterOptions& opt, StoreWriter* writer,
           DType dtype)
-      : pyr_(pyr), opt_(opt), writer_(writer), dtype_(dtype), levels_(pyr.num_levels) {
-    for (uint32_t l = 0; l < pyr.num_levels; ++l) levels_[l].geo = &pyr.levels[l];
+      : pyr_(pyr), opt_(opt), writer_(writer), dtype_(dtype) {
+    for (uint32_t v = 0; v < pyr.variants; ++v) {
+      levels_[v].resize(pyr.num_levels);
+      for (uint32_t l = 0; l < pyr.num_levels; ++l) levels_[v][l].geo = &pyr.levels[l];
+    }
     const uint64_t budget = uint64_t(opt.memory_gb * (1ull << 30));
     const uint64_t per_brick = pyr.stored_voxels() * sizeof(T) * 3;
     batch_ = std::max<uint64_t>(4, std::min<uint64_t>(4096, budget / 4 / per_brick));
   }
 
-  Status Push(uint32_t level, uint32_t z, std::shared_ptr<Plane<T>> slice) {
-    Level& L = levels_[level];
+  // Slice z of `level` in pyramid `v` (level 0: the input, pushed as the mean; it feeds level 1
+  // of every variant).
+  Status Push(BrickVariant v, uint32_t level, uint32_t z, std::shared_ptr<Plane<T>> slice) {
+    Level& L = levels_[uint32_t(v)][level];
     const LevelGeometry& g = *L.geo;
     // (1) the next level's slice, from the pair (z-1, z) or the last, odd one alone.
     if (level + 1 < pyr_.num_levels) {
       if (z % 2 == 0 && z + 1 < g.dims[2]) {
         L.pending = slice;
       } else {
-        const Plane<T>* a = (z % 2 == 1) ? L.pending.get() : slice.get();
-        auto up = Reduce(g, *a, *slice, z % 2 == 1);
+        const bool pair = z % 2 == 1;
+        const Plane<T>* a = pair ? L.pending.get() : slice.get();
         L.pending.reset();
-        GVX_RETURN_IF_ERROR(Push(level + 1, z / 2, std::move(up)));
+        // Level 0 is every variant's: its pairs make level 1 of each pyramid.
+        const uint32_t v0 = level == 0 ? 0 : uint32_t(v);
+        const uint32_t v1 = level == 0 ? pyr_.variants : uint32_t(v) + 1;
+        for (uint32_t w = v0; w < v1; ++w) {
+          std::shared_ptr<Plane<T>> up;
+          switch (BrickVariant(w)) {
+            case BrickVariant::kMean: up = Reduce(g, *a, *slice, pair); break;
+            case BrickVariant::kMax: up = ReduceExtreme<true>(g, *a, *slice, pair); break;
+            case BrickVariant::kMin: up = ReduceExtreme<false>(g, *a, *slice, pair); break;
+          }
+          GVX_RETURN_IF_ERROR(Push(BrickVariant(w), level + 1, z / 2, std::move(up)));
+        }
       }
     }
     // (2) brick rows of this level that are now complete.
@@ -164,7 +180,7 @@ class Pyramid {
     while (L.next_row < g.bricks[2]) {
       uint32_t need = std::min<uint32_t>((L.next_row + 1) * N + A - 1, g.dims[2] - 1);
       if (z < need) break;
-      GVX_RETURN_IF_ERROR(EmitRow(level, L.next_row));
+      GVX_RETURN_IF_ERROR(EmitRow(v, level, L.next_row));
       ++L.next_row;
       int64_t keep_from = int64_t(L.next_row) * N - A;
       while (!L.slices.empty() && int64_t(L.slices.begin()->first) < keep_from)
@@ -174,12 +190,15 @@ class Pyramid {
   }
 
   bool Complete() const {
-    for (const Level& L : levels_)
-      if (L.next_row != L.geo->bricks[2]) return false;
+    for (uint32_t v = 0; v < pyr_.variants; ++v)
+      for (uint32_t l = v == 0 ? 0 : 1; l < pyr_.num_levels; ++l)
+        if (levels_[v][l].next_row != levels_[v][l].geo->bricks[2]) return false;
     return true;
   }
 
-  uint64_t constant_bricks() const { return constant_.load(); }
+  // Bricks written as constant and payload bytes, per variant (level 0 counts as the mean's).
+  uint64_t constant_bricks(BrickVariant v) const { return constant_[uint32_t(v)].load(); }
+  uint64_t stored_bytes(BrickVariant v) const { return stored_[uint32_t(v)].load(); }
 
  private:
   struct Level {
@@ -234,8 +253,36 @@ class Pyramid {
     return out;
   }
 
-  Status EmitRow(uint32_t level, uint32_t bz) {
-    Level& L = levels_[level];
+  // The max (kMax) or min of the existing voxels among 2v, 2v+1 on each axis. Repeating an
+  // edge voxel where 2v+1 lies outside the level leaves a max or min unchanged, so the edge
+  // indices are clamped instead of counted, and one branch-free loop serves every row.
+  template <bool kMax>
+  std::shared_ptr<Plane<T>> ReduceExtreme(const LevelGeometry& g, const Plane<T>& a,
+                                          const Plane<T>& b, bool pair) {
+    const uint32_t dx = g.dims[0], dy = g.dims[1];
+    const uint32_t ux = (dx + 1) / 2, uy = (dy + 1) / 2;
+    auto out = std::make_shared<Plane<T>>(size_t(ux) * uy);
+    const Plane<T>& first = pair ? a : b;  // the last, odd slice alone: b twice
+    ParallelFor(0, uy, [&](int64_t y) {
+      const uint32_t y0 = uint32_t(2 * y), y1 = std::min<uint32_t>(y0 + 1, dy - 1);
+      const T *a0 = first.data() + size_t(y0) * dx, *a1 = first.data() + size_t(y1) * dx;
+      const T *b0 = b.data() + size_t(y0) * dx, *b1 = b.data() + size_t(y1) * dx;
+      T* o = out->data() + size_t(y) * ux;
+      auto e = [](T p, T q) { return kMax ? (p > q ? p : q) : (p < q ? p : q); };
+      const uint32_t full = dx / 2;
+      for (uint32_t x = 0; x < full; ++x)
+        o[x] = e(e(e(a0[2 * x], a0[2 * x + 1]), e(a1[2 * x], a1[2 * x + 1])),
+                 e(e(b0[2 * x], b0[2 * x + 1]), e(b1[2 * x], b1[2 * x + 1])));
+      if (full < ux) {  // odd dx: the last column alone
+        const uint32_t x0 = dx - 1;
+        o[full] = e(e(a0[x0], a1[x0]), e(b0[x0], b1[x0]));
+      }
+    }, 8);
+    return out;
+  }
+
+  Status EmitRow(BrickVariant v, uint32_t level, uint32_t bz) {
+    Level& L = levels_[uint32_t(v)][level];
     const LevelGeometry& g = *L.geo;
     const int64_t N = pyr_.brick_size, A = pyr_.apron, S = pyr_.stored_side();
     // Slice pointers for stored z = 0..S-1 (clamped to the level).
@@ -253,7 +300,7 @@ class Pyramid {
       const int64_t b1 = std::min<int64_t>(per_row, b0 + int64_t(batch_));
       ParallelFor(b0, b1, [&](int64_t b) {
         const uint32_t bx = uint32_t(b % g.bricks[0]), by = uint32_t(b / g.bricks[0]);
-        Status s = EmitBrick(level, bx, by, bz, zs);
+        Status s = EmitBrick(BrickKey{level, bx, by, bz, v}, zs);
         if (!s.ok()) {
           std::lock_guard<std::mutex> lock(err_mu);
           if (err.ok()) err = s;
@@ -264,9 +311,9 @@ class Pyramid {
     return Status::Ok();
   }
 
-  Status EmitBrick(uint32_t level, uint32_t bx, uint32_t by, uint32_t bz,
-                   const std::vector<const T*>& zs) {
-    const LevelGeometry& g = pyr_.levels[level];
+  Status EmitBrick(const BrickKey& key, const std::vector<const T*>& zs) {
+    const LevelGeometry& g = pyr_.levels[key.level];
+    const uint32_t bx = key.x, by = key.y;
     const int64_t N = pyr_.brick_size, A = pyr_.apron, S = pyr_.stored_side();
     thread_local std::vector<T> brick;
     thread_local std::vector<uint8_t> packed;
@@ -292,7 +339,8 @@ class Pyramid {
       }
     }
     MinMax(brick.data(), brick.size(), &lo, &hi);
-    const uint64_t index = pyr_.IndexOf(BrickKey{level, bx, by, bz});
+    const uint64_t index = pyr_.EntryIndex(key);
+    const uint32_t vi = uint32_t(key.variant);
     BrickEntry& e = writer_->entry(index);
     e.min = float(lo);
     e.max = float(hi);
@@ -300,7 +348,7 @@ class Pyramid {
       e.flags = kConstant;
       e.value = float(lo);
       e.codec = uint8_t(Codec::kNone);
-      constant_.fetch_add(1);
+      constant_[vi].fetch_add(1);
       return Status::Ok();
     }
     const size_t raw = brick.size() * sizeof(T);
@@ -310,8 +358,11 @@ class Pyramid {
         c = Codec::kNone;
     }
     e.codec = uint8_t(c);
-    if (c == Codec::kNone)
+    if (c == Codec::kNone) {
+      stored_[vi].fetch_add(raw);
       return writer_->PutPayload(index, reinterpret_cast<const uint8_t*>(brick.data()), raw);
+    }
+    stored_[vi].fetch_add(packed.size());
     return writer_->PutPayload(index, packed.data(), packed.size());
   }
 
@@ -319,32 +370,38 @@ class Pyramid {
   const PrefilterOptions& opt_;
   StoreWriter* writer_;
   DType dtype_;
-  std::vector<Level> levels_;
+  std::vector<Level> levels_[kVariantsWithExtremes];  // [variant][level]; level 0: mean only
   uint64_t batch_ = 64;
-  std::atomic<uint64_t> constant_{0};
+  std::atomic<uint64_t> constant_[kVariantsWithExtremes] = {};
+  std::atomic<uint64_t> stored_[kVariantsWithExtremes] = {};
 };
 
-// Closes ranges over subtrees, bottom-up, and marks subtree-constant bricks.
+// Closes ranges over subtrees, bottom-up, within each variant's pyramid (level 0, shared, is
+// every pyramid's), and marks subtree-constant bricks.
+// REQUIRES: level 0 shared into every variant (StoreWriter::ShareLevel0).
 void CloseRanges(const PyramidGeometry& pyr, StoreWriter* w) {
-  for (uint32_t l = 1; l < pyr.num_levels; ++l) {
-    const LevelGeometry& g = pyr.levels[l];
-    const LevelGeometry& c = pyr.levels[l - 1];
-    for (uint32_t z = 0; z < g.bricks[2]; ++z)
-      for (uint32_t y = 0; y < g.bricks[1]; ++y)
-        for (uint32_t x = 0; x < g.bricks[0]; ++x) {
-          BrickEntry& e = w->entry(pyr.IndexOf({l, x, y, z}));
-          for (uint32_t dz = 0; dz < 2; ++dz)
-            for (uint32_t dy = 0; dy < 2; ++dy)
-              for (uint32_t dx = 0; dx < 2; ++dx) {
-                uint32_t cx = 2 * x + dx, cy = 2 * y + dy, cz = 2 * z + dz;
-                if (cx >= c.bricks[0] || cy >= c.bricks[1] || cz >= c.bricks[2]) continue;
-                const BrickEntry& ce = w->entry(pyr.IndexOf({l - 1, cx, cy, cz}));
-                e.min = std::min(e.min, ce.min);
-                e.max = std::max(e.max, ce.max);
-              }
-        }
+  for (uint32_t v = 0; v < pyr.variants; ++v) {
+    const BrickVariant var = BrickVariant(v);
+    for (uint32_t l = 1; l < pyr.num_levels; ++l) {
+      const LevelGeometry& g = pyr.levels[l];
+      const LevelGeometry& c = pyr.levels[l - 1];
+      for (uint32_t z = 0; z < g.bricks[2]; ++z)
+        for (uint32_t y = 0; y < g.bricks[1]; ++y)
+          for (uint32_t x = 0; x < g.bricks[0]; ++x) {
+            BrickEntry& e = w->entry(pyr.EntryIndex({l, x, y, z, var}));
+            for (uint32_t dz = 0; dz < 2; ++dz)
+              for (uint32_t dy = 0; dy < 2; ++dy)
+                for (uint32_t dx = 0; dx < 2; ++dx) {
+                  uint32_t cx = 2 * x + dx, cy = 2 * y + dy, cz = 2 * z + dz;
+                  if (cx >= c.bricks[0] || cy >= c.bricks[1] || cz >= c.bricks[2]) continue;
+                  const BrickEntry& ce = w->entry(pyr.EntryIndex({l - 1, cx, cy, cz, var}));
+                  e.min = std::min(e.min, ce.min);
+                  e.max = std::max(e.max, ce.max);
+                }
+          }
+    }
   }
-  for (uint64_t i = 0; i < pyr.total_bricks; ++i) {
+  for (uint64_t i = 0; i < pyr.entry_count(); ++i) {
     BrickEntry& e = w->entry(i);
     if (e.min == e.max) e.flags |= kSubtreeConstant;
   }
@@ -425,9 +482,14 @@ class SliceReader {
   std::thread thread_;
 };
 
+struct RunCounts {
+  uint64_t constant[kVariantsWithExtremes] = {};  // constant bricks per variant
+  uint64_t stored[kVariantsWithExtremes] = {};    // payload bytes per variant
+};
+
 template <typename T>
 Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& opt,
-           StoreWriter* writer, Progress* progress, uint64_t* constant) {
+           StoreWriter* writer, Progress* progress, RunCounts* counts) {
   const VolumeInfo& info = src.info();
   Pyramid<T> pyramid(pyr, opt, writer, info.dtype);
   const size_t slice_voxels = size_t(info.dims[0]) * info.dims[1];
@@ -442,11 +504,14 @@ Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& 
           return Status::Error("input contains NaN or infinite values at slice " +
                                std::to_string(z));
     }
-    GVX_RETURN_IF_ERROR(pyramid.Push(0, z, std::move(slice)));
+    GVX_RETURN_IF_ERROR(pyramid.Push(BrickVariant::kMean, 0, z, std::move(slice)));
     progress->Update(double(z + 1) / info.dims[2]);
   }
   if (!pyramid.Complete()) return Status::Error("internal: pyramid incomplete after input");
-  *constant = pyramid.constant_bricks();
+  for (uint32_t v = 0; v < pyr.variants; ++v) {
+    counts->constant[v] = pyramid.constant_bricks(BrickVariant(v));
+    counts->stored[v] = pyramid.stored_bytes(BrickVariant(v));
+  }
   return Status::Ok();
 }
 
@@ -459,8 +524,10 @@ uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& op
   uint64_t total = 0;
   for (uint32_t l = 0; l < pyr.num_levels; ++l) {
     const LevelGeometry& g = pyr.levels[l];
-    // window of N + 2A + 2 slices plus the pending one
-    total += uint64_t(g.dims[0]) * g.dims[1] * bpv * (opt.brick_size + 2 * opt.apron + 3);
+    // window of N + 2A + 2 slices plus the pending one, per pyramid (level 0 is shared)
+    const uint64_t pyramids = (l > 0 && opt.extremes) ? kVariantsWithExtremes : 1;
+    total += pyramids * uint64_t(g.dims[0]) * g.dims[1] * bpv *
+             (opt.brick_size + 2 * opt.apron + 3);
   }
   const uint64_t slice0 = uint64_t(info.dims[0]) * info.dims[1] * bpv;
   total += slice0 * (kReadAheadSlices + 1);  // slices read ahead
@@ -474,7 +541,10 @@ std::string BuildMetadataJson(const VolumeInfo& info, const PyramidGeometry& pyr
   JsonWriter j;
   j.BeginObject();
   j.Key("format").String("gvx-brick-store");
-  j.Key("version").UInt(kStoreVersion);
+  j.Key("version").UInt(pyr.variants > kVariantsMeanOnly ? kStoreVersion : kStoreVersionMeanOnly);
+  j.Key("variants").BeginArray();
+  for (uint32_t v = 0; v < pyr.variants; ++v) j.String(VariantName(BrickVariant(v)));
+  j.EndArray();
   j.Key("dims").BeginArray().UInt(info.dims[0]).UInt(info.dims[1]).UInt(info.dims[2]).EndArray();
   j.Key("dtype").String(DTypeName(info.dtype));
   j.Key("spacing").BeginArray();
@@ -521,8 +591,17 @@ std::string BuildMetadataJson(const VolumeInfo& info, const PyramidGeometry& pyr
   j.Key("total").UInt(stats.total_bricks);
   j.Key("constant").UInt(stats.constant_bricks);
   j.Key("stored").UInt(stats.total_bricks - stats.constant_bricks);
-  j.Key("stored_bytes").UInt(stats.stored_bytes);
+  j.Key("stored_bytes").UInt(stats.stored_bytes - stats.extreme_stored_bytes);
   j.EndObject();
+  if (pyr.variants > kVariantsMeanOnly) {
+    // The max and min bricks of levels >= 1 (level 0 is the mean's, counted above).
+    j.Key("extreme_brick_counts").BeginObject();
+    j.Key("total").UInt(stats.extreme_bricks);
+    j.Key("constant").UInt(stats.extreme_constant_bricks);
+    j.Key("stored").UInt(stats.extreme_bricks - stats.extreme_constant_bricks);
+    j.Key("stored_bytes").UInt(stats.extreme_stored_bytes);
+    j.EndObject();
+  }
   if (!extra.empty()) {
     j.Key("extra").BeginObject();
     for (const auto& kv : extra) j.Key(kv.first).String(kv.second);
@@ -552,28 +631,38 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
     return Status::Error(buf);
   }
   std::unique_ptr<StoreWriter> writer;
-  GVX_RETURN_IF_ERROR(
-      StoreWriter::Create(out_path, info, opt.brick_size, opt.apron, opt.alignment, &writer));
+  GVX_RETURN_IF_ERROR(StoreWriter::Create(
+      out_path, info, opt.brick_size, opt.apron, opt.alignment, &writer,
+      opt.extremes ? kVariantsWithExtremes : kVariantsMeanOnly));
   const PyramidGeometry pyr = writer->pyramid();
   Progress progress(opt.progress);
   Status s;
-  uint64_t constant = 0;
+  RunCounts n;
   switch (info.dtype) {
-    case DType::kUInt8: s = Run<uint8_t>(source, pyr, opt, writer.get(), &progress, &constant); break;
-    case DType::kInt16: s = Run<int16_t>(source, pyr, opt, writer.get(), &progress, &constant); break;
-    case DType::kUInt16: s = Run<uint16_t>(source, pyr, opt, writer.get(), &progress, &constant); break;
-    case DType::kFloat32: s = Run<float>(source, pyr, opt, writer.get(), &progress, &constant); break;
+    case DType::kUInt8: s = Run<uint8_t>(source, pyr, opt, writer.get(), &progress, &n); break;
+    case DType::kInt16: s = Run<int16_t>(source, pyr, opt, writer.get(), &progress, &n); break;
+    case DType::kUInt16: s = Run<uint16_t>(source, pyr, opt, writer.get(), &progress, &n); break;
+    case DType::kFloat32: s = Run<float>(source, pyr, opt, writer.get(), &progress, &n); break;
   }
   progress.Done();
   if (!s.ok()) return s;  // writer's destructor removes the temporary file
+  writer->ShareLevel0();
   CloseRanges(pyr, writer.get());
-  const BrickEntry& root = writer->entry(pyr.total_bricks - 1);
+  const BrickEntry& root = writer->entry(pyr.total_bricks - 1);  // the mean root
   info.value_min = root.min;
   info.value_max = root.max;
   stats.input_bytes = info.VoxelCount() * DTypeSize(info.dtype);
   stats.total_bricks = pyr.total_bricks;
-  stats.constant_bricks = constant;
+  stats.constant_bricks = n.constant[0];
   stats.stored_bytes = writer->payload_bytes();
+  stats.variants = pyr.variants;
+  if (pyr.variants > kVariantsMeanOnly) {
+    stats.extreme_bricks = (pyr.variants - 1) * (pyr.total_bricks - pyr.levels[0].count());
+    for (uint32_t v = 1; v < pyr.variants; ++v) {
+      stats.extreme_constant_bricks += n.constant[v];
+      stats.extreme_stored_bytes += n.stored[v];
+    }
+  }
   std::string meta = BuildMetadataJson(info, pyr, opt, stats, source.ExtraMetadata());
   GVX_RETURN_IF_ERROR(writer->Commit(info, meta));
   stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();

@@ -1,12 +1,14 @@
 // Pre-filter properties checked against brute force: level-0 round trip is exact, every mip
-// level equals a direct reduction of the level below, every stored apron voxel equals the
-// (clamped) neighbour voxel it copies, ranges bound the subtree, constant bricks are elided.
+// level equals a direct reduction of the level below (mean, and the max and min pyramids of a
+// store with extremes), every stored apron voxel equals the (clamped) neighbour voxel it copies,
+// ranges bound the subtree within each pyramid, constant bricks are elided, level 0 is shared.
 #include <gtest/gtest.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <random>
 #include <vector>
 
@@ -51,7 +53,9 @@ struct Vol {
   }
 };
 
-Vol Reduce(const Vol& a) {
+enum class Op { kMean, kMax, kMin };
+
+Vol Reduce(const Vol& a, Op op = Op::kMean) {
   Vol b;
   for (int k = 0; k < 3; ++k) b.d[k] = (a.d[k] + 1) / 2;
   b.v.resize(size_t(b.d[0]) * b.d[1] * b.d[2]);
@@ -60,33 +64,40 @@ Vol Reduce(const Vol& a) {
       for (uint32_t x = 0; x < b.d[0]; ++x) {
         double s = 0;
         int n = 0;
+        int16_t mx = -32768, mn = 32767;
         for (uint32_t dz = 0; dz < 2; ++dz)
           for (uint32_t dy = 0; dy < 2; ++dy)
             for (uint32_t dx = 0; dx < 2; ++dx) {
               uint32_t xx = 2 * x + dx, yy = 2 * y + dy, zz = 2 * z + dz;
               if (xx < a.d[0] && yy < a.d[1] && zz < a.d[2]) {
-                s += a.v[(size_t(zz) * a.d[1] + yy) * a.d[0] + xx];
+                const int16_t v = a.v[(size_t(zz) * a.d[1] + yy) * a.d[0] + xx];
+                s += v;
+                mx = std::max(mx, v);
+                mn = std::min(mn, v);
                 ++n;
               }
             }
         double m = s / n;
-        b.v[(size_t(z) * b.d[1] + y) * b.d[0] + x] =
-            int16_t(m >= 0 ? std::floor(m + 0.5) : -std::floor(-m + 0.5));
+        int16_t& out = b.v[(size_t(z) * b.d[1] + y) * b.d[0] + x];
+        switch (op) {
+          case Op::kMean:
+            out = int16_t(m >= 0 ? std::floor(m + 0.5) : -std::floor(-m + 0.5));
+            break;
+          case Op::kMax: out = mx; break;
+          case Op::kMin: out = mn; break;
+        }
       }
   return b;
 }
 
-void CheckStore(uint32_t x, uint32_t y, uint32_t z, uint32_t brick, Codec codec) {
-  RandomSource src(x, y, z, 7 + x);
-  std::string path = ::testing::TempDir() + "/gvx_pf_" + std::to_string(getpid()) + ".gvx";
-  PrefilterOptions opt;
-  opt.brick_size = brick;
-  opt.codec = codec;
-  PrefilterStats stats;
-  Status s = Prefilter(src, path, opt, &stats);
-  ASSERT_TRUE(s.ok()) << s.message();
-  std::unique_ptr<StoreReader> r;
-  ASSERT_TRUE(StoreReader::Open(path, &r).ok());
+// Every brick of pyramid `v` against brute force; `stats` (mean only) checks the counts.
+void CheckPyramid(const StoreReader& store, const RandomSource& src, BrickVariant v,
+                  const PrefilterStats* stats) {
+  const StoreReader* r = &store;
+  const uint32_t x = src.info_.dims[0], y = src.info_.dims[1], z = src.info_.dims[2];
+  const Op op = v == BrickVariant::kMean  ? Op::kMean
+                : v == BrickVariant::kMax ? Op::kMax
+                                          : Op::kMin;
   const PyramidGeometry& p = r->pyramid();
   const int64_t N = p.brick_size, A = p.apron, S = p.stored_side();
   Vol level{{x, y, z}, src.data_};
@@ -99,7 +110,7 @@ void CheckStore(uint32_t x, uint32_t y, uint32_t z, uint32_t brick, Codec codec)
     for (uint32_t bz = 0; bz < g.bricks[2]; ++bz)
       for (uint32_t by = 0; by < g.bricks[1]; ++by)
         for (uint32_t bx = 0; bx < g.bricks[0]; ++bx) {
-          BrickKey key{l, bx, by, bz};
+          BrickKey key{l, bx, by, bz, v};
           ASSERT_TRUE(r->ReadBrick(key, buf.data()).ok());
           const BrickEntry& e = r->entry(key);
           if (e.flags & kConstant) ++constant;
@@ -110,8 +121,9 @@ void CheckStore(uint32_t x, uint32_t y, uint32_t z, uint32_t brick, Codec codec)
               for (int64_t i = 0; i < S; ++i) {
                 int16_t want = level.at(bx * N - A + i, by * N - A + j, bz * N - A + k);
                 int16_t got = buf[size_t((k * S + j) * S + i)];
-                ASSERT_EQ(got, want) << "level " << l << " brick " << bx << "," << by << ","
-                                     << bz << " voxel " << i << "," << j << "," << k;
+                ASSERT_EQ(got, want) << VariantName(v) << " level " << l << " brick " << bx
+                                     << "," << by << "," << bz << " voxel " << i << "," << j
+                                     << "," << k;
                 mn = std::min(mn, got);
                 mx = std::max(mx, got);
                 same = same && got == buf[0];
@@ -123,7 +135,7 @@ void CheckStore(uint32_t x, uint32_t y, uint32_t z, uint32_t brick, Codec codec)
           lo[p.IndexOf(key)] = mn;
           hi[p.IndexOf(key)] = mx;
         }
-    level = Reduce(level);
+    level = Reduce(level, op);
   }
   // Ranges are exactly own-range united with the children's ranges.
   for (uint32_t l = 1; l < p.num_levels; ++l) {
@@ -136,24 +148,71 @@ void CheckStore(uint32_t x, uint32_t y, uint32_t z, uint32_t brick, Codec codec)
           for (uint32_t d = 0; d < 8; ++d) {
             uint32_t cx = 2 * bx + (d & 1), cy = 2 * by + ((d >> 1) & 1), cz = 2 * bz + (d >> 2);
             if (cx < c.bricks[0] && cy < c.bricks[1] && cz < c.bricks[2]) {
-              uint64_t ci = p.IndexOf({l - 1, cx, cy, cz});
-              lo[i] = std::min(lo[i], float(r->entry(ci).min));
-              hi[i] = std::max(hi[i], float(r->entry(ci).max));
+              const BrickEntry& ce = r->entry(BrickKey{l - 1, cx, cy, cz, v});
+              lo[i] = std::min(lo[i], float(ce.min));
+              hi[i] = std::max(hi[i], float(ce.max));
             }
           }
-          EXPECT_EQ(r->entry(i).min, lo[i]);
-          EXPECT_EQ(r->entry(i).max, hi[i]);
+          const BrickEntry& e = r->entry(BrickKey{l, bx, by, bz, v});
+          EXPECT_EQ(e.min, lo[i]);
+          EXPECT_EQ(e.max, hi[i]);
+          EXPECT_EQ(bool(e.flags & kSubtreeConstant), e.min == e.max);
         }
   }
   EXPECT_GT(constant, 0u);
-  EXPECT_EQ(constant, stats.constant_bricks);
+  if (stats) EXPECT_EQ(constant, stats->constant_bricks);
   EXPECT_EQ(r->info().value_min, -1200);
+}
+
+void CheckStore(uint32_t x, uint32_t y, uint32_t z, uint32_t brick, Codec codec,
+                bool extremes = true) {
+  RandomSource src(x, y, z, 7 + x);
+  std::string path = ::testing::TempDir() + "/gvx_pf_" + std::to_string(getpid()) + ".gvx";
+  PrefilterOptions opt;
+  opt.brick_size = brick;
+  opt.codec = codec;
+  opt.extremes = extremes;
+  PrefilterStats stats;
+  Status s = Prefilter(src, path, opt, &stats);
+  ASSERT_TRUE(s.ok()) << s.message();
+  std::unique_ptr<StoreReader> r;
+  ASSERT_TRUE(StoreReader::Open(path, &r).ok());
+  const PyramidGeometry& p = r->pyramid();
+  ASSERT_EQ(r->variants(), extremes ? 3u : 1u);
+  EXPECT_EQ(r->header().version, extremes ? 2u : 1u);
+  EXPECT_EQ(r->header().index_count, p.total_bricks * r->variants());
+  EXPECT_EQ(stats.variants, r->variants());
+  for (uint32_t v = 0; v < r->variants(); ++v)
+    CheckPyramid(*r, src, BrickVariant(v), v == 0 ? &stats : nullptr);
+  if (extremes) {
+    // Level 0 is one set of bricks: the same entries (payload offsets included) in every
+    // variant. The extremes' own bricks are counted in the stats.
+    for (uint32_t v = 1; v < 3; ++v)
+      for (uint64_t i = 0; i < p.levels[0].count(); ++i)
+        EXPECT_EQ(
+            std::memcmp(&r->entry(i), &r->entry(v * p.total_bricks + i), sizeof(BrickEntry)), 0);
+    uint64_t constant = 0, bytes = 0;
+    for (uint32_t v = 1; v < 3; ++v)
+      for (uint64_t i = p.levels[0].count(); i < p.total_bricks; ++i) {
+        const BrickEntry& e = r->entry(v * p.total_bricks + i);
+        if (e.flags & kConstant) ++constant;
+        else bytes += e.stored_bytes;
+      }
+    EXPECT_EQ(stats.extreme_bricks, 2 * (p.total_bricks - p.levels[0].count()));
+    EXPECT_EQ(stats.extreme_constant_bricks, constant);
+    EXPECT_EQ(stats.extreme_stored_bytes, bytes);
+  } else {
+    EXPECT_EQ(stats.extreme_bricks, 0u);
+    // A version-1 header: the variants field is reserved zero there.
+    EXPECT_EQ(r->header().variants, 0u);
+  }
   std::remove(path.c_str());
 }
 
 TEST(Prefilter, OddDimsSmallBricks) { CheckStore(37, 29, 21, 4, Codec::kNone); }
 TEST(Prefilter, NonCubicLz4) { CheckStore(70, 33, 45, 8, Codec::kLz4); }
 TEST(Prefilter, Zstd) { CheckStore(64, 64, 64, 16, Codec::kZstd); }
+TEST(Prefilter, NoExtremesWritesVersionOne) { CheckStore(37, 29, 21, 4, Codec::kNone, false); }
 
 }  // namespace
 }  // namespace gvx

@@ -33,8 +33,10 @@ Status ReadAll(int fd, void* dst, size_t n, uint64_t offset, const std::string& 
 }
 
 std::string KeyString(const BrickKey& k) {
-  return "brick (level " + std::to_string(k.level) + ", " + std::to_string(k.x) + ", " +
-         std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
+  return std::string(k.variant == BrickVariant::kMean ? "" : VariantName(k.variant)) +
+         (k.variant == BrickVariant::kMean ? "" : " ") + "brick (level " +
+         std::to_string(k.level) + ", " + std::to_string(k.x) + ", " + std::to_string(k.y) +
+         ", " + std::to_string(k.z) + ")";
 }
 
 }  // namespace
@@ -57,14 +59,21 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   GVX_RETURN_IF_ERROR(ReadAll(r->fd_, &h, sizeof h, 0, path));
   if (std::memcmp(h.magic, kStoreMagic, 8) != 0)
     return Status::Error(path + ": not a GVX store (bad magic)");
-  if (h.version != kStoreVersion)
+  if (h.version != kStoreVersionMeanOnly && h.version != kStoreVersion)
     return Status::Error(path + ": unsupported store version " + std::to_string(h.version));
   if (Crc32c(&h, offsetof(StoreHeader, header_crc32c)) != h.header_crc32c)
     return Status::Error(path + ": header checksum mismatch (corrupt store)");
   if (!IsValidDType(h.dtype)) return Status::Error(path + ": invalid dtype in header");
+  // Version 1 has the mean pyramid only (its `variants` bytes are reserved zero).
+  const uint32_t variants = h.version == kStoreVersionMeanOnly ? kVariantsMeanOnly : h.variants;
+  if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
+    return Status::Error(path + ": invalid variant count " + std::to_string(h.variants) +
+                         " in header");
   if (!ComputePyramid(h.dims, h.brick_size, h.apron, &r->pyramid_) ||
-      r->pyramid_.num_levels != h.num_levels || r->pyramid_.total_bricks != h.index_count)
+      r->pyramid_.num_levels != h.num_levels ||
+      r->pyramid_.total_bricks * variants != h.index_count)
     return Status::Error(path + ": inconsistent pyramid geometry in header");
+  r->pyramid_.variants = variants;
   const uint64_t index_bytes = h.index_count * sizeof(BrickEntry);
   if (h.index_offset + index_bytes > r->file_bytes_ ||
       h.meta_offset + h.meta_bytes > r->file_bytes_)
@@ -73,6 +82,17 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   GVX_RETURN_IF_ERROR(ReadAll(r->fd_, r->entries_.data(), index_bytes, h.index_offset, path));
   if (Crc32c(r->entries_.data(), index_bytes) != h.index_crc32c)
     return Status::Error(path + ": brick index checksum mismatch (corrupt store)");
+  r->mean_index_crc32c_ =
+      variants == kVariantsMeanOnly
+          ? h.index_crc32c
+          : Crc32c(r->entries_.data(), r->pyramid_.total_bricks * sizeof(BrickEntry));
+  // Level 0 is one set of bricks: the other variants' level-0 entries repeat the mean's.
+  const uint64_t n0 = r->pyramid_.levels[0].count();
+  for (uint32_t v = 1; v < variants; ++v)
+    if (std::memcmp(&r->entries_[v * r->pyramid_.total_bricks], &r->entries_[0],
+                    n0 * sizeof(BrickEntry)) != 0)
+      return Status::Error(path + ": the " + VariantName(BrickVariant(v)) +
+                           " variant's level-0 entries differ from the mean's (corrupt store)");
   r->meta_.resize(h.meta_bytes);
   GVX_RETURN_IF_ERROR(ReadAll(r->fd_, &r->meta_[0], h.meta_bytes, h.meta_offset, path));
   if (Crc32c(r->meta_.data(), r->meta_.size()) != h.meta_crc32c)

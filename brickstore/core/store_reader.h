@@ -1,6 +1,8 @@
-// StoreReader: random access to the bricks of one `.gvx` store by (level, x, y, z). Open()
-// validates the header, the index and the metadata (magic, version, CRCs, offsets inside the
-// file) so that a damaged store is refused up front; ReadBrick() verifies each payload's CRC.
+// StoreReader: random access to the bricks of one `.gvx` store by (variant, level, x, y, z).
+// Open() validates the header, the index and the metadata (magic, version, CRCs, offsets inside
+// the file) so that a damaged store is refused up front; ReadBrick() verifies each payload's CRC.
+// Version-1 stores have the mean variant only (pyramid().variants == 1); a key of another
+// variant is then invalid, and callers that want extremes fall back to the mean themselves.
 //
 // Thread-safety: after Open(), every const method may be called from any number of threads
 // (reads use pread on one descriptor; no shared mutable state).
@@ -30,9 +32,16 @@ class StoreReader {
   const std::string& metadata_json() const { return meta_; }
   uint64_t file_bytes() const { return file_bytes_; }
 
+  // 1 (mean) or 3 (mean, max, min).
+  uint32_t variants() const { return pyramid_.variants; }
+  // Entry `index` of the whole, variant-major index (PyramidGeometry::EntryIndex).
   const BrickEntry& entry(uint64_t index) const { return entries_[index]; }
-  const BrickEntry& entry(const BrickKey& k) const { return entries_[pyramid_.IndexOf(k)]; }
+  // REQUIRES: pyramid().IsValid(k).
+  const BrickEntry& entry(const BrickKey& k) const { return entries_[pyramid_.EntryIndex(k)]; }
   const std::vector<BrickEntry>& entries() const { return entries_; }
+  // CRC-32C of the mean variant's entries alone (the first total_bricks; for a version-1 store
+  // the whole index): what a client that knows no variants checks.
+  uint32_t mean_index_crc32c() const { return mean_index_crc32c_; }
 
   // Bytes of one decoded brick: (N+2A)^3 voxels of dtype.
   size_t brick_bytes() const { return size_t(pyramid_.stored_voxels()) * bytes_per_voxel_; }
@@ -54,6 +63,7 @@ class StoreReader {
   VolumeInfo info_;
   std::string meta_;
   std::vector<BrickEntry> entries_;
+  uint32_t mean_index_crc32c_ = 0;
   size_t bytes_per_voxel_ = 0;
 };
 

@@ -100,6 +100,59 @@ TEST(Store, RoundTripAndCorruption) {
   std::remove(path.c_str());
 }
 
+TEST(Store, VersionOneHasTheMeanOnlyAndVersionTwoAllThree) {
+  Ramp src(40, 37, 23);
+  std::string p1 = TempPath("v1.gvx"), p2 = TempPath("v2.gvx");
+  PrefilterOptions opt;
+  opt.brick_size = 8;
+  opt.extremes = false;
+  ASSERT_TRUE(Prefilter(src, p1, opt, nullptr).ok());
+  opt.extremes = true;
+  ASSERT_TRUE(Prefilter(src, p2, opt, nullptr).ok());
+  std::unique_ptr<StoreReader> r1, r2;
+  ASSERT_TRUE(StoreReader::Open(p1, &r1).ok());
+  ASSERT_TRUE(StoreReader::Open(p2, &r2).ok());
+  EXPECT_EQ(r1->header().version, 1u);
+  EXPECT_EQ(r1->variants(), 1u);
+  EXPECT_EQ(r2->header().version, 2u);
+  EXPECT_EQ(r2->variants(), 3u);
+  // The mean part of the version-2 index is the version-1 index, payload offsets aside (the
+  // extremes' payloads are interleaved with the mean's in the file).
+  ASSERT_EQ(r1->entries().size() * 3, r2->entries().size());
+  for (size_t i = 0; i < r1->entries().size(); ++i) {
+    EXPECT_EQ(r1->entry(i).min, r2->entry(i).min);
+    EXPECT_EQ(r1->entry(i).max, r2->entry(i).max);
+    EXPECT_EQ(r1->entry(i).flags, r2->entry(i).flags);
+    EXPECT_EQ(r1->entry(i).crc32c, r2->entry(i).crc32c);
+  }
+  EXPECT_EQ(r1->mean_index_crc32c(), r1->header().index_crc32c);
+  std::vector<uint16_t> a(r1->pyramid().stored_voxels()), b(a.size());
+  const BrickKey mean{1, 0, 0, 0}, max{1, 0, 0, 0, BrickVariant::kMax};
+  ASSERT_TRUE(r1->ReadBrick(mean, a.data()).ok());
+  ASSERT_TRUE(r2->ReadBrick(mean, b.data()).ok());
+  EXPECT_EQ(a, b);
+  // A version-1 store has no max pyramid; a version-2 store's max brick bounds the mean's.
+  EXPECT_FALSE(r1->ReadBrick(max, a.data()).ok());
+  ASSERT_TRUE(r2->ReadBrick(max, a.data()).ok());
+  for (size_t i = 0; i < a.size(); ++i) ASSERT_GE(a[i], b[i]);
+  EXPECT_NE(a, b);
+
+  // A variant count other than 1 or 3 is refused (the header CRC made to match).
+  {
+    StoreHeader h = r2->header();
+    h.variants = 2;
+    h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+    std::fstream f(p2, std::ios::in | std::ios::out | std::ios::binary);
+    f.write(reinterpret_cast<const char*>(&h), sizeof h);
+  }
+  std::unique_ptr<StoreReader> bad;
+  Status s = StoreReader::Open(p2, &bad);
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("variant"), std::string::npos);
+  std::remove(p1.c_str());
+  std::remove(p2.c_str());
+}
+
 class Failing : public Ramp {
  public:
   using Ramp::Ramp;

@@ -5,6 +5,7 @@
 #include <signal.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cerrno>
 #include <cstdio>
 #include <cstring>
@@ -83,16 +84,19 @@ void StoreWriter::InstallCleanupHandlers() {
 
 Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
                            uint32_t apron, uint32_t alignment,
-                           std::unique_ptr<StoreWriter>* out) {
+                           std::unique_ptr<StoreWriter>* out, uint32_t variants) {
   if (alignment < 8 || (alignment & (alignment - 1)) != 0)
     return Status::Error("alignment must be a power of two >= 8");
+  if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
+    return Status::Error("a store has 1 (mean) or 3 (mean, max, min) variants");
   std::unique_ptr<StoreWriter> w(new StoreWriter());
   if (!ComputePyramid(info.dims, brick_size, apron, &w->pyramid_))
     return Status::Error(path + ": cannot build a pyramid for these dims and brick size");
+  w->pyramid_.variants = variants;
   w->path_ = path;
   w->tmp_path_ = TempPathFor(path);
   w->alignment_ = alignment;
-  w->entries_.assign(w->pyramid_.total_bricks, BrickEntry{});
+  w->entries_.assign(w->pyramid_.entry_count(), BrickEntry{});
   w->cleanup_slot_ = RegisterCleanup(w->tmp_path_);
   w->fd_ = open(w->tmp_path_.c_str(), O_CREAT | O_TRUNC | O_WRONLY | O_CLOEXEC, 0644);
   if (w->fd_ < 0) {
@@ -147,12 +151,23 @@ Status StoreWriter::PutPayload(uint64_t index, const uint8_t* data, size_t n) {
   return Status::Ok();
 }
 
+void StoreWriter::ShareLevel0() {
+  const uint64_t n0 = pyramid_.levels[0].count();
+  for (uint32_t v = 1; v < pyramid_.variants; ++v)
+    std::copy(entries_.begin(), entries_.begin() + int64_t(n0),
+              entries_.begin() + int64_t(v * pyramid_.total_bricks));
+}
+
 Status StoreWriter::Commit(const VolumeInfo& info, const std::string& meta_json) {
   if (fd_ < 0) return Status::Error(path_ + ": writer is closed");
   StoreHeader h;
   std::memset(&h, 0, sizeof h);
   std::memcpy(h.magic, kStoreMagic, 8);
-  h.version = kStoreVersion;
+  // A mean-only store stays version 1 (its `variants` field reserved zero), so that every
+  // version-1 reader still opens it.
+  const bool extremes = pyramid_.variants > kVariantsMeanOnly;
+  h.version = extremes ? kStoreVersion : kStoreVersionMeanOnly;
+  h.variants = extremes ? pyramid_.variants : 0;
   h.header_bytes = kHeaderBytes;
   h.dtype = uint32_t(info.dtype);
   h.brick_size = pyramid_.brick_size;

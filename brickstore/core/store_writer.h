@@ -4,6 +4,11 @@
 // the SIGINT/SIGTERM handler that InstallCleanupHandlers() sets up, so a failed or interrupted
 // run leaves no store and no debris behind.
 //
+// With `variants` = 3 the store is written as version 2 with a mean, max and min pyramid
+// (brick_format.h); the caller fills every variant's entries (EntryIndex) and points the max
+// and min entries of level 0 at the mean payloads (ShareLevel0). With 1 it is a version-1
+// store, byte for byte what a version-1 writer produced.
+//
 // Thread-safety: PutPayload may be called from many threads (appends are serialized inside);
 // entry() and Commit() must not race with PutPayload.
 #pragma once
@@ -22,13 +27,18 @@ namespace gvx {
 
 class StoreWriter {
  public:
-  // REQUIRES: info.dims non-zero, alignment a power of two >= 8.
+  // REQUIRES: info.dims non-zero, alignment a power of two >= 8, variants 1 or 3.
   static Status Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
-                       uint32_t apron, uint32_t alignment, std::unique_ptr<StoreWriter>* out);
+                       uint32_t apron, uint32_t alignment, std::unique_ptr<StoreWriter>* out,
+                       uint32_t variants = kVariantsMeanOnly);
   ~StoreWriter();
 
   const PyramidGeometry& pyramid() const { return pyramid_; }
+  // Entry `index` of the whole index (PyramidGeometry::EntryIndex; mean entries first).
   BrickEntry& entry(uint64_t index) { return entries_[index]; }
+  // Copies the mean entries of level 0 into the other variants (call after level 0 is written):
+  // level-0 bricks are one set of payloads for every variant.
+  void ShareLevel0();
   uint64_t payload_bytes() const { return payload_bytes_; }
 
   // Appends a stored payload for brick `index` and records its offset, size and CRC in the

@@ -1,6 +1,6 @@
-// gvx-inspect STORE [--json] [--extract LEVEL -o level.raw] [--verify]
-// Prints a store's metadata (human or JSON), extracts one level as raw voxels (x fastest,
-// native dtype, written atomically), or verifies every payload's checksum.
+// gvx-inspect STORE [--json] [--extract LEVEL [--variant mean|max|min] -o level.raw] [--verify]
+// Prints a store's metadata (human or JSON), extracts one level of one pyramid as raw voxels
+// (x fastest, native dtype, written atomically), or verifies every payload's checksum.
 #include <fcntl.h>
 #include <unistd.h>
 
@@ -20,7 +20,8 @@ namespace {
 
 int Usage() {
   std::fprintf(stderr,
-               "usage: gvx-inspect STORE [--json] [--verify] [--extract LEVEL -o OUT.raw]\n");
+               "usage: gvx-inspect STORE [--json] [--verify]\n"
+               "         [--extract LEVEL [--variant mean|max|min] -o OUT.raw]\n");
   return 2;
 }
 
@@ -42,23 +43,50 @@ nlohmann::json Describe(const gvx::StoreReader& r) {
     j["levels"].push_back({{"dims", {g.dims[0], g.dims[1], g.dims[2]}},
                            {"bricks", {g.bricks[0], g.bricks[1], g.bricks[2]}}});
   }
-  uint64_t constant = 0, stored = 0, stored_bytes = 0;
-  for (const auto& e : r.entries()) {
-    if (e.flags & gvx::kConstant) ++constant;
-    else { ++stored; stored_bytes += e.stored_bytes; }
+  j["version"] = r.header().version;
+  j["variants"] = nlohmann::json::array();
+  for (uint32_t v = 0; v < r.variants(); ++v)
+    j["variants"].push_back(gvx::VariantName(gvx::BrickVariant(v)));
+  // The mean pyramid's bricks, then the max and min pyramids' own (levels >= 1; their level-0
+  // entries are the mean's).
+  auto count = [&](uint64_t from, uint64_t to) {
+    uint64_t constant = 0, stored = 0, stored_bytes = 0;
+    for (uint64_t i = from; i < to; ++i) {
+      const gvx::BrickEntry& e = r.entry(i);
+      if (e.flags & gvx::kConstant) ++constant;
+      else { ++stored; stored_bytes += e.stored_bytes; }
+    }
+    return nlohmann::json{{"total", to - from}, {"constant", constant}, {"stored", stored},
+                          {"stored_bytes", stored_bytes}};
+  };
+  j["brick_counts"] = count(0, p.total_bricks);
+  if (r.variants() > 1) {
+    nlohmann::json x = {{"total", 0}, {"constant", 0}, {"stored", 0}, {"stored_bytes", 0}};
+    for (uint32_t v = 1; v < r.variants(); ++v) {
+      nlohmann::json c = count(v * p.total_bricks + p.levels[0].count(), (v + 1) * p.total_bricks);
+      for (const char* k : {"total", "constant", "stored", "stored_bytes"})
+        x[k] = x[k].get<uint64_t>() + c[k].get<uint64_t>();
+    }
+    j["extreme_brick_counts"] = x;
+  } else {
+    j.erase("extreme_brick_counts");
   }
-  j["brick_counts"] = {{"total", r.entries().size()}, {"constant", constant},
-                       {"stored", stored}, {"stored_bytes", stored_bytes}};
   j["file_bytes"] = r.file_bytes();
   j["value_range"] = {v.value_min, v.value_max};
   return j;
 }
 
-int Extract(const gvx::StoreReader& r, uint32_t level, const std::string& out) {
+int Extract(const gvx::StoreReader& r, uint32_t level, gvx::BrickVariant variant,
+            const std::string& out) {
   const gvx::PyramidGeometry& p = r.pyramid();
   if (level >= p.num_levels) {
     std::fprintf(stderr, "gvx-inspect: level %u out of range (store has %u levels)\n", level,
                  p.num_levels);
+    return 1;
+  }
+  if (uint32_t(variant) >= r.variants()) {
+    std::fprintf(stderr, "gvx-inspect: the store has no %s pyramid (written --no-extremes?)\n",
+                 gvx::VariantName(variant));
     return 1;
   }
   const auto& g = p.levels[level];
@@ -77,7 +105,8 @@ int Extract(const gvx::StoreReader& r, uint32_t level, const std::string& out) {
     gvx::ParallelFor(0, int64_t(g.bricks[0]) * g.bricks[1], [&](int64_t b) {
       uint32_t bx = uint32_t(b % g.bricks[0]), by = uint32_t(b / g.bricks[0]);
       std::vector<uint8_t> brick(r.brick_bytes());
-      gvx::Status s = r.ReadBrick({level, bx, by, bz}, brick.data());
+      const gvx::BrickKey key = gvx::BrickKey{level, bx, by, bz, variant}.Canonical();
+      gvx::Status s = r.ReadBrick(key, brick.data());
       if (!s.ok()) { std::lock_guard<std::mutex> l(mu); err = s.message(); return; }
       const uint32_t x0 = bx * N, y0 = by * N;
       const uint32_t nx = std::min(N, g.dims[0] - x0), ny = std::min(N, g.dims[1] - y0);
@@ -111,9 +140,17 @@ int main(int argc, char** argv) {
   std::string store, out;
   bool json = false, verify = false;
   int extract = -1;
+  gvx::BrickVariant variant = gvx::BrickVariant::kMean;
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     if (a == "--json") json = true;
+    else if (a == "--variant" && i + 1 < argc) {
+      std::string v = argv[++i];
+      if (v == "mean") variant = gvx::BrickVariant::kMean;
+      else if (v == "max") variant = gvx::BrickVariant::kMax;
+      else if (v == "min") variant = gvx::BrickVariant::kMin;
+      else return Usage();
+    }
     else if (a == "--verify") verify = true;
     else if (a == "--extract" && i + 1 < argc) extract = std::atoi(argv[++i]);
     else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
@@ -128,15 +165,19 @@ int main(int argc, char** argv) {
   if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
   if (extract >= 0) {
     if (out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
-    return Extract(*r, uint32_t(extract), out);
+    return Extract(*r, uint32_t(extract), variant, out);
   }
   if (verify) {
     std::vector<uint8_t> buf;
+    uint64_t n = 0;
     for (uint64_t i = 0; i < r->entries().size(); ++i) {
-      s = r->ReadStored(r->pyramid().KeyOf(i), &buf);
+      const gvx::BrickKey k = r->pyramid().KeyOf(i);
+      if (k.level == 0 && k.variant != gvx::BrickVariant::kMean) continue;  // the mean's
+      s = r->ReadStored(k, &buf);
       if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
+      ++n;
     }
-    std::printf("%s: %zu bricks verified\n", store.c_str(), r->entries().size());
+    std::printf("%s: %llu bricks verified\n", store.c_str(), (unsigned long long)n);
     return 0;
   }
   nlohmann::json j = Describe(*r);
@@ -151,6 +192,13 @@ int main(int argc, char** argv) {
                 r->pyramid().num_levels, r->pyramid().brick_size, r->pyramid().apron,
                 j["brick_counts"]["total"].dump().c_str(),
                 j["brick_counts"]["constant"].dump().c_str(), r->file_bytes() / 1e6);
+    if (r->variants() > 1)
+      std::printf("  version %u: max and min pyramids, %s more bricks (%s constant)\n",
+                  r->header().version, j["extreme_brick_counts"]["total"].dump().c_str(),
+                  j["extreme_brick_counts"]["constant"].dump().c_str());
+    else
+      std::printf("  version %u: mean pyramid only (MIP/MinIP sample the mean)\n",
+                  r->header().version);
     char window[96] = "";
     if (v.has_window) std::snprintf(window, sizeof window, ", window %g/%g", v.window_center, v.window_width);
     std::printf("  value range [%g, %g]%s (stored units; x %g %+g gives modality units)\n",

@@ -1,8 +1,10 @@
 // gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd] [--level L]
-//                [--memory-gb X] [--threads N] [--keep-phi] [--vdb-grid NAME]
+//                [--memory-gb X] [--threads N] [--no-extremes] [--keep-phi] [--vdb-grid NAME]
 //                [--series NUMBER] [--quiet]
-// Pre-filters a scan into a brick store. Exit 0 on success; 1 on bad input (message names the
-// file and the problem, nothing is left behind); 2 on bad usage.
+// Pre-filters a scan into a brick store: the mean pyramid and, unless --no-extremes, the max and
+// min pyramids for MIP/MinIP (a version-2 store; --no-extremes writes version 1). Exit 0 on
+// success; 1 on bad input (message names the file and the problem, nothing is left behind); 2 on
+// bad usage.
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -18,8 +20,9 @@ namespace {
 int Usage() {
   std::fprintf(stderr,
                "usage: gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd]\n"
-               "         [--level L] [--memory-gb X] [--threads N] [--keep-phi]\n"
-               "         [--vdb-grid NAME] [--series NUMBER] [--quiet]\n"
+               "         [--level L] [--memory-gb X] [--threads N] [--no-extremes]\n"
+               "         [--keep-phi] [--vdb-grid NAME] [--series NUMBER] [--quiet]\n"
+               "--no-extremes: the mean pyramid only (no max/min pyramids for MIP/MinIP)\n"
                "INPUT: a raw file with INPUT.json, .nii/.nii.gz, .nrrd/.nhdr, .mha/.mhd,\n"
                "       .vdb, or a DICOM folder\n");
   return 2;
@@ -53,6 +56,7 @@ int main(int argc, char** argv) {
     } else if (a == "--level") opt.codec_level = std::atoi(next());
     else if (a == "--memory-gb") opt.memory_gb = std::atof(next());
     else if (a == "--threads") threads = std::atoi(next());
+    else if (a == "--no-extremes") opt.extremes = false;
     else if (a == "--keep-phi") in_opt.keep_phi = true;
     else if (a == "--vdb-grid") in_opt.vdb_grid = next();
     else if (a == "--series") in_opt.dicom_series = next();
@@ -87,5 +91,12 @@ int main(int argc, char** argv) {
                output.c_str(), (unsigned long long)stats.total_bricks,
                (unsigned long long)stats.constant_bricks, stats.file_bytes / 1e6, stats.seconds,
                stats.input_bytes / 1e6 / (stats.seconds > 0 ? stats.seconds : 1));
+  if (stats.variants > 1)
+    std::fprintf(stderr,
+                 "gvx-prefilter: max/min pyramids: %llu bricks (%llu constant), %.1f MB of "
+                 "payload (included above)\n",
+                 (unsigned long long)stats.extreme_bricks,
+                 (unsigned long long)stats.extreme_constant_bricks,
+                 stats.extreme_stored_bytes / 1e6);
   return 0;
 }

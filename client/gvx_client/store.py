@@ -1,7 +1,8 @@
 """Pure-Python reader of GVX brick stores (``.gvx``), written from ``docs/brick-format.md``.
 
 It shares no code with the C++ reader, so tests use it as an independent check of what the
-pre-filter wrote. Reads are by (level, x, y, z); ``level_array`` reassembles a whole level.
+pre-filter wrote. Reads are by (level, x, y, z) and variant (``"mean"``, and for version-2
+stores with extremes ``"max"`` and ``"min"``); ``level_array`` reassembles a whole level.
 Compressed bricks need the optional ``zstandard`` / ``lz4`` packages.
 """
 
@@ -13,7 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_HEADER = struct.Struct("<8s6I3II4Q16d4d2I2d244sI")
+_HEADER = struct.Struct("<8s6I3II4Q16d4d2I2dI240sI")
+VARIANTS = ("mean", "max", "min")  # index order of the variants (docs/brick-format.md)
 _ENTRY = np.dtype(
     [
         ("offset", "<u8"),
@@ -81,6 +83,12 @@ class Store:
             self.value_min, self.value_max, self.window_center, self.window_width = fields[31:35]
             self.rescale_slope = fields[37] or 1.0
             self.rescale_intercept = fields[38]
+            if self.version not in (1, 2):
+                raise ValueError(f"{path}: unsupported store version {self.version}")
+            # Version 1 has the mean pyramid only (the field's bytes are reserved zero there).
+            self.variants = 1 if self.version == 1 else fields[39]
+            if self.variants not in (1, 3):
+                raise ValueError(f"{path}: invalid variant count {self.variants}")
             if verify and crc32c(raw[:508]) != fields[-1]:
                 raise ValueError(f"{path}: header checksum mismatch")
             self.dtype = np.dtype(_DTYPES[dtype])
@@ -98,23 +106,36 @@ class Store:
             if b == [1, 1, 1]:
                 break
             d = [(x + 1) // 2 for x in d]
-        if len(self.levels) != self.num_levels or first != self.index_count:
+        self.bricks_per_variant = first
+        if len(self.levels) != self.num_levels or first * self.variants != self.index_count:
             raise ValueError(f"{path}: pyramid geometry disagrees with the header")
+        n0 = self.levels[0].bricks[0] * self.levels[0].bricks[1] * self.levels[0].bricks[2]
+        for v in range(1, self.variants):
+            if self.entries[v * first : v * first + n0].tobytes() != self.entries[:n0].tobytes():
+                raise ValueError(f"{path}: level-0 entries of variant {VARIANTS[v]} differ")
 
     @property
     def side(self) -> int:
         return self.brick_size + 2 * self.apron
 
-    def index(self, level: int, x: int, y: int, z: int) -> int:
+    @property
+    def variant_names(self) -> tuple:
+        return VARIANTS[: self.variants]
+
+    def index(self, level: int, x: int, y: int, z: int, variant: str = "mean") -> int:
+        """Position of the brick's entry in the (variant-major) index."""
+        if variant not in self.variant_names:
+            raise KeyError(f"{self.path}: no {variant} pyramid in this store")
         lv = self.levels[level]
-        return lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+        v = VARIANTS.index(variant)
+        return v * self.bricks_per_variant + lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
 
-    def entry(self, level, x, y, z):
-        return self.entries[self.index(level, x, y, z)]
+    def entry(self, level, x, y, z, variant="mean"):
+        return self.entries[self.index(level, x, y, z, variant)]
 
-    def brick(self, level: int, x: int, y: int, z: int) -> np.ndarray:
+    def brick(self, level: int, x: int, y: int, z: int, variant: str = "mean") -> np.ndarray:
         """The decoded brick as an array indexed [k, j, i] (z, y, x), apron included."""
-        e = self.entry(level, x, y, z)
+        e = self.entry(level, x, y, z, variant)
         s = self.side
         if e["flags"] & CONSTANT:
             return np.full((s, s, s), e["value"], dtype=self.dtype)
@@ -122,7 +143,7 @@ class Store:
             f.seek(int(e["offset"]))
             data = f.read(int(e["stored_bytes"]))
         if self.verify and crc32c(data) != int(e["crc32c"]):
-            raise ValueError(f"{self.path}: brick {(level, x, y, z)} checksum mismatch")
+            raise ValueError(f"{self.path}: {variant} brick {(level, x, y, z)} checksum mismatch")
         codec = int(e["codec"])
         if codec == 1:
             import lz4.block
@@ -136,15 +157,15 @@ class Store:
             )
         return np.frombuffer(data, dtype=self.dtype).reshape(s, s, s)
 
-    def level_array(self, level: int) -> np.ndarray:
-        """The whole level as an array [z, y, x] of the store's dtype."""
+    def level_array(self, level: int, variant: str = "mean") -> np.ndarray:
+        """The whole level of one pyramid as an array [z, y, x] of the store's dtype."""
         lv = self.levels[level]
         n, a = self.brick_size, self.apron
         out = np.empty(lv.dims[::-1], dtype=self.dtype)
         for bz in range(lv.bricks[2]):
             for by in range(lv.bricks[1]):
                 for bx in range(lv.bricks[0]):
-                    b = self.brick(level, bx, by, bz)
+                    b = self.brick(level, bx, by, bz, variant)
                     z0, y0, x0 = bz * n, by * n, bx * n
                     z1 = min(z0 + n, lv.dims[2])
                     y1 = min(y0 + n, lv.dims[1])
@@ -175,3 +196,17 @@ def reduce2(a: np.ndarray) -> np.ndarray:
     if np.issubdtype(a.dtype, np.integer):
         acc = np.sign(acc) * np.floor(np.abs(acc) + 0.5)
     return acc.astype(a.dtype)
+
+
+def pool2(a: np.ndarray, op) -> np.ndarray:
+    """One 2x2x2 level of the max (``op=np.maximum``) or min (``np.minimum``) pyramid: the
+    extreme of the existing voxels 2v, 2v+1 on each axis (an odd axis's last voxel alone).
+    ``a`` is [z, y, x]."""
+    out = a
+    for axis in range(3):
+        n = out.shape[axis]
+        even = np.take(out, np.arange(0, n, 2), axis=axis)
+        # Where 2v+1 is past the edge, pair the last voxel with itself: the extreme is unchanged.
+        odd = np.take(out, np.minimum(np.arange(1, n + 1, 2), n - 1), axis=axis)
+        out = op(even, odd)
+    return out
