@@ -13,6 +13,7 @@
 #include <cstdint>
 
 #include "server/core/render_types.h"
+#include "server/core/vec.h"
 
 namespace gvx {
 namespace simd {
@@ -46,6 +47,32 @@ __attribute__((target("avx2"))) inline __m256 Texel8(const uint16_t* data, __m25
   return _mm256_mul_ps(_mm256_cvtepi32_ps(t), _mm256_set1_ps(1.0f / 65535.0f));
 }
 
+// Texels idx and idx + 1 (the two ends of a cell along x) from one 32-bit gather.
+__attribute__((target("avx2"))) inline void TexelPair8(const uint16_t* data, __m256i idx, __m256* lo,
+                                                      __m256* hi) {
+  const __m256i g = _mm256_i32gather_epi32(reinterpret_cast<const int*>(data), idx, 2);
+  const __m256 k = _mm256_set1_ps(1.0f / 65535.0f);
+  *lo = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(g, _mm256_set1_epi32(0xFFFF))), k);
+  *hi = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32(g, 16)), k);
+}
+
+// Texels idx, idx + 1 and idx + 2 of eight lanes from two 64-bit gathers of four lanes each.
+__attribute__((target("avx2"))) inline void TexelTriple8(const uint16_t* data, __m256i idx, __m256* t0,
+                                                        __m256* t1, __m256* t2) {
+  const long long* base = reinterpret_cast<const long long*>(data);
+  const __m256i a = _mm256_i32gather_epi64(base, _mm256_castsi256_si128(idx), 2);       // lanes 0-3
+  const __m256i b = _mm256_i32gather_epi64(base, _mm256_extracti128_si256(idx, 1), 2);  // lanes 4-7
+  // Low and high 32 bits of each 64-bit lane, in lane order.
+  const __m256i even = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+  const __m256i pa = _mm256_permutevar8x32_epi32(a, even), pb = _mm256_permutevar8x32_epi32(b, even);
+  const __m256i lo = _mm256_permute2x128_si256(pa, pb, 0x20), hi = _mm256_permute2x128_si256(pa, pb, 0x31);
+  const __m256 k = _mm256_set1_ps(1.0f / 65535.0f);
+  const __m256i m16 = _mm256_set1_epi32(0xFFFF);
+  *t0 = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(lo, m16)), k);
+  *t1 = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32(lo, 16)), k);
+  *t2 = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(hi, m16)), k);
+}
+
 __attribute__((target("avx2"))) inline __m256 Lerp8(__m256 a, __m256 b, __m256 w) {
   return _mm256_add_ps(a, _mm256_mul_ps(w, _mm256_sub_ps(b, a)));
 }
@@ -63,13 +90,13 @@ __attribute__((target("avx2"))) inline void TrilinearU16x8(const uint16_t* data,
   const __m256i vs = _mm256_set1_epi32(int(S)), vss = _mm256_set1_epi32(int(S * S));
   const __m256i base = _mm256_add_epi32(
       _mm256_add_epi32(_mm256_mullo_epi32(iz, vss), _mm256_mullo_epi32(iy, vs)), ix);
-  const __m256i one = _mm256_set1_epi32(1);
   const __m256i r10 = _mm256_add_epi32(base, vs), r01 = _mm256_add_epi32(base, vss);
   const __m256i r11 = _mm256_add_epi32(r01, vs);
-  const __m256 c000 = Texel8(data, base), c100 = Texel8(data, _mm256_add_epi32(base, one));
-  const __m256 c010 = Texel8(data, r10), c110 = Texel8(data, _mm256_add_epi32(r10, one));
-  const __m256 c001 = Texel8(data, r01), c101 = Texel8(data, _mm256_add_epi32(r01, one));
-  const __m256 c011 = Texel8(data, r11), c111 = Texel8(data, _mm256_add_epi32(r11, one));
+  __m256 c000, c100, c010, c110, c001, c101, c011, c111;
+  TexelPair8(data, base, &c000, &c100);
+  TexelPair8(data, r10, &c010, &c110);
+  TexelPair8(data, r01, &c001, &c101);
+  TexelPair8(data, r11, &c011, &c111);
   const __m256 c00 = Lerp8(c000, c100, ax), c10 = Lerp8(c010, c110, ax);
   const __m256 c01 = Lerp8(c001, c101, ax), c11 = Lerp8(c011, c111, ax);
   const __m256 c0 = Lerp8(c00, c10, ay), c1 = Lerp8(c01, c11, ay);
@@ -101,6 +128,8 @@ __attribute__((target("avx2"))) inline void CentralDifferencesU16x8(const uint16
   __m256 a[3], b[3], oc[3];  // oc: mask of lanes whose centre cell is j + 1
   __m256i idx[3][3];
   const __m256i zero = _mm256_setzero_si256(), top = _mm256_set1_epi32(int(S) - 1);
+  __m256i outside = zero;  // lanes whose block crosses the slot's edge (clamped indices) on any axis
+  const __m256i last_start = _mm256_set1_epi32(int(S) - 3);
   for (int k = 0; k < 3; ++k) {
     const __m256 f = _mm256_sub_ps(c[k], _mm256_set1_ps(0.5f));
     const __m256 fl = _mm256_floor_ps(f);
@@ -111,6 +140,8 @@ __attribute__((target("avx2"))) inline void CentralDifferencesU16x8(const uint16
     const __m256i m = _mm256_cvttps_epi32(hl);
     b[k] = Frac8x8(_mm256_sub_ps(h, hl));
     oc[k] = _mm256_castsi256_ps(_mm256_cmpgt_epi32(i, m));
+    outside = _mm256_or_si256(outside, _mm256_or_si256(_mm256_cmpgt_epi32(zero, m),
+                                                       _mm256_cmpgt_epi32(m, last_start)));
     for (int q = 0; q < 3; ++q) {
       const __m256i v = _mm256_add_epi32(m, _mm256_set1_epi32(q));
       idx[k][q] = _mm256_min_epi32(_mm256_max_epi32(v, zero), top);
@@ -118,10 +149,16 @@ __attribute__((target("avx2"))) inline void CentralDifferencesU16x8(const uint16
   }
   const __m256i vs = _mm256_set1_epi32(int(S));
   __m256 B[3][3][3];  // [z][y][x]
+  // Inside the slot the three texels of a row are consecutive: one 64-bit gather per four lanes.
+  const bool rows = _mm256_testz_si256(outside, outside) != 0;
   for (int zz = 0; zz < 3; ++zz)
     for (int yy = 0; yy < 3; ++yy) {
       const __m256i row = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(idx[2][zz], vs), idx[1][yy]), vs);
-      for (int xx = 0; xx < 3; ++xx) B[zz][yy][xx] = Texel8(data, _mm256_add_epi32(row, idx[0][xx]));
+      if (rows) {
+        TexelTriple8(data, _mm256_add_epi32(row, idx[0][0]), &B[zz][yy][0], &B[zz][yy][1], &B[zz][yy][2]);
+      } else {
+        for (int xx = 0; xx < 3; ++xx) B[zz][yy][xx] = Texel8(data, _mm256_add_epi32(row, idx[0][xx]));
+      }
     }
   // Bz[v]: the block's z plane at the lane's centre cell + v.
   __m256 Bz[2][3][3];
@@ -146,6 +183,71 @@ __attribute__((target("avx2"))) inline void CentralDifferencesU16x8(const uint16
   _mm256_storeu_ps(out, Lerp8(Lerp8(dx[0][0], dx[1][0], a[1]), Lerp8(dx[0][1], dx[1][1], a[1]), a[2]));
   _mm256_storeu_ps(out + 8, Lerp8(Lerp8(dy[0][0], dy[1][0], a[0]), Lerp8(dy[0][1], dy[1][1], a[0]), a[2]));
   _mm256_storeu_ps(out + 16, Lerp8(Lerp8(dz[0][0], dz[1][0], a[0]), Lerp8(dz[0][1], dz[1][1], a[0]), a[1]));
+}
+
+// (oc + dc t) * inv + bc per lane; lanes outside `keep` take lane 0's value.
+__attribute__((target("avx2"))) inline void SpanCoord8(__m256 t, float oc, float dc, float inv, float bc,
+                                                      __m256 keep, float* out) {
+  const __m256 c = _mm256_add_ps(
+      _mm256_mul_ps(_mm256_add_ps(_mm256_set1_ps(oc), _mm256_mul_ps(_mm256_set1_ps(dc), t)), _mm256_set1_ps(inv)),
+      _mm256_set1_ps(bc));
+  const __m256 first = _mm256_permutevar8x32_ps(c, _mm256_setzero_si256());
+  _mm256_storeu_ps(out, _mm256_blendv_ps(first, c, keep));
+}
+
+// The span's sample points as the scalar loop computes them: sample k at t = t0 + (idx + k *
+// stride) * dt0 while t < t_end and t < t1 (ray_end: stopped by t1), its slot-local coordinate
+// (o + d t) * inv + base. Returns the count n; lanes from n on repeat lane 0's coordinate (they
+// are computed, then ignored).
+__attribute__((target("avx2"))) inline int SpanPositionsX8(float t0, float dt0, uint32_t idx,
+                                                          uint32_t stride, float t_end, float t1,
+                                                          Vec3 o, Vec3 d, float inv, Vec3 base,
+                                                          float* ts, float* cx, float* cy,
+                                                          float* cz, bool* ray_end) {
+  const __m256i lane = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+  const __m256i u = _mm256_add_epi32(_mm256_set1_epi32(int(idx)),
+                                     _mm256_mullo_epi32(lane, _mm256_set1_epi32(int(stride))));
+  const __m256 t = _mm256_add_ps(_mm256_set1_ps(t0), _mm256_mul_ps(_mm256_cvtepi32_ps(u), _mm256_set1_ps(dt0)));
+  const int before_end = _mm256_movemask_ps(_mm256_cmp_ps(t, _mm256_set1_ps(t_end), _CMP_LT_OQ));
+  const int before_t1 = _mm256_movemask_ps(_mm256_cmp_ps(t, _mm256_set1_ps(t1), _CMP_LT_OQ));
+  // t grows with k, so both masks are prefixes: n is the first lane outside either.
+  const int n = __builtin_ctz(~(before_end & before_t1) | 0x100);
+  *ray_end = n < 8 && ((before_end >> n) & 1);
+  _mm256_storeu_ps(ts, t);
+  const __m256 keep = _mm256_castsi256_ps(_mm256_cmpgt_epi32(_mm256_set1_epi32(n), lane));
+  SpanCoord8(t, o.x, d.x, inv, base.x, keep, cx);
+  SpanCoord8(t, o.y, d.y, inv, base.y, keep, cy);
+  SpanCoord8(t, o.z, d.z, inv, base.z, keep, cz);
+  return n;
+}
+
+__attribute__((target("avx2"))) inline __m256 MulS8(float a, __m256 b) {
+  return _mm256_mul_ps(_mm256_set1_ps(a), b);
+}
+
+// ray_marcher.h's Shade for 8 gradients (gx, gy, gz in g[0..7], g[8..15], g[16..23], each times
+// gs first), lane by lane the same operations; m: world_to_voxel's 3x3 (row-major).
+__attribute__((target("avx2"))) inline void ShadeX8(const float* m, const float* g, float gs, float vx,
+                                                   float vy, float vz, float* out) {
+  const __m256 s = _mm256_set1_ps(gs);
+  const __m256 gx = _mm256_mul_ps(_mm256_loadu_ps(g), s), gy = _mm256_mul_ps(_mm256_loadu_ps(g + 8), s),
+               gz = _mm256_mul_ps(_mm256_loadu_ps(g + 16), s);
+  __m256 nx = _mm256_add_ps(_mm256_add_ps(MulS8(m[0], gx), MulS8(m[3], gy)), MulS8(m[6], gz));
+  __m256 ny = _mm256_add_ps(_mm256_add_ps(MulS8(m[1], gx), MulS8(m[4], gy)), MulS8(m[7], gz));
+  __m256 nz = _mm256_add_ps(_mm256_add_ps(MulS8(m[2], gx), MulS8(m[5], gy)), MulS8(m[8], gz));
+  const __m256 len = _mm256_sqrt_ps(
+      _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(nx, nx), _mm256_mul_ps(ny, ny)), _mm256_mul_ps(nz, nz)));
+  const __m256 inv = _mm256_div_ps(_mm256_set1_ps(1.0f), len);
+  nx = _mm256_mul_ps(nx, inv);
+  ny = _mm256_mul_ps(ny, inv);
+  nz = _mm256_mul_ps(nz, inv);
+  const __m256 dot = _mm256_add_ps(_mm256_add_ps(MulS8(vx, nx), MulS8(vy, ny)), MulS8(vz, nz));
+  const __m256 ndl = _mm256_andnot_ps(_mm256_set1_ps(-0.0f), dot);
+  __m256 spec = _mm256_mul_ps(ndl, ndl);
+  for (int i = 0; i < 4; ++i) spec = _mm256_mul_ps(spec, spec);
+  const __m256 lit = _mm256_add_ps(_mm256_add_ps(_mm256_set1_ps(0.25f), MulS8(0.65f, ndl)), MulS8(0.35f, spec));
+  const __m256 flat = _mm256_cmp_ps(len, _mm256_set1_ps(1e-12f), _CMP_LT_OQ);
+  _mm256_storeu_ps(out, _mm256_blendv_ps(lit, _mm256_set1_ps(1.0f), flat));
 }
 
 // Step-corrected opacity of 8 values (stored units) for a level below tf.corr_levels; returns

@@ -426,23 +426,27 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
       continue;
     }
     const float alpha_scale = dt / P.min_spacing;
-    // DVR: one sample of value v at ts (colour, shading, compositing, termination); `grad`:
-    // its gradient when already computed (the SIMD span), else null.
-    auto dvr_sample = [&](float ts, const Vec3& ps, float v, const Vec3* grad) {
+    // DVR: front-to-back compositing of colour c (its own alpha unused) with opacity a and
+    // shading lit at ts, and early termination.
+    auto dvr_blend = [&](float ts, const TfValue& c, float a, float lit) {
+      const float w = (1.0f - ca) * a;
+      cr += w * c.r * lit;
+      cg += w * c.g * lit;
+      cb += w * c.b * lit;
+      ca += w;
+      if (depth == kInf && ca >= P.depth_alpha) depth = ts;
+      if (ca >= 0.99f) done = true;
+    };
+    // DVR: one sample of value v at ts, ps (colour, shading, compositing).
+    auto dvr_sample = [&](float ts, const Vec3& ps, float v) {
       const TfValue c = LookupTfCorrected(P.tf, v, h.level, alpha_scale);
       if (c.a > 0.0f) {
         float lit = 1.0f;
         if (P.shading && !constant) {
-          lit = Shade(P, grad ? *grad : Gradient(P, h, ps), view_dir);
+          lit = Shade(P, Gradient(P, h, ps), view_dir);
           GVX_COUNT(lit);
         }
-        const float w = (1.0f - ca) * c.a;
-        cr += w * c.r * lit;
-        cg += w * c.g * lit;
-        cb += w * c.b * lit;
-        ca += w;
-        if (depth == kInf && ca >= P.depth_alpha) depth = ts;
-        if (ca >= 0.99f) done = true;
+        dvr_blend(ts, c, c.a, lit);
       }
     };
     // Samples on the grid from idx while before t_end (the ray's end sets done).
@@ -454,26 +458,12 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         const uint16_t* data = detail::SlotTexels<uint16_t>(P.pool, h.slot);
         for (;;) {
           float tsv[8], cx[8], cy[8], cz[8], vv[8], av[8];
-          int n = 0;
           bool ray_end = false;
-          for (; n < 8; ++n) {
-            const float ts = t0 + float(idx + uint32_t(n) * stride) * dt0;
-            if (ts >= t_end) break;
-            if (ts >= t1) { ray_end = true; break; }
-            const Vec3 c = (o + d * ts) * h.inv + h.tex_base;
-            tsv[n] = ts;
-            cx[n] = c.x;
-            cy[n] = c.y;
-            cz[n] = c.z;
-          }
+          const int n = simd::SpanPositionsX8(t0, dt0, idx, stride, t_end, t1, o, d, h.inv,
+                                              h.tex_base, tsv, cx, cy, cz, &ray_end);
           if (n == 0) {
             done = done || ray_end;
             return;
-          }
-          for (int k = n; k < 8; ++k) {
-            cx[k] = cx[0];
-            cy[k] = cy[0];
-            cz[k] = cz[0];
           }
           simd::TrilinearU16x8(data, P.pool.side, cx, cy, cz, P.value_scale, vv);
           const int visible = simd::CorrectedAlphaX8(P.tf, h.level, vv, av) & ((1 << n) - 1);
@@ -481,16 +471,24 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
           Counters().samples += uint64_t(n);
 #endif
           if (visible) {
-            // The gradients of all lanes in one go where more than one lane is lit.
-            float g[24];
-            const bool vec_grad = P.shading && (visible & (visible - 1)) != 0;
-            if (vec_grad) simd::CentralDifferencesU16x8(data, P.pool.side, cx, cy, cz, g);
-            const float gs = CentralDifferenceScale(P, h);
-            for (int k = 0; k < n; ++k) {
-              if (!((visible >> k) & 1)) continue;
-              const Vec3 gk = vec_grad ? V3(g[k], g[8 + k], g[16 + k]) * gs : V3(0, 0, 0);
-              dvr_sample(tsv[k], o + d * tsv[k], vv[k], vec_grad ? &gk : nullptr);
-              if (done) return;
+            // The gradients and shading of all lanes in one go where more than one lane is lit.
+            if (P.shading && (visible & (visible - 1)) != 0) {
+              float g[24], lit[8];
+              simd::CentralDifferencesU16x8(data, P.pool.side, cx, cy, cz, g);
+              simd::ShadeX8(P.world_to_voxel.m, g, CentralDifferenceScale(P, h), view_dir.x,
+                            view_dir.y, view_dir.z, lit);
+              for (int k = 0; k < n; ++k) {
+                if (!((visible >> k) & 1)) continue;
+                GVX_COUNT(lit);
+                dvr_blend(tsv[k], LookupTf(P.tf, vv[k]), av[k], lit[k]);
+                if (done) return;
+              }
+            } else {
+              for (int k = 0; k < n; ++k) {
+                if (!((visible >> k) & 1)) continue;
+                dvr_sample(tsv[k], o + d * tsv[k], vv[k]);
+                if (done) return;
+              }
             }
           }
           idx += uint32_t(n) * stride;
@@ -519,7 +517,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         }
         switch (M) {
           case RenderMode::kDvr:
-            dvr_sample(ts, ps, v, nullptr);
+            dvr_sample(ts, ps, v);
             break;
           case RenderMode::kMip:
             if (v > extreme) { extreme = v; depth = ts; }
