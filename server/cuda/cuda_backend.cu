@@ -13,6 +13,7 @@
 #include "server/core/ray_marcher.h"
 #include "server/core/sub_blocks.h"
 #include "server/cuda/device_lru.cuh"
+#include "server/cuda/pool_texture.cuh"
 
 namespace gvx {
 namespace {
@@ -74,30 +75,15 @@ class CudaBackend : public Backend {
     GVX_CUDA_CHECK(cudaMemset(request_, 0, cfg.node_capacity));
     GVX_RETURN_IF_ERROR(lru_.Init(cfg.slot_count, cfg.node_capacity, cfg.max_misses));
     // The atlas.
-    cudaChannelFormatDesc desc;
-    switch (cfg.format) {
-      case PoolFormat::kU8: desc = cudaCreateChannelDesc<uint8_t>(); break;
-      case PoolFormat::kI16: desc = cudaCreateChannelDesc<int16_t>(); break;
-      case PoolFormat::kU16: desc = cudaCreateChannelDesc<uint16_t>(); break;
-      case PoolFormat::kF32: desc = cudaCreateChannelDesc<float>(); break;
-    }
+    const cudaChannelFormatDesc desc = PoolChannelDesc(cfg.format);
     for (int a = 0; a < 3; ++a) atlas_[a] = cfg.slots[a] * cfg.side;
     cudaExtent ext = make_cudaExtent(atlas_[0], atlas_[1], atlas_[2]);
     GVX_CUDA_CHECK(cudaMalloc3DArray(&array_, &desc, ext, cudaArraySurfaceLoadStore));
-    cudaResourceDesc res;
-    std::memset(&res, 0, sizeof res);
-    res.resType = cudaResourceTypeArray;
-    res.res.array.array = array_;
-    cudaTextureDesc tex;
-    std::memset(&tex, 0, sizeof tex);
-    tex.addressMode[0] = tex.addressMode[1] = tex.addressMode[2] = cudaAddressModeClamp;
-    tex.filterMode = cudaFilterModeLinear;
-    tex.readMode = cfg.format == PoolFormat::kF32 ? cudaReadModeElementType : cudaReadModeNormalizedFloat;
-    tex.normalizedCoords = 0;
+    const cudaResourceDesc res = PoolResource(array_);
+    cudaTextureDesc tex = PoolTextureDesc(cfg.format, true);
     GVX_CUDA_CHECK(cudaCreateTextureObject(&texture_, &res, &tex, nullptr));
     // The same array point sampled, texels as stored (the software filter of sampler.h).
-    tex.filterMode = cudaFilterModePoint;
-    tex.readMode = cudaReadModeElementType;
+    tex = PoolTextureDesc(cfg.format, false);
     GVX_CUDA_CHECK(cudaCreateTextureObject(&texture_point_, &res, &tex, nullptr));
     GVX_CUDA_CHECK(cudaCreateSurfaceObject(&surface_, &res));
     // Upload staging: pinned host and device, max_uploads bricks.

@@ -6,6 +6,7 @@
 #include <cstring>
 
 #include "server/core/backend.h"
+#include "server/cuda/pool_texture.cuh"
 
 namespace gvx {
 namespace {
@@ -23,13 +24,7 @@ bool ProbeTexture(PoolFormat format, uint32_t side, const void* texels,
     *err = "no CUDA device";
     return false;
   }
-  cudaChannelFormatDesc desc;
-  switch (format) {
-    case PoolFormat::kU8: desc = cudaCreateChannelDesc<uint8_t>(); break;
-    case PoolFormat::kI16: desc = cudaCreateChannelDesc<int16_t>(); break;
-    case PoolFormat::kU16: desc = cudaCreateChannelDesc<uint16_t>(); break;
-    default: desc = cudaCreateChannelDesc<float>(); break;
-  }
+  const cudaChannelFormatDesc desc = PoolChannelDesc(format);
   const uint32_t bpv = PoolFormatBytes(format);
   cudaArray_t array = nullptr;
   cudaTextureObject_t tex = 0;
@@ -46,16 +41,8 @@ bool ProbeTexture(PoolFormat format, uint32_t side, const void* texels,
     e = cudaMemcpy3D(&copy);
   }
   if (e == cudaSuccess) {
-    cudaResourceDesc res;
-    std::memset(&res, 0, sizeof res);
-    res.resType = cudaResourceTypeArray;
-    res.res.array.array = array;
-    cudaTextureDesc td;
-    std::memset(&td, 0, sizeof td);
-    td.addressMode[0] = td.addressMode[1] = td.addressMode[2] = cudaAddressModeClamp;
-    td.filterMode = cudaFilterModeLinear;
-    td.readMode = format == PoolFormat::kF32 ? cudaReadModeElementType : cudaReadModeNormalizedFloat;
-    td.normalizedCoords = 0;
+    const cudaResourceDesc res = PoolResource(array);
+    const cudaTextureDesc td = PoolTextureDesc(format, true);
     e = cudaCreateTextureObject(&tex, &res, &td, nullptr);
   }
   if (e == cudaSuccess) e = cudaMalloc(&d_xyz, xyz.size() * 4);
