@@ -210,29 +210,11 @@ class CudaBackend : public Backend {
     if (bricks != h_staging_) std::memcpy(h_staging_, bricks, brick_bytes_ * m);
     GVX_CUDA_CHECK(cudaMemcpyAsync(d_staging_, h_staging_, brick_bytes_ * m, cudaMemcpyHostToDevice, stream_));
     GVX_CUDA_CHECK(cudaMemcpyAsync(d_upload_nodes_, nodes, size_t(m) * 4, cudaMemcpyHostToDevice, stream_));
-    const uint32_t sx = cfg_.slots[0], sy = cfg_.slots[1], S = cfg_.side;
-    const uint32_t nsub = cfg_.sub_k * cfg_.sub_k * cfg_.sub_k, sub_threads = nsub < 256 ? nsub : 256;
-#define GVX_SUBRANGE(T) SubRangeKernel<T><<<m, sub_threads, 0, stream_>>>((const T*)d_staging_, lru_.list, S, cfg_.apron, cfg_.sub_size, cfg_.sub_k, d_sub_range_)
     switch (cfg_.format) {
-      case PoolFormat::kU8: GVX_SUBRANGE(uint8_t); break;
-      case PoolFormat::kI16: GVX_SUBRANGE(int16_t); break;
-      case PoolFormat::kU16: GVX_SUBRANGE(uint16_t); break;
-      case PoolFormat::kF32: GVX_SUBRANGE(float); break;
-    }
-#undef GVX_SUBRANGE
-    switch (cfg_.format) {
-      case PoolFormat::kU8:
-        ScatterBricksKernel<uint8_t><<<m, 256, 0, stream_>>>((const uint8_t*)d_staging_, lru_.list, S, sx, sy, surface_);
-        break;
-      case PoolFormat::kI16:
-        ScatterBricksKernel<int16_t><<<m, 256, 0, stream_>>>((const int16_t*)d_staging_, lru_.list, S, sx, sy, surface_);
-        break;
-      case PoolFormat::kU16:
-        ScatterBricksKernel<uint16_t><<<m, 256, 0, stream_>>>((const uint16_t*)d_staging_, lru_.list, S, sx, sy, surface_);
-        break;
-      case PoolFormat::kF32:
-        ScatterBricksKernel<float><<<m, 256, 0, stream_>>>((const float*)d_staging_, lru_.list, S, sx, sy, surface_);
-        break;
+      case PoolFormat::kU8: LaunchUploadKernels<uint8_t>(m); break;
+      case PoolFormat::kI16: LaunchUploadKernels<int16_t>(m); break;
+      case PoolFormat::kU16: LaunchUploadKernels<uint16_t>(m); break;
+      case PoolFormat::kF32: LaunchUploadKernels<float>(m); break;
     }
     GVX_CUDA_CHECK(cudaGetLastError());
     lru_.Assign(d_upload_nodes_, node_brick_, m, frame, stream_);
@@ -245,6 +227,17 @@ class CudaBackend : public Backend {
   }
 
  private:
+  // The occupancy grids and the scatter into the atlas of the m staged bricks (texel type T).
+  template <typename T>
+  void LaunchUploadKernels(uint32_t m) {
+    const T* staged = static_cast<const T*>(static_cast<const void*>(d_staging_));
+    const uint32_t nsub = cfg_.sub_k * cfg_.sub_k * cfg_.sub_k, sub_threads = nsub < 256 ? nsub : 256;
+    SubRangeKernel<T><<<m, sub_threads, 0, stream_>>>(staged, lru_.list, cfg_.side, cfg_.apron, cfg_.sub_size,
+                                                      cfg_.sub_k, d_sub_range_);
+    ScatterBricksKernel<T><<<m, 256, 0, stream_>>>(staged, lru_.list, cfg_.side, cfg_.slots[0], cfg_.slots[1],
+                                                   surface_);
+  }
+
   BrickPoolView Pool() const {
     BrickPoolView v{};
     v.texture = uint64_t(texture_);
