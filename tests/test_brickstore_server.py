@@ -1,8 +1,9 @@
 """The brick store server end to end: the real gvx-brickstore process on a free loopback port,
 serving stores made by gvx-phantom + gvx-prefilter, checked against ``gvx_client.store.Store``
 reading the same files (an independent reader). Covers listing, geometry, in-order fetches
-with bytes equal to the file's, health, error codes, path traversal, hot-added stores, temp
-files, the start-up security policy, TLS + bearer tokens, and that tokens never reach the log.
+with bytes equal to the file's (mean, max and min pyramids; the mean-only index older clients
+get), health, error codes, path traversal, hot-added stores, temp files, the start-up security
+policy, TLS + bearer tokens, and that tokens never reach the log.
 Every server is killed at the end of its test; every call has a deadline."""
 
 import os
@@ -17,7 +18,7 @@ import pytest
 
 from conftest import Proc, run, self_signed, tool
 from gvx_client import brickstore
-from gvx_client.store import Store
+from gvx_client.store import Store, crc32c
 
 TOKEN = "s3cr3t-token-0123456789abcdef"
 
@@ -47,11 +48,12 @@ def server_factory():
         s.stop()
 
 
-def make_store(tmp, name, codec, dims=(64, 64, 64), brick=16):
+def make_store(tmp, name, codec, dims=(64, 64, 64), brick=16, *extra):
     raw = tmp / f"{name}.raw"
     run([tool("gvx-phantom"), "--dims", ",".join(map(str, dims)), "--quiet", "-o", raw])
     out = tmp / f"{name}.gvx"
-    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, "--codec", codec, "--quiet"])
+    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, "--codec", codec, "--quiet",
+         *extra])
     return out
 
 
@@ -96,7 +98,8 @@ def test_list_volumes(served, stores):
     for v in vols:
         st = Store(str(stores / f"{v.volume_id}.gvx"))
         assert tuple(v.dims) == st.dims
-        assert v.brick_count == st.index_count
+        assert v.brick_count == st.bricks_per_variant
+        assert v.variants == st.variants == 3
         assert v.num_levels == st.num_levels
         assert v.file_bytes == (stores / f"{v.volume_id}.gvx").stat().st_size
 
@@ -121,9 +124,20 @@ def test_get_volume_matches_store(served, stores, vid):
     with open(stores / f"{vid}.gvx", "rb") as f:
         slope, intercept = struct.unpack_from("<2d", f.read(512), 248)
     assert (v.rescale_slope, v.rescale_intercept) == (slope or 1.0, intercept)
+    assert v.variants == 3 and len(v.entries) == 3 * v.brick_count
     # The chunked index path returns the same bytes.
-    chunks = c.stub.GetBrickIndex(brickstore.pb.GetBrickIndexRequest(volume_id=vid), timeout=10)
+    chunks = c.stub.GetBrickIndex(
+        brickstore.pb.GetBrickIndexRequest(volume_id=vid, all_variants=True), timeout=10)
     assert b"".join(ch.index_entries for ch in chunks) == st.entries.tobytes()
+    # A client that knows no variants gets what it always got: brick_count mean entries, with
+    # their CRC.
+    mean = st.entries[: st.bricks_per_variant].tobytes()
+    old = c.get_volume_message(vid)
+    assert not old.all_variants and old.index_entries == mean
+    assert old.index_crc32c == crc32c(mean) and old.brick_count * 32 == len(mean)
+    chunks = c.stub.GetBrickIndex(brickstore.pb.GetBrickIndexRequest(volume_id=vid), timeout=10)
+    assert b"".join(ch.index_entries for ch in chunks) == mean
+    assert c.get_volume_message(vid, all_variants=True).index_crc32c == crc32c(st.entries.tobytes())
 
 
 @pytest.mark.parametrize("vid", ["ct_z", "ct_n"])
@@ -156,6 +170,50 @@ def test_fetch_in_order_bytes_as_stored(served, stores, vid):
     for p in pays:
         e = st.entry(p.key.level, p.key.x, p.key.y, p.key.z)
         assert p.crc32c == int(e["crc32c"]) and p.flags == int(e["flags"])
+
+
+@pytest.mark.parametrize("variant", ["max", "min"])
+def test_fetch_extremes_bytes_as_stored(served, stores, variant):
+    _, c = served
+    path = stores / "ct_z.gvx"
+    st = Store(str(path))
+    vol = c.get_volume("ct_z")
+    keys = [k for k in all_keys(st) if k[0] >= 1] + [(0, 1, 1, 1)]  # level 0: the mean's brick
+    raw = path.read_bytes()
+    got = list(c.fetch_bricks("ct_z", keys, variant=variant))
+    assert [g[0] for g in got] == keys
+    differs = 0
+    for key, codec, data in got:
+        e = st.entry(*key, variant=variant)
+        assert codec == int(e["codec"])
+        off = int(e["offset"])
+        stored = b"" if int(e["flags"]) & 1 else raw[off:off + int(e["stored_bytes"])]
+        assert data == stored
+        b = brickstore.decode(vol, key, codec, data, variant)
+        np.testing.assert_array_equal(b, st.brick(*key, variant=variant))
+        differs += not np.array_equal(b, st.brick(*key))
+    assert differs > 0  # a real other pyramid, not the mean again
+    pays = list(c.fetch_payloads("ct_z", keys[:3], variant=variant))
+    assert all(p.variant == ("mean", "max", "min").index(variant) for p in pays)
+
+
+def test_mean_only_store_refuses_other_variants(tmp_path, server_factory):
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    shutil.copy(make_store(src, "v1", "none", (40, 40, 40), 16, "--no-extremes"), root / "v1.gvx")
+    s = server_factory(root)
+    c = brickstore.connect(s.addr, timeout=10)
+    [summary] = c.list_volumes()
+    assert summary.variants == 1
+    v = c.get_volume("v1")
+    assert v.variants == 1 and len(v.entries) == v.brick_count
+    assert len(list(c.fetch_bricks("v1", [(1, 0, 0, 0)]))) == 1
+    with pytest.raises(grpc.RpcError) as e:
+        list(c.fetch_bricks("v1", [(1, 0, 0, 0)], variant="max"))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "no max variant" in e.value.details()
+    c.close()
 
 
 def test_health(served):
@@ -218,7 +276,7 @@ def test_hot_add_and_temp_files(stores, tmp_path, server_factory):
     tmp.write_bytes(data)
     os.rename(tmp, root / "fresh.gvx")
     time.sleep(0.25)  # the miss-rescan rate limit is 200 ms
-    assert c.get_volume("fresh").brick_count == Store(str(stores / "ct_z.gvx")).index_count
+    assert c.get_volume("fresh").brick_count == Store(str(stores / "ct_z.gvx")).bricks_per_variant
     assert [v.volume_id for v in c.list_volumes()] == ["ct_n", "fresh"]
     assert len(list(c.fetch_bricks("fresh", [(0, 1, 1, 1)]))) == 1
     # A removed store disappears.

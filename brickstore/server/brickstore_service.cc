@@ -26,7 +26,8 @@ void FillSummary(const std::string& id, const StoreReader& r, pb::VolumeSummary*
   s->set_dtype(pb::DType(h.dtype));
   s->set_brick_size(h.brick_size);
   s->set_num_levels(h.num_levels);
-  s->set_brick_count(h.index_count);
+  s->set_brick_count(r.pyramid().total_bricks);
+  s->set_variants(r.variants());
   s->set_file_bytes(r.file_bytes());
   s->set_modality(r.info().modality);
 }
@@ -39,6 +40,7 @@ pb::BrickPayload ReadPayload(const StoreReader& r, const BrickKey& k, uint32_t o
   key->set_y(k.y);
   key->set_z(k.z);
   p.set_ordinal(ordinal);
+  p.set_variant(pb::BrickVariant(k.variant));
   const BrickEntry& e = r.entry(k);
   p.set_codec(pb::Codec(e.codec));
   p.set_flags(e.flags);
@@ -124,7 +126,8 @@ grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
     }
     lv->set_first(p.levels[l].first);
   }
-  v->set_brick_count(h.index_count);
+  v->set_brick_count(p.total_bricks);
+  v->set_variants(r->variants());
   v->set_value_min(h.value_min);
   v->set_value_max(h.value_max);
   v->set_window_center(h.window_center);
@@ -132,10 +135,14 @@ grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
   v->set_metadata_json(r->metadata_json());
   v->set_file_bytes(r->file_bytes());
   v->set_decoded_brick_bytes(uint32_t(r->brick_bytes()));
-  v->set_index_crc32c(h.index_crc32c);
+  // The mean's entries alone unless the client asks for every variant: what a client that
+  // knows no variants expects (brick_count entries).
+  const bool all = req->all_variants();
+  v->set_all_variants(all);
+  v->set_index_crc32c(all ? h.index_crc32c : r->mean_index_crc32c());
   v->set_rescale_slope(r->info().rescale_slope);
   v->set_rescale_intercept(r->info().rescale_intercept);
-  size_t index_bytes = r->entries().size() * sizeof(BrickEntry);
+  size_t index_bytes = (all ? p.entry_count() : p.total_bricks) * sizeof(BrickEntry);
   bool inline_index = !req->omit_index() && index_bytes <= limits_.max_inline_index_bytes;
   v->set_index_inline(inline_index);
   if (inline_index) v->set_index_entries(r->entries().data(), index_bytes);
@@ -152,9 +159,10 @@ grpc::Status BrickStoreService::GetBrickIndex(grpc::ServerContext* ctx,
   if (!st.ok()) return st;
   const size_t per_chunk = std::max<size_t>(1, limits_.index_chunk_bytes / sizeof(BrickEntry));
   const auto& entries = r->entries();
-  for (size_t first = 0; first < entries.size(); first += per_chunk) {
+  const size_t count = req->all_variants() ? entries.size() : r->pyramid().total_bricks;
+  for (size_t first = 0; first < count; first += per_chunk) {
     if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
-    size_t n = std::min(per_chunk, entries.size() - first);
+    size_t n = std::min(per_chunk, count - first);
     pb::BrickIndexChunk chunk;
     chunk.set_first(first);
     chunk.set_index_entries(&entries[first], n * sizeof(BrickEntry));
@@ -184,10 +192,17 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
     return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
                         "too many keys: " + std::to_string(n) + " > limit " +
                             std::to_string(limits_.max_keys));
+  const uint32_t variant = uint32_t(req->variant());
+  if (variant >= r->variants())
+    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
+                        "volume " + req->volume_id() + " has no " +
+                            (variant < kVariantsWithExtremes ? VariantName(BrickVariant(variant))
+                                                             : "such") +
+                            " variant (" + std::to_string(r->variants()) + " in the store)");
   std::vector<BrickKey> keys(n);
   for (int i = 0; i < n; ++i) {
     const pb::BrickKey& k = req->keys(i);
-    keys[i] = BrickKey{k.level(), k.x(), k.y(), k.z()};
+    keys[i] = BrickKey{k.level(), k.x(), k.y(), k.z(), BrickVariant(variant)};
     if (!r->pyramid().IsValid(keys[i]))
       return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
                           "key " + std::to_string(i) + " (level " + std::to_string(k.level()) +
@@ -218,8 +233,10 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
     if (ctx->IsCancelled() || !writer->Write(p)) client_gone = true;
   }
   if (log_requests_)
-    std::fprintf(stderr, "gvx-brickstore: FetchBricks %s: %d keys, %llu bytes, %u errors, %.1f ms%s\n",
-                 req->volume_id().c_str(), n, (unsigned long long)bytes, errors, MsSince(t0),
+    std::fprintf(stderr,
+                 "gvx-brickstore: FetchBricks %s (%s): %d keys, %llu bytes, %u errors, %.1f ms%s\n",
+                 req->volume_id().c_str(), VariantName(BrickVariant(variant)), n,
+                 (unsigned long long)bytes, errors, MsSince(t0),
                  client_gone ? " (client went away)" : "");
   if (client_gone) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
   return grpc::Status::OK;

@@ -8,7 +8,8 @@ benchmarks. No VTK.
 
 ``fetch_bricks`` yields the payloads exactly as stored (``codec`` 0 none, 1 lz4, 2 zstd; empty
 ``data`` for constant bricks, whose value is in the index); ``decode`` turns one into voxels.
-A client object is thread-safe (one gRPC channel, shared by threads).
+Stores with extremes (``VolumeInfo.variants`` == 3) also serve the ``"max"`` and ``"min"``
+pyramids (``variant=``). A client object is thread-safe (one gRPC channel, shared by threads).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
-from gvx_client.store import _ENTRY, CONSTANT, Level
+from gvx_client.store import _ENTRY, CONSTANT, VARIANTS, Level
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -60,6 +61,7 @@ class VolumeInfo:
     rescale_slope: float = 1.0
     rescale_intercept: float = 0.0
     entries: Optional[np.ndarray] = field(default=None, repr=False)
+    variants: int = 1  # pyramids served: 1 (mean) or 3 (mean, max, min); ``entries`` holds all
 
     @property
     def num_levels(self) -> int:
@@ -69,9 +71,13 @@ class VolumeInfo:
     def side(self) -> int:
         return self.brick_size + 2 * self.apron
 
-    def index(self, level: int, x: int, y: int, z: int) -> int:
+    def index(self, level: int, x: int, y: int, z: int, variant: str = "mean") -> int:
+        """Position of the brick's entry in ``entries`` (variant-major, as in the file)."""
         lv = self.levels[level]
-        return lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+        v = VARIANTS.index(variant)
+        if v >= self.variants:
+            raise KeyError(f"{self.volume_id}: no {variant} pyramid")
+        return v * self.brick_count + lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
 
 
 _CODE_BY_VALUE = {c.value[0]: c for c in grpc.StatusCode}
@@ -88,26 +94,32 @@ class BrickStoreClient(GrpcClient):
         resp = self.stub.ListVolumes(pb.ListVolumesRequest(), timeout=self.timeout, metadata=self._md)
         return list(resp.volumes)
 
-    def get_volume_message(self, volume_id: str, omit_index: bool = False):
+    def get_volume_message(self, volume_id: str, omit_index: bool = False,
+                           all_variants: bool = False):
         return self.stub.GetVolume(
-            pb.GetVolumeRequest(volume_id=volume_id, omit_index=omit_index),
+            pb.GetVolumeRequest(volume_id=volume_id, omit_index=omit_index,
+                                all_variants=all_variants),
             timeout=self.timeout,
             metadata=self._md,
         )
 
-    def get_volume(self, volume_id: str) -> VolumeInfo:
-        """Geometry and the whole brick index (fetched in chunks if it was not inlined)."""
-        v = self.get_volume_message(volume_id)
+    def get_volume(self, volume_id: str, all_variants: bool = True) -> VolumeInfo:
+        """Geometry and the whole brick index (fetched in chunks if it was not inlined): every
+        variant's, or with ``all_variants=False`` the mean's alone (what older clients get)."""
+        v = self.get_volume_message(volume_id, all_variants=all_variants)
         if v.index_inline:
             raw = v.index_entries
         else:
             chunks = self.stub.GetBrickIndex(
-                pb.GetBrickIndexRequest(volume_id=volume_id), timeout=self.timeout, metadata=self._md
+                pb.GetBrickIndexRequest(volume_id=volume_id, all_variants=all_variants),
+                timeout=self.timeout, metadata=self._md
             )
             raw = b"".join(c.index_entries for c in chunks)
         entries = np.frombuffer(raw, dtype=_ENTRY)
-        if len(entries) != v.brick_count:
-            raise RuntimeError(f"{volume_id}: index has {len(entries)} entries, expected {v.brick_count}")
+        variants = max(1, v.variants) if v.all_variants else 1
+        if len(entries) != variants * v.brick_count:
+            raise RuntimeError(f"{volume_id}: index has {len(entries)} entries, "
+                               f"expected {variants * v.brick_count}")
         return VolumeInfo(
             volume_id=v.volume_id,
             dtype=np.dtype(_DTYPES[v.dtype]),
@@ -127,22 +139,26 @@ class BrickStoreClient(GrpcClient):
             rescale_slope=v.rescale_slope,
             rescale_intercept=v.rescale_intercept,
             entries=entries,
+            variants=variants,
         )
 
-    def fetch_payloads(self, volume_id: str, keys: Iterable[Sequence[int]], timeout: Optional[float] = None):
+    def fetch_payloads(self, volume_id: str, keys: Iterable[Sequence[int]],
+                       timeout: Optional[float] = None, variant: str = "mean"):
         """The raw ``BrickPayload`` stream, in the order of ``keys`` (errors left in place)."""
         req = pb.FetchBricksRequest(
             volume_id=volume_id,
             keys=[pb.BrickKey(level=k[0], x=k[1], y=k[2], z=k[3]) for k in keys],
+            variant=VARIANTS.index(variant),
         )
         return self.stub.FetchBricks(req, timeout=timeout or self.timeout, metadata=self._md)
 
     def fetch_bricks(self, volume_id: str, keys: Iterable[Sequence[int]],
-                     timeout: Optional[float] = None) -> Iterator[Tuple[Key, int, bytes]]:
-        """Yields ``(key, codec, stored_bytes)`` in the order asked; raises
-        :class:`BrickFetchError` at a brick the server could not read, ``grpc.RpcError`` when
-        the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...)."""
-        for p in self.fetch_payloads(volume_id, keys, timeout):
+                     timeout: Optional[float] = None,
+                     variant: str = "mean") -> Iterator[Tuple[Key, int, bytes]]:
+        """Yields ``(key, codec, stored_bytes)`` of pyramid ``variant`` in the order asked;
+        raises :class:`BrickFetchError` at a brick the server could not read, ``grpc.RpcError``
+        when the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...)."""
+        for p in self.fetch_payloads(volume_id, keys, timeout, variant):
             key = (p.key.level, p.key.x, p.key.y, p.key.z)
             if p.error_code:
                 raise BrickFetchError(key, _CODE_BY_VALUE.get(p.error_code, grpc.StatusCode.UNKNOWN),
@@ -158,10 +174,12 @@ class BrickStoreClient(GrpcClient):
         return health_pb2.HealthCheckResponse.ServingStatus.Name(resp.status)
 
 
-def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes) -> np.ndarray:
-    """One fetched brick as voxels [z, y, x] (apron included); constant bricks from the index."""
+def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes,
+           variant: str = "mean") -> np.ndarray:
+    """One fetched brick of pyramid ``variant`` as voxels [z, y, x] (apron included); constant
+    bricks from the index."""
     s = volume.side
-    e = volume.entries[volume.index(*key)]
+    e = volume.entries[volume.index(*key, variant=variant)]
     if int(e["flags"]) & CONSTANT:
         return np.full((s, s, s), e["value"], dtype=volume.dtype)
     if codec == 1:

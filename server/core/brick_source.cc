@@ -48,6 +48,12 @@ Status FaultInjectingSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* o
   return s;
 }
 
+// The cache key: the brick's entry in the variant-major index, so a max and a mean brick of
+// one position are two entries; level 0 is the same brick in every variant (one entry).
+uint64_t HostBrickCache::CacheIndex(const PyramidGeometry& pyr, const BrickKey& key) {
+  return pyr.EntryIndex(key.Canonical());
+}
+
 HostBrickCache::HostBrickCache(BrickSource* inner, uint64_t budget_bytes)
     : inner_(inner), bb_(inner->brick_bytes()) {
   const uint64_t n = bb_ ? budget_bytes / bb_ : 0;
@@ -104,7 +110,7 @@ bool HostBrickCache::Contains(const BrickKey& key) const {
   const PyramidGeometry& pyr = pyramid();
   if (!pyr.IsValid(key)) return false;
   std::lock_guard<std::mutex> lock(mu_);
-  return map_.count(pyr.IndexOf(key)) != 0;
+  return map_.count(CacheIndex(pyr, key)) != 0;
 }
 
 HostBrickCache::Stats HostBrickCache::stats() const {
@@ -132,7 +138,7 @@ Status HostBrickCache::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   {
     std::lock_guard<std::mutex> lock(mu_);
     for (size_t i = 0; i < n; ++i) {
-      if (pyr.IsValid(keys[i])) index[i] = pyr.IndexOf(keys[i]);
+      if (pyr.IsValid(keys[i])) index[i] = CacheIndex(pyr, keys[i]);
       auto it = index[i] == kNoIndex ? map_.end() : map_.find(index[i]);
       if (it == map_.end()) {
         miss.push_back(i);
@@ -226,7 +232,7 @@ Status HostBrickCache::Prefetch(const std::vector<BrickKey>& keys, size_t batch)
     const PyramidGeometry& pyr = pyramid();
     std::lock_guard<std::mutex> lock(mu_);
     for (const BrickKey& k : keys)
-      if (pyr.IsValid(k) && !map_.count(pyr.IndexOf(k)))
+      if (pyr.IsValid(k) && !map_.count(CacheIndex(pyr, k)))
         todo.push_back(k);
   }
   std::vector<uint8_t> buf;

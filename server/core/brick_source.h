@@ -27,13 +27,17 @@ class BrickSource {
  public:
   virtual ~BrickSource() = default;
   virtual const VolumeInfo& info() const = 0;
+  // Geometry and index layout; `variants` says which pyramids a key may name (1: the mean only,
+  // a version-1 store; 3: mean, max, min).
   virtual const PyramidGeometry& pyramid() const = 0;
   // Range, flags and constant value of a brick: what the node pool needs to build the tree.
+  // `index` runs over the whole variant-major index (PyramidGeometry::EntryIndex).
   virtual const BrickEntry& entry(uint64_t index) const = 0;
   size_t brick_bytes() const { return size_t(pyramid().stored_voxels()) * DTypeSize(info().dtype); }
 
-  // Host producers: decodes bricks keys[i] into out + i * brick_bytes(); ok[i] tells which
-  // arrived. Returns an error only when nothing could be fetched (e.g. the server is down).
+  // Host producers: decodes bricks keys[i] (each of its own variant) into out + i *
+  // brick_bytes(); ok[i] tells which arrived. Returns an error only when nothing could be
+  // fetched (e.g. the server is down).
   virtual Status Fetch(const std::vector<BrickKey>& keys, uint8_t* out, std::vector<bool>* ok) = 0;
 
   // Device producers write bricks for keys[i] into pool slot slots[i] on `stream`.
@@ -44,7 +48,8 @@ class BrickSource {
   }
 };
 
-// Bricks from a local .gvx store, decoded in parallel on the CPU thread pool.
+// Bricks from a local .gvx store, decoded in parallel on the CPU thread pool. Keys of every
+// variant the store has (pyramid().variants); a key of another variant fails that brick.
 class StoreBrickSource : public BrickSource {
  public:
   static Status Open(const std::string& path, std::unique_ptr<StoreBrickSource>* out);
@@ -77,9 +82,10 @@ class FaultInjectingSource : public BrickSource {
 
 // The host-memory tier between the GPU brick pool and a slower source (store file with its
 // decompression, remote brick store): keeps decoded bricks of `inner` in RAM under a byte
-// budget, least-recently used out first. A Fetch copies the cached bricks out and asks `inner`
-// only for the others, in one batch; bricks that fail are not cached. Several renderers (GPU
-// pools) may share one cache.
+// budget, least-recently used out first. Bricks are cached per variant (the key includes it;
+// level-0 bricks, shared by every variant, once). A Fetch copies the cached bricks out and asks
+// `inner` only for the others, in one batch; bricks that fail are not cached. Several renderers
+// (GPU pools) may share one cache.
 //
 // Thread-safety: every method may be called from any thread at once. Bricks being copied in or
 // out are pinned, so a concurrent Fetch never evicts them; copies run outside the lock.
@@ -111,11 +117,12 @@ class HostBrickCache : public BrickSource {
  private:
   static constexpr uint32_t kNil = 0xFFFFFFFFu;
   struct Slot {
-    uint64_t index = 0;     // brick index (PyramidGeometry::IndexOf) while in use
+    uint64_t index = 0;     // CacheIndex of the brick while in use
     uint32_t prev = kNil, next = kNil;  // LRU list, head = most recent
     uint32_t pins = 0;
     bool in_map = false;
   };
+  static uint64_t CacheIndex(const PyramidGeometry& pyr, const BrickKey& key);
   uint8_t* SlotData(uint32_t s) { return data_.get() + size_t(s) * bb_; }
   void Unlink(uint32_t s);
   void PushFront(uint32_t s);

@@ -88,6 +88,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     conn->Prepare(&ctx, std::chrono::milliseconds(30000));
     pb::GetVolumeRequest req;
     req.set_volume_id(volume_id);
+    req.set_all_variants(true);
     grpc::Status s = conn->stub()->GetVolume(&ctx, req, &v);
     conn->Report(s);
     if (!s.ok()) {
@@ -101,6 +102,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     conn->Prepare(&ctx, std::chrono::milliseconds(60000));
     pb::GetBrickIndexRequest req;
     req.set_volume_id(volume_id);
+    req.set_all_variants(true);
     auto reader = conn->stub()->GetBrickIndex(&ctx, req);
     pb::BrickIndexChunk chunk;
     index.clear();
@@ -133,19 +135,24 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   info.rescale_intercept = v.rescale_intercept();
   if (!ComputePyramid(info.dims, v.brick_size(), v.apron(), &r->pyr_))
     return Status::Error("degenerate volume geometry");
+  // A server that predates variants sends neither the count nor all_variants: the mean only.
+  const uint32_t variants = v.all_variants() ? std::max<uint32_t>(1, v.variants()) : 1;
+  if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
+    return Status::Error("volume has an invalid variant count");
+  r->pyr_.variants = variants;
   const PyramidGeometry& p = r->pyr_;
   if (uint32_t(v.levels_size()) != p.num_levels || v.brick_count() != p.total_bricks)
     return Status::Error("volume levels do not match its dims and brick size");
   for (uint32_t l = 0; l < p.num_levels; ++l)
     if (v.levels(int(l)).first() != p.levels[l].first)
       return Status::Error("volume level offsets do not match its geometry");
-  if (index.size() != p.total_bricks * sizeof(BrickEntry))
+  if (index.size() != p.entry_count() * sizeof(BrickEntry))
     return Status::Error("brick index has the wrong size");
   if (Crc32c(index.data(), index.size()) != v.index_crc32c())
     return Status::Error("brick index fails its CRC-32C");
   if (v.decoded_brick_bytes() != r->brick_bytes())
     return Status::Error("decoded brick size does not match the geometry");
-  r->entries_.resize(p.total_bricks);
+  r->entries_.resize(p.entry_count());
   std::memcpy(r->entries_.data(), index.data(), index.size());
   pb::VolumeSummary& sm = r->summary_;
   sm.set_volume_id(volume_id);
@@ -154,6 +161,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   sm.set_brick_size(v.brick_size());
   sm.set_num_levels(p.num_levels);
   sm.set_brick_count(v.brick_count());
+  sm.set_variants(variants);
   sm.set_file_bytes(v.file_bytes());
   *out = std::move(r);
   *code = grpc::StatusCode::OK;
@@ -165,12 +173,35 @@ Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   ok->assign(keys.size(), false);
   if (keys.empty()) return Status::Ok();
   if (!conn_->MayTry()) return Status::Error("brick store unreachable (backing off)");
+  // One request per variant (level 0 is the mean's in every variant); keys of a variant the
+  // volume lacks never arrive.
+  std::vector<size_t> pick[kVariantsWithExtremes];
+  for (size_t i = 0; i < keys.size(); ++i) {
+    const BrickKey k = keys[i].Canonical();
+    if (uint32_t(k.variant) < pyr_.variants) pick[uint32_t(k.variant)].push_back(i);
+  }
+  size_t arrived = 0;
+  Status first_error = Status::Ok();
+  for (uint32_t v = 0; v < kVariantsWithExtremes; ++v) {
+    if (pick[v].empty()) continue;
+    Status s = FetchVariant(BrickVariant(v), keys, pick[v], out, ok, &arrived);
+    if (!s.ok() && first_error.ok()) first_error = s;
+  }
+  if (arrived == 0 && !first_error.ok()) return first_error;
+  return Status::Ok();
+}
+
+Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<BrickKey>& keys,
+                                       const std::vector<size_t>& pick, uint8_t* out,
+                                       std::vector<bool>* ok, size_t* arrived_total) {
   const size_t bb = brick_bytes();
   grpc::ClientContext ctx;
   conn_->Prepare(&ctx, std::chrono::milliseconds(10000));
   pb::FetchBricksRequest req;
   req.set_volume_id(id_);
-  for (const BrickKey& k : keys) {
+  req.set_variant(pb::BrickVariant(variant));
+  for (size_t i : pick) {
+    const BrickKey& k = keys[i];
     pb::BrickKey* pk = req.add_keys();
     pk->set_level(k.level);
     pk->set_x(k.x);
@@ -181,14 +212,14 @@ Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   pb::BrickPayload p;
   size_t arrived = 0;
   while (reader->Read(&p)) {
-    const uint32_t i = p.ordinal();
-    if (i >= keys.size() || p.error_code() != 0) continue;
+    if (p.ordinal() >= pick.size() || p.error_code() != 0) continue;
+    const size_t i = pick[p.ordinal()];
     const BrickKey& k = keys[i];
     if (p.key().level() != k.level || p.key().x() != k.x || p.key().y() != k.y ||
-        p.key().z() != k.z)
+        p.key().z() != k.z || p.variant() != pb::BrickVariant(variant))
       continue;
     uint8_t* dst = out + size_t(i) * bb;
-    const BrickEntry& e = entries_[pyr_.IndexOf(k)];
+    const BrickEntry& e = entries_[pyr_.EntryIndex(k.Canonical())];
     bytes_ += p.data().size();
     if ((p.flags() & kConstant) || (e.flags & kConstant)) {
       FillConstant(info_.dtype, (e.flags & kConstant) ? e.value : p.value(), dst,
@@ -204,6 +235,7 @@ Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   }
   grpc::Status s = reader->Finish();
   conn_->Report(s);
+  *arrived_total += arrived;
   if (!s.ok() && arrived == 0) return Status::Error("FetchBricks failed: " + s.error_message());
   return Status::Ok();
 }

@@ -1,7 +1,10 @@
 // RemoteBrickSource: a gvx::BrickSource backed by a gvx-brickstore over gRPC. Open() reads the
-// volume's geometry and whole brick index once (GetVolume, or GetBrickIndex when the index is
-// not inlined) and checks it (pyramid, counts, index CRC-32C); Fetch() sends one FetchBricks per
-// call and decodes the payloads (constant fill, CRC-32C check, lz4/zstd).
+// volume's geometry and whole brick index once, every variant's (GetVolume, or GetBrickIndex
+// when the index is not inlined, both with all_variants) and checks it (pyramid, counts, index
+// CRC-32C); a server that predates variants answers with the mean's alone, and the source then
+// has one variant. Fetch() sends one FetchBricks per variant among the keys (one per call, as
+// the renderer asks for one variant at a time) and decodes the payloads (constant fill, CRC-32C
+// check, lz4/zstd).
 //
 // BrickStoreConnection holds the channel shared by every volume of a render node and the
 // connection state: a call that fails with UNAVAILABLE/DEADLINE_EXCEEDED marks the store
@@ -82,6 +85,10 @@ class RemoteBrickSource : public BrickSource {
   std::vector<BrickEntry> entries_;
   brickstore::v1::VolumeSummary summary_;
   std::atomic<uint64_t> bytes_{0};
+  // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i].
+  Status FetchVariant(BrickVariant v, const std::vector<BrickKey>& keys,
+                      const std::vector<size_t>& pick, uint8_t* out, std::vector<bool>* ok,
+                      size_t* arrived);
 };
 
 }  // namespace gvx
