@@ -39,10 +39,16 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   } else {
     return Status::Error("unknown device '" + opt.device + "' (auto, cuda or cpu)");
   }
-  // Node pool: room for every node the tree can have (one per brick plus the unused corners
-  // of tiles at the borders). Small next to the bricks: 16 + 4 + 1 bytes per node.
+  // One tree per variant the views may sample (levels >= 1; level-0 tiles are shared).
+  r->variants_ = opt.extremes && pyr.variants >= kVariantsWithExtremes && pyr.num_levels > 1
+                     ? kVariantsWithExtremes
+                     : kVariantsMeanOnly;
+  // Node pool: room for every node the trees can have (one per brick plus the unused corners
+  // of tiles at the borders): the level-0 tiles under level 1 once, the tiles of levels >= 1
+  // once per variant. Small next to the bricks: 16 + 4 + 1 bytes per node.
   uint64_t nodes = 1;
-  for (uint32_t l = 1; l < pyr.num_levels; ++l) nodes += 8 * pyr.levels[l].count();
+  for (uint32_t l = 1; l < pyr.num_levels; ++l)
+    nodes += 8 * pyr.levels[l].count() * (l == 1 ? 1 : r->variants_);
   if (nodes >= (1ull << 31)) return Status::Error("volume needs more than 2^31 octree nodes");
   PoolConfig& cfg = r->cfg_;
   cfg.node_capacity = uint32_t(nodes);
@@ -51,10 +57,12 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   const uint64_t slot_bytes = uint64_t(pyr.stored_voxels()) * DTypeSize(info.dtype);
   const uint64_t budget = uint64_t(opt.cache_gb * double(1ull << 30));
   uint64_t slots = budget / slot_bytes;
-  // Never more slots than bricks that are not constant, never fewer than 8.
+  // Never more slots than bricks that are not constant (the variants' own bricks of levels >= 1
+  // included), never fewer than 8.
   uint64_t needed = 0;
-  for (uint64_t i = 0; i < pyr.total_bricks; ++i)
-    if (!(source->entry(i).flags & kSubtreeConstant)) ++needed;
+  for (uint32_t v = 0; v < r->variants_; ++v)
+    for (uint64_t i = v == 0 ? 0 : pyr.levels[0].count(); i < pyr.total_bricks; ++i)
+      if (!(source->entry(v * pyr.total_bricks + i).flags & kSubtreeConstant)) ++needed;
   slots = std::min<uint64_t>(slots, std::max<uint64_t>(needed, 8));
   slots = std::max<uint64_t>(slots, 8);
   uint32_t s = uint32_t(std::ceil(std::cbrt(double(slots))));
@@ -80,8 +88,11 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   r->write_stamp_.assign(cfg.node_capacity, 0);
   r->max_spacing_ = std::max({info.Spacing(0), info.Spacing(1), info.Spacing(2)});
   r->misses_.resize(cfg.max_misses);
-  // The root: the single brick of the top level.
+  if (r->variants_ > 1) r->l0_tile_.assign(pyr.levels[1].count(), kNoChild);
+  // The root: the single brick of the top level, of the mean's tree until a view wants another.
   BrickKey root{pyr.num_levels - 1, 0, 0, 0};
+  for (uint32_t v = 0; v < r->variants_; ++v)
+    r->root_child_[v] = r->MakeNode(BrickKey{root.level, 0, 0, 0, BrickVariant(v)}).child;
   r->keys_[0] = root;
   Node n = r->MakeNode(root);
   r->child_[0] = n.child;
@@ -100,7 +111,8 @@ Node Renderer::MakeNode(const BrickKey& key) const {
     n.vmin = n.vmax = 0;
     return n;
   }
-  const BrickEntry& e = source_->entry(pyr.IndexOf(key));
+  // The range of the node's own pyramid: a max brick's apron can exceed the mean's range.
+  const BrickEntry& e = source_->entry(pyr.EntryIndex(key));
   n.vmin = e.min;
   n.vmax = e.max;
   const bool constant = (e.flags & kSubtreeConstant) != 0;
@@ -127,21 +139,34 @@ void Renderer::Put(uint32_t node, const Node& n) {
 
 Status Renderer::RefineNode(uint32_t node) {
   if (child_[node] != kNoChild) return Status::Ok();  // already refined (duplicate request)
-  if (next_tile_ + 8 > cfg_.node_capacity) return Status::Error("node pool full");
-  const uint32_t first = next_tile_;
-  next_tile_ += 8;
   const BrickKey k = keys_[node];
-  for (uint32_t c = 0; c < 8; ++c) {
-    BrickKey ck{k.level - 1, 2 * k.x + (c & 1), 2 * k.y + ((c >> 1) & 1), 2 * k.z + (c >> 2)};
-    keys_[first + c] = ck;
-    Node cn = MakeNode(ck);
-    child_[first + c] = cn.child;
-    if (Invisible(first + c)) {  // never asked for: rays skip it without a request
-      cn.info |= kInfoConstant;
-      is_masked_[first + c] = 1;
-      masked_.push_back(first + c);
+  // Level 0 is every variant's: a level-1 node whose brick position has a level-0 tile already
+  // (made under another variant's tree) points at that tile, bricks and all.
+  const PyramidGeometry& pyr = source_->pyramid();
+  uint32_t* shared = k.level == 1 && !l0_tile_.empty()
+                         ? &l0_tile_[pyr.IndexOf(k) - pyr.levels[1].first]
+                         : nullptr;
+  uint32_t first;
+  if (shared && *shared != kNoChild) {
+    first = *shared;
+  } else {
+    if (next_tile_ + 8 > cfg_.node_capacity) return Status::Error("node pool full");
+    first = next_tile_;
+    next_tile_ += 8;
+    if (shared) *shared = first;
+    for (uint32_t c = 0; c < 8; ++c) {
+      BrickKey ck{k.level - 1, 2 * k.x + (c & 1), 2 * k.y + ((c >> 1) & 1), 2 * k.z + (c >> 2),
+                  k.level == 1 ? BrickVariant::kMean : k.variant};
+      keys_[first + c] = ck;
+      Node cn = MakeNode(ck);
+      child_[first + c] = cn.child;
+      if (Invisible(first + c)) {  // never asked for: rays skip it without a request
+        cn.info |= kInfoConstant;
+        is_masked_[first + c] = 1;
+        masked_.push_back(first + c);
+      }
+      Put(first + c, cn);
     }
-    Put(first + c, cn);
   }
   // The parent, now pointing at its tile.
   Node pn = MakeNode(k);
@@ -207,7 +232,7 @@ bool Renderer::Invisible(uint32_t node) const {
   const PyramidGeometry& pyr = source_->pyramid();
   const BrickKey& k = keys_[node];
   if (!pyr.IsValid(k)) return false;
-  const BrickEntry& e = source_->entry(pyr.IndexOf(k));
+  const BrickEntry& e = source_->entry(pyr.EntryIndex(k));
   const TransferFunctionView tf = tf_table_.View();
   if (tf.size < 2) return false;
   // One table entry of margin each side: the device's rounding of the index must not see a
@@ -239,6 +264,56 @@ void Renderer::UnmaskAll() {
   }
   masked_.clear();
   backend_->WriteNodes(write_idx_, write_nodes_);
+}
+
+BrickVariant Renderer::VariantFor(const ViewParams& v) const {
+  if (variants_ < kVariantsWithExtremes) return BrickVariant::kMean;
+  const bool slab = v.mode == RenderMode::kSlice && v.slab_mm > 0;
+  if (v.mode == RenderMode::kMip || (slab && v.slab_mode == SlabMode::kMip))
+    return BrickVariant::kMax;
+  if (v.mode == RenderMode::kMinIp || (slab && v.slab_mode == SlabMode::kMinIp))
+    return BrickVariant::kMin;
+  return BrickVariant::kMean;
+}
+
+void Renderer::SwitchVariant(BrickVariant v) {
+  // The root is the one node every tree shares (the marcher starts at node 0): park the old
+  // tree's first tile, bring the new one's, and the root's range and flags of that variant.
+  root_child_[uint32_t(variant_)] = child_[0];
+  variant_ = v;
+  keys_[0].variant = v;
+  child_[0] = root_child_[uint32_t(v)];
+  Node n = MakeNode(keys_[0]);
+  n.child = child_[0];
+  backend_->WriteNodes({0}, {n});
+  // Its brick: a variant's root is sampled by every ray that stops at the top level, and by
+  // every ray as the fallback while the new tree fills. Nothing resident yet (-1): the rays ask.
+  root_pending_ = !(n.info & kInfoConstant) && root_variant_ >= 0 && root_variant_ != int(v);
+  if (root_pending_) ReplaceRootBrick();
+}
+
+bool Renderer::ReplaceRootBrick() {
+  // Only into a slot the last frame did not use, as every upload (Deliver).
+  if (n_unused_ == 0) return false;
+  if (in_flight_.count(0) && root_fetch_variant_ == int(variant_)) return false;  // on its way
+  auto f = failed_.find(0);
+  if (f != failed_.end() && f->second > frame_) return false;
+  const size_t bb = brick_bytes();
+  if (fetch_buf_.size() < bb) fetch_buf_.resize(bb);
+  std::vector<bool> ok;
+  source_->Fetch({keys_[0]}, fetch_buf_.data(), &ok);
+  if (ok.empty() || !ok[0]) return false;  // the next TakeRequests asks again
+  // The root's previous slot keeps node 0 as its owner until the LRU reuses it; that reuse
+  // clears node 0's (new) brick once more and the rays ask for it again: one more fetch, never
+  // a wrong brick (a slot's owner only ever loses its pointer, see LruAssign).
+  const uint32_t root = 0;
+  double ms = 0;
+  if (!backend_->Upload(fetch_buf_.data(), &root, 1, frame_ - 1, &ms).ok()) return false;
+  n_unused_ -= 1;
+  resident_ = std::min<uint32_t>(cfg_.slot_count, resident_ + 1);
+  root_variant_ = int(variant_);
+  root_pending_ = false;
+  return true;
 }
 
 uint32_t Renderer::RefineToTarget(uint32_t node) {
@@ -366,6 +441,10 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
 Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) {
   *st = FrameStats{};
   st->frame = frame_;
+  const BrickVariant want = VariantFor(view);
+  if (want != variant_) SwitchVariant(want);
+  else if (root_pending_) ReplaceRootBrick();
+  st->variant = variant_;
   // Re-tabulate the transfer function only when it changes.
   std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
   for (const TfPoint& q : view.tf.points)
@@ -409,7 +488,8 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
                                        &st->render_ms));
   EndFrameResult r = backend_->EndFrame(frame_, misses_.data());
   st->lru_ms = r.lru_ms;
-  st->misses = r.miss_count;
+  // A root brick of another variant was sampled: not converged until it is replaced.
+  st->misses = r.miss_count + (root_pending_ ? 1 : 0);
   st->miss_list_bytes = uint32_t(std::min(r.miss_count, cfg_.max_misses) * 4 + 8);
   miss_count_ = r.miss_count;
   n_unused_ = r.n_unused;
@@ -432,6 +512,7 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
     const uint32_t word = misses_[i];
     const uint32_t node = word & ~kMissRefineBit;
     if (is_masked_[node]) continue;  // written solid earlier in this batch
+    if (!InActiveTree(node)) continue;  // (the frame's rays reach no other tree)
     if (Invisible(node)) {
       Mask(node);
       continue;
@@ -463,6 +544,18 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
     if (out.size() >= limit) { ++st->deferred; continue; }
     in_flight_[node] = frame_;
     out.emplace_back(node, keys_[node]);
+    if (node == 0) root_fetch_variant_ = int(variant_);
+  }
+  // The root's brick of this variant, when the switch could not replace it at once.
+  if (root_pending_ && !in_flight_.count(0)) {
+    auto f = failed_.find(0);
+    if ((f != failed_.end() && f->second > frame_) || out.size() >= limit) {
+      ++st->deferred;
+    } else {
+      in_flight_[0] = frame_;
+      out.emplace_back(0, keys_[0]);
+      root_fetch_variant_ = int(variant_);
+    }
   }
   st->deferred += miss_count_ - listed;
   st->masked += uint32_t(masked_.size() - masked_before);
@@ -474,35 +567,46 @@ Status Renderer::Deliver(const std::vector<uint32_t>& nodes, const uint8_t* bric
                          const std::vector<bool>& ok, FrameStats* st) {
   const size_t bb = brick_bytes();
   std::vector<uint32_t> up_nodes;
-  std::vector<uint8_t> packed;
-  const uint8_t* src = bricks;
-  bool all_ok = true;
-  for (size_t i = 0; i < nodes.size(); ++i) all_ok = all_ok && ok[i];
-  if (!all_ok) packed.reserve(nodes.size() * bb);
+  std::vector<size_t> up_from;  // position of each uploaded brick in `bricks`
+  bool root_up = false;
   for (size_t i = 0; i < nodes.size(); ++i) {
-    in_flight_.erase(nodes[i]);
+    const uint32_t node = nodes[i];
+    in_flight_.erase(node);
+    // Asked for under another variant (the view changed while it was fetched): a brick of a
+    // tree the rays no longer reach, or a root brick of the wrong pyramid. Dropped, not failed.
+    if (node == 0 ? root_fetch_variant_ != int(variant_) : !InActiveTree(node)) continue;
     if (!ok[i]) {
-      failed_[nodes[i]] = frame_ + 8;  // retry later; coarser data meanwhile
+      failed_[node] = frame_ + 8;  // retry later; coarser data meanwhile
       ++st->failed;
       continue;
     }
-    failed_.erase(nodes[i]);
+    failed_.erase(node);
     // Never more than the slots the last frame left unused: a brick used by that frame must
     // not be evicted. What does not fit is asked for again by a later frame.
     if (up_nodes.size() >= n_unused_) {
       ++st->deferred;
-      if (!all_ok) continue;
-      all_ok = false;
-      packed.assign(bricks, bricks + up_nodes.size() * bb);
       continue;
     }
-    up_nodes.push_back(nodes[i]);
-    if (!all_ok) packed.insert(packed.end(), bricks + i * bb, bricks + (i + 1) * bb);
+    up_nodes.push_back(node);
+    up_from.push_back(i);
+    root_up = root_up || node == 0;
   }
-  if (!all_ok) src = packed.data();
   if (up_nodes.empty()) return Status::Ok();
+  // In place when the uploads are the first bricks of the batch in order, else packed.
+  const uint8_t* src = bricks;
+  std::vector<uint8_t> packed;
+  if (up_from.back() + 1 != up_from.size()) {
+    packed.resize(up_from.size() * bb);
+    for (size_t j = 0; j < up_from.size(); ++j)
+      std::memcpy(packed.data() + j * bb, bricks + up_from[j] * bb, bb);
+    src = packed.data();
+  }
   double ms = 0;
   GVX_RETURN_IF_ERROR(backend_->Upload(src, up_nodes.data(), uint32_t(up_nodes.size()), frame_ - 1, &ms));
+  if (root_up) {
+    root_variant_ = int(variant_);
+    root_pending_ = false;
+  }
   st->upload_ms += ms;
   st->uploaded += uint32_t(up_nodes.size());
   st->bytes_uploaded += up_nodes.size() * bb;

@@ -8,6 +8,16 @@
 //   absent -> requested (miss list) -> fetching (in flight) -> resident (slot) -> evicted
 //   (slot reused by the LRU; the node falls back to its nearest resident ancestor).
 //
+// Variants (stores with max/min pyramids, brick_format.h): MIP and slab MIP sample the max
+// pyramid, MinIP and slab MinIP the min pyramid, every other mode the mean. Each variant has a
+// tree of its own for levels >= 1 (its own nodes, bricks and ranges, so the range tests stay
+// right); level-0 tiles are shared. A change of variant rewrites the root to point at the new
+// variant's tree and replaces the root's brick: the rays then reach only nodes of the wanted
+// variant, which ask for their bricks; the other trees' bricks are no longer reached, so their
+// slots are unused and the LRU hands them out first (they are used again if the variant comes
+// back while they are still resident). Host-side only: no back-end call beyond WriteNodes,
+// Upload and the source's Fetch.
+//
 // Thread-safety: one thread drives a Renderer. The BrickSource may be shared.
 #pragma once
 
@@ -43,6 +53,9 @@ struct RendererOptions {
   // no longer ask for its brick or children); undone when the transfer function or mode
   // changes. The image is unchanged; bricks of invisible tissue are never fetched.
   bool skip_invisible = true;
+  // MIP/MinIP and their slabs sample the store's max/min pyramids where it has them (false, or
+  // a version-1 store: the mean, where a thin bright or dark structure fades at coarse levels).
+  bool extremes = true;
 };
 
 struct ViewParams {
@@ -91,6 +104,7 @@ struct FrameStats {
   double cache_fill = 0;        // resident slots / slots
   bool source_ok = true;        // false while the brick source fails
   uint32_t frames_rendered = 0; // RenderConverged: frames it took (sparse ones included)
+  BrickVariant variant = BrickVariant::kMean;  // the pyramid this frame sampled
 };
 
 class Renderer {
@@ -115,6 +129,10 @@ class Renderer {
                  const std::vector<bool>& ok, FrameStats* stats);
 
   std::string device_name() const { return backend_->name(); }
+  // The pyramid a view samples: max for MIP and slab MIP, min for MinIP and slab MinIP, the
+  // mean otherwise, and always the mean where the source has no extremes (or opt.extremes off).
+  BrickVariant VariantFor(const ViewParams& view) const;
+  BrickVariant variant() const { return variant_; }  // the last frame's
   const PoolConfig& pool_config() const { return cfg_; }
   BrickSource* source() const { return source_; }
   size_t brick_bytes() const { return source_->brick_bytes(); }
@@ -142,6 +160,15 @@ class Renderer {
   bool Invisible(uint32_t node) const;  // skip_invisible, DVR: no opacity in the node's range
   void Mask(uint32_t node);
   void UnmaskAll();
+  // Points the root at variant v's tree and gives it v's brick (now when a slot is free and the
+  // source delivers, else through the next TakeRequests).
+  void SwitchVariant(BrickVariant v);
+  // Fetches the root's brick of the current variant and uploads it now; false if it could not.
+  bool ReplaceRootBrick();
+  // Bricks for a node outside the current variant's tree are not worth a slot.
+  bool InActiveTree(uint32_t node) const {
+    return keys_[node].level == 0 || keys_[node].variant == variant_;
+  }
 
   BrickSource* source_ = nullptr;
   RendererOptions opt_;
@@ -172,6 +199,14 @@ class Renderer {
   std::vector<uint32_t> write_pos_;   // per node: position in the batch, valid if stamped
   std::vector<uint32_t> write_stamp_;
   uint32_t write_batch_ = 1;
+  // Variants.
+  uint32_t variants_ = 1;                    // trees: 1, or 3 where the source has extremes
+  BrickVariant variant_ = BrickVariant::kMean;
+  uint32_t root_child_[kVariantsWithExtremes] = {kNoChild, kNoChild, kNoChild};  // while inactive
+  std::vector<uint32_t> l0_tile_;            // per level-1 brick: its shared level-0 tile
+  int root_variant_ = -1;                    // variant of the brick last uploaded to the root
+  int root_fetch_variant_ = -1;              // variant of the root brick in flight
+  bool root_pending_ = false;                // the root's brick is of another variant
 };
 
 }  // namespace gvx

@@ -1,7 +1,9 @@
 // Renderer behaviour on the CPU back end: convergence, the miss list, small caches that still
 // converge when the working set fits, graceful degradation when it does not or the source
-// fails, agreement with the reference renderer, and the host-memory brick cache (hits and
-// misses, budget, bytes, failures, concurrent use) under a renderer.
+// fails, agreement with the reference renderer, the host-memory brick cache (hits and
+// misses, budget, bytes, failures, concurrent use) under a renderer, and the max/min pyramids
+// of MIP/MinIP at coarse levels (a thin vessel keeps its value; coarse projections equal
+// block extremes of the full-resolution projection; variant changes mid-session).
 #include <gtest/gtest.h>
 #include <unistd.h>
 
@@ -13,6 +15,7 @@
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
+#include "server/core/ray_marcher.h"
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 
@@ -389,6 +392,43 @@ TEST_F(RendererTest, HostCacheSharedByThreadsStaysCorrect) {
   EXPECT_EQ(st.hits + st.misses, 4u * 40u * 8u);
 }
 
+TEST_F(RendererTest, HostCacheKeepsVariantsApartAndSharesLevelZero) {
+  ASSERT_EQ(src_->pyramid().variants, 3u);
+  FaultInjectingSource counting(src_.get());
+  HostBrickCache cache(&counting, 1ull << 30);
+  const BrickKey root = src_->pyramid().KeyOf(src_->pyramid().total_bricks - 1);
+  ASSERT_GT(root.level, 0u);
+  std::vector<BrickKey> keys;
+  for (BrickVariant v : {BrickVariant::kMean, BrickVariant::kMax, BrickVariant::kMin}) {
+    BrickKey k = root;
+    k.variant = v;
+    keys.push_back(k);
+  }
+  const std::vector<uint8_t> want = Direct(src_.get(), keys);
+  const size_t bb = src_->brick_bytes();
+  // Three bricks of one position, three different pyramids.
+  EXPECT_NE(std::memcmp(want.data(), want.data() + bb, bb), 0);
+  EXPECT_NE(std::memcmp(want.data(), want.data() + 2 * bb, bb), 0);
+  std::vector<uint8_t> got(keys.size() * bb);
+  std::vector<bool> ok;
+  for (int pass = 0; pass < 2; ++pass) {  // misses, then hits: each variant from its own slot
+    for (size_t i = 0; i < keys.size(); ++i)
+      ASSERT_TRUE(cache.Fetch({keys[i]}, got.data() + i * bb, &ok).ok());
+    EXPECT_EQ(got, want);
+  }
+  EXPECT_EQ(cache.stats().resident, 3u);
+  EXPECT_EQ(counting.fetched, 3u);
+  // Level 0 is one brick in every variant: cached once.
+  BrickKey l0{0, 1, 1, 1};
+  ASSERT_TRUE(cache.Fetch({l0}, got.data(), &ok).ok());
+  l0.variant = BrickVariant::kMax;
+  ASSERT_TRUE(cache.Fetch({l0}, got.data() + bb, &ok).ok());
+  EXPECT_TRUE(ok[0]);
+  EXPECT_EQ(std::memcmp(got.data(), got.data() + bb, bb), 0);
+  EXPECT_EQ(counting.fetched, 4u);
+  EXPECT_TRUE(cache.Contains(l0));
+}
+
 TEST_F(RendererTest, RendererOverAWarmHostCacheNeedsNothingFromTheStore) {
   FaultInjectingSource counting(src_.get());
   HostBrickCache cache(&counting, 1ull << 30);
@@ -529,6 +569,246 @@ TEST_F(RendererTest, SkippingInvisibleNodesKeepsTheImageAndUndoesOnANewTransferF
   const Converged m = RenderUntilConverged(skip.get(), mip);
   EXPECT_TRUE(m.converged);
   EXPECT_EQ(m.masked, 0u);
+}
+
+// ---- max and min pyramids (MIP/MinIP at coarse levels) ------------------------------------
+
+// A 64^3 uint16 volume, 1 mm voxels: `background` everywhere and `line` along x at (y 29, z 37),
+// one voxel thin (a vessel); or, with random = true, uniform noise in [0, 4000).
+class TestVolume : public SlabSource {
+ public:
+  TestVolume(uint16_t background, uint16_t line, bool random = false) : v_(64 * 64 * 64) {
+    info_.dtype = DType::kUInt16;
+    info_.dims[0] = info_.dims[1] = info_.dims[2] = 64;
+    std::mt19937 rng(17);
+    for (uint32_t z = 0; z < 64; ++z)
+      for (uint32_t y = 0; y < 64; ++y)
+        for (uint32_t x = 0; x < 64; ++x)
+          v_[(z * 64 + y) * 64 + x] =
+              random ? uint16_t(rng() % 4000) : (y == 29 && z == 37 ? line : background);
+  }
+  const VolumeInfo& info() const override { return info_; }
+  Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override {
+    std::memcpy(dst, v_.data() + size_t(z0) * 64 * 64, size_t(n) * 64 * 64 * 2);
+    return Status::Ok();
+  }
+  uint16_t At(uint32_t x, uint32_t y, uint32_t z) const { return v_[(z * 64 + y) * 64 + x]; }
+
+ private:
+  VolumeInfo info_;
+  std::vector<uint16_t> v_;
+};
+
+std::unique_ptr<StoreBrickSource> MakeStore(SlabSource& src, bool extremes, const char* name) {
+  const std::string path = ::testing::TempDir() + "/gvx_x_" + std::to_string(getpid()) + "_" + name;
+  PrefilterOptions pf;
+  pf.brick_size = 8;  // 64 -> 32 -> 16 -> 8 voxels: levels 0..3
+  pf.extremes = extremes;
+  EXPECT_TRUE(Prefilter(src, path, pf, nullptr).ok());
+  std::unique_ptr<StoreBrickSource> s;
+  EXPECT_TRUE(StoreBrickSource::Open(path, &s).ok());
+  std::remove(path.c_str());  // the reader keeps the file open
+  return s;
+}
+
+// Orthographic, looking along +z, 16 x 16 pixels over the 64 mm volume: 4 mm per pixel, so the
+// LOD is level 2, and every pixel centre sits on a level-2 voxel centre (x = 62 - 4i,
+// y = 62 - 4j in level-0 voxel coordinates) while the samples along z fall on level-2 voxel
+// centres and half-way between them.
+ViewParams CoarseView(RenderMode mode) {
+  ViewParams v;
+  v.camera.center[0] = v.camera.center[1] = v.camera.center[2] = 31.5;
+  v.camera.eye[0] = v.camera.eye[1] = 31.5;
+  v.camera.eye[2] = 31.5 - 100;
+  v.camera.up[0] = 0;
+  v.camera.up[1] = 1;
+  v.camera.up[2] = 0;
+  v.camera.ortho = true;
+  v.camera.ortho_height = 64;
+  v.width = v.height = 16;
+  v.quality = 1;
+  v.mode = mode;
+  v.has_window = true;
+  v.window_center = 2500;
+  v.window_width = 5000;
+  v.want_value = true;
+  return v;
+}
+
+struct Projection {
+  Image img;
+  FrameStats st;
+  float max = -1e30f, min = 1e30f;  // over the value image
+};
+
+Projection Project(BrickSource* src, RenderMode mode, bool extremes = true) {
+  RendererOptions o;
+  o.device = "cpu";
+  o.extremes = extremes;
+  std::unique_ptr<Renderer> r;
+  Projection p;
+  EXPECT_TRUE(Renderer::Create(src, o, &r).ok());
+  const ViewParams v = CoarseView(mode);
+  EXPECT_EQ(LodLevel(r->BuildParams(v), 100.0f), 2);  // the level the test is about
+  EXPECT_TRUE(r->RenderConverged(v, &p.img, &p.st).ok());
+  EXPECT_TRUE(p.st.converged);
+  for (float x : p.img.value) {
+    p.max = std::max(p.max, x);
+    p.min = std::min(p.min, x);
+  }
+  return p;
+}
+
+uint32_t Gray(uint32_t rgba) { return rgba & 255; }
+
+TEST(Extremes, MipKeepsAThinBrightVesselAtLevelTwo) {
+  TestVolume vol(1000, 4000);  // a bright vessel in a dark background
+  std::unique_ptr<StoreBrickSource> with = MakeStore(vol, true, "vessel_x.gvx");
+  std::unique_ptr<StoreBrickSource> without = MakeStore(vol, false, "vessel_m.gvx");
+  ASSERT_EQ(with->pyramid().variants, 3u);
+  ASSERT_EQ(without->pyramid().variants, 1u);
+  const double tol = 5000.0 / 255;  // 1/255 of the window
+  const Projection a = Project(with.get(), RenderMode::kMip);
+  EXPECT_EQ(a.st.variant, BrickVariant::kMax);
+  EXPECT_NEAR(a.max, 4000, tol);
+  // The window maps the value to grey: the vessel's brightest pixel is 4000's grey within 1.
+  uint32_t g = 0;
+  for (uint32_t px : a.img.rgba) g = std::max(g, Gray(px));
+  EXPECT_NEAR(double(g), 4000.0 / 5000 * 255, 1.0);
+  // The same view of a version-1 store (mean only) averages the vessel away at level 2 (4 of
+  // the 64 voxels of a level-2 voxel: 1000 + 3000 / 16), and so does extremes = false.
+  const Projection b = Project(without.get(), RenderMode::kMip);
+  EXPECT_EQ(b.st.variant, BrickVariant::kMean);
+  EXPECT_LT(b.max, 1400);
+  const Projection c = Project(with.get(), RenderMode::kMip, /*extremes=*/false);
+  EXPECT_LT(c.max, 1400);
+}
+
+TEST(Extremes, MinIpKeepsAThinDarkLineAtLevelTwo) {
+  TestVolume vol(3000, 200);  // a dark line in a bright background
+  std::unique_ptr<StoreBrickSource> with = MakeStore(vol, true, "dark_x.gvx");
+  std::unique_ptr<StoreBrickSource> without = MakeStore(vol, false, "dark_m.gvx");
+  const double tol = 5000.0 / 255;
+  const Projection a = Project(with.get(), RenderMode::kMinIp);
+  EXPECT_EQ(a.st.variant, BrickVariant::kMin);
+  EXPECT_NEAR(a.min, 200, tol);
+  uint32_t g = 255;
+  for (uint32_t px : a.img.rgba)
+    if ((px >> 24) != 0) g = std::min(g, Gray(px));
+  EXPECT_NEAR(double(g), 200.0 / 5000 * 255, 1.0);
+  const Projection b = Project(without.get(), RenderMode::kMinIp);
+  EXPECT_EQ(b.st.variant, BrickVariant::kMean);
+  EXPECT_GT(b.min, 2600);  // 3000 - 2800 / 16, far above 200
+}
+
+// On random data, the coarse MIP (MinIP) of the max (min) pyramid is exactly the 4 x 4 block max
+// (min) of the full-resolution projection: every sample is a level-2 voxel or the mean of two
+// neighbours along z, the pixel footprints are the level-2 blocks. A node wrongly skipped by
+// the range test (e.g. one given the mean pyramid's range) would show as a lower maximum.
+TEST(Extremes, CoarseProjectionsAreBlockExtremesOfTheFullProjection) {
+  TestVolume vol(0, 0, /*random=*/true);
+  std::unique_ptr<StoreBrickSource> src = MakeStore(vol, true, "noise_x.gvx");
+  for (RenderMode mode : {RenderMode::kMip, RenderMode::kMinIp}) {
+    const bool mip = mode == RenderMode::kMip;
+    const Projection p = Project(src.get(), mode);
+    const Projection mean = Project(src.get(), mode, /*extremes=*/false);
+    int differ = 0;
+    for (uint32_t j = 0; j < 16; ++j)
+      for (uint32_t i = 0; i < 16; ++i) {
+        const uint32_t x0 = 4 * (15 - i), y0 = 4 * (15 - j);  // right = -x, up = +y
+        uint16_t want = mip ? 0 : 65535;
+        for (uint32_t z = 0; z < 64; ++z)
+          for (uint32_t y = y0; y < y0 + 4; ++y)
+            for (uint32_t x = x0; x < x0 + 4; ++x)
+              want = mip ? std::max(want, vol.At(x, y, z)) : std::min(want, vol.At(x, y, z));
+        const float got = p.img.value[j * 16 + i];
+        ASSERT_NEAR(got, want, 0.5) << (mip ? "MIP" : "MinIP") << " pixel " << i << "," << j;
+        differ += std::fabs(mean.img.value[j * 16 + i] - want) > 100;
+      }
+    EXPECT_GT(differ, 200);  // the mean pyramid's projection is another image
+  }
+}
+
+// One renderer through DVR -> MIP -> DVR -> MinIP -> slab MIP -> DVR (with a pool that cannot
+// hold every variant's bricks at once, and down to the root level) renders each view as a
+// fresh renderer does.
+TEST_F(RendererTest, VariantChangesMidSessionRenderLikeAFreshRenderer) {
+  ASSERT_EQ(src_->pyramid().variants, 3u);
+  auto view = [&](RenderMode mode, uint32_t size, double quality) {
+    ViewParams v = View("anterior", size);
+    v.mode = mode;
+    v.quality = quality;
+    v.want_value = mode != RenderMode::kDvr;
+    if (mode == RenderMode::kSlice) {
+      v.slab_mm = 60;
+      v.slab_mode = SlabMode::kMip;
+    }
+    return v;
+  };
+  const RenderMode seq[] = {RenderMode::kDvr,   RenderMode::kMip,   RenderMode::kDvr,
+                            RenderMode::kMinIp, RenderMode::kSlice, RenderMode::kDvr,
+                            RenderMode::kMip};
+  const BrickVariant want[] = {BrickVariant::kMean, BrickVariant::kMax, BrickVariant::kMean,
+                               BrickVariant::kMin,  BrickVariant::kMax, BrickVariant::kMean,
+                               BrickVariant::kMax};
+  const size_t n = sizeof seq / sizeof seq[0];
+  for (double quality : {0.25, 1.0, 0.03}) {  // coarse, finer, the root level
+    // Each view by a fresh renderer, and the most bricks one view needs.
+    std::vector<Image> fresh(n);
+    uint64_t most = 0;
+    for (size_t k = 0; k < n; ++k) {
+      RendererOptions o;
+      o.device = "cpu";
+      std::unique_ptr<Renderer> f;
+      ASSERT_TRUE(Renderer::Create(src_.get(), o, &f).ok());
+      const Converged c = RenderUntilConverged(f.get(), view(seq[k], 48, quality));
+      ASSERT_TRUE(c.converged);
+      fresh[k] = c.img;
+      most = std::max(most, c.uploaded);
+    }
+    // Pools that hold everything, and one that holds a little more than one view's bricks (so
+    // a variant's bricks push out another's).
+    for (double slots : {double(3 * src_->pyramid().total_bricks), 1.3 * double(most) + 8}) {
+      RendererOptions o;
+      o.device = "cpu";
+      o.cache_gb = CacheGbForSlots(slots);
+      std::unique_ptr<Renderer> r;
+      ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+      for (size_t k = 0; k < n; ++k) {
+        const ViewParams v = view(seq[k], 48, quality);
+        Image got;
+        FrameStats st;
+        ASSERT_TRUE(r->RenderConverged(v, &got, &st).ok());
+        ASSERT_TRUE(st.converged) << "step " << k << " quality " << quality << " slots "
+                                  << r->pool_config().slot_count;
+        EXPECT_EQ(st.variant, want[k]);
+        EXPECT_LT(Rms(got, fresh[k]), 0.1 / 255)
+            << "step " << k << " quality " << quality << " slots " << r->pool_config().slot_count;
+        for (size_t i = 0; i < got.value.size(); ++i)
+          ASSERT_NEAR(got.value[i], fresh[k].value[i], 1.0) << "step " << k << " pixel " << i;
+      }
+    }
+  }
+  // And the variants really differ at a coarse level: the max pyramid's MIP is brighter than
+  // the mean's.
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> rx, rm;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &rx).ok());
+  o.extremes = false;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &rm).ok());
+  const ViewParams v = view(RenderMode::kMip, 48, 0.25);
+  Image a, b;
+  FrameStats st;
+  ASSERT_TRUE(rx->RenderConverged(v, &a, &st).ok());
+  ASSERT_TRUE(rm->RenderConverged(v, &b, &st).ok());
+  double sa = 0, sb = 0;
+  for (size_t i = 0; i < a.value.size(); ++i) {
+    EXPECT_GE(a.value[i] + 1.0f, b.value[i]);
+    sa += a.value[i];
+    sb += b.value[i];
+  }
+  EXPECT_GT(sa, sb * 1.01);
 }
 
 }  // namespace

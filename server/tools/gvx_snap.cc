@@ -3,7 +3,7 @@
 //          [--ortho] [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]
 //          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
 //          [--depth OUT.raw] [--reference] [--max-frames N] [--stats]
-//          [--descent direct|paper] [--no-skip-invisible]
+//          [--descent direct|paper] [--no-skip-invisible] [--no-extremes]
 // Renders one converged image of a store, without any server. --reference uses the
 // double-precision brute-force renderer instead of the octree ray marcher.
 #include <chrono>
@@ -26,7 +26,9 @@ int Usage() {
                "  [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]\n"
                "  [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q]\n"
                "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n"
-               "  [--descent direct|paper] [--no-skip-invisible]\n");
+               "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
+               "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
+               "  max/min pyramids\n");
   return 2;
 }
 
@@ -103,6 +105,7 @@ int main(int argc, char** argv) {
       if (d != "direct" && d != "paper") return Usage();
       ropt.refine_to_target = d == "direct";
     } else if (a == "--no-skip-invisible") ropt.skip_invisible = false;
+    else if (a == "--no-extremes") ropt.extremes = false;
     else if (a == "--depth") { depth_path = next(); view.want_depth = true; }
     else if (a == "--reference") reference = true;
     else if (a == "--max-frames") max_frames = std::atoi(next().c_str());
@@ -160,10 +163,12 @@ int main(int argc, char** argv) {
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
   if (stats_json) {
     std::printf("{\"device\": \"%s\", \"frames\": %d, \"converged\": %s, \"seconds\": %.3f, "
-                "\"last_render_ms\": %.3f, \"slots\": %u, \"reference\": %s}\n",
+                "\"last_render_ms\": %.3f, \"slots\": %u, \"reference\": %s, "
+                "\"variant\": \"%s\"}\n",
                 reference ? "reference" : r->device_name().c_str(), frames,
                 st.converged ? "true" : "false", secs, st.render_ms, r->pool_config().slot_count,
-                reference ? "true" : "false");
+                reference ? "true" : "false",
+                gvx::VariantName(reference ? gvx::BrickVariant::kMean : st.variant));
   } else {
     std::fprintf(stderr, "gvx-snap: %s (%ux%u) on %s, %d frames, %s, %.2f s\n", out.c_str(),
                  img.width, img.height, reference ? "reference" : r->device_name().c_str(),
