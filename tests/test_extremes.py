@@ -142,3 +142,37 @@ def test_one_session_through_dvr_mip_dvr_minip_slab(node, stores, tmp_path):
     b = snap(stores, "ph", tmp_path / "m.png", ["--size", "48x48", "--quality", "0.25",
                                                 "--mode", "mip", "--no-extremes"])
     assert a.mean() > b.mean() + 1
+
+
+def test_two_sessions_on_one_volume_in_different_pyramids(node, stores, tmp_path):
+    """A DVR session and a MIP session on the same volume share the node's renderer, which
+    switches pyramids between their frames: both converge, each to gvx-snap's image."""
+    import threading
+
+    rc = node
+    views = {"dvr": ({}, []), "mip": ({"mode": "mip"}, ["--mode", "mip"])}
+    results, errors = {}, []
+
+    def drive(name):
+        try:
+            kw, _ = views[name]
+            with rc.open_session("ph") as s:
+                s.set_view(size=(48, 48), view="anterior", quality=0.25, delivery="full", **kw)
+                for f in s.frames(timeout=60):
+                    if f.converged:
+                        results[name] = f.rgba[:, :, :3].astype(np.float64)
+                        break
+        except Exception as e:  # reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=drive, args=(n,)) for n in views]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors and set(results) == set(views)
+    for name, (_, args) in views.items():
+        want = snap(stores, "ph", tmp_path / f"{name}.png",
+                    ["--size", "48x48", "--quality", "0.25", *args])
+        rms = float(np.sqrt(np.mean((results[name] - want) ** 2)))
+        assert rms <= 1.0, (name, rms)

@@ -7,6 +7,7 @@
 #include <cmath>
 #include <cstring>
 
+#include "server/core/lru.h"
 #include "server/core/ray_marcher.h"
 #include "server/core/vec.h"
 
@@ -287,28 +288,42 @@ void Renderer::SwitchVariant(BrickVariant v) {
   n.child = child_[0];
   backend_->WriteNodes({0}, {n});
   // Its brick: a variant's root is sampled by every ray that stops at the top level, and by
-  // every ray as the fallback while the new tree fills. Nothing resident yet (-1): the rays ask.
-  root_pending_ = !(n.info & kInfoConstant) && root_variant_ >= 0 && root_variant_ != int(v);
-  if (root_pending_) ReplaceRootBrick();
+  // every ray as the fallback while the new tree fills. A brick of another variant resident:
+  // replaced (not converged until it is). Nothing resident yet (-1): from the host copy if
+  // there is one, else the rays ask.
+  if (n.info & kInfoConstant) {
+    root_pending_ = false;
+    return;
+  }
+  root_pending_ = root_variant_ >= 0 && root_variant_ != int(v);
+  if (root_pending_ || (root_variant_ < 0 && !root_brick_[uint32_t(v)].empty()))
+    ReplaceRootBrick(/*may_fetch=*/root_pending_);
 }
 
-bool Renderer::ReplaceRootBrick() {
+bool Renderer::ReplaceRootBrick(bool may_fetch) {
   // Only into a slot the last frame did not use, as every upload (Deliver).
   if (n_unused_ == 0) return false;
-  if (in_flight_.count(0) && root_fetch_variant_ == int(variant_)) return false;  // on its way
-  auto f = failed_.find(0);
-  if (f != failed_.end() && f->second > frame_) return false;
-  const size_t bb = brick_bytes();
-  if (fetch_buf_.size() < bb) fetch_buf_.resize(bb);
-  std::vector<bool> ok;
-  source_->Fetch({keys_[0]}, fetch_buf_.data(), &ok);
-  if (ok.empty() || !ok[0]) return false;  // the next TakeRequests asks again
+  std::vector<uint8_t>& copy = root_brick_[uint32_t(variant_)];
+  const uint8_t* brick = copy.empty() ? nullptr : copy.data();
+  if (!brick) {
+    if (!may_fetch) return false;
+    if (in_flight_.count(0) && root_fetch_variant_ == int(variant_)) return false;  // on its way
+    auto f = failed_.find(0);
+    if (f != failed_.end() && f->second > frame_) return false;
+    const size_t bb = brick_bytes();
+    if (fetch_buf_.size() < bb) fetch_buf_.resize(bb);
+    std::vector<bool> ok;
+    source_->Fetch({keys_[0]}, fetch_buf_.data(), &ok);
+    if (ok.empty() || !ok[0]) return false;  // the next TakeRequests asks again
+    copy.assign(fetch_buf_.begin(), fetch_buf_.begin() + int64_t(bb));
+    brick = copy.data();
+  }
   // The root's previous slot keeps node 0 as its owner until the LRU reuses it; that reuse
-  // clears node 0's (new) brick once more and the rays ask for it again: one more fetch, never
-  // a wrong brick (a slot's owner only ever loses its pointer, see LruAssign).
+  // clears node 0's (new) brick once more and the rays ask for it again (served from the host
+  // copy): never a wrong brick, since a slot's owner only ever loses its pointer (LruAssign).
   const uint32_t root = 0;
   double ms = 0;
-  if (!backend_->Upload(fetch_buf_.data(), &root, 1, frame_ - 1, &ms).ok()) return false;
+  if (!backend_->Upload(brick, &root, 1, frame_ - 1, &ms).ok()) return false;
   n_unused_ -= 1;
   resident_ = std::min<uint32_t>(cfg_.slot_count, resident_ + 1);
   root_variant_ = int(variant_);
@@ -443,7 +458,7 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   st->frame = frame_;
   const BrickVariant want = VariantFor(view);
   if (want != variant_) SwitchVariant(want);
-  else if (root_pending_) ReplaceRootBrick();
+  else if (root_pending_) ReplaceRootBrick(/*may_fetch=*/true);
   st->variant = variant_;
   // Re-tabulate the transfer function only when it changes.
   std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
@@ -506,11 +521,20 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
   const uint32_t listed = std::min(miss_count_, cfg_.max_misses);
   const bool direct = opt_.refine_to_target && have_params_;
   const uint32_t top = source_->pyramid().num_levels - 1;
+  // The root's brick from its host copy (variants only): after a switch that found no free
+  // slot, or when the root lost its slot to the LRU (see ReplaceRootBrick).
+  bool root_served = false;
+  if (variants_ > 1 && !root_brick_[uint32_t(variant_)].empty()) {
+    bool asked = root_pending_;
+    for (uint32_t i = 0; i < listed && !asked; ++i) asked = misses_[i] == MissWord(0, kNeedBrick);
+    root_served = asked && ReplaceRootBrick(/*may_fetch=*/false);
+  }
   limit = std::min({limit, n_unused_, cfg_.max_uploads});
   const size_t masked_before = masked_.size();
   for (uint32_t i = 0; i < listed; ++i) {
     const uint32_t word = misses_[i];
     const uint32_t node = word & ~kMissRefineBit;
+    if (root_served && word == MissWord(0, kNeedBrick)) continue;
     if (is_masked_[node]) continue;  // written solid earlier in this batch
     if (!InActiveTree(node)) continue;  // (the frame's rays reach no other tree)
     if (Invisible(node)) {
@@ -572,9 +596,15 @@ Status Renderer::Deliver(const std::vector<uint32_t>& nodes, const uint8_t* bric
   for (size_t i = 0; i < nodes.size(); ++i) {
     const uint32_t node = nodes[i];
     in_flight_.erase(node);
-    // Asked for under another variant (the view changed while it was fetched): a brick of a
-    // tree the rays no longer reach, or a root brick of the wrong pyramid. Dropped, not failed.
-    if (node == 0 ? root_fetch_variant_ != int(variant_) : !InActiveTree(node)) continue;
+    // A root brick is kept on the host (variants); one asked for under another variant (the
+    // view changed while it was fetched) is of the wrong pyramid for the root now: kept, not
+    // uploaded, not failed. Any other node's brick is right for its node whatever the current
+    // variant, and is uploaded: a node of another variant's tree is not reached now, but its
+    // view (another session on this volume, or the one that just changed mode) may come back
+    // the next frame.
+    if (node == 0 && variants_ > 1 && ok[i] && root_fetch_variant_ >= 0)
+      root_brick_[uint32_t(root_fetch_variant_)].assign(bricks + i * bb, bricks + (i + 1) * bb);
+    if (node == 0 && root_fetch_variant_ != int(variant_)) continue;
     if (!ok[i]) {
       failed_[node] = frame_ + 8;  // retry later; coarser data meanwhile
       ++st->failed;

@@ -811,5 +811,59 @@ TEST_F(RendererTest, VariantChangesMidSessionRenderLikeAFreshRenderer) {
   EXPECT_GT(sa, sb * 1.01);
 }
 
+// Two views of different pyramids on one renderer (two sessions on one volume, as the render
+// service runs them): frames alternate, and each batch of bricks is delivered only after the
+// other view's frame (the fetch runs while that frame renders). Both converge to a fresh
+// renderer's image; a root brick fetched for one view arrives while the other's pyramid is
+// current, which must not stall either.
+TEST_F(RendererTest, InterleavedViewsOfTwoPyramidsWithLateDeliveriesBothConverge) {
+  for (RenderMode other : {RenderMode::kMip, RenderMode::kMinIp}) {
+    ViewParams v[2] = {View("anterior", 48), View("anterior", 48)};
+    v[0].quality = v[1].quality = 1;
+    v[1].mode = other;
+    RendererOptions o;
+    o.device = "cpu";
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    Image img[2];
+    bool done[2] = {false, false};
+    std::vector<uint32_t> nodes;
+    std::vector<uint8_t> bricks;
+    std::vector<bool> ok;
+    bool busy = false;
+    int frames = 0;
+    for (; frames < 200 && !(done[0] && done[1]); ++frames) {
+      const int s = frames % 2;
+      FrameStats st;
+      ASSERT_TRUE(r->RenderOnly(v[s], &img[s], &st).ok());
+      if (st.misses == 0) done[s] = true;
+      if (busy) {  // the batch asked after the other view's frame arrives now
+        ASSERT_TRUE(r->Deliver(nodes, bricks.data(), ok, &st).ok());
+        busy = false;
+        continue;  // the fetch thread was busy: this frame's misses are not taken
+      }
+      const auto req = r->TakeRequests(r->pool_config().max_uploads, &st);
+      if (req.empty()) continue;
+      std::vector<BrickKey> keys;
+      nodes.clear();
+      for (const auto& q : req) {
+        nodes.push_back(q.first);
+        keys.push_back(q.second);
+      }
+      bricks.resize(keys.size() * r->brick_bytes());
+      ASSERT_TRUE(src_->Fetch(keys, bricks.data(), &ok).ok());
+      busy = true;
+    }
+    EXPECT_TRUE(done[0] && done[1]) << frames << " frames";
+    for (int s = 0; s < 2; ++s) {
+      std::unique_ptr<Renderer> f;
+      ASSERT_TRUE(Renderer::Create(src_.get(), o, &f).ok());
+      const Converged c = RenderUntilConverged(f.get(), v[s]);
+      ASSERT_TRUE(c.converged);
+      EXPECT_LT(Rms(img[s], c.img), 0.1 / 255) << s;
+    }
+  }
+}
+
 }  // namespace
 }  // namespace gvx
