@@ -289,41 +289,28 @@ void Renderer::SwitchVariant(BrickVariant v) {
   backend_->WriteNodes({0}, {n});
   // Its brick: a variant's root is sampled by every ray that stops at the top level, and by
   // every ray as the fallback while the new tree fills. A brick of another variant resident:
-  // replaced (not converged until it is). Nothing resident yet (-1): from the host copy if
-  // there is one, else the rays ask.
+  // pending until replaced (frames are not converged meanwhile), from the host copy at once
+  // where there is one, else fetched through TakeRequests. Nothing resident yet (-1): from
+  // the copy, or the rays ask.
   if (n.info & kInfoConstant) {
     root_pending_ = false;
     return;
   }
   root_pending_ = root_variant_ >= 0 && root_variant_ != int(v);
-  if (root_pending_ || (root_variant_ < 0 && !root_brick_[uint32_t(v)].empty()))
-    ReplaceRootBrick(/*may_fetch=*/root_pending_);
+  if (root_variant_ != int(v)) ReplaceRootBrick();
 }
 
-bool Renderer::ReplaceRootBrick(bool may_fetch) {
+bool Renderer::ReplaceRootBrick() {
   // Only into a slot the last frame did not use, as every upload (Deliver).
   if (n_unused_ == 0) return false;
-  std::vector<uint8_t>& copy = root_brick_[uint32_t(variant_)];
-  const uint8_t* brick = copy.empty() ? nullptr : copy.data();
-  if (!brick) {
-    if (!may_fetch) return false;
-    if (in_flight_.count(0) && root_fetch_variant_ == int(variant_)) return false;  // on its way
-    auto f = failed_.find(0);
-    if (f != failed_.end() && f->second > frame_) return false;
-    const size_t bb = brick_bytes();
-    if (fetch_buf_.size() < bb) fetch_buf_.resize(bb);
-    std::vector<bool> ok;
-    source_->Fetch({keys_[0]}, fetch_buf_.data(), &ok);
-    if (ok.empty() || !ok[0]) return false;  // the next TakeRequests asks again
-    copy.assign(fetch_buf_.begin(), fetch_buf_.begin() + int64_t(bb));
-    brick = copy.data();
-  }
+  const std::vector<uint8_t>& copy = root_brick_[uint32_t(variant_)];
+  if (copy.empty()) return false;
   // The root's previous slot keeps node 0 as its owner until the LRU reuses it; that reuse
   // clears node 0's (new) brick once more and the rays ask for it again (served from the host
   // copy): never a wrong brick, since a slot's owner only ever loses its pointer (LruAssign).
   const uint32_t root = 0;
   double ms = 0;
-  if (!backend_->Upload(brick, &root, 1, frame_ - 1, &ms).ok()) return false;
+  if (!backend_->Upload(copy.data(), &root, 1, frame_ - 1, &ms).ok()) return false;
   n_unused_ -= 1;
   resident_ = std::min<uint32_t>(cfg_.slot_count, resident_ + 1);
   root_variant_ = int(variant_);
@@ -458,7 +445,7 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   st->frame = frame_;
   const BrickVariant want = VariantFor(view);
   if (want != variant_) SwitchVariant(want);
-  else if (root_pending_) ReplaceRootBrick(/*may_fetch=*/true);
+  else if (root_pending_) ReplaceRootBrick();  // its copy may have come with the last batch
   st->variant = variant_;
   // Re-tabulate the transfer function only when it changes.
   std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
@@ -527,7 +514,7 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
   if (variants_ > 1 && !root_brick_[uint32_t(variant_)].empty()) {
     bool asked = root_pending_;
     for (uint32_t i = 0; i < listed && !asked; ++i) asked = misses_[i] == MissWord(0, kNeedBrick);
-    root_served = asked && ReplaceRootBrick(/*may_fetch=*/false);
+    root_served = asked && ReplaceRootBrick();
   }
   limit = std::min({limit, n_unused_, cfg_.max_uploads});
   const size_t masked_before = masked_.size();

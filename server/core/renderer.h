@@ -160,12 +160,12 @@ class Renderer {
   bool Invisible(uint32_t node) const;  // skip_invisible, DVR: no opacity in the node's range
   void Mask(uint32_t node);
   void UnmaskAll();
-  // Points the root at variant v's tree and gives it v's brick (now when a slot is free: from its
-  // host copy, or fetched; else through the next TakeRequests).
+  // Points the root at variant v's tree and gives it v's brick: from its host copy now when a
+  // slot is free, else through the next TakeRequests (rendering never waits on the source).
   void SwitchVariant(BrickVariant v);
-  // Uploads the current variant's root brick into the root now: from its host copy, else (if
-  // may_fetch) fetched from the source. False without a free slot or a brick.
-  bool ReplaceRootBrick(bool may_fetch);
+  // Uploads the current variant's root brick from its host copy into the root now. False
+  // without a free slot or a copy.
+  bool ReplaceRootBrick();
   // Whether the rays of the current variant can reach `node` (level 0 is every tree's).
   bool InActiveTree(uint32_t node) const {
     return keys_[node].level == 0 || keys_[node].variant == variant_;
@@ -208,8 +208,9 @@ class Renderer {
   int root_variant_ = -1;                    // variant of the brick last uploaded to the root
   int root_fetch_variant_ = -1;              // variant of the root brick in flight
   bool root_pending_ = false;                // the root's brick is of another variant
-  // Host copies of the variants' root bricks (3 bricks): a switch, or the root losing its slot,
-  // needs no fetch, and a root brick that arrives after its view's variant is gone is kept.
+  // Host copies of the variants' root bricks (3 bricks, kept once fetched): a switch, or the
+  // root losing its slot, needs no fetch, and a root brick that arrives after its view's
+  // variant is gone is kept for when that variant comes back.
   std::vector<uint8_t> root_brick_[kVariantsWithExtremes];
 };
 
