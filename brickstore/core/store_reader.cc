@@ -34,9 +34,8 @@ Status ReadAll(int fd, void* dst, size_t n, uint64_t offset, const std::string& 
 
 std::string KeyString(const BrickKey& k) {
   return std::string(k.variant == BrickVariant::kMean ? "" : VariantName(k.variant)) +
-         (k.variant == BrickVariant::kMean ? "" : " ") + "brick (level " +
-         std::to_string(k.level) + ", " + std::to_string(k.x) + ", " + std::to_string(k.y) +
-         ", " + std::to_string(k.z) + ")";
+         (k.variant == BrickVariant::kMean ? "" : " ") + "brick (level " + std::to_string(k.level) +
+         ", " + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
 }
 
 }  // namespace

@@ -83,8 +83,8 @@ void StoreWriter::InstallCleanupHandlers() {
 }
 
 Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
-                           uint32_t apron, uint32_t alignment,
-                           std::unique_ptr<StoreWriter>* out, uint32_t variants) {
+                           uint32_t apron, uint32_t alignment, std::unique_ptr<StoreWriter>* out,
+                           uint32_t variants) {
   if (alignment < 8 || (alignment & (alignment - 1)) != 0)
     return Status::Error("alignment must be a power of two >= 8");
   if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)

@@ -194,11 +194,11 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
                             std::to_string(limits_.max_keys));
   const uint32_t variant = uint32_t(req->variant());
   if (variant >= r->variants())
-    return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
-                        "volume " + req->volume_id() + " has no " +
-                            (variant < kVariantsWithExtremes ? VariantName(BrickVariant(variant))
-                                                             : "such") +
-                            " variant (" + std::to_string(r->variants()) + " in the store)");
+    return grpc::Status(
+        grpc::StatusCode::INVALID_ARGUMENT,
+        "volume " + req->volume_id() + " has no " +
+            (variant < kVariantsWithExtremes ? VariantName(BrickVariant(variant)) : "such") +
+            " variant (" + std::to_string(r->variants()) + " in the store)");
   std::vector<BrickKey> keys(n);
   for (int i = 0; i < n; ++i) {
     const pb::BrickKey& k = req->keys(i);
@@ -233,11 +233,10 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
     if (ctx->IsCancelled() || !writer->Write(p)) client_gone = true;
   }
   if (log_requests_)
-    std::fprintf(stderr,
-                 "gvx-brickstore: FetchBricks %s (%s): %d keys, %llu bytes, %u errors, %.1f ms%s\n",
-                 req->volume_id().c_str(), VariantName(BrickVariant(variant)), n,
-                 (unsigned long long)bytes, errors, MsSince(t0),
-                 client_gone ? " (client went away)" : "");
+    std::fprintf(
+        stderr, "gvx-brickstore: FetchBricks %s (%s): %d keys, %llu bytes, %u errors, %.1f ms%s\n",
+        req->volume_id().c_str(), VariantName(BrickVariant(variant)), n, (unsigned long long)bytes,
+        errors, MsSince(t0), client_gone ? " (client went away)" : "");
   if (client_gone) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
   return grpc::Status::OK;
 }

@@ -232,8 +232,7 @@ Status HostBrickCache::Prefetch(const std::vector<BrickKey>& keys, size_t batch)
     const PyramidGeometry& pyr = pyramid();
     std::lock_guard<std::mutex> lock(mu_);
     for (const BrickKey& k : keys)
-      if (pyr.IsValid(k) && !map_.count(CacheIndex(pyr, k)))
-        todo.push_back(k);
+      if (pyr.IsValid(k) && !map_.count(CacheIndex(pyr, k))) todo.push_back(k);
   }
   std::vector<uint8_t> buf;
   std::vector<bool> ok;

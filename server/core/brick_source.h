@@ -117,7 +117,7 @@ class HostBrickCache : public BrickSource {
  private:
   static constexpr uint32_t kNil = 0xFFFFFFFFu;
   struct Slot {
-    uint64_t index = 0;     // CacheIndex of the brick while in use
+    uint64_t index = 0;                 // CacheIndex of the brick while in use
     uint32_t prev = kNil, next = kNil;  // LRU list, head = most recent
     uint32_t pins = 0;
     bool in_map = false;

@@ -144,9 +144,8 @@ Status Renderer::RefineNode(uint32_t node) {
   // Level 0 is every variant's: a level-1 node whose brick position has a level-0 tile already
   // (made under another variant's tree) points at that tile, bricks and all.
   const PyramidGeometry& pyr = source_->pyramid();
-  uint32_t* shared = k.level == 1 && !l0_tile_.empty()
-                         ? &l0_tile_[pyr.IndexOf(k) - pyr.levels[1].first]
-                         : nullptr;
+  uint32_t* shared =
+      k.level == 1 && !l0_tile_.empty() ? &l0_tile_[pyr.IndexOf(k) - pyr.levels[1].first] : nullptr;
   uint32_t first;
   if (shared && *shared != kNoChild) {
     first = *shared;
@@ -444,8 +443,10 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   *st = FrameStats{};
   st->frame = frame_;
   const BrickVariant want = VariantFor(view);
-  if (want != variant_) SwitchVariant(want);
-  else if (root_pending_) ReplaceRootBrick();  // its copy may have come with the last batch
+  if (want != variant_)
+    SwitchVariant(want);
+  else if (root_pending_)
+    ReplaceRootBrick();  // its copy may have come with the last batch
   st->variant = variant_;
   // Re-tabulate the transfer function only when it changes.
   std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
