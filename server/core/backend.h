@@ -5,7 +5,8 @@
 //   Render(params)  -> image; rays set usage stamps and request flags
 //   EndFrame(frame) -> LRU update (flag pass + order-preserving split) and the compact miss
 //                      list; only the miss count, the list and the unused count reach the host
-//   Upload(bricks)  -> bricks into the LRU head slots, node pointers fixed, list rotated
+//   Upload(bricks)  -> bricks into the LRU head slots, node pointers fixed, list rotated; the
+//                      nodes that lost their bricks go back to the host (m x 4 bytes)
 //   WriteNodes()    -> new node tiles (refinement) written into the node pool
 //
 // Thread-safety: a Backend is used by one thread at a time.
@@ -55,8 +56,10 @@ class Backend {
   // misses: host array of cfg.max_misses entries.
   virtual EndFrameResult EndFrame(uint32_t frame, uint32_t* misses) = 0;
   // REQUIRES: m <= the last EndFrame's n_unused and m <= cfg.max_uploads.
+  // evicted (host, may be null): m entries, the node that lost its brick to upload j, or
+  // kNoBrick (LruAssign); filled when Upload returns.
   virtual Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
-                        double* ms) = 0;
+                        uint32_t* evicted, double* ms) = 0;
   // A host buffer of *bytes bytes (pinned on CUDA) that Upload reads in place when `bricks`
   // points to it: fetching into it saves a copy. Null where the back end has none.
   virtual uint8_t* StagingBuffer(size_t* bytes) {

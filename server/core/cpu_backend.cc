@@ -141,7 +141,7 @@ class CpuBackend : public Backend {
   }
 
   Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
-                double* ms) override {
+                uint32_t* evicted, double* ms) override {
     auto t0 = std::chrono::steady_clock::now();
     const uint32_t S = cfg_.side;
     const size_t brick_bytes = brick_bytes_;
@@ -161,7 +161,8 @@ class CpuBackend : public Backend {
       if (vis_valid_) SlotVisibility(list_[size_t(j)]);
     });
     for (uint32_t j = 0; j < m; ++j)
-      LruAssign(list_.data(), nodes, node_brick_.data(), owner_.data(), stamp_.data(), frame, j);
+      LruAssign(list_.data(), nodes, node_brick_.data(), owner_.data(), stamp_.data(), frame,
+                evicted, j);
     const uint32_t n = cfg_.slot_count;
     for (uint32_t i = 0; i < n; ++i) LruRotate(list_.data(), n, m, tmp_.data(), i);
     list_.swap(tmp_);

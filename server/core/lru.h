@@ -28,16 +28,22 @@ GVX_HOSTDEV GVX_INLINE void LruScatter(const uint32_t* list, const uint32_t* use
 }
 
 // Upload j of a batch: the brick for node `nodes[j]` goes into slot list[j] (the LRU head);
-// the slot's previous owner loses its brick and falls back to its ancestors.
+// the slot's previous owner loses its brick and falls back to its ancestors. evicted[j] (when
+// `evicted` is not null) receives that previous owner, or kNoBrick for a slot that had none, so
+// that the host knows which nodes hold a brick (node-tile eviction, renderer.cc). Within one
+// batch a node both evicted (upload j) and uploaded (upload k) may end up with or without a
+// brick (the uploads run in no set order); the host then counts it as holding one.
 GVX_HOSTDEV GVX_INLINE void LruAssign(const uint32_t* list, const uint32_t* nodes,
                                       uint32_t* node_brick, uint32_t* slot_owner,
-                                      uint32_t* slot_stamp, uint32_t frame, uint32_t j) {
+                                      uint32_t* slot_stamp, uint32_t frame, uint32_t* evicted,
+                                      uint32_t j) {
   const uint32_t slot = list[j];
   const uint32_t old = slot_owner[slot];
   if (old != kNoBrick) node_brick[old] = kNoBrick;
   node_brick[nodes[j]] = slot;
   slot_owner[slot] = nodes[j];
   slot_stamp[slot] = frame;
+  if (evicted) evicted[j] = old;
 }
 
 // out = list[m..n) ++ list[0..m): the slots just filled become the most recent.

@@ -29,10 +29,14 @@ struct DeviceLru {
     list.swap(tmp);
     return unused;
   }
-  void Upload(const std::vector<uint32_t>& nodes, std::vector<uint32_t>* node_brick, uint32_t frame) {
+  // evicted (may be null): receives the previous owner of each upload's slot.
+  void Upload(const std::vector<uint32_t>& nodes, std::vector<uint32_t>* node_brick, uint32_t frame,
+              std::vector<uint32_t>* evicted = nullptr) {
     const uint32_t n = uint32_t(list.size()), m = uint32_t(nodes.size());
+    if (evicted) evicted->assign(m, 0xABCDu);  // every entry must be written
     for (uint32_t j = 0; j < m; ++j)
-      LruAssign(list.data(), nodes.data(), node_brick->data(), owner.data(), stamp.data(), frame, j);
+      LruAssign(list.data(), nodes.data(), node_brick->data(), owner.data(), stamp.data(), frame,
+                evicted ? evicted->data() : nullptr, j);
     for (uint32_t i = 0; i < n; ++i) LruRotate(list.data(), n, m, tmp.data(), i);
     list.swap(tmp);
   }
@@ -87,6 +91,68 @@ TEST(Lru, UploadsTakeTheHeadAndEvictOwners) {
     if (b == kNoBrick) continue;
     EXPECT_TRUE(slots.insert(b).second) << "slot shared";
   }
+}
+
+// Random usage and uploads of fresh nodes against a reference LRU that tracks each slot's
+// owner: the evicted list names exactly the nodes that lost their bricks (kNoBrick for a slot
+// that had none), and a node holds a brick iff it was uploaded and not reported evicted since,
+// which is what the renderer's residency mirror relies on to free node tiles.
+TEST(Lru, EvictedListMatchesReferenceOwners) {
+  std::mt19937 rng(7);
+  const uint32_t n = 97, nodes = 5000;
+  DeviceLru dev(n);
+  std::vector<uint32_t> node_brick(nodes, kNoBrick);
+  std::list<uint32_t> ref(dev.list.begin(), dev.list.end());  // LRU first
+  std::vector<uint32_t> ref_owner(n, kNoBrick);
+  std::vector<uint8_t> mirror(nodes, 0);  // the host's "has a brick"
+  uint32_t next_node = 1, evictions = 0;
+  for (uint32_t frame = 1; frame <= 400; ++frame) {
+    // Rays use some resident bricks.
+    std::set<uint32_t> use;
+    for (uint32_t i = 0, k = rng() % (n / 2); i < k; ++i) {
+      const uint32_t node = 1 + rng() % next_node;
+      if (node < nodes && node_brick[node] != kNoBrick) use.insert(node_brick[node]);
+    }
+    for (uint32_t s : use) dev.stamp[s] = frame;
+    const uint32_t unused = dev.Update(frame);
+    std::list<uint32_t> a, b;
+    for (uint32_t s : ref) (use.count(s) ? b : a).push_back(s);
+    a.splice(a.end(), b);
+    ref.swap(a);
+    // Uploads of new nodes (and now and then one whose brick was evicted) into the head.
+    std::vector<uint32_t> up;
+    const uint32_t m = unused ? rng() % (std::min(unused, 20u) + 1) : 0;
+    for (uint32_t j = 0; j < m && next_node < nodes; ++j) {
+      uint32_t node = next_node++;
+      if (rng() % 4 == 0) {
+        const uint32_t old = 1 + rng() % node;
+        if (old < node && !mirror[old] && std::find(up.begin(), up.end(), old) == up.end())
+          node = old, --next_node;
+      }
+      up.push_back(node);
+    }
+    std::vector<uint32_t> evicted;
+    dev.Upload(up, &node_brick, frame, &evicted);
+    ASSERT_EQ(evicted.size(), up.size());
+    auto it = ref.begin();
+    std::vector<uint32_t> taken;
+    for (size_t j = 0; j < up.size(); ++j, ++it) {
+      const uint32_t slot = *it;
+      ASSERT_EQ(evicted[j], ref_owner[slot]) << "frame " << frame << " upload " << j;
+      ref_owner[slot] = up[j];
+      taken.push_back(slot);
+      evictions += evicted[j] != kNoBrick;
+    }
+    ref.erase(ref.begin(), it);
+    ref.insert(ref.end(), taken.begin(), taken.end());
+    ASSERT_TRUE(std::equal(ref.begin(), ref.end(), dev.list.begin()));
+    for (uint32_t e : evicted)
+      if (e != kNoBrick) mirror[e] = 0;
+    for (uint32_t node : up) mirror[node] = 1;
+    for (uint32_t node = 0; node < nodes; ++node)
+      ASSERT_EQ(mirror[node] != 0, node_brick[node] != kNoBrick) << "node " << node;
+  }
+  EXPECT_GT(evictions, 100u);  // the pool was full most of the time
 }
 
 }  // namespace

@@ -44,15 +44,13 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   r->variants_ = opt.extremes && pyr.variants >= kVariantsWithExtremes && pyr.num_levels > 1
                      ? kVariantsWithExtremes
                      : kVariantsMeanOnly;
-  // Node pool: room for every node the trees can have (one per brick plus the unused corners
+  // What the full trees need: every node they can have (one per brick plus the unused corners
   // of tiles at the borders): the level-0 tiles under level 1 once, the tiles of levels >= 1
-  // once per variant. Small next to the bricks: 16 + 4 + 1 bytes per node.
-  uint64_t nodes = 1;
+  // once per variant. The node pool is sized from the budget below, not from this.
+  uint64_t full_nodes = 1;
   for (uint32_t l = 1; l < pyr.num_levels; ++l)
-    nodes += 8 * pyr.levels[l].count() * (l == 1 ? 1 : r->variants_);
-  if (nodes >= (1ull << 31)) return Status::Error("volume needs more than 2^31 octree nodes");
+    full_nodes += 8 * pyr.levels[l].count() * (l == 1 ? 1 : r->variants_);
   PoolConfig& cfg = r->cfg_;
-  cfg.node_capacity = uint32_t(nodes);
   cfg.side = pyr.stored_side();
   cfg.format = PoolFormat(uint32_t(info.dtype));
   const uint64_t slot_bytes = uint64_t(pyr.stored_voxels()) * DTypeSize(info.dtype);
@@ -72,6 +70,23 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   cfg.slots[0] = cfg.slots[1] = s;
   cfg.slots[2] = std::min<uint32_t>(max_side, uint32_t((slots + uint64_t(s) * s - 1) / (uint64_t(s) * s)));
   cfg.slot_count = uint32_t(std::min<uint64_t>(slots, uint64_t(cfg.slots[0]) * cfg.slots[1] * cfg.slots[2]));
+  // Node pool: min(full trees, max(4096, 16 x slots)) nodes, i.e. at least two tiles per brick
+  // slot. Every tile that holds bricks holds at least one, so the tiles with bricks never take
+  // more than half the pool; the rest is for the interior tiles and for leaves that need no
+  // brick (constant, outside, invisible). When the pool is full, tiles are evicted (AllocTile,
+  // Reclaim): the oldest of those that hold no brick (the brick LRU took them back), have no
+  // tile of their own and are not in use in this frame. 16 + 4 + 1 bytes per node on the device
+  // and ~40 on the host: small next to the bricks.
+  {
+    uint64_t cap = opt.node_capacity ? uint64_t(opt.node_capacity)
+                                     : std::max<uint64_t>(4096, 16ull * cfg.slot_count);
+    cap = std::min(cap, full_nodes);
+    cap = std::max<uint64_t>(cap, std::min<uint64_t>(full_nodes, 9));  // the root + one tile
+    cap = 1 + (cap - 1) / 8 * 8;
+    if (cap >= (1ull << 31)) return Status::Error("node pool of more than 2^31 nodes");
+    // Plus one node no ray reaches: the owner of placeholder uploads (FlushLru).
+    cfg.node_capacity = uint32_t(cap) + 1;
+  }
   cfg.apron = pyr.apron;
   {
     const uint32_t n = pyr.brick_size;
@@ -87,6 +102,14 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   r->is_masked_.assign(cfg.node_capacity, 0);
   r->write_pos_.assign(cfg.node_capacity, 0);
   r->write_stamp_.assign(cfg.node_capacity, 0);
+  r->has_brick_.assign(cfg.node_capacity, 0);
+  r->evicted_.assign(cfg.max_uploads, kNoBrick);
+  {
+    const uint32_t tiles = (cfg.node_capacity - 1) / 8;
+    r->tile_frame_.assign(tiles, 0);
+    r->tile_parent_.assign(size_t(tiles) * kVariantsWithExtremes, kNoChild);
+    r->tile_live_.assign(tiles, 0);
+  }
   r->max_spacing_ = std::max({info.Spacing(0), info.Spacing(1), info.Spacing(2)});
   r->misses_.resize(cfg.max_misses);
   if (r->variants_ > 1) r->l0_tile_.assign(pyr.levels[1].count(), kNoChild);
@@ -139,8 +162,12 @@ void Renderer::Put(uint32_t node, const Node& n) {
 }
 
 Status Renderer::RefineNode(uint32_t node) {
-  if (child_[node] != kNoChild) return Status::Ok();  // already refined (duplicate request)
+  if (child_[node] != kNoChild) {  // already refined (duplicate request)
+    if (child_[node] != kLeaf) Touch(TileOf(child_[node]));
+    return Status::Ok();
+  }
   const BrickKey k = keys_[node];
+  if (node != 0) Touch(TileOf(node));  // never evicted to make room for its own children
   // Level 0 is every variant's: a level-1 node whose brick position has a level-0 tile already
   // (made under another variant's tree) points at that tile, bricks and all.
   const PyramidGeometry& pyr = source_->pyramid();
@@ -150,9 +177,9 @@ Status Renderer::RefineNode(uint32_t node) {
   if (shared && *shared != kNoChild) {
     first = *shared;
   } else {
-    if (next_tile_ + 8 > cfg_.node_capacity) return Status::Error("node pool full");
-    first = next_tile_;
-    next_tile_ += 8;
+    const uint32_t t = AllocTile();
+    if (t == kNoChild) return Status::Error("node pool full");
+    first = 1 + 8 * t;
     if (shared) *shared = first;
     for (uint32_t c = 0; c < 8; ++c) {
       BrickKey ck{k.level - 1, 2 * k.x + (c & 1), 2 * k.y + ((c >> 1) & 1), 2 * k.z + (c >> 2),
@@ -169,11 +196,172 @@ Status Renderer::RefineNode(uint32_t node) {
     }
   }
   // The parent, now pointing at its tile.
+  tile_parent_[size_t(TileOf(first)) * kVariantsWithExtremes + uint32_t(k.variant)] = node;
+  Touch(TileOf(first));
   Node pn = MakeNode(k);
   pn.child = first;
+  if (is_masked_[node]) pn.info |= kInfoConstant;
   child_[node] = first;
   Put(node, pn);
   return Status::Ok();
+}
+
+uint32_t Renderer::AllocTile() {
+  uint32_t t;
+  if (next_tile_ + 8 <= cfg_.node_capacity) {
+    t = TileOf(next_tile_);
+    next_tile_ += 8;
+  } else {
+    // A full scan of the tiles per Reclaim: it frees a batch of the oldest at once, and a
+    // batch of requests scans again only while scans find something (at most 8 times).
+    if (free_tiles_.empty() && reclaim_batch_ != write_batch_) {
+      const uint32_t want = std::max<uint32_t>(8, tile_capacity() / 64);
+      if (Reclaim(want) == 0 || ++reclaim_scans_ >= 8) reclaim_batch_ = write_batch_;
+    }
+    if (free_tiles_.empty()) {
+      ++tile_misses_;
+      return kNoChild;
+    }
+    t = free_tiles_.back();
+    free_tiles_.pop_back();
+  }
+  tile_live_[t] = 1;
+  ++tiles_live_;
+  tile_frame_[t] = frame_;
+  return t;
+}
+
+void Renderer::Touch(uint32_t t) {
+  // Up the tree through the current variant's parent (a shared level-0 tile has one per tree).
+  while (tile_frame_[t] != frame_) {
+    tile_frame_[t] = frame_;
+    const uint32_t* par = &tile_parent_[size_t(t) * kVariantsWithExtremes];
+    uint32_t p = par[uint32_t(variant_)];
+    for (uint32_t v = 0; v < kVariantsWithExtremes && p == kNoChild; ++v) p = par[v];
+    if (p == kNoChild || p == 0) return;
+    t = TileOf(p);
+  }
+}
+
+bool Renderer::SharedElsewhere(uint32_t n) const {
+  if (keys_[n].level != 1 || variants_ < 2) return false;
+  const uint32_t* par = &tile_parent_[size_t(TileOf(child_[n])) * kVariantsWithExtremes];
+  for (uint32_t v = 0; v < kVariantsWithExtremes; ++v)
+    if (v != uint32_t(keys_[n].variant) && par[v] != kNoChild) return true;
+  return false;
+}
+
+bool Renderer::Evictable(uint32_t t) const {
+  if (!tile_live_[t] || tile_frame_[t] >= frame_) return false;
+  for (uint32_t v = 0; v < kVariantsWithExtremes; ++v)
+    if (tile_parent_[size_t(t) * kVariantsWithExtremes + v] == 0) return false;  // the root's
+  for (uint32_t n = 1 + 8 * t; n < 9 + 8 * t; ++n) {
+    if (has_brick_[n]) return false;
+    if (child_[n] != kNoChild && child_[n] != kLeaf && !SharedElsewhere(n)) return false;
+    if (write_stamp_[n] == write_batch_) return false;
+    if (in_flight_.count(n)) return false;
+  }
+  return true;
+}
+
+uint32_t Renderer::Reclaim(uint32_t want) {
+  std::vector<std::pair<uint32_t, uint32_t>> cand;  // (frame last used, tile)
+  const uint32_t tiles = tile_capacity();
+  for (uint32_t t = 0; t < tiles; ++t)
+    if (Evictable(t)) cand.emplace_back(tile_frame_[t], t);
+  if (cand.empty()) return 0;
+  if (cand.size() > want) {
+    std::nth_element(cand.begin(), cand.begin() + want, cand.end());
+    cand.resize(want);
+  }
+  for (const auto& c : cand) FreeTile(c.second);
+  // Nodes masked before their tile went keep a stale entry in masked_ (UnmaskAll skips it);
+  // drop those (and repeats of reused nodes) before the list outgrows the pool.
+  if (masked_.size() > size_t(cfg_.node_capacity)) {
+    std::vector<uint32_t> keep;
+    for (uint32_t n : masked_)
+      if (is_masked_[n]) keep.push_back(n);
+    std::sort(keep.begin(), keep.end());
+    keep.erase(std::unique(keep.begin(), keep.end()), keep.end());
+    masked_.swap(keep);
+  }
+  return uint32_t(cand.size());
+}
+
+void Renderer::FreeTile(uint32_t t) {
+  const uint32_t first = 1 + 8 * t;
+  // Every parent (one per tree for a shared level-0 tile) goes back to "children not created":
+  // rays that need finer data there ask for refinement again.
+  for (uint32_t v = 0; v < kVariantsWithExtremes; ++v) {
+    uint32_t& p = tile_parent_[size_t(t) * kVariantsWithExtremes + v];
+    if (p == kNoChild) continue;
+    if (child_[p] == first) {
+      child_[p] = kNoChild;
+      Node pn = MakeNode(keys_[p]);
+      pn.child = kNoChild;
+      if (is_masked_[p]) pn.info |= kInfoConstant;
+      Put(p, pn);
+    }
+    p = kNoChild;
+  }
+  if (keys_[first].level == 0 && !l0_tile_.empty()) {
+    const PyramidGeometry& pyr = source_->pyramid();
+    const BrickKey& k = keys_[first];
+    const BrickKey up{1, k.x / 2, k.y / 2, k.z / 2};
+    uint32_t& shared = l0_tile_[pyr.IndexOf(up) - pyr.levels[1].first];
+    if (shared == first) shared = kNoChild;
+  }
+  for (uint32_t n = first; n < first + 8; ++n) {
+    // A shared level-0 tile below (kept by another tree, SharedElsewhere) loses this parent.
+    if (child_[n] != kNoChild && child_[n] != kLeaf)
+      tile_parent_[size_t(TileOf(child_[n])) * kVariantsWithExtremes + uint32_t(keys_[n].variant)] =
+          kNoChild;
+    keys_[n] = BrickKey{};
+    child_[n] = kLeaf;
+    is_masked_[n] = 0;
+    has_brick_[n] = 0;
+    failed_.erase(n);
+  }
+  tile_live_[t] = 0;
+  --tiles_live_;
+  ++tiles_freed_;
+  free_tiles_.push_back(t);
+}
+
+Status Renderer::UploadBricks(const uint8_t* bricks, const uint32_t* nodes, uint32_t m,
+                              double* ms) {
+  GVX_RETURN_IF_ERROR(backend_->Upload(bricks, nodes, m, frame_ - 1, evicted_.data(), ms));
+  // Evictions before uploads: a node both evicted and uploaded in one batch counts as holding
+  // a brick (it may, LruAssign), so that its tile is never freed while a slot points at it.
+  for (uint32_t j = 0; j < m; ++j)
+    if (evicted_[j] < cfg_.node_capacity) has_brick_[evicted_[j]] = 0;
+  const uint32_t scratch = cfg_.node_capacity - 1;
+  for (uint32_t j = 0; j < m; ++j) {
+    has_brick_[nodes[j]] = 1;
+    if (nodes[j] != 0 && nodes[j] != scratch) Touch(TileOf(nodes[j]));
+  }
+  return Status::Ok();
+}
+
+uint32_t Renderer::FlushLru(uint32_t want) {
+  // Placeholder bricks for the scratch node (never reached by a ray) into the LRU head: the
+  // least recently used slots, none used by the last frame, give up their bricks as any upload
+  // makes them (LruAssign), and the owners' tiles become evictable at the next request.
+  const uint32_t chunk = 64;
+  want = std::min(want, n_unused_);
+  if (want == 0) return 0;
+  const size_t bb = brick_bytes();
+  if (flush_buf_.size() < chunk * bb) flush_buf_.assign(chunk * bb, 0);
+  const std::vector<uint32_t> scratch(chunk, cfg_.node_capacity - 1);
+  uint32_t done = 0;
+  while (done < want) {
+    const uint32_t m = std::min({chunk, want - done, cfg_.max_uploads});
+    double ms = 0;
+    if (!UploadBricks(flush_buf_.data(), scratch.data(), m, &ms).ok()) break;
+    done += m;
+    n_unused_ -= m;
+  }
+  return done;
 }
 
 void Renderer::WantedLevels(const BrickKey& k, int* finest, int* coarsest) const {
@@ -257,6 +445,7 @@ void Renderer::UnmaskAll() {
   write_idx_.clear();
   write_nodes_.clear();
   for (uint32_t node : masked_) {
+    if (!is_masked_[node]) continue;  // its tile was evicted (or a repeat: done already)
     Node n = MakeNode(keys_[node]);
     n.child = child_[node];
     is_masked_[node] = 0;
@@ -309,7 +498,7 @@ bool Renderer::ReplaceRootBrick() {
   // copy): never a wrong brick, since a slot's owner only ever loses its pointer (LruAssign).
   const uint32_t root = 0;
   double ms = 0;
-  if (!backend_->Upload(copy.data(), &root, 1, frame_ - 1, &ms).ok()) return false;
+  if (!UploadBricks(copy.data(), &root, 1, &ms).ok()) return false;
   n_unused_ -= 1;
   resident_ = std::min<uint32_t>(cfg_.slot_count, resident_ + 1);
   root_variant_ = int(variant_);
@@ -335,6 +524,8 @@ uint32_t Renderer::RefineToTarget(uint32_t node) {
     if (child_[m] == kNoChild) {
       if (!RefineNode(m).ok()) break;  // node pool full: rays keep asking, coarser meanwhile
       ++created;
+    } else {
+      Touch(TileOf(child_[m]));  // its nodes are on the stack: not to be evicted meanwhile
     }
     for (uint32_t c = 0; c < 8; ++c) stack.push_back(child_[m] + c);
   }
@@ -448,6 +639,7 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
   else if (root_pending_)
     ReplaceRootBrick();  // its copy may have come with the last batch
   st->variant = variant_;
+  st->tiles_live = tiles_live_;
   // Re-tabulate the transfer function only when it changes.
   std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
   for (const TfPoint& q : view.tf.points)
@@ -506,7 +698,16 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
   ++write_batch_;
   write_idx_.clear();
   write_nodes_.clear();
+  reclaim_scans_ = 0;
+  tile_misses_ = 0;
+  const uint64_t freed_before = tiles_freed_;
   const uint32_t listed = std::min(miss_count_, cfg_.max_misses);
+  // The tiles the rays asked from (and their ancestors) are in use: none is evicted while this
+  // list is answered, so every listed node stays the node the ray meant.
+  for (uint32_t i = 0; i < listed; ++i) {
+    const uint32_t node = misses_[i] & ~kMissRefineBit;
+    if (node != 0 && node < cfg_.node_capacity) Touch(TileOf(node));
+  }
   const bool direct = opt_.refine_to_target && have_params_;
   const uint32_t top = source_->pyramid().num_levels - 1;
   // The root's brick from its host copy (variants only): after a switch that found no free
@@ -570,7 +771,15 @@ std::vector<std::pair<uint32_t, BrickKey>> Renderer::TakeRequests(uint32_t limit
     }
   }
   st->deferred += miss_count_ - listed;
-  st->masked += uint32_t(masked_.size() - masked_before);
+  // No tile for some refinements and none evictable: the node tiles are held by bricks the
+  // views no longer use (a brick pool larger than the node pool covers). Make the LRU take back
+  // its oldest unused slots, a tile's worth per failed refinement (never the slots this batch's
+  // own bricks need), so that their tiles can go at the next request.
+  if (tile_misses_ > 0 && n_unused_ > out.size())
+    st->flushed = FlushLru(std::min<uint64_t>(n_unused_ - out.size(), 64ull * tile_misses_));
+  st->masked += uint32_t(std::max(masked_.size(), masked_before) - masked_before);
+  st->tiles_freed += uint32_t(tiles_freed_ - freed_before);
+  st->tiles_live = tiles_live_;
   if (!write_idx_.empty()) backend_->WriteNodes(write_idx_, write_nodes_);
   return out;
 }
@@ -620,7 +829,7 @@ Status Renderer::Deliver(const std::vector<uint32_t>& nodes, const uint8_t* bric
     src = packed.data();
   }
   double ms = 0;
-  GVX_RETURN_IF_ERROR(backend_->Upload(src, up_nodes.data(), uint32_t(up_nodes.size()), frame_ - 1, &ms));
+  GVX_RETURN_IF_ERROR(UploadBricks(src, up_nodes.data(), uint32_t(up_nodes.size()), &ms));
   if (root_up) {
     root_variant_ = int(variant_);
     root_pending_ = false;

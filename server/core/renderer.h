@@ -56,6 +56,10 @@ struct RendererOptions {
   // MIP/MinIP and their slabs sample the store's max/min pyramids where it has them (false, or
   // a version-1 store: the mean, where a thin bright or dark structure fades at coarse levels).
   bool extremes = true;
+  // Node pool size in nodes (0: from the budget, see Renderer::Create; tests force small pools).
+  // Rounded down to the root plus whole tiles of 8, at least one tile, at most what the full
+  // trees need.
+  uint32_t node_capacity = 0;
 };
 
 struct ViewParams {
@@ -105,6 +109,9 @@ struct FrameStats {
   bool source_ok = true;        // false while the brick source fails
   uint32_t frames_rendered = 0; // RenderConverged: frames it took (sparse ones included)
   BrickVariant variant = BrickVariant::kMean;  // the pyramid this frame sampled
+  uint32_t tiles_live = 0;                     // node tiles in use after this frame's requests
+  uint32_t tiles_freed = 0;                    // node tiles evicted by this frame's requests
+  uint32_t flushed = 0;                        // LRU slots emptied to free node tiles (FlushLru)
 };
 
 class Renderer {
@@ -142,6 +149,11 @@ class Renderer {
   // Builds the device-independent render parameters (no pool pointers).
   RenderParams BuildParams(const ViewParams& view) const;
   Backend* backend() { return backend_.get(); }
+  // Node tiles (of 8 nodes, the root not counted): in use now, the most the pool holds, and
+  // evicted since Create.
+  uint32_t tiles_live() const { return tiles_live_; }
+  uint32_t tile_capacity() const { return (cfg_.node_capacity - 1) / 8; }  // (+ the scratch node)
+  uint64_t tiles_freed() const { return tiles_freed_; }
 
  private:
   Renderer() = default;
@@ -170,6 +182,29 @@ class Renderer {
   bool InActiveTree(uint32_t node) const {
     return keys_[node].level == 0 || keys_[node].variant == variant_;
   }
+  // Node tiles. Tile t holds nodes 1 + 8t .. 8 + 8t (node 0 is the root).
+  static uint32_t TileOf(uint32_t node) { return (node - 1) / 8; }
+  // A tile for RefineNode: a never-used one, else a free one, else an evicted one (Reclaim);
+  // kNoChild when none can be had.
+  uint32_t AllocTile();
+  // Marks a tile (and its ancestors in the current tree) as used in this frame.
+  void Touch(uint32_t tile);
+  // Whether tile t may be evicted now: all 8 nodes hold no brick, none has a tile of its own
+  // (but a shared level-0 tile that another tree keeps),
+  // is in flight or has a write pending in this batch; not touched in this frame; not a
+  // root's tile.
+  bool Evictable(uint32_t tile) const;
+  // Whether level-1 node n's child tile (a shared level-0 tile) has a parent in another tree,
+  // so that n's tile may go without orphaning it.
+  bool SharedElsewhere(uint32_t n) const;
+  // Evicts the oldest evictable tiles into free_tiles_ (at most `want`); returns how many.
+  uint32_t Reclaim(uint32_t want);
+  void FreeTile(uint32_t tile);
+  // Upload with the host's residency mirror kept (evicted owners lose has_brick_).
+  Status UploadBricks(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, double* ms);
+  // Empties up to `want` of the least recently used unused slots (placeholder uploads for the
+  // scratch node, the pool's last node); returns how many.
+  uint32_t FlushLru(uint32_t want);
 
   BrickSource* source_ = nullptr;
   RendererOptions opt_;
@@ -177,7 +212,22 @@ class Renderer {
   std::unique_ptr<Backend> backend_;
   std::vector<BrickKey> keys_;    // per node
   std::vector<uint32_t> child_;   // host mirror of Node::child
-  uint32_t next_tile_ = 1;        // next free node index (tiles of 8)
+  uint32_t next_tile_ = 1;        // next never-used node index (tiles of 8)
+  // Node-tile eviction (see Renderer::Create and server/core/README.md, "Node pool").
+  std::vector<uint8_t> has_brick_;    // per node: a brick uploaded and not reported evicted
+  std::vector<uint32_t> evicted_;     // Upload's evicted owners (max_uploads entries)
+  std::vector<uint32_t> tile_frame_;  // per tile: frame created, refined, asked or given a brick
+  // Per tile and variant: the node pointing at it (kNoChild: none). A level-0 tile (shared,
+  // l0_tile_) has up to one parent per variant tree; any other tile one, under its variant.
+  std::vector<uint32_t> tile_parent_;
+  std::vector<uint8_t> tile_live_;    // per tile: in use
+  std::vector<uint32_t> free_tiles_;  // tiles to reuse (their first node)
+  uint32_t tiles_live_ = 0;
+  uint64_t tiles_freed_ = 0;
+  uint32_t reclaim_batch_ = 0;      // write_batch_ in which Reclaim may scan no more
+  uint32_t reclaim_scans_ = 0;      // Reclaim scans in this batch
+  uint32_t tile_misses_ = 0;        // refinements without a tile in this batch
+  std::vector<uint8_t> flush_buf_;  // FlushLru's placeholder bricks (zeros)
   uint32_t frame_ = 1;
   uint32_t resident_ = 0;
   std::vector<uint32_t> misses_;

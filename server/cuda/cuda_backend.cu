@@ -91,6 +91,9 @@ class CudaBackend : public Backend {
     GVX_CUDA_CHECK(cudaMallocHost(&h_staging_, brick_bytes_ * cfg.max_uploads));
     GVX_CUDA_CHECK(cudaMalloc(&d_staging_, brick_bytes_ * cfg.max_uploads));
     GVX_CUDA_CHECK(cudaMalloc(&d_upload_nodes_, size_t(cfg.max_uploads) * 4));
+    // The evicted owners of each upload (LruAssign), m x 4 bytes back to the host per Upload.
+    GVX_CUDA_CHECK(cudaMalloc(&d_evicted_, size_t(cfg.max_uploads) * 4));
+    GVX_CUDA_CHECK(cudaMallocHost(&h_evicted_, size_t(cfg.max_uploads) * 4));
     GVX_CUDA_CHECK(cudaMalloc(&d_sub_range_, size_t(cfg.slot_count) * cfg.sub_k * cfg.sub_k * cfg.sub_k * 8));
     return Status::Ok();
   }
@@ -203,7 +206,7 @@ class CudaBackend : public Backend {
   }
 
   Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
-                double* ms) override {
+                uint32_t* evicted, double* ms) override {
     if (m == 0) return Status::Ok();
     if (m > cfg_.max_uploads) return Status::Error("upload batch larger than max_uploads");
     GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
@@ -217,9 +220,13 @@ class CudaBackend : public Backend {
       case PoolFormat::kF32: LaunchUploadKernels<float>(m); break;
     }
     GVX_CUDA_CHECK(cudaGetLastError());
-    lru_.Assign(d_upload_nodes_, node_brick_, m, frame, stream_);
+    lru_.Assign(d_upload_nodes_, node_brick_, m, frame, evicted ? d_evicted_ : nullptr, stream_);
+    if (evicted)
+      GVX_CUDA_CHECK(cudaMemcpyAsync(h_evicted_, d_evicted_, size_t(m) * 4, cudaMemcpyDeviceToHost,
+                                     stream_));
     GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
     GVX_CUDA_CHECK(cudaStreamSynchronize(stream_));
+    if (evicted) std::memcpy(evicted, h_evicted_, size_t(m) * 4);
     float t = 0;
     cudaEventElapsedTime(&t, ev0_, ev1_);
     if (ms) *ms = t;
@@ -258,10 +265,11 @@ class CudaBackend : public Backend {
     if (surface_) cudaDestroySurfaceObject(surface_);
     if (array_) cudaFreeArray(array_);
     for (void* p : {(void*)nodes_, (void*)node_brick_, (void*)request_, (void*)d_staging_,
-                    (void*)d_upload_nodes_, (void*)d_sub_range_, (void*)d_color_, (void*)d_depth_, (void*)d_value_, (void*)d_tf_,
+                    (void*)d_upload_nodes_, (void*)d_evicted_, (void*)d_sub_range_, (void*)d_color_, (void*)d_depth_, (void*)d_value_, (void*)d_tf_,
                     (void*)d_tf_sum_, (void*)d_alpha_corr_, (void*)d_write_idx_, (void*)d_write_nodes_})
       if (p) cudaFree(p);
     if (h_staging_) cudaFreeHost(h_staging_);
+    if (h_evicted_) cudaFreeHost(h_evicted_);
     if (h_color_) cudaFreeHost(h_color_);
     if (h_depth_) cudaFreeHost(h_depth_);
     lru_.Free();
@@ -284,6 +292,8 @@ class CudaBackend : public Backend {
   uint8_t* h_staging_ = nullptr;
   uint8_t* d_staging_ = nullptr;
   uint32_t* d_upload_nodes_ = nullptr;
+  uint32_t* d_evicted_ = nullptr;  // max_uploads entries (LruAssign's evicted owners)
+  uint32_t* h_evicted_ = nullptr;  // pinned, the same
   float* d_sub_range_ = nullptr;
   uint32_t* d_color_ = nullptr;
   float* d_depth_ = nullptr;
