@@ -1,8 +1,9 @@
 // Renderer: the host side of the GigaVoxels loop on one volume. Each frame it renders with the
 // back end, reads the compact miss list, creates node tiles where refinement was requested,
 // fetches the missing bricks from the BrickSource and uploads them in one batch into the LRU
-// head. Repeating until a frame has no misses gives the converged image. The cache size comes
-// from a memory budget (cache_gb), never from the data size.
+// head. Repeating until a frame has no misses gives the converged image. Both pools' sizes come
+// from a memory budget (cache_gb), never from the data size: when the node pool is full, cold
+// node tiles without bricks are evicted (renderer.cc, AllocTile; server/core/README.md).
 //
 // Brick residency, per node (see server/core/README.md):
 //   absent -> requested (miss list) -> fetching (in flight) -> resident (slot) -> evicted
