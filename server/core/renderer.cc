@@ -527,6 +527,8 @@ uint32_t Renderer::RefineToTarget(uint32_t node) {
     } else {
       Touch(TileOf(child_[m]));  // its nodes are on the stack: not to be evicted meanwhile
     }
+    // A child tile one level down, or the tree is inconsistent: stop here rather than loop.
+    if (keys_[child_[m]].level + 1 != keys_[m].level) continue;
     for (uint32_t c = 0; c < 8; ++c) stack.push_back(child_[m] + c);
   }
   return created;
