@@ -40,20 +40,30 @@ __attribute__((target("avx2"))) inline void CellOf8(__m256 x, uint32_t n, __m256
   *w = f;
 }
 
-__attribute__((target("avx2"))) inline __m256 Texel8(const uint16_t* data, __m256i idx) {
-  // 32-bit gathers at 2-byte steps; the pool keeps padding after its last texel.
-  const __m256i g = _mm256_i32gather_epi32(reinterpret_cast<const int*>(data), idx, 2);
-  const __m256i t = _mm256_and_si256(g, _mm256_set1_epi32(0xFFFF));
+// uint16 texels held in 32-bit lanes (nothing above bit 15) to normalised floats, as Norm<uint16_t>.
+__attribute__((target("avx2"))) inline __m256 Norm16x8(__m256i t) {
   return _mm256_mul_ps(_mm256_cvtepi32_ps(t), _mm256_set1_ps(1.0f / 65535.0f));
+}
+__attribute__((target("avx2"))) inline __m256 Low16x8(__m256i g) {
+  return Norm16x8(_mm256_and_si256(g, _mm256_set1_epi32(0xFFFF)));
+}
+__attribute__((target("avx2"))) inline __m256 High16x8(__m256i g) { return Norm16x8(_mm256_srli_epi32(g, 16)); }
+
+__attribute__((target("avx2"))) inline __m256i Gather32x8(const uint16_t* data, __m256i idx) {
+  // 32-bit gathers at 2-byte steps; the pool keeps padding after its last texel.
+  return _mm256_i32gather_epi32(reinterpret_cast<const int*>(data), idx, 2);
+}
+
+__attribute__((target("avx2"))) inline __m256 Texel8(const uint16_t* data, __m256i idx) {
+  return Low16x8(Gather32x8(data, idx));
 }
 
 // Texels idx and idx + 1 (the two ends of a cell along x) from one 32-bit gather.
 __attribute__((target("avx2"))) inline void TexelPair8(const uint16_t* data, __m256i idx, __m256* lo,
                                                       __m256* hi) {
-  const __m256i g = _mm256_i32gather_epi32(reinterpret_cast<const int*>(data), idx, 2);
-  const __m256 k = _mm256_set1_ps(1.0f / 65535.0f);
-  *lo = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(g, _mm256_set1_epi32(0xFFFF))), k);
-  *hi = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32(g, 16)), k);
+  const __m256i g = Gather32x8(data, idx);
+  *lo = Low16x8(g);
+  *hi = High16x8(g);
 }
 
 // Texels idx, idx + 1 and idx + 2 of eight lanes from two 64-bit gathers of four lanes each.
@@ -66,11 +76,9 @@ __attribute__((target("avx2"))) inline void TexelTriple8(const uint16_t* data, _
   const __m256i even = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
   const __m256i pa = _mm256_permutevar8x32_epi32(a, even), pb = _mm256_permutevar8x32_epi32(b, even);
   const __m256i lo = _mm256_permute2x128_si256(pa, pb, 0x20), hi = _mm256_permute2x128_si256(pa, pb, 0x31);
-  const __m256 k = _mm256_set1_ps(1.0f / 65535.0f);
-  const __m256i m16 = _mm256_set1_epi32(0xFFFF);
-  *t0 = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(lo, m16)), k);
-  *t1 = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_srli_epi32(lo, 16)), k);
-  *t2 = _mm256_mul_ps(_mm256_cvtepi32_ps(_mm256_and_si256(hi, m16)), k);
+  *t0 = Low16x8(lo);
+  *t1 = High16x8(lo);
+  *t2 = Low16x8(hi);
 }
 
 __attribute__((target("avx2"))) inline __m256 Lerp8(__m256 a, __m256 b, __m256 w) {
