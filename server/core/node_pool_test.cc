@@ -79,15 +79,19 @@ class NodePoolTest : public ::testing::Test {
     out.tiles = st.tiles_live;
     return out;
   }
-  // A fresh renderer with the automatic node pool (here: every node) renders v alone.
-  Run Fresh(const ViewParams& v, double cache_gb) {
+  // A CPU renderer over the store with a brick cache of cache_gb and a node pool of the root
+  // plus `tiles` tiles (0: the automatic size).
+  std::unique_ptr<Renderer> Make(double cache_gb, uint32_t tiles) {
     RendererOptions o;
     o.device = "cpu";
     o.cache_gb = cache_gb;
+    o.node_capacity = tiles ? 1 + 8 * tiles : 0;
     std::unique_ptr<Renderer> r;
     EXPECT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
-    return Converge(r.get(), v);
+    return r;
   }
+  // A fresh renderer with the automatic node pool (here: every node) renders v alone.
+  Run Fresh(const ViewParams& v, double cache_gb) { return Converge(Make(cache_gb, 0).get(), v); }
 
   static std::string* path_;
   std::unique_ptr<StoreBrickSource> src_;
@@ -137,20 +141,13 @@ TEST_F(NodePoolTest, SmallNodePoolConvergesViewAfterViewLikeTheFullPool) {
     const Run fa = Fresh(a, gb), fb = Fresh(b, gb);
     ASSERT_TRUE(fa.converged && fb.converged);
     const uint32_t need = std::max(fa.tiles, fb.tiles);
-    RendererOptions o;
-    o.device = "cpu";
-    o.cache_gb = gb;
-    o.node_capacity = 1 + 8 * (need + 3);
-    std::unique_ptr<Renderer> r;
-    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    std::unique_ptr<Renderer> r = Make(gb, need + 3);
+    ASSERT_TRUE(r);
     ASSERT_LT(r->tile_capacity(), 64u + 3 * 8 + 3 * 1);
     // The two views together need more tiles than the pool has.
     {
-      RendererOptions full = o;
-      full.node_capacity = 0;
-      full.cache_gb = 1.0;
-      std::unique_ptr<Renderer> rf;
-      ASSERT_TRUE(Renderer::Create(src_.get(), full, &rf).ok());
+      std::unique_ptr<Renderer> rf = Make(1.0, 0);
+      ASSERT_TRUE(rf);
       ASSERT_TRUE(Converge(rf.get(), a).converged);
       ASSERT_TRUE(Converge(rf.get(), b).converged);
       ASSERT_GT(rf->tiles_live(), r->tile_capacity());
@@ -174,12 +171,8 @@ TEST_F(NodePoolTest, NodePoolTooSmallForTheViewRendersCoarserWithoutErrors) {
   ASSERT_TRUE(fa.converged);
   ASSERT_GE(fa.tiles, 6u);
   for (double gb : {1.0, CacheGbForSlots(24)}) {  // bricks that all fit, and far too few
-    RendererOptions o;
-    o.device = "cpu";
-    o.cache_gb = gb;
-    o.node_capacity = 1 + 8 * (fa.tiles / 2);
-    std::unique_ptr<Renderer> r;
-    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    std::unique_ptr<Renderer> r = Make(gb, fa.tiles / 2);
+    ASSERT_TRUE(r);
     Image img;
     FrameStats st;
     uint32_t deferred = 0;
@@ -224,12 +217,8 @@ TEST_F(NodePoolTest, VariantChangesWithASmallNodePoolRenderLikeFreshRenderers) {
       ASSERT_TRUE(fresh[k].converged);
       need = std::max(need, fresh[k].tiles);
     }
-    RendererOptions o;
-    o.device = "cpu";
-    o.cache_gb = gb;
-    o.node_capacity = 1 + 8 * (need + 4);
-    std::unique_ptr<Renderer> r;
-    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    std::unique_ptr<Renderer> r = Make(gb, need + 4);
+    ASSERT_TRUE(r);
     for (size_t k = 0; k < n; ++k) {
       const Run got = Converge(r.get(), Corner(sides[k], seq[k]));
       ASSERT_TRUE(got.converged) << "step " << k;
