@@ -99,6 +99,17 @@ def psnr(a, b):
     return float("inf") if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
 
 
+def assert_serves_the_three_volumes(c):
+    """c lists ct_a..ct_c, streams a session of ct_b to convergence and renders ct_a; closes c."""
+    assert [v.volume_id for v in c.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+    with c.open_session("ct_b") as s:
+        s.set_view(size=(64, 64))
+        assert stream_until_converged(s)[-1].rgba.shape == (64, 64, 4)
+    rgba, _ = c.render_image("ct_a", size=(32, 32))
+    assert rgba.shape == (32, 32, 4)
+    c.close()
+
+
 def stream_until_converged(session, timeout=30):
     frames = []
     deadline = time.monotonic() + timeout
@@ -460,13 +471,7 @@ def test_tls_and_token(stores, procs, tmp_path):
         assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
         c.close()
     c = render.connect(rn.addr, token=TOKEN, tls_ca=str(cert), timeout=30)
-    assert [v.volume_id for v in c.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
-    with c.open_session("ct_b") as s:
-        s.set_view(size=(64, 64))
-        assert stream_until_converged(s)[-1].rgba.shape == (64, 64, 4)
-    rgba, _ = c.render_image("ct_a", size=(32, 32))
-    assert rgba.shape == (32, 32, 4)
-    c.close()
+    assert_serves_the_three_volumes(c)
     # A plaintext client cannot talk to the TLS port.
     p = render.connect(rn.addr, token=TOKEN, timeout=3)
     with pytest.raises(grpc.RpcError) as e:
@@ -796,13 +801,7 @@ def test_mutual_tls_instead_of_token(stores, procs, tmp_path):
     assert "TLS, client certificate required" in rn.stderr() and "brick store connected" in rn.stderr()
     c = render.connect(rn.addr, tls_ca=str(pki.ca), tls_cert=str(pki.client_cert),
                        tls_key=str(pki.client_key), timeout=30)
-    assert [v.volume_id for v in c.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
-    with c.open_session("ct_b") as s:
-        s.set_view(size=(64, 64))
-        assert stream_until_converged(s)[-1].rgba.shape == (64, 64, 4)
-    rgba, _ = c.render_image("ct_a", size=(32, 32))
-    assert rgba.shape == (32, 32, 4)
-    c.close()
+    assert_serves_the_three_volumes(c)
     for cert, key in ((None, None), (pki.rogue_cert, pki.rogue_key)):
         c = render.connect(rn.addr, token=TOKEN, tls_ca=str(pki.ca), timeout=5,
                            tls_cert=cert and str(cert), tls_key=key and str(key))
