@@ -5,14 +5,18 @@
 //   - MIP and MinIP on voxel-aligned orthographic views against the reference (max error
 //     <= 1/255),
 //   - iso and slice against the reference (PSNR),
-//   - CUDA against CPU on the same scenes (RMS <= 1/255), when CUDA is present.
+//   - CUDA against CPU on the same scenes (RMS <= 1/255), when CUDA is present,
+//   - streaming under a small node pool and brick cache (tile eviction, variant switches)
+//     against fresh renderers with room for everything, on every back end.
 // Prints a table; exits 1 if any check fails.
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -137,6 +141,129 @@ void ProbeTextureUnit() {
     maxd = std::fmax(maxd, std::fabs(double(r) - hw[i]) * 65535.0);
   }
   std::printf("%-20s %12.3f %16.4f\n\n", "gvx CPU sampler", 100.0 * exact / hw.size(), maxd);
+}
+
+
+// A close view of one corner of the volume (side -1 or +1), as node_pool_test: each needs
+// level 0 near the eye and a part of the tree only.
+gvx::ViewParams Corner(const gvx::VolumeInfo& info, double side, gvx::RenderMode mode) {
+  gvx::ViewParams v;
+  gvx::NamedView("anterior", info, &v.camera);
+  v.width = v.height = 64;
+  v.quality = 4;
+  v.mode = mode;
+  v.want_value = mode != gvx::RenderMode::kDvr;
+  if (mode != gvx::RenderMode::kDvr) {
+    v.has_window = true;
+    v.window_center = mode == gvx::RenderMode::kMip ? 500 : -300;
+    v.window_width = 1600;
+  }
+  gvx::GetPreset("ct-bone", info, &v.tf);
+  double c[3], rad;
+  gvx::VolumeBounds(info, c, &rad);
+  for (int i = 0; i < 3; ++i) v.camera.center[i] = c[i] + side * rad * 0.3;
+  v.camera.eye[0] = v.camera.center[0];
+  v.camera.eye[1] = v.camera.center[1] - rad * 0.7;
+  v.camera.eye[2] = v.camera.center[2];
+  return v;
+}
+
+struct Run {
+  bool converged = false;
+  gvx::Image img;
+  uint32_t tiles = 0, max_tiles = 0;
+  uint64_t uploaded = 0;
+  int frames = 0;
+};
+
+bool Converge(gvx::Renderer* r, const gvx::ViewParams& v, Run* out) {
+  *out = Run();
+  gvx::FrameStats st;
+  for (; out->frames < 300 && !st.converged; ++out->frames) {
+    if (!r->RenderFrame(v, &out->img, &st).ok()) return false;
+    out->max_tiles = std::max(out->max_tiles, st.tiles_live);
+    out->uploaded += st.uploaded;
+  }
+  out->converged = st.converged;
+  out->tiles = st.tiles_live;
+  return true;
+}
+
+std::unique_ptr<gvx::Renderer> MakeRenderer(gvx::BrickSource* src, const std::string& dev,
+                                            double cache_gb, uint32_t tiles) {
+  gvx::RendererOptions o;
+  o.device = dev;
+  o.cache_gb = cache_gb;
+  o.node_capacity = tiles ? 1 + 8 * tiles : 0;
+  std::unique_ptr<gvx::Renderer> r;
+  if (!gvx::Renderer::Create(src, o, &r).ok()) return nullptr;
+  return r;
+}
+
+// Streaming under pressure, on every back end: a node pool of a few tiles more than one view's
+// tree and a brick cache of a little more than one view's bricks; views A, B, A, B and the modes
+// DVR, MIP, DVR, MinIP (variant switches with a small pool) must each converge to the image of a
+// fresh renderer with room for everything on the same device (RMS <= 1/255; "bit-equal" says
+// whether it is identical), never hold more tiles than the pool has, and evict tiles on the way.
+// CUDA's sequence images are compared with the CPU's (RMS <= 1/255).
+bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
+  const gvx::VolumeInfo& info = src->info();
+  struct Step { double side; gvx::RenderMode mode; const char* name; };
+  const Step seq[] = {{-1, gvx::RenderMode::kDvr, "A dvr"}, {+1, gvx::RenderMode::kDvr, "B dvr"},
+                      {-1, gvx::RenderMode::kDvr, "A dvr"}, {+1, gvx::RenderMode::kDvr, "B dvr"},
+                      {-1, gvx::RenderMode::kMip, "A mip"}, {-1, gvx::RenderMode::kDvr, "A dvr"},
+                      {-1, gvx::RenderMode::kMinIp, "A minip"}, {+1, gvx::RenderMode::kMip, "B mip"}};
+  const size_t n = sizeof seq / sizeof seq[0];
+  bool ok = true;
+  std::vector<gvx::Image> cpu_imgs(n);
+  std::printf("\n%-22s %-6s %8s %6s %10s %9s %7s %s\n", "pressure step", "device", "frames", "tiles",
+              "vs fresh", "bit-equal", "status", "vs cpu RMS");
+  for (const std::string& dev : devices) {
+    std::vector<Run> fresh(n);
+    uint64_t most_up = 0;
+    uint32_t most_tiles = 0;
+    for (size_t k = 0; k < n; ++k) {
+      std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, 1.0, 0);
+      if (!r || !Converge(r.get(), Corner(info, seq[k].side, seq[k].mode), &fresh[k]) ||
+          !fresh[k].converged) {
+        std::printf("%-22s %-6s fresh render failed\n", seq[k].name, dev.c_str());
+        return false;
+      }
+      most_up = std::max(most_up, fresh[k].uploaded);
+      most_tiles = std::max(most_tiles, fresh[k].tiles);
+    }
+    const double gb = (1.3 * double(most_up) + 8) * src->brick_bytes() / double(1ull << 30);
+    std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, gb, most_tiles + 3);
+    if (!r) return false;
+    uint32_t worst_tiles = 0;
+    for (size_t k = 0; k < n; ++k) {
+      Run got;
+      if (!Converge(r.get(), Corner(info, seq[k].side, seq[k].mode), &got)) return false;
+      worst_tiles = std::max(worst_tiles, got.max_tiles);
+      const Diff d = Compare(got.img, fresh[k].img);
+      bool pass = got.converged && got.max_tiles <= r->tile_capacity() && d.rms <= 1.0 / 255;
+      std::string parity = "-";
+      if (dev == "cpu") cpu_imgs[k] = got.img;
+      else {
+        const Diff p = Compare(got.img, cpu_imgs[k]);
+        const bool par = p.rms <= 1.0 / 255;
+        char buf[64];
+        std::snprintf(buf, sizeof buf, "%.5f (%s)", p.rms, par ? "ok" : "FAIL");
+        parity = buf;
+        pass = pass && par;
+      }
+      ok = ok && pass;
+      std::printf("%-22s %-6s %8d %6u %10.5f %9s %7s %s\n", seq[k].name, dev.c_str(), got.frames,
+                  got.max_tiles, d.rms, got.img.rgba == fresh[k].img.rgba ? "yes" : "no",
+                  pass ? "ok" : "FAIL", parity.c_str());
+    }
+    const bool evicted = r->tiles_freed() > 0;
+    ok = ok && evicted;
+    std::printf("%-22s %-6s pool %u tiles, at most %u live, %llu freed (%s)\n", "pressure total",
+                dev.c_str(), r->tile_capacity(), worst_tiles,
+                (unsigned long long)r->tiles_freed(), evicted ? "ok" : "FAIL: nothing evicted");
+  }
+  return ok;
 }
 
 }  // namespace
@@ -278,6 +405,24 @@ int main(int argc, char** argv) {
       std::printf("%-22s %-6s %8d %10.2f %10.5f %7s %s\n", sc.name.c_str(), dev.c_str(), frames,
                   d.psnr, d.max, pass ? "ok" : "FAIL", parity.c_str());
     }
+  }
+  {
+    // 64^3 in bricks of 8 (levels of 512, 64, 8 and 1 bricks): many evictable tiles.
+    gvx::PhantomOptions p8;
+    p8.dims[0] = p8.dims[1] = p8.dims[2] = 64;
+    p8.dtype = dtype;
+    p8.fov_mm = 300;
+    gvx::PhantomSource ph8(p8);
+    const std::string path8 = "/tmp/gvx_render_check_np_" + std::to_string(getpid()) + ".gvx";
+    gvx::PrefilterOptions pf8;
+    pf8.brick_size = 8;
+    s = gvx::Prefilter(ph8, path8, pf8, nullptr);
+    if (!s.ok()) { std::fprintf(stderr, "prefilter: %s\n", s.message().c_str()); return 1; }
+    std::unique_ptr<gvx::StoreBrickSource> src8;
+    s = gvx::StoreBrickSource::Open(path8, &src8);
+    std::remove(path8.c_str());
+    if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+    ok = PressureChecks(src8.get(), devices) && ok;
   }
   std::printf("%s\n", ok ? "all render checks passed" : "RENDER CHECKS FAILED");
   return ok ? 0 : 1;
