@@ -7,6 +7,8 @@
 //                      list; only the miss count, the list and the unused count reach the host
 //   Upload(bricks)  -> bricks into the LRU head slots, node pointers fixed, list rotated; the
 //                      nodes that lost their bricks go back to the host (m x 4 bytes)
+//   Release(m)      -> the m LRU head slots give up their bricks (no data moves), list rotated;
+//                      the nodes that lost them go back to the host
 //   WriteNodes()    -> new node tiles (refinement) written into the node pool
 //
 // Thread-safety: a Backend is used by one thread at a time.
@@ -60,6 +62,10 @@ class Backend {
   // kNoBrick (LruAssign); filled when Upload returns.
   virtual Status Upload(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, uint32_t frame,
                         uint32_t* evicted, double* ms) = 0;
+  // REQUIRES: m <= the unused slots left at the head and m <= cfg.max_uploads.
+  // The m slots at the head of the LRU list lose their bricks (LruRelease) and move to the tail;
+  // evicted (host, m entries) receives the node that lost each, or kNoBrick.
+  virtual Status Release(uint32_t m, uint32_t* evicted, double* ms) = 0;
   // A host buffer of *bytes bytes (pinned on CUDA) that Upload reads in place when `bricks`
   // points to it: fetching into it saves a copy. Null where the back end has none.
   virtual uint8_t* StagingBuffer(size_t* bytes) {

@@ -170,6 +170,16 @@ class CpuBackend : public Backend {
     return Status::Ok();
   }
 
+  Status Release(uint32_t m, uint32_t* evicted, double* ms) override {
+    auto t0 = std::chrono::steady_clock::now();
+    for (uint32_t j = 0; j < m; ++j) LruRelease(list_.data(), node_brick_.data(), owner_.data(), evicted, j);
+    const uint32_t n = cfg_.slot_count;
+    for (uint32_t i = 0; i < n; ++i) LruRotate(list_.data(), n, m, tmp_.data(), i);
+    list_.swap(tmp_);
+    if (ms) *ms = Ms(t0);
+    return Status::Ok();
+  }
+
  private:
   // The DVR visibility bits of slot s's sub-blocks under the current transfer function.
   void SlotVisibility(uint32_t s) {

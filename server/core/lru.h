@@ -3,7 +3,7 @@
 // an order-preserving split into unused-then-used (two stream compactions expressed as one
 // exclusive scan of the flags and a scatter), so the least recently used slots stay at the
 // head of the list. Uploads take the head (never a slot used this frame), and the list is then
-// rotated so the fresh slots sit at the tail.
+// rotated so the fresh slots sit at the tail. Releases empty head slots without an upload.
 #pragma once
 
 #include <cstdint>
@@ -44,6 +44,18 @@ GVX_HOSTDEV GVX_INLINE void LruAssign(const uint32_t* list, const uint32_t* node
   slot_owner[slot] = nodes[j];
   slot_stamp[slot] = frame;
   if (evicted) evicted[j] = old;
+}
+
+// Release j: slot list[j] (the LRU head) gives up its brick without taking a new one, so that a
+// node tile that only this brick kept can be freed (renderer.cc, FlushLru); evicted[j] receives
+// the node that lost it, or kNoBrick. The list is then rotated as after an upload.
+GVX_HOSTDEV GVX_INLINE void LruRelease(const uint32_t* list, uint32_t* node_brick,
+                                       uint32_t* slot_owner, uint32_t* evicted, uint32_t j) {
+  const uint32_t slot = list[j];
+  const uint32_t old = slot_owner[slot];
+  if (old != kNoBrick) node_brick[old] = kNoBrick;
+  slot_owner[slot] = kNoBrick;
+  evicted[j] = old;
 }
 
 // out = list[m..n) ++ list[0..m): the slots just filled become the most recent.

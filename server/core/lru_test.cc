@@ -40,6 +40,14 @@ struct DeviceLru {
     for (uint32_t i = 0; i < n; ++i) LruRotate(list.data(), n, m, tmp.data(), i);
     list.swap(tmp);
   }
+  // The m head slots give up their bricks (LruRelease), then the same rotation.
+  void Release(uint32_t m, std::vector<uint32_t>* node_brick, std::vector<uint32_t>* evicted) {
+    const uint32_t n = uint32_t(list.size());
+    evicted->assign(m, 0xABCDu);
+    for (uint32_t j = 0; j < m; ++j) LruRelease(list.data(), node_brick->data(), owner.data(), evicted->data(), j);
+    for (uint32_t i = 0; i < n; ++i) LruRotate(list.data(), n, m, tmp.data(), i);
+    list.swap(tmp);
+  }
   std::vector<uint32_t> list, tmp, used, scan, stamp, owner;
 };
 
@@ -96,7 +104,9 @@ TEST(Lru, UploadsTakeTheHeadAndEvictOwners) {
 // Random usage and uploads of fresh nodes against a reference LRU that tracks each slot's
 // owner: the evicted list names exactly the nodes that lost their bricks (kNoBrick for a slot
 // that had none), and a node holds a brick iff it was uploaded and not reported evicted since,
-// which is what the renderer's residency mirror relies on to free node tiles.
+// which is what the renderer's residency mirror relies on to free node tiles. Now and then the
+// renderer releases head slots (FlushLru): their owners are reported the same way, no slot used
+// this frame is released, and the released slots go to the tail empty.
 TEST(Lru, EvictedListMatchesReferenceOwners) {
   std::mt19937 rng(7);
   const uint32_t n = 97, nodes = 5000;
@@ -105,7 +115,7 @@ TEST(Lru, EvictedListMatchesReferenceOwners) {
   std::list<uint32_t> ref(dev.list.begin(), dev.list.end());  // LRU first
   std::vector<uint32_t> ref_owner(n, kNoBrick);
   std::vector<uint8_t> mirror(nodes, 0);  // the host's "has a brick"
-  uint32_t next_node = 1, evictions = 0;
+  uint32_t next_node = 1, evictions = 0, releases = 0;
   for (uint32_t frame = 1; frame <= 400; ++frame) {
     // Rays use some resident bricks.
     std::set<uint32_t> use;
@@ -149,10 +159,31 @@ TEST(Lru, EvictedListMatchesReferenceOwners) {
     for (uint32_t e : evicted)
       if (e != kNoBrick) mirror[e] = 0;
     for (uint32_t node : up) mirror[node] = 1;
+    if (frame % 3 == 0 && unused > m) {
+      const uint32_t r = 1 + rng() % (unused - m);
+      std::vector<uint32_t> released;
+      dev.Release(r, &node_brick, &released);
+      ASSERT_EQ(released.size(), size_t(r));
+      auto rt = ref.begin();
+      std::vector<uint32_t> emptied;
+      for (uint32_t j = 0; j < r; ++j, ++rt) {
+        ASSERT_EQ(use.count(*rt), 0u) << "a slot used this frame was released";
+        ASSERT_EQ(released[j], ref_owner[*rt]) << "frame " << frame << " release " << j;
+        releases += released[j] != kNoBrick;
+        ref_owner[*rt] = kNoBrick;
+        emptied.push_back(*rt);
+      }
+      ref.erase(ref.begin(), rt);
+      ref.insert(ref.end(), emptied.begin(), emptied.end());
+      ASSERT_TRUE(std::equal(ref.begin(), ref.end(), dev.list.begin()));
+      for (uint32_t e : released)
+        if (e != kNoBrick) mirror[e] = 0;
+    }
     for (uint32_t node = 0; node < nodes; ++node)
       ASSERT_EQ(mirror[node] != 0, node_brick[node] != kNoBrick) << "node " << node;
   }
   EXPECT_GT(evictions, 100u);  // the pool was full most of the time
+  EXPECT_GT(releases, 20u);
 }
 
 }  // namespace

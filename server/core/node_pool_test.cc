@@ -113,8 +113,8 @@ TEST_F(NodePoolTest, AutomaticPoolHoldsTheFullTreesOfASmallVolume) {
   const PyramidGeometry& pyr = src_->pyramid();
   ASSERT_EQ(pyr.num_levels, 4u);
   ASSERT_EQ(pyr.variants, 3u);
-  EXPECT_EQ(r->pool_config().node_capacity, 2u + 8 * (64 + 3 * 8 + 3 * 1));
-  // (+1: the scratch node of FlushLru.) Forced: rounded down to whole tiles, at least one,
+  EXPECT_EQ(r->pool_config().node_capacity, 1u + 8 * (64 + 3 * 8 + 3 * 1));
+  // Forced: rounded down to whole tiles, at least one,
   // never above the full trees.
   o.node_capacity = 100;
   ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
@@ -124,7 +124,7 @@ TEST_F(NodePoolTest, AutomaticPoolHoldsTheFullTreesOfASmallVolume) {
   EXPECT_EQ(r->tile_capacity(), 1u);
   o.node_capacity = 1u << 30;
   ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
-  EXPECT_EQ(r->pool_config().node_capacity, 2u + 8 * (64 + 3 * 8 + 3 * 1));
+  EXPECT_EQ(r->pool_config().node_capacity, 1u + 8 * (64 + 3 * 8 + 3 * 1));
 }
 
 TEST_F(NodePoolTest, SmallNodePoolConvergesViewAfterViewLikeTheFullPool) {

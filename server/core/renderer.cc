@@ -84,8 +84,7 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
     cap = std::max<uint64_t>(cap, std::min<uint64_t>(full_nodes, 9));  // the root + one tile
     cap = 1 + (cap - 1) / 8 * 8;
     if (cap >= (1ull << 31)) return Status::Error("node pool of more than 2^31 nodes");
-    // Plus one node no ray reaches: the owner of placeholder uploads (FlushLru).
-    cfg.node_capacity = uint32_t(cap) + 1;
+    cfg.node_capacity = uint32_t(cap);
   }
   cfg.apron = pyr.apron;
   {
@@ -335,29 +334,25 @@ Status Renderer::UploadBricks(const uint8_t* bricks, const uint32_t* nodes, uint
   // a brick (it may, LruAssign), so that its tile is never freed while a slot points at it.
   for (uint32_t j = 0; j < m; ++j)
     if (evicted_[j] < cfg_.node_capacity) has_brick_[evicted_[j]] = 0;
-  const uint32_t scratch = cfg_.node_capacity - 1;
   for (uint32_t j = 0; j < m; ++j) {
     has_brick_[nodes[j]] = 1;
-    if (nodes[j] != 0 && nodes[j] != scratch) Touch(TileOf(nodes[j]));
+    if (nodes[j] != 0) Touch(TileOf(nodes[j]));
   }
   return Status::Ok();
 }
 
 uint32_t Renderer::FlushLru(uint32_t want) {
-  // Placeholder bricks for the scratch node (never reached by a ray) into the LRU head: the
-  // least recently used slots, none used by the last frame, give up their bricks as any upload
-  // makes them (LruAssign), and the owners' tiles become evictable at the next request.
-  const uint32_t chunk = 64;
+  // The least recently used slots, none used by the last frame, give up their bricks (the
+  // backend's Release: no data moves), and the owners' tiles become evictable at the next
+  // request.
   want = std::min(want, n_unused_);
-  if (want == 0) return 0;
-  const size_t bb = brick_bytes();
-  if (flush_buf_.size() < chunk * bb) flush_buf_.assign(chunk * bb, 0);
-  const std::vector<uint32_t> scratch(chunk, cfg_.node_capacity - 1);
   uint32_t done = 0;
   while (done < want) {
-    const uint32_t m = std::min({chunk, want - done, cfg_.max_uploads});
+    const uint32_t m = std::min(want - done, cfg_.max_uploads);
     double ms = 0;
-    if (!UploadBricks(flush_buf_.data(), scratch.data(), m, &ms).ok()) break;
+    if (!backend_->Release(m, evicted_.data(), &ms).ok()) break;
+    for (uint32_t j = 0; j < m; ++j)
+      if (evicted_[j] < cfg_.node_capacity) has_brick_[evicted_[j]] = 0;
     done += m;
     n_unused_ -= m;
   }

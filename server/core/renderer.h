@@ -153,7 +153,7 @@ class Renderer {
   // Node tiles (of 8 nodes, the root not counted): in use now, the most the pool holds, and
   // evicted since Create.
   uint32_t tiles_live() const { return tiles_live_; }
-  uint32_t tile_capacity() const { return (cfg_.node_capacity - 1) / 8; }  // (+ the scratch node)
+  uint32_t tile_capacity() const { return (cfg_.node_capacity - 1) / 8; }  // (the root apart)
   uint64_t tiles_freed() const { return tiles_freed_; }
 
  private:
@@ -203,8 +203,8 @@ class Renderer {
   void FreeTile(uint32_t tile);
   // Upload with the host's residency mirror kept (evicted owners lose has_brick_).
   Status UploadBricks(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, double* ms);
-  // Empties up to `want` of the least recently used unused slots (placeholder uploads for the
-  // scratch node, the pool's last node); returns how many.
+  // Empties up to `want` of the least recently used unused slots (Backend::Release); returns
+  // how many.
   uint32_t FlushLru(uint32_t want);
 
   BrickSource* source_ = nullptr;
@@ -228,7 +228,6 @@ class Renderer {
   uint32_t reclaim_batch_ = 0;      // write_batch_ in which Reclaim may scan no more
   uint32_t reclaim_scans_ = 0;      // Reclaim scans in this batch
   uint32_t tile_misses_ = 0;        // refinements without a tile in this batch
-  std::vector<uint8_t> flush_buf_;  // FlushLru's placeholder bricks (zeros)
   uint32_t frame_ = 1;
   uint32_t resident_ = 0;
   std::vector<uint32_t> misses_;

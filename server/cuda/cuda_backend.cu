@@ -233,6 +233,22 @@ class CudaBackend : public Backend {
     return Status::Ok();
   }
 
+  Status Release(uint32_t m, uint32_t* evicted, double* ms) override {
+    if (m == 0) return Status::Ok();
+    if (m > cfg_.max_uploads) return Status::Error("release batch larger than max_uploads");
+    GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
+    lru_.Release(node_brick_, m, d_evicted_, stream_);
+    GVX_CUDA_CHECK(cudaGetLastError());
+    GVX_CUDA_CHECK(cudaMemcpyAsync(h_evicted_, d_evicted_, size_t(m) * 4, cudaMemcpyDeviceToHost, stream_));
+    GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
+    GVX_CUDA_CHECK(cudaStreamSynchronize(stream_));
+    std::memcpy(evicted, h_evicted_, size_t(m) * 4);
+    float t = 0;
+    cudaEventElapsedTime(&t, ev0_, ev1_);
+    if (ms) *ms = t;
+    return Status::Ok();
+  }
+
  private:
   // The occupancy grids and the scatter into the atlas of the m staged bricks (texel type T).
   template <typename T>

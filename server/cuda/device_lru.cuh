@@ -3,7 +3,8 @@
 // order-preserving stream compactions, unused first — and the compaction of the node request
 // flags into the miss list (cub::DeviceSelect::Flagged) with its count. Only the count, the
 // unused count and the list cross to the host. Uploads assign the head slots (LruAssign) and
-// rotate the list (LruRotate); the evicted owners go back to the host. Device-only; one stream; not thread-safe.
+// rotate the list (LruRotate); releases empty head slots (LruRelease); the evicted owners go
+// back to the host. Device-only; one stream; not thread-safe.
 #pragma once
 
 #include <cuda_runtime.h>
@@ -59,6 +60,12 @@ static __global__ void LruAssignKernel(const uint32_t* list, const uint32_t* nod
                                 uint32_t m) {
   const uint32_t j = blockIdx.x * blockDim.x + threadIdx.x;
   if (j < m) LruAssign(list, nodes, node_brick, owner, stamp, frame, evicted, j);
+}
+
+static __global__ void LruReleaseKernel(const uint32_t* list, uint32_t* node_brick, uint32_t* owner,
+                                        uint32_t* evicted, uint32_t m) {
+  const uint32_t j = blockIdx.x * blockDim.x + threadIdx.x;
+  if (j < m) LruRelease(list, node_brick, owner, evicted, j);
 }
 
 static __global__ void LruRotateKernel(const uint32_t* list, uint32_t n, uint32_t m, uint32_t* out) {
@@ -162,6 +169,15 @@ struct DeviceLru {
               uint32_t* d_evicted, cudaStream_t s) {
     LruAssignKernel<<<Blocks(m), 256, 0, s>>>(list, d_nodes, node_brick, owner, stamp, frame,
                                               d_evicted, m);
+    LruRotateKernel<<<Blocks(n), 256, 0, s>>>(list, n, m, tmp);
+    uint32_t* t = list;
+    list = tmp;
+    tmp = t;
+  }
+
+  // The m head slots give up their bricks (d_evicted: m entries, the nodes that lost them).
+  void Release(uint32_t* node_brick, uint32_t m, uint32_t* d_evicted, cudaStream_t s) {
+    LruReleaseKernel<<<Blocks(m), 256, 0, s>>>(list, node_brick, owner, d_evicted, m);
     LruRotateKernel<<<Blocks(n), 256, 0, s>>>(list, n, m, tmp);
     uint32_t* t = list;
     list = tmp;

@@ -172,7 +172,7 @@ struct Run {
   bool converged = false;
   gvx::Image img;
   uint32_t tiles = 0, max_tiles = 0;
-  uint64_t uploaded = 0;
+  uint64_t uploaded = 0, flushed = 0;
   int frames = 0;
 };
 
@@ -183,6 +183,7 @@ bool Converge(gvx::Renderer* r, const gvx::ViewParams& v, Run* out) {
     if (!r->RenderFrame(v, &out->img, &st).ok()) return false;
     out->max_tiles = std::max(out->max_tiles, st.tiles_live);
     out->uploaded += st.uploaded;
+    out->flushed += st.flushed;
   }
   out->converged = st.converged;
   out->tiles = st.tiles_live;
@@ -201,7 +202,9 @@ std::unique_ptr<gvx::Renderer> MakeRenderer(gvx::BrickSource* src, const std::st
 }
 
 // Streaming under pressure, on every back end: a node pool of a few tiles more than one view's
-// tree and a brick cache of a little more than one view's bricks; views A, B, A, B and the modes
+// tree and a brick cache of a little more than one view's bricks (the LRU takes bricks back as it
+// goes), or one that holds every brick (the renderer must release the oldest slots itself,
+// Backend::Release, before their tiles can go); views A, B, A, B and the modes
 // DVR, MIP, DVR, MinIP (variant switches with a small pool) must each converge to the image of a
 // fresh renderer with room for everything on the same device (RMS <= 1/255; "bit-equal" says
 // whether it is identical), never hold more tiles than the pool has, and evict tiles on the way.
@@ -215,7 +218,7 @@ bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devic
                       {-1, gvx::RenderMode::kMinIp, "A minip"}, {+1, gvx::RenderMode::kMip, "B mip"}};
   const size_t n = sizeof seq / sizeof seq[0];
   bool ok = true;
-  std::vector<gvx::Image> cpu_imgs(n);
+  std::vector<gvx::Image> cpu_imgs(2 * n);
   std::printf("\n%-22s %-6s %8s %6s %10s %9s %7s %s\n", "pressure step", "device", "frames", "tiles",
               "vs fresh", "bit-equal", "status", "vs cpu RMS");
   for (const std::string& dev : devices) {
@@ -232,36 +235,46 @@ bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devic
       most_up = std::max(most_up, fresh[k].uploaded);
       most_tiles = std::max(most_tiles, fresh[k].tiles);
     }
-    const double gb = (1.3 * double(most_up) + 8) * src->brick_bytes() / double(1ull << 30);
-    std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, gb, most_tiles + 3);
-    if (!r) return false;
-    uint32_t worst_tiles = 0;
-    for (size_t k = 0; k < n; ++k) {
-      Run got;
-      if (!Converge(r.get(), Corner(info, seq[k].side, seq[k].mode), &got)) return false;
-      worst_tiles = std::max(worst_tiles, got.max_tiles);
-      const Diff d = Compare(got.img, fresh[k].img);
-      bool pass = got.converged && got.max_tiles <= r->tile_capacity() && d.rms <= 1.0 / 255;
-      std::string parity = "-";
-      if (dev == "cpu") cpu_imgs[k] = got.img;
-      else {
-        const Diff p = Compare(got.img, cpu_imgs[k]);
-        const bool par = p.rms <= 1.0 / 255;
-        char buf[64];
-        std::snprintf(buf, sizeof buf, "%.5f (%s)", p.rms, par ? "ok" : "FAIL");
-        parity = buf;
-        pass = pass && par;
+    const double small_gb = (1.3 * double(most_up) + 8) * src->brick_bytes() / double(1ull << 30);
+    const double all_gb = 3.0 * double(src->pyramid().total_bricks) * src->brick_bytes() / double(1ull << 30);
+    for (int c = 0; c < 2; ++c) {
+      const double gb = c == 0 ? small_gb : all_gb;
+      std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, gb, most_tiles + 3);
+      if (!r) return false;
+      uint32_t worst_tiles = 0;
+      uint64_t flushed = 0;
+      for (size_t k = 0; k < n; ++k) {
+        Run got;
+        if (!Converge(r.get(), Corner(info, seq[k].side, seq[k].mode), &got)) return false;
+        worst_tiles = std::max(worst_tiles, got.max_tiles);
+        flushed += got.flushed;
+        const Diff d = Compare(got.img, fresh[k].img);
+        bool pass = got.converged && got.max_tiles <= r->tile_capacity() && d.rms <= 1.0 / 255;
+        std::string parity = "-";
+        if (dev == "cpu") cpu_imgs[c * n + k] = got.img;
+        else {
+          const Diff p = Compare(got.img, cpu_imgs[c * n + k]);
+          const bool par = p.rms <= 1.0 / 255;
+          char buf[64];
+          std::snprintf(buf, sizeof buf, "%.5f (%s)", p.rms, par ? "ok" : "FAIL");
+          parity = buf;
+          pass = pass && par;
+        }
+        ok = ok && pass;
+        char name[48];
+        std::snprintf(name, sizeof name, "%s, %s cache", seq[k].name, c == 0 ? "view" : "all");
+        std::printf("%-22s %-6s %8d %6u %10.5f %9s %7s %s\n", name, dev.c_str(), got.frames,
+                    got.max_tiles, d.rms, got.img.rgba == fresh[k].img.rgba ? "yes" : "no",
+                    pass ? "ok" : "FAIL", parity.c_str());
       }
-      ok = ok && pass;
-      std::printf("%-22s %-6s %8d %6u %10.5f %9s %7s %s\n", seq[k].name, dev.c_str(), got.frames,
-                  got.max_tiles, d.rms, got.img.rgba == fresh[k].img.rgba ? "yes" : "no",
-                  pass ? "ok" : "FAIL", parity.c_str());
+      // The all-bricks cache only frees tiles by releasing slots.
+      const bool evicted = r->tiles_freed() > 0 && (c == 0 || flushed > 0);
+      ok = ok && evicted;
+      std::printf("%-22s %-6s pool %u tiles, at most %u live, %llu freed, %llu slots released (%s)\n",
+                  c == 0 ? "total, view cache" : "total, all cache", dev.c_str(), r->tile_capacity(),
+                  worst_tiles, (unsigned long long)r->tiles_freed(), (unsigned long long)flushed,
+                  evicted ? "ok" : "FAIL: nothing evicted");
     }
-    const bool evicted = r->tiles_freed() > 0;
-    ok = ok && evicted;
-    std::printf("%-22s %-6s pool %u tiles, at most %u live, %llu freed (%s)\n", "pressure total",
-                dev.c_str(), r->tile_capacity(), worst_tiles,
-                (unsigned long long)r->tiles_freed(), evicted ? "ok" : "FAIL: nothing evicted");
   }
   return ok;
 }
