@@ -163,9 +163,7 @@ class CpuBackend : public Backend {
     for (uint32_t j = 0; j < m; ++j)
       LruAssign(list_.data(), nodes, node_brick_.data(), owner_.data(), stamp_.data(), frame,
                 evicted, j);
-    const uint32_t n = cfg_.slot_count;
-    for (uint32_t i = 0; i < n; ++i) LruRotate(list_.data(), n, m, tmp_.data(), i);
-    list_.swap(tmp_);
+    RotateList(m);
     if (ms) *ms = Ms(t0);
     return Status::Ok();
   }
@@ -173,14 +171,19 @@ class CpuBackend : public Backend {
   Status Release(uint32_t m, uint32_t* evicted, double* ms) override {
     auto t0 = std::chrono::steady_clock::now();
     for (uint32_t j = 0; j < m; ++j) LruRelease(list_.data(), node_brick_.data(), owner_.data(), evicted, j);
-    const uint32_t n = cfg_.slot_count;
-    for (uint32_t i = 0; i < n; ++i) LruRotate(list_.data(), n, m, tmp_.data(), i);
-    list_.swap(tmp_);
+    RotateList(m);
     if (ms) *ms = Ms(t0);
     return Status::Ok();
   }
 
  private:
+  // After m uploads or releases: the head's m slots become the most recent (LruRotate).
+  void RotateList(uint32_t m) {
+    const uint32_t n = cfg_.slot_count;
+    for (uint32_t i = 0; i < n; ++i) LruRotate(list_.data(), n, m, tmp_.data(), i);
+    list_.swap(tmp_);
+  }
+
   // The DVR visibility bits of slot s's sub-blocks under the current transfer function.
   void SlotVisibility(uint32_t s) {
     const uint32_t nsub = cfg_.sub_k * cfg_.sub_k * cfg_.sub_k;

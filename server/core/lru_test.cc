@@ -32,19 +32,21 @@ struct DeviceLru {
   // evicted (may be null): receives the previous owner of each upload's slot.
   void Upload(const std::vector<uint32_t>& nodes, std::vector<uint32_t>* node_brick, uint32_t frame,
               std::vector<uint32_t>* evicted = nullptr) {
-    const uint32_t n = uint32_t(list.size()), m = uint32_t(nodes.size());
+    const uint32_t m = uint32_t(nodes.size());
     if (evicted) evicted->assign(m, 0xABCDu);  // every entry must be written
     for (uint32_t j = 0; j < m; ++j)
       LruAssign(list.data(), nodes.data(), node_brick->data(), owner.data(), stamp.data(), frame,
                 evicted ? evicted->data() : nullptr, j);
-    for (uint32_t i = 0; i < n; ++i) LruRotate(list.data(), n, m, tmp.data(), i);
-    list.swap(tmp);
+    Rotate(m);
   }
   // The m head slots give up their bricks (LruRelease), then the same rotation.
   void Release(uint32_t m, std::vector<uint32_t>* node_brick, std::vector<uint32_t>* evicted) {
-    const uint32_t n = uint32_t(list.size());
     evicted->assign(m, 0xABCDu);
     for (uint32_t j = 0; j < m; ++j) LruRelease(list.data(), node_brick->data(), owner.data(), evicted->data(), j);
+    Rotate(m);
+  }
+  void Rotate(uint32_t m) {
+    const uint32_t n = uint32_t(list.size());
     for (uint32_t i = 0; i < n; ++i) LruRotate(list.data(), n, m, tmp.data(), i);
     list.swap(tmp);
   }

@@ -332,13 +332,17 @@ Status Renderer::UploadBricks(const uint8_t* bricks, const uint32_t* nodes, uint
   GVX_RETURN_IF_ERROR(backend_->Upload(bricks, nodes, m, frame_ - 1, evicted_.data(), ms));
   // Evictions before uploads: a node both evicted and uploaded in one batch counts as holding
   // a brick (it may, LruAssign), so that its tile is never freed while a slot points at it.
-  for (uint32_t j = 0; j < m; ++j)
-    if (evicted_[j] < cfg_.node_capacity) has_brick_[evicted_[j]] = 0;
+  ForgetEvicted(m);
   for (uint32_t j = 0; j < m; ++j) {
     has_brick_[nodes[j]] = 1;
     if (nodes[j] != 0) Touch(TileOf(nodes[j]));
   }
   return Status::Ok();
+}
+
+void Renderer::ForgetEvicted(uint32_t m) {
+  for (uint32_t j = 0; j < m; ++j)
+    if (evicted_[j] < cfg_.node_capacity) has_brick_[evicted_[j]] = 0;
 }
 
 uint32_t Renderer::FlushLru(uint32_t want) {
@@ -351,8 +355,7 @@ uint32_t Renderer::FlushLru(uint32_t want) {
     const uint32_t m = std::min(want - done, cfg_.max_uploads);
     double ms = 0;
     if (!backend_->Release(m, evicted_.data(), &ms).ok()) break;
-    for (uint32_t j = 0; j < m; ++j)
-      if (evicted_[j] < cfg_.node_capacity) has_brick_[evicted_[j]] = 0;
+    ForgetEvicted(m);
     done += m;
     n_unused_ -= m;
   }

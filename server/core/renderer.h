@@ -201,6 +201,8 @@ class Renderer {
   // Evicts the oldest evictable tiles into free_tiles_ (at most `want`); returns how many.
   uint32_t Reclaim(uint32_t want);
   void FreeTile(uint32_t tile);
+  // The first m entries of evicted_ (from Upload or Release) lose has_brick_.
+  void ForgetEvicted(uint32_t m);
   // Upload with the host's residency mirror kept (evicted owners lose has_brick_).
   Status UploadBricks(const uint8_t* bricks, const uint32_t* nodes, uint32_t m, double* ms);
   // Empties up to `want` of the least recently used unused slots (Backend::Release); returns

@@ -169,6 +169,11 @@ struct DeviceLru {
               uint32_t* d_evicted, cudaStream_t s) {
     LruAssignKernel<<<Blocks(m), 256, 0, s>>>(list, d_nodes, node_brick, owner, stamp, frame,
                                               d_evicted, m);
+    Rotate(m, s);
+  }
+
+  // After m uploads or releases: the head's m slots become the most recent (LruRotate).
+  void Rotate(uint32_t m, cudaStream_t s) {
     LruRotateKernel<<<Blocks(n), 256, 0, s>>>(list, n, m, tmp);
     uint32_t* t = list;
     list = tmp;
@@ -178,10 +183,7 @@ struct DeviceLru {
   // The m head slots give up their bricks (d_evicted: m entries, the nodes that lost them).
   void Release(uint32_t* node_brick, uint32_t m, uint32_t* d_evicted, cudaStream_t s) {
     LruReleaseKernel<<<Blocks(m), 256, 0, s>>>(list, node_brick, owner, d_evicted, m);
-    LruRotateKernel<<<Blocks(n), 256, 0, s>>>(list, n, m, tmp);
-    uint32_t* t = list;
-    list = tmp;
-    tmp = t;
+    Rotate(m, s);
   }
 };
 
