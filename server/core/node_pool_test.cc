@@ -13,6 +13,7 @@
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
 #include "server/core/renderer.h"
+#include "server/core/test_views.h"
 
 namespace gvx {
 namespace {
@@ -37,23 +38,9 @@ class NodePoolTest : public ::testing::Test {
   }
   void SetUp() override { ASSERT_TRUE(StoreBrickSource::Open(*path_, &src_).ok()); }
 
-  // A close view of one corner of the volume (side -1 or +1): each needs level 0 near the eye
-  // and a part of the tree only.
+  // A close view of one corner of the volume (test_views.h), 48 x 48 pixels.
   ViewParams Corner(double side, RenderMode mode = RenderMode::kDvr) {
-    ViewParams v;
-    NamedView("anterior", src_->info(), &v.camera);
-    v.width = v.height = 48;
-    v.quality = 4;
-    v.mode = mode;
-    v.want_value = mode != RenderMode::kDvr;
-    GetPreset("ct-bone", src_->info(), &v.tf);
-    double c[3], rad;
-    VolumeBounds(src_->info(), c, &rad);
-    for (int i = 0; i < 3; ++i) v.camera.center[i] = c[i] + side * rad * 0.3;
-    v.camera.eye[0] = v.camera.center[0];
-    v.camera.eye[1] = v.camera.center[1] - rad * 0.7;
-    v.camera.eye[2] = v.camera.center[2];
-    return v;
+    return CornerView(src_->info(), side, mode, 48);
   }
 
   double CacheGbForSlots(double slots) { return slots * src_->brick_bytes() / double(1ull << 30); }

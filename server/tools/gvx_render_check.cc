@@ -26,6 +26,7 @@
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 #include "server/core/sampler.h"
+#include "server/core/test_views.h"
 
 namespace {
 
@@ -144,27 +145,31 @@ void ProbeTextureUnit() {
 }
 
 
-// A close view of one corner of the volume (side -1 or +1), as node_pool_test: each needs
-// level 0 near the eye and a part of the tree only.
+// The phantom pre-filtered into a store with bricks of `brick`, opened; the file is removed at
+// once (the reader keeps its descriptor).
+gvx::Status PhantomStore(const gvx::PhantomOptions& po, uint32_t brick, const char* tag,
+                         std::unique_ptr<gvx::StoreBrickSource>* out) {
+  gvx::PhantomSource phantom(po);
+  const std::string path =
+      std::string("/tmp/gvx_render_check_") + tag + "_" + std::to_string(getpid()) + ".gvx";
+  gvx::PrefilterOptions pf;
+  pf.brick_size = brick;
+  gvx::Status s = gvx::Prefilter(phantom, path, pf, nullptr);
+  if (!s.ok()) return gvx::Status::Error("prefilter: " + s.message());
+  s = gvx::StoreBrickSource::Open(path, out);
+  std::remove(path.c_str());
+  return s;
+}
+
+// The corner views of node_pool_test (test_views.h), 64 x 64 pixels, with a window for MIP and
+// MinIP.
 gvx::ViewParams Corner(const gvx::VolumeInfo& info, double side, gvx::RenderMode mode) {
-  gvx::ViewParams v;
-  gvx::NamedView("anterior", info, &v.camera);
-  v.width = v.height = 64;
-  v.quality = 4;
-  v.mode = mode;
-  v.want_value = mode != gvx::RenderMode::kDvr;
+  gvx::ViewParams v = gvx::CornerView(info, side, mode, 64);
   if (mode != gvx::RenderMode::kDvr) {
     v.has_window = true;
     v.window_center = mode == gvx::RenderMode::kMip ? 500 : -300;
     v.window_width = 1600;
   }
-  gvx::GetPreset("ct-bone", info, &v.tf);
-  double c[3], rad;
-  gvx::VolumeBounds(info, c, &rad);
-  for (int i = 0; i < 3; ++i) v.camera.center[i] = c[i] + side * rad * 0.3;
-  v.camera.eye[0] = v.camera.center[0];
-  v.camera.eye[1] = v.camera.center[1] - rad * 0.7;
-  v.camera.eye[2] = v.camera.center[2];
   return v;
 }
 
@@ -298,15 +303,9 @@ int main(int argc, char** argv) {
   po.dims[2] = size + 8;
   po.dtype = dtype;
   po.fov_mm = 300;
-  gvx::PhantomSource phantom(po);
-  const std::string path = "/tmp/gvx_render_check_" + std::to_string(getpid()) + ".gvx";
-  gvx::PrefilterOptions pf;
-  pf.brick_size = 16;  // 2x2x2 sub-blocks of 8^3 per brick: the finer skipping is exercised
-  gvx::Status s = gvx::Prefilter(phantom, path, pf, nullptr);
-  if (!s.ok()) { std::fprintf(stderr, "prefilter: %s\n", s.message().c_str()); return 1; }
   std::unique_ptr<gvx::StoreBrickSource> src;
-  s = gvx::StoreBrickSource::Open(path, &src);
-  std::remove(path.c_str());  // the reader keeps its descriptor
+  // Brick 16: 2x2x2 sub-blocks of 8^3 per brick, so the finer skipping is exercised.
+  gvx::Status s = PhantomStore(po, 16, "main", &src);
   if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
   const gvx::VolumeInfo& info = src->info();
   gvx::DenseVolume dense;
@@ -425,15 +424,8 @@ int main(int argc, char** argv) {
     p8.dims[0] = p8.dims[1] = p8.dims[2] = 64;
     p8.dtype = dtype;
     p8.fov_mm = 300;
-    gvx::PhantomSource ph8(p8);
-    const std::string path8 = "/tmp/gvx_render_check_np_" + std::to_string(getpid()) + ".gvx";
-    gvx::PrefilterOptions pf8;
-    pf8.brick_size = 8;
-    s = gvx::Prefilter(ph8, path8, pf8, nullptr);
-    if (!s.ok()) { std::fprintf(stderr, "prefilter: %s\n", s.message().c_str()); return 1; }
     std::unique_ptr<gvx::StoreBrickSource> src8;
-    s = gvx::StoreBrickSource::Open(path8, &src8);
-    std::remove(path8.c_str());
+    s = PhantomStore(p8, 8, "np", &src8);
     if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
     ok = PressureChecks(src8.get(), devices) && ok;
   }
