@@ -1,5 +1,5 @@
 """Shared fixtures: where the C++ build is, a helper to run its tools, a server process that
-waits for its "listening" line (``Proc``), a self-signed certificate for the TLS tests and a small
+waits for its "listening" line (``Proc``), small phantom stores (``phantom_store``), a self-signed certificate for the TLS tests and a small
 certificate authority (``Pki``) for mutual TLS."""
 
 import datetime
@@ -26,6 +26,19 @@ def tool(name: str) -> str:
 def run(args, check=True, **kw):
     """Runs a tool, returning CompletedProcess with text output."""
     return subprocess.run([str(a) for a in args], capture_output=True, text=True, check=check, **kw)
+
+
+def phantom_store(work, name, dims=(64, 64, 64), codec=None, brick=16, seed=None, extra=(),
+                  out=None):
+    """gvx-phantom into work/NAME.raw, pre-filtered by gvx-prefilter into `out` (default
+    work/NAME.gvx) with bricks of `brick`; codec and seed are the tools' defaults when None."""
+    raw = work / f"{name}.raw"
+    seed_args = ["--seed", seed] if seed is not None else []
+    run([tool("gvx-phantom"), "--dims", ",".join(map(str, dims)), *seed_args, "--quiet", "-o", raw])
+    out = out or work / f"{name}.gvx"
+    codec_args = ["--codec", codec] if codec is not None else []
+    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, *codec_args, "--quiet", *extra])
+    return out
 
 
 class Proc:

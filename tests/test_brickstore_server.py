@@ -16,7 +16,7 @@ import grpc
 import numpy as np
 import pytest
 
-from conftest import Proc, run, self_signed, tool
+from conftest import Proc, phantom_store, run, self_signed, tool
 from gvx_client import brickstore
 from gvx_client.store import Store, crc32c
 
@@ -48,15 +48,6 @@ def server_factory():
         s.stop()
 
 
-def make_store(tmp, name, codec, dims=(64, 64, 64), brick=16, *extra):
-    raw = tmp / f"{name}.raw"
-    run([tool("gvx-phantom"), "--dims", ",".join(map(str, dims)), "--quiet", "-o", raw])
-    out = tmp / f"{name}.gvx"
-    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, "--codec", codec, "--quiet",
-         *extra])
-    return out
-
-
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory):
     """A root with a zstd and an uncompressed store, and a valid store outside the root."""
@@ -65,8 +56,8 @@ def stores(tmp_path_factory):
     root.mkdir()
     src = work / "src"
     src.mkdir()
-    z = make_store(src, "ct_z", "zstd")
-    n = make_store(src, "ct_n", "none", dims=(64, 48, 40))
+    z = phantom_store(src, "ct_z", codec="zstd")
+    n = phantom_store(src, "ct_n", codec="none", dims=(64, 48, 40))
     shutil.copy(z, root / "ct_z.gvx")
     shutil.copy(n, root / "ct_n.gvx")
     shutil.copy(z, work / "outside.gvx")  # reachable only by traversal
@@ -201,7 +192,7 @@ def test_mean_only_store_refuses_other_variants(tmp_path, server_factory):
     root, src = tmp_path / "root", tmp_path / "src"
     root.mkdir()
     src.mkdir()
-    shutil.copy(make_store(src, "v1", "none", (40, 40, 40), 16, "--no-extremes"), root / "v1.gvx")
+    shutil.copy(phantom_store(src, "v1", (40, 40, 40), "none", 16, extra=["--no-extremes"]), root / "v1.gvx")
     s = server_factory(root)
     c = brickstore.connect(s.addr, timeout=10)
     [summary] = c.list_volumes()

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import BUILD, ROOT, run, self_signed_pem, tool
+from conftest import BUILD, ROOT, phantom_store, run, self_signed_pem, tool
 from gvx_client import render
 
 DOCKER = ROOT / "docker"
@@ -66,10 +66,7 @@ def _secrets(folder: Path):
 
 
 def _make_store(work: Path, stores: Path):
-    raw = work / "ct_a.raw"
-    run([tool("gvx-phantom"), "--dims", "64,64,64", "--seed", 1, "--quiet", "-o", raw])
-    run([tool("gvx-prefilter"), raw, "-o", stores / "ct_a.gvx", "--brick", 16, "--codec", "zstd",
-         "--quiet"])
+    phantom_store(work, "ct_a", codec="zstd", seed=1, out=stores / "ct_a.gvx")
     for p in [stores, *stores.rglob("*")]:
         p.chmod(0o755 if p.is_dir() else 0o644)
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import Proc, run, tool
+from conftest import Proc, phantom_store, run, tool
 from gvx_client import render
 
 DIMS = 64
@@ -48,9 +48,7 @@ def stores(tmp_path_factory):
     write_store(work, root, "dark", dark)
     write_store(work, root, "dark_mean", dark, "--no-extremes")
     # A phantom for the session test (brick 16: three levels).
-    raw = work / "ph.raw"
-    run([tool("gvx-phantom"), "--dims", "48,40,56", "--quiet", "-o", raw])
-    run([tool("gvx-prefilter"), raw, "-o", root / "ph.gvx", "--brick", 16, "--quiet"])
+    phantom_store(work, "ph", (48, 40, 56), out=root / "ph.gvx")
     return root
 
 

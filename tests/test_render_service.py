@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import ROOT, Proc, run, self_signed, tool
+from conftest import ROOT, Proc, phantom_store, run, self_signed, tool
 from gvx_client import render
 from gvx_client._proto import render_pb2 as pb
 
@@ -60,14 +60,6 @@ def procs(tmp_path):
         p.stop()
 
 
-def make_store(work, name, dims=(64, 64, 64), codec="zstd", brick=16, seed=1):
-    raw = work / f"{name}.raw"
-    run([tool("gvx-phantom"), "--dims", ",".join(map(str, dims)), "--seed", seed, "--quiet", "-o", raw])
-    out = work / f"{name}.gvx"
-    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", brick, "--codec", codec, "--quiet"])
-    return out
-
-
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory):
     work = tmp_path_factory.mktemp("render")
@@ -76,7 +68,7 @@ def stores(tmp_path_factory):
     for name, dims, codec, seed in [("ct_a", (64, 64, 64), "zstd", 1),
                                     ("ct_b", (64, 48, 40), "lz4", 2),
                                     ("ct_c", (64, 64, 64), "none", 3)]:
-        shutil.copy(make_store(work, name, dims, codec, seed=seed), root / f"{name}.gvx")
+        shutil.copy(phantom_store(work, name, dims, codec, seed=seed), root / f"{name}.gvx")
     return root
 
 
