@@ -581,6 +581,11 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
           tdelta[a] = kInf;
         }
       }
+      // DVR marches a run of consecutive visible sub-blocks in one call (the same grid points
+      // in the same order, in fuller groups of eight); visibility there does not depend on what
+      // the march accumulates, unlike MIP/MinIP's running extreme and iso's previous sample.
+      constexpr bool merge_runs = M == RenderMode::kDvr;
+      float run_end = -kInf;  // end of the pending run of visible sub-blocks, -kInf if none
       for (;;) {
         const int sb = (s[2] * k + s[1]) * k + s[0];
         const int ax = tmax[0] <= tmax[1] ? (tmax[0] <= tmax[2] ? 0 : 2) : (tmax[1] <= tmax[2] ? 1 : 2);
@@ -592,12 +597,19 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
                 : RangeInvisible<M>(P, sub_r[2 * sb], sub_r[2 * sb + 1], extreme);
         if (invisible) {
           GVX_COUNT(sub_skips);
+          if (merge_runs && run_end > -kInf) {
+            march(run_end);
+            run_end = -kInf;
+            if (done) break;
+          }
           if (M == RenderMode::kIso) {
             have_prev = true;
             prev_v = sub_r[2 * sb + 1];
           }
           const uint32_t nk = first_at(tb);
           if (nk > idx) idx = nk;
+        } else if (merge_runs) {
+          run_end = tb;
         } else {
           march(tb);
         }
@@ -606,6 +618,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         if (s[ax] < 0 || s[ax] > kmax) break;
         tmax[ax] += tdelta[ax];
       }
+      if (merge_runs && run_end > -kInf && !done) march(run_end);
     }
     if (idx == idx_start) ++idx;
   }
