@@ -581,10 +581,16 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
           tdelta[a] = kInf;
         }
       }
-      // DVR marches a run of consecutive visible sub-blocks in one call (the same grid points
-      // in the same order, in fuller groups of eight); visibility there does not depend on what
-      // the march accumulates, unlike MIP/MinIP's running extreme and iso's previous sample.
+      // On the CPU, DVR marches a run of consecutive visible sub-blocks in one call (the same
+      // grid points in the same order, in fuller AVX2 groups of eight); visibility there does
+      // not depend on what the march accumulates, unlike MIP/MinIP's running extreme and iso's
+      // previous sample. On CUDA the second call site costs more than it saves (541 fps
+      // against 680 at 1920x1080 on an H100), so each visible sub-block is marched on its own.
+#if defined(__CUDA_ARCH__)
+      constexpr bool merge_runs = false;
+#else
       constexpr bool merge_runs = M == RenderMode::kDvr;
+#endif
       float run_end = -kInf;  // end of the pending run of visible sub-blocks, -kInf if none
       for (;;) {
         const int sb = (s[2] * k + s[1]) * k + s[0];
