@@ -27,8 +27,9 @@ What is timed:
     with the store evicted from the page cache first (posix_fadvise DONTNEED on that file only,
     so other users of the machine keep their cache); gvx-snap's own "seconds" (the frame loop
     only) is shown beside it;
-  - "repeated frame": last_render_ms, the render of the converged frame (all bricks resident,
-    no misses), median over the runs.
+  - "repeated frame": the converged view rendered --repeats more times in the same process
+    (gvx-snap --repeat, all bricks resident, no misses), the median of each process, then the
+    median over the warm runs; the first converged frame (last_render_ms) is shown beside it.
 * VTK (vtkFixedPointVolumeRayCastMapper, off-screen EGL window, in this process):
   - reading the raw file into vtkImageData and creating the GL context (one empty Render)
     are setup and not timed in the table (shown beside it);
@@ -37,7 +38,8 @@ What is timed:
     volume for space leaping, the transfer-function tables), which the mapper does not let
     one do apart from a render;
   - "repeated frame": median of --vtk-repeats further Render() calls (camera marked
-    modified each time; the mapper re-casts every ray, its own GetTimeToDraw agrees).
+    modified each time; the mapper re-casts every ray, its own GetTimeToDraw agrees), taken
+    in blocks between the GVX processes so that both see the same machine load.
 
 Diagnostic rows (not the target comparison): shading off on both sides, and a smaller image
 (--small). At 512x384 GVX's pixel footprint would choose level 1 (twice the step), so that row
@@ -174,13 +176,13 @@ def geometry(meta: dict):
 # GVX
 
 
-def run_gvx(build: Path, store: Path, size: str, png: Path, extra=(), cold=False) -> dict:
+def run_gvx(build: Path, store: Path, size: str, png: Path, extra=(), cold=False, repeats=0) -> dict:
     """One gvx-snap process; its stats JSON plus wall time, its own CPU time (rusage) and load."""
     if cold:
         evict(store)
     res = resident_fraction(store)
     cmd = [build / "gvx-snap", store, "-o", png, "--device", "cpu", "--size", size, "--view", "anterior",
-           "--mode", "dvr", "--preset", "ct-bone", "--stats", *extra]
+           "--mode", "dvr", "--preset", "ct-bone", "--stats", "--repeat", str(repeats), *extra]
     load = OtherLoad()
     load.start()
     t0 = time.perf_counter()
@@ -386,8 +388,9 @@ def main():
     ap.add_argument("--size", default="1024x768")
     ap.add_argument("--small", default="512x384", help="diagnostic smaller image ('' to skip)")
     ap.add_argument("--small-quality", default="3", help="gvx-snap --quality for the small image (keeps level 0)")
-    ap.add_argument("--gvx-runs", type=int, default=3, help="gvx-snap runs (the first cold)")
-    ap.add_argument("--vtk-repeats", type=int, default=5)
+    ap.add_argument("--gvx-runs", type=int, default=4, help="gvx-snap runs (the first cold)")
+    ap.add_argument("--vtk-repeats", type=int, default=6)
+    ap.add_argument("--repeats", type=int, default=5, help="gvx-snap --repeat: warm frames per GVX run")
     ap.add_argument("--no-extra", action="store_true", help="skip the shading-off and small-image rows")
     ap.add_argument("--images", default=str(ROOT / "out" / "cpu_vs_vtk"), help="folder for gvx.png, vtk.png")
     ap.add_argument("--side-by-side", default="", help="also write a small side-by-side PNG here")
@@ -421,13 +424,17 @@ def main():
 
     gvx_png, vtk_png = images / "gvx.png", images / "vtk.png"
     # GVX: cold first, then warm runs; VTK in between so that both see similar machine load.
+    # The cold run times the first full image (process wall), so it renders no repeats.
     gvx_runs = [run_gvx(build, store, args.size, gvx_png, cold=True)]
     vs = VtkSide(raw, meta, W, H)
     vtk_first = vs.render()
-    vtk_rep = [vs.render() for _ in range(args.vtk_repeats)]
+    vtk_rep = []
+    warm = max(1, args.gvx_runs - 1)
+    for i in range(warm):
+        block = args.vtk_repeats // warm + (1 if i < args.vtk_repeats % warm else 0)
+        vtk_rep += [vs.render() for _ in range(block)]
+        gvx_runs.append(run_gvx(build, store, args.size, gvx_png, repeats=args.repeats))
     vs.save(vtk_png)
-    for _ in range(args.gvx_runs - 1):
-        gvx_runs.append(run_gvx(build, store, args.size, gvx_png))
 
     print("Runs (wall s; cpu s = CPU time of the measured process; other = cores used by other "
           "processes meanwhile):\n")
@@ -436,10 +443,11 @@ def main():
         res = r["resident_before"]
         rows.append([f"gvx-snap run {i + 1}" + (" (cold: store evicted)" if i == 0 else " (warm page cache)"),
                      f"{r['wall']:.2f}", f"{r['seconds']:.2f}", r["frames"], f"{r['last_render_ms'] / 1e3:.3f}",
+                     f"{r['repeat_render_ms'] / 1e3:.3f}" if r.get("repeats") else "-",
                      f"{r['cpu']:.1f}", f"{r['other']:.2f}",
                      "?" if res is None else f"{res * 100:.0f}%"])
-    table(["GVX", "process wall s", "frame loop s", "frames", "converged frame s", "cpu s", "other",
-           "store cached before"], rows)
+    table(["GVX", "process wall s", "frame loop s", "frames", "first converged frame s",
+           f"repeated frame s (median of {args.repeats})", "cpu s", "other", "store cached before"], rows)
     rows = [["first Render()", f"{vtk_first['wall']:.3f}", f"{vtk_first['mapper']:.3f}", f"{vtk_first['cpu']:.2f}",
              f"{vtk_first['other']:.2f}"]]
     for i, r in enumerate(vtk_rep):
@@ -449,12 +457,13 @@ def main():
     table(["VTK", "wall s", "mapper GetTimeToDraw s", "cpu s", "other"], rows)
 
     gvx_first = gvx_runs[0]["wall"]
-    gvx_frame = statistics.median(r["last_render_ms"] / 1e3 for r in gvx_runs)
+    warm_runs = gvx_runs[1:]
+    gvx_frame = statistics.median(r["repeat_render_ms"] / 1e3 for r in warm_runs)
     vtk_frame = statistics.median(r["wall"] for r in vtk_rep)
     main_rows = [
         [f"GVX CPU back end (gvx-snap --device cpu), {args.size}",
          f"{gvx_first:.2f} (cold process, {gvx_runs[0]['frames']} frames to converged)",
-         f"{gvx_frame:.3f} (converged frame, median of {len(gvx_runs)})", f"{gvx_first / vtk_first['wall']:.2f}",
+         f"{gvx_frame:.3f} (median of {len(warm_runs)} runs x {args.repeats})", f"{gvx_first / vtk_first['wall']:.2f}",
          f"{gvx_frame / vtk_frame:.2f}"],
         [f"VTK {vtk.vtkVersion.GetVTKVersion()} vtkFixedPointVolumeRayCastMapper, {args.size}",
          f"{vtk_first['wall']:.2f} (first Render(), incl. gradients)",
@@ -467,9 +476,9 @@ def main():
         vs.set_shading(False)
         vs.render()  # the first unshaded render may rebuild tables
         v_ns = statistics.median(vs.render()["wall"] for _ in range(3))
-        g_ns = run_gvx(build, store, args.size, images / "gvx_noshade.png", extra=["--no-shading"])
-        extra_rows.append([f"shading off, {args.size}", f"{g_ns['last_render_ms'] / 1e3:.3f}", f"{v_ns:.3f}",
-                           f"{g_ns['last_render_ms'] / 1e3 / v_ns:.2f}"])
+        g_ns = run_gvx(build, store, args.size, images / "gvx_noshade.png", extra=["--no-shading"], repeats=args.repeats)
+        extra_rows.append([f"shading off, {args.size}", f"{g_ns['repeat_render_ms'] / 1e3:.3f}", f"{v_ns:.3f}",
+                           f"{g_ns['repeat_render_ms'] / 1e3 / v_ns:.2f}"])
         vs.set_shading(True)
         if args.small:
             w, h = (int(x) for x in args.small.split("x"))
@@ -477,10 +486,10 @@ def main():
             vs.render()
             v_sm = statistics.median(vs.render()["wall"] for _ in range(3))
             g_sm = run_gvx(build, store, args.small, images / "gvx_small.png",
-                                 extra=["--quality", args.small_quality])
+                                 extra=["--quality", args.small_quality], repeats=args.repeats)
             extra_rows.append([f"shading on, {args.small} (gvx --quality {args.small_quality}: level 0)",
-                               f"{g_sm['last_render_ms'] / 1e3:.3f}", f"{v_sm:.3f}",
-                               f"{g_sm['last_render_ms'] / 1e3 / v_sm:.2f}"])
+                               f"{g_sm['repeat_render_ms'] / 1e3:.3f}", f"{v_sm:.3f}",
+                               f"{g_sm['repeat_render_ms'] / 1e3 / v_sm:.2f}"])
 
     print(f"## Result: {args.n}^3 uint16 CT phantom, {args.size}, DVR ct-bone, shading on\n")
     table(["method", "first full image s", "repeated frame s (median)", "ratio GVX/VTK first",

@@ -2,15 +2,18 @@
 //          [--view anterior|posterior|left|right|superior|inferior] [--camera EYE,CENTER,UP]
 //          [--ortho] [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]
 //          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
-//          [--depth OUT.raw] [--reference] [--max-frames N] [--stats]
+//          [--depth OUT.raw] [--reference] [--max-frames N] [--stats] [--repeat N]
 //          [--descent direct|paper] [--no-skip-invisible] [--no-extremes]
 // Renders one converged image of a store, without any server. --reference uses the
-// double-precision brute-force renderer instead of the octree ray marcher.
+// double-precision brute-force renderer instead of the octree ray marcher. --repeat N renders
+// the converged view N more times (a benchmark of the warm frame; --stats gives their median).
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <string>
+#include <vector>
 
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
@@ -26,6 +29,7 @@ int Usage() {
                "  [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]\n"
                "  [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q]\n"
                "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n"
+               "  [--repeat N]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
                "  max/min pyramids\n");
@@ -49,7 +53,7 @@ int main(int argc, char** argv) {
   gvx::ViewParams view;
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
-  int max_frames = 400;
+  int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
@@ -110,6 +114,10 @@ int main(int argc, char** argv) {
     else if (a == "--reference") reference = true;
     else if (a == "--max-frames") max_frames = std::atoi(next().c_str());
     else if (a == "--stats") stats_json = true;
+    else if (a == "--repeat") {
+      repeat = std::atoi(next().c_str());
+      if (repeat < 0) { std::fprintf(stderr, "gvx-snap: --repeat must be >= 0\n"); return 2; }
+    }
     else if (a == "--no-shading") view.shading = false;
     else if (a == "-h" || a == "--help") { Usage(); return 0; }
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
@@ -158,17 +166,36 @@ int main(int argc, char** argv) {
   }
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  // The converged view again, all bricks resident: the time of a warm frame.
+  std::vector<double> repeat_ms;
+  if (!reference && st.converged) {
+    gvx::Image again;
+    gvx::FrameStats rs;
+    for (int i = 0; i < repeat && s.ok(); ++i) {
+      s = r->RenderFrame(view, &again, &rs);
+      repeat_ms.push_back(rs.render_ms);
+    }
+    if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
+  }
+  double repeat_median = 0;
+  if (!repeat_ms.empty()) {
+    std::vector<double> sorted = repeat_ms;
+    std::sort(sorted.begin(), sorted.end());
+    const size_t n = sorted.size();
+    repeat_median = n % 2 ? sorted[n / 2] : 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]);
+  }
   s = gvx::WriteImage(img, out);
   if (s.ok() && !depth_path.empty()) s = gvx::WriteDepth(img, depth_path);
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
   if (stats_json) {
     std::printf("{\"device\": \"%s\", \"frames\": %d, \"converged\": %s, \"seconds\": %.3f, "
                 "\"last_render_ms\": %.3f, \"slots\": %u, \"reference\": %s, "
-                "\"variant\": \"%s\"}\n",
+                "\"variant\": \"%s\", \"repeats\": %zu, \"repeat_render_ms\": %.3f}\n",
                 reference ? "reference" : r->device_name().c_str(), frames,
                 st.converged ? "true" : "false", secs, st.render_ms, r->pool_config().slot_count,
                 reference ? "true" : "false",
-                gvx::VariantName(reference ? gvx::BrickVariant::kMean : st.variant));
+                gvx::VariantName(reference ? gvx::BrickVariant::kMean : st.variant),
+                repeat_ms.size(), repeat_median);
   } else {
     std::fprintf(stderr, "gvx-snap: %s (%ux%u) on %s, %d frames, %s, %.2f s\n", out.c_str(),
                  img.width, img.height, reference ? "reference" : r->device_name().c_str(),
