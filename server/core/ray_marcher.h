@@ -120,7 +120,13 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
       h.slot = b;
       h.slot_level = level;
       h.slot_lo = lo;
+#if defined(__CUDA_ARCH__)
       P.slot_stamp[b] = P.frame;
+#else
+      // On the CPU every ray passes the same upper-level bricks: store only the first time in
+      // a frame, so that the threads share those cache lines instead of taking them in turn.
+      if (P.slot_stamp[b] != P.frame) P.slot_stamp[b] = P.frame;
+#endif
     }
     const bool solid = (node.info & (kInfoOutside | kInfoConstant)) != 0;
     const bool at_target = level <= target_level || node.child == kLeaf || solid;
