@@ -179,10 +179,9 @@ int main(int argc, char** argv) {
   }
   double repeat_median = 0;
   if (!repeat_ms.empty()) {
-    std::vector<double> sorted = repeat_ms;
-    std::sort(sorted.begin(), sorted.end());
-    const size_t n = sorted.size();
-    repeat_median = n % 2 ? sorted[n / 2] : 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]);
+    std::sort(repeat_ms.begin(), repeat_ms.end());
+    const size_t n = repeat_ms.size();
+    repeat_median = n % 2 ? repeat_ms[n / 2] : 0.5 * (repeat_ms[n / 2 - 1] + repeat_ms[n / 2]);
   }
   s = gvx::WriteImage(img, out);
   if (s.ok() && !depth_path.empty()) s = gvx::WriteDepth(img, depth_path);
