@@ -224,7 +224,7 @@ class Renderer {
   // l0_tile_) has up to one parent per variant tree; any other tile one, under its variant.
   std::vector<uint32_t> tile_parent_;
   std::vector<uint8_t> tile_live_;    // per tile: in use
-  std::vector<uint32_t> free_tiles_;  // tiles to reuse (their first node)
+  std::vector<uint32_t> free_tiles_;  // evicted tiles to reuse (tile indices, see TileOf)
   uint32_t tiles_live_ = 0;
   uint64_t tiles_freed_ = 0;
   uint32_t reclaim_batch_ = 0;      // write_batch_ in which Reclaim may scan no more
