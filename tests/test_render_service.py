@@ -166,6 +166,8 @@ SNAP_CASES = [
     ["--camera", "CAM", "--mode", "mip"],
     ["--camera", "CAM", "--ortho", "--preset", "ct-vessels", "--window", "400", "--level", "40"],
     ["--mode", "slice", "--slab", "4", "--slab-mode", "minip", "--window", "2000", "--level", "0"],
+    ["--clip-plane", "PLANE"],
+    ["--camera", "CAM", "--mode", "mip", "--clip-box", "BOX", "--clip-plane", "PLANE"],
 ]
 
 
@@ -180,11 +182,27 @@ def oblique_camera(path):
     return ",".join(f"{v:.6f}" for v in [*eye, *c, 0, 0, 1])
 
 
+def clip_args(path):
+    """An oblique clip plane through the store's centre and a box around it, as gvx-snap's
+    --clip-plane NX,NY,NZ,OFFSET and --clip-box X0,Y0,Z0,X1,Y1,Z1 take them (mm)."""
+    from gvx_client.store import Store
+
+    st = Store(str(path))
+    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
+    c = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
+    ext = np.abs(m[:3, :3] @ np.array(st.dims, dtype=np.float64))
+    n = np.array([0.4, 1.0, -0.3])
+    plane = ",".join(f"{v:.6f}" for v in [*n, n @ c])
+    box = ",".join(f"{v:.6f}" for v in [*(c - 0.3 * ext), *(c + 0.35 * ext)])
+    return {"PLANE": plane, "BOX": box}
+
+
 @pytest.mark.parametrize("opts", SNAP_CASES, ids=lambda o: "_".join(x.strip("-") for x in o)[:40])
 def test_snap_cli_equals_gvx_snap(node, stores, tmp_path, opts):
     bs, rn, rc = node
     size = ["--size", "96x80"]
-    opts = [oblique_camera(stores / "ct_b.gvx") if o == "CAM" else o for o in opts]
+    clips = clip_args(stores / "ct_b.gvx")
+    opts = [oblique_camera(stores / "ct_b.gvx") if o == "CAM" else clips.get(o, o) for o in opts]
     out = tmp_path / "svc.png"
     r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
                         "--volume", "ct_b", "-o", out, *size, *opts],
@@ -670,6 +688,97 @@ def test_value_images_slice_and_slab(value_node, value_stores):
         g16, _ = rc.render_image("val_u16", view, pixel_format="gray16")
         diff = np.abs(g16[ins].astype(np.float64) - np.round(want[ins]))
         assert diff.max() <= 1, slab_mode
+
+
+def voxel_mm(axis, index):
+    """Patient coordinate (mm) of voxel `index`'s centre along `axis` (spacing 1, no rotation)."""
+    return VALUE_ORIGIN[axis] + index
+
+
+def model_samples(vol, starts, end):
+    """The marcher's samples along y per image column: for column x, every half voxel from
+    starts[x] (continuous voxel coordinates, voxel j's centre at j + 0.5) while below `end`,
+    each linearly interpolated between the two nearest voxel centres with the weight rounded
+    to 1/256 as the marcher's filter does (sampler.h CellOf), edges clamped. Returns [z, k, x]
+    with NaN past a column's last sample."""
+    n = vol.shape[1]
+    counts = [int(np.ceil((end - s0) / 0.5 - 1e-9)) for s0 in starts]
+    out = np.full((vol.shape[0], max(counts), vol.shape[2]), np.nan)
+    for x, (s0, k) in enumerate(zip(starts, counts)):
+        s = np.clip(s0 + 0.5 * np.arange(k), 0.5, n - 0.5)
+        q = np.floor((s - 0.5) * 256 + 0.5).astype(int)
+        c, w = q >> 8, (q & 255) / 256.0
+        w = np.where(c >= n - 1, 1.0, w)
+        c = np.minimum(c, n - 2)
+        lo = vol[:, c, x].astype(np.float64)
+        hi = vol[:, c + 1, x].astype(np.float64)
+        out[:, :k, x] = lo + w * (hi - lo)
+    return out
+
+
+def test_clip_box_mip_minip_match_numpy(value_node, value_stores):
+    """A clip box (patient mm) on the voxel-aligned view: columns and rows outside it are empty,
+    and inside it MIP/MinIP are numpy's max/min over the samples the box keeps along y (from
+    the centre of voxel 9, every half voxel, to the centre of voxel 27)."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
+    x0, x1, y0, y1, z0, z1 = 6, 30, 9, 27, 4, 22
+    box = [voxel_mm(0, x0) - 0.25, voxel_mm(1, y0), voxel_mm(2, z0) - 0.25,
+           voxel_mm(0, x1) + 0.25, voxel_mm(1, y1) + 0.25, voxel_mm(2, z1) + 0.25]
+    kept = np.zeros(vol.shape[::2], bool)  # [z, x]
+    kept[z0:z1 + 1, x0:x1 + 1] = True
+    kept = np.pad(kept[::-1, :], MARGIN)
+    s = model_samples(vol, [y0 + 0.5] * vol.shape[2], y1 + 0.75)
+    assert s.shape[1] == 37 and not np.isnan(s).any()
+    for mode, want in (("mip", s.max(axis=1)), ("minip", s.min(axis=1))):
+        v32, _ = rc.render_image("val_u16", aligned_view(mode, clip_box=box), pixel_format="float32")
+        assert np.isnan(v32[~kept]).all(), mode
+        np.testing.assert_allclose(v32[kept], as_image(want)[kept], rtol=0, atol=0.05, err_msg=mode)
+        full, _ = rc.render_image("val_u16", aligned_view(mode), pixel_format="float32")
+        assert (v32[kept] != full[kept]).mean() > 0.2, mode  # the box changes the projection
+
+
+def test_oblique_clip_plane_mip_matches_numpy(value_node, value_stores):
+    """An oblique clip plane x + 2y >= 1 (mm, normal not of unit length): each column's samples
+    start on the plane, at a quarter-voxel position that moves with x, and MIP equals numpy's
+    max over the model of those samples; the opposite half-space takes the samples before it."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
+    nx, ny, nz = VALUE_DIMS
+    # Column i (x = VALUE_ORIGIN[0] + i) keeps y >= (1 - x) / 2, continuous y = that - origin + 0.5.
+    starts = [(1 - voxel_mm(0, i)) / 2 - VALUE_ORIGIN[1] + 0.5 for i in range(nx)]
+    assert 0 < min(starts) and max(starts) < ny
+    ins = inside()
+    want = as_image(np.nanmax(model_samples(vol, starts, ny), axis=1))
+    v32, _ = rc.render_image("val_u16", aligned_view("mip", clip_plane=[1, 2, 0, 1]),
+                             pixel_format="float32")
+    assert np.isnan(v32[~ins]).all()
+    np.testing.assert_allclose(v32[ins], want[ins], rtol=0, atol=0.05)
+    # The other side, y < (1 - x) / 2: from the volume's face to the plane.
+    before = []
+    for i, s0 in enumerate(starts):
+        k = int(np.ceil(s0 / 0.5 - 1e-9))  # samples at 0, 0.5, ... below s0
+        col = model_samples(vol[:, :, i:i + 1], [0.0], s0)[:, :k, 0]
+        before.append(np.nanmax(col, axis=1))
+    want_b = as_image(np.stack(before, axis=1))
+    v32b, _ = rc.render_image("val_u16", aligned_view("mip", clip_plane=[-1, -2, 0, -1]),
+                              pixel_format="float32")
+    np.testing.assert_allclose(v32b[ins], want_b[ins], rtol=0, atol=0.05)
+
+
+def test_bad_clip_requests_are_refused(value_node):
+    rn, rc = value_node
+    import grpc
+
+    for kw in ({"clip_plane": [0, 0, 0, 1]}, {"clip_box": [0, 0, 0, 1, 1, float("nan")]}):
+        with pytest.raises(grpc.RpcError) as e:
+            rc.render_image("val_u16", aligned_view("mip", **kw), pixel_format="float32")
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, kw
+        assert "clip" in e.value.details(), kw
 
 
 def test_snap_cli_value_formats(value_node, value_stores, tmp_path):

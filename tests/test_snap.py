@@ -33,3 +33,57 @@ def test_negative_repeat_is_refused(tmp_path):
     assert p.returncode == 2
     assert "--repeat" in p.stderr
     assert not (tmp_path / "x.png").exists()
+
+
+def centre_mm(store):
+    """The patient coordinate (LPS mm) of the volume's centre and its extent along x, y, z
+    (an axis-aligned volume)."""
+    from gvx_client.store import Store
+
+    st = Store(str(store))
+    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
+    centre = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
+    return centre, np.abs(m[:3, :3] @ np.array(st.dims, dtype=np.float64))
+
+
+def psnr(a, b):
+    rms = np.sqrt(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)) / 255.0
+    return 20 * np.log10(1 / max(rms, 1e-9))
+
+
+def test_clip_plane_and_box_match_the_reference(tmp_path):
+    """--clip-plane (oblique) and --clip-box (patient mm), alone and together, on DVR and MIP:
+    the converged octree image against the brute-force reference renderer with the same
+    options (PSNR >= 40 dB), and each clip visibly changes the image."""
+    store = phantom_store(tmp_path, "ph", (48, 40, 52))
+    c, ext = centre_mm(store)
+    n = np.array([0.5, 1.0, 0.3])
+    plane = ["--clip-plane", ",".join(f"{v:.6f}" for v in [*n, n @ c + 0.05 * ext[1]])]
+    lo, hi = c - ext * [0.3, 0.2, 0.35], c + ext * [0.25, 0.4, 0.3]
+    box = ["--clip-box", ",".join(f"{v:.6f}" for v in [*lo, *hi])]
+    for mode in (["--mode", "dvr"], ["--mode", "mip", "--window", "1500", "--level", "300"]):
+        base = [*mode, "--quality", "4"]
+        full = tmp_path / "full.png"
+        snap(store, full, *base)
+        for clip in (plane, box, plane + box):
+            got, ref = tmp_path / "got.png", tmp_path / "ref.png"
+            st = snap(store, got, *base, *clip)
+            snap(store, ref, *base, *clip, "--reference")
+            assert st["converged"]
+            a = np.asarray(Image.open(got))[..., :3]
+            b = np.asarray(Image.open(ref))[..., :3]
+            assert psnr(a, b) >= 40.0, (mode, clip)
+            f = np.asarray(Image.open(full))[..., :3]
+            assert np.abs(a.astype(int) - f).max() > 50, (mode, clip)  # the clip shows
+            assert a.max() > 0, (mode, clip)
+
+
+def test_bad_clip_options_are_refused(tmp_path):
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for opt in (["--clip-plane", "0,0,0,5"], ["--clip-plane", "1,0,0"], ["--clip-box", "1,2,3"],
+                ["--clip-box", "0,0,0,1,1,nan"], ["--clip-plane", "1,0,0,inf"]):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", *opt], check=False)
+        assert p.returncode == 2, opt
+        assert opt[0] in p.stderr, opt
+        assert not out.exists(), opt

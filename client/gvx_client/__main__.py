@@ -33,6 +33,34 @@ def _camera(s: str):
     return v
 
 
+def _numbers(n: int, what: str):
+    def parse(s: str):
+        try:
+            v = [float(x) for x in s.split(",")]
+        except ValueError:
+            v = []
+        if len(v) != n:
+            raise argparse.ArgumentTypeError(f"{what} wants {n} numbers")
+        return v
+    return parse
+
+
+# Options whose value is a list of numbers that may start with "-": argparse would take such a
+# value for an option, so it is joined to its option ("--clip-box=-10,...") before parsing.
+_NUMBER_LISTS = ("--camera", "--clip-box", "--clip-plane")
+
+
+def _join_number_lists(argv):
+    out, it = [], iter(argv)
+    for a in it:
+        if a in _NUMBER_LISTS:
+            v = next(it, None)
+            if v is not None:
+                a = f"{a}={v}"
+        out.append(a)
+    return out
+
+
 def snap_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m gvx_client snap",
                                 description="Render one converged image through a gvx-render node.")
@@ -56,6 +84,10 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--quality", type=float)
     p.add_argument("--no-shading", action="store_true")
     p.add_argument("--depth", metavar="OUT.raw")
+    p.add_argument("--clip-box", type=_numbers(6, "--clip-box"), metavar="X0,Y0,Z0,X1,Y1,Z1",
+                   help="keep the box between two corners (patient LPS mm)")
+    p.add_argument("--clip-plane", type=_numbers(4, "--clip-plane"), metavar="NX,NY,NZ,OFFSET",
+                   help="keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)")
     p.add_argument("--format", default="rgb", choices=["rgb", "gray16", "float32"],
                    help="rgb: RGB PNG (default); gray16: 16-bit PNG of the values; float32: .npy "
                         "of the values (gray16/float32: mip, minip, slice; stored units)")
@@ -69,7 +101,7 @@ def snap_parser() -> argparse.ArgumentParser:
 
 
 def snap(argv) -> int:
-    args = snap_parser().parse_args(argv)
+    args = snap_parser().parse_args(_join_number_lists([str(a) for a in argv]))
     if args.level is not None and not (args.window and args.window > 0):
         print("gvx_client snap: --level needs --window W > 0", file=sys.stderr)
         return 2
@@ -98,7 +130,8 @@ def snap(argv) -> int:
                             mode=args.mode, preset=args.preset, window=args.window,
                             level=args.level, iso=args.iso, slab=args.slab,
                             slab_mode=args.slab_mode, quality=args.quality,
-                            depth=bool(args.depth), shading=not args.no_shading)
+                            depth=bool(args.depth), shading=not args.no_shading,
+                            clip_box=args.clip_box, clip_plane=args.clip_plane)
     t0 = time.monotonic()
     with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout,
                         tls_cert=args.tls_client_cert, tls_key=args.tls_client_key) as rc:
@@ -131,10 +164,14 @@ def snap(argv) -> int:
             json.dump(meta, j)
         os.replace(f"{args.output}.json.tmp-{os.getpid()}", args.output + ".json")
     if args.depth:
-        f.depth.astype("<f4").tofile(args.depth)
-        with open(args.depth + ".json", "w") as j:
-            json.dump({"dims": [f.rgba.shape[1], f.rgba.shape[0]], "dtype": "float32",
+        # Written like the image: to a temporary name, then renamed.
+        tmp = f"{args.depth}.tmp-{os.getpid()}"
+        f.depth.astype("<f4").tofile(tmp)
+        os.replace(tmp, args.depth)
+        with open(f"{args.depth}.json.tmp-{os.getpid()}", "w") as j:
+            json.dump({"dims": [f.depth.shape[1], f.depth.shape[0]], "dtype": "float32",
                        "unit": "mm from eye"}, j)
+        os.replace(f"{args.depth}.json.tmp-{os.getpid()}", args.depth + ".json")
     secs = time.monotonic() - t0
     if args.stats:
         print(json.dumps({"converged": f.converged, "seconds": round(secs, 3),

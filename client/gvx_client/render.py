@@ -69,11 +69,15 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
               slab_mode: str = "mip", quality: Optional[float] = None, depth: bool = False,
               shading: bool = True, delivery: Optional[str] = None,
               encoding: Optional[str] = None, jpeg_quality: int = 0,
+              clip_box: Optional[Sequence[float]] = None,
+              clip_plane: Optional[Sequence[float]] = None,
               sequence: int = 0) -> "pb.ViewUpdate":
     """A ``ViewUpdate`` from gvx-snap's options. ``camera``: 9 numbers eye, center, up (LPS mm);
     otherwise the named ``view``. ``ortho_height``: the orthographic view's height in mm
     (implies ``ortho``; None: fitted to the volume). ``quality`` is gvx-snap's LOD factor;
-    ``delivery`` the stream's quality mode (None/"auto", "interactive", "full")."""
+    ``delivery`` the stream's quality mode (None/"auto", "interactive", "full").
+    ``clip_box``: 6 numbers, two opposite corners (LPS mm) of the box to keep; ``clip_plane``:
+    4 numbers nx, ny, nz, offset keeping the half-space nx*x + ny*y + nz*z >= offset (mm)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}")
     u = pb.ViewUpdate(sequence=sequence, width=int(size[0]), height=int(size[1]), mode=MODES[mode],
@@ -106,6 +110,19 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
         u.slice.slab_mode = SLAB_MODES[slab_mode]
     if quality is not None:
         u.lod_quality = float(quality)
+    if clip_box is not None:
+        b = [float(x) for x in clip_box]
+        if len(b) != 6:
+            raise ValueError("clip_box wants 6 numbers: two corners x, y, z (mm)")
+        u.clip_box.min.x, u.clip_box.min.y, u.clip_box.min.z = b[0:3]
+        u.clip_box.max.x, u.clip_box.max.y, u.clip_box.max.z = b[3:6]
+    if clip_plane is not None:
+        c = [float(x) for x in clip_plane]
+        if len(c) != 4:
+            raise ValueError("clip_plane wants 4 numbers: nx, ny, nz, offset (mm)")
+        cp = u.clip_planes.add()
+        cp.normal.x, cp.normal.y, cp.normal.z = c[0:3]
+        cp.offset_mm = c[3]
     return u
 
 

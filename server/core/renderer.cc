@@ -532,6 +532,45 @@ uint32_t Renderer::RefineToTarget(uint32_t node) {
   return created;
 }
 
+bool SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const double hi_mm[3],
+                       ViewParams* v) {
+  for (int a = 0; a < 3; ++a)
+    if (!std::isfinite(lo_mm[a]) || !std::isfinite(hi_mm[a])) return false;
+  Mat4d m, inv;
+  std::memcpy(m.m, info.patient_matrix, sizeof m.m);
+  if (!m.InverseAffine(&inv)) return false;
+  double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
+  for (int c = 0; c < 8; ++c) {
+    const double p[3] = {(c & 1) ? hi_mm[0] : lo_mm[0], (c & 2) ? hi_mm[1] : lo_mm[1],
+                         (c & 4) ? hi_mm[2] : lo_mm[2]};
+    double idx[3];
+    inv.Apply(p, idx);  // voxel index, centre of voxel i at i
+    for (int a = 0; a < 3; ++a) {
+      const double f = (idx[a] + 0.5) / double(info.dims[a]);  // fraction of the voxel box
+      lo[a] = std::fmin(lo[a], f);
+      hi[a] = std::fmax(hi[a], f);
+    }
+  }
+  for (int a = 0; a < 3; ++a) {
+    v->clip_lo[a] = std::fmax(0.0, lo[a]);
+    v->clip_hi[a] = std::fmin(1.0, hi[a]);
+  }
+  return true;
+}
+
+bool SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams* v) {
+  double n2 = 0;
+  for (int a = 0; a < 3; ++a) {
+    if (!std::isfinite(normal[a])) return false;
+    n2 += normal[a] * normal[a];
+  }
+  if (!(n2 > 1e-24) || !std::isfinite(offset_mm)) return false;
+  v->clip_plane = true;
+  for (int a = 0; a < 3; ++a) v->clip_normal[a] = normal[a];
+  v->clip_offset = -offset_mm;  // n.p >= offset  <=>  n.p + (-offset) >= 0
+  return true;
+}
+
 RenderParams Renderer::BuildParams(const ViewParams& v) const {
   const VolumeInfo& info = source_->info();
   const PyramidGeometry& pyr = source_->pyramid();

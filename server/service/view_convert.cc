@@ -27,34 +27,6 @@ double CrossNorm(const double a[3], const double b[3]) {
   return Norm(c);
 }
 
-// Patient point -> fraction of the volume box along each voxel axis.
-void ToFraction(const VolumeInfo& info, const double inv[16], const double p[3], double f[3]) {
-  for (int i = 0; i < 3; ++i) {
-    const double* m = inv + i * 4;
-    const double idx = m[0] * p[0] + m[1] * p[1] + m[2] * p[2] + m[3];
-    f[i] = (idx + 0.5) / double(info.dims[i]);
-  }
-}
-
-// Inverse of the affine patient matrix (rotation/scale part by cofactors).
-bool InverseAffine(const double* m, double* inv) {
-  const double a = m[0], b = m[1], c = m[2], d = m[4], e = m[5], f = m[6], g = m[8], h = m[9],
-               k = m[10];
-  const double det = a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g);
-  if (std::fabs(det) < 1e-300) return false;
-  double r[9] = {(e * k - f * h), -(b * k - c * h), (b * f - c * e),
-                 -(d * k - f * g), (a * k - c * g), -(a * f - c * d),
-                 (d * h - e * g), -(a * h - b * g), (a * e - b * d)};
-  for (double& x : r) x /= det;
-  for (int i = 0; i < 3; ++i) {
-    for (int j = 0; j < 3; ++j) inv[i * 4 + j] = r[i * 3 + j];
-    inv[i * 4 + 3] = -(r[i * 3] * m[3] + r[i * 3 + 1] * m[7] + r[i * 3 + 2] * m[11]);
-  }
-  inv[12] = inv[13] = inv[14] = 0;
-  inv[15] = 1;
-  return true;
-}
-
 }  // namespace
 
 std::string DefaultPreset(const VolumeInfo& info) {
@@ -190,40 +162,20 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
   v.shading = !u.no_shading();
   v.want_depth = u.want_depth();
   // Clipping.
-  double inv[16];
   if (u.has_clip_box()) {
     if (!Finite(u.clip_box().min()) || !Finite(u.clip_box().max())) return Bad("clip_box must be finite");
-    if (!InverseAffine(info.patient_matrix, inv)) return Bad("volume matrix is singular");
     double lo[3], hi[3];
     Set(lo, u.clip_box().min());
     Set(hi, u.clip_box().max());
-    for (int a = 0; a < 3; ++a) {
-      v.clip_lo[a] = 1e300;
-      v.clip_hi[a] = -1e300;
-    }
-    for (int c = 0; c < 8; ++c) {
-      double p[3] = {(c & 1) ? hi[0] : lo[0], (c & 2) ? hi[1] : lo[1], (c & 4) ? hi[2] : lo[2]}, f[3];
-      ToFraction(info, inv, p, f);
-      for (int a = 0; a < 3; ++a) {
-        v.clip_lo[a] = std::fmin(v.clip_lo[a], f[a]);
-        v.clip_hi[a] = std::fmax(v.clip_hi[a], f[a]);
-      }
-    }
-    for (int a = 0; a < 3; ++a) {
-      v.clip_lo[a] = std::fmax(0.0, v.clip_lo[a]);
-      v.clip_hi[a] = std::fmin(1.0, v.clip_hi[a]);
-    }
+    if (!SetPatientClipBox(info, lo, hi, &v)) return Bad("volume matrix is singular");
   }
   if (u.clip_planes_size() > 1) return Bad("this node supports one clip plane");
   if (u.clip_planes_size() == 1) {
     const pb::ClipPlane& cp = u.clip_planes(0);
     double n[3];
     Set(n, cp.normal());
-    if (!Finite(cp.normal()) || !std::isfinite(cp.offset_mm()) || Norm(n) < 1e-12)
-      return Bad("clip plane needs a finite non-zero normal");
-    v.clip_plane = true;
-    for (int i = 0; i < 3; ++i) v.clip_normal[i] = n[i];
-    v.clip_offset = -cp.offset_mm();  // keep n.p >= offset  <=>  n.p + (-offset) >= 0
+    if (!SetPatientClipPlane(n, cp.offset_mm(), &v))
+      return Bad("clip plane needs a finite non-zero normal and a finite offset");
   }
   // Delivery.
   if (!pb::Quality_IsValid(u.quality())) return Bad("unknown quality");

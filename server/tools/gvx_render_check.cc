@@ -2,6 +2,7 @@
 // Correctness of the render core without a test framework (so it also runs on the GPU machine):
 // renders a generated phantom store converged on every back end present and compares
 //   - DVR against the double-precision reference renderer (PSNR >= 40 dB),
+//   - DVR with an oblique clip plane and a clip box;
 //   - MIP and MinIP on voxel-aligned orthographic views against the reference (max error
 //     <= 1/255),
 //   - iso and slice against the reference (PSNR),
@@ -365,6 +366,24 @@ int main(int argc, char** argv) {
     scenes.push_back(sc);
   }
 
+  {
+    // Clipping: an oblique plane through the centre and a box around it (patient mm).
+    Scene sc;
+    sc.name = "dvr-clip-plane-box";
+    gvx::NamedView("anterior", info, &sc.view.camera);
+    sc.view.width = sc.view.height = quick ? 96 : 192;
+    sc.view.quality = 8;
+    gvx::GetPreset("ct-bone", info, &sc.view.tf);
+    double c[3], rad;
+    gvx::VolumeBounds(info, c, &rad);
+    const double n[3] = {0.4, 1.0, -0.3};
+    const double lo[3] = {c[0] - 0.4 * rad, c[1] - 0.3 * rad, c[2] - 0.35 * rad};
+    const double hi[3] = {c[0] + 0.3 * rad, c[1] + 0.5 * rad, c[2] + 0.4 * rad};
+    gvx::SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] - 0.1 * rad, &sc.view);
+    gvx::SetPatientClipBox(info, lo, hi, &sc.view);
+    scenes.push_back(sc);
+  }
+
   std::vector<std::string> devices = {"cpu"};
   if (gvx::CudaDeviceAvailable()) {
     devices.push_back("cuda");
@@ -381,6 +400,16 @@ int main(int argc, char** argv) {
     ro.cache_gb = 0.25;
     gvx::Renderer::Create(src.get(), ro, &any);
     gvx::RenderReference(*any, dense, sc.view, &ref);
+    // A scene that shows next to nothing would pass any comparison: at least 2% of the
+    // reference's pixels must be covered.
+    size_t covered = 0;
+    for (uint32_t p : ref.rgba) covered += (p >> 24) != 0;
+    if (covered < ref.rgba.size() / 50) {
+      std::printf("%-22s reference covers %zu of %zu pixels: FAIL (scene shows nothing)\n",
+                  sc.name.c_str(), covered, ref.rgba.size());
+      ok = false;
+      continue;
+    }
     gvx::Image cpu_img;
     for (const std::string& dev : devices) {
       gvx::RendererOptions o;

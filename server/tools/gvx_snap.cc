@@ -4,6 +4,7 @@
 //          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
 //          [--depth OUT.raw] [--reference] [--max-frames N] [--stats] [--repeat N]
 //          [--descent direct|paper] [--no-skip-invisible] [--no-extremes]
+//          [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET]
 // Renders one converged image of a store, without any server. --reference uses the
 // double-precision brute-force renderer instead of the octree ray marcher. --repeat N renders
 // the converged view N more times (a benchmark of the warm frame; --stats gives their median).
@@ -31,6 +32,9 @@ int Usage() {
                "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n"
                "  [--repeat N]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
+               "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET]\n"
+               "--clip-box: keep the box between two corners (patient LPS mm)\n"
+               "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)\n"
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
                "  max/min pyramids\n");
   return 2;
@@ -53,6 +57,8 @@ int main(int argc, char** argv) {
   gvx::ViewParams view;
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
+  bool have_box = false;
+  double box[6], plane[4];
   int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
   for (int i = 1; i < argc; ++i) {
@@ -119,6 +125,22 @@ int main(int argc, char** argv) {
       if (repeat < 0) { std::fprintf(stderr, "gvx-snap: --repeat must be >= 0\n"); return 2; }
     }
     else if (a == "--no-shading") view.shading = false;
+    else if (a == "--clip-box") {
+      if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf,%lf,%lf", &box[0], &box[1], &box[2], &box[3],
+                      &box[4], &box[5]) != 6) {
+        std::fprintf(stderr, "gvx-snap: --clip-box wants 6 numbers X0,Y0,Z0,X1,Y1,Z1 (mm)\n");
+        return 2;
+      }
+      have_box = true;
+    } else if (a == "--clip-plane") {
+      if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf", &plane[0], &plane[1], &plane[2],
+                      &plane[3]) != 4 ||
+          !gvx::SetPatientClipPlane(plane, plane[3], &view)) {
+        std::fprintf(stderr,
+                     "gvx-snap: --clip-plane wants 4 finite numbers NX,NY,NZ,OFFSET, normal not zero\n");
+        return 2;
+      }
+    }
     else if (a == "-h" || a == "--help") { Usage(); return 0; }
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
     else if (store.empty()) store = a;
@@ -133,6 +155,10 @@ int main(int argc, char** argv) {
   const gvx::VolumeInfo& info = src->info();
   if (!have_camera && !gvx::NamedView(view_name, info, &view.camera)) {
     std::fprintf(stderr, "gvx-snap: unknown view '%s'\n", view_name.c_str());
+    return 2;
+  }
+  if (have_box && !gvx::SetPatientClipBox(info, box, box + 3, &view)) {
+    std::fprintf(stderr, "gvx-snap: --clip-box wants finite numbers\n");
     return 2;
   }
   if (window > 0 || have_level) {
