@@ -61,6 +61,17 @@ def _enum(table, value, what):
     return table[value]
 
 
+def _numbers(values: Sequence[float], n: int, what: str, meaning: str):
+    v = [float(x) for x in values]
+    if len(v) != n:
+        raise ValueError(f"{what} wants {n} numbers: {meaning}")
+    return v
+
+
+def _set_vec(msg: "pb.Vec3", xyz: Sequence[float]) -> None:
+    msg.x, msg.y, msg.z = xyz
+
+
 def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterior",
               camera: Optional[Sequence[float]] = None, ortho: bool = False, fov: float = 30.0,
               ortho_height: Optional[float] = None,
@@ -85,12 +96,10 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
                       no_shading=not shading, quality=QUALITIES[delivery],
                       encoding=ENCODINGS[encoding], jpeg_quality=int(jpeg_quality))
     if camera is not None:
-        c = [float(x) for x in camera]
-        if len(c) != 9:
-            raise ValueError("camera wants 9 numbers: eye, center, up")
-        u.camera.eye.x, u.camera.eye.y, u.camera.eye.z = c[0:3]
-        u.camera.center.x, u.camera.center.y, u.camera.center.z = c[3:6]
-        u.camera.up.x, u.camera.up.y, u.camera.up.z = c[6:9]
+        c = _numbers(camera, 9, "camera", "eye, center, up")
+        _set_vec(u.camera.eye, c[0:3])
+        _set_vec(u.camera.center, c[3:6])
+        _set_vec(u.camera.up, c[6:9])
     else:
         u.named_view = view or "anterior"
     if ortho_height is not None:
@@ -111,17 +120,13 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
     if quality is not None:
         u.lod_quality = float(quality)
     if clip_box is not None:
-        b = [float(x) for x in clip_box]
-        if len(b) != 6:
-            raise ValueError("clip_box wants 6 numbers: two corners x, y, z (mm)")
-        u.clip_box.min.x, u.clip_box.min.y, u.clip_box.min.z = b[0:3]
-        u.clip_box.max.x, u.clip_box.max.y, u.clip_box.max.z = b[3:6]
+        b = _numbers(clip_box, 6, "clip_box", "two corners x, y, z (mm)")
+        _set_vec(u.clip_box.min, b[0:3])
+        _set_vec(u.clip_box.max, b[3:6])
     if clip_plane is not None:
-        c = [float(x) for x in clip_plane]
-        if len(c) != 4:
-            raise ValueError("clip_plane wants 4 numbers: nx, ny, nz, offset (mm)")
+        c = _numbers(clip_plane, 4, "clip_plane", "nx, ny, nz, offset (mm)")
         cp = u.clip_planes.add()
-        cp.normal.x, cp.normal.y, cp.normal.z = c[0:3]
+        _set_vec(cp.normal, c[0:3])
         cp.offset_mm = c[3]
     return u
 

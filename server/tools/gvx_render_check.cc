@@ -322,6 +322,19 @@ int main(int argc, char** argv) {
     sc.view.quality = 8;
     gvx::GetPreset("ct-bone", info, &sc.view.tf);
     scenes.push_back(sc);
+    {
+      // Clipping: an oblique plane through the centre and a box around it (patient mm).
+      Scene clip = sc;
+      clip.name = "dvr-clip-plane-box";
+      double c[3], rad;
+      gvx::VolumeBounds(info, c, &rad);
+      const double n[3] = {0.4, 1.0, -0.3};
+      const double lo[3] = {c[0] - 0.4 * rad, c[1] - 0.3 * rad, c[2] - 0.35 * rad};
+      const double hi[3] = {c[0] + 0.3 * rad, c[1] + 0.5 * rad, c[2] + 0.4 * rad};
+      gvx::SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] - 0.1 * rad, &clip.view);
+      gvx::SetPatientClipBox(info, lo, hi, &clip.view);
+      scenes.push_back(clip);
+    }
     sc.name = "dvr-soft-left";
     gvx::NamedView("left", info, &sc.view.camera);
     gvx::GetPreset("ct-soft-tissue", info, &sc.view.tf);
@@ -363,24 +376,6 @@ int main(int argc, char** argv) {
     gvx::NamedView("anterior", info, &sc.view.camera);
     sc.view.slab_mm = 10;
     sc.psnr_min = 40;
-    scenes.push_back(sc);
-  }
-
-  {
-    // Clipping: an oblique plane through the centre and a box around it (patient mm).
-    Scene sc;
-    sc.name = "dvr-clip-plane-box";
-    gvx::NamedView("anterior", info, &sc.view.camera);
-    sc.view.width = sc.view.height = quick ? 96 : 192;
-    sc.view.quality = 8;
-    gvx::GetPreset("ct-bone", info, &sc.view.tf);
-    double c[3], rad;
-    gvx::VolumeBounds(info, c, &rad);
-    const double n[3] = {0.4, 1.0, -0.3};
-    const double lo[3] = {c[0] - 0.4 * rad, c[1] - 0.3 * rad, c[2] - 0.35 * rad};
-    const double hi[3] = {c[0] + 0.3 * rad, c[1] + 0.5 * rad, c[2] + 0.4 * rad};
-    gvx::SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] - 0.1 * rad, &sc.view);
-    gvx::SetPatientClipBox(info, lo, hi, &sc.view);
     scenes.push_back(sc);
   }
 
