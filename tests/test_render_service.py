@@ -168,6 +168,7 @@ SNAP_CASES = [
     ["--mode", "slice", "--slab", "4", "--slab-mode", "minip", "--window", "2000", "--level", "0"],
     ["--clip-plane", "PLANE"],
     ["--camera", "CAM", "--mode", "mip", "--clip-box", "BOX", "--clip-plane", "PLANE"],
+    ["--camera", "CAM", "--near", "330", "--far", "480"],
 ]
 
 
@@ -770,15 +771,41 @@ def test_oblique_clip_plane_mip_matches_numpy(value_node, value_stores):
     np.testing.assert_allclose(v32b[ins], want_b[ins], rtol=0, atol=0.05)
 
 
+def test_near_and_far_planes_mip_match_numpy(value_node, value_stores):
+    """The camera's near and far planes on the orthographic aligned view (the eye plane at
+    y = -200 mm): near 192 mm and far 210.25 mm keep the samples from the centre of voxel row
+    y = 9 to that of row 27, as the clip box test does, for every column."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
+    ins = inside()
+    eye_y = VALUE_ORIGIN[1] + (VALUE_DIMS[1] - 1) / 2 - 200
+    near, far = voxel_mm(1, 9) - eye_y, voxel_mm(1, 27) + 0.25 - eye_y
+    assert (near, far) == (192.0, 210.25)
+    s = model_samples(vol, [9.5] * vol.shape[2], 27.75)
+    for mode, want in (("mip", s.max(axis=1)), ("minip", s.min(axis=1))):
+        v32, _ = rc.render_image("val_u16", aligned_view(mode, near=near, far=far),
+                                 pixel_format="float32")
+        assert np.isnan(v32[~ins]).all(), mode
+        np.testing.assert_allclose(v32[ins], as_image(want)[ins], rtol=0, atol=0.05, err_msg=mode)
+    # Everything beyond the far plane: nothing drawn.
+    v32, _ = rc.render_image("val_u16", aligned_view("mip", far=150.0), pixel_format="float32")
+    assert np.isnan(v32).all()
+
+
 def test_bad_clip_requests_are_refused(value_node):
     rn, rc = value_node
     import grpc
 
-    for kw in ({"clip_plane": [0, 0, 0, 1]}, {"clip_box": [0, 0, 0, 1, 1, float("nan")]}):
+    for kw, what in (({"clip_plane": [0, 0, 0, 1]}, "clip"),
+                     ({"clip_box": [0, 0, 0, 1, 1, float("nan")]}, "clip"),
+                     ({"near": -1.0}, "near_mm"), ({"near": 50.0, "far": 40.0}, "far_mm"),
+                     ({"far": float("inf")}, "far_mm")):
         with pytest.raises(grpc.RpcError) as e:
             rc.render_image("val_u16", aligned_view("mip", **kw), pixel_format="float32")
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, kw
-        assert "clip" in e.value.details(), kw
+        assert what in e.value.details(), kw
 
 
 def test_snap_cli_value_formats(value_node, value_stores, tmp_path):

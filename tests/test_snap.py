@@ -78,10 +78,38 @@ def test_clip_plane_and_box_match_the_reference(tmp_path):
             assert a.max() > 0, (mode, clip)
 
 
+def test_near_and_far_planes_match_the_reference(tmp_path):
+    """--near and --far (mm in front of the eye) on the perspective anterior view, DVR: against
+    the reference renderer with the same planes (PSNR >= 40 dB); each plane changes the image,
+    and a near plane beyond the volume leaves nothing."""
+    store = phantom_store(tmp_path, "ph", (48, 40, 52))
+    c, ext = centre_mm(store)
+    # NamedView's eye: radius / sin(15 deg) * 1.05 in front of the centre.
+    dist = 0.5 * np.linalg.norm(ext) / np.sin(np.radians(15)) * 1.05
+    base = ["--quality", "4"]
+    full = tmp_path / "full.png"
+    snap(store, full, *base)
+    f = np.asarray(Image.open(full))[..., :3]
+    for planes in (["--near", f"{dist - 0.05 * ext[1]:.3f}"], ["--far", f"{dist + 0.1 * ext[1]:.3f}"],
+                   ["--near", f"{dist - 0.3 * ext[1]:.3f}", "--far", f"{dist + 0.2 * ext[1]:.3f}"]):
+        got, ref = tmp_path / "got.png", tmp_path / "ref.png"
+        assert snap(store, got, *base, *planes)["converged"]
+        snap(store, ref, *base, *planes, "--reference")
+        a = np.asarray(Image.open(got))[..., :3]
+        b = np.asarray(Image.open(ref))[..., :3]
+        assert psnr(a, b) >= 40.0, planes
+        assert np.abs(a.astype(int) - f).max() > 50, planes
+        assert a.max() > 0, planes
+    empty = tmp_path / "empty.png"
+    snap(store, empty, *base, "--near", f"{dist + ext.max():.3f}")
+    assert np.asarray(Image.open(empty))[..., :3].max() == 0
+
+
 def test_bad_clip_options_are_refused(tmp_path):
     store = phantom_store(tmp_path, "ph", (24, 24, 24))
     for opt in (["--clip-plane", "0,0,0,5"], ["--clip-plane", "1,0,0"], ["--clip-box", "1,2,3"],
-                ["--clip-box", "0,0,0,1,1,nan"], ["--clip-plane", "1,0,0,inf"]):
+                ["--clip-box", "0,0,0,1,1,nan"], ["--clip-plane", "1,0,0,inf"], ["--near", "-5"],
+                ["--far", "0"], ["--near", "12mm"], ["--near", "50", "--far", "40"]):
         out = tmp_path / "x.png"
         p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", *opt], check=False)
         assert p.returncode == 2, opt

@@ -86,6 +86,10 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--depth", metavar="OUT.raw")
     p.add_argument("--clip-box", type=_numbers(6, "--clip-box"), metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="keep the box between two corners (patient LPS mm)")
+    p.add_argument("--near", type=float, metavar="MM",
+                   help="draw only what lies at least MM in front of the eye")
+    p.add_argument("--far", type=float, metavar="MM",
+                   help="draw only what lies at most MM in front of the eye")
     p.add_argument("--clip-plane", type=_numbers(4, "--clip-plane"), metavar="NX,NY,NZ,OFFSET",
                    help="keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)")
     p.add_argument("--format", default="rgb", choices=["rgb", "gray16", "float32"],
@@ -122,6 +126,14 @@ def snap(argv) -> int:
     if args.token_file:
         with open(args.token_file) as f:
             token = f.readline().strip()
+    for name in ("near", "far"):
+        mm = getattr(args, name)
+        if mm is not None and not (mm > 0 and mm < float("inf")):
+            print(f"gvx_client snap: --{name} wants a distance > 0 (mm)", file=sys.stderr)
+            return 2
+    if args.near is not None and args.far is not None and args.far <= args.near:
+        print("gvx_client snap: --far must be beyond --near", file=sys.stderr)
+        return 2
     if args.ortho_height is not None and not args.ortho_height > 0:
         print("gvx_client snap: --ortho-height wants a positive number of mm", file=sys.stderr)
         return 2
@@ -131,7 +143,8 @@ def snap(argv) -> int:
                             level=args.level, iso=args.iso, slab=args.slab,
                             slab_mode=args.slab_mode, quality=args.quality,
                             depth=bool(args.depth), shading=not args.no_shading,
-                            clip_box=args.clip_box, clip_plane=args.clip_plane)
+                            clip_box=args.clip_box, clip_plane=args.clip_plane,
+                            near=args.near, far=args.far)
     t0 = time.monotonic()
     with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout,
                         tls_cert=args.tls_client_cert, tls_key=args.tls_client_key) as rc:

@@ -82,13 +82,15 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
               encoding: Optional[str] = None, jpeg_quality: int = 0,
               clip_box: Optional[Sequence[float]] = None,
               clip_plane: Optional[Sequence[float]] = None,
+              near: Optional[float] = None, far: Optional[float] = None,
               sequence: int = 0) -> "pb.ViewUpdate":
     """A ``ViewUpdate`` from gvx-snap's options. ``camera``: 9 numbers eye, center, up (LPS mm);
     otherwise the named ``view``. ``ortho_height``: the orthographic view's height in mm
     (implies ``ortho``; None: fitted to the volume). ``quality`` is gvx-snap's LOD factor;
     ``delivery`` the stream's quality mode (None/"auto", "interactive", "full").
     ``clip_box``: 6 numbers, two opposite corners (LPS mm) of the box to keep; ``clip_plane``:
-    4 numbers nx, ny, nz, offset keeping the half-space nx*x + ny*y + nz*z >= offset (mm)."""
+    4 numbers nx, ny, nz, offset keeping the half-space nx*x + ny*y + nz*z >= offset (mm).
+    ``near``, ``far``: distances (mm) in front of the eye between which the view is drawn."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}")
     u = pb.ViewUpdate(sequence=sequence, width=int(size[0]), height=int(size[1]), mode=MODES[mode],
@@ -105,7 +107,12 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
     if ortho_height is not None:
         ortho = True
         u.camera.ortho_height_mm = float(ortho_height)
-    if camera is not None or ortho or fov != 30.0:
+    if near is not None:
+        u.camera.near_mm = float(near)
+    if far is not None:
+        u.camera.far_mm = float(far)
+    if camera is not None or ortho or fov != 30.0 or near is not None or far is not None:
+        # A camera message chooses the projection: fov 0 would mean orthographic.
         u.camera.fov_y_deg = 0.0 if ortho else float(fov)
     if preset:
         u.transfer_function.preset = preset

@@ -18,6 +18,9 @@ struct Camera {
   double fov_deg = 30;      // vertical field of view (perspective)
   bool ortho = false;
   double ortho_height = 0;  // mm; 0: frame the volume
+  // Near and far planes, perpendicular to the view direction, at these distances (mm) from the
+  // eye: only what lies between them is drawn. 0: no plane.
+  double near_mm = 0, far_mm = 0;
 };
 
 // World-space centre and radius of the volume's bounding sphere.

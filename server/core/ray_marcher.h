@@ -343,6 +343,17 @@ GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float
       else *t1 = tc < *t1 ? tc : *t1;
     }
   }
+  if (P.near_mm > 0 || P.far_mm < kInf) {
+    // Distance in front of the eye along the ray: on + dn t (dn > 0 for every camera ray).
+    const float dn = Dot(P.view_n, d), on = Dot(P.view_n, o) + P.view_d;
+    if (dn > 1e-12f) {
+      const float tn = (P.near_mm - on) / dn, tf = (P.far_mm - on) / dn;
+      *t0 = tn > *t0 ? tn : *t0;
+      *t1 = tf < *t1 ? tf : *t1;
+    } else if (on < P.near_mm || on > P.far_mm) {
+      return false;
+    }
+  }
   if (*t0 < 0) *t0 = 0;
   return *t0 < *t1;
 }

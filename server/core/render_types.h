@@ -112,6 +112,11 @@ struct RenderParams {
   Vec3 clip_n;
   float clip_d;
   uint32_t clip_plane_on;
+  // The camera's near and far planes: a point p (level-0 voxel space) lies Dot(view_n, p) +
+  // view_d mm in front of the eye; drawn where that is in [near_mm, far_mm] (0 and kInf: all).
+  Vec3 view_n;
+  float view_d;
+  float near_mm, far_mm;
   // Pools and streaming state.
   const float* sub_range;        // per slot, sub_k^3 (min, max) pairs of its sub-blocks
   // DVR, optional (CPU): per slot, sub_words 64-bit words, bit b set where sub-block b has

@@ -653,18 +653,25 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
                  float(v.clip_lo[2] * info.dims[2]));
   p.clip_hi = V3(float(v.clip_hi[0] * info.dims[0]), float(v.clip_hi[1] * info.dims[1]),
                  float(v.clip_hi[2] * info.dims[2]));
-  if (v.clip_plane) {
-    // World plane n.w + d >= 0 to voxel space: w = M (c - 0.5), so n.M c + (d - n.M 0.5) >= 0.
+  // World plane n.w + d to voxel space: w = M (c - 0.5), so n.M c + (d - n.M 0.5).
+  auto to_voxel_plane = [&](const double n[3], double d, Vec3* nv_out, float* d_out) {
     double nv[3] = {0, 0, 0};
     for (int c = 0; c < 3; ++c)
-      for (int rr = 0; rr < 3; ++rr) nv[c] += v.clip_normal[rr] * info.patient_matrix[rr * 4 + c];
-    double d = v.clip_offset;
-    for (int rr = 0; rr < 3; ++rr) d += v.clip_normal[rr] * info.patient_matrix[rr * 4 + 3];
+      for (int rr = 0; rr < 3; ++rr) nv[c] += n[rr] * info.patient_matrix[rr * 4 + c];
+    for (int rr = 0; rr < 3; ++rr) d += n[rr] * info.patient_matrix[rr * 4 + 3];
     for (int c = 0; c < 3; ++c) d -= nv[c] * 0.5;
-    p.clip_n = V3(float(nv[0]), float(nv[1]), float(nv[2]));
-    p.clip_d = float(d);
+    *nv_out = V3(float(nv[0]), float(nv[1]), float(nv[2]));
+    *d_out = float(d);
+  };
+  if (v.clip_plane) {
+    to_voxel_plane(v.clip_normal, v.clip_offset, &p.clip_n, &p.clip_d);
     p.clip_plane_on = 1;
   }
+  // Distance in front of the eye: f.(w - eye).
+  to_voxel_plane(f, -(f[0] * v.camera.eye[0] + f[1] * v.camera.eye[1] + f[2] * v.camera.eye[2]),
+                 &p.view_n, &p.view_d);
+  p.near_mm = v.camera.near_mm > 0 ? float(v.camera.near_mm) : 0.0f;
+  p.far_mm = v.camera.far_mm > 0 ? float(v.camera.far_mm) : kInf;
   p.frame = frame_;
   return p;
 }

@@ -67,6 +67,11 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
       return Bad("camera.fov_y_deg must be in [0, 170)");
     if (!std::isfinite(c.ortho_height_mm()) || c.ortho_height_mm() < 0)
       return Bad("camera.ortho_height_mm must be >= 0");
+    if (!std::isfinite(c.near_mm()) || !std::isfinite(c.far_mm()) || c.near_mm() < 0 ||
+        c.far_mm() < 0 || (c.far_mm() > 0 && c.far_mm() <= c.near_mm()))
+      return Bad("camera.near_mm and far_mm must be >= 0, far_mm 0 or beyond near_mm");
+    cam.near_mm = c.near_mm();
+    cam.far_mm = c.far_mm();
     if (c.fov_y_deg() > 0) {
       cam.fov_deg = c.fov_y_deg();
       cam.ortho = false;

@@ -2,7 +2,7 @@
 // Correctness of the render core without a test framework (so it also runs on the GPU machine):
 // renders a generated phantom store converged on every back end present and compares
 //   - DVR against the double-precision reference renderer (PSNR >= 40 dB),
-//   - DVR with an oblique clip plane and a clip box;
+//   - DVR with an oblique clip plane and a clip box, and with the camera's near and far planes;
 //   - MIP and MinIP on voxel-aligned orthographic views against the reference (max error
 //     <= 1/255),
 //   - iso and slice against the reference (PSNR),
@@ -334,6 +334,15 @@ int main(int argc, char** argv) {
       gvx::SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] - 0.1 * rad, &clip.view);
       gvx::SetPatientClipBox(info, lo, hi, &clip.view);
       scenes.push_back(clip);
+      // The camera's near and far planes, cutting the front and the back of the volume.
+      Scene nf = sc;
+      nf.name = "dvr-near-far";
+      double dist = 0;
+      for (int i = 0; i < 3; ++i) dist += std::pow(sc.view.camera.eye[i] - c[i], 2);
+      dist = std::sqrt(dist);
+      nf.view.camera.near_mm = dist - 0.3 * rad;
+      nf.view.camera.far_mm = dist + 0.25 * rad;
+      scenes.push_back(nf);
     }
     sc.name = "dvr-soft-left";
     gvx::NamedView("left", info, &sc.view.camera);

@@ -4,12 +4,13 @@
 //          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
 //          [--depth OUT.raw] [--reference] [--max-frames N] [--stats] [--repeat N]
 //          [--descent direct|paper] [--no-skip-invisible] [--no-extremes]
-//          [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET]
+//          [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]
 // Renders one converged image of a store, without any server. --reference uses the
 // double-precision brute-force renderer instead of the octree ray marcher. --repeat N renders
 // the converged view N more times (a benchmark of the warm frame; --stats gives their median).
 #include <algorithm>
 #include <chrono>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -32,9 +33,11 @@ int Usage() {
                "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n"
                "  [--repeat N]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
-               "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET]\n"
+               "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]\n"
                "--clip-box: keep the box between two corners (patient LPS mm)\n"
                "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)\n"
+               "--near, --far: draw only what lies between these distances in front of the eye\n"
+               "  (mm, planes perpendicular to the view direction)\n"
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
                "  max/min pyramids\n");
   return 2;
@@ -132,6 +135,15 @@ int main(int argc, char** argv) {
         return 2;
       }
       have_box = true;
+    } else if (a == "--near" || a == "--far") {
+      char* end = nullptr;
+      const std::string t = next();
+      const double mm = std::strtod(t.c_str(), &end);
+      if (t.empty() || *end != '\0' || !std::isfinite(mm) || mm <= 0) {
+        std::fprintf(stderr, "gvx-snap: %s wants a distance > 0 (mm)\n", a.c_str());
+        return 2;
+      }
+      (a == "--near" ? view.camera.near_mm : view.camera.far_mm) = mm;
     } else if (a == "--clip-plane") {
       if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf", &plane[0], &plane[1], &plane[2],
                       &plane[3]) != 4 ||
@@ -155,6 +167,10 @@ int main(int argc, char** argv) {
   const gvx::VolumeInfo& info = src->info();
   if (!have_camera && !gvx::NamedView(view_name, info, &view.camera)) {
     std::fprintf(stderr, "gvx-snap: unknown view '%s'\n", view_name.c_str());
+    return 2;
+  }
+  if (view.camera.far_mm > 0 && view.camera.far_mm <= view.camera.near_mm) {
+    std::fprintf(stderr, "gvx-snap: --far must be beyond --near\n");
     return 2;
   }
   if (have_box && !gvx::SetPatientClipBox(info, box, box + 3, &view)) {
