@@ -145,3 +145,60 @@ def test_storage_layout_does_not_change_the_image(stores, tmp_path, opts):
     for name in ("flipped", "permuted"):
         got = snap(stores[name], tmp_path / f"{name}.png", *opts)
         assert psnr(got, ref) >= 40.0, (name, psnr(got, ref))
+
+
+def camera_rays(eye, center, up, fov_deg, width, height):
+    """Unit ray directions through the pixel centres, as the marcher's GenerateRay makes them
+    (perspective): [h, w, 3]."""
+    f = np.asarray(center, float) - eye
+    f /= np.linalg.norm(f)
+    r = np.cross(f, up)
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    t = np.tan(np.radians(fov_deg) / 2)
+    px = 2 * (np.arange(width) + 0.5) / width - 1
+    py = 1 - 2 * (np.arange(height) + 0.5) / height
+    d = (f[None, None, :] + r[None, None, :] * (px[None, :, None] * t * width / height)
+         + u[None, None, :] * (py[:, None, None] * t))
+    return d / np.linalg.norm(d, axis=2, keepdims=True)
+
+
+@pytest.mark.parametrize("layout", ["reference", "permuted"])
+@pytest.mark.parametrize("mode", ["iso", "dvr"])
+def test_depth_is_the_distance_to_the_surface_in_mm(stores, tmp_path, layout, mode):
+    """The depth output (mm from the eye) of an oblique perspective view against the analytic
+    distance to ball R's sphere along each pixel's ray, on the anisotropic grid: within one
+    voxel's largest side for the interpolated iso surface, and within two for DVR's first
+    sample at opacity 0.5 (the ball's edge is one voxel of trilinear blur)."""
+    w, h = 96, 80
+    c = centre()
+    ball = c + np.array(BALLS["R"][1]) * extent()
+    eye = ball + 60 * np.array([0.3, -0.8, 0.5]) / np.linalg.norm([0.3, -0.8, 0.5])
+    cam = ",".join(f"{v:.6f}" for v in [*eye, *ball, 0, 0, 1])
+    depth_file = tmp_path / "depth.raw"
+    extra = ["--iso", "500"] if mode == "iso" else ["--preset", "ct-bone"]
+    snap(stores[layout], tmp_path / "d.png", "--camera", cam, "--mode", mode, *extra,
+         "--depth", depth_file, size=f"{w}x{h}")
+    depth = np.fromfile(depth_file, "<f4").reshape(h, w)
+    d = camera_rays(eye, ball, [0, 0, 1], 30.0, w, h)
+    # Ray-sphere: |eye + t d - ball| = r, the nearer root.
+    oc = eye - ball
+    b = d @ oc
+    disc = b ** 2 - (oc @ oc - RADIUS_MM ** 2)
+    core = disc > (0.6 * RADIUS_MM) ** 2  # rays through the ball's middle, not grazing it
+    assert core.sum() > 50
+    t_surface = -b[core] - np.sqrt(disc[core])
+    got = depth[core]
+    assert np.isfinite(got).all()
+    err = np.abs(got - t_surface)
+    tol = (1.0 if mode == "iso" else 2.0) * max(SPACING)
+    assert err.max() <= tol, (mode, err.max(), tol)
+    assert np.median(err) <= 0.5 * max(SPACING), (mode, np.median(err))
+    # Rays that pass every ball by more than a voxel see nothing: +inf.
+    miss = np.ones((h, w), bool)
+    for _, frac in BALLS.values():
+        ob = eye - (c + np.array(frac) * extent())
+        bb = d @ ob
+        miss &= (bb ** 2 - (ob @ ob - (RADIUS_MM + 2 * max(SPACING)) ** 2) < 0) | (bb > 0)
+    assert miss.sum() > 100
+    assert np.isinf(depth[miss]).all()
