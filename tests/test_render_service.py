@@ -794,6 +794,89 @@ def test_near_and_far_planes_mip_match_numpy(value_node, value_stores):
     assert np.isnan(v32).all()
 
 
+def trilinear_model(vol, pts):
+    """The marcher's filter at continuous voxel coordinates pts [..., 3] (x, y, z; voxel i's
+    centre at i + 0.5): per axis the cell and the weight rounded to 1/256 (sampler.h CellOf),
+    edges clamped; x first, then y, then z, as the marcher blends."""
+    cells, weights = [], []
+    for a, n in enumerate(vol.shape[::-1]):  # x, y, z sizes
+        x = np.clip(pts[..., a], 0.5, n - 0.5)
+        q = np.floor((x - 0.5) * 256 + 0.5).astype(int)
+        i, w = q >> 8, (q & 255) / 256.0
+        w = np.where(i > n - 2, 1.0, w)
+        cells.append(np.minimum(i, n - 2))
+        weights.append(w)
+    (ix, iy, iz), (wx, wy, wz) = cells, weights
+    v = vol.astype(np.float64)
+    def at(dz, dy, dx):
+        return v[iz + dz, iy + dy, ix + dx]
+    c00 = at(0, 0, 0) + wx * (at(0, 0, 1) - at(0, 0, 0))
+    c10 = at(0, 1, 0) + wx * (at(0, 1, 1) - at(0, 1, 0))
+    c01 = at(1, 0, 0) + wx * (at(1, 0, 1) - at(1, 0, 0))
+    c11 = at(1, 1, 0) + wx * (at(1, 1, 1) - at(1, 1, 0))
+    c0, c1 = c00 + wy * (c10 - c00), c01 + wy * (c11 - c01)
+    return c0 + wz * (c1 - c0)
+
+
+def test_oblique_mpr_and_slab_match_numpy(value_node, value_stores):
+    """An oblique MPR plane (orthographic, through the volume's centre) and a 6 mm MIP/average
+    slab around it, as GRAY_FLOAT32 against a numpy model: the plane's points (and for the slab,
+    the points every half millimetre along the view direction from the slab's near face)
+    taken to voxel coordinates and filtered as the marcher does. Pixels whose plane point lies
+    outside the volume show nothing. A handful of pixels may take the neighbouring 1/256 weight
+    where float rounding of the coordinate lands on a rounding edge."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
+    dims = np.array(VALUE_DIMS, float)
+    w, h, height_mm = 64, 56, 44.0
+    c = np.array([VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]) + [1.3, -0.7, 0.9]
+    fwd = np.array([0.35, 1.0, -0.45])
+    fwd /= np.linalg.norm(fwd)
+    eye = c - 150 * fwd
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    px = (2 * (np.arange(w) + 0.5) / w - 1) * (height_mm / 2) * w / h
+    py = (1 - 2 * (np.arange(h) + 0.5) / h) * (height_mm / 2)
+    plane = c + right * px[None, :, None] + up * py[:, None, None]  # [h, w, 3] patient mm
+
+    def to_voxel(p):  # spacing 1, identity direction: voxel index + 0.5
+        return p - np.array(VALUE_ORIGIN) + 0.5
+
+    def inside(pc):
+        return np.all((pc >= 0) & (pc < dims), axis=-1)
+
+    cam = [*eye, *c, 0, 0, 1]
+    # The thin plane.
+    pc = to_voxel(plane)
+    ins = inside(pc)
+    margin = np.all((pc > 0.02) & (pc < dims - 0.02), axis=-1)
+    out_margin = ~np.all((pc > -0.02) & (pc < dims + 0.02), axis=-1)
+    assert ins.mean() > 0.3 and (~ins).mean() > 0.05
+    want = trilinear_model(vol, pc)
+    v32, _ = rc.render_image("val_u16", render.make_view(size=(w, h), camera=cam, ortho_height=height_mm,
+                                                         mode="slice", quality=2.0),
+                             pixel_format="float32")
+    assert np.isnan(v32[out_margin]).all()
+    err = np.abs(v32[margin] - want[margin])
+    assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), err.max()
+    # The slab: samples from the near face, every half millimetre, while before the far face.
+    half = 3.0
+    ts = np.arange(-half, half - 1e-6, 0.5)
+    pts = to_voxel(plane[:, :, None, :] + fwd * ts[None, None, :, None])  # [h, w, k, 3]
+    full = np.all((pts > 0.02) & (pts < dims - 0.02), axis=(2, 3))  # the whole slab inside
+    assert full.mean() > 0.2
+    vals = trilinear_model(vol, pts[full])  # [pixels, samples]
+    for slab_mode, model in (("mip", vals.max(axis=1)), ("avg", vals.mean(axis=1))):
+        v32, _ = rc.render_image("val_u16", render.make_view(
+            size=(w, h), camera=cam, ortho_height=height_mm, mode="slice", slab=2 * half,
+            slab_mode=slab_mode, quality=2.0), pixel_format="float32")
+        err = np.abs(v32[full] - model)
+        assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), (slab_mode, err.max())
+
+
 def test_bad_clip_requests_are_refused(value_node):
     rn, rc = value_node
     import grpc
