@@ -575,29 +575,33 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
       const float* sub_r = P.sub_range + size_t(h.slot) * P.sub_k * P.sub_k * P.sub_k * 2;
       const int k = int(P.sub_k), kmax = k - 1;
       const Vec3 pe = o + d * t;
-      const float lo[3] = {h.slot_lo.x, h.slot_lo.y, h.slot_lo.z};
-      const float pp[3] = {pe.x, pe.y, pe.z};
-      const float oo[3] = {o.x, o.y, o.z};
-      int s[3], step[3];
-      float tmax[3], tdelta[3];
-      for (int a = 0; a < 3; ++a) {
-        int c = int(floorf((pp[a] - lo[a]) / sub_world));
+      // Per axis: the sub-block index, its step, the ray's t at the next boundary and the t
+      // between boundaries; held in scalars (not arrays indexed by the axis) so that they stay
+      // in registers, and the step's axis chosen by selects rather than branches.
+      int s0, s1, s2, st0, st1, st2;
+      float tm0, tm1, tm2, td0, td1, td2;
+      auto axis_init = [&](float pa, float lo, float oa, float ia, int* s_, int* st_, float* tm_,
+                           float* td_) {
+        int c = int(floorf((pa - lo) / sub_world));
         c = c < 0 ? 0 : (c > kmax ? kmax : c);
-        s[a] = c;
-        if (inv_d[a] > 0) {
-          step[a] = 1;
-          tmax[a] = (lo[a] + float(c + 1) * sub_world - oo[a]) * inv_d[a];
-          tdelta[a] = sub_world * inv_d[a];
-        } else if (inv_d[a] < 0) {
-          step[a] = -1;
-          tmax[a] = (lo[a] + float(c) * sub_world - oo[a]) * inv_d[a];
-          tdelta[a] = -sub_world * inv_d[a];
+        *s_ = c;
+        if (ia > 0) {
+          *st_ = 1;
+          *tm_ = (lo + float(c + 1) * sub_world - oa) * ia;
+          *td_ = sub_world * ia;
+        } else if (ia < 0) {
+          *st_ = -1;
+          *tm_ = (lo + float(c) * sub_world - oa) * ia;
+          *td_ = -sub_world * ia;
         } else {
-          step[a] = 0;
-          tmax[a] = kInf;
-          tdelta[a] = kInf;
+          *st_ = 0;
+          *tm_ = kInf;
+          *td_ = kInf;
         }
-      }
+      };
+      axis_init(pe.x, h.slot_lo.x, o.x, inv_d[0], &s0, &st0, &tm0, &td0);
+      axis_init(pe.y, h.slot_lo.y, o.y, inv_d[1], &s1, &st1, &tm1, &td1);
+      axis_init(pe.z, h.slot_lo.z, o.z, inv_d[2], &s2, &st2, &tm2, &td2);
       // On the CPU, DVR marches a run of consecutive visible sub-blocks in one call (the same
       // grid points in the same order, in fuller AVX2 groups of eight); visibility there does
       // not depend on what the march accumulates, unlike MIP/MinIP's running extreme and iso's
@@ -608,11 +612,22 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
 #else
       constexpr bool merge_runs = M == RenderMode::kDvr;
 #endif
-      float run_end = -kInf;  // end of the pending run of visible sub-blocks, -kInf if none
+      float run_end = -kInf;   // end of the pending run of visible sub-blocks, -kInf if none
+      float skip_end = -kInf;  // end of the pending run of invisible ones (idx not yet moved)
+      // The grid index moves past a run of invisible sub-blocks once, where the run ends.
+      auto settle_skip = [&]() {
+        if (skip_end > -kInf) {
+          const uint32_t nk = first_at(skip_end);
+          if (nk > idx) idx = nk;
+          skip_end = -kInf;
+        }
+      };
+      int sb = (s2 * k + s1) * k + s0;
       for (;;) {
-        const int sb = (s[2] * k + s[1]) * k + s[0];
-        const int ax = tmax[0] <= tmax[1] ? (tmax[0] <= tmax[2] ? 0 : 2) : (tmax[1] <= tmax[2] ? 1 : 2);
-        const float tb = tmax[ax] < t_exit ? tmax[ax] : t_exit;
+        const bool x_first = tm0 <= tm1 && tm0 <= tm2;
+        const bool y_first = !x_first && tm1 <= tm2;
+        const float tnext = x_first ? tm0 : (y_first ? tm1 : tm2);
+        const float tb = tnext < t_exit ? tnext : t_exit;
         GVX_COUNT(sub_visits);
         const bool invisible =
             M == RenderMode::kDvr && P.sub_visible
@@ -629,18 +644,27 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
             have_prev = true;
             prev_v = sub_r[2 * sb + 1];
           }
-          const uint32_t nk = first_at(tb);
-          if (nk > idx) idx = nk;
-        } else if (merge_runs) {
-          run_end = tb;
+          skip_end = tb;
         } else {
-          march(tb);
+          settle_skip();
+          if (merge_runs) run_end = tb;
+          else march(tb);
         }
-        if (done || tmax[ax] >= t_exit) break;
-        s[ax] += step[ax];
-        if (s[ax] < 0 || s[ax] > kmax) break;
-        tmax[ax] += tdelta[ax];
+        if (done || tnext >= t_exit) break;
+        // One step along the chosen axis.
+        const int ns0 = s0 + (x_first ? st0 : 0);
+        const int ns1 = s1 + (y_first ? st1 : 0);
+        const int ns2 = s2 + (!x_first && !y_first ? st2 : 0);
+        if (ns0 < 0 || ns0 > kmax || ns1 < 0 || ns1 > kmax || ns2 < 0 || ns2 > kmax) break;
+        sb += x_first ? st0 : (y_first ? st1 * k : st2 * k * k);
+        s0 = ns0;
+        s1 = ns1;
+        s2 = ns2;
+        tm0 += x_first ? td0 : 0.0f;
+        tm1 += y_first ? td1 : 0.0f;
+        tm2 += !x_first && !y_first ? td2 : 0.0f;
       }
+      settle_skip();
       if (merge_runs && run_end > -kInf && !done) march(run_end);
     }
     if (idx == idx_start) ++idx;
