@@ -132,14 +132,22 @@ def psnr(a, b):
     ["--view", "left", "--mode", "minip", "--window", "4000", "--level", "976"],
     ["--camera", "OBLIQUE", "--mode", "dvr", "--preset", "ct-bone"],
     ["--camera", "OBLIQUE", "--ortho", "--mode", "iso", "--iso", "500"],
-], ids=["mip-anterior", "minip-left", "dvr-oblique", "iso-oblique-ortho"])
+    ["--camera", "OBLIQUE", "--mode", "mip", *WINDOW, "--clip-box", "BOX", "--clip-plane", "PLANE"],
+    ["--camera", "OBLIQUE", "--mode", "dvr", "--preset", "ct-bone", "--near", "85", "--far", "100"],
+], ids=["mip-anterior", "minip-left", "dvr-oblique", "iso-oblique-ortho", "mip-clipped",
+        "dvr-near-far"])
 def test_storage_layout_does_not_change_the_image(stores, tmp_path, opts):
     """Flipped and permuted voxel axes with the matching direction matrices render the same
-    image as the reference layout: the render works in patient space."""
+    image as the reference layout: the render works in patient space, clipping (patient mm)
+    included."""
     c = centre()
     eye = c + 90 * np.array([0.5, -0.7, 0.45]) / np.linalg.norm([0.5, -0.7, 0.45])
     cam = ",".join(f"{v:.6f}" for v in [*eye, *c, 0, 0, 1])
-    opts = [cam if o == "OBLIQUE" else o for o in opts]
+    n = np.array([0.3, -0.2, 1.0])
+    box = [*(c - [12, 9, 20]), *(c + [8, 14, 11])]
+    values = {"OBLIQUE": cam, "BOX": ",".join(f"{v:.6f}" for v in box),
+              "PLANE": ",".join(f"{v:.6f}" for v in [*n, n @ c - 6])}
+    opts = [values.get(o, o) for o in opts]
     ref = snap(stores["reference"], tmp_path / "ref.png", *opts)
     assert ref.max() > 0 and ref.std() > 1
     for name in ("flipped", "permuted"):
