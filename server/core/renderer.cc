@@ -532,13 +532,14 @@ uint32_t Renderer::RefineToTarget(uint32_t node) {
   return created;
 }
 
-bool SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const double hi_mm[3],
-                       ViewParams* v) {
+Status SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const double hi_mm[3],
+                         ViewParams* v) {
   for (int a = 0; a < 3; ++a)
-    if (!std::isfinite(lo_mm[a]) || !std::isfinite(hi_mm[a])) return false;
+    if (!std::isfinite(lo_mm[a]) || !std::isfinite(hi_mm[a]))
+      return Status::Error("clip box corners must be finite");
   Mat4d m, inv;
   std::memcpy(m.m, info.patient_matrix, sizeof m.m);
-  if (!m.InverseAffine(&inv)) return false;
+  if (!m.InverseAffine(&inv)) return Status::Error("the volume's patient matrix is singular");
   double lo[3] = {1e300, 1e300, 1e300}, hi[3] = {-1e300, -1e300, -1e300};
   for (int c = 0; c < 8; ++c) {
     const double p[3] = {(c & 1) ? hi_mm[0] : lo_mm[0], (c & 2) ? hi_mm[1] : lo_mm[1],
@@ -555,20 +556,32 @@ bool SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const doub
     v->clip_lo[a] = std::fmax(0.0, lo[a]);
     v->clip_hi[a] = std::fmin(1.0, hi[a]);
   }
-  return true;
+  return Status::Ok();
 }
 
-bool SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams* v) {
+Status SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams* v) {
+  bool finite = std::isfinite(offset_mm);
   double n2 = 0;
   for (int a = 0; a < 3; ++a) {
-    if (!std::isfinite(normal[a])) return false;
+    finite = finite && std::isfinite(normal[a]);
     n2 += normal[a] * normal[a];
   }
-  if (!(n2 > 1e-24) || !std::isfinite(offset_mm)) return false;
+  if (!finite || !(n2 > 1e-24))
+    return Status::Error("clip plane needs a finite non-zero normal and a finite offset");
   v->clip_plane = true;
   for (int a = 0; a < 3; ++a) v->clip_normal[a] = normal[a];
   v->clip_offset = -offset_mm;  // n.p >= offset  <=>  n.p + (-offset) >= 0
-  return true;
+  return Status::Ok();
+}
+
+Status SetNearFar(double near_mm, double far_mm, Camera* cam) {
+  if (!std::isfinite(near_mm) || !std::isfinite(far_mm) || near_mm < 0 || far_mm < 0)
+    return Status::Error("near and far planes must be finite and >= 0 mm (0: none)");
+  if (far_mm > 0 && far_mm <= near_mm)
+    return Status::Error("the far plane must lie beyond the near plane");
+  cam->near_mm = near_mm;
+  cam->far_mm = far_mm;
+  return Status::Ok();
 }
 
 RenderParams Renderer::BuildParams(const ViewParams& v) const {

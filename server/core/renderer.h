@@ -86,16 +86,17 @@ struct ViewParams {
   bool image_to_host = true;         // false: leave the frame on the device (benchmarks)
 };
 
-// Clipping given in patient space (LPS mm), as the render protocol gives it. The box: its eight
-// corners are taken to voxel coordinates and the voxel-axis box around them is kept (for an
+// Clipping given in patient space (LPS mm), as the render protocol, gvx-snap and the client give
+// it; on bad input an error that says why, and the view unchanged. The box: its eight corners
+// are taken to voxel coordinates and the voxel-axis box around them is kept (for an
 // axis-aligned volume that is the box itself; a corner on a voxel centre puts the face through
-// it), clamped to the volume. False (the view unchanged) for non-finite corners or a singular
-// patient matrix.
-bool SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const double hi_mm[3],
-                       ViewParams* v);
-// The plane: keeps the half-space dot(normal, p) >= offset_mm. False (the view unchanged) for
-// a zero or non-finite normal or offset.
-bool SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams* v);
+// it), clamped to the volume.
+Status SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const double hi_mm[3],
+                         ViewParams* v);
+// The plane: keeps the half-space dot(normal, p) >= offset_mm.
+Status SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams* v);
+// The camera's near and far planes (mm in front of the eye, 0: none).
+Status SetNearFar(double near_mm, double far_mm, Camera* cam);
 
 struct Image {
   uint32_t width = 0, height = 0;

@@ -67,11 +67,8 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
       return Bad("camera.fov_y_deg must be in [0, 170)");
     if (!std::isfinite(c.ortho_height_mm()) || c.ortho_height_mm() < 0)
       return Bad("camera.ortho_height_mm must be >= 0");
-    if (!std::isfinite(c.near_mm()) || !std::isfinite(c.far_mm()) || c.near_mm() < 0 ||
-        c.far_mm() < 0 || (c.far_mm() > 0 && c.far_mm() <= c.near_mm()))
-      return Bad("camera.near_mm and far_mm must be >= 0, far_mm 0 or beyond near_mm");
-    cam.near_mm = c.near_mm();
-    cam.far_mm = c.far_mm();
+    const Status nf = SetNearFar(c.near_mm(), c.far_mm(), &cam);
+    if (!nf.ok()) return Bad("camera.near_mm/far_mm: " + nf.message());
     if (c.fov_y_deg() > 0) {
       cam.fov_deg = c.fov_y_deg();
       cam.ortho = false;
@@ -168,19 +165,19 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
   v.want_depth = u.want_depth();
   // Clipping.
   if (u.has_clip_box()) {
-    if (!Finite(u.clip_box().min()) || !Finite(u.clip_box().max())) return Bad("clip_box must be finite");
     double lo[3], hi[3];
     Set(lo, u.clip_box().min());
     Set(hi, u.clip_box().max());
-    if (!SetPatientClipBox(info, lo, hi, &v)) return Bad("volume matrix is singular");
+    const Status s = SetPatientClipBox(info, lo, hi, &v);
+    if (!s.ok()) return Bad("clip_box: " + s.message());
   }
   if (u.clip_planes_size() > 1) return Bad("this node supports one clip plane");
   if (u.clip_planes_size() == 1) {
     const pb::ClipPlane& cp = u.clip_planes(0);
     double n[3];
     Set(n, cp.normal());
-    if (!SetPatientClipPlane(n, cp.offset_mm(), &v))
-      return Bad("clip plane needs a finite non-zero normal and a finite offset");
+    const Status s = SetPatientClipPlane(n, cp.offset_mm(), &v);
+    if (!s.ok()) return Bad("clip_planes: " + s.message());
   }
   // Delivery.
   if (!pb::Quality_IsValid(u.quality())) return Bad("unknown quality");

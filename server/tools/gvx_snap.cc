@@ -61,7 +61,7 @@ int main(int argc, char** argv) {
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
   bool have_box = false;
-  double box[6], plane[4];
+  double box[6], plane[4], near_mm = 0, far_mm = 0;
   int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
   for (int i = 1; i < argc; ++i) {
@@ -143,15 +143,15 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "gvx-snap: %s wants a distance > 0 (mm)\n", a.c_str());
         return 2;
       }
-      (a == "--near" ? view.camera.near_mm : view.camera.far_mm) = mm;
+      (a == "--near" ? near_mm : far_mm) = mm;
     } else if (a == "--clip-plane") {
       if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf", &plane[0], &plane[1], &plane[2],
-                      &plane[3]) != 4 ||
-          !gvx::SetPatientClipPlane(plane, plane[3], &view)) {
-        std::fprintf(stderr,
-                     "gvx-snap: --clip-plane wants 4 finite numbers NX,NY,NZ,OFFSET, normal not zero\n");
+                      &plane[3]) != 4) {
+        std::fprintf(stderr, "gvx-snap: --clip-plane wants 4 numbers NX,NY,NZ,OFFSET\n");
         return 2;
       }
+      const gvx::Status cs = gvx::SetPatientClipPlane(plane, plane[3], &view);
+      if (!cs.ok()) { std::fprintf(stderr, "gvx-snap: --clip-plane: %s\n", cs.message().c_str()); return 2; }
     }
     else if (a == "-h" || a == "--help") { Usage(); return 0; }
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
@@ -159,6 +159,10 @@ int main(int argc, char** argv) {
     else return Usage();
   }
   if (store.empty() || out.empty()) return Usage();
+  if (const gvx::Status ns = gvx::SetNearFar(near_mm, far_mm, &view.camera); !ns.ok()) {
+    std::fprintf(stderr, "gvx-snap: --near/--far: %s\n", ns.message().c_str());
+    return 2;
+  }
   if (ropt.cache_gb <= 0) { std::fprintf(stderr, "gvx-snap: --cache-gb must be > 0\n"); return 2; }
   ropt.device = device;
   std::unique_ptr<gvx::StoreBrickSource> src;
@@ -169,13 +173,9 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-snap: unknown view '%s'\n", view_name.c_str());
     return 2;
   }
-  if (view.camera.far_mm > 0 && view.camera.far_mm <= view.camera.near_mm) {
-    std::fprintf(stderr, "gvx-snap: --far must be beyond --near\n");
-    return 2;
-  }
-  if (have_box && !gvx::SetPatientClipBox(info, box, box + 3, &view)) {
-    std::fprintf(stderr, "gvx-snap: --clip-box wants finite numbers\n");
-    return 2;
+  if (have_box) {
+    const gvx::Status bs = gvx::SetPatientClipBox(info, box, box + 3, &view);
+    if (!bs.ok()) { std::fprintf(stderr, "gvx-snap: --clip-box: %s\n", bs.message().c_str()); return 2; }
   }
   if (window > 0 || have_level) {
     if (!(window > 0)) { std::fprintf(stderr, "gvx-snap: --level needs --window W > 0\n"); return 2; }
