@@ -26,23 +26,36 @@ def _size(s: str):
     return w, h
 
 
-def _camera(s: str):
-    v = [float(x) for x in s.split(",")]
-    if len(v) != 9:
-        raise argparse.ArgumentTypeError("--camera wants 9 numbers EYE,CENTER,UP")
-    return v
-
-
-def _numbers(n: int, what: str):
+def _numbers(n: int, what: str, names: str):
+    """An argparse type: n comma-separated numbers ("--camera wants 9 numbers EYE,CENTER,UP")."""
     def parse(s: str):
         try:
             v = [float(x) for x in s.split(",")]
         except ValueError:
             v = []
         if len(v) != n:
-            raise argparse.ArgumentTypeError(f"{what} wants {n} numbers")
+            raise argparse.ArgumentTypeError(f"{what} wants {n} numbers {names}")
         return v
     return parse
+
+
+def _write_atomic(path: str, write) -> None:
+    """write(tmp) to a temporary name beside `path`, then renamed to it: a failure leaves
+    neither a half-written `path` nor the temporary file."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _write_json(path: str, obj) -> None:
+    def write(tmp):
+        with open(tmp, "w") as j:
+            json.dump(obj, j)
+    _write_atomic(path, write)
 
 
 # Options whose value is a list of numbers that may start with "-": argparse would take such a
@@ -70,7 +83,7 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=_size, default=(512, 512))
     p.add_argument("--view", default="anterior",
                    choices=["anterior", "posterior", "left", "right", "superior", "inferior"])
-    p.add_argument("--camera", type=_camera)
+    p.add_argument("--camera", type=_numbers(9, "--camera", "EYE,CENTER,UP"))
     p.add_argument("--ortho", action="store_true")
     p.add_argument("--ortho-height", type=float, metavar="MM",
                    help="orthographic view height in mm (implies --ortho; default: fitted)")
@@ -84,13 +97,13 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--quality", type=float)
     p.add_argument("--no-shading", action="store_true")
     p.add_argument("--depth", metavar="OUT.raw")
-    p.add_argument("--clip-box", type=_numbers(6, "--clip-box"), metavar="X0,Y0,Z0,X1,Y1,Z1",
+    p.add_argument("--clip-box", type=_numbers(6, "--clip-box", "X0,Y0,Z0,X1,Y1,Z1"), metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="keep the box between two corners (patient LPS mm)")
     p.add_argument("--near", type=float, metavar="MM",
                    help="draw only what lies at least MM in front of the eye")
     p.add_argument("--far", type=float, metavar="MM",
                    help="draw only what lies at most MM in front of the eye")
-    p.add_argument("--clip-plane", type=_numbers(4, "--clip-plane"), metavar="NX,NY,NZ,OFFSET",
+    p.add_argument("--clip-plane", type=_numbers(4, "--clip-plane", "NX,NY,NZ,OFFSET"), metavar="NX,NY,NZ,OFFSET",
                    help="keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)")
     p.add_argument("--format", default="rgb", choices=["rgb", "gray16", "float32"],
                    help="rgb: RGB PNG (default); gray16: 16-bit PNG of the values; float32: .npy "
@@ -154,18 +167,19 @@ def snap(argv) -> int:
         except grpc.RpcError as e:
             print(f"gvx_client snap: {e.code().name}: {e.details()}", file=sys.stderr)
             return 1
-    tmp = f"{args.output}.tmp-{os.getpid()}"
     if args.format == "rgb":
         img = np.ascontiguousarray(f.rgba[:, :, :3])
-        Image.fromarray(img, "RGB").save(tmp, format="PNG")
+        _write_atomic(args.output, lambda tmp: Image.fromarray(img, "RGB").save(tmp, format="PNG"))
     elif args.format == "gray16":
         img = np.ascontiguousarray(f.value, dtype=np.uint16)
-        Image.fromarray(img).save(tmp, format="PNG")
+        _write_atomic(args.output, lambda tmp: Image.fromarray(img).save(tmp, format="PNG"))
     else:
         img = np.ascontiguousarray(f.value, dtype="<f4")
-        with open(tmp, "wb") as out:
-            np.save(out, img)
-    os.replace(tmp, args.output)
+
+        def write_npy(tmp):
+            with open(tmp, "wb") as out:
+                np.save(out, img)
+        _write_atomic(args.output, write_npy)
     if args.format != "rgb":
         m = f.message
         meta = {"dims": [img.shape[1], img.shape[0]], "format": args.format,
@@ -173,18 +187,11 @@ def snap(argv) -> int:
                 "value_intercept": m.value_intercept, "rescale_slope": m.rescale_slope,
                 "rescale_intercept": m.rescale_intercept,
                 "no_hit": "0" if args.format == "gray16" else "NaN"}
-        with open(f"{args.output}.json.tmp-{os.getpid()}", "w") as j:
-            json.dump(meta, j)
-        os.replace(f"{args.output}.json.tmp-{os.getpid()}", args.output + ".json")
+        _write_json(args.output + ".json", meta)
     if args.depth:
-        # Written like the image: to a temporary name, then renamed.
-        tmp = f"{args.depth}.tmp-{os.getpid()}"
-        f.depth.astype("<f4").tofile(tmp)
-        os.replace(tmp, args.depth)
-        with open(f"{args.depth}.json.tmp-{os.getpid()}", "w") as j:
-            json.dump({"dims": [f.depth.shape[1], f.depth.shape[0]], "dtype": "float32",
-                       "unit": "mm from eye"}, j)
-        os.replace(f"{args.depth}.json.tmp-{os.getpid()}", args.depth + ".json")
+        _write_atomic(args.depth, lambda tmp: f.depth.astype("<f4").tofile(tmp))
+        _write_json(args.depth + ".json", {"dims": [f.depth.shape[1], f.depth.shape[0]],
+                                           "dtype": "float32", "unit": "mm from eye"})
     secs = time.monotonic() - t0
     if args.stats:
         print(json.dumps({"converged": f.converged, "seconds": round(secs, 3),
