@@ -41,6 +41,27 @@ def phantom_store(work, name, dims=(64, 64, 64), codec=None, brick=16, seed=None
     return out
 
 
+def psnr(a, b):
+    """PSNR (dB) of two 8-bit images, capped at 180 dB for identical ones."""
+    import numpy as np
+
+    diff = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    rms = np.sqrt(np.mean(diff ** 2)) / 255.0
+    return float(20 * np.log10(1 / max(rms, 1e-9)))
+
+
+def store_geometry(path):
+    """A store's centre (LPS mm) and its extent along x, y, z (mm; an axis-aligned volume),
+    read with the independent reader (gvx_client.store)."""
+    import numpy as np
+    from gvx_client.store import Store
+
+    st = Store(str(path))
+    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
+    centre = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
+    return centre, np.abs(m[:3, :3] @ np.array(st.dims, dtype=np.float64))
+
+
 class Proc:
     """A server process whose stderr goes to a file; waits for its "listening ... port N"."""
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import run, tool
+from conftest import psnr, run, tool
 
 DIMS = (40, 36, 44)            # x, y, z of the reference layout
 SPACING = (0.8, 1.0, 1.25)     # mm, anisotropic
@@ -120,11 +120,6 @@ def test_named_views_follow_the_radiological_convention(stores, tmp_path, view):
             assert (x < 0.48) if side_x == "left" else (x > 0.52), (view, ball, x)
         if side_y:
             assert (y < 0.48) if side_y == "top" else (y > 0.52), (view, ball, y)
-
-
-def psnr(a, b):
-    rms = np.sqrt(np.mean((a - b) ** 2)) / 255.0
-    return 20 * np.log10(1 / max(rms, 1e-9))
 
 
 @pytest.mark.parametrize("opts", [

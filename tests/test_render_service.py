@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import ROOT, Proc, phantom_store, run, self_signed, tool
+from conftest import ROOT, Proc, phantom_store, psnr, run, self_signed, store_geometry, tool
 from gvx_client import render
 from gvx_client._proto import render_pb2 as pb
 
@@ -84,11 +84,6 @@ def rgb(a):
 
 def rms(a, b):
     return float(np.sqrt(np.mean((a - b) ** 2)))
-
-
-def psnr(a, b):
-    mse = np.mean((a - b) ** 2)
-    return float("inf") if mse == 0 else float(10 * np.log10(255.0 ** 2 / mse))
 
 
 def assert_serves_the_three_volumes(c):
@@ -174,11 +169,7 @@ SNAP_CASES = [
 
 def oblique_camera(path):
     """An oblique camera 400 mm from the store's centre (EYE,CENTER,UP as gvx-snap wants)."""
-    from gvx_client.store import Store
-
-    st = Store(str(path))
-    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
-    c = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
+    c, _ = store_geometry(path)
     eye = c + 400 * np.array([0.6, -0.7, 0.38]) / np.linalg.norm([0.6, -0.7, 0.38])
     return ",".join(f"{v:.6f}" for v in [*eye, *c, 0, 0, 1])
 
@@ -186,12 +177,7 @@ def oblique_camera(path):
 def clip_args(path):
     """An oblique clip plane through the store's centre and a box around it, as gvx-snap's
     --clip-plane NX,NY,NZ,OFFSET and --clip-box X0,Y0,Z0,X1,Y1,Z1 take them (mm)."""
-    from gvx_client.store import Store
-
-    st = Store(str(path))
-    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
-    c = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
-    ext = np.abs(m[:3, :3] @ np.array(st.dims, dtype=np.float64))
+    c, ext = store_geometry(path)
     n = np.array([0.4, 1.0, -0.3])
     plane = ",".join(f"{v:.6f}" for v in [*n, n @ c])
     box = ",".join(f"{v:.6f}" for v in [*(c - 0.3 * ext), *(c + 0.35 * ext)])

@@ -6,7 +6,7 @@ import json
 import numpy as np
 from PIL import Image
 
-from conftest import phantom_store, run, tool
+from conftest import phantom_store, psnr, run, store_geometry, tool
 
 
 def snap(store, out, *args):
@@ -35,28 +35,12 @@ def test_negative_repeat_is_refused(tmp_path):
     assert not (tmp_path / "x.png").exists()
 
 
-def centre_mm(store):
-    """The patient coordinate (LPS mm) of the volume's centre and its extent along x, y, z
-    (an axis-aligned volume)."""
-    from gvx_client.store import Store
-
-    st = Store(str(store))
-    m = np.asarray(st.patient_matrix, dtype=np.float64).reshape(4, 4)
-    centre = (m @ np.array([(d - 1) / 2 for d in st.dims] + [1.0]))[:3]
-    return centre, np.abs(m[:3, :3] @ np.array(st.dims, dtype=np.float64))
-
-
-def psnr(a, b):
-    rms = np.sqrt(np.mean((a.astype(np.float64) - b.astype(np.float64)) ** 2)) / 255.0
-    return 20 * np.log10(1 / max(rms, 1e-9))
-
-
 def test_clip_plane_and_box_match_the_reference(tmp_path):
     """--clip-plane (oblique) and --clip-box (patient mm), alone and together, on DVR and MIP:
     the converged octree image against the brute-force reference renderer with the same
     options (PSNR >= 40 dB), and each clip visibly changes the image."""
     store = phantom_store(tmp_path, "ph", (48, 40, 52))
-    c, ext = centre_mm(store)
+    c, ext = store_geometry(store)
     n = np.array([0.5, 1.0, 0.3])
     plane = ["--clip-plane", ",".join(f"{v:.6f}" for v in [*n, n @ c + 0.05 * ext[1]])]
     lo, hi = c - ext * [0.3, 0.2, 0.35], c + ext * [0.25, 0.4, 0.3]
@@ -83,7 +67,7 @@ def test_near_and_far_planes_match_the_reference(tmp_path):
     the reference renderer with the same planes (PSNR >= 40 dB); each plane changes the image,
     and a near plane beyond the volume leaves nothing."""
     store = phantom_store(tmp_path, "ph", (48, 40, 52))
-    c, ext = centre_mm(store)
+    c, ext = store_geometry(store)
     # NamedView's eye: radius / sin(15 deg) * 1.05 in front of the centre.
     dist = 0.5 * np.linalg.norm(ext) / np.sin(np.radians(15)) * 1.05
     base = ["--quality", "4"]
