@@ -413,6 +413,34 @@ bool Renderer::InFrustum(const BrickKey& k) const {
   return !(out[0] || out[1] || out[2] || out[3] || out[4]);
 }
 
+bool Renderer::InClip(const BrickKey& k) const {
+  const RenderParams& P = last_params_;
+  const double size = double(source_->pyramid().brick_size) * double(1u << k.level);
+  const double lo[3] = {k.x * size, k.y * size, k.z * size};
+  const double hi[3] = {lo[0] + size, lo[1] + size, lo[2] + size};
+  const double clo[3] = {P.clip_lo.x, P.clip_lo.y, P.clip_lo.z};
+  const double chi[3] = {P.clip_hi.x, P.clip_hi.y, P.clip_hi.z};
+  const double m = 1e-3 * size + 1e-3;  // rounding slack for the rays' float arithmetic
+  for (int a = 0; a < 3; ++a)
+    if (hi[a] < clo[a] - m || lo[a] > chi[a] + m) return false;
+  // Per plane, the corner furthest along its normal: with that one behind, all are.
+  auto most = [&](const Vec3& n) {
+    return n.x * (n.x > 0 ? hi[0] : lo[0]) + n.y * (n.y > 0 ? hi[1] : lo[1]) +
+           n.z * (n.z > 0 ? hi[2] : lo[2]);
+  };
+  auto least = [&](const Vec3& n) {
+    return n.x * (n.x > 0 ? lo[0] : hi[0]) + n.y * (n.y > 0 ? lo[1] : hi[1]) +
+           n.z * (n.z > 0 ? lo[2] : hi[2]);
+  };
+  if (P.clip_plane_on && most(P.clip_n) + P.clip_d < -m * Length(P.clip_n)) return false;
+  if (P.near_mm > 0 || P.far_mm < kInf) {
+    const double vm = m * Length(P.view_n);
+    if (most(P.view_n) + P.view_d < P.near_mm - vm) return false;
+    if (least(P.view_n) + P.view_d > P.far_mm + vm) return false;
+  }
+  return true;
+}
+
 bool Renderer::Invisible(uint32_t node) const {
   if (mask_key_.empty()) return false;
   const PyramidGeometry& pyr = source_->pyramid();
@@ -515,7 +543,7 @@ uint32_t Renderer::RefineToTarget(uint32_t node) {
       Mask(m);
       continue;
     }
-    if (!InFrustum(keys_[m])) continue;
+    if (!InFrustum(keys_[m]) || !InClip(keys_[m])) continue;
     int finest, coarsest;
     WantedLevels(keys_[m], &finest, &coarsest);
     if (finest >= int(keys_[m].level)) continue;  // no sample in this cell wants finer

@@ -476,7 +476,7 @@ TEST_F(RendererTest, RendererOverAWarmHostCacheNeedsNothingFromTheStore) {
 struct Converged {
   Image img;
   int frames = 0;
-  uint64_t uploaded = 0, masked = 0, passed_over = 0;
+  uint64_t uploaded = 0, masked = 0, passed_over = 0, refined = 0;
   bool converged = false;
 };
 
@@ -489,6 +489,7 @@ Converged RenderUntilConverged(Renderer* r, const ViewParams& v) {
     c.uploaded += st.uploaded;
     c.masked += st.masked;
     c.passed_over += st.passed_over;
+    c.refined += st.refined;
   }
   c.converged = st.converged;
   return c;
@@ -531,6 +532,47 @@ TEST_F(RendererTest, DirectDescentGivesTheSameImageInFewerFramesWithFewerBricks)
   ASSERT_TRUE(a.converged && b.converged);
   EXPECT_LT(Rms(a.img, b.img), 0.1 / 255);
   EXPECT_LT(b.frames, a.frames);
+}
+
+// Direct descent refines only cells the rays can sample: none that a clip box, a clip plane or
+// the near/far planes cut away, and the image is still the one the rays' own requests give.
+TEST_F(RendererTest, DirectDescentRefinesNothingThatClippingCutsAway) {
+  const ViewParams full = View("anterior", 96);
+  ViewParams box = full, plane = full, slab = full;
+  box.clip_hi[0] = 0.35;  // the patient's right third
+  plane.clip_plane = true;  // keep what lies above 70% of the volume's height
+  plane.clip_normal[0] = 0; plane.clip_normal[1] = 0; plane.clip_normal[2] = 1;
+  {
+    const double* m = src_->info().patient_matrix;
+    const uint32_t* n = src_->info().dims;
+    plane.clip_offset = -(m[8] * 0.5 * n[0] + m[9] * 0.5 * n[1] + m[10] * 0.7 * n[2] + m[11]);
+  }
+  const double dist = Length(V3(float(full.camera.eye[0] - full.camera.center[0]),
+                                float(full.camera.eye[1] - full.camera.center[1]),
+                                float(full.camera.eye[2] - full.camera.center[2])));
+  ASSERT_TRUE(SetNearFar(dist - 30, dist + 10, &slab.camera).ok());
+  auto run = [&](const ViewParams& v, bool direct) {
+    RendererOptions o;
+    o.device = "cpu";
+    o.skip_invisible = false;
+    o.refine_to_target = direct;
+    std::unique_ptr<Renderer> r;
+    EXPECT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    return RenderUntilConverged(r.get(), v);
+  };
+  const Converged whole = run(full, true);
+  ASSERT_TRUE(whole.converged);
+  for (const ViewParams* v : {&box, &plane, &slab}) {
+    const Converged paper = run(*v, false), direct = run(*v, true);
+    ASSERT_TRUE(paper.converged && direct.converged);
+    EXPECT_LT(Rms(paper.img, direct.img), 0.1 / 255);
+    EXPECT_GT(Rms(whole.img, direct.img), 1.0 / 255);  // the clip changed the picture
+    EXPECT_LT(direct.refined, whole.refined * 3 / 4);
+    EXPECT_LT(direct.uploaded, whole.uploaded);
+    std::printf("  clipped: %llu tiles, %llu bricks (unclipped %llu, %llu)\n",
+                (unsigned long long)direct.refined, (unsigned long long)direct.uploaded,
+                (unsigned long long)whole.refined, (unsigned long long)whole.uploaded);
+  }
 }
 
 TEST_F(RendererTest, SkippingInvisibleNodesKeepsTheImageAndUndoesOnANewTransferFunction) {
