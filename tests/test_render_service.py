@@ -863,6 +863,70 @@ def test_oblique_mpr_and_slab_match_numpy(value_node, value_stores):
         assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), (slab_mode, err.max())
 
 
+def test_perspective_mpr_is_a_plane(value_node, value_stores):
+    """An MPR through a perspective camera is still the plane through the look-at point at right
+    angles to the view direction (not the sphere of points at the focal distance from the eye):
+    each pixel shows the point where its ray meets that plane, and a 6 mm slab takes its ray's
+    samples between the slab's two faces, every half millimetre along the ray from the near face.
+    Same tolerance as the orthographic test above; at the image's corners the focal sphere lies
+    more than 5 mm behind the plane."""
+    from gvx_client.store import Store
+
+    rn, rc = value_node
+    vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
+    dims = np.array(VALUE_DIMS, float)
+    w, h, fov = 64, 56, 30.0
+    c = np.array([VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]) + [1.3, -0.7, 0.9]
+    fwd = np.array([0.35, 1.0, -0.45])
+    fwd /= np.linalg.norm(fwd)
+    focal = 90.0
+    eye = c - focal * fwd
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    tan = np.tan(np.radians(fov) / 2)
+    nx = (2 * (np.arange(w) + 0.5) / w - 1) * tan * w / h
+    ny = (1 - 2 * (np.arange(h) + 0.5) / h) * tan
+    d = fwd + right * nx[None, :, None] + up * ny[:, None, None]
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)  # [h, w, 3] unit ray directions
+    cos = d @ fwd  # [h, w]
+    assert focal * (1 - cos.min()) > 5  # the focal sphere lies millimetres off the plane
+
+    def to_voxel(p):  # spacing 1, identity direction: voxel index + 0.5
+        return p - np.array(VALUE_ORIGIN) + 0.5
+
+    cam = [*eye, *c, 0, 0, 1]
+    pc = to_voxel(eye + d * (focal / cos)[..., None])
+    margin = np.all((pc > 0.02) & (pc < dims - 0.02), axis=-1)
+    out_margin = ~np.all((pc > -0.02) & (pc < dims + 0.02), axis=-1)
+    assert margin.mean() > 0.3 and out_margin.mean() > 0.05
+    want = trilinear_model(vol, pc)
+    v32, _ = rc.render_image("val_u16", render.make_view(size=(w, h), camera=cam, fov=fov,
+                                                         mode="slice", quality=2.0),
+                             pixel_format="float32")
+    assert np.isnan(v32[out_margin]).all()
+    err = np.abs(v32[margin] - want[margin])
+    assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), err.max()
+    half = 3.0
+    t0, t1 = (focal - half) / cos, (focal + half) / cos  # [h, w] along each ray
+    k = int(np.ceil((t1 - t0).max() / 0.5)) + 1
+    ts = t0[..., None] + 0.5 * np.arange(k)  # [h, w, k]
+    keep = ts < t1[..., None] - 1e-6
+    pts = to_voxel(eye + d[:, :, None, :] * ts[..., None])  # [h, w, k, 3]
+    inside = np.all((pts > 0.02) & (pts < dims - 0.02), axis=-1) | ~keep
+    full = np.all(inside, axis=2)  # every sample of the slab inside the volume
+    assert full.mean() > 0.2
+    vals = trilinear_model(vol, np.where(keep[..., None], pts, to_voxel(c)))[full]
+    kf = keep[full]
+    for slab_mode, model in (("mip", np.where(kf, vals, -np.inf).max(axis=1)),
+                             ("avg", np.where(kf, vals, 0).sum(axis=1) / kf.sum(axis=1))):
+        v32, _ = rc.render_image("val_u16", render.make_view(
+            size=(w, h), camera=cam, fov=fov, mode="slice", slab=2 * half, slab_mode=slab_mode,
+            quality=2.0), pixel_format="float32")
+        err = np.abs(v32[full] - model)
+        assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), (slab_mode, err.max())
+
+
 def test_bad_clip_requests_are_refused(value_node):
     rn, rc = value_node
     import grpc

@@ -368,17 +368,24 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
   float t0, t1;
   constexpr bool is_slice = M == RenderMode::kSlice;
   bool hit = ClipRay(P, o, d, &t0, &t1);
+  float t_plane = 0;
   if (hit && is_slice) {
-    // The slab around the plane through the look-at point, orthogonal to the view.
-    const float tp = P.slice_t;
+    // The slab around the plane through the look-at point, orthogonal to the view: slice_t mm
+    // in front of the eye, so at t = (slice_t - on) / dn along this ray (the same plane for
+    // every pixel of a perspective view, not the sphere t = slice_t).
+    const float dn = Dot(P.view_n, d), on = Dot(P.view_n, o) + P.view_d;
+    const float inv = dn > 1e-12f ? 1.0f / dn : 0.0f;
+    t_plane = (P.slice_t - on) * inv;
     if (P.slab_half_mm <= 0) {
-      hit = tp >= t0 && tp < t1;
-      t0 = tp;
-      t1 = tp + 1e-3f;
+      hit = inv > 0 && t_plane >= t0 && t_plane < t1;
+      t0 = t_plane;
+      t1 = t_plane + 1e-3f;
     } else {
-      t0 = tp - P.slab_half_mm > t0 ? tp - P.slab_half_mm : t0;
-      t1 = tp + P.slab_half_mm < t1 ? tp + P.slab_half_mm : t1;
-      hit = t0 < t1;
+      const float ta = (P.slice_t - P.slab_half_mm - on) * inv;
+      const float tb = (P.slice_t + P.slab_half_mm - on) * inv;
+      t0 = ta > t0 ? ta : t0;
+      t1 = tb < t1 ? tb : t1;
+      hit = inv > 0 && t0 < t1;
     }
   }
   float depth = kInf;
@@ -676,7 +683,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     if (count) {
       const float g = Window(P, v);
       out = PackRgba(g, g, g, 1.0f);
-      depth = P.slice_t;
+      depth = t_plane;
       value = v;
     }
   } else if (M == RenderMode::kMip || M == RenderMode::kMinIp) {

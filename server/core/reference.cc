@@ -118,15 +118,21 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     // The same clipping as the marcher (in float: decides which samples exist).
     if (!ClipRay(P, V3(float(o.x), float(o.y), float(o.z)), V3(float(d.x), float(d.y), float(d.z)), &t0f, &t1f)) return;
     double t0 = t0f, t1 = t1f;
+    // Slice: the plane slice_t mm in front of the eye plane, orthogonal to the view direction;
+    // along this ray at slice_t / cos(angle to the view direction) from the eye (world, double).
+    double tp = 0;
     if (P.mode == RenderMode::kSlice) {
-      const double tp = P.slice_t;
+      const double cos_a = double(P.forward.x) * ray.dir.x + double(P.forward.y) * ray.dir.y +
+                           double(P.forward.z) * ray.dir.z;
+      if (!(cos_a > 0)) return;
+      tp = P.slice_t / cos_a;
       if (P.slab_half_mm <= 0) {
         if (!(tp >= t0 && tp < t1)) return;
         t0 = tp;
         t1 = tp + 1e-3;
       } else {
-        t0 = std::max(t0, tp - P.slab_half_mm);
-        t1 = std::min(t1, tp + P.slab_half_mm);
+        t0 = std::max(t0, (P.slice_t - P.slab_half_mm) / cos_a);
+        t1 = std::min(t1, (P.slice_t + P.slab_half_mm) / cos_a);
         if (t0 >= t1) return;
       }
     }
@@ -208,7 +214,7 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
         value_out = P.slab_mode == SlabMode::kAverage ? sum / std::max(1u, count) : extreme;
         const double g = window(value_out);
         c = Pack(g, g, g, 1);
-        depth = P.slice_t;
+        depth = tp;
       }
     } else if (P.mode == RenderMode::kMip || P.mode == RenderMode::kMinIp) {
       if (any) {

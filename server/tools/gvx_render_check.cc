@@ -386,6 +386,12 @@ int main(int argc, char** argv) {
     sc.view.slab_mm = 10;
     sc.psnr_min = 40;
     scenes.push_back(sc);
+    // A perspective slab: the plane's distance from the eye plane is the same for every pixel.
+    sc.name = "slab-avg-persp-8mm";
+    sc.view.camera.ortho = false;
+    sc.view.slab_mm = 8;
+    sc.view.slab_mode = gvx::SlabMode::kAverage;
+    scenes.push_back(sc);
   }
 
   std::vector<std::string> devices = {"cpu"};
