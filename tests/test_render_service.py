@@ -941,6 +941,22 @@ def test_bad_clip_requests_are_refused(value_node):
         assert what in e.value.details(), kw
 
 
+def test_degenerate_cameras_are_refused(value_node):
+    """A camera that cannot make an image is INVALID_ARGUMENT with the reason (the core's
+    CheckCamera, as gvx-snap), not a render that never ends."""
+    rn, rc = value_node
+    import grpc
+
+    for cam, what in (([0, 0, 0, 0, 0, 0, 0, 0, 1], "eye equals"),
+                      ([0, -200, 0, 0, 0, 0, 0, 1, 0], "parallel to the view"),
+                      ([0, -200, 0, 0, 0, 0, 0, 0, 0], "up is zero")):
+        with pytest.raises(grpc.RpcError) as e:
+            rc.render_image("val_u16", render.make_view(size=(32, 32), camera=cam, mode="mip"),
+                            pixel_format="float32")
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, cam
+        assert what in e.value.details(), (cam, e.value.details())
+
+
 def test_snap_cli_value_formats(value_node, value_stores, tmp_path):
     """python -m gvx_client snap --format gray16 / float32 write a 16-bit PNG / .npy of the
     values with a JSON sidecar of the mapping; DVR with a value format is a usage error."""

@@ -26,6 +26,30 @@ void VolumeBounds(const VolumeInfo& info, double center[3], double* radius) {
   *radius = std::sqrt(r2);
 }
 
+Status CheckCamera(const Camera& cam) {
+  double f[3], u[3], ff = 0, uu = 0;
+  for (int i = 0; i < 3; ++i) {
+    if (!std::isfinite(cam.eye[i]) || !std::isfinite(cam.center[i]) || !std::isfinite(cam.up[i]))
+      return Status::Error("camera eye, center and up must be finite");
+    f[i] = cam.center[i] - cam.eye[i];
+    u[i] = cam.up[i];
+    ff += f[i] * f[i];
+    uu += u[i] * u[i];
+  }
+  if (!(ff > 1e-18)) return Status::Error("camera eye equals camera center");
+  const double c[3] = {f[1] * u[2] - f[2] * u[1], f[2] * u[0] - f[0] * u[2], f[0] * u[1] - f[1] * u[0]};
+  const double cc = c[0] * c[0] + c[1] * c[1] + c[2] * c[2];
+  if (!(uu > 1e-18) || !(cc > 1e-18 * ff * uu))
+    return Status::Error("camera up is zero or parallel to the view direction");
+  if (cam.ortho) {
+    if (!std::isfinite(cam.ortho_height) || cam.ortho_height < 0)
+      return Status::Error("orthographic height must be >= 0 mm (0: framed)");
+  } else if (!std::isfinite(cam.fov_deg) || !(cam.fov_deg > 0) || !(cam.fov_deg < 170)) {
+    return Status::Error("field of view must be in (0, 170) degrees");
+  }
+  return Status::Ok();
+}
+
 bool NamedView(const std::string& name, const VolumeInfo& info, Camera* cam) {
   // Direction from the centre to the eye, and the up vector, in LPS.
   double dir[3], up[3] = {0, 0, 1};

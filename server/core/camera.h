@@ -6,6 +6,7 @@
 
 #include <string>
 
+#include "brickstore/core/status.h"
 #include "brickstore/core/volume_info.h"
 #include "server/core/vec.h"
 
@@ -22,6 +23,11 @@ struct Camera {
   // eye: only what lies between them is drawn. 0: no plane.
   double near_mm = 0, far_mm = 0;
 };
+
+// Whether the camera can make an image: finite vectors, the eye apart from the centre, an up
+// vector that is not zero and not along the view direction, a perspective field of view in
+// (0, 170) degrees or an orthographic height >= 0 (0: framed). The message says what is wrong.
+Status CheckCamera(const Camera& cam);
 
 // World-space centre and radius of the volume's bounding sphere.
 void VolumeBounds(const VolumeInfo& info, double center[3], double* radius);

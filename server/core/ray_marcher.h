@@ -328,6 +328,10 @@ GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, floa
 
 // The t range of the ray inside the volume, the clip box and the clip plane (false if empty).
 GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float* t0, float* t1) {
+  // A ray with a non-finite origin or direction (a degenerate camera) draws nothing rather than
+  // marching NaN positions for ever.
+  const float oo = Dot(o, o), dd = Dot(d, d);
+  if (!(dd > 0.0f) || !(dd < kInf) || !(oo < kInf)) return false;
   Vec3 lo = P.clip_lo, hi = P.clip_hi;
   lo = V3(lo.x > 0 ? lo.x : 0, lo.y > 0 ? lo.y : 0, lo.z > 0 ? lo.z : 0);
   hi = V3(hi.x < P.dims.x ? hi.x : P.dims.x, hi.y < P.dims.y ? hi.y : P.dims.y,

@@ -6,6 +6,7 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <initializer_list>
 
 #include "server/core/lru.h"
 #include "server/core/ray_marcher.h"
@@ -560,6 +561,29 @@ uint32_t Renderer::RefineToTarget(uint32_t node) {
   return created;
 }
 
+Status CheckView(const ViewParams& v) {
+  GVX_RETURN_IF_ERROR(CheckCamera(v.camera));
+  if (v.width < 1 || v.height < 1 || v.width > 16384 || v.height > 16384)
+    return Status::Error("image size must be 1..16384 pixels a side");
+  auto finite = [](std::initializer_list<double> xs) {
+    for (double x : xs)
+      if (!std::isfinite(x)) return false;
+    return true;
+  };
+  if (!finite({v.quality}) || !(v.quality > 0)) return Status::Error("quality must be > 0");
+  if (!finite({v.step_factor}) || !(v.step_factor > 0)) return Status::Error("step factor must be > 0");
+  if (v.has_window && (!finite({v.window_center, v.window_width}) || !(v.window_width > 0)))
+    return Status::Error("window width must be > 0 and the level finite");
+  if (!finite({v.iso_value})) return Status::Error("iso value must be finite");
+  if (!finite({v.slab_mm}) || v.slab_mm < 0) return Status::Error("slab thickness must be >= 0 mm");
+  if (!finite({v.clip_lo[0], v.clip_lo[1], v.clip_lo[2], v.clip_hi[0], v.clip_hi[1], v.clip_hi[2]}))
+    return Status::Error("clip box must be finite");
+  if (v.clip_plane && !finite({v.clip_normal[0], v.clip_normal[1], v.clip_normal[2], v.clip_offset}))
+    return Status::Error("clip plane must be finite");
+  if (!(v.depth_alpha > 0 && v.depth_alpha <= 1)) return Status::Error("depth_alpha must be in (0, 1]");
+  return Status::Ok();
+}
+
 Status SetPatientClipBox(const VolumeInfo& info, const double lo_mm[3], const double hi_mm[3],
                          ViewParams* v) {
   for (int a = 0; a < 3; ++a)
@@ -718,6 +742,7 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
 }
 
 Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) {
+  GVX_RETURN_IF_ERROR(CheckView(view));
   *st = FrameStats{};
   st->frame = frame_;
   const BrickVariant want = VariantFor(view);
@@ -964,10 +989,12 @@ Status Renderer::RenderFrame(const ViewParams& view, Image* out, FrameStats* st)
 
 Status Renderer::RenderConverged(const ViewParams& view, Image* out, FrameStats* st,
                                  int max_frames) {
+  if (max_frames < 1) return Status::Error("RenderConverged needs at least one frame");
   int frames = 0;
   // Stream the working set with sparse rays first: a quarter-size image whose LOD matches the
   // full size asks for nearly the same bricks at a sixteenth of the rays; full-size frames then
-  // fetch what the sparse rays missed.
+  // fetch what the sparse rays missed. At most half the frames (a cache too small to converge
+  // still ends on full-size frames, coarser where its bricks do not fit).
   if (uint64_t(view.width) * view.height > 256u * 256u) {
     ViewParams coarse = view;
     coarse.width = std::max(1u, view.width / 4);
@@ -976,7 +1003,7 @@ Status Renderer::RenderConverged(const ViewParams& view, Image* out, FrameStats*
     coarse.want_depth = false;
     coarse.want_value = false;
     Image tmp;
-    while (frames < max_frames) {
+    while (frames < max_frames / 2) {
       GVX_RETURN_IF_ERROR(RenderFrame(coarse, &tmp, st));
       ++frames;
       if (st->converged) break;

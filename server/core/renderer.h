@@ -86,6 +86,11 @@ struct ViewParams {
   bool image_to_host = true;         // false: leave the frame on the device (benchmarks)
 };
 
+// Whether a view can be rendered: CheckCamera, an image of 1..16384 pixels a side, finite
+// numbers where numbers are given (quality and step > 0, a window width > 0 where a window is
+// set, slab >= 0, depth_alpha in (0, 1]). The renderer refuses a view that fails it.
+Status CheckView(const ViewParams& v);
+
 // Clipping given in patient space (LPS mm), as the render protocol, gvx-snap and the client give
 // it; on bad input an error that says why, and the view unchanged. The box: its eight corners
 // are taken to voxel coordinates and the voxel-axis box around them is kept (for an

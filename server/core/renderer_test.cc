@@ -703,6 +703,82 @@ Projection Project(BrickSource* src, RenderMode mode, bool extremes = true) {
 
 uint32_t Gray(uint32_t rgba) { return rgba & 255; }
 
+TEST_F(RendererTest, ViewsThatCannotBeRenderedAreRefusedWithTheReason) {
+  const ViewParams good = View("anterior");
+  ASSERT_TRUE(CheckView(good).ok());
+  struct Case {
+    const char* why;
+    void (*spoil)(ViewParams*);
+  };
+  const Case cases[] = {
+      {"eye equals", [](ViewParams* v) { std::memcpy(v->camera.eye, v->camera.center, sizeof v->camera.eye); }},
+      {"parallel", [](ViewParams* v) { for (int i = 0; i < 3; ++i) v->camera.up[i] = v->camera.center[i] - v->camera.eye[i]; }},
+      {"up is zero", [](ViewParams* v) { v->camera.up[0] = v->camera.up[1] = v->camera.up[2] = 0; }},
+      {"finite", [](ViewParams* v) { v->camera.eye[1] = NAN; }},
+      {"field of view", [](ViewParams* v) { v->camera.fov_deg = 0; }},
+      {"field of view", [](ViewParams* v) { v->camera.fov_deg = 180; }},
+      {"orthographic", [](ViewParams* v) { v->camera.ortho = true; v->camera.ortho_height = -1; }},
+      {"image size", [](ViewParams* v) { v->width = 0; }},
+      {"quality", [](ViewParams* v) { v->quality = 0; }},
+      {"quality", [](ViewParams* v) { v->quality = NAN; }},
+      {"step", [](ViewParams* v) { v->step_factor = -0.5; }},
+      {"window", [](ViewParams* v) { v->has_window = true; v->window_width = 0; }},
+      {"slab", [](ViewParams* v) { v->slab_mm = -1; }},
+      {"clip box", [](ViewParams* v) { v->clip_hi[2] = INFINITY; }},
+      {"depth_alpha", [](ViewParams* v) { v->depth_alpha = 0; }},
+  };
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+  for (const Case& c : cases) {
+    ViewParams v = good;
+    c.spoil(&v);
+    const Status s = CheckView(v);
+    EXPECT_FALSE(s.ok()) << c.why;
+    EXPECT_NE(s.message().find(c.why), std::string::npos) << s.message();
+    // The renderer refuses it too (a degenerate camera used to march NaN rays for ever).
+    Image img;
+    FrameStats st;
+    EXPECT_FALSE(r->RenderFrame(v, &img, &st).ok()) << c.why;
+  }
+  // And renders the next good view as if nothing had happened.
+  const Converged after = RenderUntilConverged(r.get(), good);
+  EXPECT_TRUE(after.converged);
+}
+
+TEST(ClipRay, ANonFiniteRayDrawsNothing) {
+  RenderParams p{};
+  p.dims = V3(8, 8, 8);
+  p.clip_lo = V3(0, 0, 0);
+  p.clip_hi = V3(8, 8, 8);
+  p.far_mm = kInf;
+  float t0, t1;
+  EXPECT_TRUE(ClipRay(p, V3(4, -10, 4), V3(0, 1, 0), &t0, &t1));
+  EXPECT_FLOAT_EQ(t0, 10);
+  EXPECT_FLOAT_EQ(t1, 18);
+  EXPECT_FALSE(ClipRay(p, V3(4, -10, 4), V3(NAN, NAN, NAN), &t0, &t1));
+  EXPECT_FALSE(ClipRay(p, V3(4, -10, 4), V3(0, 0, 0), &t0, &t1));
+  EXPECT_FALSE(ClipRay(p, V3(4, -INFINITY, 4), V3(0, 1, 0), &t0, &t1));
+  EXPECT_FALSE(ClipRay(p, V3(NAN, -10, 4), V3(0, 1, 0), &t0, &t1));
+}
+
+TEST_F(RendererTest, CacheTooSmallToConvergeStillEndsOnAFullSizeImage) {
+  ViewParams v = View("anterior", 300);  // large enough for RenderConverged's sparse frames
+  RendererOptions o;
+  o.device = "cpu";
+  o.cache_gb = CacheGbForSlots(2);
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+  Image img;
+  FrameStats st;
+  ASSERT_TRUE(r->RenderConverged(v, &img, &st, 6).ok());
+  EXPECT_FALSE(st.converged);
+  EXPECT_EQ(img.width, 300u);
+  EXPECT_EQ(img.rgba.size(), size_t(300) * 300);
+  EXPECT_FALSE(r->RenderConverged(v, &img, &st, 0).ok());
+}
+
 TEST(Extremes, MipKeepsAThinBrightVesselAtLevelTwo) {
   TestVolume vol(1000, 4000);  // a bright vessel in a dark background
   std::unique_ptr<StoreBrickSource> with = MakeStore(vol, true, "vessel_x.gvx");

@@ -82,17 +82,11 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
     if (!NamedView(name, info, &cam)) return Bad("unknown named_view '" + name.substr(0, 32) + "'");
   } else {
     const pb::Camera& c = u.camera();
-    if (!Finite(c.eye()) || !Finite(c.center()) || !Finite(c.up()))
-      return Bad("camera vectors must be finite");
     Set(cam.eye, c.eye());
     Set(cam.center, c.center());
     Set(cam.up, c.up());
-    double f[3] = {cam.center[0] - cam.eye[0], cam.center[1] - cam.eye[1],
-                   cam.center[2] - cam.eye[2]};
-    if (Norm(f) < 1e-9) return Bad("camera.eye equals camera.center");
-    if (Norm(cam.up) < 1e-9 || CrossNorm(f, cam.up) < 1e-9 * Norm(f) * Norm(cam.up))
-      return Bad("camera.up is zero or parallel to the view direction");
   }
+  if (const Status cs = CheckCamera(cam); !cs.ok()) return Bad(cs.message());
   // Slice / slab.
   if (u.has_slice()) {
     const pb::Slice& s = u.slice();
