@@ -99,3 +99,39 @@ def test_bad_clip_options_are_refused(tmp_path):
         assert p.returncode == 2, opt
         assert opt[0] in p.stderr, opt
         assert not out.exists(), opt
+
+
+def test_bad_view_options_are_refused(tmp_path):
+    """Views that cannot be rendered, and numbers that are not numbers, exit 2 with the reason
+    and no file, at once: a camera whose eye is its centre or whose up lies along the view used
+    to hang the marcher on NaN rays."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for opt, why in ((["--camera", "0,0,0,0,0,0,0,0,1"], "eye equals"),
+                     (["--camera", "0,-500,0,0,0,0,0,-1,0"], "parallel to the view"),
+                     (["--camera", "0,-500,0,0,0,0,0,0,0"], "up is zero"),
+                     (["--quality", "0"], "quality"), (["--quality", "nan"], "--quality"),
+                     (["--quality", "-1"], "quality"), (["--window", "-5", "--mode", "mip"], "--window"),
+                     (["--window", "abc"], "--window"), (["--level", "40"], "--window"),
+                     (["--iso", "x"], "--iso"), (["--slab", "-2", "--mode", "slice"], "slab"),
+                     (["--cache-gb", "1e-x"], "--cache-gb"), (["--max-frames", "0"], "--max-frames"),
+                     (["--repeat", "1.5"], "--repeat")):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", *opt], check=False, timeout=60)
+        assert p.returncode == 2, (opt, p.stderr)
+        assert why in p.stderr, (opt, p.stderr)
+        assert not out.exists(), opt
+
+
+def test_cache_too_small_to_converge_still_writes_the_full_image(tmp_path):
+    """A brick cache of a few slots cannot hold the view: gvx-snap still ends on full-size
+    frames (coarser where the bricks do not fit), writes the image at the asked size, exits 3
+    and says how many bricks the cache holds."""
+    store = phantom_store(tmp_path, "ph", (64, 64, 64))
+    out = tmp_path / "x.png"
+    p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--size", "300x280",
+             "--cache-gb", "0.00002", "--max-frames", "12"], check=False, timeout=120)
+    assert p.returncode == 3, p.stderr
+    assert "NOT converged" in p.stderr and "the brick cache holds" in p.stderr
+    img = np.asarray(Image.open(out))
+    assert img.shape[:2] == (280, 300)
+    assert img[..., :3].max() > 0  # coarse, not empty

@@ -53,6 +53,17 @@ bool ParseMode(const std::string& s, gvx::RenderMode* m) {
   return true;
 }
 
+// The whole of `t` as one finite number, else exits with a usage error naming the option.
+double Number(const std::string& opt, const std::string& t) {
+  char* end = nullptr;
+  const double x = std::strtod(t.c_str(), &end);
+  if (t.empty() || *end != '\0' || !std::isfinite(x)) {
+    std::fprintf(stderr, "gvx-snap: %s wants a number, not '%s'\n", opt.c_str(), t.c_str());
+    std::exit(2);
+  }
+  return x;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -101,18 +112,18 @@ int main(int argc, char** argv) {
     else if (a == "--mode") {
       if (!ParseMode(next(), &view.mode)) { std::fprintf(stderr, "gvx-snap: unknown mode\n"); return 2; }
     } else if (a == "--preset") preset = next();
-    else if (a == "--window") { window = std::atof(next().c_str()); }
-    else if (a == "--level") { level = std::atof(next().c_str()); have_level = true; }
-    else if (a == "--iso") view.iso_value = std::atof(next().c_str());
-    else if (a == "--slab") view.slab_mm = std::atof(next().c_str());
+    else if (a == "--window") window = Number(a, next());
+    else if (a == "--level") { level = Number(a, next()); have_level = true; }
+    else if (a == "--iso") view.iso_value = Number(a, next());
+    else if (a == "--slab") view.slab_mm = Number(a, next());
     else if (a == "--slab-mode") {
       std::string m = next();
       if (m == "mip") view.slab_mode = gvx::SlabMode::kMip;
       else if (m == "minip") view.slab_mode = gvx::SlabMode::kMinIp;
       else if (m == "avg") view.slab_mode = gvx::SlabMode::kAverage;
       else { std::fprintf(stderr, "gvx-snap: unknown slab mode\n"); return 2; }
-    } else if (a == "--quality") view.quality = std::atof(next().c_str());
-    else if (a == "--cache-gb") ropt.cache_gb = std::atof(next().c_str());
+    } else if (a == "--quality") view.quality = Number(a, next());
+    else if (a == "--cache-gb") ropt.cache_gb = Number(a, next());
     else if (a == "--descent") {
       const std::string d = next();
       if (d != "direct" && d != "paper") return Usage();
@@ -121,11 +132,22 @@ int main(int argc, char** argv) {
     else if (a == "--no-extremes") ropt.extremes = false;
     else if (a == "--depth") { depth_path = next(); view.want_depth = true; }
     else if (a == "--reference") reference = true;
-    else if (a == "--max-frames") max_frames = std::atoi(next().c_str());
+    else if (a == "--max-frames") {
+      const double n = Number(a, next());
+      if (!(n >= 1 && n <= 1e6) || n != std::floor(n)) {
+        std::fprintf(stderr, "gvx-snap: --max-frames must be a whole number >= 1\n");
+        return 2;
+      }
+      max_frames = int(n);
+    }
     else if (a == "--stats") stats_json = true;
     else if (a == "--repeat") {
-      repeat = std::atoi(next().c_str());
-      if (repeat < 0) { std::fprintf(stderr, "gvx-snap: --repeat must be >= 0\n"); return 2; }
+      const double n = Number(a, next());
+      if (!(n >= 0 && n <= 1e6) || n != std::floor(n)) {
+        std::fprintf(stderr, "gvx-snap: --repeat must be a whole number >= 0\n");
+        return 2;
+      }
+      repeat = int(n);
     }
     else if (a == "--no-shading") view.shading = false;
     else if (a == "--clip-box") {
@@ -136,10 +158,8 @@ int main(int argc, char** argv) {
       }
       have_box = true;
     } else if (a == "--near" || a == "--far") {
-      char* end = nullptr;
-      const std::string t = next();
-      const double mm = std::strtod(t.c_str(), &end);
-      if (t.empty() || *end != '\0' || !std::isfinite(mm) || mm <= 0) {
+      const double mm = Number(a, next());
+      if (mm <= 0) {
         std::fprintf(stderr, "gvx-snap: %s wants a distance > 0 (mm)\n", a.c_str());
         return 2;
       }
@@ -177,8 +197,8 @@ int main(int argc, char** argv) {
     const gvx::Status bs = gvx::SetPatientClipBox(info, box, box + 3, &view);
     if (!bs.ok()) { std::fprintf(stderr, "gvx-snap: --clip-box: %s\n", bs.message().c_str()); return 2; }
   }
-  if (window > 0 || have_level) {
-    if (!(window > 0)) { std::fprintf(stderr, "gvx-snap: --level needs --window W > 0\n"); return 2; }
+  if (window != 0 || have_level) {
+    if (!(window > 0)) { std::fprintf(stderr, "gvx-snap: --window must be > 0 (and --level needs it)\n"); return 2; }
     view.has_window = true;
     view.window_width = window;
     view.window_center = level;
@@ -188,6 +208,10 @@ int main(int argc, char** argv) {
     std::string names;
     for (auto& n : gvx::PresetNames()) names += " " + n;
     std::fprintf(stderr, "gvx-snap: unknown preset '%s' (known:%s)\n", preset.c_str(), names.c_str());
+    return 2;
+  }
+  if (const gvx::Status vs = gvx::CheckView(view); !vs.ok()) {
+    std::fprintf(stderr, "gvx-snap: %s\n", vs.message().c_str());
     return 2;
   }
   std::unique_ptr<gvx::Renderer> r;
@@ -241,6 +265,10 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-snap: %s (%ux%u) on %s, %d frames, %s, %.2f s\n", out.c_str(),
                  img.width, img.height, reference ? "reference" : r->device_name().c_str(),
                  frames, st.converged ? "converged" : "NOT converged", secs);
+    if (!st.converged && !reference)
+      std::fprintf(stderr, "gvx-snap: the brick cache holds %u bricks; where the view needs more, "
+                   "it shows coarser data (a larger --cache-gb, or --max-frames if it was still "
+                   "refining)\n", r->pool_config().slot_count);
   }
   return st.converged ? 0 : 3;
 }
