@@ -15,8 +15,8 @@ function and shading:
   SampleDistance and InteractiveSampleDistance set to it, AutoAdjustSampleDistances off,
   LockSampleDistanceToInputSpacing off, image sample distance 1;
 * transfer function: GVX's ct-bone preset (server/core/transfer_function.cc) converted from HU
-  to stored values; GVX's opacity is per smallest-spacing length with opacity correction
-  1 - (1 - a)^(step / spacing), so VTK's ScalarOpacityUnitDistance is that spacing;
+  to stored values; GVX's opacity is per millimetre with opacity correction
+  1 - (1 - a)^(step / 1 mm), so VTK's ScalarOpacityUnitDistance is 1 mm (its default);
 * shading: Blinn-Phong headlight, ambient 0.25, diffuse 0.65, specular 0.35, power 32.
 
 What is timed:
@@ -76,7 +76,7 @@ from mdtable import table  # bench/mdtable.py, next to this script
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# GVX's ct-bone preset (server/core/transfer_function.cc): HU, r, g, b, opacity per voxel length.
+# GVX's ct-bone preset (server/core/transfer_function.cc): HU, r, g, b, opacity per mm.
 CT_BONE = [
     (150, 0.8, 0.5, 0.4, 0.0),
     (250, 0.9, 0.7, 0.55, 0.08),
@@ -236,7 +236,7 @@ class VtkSide:
         prop = vtk.vtkVolumeProperty()
         prop.SetColor(ctf)
         prop.SetScalarOpacity(otf)
-        prop.SetScalarOpacityUnitDistance(min_spacing)
+        prop.SetScalarOpacityUnitDistance(1.0)  # mm, as GVX's opacity
         prop.SetInterpolationTypeToLinear()
         prop.ShadeOn()
         prop.SetAmbient(AMBIENT)
@@ -419,7 +419,7 @@ def main():
           f"({store.stat().st_size / 1e6:.0f} MB); image {args.size}; anterior view, eye "
           f"({eye[0]:.1f}, {eye[1]:.1f}, {eye[2]:.1f}) -> centre ({centre[0]:.1f}, {centre[1]:.1f}, "
           f"{centre[2]:.1f}), up +z, fov {FOV_DEG:.0f} deg; sample distance {0.5 * min_spacing:.4f} mm; "
-          f"ct-bone, opacity unit {min_spacing:.4f} mm; shading a/d/s/p {AMBIENT}/{DIFFUSE}/{SPECULAR}/"
+          f"ct-bone, opacity unit 1 mm; shading a/d/s/p {AMBIENT}/{DIFFUSE}/{SPECULAR}/"
           f"{SPECULAR_POWER:.0f}\n")
 
     gvx_png, vtk_png = images / "gvx.png", images / "vtk.png"

@@ -81,7 +81,7 @@ __global__ void DenseKernel(RenderParams p, cudaTextureObject_t tex) {
   uint32_t out = 0;
   if (ClipRay(p, o, d, &t0, &t1)) {
     const float dt = p.step_factor * p.min_spacing;
-    const float alpha_scale = dt / p.min_spacing;
+    const float alpha_scale = dt;  // opacity per mm, as the render core
     const Vec3 view_dir = ray.dir * -1.0f;
     float cr = 0, cg = 0, cb = 0, ca = 0;
     for (float t = t0; t < t1; t += dt) {

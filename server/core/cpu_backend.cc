@@ -87,9 +87,9 @@ class CpuBackend : public Backend {
       p.sub_visible = vis_.data();
       p.sub_words = vis_words_;
     }
-    if (p.step_factor != corr_step_) {
-      CorrectedAlpha(tf_, p.step_factor, kCorrectedLevels, &alpha_corr_);
-      corr_step_ = p.step_factor;
+    if (p.step_factor * p.min_spacing != corr_step_) {
+      corr_step_ = p.step_factor * p.min_spacing;  // the level-0 step in mm
+      CorrectedAlpha(tf_, corr_step_, kCorrectedLevels, &alpha_corr_);
     }
     p.tf = tf_.View();
     p.tf.alpha_corr = alpha_corr_.data();

@@ -226,8 +226,9 @@ GVX_HOSTDEV GVX_INLINE TfValue LookupTf(const TransferFunctionView& tf, float v)
                  a[3] + w * (b[3] - a[3])};
 }
 
-// Colour and step-corrected opacity at value v for a step of level `level` (alpha_scale =
-// step_factor * 2^level): from the corrected table where the back end has one, else per sample.
+// Colour and step-corrected opacity at value v for a step of level `level` (alpha_scale = the
+// step in mm, step_factor * min_spacing * 2^level): from the corrected table where the back end
+// has one, else per sample.
 GVX_HOSTDEV GVX_INLINE TfValue LookupTfCorrected(const TransferFunctionView& tf, float v,
                                                  int level, float alpha_scale) {
   TfValue c = LookupTf(tf, v);
@@ -453,7 +454,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
       idx = nk > idx ? nk : idx + 1;
       continue;
     }
-    const float alpha_scale = dt / P.min_spacing;
+    const float alpha_scale = dt;  // dt in mm; opacity is per millimetre
     // DVR: front-to-back compositing of colour c (its own alpha unused) with opacity a and
     // shading lit at ts, and early termination.
     auto dvr_blend = [&](float ts, const TfValue& c, float a, float lit) {

@@ -104,7 +104,7 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
   std::memcpy(m.m, info.patient_matrix, sizeof m.m);
   m.InverseAffine(&inv);
   const double dt = P.step_factor * P.min_spacing;
-  const double alpha_scale = dt / P.min_spacing;
+  const double alpha_scale = dt;  // opacity is per millimetre
   ParallelFor(0, int64_t(view.width) * view.height, [&](int64_t pix) {
     const uint32_t x = uint32_t(pix % view.width), y = uint32_t(pix / view.width);
     const Ray ray = GenerateRay(P, float(x) + 0.5f, float(y) + 0.5f);

@@ -7,6 +7,7 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -777,6 +778,97 @@ TEST_F(RendererTest, CacheTooSmallToConvergeStillEndsOnAFullSizeImage) {
   EXPECT_EQ(img.width, 300u);
   EXPECT_EQ(img.rgba.size(), size_t(300) * 300);
   EXPECT_FALSE(r->RenderConverged(v, &img, &st, 0).ok());
+}
+
+// A volume held in memory, for stores built from an analytic function.
+class ArraySlabs : public SlabSource {
+ public:
+  ArraySlabs(const VolumeInfo& info, std::vector<uint16_t> v) : info_(info), v_(std::move(v)) {}
+  const VolumeInfo& info() const override { return info_; }
+  Status ReadSlices(uint32_t z0, uint32_t count, void* dst) override {
+    const size_t slice = size_t(info_.dims[0]) * info_.dims[1];
+    std::memcpy(dst, v_.data() + z0 * slice, count * slice * sizeof(uint16_t));
+    return Status::Ok();
+  }
+
+ private:
+  VolumeInfo info_;
+  std::vector<uint16_t> v_;
+};
+
+// Opacity is per millimetre (the protocol's unit): the same tissue sampled at 1 mm and at 0.5 mm
+// voxels is equally opaque, and as opaque as the integral of its opacity along the ray (double,
+// fine steps). The tissue: a slab across y, 1000 over 2 mm around the middle with Gaussian sides
+// of 2.5 mm (smooth, so both voxel sizes sample the same function); "grayscale" preset over [0,
+// 1000]: opacity per mm from 0 at 150 to 0.25 at 1000.
+TEST(OpacityUnits, TheSameTissueAtTwoVoxelSizesIsEquallyOpaque) {
+  const double extent[3] = {32, 40, 32}, peak = 1000;
+  auto profile = [&](double y) {
+    const double off = std::max(std::fabs(y - extent[1] / 2) - 1.0, 0.0);
+    return peak * std::exp(-(off / 2.5) * (off / 2.5));
+  };
+  auto alpha_mm = [&](double v) { return std::clamp(0.25 * (v - 150) / 850, 0.0, 0.25); };
+  double log_t = 0;
+  const int n = 400000;
+  for (int i = 0; i < n; ++i) log_t += std::log1p(-alpha_mm(profile((i + 0.5) * extent[1] / n)));
+  const double want = 1 - std::exp(log_t * extent[1] / n);
+  const double per_voxel_half_mm = 1 - std::exp(2 * log_t * extent[1] / n);  // the old unit
+  ASSERT_GT(want, 0.5);
+  ASSERT_GT(per_voxel_half_mm - want, 0.1);
+  double got[2];
+  for (int k = 0; k < 2; ++k) {
+    const double sp = k == 0 ? 1.0 : 0.5;
+    VolumeInfo info;
+    for (int a = 0; a < 3; ++a) info.dims[a] = uint32_t(std::lround(extent[a] / sp));
+    const double spacing[3] = {sp, sp, sp}, origin[3] = {sp / 2, sp / 2, sp / 2};
+    const double dir[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+    info.SetGeometry(spacing, origin, dir);
+    std::vector<uint16_t> v(info.VoxelCount());
+    for (uint32_t z = 0; z < info.dims[2]; ++z)
+      for (uint32_t y = 0; y < info.dims[1]; ++y)
+        for (uint32_t x = 0; x < info.dims[0]; ++x)
+          v[(size_t(z) * info.dims[1] + y) * info.dims[0] + x] =
+              uint16_t(std::lround(profile((y + 0.5) * sp)));
+    ArraySlabs slabs(info, std::move(v));
+    const std::string path = ::testing::TempDir() + "/gvx_opacity_" + std::to_string(getpid()) +
+                             "_" + std::to_string(k) + ".gvx";
+    PrefilterOptions pf;
+    pf.brick_size = 16;
+    ASSERT_TRUE(Prefilter(slabs, path, pf, nullptr).ok());
+    std::unique_ptr<StoreBrickSource> src;
+    ASSERT_TRUE(StoreBrickSource::Open(path, &src).ok());
+    ViewParams view;
+    view.camera.ortho = true;
+    ASSERT_TRUE(NamedView("anterior", src->info(), &view.camera));
+    ASSERT_TRUE(GetPreset("grayscale", src->info(), &view.tf));
+    view.width = view.height = 64;
+    view.shading = false;
+    RendererOptions o;
+    o.device = "cpu";
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(src.get(), o, &r).ok());
+    Image img;
+    FrameStats st;
+    ASSERT_TRUE(r->RenderConverged(view, &img, &st, 50).ok());
+    ASSERT_TRUE(st.converged);
+    double sum = 0, lo = 1, hi = 0;
+    for (uint32_t y = 24; y < 40; ++y)
+      for (uint32_t x = 24; x < 40; ++x) {
+        const double a = (img.rgba[y * 64 + x] >> 24) / 255.0;
+        sum += a;
+        lo = std::min(lo, a);
+        hi = std::max(hi, a);
+      }
+    got[k] = sum / 256;
+    EXPECT_LE(hi - lo, 2.0 / 255) << sp;  // uniform across the slab's face
+    EXPECT_NEAR(got[k], want, 0.02) << sp;
+    r.reset();
+    src.reset();
+    std::remove(path.c_str());
+  }
+  EXPECT_NEAR(got[0], got[1], 0.02);
+  std::printf("  opacity: integral %.4f, 1 mm voxels %.4f, 0.5 mm voxels %.4f (old unit: %.4f)\n",
+              want, got[0], got[1], per_voxel_half_mm);
 }
 
 TEST(Extremes, MipKeepsAThinBrightVesselAtLevelTwo) {

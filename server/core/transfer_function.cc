@@ -95,10 +95,12 @@ TfTable Tabulate(const TransferFunction& tf, const VolumeInfo& info, uint32_t si
   return t;
 }
 
-void CorrectedAlpha(const TfTable& t, float step_factor, uint32_t levels, std::vector<float>* out) {
+void CorrectedAlpha(const TfTable& t, float step0_mm, uint32_t levels, std::vector<float>* out) {
   out->resize(size_t(levels) * t.size);
   for (uint32_t l = 0; l < levels; ++l) {
-    const double scale = double(step_factor) * double(1u << l);
+    // Must equal the marcher's alpha_scale at that level (dt, float), so tables and the per
+    // sample fallback agree.
+    const double scale = double(step0_mm * float(1u << l));
     for (uint32_t i = 0; i < t.size; ++i) {
       const double a = std::min(double(t.rgba[4 * size_t(i) + 3]), 0.9999);
       (*out)[size_t(l) * t.size + i] = a > 0 ? float(1.0 - std::pow(1.0 - a, scale)) : 0.0f;

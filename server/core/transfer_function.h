@@ -1,7 +1,8 @@
 // Transfer functions: piecewise-linear colour/opacity over modality values (HU for CT), named
 // presets for CT and MR, and their tabulation over a store's stored-value range into the table
 // the ray marcher reads, with the prefix sum of opacity used for empty-space skipping.
-// Opacity is per millimetre-scaled unit: alpha for a step of one (smallest) voxel spacing.
+// Opacity is per millimetre: a point's alpha is the opacity of 1 mm of that tissue, so a preset
+// looks the same on scans of any voxel size (the marcher corrects it to its step length).
 // Value types; not shared across threads while being built.
 #pragma once
 
@@ -44,9 +45,10 @@ struct TfTable {
 
 TfTable Tabulate(const TransferFunction& tf, const VolumeInfo& info, uint32_t size = 4096);
 
-// The step-corrected opacity of every entry for levels [0, levels): level-major, levels * size
-// floats (see TransferFunctionView::alpha_corr). The back ends keep one per (table, step).
+// The step-corrected opacity of every entry for levels [0, levels), for a level-0 step of
+// step0_mm (level l steps 2^l times as far): level-major, levels * size floats (see
+// TransferFunctionView::alpha_corr). The back ends keep one per (table, step).
 constexpr uint32_t kCorrectedLevels = 8;
-void CorrectedAlpha(const TfTable& t, float step_factor, uint32_t levels, std::vector<float>* out);
+void CorrectedAlpha(const TfTable& t, float step0_mm, uint32_t levels, std::vector<float>* out);
 
 }  // namespace gvx

@@ -154,13 +154,13 @@ class CudaBackend : public Backend {
     p.sub_k = cfg_.sub_k;
     p.sub_size = cfg_.sub_size;
     p.pool = Pool();
-    if (p.step_factor != corr_step_) {
+    if (p.step_factor * p.min_spacing != corr_step_) {
       std::vector<float> corr;
-      CorrectedAlpha(tf_host_, p.step_factor, kCorrectedLevels, &corr);
+      CorrectedAlpha(tf_host_, p.step_factor * p.min_spacing, kCorrectedLevels, &corr);
       if (d_alpha_corr_) cudaFree(d_alpha_corr_);
       GVX_CUDA_CHECK(cudaMalloc(&d_alpha_corr_, corr.size() * 4));
       GVX_CUDA_CHECK(cudaMemcpy(d_alpha_corr_, corr.data(), corr.size() * 4, cudaMemcpyHostToDevice));
-      corr_step_ = p.step_factor;
+      corr_step_ = p.step_factor * p.min_spacing;
     }
     p.tf = tf_;
     p.tf.alpha_corr = d_alpha_corr_;
