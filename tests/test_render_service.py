@@ -804,6 +804,37 @@ def trilinear_model(vol, pts):
     return c0 + wz * (c1 - c0)
 
 
+def oblique_frame():
+    """The oblique MPR tests' look-at point (off the volume's centre) and unit view basis."""
+    c = np.array([VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]) + [1.3, -0.7, 0.9]
+    fwd = np.array([0.35, 1.0, -0.45])
+    fwd /= np.linalg.norm(fwd)
+    right = np.cross(fwd, [0, 0, 1.0])
+    right /= np.linalg.norm(right)
+    return c, fwd, right, np.cross(right, fwd)
+
+
+def value_voxel(p):
+    """Patient mm to val_u16's continuous voxel coordinates (spacing 1, identity direction)."""
+    return p - np.array(VALUE_ORIGIN) + 0.5
+
+
+def assert_mpr_matches(rc, vol, pc, view):
+    """A thin MPR `view` of val_u16 as GRAY_FLOAT32 against the marcher's filter at each pixel's
+    plane point `pc` ([h, w, 3] continuous voxel coordinates): pixels whose point lies outside
+    the volume show nothing, the others the model's value (a handful may take the neighbouring
+    1/256 weight where float rounding lands on a rounding edge)."""
+    dims = np.array(VALUE_DIMS, float)
+    margin = np.all((pc > 0.02) & (pc < dims - 0.02), axis=-1)
+    out_margin = ~np.all((pc > -0.02) & (pc < dims + 0.02), axis=-1)
+    assert margin.mean() > 0.3 and out_margin.mean() > 0.05
+    want = trilinear_model(vol, pc)
+    v32, _ = rc.render_image("val_u16", view, pixel_format="float32")
+    assert np.isnan(v32[out_margin]).all()
+    err = np.abs(v32[margin] - want[margin])
+    assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), err.max()
+
+
 def test_oblique_mpr_and_slab_match_numpy(value_node, value_stores):
     """An oblique MPR plane (orthographic, through the volume's centre) and a 6 mm MIP/average
     slab around it, as GRAY_FLOAT32 against a numpy model: the plane's points (and for the slab,
@@ -817,41 +848,19 @@ def test_oblique_mpr_and_slab_match_numpy(value_node, value_stores):
     vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
     dims = np.array(VALUE_DIMS, float)
     w, h, height_mm = 64, 56, 44.0
-    c = np.array([VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]) + [1.3, -0.7, 0.9]
-    fwd = np.array([0.35, 1.0, -0.45])
-    fwd /= np.linalg.norm(fwd)
+    c, fwd, right, up = oblique_frame()
     eye = c - 150 * fwd
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
     px = (2 * (np.arange(w) + 0.5) / w - 1) * (height_mm / 2) * w / h
     py = (1 - 2 * (np.arange(h) + 0.5) / h) * (height_mm / 2)
     plane = c + right * px[None, :, None] + up * py[:, None, None]  # [h, w, 3] patient mm
 
-    def to_voxel(p):  # spacing 1, identity direction: voxel index + 0.5
-        return p - np.array(VALUE_ORIGIN) + 0.5
-
-    def inside(pc):
-        return np.all((pc >= 0) & (pc < dims), axis=-1)
-
     cam = [*eye, *c, 0, 0, 1]
-    # The thin plane.
-    pc = to_voxel(plane)
-    ins = inside(pc)
-    margin = np.all((pc > 0.02) & (pc < dims - 0.02), axis=-1)
-    out_margin = ~np.all((pc > -0.02) & (pc < dims + 0.02), axis=-1)
-    assert ins.mean() > 0.3 and (~ins).mean() > 0.05
-    want = trilinear_model(vol, pc)
-    v32, _ = rc.render_image("val_u16", render.make_view(size=(w, h), camera=cam, ortho_height=height_mm,
-                                                         mode="slice", quality=2.0),
-                             pixel_format="float32")
-    assert np.isnan(v32[out_margin]).all()
-    err = np.abs(v32[margin] - want[margin])
-    assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), err.max()
+    assert_mpr_matches(rc, vol, value_voxel(plane), render.make_view(
+        size=(w, h), camera=cam, ortho_height=height_mm, mode="slice", quality=2.0))
     # The slab: samples from the near face, every half millimetre, while before the far face.
     half = 3.0
     ts = np.arange(-half, half - 1e-6, 0.5)
-    pts = to_voxel(plane[:, :, None, :] + fwd * ts[None, None, :, None])  # [h, w, k, 3]
+    pts = value_voxel(plane[:, :, None, :] + fwd * ts[None, None, :, None])  # [h, w, k, 3]
     full = np.all((pts > 0.02) & (pts < dims - 0.02), axis=(2, 3))  # the whole slab inside
     assert full.mean() > 0.2
     vals = trilinear_model(vol, pts[full])  # [pixels, samples]
@@ -876,14 +885,9 @@ def test_perspective_mpr_is_a_plane(value_node, value_stores):
     vol = Store(str(value_stores / "val_u16.gvx")).level_array(0)
     dims = np.array(VALUE_DIMS, float)
     w, h, fov = 64, 56, 30.0
-    c = np.array([VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]) + [1.3, -0.7, 0.9]
-    fwd = np.array([0.35, 1.0, -0.45])
-    fwd /= np.linalg.norm(fwd)
+    c, fwd, right, up = oblique_frame()
     focal = 90.0
     eye = c - focal * fwd
-    right = np.cross(fwd, [0, 0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
     tan = np.tan(np.radians(fov) / 2)
     nx = (2 * (np.arange(w) + 0.5) / w - 1) * tan * w / h
     ny = (1 - 2 * (np.arange(h) + 0.5) / h) * tan
@@ -892,31 +896,19 @@ def test_perspective_mpr_is_a_plane(value_node, value_stores):
     cos = d @ fwd  # [h, w]
     assert focal * (1 - cos.min()) > 5  # the focal sphere lies millimetres off the plane
 
-    def to_voxel(p):  # spacing 1, identity direction: voxel index + 0.5
-        return p - np.array(VALUE_ORIGIN) + 0.5
-
     cam = [*eye, *c, 0, 0, 1]
-    pc = to_voxel(eye + d * (focal / cos)[..., None])
-    margin = np.all((pc > 0.02) & (pc < dims - 0.02), axis=-1)
-    out_margin = ~np.all((pc > -0.02) & (pc < dims + 0.02), axis=-1)
-    assert margin.mean() > 0.3 and out_margin.mean() > 0.05
-    want = trilinear_model(vol, pc)
-    v32, _ = rc.render_image("val_u16", render.make_view(size=(w, h), camera=cam, fov=fov,
-                                                         mode="slice", quality=2.0),
-                             pixel_format="float32")
-    assert np.isnan(v32[out_margin]).all()
-    err = np.abs(v32[margin] - want[margin])
-    assert (err <= 0.05).mean() >= 0.99 and err.max() <= 0.01 * np.ptp(vol), err.max()
+    assert_mpr_matches(rc, vol, value_voxel(eye + d * (focal / cos)[..., None]), render.make_view(
+        size=(w, h), camera=cam, fov=fov, mode="slice", quality=2.0))
     half = 3.0
     t0, t1 = (focal - half) / cos, (focal + half) / cos  # [h, w] along each ray
     k = int(np.ceil((t1 - t0).max() / 0.5)) + 1
     ts = t0[..., None] + 0.5 * np.arange(k)  # [h, w, k]
     keep = ts < t1[..., None] - 1e-6
-    pts = to_voxel(eye + d[:, :, None, :] * ts[..., None])  # [h, w, k, 3]
+    pts = value_voxel(eye + d[:, :, None, :] * ts[..., None])  # [h, w, k, 3]
     inside = np.all((pts > 0.02) & (pts < dims - 0.02), axis=-1) | ~keep
     full = np.all(inside, axis=2)  # every sample of the slab inside the volume
     assert full.mean() > 0.2
-    vals = trilinear_model(vol, np.where(keep[..., None], pts, to_voxel(c)))[full]
+    vals = trilinear_model(vol, np.where(keep[..., None], pts, value_voxel(c)))[full]
     kf = keep[full]
     for slab_mode, model in (("mip", np.where(kf, vals, -np.inf).max(axis=1)),
                              ("avg", np.where(kf, vals, 0).sum(axis=1) / kf.sum(axis=1))):

@@ -64,6 +64,16 @@ double Number(const std::string& opt, const std::string& t) {
   return x;
 }
 
+// A whole number in [lo, 1e6], else exits with a usage error.
+int WholeNumber(const std::string& opt, const std::string& t, int lo) {
+  const double n = Number(opt, t);
+  if (!(n >= lo && n <= 1e6) || n != std::floor(n)) {
+    std::fprintf(stderr, "gvx-snap: %s must be a whole number >= %d\n", opt.c_str(), lo);
+    std::exit(2);
+  }
+  return int(n);
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -132,23 +142,9 @@ int main(int argc, char** argv) {
     else if (a == "--no-extremes") ropt.extremes = false;
     else if (a == "--depth") { depth_path = next(); view.want_depth = true; }
     else if (a == "--reference") reference = true;
-    else if (a == "--max-frames") {
-      const double n = Number(a, next());
-      if (!(n >= 1 && n <= 1e6) || n != std::floor(n)) {
-        std::fprintf(stderr, "gvx-snap: --max-frames must be a whole number >= 1\n");
-        return 2;
-      }
-      max_frames = int(n);
-    }
+    else if (a == "--max-frames") max_frames = WholeNumber(a, next(), 1);
     else if (a == "--stats") stats_json = true;
-    else if (a == "--repeat") {
-      const double n = Number(a, next());
-      if (!(n >= 0 && n <= 1e6) || n != std::floor(n)) {
-        std::fprintf(stderr, "gvx-snap: --repeat must be a whole number >= 0\n");
-        return 2;
-      }
-      repeat = int(n);
-    }
+    else if (a == "--repeat") repeat = WholeNumber(a, next(), 0);
     else if (a == "--no-shading") view.shading = false;
     else if (a == "--clip-box") {
       if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf,%lf,%lf", &box[0], &box[1], &box[2], &box[3],
