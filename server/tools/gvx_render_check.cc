@@ -392,6 +392,10 @@ int main(int argc, char** argv) {
     sc.view.slab_mm = 8;
     sc.view.slab_mode = gvx::SlabMode::kAverage;
     scenes.push_back(sc);
+    // The thin MPR plane under the same perspective camera: one sample per ray, on the plane.
+    sc.name = "slice-persp";
+    sc.view.slab_mm = 0;
+    scenes.push_back(sc);
   }
 
   std::vector<std::string> devices = {"cpu"};
