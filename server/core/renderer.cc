@@ -434,10 +434,15 @@ bool Renderer::InClip(const BrickKey& k) const {
            n.z * (n.z > 0 ? lo[2] : hi[2]);
   };
   if (P.clip_plane_on && most(P.clip_n) + P.clip_d < -m * Length(P.clip_n)) return false;
+  const double vm = m * Length(P.view_n);
   if (P.near_mm > 0 || P.far_mm < kInf) {
-    const double vm = m * Length(P.view_n);
     if (most(P.view_n) + P.view_d < P.near_mm - vm) return false;
     if (least(P.view_n) + P.view_d > P.far_mm + vm) return false;
+  }
+  if (P.mode == RenderMode::kSlice) {  // the MPR plane, or its slab, at slice_t in front of the eye
+    const double half = std::max(0.0, double(P.slab_half_mm));
+    if (most(P.view_n) + P.view_d < P.slice_t - half - vm) return false;
+    if (least(P.view_n) + P.view_d > P.slice_t + half + vm) return false;
   }
   return true;
 }

@@ -187,8 +187,8 @@ class Renderer {
   // can want (bounds on the eye distance), and whether the cell meets the view frustum.
   void WantedLevels(const BrickKey& key, int* finest, int* coarsest) const;
   bool InFrustum(const BrickKey& key) const;
-  // Whether the cell keeps any point inside the last frame's clip box, clip plane and near/far
-  // slab (the rays sample nothing outside them).
+  // Whether the cell keeps any point inside the last frame's clip box, clip plane, near/far
+  // slab and, for an MPR, its plane or slab (the rays sample nothing outside them).
   bool InClip(const BrickKey& key) const;
   bool Invisible(uint32_t node) const;  // skip_invisible, DVR: no opacity in the node's range
   void Mask(uint32_t node);

@@ -576,6 +576,36 @@ TEST_F(RendererTest, DirectDescentRefinesNothingThatClippingCutsAway) {
   }
 }
 
+// An MPR samples only its plane (or slab): direct descent refines the cells that meet it, not
+// the whole frustum, and the image is the one the rays' own requests give.
+TEST_F(RendererTest, DirectDescentRefinesOnlyAroundTheMprPlane) {
+  ViewParams full = View("anterior", 96);
+  full.mode = RenderMode::kMip;
+  ViewParams thin = full, slab = full;
+  thin.mode = slab.mode = RenderMode::kSlice;
+  slab.slab_mm = 12;
+  auto run = [&](const ViewParams& v, bool direct) {
+    RendererOptions o;
+    o.device = "cpu";
+    o.refine_to_target = direct;
+    std::unique_ptr<Renderer> r;
+    EXPECT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    return RenderUntilConverged(r.get(), v);
+  };
+  const Converged whole = run(full, true);
+  ASSERT_TRUE(whole.converged);
+  for (const ViewParams* v : {&thin, &slab}) {
+    const Converged paper = run(*v, false), direct = run(*v, true);
+    ASSERT_TRUE(paper.converged && direct.converged);
+    EXPECT_LT(Rms(paper.img, direct.img), 0.1 / 255);
+    EXPECT_LT(direct.refined, whole.refined);
+    EXPECT_LT(direct.uploaded, whole.uploaded);
+    std::printf("  MPR (slab %.0f mm): %llu tiles, %llu bricks (MIP of the frustum %llu, %llu)\n",
+                v->slab_mm, (unsigned long long)direct.refined, (unsigned long long)direct.uploaded,
+                (unsigned long long)whole.refined, (unsigned long long)whole.uploaded);
+  }
+}
+
 TEST_F(RendererTest, SkippingInvisibleNodesKeepsTheImageAndUndoesOnANewTransferFunction) {
   ViewParams bone = View("anterior", 96);
   ViewParams soft = bone;
