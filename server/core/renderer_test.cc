@@ -496,6 +496,17 @@ Converged RenderUntilConverged(Renderer* r, const ViewParams& v) {
   return c;
 }
 
+// A fresh CPU renderer over `src` with options `o`, rendered until `v` converges.
+Converged ConvergeOnCpu(BrickSource* src, RendererOptions o, const ViewParams& v) {
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  if (!Renderer::Create(src, o, &r).ok()) {
+    ADD_FAILURE() << "Renderer::Create";
+    return Converged{};
+  }
+  return RenderUntilConverged(r.get(), v);
+}
+
 TEST_F(RendererTest, DirectDescentGivesTheSameImageInFewerFramesWithFewerBricks) {
   for (const char* name : {"anterior", "left", "superior"}) {
     ViewParams v = View(name, 96);
@@ -554,12 +565,9 @@ TEST_F(RendererTest, DirectDescentRefinesNothingThatClippingCutsAway) {
   ASSERT_TRUE(SetNearFar(dist - 30, dist + 10, &slab.camera).ok());
   auto run = [&](const ViewParams& v, bool direct) {
     RendererOptions o;
-    o.device = "cpu";
     o.skip_invisible = false;
     o.refine_to_target = direct;
-    std::unique_ptr<Renderer> r;
-    EXPECT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
-    return RenderUntilConverged(r.get(), v);
+    return ConvergeOnCpu(src_.get(), o, v);
   };
   const Converged whole = run(full, true);
   ASSERT_TRUE(whole.converged);
@@ -586,11 +594,8 @@ TEST_F(RendererTest, DirectDescentRefinesOnlyAroundTheMprPlane) {
   slab.slab_mm = 12;
   auto run = [&](const ViewParams& v, bool direct) {
     RendererOptions o;
-    o.device = "cpu";
     o.refine_to_target = direct;
-    std::unique_ptr<Renderer> r;
-    EXPECT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
-    return RenderUntilConverged(r.get(), v);
+    return ConvergeOnCpu(src_.get(), o, v);
   };
   const Converged whole = run(full, true);
   ASSERT_TRUE(whole.converged);
