@@ -109,6 +109,8 @@ def test_bad_view_options_are_refused(tmp_path):
     for opt, why in ((["--camera", "0,0,0,0,0,0,0,0,1"], "eye equals"),
                      (["--camera", "0,-500,0,0,0,0,0,-1,0"], "parallel to the view"),
                      (["--camera", "0,-500,0,0,0,0,0,0,0"], "up is zero"),
+                     (["--camera", "0,-500,0,0,0,0,0,0,1mm"], "--camera"),
+                     (["--clip-plane", "0,0,1,5,6"], "--clip-plane"),
                      (["--quality", "0"], "quality"), (["--quality", "nan"], "--quality"),
                      (["--quality", "-1"], "quality"), (["--window", "-5", "--mode", "mip"], "--window"),
                      (["--window", "abc"], "--window"), (["--level", "40"], "--window"),

@@ -64,6 +64,21 @@ double Number(const std::string& opt, const std::string& t) {
   return x;
 }
 
+// Exactly n comma-separated finite numbers, each parsed whole, into out; false otherwise.
+bool Numbers(const std::string& t, int n, double* out) {
+  size_t at = 0;
+  for (int i = 0; i < n; ++i) {
+    const size_t comma = i + 1 < n ? t.find(',', at) : t.size();
+    if (comma == std::string::npos) return false;
+    const std::string field = t.substr(at, comma - at);
+    char* end = nullptr;
+    out[i] = std::strtod(field.c_str(), &end);
+    if (field.empty() || *end != '\0' || !std::isfinite(out[i])) return false;
+    at = comma + 1;
+  }
+  return true;
+}
+
 // A whole number in [lo, 1e6], else exits with a usage error.
 int WholeNumber(const std::string& opt, const std::string& t, int lo) {
   const double n = Number(opt, t);
@@ -107,8 +122,7 @@ int main(int argc, char** argv) {
     } else if (a == "--view") view_name = next();
     else if (a == "--camera") {
       double v[9];
-      if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf,%lf", &v[0], &v[1], &v[2],
-                      &v[3], &v[4], &v[5], &v[6], &v[7], &v[8]) != 9) {
+      if (!Numbers(next(), 9, v)) {
         std::fprintf(stderr, "gvx-snap: --camera wants 9 numbers EYE,CENTER,UP\n");
         return 2;
       }
@@ -147,8 +161,7 @@ int main(int argc, char** argv) {
     else if (a == "--repeat") repeat = WholeNumber(a, next(), 0);
     else if (a == "--no-shading") view.shading = false;
     else if (a == "--clip-box") {
-      if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf,%lf,%lf", &box[0], &box[1], &box[2], &box[3],
-                      &box[4], &box[5]) != 6) {
+      if (!Numbers(next(), 6, box)) {
         std::fprintf(stderr, "gvx-snap: --clip-box wants 6 numbers X0,Y0,Z0,X1,Y1,Z1 (mm)\n");
         return 2;
       }
@@ -161,8 +174,7 @@ int main(int argc, char** argv) {
       }
       (a == "--near" ? near_mm : far_mm) = mm;
     } else if (a == "--clip-plane") {
-      if (std::sscanf(next().c_str(), "%lf,%lf,%lf,%lf", &plane[0], &plane[1], &plane[2],
-                      &plane[3]) != 4) {
+      if (!Numbers(next(), 4, plane)) {
         std::fprintf(stderr, "gvx-snap: --clip-plane wants 4 numbers NX,NY,NZ,OFFSET\n");
         return 2;
       }
