@@ -27,15 +27,14 @@ def _size(s: str):
 
 
 def _numbers(n: int, what: str, names: str):
-    """An argparse type: n comma-separated numbers ("--camera wants 9 numbers EYE,CENTER,UP")."""
+    """An argparse type: n comma-separated numbers ("--camera wants 9 numbers EYE,CENTER,UP"),
+    counted and converted as render.make_view does."""
     def parse(s: str):
+        from gvx_client import render  # imported where used, as snap() does
         try:
-            v = [float(x) for x in s.split(",")]
+            return render._numbers(s.split(","), n, what, names)
         except ValueError:
-            v = []
-        if len(v) != n:
-            raise argparse.ArgumentTypeError(f"{what} wants {n} numbers {names}")
-        return v
+            raise argparse.ArgumentTypeError(f"{what} wants {n} numbers {names}") from None
     return parse
 
 
