@@ -93,6 +93,7 @@ def test_list_volumes(served, stores):
         assert v.variants == st.variants == 3
         assert v.num_levels == st.num_levels
         assert v.file_bytes == (stores / f"{v.volume_id}.gvx").stat().st_size
+        assert v.modality == st.meta["modality"] == "CT"  # from the store's metadata
 
 
 @pytest.mark.parametrize("vid", ["ct_z", "ct_n"])

@@ -120,7 +120,9 @@ def node(stores, procs):
 
 def test_list_volumes(node, stores):
     bs, rn, rc = node
-    assert [v.volume_id for v in rc.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+    vols = rc.list_volumes()
+    assert [v.volume_id for v in vols] == ["ct_a", "ct_b", "ct_c"]
+    assert [v.modality for v in vols] == ["CT"] * 3
     assert rc.health() == "SERVING"
     assert rc.health("gvx.render.v1.Render") == "SERVING"
 
@@ -129,6 +131,7 @@ def test_stream_converges_and_matches_core(node, stores, tmp_path):
     bs, rn, rc = node
     with rc.open_session("ct_a") as s:
         assert s.info.volume.volume_id == "ct_a" and list(s.info.volume.dims) == [64, 64, 64]
+        assert s.info.volume.modality == "CT"
         assert "ct-bone" in s.info.presets and len(s.info.patient_matrix) == 16
         seq = s.set_view(size=SIZE, view="anterior", quality=2.0)
         frames = stream_until_converged(s)

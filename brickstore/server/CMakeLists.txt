@@ -66,7 +66,7 @@ add_library(gvx_brickstore_service STATIC
   volume_catalog.cc
   brickstore_service.cc
   task_pool.cc)
-target_link_libraries(gvx_brickstore_service PUBLIC gvx_proto gvx_store)
+target_link_libraries(gvx_brickstore_service PUBLIC gvx_proto gvx_store PRIVATE nlohmann_json::nlohmann_json)
 
 add_executable(gvx-brickstore gvx_brickstore_main.cc)
 target_link_libraries(gvx-brickstore gvx_brickstore_service)
@@ -74,7 +74,8 @@ target_link_libraries(gvx-brickstore gvx_brickstore_service)
 set_target_properties(gvx-brickstore PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${CMAKE_BINARY_DIR})
 
 if(GTest_FOUND)
-  add_executable(gvx_brickstore_server_test auth_test.cc volume_catalog_test.cc)
+  add_executable(gvx_brickstore_server_test auth_test.cc volume_catalog_test.cc
+                 brickstore_service_test.cc)
   target_link_libraries(gvx_brickstore_server_test gvx_brickstore_service GTest::gtest_main)
   add_test(NAME gvx_brickstore_server_test COMMAND gvx_brickstore_server_test)
 endif()

@@ -6,6 +6,8 @@
 #include <deque>
 #include <future>
 
+#include <nlohmann/json.hpp>
+
 #include "brickstore/core/crc32c.h"
 #include "brickstore/server/auth.h"
 
@@ -19,6 +21,17 @@ struct CounterGuard {
   ~CounterGuard() { c->fetch_sub(1); }
 };
 
+}  // namespace
+
+std::string MetadataModality(const std::string& metadata_json) {
+  const nlohmann::json j = nlohmann::json::parse(metadata_json, nullptr, /*allow_exceptions=*/false);
+  if (!j.is_object()) return std::string();
+  const auto it = j.find("modality");
+  return it != j.end() && it->is_string() ? it->get<std::string>() : std::string();
+}
+
+namespace {
+
 void FillSummary(const std::string& id, const StoreReader& r, pb::VolumeSummary* s) {
   const StoreHeader& h = r.header();
   s->set_volume_id(id);
@@ -29,7 +42,7 @@ void FillSummary(const std::string& id, const StoreReader& r, pb::VolumeSummary*
   s->set_brick_count(r.pyramid().total_bricks);
   s->set_variants(r.variants());
   s->set_file_bytes(r.file_bytes());
-  s->set_modality(r.info().modality);
+  s->set_modality(MetadataModality(r.metadata_json()));
 }
 
 pb::BrickPayload ReadPayload(const StoreReader& r, const BrickKey& k, uint32_t ordinal) {

@@ -21,6 +21,10 @@
 
 namespace gvx {
 
+// The "modality" string of a store's metadata JSON ("CT", "MR", ...), or "" when it has none
+// (or the JSON is not an object): the VolumeSummary's modality.
+std::string MetadataModality(const std::string& metadata_json);
+
 struct BrickStoreLimits {
   uint32_t max_keys = 4096;          // keys per FetchBricks request
   uint32_t max_streams = 16;         // concurrent FetchBricks streams

@@ -8,6 +8,7 @@
 #include "brickstore/core/codec.h"
 #include "brickstore/core/crc32c.h"
 #include "brickstore/core/store_reader.h"
+#include "brickstore/server/brickstore_service.h"
 
 namespace gvx {
 namespace pb = gvx::brickstore::v1;
@@ -163,6 +164,8 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   sm.set_brick_count(v.brick_count());
   sm.set_variants(variants);
   sm.set_file_bytes(v.file_bytes());
+  sm.set_modality(MetadataModality(v.metadata_json()));
+  info.modality = sm.modality();
   *out = std::move(r);
   *code = grpc::StatusCode::OK;
   return Status::Ok();
