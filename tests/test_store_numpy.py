@@ -5,12 +5,13 @@ max/min pool of level 0, bricks with their aprons, and ``--no-extremes`` writes 
 store with the mean only."""
 
 import json
+import struct
 
 import numpy as np
 import pytest
 
 from conftest import run, tool
-from gvx_client.store import Store, pool2, reduce2
+from gvx_client.store import Store, crc32c, pool2, reduce2
 
 
 def write_raw(path, arr, spacing=(0.7, 0.8, 1.5)):
@@ -186,3 +187,47 @@ def test_no_extremes_writes_version_1(tmp_path):
     bad = run([tool("gvx-inspect"), without, "--extract", "1", "--variant", "max", "-o",
                tmp_path / "no.raw"], check=False)
     assert bad.returncode == 1 and "no max pyramid" in bad.stderr
+
+
+def test_verify_refuses_a_damaged_index_metadata_or_entry(tmp_path):
+    """With verify=True the Python reader checks what the C++ reader checks on open: the index and
+    metadata CRCs, and each entry's codec and payload extent (docs/brick-format.md, sections 4
+    and 6)."""
+    arr = np.random.default_rng(2).integers(0, 200, size=(12, 12, 12)).astype(np.uint16)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    good = tmp_path / "v.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", good, "--brick", "8", "--quiet"])
+    s = Store(str(good), verify=True)
+    # The mean pyramid's last brick (level 1: the level-0 entries must agree between variants,
+    # which the reader checks with or without verify).
+    top = s.bricks_per_variant - 1
+    assert s.entries["flags"][top] & 1 == 0  # it has a payload
+
+    def damaged(name, offset, value, fix_crcs=False):
+        data = bytearray(good.read_bytes())
+        data[offset : offset + len(value)] = value
+        if fix_crcs:  # a consistent index with a bad entry: the index and header CRCs redone
+            index = bytes(data[s.index_offset : s.index_offset + 32 * s.index_count])
+            data[240:244] = struct.pack("<I", crc32c(index))
+            data[508:512] = struct.pack("<I", crc32c(bytes(data[:508])))
+        p = tmp_path / name
+        p.write_bytes(bytes(data))
+        Store(str(p))  # without verify it opens: the checks are verify's
+        return p
+
+    entry = s.index_offset + 32 * top
+    cases = {
+        "index.gvx": (entry + 24, b"\x01\x02\x03\x04", "brick index checksum"),  # its value
+        # The first key's first letter: still valid JSON, so only the CRC can tell.
+        "meta.gvx": (s.meta_offset + good.read_bytes()[s.meta_offset :].index(b'"') + 1, b"Q",
+                     "metadata checksum"),
+    }
+    for name, (offset, value, message) in cases.items():
+        with pytest.raises(ValueError, match=message):
+            Store(str(damaged(name, offset, value)), verify=True)
+    with pytest.raises(ValueError, match="unknown codec"):
+        Store(str(damaged("codec.gvx", entry + 12, b"\x07", fix_crcs=True)), verify=True)
+    past = struct.pack("<Q", s.index_offset - 8)  # the payload would run into the index
+    with pytest.raises(ValueError, match="past the payload area"):
+        Store(str(damaged("offset.gvx", entry, past, fix_crcs=True)), verify=True)

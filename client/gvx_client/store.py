@@ -63,7 +63,9 @@ class Level:
 
 
 class Store:
-    """An open ``.gvx`` store. ``verify=True`` checks every CRC it reads (slow in Python)."""
+    """An open ``.gvx`` store. ``verify=True`` checks the header, index and metadata CRCs and the
+    entries' codecs and payload extents on open, and each brick's CRC when it is read (slow in
+    Python)."""
 
     def __init__(self, path: str, verify: bool = False):
         self.path = path
@@ -93,9 +95,24 @@ class Store:
                 raise ValueError(f"{path}: header checksum mismatch")
             self.dtype = np.dtype(_DTYPES[dtype])
             f.seek(self.index_offset)
-            self.entries = np.frombuffer(f.read(self.index_count * 32), dtype=_ENTRY)
+            index = f.read(self.index_count * 32)
             f.seek(self.meta_offset)
-            self.meta = json.loads(f.read(self.meta_bytes).decode("utf-8"))
+            meta = f.read(self.meta_bytes)
+            if verify:
+                index_crc, meta_crc = fields[35:37]
+                if len(index) != self.index_count * 32 or crc32c(index) != index_crc:
+                    raise ValueError(f"{path}: brick index checksum mismatch")
+                if len(meta) != self.meta_bytes or crc32c(meta) != meta_crc:
+                    raise ValueError(f"{path}: metadata checksum mismatch")
+            self.entries = np.frombuffer(index, dtype=_ENTRY)
+            self.meta = json.loads(meta.decode("utf-8"))
+        if verify:
+            stored = (self.entries["flags"] & CONSTANT) == 0
+            if np.any(self.entries["codec"] > 2):
+                raise ValueError(f"{path}: an entry has an unknown codec")
+            end = self.entries["offset"] + self.entries["stored_bytes"].astype(np.uint64)
+            if np.any(stored & (end > np.uint64(self.index_offset))):
+                raise ValueError(f"{path}: an entry points past the payload area")
         self.levels = []
         d = list(self.dims)
         first = 0
