@@ -348,10 +348,12 @@ int main(int argc, char** argv) {
         pos = c + 1;
       }
     } else {
-      std::fprintf(stderr, "usage: gvx-bench [--store PATH] [--phantom N] [--cache-gb X] "
-                           "[--host-cache-gb X] [--sizes WxH,...] [--orbit K] [--max-uploads N] "
-                           "[--no-dense] [--no-cold-jump] [--prepare-only] [--out DIR]\n");
-      return 2;
+      const bool asked = a == "-h" || a == "--help";
+      std::fprintf(asked ? stdout : stderr,
+                   "usage: gvx-bench [--store PATH] [--phantom N] [--cache-gb X] "
+                   "[--host-cache-gb X] [--sizes WxH,...] [--orbit K] [--max-uploads N] "
+                   "[--no-dense] [--no-cold-jump] [--prepare-only] [--out DIR]\n");
+      return asked ? 0 : 2;
     }
   }
   cudaDeviceProp prop;

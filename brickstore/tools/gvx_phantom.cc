@@ -20,11 +20,12 @@
 
 namespace {
 
-int Usage() {
-  std::fprintf(stderr,
+// The usage text: on stdout with exit 0 when asked for (--help), else on stderr with exit 2.
+int Usage(bool asked = false) {
+  std::fprintf(asked ? stdout : stderr,
                "usage: gvx-phantom --dims X,Y,Z [--dtype uint8|int16|uint16|float32]\n"
                "         [--fov-mm F] [--seed S] [--quiet] -o NAME.raw\n");
-  return 2;
+  return asked ? 0 : 2;
 }
 
 bool WriteFileAtomic(const std::string& path, const std::string& data) {
@@ -67,6 +68,7 @@ int main(int argc, char** argv) {
     else if (a == "--seed" && i + 1 < argc) opt.seed = uint32_t(std::atoi(argv[++i]));
     else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
     else if (a == "--quiet" || a == "-q") quiet = true;
+    else if (a == "-h" || a == "--help") return Usage(true);
     else return Usage();
   }
   if (!have_dims || out.empty()) return Usage();

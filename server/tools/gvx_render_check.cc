@@ -291,11 +291,30 @@ int main(int argc, char** argv) {
   uint32_t size = 64;
   gvx::DType dtype = gvx::DType::kUInt16;
   bool quick = false;
+  auto usage = [](bool asked) {
+    std::fprintf(asked ? stdout : stderr,
+                 "usage: gvx-render-check [--quick] [--size N] [--dtype uint16|int16|uint8|float32]\n"
+                 "  --quick: a 40-voxel phantom (for the sanitizers); --size N: N voxels across (>= 16)\n");
+    return asked ? 0 : 2;
+  };
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     if (a == "--quick") { quick = true; size = 40; }
-    else if (a == "--size" && i + 1 < argc) size = uint32_t(std::atoi(argv[++i]));
-    else if (a == "--dtype" && i + 1 < argc) gvx::ParseDType(argv[++i], &dtype);
+    else if (a == "--size" && i + 1 < argc) {
+      char* end = nullptr;
+      const unsigned long n = std::strtoul(argv[++i], &end, 10);
+      if (!*argv[i] || *end || n < 16 || n > 1024) {
+        std::fprintf(stderr, "gvx-render-check: --size wants a whole number from 16 to 1024\n");
+        return 2;
+      }
+      size = uint32_t(n);
+    } else if (a == "--dtype" && i + 1 < argc) {
+      if (!gvx::ParseDType(argv[++i], &dtype)) {
+        std::fprintf(stderr, "gvx-render-check: unsupported dtype '%s'\n", argv[i]);
+        return 2;
+      }
+    } else if (a == "-h" || a == "--help") return usage(true);
+    else return usage(false);
   }
   // A phantom with a non-cubic, anisotropic grid so that spacing handling is exercised.
   gvx::PhantomOptions po;

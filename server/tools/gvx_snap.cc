@@ -2,7 +2,7 @@
 //          [--view anterior|posterior|left|right|superior|inferior] [--camera EYE,CENTER,UP]
 //          [--ortho] [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]
 //          [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q] [--cache-gb X]
-//          [--depth OUT.raw] [--reference] [--max-frames N] [--stats] [--repeat N]
+//          [--depth OUT.raw] [--reference] [--max-frames N] [--stats] [--repeat N] [--no-shading]
 //          [--descent direct|paper] [--no-skip-invisible] [--no-extremes]
 //          [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]
 // Renders one converged image of a store, without any server. --reference uses the
@@ -31,7 +31,7 @@ int Usage() {
                "  [--mode dvr|mip|minip|iso|slice] [--preset NAME] [--window W --level L]\n"
                "  [--iso HU] [--slab MM] [--slab-mode mip|minip|avg] [--quality Q]\n"
                "  [--cache-gb X] [--depth OUT.raw] [--reference] [--max-frames N] [--stats]\n"
-               "  [--repeat N]\n"
+               "  [--repeat N] [--no-shading]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
                "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]\n"
                "--clip-box: keep the box between two corners (patient LPS mm)\n"
