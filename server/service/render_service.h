@@ -14,7 +14,7 @@
 //        --a full-size frame with no misses--> converged PNG frame --> idle
 // A reader thread per Interact stream keeps only the newest ViewUpdate (latest wins); the
 // stream's handler thread encodes and writes frames (the newest unsent frame replaces an older
-// unsent one, a converged frame is never dropped).
+// unsent one that is not converged; at most 3 wait, the oldest dropped beyond that).
 //
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
 // RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
