@@ -19,6 +19,10 @@ BUILD = Path(os.environ.get("GVX_BUILD", ROOT / "build"))
 def tool(name: str) -> str:
     path = BUILD / name
     if not path.exists():
+        # make test sets GVX_REQUIRE_TOOLS=1: a tool that was not built fails the test rather
+        # than skipping it (a green run must have tested everything).
+        if os.environ.get("GVX_REQUIRE_TOOLS") == "1":
+            pytest.fail(f"GVX_REQUIRE_TOOLS=1 but {name} is not built in {BUILD}")
         pytest.skip(f"{name} not built in {BUILD}")
     return str(path)
 

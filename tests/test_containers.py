@@ -240,8 +240,11 @@ def test_unprivileged_and_read_only(stack):
     for svc in ("brickstore", "render"):
         name = stack.container(svc)
         assert stack.podman("exec", name, "id", "-u").stdout.strip() == "10001"
-        r = stack.podman("exec", name, "sh", "-c", "touch /stores/x /secrets/x /x", check=False)
-        assert r.returncode != 0
+        for path in ("/stores/x", "/secrets/x", "/x"):  # each refused on its own
+            r = stack.podman("exec", name, "touch", path, check=False)
+            assert r.returncode != 0, (svc, path)
+            r = stack.podman("exec", name, "test", "-e", path, check=False)
+            assert r.returncode != 0, (svc, path, "exists")
     info = json.loads(stack.podman("inspect", stack.container("brickstore")).stdout)[0]
     mounts = {m["Destination"]: m["RW"] for m in info["Mounts"]}
     assert mounts == {"/stores": False, "/secrets": False}, mounts

@@ -301,8 +301,7 @@ def test_dicom_series_geometry(tmp_path, kind):
     slope, inter = (0.25, -10.5) if kind == "fractional_slope" else (1.0, -1024.0)
     paths = write_series(tmp_path / "dcm", positions, iop, list(px), slope=slope, intercept=inter,
                          compress=kind == "compressed", signed=True)
-    shuffled = tmp_path / "dcm"
-    s = prefilter(shuffled, tmp_path / "d.gvx")
+    s = prefilter(tmp_path / "dcm", tmp_path / "d.gvx")
     want_m, want_v = expected_from_pydicom(paths)
     np.testing.assert_allclose(s.patient_matrix, want_m, atol=1e-4)
     assert s.dims == (cols, rows, n)
@@ -314,7 +313,7 @@ def test_dicom_series_geometry(tmp_path, kind):
         assert s.dtype == np.int16 or s.dtype == np.float32
         np.testing.assert_array_equal(got, want_v)
     assert (s.window_center, s.window_width) == (40.0, 400.0)
-    assert s.meta.get("modality", "CT") == "CT"
+    assert s.meta["modality"] == "CT"
     raw = open(tmp_path / "d.gvx", "rb").read()
     assert b"Doe" not in raw and b"PID-12345" not in raw
 
@@ -351,7 +350,7 @@ def test_dicom_select_series_by_file(tmp_path):
         os.rename(p, p.replace("img", "a_img"))
     write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 9)] * 4, series_number=2)
     s = prefilter(tmp_path / "dcm" / "a_img000.dcm", tmp_path / "s.gvx")
-    assert (s.level_array(0) == 7 - 0).all() or (s.level_array(0) == 7).all()
+    assert (s.level_array(0) == 7).all()
 
 
 UNCOMPRESSED = {"MR_small_RLE.dcm": "MR_small.dcm", "MR_small_jpeg_ls_lossless.dcm": "MR_small.dcm",

@@ -16,7 +16,7 @@ def fails(tmp_path, src, *words):
     outdir = tmp_path / "out"
     outdir.mkdir(exist_ok=True)
     r = run([tool("gvx-prefilter"), src, "-o", outdir / "x.gvx", "--quiet"], check=False)
-    assert r.returncode != 0
+    assert r.returncode == 1, (r.returncode, r.stderr)  # an error exit, not a crash by signal
     msg = r.stderr
     for w in words:
         assert w.lower() in msg.lower(), msg
@@ -89,7 +89,7 @@ def test_nifti_gz_truncated(tmp_path):
     nib.save(nib.Nifti1Image(rng.integers(0, 100, (20, 20, 20)).astype(np.int16), np.eye(4)), p)
     with open(p, "r+b") as f:
         f.truncate(os.path.getsize(p) // 2)
-    fails(tmp_path, p, "t.nii.gz")
+    fails(tmp_path, p, "t.nii.gz", "truncated")
 
 
 def test_nifti_unsupported_type(tmp_path):
@@ -145,4 +145,4 @@ def test_vdb_truncated(tmp_path):
     run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
     with open(tmp_path / "g.vdb", "r+b") as f:
         f.truncate(os.path.getsize(tmp_path / "g.vdb") // 2)
-    fails(tmp_path, tmp_path / "g.vdb", "g.vdb")
+    fails(tmp_path, tmp_path / "g.vdb", "g.vdb", "truncated")

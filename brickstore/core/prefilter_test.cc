@@ -129,9 +129,14 @@ void CheckPyramid(const StoreReader& store, const RandomSource& src, BrickVarian
                 same = same && got == buf[0];
               }
           EXPECT_EQ(bool(e.flags & kConstant), same);
-          // The range covers this brick's voxels (and, checked below, its children's).
+          // The range covers this brick's voxels, aprons included (and, checked below, its
+          // children's); at level 0, where there are no children, it is exactly theirs.
           EXPECT_LE(e.min, mn);
           EXPECT_GE(e.max, mx);
+          if (l == 0) {
+            EXPECT_EQ(e.min, mn);
+            EXPECT_EQ(e.max, mx);
+          }
           lo[p.IndexOf(key)] = mn;
           hi[p.IndexOf(key)] = mx;
         }

@@ -41,11 +41,12 @@ TEST(Auth, TokenFile) {
   std::string path = ::testing::TempDir() + "/gvx_token_test";
   std::string token;
   {
-    std::ofstream(path) << "  short\n";
+    std::ofstream(path) << "  zq9x\n";
   }
   Status s = ReadTokenFile(path, &token);
   EXPECT_FALSE(s.ok());
-  EXPECT_EQ(s.message().find("short\n"), std::string::npos);
+  EXPECT_NE(s.message().find("shorter than 16"), std::string::npos) << s.message();
+  EXPECT_EQ(s.message().find("zq9x"), std::string::npos) << "the token leaked into the error";
   {
     std::ofstream(path) << "  abcdefghijklmnopqrstu \nsecond line\n";
   }

@@ -11,8 +11,10 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
+#include <map>
 #include <random>
 #include <thread>
+#include <tuple>
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
@@ -91,8 +93,29 @@ TEST_F(RendererTest, FirstFrameAsksForTheRootThenConverges) {
   EXPECT_EQ(st.uploaded, 0u);
 }
 
+// Forwards to `inner` and counts how often each brick was fetched.
+class KeyCountingSource : public BrickSource {
+ public:
+  explicit KeyCountingSource(BrickSource* inner) : inner_(inner) {}
+  const VolumeInfo& info() const override { return inner_->info(); }
+  const PyramidGeometry& pyramid() const override { return inner_->pyramid(); }
+  const BrickEntry& entry(uint64_t index) const override { return inner_->entry(index); }
+  Status Fetch(const std::vector<BrickKey>& keys, uint8_t* out, std::vector<bool>* ok) override {
+    for (const BrickKey& k : keys) {
+      ++times[std::make_tuple(k.level, k.x, k.y, k.z, int(k.variant))];
+      ++fetched;
+    }
+    return inner_->Fetch(keys, out, ok);
+  }
+  std::map<std::tuple<uint32_t, uint32_t, uint32_t, uint32_t, int>, int> times;
+  uint64_t fetched = 0;
+
+ private:
+  BrickSource* inner_;
+};
+
 TEST_F(RendererTest, EachBrickFetchedOnceWhenTheCacheHoldsEverything) {
-  FaultInjectingSource counting(src_.get());
+  KeyCountingSource counting(src_.get());
   RendererOptions o;
   o.device = "cpu";
   o.cache_gb = 1;
@@ -110,13 +133,18 @@ TEST_F(RendererTest, EachBrickFetchedOnceWhenTheCacheHoldsEverything) {
   EXPECT_EQ(uploads, counting.fetched);
   // Another view of the same data needs only what it has not seen.
   ViewParams v2 = View("posterior");
-  uint64_t before = counting.fetched;
+  const size_t seen = counting.times.size();
+  uploads = 0;
   st = FrameStats{};
-  for (int i = 0; i < 200 && !st.converged; ++i) ASSERT_TRUE(r->RenderFrame(v2, &img, &st).ok());
+  for (int i = 0; i < 200 && !st.converged; ++i) {
+    ASSERT_TRUE(r->RenderFrame(v2, &img, &st).ok());
+    uploads += st.uploaded;
+  }
   ASSERT_TRUE(st.converged);
-  uint64_t total_bricks = src_->pyramid().total_bricks;
-  EXPECT_LE(counting.fetched, total_bricks);  // nothing fetched twice
-  EXPECT_GE(counting.fetched, before);
+  // Nothing fetched twice over both views: every fetch was of a brick not seen before.
+  for (const auto& kv : counting.times) EXPECT_EQ(kv.second, 1) << "brick fetched " << kv.second << " times";
+  EXPECT_EQ(counting.fetched, counting.times.size());
+  EXPECT_EQ(uploads, counting.times.size() - seen);  // the second view uploaded only new bricks
 }
 
 TEST_F(RendererTest, ConvergedMatchesReference) {
@@ -812,6 +840,27 @@ TEST_F(RendererTest, CacheTooSmallToConvergeStillEndsOnAFullSizeImage) {
   EXPECT_FALSE(st.converged);
   EXPECT_EQ(img.width, 300u);
   EXPECT_EQ(img.rgba.size(), size_t(300) * 300);
+  // Coarser, not empty and not wrong: against the converged image of a renderer with room for
+  // everything, it shows a good part of the phantom (here 4591 pixels of 12536) and almost
+  // nothing where the converged image has nothing (21: the coarse level's blur at the edges).
+  size_t lit = 0;
+  for (uint32_t px : img.rgba) lit += (px >> 24) > 0;
+  {
+    std::unique_ptr<Renderer> full;
+    RendererOptions of;
+    of.device = "cpu";
+    ASSERT_TRUE(Renderer::Create(src_.get(), of, &full).ok());
+    Image ref;
+    FrameStats sf;
+    ASSERT_TRUE(full->RenderConverged(v, &ref, &sf).ok());
+    size_t lit_ref = 0, outside = 0;
+    for (size_t i = 0; i < ref.rgba.size(); ++i) {
+      lit_ref += (ref.rgba[i] >> 24) > 0;
+      outside += (img.rgba[i] >> 24) > 0 && (ref.rgba[i] >> 24) == 0;
+    }
+    EXPECT_GT(lit, lit_ref / 5);
+    EXPECT_LT(outside, lit / 20);
+  }
   EXPECT_FALSE(r->RenderConverged(v, &img, &st, 0).ok());
 }
 
