@@ -22,6 +22,10 @@ set(GVX_WITH_CUDA AUTO CACHE STRING "Build the CUDA back end (AUTO, ON, OFF)")
 set(GVX_WITH_VTK AUTO CACHE STRING "Build the VTK readers and client pieces (AUTO, ON, OFF)")
 set(GVX_WITH_OPENVDB AUTO CACHE STRING "Build the OpenVDB reader (AUTO, ON, OFF)")
 set(GVX_WITH_GRPC AUTO CACHE STRING "Build the gRPC services (AUTO, ON, OFF)")
+option(GVX_REQUIRE_GTEST "Fail when GoogleTest is missing instead of building no C++ tests" OFF)
+if(GVX_REQUIRE_GTEST AND NOT GVX_CORE_ONLY)
+  find_package(GTest REQUIRED)
+endif()
 
 add_compile_options($<$<COMPILE_LANGUAGE:CXX>:-Wall> $<$<COMPILE_LANGUAGE:CXX>:-Wextra>
                     $<$<COMPILE_LANGUAGE:CXX>:-Wno-unused-parameter>)

@@ -1,7 +1,8 @@
 # GVX top-level Makefile. The two commands a newcomer needs:
 #   make run    generate a sample, pre-filter it, render it (CPU or GPU as found), print a summary
 #   make test   install what is missing, build, run every CPU test (ctest + pytest)
-# Everything installs itself: Debian packages (apt-get, when root) and a Python venv in .venv.
+# Everything installs itself: Debian packages (apt-get, through sudo when not root) and a Python
+# venv in .venv.
 
 SHELL := /bin/bash
 BUILD ?= build
@@ -16,6 +17,10 @@ APT_PACKAGES := cmake ninja-build g++ pkg-config libzstd-dev liblz4-dev nlohmann
 # Containers (tests/test_containers.py, docker/): podman with runc, CNI DNS, a base image by debootstrap.
 APT_PACKAGES += podman podman-compose runc debootstrap golang-github-containernetworking-plugin-dnsname
 CMAKE_FLAGS ?=
+# make test runs every test it has or fails: a tool not built, a missing container runtime or a
+# missing GoogleTest is an error, not a skip (GVX_STRICT_TESTS=0 lets them skip, e.g. on a laptop
+# without podman).
+GVX_STRICT_TESTS ?= 1
 
 .PHONY: all deps apt venv build test test-cpp test-py run bench-prefilter format clean
 
@@ -42,7 +47,7 @@ $(VENV)/.stamp: requirements.txt
 venv: $(VENV)/.stamp
 
 $(BUILD)/build.ninja: CMakeLists.txt
-	cmake -S . -B $(BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release $(CMAKE_FLAGS)
+	cmake -S . -B $(BUILD) -G Ninja -DCMAKE_BUILD_TYPE=Release -DGVX_REQUIRE_GTEST=$(GVX_STRICT_TESTS) $(CMAKE_FLAGS)
 
 build: apt $(BUILD)/build.ninja
 	cmake --build $(BUILD) -j $(JOBS)
@@ -51,7 +56,8 @@ test-cpp: build
 	cd $(BUILD) && ctest --output-on-failure -j $(JOBS)
 
 test-py: build venv
-	GVX_BUILD=$(abspath $(BUILD)) $(PY) -m pytest -q tests
+	GVX_BUILD=$(abspath $(BUILD)) GVX_REQUIRE_TOOLS=$(GVX_STRICT_TESTS) \
+	  GVX_REQUIRE_CONTAINERS=$(GVX_STRICT_TESTS) $(PY) -m pytest -q -rs tests
 
 test: test-cpp test-py
 
