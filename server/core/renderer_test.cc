@@ -185,14 +185,19 @@ TEST_F(RendererTest, ValueOutputMatchesReferenceForMipMinIpAndSlab) {
     RenderReference(*r, vol, v, &ref);
     ASSERT_EQ(img.value.size(), img.rgba.size());
     ASSERT_EQ(ref.value.size(), ref.rgba.size());
-    size_t hits = 0;
+    size_t hits = 0, mismatched = 0;
     for (size_t i = 0; i < img.value.size(); ++i) {
+      // The same pixels take a value on both sides.
+      if (std::isfinite(img.depth[i]) != std::isfinite(ref.depth[i])) ++mismatched;
       if (!std::isfinite(img.depth[i]) || !std::isfinite(ref.depth[i])) continue;
       ++hits;
-      EXPECT_NEAR(img.value[i], ref.value[i], 0.01 * span + 1.0) << "pixel " << i;
+      // Within 1/255 of the value range (the texel weights' rounding; measured: at most 4.2 of
+      // 2274 stored units, the tolerance is 8.9).
+      EXPECT_NEAR(img.value[i], ref.value[i], span / 255.0) << "pixel " << i;
       if (::testing::Test::HasFailure()) return;
     }
     EXPECT_GT(hits, img.value.size() / 4);
+    EXPECT_EQ(mismatched, 0u);
   }
 }
 
