@@ -1161,3 +1161,20 @@ def test_host_cache_on_and_off_render_alike(stores, procs, tmp_path):
     assert rms(images[0], images[1]) == 0
     bad = node(bs.addr, "--host-cache-gb", "-1", expect_start=False)
     assert bad.wait() == 2 and "--host-cache-gb" in bad.stderr()
+
+
+def test_fetches_respect_the_brick_stores_max_keys(stores, procs):
+    """A brick store started with a small --max-keys refuses larger FetchBricks requests whole;
+    the node splits its batches to the limit the store announces (Volume.max_keys), so the view
+    converges to the same image as against a store with the default limit."""
+    brickstore, node = procs
+    images = []
+    for args in (["--max-keys", "8"], []):
+        bs = brickstore(stores, 0, *args)
+        rn = node(bs.addr, "--host-cache-gb", "0")
+        rc = render.connect(rn.addr, timeout=30)
+        f = rc.render_image_frame("ct_a", size=SIZE, view="anterior", quality=2.0, timeout_ms=20000)
+        assert f.converged, args
+        images.append(rgb(f.rgba))
+        rc.close()
+    assert rms(images[0], images[1]) == 0

@@ -125,6 +125,7 @@ grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
   const StoreHeader& h = r->header();
   const PyramidGeometry& p = r->pyramid();
   v->set_volume_id(req->volume_id());
+  v->set_max_keys(limits_.max_keys);
   v->set_format_version(h.version);
   v->set_dtype(pb::DType(h.dtype));
   for (int a = 0; a < 3; ++a) v->add_dims(h.dims[a]);

@@ -164,6 +164,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   sm.set_brick_count(v.brick_count());
   sm.set_variants(variants);
   sm.set_file_bytes(v.file_bytes());
+  r->max_keys_ = v.max_keys() ? v.max_keys() : 4096;
   sm.set_modality(MetadataModality(v.metadata_json()));
   info.modality = sm.modality();
   *out = std::move(r);
@@ -185,10 +186,15 @@ Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   }
   size_t arrived = 0;
   Status first_error = Status::Ok();
+  // Each request holds at most the server's --max-keys keys (a larger one would be refused
+  // whole, and the bricks asked for again for ever).
   for (uint32_t v = 0; v < kVariantsWithExtremes; ++v) {
-    if (pick[v].empty()) continue;
-    Status s = FetchVariant(BrickVariant(v), keys, pick[v], out, ok, &arrived);
-    if (!s.ok() && first_error.ok()) first_error = s;
+    for (size_t at = 0; at < pick[v].size(); at += max_keys_) {
+      const size_t end = std::min(pick[v].size(), at + size_t(max_keys_));
+      const std::vector<size_t> part(pick[v].begin() + at, pick[v].begin() + end);
+      Status s = FetchVariant(BrickVariant(v), keys, part, out, ok, &arrived);
+      if (!s.ok() && first_error.ok()) first_error = s;
+    }
   }
   if (arrived == 0 && !first_error.ok()) return first_error;
   return Status::Ok();

@@ -85,6 +85,7 @@ class RemoteBrickSource : public BrickSource {
   std::vector<BrickEntry> entries_;
   brickstore::v1::VolumeSummary summary_;
   std::atomic<uint64_t> bytes_{0};
+  uint32_t max_keys_ = 4096;  // keys per FetchBricks request (the server's --max-keys)
   // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i].
   Status FetchVariant(BrickVariant v, const std::vector<BrickKey>& keys,
                       const std::vector<size_t>& pick, uint8_t* out, std::vector<bool>* ok,
