@@ -337,6 +337,9 @@ GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float
   lo = V3(lo.x > 0 ? lo.x : 0, lo.y > 0 ? lo.y : 0, lo.z > 0 ? lo.z : 0);
   hi = V3(hi.x < P.dims.x ? hi.x : P.dims.x, hi.y < P.dims.y ? hi.y : P.dims.y,
           hi.z < P.dims.z ? hi.z : P.dims.z);
+  // A clip box that misses the volume leaves nothing (IntersectBox would take the inverted box
+  // for the box between its corners, outside the volume).
+  if (!(lo.x < hi.x && lo.y < hi.y && lo.z < hi.z)) return false;
   if (!IntersectBox(o, d, lo, hi, t0, t1)) return false;
   if (P.clip_plane_on) {
     const float dn = Dot(P.clip_n, d), on = Dot(P.clip_n, o) + P.clip_d;

@@ -832,6 +832,32 @@ TEST(ClipRay, ANonFiniteRayDrawsNothing) {
   EXPECT_FALSE(ClipRay(p, V3(NAN, -10, 4), V3(0, 1, 0), &t0, &t1));
 }
 
+// A clip box beyond the volume (SetPatientClipBox then gives clip_lo > clip_hi on some axis):
+// nothing to draw. The ray used to march the inverted box outside the volume, seconds a frame.
+TEST(ClipRay, AClipBoxOutsideTheVolumeDrawsNothing) {
+  RenderParams p{};
+  p.dims = V3(8, 8, 8);
+  p.far_mm = kInf;
+  float t0, t1;
+  p.clip_lo = V3(0, 0, 0);
+  p.clip_hi = V3(8, 8, 8);
+  ASSERT_TRUE(ClipRay(p, V3(-10, 4, 4), V3(1, 0, 0), &t0, &t1));
+  p.clip_lo = V3(40, 0, 0);  // far beyond +x, as the clamped corners of a box at 1e6 mm
+  p.clip_hi = V3(8, 8, 8);
+  EXPECT_FALSE(ClipRay(p, V3(-10, 4, 4), V3(1, 0, 0), &t0, &t1));
+  p.clip_lo = V3(0, 0, 3);  // empty along z only
+  p.clip_hi = V3(8, 8, 3);
+  EXPECT_FALSE(ClipRay(p, V3(-10, 4, 4), V3(1, 0, 0), &t0, &t1));
+  ViewParams v;
+  const double lo[3] = {1e6, 1e6, 1e6}, hi[3] = {1e6 + 10, 1e6 + 10, 1e6 + 10};
+  VolumeInfo info;
+  info.dims[0] = info.dims[1] = info.dims[2] = 8;
+  for (int i = 0; i < 16; ++i) info.patient_matrix[i] = i % 5 == 0 ? 1 : 0;
+  ASSERT_TRUE(SetPatientClipBox(info, lo, hi, &v).ok());
+  EXPECT_FALSE(v.clip_lo[0] < v.clip_hi[0] && v.clip_lo[1] < v.clip_hi[1] &&
+               v.clip_lo[2] < v.clip_hi[2]);
+}
+
 TEST_F(RendererTest, CacheTooSmallToConvergeStillEndsOnAFullSizeImage) {
   ViewParams v = View("anterior", 300);  // large enough for RenderConverged's sparse frames
   RendererOptions o;
