@@ -1178,3 +1178,59 @@ def test_fetches_respect_the_brick_stores_max_keys(stores, procs):
         images.append(rgb(f.rgba))
         rc.close()
     assert rms(images[0], images[1]) == 0
+
+
+def test_unknown_volume_frees_nothing_and_gets_its_own_error(stores, procs):
+    """With every volume slot in use, an unknown or malformed volume id is answered NOT_FOUND /
+    INVALID_ARGUMENT (not RESOURCE_EXHAUSTED), and with a slot free to reuse it frees no loaded
+    volume: the id is checked with the brick store before anything is evicted."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-volumes", "1")
+    rc = render.connect(rn.addr, timeout=30)
+    a = rc.open_session("ct_a")  # holds the only slot
+    for vid, code in (("nope", grpc.StatusCode.NOT_FOUND), ("../etc", grpc.StatusCode.INVALID_ARGUMENT),
+                      ("", grpc.StatusCode.INVALID_ARGUMENT)):
+        with pytest.raises(grpc.RpcError) as e:
+            rc.open_session(vid)
+        assert e.value.code() == code, (vid, e.value.code())
+    a.close()  # ct_a stays loaded, free to be reused
+    with pytest.raises(grpc.RpcError) as e:
+        rc.open_session("nope")
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND
+    assert "volume ct_a freed" not in rn.stderr()
+    rgba, _ = rc.render_image("ct_a", size=(32, 32))  # still loaded and rendering
+    assert rgba.shape == (32, 32, 4)
+
+
+def test_a_stalled_brick_store_does_not_hold_up_loaded_volumes(stores, procs):
+    """While a new volume waits on a brick store that stopped answering, a volume already loaded
+    (its view's bricks resident) still renders: the order of the answers shows it, no timing."""
+    import signal
+
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=60)
+    first = rc.render_image("ct_a", size=(32, 32))[0]  # loaded, its bricks resident
+    done = []
+    os.kill(bs.proc.pid, signal.SIGSTOP)
+    try:
+        t = threading.Thread(target=lambda: done.append(("ct_b", _try_open(rc, "ct_b"))))
+        t.start()
+        time.sleep(0.5)  # let the ct_b call reach the stalled store
+        again = rc.render_image("ct_a", size=(32, 32))[0]
+        done.append(("ct_a", None))
+    finally:
+        os.kill(bs.proc.pid, signal.SIGCONT)
+    t.join(timeout=60)
+    assert [d[0] for d in done] == ["ct_a", "ct_b"], done
+    np.testing.assert_array_equal(first, again)
+
+
+def _try_open(rc, vid):
+    try:
+        rc.open_session(vid).close()
+        return "ok"
+    except grpc.RpcError as e:
+        return e.code().name

@@ -559,9 +559,32 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
 }
 
 grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out) {
+  {
+    std::lock_guard<std::mutex> l(vol_mu_);
+    auto it = volumes_.find(id);
+    if (it != volumes_.end()) {
+      ++it->second->users;
+      *out = it->second;
+      return grpc::Status::OK;
+    }
+  }
+  // The volume's description from the brick store, without holding vol_mu_ (a slow or stalled
+  // store must not hold up calls on volumes already loaded) and before any loaded volume is
+  // freed for it (an unknown id costs nothing).
+  std::unique_ptr<RemoteBrickSource> src;
+  grpc::StatusCode code;
+  Status s = RemoteBrickSource::Open(conn_, id, &src, &code);
+  if (!s.ok()) {
+    if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
+      return grpc::Status(code, "unknown volume");
+    if (code == grpc::StatusCode::UNAVAILABLE || code == grpc::StatusCode::DEADLINE_EXCEEDED)
+      return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
+    std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
+    return grpc::Status(grpc::StatusCode::INTERNAL, "cannot load the volume's index");
+  }
   std::lock_guard<std::mutex> l(vol_mu_);
   auto it = volumes_.find(id);
-  if (it != volumes_.end()) {
+  if (it != volumes_.end()) {  // another call loaded it meanwhile
     ++it->second->users;
     *out = it->second;
     return grpc::Status::OK;
@@ -584,16 +607,7 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
   v->id = id;
   v->conn = conn_;
   v->settle_ms = opt_.settle_ms;
-  grpc::StatusCode code;
-  Status s = RemoteBrickSource::Open(conn_, id, &v->src, &code);
-  if (!s.ok()) {
-    if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
-      return grpc::Status(code, "unknown volume");
-    if (code == grpc::StatusCode::UNAVAILABLE || code == grpc::StatusCode::DEADLINE_EXCEEDED)
-      return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
-    std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
-    return grpc::Status(grpc::StatusCode::INTERNAL, "cannot load the volume's index");
-  }
+  v->src = std::move(src);
   if (opt_.host_cache_gb > 0)
     v->host.reset(new HostBrickCache(
         v->src.get(), uint64_t(opt_.host_cache_gb / opt_.max_volumes * double(1ull << 30))));
