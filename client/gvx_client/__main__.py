@@ -11,9 +11,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
+
+
+def _number(s: str) -> float:
+    """An argparse type: the whole of `s` as one finite number, as gvx-snap's Number reads it."""
+    try:
+        x = float(s)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"wants a number, not {s!r}")
+    return x
 
 
 def _size(s: str):
@@ -57,15 +69,18 @@ def _write_json(path: str, obj) -> None:
     _write_atomic(path, write)
 
 
-# Options whose value is a list of numbers that may start with "-": argparse would take such a
-# value for an option, so it is joined to its option ("--clip-box=-10,...") before parsing.
+# Options whose value is a number or a list of numbers that may start with "-": argparse would
+# take "-1e3" or "-10,0,0" for an option, so such a value is joined to its option
+# ("--level=-1e3", "--clip-box=-10,...") before parsing.
 _NUMBER_LISTS = ("--camera", "--clip-box", "--clip-plane")
+_NUMBERS = ("--ortho-height", "--window", "--level", "--iso", "--slab", "--quality", "--near",
+            "--far", "--timeout")
 
 
 def _join_number_lists(argv):
     out, it = [], iter(argv)
     for a in it:
-        if a in _NUMBER_LISTS:
+        if a in _NUMBER_LISTS or a in _NUMBERS:
             v = next(it, None)
             if v is not None:
                 a = f"{a}={v}"
@@ -84,23 +99,23 @@ def snap_parser() -> argparse.ArgumentParser:
                    choices=["anterior", "posterior", "left", "right", "superior", "inferior"])
     p.add_argument("--camera", type=_numbers(9, "--camera", "EYE,CENTER,UP"))
     p.add_argument("--ortho", action="store_true")
-    p.add_argument("--ortho-height", type=float, metavar="MM",
+    p.add_argument("--ortho-height", type=_number, metavar="MM",
                    help="orthographic view height in mm (implies --ortho; default: fitted)")
     p.add_argument("--mode", default="dvr", choices=["dvr", "mip", "minip", "iso", "slice"])
     p.add_argument("--preset")
-    p.add_argument("--window", type=float)
-    p.add_argument("--level", type=float)
-    p.add_argument("--iso", type=float, default=300.0)
-    p.add_argument("--slab", type=float, default=0.0)
+    p.add_argument("--window", type=_number)
+    p.add_argument("--level", type=_number)
+    p.add_argument("--iso", type=_number, default=300.0)
+    p.add_argument("--slab", type=_number, default=0.0)
     p.add_argument("--slab-mode", default="mip", choices=["mip", "minip", "avg"])
-    p.add_argument("--quality", type=float)
+    p.add_argument("--quality", type=_number)
     p.add_argument("--no-shading", action="store_true")
     p.add_argument("--depth", metavar="OUT.raw")
     p.add_argument("--clip-box", type=_numbers(6, "--clip-box", "X0,Y0,Z0,X1,Y1,Z1"), metavar="X0,Y0,Z0,X1,Y1,Z1",
                    help="keep the box between two corners (patient LPS mm)")
-    p.add_argument("--near", type=float, metavar="MM",
+    p.add_argument("--near", type=_number, metavar="MM",
                    help="draw only what lies at least MM in front of the eye")
-    p.add_argument("--far", type=float, metavar="MM",
+    p.add_argument("--far", type=_number, metavar="MM",
                    help="draw only what lies at most MM in front of the eye")
     p.add_argument("--clip-plane", type=_numbers(4, "--clip-plane", "NX,NY,NZ,OFFSET"), metavar="NX,NY,NZ,OFFSET",
                    help="keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)")
@@ -111,15 +126,55 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-ca", help="PEM file of the CA to trust (turns TLS on)")
     p.add_argument("--tls-client-cert", help="PEM client certificate (mutual TLS)")
     p.add_argument("--tls-client-key", help="PEM key of --tls-client-cert")
-    p.add_argument("--timeout", type=float, default=120.0, help="seconds (default 120)")
+    p.add_argument("--timeout", type=_number, default=120.0, help="seconds (default 120)")
     p.add_argument("--stats", action="store_true")
     return p
 
 
+def parse_snap(argv) -> argparse.Namespace:
+    """snap's options as argparse reads them (exits 2 on a usage error it finds)."""
+    return snap_parser().parse_args(_join_number_lists([str(a) for a in argv]))
+
+
+def _check_readable(option: str, path: str) -> bool:
+    """True if `path` opens for reading; otherwise says why, naming the option, and False."""
+    try:
+        with open(path, "rb"):
+            return True
+    except OSError as e:
+        print(f"gvx_client snap: {option} {path}: {e.strerror}", file=sys.stderr)
+        return False
+
+
+def _check_output(option: str, path: str) -> bool:
+    """True if `path` can be written as a file: its folder exists and it is not a folder itself.
+    Checked before rendering, so that a bad path costs no render and leaves no file."""
+    folder = os.path.dirname(os.path.abspath(path))
+    why = None
+    if os.path.isdir(path):
+        why = "is a folder"
+    elif not os.path.isdir(folder):
+        why = f"output folder does not exist: {folder}"
+    elif not os.access(folder, os.W_OK | os.X_OK):
+        why = f"output folder is not writable: {folder}"
+    if why:
+        print(f"gvx_client snap: {option} {path}: {why}", file=sys.stderr)
+    return why is None
+
+
 def snap(argv) -> int:
-    args = snap_parser().parse_args(_join_number_lists([str(a) for a in argv]))
-    if args.level is not None and not (args.window and args.window > 0):
+    args = parse_snap(argv)
+    if args.window is not None and not args.window > 0:
+        print("gvx_client snap: --window must be > 0 (the window width)", file=sys.stderr)
+        return 2
+    if args.level is not None and args.window is None:
         print("gvx_client snap: --level needs --window W > 0", file=sys.stderr)
+        return 2
+    if args.quality is not None and not args.quality > 0:
+        print("gvx_client snap: --quality must be > 0", file=sys.stderr)
+        return 2
+    if not args.timeout > 0:
+        print("gvx_client snap: --timeout must be > 0 (seconds)", file=sys.stderr)
         return 2
     if args.format != "rgb" and args.mode not in ("mip", "minip", "slice"):
         print(f"gvx_client snap: --format {args.format} needs --mode mip, minip or slice",
@@ -128,16 +183,33 @@ def snap(argv) -> int:
     if bool(args.tls_client_cert) != bool(args.tls_client_key):
         print("gvx_client snap: --tls-client-cert and --tls-client-key go together", file=sys.stderr)
         return 2
+    for option, path in (("--tls-ca", args.tls_ca), ("--tls-client-cert", args.tls_client_cert),
+                         ("--tls-client-key", args.tls_client_key)):
+        if path and not _check_readable(option, path):
+            return 2
+    token = None
+    if args.token_file:
+        try:
+            with open(args.token_file) as f:
+                token = f.readline().strip()
+        except (OSError, UnicodeError) as e:
+            why = e.strerror if isinstance(e, OSError) else "not a text file"
+            print(f"gvx_client snap: --token-file {args.token_file}: {why}", file=sys.stderr)
+            return 2
+        if not token:
+            print(f"gvx_client snap: --token-file {args.token_file}: no token on its first line",
+                  file=sys.stderr)
+            return 2
+    if not _check_output("-o", args.output):
+        return 2
+    if args.depth and not _check_output("--depth", args.depth):
+        return 2
     import grpc
     import numpy as np
     from PIL import Image
 
     from gvx_client import render
 
-    token = None
-    if args.token_file:
-        with open(args.token_file) as f:
-            token = f.readline().strip()
     for name in ("near", "far"):
         mm = getattr(args, name)
         if mm is not None and not (mm > 0 and mm < float("inf")):
@@ -149,14 +221,18 @@ def snap(argv) -> int:
     if args.ortho_height is not None and not args.ortho_height > 0:
         print("gvx_client snap: --ortho-height wants a positive number of mm", file=sys.stderr)
         return 2
-    view = render.make_view(size=args.size, view=args.view, camera=args.camera, ortho=args.ortho,
-                            ortho_height=args.ortho_height,
-                            mode=args.mode, preset=args.preset, window=args.window,
-                            level=args.level, iso=args.iso, slab=args.slab,
-                            slab_mode=args.slab_mode, quality=args.quality,
-                            depth=bool(args.depth), shading=not args.no_shading,
-                            clip_box=args.clip_box, clip_plane=args.clip_plane,
-                            near=args.near, far=args.far)
+    try:
+        view = render.make_view(size=args.size, view=args.view, camera=args.camera,
+                                ortho=args.ortho, ortho_height=args.ortho_height,
+                                mode=args.mode, preset=args.preset, window=args.window,
+                                level=args.level, iso=args.iso, slab=args.slab,
+                                slab_mode=args.slab_mode, quality=args.quality,
+                                depth=bool(args.depth), shading=not args.no_shading,
+                                clip_box=args.clip_box, clip_plane=args.clip_plane,
+                                near=args.near, far=args.far)
+    except ValueError as e:
+        print(f"gvx_client snap: {e}", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
     with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout,
                         tls_cert=args.tls_client_cert, tls_key=args.tls_client_key) as rc:

@@ -1,0 +1,158 @@
+"""``python -m gvx_client snap``'s input handling, held to gvx-snap's: bad input exits 2 with a
+one-line reason (stderr's last line), writes no file and never reaches the render node. The
+node here is a bare listening socket that no one accepts on, so a test also sees whether the
+CLI connected. Rendering through a real node is tested in test_render_service.py
+(test_snap_cli_*)."""
+
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+from gvx_client.__main__ import parse_snap
+
+
+class Listener:
+    """A loopback port that is listened on but never accepted: a connection stays queued, so
+    ``connected()`` tells whether anything connected to it."""
+
+    def __init__(self):
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(8)
+        self.addr = "127.0.0.1:%d" % self.sock.getsockname()[1]
+
+    def connected(self) -> bool:
+        self.sock.setblocking(False)
+        try:
+            conn, _ = self.sock.accept()
+        except BlockingIOError:
+            return False
+        conn.close()
+        return True
+
+
+@pytest.fixture
+def listener():
+    lst = Listener()
+    yield lst
+    lst.sock.close()
+
+
+def cli(tmp_path, listener, *args, output="out.png"):
+    """Runs the CLI in tmp_path with a short --timeout (a bad check would fail fast, not hang)."""
+    return subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", listener.addr,
+                           "--volume", "ct_a", "-o", str(output), "--size", "32x32",
+                           "--timeout", "3", *[str(a) for a in args]],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+
+
+def assert_usage_error(r, tmp_path, listener, *words, files=()):
+    """Exit 2, a last line on stderr holding every one of `words` (argparse puts its usage
+    above it), no traceback, no new file, no connection."""
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and r.stderr.strip(), r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    for w in words:
+        assert w in last, (w, r.stderr)
+    assert sorted(os.listdir(tmp_path)) == sorted(files)
+    assert not listener.connected()
+
+
+@pytest.mark.parametrize("width", ["0", "-5", "-1e3", "-0.0"])
+def test_cli_window_must_be_positive(tmp_path, listener, width):
+    r = cli(tmp_path, listener, "--window", width)
+    assert_usage_error(r, tmp_path, listener, "--window must be > 0")
+    r = cli(tmp_path, listener, "--window", width, "--level", "40")
+    assert_usage_error(r, tmp_path, listener, "--window must be > 0")
+
+
+def test_cli_level_needs_window(tmp_path, listener):
+    r = cli(tmp_path, listener, "--level", "40")
+    assert_usage_error(r, tmp_path, listener, "--level needs --window")
+
+
+@pytest.mark.parametrize("quality", ["0", "-1", "-2e-1"])
+def test_cli_quality_must_be_positive(tmp_path, listener, quality):
+    """The protocol reads quality 0 as 1.0, so it must be refused here, as gvx-snap does."""
+    r = cli(tmp_path, listener, "--quality", quality)
+    assert_usage_error(r, tmp_path, listener, "--quality must be > 0")
+
+
+NUMBER_OPTIONS = ["--level", "--window", "--iso", "--slab", "--quality", "--near", "--far",
+                  "--ortho-height", "--timeout"]
+
+
+@pytest.mark.parametrize("option", NUMBER_OPTIONS)
+@pytest.mark.parametrize("value", ["-1e3", "-1E+3", "-1000.", "-.1e4", "-1000"])
+def test_cli_negative_numbers_parse(option, value):
+    """Every number option reads a negative number in any of float's spellings as its value,
+    not as an option (argparse alone takes "-1e3" for one), with or without "="."""
+    for argv in ([option, value], [f"{option}={value}"]):
+        args = parse_snap(["--render", "h:1", "--volume", "v", "-o", "o.png", *argv])
+        assert getattr(args, option[2:].replace("-", "_")) == -1000.0, argv
+
+
+def test_cli_negative_level_reaches_the_node(tmp_path, listener):
+    """--level -1e3 passes every check and the CLI goes on to call the node (which here never
+    answers: DEADLINE_EXCEEDED, exit 1)."""
+    r = cli(tmp_path, listener, "--window", "10", "--level", "-1e3", "--timeout", "1")
+    assert r.returncode == 1 and "DEADLINE_EXCEEDED" in r.stderr, r.stderr
+    assert listener.connected()
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("option", NUMBER_OPTIONS)
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf", "1e999", "12mm", ""])
+def test_cli_refuses_non_finite_numbers(tmp_path, listener, option, value):
+    r = cli(tmp_path, listener, option, value)
+    assert_usage_error(r, tmp_path, listener, option, "wants a number")
+
+
+@pytest.mark.parametrize("options", [["--token-file"], ["--tls-ca"],
+                                     ["--tls-client-cert", "--tls-client-key"]])
+@pytest.mark.parametrize("bad", ["missing", "folder"])
+def test_cli_unreadable_files(tmp_path, listener, options, bad):
+    """A missing or unreadable token, CA, client certificate or key file is a usage error
+    naming the option and the path, found before connecting."""
+    good = tmp_path / "good.pem"
+    good.write_text("not-really-pem\n")
+    path = tmp_path / ("nothing-here" if bad == "missing" else "a-folder")
+    files = ["good.pem"] + (["a-folder"] if bad == "folder" else [])
+    if bad == "folder":
+        path.mkdir()
+    for option in options:
+        args = [option, path]
+        if options == ["--tls-client-cert", "--tls-client-key"]:
+            other = options[1 - options.index(option)]
+            args += [other, good]
+        r = cli(tmp_path, listener, *args)
+        why = "No such file" if bad == "missing" else "Is a directory"
+        assert_usage_error(r, tmp_path, listener, option, str(path), why, files=files)
+
+
+def test_cli_empty_or_binary_token_file(tmp_path, listener):
+    (tmp_path / "empty").write_text("\n")
+    (tmp_path / "binary").write_bytes(b"\xff\xfe\x00tok\n")
+    r = cli(tmp_path, listener, "--token-file", tmp_path / "empty")
+    assert_usage_error(r, tmp_path, listener, "--token-file", "empty", "no token",
+                       files=["empty", "binary"])
+    r = cli(tmp_path, listener, "--token-file", tmp_path / "binary")
+    assert_usage_error(r, tmp_path, listener, "--token-file", "binary", "not a text file",
+                       files=["empty", "binary"])
+
+
+def test_cli_output_folder_must_exist(tmp_path, listener):
+    """-o (or --depth) into a folder that does not exist, or onto a folder, is refused before
+    anything is rendered or written."""
+    r = cli(tmp_path, listener, output=tmp_path / "no-such" / "out.png")
+    assert_usage_error(r, tmp_path, listener, "-o", "output folder does not exist")
+    r = cli(tmp_path, listener, "--depth", tmp_path / "no-such" / "d.raw")
+    assert_usage_error(r, tmp_path, listener, "--depth", "output folder does not exist")
+    (tmp_path / "dir").mkdir()
+    r = cli(tmp_path, listener, output=tmp_path / "dir")
+    assert_usage_error(r, tmp_path, listener, "-o", "is a folder", files=["dir"])
