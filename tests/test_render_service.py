@@ -1234,3 +1234,49 @@ def _try_open(rc, vid):
         return "ok"
     except grpc.RpcError as e:
         return e.code().name
+
+
+def test_non_finite_slice_normal_is_refused(value_node):
+    """A NaN or infinite slice.normal is INVALID_ARGUMENT, as every other non-finite number of a
+    view (it used to fall back to the camera plane silently); an unset one still means the plane
+    through the camera's centre."""
+    rn, rc = value_node
+    for n in (pb.Vec3(x=float("nan"), y=0, z=1), pb.Vec3(x=float("inf"), y=0, z=0)):
+        v = pb.ViewUpdate(width=32, height=32, mode=pb.RENDER_MODE_SLICE,
+                          slice=pb.Slice(normal=n, up=pb.Vec3(z=1)))
+        with pytest.raises(grpc.RpcError) as e:
+            rc.render_image_frame("val_u16", v)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "slice.normal" in e.value.details()
+    f = rc.render_image_frame("val_u16", pb.ViewUpdate(width=32, height=32, mode=pb.RENDER_MODE_SLICE))
+    assert f.converged
+
+
+def test_transfer_points_in_stored_units_with_a_negative_rescale_slope(procs, tmp_path):
+    """On a store whose rescale slope is negative, transfer-function points sorted in stored units
+    (the protocol's default units) are accepted, and render as the same points given in modality
+    units, which run the other way."""
+    import json
+
+    root = tmp_path / "root"
+    root.mkdir()
+    raw = tmp_path / "neg.raw"
+    value_volume("uint16", 7).astype("<u2").tofile(raw)
+    (tmp_path / "neg.json").write_text(json.dumps({
+        "dims": list(VALUE_DIMS), "dtype": "uint16", "spacing": [1, 1, 1],
+        "rescale": {"slope": -1, "intercept": 1000}}))
+    run([tool("gvx-prefilter"), raw, "-o", root / "neg.gvx", "--brick", 16, "--quiet"])
+    brickstore, node = procs
+    bs = brickstore(root)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    stored = [(100, 0.0), (900, 0.5), (1500, 1.0)]  # ascending in stored units
+    images = []
+    for units, pts in ((False, stored), (True, sorted((1000 - s, a) for s, a in stored))):
+        v = pb.ViewUpdate(width=48, height=48, modality_units=units, transfer_function=pb.TransferFunction(
+            points=[pb.TransferPoint(value=s, r=1, g=0.8, b=0.6, a=a) for s, a in pts]))
+        f = rc.render_image_frame("neg", v)
+        assert f.converged
+        images.append(rgb(f.rgba))
+    assert images[0].max() > 0
+    np.testing.assert_array_equal(images[0], images[1])
+    rc.close()

@@ -1,6 +1,7 @@
 // ViewUpdate conversion.
 #include "server/service/view_convert.h"
 
+#include <algorithm>
 #include <cmath>
 #include <string>
 
@@ -102,7 +103,8 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
     }
     double n[3];
     Set(n, s.normal());
-    if (Finite(s.normal()) && Norm(n) > 1e-9) {
+    if (!Finite(s.normal())) return Bad("slice.normal must be finite");
+    if (Norm(n) > 1e-9) {  // else (unset) the plane through the camera's centre
       // The plane through `origin`, seen along +normal from a distance that frames the volume.
       if (!Finite(s.origin()) || !Finite(s.up())) return Bad("slice vectors must be finite");
       double c[3], radius, up[3];
@@ -124,15 +126,19 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
   if (tf.points_size() > 0) {
     if (tf.points_size() > 1024) return Bad("transfer_function: at most 1024 points");
     v.tf.name = tf.preset().empty() ? "custom" : tf.preset().substr(0, 64);
+    // Sorted in the units they are given in; in modality units they run the other way where
+    // the rescale slope is negative, and are put back in order.
     double last = -INFINITY;
     for (const pb::TransferPoint& p : tf.points()) {
       const double val = to_modality(p.value());
-      if (!std::isfinite(val) || val < last) return Bad("transfer_function.points must be finite and sorted");
+      if (!std::isfinite(p.value()) || !std::isfinite(val) || p.value() < last)
+        return Bad("transfer_function.points must be finite and sorted");
       for (float c : {p.r(), p.g(), p.b(), p.a()})
         if (!(c >= 0 && c <= 1)) return Bad("transfer_function colours and opacities must be in [0, 1]");
-      last = val;
+      last = p.value();
       v.tf.points.push_back(TfPoint{val, p.r(), p.g(), p.b(), p.a()});
     }
+    if (!u.modality_units() && slope < 0) std::reverse(v.tf.points.begin(), v.tf.points.end());
   } else {
     const std::string name = tf.preset().empty() ? DefaultPreset(info) : tf.preset();
     if (!GetPreset(name, info, &v.tf)) return Bad("unknown preset '" + name.substr(0, 32) + "'");
