@@ -1280,3 +1280,22 @@ def test_transfer_points_in_stored_units_with_a_negative_rescale_slope(procs, tm
     assert images[0].max() > 0
     np.testing.assert_array_equal(images[0], images[1])
     rc.close()
+
+
+def test_frame_numbers_increase_over_the_streams_of_a_session(stores, procs):
+    """Frame.frame_number is per session (render.proto): a second Interact stream on the same
+    session goes on from the first's last number instead of starting again at 1."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    s = rc.open_session("ct_a")
+    numbers = []
+    for view in ("anterior", "left"):
+        stream = render.Session(rc, s.info)  # a new stream on the same session
+        stream.set_view(size=(48, 48), view=view)
+        stream.end_stream()
+        numbers += [f.number for f in stream.frames(timeout=30)]
+    assert numbers == list(range(1, len(numbers) + 1)), numbers
+    s.close()
+    rc.close()

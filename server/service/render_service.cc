@@ -78,6 +78,7 @@ struct Session {
   grpc::Status error;
   // --- atomics ---
   std::atomic<bool> streaming{false}, reader_done{false}, closed{false};
+  std::atomic<uint64_t> frames_sent{0};  // Frame.frame_number: per session, over its streams
   // --- guarded by RenderService::mu_ ---
   Clock::time_point last_active = Clock::now();
 
@@ -800,7 +801,6 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
     s->Wake();
   });
   grpc::Status result = grpc::Status::OK;
-  uint64_t number = 0;
   bool client_gone = false;
   for (;;) {
     OutFrame f;
@@ -830,7 +830,7 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
       s->out.pop_front();
     }
     pb::Frame frame;
-    grpc::Status e = BuildFrame(f, ++number, pb::PIXEL_FORMAT_RGBA8, nullptr, &frame);
+    grpc::Status e = BuildFrame(f, ++s->frames_sent, pb::PIXEL_FORMAT_RGBA8, nullptr, &frame);
     if (!e.ok()) {
       result = e;
       break;
