@@ -1299,3 +1299,12 @@ def test_frame_numbers_increase_over_the_streams_of_a_session(stores, procs):
     assert numbers == list(range(1, len(numbers) + 1)), numbers
     s.close()
     rc.close()
+
+
+def test_max_pixels_is_bounded_by_the_message_limit(procs):
+    """--max-pixels cannot exceed what one 256 MiB frame message holds (RAW RGBA_FLOAT32 with
+    depth, 20 bytes a pixel): above it the node refuses to start instead of rendering an image it
+    cannot send."""
+    brickstore, node = procs
+    bad = node("127.0.0.1:1", "--max-pixels", str(8192 * 8192), expect_start=False)
+    assert bad.wait(timeout=10) == 2 and "--max-pixels" in bad.stderr() and "13369344" in bad.stderr()

@@ -68,6 +68,11 @@ bool ParseUint(const char* s, uint64_t lo, uint64_t hi, uint64_t* out) {
 
 }  // namespace
 
+// The largest message the node sends, and so the most pixels an image may have: a RAW
+// RGBA_FLOAT32 frame with depth takes 20 bytes a pixel, plus 1 MiB for the rest of the message.
+constexpr uint64_t kMaxSendBytes = 256ull << 20;
+constexpr uint64_t kMaxFramePixels = (kMaxSendBytes - (1ull << 20)) / 20;
+
 int main(int argc, char** argv) {
   std::string brickstore, listen = "127.0.0.1:50052", cert_file, key_file, client_ca_file,
                           token_file, bs_ca, bs_cert, bs_key, bs_token_file;
@@ -113,7 +118,7 @@ int main(int argc, char** argv) {
       }
     } else if (a == "--max-volumes") opt.max_volumes = uint32_t(number("--max-volumes", 1, 1024));
     else if (a == "--max-sessions") opt.max_sessions = uint32_t(number("--max-sessions", 1, 4096));
-    else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, 1ull << 28);
+    else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, kMaxFramePixels);
     else if (a == "--settle-ms") opt.settle_ms = int(number("--settle-ms", 0, 10000));
     else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
     else if (a == "--tls-cert") cert_file = value("--tls-cert");
@@ -202,7 +207,7 @@ int main(int argc, char** argv) {
   builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
   builder.SetMaxReceiveMessageSize(4 << 20);
-  builder.SetMaxSendMessageSize(256 << 20);
+  builder.SetMaxSendMessageSize(int(kMaxSendBytes));
   grpc::ResourceQuota quota("gvx-render");
   quota.SetMaxThreads(int(opt.max_sessions) * 3 + 32);
   builder.SetResourceQuota(quota);
