@@ -343,6 +343,39 @@ def test_dicom_phi_only_with_keep_phi(tmp_path):
     assert b"PID-12345" in raw
 
 
+def test_dicom_deidentify_name_inside_replacement_text(tmp_path):
+    """A name part that occurs in "[removed]" itself (first name "Ed") must not loop forever."""
+    positions, iop = series_geometry(4)
+    write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 3)] * 4, name="Smith^Ed",
+                 pid="P77", description="CT contrast enhanced Ed")
+    r = run([tool("gvx-prefilter"), tmp_path / "dcm", "-o", tmp_path / "e.gvx", "--quiet"],
+            check=False, timeout=60)
+    assert r.returncode == 0, r.stderr
+    desc = Store(str(tmp_path / "e.gvx")).meta["description"]
+    assert "ed" not in desc.replace("[removed]", "").lower(), desc
+    assert desc.startswith("CT THORAX / CT contrast"), desc
+
+
+@pytest.mark.parametrize("charset", ["ISO_IR 192", "ISO_IR 100"])
+def test_dicom_deidentify_non_ascii_name(tmp_path, charset):
+    """MÜLLER^JÖRG is removed from "Müller knee (jörg)" whatever the case of its non-ASCII
+    letters, with the text stored as UTF-8 or as Latin-1 (vtk-dicom converts both)."""
+    positions, iop = series_geometry(4)
+    paths = write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 3)] * 4,
+                         name="MÜLLER^JÖRG", pid="P78", description="Müller knee (jörg)")
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        ds.SpecificCharacterSet = charset
+        ds.save_as(p)
+    assert pydicom.dcmread(paths[0]).SeriesDescription == "Müller knee (jörg)"
+    s = prefilter(tmp_path / "dcm", tmp_path / "f.gvx")
+    raw = open(tmp_path / "f.gvx", "rb").read()
+    for word in ("Müller", "müller", "MÜLLER", "jörg", "JÖRG"):
+        for enc in ("utf-8", "latin-1"):
+            assert word.encode(enc) not in raw, (word, enc)
+    assert s.meta["description"] == "CT THORAX / [removed] knee ([removed])"
+
+
 def test_dicom_select_series_by_file(tmp_path):
     positions, iop = series_geometry(4)
     a = write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 7)] * 4, series_number=1)

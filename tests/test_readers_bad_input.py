@@ -10,6 +10,7 @@ from conftest import run, tool
 from test_readers import series_geometry, write_series
 
 nib = pytest.importorskip("nibabel")
+pydicom = pytest.importorskip("pydicom")
 
 
 def fails(tmp_path, src, *words):
@@ -65,6 +66,34 @@ def test_dicom_non_orthogonal_orientation(tmp_path):
     pos, _ = series_geometry(4)
     write_series(tmp_path / "dcm", pos, (1, 0, 0, 0.3, 0.95, 0), [np.zeros((6, 5))] * 4)
     fails(tmp_path, tmp_path / "dcm", "orthogonal", ".dcm")
+
+
+def test_dicom_mixed_series_hint_names_series_option(tmp_path):
+    paths = dicom(tmp_path, series_number=1)
+    for p in paths:
+        os.rename(p, p.replace("img", "a_img"))
+    dicom(tmp_path, series_number=2)
+    msg = fails(tmp_path, tmp_path / "dcm", "mixed series", "--series")
+    assert "GVX_DICOM_SERIES" not in msg
+    r = run([tool("gvx-prefilter"), tmp_path / "dcm", "-o", tmp_path / "s.gvx", "--quiet",
+             "--series", "2"], check=False)
+    assert r.returncode == 0, r.stderr
+
+
+def test_dicom_one_slice_without_position(tmp_path):
+    paths = dicom(tmp_path, n=6)
+    ds = pydicom.dcmread(paths[3])
+    del ds.ImagePositionPatient
+    ds.save_as(paths[3])
+    fails(tmp_path, tmp_path / "dcm", "img003.dcm", "ImagePositionPatient")
+
+
+def test_dicom_pixel_spacing_differs(tmp_path):
+    paths = dicom(tmp_path, n=6)
+    ds = pydicom.dcmread(paths[4])
+    ds.PixelSpacing = [1.4, 1.2]
+    ds.save_as(paths[4])
+    fails(tmp_path, tmp_path / "dcm", "img004.dcm", "PixelSpacing differs")
 
 
 def test_dicom_truncated_file(tmp_path):

@@ -12,7 +12,13 @@
 // column direction (the Rows index, top row first), k along increasing n. So the patient matrix
 // has columns row*dx, col*dy, step, and origin = IPP of the first sorted slice (DICOM is LPS).
 // A series whose slices share one position (a single image or a multi-frame file without
-// per-frame positions) uses SpacingBetweenSlices, else 1 mm, along n.
+// per-frame positions) uses SpacingBetweenSlices, else 1 mm, along n. Orientation, PixelSpacing
+// and the presence of positions must agree across the series; a folder where they differ is an
+// error naming the odd file, never a silently re-sorted or re-spaced volume.
+//
+// De-identification: descriptions are copied with every patient name component and the ID
+// removed, matched case-insensitively on UTF-8 after vtk-dicom's case folding (so MÜLLER also
+// removes "Müller").
 //
 // Values: RescaleSlope/Intercept are applied per image (CT becomes HU): int16 when the rescaled
 // range of the stored bits fits, uint16 likewise, float32 when a slope or intercept is fractional.
@@ -20,6 +26,7 @@
 // Out-of-core: each slab reads only the files that hold its slices (a multi-frame file is read
 // whole, once, and kept while the next slab needs it). Not thread-safe (one driver thread).
 #include <sys/stat.h>
+#include <vtkDICOMCharacterSet.h>
 #include <vtkDICOMDictHash.h>
 #include <vtkDICOMDirectory.h>
 #include <vtkDICOMItem.h>
@@ -68,31 +75,74 @@ struct Image {
   double iop[6] = {1, 0, 0, 0, 1, 0};
   double proj = 0;
   double slope = 1, inter = 0;
+  bool has_pos = false;
+  int spacing_values = 0;  // PixelSpacing: row spacing, column spacing
+  double spacing[2] = {1, 1};
 };
 
+// Length of the UTF-8 sequence that starts with byte c (1 for a stray continuation byte).
+size_t Utf8Length(unsigned char c) {
+  if (c < 0x80) return 1;
+  if ((c & 0xE0) == 0xC0) return 2;
+  if ((c & 0xF0) == 0xE0) return 3;
+  if ((c & 0xF8) == 0xF0) return 4;
+  return 1;
+}
+
+// Replaces every case-insensitive occurrence of `part` in `text` (both UTF-8) with "[removed]".
+// Case folding is vtk-dicom's (Latin, Greek, Cyrillic), one character at a time, so that a match
+// in the folded text maps back onto whole characters of the original.
+std::string RemoveFolded(const std::string& text, const std::string& part) {
+  const vtkDICOMCharacterSet utf8(vtkDICOMCharacterSet::ISO_IR_192);
+  const std::string needle = utf8.CaseFoldedUTF8(part);
+  if (needle.empty()) return text;
+  std::string folded;
+  std::map<size_t, size_t> orig_at;  // folded offset of each character start -> original offset
+  for (size_t o = 0; o < text.size();) {
+    const size_t n = std::min(Utf8Length(static_cast<unsigned char>(text[o])), text.size() - o);
+    orig_at[folded.size()] = o;
+    folded += utf8.CaseFoldedUTF8(text.data() + o, n);
+    o += n;
+  }
+  orig_at[folded.size()] = text.size();
+  std::string out;
+  size_t copied = 0, from = 0, at;
+  while ((at = folded.find(needle, from)) != std::string::npos) {
+    auto a = orig_at.find(at), b = orig_at.find(at + needle.size());
+    if (a == orig_at.end() || b == orig_at.end()) {  // not on character boundaries
+      from = at + 1;
+      continue;
+    }
+    out += text.substr(copied, a->second - copied) + "[removed]";
+    copied = b->second;
+    from = at + needle.size();  // past the match: the replacement is never searched again
+  }
+  return out + text.substr(copied);
+}
+
 // Removes any patient name component or ID from free text (descriptions are copied otherwise).
+// All three are UTF-8 (vtk-dicom converts from the SpecificCharacterSet). Text that vtk-dicom
+// could not convert (U+FFFD replacement characters) cannot be matched reliably, so it is dropped.
 std::string Deidentify(std::string text, const std::string& name, const std::string& id) {
+  static const char kReplacement[] = "\xEF\xBF\xBD";
+  if (text.find(kReplacement) != std::string::npos || name.find(kReplacement) != std::string::npos ||
+      id.find(kReplacement) != std::string::npos)
+    return std::string();
   std::vector<std::string> parts;
   std::string cur;
+  size_t chars = 0;
   for (char c : name + "^" + id) {
     if (c == '^' || c == ' ' || c == '=') {
-      if (cur.size() >= 2) parts.push_back(cur);
+      if (chars >= 2) parts.push_back(cur);
       cur.clear();
+      chars = 0;
     } else {
       cur += c;
+      if ((static_cast<unsigned char>(c) & 0xC0) != 0x80) ++chars;
     }
   }
-  if (cur.size() >= 2) parts.push_back(cur);
-  for (const std::string& p : parts) {
-    std::string lt = text, lp = p;
-    std::transform(lt.begin(), lt.end(), lt.begin(), ::tolower);
-    std::transform(lp.begin(), lp.end(), lp.begin(), ::tolower);
-    size_t at;
-    while ((at = lt.find(lp)) != std::string::npos) {
-      text.replace(at, p.size(), "[removed]");
-      lt.replace(at, p.size(), "[removed]");
-    }
-  }
+  if (chars >= 2) parts.push_back(cur);
+  for (const std::string& p : parts) text = RemoveFolded(text, p);
   return text;
 }
 
@@ -252,8 +302,8 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     std::string list;
     for (int s = 0; s < nseries; ++s) list += "\n  " + SeriesLabel(dir, s);
     return Status::Error(folder + ": mixed series: the folder holds " + std::to_string(nseries) +
-                         " DICOM series; choose one by passing one of its files as INPUT (or set "
-                         "GVX_DICOM_SERIES=<series number>):" + list);
+                         " DICOM series; choose one with --series <series number>, or pass one of "
+                         "its files as INPUT:" + list);
   }
 
   std::unique_ptr<DicomSource> src(new DicomSource());
@@ -337,20 +387,23 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   vtkIntArray* fa = info_reader->GetFileIndexArray();
   vtkIntArray* fr = info_reader->GetFrameIndexArray();
   std::vector<Image>& images = src->images_;
-  bool positions_known = true;
   for (vtkIdType z = 0; z < fa->GetNumberOfTuples(); ++z) {
     Image im;
     im.file = fa->GetComponent(z, 0);
     im.frame = fr->GetComponent(z, 0);
     const vtkDICOMValue& ipp = md->Get(im.file, im.frame, DC::ImagePositionPatient);
     const vtkDICOMValue& iop = md->Get(im.file, im.frame, DC::ImageOrientationPatient);
+    const vtkDICOMValue& ps = md->Get(im.file, im.frame, DC::PixelSpacing);
     if (ipp.GetNumberOfValues() == 3) {
       for (int a = 0; a < 3; ++a) im.pos[a] = ipp.GetDouble(a);
-    } else {
-      positions_known = false;
+      im.has_pos = true;
     }
     if (iop.GetNumberOfValues() == 6)
       for (int a = 0; a < 6; ++a) im.iop[a] = iop.GetDouble(a);
+    if (ps.GetNumberOfValues() == 2) {
+      im.spacing_values = 2;
+      for (int a = 0; a < 2; ++a) im.spacing[a] = ps.GetDouble(a);
+    }
     const vtkDICOMValue& sl = md->Get(im.file, im.frame, DC::RescaleSlope);
     const vtkDICOMValue& ic = md->Get(im.file, im.frame, DC::RescaleIntercept);
     if (sl.IsValid() && sl.GetNumberOfValues() > 0) im.slope = sl.AsDouble();
@@ -362,11 +415,31 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   const std::string& f0 = src->files_[images[0].file];
   const double* rdir = images[0].iop;
   const double* cdir = images[0].iop + 3;
-  for (const Image& im : images)
+  // Positions place the slices: either every image has one, or none has (a single image, or a
+  // multi-frame file without per-frame positions, stacked in frame order). A series with a few
+  // images lacking it would be sorted wrongly, so it is refused.
+  size_t with_pos = 0;
+  for (const Image& im : images) with_pos += im.has_pos ? 1 : 0;
+  const bool positions_known = with_pos == images.size();
+  if (with_pos > 0 && !positions_known)
+    for (const Image& im : images)
+      if (!im.has_pos)
+        return Status::Error(src->files_[im.file] + ": no ImagePositionPatient" +
+                             (im.frame > 0 ? " (frame " + std::to_string(im.frame) + ")" : "") +
+                             ", while other images of the series have one: the slice cannot be "
+                             "placed (inconsistent DICOM folder)");
+  for (const Image& im : images) {
     for (int a = 0; a < 6; ++a)
       if (std::fabs(im.iop[a] - images[0].iop[a]) > 1e-4)
         return Status::Error(src->files_[im.file] + ": ImageOrientationPatient differs from " + f0 +
                              " within one series (inconsistent DICOM folder)");
+    bool same_spacing = im.spacing_values == images[0].spacing_values;
+    for (int a = 0; a < 2 && same_spacing; ++a)
+      same_spacing = std::fabs(im.spacing[a] - images[0].spacing[a]) <= 1e-4;
+    if (!same_spacing)
+      return Status::Error(src->files_[im.file] + ": PixelSpacing differs from " + f0 +
+                           " within one series (inconsistent DICOM folder)");
+  }
   double dotrc = rdir[0] * cdir[0] + rdir[1] * cdir[1] + rdir[2] * cdir[2];
   double nr = std::sqrt(rdir[0] * rdir[0] + rdir[1] * rdir[1] + rdir[2] * rdir[2]);
   double nc = std::sqrt(cdir[0] * cdir[0] + cdir[1] * cdir[1] + cdir[2] * cdir[2]);
@@ -379,12 +452,8 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   std::stable_sort(images.begin(), images.end(),
                    [](const Image& a, const Image& b) { return a.proj < b.proj; });
 
-  const vtkDICOMValue& ps = md->Get(images[0].file, images[0].frame, DC::PixelSpacing);
-  double dx = 1, dy = 1;
-  if (ps.GetNumberOfValues() == 2) {
-    dy = ps.GetDouble(0);  // spacing between rows
-    dx = ps.GetDouble(1);  // spacing between columns
-  }
+  const double dy = images[0].spacing[0];  // spacing between rows
+  const double dx = images[0].spacing[1];  // spacing between columns
   if (!(dx > 0 && dy > 0)) return Status::Error(f0 + ": invalid PixelSpacing");
   double step[3] = {n[0], n[1], n[2]};
   const size_t count = images.size();
