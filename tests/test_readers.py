@@ -170,6 +170,57 @@ def test_nrrd_detached_header(tmp_path):
     np.testing.assert_array_equal(s.level_array(0), as_kji(data))
 
 
+def sitk_matrix(img):
+    m = np.eye(4)
+    m[:3, :3] = np.array(img.GetDirection()).reshape(3, 3) @ np.diag(img.GetSpacing())
+    m[:3, 3] = img.GetOrigin()  # ITK world is LPS
+    return m
+
+
+NRRD_SPACES = {
+    "RAS": ("right-anterior-superior", "(0.5,0.1,0) (0,0.6,0) (0,0,1.7)"),
+    "LAS": ("left-anterior-superior", "(0.5,0.1,0) (0,0.6,0) (0,0,1.7)"),
+    "LPS": ("LPS", "(-0.5,0,0) (0,-0.6,0) (0,0,-1.7)"),
+    "RAS_permuted": ("RAS", "(0,0.5,0) (0,0,0.6) (1.7,0,0)"),
+}
+
+
+@pytest.mark.parametrize("space", sorted(NRRD_SPACES))
+@pytest.mark.parametrize("sizes", [(12, 11, 5), (9, 30, 20)])
+def test_nrrd_spaces_match_simpleitk(tmp_path, space, sizes):
+    """Voxels and matrix agree with SimpleITK in every space (VTK's NRRD reader flipped rows for
+    LAS) and with a first axis of at most 9 samples (VTK took it for vector components)."""
+    sitk = pytest.importorskip("SimpleITK")
+    rng = np.random.default_rng(12)
+    kji = rng.integers(0, 3000, size=sizes[::-1]).astype(np.int16)
+    name, dirs = NRRD_SPACES[space]
+    path = tmp_path / "v.nrrd"
+    path.write_bytes(
+        f"NRRD0004\ntype: short\ndimension: 3\nsizes: {sizes[0]} {sizes[1]} {sizes[2]}\n"
+        f"kinds: domain domain domain\nendian: little\nencoding: raw\nspace: {name}\n"
+        f"space directions: {dirs}\nspace origin: (1,2,3)\n\n".encode() + kji.tobytes())
+    img = sitk.ReadImage(str(path))
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(img), kji)
+    s = prefilter(path, tmp_path / "v.gvx")
+    np.testing.assert_allclose(s.patient_matrix, sitk_matrix(img), atol=1e-9)
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
+@pytest.mark.parametrize("skip", ["100", "-1"])
+def test_nrrd_byte_skip(tmp_path, skip):
+    """byte skip N skips N bytes of the data file; -1 takes its last sizes x type bytes."""
+    sitk = pytest.importorskip("SimpleITK")
+    rng = np.random.default_rng(13)
+    kji = rng.integers(0, 3000, size=(5, 11, 12)).astype(np.int16)
+    (tmp_path / "d.raw").write_bytes(b"X" * 100 + kji.astype("<i2").tobytes())
+    (tmp_path / "v.nhdr").write_text(
+        "NRRD0004\ntype: short\ndimension: 3\nsizes: 12 11 5\nencoding: raw\nendian: little\n"
+        f"byte skip: {skip}\ndata file: d.raw\n\n")
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(sitk.ReadImage(str(tmp_path / "v.nhdr"))), kji)
+    s = prefilter(tmp_path / "v.nhdr", tmp_path / "v.gvx")
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
 @pytest.mark.parametrize("compress", [False, True])
 def test_metaimage_matches_simpleitk(tmp_path, compress):
     sitk = pytest.importorskip("SimpleITK")

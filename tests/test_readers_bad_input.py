@@ -160,6 +160,73 @@ def test_nrrd_truncated(tmp_path):
     fails(tmp_path, tmp_path / "v.nrrd", "v.nrrd", "truncated")
 
 
+@pytest.mark.parametrize("detached", [False, True])
+def test_nrrd_ascii_refused(tmp_path, detached):
+    """VTK 9.1 reads ASCII NRRD wrongly (the header as numbers, rows skipped): refused."""
+    text = "\n".join(" ".join(str(v) for v in range(k, k + 4)) for k in range(16)) + "\n"
+    head = "NRRD0004\ntype: short\ndimension: 3\nsizes: 4 4 4\nencoding: ascii\n"
+    if detached:
+        (tmp_path / "v.txt").write_text(text)
+        (tmp_path / "v.nhdr").write_text(head + "data file: v.txt\n\n")
+        fails(tmp_path, tmp_path / "v.nhdr", "v.nhdr", "ASCII NRRD is not supported", "raw")
+    else:
+        (tmp_path / "v.nrrd").write_text(head + "\n" + text)
+        fails(tmp_path, tmp_path / "v.nrrd", "v.nrrd", "ASCII NRRD is not supported", "raw")
+
+
+NON_NUMERIC = {
+    "nrrd_dimension": ("a.nrrd", "NRRD0004\ntype: short\ndimension: three\nsizes: 4 4 4\n"
+                       "encoding: raw\nendian: little\n\n" + "\0" * 128, "dimension"),
+    "nrrd_byte_skip": ("b.nrrd", "NRRD0004\ntype: short\ndimension: 3\nsizes: 40 4 4\n"
+                       "encoding: raw\nendian: little\nbyte skip: abc\n\n" + "\0" * 1280, "byte skip"),
+    "mhd_ndims": ("d.mhd", "NDims = x\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+                  "ElementDataFile = v.raw\n", "NDims"),
+    "mhd_header_size": ("e.mhd", "NDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+                        "HeaderSize = auto\nElementDataFile = v.raw\n", "HeaderSize"),
+    "mhd_channels": ("f.mhd", "NDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+                     "ElementNumberOfChannels = one\nElementDataFile = v.raw\n",
+                     "ElementNumberOfChannels"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(NON_NUMERIC))
+def test_header_non_numeric_field(tmp_path, case):
+    name, text, field = NON_NUMERIC[case]
+    (tmp_path / "v.raw").write_bytes(bytes(64))
+    (tmp_path / name).write_text(text)
+    fails(tmp_path, tmp_path / name, name, field, "integer")
+
+
+def compressed_mha(tmp_path):
+    sitk = pytest.importorskip("SimpleITK")
+    kji = np.random.default_rng(9).integers(-1000, 2000, size=(20, 30, 40)).astype(np.int16)
+    sitk.WriteImage(sitk.GetImageFromArray(kji), str(tmp_path / "v.mha"), True)
+    head, body = (tmp_path / "v.mha").read_bytes().split(b"ElementDataFile = LOCAL\n", 1)
+    return head + b"ElementDataFile = LOCAL\n", body
+
+
+def test_metaimage_compressed_truncated(tmp_path):
+    head, body = compressed_mha(tmp_path)
+    (tmp_path / "t.mha").write_bytes(head + body[: len(body) * 2 // 3])
+    fails(tmp_path, tmp_path / "t.mha", "t.mha", "truncated")
+
+
+def test_metaimage_compressed_damaged(tmp_path):
+    head, body = compressed_mha(tmp_path)
+    body = bytearray(body)
+    body[len(body) // 2: len(body) // 2 + 64] = bytes(64)
+    (tmp_path / "t.mha").write_bytes(head + bytes(body))
+    fails(tmp_path, tmp_path / "t.mha", "t.mha", "damaged compressed voxel data")
+
+
+def test_metaimage_compressed_without_size_refused(tmp_path):
+    """MetaIO (VTK's and SimpleITK's) misreads such a file: refused, never a wrong image."""
+    head, body = compressed_mha(tmp_path)
+    head = b"".join(l for l in head.splitlines(True) if not l.startswith(b"CompressedDataSize"))
+    (tmp_path / "t.mha").write_bytes(head + body)
+    fails(tmp_path, tmp_path / "t.mha", "t.mha", "CompressedDataSize")
+
+
 def test_vdb_unsupported_grid_type(tmp_path):
     run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
     outdir = tmp_path / "out"

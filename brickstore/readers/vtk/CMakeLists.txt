@@ -4,7 +4,7 @@
 if(GVX_WITH_VTK STREQUAL "OFF")
   return()
 endif()
-find_package(VTK 9 QUIET COMPONENTS CommonCore CommonDataModel CommonExecutionModel IOImage)
+find_package(VTK 9 QUIET COMPONENTS CommonCore CommonDataModel CommonExecutionModel IOImage zlib)
 find_package(DICOM QUIET)
 if(NOT VTK_FOUND OR NOT DICOM_FOUND)
   if(GVX_WITH_VTK STREQUAL "ON")
@@ -20,4 +20,4 @@ target_sources(gvx_readers PRIVATE
   ${CMAKE_CURRENT_SOURCE_DIR}/dicom_reader.cc)
 target_compile_definitions(gvx_readers PRIVATE GVX_HAVE_VTK=1)
 target_link_libraries(gvx_readers PRIVATE VTK::CommonCore VTK::CommonDataModel
-  VTK::CommonExecutionModel VTK::IOImage ${DICOM_LIBRARIES})
+  VTK::CommonExecutionModel VTK::IOImage VTK::zlib ${DICOM_LIBRARIES})

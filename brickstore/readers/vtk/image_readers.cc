@@ -1,8 +1,17 @@
 // NIfTI-1/2, NRRD and MetaImage readers: VTK 9.1's readers decode the voxels; the geometry comes
 // from the header fields themselves, because VTK 9.1 drops or reshapes it (vtkNIFTIImageReader
-// factors spacing out of its matrices and flips slices when qfac = -1; vtkNrrdReader and
-// vtkMetaImageReader keep no direction cosines). Axis order: voxel (i, j, k) of the store is
-// voxel (i, j, k) of the file (NIfTI dim[1..3], the NRRD/MetaImage axes in file order), i fastest.
+// factors spacing out of its matrices and flips slices when qfac = -1; vtkMetaImageReader keeps
+// no direction cosines). Axis order: voxel (i, j, k) of the store is voxel (i, j, k) of the file
+// (NIfTI dim[1..3], the NRRD/MetaImage axes in file order), i fastest.
+//
+// Voxels:
+//   NRRD: only raw encoding, read by a vtkImageReader set up from the header (data file, byte
+//          skip, type, endian), not by vtkNrrdReader, which in 9.1 flips rows for LAS spaces,
+//          takes a first axis of at most 9 samples for vector components, refuses any byte skip
+//          and reads ASCII data wrongly. ASCII and compressed NRRD are refused.
+//   MetaImage: a compressed block must declare CompressedDataSize and is inflated once with
+//          zlib before VTK reads it, because MetaIO returns a partial image, without an error,
+//          from a truncated or damaged stream.
 //
 // Geometry:
 //   NIfTI: nibabel's rules (get_best_affine): sform when sform_code > 0, else qform when
@@ -12,17 +21,23 @@
 //          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal.
 //   MetaImage: ITK's convention: world is LPS; TransformMatrix lists the direction cosine of each
 //          voxel axis in turn (three numbers per axis); Offset is the first voxel's position.
+// Header values that must be numbers and are not are errors naming the file and the field.
 // Not thread-safe (one reader per source).
 #include <sys/stat.h>
 #include <vtkMetaImageReader.h>
 #include <vtkNIFTIImageHeader.h>
 #include <vtkNIFTIImageReader.h>
-#include <vtkNrrdReader.h>
+#include <vtk_zlib.h>
+#include <vtkImageReader.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
+#include <cstdlib>
 #include <cstdio>
+#include <cstring>
 #include <fstream>
+#include <limits>
 #include <map>
 #include <sstream>
 
@@ -177,6 +192,82 @@ std::vector<double> Numbers(const std::string& s) {
   return v;
 }
 
+// Parses a header value that must be one integer; errors name the file and the field.
+Status ParseInt(const std::string& path, const std::string& field, const std::string& text,
+                int64_t* out) {
+  const std::string t = Trim(text);
+  char* end = nullptr;
+  errno = 0;
+  const long long v = t.empty() ? 0 : std::strtoll(t.c_str(), &end, 10);
+  if (t.empty() || *end != '\0' || errno == ERANGE)
+    return Status::Error(path + ": header field \"" + field + "\" must be an integer, not '" + t +
+                         "'");
+  *out = int64_t(v);
+  return Status::Ok();
+}
+
+// The VTK scalar type that holds InType t.
+int VtkTypeOf(InType t) {
+  switch (t) {
+    case InType::kInt8: return VTK_SIGNED_CHAR;
+    case InType::kUInt8: return VTK_UNSIGNED_CHAR;
+    case InType::kInt16: return VTK_SHORT;
+    case InType::kUInt16: return VTK_UNSIGNED_SHORT;
+    case InType::kInt32: return VTK_INT;
+    case InType::kUInt32: return VTK_UNSIGNED_INT;
+    case InType::kFloat32: return VTK_FLOAT;
+    case InType::kFloat64: return VTK_DOUBLE;
+  }
+  return VTK_VOID;
+}
+
+// Inflates the zlib (or gzip) stream in `path` from `offset` (`limit` bytes, or to the end when
+// negative), keeping nothing, to prove that it is complete and holds exactly `need` bytes: VTK
+// 9.1's MetaImage reader decodes a truncated or damaged stream without reporting an error.
+Status CheckZlibStream(const std::string& path, int64_t offset, int64_t limit, int64_t need,
+                       const uint32_t d[3], InType t) {
+  std::FILE* f = std::fopen(path.c_str(), "rb");
+  if (!f) return Status::Error(path + ": cannot open the voxel data file");
+  if (fseeko(f, off_t(offset), SEEK_SET) != 0) {
+    std::fclose(f);
+    return Status::Error(path + ": truncated: no compressed data after the header");
+  }
+  z_stream z;
+  std::memset(&z, 0, sizeof z);
+  inflateInit2(&z, 15 + 32);  // zlib or gzip header, as MetaIO accepts
+  std::vector<unsigned char> in(1 << 18), sink(1 << 20);
+  int64_t total = 0, left = limit < 0 ? std::numeric_limits<int64_t>::max() : limit;
+  int ret = Z_OK;
+  while (ret != Z_STREAM_END && left > 0) {
+    const size_t n = std::fread(in.data(), 1, size_t(std::min<int64_t>(left, in.size())), f);
+    if (n == 0) break;
+    left -= int64_t(n);
+    z.next_in = in.data();
+    z.avail_in = uInt(n);
+    do {
+      z.next_out = sink.data();
+      z.avail_out = uInt(sink.size());
+      ret = inflate(&z, Z_NO_FLUSH);
+      total += int64_t(sink.size() - z.avail_out);
+    } while (ret == Z_OK && z.avail_out == 0);
+    if (ret != Z_OK && ret != Z_STREAM_END && ret != Z_BUF_ERROR) break;
+  }
+  inflateEnd(&z);
+  std::fclose(f);
+  if (ret != Z_STREAM_END && ret != Z_OK && ret != Z_BUF_ERROR)
+    return Status::Error(path + ": damaged compressed voxel data (zlib: " +
+                         (z.msg ? std::string(z.msg) : std::to_string(ret)) + ")");
+  if (ret != Z_STREAM_END)
+    return Status::Error(path + ": truncated: the compressed voxel data end after " +
+                         std::to_string(total) + " of " + std::to_string(need) + " bytes (dims " +
+                         DimsText(d) + " of " + InTypeName(t) + ")");
+  if (total != need)
+    return Status::Error(path + ": dims " + DimsText(d) + " of " + InTypeName(t) +
+                         " disagree with the compressed data: " + std::to_string(need) +
+                         " bytes expected, the stream holds " + std::to_string(total));
+  return Status::Ok();
+}
+
 Status OpenVtkImage(VtkVolumeSetup* s, vtkImageAlgorithm* reader) {
   s->catcher = vtkSmartPointer<VtkErrorCatcher>::New();
   s->catcher->Watch(reader);
@@ -259,7 +350,10 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
   GVX_RETURN_IF_ERROR(ReadKeyValues(path, true, &kv, &offset));
   VtkVolumeSetup s;
   s.path = path;
-  if (kv.count("dimension") == 0 || std::stoi(kv["dimension"]) != 3)
+  int64_t dimension = 0;
+  if (kv.count("dimension") == 0) return Status::Error(path + ": NRRD \"dimension\" is missing");
+  GVX_RETURN_IF_ERROR(ParseInt(path, "dimension", kv["dimension"], &dimension));
+  if (dimension != 3)
     return Status::Error(path + ": unsupported: NRRD dimension must be 3 (a scalar volume)");
   std::vector<double> sizes = Numbers(kv["sizes"]);
   if (sizes.size() != 3) return Status::Error(path + ": NRRD \"sizes\" must list 3 numbers");
@@ -284,9 +378,39 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
     return Status::Error(path + ": unsupported data type: NRRD type '" + kv["type"] + "'");
   s.in_type = it->second;
   std::string enc = Lower(kv["encoding"]);
-  if (enc != "raw" && enc != "ascii" && enc != "text" && enc != "txt")
+  if (enc == "ascii" || enc == "text" || enc == "txt")
+    return Status::Error(path + ": ASCII NRRD is not supported (encoding: " + kv["encoding"] +
+                         "); convert it to raw encoding");
+  if (enc != "raw")
     return Status::Error(path + ": unsupported NRRD encoding '" + kv["encoding"] +
-                         "' (VTK 9.1 reads raw and ascii)");
+                         "' (only raw is read); convert it to raw encoding");
+  // Every axis must be a spatial sample axis: a vector or colour axis is not a scalar volume.
+  if (kv.count("kinds")) {
+    std::istringstream is(kv["kinds"]);
+    std::string kind;
+    while (is >> kind) {
+      const std::string k = Lower(kind);
+      if (k != "domain" && k != "space" && k != "time" && k != "???" && k != "none")
+        return Status::Error(path + ": unsupported data type: NRRD axis kind '" + kind +
+                             "' (only scalar volumes, whose axes are all domain or space)");
+    }
+  }
+  for (const char* k : {"line skip", "lineskip"}) {
+    int64_t lines = 0;
+    if (kv.count(k)) GVX_RETURN_IF_ERROR(ParseInt(path, k, kv[k], &lines));
+    if (lines != 0) return Status::Error(path + ": unsupported: NRRD \"line skip\"");
+  }
+  bool big_endian = false;
+  if (kv.count("endian")) {
+    const std::string e = Lower(kv["endian"]);
+    if (e != "little" && e != "big")
+      return Status::Error(path + ": NRRD \"endian\" must be little or big, not '" +
+                           kv["endian"] + "'");
+    big_endian = e == "big";
+  } else if (InTypeSize(s.in_type) > 1) {
+    return Status::Error(path + ": NRRD \"endian\" is missing (needed for " +
+                         InTypeName(s.in_type) + " data)");
+  }
   // Geometry into LPS.
   double m[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
   if (kv.count("space directions")) {
@@ -317,29 +441,47 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
     for (int i = 0; i < 3; ++i) m[i * 5] = sp[i];
   }
   std::copy(m, m + 16, s.info.patient_matrix);
-  if (enc == "raw") {
-    std::string data = path;
-    int64_t off = offset;
-    std::string df = kv.count("data file") ? kv["data file"] : kv.count("datafile") ? kv["datafile"] : "";
-    if (!df.empty()) {
-      if (df.find(' ') != std::string::npos || Lower(df).rfind("list", 0) == 0)
-        return Status::Error(path + ": unsupported: multi-file NRRD data");
-      data = df[0] == '/' ? df : Dirname(path) + "/" + df;
-      off = 0;
-    }
-    int64_t skip = kv.count("byte skip") ? std::stoll(kv["byte skip"]) : 0;
-    int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
-    if (skip == -1) {
-      int64_t size = FileSize(data);
-      if (size < need)
-        return Status::Error(data + ": truncated: dims " + DimsText(s.info.dims) + " need " +
-                             std::to_string(need) + " bytes, the file has " + std::to_string(size));
-    } else {
-      GVX_RETURN_IF_ERROR(CheckRawSize(data, off + skip, need, s.info.dims, s.in_type));
-    }
+  std::string data = path;
+  int64_t off = offset;
+  std::string df = kv.count("data file") ? kv["data file"] : kv.count("datafile") ? kv["datafile"] : "";
+  if (!df.empty()) {
+    if (df.find(' ') != std::string::npos || Lower(df).rfind("list", 0) == 0)
+      return Status::Error(path + ": unsupported: multi-file NRRD data");
+    data = df[0] == '/' ? df : Dirname(path) + "/" + df;
+    off = 0;
   }
-  auto reader = vtkSmartPointer<vtkNrrdReader>::New();
-  reader->SetFileName(path.c_str());
+  int64_t skip = 0;
+  for (const char* k : {"byte skip", "byteskip"})
+    if (kv.count(k)) GVX_RETURN_IF_ERROR(ParseInt(path, k, kv[k], &skip));
+  const int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+  if (skip == -1) {  // the NRRD rule: the voxels are the last `need` bytes of the data file
+    const int64_t size = FileSize(data);
+    if (size < 0) return Status::Error(data + ": cannot open the voxel data file");
+    if (size < off + need)
+      return Status::Error(data + ": truncated: dims " + DimsText(s.info.dims) + " need " +
+                           std::to_string(need) + " bytes, the file has " + std::to_string(size));
+    off = size - need;
+  } else if (skip < 0) {
+    return Status::Error(path + ": NRRD \"byte skip\" must be -1 or a byte count, not " +
+                         std::to_string(skip));
+  } else {
+    off += skip;
+    GVX_RETURN_IF_ERROR(CheckRawSize(data, off, need, s.info.dims, s.in_type));
+  }
+  // The voxels are a plain raw block: vtkImageReader reads it, configured from this header.
+  // (VTK 9.1's vtkNrrdReader would flip rows for LAS spaces, take a first axis of at most 9
+  // samples as vector components, and refuse any byte skip.)
+  auto reader = vtkSmartPointer<vtkImageReader>::New();
+  reader->SetFileName(data.c_str());
+  reader->SetFileDimensionality(3);
+  reader->SetDataExtent(0, int(s.info.dims[0]) - 1, 0, int(s.info.dims[1]) - 1, 0,
+                        int(s.info.dims[2]) - 1);
+  reader->SetDataScalarType(VtkTypeOf(s.in_type));
+  reader->SetNumberOfScalarComponents(1);
+  reader->SetHeaderSize(static_cast<unsigned long>(off));
+  reader->SetFileLowerLeft(1);
+  if (big_endian) reader->SetDataByteOrderToBigEndian();
+  else reader->SetDataByteOrderToLittleEndian();
   GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
   s.info.source_format = "nrrd";
   return VtkVolumeSource::Open(std::move(s), out);
@@ -354,15 +496,21 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
   s.path = path;
   if (kv.count("NDims") == 0 || kv.count("DimSize") == 0 || kv.count("ElementDataFile") == 0)
     return Status::Error(path + ": not a MetaImage header (NDims, DimSize, ElementDataFile needed)");
-  if (std::stoi(kv["NDims"]) != 3) return Status::Error(path + ": unsupported: MetaImage NDims must be 3");
+  int64_t ndims = 0;
+  GVX_RETURN_IF_ERROR(ParseInt(path, "NDims", kv["NDims"], &ndims));
+  if (ndims != 3) return Status::Error(path + ": unsupported: MetaImage NDims must be 3");
   std::vector<double> dims = Numbers(kv["DimSize"]);
   if (dims.size() != 3) return Status::Error(path + ": MetaImage DimSize needs 3 numbers");
   for (int i = 0; i < 3; ++i) {
     if (!(dims[i] >= 1 && dims[i] <= (1 << 20))) return Status::Error(path + ": invalid MetaImage DimSize");
     s.info.dims[i] = uint32_t(dims[i]);
   }
-  if (kv.count("ElementNumberOfChannels") && std::stoi(kv["ElementNumberOfChannels"]) != 1)
-    return Status::Error(path + ": unsupported data type: " + kv["ElementNumberOfChannels"] +
+  int64_t channels = 1;
+  if (kv.count("ElementNumberOfChannels"))
+    GVX_RETURN_IF_ERROR(
+        ParseInt(path, "ElementNumberOfChannels", kv["ElementNumberOfChannels"], &channels));
+  if (channels != 1)
+    return Status::Error(path + ": unsupported data type: " + std::to_string(channels) +
                          " channels per voxel (only scalar volumes)");
   static const std::map<std::string, InType> kTypes = {
       {"MET_CHAR", InType::kInt8}, {"MET_UCHAR", InType::kUInt8}, {"MET_SHORT", InType::kInt16},
@@ -402,26 +550,36 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
   s.info.SetGeometry(spacing, origin, dir);
   bool compressed = Lower(kv["CompressedData"]) == "true";
   std::string edf = kv["ElementDataFile"];
-  if (!compressed) {
-    if (edf == "LOCAL" || edf == "Local" || edf == "local") {
-      GVX_RETURN_IF_ERROR(CheckRawSize(path, offset,
-                                       int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type)),
-                                       s.info.dims, s.in_type));
-    } else if (edf.find(' ') == std::string::npos && Lower(edf) != "list") {
-      std::string data = edf[0] == '/' ? edf : Dirname(path) + "/" + edf;
-      int64_t hs = kv.count("HeaderSize") ? std::stoll(kv["HeaderSize"]) : 0;
-      if (hs >= 0)
-        GVX_RETURN_IF_ERROR(CheckRawSize(data, hs,
-                                         int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type)),
-                                         s.info.dims, s.in_type));
-    } else {
+  const int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+  std::string data = path;
+  int64_t data_offset = offset;
+  if (edf != "LOCAL" && edf != "Local" && edf != "local") {
+    if (edf.find(' ') != std::string::npos || Lower(edf) == "list")
       return Status::Error(path + ": unsupported: multi-file MetaImage data");
-    }
+    data = edf[0] == '/' ? edf : Dirname(path) + "/" + edf;
+    data_offset = 0;
+    if (kv.count("HeaderSize")) GVX_RETURN_IF_ERROR(ParseInt(path, "HeaderSize", kv["HeaderSize"], &data_offset));
+  }
+  if (!compressed) {
+    if (data_offset >= 0) GVX_RETURN_IF_ERROR(CheckRawSize(data, data_offset, need, s.info.dims, s.in_type));
+  } else {
+    // MetaIO (in VTK and ITK alike) misreads a compressed block whose size is not declared.
+    if (!kv.count("CompressedDataSize"))
+      return Status::Error(path + ": unsupported: compressed MetaImage without CompressedDataSize");
+    int64_t packed = 0;
+    GVX_RETURN_IF_ERROR(ParseInt(path, "CompressedDataSize", kv["CompressedDataSize"], &packed));
+    const int64_t size = FileSize(data);
+    if (size < 0) return Status::Error(data + ": cannot open the voxel data file");
+    data_offset = std::max<int64_t>(0, data_offset);
+    if (packed <= 0 || size - data_offset < packed)
+      return Status::Error(data + ": truncated: CompressedDataSize is " + std::to_string(packed) +
+                           " bytes, " + std::to_string(std::max<int64_t>(0, size - data_offset)) +
+                           " follow the header");
+    GVX_RETURN_IF_ERROR(CheckZlibStream(data, data_offset, packed, need, s.info.dims, s.in_type));
   }
   // Compressed MetaImage data is one zlib stream, and VTK 9.1's MetaImage reader crashes on
   // repeated sub-extent updates: MetaImage is decoded whole at open (not out-of-core).
   s.read_whole = true;
-  (void)compressed;
   auto reader = vtkSmartPointer<vtkMetaImageReader>::New();
   reader->SetFileName(path.c_str());
   GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
