@@ -88,6 +88,28 @@ def test_nifti_geometry_matches_nibabel(tmp_path, case, version):
     np.testing.assert_array_equal(s.level_array(0), as_kji(np.asanyarray(back.dataobj)))
 
 
+@pytest.mark.parametrize("xform", ["none", "qform"])
+def test_nifti_zero_pixdim_is_one_mm(tmp_path, xform):
+    """pixdim[2] = 0 means 1 mm, as nibabel (and ITK) read it, not a zero-length axis."""
+    import struct
+
+    data = np.arange(13 * 10 * 7, dtype=np.int16).reshape(13, 10, 7)
+    img = nib.Nifti1Image(data, None)
+    img.set_sform(None, code=0)
+    img.set_qform(oblique_affine() if xform == "qform" else None, code=1 if xform == "qform" else 0)
+    path = tmp_path / "z.nii"
+    nib.save(img, path)
+    b = bytearray(path.read_bytes())
+    b[84:88] = struct.pack("<f", 0.0)  # pixdim[2]
+    path.write_bytes(bytes(b))
+    back = nib.load(path)
+    assert struct.unpack("<f", path.read_bytes()[84:88])[0] == 0  # nibabel fixes its copy on load
+    s = prefilter(path, tmp_path / "z.gvx")
+    np.testing.assert_allclose(s.patient_matrix, LPS @ back.affine, atol=1e-4)
+    assert np.linalg.norm(s.patient_matrix[:3, 1]) == pytest.approx(1.0)
+    np.testing.assert_array_equal(s.level_array(0), as_kji(data))
+
+
 @pytest.mark.parametrize("dtype,expect", [(np.uint8, np.uint8), (np.int16, np.int16), (np.uint16, np.uint16),
                                            (np.float32, np.float32), (np.int8, np.int16), (np.int32, np.int16),
                                            (np.uint32, np.uint16), (np.float64, np.float32)])

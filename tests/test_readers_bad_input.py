@@ -227,6 +227,73 @@ def test_metaimage_compressed_without_size_refused(tmp_path):
     fails(tmp_path, tmp_path / "t.mha", "t.mha", "CompressedDataSize")
 
 
+SINGULAR = {
+    "raw_direction": ("v.raw", '{"dims": [12, 11, 5], "dtype": "uint16", '
+                      '"direction": [1, 0, 0, 1, 0, 0, 0, 0, 1]}', "zero length"),
+    "raw_coplanar": ("v.raw", '{"dims": [12, 11, 5], "dtype": "uint16", '
+                     '"direction": [1, 0, 0.7071, 0, 1, 0.7071, 0, 0, 0]}', "one plane"),
+    "mhd_spacing_zero": ("v.mhd", "NDims = 3\nDimSize = 12 11 5\nElementType = MET_USHORT\n"
+                         "ElementSpacing = 0.5 0 1\nElementDataFile = d.raw\n", "zero length"),
+    "nrrd_zero_direction": ("v.nhdr", "NRRD0004\ntype: ushort\ndimension: 3\nsizes: 12 11 5\n"
+                            "encoding: raw\nendian: little\nspace: LPS\n"
+                            "space directions: (0.5,0,0) (0,0,0) (0,0,1)\ndata file: d.raw\n\n",
+                            "zero length"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SINGULAR))
+def test_singular_geometry(tmp_path, case):
+    """A voxel-to-patient matrix with a zero-length axis or axes in one plane is refused (the
+    renderers invert it), with the file named."""
+    name, header, why = SINGULAR[case]
+    (tmp_path / "d.raw").write_bytes(bytes(12 * 11 * 5 * 2))
+    (tmp_path / "v.raw").write_bytes(bytes(12 * 11 * 5 * 2))
+    (tmp_path / (name + ".json" if name == "v.raw" else name)).write_text(header)
+    fails(tmp_path, tmp_path / name, name, "singular geometry", why)
+
+
+def test_nifti_singular_sform(tmp_path):
+    img = nib.Nifti1Image(np.zeros((4, 4, 4), np.int16), None)
+    img.set_qform(None, code=0)
+    img.set_sform(np.diag([2.0, 0.0, 4.0, 1.0]), code=2)
+    nib.save(img, tmp_path / "s.nii")
+    fails(tmp_path, tmp_path / "s.nii", "s.nii", "singular geometry")
+
+
+def test_nifti_negative_pixdim_without_sform(tmp_path):
+    """nibabel takes |pixdim|, ITK keeps the sign: refused rather than guessed."""
+    import struct
+
+    img = nib.Nifti1Image(np.zeros((4, 4, 4), np.int16), None)
+    img.set_sform(None, code=0)
+    img.set_qform(np.diag([2.0, 3.0, 4.0, 1.0]), code=1)
+    nib.save(img, tmp_path / "n.nii")
+    b = bytearray((tmp_path / "n.nii").read_bytes())
+    b[88:92] = struct.pack("<f", -3.0)  # pixdim[3]
+    (tmp_path / "n.nii").write_bytes(bytes(b))
+    fails(tmp_path, tmp_path / "n.nii", "n.nii", "pixdim[3]", "negative")
+
+
+def test_nan_names_the_input(tmp_path):
+    f = np.zeros((6, 5, 4), np.float32)
+    f[3, 2, 3] = np.nan
+    nib.save(nib.Nifti1Image(f, np.eye(4)), tmp_path / "nan.nii")
+    fails(tmp_path, tmp_path / "nan.nii", "nan.nii: input contains NaN or infinite values at slice 3")
+    raw = np.zeros((4, 5, 6), np.float32)  # k, j, i
+    raw[2, 1, 1] = np.inf
+    raw.tofile(tmp_path / "inf.raw")
+    (tmp_path / "inf.raw.json").write_text('{"dims": [6, 5, 4], "dtype": "float32"}')
+    fails(tmp_path, tmp_path / "inf.raw", "inf.raw: input contains NaN or infinite values at slice 2")
+
+
+def test_float64_beyond_float32(tmp_path):
+    f = np.zeros((6, 5, 4))
+    f[1, 1, 2] = 1e39
+    nib.save(nib.Nifti1Image(f, np.eye(4)), tmp_path / "big.nii")
+    msg = fails(tmp_path, tmp_path / "big.nii", "big.nii", "1e+39", "slice 2", "overflows float32")
+    assert "NaN" not in msg
+
+
 def test_vdb_unsupported_grid_type(tmp_path):
     run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
     outdir = tmp_path / "out"

@@ -515,6 +515,23 @@ Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& 
   return Status::Ok();
 }
 
+// The render core inverts the voxel-to-patient matrix: it must be finite, with no zero-length
+// voxel axis and axes that span a volume. OpenInput checks this too, naming the input file;
+// this catches any other source before the output is created.
+Status CheckGeometry(const VolumeInfo& info) {
+  const double* m = info.patient_matrix;
+  double length = 1;
+  for (int c = 0; c < 3; ++c) length *= info.Spacing(c);
+  bool finite = true;
+  for (int i = 0; i < 12; ++i) finite = finite && std::isfinite(m[i]);
+  const double det = m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) +
+                     m[2] * (m[4] * m[9] - m[5] * m[8]);
+  if (!finite || !(length > 0) || !(std::fabs(det) >= 1e-3 * length))
+    return Status::Error("singular input geometry: the voxel-to-patient matrix is not finite, "
+                         "has a zero-length voxel axis or axes in one plane");
+  return Status::Ok();
+}
+
 }  // namespace
 
 uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& opt) {
@@ -620,6 +637,7 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
                          "' is not available in this build");
   if (opt.brick_size < 4 || opt.brick_size > 256)
     return Status::Error("brick size must be between 4 and 256");
+  GVX_RETURN_IF_ERROR(CheckGeometry(info));
   PrefilterStats stats;
   stats.planned_memory_bytes = PrefilterMemoryBytes(info, opt);
   const uint64_t budget = uint64_t(opt.memory_gb * (1ull << 30));

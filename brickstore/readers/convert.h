@@ -167,6 +167,21 @@ inline void ConvertVoxels(InType t, const void* src, size_t n, double slope, dou
   }
 }
 
+// Raw voxel i of type t at src, as a double.
+inline double RawValue(InType t, const void* src, size_t i) {
+  switch (t) {
+    case InType::kInt8: return static_cast<const int8_t*>(src)[i];
+    case InType::kUInt8: return static_cast<const uint8_t*>(src)[i];
+    case InType::kInt16: return static_cast<const int16_t*>(src)[i];
+    case InType::kUInt16: return static_cast<const uint16_t*>(src)[i];
+    case InType::kInt32: return static_cast<const int32_t*>(src)[i];
+    case InType::kUInt32: return static_cast<const uint32_t*>(src)[i];
+    case InType::kFloat32: return static_cast<const float*>(src)[i];
+    case InType::kFloat64: return static_cast<const double*>(src)[i];
+  }
+  return 0;
+}
+
 // Extends [*lo, *hi] over n raw voxels of type t.
 inline void RawMinMax(InType t, const void* src, size_t n, double* lo, double* hi) {
   using namespace convert_internal;

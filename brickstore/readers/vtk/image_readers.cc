@@ -16,7 +16,8 @@
 // Geometry:
 //   NIfTI: nibabel's rules (get_best_affine): sform when sform_code > 0, else qform when
 //          qform_code > 0, else the base affine diag(-dx, dy, dz) centred on the volume. The
-//          result maps into RAS; GVX negates its first two rows to get LPS.
+//          result maps into RAS; GVX negates its first two rows to get LPS. A pixdim of 0 is
+//          1 mm (nibabel and ITK agree); a negative one without an sform is refused (they differ).
 //   NRRD:  "space directions" (columns, spacing included) and "space origin", converted from the
 //          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal.
 //   MetaImage: ITK's convention: world is LPS; TransformMatrix lists the direction cosine of each
@@ -110,10 +111,16 @@ bool NiftiType(int code, InType* t) {
   }
 }
 
+// The voxel size pixdim[i] as nibabel and ITK both take it: 0 (unset) means 1 mm.
+double NiftiZoom(vtkNIFTIImageHeader* h, int i) {
+  const double v = h->GetPixDim(i);
+  return v == 0.0 ? 1.0 : v;
+}
+
 // The nibabel affine (RAS) of the header, row-major 4x4.
 void NiftiAffine(vtkNIFTIImageHeader* h, double a[16]) {
   for (int i = 0; i < 16; ++i) a[i] = (i % 5 == 0) ? 1.0 : 0.0;
-  double dx = h->GetPixDim(1), dy = h->GetPixDim(2), dz = h->GetPixDim(3);
+  double dx = NiftiZoom(h, 1), dy = NiftiZoom(h, 2), dz = NiftiZoom(h, 3);
   if (h->GetSFormCode() > 0) {
     double r[3][4];
     h->GetSRowX(r[0]);
@@ -321,6 +328,13 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
   // VTK 9.1's NIfTI reader returns wrong voxels for sub-extents when it flips slices (qfac = -1):
   // such files are decoded whole at open (not out-of-core).
   if (s.flip_z) s.read_whole = true;
+  // Without an sform the voxel sizes build the matrix; nibabel takes a negative one's absolute
+  // value and ITK keeps its sign (a flip), so such a file is refused rather than guessed.
+  if (h->GetSFormCode() <= 0)
+    for (int i = 1; i <= 3; ++i)
+      if (h->GetPixDim(i) < 0)
+        return Status::Error(path + ": ambiguous geometry: pixdim[" + std::to_string(i) +
+                             "] is negative (readers disagree on whether it flips the axis)");
   double a[16];
   NiftiAffine(h, a);
   for (int c = 0; c < 4; ++c) {

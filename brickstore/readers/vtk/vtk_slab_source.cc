@@ -5,6 +5,8 @@
 #include <vtkPointData.h>
 
 #include <algorithm>
+#include <cmath>
+#include <cstdio>
 #include <vector>
 
 namespace gvx {
@@ -96,8 +98,23 @@ Status VtkVolumeSource::ReadSlices(uint32_t z0, uint32_t count, void* dst) {
   const size_t slice_voxels = size_t(s_.info.dims[0]) * s_.info.dims[1];
   const size_t slice_bytes = slice_voxels * DTypeSize(s_.info.dtype);
   for (uint32_t i = 0; i < count; ++i) {
-    ConvertVoxels(s_.in_type, Slice(int(z0 + i)), slice_voxels, s_.slope, s_.inter, s_.info.dtype,
-                  static_cast<uint8_t*>(dst) + i * slice_bytes);
+    const void* src = Slice(int(z0 + i));
+    uint8_t* out = static_cast<uint8_t*>(dst) + i * slice_bytes;
+    ConvertVoxels(s_.in_type, src, slice_voxels, s_.slope, s_.inter, s_.info.dtype, out);
+    if (s_.info.dtype != DType::kFloat32) continue;
+    const float* f = reinterpret_cast<const float*>(out);
+    for (size_t v = 0; v < slice_voxels; ++v) {
+      if (std::isfinite(f[v])) continue;
+      // A finite value that became infinite did not fit float32 (float64 data or a scale factor).
+      const double value = RawValue(s_.in_type, src, v) * s_.slope + s_.inter;
+      const std::string where = " at slice " + std::to_string(z0 + i);
+      if (!std::isfinite(value))
+        return Status::Error(s_.path + ": input contains NaN or infinite values" + where);
+      char b[32];
+      std::snprintf(b, sizeof b, "%.6g", value);
+      return Status::Error(s_.path + ": value " + b + where + " overflows float32, the store's "
+                           "type for " + InTypeName(s_.in_type) + " data (|value| <= 3.4e+38)");
+    }
   }
   return Status::Ok();
 }
