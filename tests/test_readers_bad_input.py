@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import run, tool
-from test_readers import series_geometry, write_series
+from test_readers import pydicom_sample, series_geometry, write_series
 
 nib = pytest.importorskip("nibabel")
 pydicom = pytest.importorskip("pydicom")
@@ -102,6 +102,25 @@ def test_dicom_truncated_file(tmp_path):
     with open(paths[2], "r+b") as f:
         f.truncate(size - 20)
     fails(tmp_path, tmp_path / "dcm", "img002.dcm", "truncated")
+
+
+def test_library_crash_leaves_no_temporary_file(tmp_path):
+    """A JPEG-LS file whose Basic Offset Table length is damaged makes GDCM assert (SIGABRT)
+    while the store is being written: the crash may end the process, but the temporary file
+    beside the output must go with it."""
+    import struct
+
+    b = bytearray(open(pydicom_sample("MR_small_jpeg_ls_lossless.dcm"), "rb").read())
+    at = b.find(b"\xe0\x7f\x10\x00")  # (7FE0,0010) OB, undefined length, then the first item
+    assert b[at + 12: at + 16] == b"\xfe\xff\x00\xe0"
+    b[at + 16: at + 20] = struct.pack("<I", 0x7FFFFFF0)
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "x.dcm").write_bytes(bytes(b))
+    (tmp_path / "out").mkdir()
+    r = run([tool("gvx-prefilter"), tmp_path / "in", "-o", tmp_path / "out" / "x.gvx", "--quiet"],
+            check=False)
+    assert r.returncode != 0
+    assert os.listdir(tmp_path / "out") == [], (r.returncode, r.stderr[-300:])
 
 
 def test_nifti_truncated(tmp_path):

@@ -77,9 +77,11 @@ void StoreWriter::InstallCleanupHandlers() {
   struct sigaction sa;
   std::memset(&sa, 0, sizeof sa);
   sa.sa_handler = CleanupSignal;
-  sigaction(SIGINT, &sa, nullptr);
-  sigaction(SIGTERM, &sa, nullptr);
-  sigaction(SIGHUP, &sa, nullptr);
+  // Interruptions, and crashes inside a library (an assert's abort, a bad pointer, a division
+  // by zero): the temporary file goes either way; the re-raised signal then ends the process
+  // as it would have (exit status and core dump unchanged).
+  for (int sig : {SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE})
+    sigaction(sig, &sa, nullptr);
 }
 
 Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
