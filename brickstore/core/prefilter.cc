@@ -515,20 +515,11 @@ Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& 
   return Status::Ok();
 }
 
-// The render core inverts the voxel-to-patient matrix: it must be finite, with no zero-length
-// voxel axis and axes that span a volume. OpenInput checks this too, naming the input file;
-// this catches any other source before the output is created.
+// The render core inverts the voxel-to-patient matrix. OpenInput checks it too, naming the
+// input file; this catches any other source before the output is created.
 Status CheckGeometry(const VolumeInfo& info) {
-  const double* m = info.patient_matrix;
-  double length = 1;
-  for (int c = 0; c < 3; ++c) length *= info.Spacing(c);
-  bool finite = true;
-  for (int i = 0; i < 12; ++i) finite = finite && std::isfinite(m[i]);
-  const double det = m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) +
-                     m[2] * (m[4] * m[9] - m[5] * m[8]);
-  if (!finite || !(length > 0) || !(std::fabs(det) >= 1e-3 * length))
-    return Status::Error("singular input geometry: the voxel-to-patient matrix is not finite, "
-                         "has a zero-length voxel axis or axes in one plane");
+  const std::string why = GeometryProblem(info);
+  if (!why.empty()) return Status::Error("singular input geometry: " + why);
   return Status::Ok();
 }
 

@@ -219,5 +219,32 @@ TEST(Prefilter, NonCubicLz4) { CheckStore(70, 33, 45, 8, Codec::kLz4); }
 TEST(Prefilter, Zstd) { CheckStore(64, 64, 64, 16, Codec::kZstd); }
 TEST(Prefilter, NoExtremesWritesVersionOne) { CheckStore(37, 29, 21, 4, Codec::kNone, false); }
 
+// Geometry the render core cannot invert is refused before the output is created, whatever
+// the source (the readers check it too, naming the file).
+TEST(Prefilter, SingularGeometryIsRefusedAndWritesNothing) {
+  const std::string path = ::testing::TempDir() + "/gvx_singular_" + std::to_string(getpid()) + ".gvx";
+  struct Case {
+    const char* what;
+    int index;  // patient_matrix entry to change
+    double value;
+    const char* message;
+  };
+  for (const Case& c : {Case{"zero spacing along j", 5, 0.0, "voxel axis j has zero length"},
+                        Case{"axes in one plane", 2, 1.0, "lie in one plane"},
+                        Case{"a NaN", 3, NAN, "non-finite"}}) {
+    RandomSource src(12, 10, 8, 1);
+    if (c.index == 2) {  // the k axis along i: (1, 0, 0) in both columns
+      src.info_.patient_matrix[10] = 0;
+    }
+    src.info_.patient_matrix[c.index] = c.value;
+    PrefilterOptions opt;
+    opt.brick_size = 4;
+    const Status s = Prefilter(src, path, opt, nullptr);
+    EXPECT_FALSE(s.ok()) << c.what;
+    EXPECT_NE(s.message().find(c.message), std::string::npos) << c.what << ": " << s.message();
+    EXPECT_NE(access(path.c_str(), F_OK), 0) << c.what << ": an output was written";
+  }
+}
+
 }  // namespace
 }  // namespace gvx

@@ -1,8 +1,8 @@
 // StoreWriter: writes one `.gvx` store atomically. Payloads go to a temporary file beside the
 // target (`.NAME.gvx.tmp-PID`); Commit() writes the index, metadata and header, fsyncs and
 // renames into place. Destroying an uncommitted writer removes the temporary file, and so does
-// the SIGINT/SIGTERM handler that InstallCleanupHandlers() sets up, so a failed or interrupted
-// run leaves no store and no debris behind.
+// the signal handler that InstallCleanupHandlers() sets up (interrupts and crashes alike), so a
+// failed, interrupted or crashed run leaves no store and no debris behind.
 //
 // With `variants` = 3 the store is written as version 2 with a mean, max and min pyramid
 // (brick_format.h); the caller fills every variant's entries (EntryIndex) and points the max
@@ -52,7 +52,9 @@ class StoreWriter {
   // Removes the temporary file if any (also on signals, see InstallCleanupHandlers).
   void Abort();
 
-  // Installs SIGINT/SIGTERM handlers that unlink in-progress temporary files, then exit(130).
+  // Installs handlers for SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS and SIGFPE that unlink
+  // in-progress temporary files, then re-raise the signal with its default action (the process
+  // ends as it would have, e.g. killed by SIGINT or SIGABRT).
   static void InstallCleanupHandlers();
 
  private:

@@ -6,6 +6,7 @@
 
 #include <cmath>
 #include <cstdint>
+#include <cstdio>
 #include <string>
 
 #include "brickstore/core/dtype.h"
@@ -50,5 +51,31 @@ struct VolumeInfo {
     patient_matrix[15] = 1;
   }
 };
+
+// Why the voxel-to-patient matrix cannot be inverted (the renderers need its inverse), or "" when
+// it can: it must be finite, every voxel axis must have a length (spacing), and the three axes
+// must span a volume (|determinant| at least 1e-3 of the spacings' product).
+inline std::string GeometryProblem(const VolumeInfo& info) {
+  const double* m = info.patient_matrix;
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 4; ++c)
+      if (!std::isfinite(m[r * 4 + c])) return "the voxel-to-patient matrix holds a non-finite number";
+  const char* kAxis = "ijk";
+  double length = 1;
+  for (int c = 0; c < 3; ++c) {
+    if (!(info.Spacing(c) > 0))
+      return std::string("voxel axis ") + kAxis[c] + " has zero length (spacing 0 or a zero direction)";
+    length *= info.Spacing(c);
+  }
+  const double det = m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) +
+                     m[2] * (m[4] * m[9] - m[5] * m[8]);
+  if (!(std::fabs(det) >= 1e-3 * length)) {
+    char b[64];
+    std::snprintf(b, sizeof b, "%.3g", std::fabs(det) / length);
+    return std::string("the voxel axes (nearly) lie in one plane (|determinant| / spacing product = ") +
+           b + ")";
+  }
+  return std::string();
+}
 
 }  // namespace gvx

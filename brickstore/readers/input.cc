@@ -30,31 +30,10 @@ Status OpenByFormat(const std::string& path, const InputOptions& opt,
   return OpenRawWithSidecar(path, out);
 }
 
-// The renderers invert the voxel-to-patient matrix: it must be finite, every voxel axis must
-// have a length (spacing), and the three axes must span a volume (not lie in one plane).
+// The renderers invert the voxel-to-patient matrix (GeometryProblem says what stops them).
 Status CheckGeometry(const std::string& path, const VolumeInfo& info) {
-  const double* m = info.patient_matrix;
-  for (int r = 0; r < 3; ++r)
-    for (int c = 0; c < 4; ++c)
-      if (!std::isfinite(m[r * 4 + c]))
-        return Status::Error(path + ": singular geometry: the voxel-to-patient matrix holds a "
-                                    "non-finite number");
-  const char* kAxis = "ijk";
-  double length = 1;
-  for (int c = 0; c < 3; ++c) {
-    if (!(info.Spacing(c) > 0))
-      return Status::Error(path + ": singular geometry: voxel axis " + kAxis[c] +
-                           " has zero length (spacing 0 or a zero direction)");
-    length *= info.Spacing(c);
-  }
-  const double det = m[0] * (m[5] * m[10] - m[6] * m[9]) - m[1] * (m[4] * m[10] - m[6] * m[8]) +
-                     m[2] * (m[4] * m[9] - m[5] * m[8]);
-  if (!(std::fabs(det) >= 1e-3 * length)) {
-    char b[64];
-    std::snprintf(b, sizeof b, "%.3g", std::fabs(det) / length);
-    return Status::Error(path + ": singular geometry: the voxel axes (nearly) lie in one plane "
-                                "(|determinant| / spacing product = " + b + ")");
-  }
+  const std::string why = GeometryProblem(info);
+  if (!why.empty()) return Status::Error(path + ": singular geometry: " + why);
   return Status::Ok();
 }
 

@@ -30,6 +30,10 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   r->opt_ = opt;
   const PyramidGeometry& pyr = source->pyramid();
   const VolumeInfo& info = source->info();
+  // The marcher works in voxel space through the inverse of this matrix (a store from before
+  // the pre-filter checked it, or from another writer, may still have a singular one).
+  const std::string why = GeometryProblem(info);
+  if (!why.empty()) return Status::Error("the volume's geometry is singular: " + why);
   if (opt.device == "cuda") {
     r->backend_ = MakeCudaBackend();
     if (!r->backend_) return Status::Error("--device cuda: no CUDA device (or GVX built without CUDA)");

@@ -114,6 +114,26 @@ class KeyCountingSource : public BrickSource {
   BrickSource* inner_;
 };
 
+// A store whose voxel axes do not span a volume (from before the pre-filter refused such
+// geometry, or from another writer) cannot be rendered: Create says why instead of the marcher
+// stepping through a non-invertible matrix.
+TEST_F(RendererTest, SingularGeometryIsRefused) {
+  struct Flat : KeyCountingSource {
+    using KeyCountingSource::KeyCountingSource;
+    VolumeInfo flat;
+    const VolumeInfo& info() const override { return flat; }
+  } src(src_.get());
+  src.flat = src_->info();
+  src.flat.patient_matrix[5] = 0;  // the j axis loses its length
+  src.flat.patient_matrix[1] = src.flat.patient_matrix[4] = src.flat.patient_matrix[9] = 0;
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  const Status s = Renderer::Create(&src, o, &r);
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("geometry is singular"), std::string::npos) << s.message();
+}
+
 TEST_F(RendererTest, EachBrickFetchedOnceWhenTheCacheHoldsEverything) {
   KeyCountingSource counting(src_.get());
   RendererOptions o;
