@@ -109,6 +109,32 @@ void ExpectSamePixels(uint32_t w, uint32_t h, int strips, ThreadPool* pool, int 
   EXPECT_EQ(b.subsamp, TJSAMP_420);
   ASSERT_EQ(a.rgb.size(), b.rgb.size());
   EXPECT_TRUE(a.rgb == b.rgb) << "strip-joined JPEG decodes to other pixels";
+  // And both are the input, in its channel order and orientation: the decoded pixels are far
+  // closer to it than to the input with red and blue swapped or upside down (4:2:0 chroma
+  // blurs the test image's hard blue edges, so an absolute PSNR says little here), and red and
+  // green, smooth in the test image, are within 25 dB from quality 50.
+  ASSERT_EQ(a.rgb.size(), size_t(w) * h * 3);
+  double straight = 0, swapped = 0, flipped = 0, rg = 0;
+  for (uint32_t y = 0; y < h; ++y)
+    for (uint32_t x = 0; x < w; ++x) {
+      const size_t i = size_t(y) * w + x, f = size_t(h - 1 - y) * w + x;
+      for (int c = 0; c < 3; ++c) {
+        const double got = a.rgb[3 * i + c];
+        const double d = got - double((img[i] >> (8 * c)) & 0xFF);
+        const double e = got - double((img[i] >> (8 * (2 - c))) & 0xFF);
+        const double g = got - double((img[f] >> (8 * c)) & 0xFF);
+        straight += d * d;
+        swapped += e * e;
+        flipped += g * g;
+        if (c < 2) rg += d * d;
+      }
+    }
+  if (w >= 16 && h >= 16) {
+    EXPECT_LT(straight, 0.5 * swapped);
+    EXPECT_LT(straight, 0.5 * flipped);
+    const double rg_mse = rg / (2.0 * w * h);
+    if (quality >= 50) EXPECT_GE(10 * std::log10(255.0 * 255.0 / std::max(rg_mse, 1e-9)), 25.0);
+  }
 
   const Markers mo = Scan(one), mm = Scan(many);
   EXPECT_EQ(mo.dri, 0);
