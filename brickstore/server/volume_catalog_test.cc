@@ -8,6 +8,9 @@
 #include <cstdio>
 #include <fstream>
 
+#include "brickstore/core/phantom.h"
+#include "brickstore/core/prefilter.h"
+
 namespace gvx {
 namespace {
 
@@ -34,6 +37,19 @@ TEST(VolumeCatalog, SkipsJunk) {
   VolumeCatalog catalog(root, std::chrono::milliseconds(0));
   EXPECT_EQ(catalog.Rescan(), 0u);
   EXPECT_TRUE(catalog.List().empty());
+  // A real store beside the junk is served, under its file name.
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = 16;
+  PhantomSource ph(po);
+  PrefilterOptions pf;
+  pf.brick_size = 8;
+  ASSERT_TRUE(Prefilter(ph, root + "/ct_ok.gvx", pf, nullptr).ok());
+  EXPECT_EQ(catalog.Rescan(), 1u);
+  ASSERT_EQ(catalog.List().size(), 1u);
+  EXPECT_EQ(catalog.List()[0].first, "ct_ok");
+  ASSERT_NE(catalog.Find("ct_ok"), nullptr);
+  EXPECT_EQ(catalog.Find("ct_ok")->header().dims[0], 16u);
+  std::remove((root + "/ct_ok.gvx").c_str());
   EXPECT_EQ(catalog.Find("bad"), nullptr);
   EXPECT_EQ(catalog.Find("link"), nullptr);
   EXPECT_EQ(catalog.Find("../etc/passwd"), nullptr);
