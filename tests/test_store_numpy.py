@@ -231,3 +231,20 @@ def test_verify_refuses_a_damaged_index_metadata_or_entry(tmp_path):
     past = struct.pack("<Q", s.index_offset - 8)  # the payload would run into the index
     with pytest.raises(ValueError, match="past the payload area"):
         Store(str(damaged("offset.gvx", entry, past, fix_crcs=True)), verify=True)
+
+
+@pytest.mark.parametrize("args", [["--brick", "abc"], ["--brick", "3"], ["--brick", "16x"],
+                                  ["--brick", "300"], ["--level", "0"], ["--level", "2.5"],
+                                  ["--memory-gb", "lots"], ["--memory-gb", "0"], ["--threads", "-1"]])
+def test_bad_option_values_are_usage_errors(tmp_path, args):
+    """gvx-prefilter parses every number option whole and within its range: a bad value is a
+    usage error (exit 2) naming the option, and nothing is written (atoi used to read "abc" as 0
+    and "16x" as 16)."""
+    arr = np.zeros((4, 4, 4), dtype=np.uint16)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    out = tmp_path / "v.gvx"
+    r = run([tool("gvx-prefilter"), raw, "-o", out, "--quiet", *args], check=False)
+    assert r.returncode == 2, (args, r.returncode, r.stderr)
+    assert args[0] in r.stderr
+    assert not out.exists()

@@ -5,6 +5,7 @@
 // min pyramids for MIP/MinIP (a version-2 store; --no-extremes writes version 1). Exit 0 on
 // success; 1 on bad input (message names the file and the problem, nothing is left behind); 2 on
 // bad usage.
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -22,6 +23,7 @@ int Usage() {
                "usage: gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd]\n"
                "         [--level L] [--memory-gb X] [--threads N] [--no-extremes]\n"
                "         [--keep-phi] [--vdb-grid NAME] [--series NUMBER] [--quiet]\n"
+               "--brick N: 4..256 voxels (default 32); --level L: zstd level 1..22\n"
                "--no-extremes: the mean pyramid only (no max/min pyramids for MIP/MinIP)\n"
                "INPUT: a raw file with INPUT.json, .nii/.nii.gz, .nrrd/.nhdr, .mha/.mhd,\n"
                "       .vdb, or a DICOM folder\n");
@@ -45,17 +47,29 @@ int main(int argc, char** argv) {
       }
       return argv[++i];
     };
+    // A number option's value, parsed whole (no trailing text) and within [lo, hi]; else exit 2.
+    auto number = [&](double lo, double hi, bool whole) -> double {
+      const char* v = next();
+      char* end = nullptr;
+      const double x = std::strtod(v, &end);
+      if (!*v || *end || !std::isfinite(x) || x < lo || x > hi || (whole && x != std::floor(x))) {
+        std::fprintf(stderr, "gvx-prefilter: %s wants %s in [%g, %g], not '%s'\n", a.c_str(),
+                     whole ? "a whole number" : "a number", lo, hi, v);
+        std::exit(2);
+      }
+      return x;
+    };
     if (a == "-o" || a == "--output") output = next();
-    else if (a == "--brick") opt.brick_size = uint32_t(std::atoi(next()));
+    else if (a == "--brick") opt.brick_size = uint32_t(number(4, 256, true));
     else if (a == "--codec") {
       std::string c = next();
       if (c == "none") opt.codec = gvx::Codec::kNone;
       else if (c == "lz4") opt.codec = gvx::Codec::kLz4;
       else if (c == "zstd") opt.codec = gvx::Codec::kZstd;
       else { std::fprintf(stderr, "gvx-prefilter: unknown codec '%s'\n", c.c_str()); return 2; }
-    } else if (a == "--level") opt.codec_level = std::atoi(next());
-    else if (a == "--memory-gb") opt.memory_gb = std::atof(next());
-    else if (a == "--threads") threads = std::atoi(next());
+    } else if (a == "--level") opt.codec_level = int(number(1, 22, true));
+    else if (a == "--memory-gb") opt.memory_gb = number(1e-3, 1 << 20, false);
+    else if (a == "--threads") threads = int(number(1, 4096, true));
     else if (a == "--no-extremes") opt.extremes = false;
     else if (a == "--keep-phi") in_opt.keep_phi = true;
     else if (a == "--vdb-grid") in_opt.vdb_grid = next();
