@@ -248,3 +248,14 @@ def test_bad_option_values_are_usage_errors(tmp_path, args):
     assert r.returncode == 2, (args, r.returncode, r.stderr)
     assert args[0] in r.stderr
     assert not out.exists()
+
+
+@pytest.mark.parametrize("args", [["--seed", "abc"], ["--seed", "3x"], ["--seed", "-1"],
+                                  ["--fov-mm", "0"], ["--fov-mm", "nan"], ["--fov-mm", "5mm"]])
+def test_phantom_bad_option_values_are_usage_errors(tmp_path, args):
+    """gvx-phantom parses --seed and --fov-mm whole: a bad value exits 2 naming the option and
+    writes nothing."""
+    out = tmp_path / "p.raw"
+    r = run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out, *args], check=False)
+    assert r.returncode == 2 and args[0] in r.stderr, (args, r.returncode, r.stderr)
+    assert not out.exists()

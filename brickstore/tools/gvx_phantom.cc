@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <cerrno>
+#include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -64,8 +65,20 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "gvx-phantom: unsupported dtype '%s'\n", argv[i]);
         return 2;
       }
-    } else if (a == "--fov-mm" && i + 1 < argc) opt.fov_mm = std::atof(argv[++i]);
-    else if (a == "--seed" && i + 1 < argc) opt.seed = uint32_t(std::atoi(argv[++i]));
+    } else if ((a == "--fov-mm" || a == "--seed") && i + 1 < argc) {
+      // Parsed whole: "abc" or "3x" is a usage error, not 0 or 3.
+      const char* v = argv[++i];
+      char* end = nullptr;
+      const double x = std::strtod(v, &end);
+      const bool seed = a == "--seed";
+      if (!*v || *end || !std::isfinite(x) || (seed ? (x < 0 || x > 4294967295.0 || x != std::floor(x)) : !(x > 0))) {
+        std::fprintf(stderr, "gvx-phantom: %s wants %s, not '%s'\n", a.c_str(),
+                     seed ? "a whole number from 0 to 2^32 - 1" : "a number of mm > 0", v);
+        return 2;
+      }
+      if (seed) opt.seed = uint32_t(x);
+      else opt.fov_mm = x;
+    }
     else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
     else if (a == "--quiet" || a == "-q") quiet = true;
     else if (a == "-h" || a == "--help") return Usage(true);
