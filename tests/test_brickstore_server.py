@@ -2,8 +2,9 @@
 serving stores made by gvx-phantom + gvx-prefilter, checked against ``gvx_client.store.Store``
 reading the same files (an independent reader). Covers listing, geometry, in-order fetches
 with bytes equal to the file's (mean, max and min pyramids; the mean-only index older clients
-get), health, error codes, path traversal, hot-added stores, temp files, the start-up security
-policy, TLS + bearer tokens, and that tokens never reach the log.
+get), health, error codes, the stream cap (GetBrickIndex included), path traversal,
+hot-added stores, temp files, the start-up security policy, TLS + bearer tokens, and that
+tokens never reach the log.
 Every server is killed at the end of its test; every call has a deadline."""
 
 import os
@@ -346,4 +347,60 @@ def test_corrupt_payload_is_a_per_key_error(stores, tmp_path, server_factory):
     with pytest.raises(brickstore.BrickFetchError) as err:
         list(c.fetch_bricks("bad", keys))
     assert err.value.key == keys[1] and err.value.code == grpc.StatusCode.DATA_LOSS
+    c.close()
+
+
+
+def test_unread_index_streams_take_stream_slots(tmp_path, server_factory):
+    """GetBrickIndex streams whose clients do not read count against --max-streams with
+    FetchBricks: more of them than the server's thread quota (2 x max-streams + 16) get
+    RESOURCE_EXHAUSTED at once instead of holding every thread, and other calls go on."""
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    # 4-voxel bricks: an index of 190 KB, which a client that does not read cannot take in
+    # (BDP probing off keeps its window at 64 KB), so the server's Write blocks.
+    shutil.copy(phantom_store(src, "idx", (48, 48, 48), "lz4", 4), root / "idx.gvx")
+    n = 2
+    s = server_factory(root, "--max-streams", n)
+    opts = [("grpc.http2.bdp_probe", 0), ("grpc.max_receive_message_length", 64 << 20)]
+    chans = [grpc.insecure_channel(s.addr, options=opts) for _ in range(2 * n + 16 + 2)]
+    req = brickstore.pb.GetBrickIndexRequest(volume_id="idx", all_variants=True)
+    calls = [brickstore.pb_grpc.BrickStoreStub(ch).GetBrickIndex(req, timeout=30) for ch in chans]
+    c = brickstore.connect(s.addr, timeout=5)
+    try:
+        deadline = time.monotonic() + 10
+        while sum(x.done() for x in calls) < len(calls) - n and time.monotonic() < deadline:
+            time.sleep(0.02)
+        refused = [x for x in calls if x.done()]
+        assert len(refused) == len(calls) - n  # n streams are held, every other one refused
+        for x in refused:
+            assert x.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+            assert "too many concurrent" in x.details()
+        time.sleep(0.2)
+        assert sum(x.done() for x in calls) == len(calls) - n  # the held ones are still held
+        # Unary calls are answered meanwhile; a FetchBricks stream waits for a slot like them.
+        assert [v.volume_id for v in c.list_volumes()] == ["idx"]
+        assert c.get_volume_message("idx", omit_index=True).brick_count > 0
+        with pytest.raises(grpc.RpcError) as e:
+            list(c.fetch_bricks("idx", [(0, 0, 0, 0)]))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+    finally:
+        for x in calls:
+            x.cancel()
+        for ch in chans:
+            ch.close()
+    # Cancelled streams give their slots back.
+    st = Store(str(root / "idx.gvx"))
+    deadline = time.monotonic() + 10
+    while True:
+        try:
+            chunks = list(c.stub.GetBrickIndex(req, timeout=10))
+            break
+        except grpc.RpcError as e:
+            if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or time.monotonic() > deadline:
+                raise
+            time.sleep(0.05)
+    assert b"".join(ch.index_entries for ch in chunks) == st.entries.tobytes()
+    assert len(list(c.fetch_bricks("idx", [(0, 0, 0, 0)]))) == 1
     c.close()

@@ -95,6 +95,14 @@ grpc::Status BrickStoreService::CheckAuth(grpc::ServerContext* ctx) const {
   return CheckCallAuth(ctx, token_, require_client_cert_);
 }
 
+grpc::Status BrickStoreService::AdmitStream() {
+  if (active_streams_.fetch_add(1) < limits_.max_streams) return grpc::Status::OK;
+  active_streams_.fetch_sub(1);
+  return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                      "too many concurrent FetchBricks/GetBrickIndex streams (limit " +
+                          std::to_string(limits_.max_streams) + ")");
+}
+
 grpc::Status BrickStoreService::Resolve(const std::string& id,
                                         std::shared_ptr<const StoreReader>* out) {
   if (!IsValidVolumeId(id))
@@ -168,6 +176,11 @@ grpc::Status BrickStoreService::GetBrickIndex(grpc::ServerContext* ctx,
                                               grpc::ServerWriter<pb::BrickIndexChunk>* writer) {
   grpc::Status st = CheckAuth(ctx);
   if (!st.ok()) return st;
+  // A client that does not read keeps this handler (and its thread) blocked in Write, so these
+  // streams take a slot as FetchBricks streams do.
+  st = AdmitStream();
+  if (!st.ok()) return st;
+  CounterGuard guard{&active_streams_};
   std::shared_ptr<const StoreReader> r;
   st = Resolve(req->volume_id(), &r);
   if (!st.ok()) return st;
@@ -191,12 +204,8 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
   const auto t0 = std::chrono::steady_clock::now();
   grpc::Status st = CheckAuth(ctx);
   if (!st.ok()) return st;
-  if (active_streams_.fetch_add(1) >= limits_.max_streams) {
-    active_streams_.fetch_sub(1);
-    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
-                        "too many concurrent FetchBricks streams (limit " +
-                            std::to_string(limits_.max_streams) + ")");
-  }
+  st = AdmitStream();
+  if (!st.ok()) return st;
   CounterGuard guard{&active_streams_};
   std::shared_ptr<const StoreReader> r;
   st = Resolve(req->volume_id(), &r);

@@ -2,8 +2,9 @@
 // FetchBricks checks the whole request first (auth, id, key count, every key in range), then
 // reads bricks on a shared TaskPool a bounded window ahead of the stream and writes them in
 // the order asked, as stored (compressed bytes pass through; StoreReader::ReadStored verifies
-// each CRC). Concurrent FetchBricks streams are capped; beyond the cap a call gets
-// RESOURCE_EXHAUSTED at once instead of queueing.
+// each CRC). Concurrent streams (FetchBricks and GetBrickIndex together) are capped; beyond the
+// cap a call gets RESOURCE_EXHAUSTED at once instead of queueing, so streams whose clients do
+// not read can hold at most max_streams of the server's threads.
 //
 // Thread-safety: gRPC calls the handlers from many threads; the service's own state is the
 // catalog (thread-safe), the pool (thread-safe) and atomic counters. Logs carry volume ids,
@@ -27,7 +28,7 @@ std::string MetadataModality(const std::string& metadata_json);
 
 struct BrickStoreLimits {
   uint32_t max_keys = 4096;          // keys per FetchBricks request
-  uint32_t max_streams = 16;         // concurrent FetchBricks streams
+  uint32_t max_streams = 16;         // concurrent FetchBricks + GetBrickIndex streams
   uint32_t read_window = 32;         // bricks read ahead of the stream, per stream
   size_t max_inline_index_bytes = 16u << 20;  // GetVolume inlines smaller indices
   size_t index_chunk_bytes = 1u << 20;        // GetBrickIndex chunk size
@@ -55,6 +56,9 @@ class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service 
 
  private:
   grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
+  // Takes one of the max_streams stream slots (OK), or RESOURCE_EXHAUSTED when all are taken.
+  // After OK the caller must give the slot back (a CounterGuard on active_streams_).
+  grpc::Status AdmitStream();
   // Resolves an id: INVALID_ARGUMENT for a malformed id, NOT_FOUND for an unknown one.
   grpc::Status Resolve(const std::string& id, std::shared_ptr<const StoreReader>* out);
 

@@ -147,6 +147,9 @@ int main(int argc, char** argv) {
   builder.RegisterService(&service);
   builder.SetMaxReceiveMessageSize(4 << 20);  // requests are small: 4096 keys are ~50 KB
   builder.SetMaxSendMessageSize(max_message);
+  // Streams (FetchBricks and GetBrickIndex together, at most max_streams) can each hold a
+  // thread for as long as their client is slow to read; the rest of the quota keeps unary
+  // calls, health checks and the refusal of extra streams answered meanwhile.
   grpc::ResourceQuota quota("gvx-brickstore");
   quota.SetMaxThreads(int(limits.max_streams) * 2 + 16);
   builder.SetResourceQuota(quota);
