@@ -104,61 +104,6 @@ struct Descent {
   Vec3 tex_base;      // texture coordinate = p * inv + tex_base (see sampler.h)
 };
 
-GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target_level) {
-  Descent h;
-  uint32_t n = 0;
-  int level = int(P.num_levels) - 1;
-  Vec3 lo = V3(0, 0, 0);
-  float size = P.root_size;
-  h.slot = kNoBrick;
-  h.slot_level = level;
-  h.slot_lo = lo;
-  for (;;) {
-    const Node node = P.nodes[n];
-    const uint32_t b = P.node_brick[n];
-    if (b != kNoBrick) {
-      h.slot = b;
-      h.slot_level = level;
-      h.slot_lo = lo;
-#if defined(__CUDA_ARCH__)
-      P.slot_stamp[b] = P.frame;
-#else
-      // On the CPU every ray passes the same upper-level bricks: store only the first time in
-      // a frame, so that the threads share those cache lines instead of taking them in turn.
-      if (P.slot_stamp[b] != P.frame) P.slot_stamp[b] = P.frame;
-#endif
-    }
-    const bool solid = (node.info & (kInfoOutside | kInfoConstant)) != 0;
-    const bool at_target = level <= target_level || node.child == kLeaf || solid;
-    if (at_target || node.child == kNoChild) {
-      if (!solid) {
-        if (b == kNoBrick) P.request[n] = kNeedBrick;
-        else if (!at_target) P.request[n] = kNeedChildren;
-      }
-      h.node = n;
-      h.info = node.info;
-      h.vmin = node.vmin;
-      h.vmax = node.vmax;
-      h.level = level;
-      h.cell_lo = lo;
-      h.cell_size = size;
-      h.inv = 1.0f / float(1u << h.slot_level);
-      if (h.slot != kNoBrick) {
-        const float a = float(P.apron);
-        h.tex_base = SlotTexOrigin(P.pool, h.slot) + V3(a, a, a) - h.slot_lo * h.inv;
-      }
-      return h;
-    }
-    size *= 0.5f;
-    const int ox = p.x >= lo.x + size ? 1 : 0;
-    const int oy = p.y >= lo.y + size ? 1 : 0;
-    const int oz = p.z >= lo.z + size ? 1 : 0;
-    lo = lo + V3(ox * size, oy * size, oz * size);
-    n = node.child + uint32_t(ox + 2 * oy + 4 * oz);
-    --level;
-  }
-}
-
 // Value (stored units) at level-0 point p from the brick the descent chose.
 GVX_HOSTDEV GVX_INLINE float SampleAt(const RenderParams& P, const Descent& h, Vec3 p) {
   const Vec3 c = p * h.inv + h.tex_base;
@@ -327,6 +272,70 @@ GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, floa
   }
 }
 
+// Descends to the node for point p at the level the footprint asks for (target_level), or to
+// the first node on the way whose range is invisible in mode M (`extreme`: MIP/MinIP's running
+// value): the ray skips that node's whole cell, so nothing at or below it is marked used or
+// asked for (bricks of tissue that the transfer function hides are not kept in the cache).
+// Every resident brick above it is stamped: the nearest resident ancestor is what the ray
+// samples where finer data is missing.
+template <RenderMode M>
+GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target_level, float extreme) {
+  Descent h;
+  uint32_t n = 0;
+  int level = int(P.num_levels) - 1;
+  Vec3 lo = V3(0, 0, 0);
+  float size = P.root_size;
+  h.slot = kNoBrick;
+  h.slot_level = level;
+  h.slot_lo = lo;
+  for (;;) {
+    const Node node = P.nodes[n];
+    const uint32_t b = P.node_brick[n];
+    const bool solid = (node.info & (kInfoOutside | kInfoConstant)) != 0;
+    const bool invisible = M != RenderMode::kSlice && !solid &&
+                           RangeInvisible<M>(P, node.vmin, node.vmax, extreme);
+    if (b != kNoBrick && !invisible) {
+      h.slot = b;
+      h.slot_level = level;
+      h.slot_lo = lo;
+#if defined(__CUDA_ARCH__)
+      P.slot_stamp[b] = P.frame;
+#else
+      // On the CPU every ray passes the same upper-level bricks: store only the first time in
+      // a frame, so that the threads share those cache lines instead of taking them in turn.
+      if (P.slot_stamp[b] != P.frame) P.slot_stamp[b] = P.frame;
+#endif
+    }
+    const bool at_target = level <= target_level || node.child == kLeaf || solid || invisible;
+    if (at_target || node.child == kNoChild) {
+      if (!solid && !invisible) {
+        if (b == kNoBrick) P.request[n] = kNeedBrick;
+        else if (!at_target) P.request[n] = kNeedChildren;
+      }
+      h.node = n;
+      h.info = node.info;
+      h.vmin = node.vmin;
+      h.vmax = node.vmax;
+      h.level = level;
+      h.cell_lo = lo;
+      h.cell_size = size;
+      h.inv = 1.0f / float(1u << h.slot_level);
+      if (h.slot != kNoBrick) {
+        const float a = float(P.apron);
+        h.tex_base = SlotTexOrigin(P.pool, h.slot) + V3(a, a, a) - h.slot_lo * h.inv;
+      }
+      return h;
+    }
+    size *= 0.5f;
+    const int ox = p.x >= lo.x + size ? 1 : 0;
+    const int oy = p.y >= lo.y + size ? 1 : 0;
+    const int oz = p.z >= lo.z + size ? 1 : 0;
+    lo = lo + V3(ox * size, oy * size, oz * size);
+    n = node.child + uint32_t(ox + 2 * oy + 4 * oz);
+    --level;
+  }
+}
+
 // The t range of the ray inside the volume, the clip box and the clip plane (false if empty).
 GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float* t0, float* t1) {
   // A ray with a non-finite origin or direction (a degenerate camera) draws nothing rather than
@@ -387,7 +396,9 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     if (P.slab_half_mm <= 0) {
       hit = inv > 0 && t_plane >= t0 && t_plane < t1;
       t0 = t_plane;
-      t1 = t_plane + 1e-3f;
+      // One sample, at t_plane: t1 just past it, by more than the float spacing at that distance
+      // (a fixed 1e-3 mm is no step at all beyond 32 m, and the plane came out black).
+      t1 = t_plane + fmaxf(1e-3f, fabsf(t_plane) * 1e-5f);
     } else {
       const float ta = (P.slice_t - P.slab_half_mm - on) * inv;
       const float tb = (P.slice_t + P.slab_half_mm - on) * inv;
@@ -436,7 +447,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     const uint32_t idx_start = idx;
     const int want = LodLevel(P, t);
     const Vec3 p = o + d * t;
-    const Descent h = Descend(P, p, want);
+    const Descent h = Descend<M>(P, p, want, extreme);
     GVX_COUNT(descents);
     const uint32_t stride = 1u << h.level;
     const float dt = dt0 * float(stride);

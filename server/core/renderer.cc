@@ -491,13 +491,29 @@ void Renderer::UnmaskAll() {
   backend_->WriteNodes(write_idx_, write_nodes_);
 }
 
+namespace {
+
+// The marcher works in stored units. Where the rescale slope is negative the largest modality
+// value (HU) is the smallest stored one, so MIP and MinIP, and their slabs, trade places there.
+RenderMode StoredMode(RenderMode m, double slope) {
+  if (slope >= 0) return m;
+  return m == RenderMode::kMip ? RenderMode::kMinIp : m == RenderMode::kMinIp ? RenderMode::kMip : m;
+}
+SlabMode StoredSlabMode(SlabMode m, double slope) {
+  if (slope >= 0) return m;
+  return m == SlabMode::kMip ? SlabMode::kMinIp : m == SlabMode::kMinIp ? SlabMode::kMip : m;
+}
+
+}  // namespace
+
 BrickVariant Renderer::VariantFor(const ViewParams& v) const {
   if (variants_ < kVariantsWithExtremes) return BrickVariant::kMean;
-  const bool slab = v.mode == RenderMode::kSlice && v.slab_mm > 0;
-  if (v.mode == RenderMode::kMip || (slab && v.slab_mode == SlabMode::kMip))
-    return BrickVariant::kMax;
-  if (v.mode == RenderMode::kMinIp || (slab && v.slab_mode == SlabMode::kMinIp))
-    return BrickVariant::kMin;
+  const double slope = source_->info().rescale_slope;
+  const RenderMode mode = StoredMode(v.mode, slope);
+  const SlabMode slab_mode = StoredSlabMode(v.slab_mode, slope);
+  const bool slab = mode == RenderMode::kSlice && v.slab_mm > 0;
+  if (mode == RenderMode::kMip || (slab && slab_mode == SlabMode::kMip)) return BrickVariant::kMax;
+  if (mode == RenderMode::kMinIp || (slab && slab_mode == SlabMode::kMinIp)) return BrickVariant::kMin;
   return BrickVariant::kMean;
 }
 
@@ -700,23 +716,32 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
     case DType::kUInt16: p.value_scale = 65535.0f; break;
     case DType::kFloat32: p.value_scale = 1.0f; break;
   }
-  p.mode = v.mode;
-  p.slab_mode = v.slab_mode;
+  p.mode = StoredMode(v.mode, info.rescale_slope);
+  p.slab_mode = StoredSlabMode(v.slab_mode, info.rescale_slope);
   double wc = v.window_center, ww = v.window_width;
   if (!v.has_window) {
     if (info.has_window) {
       wc = info.window_center * info.rescale_slope + info.rescale_intercept;
-      ww = info.window_width * info.rescale_slope;
+      ww = info.window_width * std::fabs(info.rescale_slope);
     } else {
       const double lo = info.value_min * info.rescale_slope + info.rescale_intercept;
       const double hi = info.value_max * info.rescale_slope + info.rescale_intercept;
       wc = 0.5 * (lo + hi);
-      ww = std::max(1e-6, hi - lo);
+      ww = std::max(1e-6, std::fabs(hi - lo));
     }
   }
-  p.window_lo = float(ToStored(wc - ww / 2));
-  p.window_hi = float(ToStored(wc + ww / 2));
-  if (p.window_hi <= p.window_lo) p.window_hi = p.window_lo + 1e-6f;
+  // In stored units; window_hi < window_lo where the rescale slope is negative (the grey ramp
+  // runs the other way there, and Window's division follows).
+  const double wlo = ToStored(wc - ww / 2), whi = ToStored(wc + ww / 2);
+  p.window_lo = float(wlo);
+  p.window_hi = float(whi);
+  if (!(p.window_lo != p.window_hi)) {
+    // Narrower than float resolution (a constant volume's automatic window): widen it around its
+    // centre, so Window gives the centre grey rather than 0 / 0.
+    const float c = float(0.5 * (wlo + whi)), e = std::max(1e-6f, std::fabs(c) * 1e-6f);
+    p.window_lo = whi < wlo ? c + e : c - e;
+    p.window_hi = whi < wlo ? c - e : c + e;
+  }
   p.iso_value = float(ToStored(v.iso_value));
   p.iso_color = V3(v.iso_color[0], v.iso_color[1], v.iso_color[2]);
   p.shading = v.shading ? 1 : 0;
@@ -752,6 +777,8 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
 
 Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) {
   GVX_RETURN_IF_ERROR(CheckView(view));
+  if (view.mode == RenderMode::kIso && source_->info().rescale_slope < 0)
+    return Status::Error("iso surfaces of a volume with a negative rescale slope are not supported");
   *st = FrameStats{};
   st->frame = frame_;
   const BrickVariant want = VariantFor(view);

@@ -679,7 +679,9 @@ TEST_F(RendererTest, SkippingInvisibleNodesKeepsTheImageAndUndoesOnANewTransferF
   const Converged b = RenderUntilConverged(skip.get(), bone);
   ASSERT_TRUE(a.converged && b.converged);
   EXPECT_LT(Rms(a.img, b.img), 0.1 / 255);
-  EXPECT_LT(b.uploaded, a.uploaded);  // the bone preset hides soft tissue: its bricks stay away
+  // The bone preset hides soft tissue: its bricks stay away. The rays themselves stop at
+  // invisible nodes without asking for them (Descend), so the host's masking fetches no fewer.
+  EXPECT_LE(b.uploaded, a.uploaded);
   // Another transfer function on the same renderer: what was hidden is shown again.
   const Converged c = RenderUntilConverged(skip.get(), soft);
   std::unique_ptr<Renderer> fresh;
@@ -688,6 +690,7 @@ TEST_F(RendererTest, SkippingInvisibleNodesKeepsTheImageAndUndoesOnANewTransferF
   const Converged d = RenderUntilConverged(fresh.get(), soft);
   ASSERT_TRUE(c.converged && d.converged);
   EXPECT_LT(Rms(c.img, d.img), 0.1 / 255);
+  EXPECT_LT(a.uploaded, d.uploaded);  // soft tissue shows more of the volume than bone
   // And against the reference renderer, with skipping on.
   DenseVolume vol;
   ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
@@ -1207,6 +1210,184 @@ TEST_F(RendererTest, InterleavedViewsOfTwoPyramidsWithLateDeliveriesBothConverge
       ASSERT_TRUE(c.converged);
       EXPECT_LT(Rms(img[s], c.img), 0.1 / 255) << s;
     }
+  }
+}
+
+
+// A renderer warm from an MPR slab whose cache is nearly full of bricks the next view's transfer
+// function hides: the rays used to stamp those bricks as used (Descend stamped every brick it
+// passed, the invisible node's too), so the LRU could never free them and the DVR view stayed
+// coarse for ever. Now a ray stops at the first invisible node and marks nothing below it.
+TEST(RendererWarm, ConvergesAfterAModeChangeWithAFullCache) {
+  PhantomOptions po;
+  po.dims[0] = 100; po.dims[1] = 90; po.dims[2] = 110;
+  PhantomSource ph(po);
+  const std::string path = ::testing::TempDir() + "/gvx_warm_" + std::to_string(getpid()) + ".gvx";
+  PrefilterOptions pf;
+  pf.brick_size = 8;
+  ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok());
+  std::unique_ptr<StoreBrickSource> src;
+  ASSERT_TRUE(StoreBrickSource::Open(path, &src).ok());
+  std::remove(path.c_str());
+  const VolumeInfo& info = src->info();
+  double c[3], rad;
+  VolumeBounds(info, c, &rad);
+  ViewParams slab;
+  slab.width = slab.height = 64;
+  slab.quality = 2;
+  NamedView("inferior", info, &slab.camera);
+  slab.mode = RenderMode::kSlice;
+  slab.slab_mm = 0.6 * rad;
+  slab.slab_mode = SlabMode::kAverage;
+  GetPreset("ct-lung", info, &slab.tf);
+  ViewParams dvr;
+  dvr.width = dvr.height = 64;
+  dvr.quality = 2;
+  NamedView("superior", info, &dvr.camera);
+  dvr.camera.ortho = true;
+  dvr.camera.ortho_height = 2.1 * rad;
+  GetPreset("ct-soft-tissue", info, &dvr.tf);
+  RendererOptions o;
+  o.device = "cpu";
+  o.cache_gb = 0.0021;  // 1127 slots: the DVR view needs about 1100 of them
+  std::unique_ptr<Renderer> warm, fresh;
+  ASSERT_TRUE(Renderer::Create(src.get(), o, &warm).ok());
+  ASSERT_TRUE(Renderer::Create(src.get(), o, &fresh).ok());
+  Image a, b, ref;
+  FrameStats st;
+  ASSERT_TRUE(warm->RenderConverged(slab, &a, &st, 200).ok());
+  ASSERT_TRUE(st.converged);
+  ASSERT_TRUE(warm->RenderConverged(dvr, &b, &st, 200).ok());
+  EXPECT_TRUE(st.converged) << "frames " << st.frames_rendered << ", misses " << st.misses;
+  ASSERT_TRUE(fresh->RenderConverged(dvr, &ref, &st, 200).ok());
+  ASSERT_TRUE(st.converged);
+  EXPECT_EQ(Rms(b, ref), 0.0);
+}
+
+// A thin MPR far from the eye: its one sample per ray must survive the float spacing at that
+// distance (t1 = t_plane + 1e-3 mm was no step at all beyond 32 m, and the plane came out black).
+TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+  DenseVolume vol;
+  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  for (double dist : {3000.0, 40000.0}) {
+    ViewParams v = View("anterior", 48);
+    v.mode = RenderMode::kSlice;
+    v.camera.ortho = true;
+    double c[3], rad;
+    VolumeBounds(src_->info(), c, &rad);
+    v.camera.ortho_height = 2.2 * rad;
+    for (int i = 0; i < 3; ++i) v.camera.center[i] = c[i];
+    v.camera.eye[0] = c[0];
+    v.camera.eye[1] = c[1] - dist;
+    v.camera.eye[2] = c[2];
+    Image img, ref;
+    FrameStats st;
+    ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+    ASSERT_TRUE(st.converged);
+    RenderReference(*r, vol, v, &ref);
+    size_t lit = 0;
+    for (uint32_t px : img.rgba) lit += (px & 0xFF) > 0;
+    EXPECT_GT(lit, img.rgba.size() / 10) << "eye " << dist << " mm away";
+    EXPECT_GT(20 * std::log10(1 / std::max(Rms(img, ref), 1e-9)), 40.0) << "eye " << dist << " mm away";
+  }
+}
+
+// The same scan stored with a negative rescale slope (stored = C - HU) renders as with a
+// positive one: MIP and MinIP still mean the largest and smallest modality value (they swap in
+// stored units), and the window's grey ramp follows the slope (it used to collapse to black and
+// white). Iso surfaces are refused there, with the reason.
+TEST(RendererRescale, ANegativeSlopeRendersAsAPositiveOne) {
+  TestVolume pos(1000, 3000, true);
+  struct Flipped : SlabSource {
+    explicit Flipped(TestVolume* v) : v_(v) {
+      info_ = v->info();
+      info_.rescale_slope = -1;
+      info_.rescale_intercept = 4000;  // HU = 4000 - stored: the same HU as `pos` with 4000 - v
+    }
+    const VolumeInfo& info() const override { return info_; }
+    Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override {
+      GVX_RETURN_IF_ERROR(v_->ReadSlices(z0, n, dst));
+      uint16_t* p = static_cast<uint16_t*>(dst);
+      for (size_t i = 0; i < size_t(n) * 64 * 64; ++i) p[i] = uint16_t(4000 - p[i]);
+      return Status::Ok();
+    }
+    TestVolume* v_;
+    VolumeInfo info_;
+  } neg(&pos);
+  std::unique_ptr<StoreBrickSource> a = MakeStore(pos, true, "pos.gvx");
+  std::unique_ptr<StoreBrickSource> b = MakeStore(neg, true, "neg.gvx");
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> ra, rb;
+  ASSERT_TRUE(Renderer::Create(a.get(), o, &ra).ok());
+  ASSERT_TRUE(Renderer::Create(b.get(), o, &rb).ok());
+  for (RenderMode mode : {RenderMode::kMip, RenderMode::kMinIp, RenderMode::kSlice}) {
+    for (bool windowed : {false, true}) {
+      ViewParams v;
+      NamedView("anterior", a->info(), &v.camera);
+      v.width = v.height = 48;
+      v.quality = 4;
+      v.mode = mode;
+      v.slab_mm = mode == RenderMode::kSlice ? 12 : 0;
+      v.has_window = windowed;
+      v.window_center = 2000;
+      v.window_width = 1500;
+      Image ia, ib;
+      FrameStats sa, sb;
+      ASSERT_TRUE(ra->RenderConverged(v, &ia, &sa).ok());
+      ASSERT_TRUE(rb->RenderConverged(v, &ib, &sb).ok());
+      ASSERT_TRUE(sa.converged && sb.converged);
+      std::vector<bool> greys(256, false);
+      for (uint32_t px : ib.rgba) greys[px & 0xFF] = true;
+      EXPECT_GT(std::count(greys.begin(), greys.end(), true), 20) << int(mode) << " windowed " << windowed;
+      EXPECT_LT(Rms(ia, ib), 1.5 / 255) << int(mode) << " windowed " << windowed;
+    }
+  }
+  ViewParams iso;
+  NamedView("anterior", b->info(), &iso.camera);
+  iso.width = iso.height = 16;
+  iso.mode = RenderMode::kIso;
+  iso.iso_value = 2000;
+  Image img;
+  FrameStats st;
+  const Status s = rb->RenderFrame(iso, &img, &st);
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("negative rescale slope"), std::string::npos) << s.message();
+}
+
+// A constant volume without a window: MIP, MinIP and the MPR show its one value as the centre
+// grey, on the marcher and on the reference alike (the window was narrower than float resolution
+// there, and 0 / 0 gave NaN greys).
+TEST(RendererWindow, AConstantVolumeShowsTheCentreGrey) {
+  TestVolume flat(500, 500);
+  std::unique_ptr<StoreBrickSource> src = MakeStore(flat, true, "flat.gvx");
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src.get(), o, &r).ok());
+  DenseVolume vol;
+  ASSERT_TRUE(LoadDense(src.get(), &vol).ok());
+  for (RenderMode mode : {RenderMode::kMip, RenderMode::kMinIp, RenderMode::kSlice}) {
+    ViewParams v;
+    NamedView("anterior", src->info(), &v.camera);
+    v.width = v.height = 24;
+    v.mode = mode;
+    Image img, ref;
+    FrameStats st;
+    ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+    RenderReference(*r, vol, v, &ref);
+    size_t hit = 0;
+    for (size_t i = 0; i < img.rgba.size(); ++i) {
+      if ((img.rgba[i] >> 24) == 0) continue;
+      ++hit;
+      EXPECT_NEAR(int(img.rgba[i] & 0xFF), 128, 1) << "mode " << int(mode) << " pixel " << i;
+      EXPECT_NEAR(int(img.rgba[i] & 0xFF), int(ref.rgba[i] & 0xFF), 1) << "mode " << int(mode);
+    }
+    EXPECT_GT(hit, img.rgba.size() / 5) << "mode " << int(mode);  // the volume covers a quarter
   }
 }
 
