@@ -404,3 +404,38 @@ def test_unread_index_streams_take_stream_slots(tmp_path, server_factory):
     assert b"".join(ch.index_entries for ch in chunks) == st.entries.tobytes()
     assert len(list(c.fetch_bricks("idx", [(0, 0, 0, 0)]))) == 1
     c.close()
+
+
+def test_max_keys_fits_the_receive_limit(stores, server_factory):
+    """--max-keys is at most 131072: a request of that many keys in their largest encoding
+    (every field a 5-byte varint: 26 bytes a key) still fits the server's 4 MiB receive limit,
+    so it reaches the server's own checks instead of failing as too large to receive."""
+    cap = 131072
+    s = server_factory(stores, "--max-keys", cap + 1, expect_start=False)
+    assert s.wait(timeout=10) == 2
+    assert "--max-keys wants an integer in [1, 131072]" in s.stderr()
+    s = server_factory(stores, "--max-keys", cap)
+    c = brickstore.connect(s.addr, timeout=20)
+    assert c.get_volume_message("ct_z", omit_index=True).max_keys == cap
+    big = 0xFFFFFFFF
+    worst = brickstore.pb.BrickKey(level=big, x=big, y=big, z=big)
+    req = brickstore.pb.FetchBricksRequest(volume_id="ct_z", keys=[worst] * cap, variant=2)
+    assert req.ByteSize() > cap * 26 > 3 << 20
+    with pytest.raises(grpc.RpcError) as e:
+        list(c.stub.FetchBricks(req, timeout=20))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "key 0 (level 4294967295" in e.value.details()  # received and parsed whole
+    req.keys.append(worst)
+    with pytest.raises(grpc.RpcError) as e:
+        list(c.stub.FetchBricks(req, timeout=20))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "too many keys: 131073 > limit 131072" in e.value.details()
+    # Every key of a request at the cap is read and checked: only the last is outside.
+    req = brickstore.pb.FetchBricksRequest(
+        volume_id="ct_z", keys=[brickstore.pb.BrickKey()] * (cap - 1) + [worst])
+    with pytest.raises(grpc.RpcError) as e:
+        list(c.stub.FetchBricks(req, timeout=20))
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert f"key {cap - 1} (level" in e.value.details()
+    assert len(list(c.fetch_bricks("ct_z", [(0, 0, 0, 0)] * 4096))) == 4096
+    c.close()

@@ -26,8 +26,20 @@ namespace gvx {
 // (or the JSON is not an object): the VolumeSummary's modality.
 std::string MetadataModality(const std::string& metadata_json);
 
+// The server's receive limit. Requests are small; the largest is a FetchBricksRequest, whose
+// keys take at most kMaxKeyWireBytes each on the wire (the field's tag and length byte, then
+// four uint32 fields of a tag byte and a varint of up to 5 bytes), plus the volume id (up to
+// 131 bytes with its tag and length) and the variant.
+constexpr int kMaxRequestBytes = 4 << 20;
+constexpr uint32_t kMaxKeyWireBytes = 2 + 4 * (1 + 5);
+// The most --max-keys may be, so that a request at the limit, in its largest encoding, is
+// received (3.25 MiB of keys) rather than refused by gRPC as too large.
+constexpr uint32_t kMaxKeysCap = 1u << 17;
+static_assert(uint64_t(kMaxKeysCap) * kMaxKeyWireBytes + 256 <= uint64_t(kMaxRequestBytes),
+              "a FetchBricksRequest of kMaxKeysCap keys must fit the receive limit");
+
 struct BrickStoreLimits {
-  uint32_t max_keys = 4096;          // keys per FetchBricks request
+  uint32_t max_keys = 4096;          // keys per FetchBricks request, at most kMaxKeysCap
   uint32_t max_streams = 16;         // concurrent FetchBricks + GetBrickIndex streams
   uint32_t read_window = 32;         // bricks read ahead of the stream, per stream
   size_t max_inline_index_bytes = 16u << 20;  // GetVolume inlines smaller indices

@@ -37,7 +37,7 @@ int Usage(int rc) {
                "usage: gvx-brickstore --root DIR [--listen HOST:PORT (127.0.0.1:50051)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
                "         [--require-auth]\n"
-               "         [--insecure] [--max-keys N (4096)] [--max-streams N (16)]\n"
+               "         [--insecure] [--max-keys N (4096, at most 131072)] [--max-streams N (16)]\n"
                "         [--max-message-mb N (64)] [--read-threads N] [--rescan-seconds S (5)]\n"
                "         [--log-requests]\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
@@ -88,7 +88,7 @@ int main(int argc, char** argv) {
     else if (a == "--insecure") insecure = true;
     else if (a == "--require-auth") require_auth = true;
     else if (a == "--log-requests") log_requests = true;
-    else if (a == "--max-keys") number("--max-keys", 1, 1 << 20, &limits.max_keys);
+    else if (a == "--max-keys") number("--max-keys", 1, gvx::kMaxKeysCap, &limits.max_keys);
     else if (a == "--max-streams") number("--max-streams", 1, 4096, &limits.max_streams);
     else if (a == "--max-message-mb") number("--max-message-mb", 4, 2047, &max_message_mb);
     else if (a == "--read-threads") number("--read-threads", 1, 1024, &read_threads);
@@ -145,7 +145,7 @@ int main(int argc, char** argv) {
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
-  builder.SetMaxReceiveMessageSize(4 << 20);  // requests are small: 4096 keys are ~50 KB
+  builder.SetMaxReceiveMessageSize(gvx::kMaxRequestBytes);  // fits --max-keys' largest request
   builder.SetMaxSendMessageSize(max_message);
   // Streams (FetchBricks and GetBrickIndex together, at most max_streams) can each hold a
   // thread for as long as their client is slow to read; the rest of the quota keeps unary
