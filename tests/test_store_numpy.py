@@ -6,6 +6,7 @@ store with the mean only."""
 
 import json
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -259,3 +260,36 @@ def test_phantom_bad_option_values_are_usage_errors(tmp_path, args):
     r = run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out, *args], check=False)
     assert r.returncode == 2 and args[0] in r.stderr, (args, r.returncode, r.stderr)
     assert not out.exists()
+
+
+def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tmp_path):
+    """Started with SIGHUP ignored (as by nohup), gvx-prefilter keeps it ignored and finishes;
+    stopped by the file-size limit (SIGXFSZ), it leaves no temporary file behind."""
+    import resource
+    import signal
+    import subprocess
+
+    arr = np.random.default_rng(3).integers(0, 4000, size=(128, 128, 128)).astype(np.uint16)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    out = tmp_path / "nohup.gvx"
+    p = subprocess.Popen([tool("gvx-prefilter"), str(raw), "-o", str(out), "--quiet", "--brick", "8",
+                          "--codec", "zstd", "--level", "19"],
+                         preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    # Once the temporary file exists the handlers are in place (they are installed first).
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".nohup.gvx.tmp-*")) and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert p.poll() is None, "finished before the signal could be sent: make the volume larger"
+    p.send_signal(signal.SIGHUP)
+    assert p.wait(timeout=120) == 0
+    assert Store(str(out)).dims == (128, 128, 128)
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+
+    capped = tmp_path / "capped.gvx"
+    r = subprocess.run([tool("gvx-prefilter"), str(raw), "-o", str(capped), "--quiet"],
+                       preexec_fn=small_files, capture_output=True)
+    assert r.returncode == -signal.SIGXFSZ, (r.returncode, r.stderr)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["nohup.gvx", "v.raw", "v.raw.json"]

@@ -68,7 +68,11 @@ std::string TempPathFor(const std::string& path) {
   size_t slash = path.find_last_of('/');
   std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);
   std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
-  return dir + "." + base + ".tmp-" + std::to_string(getpid());
+  const std::string suffix = ".tmp-" + std::to_string(getpid());
+  // Within the file system's 255-byte name limit, so that a long (valid) store name still gets
+  // its temporary file.
+  if (1 + base.size() + suffix.size() > 255) base.resize(255 - 1 - suffix.size());
+  return dir + "." + base + suffix;
 }
 
 }  // namespace
@@ -77,11 +81,16 @@ void StoreWriter::InstallCleanupHandlers() {
   struct sigaction sa;
   std::memset(&sa, 0, sizeof sa);
   sa.sa_handler = CleanupSignal;
-  // Interruptions, and crashes inside a library (an assert's abort, a bad pointer, a division
-  // by zero): the temporary file goes either way; the re-raised signal then ends the process
-  // as it would have (exit status and core dump unchanged).
-  for (int sig : {SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE})
+  // Interruptions, crashes inside a library (an assert's abort, a bad pointer, a division by
+  // zero) and the file-size and CPU-time limits: the temporary file goes either way; the
+  // re-raised signal then ends the process as it would have (exit status and core dump
+  // unchanged). A signal the process inherited as ignored stays ignored (nohup, a background
+  // job's SIGINT).
+  for (int sig : {SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ, SIGXCPU}) {
+    struct sigaction old;
+    if (sigaction(sig, nullptr, &old) == 0 && old.sa_handler == SIG_IGN) continue;
     sigaction(sig, &sa, nullptr);
+  }
 }
 
 Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,

@@ -52,9 +52,10 @@ class StoreWriter {
   // Removes the temporary file if any (also on signals, see InstallCleanupHandlers).
   void Abort();
 
-  // Installs handlers for SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS and SIGFPE that unlink
-  // in-progress temporary files, then re-raise the signal with its default action (the process
-  // ends as it would have, e.g. killed by SIGINT or SIGABRT).
+  // Installs handlers for SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ and
+  // SIGXCPU that unlink in-progress temporary files, then re-raise the signal with its default
+  // action (the process ends as it would have, e.g. killed by SIGINT or SIGABRT). A signal
+  // inherited as ignored (nohup) is left ignored.
   static void InstallCleanupHandlers();
 
  private:
