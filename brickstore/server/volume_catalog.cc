@@ -6,6 +6,7 @@
 #include <sys/stat.h>
 
 #include <cstdio>
+#include <exception>
 
 namespace gvx {
 namespace {
@@ -28,8 +29,10 @@ bool IsValidVolumeId(const std::string& id) {
   return true;
 }
 
-VolumeCatalog::VolumeCatalog(std::string root, std::chrono::milliseconds min_rescan_interval)
-    : root_(std::move(root)), min_interval_(min_rescan_interval) {}
+VolumeCatalog::VolumeCatalog(std::string root, VolumeCatalogOptions options)
+    : root_(std::move(root)), options_(std::move(options)) {
+  if (!options_.open) options_.open = StoreReader::Open;
+}
 
 size_t VolumeCatalog::Rescan() {
   std::lock_guard<std::mutex> scan_lock(scan_mu_);
@@ -67,8 +70,20 @@ size_t VolumeCatalog::Rescan() {
       Entry e;
       e.stamp = stamp;
       std::unique_ptr<StoreReader> reader;
-      Status s = StoreReader::Open(root_ + "/" + name, &reader);
-      if (s.ok()) {
+      Status s;
+      bool threw = false;
+      try {
+        s = options_.open(root_ + "/" + name, &reader);
+      } catch (const std::exception&) {
+        // A reader that throws on a crafted file (bad_alloc, length_error) must not end the
+        // server. what() is not logged: it may quote the file's bytes.
+        threw = true;
+        reader.reset();
+      }
+      if (threw) {
+        std::fprintf(stderr, "gvx-brickstore: skipping %s: opening it failed (exception)\n",
+                     name.c_str());
+      } else if (s.ok()) {
         e.reader = std::shared_ptr<const StoreReader>(std::move(reader));
         std::fprintf(stderr, "gvx-brickstore: serving volume %s (%llu bricks)\n", id.c_str(),
                      (unsigned long long)e.reader->pyramid().total_bricks);
@@ -97,7 +112,7 @@ std::shared_ptr<const StoreReader> VolumeCatalog::Find(const std::string& id) {
     std::lock_guard<std::mutex> lock(mu_);
     auto it = entries_.find(id);
     if (it != entries_.end() && it->second.reader) return it->second.reader;
-    rescan = std::chrono::steady_clock::now() - last_scan_ >= min_interval_;
+    rescan = std::chrono::steady_clock::now() - last_scan_ >= options_.min_rescan_interval;
   }
   if (!rescan) return nullptr;
   Rescan();

@@ -3,8 +3,9 @@
 // by looking the id up in the scanned map, never by building a path from it, so no request can
 // reach a file outside the root. Skipped: dotfiles (the writer's `.NAME.gvx.tmp-PID`), names
 // that break the pattern, anything that is not a regular file (symlinks included), and files
-// that StoreReader refuses (remembered by inode/size/mtime so a bad file is not re-opened on
-// every scan, and retried once it changes). A file replaced by rename gets a fresh reader; a
+// that StoreReader refuses or whose opening throws (one bad file never takes the server down);
+// refused files are remembered by inode/size/mtime so a bad file is not re-opened on every
+// scan, and retried once it changes. A file replaced by rename gets a fresh reader; a
 // removed one disappears, while streams holding its reader finish undisturbed.
 //
 // Thread-safety: all methods are thread-safe; readers are shared_ptr and immutable.
@@ -14,6 +15,7 @@
 
 #include <chrono>
 #include <cstdint>
+#include <functional>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -27,12 +29,17 @@ namespace gvx {
 // True when `id` is a well-formed volume id (see above).
 bool IsValidVolumeId(const std::string& id);
 
+struct VolumeCatalogOptions {
+  // A lookup miss rescans at most this often (bounds the work a client can cause by asking for
+  // unknown ids).
+  std::chrono::milliseconds min_rescan_interval{200};
+  // Opens one store; null: StoreReader::Open. Tests inject failures here.
+  std::function<Status(const std::string& path, std::unique_ptr<StoreReader>* out)> open;
+};
+
 class VolumeCatalog {
  public:
-  // `min_rescan_interval`: a lookup miss rescans at most this often (bounds the work a client
-  // can cause by asking for unknown ids).
-  explicit VolumeCatalog(std::string root,
-                         std::chrono::milliseconds min_rescan_interval = std::chrono::milliseconds(200));
+  explicit VolumeCatalog(std::string root, VolumeCatalogOptions options = {});
 
   const std::string& root() const { return root_; }
 
@@ -61,7 +68,7 @@ class VolumeCatalog {
   };
 
   std::string root_;
-  std::chrono::milliseconds min_interval_;
+  VolumeCatalogOptions options_;
   std::mutex scan_mu_;  // one scan at a time
   mutable std::mutex mu_;
   std::map<std::string, Entry> entries_;

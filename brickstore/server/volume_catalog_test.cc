@@ -1,4 +1,5 @@
-// Unit tests of VolumeCatalog: the id pattern, what a scan serves and what it skips.
+// Unit tests of VolumeCatalog: the id pattern, what a scan serves and what it skips (junk, and
+// files whose opening throws).
 #include "brickstore/server/volume_catalog.h"
 
 #include <gtest/gtest.h>
@@ -7,6 +8,7 @@
 
 #include <cstdio>
 #include <fstream>
+#include <new>
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
@@ -34,7 +36,9 @@ TEST(VolumeCatalog, SkipsJunk) {
   std::ofstream(root + "/bad.gvx") << "not a store";
   std::ofstream(root + "/.x.gvx.tmp-1") << "GVXBRICK";
   ASSERT_EQ(symlink("/etc/passwd", (root + "/link.gvx").c_str()), 0);
-  VolumeCatalog catalog(root, std::chrono::milliseconds(0));
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::milliseconds(0);
+  VolumeCatalog catalog(root, options);
   EXPECT_EQ(catalog.Rescan(), 0u);
   EXPECT_TRUE(catalog.List().empty());
   // A real store beside the junk is served, under its file name.
@@ -56,6 +60,43 @@ TEST(VolumeCatalog, SkipsJunk) {
   std::remove((root + "/bad.gvx").c_str());
   std::remove((root + "/.x.gvx.tmp-1").c_str());
   std::remove((root + "/link.gvx").c_str());
+  rmdir(root.c_str());
+}
+
+// A reader that throws while opening one file (as a crafted header once made StoreReader do)
+// costs that file only: the scan goes on, serves the others, and does not retry the file
+// until it changes.
+TEST(VolumeCatalog, SkipsAFileWhoseOpeningThrows) {
+  std::string root = ::testing::TempDir() + "/gvx_catalog_throw_" + std::to_string(getpid());
+  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = 16;
+  PhantomSource ph(po);
+  PrefilterOptions pf;
+  pf.brick_size = 8;
+  ASSERT_TRUE(Prefilter(ph, root + "/a_ok.gvx", pf, nullptr).ok());
+  ASSERT_TRUE(Prefilter(ph, root + "/boom.gvx", pf, nullptr).ok());
+  ASSERT_TRUE(Prefilter(ph, root + "/z_ok.gvx", pf, nullptr).ok());
+  int boom_opens = 0;
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::milliseconds(0);
+  options.open = [&](const std::string& path, std::unique_ptr<StoreReader>* out) {
+    if (path == root + "/boom.gvx") {
+      ++boom_opens;
+      throw std::bad_alloc();
+    }
+    return StoreReader::Open(path, out);
+  };
+  VolumeCatalog catalog(root, options);
+  EXPECT_EQ(catalog.Rescan(), 2u);
+  ASSERT_EQ(catalog.List().size(), 2u);
+  EXPECT_EQ(catalog.List()[0].first, "a_ok");
+  EXPECT_EQ(catalog.List()[1].first, "z_ok");
+  EXPECT_EQ(catalog.Find("boom"), nullptr);  // a miss rescans; the file is remembered
+  EXPECT_EQ(catalog.Rescan(), 2u);
+  EXPECT_EQ(boom_opens, 1);
+  for (const char* name : {"a_ok", "boom", "z_ok"})
+    std::remove((root + "/" + name + ".gvx").c_str());
   rmdir(root.c_str());
 }
 
