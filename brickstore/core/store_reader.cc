@@ -63,6 +63,12 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   if (Crc32c(&h, offsetof(StoreHeader, header_crc32c)) != h.header_crc32c)
     return Status::Error(path + ": header checksum mismatch (corrupt store)");
   if (!IsValidDType(h.dtype)) return Status::Error(path + ": invalid dtype in header");
+  // What the writer can produce, before anything is sized from the header: a crafted header
+  // must not make the reader (or a brick store serving it) allocate without bound.
+  if (h.header_bytes != kHeaderBytes || h.brick_size < 4 || h.brick_size > 256 ||
+      h.apron > h.brick_size || h.alignment < 8 || h.alignment > (1u << 30) ||
+      (h.alignment & (h.alignment - 1)) != 0)
+    return Status::Error(path + ": invalid brick geometry or layout in header (corrupt store)");
   // Version 1 has the mean pyramid only (its `variants` bytes are reserved zero).
   const uint32_t variants = h.version == kStoreVersionMeanOnly ? kVariantsMeanOnly : h.variants;
   if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
@@ -73,9 +79,14 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
       r->pyramid_.total_bricks * variants != h.index_count)
     return Status::Error(path + ": inconsistent pyramid geometry in header");
   r->pyramid_.variants = variants;
+  // Extents checked without overflow: each must lie inside the file.
+  auto inside = [&](uint64_t offset, uint64_t bytes) {
+    return offset <= r->file_bytes_ && bytes <= r->file_bytes_ - offset;
+  };
+  if (h.index_count > r->file_bytes_ / sizeof(BrickEntry))
+    return Status::Error(path + ": truncated store (index or metadata past end of file)");
   const uint64_t index_bytes = h.index_count * sizeof(BrickEntry);
-  if (h.index_offset + index_bytes > r->file_bytes_ ||
-      h.meta_offset + h.meta_bytes > r->file_bytes_)
+  if (!inside(h.index_offset, index_bytes) || !inside(h.meta_offset, h.meta_bytes))
     return Status::Error(path + ": truncated store (index or metadata past end of file)");
   r->entries_.resize(h.index_count);
   GVX_RETURN_IF_ERROR(ReadAll(r->fd_, r->entries_.data(), index_bytes, h.index_offset, path));
@@ -100,7 +111,7 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
     const BrickEntry& e = r->entries_[i];
     if (e.codec > uint8_t(Codec::kZstd))
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " has unknown codec");
-    if (!(e.flags & kConstant) && e.offset + e.stored_bytes > h.index_offset)
+    if (!(e.flags & kConstant) && (e.offset > h.index_offset || e.stored_bytes > h.index_offset - e.offset))
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
                            " points past the payload area");
   }

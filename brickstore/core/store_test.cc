@@ -4,7 +4,9 @@
 #include <unistd.h>
 
 #include <cstdio>
+#include <cstring>
 #include <fstream>
+#include <iterator>
 #include <string>
 #include <vector>
 
@@ -151,6 +153,57 @@ TEST(Store, VersionOneHasTheMeanOnlyAndVersionTwoAllThree) {
   EXPECT_NE(s.message().find("variant"), std::string::npos);
   std::remove(p1.c_str());
   std::remove(p2.c_str());
+}
+
+// Crafted headers (CRC made to match, as a hostile or buggy writer could) are refused with a
+// message: offsets and sizes that wrap past 2^64, an index larger than the file, brick
+// geometry the writer cannot produce. They used to pass the bounds checks by overflow and make
+// Open allocate without bound (and so take a brick store serving the folder down).
+TEST(Store, CraftedHeadersAreRefused) {
+  Ramp src(20, 18, 12);
+  const std::string path = TempPath("craft.gvx"), bad = TempPath("craft_bad.gvx");
+  PrefilterOptions opt;
+  opt.brick_size = 8;
+  ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok());
+  std::unique_ptr<StoreReader> good;
+  ASSERT_TRUE(StoreReader::Open(path, &good).ok());
+  const StoreHeader base = good->header();
+  std::vector<char> bytes;
+  {
+    std::ifstream f(path, std::ios::binary);
+    bytes.assign(std::istreambuf_iterator<char>(f), {});
+  }
+  struct Case {
+    const char* what;
+    void (*change)(StoreHeader*);
+  };
+  const Case cases[] = {
+      {"metadata wrapping past 2^64",
+       [](StoreHeader* h) { h->meta_offset = ~uint64_t(0) - (uint64_t(1) << 40) + 100; h->meta_bytes = uint64_t(1) << 40; }},
+      {"index wrapping past 2^64", [](StoreHeader* h) { h->index_offset = ~uint64_t(0) - 10; }},
+      {"index count larger than the file", [](StoreHeader* h) { h->index_count = uint64_t(1) << 61; }},
+      {"brick size 1000", [](StoreHeader* h) { h->brick_size = 1000; }},
+      {"apron larger than the brick", [](StoreHeader* h) { h->apron = 100000; }},
+      {"alignment not a power of two", [](StoreHeader* h) { h->alignment = 24; }},
+      {"header bytes", [](StoreHeader* h) { h->header_bytes = 0; }},
+  };
+  for (const Case& c : cases) {
+    StoreHeader h = base;
+    c.change(&h);
+    h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+    std::vector<char> b = bytes;
+    std::memcpy(b.data(), &h, sizeof h);
+    {
+      std::ofstream f(bad, std::ios::binary | std::ios::trunc);
+      f.write(b.data(), std::streamsize(b.size()));
+    }
+    std::unique_ptr<StoreReader> r;
+    const Status s = StoreReader::Open(bad, &r);
+    EXPECT_FALSE(s.ok()) << c.what;
+    EXPECT_NE(s.message().find(bad), std::string::npos) << c.what << ": " << s.message();
+  }
+  std::remove(path.c_str());
+  std::remove(bad.c_str());
 }
 
 class Failing : public Ramp {
