@@ -293,3 +293,19 @@ def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tm
                        preexec_fn=small_files, capture_output=True)
     assert r.returncode == -signal.SIGXFSZ, (r.returncode, r.stderr)
     assert sorted(f.name for f in tmp_path.iterdir()) == ["nohup.gvx", "v.raw", "v.raw.json"]
+
+
+def test_memory_plan_counts_each_threads_brick_buffers(tmp_path):
+    """--memory-gb bounds the worker threads' own brick buffers too (two bricks a thread, 137 MB
+    at brick 256 float32): with many threads and big bricks the plan exceeds a small budget and
+    the run is refused up front, while one thread fits."""
+    arr = np.zeros((8, 8, 8), dtype=np.float32)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    out = tmp_path / "v.gvx"
+    args = [tool("gvx-prefilter"), raw, "-o", out, "--quiet", "--brick", "256", "--memory-gb", "0.5"]
+    r = run([*args, "--threads", "64"], check=False)
+    assert r.returncode == 1 and "--memory-gb" in r.stderr and "--threads" in r.stderr, r.stderr
+    assert not out.exists()
+    run([*args, "--threads", "1"])
+    assert Store(str(out)).dims == (8, 8, 8)

@@ -540,6 +540,9 @@ uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& op
   const uint64_t slice0 = uint64_t(info.dims[0]) * info.dims[1] * bpv;
   total += slice0 * (kReadAheadSlices + 1);  // slices read ahead
   total += uint64_t(opt.memory_gb * (1ull << 30)) / 4;  // in-flight bricks, at most
+  // Each worker thread's own brick and compressed-output buffers (EmitBrick), which live as
+  // long as the thread: at brick 256 and float32 about 137 MB a thread.
+  total += uint64_t(ThreadPool::Default().size()) * 2 * pyr.stored_voxels() * bpv;
   return total;
 }
 
@@ -633,9 +636,11 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
   stats.planned_memory_bytes = PrefilterMemoryBytes(info, opt);
   const uint64_t budget = uint64_t(opt.memory_gb * (1ull << 30));
   if (stats.planned_memory_bytes > budget + budget / 4 + (64ull << 20)) {
-    char buf[160];
+    char buf[240];
     std::snprintf(buf, sizeof buf,
-                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %.2f",
+                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %.2f "
+                  "(a larger --memory-gb, or fewer --threads or a smaller --brick, which each "
+                  "thread holds two of)",
                   double(stats.planned_memory_bytes) / (1ull << 30), opt.memory_gb);
     return Status::Error(buf);
   }
