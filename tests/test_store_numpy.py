@@ -309,3 +309,18 @@ def test_memory_plan_counts_each_threads_brick_buffers(tmp_path):
     assert not out.exists()
     run([*args, "--threads", "1"])
     assert Store(str(out)).dims == (8, 8, 8)
+
+
+@pytest.mark.parametrize("level", ["x", "-1", "1.5", ""])
+def test_inspect_extract_wants_a_level_number(tmp_path, level):
+    """gvx-inspect --extract parses its level whole: "x" used to extract level 0 and "-1" to
+    print the summary, both with exit 0."""
+    arr = np.zeros((8, 8, 8), dtype=np.uint16)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    store = tmp_path / "v.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", store, "--quiet"])
+    out = tmp_path / "l.raw"
+    r = run([tool("gvx-inspect"), store, "--extract", level, "-o", out], check=False)
+    assert r.returncode == 2 and "--extract" in r.stderr, (level, r.returncode, r.stderr)
+    assert not out.exists()

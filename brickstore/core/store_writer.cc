@@ -93,6 +93,9 @@ void StoreWriter::InstallCleanupHandlers() {
   }
 }
 
+int StoreWriter::RegisterTemporary(const std::string& path) { return RegisterCleanup(path); }
+void StoreWriter::UnregisterTemporary(int slot) { UnregisterCleanup(slot); }
+
 Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
                            uint32_t apron, uint32_t alignment, std::unique_ptr<StoreWriter>* out,
                            uint32_t variants) {

@@ -57,6 +57,10 @@ class StoreWriter {
   // action (the process ends as it would have, e.g. killed by SIGINT or SIGABRT). A signal
   // inherited as ignored (nohup) is left ignored.
   static void InstallCleanupHandlers();
+  // For other files written to a temporary name and renamed (gvx-inspect --extract): the same
+  // handlers unlink `path` until it is unregistered. Returns the slot, -1 when all are in use.
+  static int RegisterTemporary(const std::string& path);
+  static void UnregisterTemporary(int slot);
 
  private:
   StoreWriter() = default;

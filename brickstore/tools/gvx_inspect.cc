@@ -93,6 +93,12 @@ int Extract(const gvx::StoreReader& r, uint32_t level, gvx::BrickVariant variant
   const size_t bpv = gvx::DTypeSize(r.info().dtype);
   const uint32_t N = p.brick_size, A = p.apron, S = p.stored_side();
   std::string tmp = out + ".tmp-" + std::to_string(getpid());
+  // Removed by the signal handlers too, until the rename (main installs them).
+  const int slot = gvx::StoreWriter::RegisterTemporary(tmp);
+  struct Unregister {
+    int slot;
+    ~Unregister() { gvx::StoreWriter::UnregisterTemporary(slot); }
+  } unregister{slot};
   int fd = open(tmp.c_str(), O_CREAT | O_TRUNC | O_WRONLY, 0644);
   if (fd < 0) { std::perror(out.c_str()); return 1; }
   const size_t row_bytes = size_t(g.dims[0]) * bpv;
@@ -152,7 +158,17 @@ int main(int argc, char** argv) {
       else return Usage();
     }
     else if (a == "--verify") verify = true;
-    else if (a == "--extract" && i + 1 < argc) extract = std::atoi(argv[++i]);
+    else if (a == "--extract" && i + 1 < argc) {
+      // A whole, non-negative level number: "x" or "-1" is a usage error, not level 0.
+      const char* v = argv[++i];
+      char* end = nullptr;
+      const unsigned long l = std::strtoul(v, &end, 10);
+      if (!*v || *end || v[0] == '-' || l > 64) {
+        std::fprintf(stderr, "gvx-inspect: --extract wants a level number (0 = full resolution), not '%s'\n", v);
+        return 2;
+      }
+      extract = int(l);
+    }
     else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
     else if (a == "-h" || a == "--help") { Usage(); return 0; }
     else if (!a.empty() && a[0] == '-') return Usage();
@@ -165,6 +181,7 @@ int main(int argc, char** argv) {
   if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
   if (extract >= 0) {
     if (out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
+    gvx::StoreWriter::InstallCleanupHandlers();
     return Extract(*r, uint32_t(extract), variant, out);
   }
   if (verify) {
