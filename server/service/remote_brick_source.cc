@@ -230,9 +230,10 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
     uint8_t* dst = out + size_t(i) * bb;
     const BrickEntry& e = entries_[pyr_.EntryIndex(k.Canonical())];
     bytes_ += p.data().size();
-    if ((p.flags() & kConstant) || (e.flags & kConstant)) {
-      FillConstant(info_.dtype, (e.flags & kConstant) ? e.value : p.value(), dst,
-                   size_t(pyr_.stored_voxels()));
+    if (e.flags & kConstant) {
+      FillConstant(info_.dtype, e.value, dst, size_t(pyr_.stored_voxels()));
+    } else if (p.flags() & kConstant) {
+      continue;  // constant there but not in our index: the store was replaced under us
     } else {
       const std::string& d = p.data();
       if (Crc32c(d.data(), d.size()) != e.crc32c) continue;  // damaged in transit
