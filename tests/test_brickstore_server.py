@@ -2,9 +2,9 @@
 serving stores made by gvx-phantom + gvx-prefilter, checked against ``gvx_client.store.Store``
 reading the same files (an independent reader). Covers listing, geometry, in-order fetches
 with bytes equal to the file's (mean, max and min pyramids; the mean-only index older clients
-get), health, error codes, the stream cap (GetBrickIndex included), path traversal,
-hot-added stores, temp files, the start-up security policy, TLS + bearer tokens, and that
-tokens never reach the log.
+get), health, error codes, the stream cap (GetBrickIndex included), the send and receive
+limits (stores with too large bricks, --max-keys), path traversal, hot-added stores, temp
+files, the start-up security policy, TLS + bearer tokens, and that tokens never reach the log.
 Every server is killed at the end of its test; every call has a deadline."""
 
 import os
@@ -439,3 +439,38 @@ def test_max_keys_fits_the_receive_limit(stores, server_factory):
     assert f"key {cap - 1} (level" in e.value.details()
     assert len(list(c.fetch_bricks("ct_z", [(0, 0, 0, 0)] * 4096))) == 4096
     c.close()
+
+
+def test_store_with_bricks_over_the_send_limit_is_not_served(tmp_path, server_factory):
+    """A store whose largest stored brick cannot be sent under --max-message-mb is skipped
+    with one log line naming it and the flag to raise (rather than failing every fetch of it
+    as a whole); with the limit raised as told it is served and its brick fetched."""
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    # One brick of 130^3 uint16 (4,394,000 bytes uncompressed), over a 4 MiB limit.
+    big = phantom_store(src, "big", (128, 128, 128), "none", 128, extra=["--no-extremes"])
+    shutil.copy(big, root / "big.gvx")
+    shutil.copy(phantom_store(src, "small", (32, 32, 32), "none", 16), root / "small.gvx")
+    e = Store(str(root / "big.gvx")).entry(0, 0, 0, 0)
+    assert int(e["stored_bytes"]) == 130 ** 3 * 2 > 4 << 20
+    s = server_factory(root, "--max-message-mb", 4, "--log-requests")
+    assert ("skipping big: a brick of 4394000 bytes as stored does not fit the 4 MiB message "
+            "limit; raise --max-message-mb to 5 or more") in s.stderr()
+    c = brickstore.connect(s.addr, timeout=10)
+    assert [v.volume_id for v in c.list_volumes()] == ["small"]
+    with pytest.raises(grpc.RpcError) as err:
+        c.get_volume("big")
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
+    assert len(list(c.fetch_bricks("small", [(0, 0, 0, 0), (1, 0, 0, 0)]))) == 2
+    c.close()
+    s = server_factory(root, "--max-message-mb", 5, "--log-requests")
+    c = brickstore.connect(s.addr, timeout=10)
+    assert [v.volume_id for v in c.list_volumes()] == ["big", "small"]
+    [(key, codec, data)] = list(c.fetch_bricks("big", [(0, 0, 0, 0)]))
+    off = int(e["offset"])
+    assert data == (root / "big.gvx").read_bytes()[off:off + int(e["stored_bytes"])]
+    c.close()
+    s.stop()
+    assert "FetchBricks big (mean): 1 keys, 4394000 bytes, 0 errors" in s.stderr()
+    assert "went away" not in s.stderr()

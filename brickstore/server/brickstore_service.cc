@@ -251,8 +251,17 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
     window.pop_front();
     if (next < n && !client_gone) submit();
     if (client_gone) continue;  // drain what is in flight, send nothing more
+    if (p.ByteSizeLong() > limits_.max_message_bytes) {
+      // gRPC would refuse it and cancel the whole call. The catalog does not serve stores
+      // with such bricks; should one get here all the same, it is this key's error.
+      p.clear_data();
+      p.set_crc32c(0);
+      p.set_error_code(grpc::StatusCode::RESOURCE_EXHAUSTED);
+      p.set_error_message("brick exceeds the server's message limit (--max-message-mb)");
+    }
     bytes += p.data().size();
     errors += p.error_code() != 0;
+    // Every payload fits the send limit, so a failed write is the client going away.
     if (ctx->IsCancelled() || !writer->Write(p)) client_gone = true;
   }
   if (log_requests_)

@@ -44,6 +44,7 @@ struct BrickStoreLimits {
   uint32_t read_window = 32;         // bricks read ahead of the stream, per stream
   size_t max_inline_index_bytes = 16u << 20;  // GetVolume inlines smaller indices
   size_t index_chunk_bytes = 1u << 20;        // GetBrickIndex chunk size
+  size_t max_message_bytes = 64u << 20;       // the send limit (--max-message-mb)
 };
 
 class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service {

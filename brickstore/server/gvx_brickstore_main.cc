@@ -129,10 +129,13 @@ int main(int argc, char** argv) {
   sigaddset(&signals, SIGTERM);
   pthread_sigmask(SIG_BLOCK, &signals, nullptr);
 
-  gvx::VolumeCatalog catalog(root);
+  const int max_message = int(max_message_mb) << 20;
+  limits.max_message_bytes = size_t(max_message);
+  gvx::VolumeCatalogOptions catalog_options;
+  catalog_options.max_message_bytes = uint64_t(max_message);  // stores it cannot send are skipped
+  gvx::VolumeCatalog catalog(root, catalog_options);
   size_t served = catalog.Rescan();
   gvx::TaskPool pool{int(read_threads)};
-  const int max_message = int(max_message_mb) << 20;
   limits.max_inline_index_bytes = std::min<size_t>(limits.max_inline_index_bytes,
                                                    size_t(max_message) / 2);
   gvx::BrickStoreService service(&catalog, &pool, limits, sec.token, log_requests, mtls);

@@ -5,6 +5,7 @@
 #include <fcntl.h>
 #include <sys/stat.h>
 
+#include <algorithm>
 #include <cstdio>
 #include <exception>
 
@@ -18,6 +19,14 @@ bool IsIdChar(char c, bool first) {
   if ((c >= 'A' && c <= 'Z') || (c >= 'a' && c <= 'z') || (c >= '0' && c <= '9')) return true;
   if (c == '_' || c == '-') return true;
   return c == '.' && !first;
+}
+
+// The largest payload of the store as stored (constant bricks have none).
+uint64_t LargestStored(const StoreReader& r) {
+  uint64_t largest = 0;
+  for (const BrickEntry& e : r.entries())
+    if (!(e.flags & kConstant)) largest = std::max<uint64_t>(largest, e.stored_bytes);
+  return largest;
 }
 
 }  // namespace
@@ -83,12 +92,22 @@ size_t VolumeCatalog::Rescan() {
       if (threw) {
         std::fprintf(stderr, "gvx-brickstore: skipping %s: opening it failed (exception)\n",
                      name.c_str());
-      } else if (s.ok()) {
+      } else if (!s.ok()) {
+        std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
+      } else if (const uint64_t largest = LargestStored(*reader);
+                 options_.max_message_bytes != 0 &&
+                 largest + kBrickPayloadOverheadBytes > options_.max_message_bytes) {
+        const uint64_t need_mb = (largest + kBrickPayloadOverheadBytes + (1u << 20) - 1) >> 20;
+        std::fprintf(stderr,
+                     "gvx-brickstore: skipping %s: a brick of %llu bytes as stored does not fit "
+                     "the %llu MiB message limit; raise --max-message-mb to %llu or more\n",
+                     id.c_str(), (unsigned long long)largest,
+                     (unsigned long long)(options_.max_message_bytes >> 20),
+                     (unsigned long long)need_mb);
+      } else {
         e.reader = std::shared_ptr<const StoreReader>(std::move(reader));
         std::fprintf(stderr, "gvx-brickstore: serving volume %s (%llu bricks)\n", id.c_str(),
                      (unsigned long long)e.reader->pyramid().total_bricks);
-      } else {
-        std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
       }
       next[id] = std::move(e);
     }

@@ -3,10 +3,11 @@
 // by looking the id up in the scanned map, never by building a path from it, so no request can
 // reach a file outside the root. Skipped: dotfiles (the writer's `.NAME.gvx.tmp-PID`), names
 // that break the pattern, anything that is not a regular file (symlinks included), and files
-// that StoreReader refuses or whose opening throws (one bad file never takes the server down);
-// refused files are remembered by inode/size/mtime so a bad file is not re-opened on every
-// scan, and retried once it changes. A file replaced by rename gets a fresh reader; a
-// removed one disappears, while streams holding its reader finish undisturbed.
+// that StoreReader refuses or whose opening throws (one bad file never takes the server down),
+// and stores with a brick too large for the send limit (no fetch of it could succeed: the log
+// says which flag to raise). Refused files are remembered by inode/size/mtime so a bad file is
+// not re-opened on every scan, and retried once it changes. A file replaced by rename gets a
+// fresh reader; a removed one disappears, while streams holding its reader finish undisturbed.
 //
 // Thread-safety: all methods are thread-safe; readers are shared_ptr and immutable.
 #pragma once
@@ -29,10 +30,17 @@ namespace gvx {
 // True when `id` is a well-formed volume id (see above).
 bool IsValidVolumeId(const std::string& id);
 
+// What a BrickPayload message adds to its brick's stored bytes (key, ordinal, codec, flags,
+// value, CRC, sizes, variant and the data field's tag and length: under 100 bytes), with room.
+constexpr uint64_t kBrickPayloadOverheadBytes = 1024;
+
 struct VolumeCatalogOptions {
   // A lookup miss rescans at most this often (bounds the work a client can cause by asking for
   // unknown ids).
   std::chrono::milliseconds min_rescan_interval{200};
+  // The server's send limit in bytes (0: none). A store is served only if its largest stored
+  // brick plus kBrickPayloadOverheadBytes fits.
+  uint64_t max_message_bytes = 0;
   // Opens one store; null: StoreReader::Open. Tests inject failures here.
   std::function<Status(const std::string& path, std::unique_ptr<StoreReader>* out)> open;
 };

@@ -1,11 +1,12 @@
-// Unit tests of VolumeCatalog: the id pattern, what a scan serves and what it skips (junk, and
-// files whose opening throws).
+// Unit tests of VolumeCatalog: the id pattern, what a scan serves and what it skips (junk,
+// files whose opening throws, stores with a brick over the send limit).
 #include "brickstore/server/volume_catalog.h"
 
 #include <gtest/gtest.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <cstdio>
 #include <fstream>
 #include <new>
@@ -97,6 +98,34 @@ TEST(VolumeCatalog, SkipsAFileWhoseOpeningThrows) {
   EXPECT_EQ(boom_opens, 1);
   for (const char* name : {"a_ok", "boom", "z_ok"})
     std::remove((root + "/" + name + ".gvx").c_str());
+  rmdir(root.c_str());
+}
+
+// A store is served only if its largest stored brick, with the message's other fields, fits
+// the send limit: exactly at the limit it is, one byte less and it is skipped.
+TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
+  std::string root = ::testing::TempDir() + "/gvx_catalog_limit_" + std::to_string(getpid());
+  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = 32;
+  PhantomSource ph(po);
+  PrefilterOptions pf;
+  pf.brick_size = 16;
+  ASSERT_TRUE(Prefilter(ph, root + "/v.gvx", pf, nullptr).ok());
+  std::unique_ptr<StoreReader> r;
+  ASSERT_TRUE(StoreReader::Open(root + "/v.gvx", &r).ok());
+  uint64_t largest = 0;
+  for (const BrickEntry& e : r->entries())
+    if (!(e.flags & kConstant)) largest = std::max<uint64_t>(largest, e.stored_bytes);
+  ASSERT_GT(largest, 0u);
+  VolumeCatalogOptions options;
+  options.max_message_bytes = largest + kBrickPayloadOverheadBytes;
+  EXPECT_EQ(VolumeCatalog(root, options).Rescan(), 1u);
+  options.max_message_bytes -= 1;
+  VolumeCatalog tight(root, options);
+  EXPECT_EQ(tight.Rescan(), 0u);
+  EXPECT_EQ(tight.Find("v"), nullptr);
+  std::remove((root + "/v.gvx").c_str());
   rmdir(root.c_str());
 }
 
