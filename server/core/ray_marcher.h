@@ -292,8 +292,18 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
     const Node node = P.nodes[n];
     const uint32_t b = P.node_brick[n];
     const bool solid = (node.info & (kInfoOutside | kInfoConstant)) != 0;
-    const bool invisible = M != RenderMode::kSlice && !solid &&
-                           RangeInvisible<M>(P, node.vmin, node.vmax, extreme);
+    const bool last = level <= target_level || node.child == kLeaf || node.child == kNoChild;
+    bool invisible = false;
+    if (M != RenderMode::kSlice && !solid) {
+      if (M != RenderMode::kDvr) {
+        invisible = RangeInvisible<M>(P, node.vmin, node.vmax, extreme);  // one compare
+      } else if (b != kNoBrick ? P.slot_stamp[b] != P.frame : last) {
+        // DVR visibility is the node's alone, so a brick some ray marked this frame is visible
+        // and the table look-up is skipped; a node without a brick matters only where the
+        // descent ends (its request).
+        invisible = TfInvisible(P.tf, node.vmin, node.vmax);
+      }
+    }
     if (b != kNoBrick && !invisible) {
       h.slot = b;
       h.slot_level = level;
