@@ -292,7 +292,8 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
     const Node node = P.nodes[n];
     const uint32_t b = P.node_brick[n];
     const bool solid = (node.info & (kInfoOutside | kInfoConstant)) != 0;
-    const bool last = level <= target_level || node.child == kLeaf || node.child == kNoChild;
+    const bool at_level = level <= target_level || node.child == kLeaf;
+    const bool last = at_level || node.child == kNoChild;
     bool invisible = false;
     if (M != RenderMode::kSlice && !solid) {
       if (M != RenderMode::kDvr) {
@@ -316,11 +317,10 @@ GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target
       if (P.slot_stamp[b] != P.frame) P.slot_stamp[b] = P.frame;
 #endif
     }
-    const bool at_target = level <= target_level || node.child == kLeaf || solid || invisible;
-    if (at_target || node.child == kNoChild) {
+    if (last || solid || invisible) {
       if (!solid && !invisible) {
         if (b == kNoBrick) P.request[n] = kNeedBrick;
-        else if (!at_target) P.request[n] = kNeedChildren;
+        else if (!at_level) P.request[n] = kNeedChildren;
       }
       h.node = n;
       h.info = node.info;
