@@ -1301,6 +1301,30 @@ def test_frame_numbers_increase_over_the_streams_of_a_session(stores, procs):
     rc.close()
 
 
+def test_a_newer_view_abandons_the_full_size_frame_in_progress(node, stores, tmp_path):
+    """A CPU node stops a full-size frame part-way when its session sends a newer view, so the
+    newer view does not wait behind it (FrameStats.abandoned_frames counts such frames). The
+    abandoned frame is never sent, and the newer view converges on the image gvx-snap renders.
+    View 2 is QUALITY_FULL at the node's largest frame (8.3 Mpixel: 0.1 s on 16 cores, 0.7 s on
+    2), so its first frame is still rendering when view 3 comes 20 ms later."""
+    bs, rn, rc = node
+    big = (3840, 2160)
+    with rc.open_session("ct_a") as s:
+        s.set_view(size=(64, 64), view="left", delivery="full")
+        stream_until_converged(s, timeout=60)  # the bricks are resident: view 2 renders at once
+        s.set_view(size=big, view="anterior", delivery="full")
+        time.sleep(0.02)
+        seq = s.set_view(size=SIZE, view="right", delivery="full")
+        frames = stream_until_converged(s, timeout=60)
+    last = frames[-1]
+    assert [f.sequence for f in frames] == [seq], "view 2 (superseded, never converged) was sent"
+    assert last.stats.abandoned_frames >= 1
+    assert last.rgba.shape == (SIZE[1], SIZE[0], 4)
+    core = snap(stores, "ct_a", tmp_path / "core.png", "--size", "128x128", "--device", "cpu",
+                "--view", "right")
+    assert rms(rgb(last.rgba), core) <= 1.0
+
+
 def test_max_pixels_is_bounded_by_the_message_limit(procs):
     """--max-pixels cannot exceed what one 256 MiB frame message holds (RAW RGBA_FLOAT32 with
     depth, 20 bytes a pixel): above it the node refuses to start instead of rendering an image it

@@ -14,6 +14,7 @@
 // Thread-safety: a Backend is used by one thread at a time.
 #pragma once
 
+#include <atomic>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -72,6 +73,13 @@ class Backend {
     *bytes = 0;
     return nullptr;
   }
+  // A flag that, once set by another thread, makes the Render in progress stop early and return
+  // true from Abandoned (the image is then incomplete). Null: no such flag. The CPU back end
+  // checks it between tiles (a full-size CPU frame takes a good part of a second); the CUDA back
+  // end ignores it (its frames take milliseconds).
+  virtual void SetAbandonFlag(const std::atomic<bool>* flag) { (void)flag; }
+  // Whether the last Render stopped early on the abandon flag.
+  virtual bool Abandoned() const { return false; }
 };
 
 std::unique_ptr<Backend> MakeCpuBackend();

@@ -103,14 +103,23 @@ class CpuBackend : public Backend {
     p.value = value;
     const uint32_t tile = 8;
     const uint32_t tx = (p.width + tile - 1) / tile, ty = (p.height + tile - 1) / tile;
+    std::atomic<bool> stopped{false};
     ParallelFor(0, int64_t(tx) * ty, [&](int64_t t) {
+      if (abandon_ && abandon_->load(std::memory_order_relaxed)) {
+        stopped.store(true, std::memory_order_relaxed);
+        return;  // the tiles left stay as they were: the caller drops this image
+      }
       const uint32_t x0 = uint32_t(t % tx) * tile, y0 = uint32_t(t / tx) * tile;
       for (uint32_t y = y0; y < y0 + tile && y < p.height; ++y)
         for (uint32_t x = x0; x < x0 + tile && x < p.width; ++x) RenderPixel(p, x, y);
     });
+    abandoned_ = stopped.load();
     if (ms) *ms = Ms(t0);
     return Status::Ok();
   }
+
+  void SetAbandonFlag(const std::atomic<bool>* flag) override { abandon_ = flag; }
+  bool Abandoned() const override { return abandoned_; }
 
   EndFrameResult EndFrame(uint32_t frame, uint32_t* misses) override {
     auto t0 = std::chrono::steady_clock::now();
@@ -222,6 +231,8 @@ class CpuBackend : public Backend {
                                        std::string(std::getenv("GVX_CPU_SIMD")) == "0");
 #endif
   std::vector<uint32_t> scratch_;
+  const std::atomic<bool>* abandon_ = nullptr;  // SetAbandonFlag
+  bool abandoned_ = false;
   std::vector<float> sub_range_;
   std::vector<uint64_t> vis_;  // SlotVisibility bits, vis_words_ per slot
   uint32_t vis_words_ = 1;

@@ -829,6 +829,9 @@ Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) 
                                        view.want_depth ? out->depth.data() : nullptr,
                                        view.want_value ? out->value.data() : nullptr,
                                        &st->render_ms));
+  st->abandoned = backend_->Abandoned();
+  // The LRU and miss list advance for an abandoned frame as for any other: what its rays did
+  // use and ask for is right, only the rest of the image is missing.
   EndFrameResult r = backend_->EndFrame(frame_, misses_.data());
   st->lru_ms = r.lru_ms;
   // A root brick of another variant was sampled: not converged until it is replaced.
@@ -1019,7 +1022,7 @@ Status Renderer::RenderFrame(const ViewParams& view, Image* out, FrameStats* st)
     GVX_RETURN_IF_ERROR(Deliver(nodes, dst, ok, st));
   }
   st->cache_fill = double(resident_) / cfg_.slot_count;
-  st->converged = st->misses == 0;
+  st->converged = st->misses == 0 && !st->abandoned;
   return Status::Ok();
 }
 

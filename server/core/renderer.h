@@ -22,6 +22,7 @@
 // Thread-safety: one thread drives a Renderer. The BrickSource may be shared.
 #pragma once
 
+#include <atomic>
 #include <cstdint>
 #include <memory>
 #include <string>
@@ -130,6 +131,7 @@ struct FrameStats {
   uint32_t tiles_live = 0;                     // node tiles in use after this frame's requests
   uint32_t tiles_freed = 0;                    // node tiles evicted by this frame's requests
   uint32_t flushed = 0;                        // LRU slots emptied to free node tiles (FlushLru)
+  bool abandoned = false;  // RenderOnly stopped early on the abandon flag (SetAbandonFlag)
 };
 
 class Renderer {
@@ -146,6 +148,11 @@ class Renderer {
 
   // Split of RenderFrame for callers that fetch asynchronously (the render service):
   Status RenderOnly(const ViewParams& view, Image* out, FrameStats* stats);
+  // A flag another thread may set to make the RenderOnly in progress stop early (a newer view
+  // has come); the frame then has stats->abandoned set, its image is incomplete and must not be
+  // shown, and it never counts as converged. Its requests are still valid. The CPU back end
+  // honours it; on CUDA a frame always completes. Null: none. The flag must outlive the calls.
+  void SetAbandonFlag(const std::atomic<bool>* flag) { backend_->SetAbandonFlag(flag); }
   // Brick requests of the last frame that are neither resident nor in flight, at most
   // `limit`, marked in flight. Refinement requests are applied here.
   std::vector<std::pair<uint32_t, BrickKey>> TakeRequests(uint32_t limit, FrameStats* stats);

@@ -8,6 +8,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdio>
 #include <cstring>
@@ -1389,6 +1390,56 @@ TEST(RendererWindow, AConstantVolumeShowsTheCentreGrey) {
     }
     EXPECT_GT(hit, img.rgba.size() / 5) << "mode " << int(mode);  // the volume covers a quarter
   }
+}
+
+// The render service abandons a full-size CPU frame when its session sends a newer view. Such
+// a frame leaves the rest of its image unrendered, never counts as converged, and leaves the
+// renderer in a state from which the next frames converge on the same image as a renderer
+// that never abandoned one.
+TEST_F(RendererTest, AnAbandonedFrameIsNeverConvergedAndTheNextFramesConverge) {
+  RendererOptions o;
+  o.device = "cpu";
+  ViewParams v = View("anterior");
+  Image ref;
+  FrameStats st;
+  {
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    ASSERT_TRUE(r->RenderConverged(v, &ref, &st).ok());
+    ASSERT_TRUE(st.converged);
+  }
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+  std::atomic<bool> abandon{false};
+  r->SetAbandonFlag(&abandon);
+  Image img;
+  // Half-way through convergence: the frames so far have loaded part of the tree.
+  for (int i = 0; i < 2; ++i) ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
+  abandon = true;
+  Image left;
+  ASSERT_TRUE(r->RenderFrame(v, &left, &st).ok());
+  EXPECT_TRUE(st.abandoned);
+  EXPECT_FALSE(st.converged);
+  size_t drawn = 0;
+  for (uint32_t px : left.rgba) drawn += px != 0;
+  EXPECT_EQ(drawn, 0u) << "the flag was set before the frame: no tile is rendered";
+  abandon = false;
+  int frames = 0;
+  do {
+    ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
+    EXPECT_FALSE(st.abandoned);
+  } while (!st.converged && ++frames < 200);
+  ASSERT_TRUE(st.converged);
+  EXPECT_EQ(img.rgba, ref.rgba);
+  // Converged, then abandoned: the frame asks for nothing, and still is not converged.
+  abandon = true;
+  ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
+  EXPECT_TRUE(st.abandoned);
+  EXPECT_FALSE(st.converged);
+  abandon = false;
+  ASSERT_TRUE(r->RenderFrame(v, &img, &st).ok());
+  EXPECT_TRUE(st.converged);
+  EXPECT_EQ(img.rgba, ref.rgba);
 }
 
 }  // namespace

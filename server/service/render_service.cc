@@ -65,6 +65,7 @@ struct Session {
   ViewRequest cur;
   Phase phase = Phase::kIdle;
   Clock::time_point last_update{}, last_render{};
+  uint32_t abandoned_frames = 0;  // since the last frame sent (FrameStats.abandoned_frames)
   bool new_data = false;
   uint64_t bytes_mark = 0;
   Clock::time_point last_emit{};
@@ -131,6 +132,11 @@ struct VolumeRt {
   uint32_t resident = 0;
   // CPU device: milliseconds per pixel of recent moving frames, to pick the reduction.
   double ms_per_px = 0;
+  // The session whose full-size frame is being rendered (null otherwise). A new view for it
+  // sets `abandon`, which stops that frame (Renderer::SetAbandonFlag): on the CPU a full-size
+  // frame takes a good part of a second, and the client's next view should not wait for it.
+  const Session* rendering_full = nullptr;
+  std::atomic<bool> abandon{false};
   std::thread render_thread, fetch_thread;
 
   void Start() {
@@ -280,11 +286,15 @@ struct VolumeRt {
         v.height = std::max(1u, uint32_t(v.height / div));
       }
       const uint64_t seq = s->cur.sequence;
+      rendering_full = s->phase == Phase::kRefining && !s->oneshot ? s : nullptr;
+      abandon.store(false);
       l.unlock();
 
       FrameStats st;
       Status rs = renderer->RenderOnly(v, &img, &st);
       l.lock();
+      rendering_full = nullptr;
+      if (st.abandoned) ++s->abandoned_frames;
       if (!rs.ok()) {
         s->phase = Phase::kIdle;
         s->Fail(grpc::Status(grpc::StatusCode::INTERNAL, "render failed"));
@@ -297,7 +307,7 @@ struct VolumeRt {
         ms_per_px = ms_per_px > 0 ? 0.5 * (ms_per_px + m) : m;
       }
       const bool full = s->phase == Phase::kRefining;
-      const bool converged = full && st.misses == 0;
+      const bool converged = full && st.misses == 0 && !st.abandoned;
       bool finished = false;
       if (converged || (s->phase == Phase::kMoving && s->cur.quality == pb::QUALITY_INTERACTIVE)) {
         s->phase = Phase::kIdle;
@@ -306,8 +316,9 @@ struct VolumeRt {
       const bool connected = conn->connected();
       fresh = fresh || connected != s->last_connected ||
               Clock::now() - s->last_emit >= std::chrono::seconds(1);
-      const bool emit = converged || s->oneshot ||
-                        (s->cur.quality != pb::QUALITY_FULL && fresh);
+      // An abandoned frame is incomplete: never shown (its session has a newer view waiting).
+      const bool emit = !st.abandoned && (converged || s->oneshot ||
+                                          (s->cur.quality != pb::QUALITY_FULL && fresh));
       if (emit) {
         s->last_emit = Clock::now();
         s->last_connected = connected;
@@ -327,8 +338,10 @@ struct VolumeRt {
         f.stats.set_bytes_fetched(total - s->bytes_mark);
         s->bytes_mark = total;
         f.stats.set_brickstore_connected(connected);
+        f.stats.set_abandoned_frames(s->abandoned_frames);
         if (emit) {
           f.img = img;  // keep `img`'s buffer for the next frame
+          s->abandoned_frames = 0;
           s->Push(std::move(f), finished);
         } else {
           std::lock_guard<std::mutex> ol(s->out_mu);
@@ -617,6 +630,7 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
     std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
     return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION, "cannot create a renderer: " + s.message());
   }
+  v->renderer->SetAbandonFlag(&v->abandon);
   v->reduce = v->renderer->device_name().find("cpu") != std::string::npos ||
               v->renderer->device_name().find("CPU") != std::string::npos;
   v->Start();
@@ -749,6 +763,7 @@ grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u, boo
   std::lock_guard<std::mutex> l(v->mu);
   s->pending = std::move(r);  // latest wins: an older pending view is dropped here
   s->has_pending = true;
+  if (v->rendering_full == s) v->abandon.store(true);  // its full-size frame is out of date
   {
     std::lock_guard<std::mutex> ol(s->out_mu);
     s->work_done = false;
