@@ -110,6 +110,22 @@ GVX_HOSTDEV GVX_INLINE float SampleAt(const RenderParams& P, const Descent& h, V
   return SampleAtlas(P.pool, h.slot, c.x, c.y, c.z) * P.value_scale;
 }
 
+// MIP/MinIP and their slabs at a coarse level: where the volume's size along an axis is not a
+// multiple of the sampled brick's voxel (2^level level-0 voxels), that level's last voxel along
+// the axis is partial and its centre lies on or beyond the volume's far face, out of reach of
+// the ray's samples, which would only ever blend it half with its neighbour. A point inside
+// such a voxel takes the voxel's centre along that axis, so its extreme (max/min pyramid) is
+// sampled as fully as any other voxel's.
+GVX_HOSTDEV GVX_INLINE float IntoPartialVoxel(float x, float n, float s) {
+  const float last = floorf((n - 1.0f) / s) * s;  // where the level's last voxel starts
+  return x >= last && last + s > n ? last + 0.5f * s : x;
+}
+GVX_HOSTDEV GVX_INLINE Vec3 IntoPartialVoxels(const RenderParams& P, int level, Vec3 p) {
+  const float s = float(1u << level);
+  return V3(IntoPartialVoxel(p.x, P.dims.x, s), IntoPartialVoxel(p.y, P.dims.y, s),
+            IntoPartialVoxel(p.z, P.dims.z, s));
+}
+
 // The same value through the software filter on both devices (sampler.h, TrilinearExact), from
 // slot-local coordinates computed without contraction: where a threshold decides (iso), the
 // CPU and CUDA back ends then decide alike.
@@ -552,13 +568,18 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         }
       }
 #endif
+      const bool partial_snap = !constant && h.slot_level > 0 &&
+                                (M == RenderMode::kMip || M == RenderMode::kMinIp ||
+                                 (is_slice && P.slab_half_mm > 0 && P.slab_mode != SlabMode::kAverage));
       for (;; idx += stride) {
         const float ts = t0 + float(idx) * dt0;
         if (ts >= t_end) break;
         if (ts >= t1) { done = true; break; }
         const Vec3 ps = o + d * ts;
         const float v = constant ? h.vmin
-                                 : (M == RenderMode::kIso ? SampleAtExact(P, h, ps) : SampleAt(P, h, ps));
+                        : M == RenderMode::kIso ? SampleAtExact(P, h, ps)
+                        : partial_snap ? SampleAt(P, h, IntoPartialVoxels(P, h.slot_level, ps))
+                                       : SampleAt(P, h, ps);
         GVX_COUNT(samples);
         if (is_slice) {
           if (P.slab_mode == SlabMode::kMip) extreme = v > extreme ? v : extreme;

@@ -1050,6 +1050,69 @@ TEST(Extremes, MinIpKeepsAThinDarkLineAtLevelTwo) {
   EXPECT_GT(b.min, 2600);  // 3000 - 2800 / 16, far above 200
 }
 
+// 64 x 64 x nz voxels of `background` with one slice z = plane of `value`.
+class PlaneVolume : public SlabSource {
+ public:
+  PlaneVolume(uint32_t nz, uint32_t plane, uint16_t background, uint16_t value)
+      : nz_(nz), plane_(plane), background_(background), value_(value) {
+    info_.dtype = DType::kUInt16;
+    info_.dims[0] = info_.dims[1] = 64;
+    info_.dims[2] = nz;
+  }
+  const VolumeInfo& info() const override { return info_; }
+  Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override {
+    uint16_t* out = static_cast<uint16_t*>(dst);
+    for (uint32_t z = z0; z < z0 + n; ++z)
+      std::fill(out + size_t(z - z0) * 64 * 64, out + size_t(z - z0 + 1) * 64 * 64,
+                z == plane_ ? value_ : background_);
+    return Status::Ok();
+  }
+
+ private:
+  VolumeInfo info_;
+  uint32_t nz_, plane_;
+  uint16_t background_, value_;
+};
+
+// A volume whose depth along the view is not a multiple of a coarse voxel: its last level-2
+// voxel along z is partial (z 60..61 of 62, or only z 60 of 61), and its centre lies on or
+// beyond the volume's far face, where no sample of the ray reaches it. A thin structure there
+// must still keep its extreme in the coarse MIP/MinIP, as everywhere else (the samples in such
+// a voxel take its centre along that axis). Before, the last sample at z = 60 was half-way
+// between two level-2 voxels: the bright plane came out at half its contrast.
+TEST(Extremes, AThinPlaneInAPartialLastCoarseVoxelKeepsItsExtreme) {
+  for (uint32_t nz : {61u, 62u, 63u}) {
+    for (uint32_t plane : {nz - 1, 60u}) {
+      PlaneVolume bright(nz, plane, 1000, 4000), dark(nz, plane, 3000, 200);
+      const std::string tag = "nz " + std::to_string(nz) + " plane " + std::to_string(plane);
+      std::unique_ptr<StoreBrickSource> b = MakeStore(bright, true, "plane_b.gvx");
+      std::unique_ptr<StoreBrickSource> d = MakeStore(dark, true, "plane_d.gvx");
+      const Projection mip = Project(b.get(), RenderMode::kMip);
+      const Projection minip = Project(d.get(), RenderMode::kMinIp);
+      EXPECT_NEAR(mip.min, 4000, 0.5) << tag;  // every pixel sees the plane
+      EXPECT_NEAR(minip.max, 200, 0.5) << tag;
+      // A slab MIP/MinIP 24 mm thick around z = 50 reaches the plane as well.
+      for (SlabMode sm : {SlabMode::kMip, SlabMode::kMinIp}) {
+        const bool max = sm == SlabMode::kMip;
+        RendererOptions o;
+        o.device = "cpu";
+        std::unique_ptr<Renderer> r;
+        ASSERT_TRUE(Renderer::Create(max ? b.get() : d.get(), o, &r).ok());
+        ViewParams v = CoarseView(RenderMode::kSlice);
+        v.slab_mode = sm;
+        v.slab_mm = 24;
+        v.camera.center[2] = 50;
+        v.camera.eye[2] = 50 - 100;
+        Image img;
+        FrameStats st;
+        ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+        ASSERT_EQ(st.variant, max ? BrickVariant::kMax : BrickVariant::kMin) << tag;
+        for (float x : img.value) ASSERT_NEAR(x, max ? 4000 : 200, 0.5) << tag << " slab";
+      }
+    }
+  }
+}
+
 // On random data, the coarse MIP (MinIP) of the max (min) pyramid is exactly the 4 x 4 block max
 // (min) of the full-resolution projection: every sample is a level-2 voxel or the mean of two
 // neighbours along z, the pixel footprints are the level-2 blocks. A node wrongly skipped by
