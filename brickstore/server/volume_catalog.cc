@@ -43,6 +43,54 @@ VolumeCatalog::VolumeCatalog(std::string root, VolumeCatalogOptions options)
   if (!options_.open) options_.open = StoreReader::Open;
 }
 
+VolumeCatalog::FileStamp VolumeCatalog::StampOf(const struct stat& st) {
+  FileStamp stamp;
+  stamp.inode = st.st_ino;
+  stamp.size = st.st_size;
+  stamp.mtime_ns = int64_t(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+  return stamp;
+}
+
+VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileStamp& stamp,
+                                              bool replaces) const {
+  const std::string name = id + kSuffix;
+  Entry e;
+  e.stamp = stamp;
+  std::unique_ptr<StoreReader> reader;
+  Status s;
+  bool threw = false;
+  try {
+    s = options_.open(root_ + "/" + name, &reader);
+  } catch (const std::exception&) {
+    // A reader that throws on a crafted file (bad_alloc, length_error) must not end the
+    // server. what() is not logged: it may quote the file's bytes.
+    threw = true;
+    reader.reset();
+  }
+  if (threw) {
+    std::fprintf(stderr, "gvx-brickstore: skipping %s: opening it failed (exception)\n",
+                 name.c_str());
+  } else if (!s.ok()) {
+    std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
+  } else if (const uint64_t largest = LargestStored(*reader);
+             options_.max_message_bytes != 0 &&
+             largest + kBrickPayloadOverheadBytes > options_.max_message_bytes) {
+    const uint64_t need_mb = (largest + kBrickPayloadOverheadBytes + (1u << 20) - 1) >> 20;
+    std::fprintf(stderr,
+                 "gvx-brickstore: skipping %s: a brick of %llu bytes as stored does not fit "
+                 "the %llu MiB message limit; raise --max-message-mb to %llu or more\n",
+                 id.c_str(), (unsigned long long)largest,
+                 (unsigned long long)(options_.max_message_bytes >> 20),
+                 (unsigned long long)need_mb);
+  } else {
+    e.reader = std::shared_ptr<const StoreReader>(std::move(reader));
+    std::fprintf(stderr, "gvx-brickstore: serving volume %s (%llu bricks)%s\n", id.c_str(),
+                 (unsigned long long)e.reader->pyramid().total_bricks,
+                 replaces ? ", its file replaced" : "");
+  }
+  return e;
+}
+
 size_t VolumeCatalog::Rescan() {
   std::lock_guard<std::mutex> scan_lock(scan_mu_);
   std::map<std::string, Entry> old;
@@ -67,49 +115,13 @@ size_t VolumeCatalog::Rescan() {
       struct stat st;
       if (fstatat(dfd, name.c_str(), &st, AT_SYMLINK_NOFOLLOW) != 0) continue;
       if (!S_ISREG(st.st_mode)) continue;  // no symlinks (they could lead outside the root)
-      FileStamp stamp;
-      stamp.inode = st.st_ino;
-      stamp.size = st.st_size;
-      stamp.mtime_ns = int64_t(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+      const FileStamp stamp = StampOf(st);
       auto it = old.find(id);
       if (it != old.end() && it->second.stamp == stamp) {
         next[id] = it->second;
         continue;
       }
-      Entry e;
-      e.stamp = stamp;
-      std::unique_ptr<StoreReader> reader;
-      Status s;
-      bool threw = false;
-      try {
-        s = options_.open(root_ + "/" + name, &reader);
-      } catch (const std::exception&) {
-        // A reader that throws on a crafted file (bad_alloc, length_error) must not end the
-        // server. what() is not logged: it may quote the file's bytes.
-        threw = true;
-        reader.reset();
-      }
-      if (threw) {
-        std::fprintf(stderr, "gvx-brickstore: skipping %s: opening it failed (exception)\n",
-                     name.c_str());
-      } else if (!s.ok()) {
-        std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
-      } else if (const uint64_t largest = LargestStored(*reader);
-                 options_.max_message_bytes != 0 &&
-                 largest + kBrickPayloadOverheadBytes > options_.max_message_bytes) {
-        const uint64_t need_mb = (largest + kBrickPayloadOverheadBytes + (1u << 20) - 1) >> 20;
-        std::fprintf(stderr,
-                     "gvx-brickstore: skipping %s: a brick of %llu bytes as stored does not fit "
-                     "the %llu MiB message limit; raise --max-message-mb to %llu or more\n",
-                     id.c_str(), (unsigned long long)largest,
-                     (unsigned long long)(options_.max_message_bytes >> 20),
-                     (unsigned long long)need_mb);
-      } else {
-        e.reader = std::shared_ptr<const StoreReader>(std::move(reader));
-        std::fprintf(stderr, "gvx-brickstore: serving volume %s (%llu bricks)\n", id.c_str(),
-                     (unsigned long long)e.reader->pyramid().total_bricks);
-      }
-      next[id] = std::move(e);
+      next[id] = OpenEntry(id, stamp, it != old.end() && it->second.reader);
     }
     closedir(dir);
   }
@@ -126,18 +138,51 @@ size_t VolumeCatalog::Rescan() {
 
 std::shared_ptr<const StoreReader> VolumeCatalog::Find(const std::string& id) {
   if (!IsValidVolumeId(id)) return nullptr;
+  Entry known;
+  bool is_known = false;
   bool rescan = false;
   {
     std::lock_guard<std::mutex> lock(mu_);
     auto it = entries_.find(id);
-    if (it != entries_.end() && it->second.reader) return it->second.reader;
-    rescan = std::chrono::steady_clock::now() - last_scan_ >= options_.min_rescan_interval;
+    if (it != entries_.end()) {
+      known = it->second;
+      is_known = true;
+    } else {
+      rescan = std::chrono::steady_clock::now() - last_scan_ >= options_.min_rescan_interval;
+    }
   }
-  if (!rescan) return nullptr;
-  Rescan();
+  if (!is_known) {
+    if (!rescan) return nullptr;
+    Rescan();
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = entries_.find(id);
+    return it != entries_.end() ? it->second.reader : nullptr;
+  }
+  // A known id: serve the file that is under its name now. The path is built only from an id
+  // that a scan found in the root, never from a request alone.
+  const std::string path = root_ + "/" + id + kSuffix;
+  struct stat st;
+  if (lstat(path.c_str(), &st) != 0 || !S_ISREG(st.st_mode)) {
+    // Gone (or no longer a regular file): forget it. Streams holding its reader finish.
+    std::lock_guard<std::mutex> lock(mu_);
+    auto it = entries_.find(id);
+    if (it != entries_.end() && it->second.stamp == known.stamp) {
+      if (it->second.reader)
+        std::fprintf(stderr, "gvx-brickstore: volume %s removed\n", id.c_str());
+      entries_.erase(it);
+    }
+    return nullptr;
+  }
+  const FileStamp stamp = StampOf(st);
+  if (stamp == known.stamp) return known.reader;  // null: a refused file, unchanged
+  // Replaced (or rewritten) since it was opened: open it outside the lock, so lookups of other
+  // ids go on meanwhile. Two threads may both open it; either's reader is fine to serve.
+  Entry fresh = OpenEntry(id, stamp, known.reader != nullptr);
   std::lock_guard<std::mutex> lock(mu_);
   auto it = entries_.find(id);
-  return it != entries_.end() ? it->second.reader : nullptr;
+  if (it != entries_.end() && it->second.stamp == stamp) return it->second.reader;
+  entries_[id] = fresh;
+  return fresh.reader;
 }
 
 std::vector<std::pair<std::string, std::shared_ptr<const StoreReader>>> VolumeCatalog::List()

@@ -1,17 +1,24 @@
-// VolumeCatalog: the `.gvx` stores under one root folder, by volume id. The id is the file name
-// without `.gvx` and must match [A-Za-z0-9_-][A-Za-z0-9._-]{0,127}; requests are answered only
-// by looking the id up in the scanned map, never by building a path from it, so no request can
+// VolumeCatalog: the `.gvx` stores under one root folder, by volume id, each served as the file
+// that is under its name now. The id is the file name without `.gvx` and must match
+// [A-Za-z0-9_-][A-Za-z0-9._-]{0,127}; a request's id is looked up in the scanned map, and only
+// an id a scan found there is ever turned back into a path (to stat it), so no request can
 // reach a file outside the root. Skipped: dotfiles (the writer's `.NAME.gvx.tmp-PID`), names
 // that break the pattern, anything that is not a regular file (symlinks included), and files
 // that StoreReader refuses or whose opening throws (one bad file never takes the server down),
 // and stores with a brick too large for the send limit (no fetch of it could succeed: the log
-// says which flag to raise). Refused files are remembered by inode/size/mtime so a bad file is
-// not re-opened on every scan, and retried once it changes. A file replaced by rename gets a
-// fresh reader; a removed one disappears, while streams holding its reader finish undisturbed.
+// says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
+// re-opened on every scan, and is retried once it changes. Find stats a known id's file on
+// every call, so a store replaced by rename (the writer's temporary renamed onto NAME.gvx) is
+// served from a fresh reader at the next lookup, not only after the next scan, and a removed
+// one is NOT_FOUND at once; streams holding the old reader finish undisturbed (it keeps its
+// descriptor of the old file).
 //
-// Thread-safety: all methods are thread-safe; readers are shared_ptr and immutable.
+// Thread-safety: all methods are thread-safe; readers are shared_ptr and immutable. Stores are
+// opened outside the map's lock: when lookups and scans race over one changed file, each may
+// open it and either reader ends up in the map (the next lookup stats the file again anyway).
 #pragma once
 
+#include <sys/stat.h>
 #include <sys/types.h>
 
 #include <chrono>
@@ -55,7 +62,9 @@ class VolumeCatalog {
   // ids that appear, vanish or are skipped as invalid; never paths' contents or patient data.
   size_t Rescan();
 
-  // The reader of `id`, or null. A miss triggers a rate-limited rescan, then looks again.
+  // The reader of the store under `id` now, or null. For a known id that is one stat of its
+  // file, and a new reader when the file changed (null when it is gone or the new file is
+  // refused); an unknown id triggers a rate-limited rescan, then looks again.
   std::shared_ptr<const StoreReader> Find(const std::string& id);
 
   // Every served volume, sorted by id.
@@ -74,6 +83,12 @@ class VolumeCatalog {
     FileStamp stamp;
     std::shared_ptr<const StoreReader> reader;  // null: the file was refused
   };
+
+  static FileStamp StampOf(const struct stat& st);
+  // Opens ROOT/ID.gvx (whose stat gave `stamp`) with the checks above, logging what it serves
+  // or why it skips the file; `replaces`: a reader of an earlier file of this id was served.
+  // Takes no lock.
+  Entry OpenEntry(const std::string& id, const FileStamp& stamp, bool replaces) const;
 
   std::string root_;
   VolumeCatalogOptions options_;

@@ -1,5 +1,6 @@
 // Unit tests of VolumeCatalog: the id pattern, what a scan serves and what it skips (junk,
-// files whose opening throws, stores with a brick over the send limit).
+// files whose opening throws, stores with a brick over the send limit), and that a lookup
+// serves the file under the id now (replaced by rename, removed).
 #include "brickstore/server/volume_catalog.h"
 
 #include <gtest/gtest.h>
@@ -9,8 +10,11 @@
 #include <algorithm>
 #include <cstdio>
 #include <fstream>
+#include <iterator>
 #include <new>
+#include <vector>
 
+#include "brickstore/core/crc32c.h"
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
 
@@ -125,6 +129,112 @@ TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
   VolumeCatalog tight(root, options);
   EXPECT_EQ(tight.Rescan(), 0u);
   EXPECT_EQ(tight.Find("v"), nullptr);
+  std::remove((root + "/v.gvx").c_str());
+  rmdir(root.c_str());
+}
+
+// A store replaced by rename under the same id (the writer's temporary renamed onto NAME.gvx)
+// is served from its new file at the next lookup, with no rescan in between, and a removed one
+// is gone at once; a reader taken before still reads the old file's bricks.
+TEST(VolumeCatalog, FindServesTheFileUnderTheIdNow) {
+  std::string root = ::testing::TempDir() + "/gvx_catalog_replace_" + std::to_string(getpid());
+  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  const std::string path = root + "/v.gvx";
+  auto file_header_crc = [&] {  // CRC-32C of the file's header bytes [0, 508), read anew
+    std::ifstream f(path, std::ios::binary);
+    std::vector<char> header(kHeaderBytes);
+    f.read(header.data(), header.size());
+    EXPECT_TRUE(f.good());
+    return Crc32c(header.data(), kHeaderBytes - 4);
+  };
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = 16;
+  PrefilterOptions pf;
+  pf.brick_size = 8;
+  {
+    PhantomSource ph(po);
+    ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok());
+  }
+  const uint32_t old_crc = file_header_crc();
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::hours(1);  // no rescan can explain what Find does
+  VolumeCatalog catalog(root, options);
+  ASSERT_EQ(catalog.Rescan(), 1u);
+  std::shared_ptr<const StoreReader> old_reader = catalog.Find("v");
+  ASSERT_NE(old_reader, nullptr);
+  EXPECT_EQ(old_reader->header().header_crc32c, old_crc);
+  EXPECT_EQ(catalog.Find("v"), old_reader);  // unchanged: the same reader
+  const BrickKey key{0, 1, 1, 1};
+  std::vector<uint8_t> old_brick(old_reader->brick_bytes());
+  ASSERT_TRUE(old_reader->ReadBrick(key, old_brick.data()).ok());
+
+  // Another store (other dims, seed and brick size) under the same name. Prefilter writes
+  // `.v.gvx.tmp-PID` and renames it onto v.gvx.
+  po.dims[0] = 24;
+  po.seed = 99;
+  pf.brick_size = 4;
+  {
+    PhantomSource ph(po);
+    ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok());
+  }
+  const uint32_t new_crc = file_header_crc();
+  ASSERT_NE(new_crc, old_crc);
+  std::shared_ptr<const StoreReader> new_reader = catalog.Find("v");
+  ASSERT_NE(new_reader, nullptr);
+  EXPECT_NE(new_reader, old_reader);
+  EXPECT_EQ(new_reader->header().header_crc32c, new_crc);
+  EXPECT_EQ(new_reader->header().dims[0], 24u);
+  EXPECT_EQ(new_reader->header().brick_size, 4u);
+  EXPECT_EQ(catalog.Find("v"), new_reader);
+  ASSERT_EQ(catalog.List().size(), 1u);
+  EXPECT_EQ(catalog.List()[0].second, new_reader);
+
+  // Removed: gone at once, from lookups and from the list.
+  ASSERT_EQ(std::remove(path.c_str()), 0);
+  EXPECT_EQ(catalog.Find("v"), nullptr);
+  EXPECT_TRUE(catalog.List().empty());
+
+  // The reader taken before the replacement still reads the old file's bricks, whole.
+  EXPECT_EQ(old_reader->header().header_crc32c, old_crc);
+  EXPECT_EQ(old_reader->header().dims[0], 16u);
+  std::vector<uint8_t> again(old_reader->brick_bytes());
+  ASSERT_TRUE(old_reader->ReadBrick(key, again.data()).ok());
+  EXPECT_EQ(again, old_brick);
+  for (uint64_t i = 0; i < old_reader->pyramid().entry_count(); ++i) {
+    std::vector<uint8_t> stored;
+    EXPECT_TRUE(old_reader->ReadStored(old_reader->pyramid().KeyOf(i), &stored).ok()) << i;
+  }
+  rmdir(root.c_str());
+}
+
+// A known file replaced by one the reader refuses is no longer served, and the refusal is
+// remembered (not re-opened on every lookup) until the file changes again.
+TEST(VolumeCatalog, FindStopsServingAFileReplacedByJunk) {
+  std::string root = ::testing::TempDir() + "/gvx_catalog_junk_" + std::to_string(getpid());
+  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = 16;
+  PhantomSource ph(po);
+  PrefilterOptions pf;
+  pf.brick_size = 8;
+  ASSERT_TRUE(Prefilter(ph, root + "/v.gvx", pf, nullptr).ok());
+  int opens = 0;
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::hours(1);
+  options.open = [&](const std::string& path, std::unique_ptr<StoreReader>* out) {
+    ++opens;
+    return StoreReader::Open(path, out);
+  };
+  VolumeCatalog catalog(root, options);
+  ASSERT_EQ(catalog.Rescan(), 1u);
+  ASSERT_NE(catalog.Find("v"), nullptr);
+  EXPECT_EQ(opens, 1);
+  std::ofstream(root + "/.v.gvx.tmp-1") << "not a store";
+  ASSERT_EQ(std::rename((root + "/.v.gvx.tmp-1").c_str(), (root + "/v.gvx").c_str()), 0);
+  EXPECT_EQ(catalog.Find("v"), nullptr);
+  EXPECT_EQ(catalog.Find("v"), nullptr);
+  EXPECT_EQ(opens, 2);
+  EXPECT_TRUE(catalog.List().empty());
   std::remove((root + "/v.gvx").c_str());
   rmdir(root.c_str());
 }
