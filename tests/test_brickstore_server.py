@@ -4,7 +4,8 @@ reading the same files (an independent reader). Covers listing, geometry, in-ord
 with bytes equal to the file's (mean, max and min pyramids; the mean-only index older clients
 get), health, error codes, the stream cap (GetBrickIndex included), the send and receive
 limits (stores with too large bricks, --max-keys), path traversal, hot-added stores, temp
-files, the start-up security policy, TLS + bearer tokens, and that tokens never reach the log.
+files, a store replaced under its id (header_crc32c, expect_header_crc32c), the start-up
+security policy, TLS + bearer tokens, and that tokens never reach the log.
 Every server is killed at the end of its test; every call has a deadline."""
 
 import os
@@ -474,3 +475,103 @@ def test_store_with_bricks_over_the_send_limit_is_not_served(tmp_path, server_fa
     s.stop()
     assert "FetchBricks big (mean): 1 keys, 4394000 bytes, 0 errors" in s.stderr()
     assert "went away" not in s.stderr()
+
+
+def file_header_crc(path):
+    """CRC-32C of a store file's header bytes [0, 508), computed here from the file."""
+    head = Path(path).read_bytes()[:512]
+    assert int.from_bytes(head[508:512], "little") == crc32c(head[:508])
+    return crc32c(head[:508])
+
+
+def drain(stream):
+    """The messages a server stream sent, and the error it ended with (None: OK)."""
+    got = []
+    try:
+        for m in stream:
+            got.append(m)
+    except grpc.RpcError as e:
+        return got, e
+    return got, None
+
+
+def stored_bytes(path, st, key):
+    """A brick's payload as stored in the file (b"" for a constant brick)."""
+    e = st.entry(*key)
+    if int(e["flags"]) & 1:
+        return b""
+    off = int(e["offset"])
+    return Path(path).read_bytes()[off:off + int(e["stored_bytes"])]
+
+
+def test_header_crc_and_a_store_replaced_under_its_id(stores, tmp_path, server_factory):
+    """Volume.header_crc32c is the CRC of the file's header; FetchBricks and GetBrickIndex with
+    expect_header_crc32c serve only the store that CRC belongs to (FAILED_PRECONDITION and no
+    payload otherwise, 0: no check); a store replaced by rename under the same id is served at
+    the next call (no rescan: --rescan-seconds is an hour), and a stream begun on the old file
+    finishes with the old file's bytes."""
+    root = tmp_path / "root"
+    root.mkdir()
+    path = root / "v.gvx"
+    shutil.copy(stores / "ct_n.gvx", path)
+    s = server_factory(root, "--rescan-seconds", 3600)
+    c = brickstore.connect(s.addr, timeout=10)
+    old = Store(str(path))
+    old_crc = file_header_crc(path)
+    v = c.get_volume_message("v")
+    assert v.header_crc32c == old_crc != 0
+    assert c.get_volume_message("v", all_variants=True, omit_index=True).header_crc32c == old_crc
+    keys = all_keys(old)[:6]
+    old_bytes = [stored_bytes(path, old, k) for k in keys]
+    assert any(old_bytes)
+    wrong = old_crc ^ 0x5A5A5A5A
+    assert wrong != 0
+    for expect in (old_crc, 0):  # the right value, and none: served as always
+        got = list(c.fetch_bricks("v", keys, expect_header_crc32c=expect))
+        assert [d for _, _, d in got] == old_bytes
+        chunks = c.stub.GetBrickIndex(brickstore.pb.GetBrickIndexRequest(
+            volume_id="v", all_variants=True, expect_header_crc32c=expect), timeout=10)
+        assert b"".join(ch.index_entries for ch in chunks) == old.entries.tobytes()
+    # A wrong value: the call fails before sending anything, saying both CRCs.
+    got, err = drain(c.fetch_payloads("v", keys, expect_header_crc32c=wrong))
+    assert got == [] and err.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert f"header CRC 0x{old_crc:08x} now, 0x{wrong:08x} expected" in err.details()
+    assert "was replaced" in err.details() and "open it again" in err.details()
+    # ... even where the keys would be invalid for the store now (they were chosen from another).
+    got, err = drain(c.fetch_payloads("v", [(0, 99, 0, 0)], expect_header_crc32c=wrong))
+    assert got == [] and err.code() == grpc.StatusCode.FAILED_PRECONDITION
+    got, err = drain(c.stub.GetBrickIndex(brickstore.pb.GetBrickIndexRequest(
+        volume_id="v", expect_header_crc32c=wrong), timeout=10))
+    assert got == [] and err.code() == grpc.StatusCode.FAILED_PRECONDITION
+
+    # A long stream begun on the old file, read one payload at a time around the replacement.
+    long_keys = [keys[i % len(keys)] for i in range(2000)]
+    stream = c.fetch_payloads("v", long_keys, expect_header_crc32c=old_crc)
+    first = next(stream)
+    assert first.data == old_bytes[0]
+    # The writer's way: a temporary name in the folder, renamed onto v.gvx.
+    tmp = root / ".v.gvx.tmp-77"
+    shutil.copy(stores / "ct_z.gvx", tmp)
+    os.rename(tmp, path)
+    new = Store(str(path))
+    new_crc = file_header_crc(path)
+    assert new_crc != old_crc
+    v = c.get_volume_message("v")  # at once: no rescan since the rename
+    assert v.header_crc32c == new_crc and v.file_bytes == path.stat().st_size
+    assert v.index_entries == new.entries[: new.bricks_per_variant].tobytes()
+    got, err = drain(c.fetch_payloads("v", keys, expect_header_crc32c=old_crc))
+    assert got == [] and err.code() == grpc.StatusCode.FAILED_PRECONDITION
+    assert f"header CRC 0x{new_crc:08x} now, 0x{old_crc:08x} expected" in err.details()
+    got = list(c.fetch_bricks("v", keys, expect_header_crc32c=new_crc))
+    assert [d for _, _, d in got] == [stored_bytes(path, new, k) for k in keys]
+    # The stream begun before the replacement finishes with the old file's bytes.
+    rest, err = drain(stream)
+    assert err is None and len(rest) == len(long_keys) - 1
+    assert [p.data for p in rest] == [old_bytes[i % len(keys)] for i in range(1, len(long_keys))]
+    assert all(p.error_code == 0 for p in rest)
+    # Removed: NOT_FOUND at once.
+    os.remove(path)
+    with pytest.raises(grpc.RpcError) as e:
+        c.get_volume_message("v")
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND
+    c.close()

@@ -75,6 +75,18 @@ pb::BrickPayload ReadPayload(const StoreReader& r, const BrickKey& k, uint32_t o
   return p;
 }
 
+// FAILED_PRECONDITION when the client's index came with another store than the one under the
+// id now (`expect` is the Volume.header_crc32c it was given; 0: the client does not check).
+grpc::Status CheckHeaderCrc(const std::string& id, const StoreReader& r, uint32_t expect) {
+  const uint32_t now = r.header().header_crc32c;
+  if (expect == 0 || expect == now) return grpc::Status::OK;
+  char crcs[64];
+  std::snprintf(crcs, sizeof crcs, "header CRC 0x%08x now, 0x%08x expected", now, expect);
+  return grpc::Status(
+      grpc::StatusCode::FAILED_PRECONDITION,
+      "volume " + id + " was replaced on the brick store (" + crcs + "); open it again");
+}
+
 double MsSince(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
@@ -156,6 +168,7 @@ grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
   v->set_window_width(h.window_width);
   v->set_metadata_json(r->metadata_json());
   v->set_file_bytes(r->file_bytes());
+  v->set_header_crc32c(h.header_crc32c);
   v->set_decoded_brick_bytes(uint32_t(r->brick_bytes()));
   // The mean's entries alone unless the client asks for every variant: what a client that
   // knows no variants expects (brick_count entries).
@@ -184,6 +197,8 @@ grpc::Status BrickStoreService::GetBrickIndex(grpc::ServerContext* ctx,
   std::shared_ptr<const StoreReader> r;
   st = Resolve(req->volume_id(), &r);
   if (!st.ok()) return st;
+  st = CheckHeaderCrc(req->volume_id(), *r, req->expect_header_crc32c());
+  if (!st.ok()) return st;
   const size_t per_chunk = std::max<size_t>(1, limits_.index_chunk_bytes / sizeof(BrickEntry));
   const auto& entries = r->entries();
   const size_t count = req->all_variants() ? entries.size() : r->pyramid().total_bricks;
@@ -209,6 +224,10 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
   CounterGuard guard{&active_streams_};
   std::shared_ptr<const StoreReader> r;
   st = Resolve(req->volume_id(), &r);
+  if (!st.ok()) return st;
+  // Before the keys and the variant: they were chosen from the client's index, so against
+  // another store they would give a misleading INVALID_ARGUMENT.
+  st = CheckHeaderCrc(req->volume_id(), *r, req->expect_header_crc32c());
   if (!st.ok()) return st;
   const int n = req->keys_size();
   if (uint32_t(n) > limits_.max_keys)

@@ -1,10 +1,11 @@
 // BrickStoreService: the gvx.brickstore.v1.BrickStore gRPC service over a VolumeCatalog.
-// FetchBricks checks the whole request first (auth, id, key count, every key in range), then
-// reads bricks on a shared TaskPool a bounded window ahead of the stream and writes them in
-// the order asked, as stored (compressed bytes pass through; StoreReader::ReadStored verifies
-// each CRC). Concurrent streams (FetchBricks and GetBrickIndex together) are capped; beyond the
-// cap a call gets RESOURCE_EXHAUSTED at once instead of queueing, so streams whose clients do
-// not read can hold at most max_streams of the server's threads.
+// FetchBricks checks the whole request first (auth, id, that the store under the id is the one
+// whose header CRC the client expects, key count, every key in range), then reads bricks on a
+// shared TaskPool a bounded window ahead of the stream and writes them in the order asked, as
+// stored (compressed bytes pass through; StoreReader::ReadStored verifies each CRC). Concurrent
+// streams (FetchBricks and GetBrickIndex together) are capped; beyond the cap a call gets
+// RESOURCE_EXHAUSTED at once instead of queueing, so streams whose clients do not read can hold
+// at most max_streams of the server's threads.
 //
 // Thread-safety: gRPC calls the handlers from many threads; the service's own state is the
 // catalog (thread-safe), the pool (thread-safe) and atomic counters. Logs carry volume ids,
@@ -29,7 +30,8 @@ std::string MetadataModality(const std::string& metadata_json);
 // The server's receive limit. Requests are small; the largest is a FetchBricksRequest, whose
 // keys take at most kMaxKeyWireBytes each on the wire (the field's tag and length byte, then
 // four uint32 fields of a tag byte and a varint of up to 5 bytes), plus the volume id (up to
-// 131 bytes with its tag and length) and the variant.
+// 131 bytes with its tag and length), the variant and expect_header_crc32c (6 bytes each at
+// most): the 256 bytes of room below.
 constexpr int kMaxRequestBytes = 4 << 20;
 constexpr uint32_t kMaxKeyWireBytes = 2 + 4 * (1 + 5);
 // The most --max-keys may be, so that a request at the limit, in its largest encoding, is

@@ -143,22 +143,28 @@ class BrickStoreClient(GrpcClient):
         )
 
     def fetch_payloads(self, volume_id: str, keys: Iterable[Sequence[int]],
-                       timeout: Optional[float] = None, variant: str = "mean"):
-        """The raw ``BrickPayload`` stream, in the order of ``keys`` (errors left in place)."""
+                       timeout: Optional[float] = None, variant: str = "mean",
+                       expect_header_crc32c: int = 0):
+        """The raw ``BrickPayload`` stream, in the order of ``keys`` (errors left in place).
+        ``expect_header_crc32c``: as in :meth:`fetch_bricks`."""
         req = pb.FetchBricksRequest(
             volume_id=volume_id,
             keys=[pb.BrickKey(level=k[0], x=k[1], y=k[2], z=k[3]) for k in keys],
             variant=VARIANTS.index(variant),
+            expect_header_crc32c=expect_header_crc32c,
         )
         return self.stub.FetchBricks(req, timeout=timeout or self.timeout, metadata=self._md)
 
     def fetch_bricks(self, volume_id: str, keys: Iterable[Sequence[int]],
-                     timeout: Optional[float] = None,
-                     variant: str = "mean") -> Iterator[Tuple[Key, int, bytes]]:
+                     timeout: Optional[float] = None, variant: str = "mean",
+                     expect_header_crc32c: int = 0) -> Iterator[Tuple[Key, int, bytes]]:
         """Yields ``(key, codec, stored_bytes)`` of pyramid ``variant`` in the order asked;
         raises :class:`BrickFetchError` at a brick the server could not read, ``grpc.RpcError``
-        when the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...)."""
-        for p in self.fetch_payloads(volume_id, keys, timeout, variant):
+        when the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...).
+        ``expect_header_crc32c``: non-zero, the ``header_crc32c`` of the ``Volume`` message the
+        keys were chosen from (``get_volume_message``); if the store under ``volume_id`` has
+        been replaced since, the call fails with FAILED_PRECONDITION and yields nothing."""
+        for p in self.fetch_payloads(volume_id, keys, timeout, variant, expect_header_crc32c):
             key = (p.key.level, p.key.x, p.key.y, p.key.z)
             if p.error_code:
                 raise BrickFetchError(key, _CODE_BY_VALUE.get(p.error_code, grpc.StatusCode.UNKNOWN),
