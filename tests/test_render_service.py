@@ -1325,6 +1325,74 @@ def test_a_newer_view_abandons_the_full_size_frame_in_progress(node, stores, tmp
     assert rms(rgb(last.rgba), core) <= 1.0
 
 
+def replace_store(root, vid, new):
+    """Writes `new` over root/vid.gvx the way gvx-prefilter does: a dotfile, then a rename."""
+    tmp = root / f".{vid}.gvx.tmp-{os.getpid()}"
+    shutil.copy(new, tmp)
+    os.replace(tmp, root / f"{vid}.gvx")
+
+
+def stream_end(session, timeout=30):
+    """Reads the session's stream to its end, for at most `timeout` s: the grpc status it ended
+    with (OK: none; None: still going)."""
+    deadline = time.monotonic() + timeout
+    try:
+        for _ in session.frames(timeout=timeout):
+            if time.monotonic() > deadline:
+                return None, "still streaming"
+    except grpc.RpcError as e:
+        return e.code(), e.details()
+    return grpc.StatusCode.OK, ""
+
+
+def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
+    """A scan re-processed and written again under the same id. A session opened on the old
+    store ends with FAILED_PRECONDITION, whether the node learns of the new store from a fetch
+    (the brick store refuses the old header CRC) or from a new session's open, instead of
+    mixing bricks of two scans or never converging. A new session renders the new store."""
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
+    brickstore, node = procs
+    bs = brickstore(root)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+
+    # 1. Found by a fetch: the old session asks for bricks it has not got.
+    old = rc.open_session("scan")
+    old.set_view(size=(32, 32), view="anterior")  # coarse levels only
+    stream_until_converged(old)
+    replace_store(root, "scan", stores / "ct_c.gvx")  # same dims, other voxels
+    old.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
+    code, why = stream_end(old)
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "replaced" in why, (code, why)
+    with rc.open_session("scan") as s:
+        s.set_view(size=SIZE, view="left")
+        last = stream_until_converged(s)[-1]
+    core = snap(root, "scan", tmp_path / "c.png", "--size", "128x128", "--device", "cpu",
+                "--view", "left")
+    assert rms(rgb(last.rgba), core) <= 1.0
+    old.close()
+
+    # 2. Found when a session opens: every brick the old session needs is resident.
+    old = rc.open_session("scan")
+    old.set_view(size=(32, 32), view="anterior")
+    stream_until_converged(old)
+    replace_store(root, "scan", stores / "ct_b.gvx")  # other dims
+    with rc.open_session("scan") as s:
+        assert list(s.info.volume.dims) == [64, 48, 40]
+        s.set_view(size=SIZE, view="left")
+        last = stream_until_converged(s)[-1]
+    core = snap(root, "scan", tmp_path / "b.png", "--size", "128x128", "--device", "cpu",
+                "--view", "left")
+    assert rms(rgb(last.rgba), core) <= 1.0
+    code, why = stream_end(old)
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "replaced" in why, (code, why)
+    old.close()
+    rc.close()
+    assert "was replaced on the brick store" in rn.stderr()
+
+
 def test_max_pixels_is_bounded_by_the_message_limit(procs):
     """--max-pixels cannot exceed what one 256 MiB frame message holds (RAW RGBA_FLOAT32 with
     depth, 20 bytes a pixel): above it the node refuses to start instead of rendering an image it

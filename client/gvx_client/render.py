@@ -212,6 +212,25 @@ def decode_frame(f: "pb.Frame") -> Frame:
 _END = object()
 
 
+class StreamError(grpc.RpcError):
+    """The status a node ended an Interact stream with, from its last frame (``Frame.error_code``,
+    ``error_message``); as a ``grpc.RpcError``, with ``code()`` and ``details()``."""
+
+    def __init__(self, code: int, message: str):
+        super().__init__(message)
+        self._code = next((c for c in grpc.StatusCode if c.value[0] == code), grpc.StatusCode.UNKNOWN)
+        self._message = message
+
+    def code(self) -> grpc.StatusCode:
+        return self._code
+
+    def details(self) -> str:
+        return self._message
+
+    def __str__(self) -> str:
+        return f"{self._code.name}: {self._message}"
+
+
 class Session:
     """An open session. ``set_view`` sends a view (the first call opens the Interact stream);
     ``frames`` yields decoded frames; ``end_stream`` half-closes (the node finishes the current
@@ -258,11 +277,17 @@ class Session:
     def _start(self) -> None:
         # REQUIRES: self._lock held. One pump thread per stream reads the responses.
         self._call = self.client.stub.Interact(self._requests(), metadata=self.client._md)
-        call, box = self._call, self._box
+        call, box, q = self._call, self._box, self._q
 
         def pump():
             try:
                 for f in call:
+                    if f.error_code:
+                        # The node ends the stream (render.proto, Frame.error_code): close our
+                        # side, so that it can return the status instead of cancelling.
+                        box.put(StreamError(f.error_code, f.error_message))
+                        q.put(_END)
+                        return
                     box.put(f)
                 box.put(_END)
             except grpc.RpcError as e:

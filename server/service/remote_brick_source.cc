@@ -104,6 +104,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     pb::GetBrickIndexRequest req;
     req.set_volume_id(volume_id);
     req.set_all_variants(true);
+    req.set_expect_header_crc32c(v.header_crc32c());  // the index of the store GetVolume saw
     auto reader = conn->stub()->GetBrickIndex(&ctx, req);
     pb::BrickIndexChunk chunk;
     index.clear();
@@ -165,10 +166,27 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   sm.set_variants(variants);
   sm.set_file_bytes(v.file_bytes());
   r->max_keys_ = v.max_keys() ? v.max_keys() : 4096;
+  r->header_crc_ = v.header_crc32c();
   sm.set_modality(MetadataModality(v.metadata_json()));
   info.modality = sm.modality();
   *out = std::move(r);
   *code = grpc::StatusCode::OK;
+  return Status::Ok();
+}
+
+Status RemoteBrickSource::CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
+                                           uint32_t* crc, grpc::StatusCode* code) {
+  grpc::ClientContext ctx;
+  conn->Prepare(&ctx, std::chrono::milliseconds(10000));
+  pb::GetVolumeRequest req;
+  req.set_volume_id(volume_id);
+  req.set_omit_index(true);
+  pb::Volume v;
+  grpc::Status s = conn->stub()->GetVolume(&ctx, req, &v);
+  conn->Report(s);
+  *code = s.error_code();
+  if (!s.ok()) return Status::Error("GetVolume: " + s.error_message());
+  *crc = v.header_crc32c();
   return Status::Ok();
 }
 
@@ -209,6 +227,7 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
   pb::FetchBricksRequest req;
   req.set_volume_id(id_);
   req.set_variant(pb::BrickVariant(variant));
+  req.set_expect_header_crc32c(header_crc_);
   for (size_t i : pick) {
     const BrickKey& k = keys[i];
     pb::BrickKey* pk = req.add_keys();
@@ -245,6 +264,10 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
   }
   grpc::Status s = reader->Finish();
   conn_->Report(s);
+  if (s.error_code() == grpc::StatusCode::FAILED_PRECONDITION) {
+    replaced_ = true;
+    return Status::Error("the volume was replaced on the brick store");
+  }
   *arrived_total += arrived;
   if (!s.ok() && arrived == 0) return Status::Error("FetchBricks failed: " + s.error_message());
   return Status::Ok();

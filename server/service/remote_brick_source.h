@@ -15,6 +15,10 @@
 // Thread-safety: BrickStoreConnection is thread-safe. A RemoteBrickSource's info()/pyramid()/
 // entry() are immutable after Open(); Fetch() may run on a background thread (one at a time
 // per source is the intended use, concurrent calls are safe).
+//
+// A store replaced under the same id (re-processed and written again): every fetch carries the
+// header CRC of the store Open read, and the brick store refuses it with FAILED_PRECONDITION
+// once another store is there, so bricks of two stores are never mixed; replaced() then says so.
 #pragma once
 
 #include <grpcpp/grpcpp.h>
@@ -71,6 +75,17 @@ class RemoteBrickSource : public BrickSource {
   const BrickEntry& entry(uint64_t index) const override { return entries_[index]; }
   Status Fetch(const std::vector<BrickKey>& keys, uint8_t* out, std::vector<bool>* ok) override;
 
+  // The store's header CRC-32C at Open (brickstore.proto, Volume.header_crc32c; 0 from brick
+  // stores that predate it). Every fetch asks for exactly this store.
+  uint32_t header_crc32c() const { return header_crc_; }
+  // True once the brick store answered a fetch with FAILED_PRECONDITION: another store is now
+  // under this id, and this source's index no longer describes it (its fetches then fail).
+  bool replaced() const { return replaced_.load(); }
+  // The header CRC-32C of the store under `volume_id` now (GetVolume without the index); the
+  // status code of the call in *grpc_code.
+  static Status CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
+                                 uint32_t* crc, grpc::StatusCode* grpc_code);
+
   const std::string& volume_id() const { return id_; }
   const brickstore::v1::VolumeSummary& summary() const { return summary_; }
   // Payload bytes received so far (as stored, i.e. compressed).
@@ -86,6 +101,8 @@ class RemoteBrickSource : public BrickSource {
   brickstore::v1::VolumeSummary summary_;
   std::atomic<uint64_t> bytes_{0};
   uint32_t max_keys_ = 4096;  // keys per FetchBricks request (the server's --max-keys)
+  uint32_t header_crc_ = 0;
+  std::atomic<bool> replaced_{false};
   // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i].
   Status FetchVariant(BrickVariant v, const std::vector<BrickKey>& keys,
                       const std::vector<size_t>& pick, uint8_t* out, std::vector<bool>* ok,

@@ -137,6 +137,22 @@ struct VolumeRt {
   // frame takes a good part of a second, and the client's next view should not wait for it.
   const Session* rendering_full = nullptr;
   std::atomic<bool> abandon{false};
+  // Another store is under this id on the brick store now (RemoteBrickSource::replaced, or a
+  // newer header seen when a session opened): this runtime's index describes the old one.
+  std::atomic<bool> replaced{false};
+
+  static grpc::Status ReplacedError(const std::string& id) {
+    return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION,
+                        "volume " + id + " was replaced on the brick store; open a new session");
+  }
+  // Ends every session of the volume with ReplacedError. REQUIRES: mu held.
+  void MarkReplacedLocked() {
+    if (replaced.exchange(true)) return;
+    for (auto& ss : sessions) ss->Fail(ReplacedError(id));
+    std::fprintf(stderr, "gvx-render: volume %s was replaced on the brick store; its %zu "
+                 "session(s) end, new sessions load the new store\n", id.c_str(), sessions.size());
+    std::fflush(stderr);
+  }
   std::thread render_thread, fetch_thread;
 
   void Start() {
@@ -181,6 +197,7 @@ struct VolumeRt {
       std::vector<bool> ok;
       bricks()->Fetch(keys, buf.data(), &ok);  // failures are per brick in `ok`
       l.lock();
+      if (src->replaced()) MarkReplacedLocked();
       res_nodes = std::move(nodes);
       res_buf = std::move(buf);
       res_ok = std::move(ok);
@@ -250,7 +267,7 @@ struct VolumeRt {
             rr = (rr + k + 1) % std::max<size_t>(n, 1);
           }
         }
-      if (!pick) {
+      if (!pick || replaced) {  // a replaced volume's sessions have ended
         cv.wait_until(l, wake);
         continue;
       }
@@ -546,11 +563,14 @@ RenderService::~RenderService() { Shutdown(); }
 
 void RenderService::Shutdown() {
   std::map<std::string, std::shared_ptr<VolumeRt>> vols;
+  std::vector<std::shared_ptr<VolumeRt>> retired;
   {
     std::lock_guard<std::mutex> l(vol_mu_);
     vols.swap(volumes_);
+    retired.swap(retired_);
   }
   for (auto& v : vols) v.second->Stop();
+  for (auto& v : retired) v->Stop();
 }
 
 grpc::Status RenderService::CheckAuth(grpc::ServerContext* ctx) const {
@@ -573,14 +593,38 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
 }
 
 grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out) {
+  std::shared_ptr<VolumeRt> loaded;
   {
     std::lock_guard<std::mutex> l(vol_mu_);
     auto it = volumes_.find(id);
     if (it != volumes_.end()) {
-      ++it->second->users;
-      *out = it->second;
+      if (it->second->replaced) RetireVolumeLocked(it);
+      else loaded = it->second;
+    }
+  }
+  if (loaded) {
+    // Is the store under this id still the one loaded? One GetVolume without the index. A brick
+    // store that cannot be reached leaves the loaded volume in use (its cache serves it).
+    uint32_t crc = 0;
+    grpc::StatusCode code;
+    const bool answered = RemoteBrickSource::CurrentHeaderCrc(conn_, id, &crc, &code).ok();
+    const bool gone = code == grpc::StatusCode::NOT_FOUND;
+    const bool same = !gone && (!answered || crc == 0 || crc == loaded->src->header_crc32c());
+    std::lock_guard<std::mutex> l(vol_mu_);
+    auto it = volumes_.find(id);
+    if (same && it != volumes_.end() && it->second == loaded && !loaded->replaced) {
+      ++loaded->users;
+      *out = loaded;
       return grpc::Status::OK;
     }
+    if (!same) {
+      {
+        std::lock_guard<std::mutex> vl(loaded->mu);
+        loaded->MarkReplacedLocked();
+      }
+      if (it != volumes_.end() && it->second == loaded) RetireVolumeLocked(it);
+    }
+    if (gone) return grpc::Status(grpc::StatusCode::NOT_FOUND, "unknown volume");
   }
   // The volume's description from the brick store, without holding vol_mu_ (a slow or stalled
   // store must not hold up calls on volumes already loaded) and before any loaded volume is
@@ -654,9 +698,30 @@ void RenderService::FreeVolumeLocked(std::map<std::string, std::shared_ptr<Volum
   std::fflush(stderr);
 }
 
+void RenderService::RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it) {
+  if (it->second->users == 0) {
+    FreeVolumeLocked(it, "replaced on the brick store");
+    return;
+  }
+  retired_.push_back(it->second);
+  volumes_.erase(it);
+}
+
 void RenderService::ReleaseVolume(VolumeRt* v) {
   std::lock_guard<std::mutex> l(vol_mu_);
-  if (v->users > 0 && --v->users == 0) v->last_used = Clock::now();
+  if (v->users > 0 && --v->users == 0) {
+    v->last_used = Clock::now();
+    for (auto r = retired_.begin(); r != retired_.end(); ++r)
+      if (r->get() == v) {
+        std::shared_ptr<VolumeRt> keep = *r;
+        retired_.erase(r);
+        keep->Stop();
+        std::fprintf(stderr, "gvx-render: volume %s freed (replaced on the brick store), %zu loaded\n",
+                     keep->id.c_str(), volumes_.size());
+        std::fflush(stderr);
+        break;
+      }
+  }
 }
 
 grpc::Status RenderService::NewSession(const std::string& volume_id, bool oneshot,
@@ -761,6 +826,7 @@ grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u, boo
   if (s->oneshot) r.quality = pb::QUALITY_FULL;
   VolumeRt* v = s->vol.get();
   std::lock_guard<std::mutex> l(v->mu);
+  if (v->replaced) return VolumeRt::ReplacedError(v->id);
   s->pending = std::move(r);  // latest wins: an older pending view is dropped here
   s->has_pending = true;
   if (v->rendering_full == s) v->abandon.store(true);  // its full-size frame is out of date
@@ -855,6 +921,19 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
       break;
     }
   }
+  if (!result.ok() && !client_gone && !s->reader_done) {
+    // The node's own error (the volume replaced, a failed render) while the client may still
+    // be sending: its reader is blocked in Read, which only a cancel ends, and a cancelled
+    // call reaches the client as CANCELLED. So the status goes out first in a last frame, and
+    // a client that then closes its side (gvx_client does) gets the status itself.
+    pb::Frame last;
+    last.set_frame_number(++s->frames_sent);
+    last.set_error_code(uint32_t(result.error_code()));
+    last.set_error_message(result.error_message());
+    stream->Write(last);
+    for (int i = 0; i < 40 && !s->reader_done; ++i)
+      std::this_thread::sleep_for(std::chrono::milliseconds(50));
+  }
   if (!s->reader_done) ctx->TryCancel();
   reader.join();
   s->streaming = false;
@@ -939,15 +1018,20 @@ grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::Rend
 }
 
 void RenderService::ExpireIdle() {
-  std::vector<std::string> ids;
+  // Sessions of a replaced volume have ended (their streams got FAILED_PRECONDITION): freed at
+  // once, so the old store's cache goes with them.
+  std::vector<std::pair<std::string, const char*>> ids;
   {
     std::lock_guard<std::mutex> l(mu_);
     const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
-    for (auto& kv : sessions_)
-      if (!kv.second->oneshot && !kv.second->streaming && kv.second->last_active < limit)
-        ids.push_back(kv.first);
+    for (auto& kv : sessions_) {
+      const Session& s = *kv.second;
+      if (s.oneshot || s.streaming) continue;
+      if (s.vol->replaced) ids.emplace_back(kv.first, "volume replaced");
+      else if (s.last_active < limit) ids.emplace_back(kv.first, "idle");
+    }
   }
-  for (auto& id : ids) FreeSession(id, "idle");
+  for (auto& id : ids) FreeSession(id.first, id.second);
   // Volumes without sessions keep their cache for the next one, until a slot is needed or
   // they have been unused for session_idle_s.
   std::lock_guard<std::mutex> l(vol_mu_);

@@ -86,6 +86,10 @@ class RenderService final : public render::v1::Render::Service {
   // REQUIRES: vol_mu_ held, the volume has no users.
   void FreeVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it,
                         const char* why);
+  // A volume whose store was replaced on the brick store: out of volumes_ (the next session
+  // loads the new store), freed now or, while it has users, when the last one leaves.
+  // REQUIRES: vol_mu_ held.
+  void RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it);
   grpc::Status NewSession(const std::string& volume_id, bool oneshot, std::shared_ptr<Session>* out);
   std::shared_ptr<Session> FindSession(const std::string& id);
   void FreeSession(const std::string& id, const char* why);
@@ -98,6 +102,7 @@ class RenderService final : public render::v1::Render::Service {
   std::map<std::string, std::shared_ptr<Session>> sessions_;
   std::mutex vol_mu_;  // volumes_ and their users/last_used (held while a volume is loaded)
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
+  std::vector<std::shared_ptr<VolumeRt>> retired_;  // replaced, still with users (vol_mu_)
 };
 
 }  // namespace gvx
