@@ -21,6 +21,23 @@
 namespace gvx {
 namespace {
 
+// A fresh folder for one test's stores.
+std::string MakeRoot(const char* what) {
+  std::string root = ::testing::TempDir() + "/gvx_catalog_" + what + "_" + std::to_string(getpid());
+  EXPECT_EQ(mkdir(root.c_str(), 0700), 0) << root;
+  return root;
+}
+
+// A side^3 phantom store with bricks of `brick` voxels at `path`.
+void WritePhantomStore(const std::string& path, uint32_t side = 16, uint32_t brick = 8) {
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = side;
+  PhantomSource ph(po);
+  PrefilterOptions pf;
+  pf.brick_size = brick;
+  ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok()) << path;
+}
+
 TEST(VolumeCatalog, IdPattern) {
   EXPECT_TRUE(IsValidVolumeId("ct_chest-01.v2"));
   EXPECT_TRUE(IsValidVolumeId(std::string(128, 'a')));
@@ -36,8 +53,7 @@ TEST(VolumeCatalog, IdPattern) {
 }
 
 TEST(VolumeCatalog, SkipsJunk) {
-  std::string root = ::testing::TempDir() + "/gvx_catalog_test_" + std::to_string(getpid());
-  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  const std::string root = MakeRoot("test");
   std::ofstream(root + "/bad.gvx") << "not a store";
   std::ofstream(root + "/.x.gvx.tmp-1") << "GVXBRICK";
   ASSERT_EQ(symlink("/etc/passwd", (root + "/link.gvx").c_str()), 0);
@@ -47,12 +63,7 @@ TEST(VolumeCatalog, SkipsJunk) {
   EXPECT_EQ(catalog.Rescan(), 0u);
   EXPECT_TRUE(catalog.List().empty());
   // A real store beside the junk is served, under its file name.
-  PhantomOptions po;
-  po.dims[0] = po.dims[1] = po.dims[2] = 16;
-  PhantomSource ph(po);
-  PrefilterOptions pf;
-  pf.brick_size = 8;
-  ASSERT_TRUE(Prefilter(ph, root + "/ct_ok.gvx", pf, nullptr).ok());
+  WritePhantomStore(root + "/ct_ok.gvx");
   EXPECT_EQ(catalog.Rescan(), 1u);
   ASSERT_EQ(catalog.List().size(), 1u);
   EXPECT_EQ(catalog.List()[0].first, "ct_ok");
@@ -72,16 +83,8 @@ TEST(VolumeCatalog, SkipsJunk) {
 // costs that file only: the scan goes on, serves the others, and does not retry the file
 // until it changes.
 TEST(VolumeCatalog, SkipsAFileWhoseOpeningThrows) {
-  std::string root = ::testing::TempDir() + "/gvx_catalog_throw_" + std::to_string(getpid());
-  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
-  PhantomOptions po;
-  po.dims[0] = po.dims[1] = po.dims[2] = 16;
-  PhantomSource ph(po);
-  PrefilterOptions pf;
-  pf.brick_size = 8;
-  ASSERT_TRUE(Prefilter(ph, root + "/a_ok.gvx", pf, nullptr).ok());
-  ASSERT_TRUE(Prefilter(ph, root + "/boom.gvx", pf, nullptr).ok());
-  ASSERT_TRUE(Prefilter(ph, root + "/z_ok.gvx", pf, nullptr).ok());
+  const std::string root = MakeRoot("throw");
+  for (const char* name : {"/a_ok.gvx", "/boom.gvx", "/z_ok.gvx"}) WritePhantomStore(root + name);
   int boom_opens = 0;
   VolumeCatalogOptions options;
   options.min_rescan_interval = std::chrono::milliseconds(0);
@@ -108,14 +111,8 @@ TEST(VolumeCatalog, SkipsAFileWhoseOpeningThrows) {
 // A store is served only if its largest stored brick, with the message's other fields, fits
 // the send limit: exactly at the limit it is, one byte less and it is skipped.
 TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
-  std::string root = ::testing::TempDir() + "/gvx_catalog_limit_" + std::to_string(getpid());
-  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
-  PhantomOptions po;
-  po.dims[0] = po.dims[1] = po.dims[2] = 32;
-  PhantomSource ph(po);
-  PrefilterOptions pf;
-  pf.brick_size = 16;
-  ASSERT_TRUE(Prefilter(ph, root + "/v.gvx", pf, nullptr).ok());
+  const std::string root = MakeRoot("limit");
+  WritePhantomStore(root + "/v.gvx", 32, 16);
   std::unique_ptr<StoreReader> r;
   ASSERT_TRUE(StoreReader::Open(root + "/v.gvx", &r).ok());
   uint64_t largest = 0;
@@ -137,8 +134,7 @@ TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
 // is served from its new file at the next lookup, with no rescan in between, and a removed one
 // is gone at once; a reader taken before still reads the old file's bricks.
 TEST(VolumeCatalog, FindServesTheFileUnderTheIdNow) {
-  std::string root = ::testing::TempDir() + "/gvx_catalog_replace_" + std::to_string(getpid());
-  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
+  const std::string root = MakeRoot("replace");
   const std::string path = root + "/v.gvx";
   auto file_header_crc = [&] {  // CRC-32C of the file's header bytes [0, 508), read anew
     std::ifstream f(path, std::ios::binary);
@@ -210,14 +206,8 @@ TEST(VolumeCatalog, FindServesTheFileUnderTheIdNow) {
 // A known file replaced by one the reader refuses is no longer served, and the refusal is
 // remembered (not re-opened on every lookup) until the file changes again.
 TEST(VolumeCatalog, FindStopsServingAFileReplacedByJunk) {
-  std::string root = ::testing::TempDir() + "/gvx_catalog_junk_" + std::to_string(getpid());
-  ASSERT_EQ(mkdir(root.c_str(), 0700), 0);
-  PhantomOptions po;
-  po.dims[0] = po.dims[1] = po.dims[2] = 16;
-  PhantomSource ph(po);
-  PrefilterOptions pf;
-  pf.brick_size = 8;
-  ASSERT_TRUE(Prefilter(ph, root + "/v.gvx", pf, nullptr).ok());
+  const std::string root = MakeRoot("junk");
+  WritePhantomStore(root + "/v.gvx");
   int opens = 0;
   VolumeCatalogOptions options;
   options.min_rescan_interval = std::chrono::hours(1);
