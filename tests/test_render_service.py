@@ -1393,6 +1393,33 @@ def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
     assert "was replaced on the brick store" in rn.stderr()
 
 
+def test_a_replaced_volume_found_by_a_fetch_goes_with_its_last_session(stores, procs, tmp_path):
+    """protocol.md: the sessions of a replaced volume are freed, and the old store's cache with
+    the last of them, also when a fetch (not a new session's open) found the new store: no
+    session has to open on the id again for the old volume to go."""
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
+    brickstore, node = procs
+    bs = brickstore(root)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    old = rc.open_session("scan")
+    old.set_view(size=(32, 32), view="anterior")  # coarse levels only
+    stream_until_converged(old)
+    replace_store(root, "scan", stores / "ct_c.gvx")
+    old.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
+    code, why = stream_end(old)
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "replaced" in why, (code, why)
+    deadline = time.monotonic() + 10
+    while "volume scan freed" not in rn.stderr() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    log = rn.stderr()
+    assert "session on scan closed (volume replaced)" in log
+    assert "volume scan freed (replaced on the brick store), 0 loaded" in log, log
+    rc.close()
+
+
 def test_max_pixels_is_bounded_by_the_message_limit(procs):
     """--max-pixels cannot exceed what one 256 MiB frame message holds (RAW RGBA_FLOAT32 with
     depth, 20 bytes a pixel): above it the node refuses to start instead of rendering an image it

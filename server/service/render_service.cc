@@ -1033,12 +1033,16 @@ void RenderService::ExpireIdle() {
   }
   for (auto& id : ids) FreeSession(id.first, id.second);
   // Volumes without sessions keep their cache for the next one, until a slot is needed or
-  // they have been unused for session_idle_s.
+  // they have been unused for session_idle_s. A replaced one that a fetch found (so still in
+  // volumes_, unlike one found by an open) is of no use to the next session: freed now.
   std::lock_guard<std::mutex> l(vol_mu_);
   const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
   for (auto it = volumes_.begin(); it != volumes_.end();) {
     auto next = std::next(it);
-    if (it->second->users == 0 && it->second->last_used < limit) FreeVolumeLocked(it, "idle");
+    if (it->second->users == 0 && it->second->replaced)
+      FreeVolumeLocked(it, "replaced on the brick store");
+    else if (it->second->users == 0 && it->second->last_used < limit)
+      FreeVolumeLocked(it, "idle");
     it = next;
   }
 }
