@@ -1205,7 +1205,9 @@ def test_unknown_volume_frees_nothing_and_gets_its_own_error(stores, procs):
 
 def test_a_stalled_brick_store_does_not_hold_up_loaded_volumes(stores, procs):
     """While a new volume waits on a brick store that stopped answering, a volume already loaded
-    (its view's bricks resident) still renders: the order of the answers shows it, no timing."""
+    (its view's bricks resident) still renders: the order of the answers shows it, no timing.
+    Its RenderImage has a 5 s deadline: the check that the store under the id is still the one
+    loaded (a GetVolume) gives up on the stalled store before that, instead of after 10 s."""
     import signal
 
     brickstore, node = procs
@@ -1219,7 +1221,7 @@ def test_a_stalled_brick_store_does_not_hold_up_loaded_volumes(stores, procs):
         t = threading.Thread(target=lambda: done.append(("ct_b", _try_open(rc, "ct_b"))))
         t.start()
         time.sleep(0.5)  # let the ct_b call reach the stalled store
-        again = rc.render_image("ct_a", size=(32, 32))[0]
+        again = rc.render_image("ct_a", size=(32, 32), timeout=5)[0]
         done.append(("ct_a", None))
     finally:
         os.kill(bs.proc.pid, signal.SIGCONT)

@@ -177,7 +177,9 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
 Status RemoteBrickSource::CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
                                            uint32_t* crc, grpc::StatusCode* code) {
   grpc::ClientContext ctx;
-  conn->Prepare(&ctx, std::chrono::milliseconds(10000));
+  // Short: every open of a loaded volume waits on this call, and a stalled brick store must not
+  // hold those up (nor outlast a RenderImage's deadline) when the cache could answer them.
+  conn->Prepare(&ctx, std::chrono::milliseconds(2000));
   pb::GetVolumeRequest req;
   req.set_volume_id(volume_id);
   req.set_omit_index(true);

@@ -81,8 +81,8 @@ class RemoteBrickSource : public BrickSource {
   // True once the brick store answered a fetch with FAILED_PRECONDITION: another store is now
   // under this id, and this source's index no longer describes it (its fetches then fail).
   bool replaced() const { return replaced_.load(); }
-  // The header CRC-32C of the store under `volume_id` now (GetVolume without the index); the
-  // status code of the call in *grpc_code.
+  // The header CRC-32C of the store under `volume_id` now (GetVolume without the index, 2 s
+  // deadline); the status code of the call in *grpc_code.
   static Status CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
                                  uint32_t* crc, grpc::StatusCode* grpc_code);
 
