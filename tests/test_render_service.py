@@ -1419,6 +1419,10 @@ def test_a_replaced_volume_found_by_a_fetch_goes_with_its_last_session(stores, p
     log = rn.stderr()
     assert "session on scan closed (volume replaced)" in log
     assert "volume scan freed (replaced on the brick store), 0 loaded" in log, log
+    # Freed: a later stream on its id names an unknown session.
+    ghost = render.Session(rc, pb.OpenSessionResponse(session_id=old.session_id))
+    ghost.set_view(size=(32, 32))
+    assert stream_end(ghost)[0] == grpc.StatusCode.NOT_FOUND
     rc.close()
 
 
