@@ -1395,10 +1395,10 @@ def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
     assert "was replaced on the brick store" in rn.stderr()
 
 
-def test_a_replaced_volume_found_by_a_fetch_goes_with_its_last_session(stores, procs, tmp_path):
-    """protocol.md: the sessions of a replaced volume are freed, and the old store's cache with
-    the last of them, also when a fetch (not a new session's open) found the new store: no
-    session has to open on the id again for the old volume to go."""
+def test_a_replaced_volume_found_by_a_fetch_is_freed(stores, procs, tmp_path):
+    """protocol.md: the sessions of a replaced volume are freed, and the old store's cache too,
+    also when a fetch (not a new session's open) found the new store: no session has to open on
+    the id again for the old volume to go."""
     root = tmp_path / "root"
     root.mkdir()
     shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
@@ -1423,6 +1423,36 @@ def test_a_replaced_volume_found_by_a_fetch_goes_with_its_last_session(stores, p
     ghost = render.Session(rc, pb.OpenSessionResponse(session_id=old.session_id))
     ghost.set_view(size=(32, 32))
     assert stream_end(ghost)[0] == grpc.StatusCode.NOT_FOUND
+    rc.close()
+
+
+def test_a_replaced_volume_is_freed_before_the_new_store_loads(stores, procs, tmp_path):
+    """--cache-gb bounds the node's brick caches also while a store is replaced under a session
+    still streaming: the old store's cache (of no use once that session has ended) is freed
+    before the new store's is allocated, so the node never holds both (with --max-volumes 1,
+    twice its budget). The log's order shows it."""
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
+    brickstore, node = procs
+    bs = brickstore(root)
+    rn = node(bs.addr, "--max-volumes", "1")
+    rc = render.connect(rn.addr, timeout=30)
+    old = rc.open_session("scan")
+    old.set_view(size=(32, 32), view="anterior")
+    stream_until_converged(old)  # its stream stays open: the session holds the volume
+    replace_store(root, "scan", stores / "ct_b.gvx")
+    with rc.open_session("scan") as s:
+        log = rn.stderr()
+        assert list(s.info.volume.dims) == [64, 48, 40]
+        s.set_view(size=(32, 32), view="left")
+        stream_until_converged(s)
+    assert log.count("volume scan loaded") == 2, log
+    freed = log.find("volume scan freed (replaced on the brick store)")
+    assert 0 <= freed < log.rfind("volume scan loaded"), log
+    code, why = stream_end(old)
+    assert code == grpc.StatusCode.FAILED_PRECONDITION and "replaced" in why, (code, why)
+    old.close()
     rc.close()
 
 

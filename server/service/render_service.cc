@@ -563,14 +563,11 @@ RenderService::~RenderService() { Shutdown(); }
 
 void RenderService::Shutdown() {
   std::map<std::string, std::shared_ptr<VolumeRt>> vols;
-  std::vector<std::shared_ptr<VolumeRt>> retired;
   {
     std::lock_guard<std::mutex> l(vol_mu_);
     vols.swap(volumes_);
-    retired.swap(retired_);
   }
   for (auto& v : vols) v.second->Stop();
-  for (auto& v : retired) v->Stop();
 }
 
 grpc::Status RenderService::CheckAuth(grpc::ServerContext* ctx) const {
@@ -699,29 +696,19 @@ void RenderService::FreeVolumeLocked(std::map<std::string, std::shared_ptr<Volum
 }
 
 void RenderService::RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it) {
-  if (it->second->users == 0) {
-    FreeVolumeLocked(it, "replaced on the brick store");
-    return;
-  }
-  retired_.push_back(it->second);
-  volumes_.erase(it);
+  // Its sessions have ended (MarkReplacedLocked) and its threads render nothing more, so its
+  // cache goes now, before the new store's is allocated (the node stays within --cache-gb).
+  // Sessions not yet freed keep the stopped runtime: their calls use only its src and refuse
+  // views (replaced); nothing touches the renderer once its threads have stopped.
+  std::shared_ptr<VolumeRt> v = it->second;
+  FreeVolumeLocked(it, "replaced on the brick store");
+  v->renderer.reset();  // before the host cache it reads from
+  v->host.reset();
 }
 
 void RenderService::ReleaseVolume(VolumeRt* v) {
   std::lock_guard<std::mutex> l(vol_mu_);
-  if (v->users > 0 && --v->users == 0) {
-    v->last_used = Clock::now();
-    for (auto r = retired_.begin(); r != retired_.end(); ++r)
-      if (r->get() == v) {
-        std::shared_ptr<VolumeRt> keep = *r;
-        retired_.erase(r);
-        keep->Stop();
-        std::fprintf(stderr, "gvx-render: volume %s freed (replaced on the brick store), %zu loaded\n",
-                     keep->id.c_str(), volumes_.size());
-        std::fflush(stderr);
-        break;
-      }
-  }
+  if (v->users > 0 && --v->users == 0) v->last_used = Clock::now();
 }
 
 grpc::Status RenderService::NewSession(const std::string& volume_id, bool oneshot,
@@ -1034,15 +1021,13 @@ void RenderService::ExpireIdle() {
   for (auto& id : ids) FreeSession(id.first, id.second);
   // Volumes without sessions keep their cache for the next one, until a slot is needed or
   // they have been unused for session_idle_s. A replaced one that a fetch found (so still in
-  // volumes_, unlike one found by an open) is of no use to the next session: freed now.
+  // volumes_, unlike one found by an open) is of no use to anyone: retired now.
   std::lock_guard<std::mutex> l(vol_mu_);
   const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
   for (auto it = volumes_.begin(); it != volumes_.end();) {
     auto next = std::next(it);
-    if (it->second->users == 0 && it->second->replaced)
-      FreeVolumeLocked(it, "replaced on the brick store");
-    else if (it->second->users == 0 && it->second->last_used < limit)
-      FreeVolumeLocked(it, "idle");
+    if (it->second->replaced) RetireVolumeLocked(it);
+    else if (it->second->users == 0 && it->second->last_used < limit) FreeVolumeLocked(it, "idle");
     it = next;
   }
 }

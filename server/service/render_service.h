@@ -83,12 +83,13 @@ class RenderService final : public render::v1::Render::Service {
   // caller owes a ReleaseVolume.
   grpc::Status GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out);
   void ReleaseVolume(VolumeRt* v);
-  // REQUIRES: vol_mu_ held, the volume has no users.
+  // REQUIRES: vol_mu_ held, the volume has no users (or, from RetireVolumeLocked, only sessions
+  // that have ended).
   void FreeVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it,
                         const char* why);
-  // A volume whose store was replaced on the brick store: out of volumes_ (the next session
-  // loads the new store), freed now or, while it has users, when the last one leaves.
-  // REQUIRES: vol_mu_ held.
+  // A volume whose store was replaced on the brick store (MarkReplacedLocked has ended its
+  // sessions): out of volumes_ (the next session loads the new store), its threads stopped and
+  // its caches freed now; sessions not yet freed keep the stopped runtime. REQUIRES: vol_mu_ held.
   void RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it);
   grpc::Status NewSession(const std::string& volume_id, bool oneshot, std::shared_ptr<Session>* out);
   std::shared_ptr<Session> FindSession(const std::string& id);
@@ -102,7 +103,6 @@ class RenderService final : public render::v1::Render::Service {
   std::map<std::string, std::shared_ptr<Session>> sessions_;
   std::mutex vol_mu_;  // volumes_ and their users/last_used (held while a volume is loaded)
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
-  std::vector<std::shared_ptr<VolumeRt>> retired_;  // replaced, still with users (vol_mu_)
 };
 
 }  // namespace gvx
