@@ -1217,6 +1217,13 @@ def test_a_stalled_brick_store_does_not_hold_up_loaded_volumes(stores, procs):
     first = rc.render_image("ct_a", size=(32, 32))[0]  # loaded, its bricks resident
     done = []
     os.kill(bs.proc.pid, signal.SIGSTOP)
+    # The stop takes a moment to reach every thread on a loaded machine; until then the store
+    # might still answer the ct_b call.
+    tasks = Path(f"/proc/{bs.proc.pid}/task")
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not all(
+            (t / "stat").read_text().rsplit(")", 1)[1].split()[0] in "tT" for t in tasks.iterdir()):
+        time.sleep(0.01)
     try:
         t = threading.Thread(target=lambda: done.append(("ct_b", _try_open(rc, "ct_b"))))
         t.start()
