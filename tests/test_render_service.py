@@ -1433,6 +1433,35 @@ def test_a_replaced_volume_found_by_a_fetch_is_freed(stores, procs, tmp_path):
     rc.close()
 
 
+def test_a_store_removed_during_a_session_ends_it(stores, procs, tmp_path):
+    """A store deleted from the brick store's folder while a session views it: the session's
+    next fetch is refused NOT_FOUND, and the session ends with NOT_FOUND ("removed") and is
+    freed, instead of asking for the same bricks for ever and never converging."""
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
+    brickstore, node = procs
+    bs = brickstore(root)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    s = rc.open_session("scan")
+    s.set_view(size=(32, 32), view="anterior")  # coarse levels only
+    stream_until_converged(s)
+    (root / "scan.gvx").unlink()
+    s.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
+    code, why = stream_end(s)
+    assert code == grpc.StatusCode.NOT_FOUND and "removed" in why, (code, why)
+    deadline = time.monotonic() + 10
+    while "volume scan freed" not in rn.stderr() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert "volume scan was removed from the brick store" in rn.stderr()
+    assert "volume scan freed" in rn.stderr()
+    with pytest.raises(grpc.RpcError) as e:
+        rc.open_session("scan")
+    assert e.value.code() == grpc.StatusCode.NOT_FOUND
+    rc.close()
+
+
 def test_a_replaced_volume_is_freed_before_the_new_store_loads(stores, procs, tmp_path):
     """--cache-gb bounds the node's brick caches also while a store is replaced under a session
     still streaming: the old store's cache (of no use once that session has ended) is freed

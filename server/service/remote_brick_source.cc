@@ -270,6 +270,10 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
     replaced_ = true;
     return Status::Error("the volume was replaced on the brick store");
   }
+  if (s.error_code() == grpc::StatusCode::NOT_FOUND) {
+    removed_ = true;
+    return Status::Error("the volume was removed from the brick store");
+  }
   *arrived_total += arrived;
   if (!s.ok() && arrived == 0) return Status::Error("FetchBricks failed: " + s.error_message());
   return Status::Ok();

@@ -81,6 +81,8 @@ class RemoteBrickSource : public BrickSource {
   // True once the brick store answered a fetch with FAILED_PRECONDITION: another store is now
   // under this id, and this source's index no longer describes it (its fetches then fail).
   bool replaced() const { return replaced_.load(); }
+  // True once the brick store answered a fetch with NOT_FOUND: no store is under this id now.
+  bool removed() const { return removed_.load(); }
   // The header CRC-32C of the store under `volume_id` now (GetVolume without the index, 2 s
   // deadline); the status code of the call in *grpc_code.
   static Status CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
@@ -102,7 +104,7 @@ class RemoteBrickSource : public BrickSource {
   std::atomic<uint64_t> bytes_{0};
   uint32_t max_keys_ = 4096;  // keys per FetchBricks request (the server's --max-keys)
   uint32_t header_crc_ = 0;
-  std::atomic<bool> replaced_{false};
+  std::atomic<bool> replaced_{false}, removed_{false};
   // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i].
   Status FetchVariant(BrickVariant v, const std::vector<BrickKey>& keys,
                       const std::vector<size_t>& pick, uint8_t* out, std::vector<bool>* ok,

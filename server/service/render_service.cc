@@ -137,20 +137,29 @@ struct VolumeRt {
   // frame takes a good part of a second, and the client's next view should not wait for it.
   const Session* rendering_full = nullptr;
   std::atomic<bool> abandon{false};
-  // Another store is under this id on the brick store now (RemoteBrickSource::replaced, or a
-  // newer header seen when a session opened): this runtime's index describes the old one.
+  // Another store is under this id on the brick store now, or none is (RemoteBrickSource::
+  // replaced / removed, or a newer header or NOT_FOUND seen when a session opened): this
+  // runtime's index describes a store that is no longer served.
   std::atomic<bool> replaced{false};
+  bool removed = false;  // ... because the store is gone (guarded by mu; set with `replaced`)
 
-  static grpc::Status ReplacedError(const std::string& id) {
+  // What the sessions of a replaced (or removed) volume end with. REQUIRES: mu held.
+  grpc::Status StaleError() const {
+    if (removed)
+      return grpc::Status(grpc::StatusCode::NOT_FOUND,
+                          "volume " + id + " was removed from the brick store");
     return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION,
                         "volume " + id + " was replaced on the brick store; open a new session");
   }
-  // Ends every session of the volume with ReplacedError. REQUIRES: mu held.
-  void MarkReplacedLocked() {
-    if (replaced.exchange(true)) return;
-    for (auto& ss : sessions) ss->Fail(ReplacedError(id));
-    std::fprintf(stderr, "gvx-render: volume %s was replaced on the brick store; its %zu "
-                 "session(s) end, new sessions load the new store\n", id.c_str(), sessions.size());
+  // Ends every session of the volume with StaleError. REQUIRES: mu held.
+  void MarkReplacedLocked(bool gone = false) {
+    if (replaced.load()) return;
+    removed = gone;
+    replaced = true;
+    for (auto& ss : sessions) ss->Fail(StaleError());
+    std::fprintf(stderr, "gvx-render: volume %s was %s the brick store; its %zu session(s) end%s\n",
+                 id.c_str(), gone ? "removed from" : "replaced on", sessions.size(),
+                 gone ? "" : ", new sessions load the new store");
     std::fflush(stderr);
   }
   std::thread render_thread, fetch_thread;
@@ -197,7 +206,7 @@ struct VolumeRt {
       std::vector<bool> ok;
       bricks()->Fetch(keys, buf.data(), &ok);  // failures are per brick in `ok`
       l.lock();
-      if (src->replaced()) MarkReplacedLocked();
+      if (src->replaced() || src->removed()) MarkReplacedLocked(!src->replaced());
       res_nodes = std::move(nodes);
       res_buf = std::move(buf);
       res_ok = std::move(ok);
@@ -617,7 +626,7 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
     if (!same) {
       {
         std::lock_guard<std::mutex> vl(loaded->mu);
-        loaded->MarkReplacedLocked();
+        loaded->MarkReplacedLocked(gone);
       }
       if (it != volumes_.end() && it->second == loaded) RetireVolumeLocked(it);
     }
@@ -813,7 +822,7 @@ grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u, boo
   if (s->oneshot) r.quality = pb::QUALITY_FULL;
   VolumeRt* v = s->vol.get();
   std::lock_guard<std::mutex> l(v->mu);
-  if (v->replaced) return VolumeRt::ReplacedError(v->id);
+  if (v->replaced) return v->StaleError();
   s->pending = std::move(r);  // latest wins: an older pending view is dropped here
   s->has_pending = true;
   if (v->rendering_full == s) v->abandon.store(true);  // its full-size frame is out of date
