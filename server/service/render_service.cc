@@ -149,7 +149,7 @@ struct VolumeRt {
       return grpc::Status(grpc::StatusCode::NOT_FOUND,
                           "volume " + id + " was removed from the brick store");
     return grpc::Status(grpc::StatusCode::FAILED_PRECONDITION,
-                        "volume " + id + " was replaced on the brick store; open a new session");
+                        "volume " + id + " was replaced on the brick store; open it again");
   }
   // Ends every session of the volume with StaleError. REQUIRES: mu held.
   void MarkReplacedLocked(bool gone = false) {
@@ -638,6 +638,10 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
   std::unique_ptr<RemoteBrickSource> src;
   grpc::StatusCode code;
   Status s = RemoteBrickSource::Open(conn_, id, &src, &code);
+  // The store was replaced between Open's GetVolume and its GetBrickIndex (which names the
+  // header it expects): the new one is complete, so read it again.
+  for (int again = 0; again < 2 && code == grpc::StatusCode::FAILED_PRECONDITION; ++again)
+    s = RemoteBrickSource::Open(conn_, id, &src, &code);
   if (!s.ok()) {
     if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
       return grpc::Status(code, "unknown volume");
