@@ -564,6 +564,10 @@ def test_header_crc_and_a_store_replaced_under_its_id(stores, tmp_path, server_f
     assert f"header CRC 0x{new_crc:08x} now, 0x{old_crc:08x} expected" in err.details()
     got = list(c.fetch_bricks("v", keys, expect_header_crc32c=new_crc))
     assert [d for _, _, d in got] == [stored_bytes(path, new, k) for k in keys]
+    # gvx_client's VolumeInfo carries the identity, for its fetches.
+    info = c.get_volume("v")
+    assert info.header_crc32c == new_crc
+    assert [d for _, _, d in c.fetch_bricks("v", keys, expect_header_crc32c=info.header_crc32c)]
     # The stream begun before the replacement finishes with the old file's bytes.
     rest, err = drain(stream)
     assert err is None and len(rest) == len(long_keys) - 1

@@ -62,6 +62,9 @@ class VolumeInfo:
     rescale_intercept: float = 0.0
     entries: Optional[np.ndarray] = field(default=None, repr=False)
     variants: int = 1  # pyramids served: 1 (mean) or 3 (mean, max, min); ``entries`` holds all
+    # The store's identity (Volume.header_crc32c): pass it as ``expect_header_crc32c`` to fetch
+    # from this store only, never from one written since under the same id. 0 from old servers.
+    header_crc32c: int = 0
 
     @property
     def num_levels(self) -> int:
@@ -110,8 +113,10 @@ class BrickStoreClient(GrpcClient):
         if v.index_inline:
             raw = v.index_entries
         else:
+            # The index of the store GetVolume described, not of one renamed over it since.
             chunks = self.stub.GetBrickIndex(
-                pb.GetBrickIndexRequest(volume_id=volume_id, all_variants=all_variants),
+                pb.GetBrickIndexRequest(volume_id=volume_id, all_variants=all_variants,
+                                        expect_header_crc32c=v.header_crc32c),
                 timeout=self.timeout, metadata=self._md
             )
             raw = b"".join(c.index_entries for c in chunks)
@@ -140,6 +145,7 @@ class BrickStoreClient(GrpcClient):
             rescale_intercept=v.rescale_intercept,
             entries=entries,
             variants=variants,
+            header_crc32c=v.header_crc32c,
         )
 
     def fetch_payloads(self, volume_id: str, keys: Iterable[Sequence[int]],
