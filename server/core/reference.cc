@@ -115,8 +115,10 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     for (double& c : oc) c += 0.5;
     const D3 o{oc[0], oc[1], oc[2]}, d{dc[0], dc[1], dc[2]};
     float t0f, t1f;
-    // The same clipping as the marcher (in float: decides which samples exist).
-    if (!ClipRay(P, V3(float(o.x), float(o.y), float(o.z)), V3(float(d.x), float(d.y), float(d.z)), &t0f, &t1f)) return;
+    // The same clipping as the marcher, of the marcher's own float ray (decides which samples
+    // exist; the double ray rounded to float can differ in the last bit, and a ray grazing an
+    // edge then has one sample on one side and none on the other).
+    if (!ClipRay(P, P.world_to_voxel.Point(ray.origin), P.world_to_voxel.Vector(ray.dir), &t0f, &t1f)) return;
     double t0 = t0f, t1 = t1f;
     // Slice: the plane slice_t mm in front of the eye plane, orthogonal to the view direction;
     // along this ray at slice_t / cos(angle to the view direction) from the eye (world, double).
@@ -161,9 +163,13 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     bool have_prev = false;
     uint32_t count = 0;
     const uint32_t n = uint32_t(std::ceil((t1 - t0) / dt));
-    for (uint32_t k = 0; k < n + 1; ++k) {
+    const float dtf = P.step_factor * P.min_spacing;  // the marcher's level-0 step
+    for (uint32_t k = 0; k < n + 2; ++k) {
       const double t = t0 + k * dt;
-      if (t >= t1) break;
+      // Whether sample k exists is decided on the marcher's float grid, as the clipping is: a
+      // view aligned with the voxels puts a sample on the exit face, and the double sum can
+      // fall on the other side of t1 than the float one.
+      if (P.mode != RenderMode::kSlice ? t0f + float(k) * dtf >= t1f : t >= t1) break;
       const double v = value(t);
       if (P.mode == RenderMode::kSlice) {
         if (!any) extreme = v;
