@@ -296,6 +296,13 @@ GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, floa
 // samples where finer data is missing.
 template <RenderMode M>
 GVX_HOSTDEV GVX_INLINE Descent Descend(const RenderParams& P, Vec3 p, int target_level, float extreme) {
+  // A point on the volume's upper face (a ray entering there has its first sample on it), or
+  // past it by rounding, belongs to the last voxel inside: where the brick grid ends at that
+  // face (a size that is a multiple of the brick), the cell beyond is outside and the sample
+  // would be skipped.
+  p = V3(p.x < P.dims.x ? p.x : nextafterf(P.dims.x, 0.0f),
+         p.y < P.dims.y ? p.y : nextafterf(P.dims.y, 0.0f),
+         p.z < P.dims.z ? p.z : nextafterf(P.dims.z, 0.0f));
   Descent h;
   uint32_t n = 0;
   int level = int(P.num_levels) - 1;
