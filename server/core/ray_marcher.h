@@ -691,7 +691,14 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         const bool x_first = tm0 <= tm1 && tm0 <= tm2;
         const bool y_first = !x_first && tm1 <= tm2;
         const float tnext = x_first ? tm0 : (y_first ? tm1 : tm2);
-        const float tb = tnext < t_exit ? tnext : t_exit;
+        const int ns0 = s0 + (x_first ? st0 : 0);
+        const int ns1 = s1 + (y_first ? st1 : 0);
+        const int ns2 = s2 + (!x_first && !y_first ? st2 : 0);
+        // The last sub-block on the way out of the brick runs to the cell's exit, which can lie
+        // past the brick's face: a sample on the face that the descent put into this cell
+        // (a ray in a negative direction through a sample on a brick boundary) is taken here.
+        const bool last_sub = ns0 < 0 || ns0 > kmax || ns1 < 0 || ns1 > kmax || ns2 < 0 || ns2 > kmax;
+        const float tb = tnext < t_exit && !last_sub ? tnext : t_exit;
         GVX_COUNT(sub_visits);
         const bool invisible =
             M == RenderMode::kDvr && P.sub_visible
@@ -714,12 +721,8 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
           if (merge_runs) run_end = tb;
           else march(tb);
         }
-        if (done || tnext >= t_exit) break;
+        if (done || tb >= t_exit) break;
         // One step along the chosen axis.
-        const int ns0 = s0 + (x_first ? st0 : 0);
-        const int ns1 = s1 + (y_first ? st1 : 0);
-        const int ns2 = s2 + (!x_first && !y_first ? st2 : 0);
-        if (ns0 < 0 || ns0 > kmax || ns1 < 0 || ns1 > kmax || ns2 < 0 || ns2 > kmax) break;
         sb += x_first ? st0 : (y_first ? st1 * k : st2 * k * k);
         s0 = ns0;
         s1 = ns1;
