@@ -482,14 +482,18 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     const Vec3 p = o + d * t;
     const Descent h = Descend<M>(P, p, want, extreme);
     GVX_COUNT(descents);
-    const uint32_t stride = 1u << h.level;
+    const bool constant = (h.info & kInfoConstant) != 0;
+    // A constant node ends the descent above the level the footprint wants (nothing finer to
+    // ask for) but is sampled on that level's grid all the same: its samples then count as
+    // many as elsewhere (a slab's average, the opacity where it ends).
+    const int step_level = constant && want < h.level ? want : h.level;
+    const uint32_t stride = 1u << step_level;
     const float dt = dt0 * float(stride);
     float t_exit = CellExit(o, inv_d, h.cell_lo, h.cell_size);
     if (t_exit > t1) t_exit = t1;
     // The point is in this cell by the descent: sample it even where rounding puts the exit
     // at or before t, so that every node visited advances the ray.
     if (t_exit <= t) t_exit = t + 0.5f * dt0;
-    const bool constant = (h.info & kInfoConstant) != 0;
     bool skip = (h.info & kInfoOutside) != 0 || (!constant && h.slot == kNoBrick);
     if (!skip && !is_slice) skip = RangeInvisible<M>(P, h.vmin, h.vmax, extreme);
     if (skip) {
@@ -515,7 +519,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     };
     // DVR: one sample of value v at ts, ps (colour, shading, compositing).
     auto dvr_sample = [&](float ts, const Vec3& ps, float v) {
-      const TfValue c = LookupTfCorrected(P.tf, v, h.level, alpha_scale);
+      const TfValue c = LookupTfCorrected(P.tf, v, step_level, alpha_scale);
       if (c.a > 0.0f) {
         float lit = 1.0f;
         if (P.shading && !constant) {
