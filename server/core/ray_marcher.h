@@ -276,6 +276,14 @@ GVX_HOSTDEV GVX_INLINE Vec3 GradientExact(const RenderParams& P, const Descent& 
   return V3(gx, gy, gz) * (0.5f / e);
 }
 
+// Whether the gradient taps at p (half a texel of the sampled brick either side) lie in that
+// brick's slot (its cell and apron), so that none is clamped to the slot's edge.
+GVX_HOSTDEV GVX_INLINE bool TapsInSlot(const RenderParams& P, const Descent& h, Vec3 p) {
+  const float side = float(P.brick_size << h.slot_level);  // level-0 voxels
+  return p.x >= h.slot_lo.x && p.x <= h.slot_lo.x + side && p.y >= h.slot_lo.y &&
+         p.y <= h.slot_lo.y + side && p.z >= h.slot_lo.z && p.z <= h.slot_lo.z + side;
+}
+
 // True when nothing in [lo, hi] can change the result of the current mode.
 template <RenderMode M>
 GVX_HOSTDEV GVX_INLINE bool RangeInvisible(const RenderParams& P, float lo, float hi, float extreme) {
@@ -617,7 +625,18 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
               const float tg = th > ts - dt ? th : ts - dt;
               const Vec3 ph = o + d * tg;
               float lit = 1.0f;
-              if (P.shading && !constant) lit = Shade(P, GradientExact(P, h, ph), view_dir);
+              if (P.shading && !constant) {
+                // The surface lies up to a step before ts, so possibly in the cell the ray
+                // has just left, where this brick's taps would be clamped to its edge (a seam
+                // of wrong shading along brick faces): there the brick of the cell that
+                // holds the point shades it.
+                Descent hg = h;
+                if (!TapsInSlot(P, h, ph)) {
+                  const Descent e = Descend<RenderMode::kSlice>(P, ph, want, extreme);
+                  if (e.slot != kNoBrick) hg = e;
+                }
+                lit = Shade(P, GradientExact(P, hg, ph), view_dir);
+              }
               cr = P.iso_color.x * lit;
               cg = P.iso_color.y * lit;
               cb = P.iso_color.z * lit;
