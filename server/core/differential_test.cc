@@ -338,9 +338,10 @@ void RunSeed(uint32_t seed, int views, Totals* tot) {
   }
 }
 
-// The fixed seeds: the first 60, plus the ones whose cases found the bugs below (in this
-// generator's streams) and cases of the reference's tie-breaks. About 6 s in Release on two
-// cores.
+// The fixed seeds: the first 60 (720 views, about 3 s in Release on two cores). Each fix this
+// test came with fails some of them when undone: the upper-face sample 3 views, the brick-face
+// sample of negative rays 3, the constant-node stride 1, the iso gradient 1, the reference's
+// float clipping and grid 2 (aligned views).
 TEST(Differential, ConvergedCpuMatchesTheReferenceOnRandomViews) {
   std::vector<uint32_t> seeds;
   for (uint32_t s = 1; s <= 60; ++s) seeds.push_back(s);
