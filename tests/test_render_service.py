@@ -1354,23 +1354,35 @@ def stream_end(session, timeout=30):
     return grpc.StatusCode.OK, ""
 
 
-def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
-    """A scan re-processed and written again under the same id. A session opened on the old
-    store ends with FAILED_PRECONDITION, whether the node learns of the new store from a fetch
-    (the brick store refuses the old header CRC) or from a new session's open, instead of
-    mixing bricks of two scans or never converging. A new session renders the new store."""
+def scan_stack(stores, procs, tmp_path, *node_args):
+    """ct_a served as volume "scan" from a folder of its own (so a test can replace or remove
+    it), a brick store and a node on it, and a client: (root, node, client)."""
     root = tmp_path / "root"
     root.mkdir()
     shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
     brickstore, node = procs
     bs = brickstore(root)
-    rn = node(bs.addr)
-    rc = render.connect(rn.addr, timeout=30)
+    rn = node(bs.addr, *node_args)
+    return root, rn, render.connect(rn.addr, timeout=30)
+
+
+def coarse_session(rc):
+    """A session on "scan" converged on a small view: coarse levels only, its stream open."""
+    s = rc.open_session("scan")
+    s.set_view(size=(32, 32), view="anterior")
+    stream_until_converged(s)
+    return s
+
+
+def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
+    """A scan re-processed and written again under the same id. A session opened on the old
+    store ends with FAILED_PRECONDITION, whether the node learns of the new store from a fetch
+    (the brick store refuses the old header CRC) or from a new session's open, instead of
+    mixing bricks of two scans or never converging. A new session renders the new store."""
+    root, rn, rc = scan_stack(stores, procs, tmp_path)
 
     # 1. Found by a fetch: the old session asks for bricks it has not got.
-    old = rc.open_session("scan")
-    old.set_view(size=(32, 32), view="anterior")  # coarse levels only
-    stream_until_converged(old)
+    old = coarse_session(rc)
     replace_store(root, "scan", stores / "ct_c.gvx")  # same dims, other voxels
     old.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
     code, why = stream_end(old)
@@ -1384,9 +1396,7 @@ def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
     old.close()
 
     # 2. Found when a session opens: every brick the old session needs is resident.
-    old = rc.open_session("scan")
-    old.set_view(size=(32, 32), view="anterior")
-    stream_until_converged(old)
+    old = coarse_session(rc)
     replace_store(root, "scan", stores / "ct_b.gvx")  # other dims
     with rc.open_session("scan") as s:
         assert list(s.info.volume.dims) == [64, 48, 40]
@@ -1406,16 +1416,8 @@ def test_a_replaced_volume_found_by_a_fetch_is_freed(stores, procs, tmp_path):
     """protocol.md: the sessions of a replaced volume are freed, and the old store's cache too,
     also when a fetch (not a new session's open) found the new store: no session has to open on
     the id again for the old volume to go."""
-    root = tmp_path / "root"
-    root.mkdir()
-    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
-    brickstore, node = procs
-    bs = brickstore(root)
-    rn = node(bs.addr)
-    rc = render.connect(rn.addr, timeout=30)
-    old = rc.open_session("scan")
-    old.set_view(size=(32, 32), view="anterior")  # coarse levels only
-    stream_until_converged(old)
+    root, rn, rc = scan_stack(stores, procs, tmp_path)
+    old = coarse_session(rc)
     replace_store(root, "scan", stores / "ct_c.gvx")
     old.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
     code, why = stream_end(old)
@@ -1437,16 +1439,8 @@ def test_a_store_removed_during_a_session_ends_it(stores, procs, tmp_path):
     """A store deleted from the brick store's folder while a session views it: the session's
     next fetch is refused NOT_FOUND, and the session ends with NOT_FOUND ("removed") and is
     freed, instead of asking for the same bricks for ever and never converging."""
-    root = tmp_path / "root"
-    root.mkdir()
-    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
-    brickstore, node = procs
-    bs = brickstore(root)
-    rn = node(bs.addr)
-    rc = render.connect(rn.addr, timeout=30)
-    s = rc.open_session("scan")
-    s.set_view(size=(32, 32), view="anterior")  # coarse levels only
-    stream_until_converged(s)
+    root, rn, rc = scan_stack(stores, procs, tmp_path)
+    s = coarse_session(rc)
     (root / "scan.gvx").unlink()
     s.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
     code, why = stream_end(s)
@@ -1467,16 +1461,8 @@ def test_a_replaced_volume_is_freed_before_the_new_store_loads(stores, procs, tm
     still streaming: the old store's cache (of no use once that session has ended) is freed
     before the new store's is allocated, so the node never holds both (with --max-volumes 1,
     twice its budget). The log's order shows it."""
-    root = tmp_path / "root"
-    root.mkdir()
-    shutil.copy(stores / "ct_a.gvx", root / "scan.gvx")
-    brickstore, node = procs
-    bs = brickstore(root)
-    rn = node(bs.addr, "--max-volumes", "1")
-    rc = render.connect(rn.addr, timeout=30)
-    old = rc.open_session("scan")
-    old.set_view(size=(32, 32), view="anterior")
-    stream_until_converged(old)  # its stream stays open: the session holds the volume
+    root, rn, rc = scan_stack(stores, procs, tmp_path, "--max-volumes", "1")
+    old = coarse_session(rc)  # its stream stays open: the session holds the volume
     replace_store(root, "scan", stores / "ct_b.gvx")
     with rc.open_session("scan") as s:
         log = rn.stderr()
