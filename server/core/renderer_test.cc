@@ -51,6 +51,19 @@ class RendererTest : public ::testing::Test {
     return v;
   }
 
+  // The converged image of v from a fresh CPU renderer over the test store.
+  Image FreshConverged(const ViewParams& v) {
+    RendererOptions o;
+    o.device = "cpu";
+    std::unique_ptr<Renderer> r;
+    Image img;
+    FrameStats st;
+    EXPECT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    EXPECT_TRUE(r && r->RenderConverged(v, &img, &st).ok());
+    EXPECT_TRUE(st.converged);
+    return img;
+  }
+
   double CacheGbForSlots(double slots) {
     return slots * src_->brick_bytes() / double(1ull << 30);
   }
@@ -490,14 +503,9 @@ TEST_F(RendererTest, RendererOverAWarmHostCacheNeedsNothingFromTheStore) {
   RendererOptions o;
   o.device = "cpu";
   ViewParams v = View("anterior", 80);
-  Image direct, first, second;
+  const Image direct = FreshConverged(v);
+  Image first, second;
   FrameStats st;
-  {
-    std::unique_ptr<Renderer> r;
-    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
-    ASSERT_TRUE(r->RenderConverged(v, &direct, &st).ok());
-    ASSERT_TRUE(st.converged);
-  }
   {
     std::unique_ptr<Renderer> r;
     ASSERT_TRUE(Renderer::Create(&cache, o, &r).ok());
@@ -1463,14 +1471,8 @@ TEST_F(RendererTest, AnAbandonedFrameIsNeverConvergedAndTheNextFramesConverge) {
   RendererOptions o;
   o.device = "cpu";
   ViewParams v = View("anterior");
-  Image ref;
+  const Image ref = FreshConverged(v);
   FrameStats st;
-  {
-    std::unique_ptr<Renderer> r;
-    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
-    ASSERT_TRUE(r->RenderConverged(v, &ref, &st).ok());
-    ASSERT_TRUE(st.converged);
-  }
   std::unique_ptr<Renderer> r;
   ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
   std::atomic<bool> abandon{false};
