@@ -441,17 +441,23 @@ Rendered RenderBoth(BrickSource* src, const ViewParams& v) {
   return out;
 }
 
+// Every pixel of the MIP along -x, the reference's and the marcher's, is `want` (the marcher
+// within 1/255 of it).
+void ExpectMipAlongMinusX(BrickSource* src, double want) {
+  const Rendered r = RenderBoth(src, AlongMinusX(src->info(), RenderMode::kMip));
+  for (size_t i = 0; i < r.img.value.size(); ++i) {
+    EXPECT_NEAR(r.ref.value[i], want, 1e-3) << i;
+    EXPECT_NEAR(r.img.value[i], want, want / 255.0) << i;
+  }
+}
+
 // A ray that enters through the volume's upper x face has its first sample on the face; with the
 // size a multiple of the brick, the descent put that point into the cell beyond the brick grid
 // (outside) and the sample was skipped. A bright last slice: MIP 1000 on the face, 500 a voxel in.
 TEST(DifferentialCases, TheSampleOnTheUpperFaceOfABrickAlignedVolumeIsTaken) {
   const uint32_t dims[3] = {24, 8, 8};  // 3 bricks: the root's cell reaches beyond, to 32
   auto src = FunctionStore(dims, 8, "face", [](uint32_t x, uint32_t, uint32_t) { return x == 23 ? 1000.0 : 0.0; });
-  const Rendered r = RenderBoth(src.get(), AlongMinusX(src->info(), RenderMode::kMip));
-  for (size_t i = 0; i < r.img.value.size(); ++i) {
-    EXPECT_NEAR(r.ref.value[i], 1000, 1e-3) << i;
-    EXPECT_NEAR(r.img.value[i], 1000, 1000 / 255.0) << i;
-  }
+  ExpectMipAlongMinusX(src.get(), 1000);
 }
 
 // A ray in a negative direction through a sample on a brick face: the descent puts the sample
@@ -462,11 +468,7 @@ TEST(DifferentialCases, ANegativeRayTakesTheSampleOnABrickFace) {
   const uint32_t dims[3] = {32, 8, 8};
   auto src = FunctionStore(dims, 8, "brickface",
                            [](uint32_t x, uint32_t, uint32_t) { return x == 15 || x == 16 ? 1000.0 : 0.0; });
-  const Rendered r = RenderBoth(src.get(), AlongMinusX(src->info(), RenderMode::kMip));
-  for (size_t i = 0; i < r.img.value.size(); ++i) {
-    EXPECT_NEAR(r.ref.value[i], 1000, 1e-3) << i;
-    EXPECT_NEAR(r.img.value[i], 1000, 1000 / 255.0) << i;
-  }
+  ExpectMipAlongMinusX(src.get(), 1000);
 }
 
 // A slab average through a constant region: the descent ends at a constant node above level 0
