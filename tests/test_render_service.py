@@ -1374,6 +1374,14 @@ def coarse_session(rc):
     return s
 
 
+def wait_for_log(proc, text, timeout=10):
+    """Waits (at most `timeout` s) until the process's log holds `text`; its log then."""
+    deadline = time.monotonic() + timeout
+    while text not in proc.stderr() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return proc.stderr()
+
+
 def test_a_store_replaced_under_the_same_id(stores, procs, tmp_path):
     """A scan re-processed and written again under the same id. A session opened on the old
     store ends with FAILED_PRECONDITION, whether the node learns of the new store from a fetch
@@ -1422,9 +1430,7 @@ def test_a_replaced_volume_found_by_a_fetch_is_freed(stores, procs, tmp_path):
     old.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
     code, why = stream_end(old)
     assert code == grpc.StatusCode.FAILED_PRECONDITION and "replaced" in why, (code, why)
-    deadline = time.monotonic() + 10
-    while "volume scan freed" not in rn.stderr() and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_for_log(rn, "volume scan freed")
     log = rn.stderr()
     assert "session on scan closed (volume replaced)" in log
     assert "volume scan freed (replaced on the brick store), 0 loaded" in log, log
@@ -1445,9 +1451,7 @@ def test_a_store_removed_during_a_session_ends_it(stores, procs, tmp_path):
     s.set_view(size=(256, 256), view="anterior", quality=4.0)  # asks for level-0 bricks
     code, why = stream_end(s)
     assert code == grpc.StatusCode.NOT_FOUND and "removed" in why, (code, why)
-    deadline = time.monotonic() + 10
-    while "volume scan freed" not in rn.stderr() and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_for_log(rn, "volume scan freed")
     assert "volume scan was removed from the brick store" in rn.stderr()
     assert "volume scan freed" in rn.stderr()
     with pytest.raises(grpc.RpcError) as e:
