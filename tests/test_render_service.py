@@ -4,7 +4,8 @@ loopback ports, serving small phantom stores made by gvx-phantom + gvx-prefilter
 render core's double-precision brute-force reference (``gvx-snap --reference``, PSNR) and the
 same core run without any service (``gvx-snap --device cpu``, RMS within 1/255). Also: the
 JPEG-then-PNG sequence and reduced size while moving, latest wins, a brick store killed and
-restarted mid-stream, two sessions on two volumes at once, TLS + bearer token (accepted and
+restarted mid-stream, a store replaced between the two calls of a volume's open (through a
+forwarding proxy), two sessions on two volumes at once, TLS + bearer token (accepted and
 refused), the start-up security policy, bad requests, limits and client disconnects. Every
 process is killed at the end of its test; every wait is bounded."""
 
@@ -1480,6 +1481,135 @@ def test_a_replaced_volume_is_freed_before_the_new_store_loads(stores, procs, tm
     assert code == grpc.StatusCode.FAILED_PRECONDITION and "replaced" in why, (code, why)
     old.close()
     rc.close()
+
+
+class BrickStoreProxy:
+    """A brick store in front of a real one: every call forwarded to `upstream` ("host:port")
+    as bytes, unchanged, with its deadline, and the server-streaming ones (as brickstore.proto's
+    descriptor says) streamed back as they come. `before(method)` runs on the call's thread just
+    before it is forwarded (a test changes the store's folder there); `calls` gets (method, grpc
+    status code) as each call ends. No TLS or token. `stop()` ends it."""
+
+    def __init__(self, upstream, before=lambda method: None):
+        from concurrent import futures
+
+        from gvx_client._proto import brickstore_pb2
+
+        service = brickstore_pb2.DESCRIPTOR.services_by_name["BrickStore"]
+        opts = [("grpc.max_receive_message_length", 64 << 20),
+                ("grpc.max_send_message_length", 64 << 20)]
+        self.calls = []
+        self._before = before
+        self._channel = grpc.insecure_channel(upstream, options=opts)
+        handlers = {}
+        for m in service.methods:
+            assert not m.client_streaming, m.name
+            path = f"/{service.full_name}/{m.name}"
+            if m.server_streaming:
+                handlers[m.name] = grpc.unary_stream_rpc_method_handler(
+                    self._stream(m.name, self._channel.unary_stream(path)))
+            else:
+                handlers[m.name] = grpc.unary_unary_rpc_method_handler(
+                    self._unary(m.name, self._channel.unary_unary(path)))
+        self._server = grpc.server(futures.ThreadPoolExecutor(8), options=opts)
+        self._server.add_generic_rpc_handlers(
+            [grpc.method_handlers_generic_handler(service.full_name, handlers)])
+        self.addr = f"127.0.0.1:{self._server.add_insecure_port('127.0.0.1:0')}"
+        self._server.start()
+
+    def _unary(self, name, upstream):
+        def handle(request, context):
+            self._before(name)
+            try:
+                reply = upstream(request, timeout=context.time_remaining())
+            except grpc.RpcError as e:
+                self.calls.append((name, e.code()))
+                context.abort(e.code(), e.details())
+            self.calls.append((name, grpc.StatusCode.OK))
+            return reply
+        return handle
+
+    def _stream(self, name, upstream):
+        def handle(request, context):
+            self._before(name)
+            call = upstream(request, timeout=context.time_remaining())
+            context.add_callback(call.cancel)  # the node went away: so does the upstream call
+            try:
+                yield from call
+            except grpc.RpcError as e:
+                self.calls.append((name, e.code()))
+                context.abort(e.code(), e.details())
+            self.calls.append((name, grpc.StatusCode.OK))
+        return handle
+
+    def stop(self):
+        self._server.stop(None)
+        self._channel.close()
+
+
+def test_a_store_replaced_between_the_two_calls_of_an_open(procs, tmp_path):
+    """A store replaced under its id after the node's GetVolume and before its GetBrickIndex
+    (an index too large to come inline): the brick store refuses the index of the header the
+    node expects (FAILED_PRECONDITION) and the node opens the volume again, so the session
+    opens on the new store and renders it, instead of failing INTERNAL. A proxy between the
+    node and a real brick store replaces the file at the first GetBrickIndex it forwards."""
+    import json
+
+    src = tmp_path / "src"
+    src.mkdir()
+
+    def store(name, dims, solid):
+        """A CT store of 4-voxel bricks: air but for `solid(x, y, z)` (a mask), so its bricks are
+        mostly constant (no payload) and the file small, its index (the max and min pyramids'
+        too) large: 3.6 MB at 128^3, more than the 2 MiB a brick store with --max-message-mb 4
+        sends inline."""
+        zz, yy, xx = np.meshgrid(*(np.arange(n) for n in dims[::-1]), indexing="ij")
+        np.where(solid(xx, yy, zz), 2000, 0).astype("<u2").tofile(src / f"{name}.raw")
+        (src / f"{name}.json").write_text(json.dumps({
+            "dims": list(dims), "dtype": "uint16", "spacing": [2, 2, 2],
+            "origin": [-128, -128, -120], "modality": "CT",
+            "rescale": {"slope": 1, "intercept": -1024}}))
+        run([tool("gvx-prefilter"), src / f"{name}.raw", "-o", src / f"{name}.gvx", "--brick", 4,
+             "--codec", "lz4", "--quiet"])
+        return src / f"{name}.gvx"
+
+    # Other dims, another shape.
+    old = store("old", (128, 128, 128),
+                lambda x, y, z: (x - 50) ** 2 + (y - 64) ** 2 + (z - 64) ** 2 < 30 ** 2)
+    new = store("new", (128, 128, 120),
+                lambda x, y, z: (abs(x - 80) < 25) & (abs(y - 60) < 30) & (abs(z - 60) < 20))
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(old, root / "scan.gvx")
+    brickstore, node = procs
+    bs = brickstore(root, 0, "--max-message-mb", "4")
+    replaced = []
+
+    def before(method):
+        if method == "GetBrickIndex" and not replaced:
+            replace_store(root, "scan", new)
+            replaced.append(method)
+
+    proxy = BrickStoreProxy(bs.addr, before)
+    try:
+        rn = node(proxy.addr)
+        with render.connect(rn.addr, timeout=30) as rc, rc.open_session("scan") as s:
+            dims = list(s.info.volume.dims)
+            s.set_view(size=(64, 64), view="left")
+            last = stream_until_converged(s)[-1]
+    finally:
+        proxy.stop()
+    ok, refused = grpc.StatusCode.OK, grpc.StatusCode.FAILED_PRECONDITION
+    opens = [c for c in proxy.calls if c[0] in ("GetVolume", "GetBrickIndex")][:4]
+    assert opens == [("GetVolume", ok), ("GetBrickIndex", refused),
+                     ("GetVolume", ok), ("GetBrickIndex", ok)], proxy.calls
+    assert dims == [128, 128, 120]
+    want = snap(src, "new", tmp_path / "new.png", "--size", "64x64", "--view", "left",
+                "--device", "cpu")
+    assert rms(rgb(last.rgba), want) <= 1.0
+    other = snap(src, "old", tmp_path / "old.png", "--size", "64x64", "--view", "left",
+                 "--device", "cpu")
+    assert rms(other, want) > 10  # the old store's picture is another
 
 
 def test_max_pixels_is_bounded_by_the_message_limit(procs):
