@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <string>
 
 #include "brickstore/core/thread_pool.h"
 #include "server/core/ray_marcher.h"
@@ -19,6 +20,9 @@ double DenseVolume::At(int64_t x, int64_t y, int64_t z) const {
 }
 
 double DenseVolume::Sample(double x, double y, double z) const {
+  if (snap_last[0] && x >= dims[0] - 1.0) x = dims[0] - 0.5;
+  if (snap_last[1] && y >= dims[1] - 1.0) y = dims[1] - 0.5;
+  if (snap_last[2] && z >= dims[2] - 1.0) z = dims[2] - 0.5;
   x -= 0.5; y -= 0.5; z -= 0.5;
   const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
   const int64_t ix = int64_t(fx), iy = int64_t(fy), iz = int64_t(fz);
@@ -32,17 +36,18 @@ double DenseVolume::Sample(double x, double y, double z) const {
   return r;
 }
 
-Status LoadDense(BrickSource* source, DenseVolume* out) {
+Status LoadDense(BrickSource* source, DenseVolume* out, uint32_t level, BrickVariant variant) {
   const PyramidGeometry& pyr = source->pyramid();
   const VolumeInfo& info = source->info();
-  const LevelGeometry& g = pyr.levels[0];
-  for (int a = 0; a < 3; ++a) out->dims[a] = info.dims[a];
-  out->v.assign(info.VoxelCount(), 0.0);
+  if (level >= pyr.num_levels) return Status::Error("reference: no level " + std::to_string(level));
+  const LevelGeometry& g = pyr.levels[level];
+  for (int a = 0; a < 3; ++a) out->dims[a] = g.dims[a];
+  out->v.assign(size_t(g.dims[0]) * g.dims[1] * g.dims[2], 0.0);
   const uint32_t N = pyr.brick_size, A = pyr.apron, S = pyr.stored_side();
   std::vector<BrickKey> keys;
   for (uint32_t z = 0; z < g.bricks[2]; ++z)
     for (uint32_t y = 0; y < g.bricks[1]; ++y)
-      for (uint32_t x = 0; x < g.bricks[0]; ++x) keys.push_back({0, x, y, z});
+      for (uint32_t x = 0; x < g.bricks[0]; ++x) keys.push_back(BrickKey{level, x, y, z, variant}.Canonical());
   const size_t bb = source->brick_bytes();
   const size_t batch = 256;
   std::vector<uint8_t> buf(batch * bb);
@@ -51,7 +56,7 @@ Status LoadDense(BrickSource* source, DenseVolume* out) {
     std::vector<bool> ok;
     GVX_RETURN_IF_ERROR(source->Fetch(part, buf.data(), &ok));
     for (size_t i = 0; i < part.size(); ++i) {
-      if (!ok[i]) return Status::Error("reference: a level-0 brick could not be read");
+      if (!ok[i]) return Status::Error("reference: a level-" + std::to_string(level) + " brick could not be read");
       const BrickKey& k = part[i];
       const uint8_t* src = buf.data() + i * bb;
       for (uint32_t kz = 0; kz < N && k.z * N + kz < g.dims[2]; ++kz)
