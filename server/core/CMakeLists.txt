@@ -32,10 +32,15 @@ if(PNG_FOUND)
   target_link_libraries(gvx-snap PNG::PNG)
 endif()
 
+# The randomized differential check (differential.h): differential_test runs it on the CPU,
+# gvx-render-check --differential on every device present.
+add_library(gvx_differential STATIC ${CMAKE_SOURCE_DIR}/server/core/differential.cc)
+target_link_libraries(gvx_differential PUBLIC gvx_render)
+
 # A CPU-vs-CUDA parity and reference check that needs no test framework (runs on the GPU
 # machine, where GoogleTest is absent).
 add_executable(gvx-render-check ${CMAKE_SOURCE_DIR}/server/tools/gvx_render_check.cc)
-target_link_libraries(gvx-render-check gvx_render)
+target_link_libraries(gvx-render-check gvx_differential)
 add_test(NAME gvx_render_check COMMAND gvx-render-check --quick)
 
 find_package(GTest QUIET)
@@ -46,6 +51,6 @@ if(GTest_FOUND AND NOT GVX_CORE_ONLY)
     ${CMAKE_SOURCE_DIR}/server/core/node_pool_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/cpu_simd_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/differential_test.cc)
-  target_link_libraries(gvx_render_test gvx_render GTest::gtest_main)
+  target_link_libraries(gvx_render_test gvx_differential GTest::gtest_main)
   add_test(NAME gvx_render_test COMMAND gvx_render_test)
 endif()

@@ -1,14 +1,5 @@
-// A randomized differential test of the converged CPU renderer against the double-precision
-// reference (reference.h), over what the fixed scenes do not cover: oblique, flipped and
-// anisotropic patient matrices (spacing 0.5, 1 and 2.5 mm), sizes that are not multiples of the
-// brick, bricks of 8, 16 and 32, every dtype, random cameras (perspective and orthographic,
-// inside and outside the volume, near and far, any up vector), every mode and preset, clip box,
-// clip plane and near/far planes, at a quality that forces level 0. The seeds are fixed, so the
-// test is deterministic; GVX_DIFF_SEEDS=first:count runs others (exploration, not for CI).
-// Thresholds are gvx-render-check's: DVR, MIP/MinIP, slice and slab PSNR >= 40 dB; MIP/MinIP
-// on voxel-aligned orthographic views max error <= 1/255; iso by the share of pixels off by
-// more than 2/255 (a grazing ray whose largest sample is within rounding of the iso value flips
-// whole). Beside it, focused cases of the bugs it found. Single-threaded; CPU back end only.
+// The randomized differential check (differential.h) on the CPU back end, over fixed seeds, and
+// focused cases of the bugs it found. Single-threaded.
 #include <gtest/gtest.h>
 #include <unistd.h>
 
@@ -19,347 +10,46 @@
 #include <cstdlib>
 #include <cstring>
 #include <memory>
-#include <random>
 #include <string>
 #include <vector>
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
+#include "server/core/differential.h"
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 
 namespace gvx {
 namespace {
 
-// Portable draws (the <random> distributions differ between standard libraries).
-class Rng {
- public:
-  explicit Rng(uint32_t seed) : g_(seed) {}
-  double U(double a, double b) { return a + (b - a) * (double(g_()) / 4294967296.0); }
-  int I(int a, int b) { return a + int(g_() % uint32_t(b - a + 1)); }
-  double N() {  // Box-Muller
-    const double u = (double(g_()) + 1) / 4294967297.0, v = double(g_()) / 4294967296.0;
-    return std::sqrt(-2 * std::log(u)) * std::cos(2 * M_PI * v);
+// Runs seeds [first, first + count) on `devices`; each failed view is a test failure.
+DifferentialTally RunSeeds(uint32_t first, uint32_t count, const DifferentialOptions& opt) {
+  DifferentialTally t;
+  for (uint32_t s = first; s < first + count; ++s) {
+    const Status st = RunDifferentialSeed(s, opt, &t);
+    EXPECT_TRUE(st.ok()) << "seed " << s << ": " << st.message();
   }
-
- private:
-  std::mt19937 g_;
-};
-
-// The phantom's voxels under another patient matrix.
-class ReorientedPhantom : public SlabSource {
- public:
-  ReorientedPhantom(const PhantomOptions& po, const double m[16]) : ph_(po), info_(ph_.info()) {
-    std::memcpy(info_.patient_matrix, m, sizeof info_.patient_matrix);
-  }
-  const VolumeInfo& info() const override { return info_; }
-  Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override { return ph_.ReadSlices(z0, n, dst); }
-
- private:
-  PhantomSource ph_;
-  VolumeInfo info_;
-};
-
-// Smooth tissue (uint16 = HU + 1024): a soft-tissue ellipsoid in air with bright spheres, a dark
-// one and a faint one, edges a voxel or two wide. Iso surfaces and shading of smooth data are
-// judged far more sharply than of the noisy phantom.
-class SmoothBlobs : public SlabSource {
- public:
-  SmoothBlobs(const uint32_t dims[3], const double m[16], Rng* rng) {
-    for (int a = 0; a < 3; ++a) info_.dims[a] = dims[a];
-    std::memcpy(info_.patient_matrix, m, sizeof info_.patient_matrix);
-    info_.dtype = DType::kUInt16;
-    info_.rescale_intercept = -1024;
-    info_.modality = "CT";
-    for (int k = 0; k < 6; ++k) {
-      Blob b;
-      for (int a = 0; a < 3; ++a) b.c[a] = rng->U(0.2, 0.8) * dims[a];
-      b.r = rng->U(2, 7);
-      b.v = k < 4 ? 1500 : (k == 4 ? -900 : 300);
-      blobs_.push_back(b);
-    }
-  }
-  const VolumeInfo& info() const override { return info_; }
-  Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override {
-    uint16_t* o = static_cast<uint16_t*>(dst);
-    const uint32_t* d = info_.dims;
-    for (uint32_t z = z0; z < z0 + n; ++z)
-      for (uint32_t y = 0; y < d[1]; ++y)
-        for (uint32_t x = 0; x < d[0]; ++x) {
-          const double p[3] = {double(x), double(y), double(z)};
-          double q = 0;
-          for (int a = 0; a < 3; ++a) {
-            const double u = (p[a] - 0.5 * d[a]) / (0.42 * d[a]);
-            q += u * u;
-          }
-          double hu = -1000 + 1040 / (1 + std::exp((std::sqrt(q) - 1) * 12));
-          for (const Blob& b : blobs_) {
-            double r2 = 0;
-            for (int a = 0; a < 3; ++a) r2 += (p[a] - b.c[a]) * (p[a] - b.c[a]);
-            hu += b.v / (1 + std::exp((std::sqrt(r2) - b.r) * 1.5));
-          }
-          *o++ = uint16_t(std::clamp(hu + 1024, 0.0, 65535.0));
-        }
-    return Status::Ok();
-  }
-
- private:
-  struct Blob {
-    double c[3], r, v;
-  };
-  std::vector<Blob> blobs_;
-  VolumeInfo info_;
-};
-
-struct Diff {
-  double psnr = 99, max = 0;
-  size_t off = 0;      // pixels with a channel off by more than 2/255
-  size_t covered = 0;  // reference pixels with alpha > 0
-};
-
-Diff Compare(const Image& a, const Image& ref) {
-  Diff d;
-  double se = 0;
-  for (size_t i = 0; i < a.rgba.size(); ++i) {
-    bool off = false;
-    for (int c = 0; c < 4; ++c) {
-      const double x = ((a.rgba[i] >> (8 * c)) & 255) / 255.0, y = ((ref.rgba[i] >> (8 * c)) & 255) / 255.0;
-      se += (x - y) * (x - y);
-      d.max = std::max(d.max, std::fabs(x - y));
-      off = off || std::fabs(x - y) > 2.0 / 255;
-    }
-    d.off += off;
-    d.covered += (ref.rgba[i] >> 24) != 0;
-  }
-  const double rms = std::sqrt(se / (4.0 * std::max<size_t>(1, a.rgba.size())));
-  if (rms > 0) d.psnr = 20 * std::log10(1 / rms);
-  return d;
+  for (const std::string& f : t.failures) ADD_FAILURE() << f;
+  return t;
 }
 
-// A random rotation (uniform quaternion).
-void Rotation(Rng* g, double R[9]) {
-  double q[4], l = 0;
-  for (double& x : q) {
-    x = g->N();
-    l += x * x;
-  }
-  for (double& x : q) x /= std::sqrt(l);
-  const double w = q[0], x = q[1], y = q[2], z = q[3];
-  const double M[9] = {1 - 2 * (y * y + z * z), 2 * (x * y - z * w),     2 * (x * z + y * w),
-                       2 * (x * y + z * w),     1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                       2 * (x * z - y * w),     2 * (y * z + x * w),     1 - 2 * (x * x + y * y)};
-  std::memcpy(R, M, sizeof M);
-}
-
-struct Totals {
-  int views = 0, failed = 0;
-};
-
-// One seed: a volume and `views` random views of it, each compared with the reference.
-void RunSeed(uint32_t seed, int views, Totals* tot) {
-  Rng g(seed);
-  const uint32_t brick = std::vector<uint32_t>{8, 16, 16, 32}[g.I(0, 3)];
-  PhantomOptions po;
-  for (int a = 0; a < 3; ++a) po.dims[a] = brick == 32 ? g.I(33, 80) : g.I(17, 45);
-  const DType dtypes[] = {DType::kUInt16, DType::kInt16, DType::kUInt8, DType::kFloat32};
-  po.dtype = dtypes[g.I(0, 3)];
-  po.fov_mm = 300;
-  po.seed = seed;
-  const double spacings[] = {0.5, 1.0, 2.5};
-  double sp[3];
-  for (double& s : sp) s = spacings[g.I(0, 2)];
-  // Orientation: axis-aligned, flipped axes, a rotation, a rotation with one axis negated.
-  double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
-  const int orient = g.I(0, 3);
-  if (orient == 1) {
-    R[0] = -1;
-    if (g.I(0, 1)) R[4] = -1;
-    if (g.I(0, 1)) R[8] = -1;
-  } else if (orient >= 2) {
-    Rotation(&g, R);
-    if (orient == 3) {
-      const int a = g.I(0, 2);
-      for (int r = 0; r < 3; ++r) R[r * 3 + a] = -R[r * 3 + a];
-    }
-  }
-  double m[16] = {0};
-  for (int r = 0; r < 3; ++r) {
-    for (int c = 0; c < 3; ++c) m[r * 4 + c] = R[r * 3 + c] * sp[c];
-    m[r * 4 + 3] = g.U(-100, 100);
-  }
-  m[15] = 1;
-  const bool smooth = g.I(0, 1) != 0;
-  ReorientedPhantom phantom(po, m);
-  SmoothBlobs blobs(po.dims, m, &g);
-  SlabSource& slabs = smooth ? static_cast<SlabSource&>(blobs) : phantom;
-  const std::string path =
-      ::testing::TempDir() + "/gvx_diff_" + std::to_string(getpid()) + "_" + std::to_string(seed) + ".gvx";
-  PrefilterOptions pf;
-  pf.brick_size = brick;
-  ASSERT_TRUE(Prefilter(slabs, path, pf, nullptr).ok());
-  std::unique_ptr<StoreBrickSource> store;
-  ASSERT_TRUE(StoreBrickSource::Open(path, &store).ok());
-  std::remove(path.c_str());  // the reader keeps the file open
-  const VolumeInfo& info = store->info();
-  DenseVolume dense;
-  ASSERT_TRUE(LoadDense(store.get(), &dense).ok());
-  RendererOptions ro;
-  ro.device = "cpu";
-  ro.cache_gb = 0.25;
-  std::unique_ptr<Renderer> r;
-  ASSERT_TRUE(Renderer::Create(store.get(), ro, &r).ok());
-  double c[3], rad;
-  VolumeBounds(info, c, &rad);
-  const double span = info.value_max - info.value_min;
-  const char* presets[] = {"ct-bone", "ct-soft-tissue", "ct-vessels", "ct-lung", "grayscale", "mr-default"};
-  const char* kinds[] = {"dvr", "dvr", "mip", "minip", "iso", "slice", "slab", "aligned"};
-  for (int vi = 0; vi < views; ++vi) {
-    ViewParams v;
-    v.width = g.I(24, 56);
-    v.height = g.I(24, 56);
-    int kind = g.I(0, 7);
-    // Aligned: orthographic along voxel axis a, pixels on the voxel centres of axes b and c
-    // (which need equal spacings for square pixels).
-    int a = g.I(0, 2), b = (a + 1) % 3, cc = (a + 2) % 3;
-    if (kind == 7 && sp[b] != sp[cc]) {
-      if (sp[a] == sp[b]) std::swap(a, cc);
-      else if (sp[a] == sp[cc]) std::swap(a, b);
-      b = (a + 1) % 3;
-      cc = (a + 2) % 3;
-      if (sp[b] != sp[cc]) kind = 2;
-    }
-    v.mode = kind <= 1 ? RenderMode::kDvr
-             : kind == 2 ? RenderMode::kMip
-             : kind == 3 ? RenderMode::kMinIp
-             : kind == 4 ? RenderMode::kIso
-             : kind <= 6 ? RenderMode::kSlice
-                         : (g.I(0, 1) ? RenderMode::kMip : RenderMode::kMinIp);
-    if (kind == 6) {
-      v.slab_mm = g.U(1, 20);
-      v.slab_mode = SlabMode(g.I(0, 2));
-    }
-    const char* preset = presets[g.I(0, 5)];
-    ASSERT_TRUE(GetPreset(preset, info, &v.tf));
-    v.shading = g.I(0, 3) != 0;
-    v.step_factor = std::vector<double>{0.5, 0.5, 0.3, 0.7, 1.0}[g.I(0, 4)];
-    v.quality = 1e4;  // level 0 everywhere: the converged image is the reference's
-    v.iso_value = g.U(-300, 800);
-    if (g.I(0, 1)) {
-      v.has_window = true;
-      v.window_center = g.U(-500, 800);
-      v.window_width = g.U(100, 2000);
-    }
-    Camera& cam = v.camera;
-    cam.ortho = g.I(0, 2) == 0;
-    double dir[3], l = 0;
-    for (double& x : dir) {
-      x = g.N();
-      l += x * x;
-    }
-    for (double& x : dir) x /= std::sqrt(l);
-    const int place = g.I(0, 2);  // far, close, inside
-    const double dist = place == 0 ? g.U(1.5, 4) * rad : place == 1 ? g.U(1.0, 1.5) * rad : g.U(0.05, 0.7) * rad;
-    for (int k = 0; k < 3; ++k) {
-      cam.center[k] = c[k] + g.U(-0.3, 0.3) * rad;
-      cam.eye[k] = cam.center[k] + dir[k] * dist;
-    }
-    for (double& x : cam.up) x = g.N();
-    cam.fov_deg = g.U(10, 90);
-    if (cam.ortho) cam.ortho_height = g.I(0, 3) == 0 ? 0 : g.U(0.3, 2.2) * rad;
-    if (g.I(0, 3) == 0) {
-      const double n = g.U(0, dist), f = n + g.U(0.1, 2) * rad;
-      cam.near_mm = g.I(0, 1) ? n : 0;
-      cam.far_mm = g.I(0, 1) ? f : 0;
-    }
-    if (g.I(0, 3) == 0)
-      for (int k = 0; k < 3; ++k) {
-        v.clip_lo[k] = g.U(0, 0.5);
-        v.clip_hi[k] = g.U(v.clip_lo[k] + 0.1, 1.0);
-      }
-    if (g.I(0, 3) == 0) {
-      const double n[3] = {g.N(), g.N(), g.N()};
-      ASSERT_TRUE(SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] + g.U(-0.5, 0.5) * rad, &v).ok());
-    }
-    if (kind == 7) {
-      cam = Camera();
-      cam.ortho = true;
-      const int sa = g.I(0, 1) ? 1 : -1, sc = g.I(0, 1) ? 1 : -1;
-      const double back = g.U(1.2, 3) * rad;
-      for (int k = 0; k < 3; ++k) {
-        cam.center[k] = c[k];
-        cam.eye[k] = c[k] - sa * R[k * 3 + a] * back;
-        cam.up[k] = sc * R[k * 3 + cc];
-      }
-      v.width = info.dims[b];
-      v.height = info.dims[cc];
-      cam.ortho_height = info.dims[cc] * sp[cc];
-      v.clip_plane = false;
-      for (int k = 0; k < 3; ++k) {
-        v.clip_lo[k] = 0;
-        v.clip_hi[k] = 1;
-      }
-      // gvx-render-check's window: the 8-bit weights along the ray stay within 1/255 of it.
-      v.has_window = true;
-      v.window_width = g.U(1600, 3000);
-      v.window_center = g.U(-300, 600);
-    }
-    if (!CheckView(v).ok()) continue;  // (an up vector along the view: rare)
-    v.want_value = v.mode == RenderMode::kMip || v.mode == RenderMode::kMinIp || v.mode == RenderMode::kSlice;
-    Image img, ref;
-    FrameStats st;
-    ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
-    RenderReference(*r, dense, v, &ref);
-    const Diff d = Compare(img, ref);
-    double value_err = 0;
-    size_t worst = 0;
-    for (size_t i = 0; i < img.value.size(); ++i)
-      if ((img.rgba[i] >> 24) && (ref.rgba[i] >> 24) && std::fabs(img.value[i] - ref.value[i]) > value_err) {
-        value_err = std::fabs(img.value[i] - ref.value[i]);
-        worst = i;
-      }
-    bool ok = st.converged && value_err <= span / 255;
-    if (kind == 7) ok = ok && d.max <= 1.0 / 255 + 1e-9;
-    else if (v.mode == RenderMode::kIso)  // the noisy phantom has many more grazing rays
-      ok = ok && d.off <= 2 + d.covered / (smooth ? 50 : 10);
-    else ok = ok && d.psnr >= 40;
-    ++tot->views;
-    if (!ok) ++tot->failed;
-    EXPECT_TRUE(ok) << "seed " << seed << " view " << vi << ": " << kinds[kind] << " " << preset
-                    << ", brick " << brick << ", dims " << info.dims[0] << "x" << info.dims[1] << "x"
-                    << info.dims[2] << ", spacing " << sp[0] << "/" << sp[1] << "/" << sp[2]
-                    << ", orientation " << orient << (smooth ? ", smooth" : ", phantom") << ", "
-                    << v.width << "x" << v.height << (cam.ortho ? " ortho" : " persp") << ", PSNR "
-                    << d.psnr << " dB, max " << d.max << ", " << d.off << " pixels off of "
-                    << d.covered << " covered, value error " << value_err << " (pixel " << worst << ": "
-                    << (img.value.empty() ? 0.0f : img.value[worst]) << " against "
-                    << (ref.value.empty() ? 0.0f : ref.value[worst]) << " of span " << span
-                    << ", slab mode " << int(v.slab_mode) << "), converged "
-                    << st.converged;
-  }
-}
-
-// The fixed seeds: the first 60 (720 views, about 3 s in Release on two cores). Each fix this
-// test came with fails some of them when undone: the upper-face sample 3 views, the brick-face
-// sample of negative rays 3, the constant-node stride 1, the iso gradient 1, the reference's
-// float clipping and grid 2 (aligned views).
+// The fixed seeds: the first 60 (720 level-0 views and 240 coarse ones, a few seconds in
+// Release on two cores); GVX_DIFF_SEEDS=first:count runs others (exploration, not for CI). Each
+// fix this test came with fails some of them when undone: the upper-face sample 3 views, the
+// brick-face sample of negative rays 3, the constant-node stride 1, the iso gradient 1, the
+// reference's float clipping and grid 2 (aligned views).
 TEST(Differential, ConvergedCpuMatchesTheReferenceOnRandomViews) {
-  std::vector<uint32_t> seeds;
-  for (uint32_t s = 1; s <= 60; ++s) seeds.push_back(s);
-  int views = 12;
+  unsigned first = 1, count = 60;
   if (const char* e = std::getenv("GVX_DIFF_SEEDS")) {
-    unsigned first = 0, count = 0;
-    if (std::sscanf(e, "%u:%u", &first, &count) == 2) {
-      seeds.clear();
-      for (uint32_t s = first; s < first + count; ++s) seeds.push_back(s);
-    }
+    unsigned f = 0, c = 0;
+    if (std::sscanf(e, "%u:%u", &f, &c) == 2) first = f, count = c;
   }
-  Totals tot;
-  for (uint32_t s : seeds) {
-    RunSeed(s, views, &tot);
-    if (::testing::Test::HasFatalFailure()) return;
-  }
-  std::printf("  differential: %d views of %zu volumes, %d off the reference\n", tot.views, seeds.size(),
-              tot.failed);
+  const DifferentialTally t = RunSeeds(first, count, DifferentialOptions());
+  EXPECT_GT(t.views, int(count) * 10);
+  EXPECT_GT(t.coarse_views, int(count) * 3);
+  std::printf("  differential: %d level-0 and %d coarse views of %u volumes, %d off the reference "
+              "(lowest coarse PSNR %.1f dB)\n",
+              t.views, t.coarse_views, count, t.failed, t.worst_coarse_psnr);
 }
 
 // ---- Focused cases of what the differential test found (each failed before its fix). ----
@@ -532,7 +222,7 @@ TEST(DifferentialCases, IsoShadingNextToABrickFaceUsesTheBrickThatHoldsThePoint)
     ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
     ASSERT_TRUE(st.converged);
     RenderReference(*r, dense, v, &ref);
-    const Diff d = Compare(img, ref);
+    const ImageDiff d = CompareImages(img, ref);
     EXPECT_GT(d.covered, img.rgba.size() / 20) << k;
     size_t off = 0, same_depth = 0;
     for (size_t i = 0; i < img.rgba.size(); ++i) {

@@ -497,6 +497,10 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     const int step_level = constant && want < h.level ? want : h.level;
     const uint32_t stride = 1u << step_level;
     const float dt = dt0 * float(stride);
+    // A level-l node samples the grid points whose index is a multiple of 2^l: the positions of
+    // one coarse grid along the whole ray, so that a run of level-l nodes samples evenly (no
+    // extra sample at each node boundary or after a skip).
+    idx = (idx + stride - 1) & ~(stride - 1);
     float t_exit = CellExit(o, inv_d, h.cell_lo, h.cell_size);
     if (t_exit > t1) t_exit = t1;
     // The point is in this cell by the descent: sample it even where rounding puts the exit
@@ -704,7 +708,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
       // The grid index moves past a run of invisible sub-blocks once, where the run ends.
       auto settle_skip = [&]() {
         if (skip_end > -kInf) {
-          const uint32_t nk = first_at(skip_end);
+          const uint32_t nk = (first_at(skip_end) + stride - 1) & ~(stride - 1);
           if (nk > idx) idx = nk;
           skip_end = -kInf;
         }

@@ -1,4 +1,5 @@
 // gvx-render-check [--quick] [--size N] [--dtype uint16|int16|uint8|float32]
+// gvx-render-check --differential FIRST:COUNT
 // Correctness of the render core without a test framework (so it also runs on the GPU machine):
 // renders a generated phantom store converged on every back end present and compares
 //   - DVR against the double-precision reference renderer (PSNR >= 40 dB),
@@ -10,6 +11,9 @@
 //   - streaming under a small node pool and brick cache (tile eviction, variant switches)
 //     against fresh renderers with room for everything, on every back end.
 // Prints a table; exits 1 if any check fails.
+// --differential runs the randomized differential check (server/core/differential.h) over seeds
+// FIRST..FIRST+COUNT-1 instead, on every back end present (CUDA against the reference and
+// against the CPU on random views): a line per failed view and a summary per run.
 #include <unistd.h>
 
 #include <algorithm>
@@ -24,6 +28,7 @@
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
 #include "server/core/backend.h"
+#include "server/core/differential.h"
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 #include "server/core/sampler.h"
@@ -287,6 +292,31 @@ bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devic
 
 }  // namespace
 
+// The randomized differential check over `count` seeds from `first`, on every device present.
+int Differential(unsigned first, unsigned count) {
+  gvx::DifferentialOptions opt;
+  if (gvx::CudaDeviceAvailable()) opt.devices.push_back("cuda");
+  gvx::DifferentialTally t;
+  for (unsigned s = first; s < first + count; ++s) {
+    const gvx::Status st = gvx::RunDifferentialSeed(s, opt, &t);
+    if (!st.ok()) {
+      std::fprintf(stderr, "gvx-render-check: seed %u: %s\n", s, st.message().c_str());
+      return 1;
+    }
+  }
+  for (const std::string& f : t.failures) std::printf("FAIL %s\n", f.c_str());
+  std::string devs;
+  for (const std::string& d : opt.devices) devs += (devs.empty() ? "" : "+") + d;
+  std::printf("differential, seeds %u..%u on %s: %d level-0 and %d coarse views, %d failed; lowest coarse "
+              "PSNR %.2f dB",
+              first, first + count - 1, devs.c_str(), t.views, t.coarse_views, t.failed, t.worst_coarse_psnr);
+  if (opt.devices.size() > 1)
+    std::printf("; worst RMS against %s %.5f (iso by pixels)", opt.devices[0].c_str(), t.worst_parity_rms);
+  std::printf("\n");
+  std::printf("%s\n", t.failed == 0 ? "all differential checks passed" : "DIFFERENTIAL CHECKS FAILED");
+  return t.failed == 0 ? 0 : 1;
+}
+
 int main(int argc, char** argv) {
   uint32_t size = 64;
   gvx::DType dtype = gvx::DType::kUInt16;
@@ -294,7 +324,9 @@ int main(int argc, char** argv) {
   auto usage = [](bool asked) {
     std::fprintf(asked ? stdout : stderr,
                  "usage: gvx-render-check [--quick] [--size N] [--dtype uint16|int16|uint8|float32]\n"
-                 "  --quick: a 40-voxel phantom (for the sanitizers); --size N: N voxels across (>= 16)\n");
+                 "       gvx-render-check --differential FIRST:COUNT\n"
+                 "  --quick: a 40-voxel phantom (for the sanitizers); --size N: N voxels across (>= 16)\n"
+                 "  --differential: the randomized differential check over COUNT seeds from FIRST\n");
     return asked ? 0 : 2;
   };
   for (int i = 1; i < argc; ++i) {
@@ -313,6 +345,14 @@ int main(int argc, char** argv) {
         std::fprintf(stderr, "gvx-render-check: unsupported dtype '%s'\n", argv[i]);
         return 2;
       }
+    } else if (a == "--differential" && i + 1 < argc) {
+      unsigned first = 0, count = 0;
+      char tail = 0;
+      if (std::sscanf(argv[++i], "%u:%u%c", &first, &count, &tail) != 2 || count == 0) {
+        std::fprintf(stderr, "gvx-render-check: --differential wants FIRST:COUNT, e.g. 1:60\n");
+        return 2;
+      }
+      return Differential(first, count);
     } else if (a == "-h" || a == "--help") return usage(true);
     else return usage(false);
   }

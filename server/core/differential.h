@@ -1,0 +1,57 @@
+// A randomized differential check of the converged renderers against the double-precision
+// reference (reference.h), over what the fixed scenes do not cover: oblique, flipped and
+// anisotropic patient matrices (spacing 0.5, 1 and 2.5 mm), sizes that are not multiples of the
+// brick, bricks of 8, 16 and 32, every dtype, random cameras (perspective and orthographic,
+// inside and outside the volume, near and far, any up vector), every mode and preset, clip box,
+// clip plane and near/far planes.
+//
+// Each seed makes one volume and two sets of views:
+//   - level-0 views, at a quality that forces level 0, against the reference over the full
+//     volume;
+//   - coarse views: orthographic, at a quality that asks for level 1 or 2 everywhere, against
+//     the reference over that level's bricks (the mean, or the max or min pyramid the mode
+//     reads) taken as a volume of its own, with voxels 2^level times as large.
+// Every device given renders every view; the devices are also compared with each other.
+// Thresholds are gvx-render-check's: DVR, MIP/MinIP, slice and slab PSNR >= 40 dB; MIP/MinIP on
+// voxel-aligned orthographic views max error <= 1/255; iso by the share of pixels off by more
+// than 2/255 (a grazing ray whose largest sample is within rounding of the iso value flips
+// whole); devices against each other RMS <= 1/255 (iso: by the pixels off).
+// The seeds decide everything, so a run is deterministic. Used by differential_test (CPU, in
+// ctest) and by gvx-render-check --differential (every device present, the GPU machine).
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "brickstore/core/status.h"
+#include "server/core/renderer.h"
+
+namespace gvx {
+
+struct ImageDiff {
+  double psnr = 99, max = 0, rms = 0;
+  size_t off = 0;      // pixels with a channel off by more than 2/255
+  size_t covered = 0;  // pixels of `ref` with alpha > 0
+};
+ImageDiff CompareImages(const Image& a, const Image& ref);
+
+struct DifferentialOptions {
+  std::vector<std::string> devices{"cpu"};  // the first is the one the others are compared with
+  int views = 12;                           // level-0 views per seed
+  int coarse_views = 4;                     // views at level 1 or 2 per seed
+};
+
+struct DifferentialTally {
+  int views = 0, coarse_views = 0;  // views rendered (by each device)
+  int failed = 0;                   // views that failed some check
+  double worst_parity_rms = 0;      // devices against the first, all modes but iso
+  double worst_coarse_psnr = 99;    // the lowest PSNR of a coarse view (any device)
+  std::vector<std::string> failures;
+};
+
+// Runs one seed; an error only where the volume or a renderer could not be made.
+Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, DifferentialTally* tally);
+
+}  // namespace gvx
