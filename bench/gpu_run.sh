@@ -17,6 +17,8 @@ cmake -S . -B build-gpu -G Ninja -DGVX_CORE_ONLY=ON -DCMAKE_CUDA_ARCHITECTURES=9
 cmake --build build-gpu -j 16 >"$OUT/build.log" 2>&1 || { grep -E "error" "$OUT/build.log" | head -30; exit 1; }
 step "render checks (reference, CPU vs CUDA)"
 ./build-gpu/gvx-render-check --size 64 2>&1 | tee "$OUT/render_check.txt"
+step "differential check (random views, CUDA against the reference and the CPU)"
+./build-gpu/gvx-render-check --differential 1:60 2>&1 | tee "$OUT/differential.txt" | tail -12
 step "compute-sanitizer memcheck"
 compute-sanitizer --tool memcheck --error-exitcode 9 ./build-gpu/gvx-render-check --quick >"$OUT/memcheck.txt" 2>&1; echo "memcheck rc=$?"; tail -3 "$OUT/memcheck.txt"
 step "compute-sanitizer racecheck"
