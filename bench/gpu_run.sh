@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # What the GPU machine runs (through the device tool): build the core, the CUDA back end and
 # gvx-bench with the CUDA toolkit alone, run the render checks (reference + CPU-vs-CUDA
-# parity), compute-sanitizer memcheck and racecheck on a small scene, then the benchmark.
+# parity), the randomized differential check on every device, compute-sanitizer memcheck and
+# racecheck on a small scene, then the benchmark.
 #   bench/gpu_run.sh [PHANTOM_N] [extra gvx-bench args...]
 # Needs only the CUDA toolkit, CMake and ninja (GVX_CORE_ONLY=ON: no GoogleTest, gRPC, VTK).
 # gvx-bench generates the N^3 phantom store itself when /tmp/gvx_bench_N.gvx is missing (about
