@@ -117,6 +117,32 @@ void Rotation(Rng* g, double R[9]) {
   std::memcpy(R, M, sizeof M);
 }
 
+// A uniformly random unit vector.
+void RandomDirection(Rng* g, double dir[3]) {
+  double l = 0;
+  for (int k = 0; k < 3; ++k) {
+    dir[k] = g->N();
+    l += dir[k] * dir[k];
+  }
+  for (int k = 0; k < 3; ++k) dir[k] /= std::sqrt(l);
+}
+
+// One time in four a clip box (lower faces up to lo_max of the volume, at least min_width wide),
+// one time in four a clip plane through the centre c, moved by up to plane_shift x rad.
+Status RandomClip(Rng* g, double lo_max, double min_width, double plane_shift, const double c[3], double rad,
+                  ViewParams* v) {
+  if (g->I(0, 3) == 0)
+    for (int k = 0; k < 3; ++k) {
+      v->clip_lo[k] = g->U(0, lo_max);
+      v->clip_hi[k] = g->U(v->clip_lo[k] + min_width, 1.0);
+    }
+  if (g->I(0, 3) == 0) {
+    const double n[3] = {g->N(), g->N(), g->N()};
+    return SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] + g->U(-plane_shift, plane_shift) * rad, v);
+  }
+  return Status::Ok();
+}
+
 // One level of a store's pyramid (one variant) as a volume of its own: level l's voxel j has its
 // centre at level-0 index 2^l (j + 1/2) - 1/2, so its patient matrix is the store's with axes
 // 2^l times as long and the origin moved by 2^(l-1) - 1/2 voxels.
@@ -363,12 +389,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     }
     Camera& cam = v.camera;
     cam.ortho = g.I(0, 2) == 0;
-    double dir[3], l = 0;
-    for (double& x : dir) {
-      x = g.N();
-      l += x * x;
-    }
-    for (double& x : dir) x /= std::sqrt(l);
+    double dir[3];
+    RandomDirection(&g, dir);
     const int place = g.I(0, 2);  // far, close, inside
     const double dist = place == 0 ? g.U(1.5, 4) * rad : place == 1 ? g.U(1.0, 1.5) * rad : g.U(0.05, 0.7) * rad;
     for (int k = 0; k < 3; ++k) {
@@ -383,15 +405,7 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       cam.near_mm = g.I(0, 1) ? n : 0;
       cam.far_mm = g.I(0, 1) ? f : 0;
     }
-    if (g.I(0, 3) == 0)
-      for (int k = 0; k < 3; ++k) {
-        v.clip_lo[k] = g.U(0, 0.5);
-        v.clip_hi[k] = g.U(v.clip_lo[k] + 0.1, 1.0);
-      }
-    if (g.I(0, 3) == 0) {
-      const double n[3] = {g.N(), g.N(), g.N()};
-      GVX_RETURN_IF_ERROR(SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] + g.U(-0.5, 0.5) * rad, &v));
-    }
+    GVX_RETURN_IF_ERROR(RandomClip(&g, 0.5, 0.1, 0.5, c, rad, &v));
     if (kind == 7) {
       cam = Camera();
       cam.ortho = true;
@@ -460,12 +474,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     v.window_width = gc.U(600, 3000);
     Camera& cam = v.camera;
     cam.ortho = true;
-    double dir[3], l = 0;
-    for (double& x : dir) {
-      x = gc.N();
-      l += x * x;
-    }
-    for (double& x : dir) x /= std::sqrt(l);
+    double dir[3];
+    RandomDirection(&gc, dir);
     const double dist = gc.U(1.5, 3) * rad;
     for (int k = 0; k < 3; ++k) {
       cam.center[k] = c[k] + gc.U(-0.2, 0.2) * rad;
@@ -475,15 +485,7 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     cam.ortho_height = gc.U(0.6, 2.2) * rad;
     // The pixel is 1.5 x 2^level times the smallest spacing at this quality: level `level`.
     v.quality = cam.ortho_height / v.height / (min_sp * double(1u << level) * 1.5);
-    if (gc.I(0, 3) == 0)
-      for (int k = 0; k < 3; ++k) {
-        v.clip_lo[k] = gc.U(0, 0.4);
-        v.clip_hi[k] = gc.U(v.clip_lo[k] + 0.3, 1.0);
-      }
-    if (gc.I(0, 3) == 0) {
-      const double n[3] = {gc.N(), gc.N(), gc.N()};
-      GVX_RETURN_IF_ERROR(SetPatientClipPlane(n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2] + gc.U(-0.3, 0.3) * rad, &v));
-    }
+    GVX_RETURN_IF_ERROR(RandomClip(&gc, 0.4, 0.3, 0.3, c, rad, &v));
     if (!CheckView(v).ok()) continue;
     v.want_value = v.mode != RenderMode::kDvr;
     const BrickVariant variant = rs[0]->VariantFor(v);

@@ -41,24 +41,14 @@ struct Diff {
   double far_fraction = 0;  // fraction of pixels with a channel off by more than 2/255
 };
 
+// gvx::CompareImages's figures, with the pixels off as a fraction.
 Diff Compare(const gvx::Image& a, const gvx::Image& b) {
+  const gvx::ImageDiff c = gvx::CompareImages(a, b);
   Diff d;
-  double se = 0;
-  size_t n = 0, far = 0;
-  for (size_t i = 0; i < a.rgba.size(); ++i) {
-    bool off = false;
-    for (int c = 0; c < 4; ++c) {
-      const double x = ((a.rgba[i] >> (8 * c)) & 255) / 255.0, y = ((b.rgba[i] >> (8 * c)) & 255) / 255.0;
-      se += (x - y) * (x - y);
-      d.max = std::fmax(d.max, std::fabs(x - y));
-      off = off || std::fabs(x - y) > 2.0 / 255;
-      ++n;
-    }
-    far += off;
-  }
-  d.far_fraction = a.rgba.empty() ? 0 : double(far) / a.rgba.size();
-  d.rms = std::sqrt(se / n);
-  d.psnr = d.rms > 0 ? 20 * std::log10(1.0 / d.rms) : 99.0;
+  d.rms = c.rms;
+  d.max = c.max;
+  d.psnr = c.psnr;
+  d.far_fraction = a.rgba.empty() ? 0 : double(c.off) / a.rgba.size();
   return d;
 }
 
