@@ -714,17 +714,18 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         }
       };
       int sb = (s2 * k + s1) * k + s0;
+      // Per axis, the steps left before the walk leaves the brick that way (none on an axis
+      // the ray runs parallel to): the walk keeps these instead of the sub-block coordinates.
+      auto steps_left = [&](int s_, int st_) { return st_ > 0 ? kmax - s_ : (st_ < 0 ? s_ : 1 << 30); };
+      int r0 = steps_left(s0, st0), r1 = steps_left(s1, st1), r2 = steps_left(s2, st2);
       for (;;) {
         const bool x_first = tm0 <= tm1 && tm0 <= tm2;
         const bool y_first = !x_first && tm1 <= tm2;
         const float tnext = x_first ? tm0 : (y_first ? tm1 : tm2);
-        const int ns0 = s0 + (x_first ? st0 : 0);
-        const int ns1 = s1 + (y_first ? st1 : 0);
-        const int ns2 = s2 + (!x_first && !y_first ? st2 : 0);
         // The last sub-block on the way out of the brick runs to the cell's exit, which can lie
         // past the brick's face: a sample on the face that the descent put into this cell
         // (a ray in a negative direction through a sample on a brick boundary) is taken here.
-        const bool last_sub = ns0 < 0 || ns0 > kmax || ns1 < 0 || ns1 > kmax || ns2 < 0 || ns2 > kmax;
+        const bool last_sub = (x_first ? r0 : (y_first ? r1 : r2)) == 0;
         const float tb = tnext < t_exit && !last_sub ? tnext : t_exit;
         GVX_COUNT(sub_visits);
         const bool invisible =
@@ -751,9 +752,9 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
         if (done || tb >= t_exit) break;
         // One step along the chosen axis.
         sb += x_first ? st0 : (y_first ? st1 * k : st2 * k * k);
-        s0 = ns0;
-        s1 = ns1;
-        s2 = ns2;
+        r0 -= x_first ? 1 : 0;
+        r1 -= y_first ? 1 : 0;
+        r2 -= !x_first && !y_first ? 1 : 0;
         tm0 += x_first ? td0 : 0.0f;
         tm1 += y_first ? td1 : 0.0f;
         tm2 += !x_first && !y_first ? td2 : 0.0f;
