@@ -303,9 +303,9 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
   const char* presets[] = {"ct-bone", "ct-soft-tissue", "ct-vessels", "ct-lung", "grayscale", "mr-default"};
   const char* kinds[] = {"dvr", "dvr", "mip", "minip", "iso", "slice", "slab", "aligned"};
   char where[160];
-  std::snprintf(where, sizeof where, "brick %u, dims %ux%ux%u, spacing %g/%g/%g, orientation %d, %s", brick,
-                info.dims[0], info.dims[1], info.dims[2], sp[0], sp[1], sp[2], orient,
-                smooth ? "smooth" : "phantom");
+  std::snprintf(where, sizeof where, "%s, brick %u, dims %ux%ux%u, spacing %g/%g/%g, orientation %d, %s",
+                DTypeName(info.dtype), brick, info.dims[0], info.dims[1], info.dims[2], sp[0], sp[1], sp[2],
+                orient, smooth ? "smooth" : "phantom");
 
   // Renders `v` on every device, compares each with `ref` and with the first device's image,
   // and tallies the view; `what` names it in a failure.
@@ -317,7 +317,9 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     for (size_t k = 0; k < rs.size(); ++k) {
       Image img;
       FrameStats st;
-      GVX_RETURN_IF_ERROR(rs[k]->RenderConverged(v, &img, &st));
+      const Status rendered = rs[k]->RenderConverged(v, &img, &st);
+      if (!rendered.ok())
+        return Status::Error(opt.devices[k] + ", " + what + ", " + where + ": " + rendered.message());
       const ImageDiff d = CompareImages(img, ref);
       size_t worst = 0;
       const double value_err = ValueError(img, ref, &worst);

@@ -131,13 +131,20 @@ class CudaBackend : public Backend {
   Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
     const size_t px = size_t(p.width) * p.height;
     if (px > pixels_) {
-      if (d_color_) cudaFree(d_color_);
-      if (d_depth_) cudaFree(d_depth_);
-      if (h_color_) cudaFreeHost(h_color_);
-    if (h_value_) cudaFreeHost(h_value_);
-      if (h_depth_) cudaFreeHost(h_depth_);
-      if (d_value_) cudaFree(d_value_);
-      if (h_value_) cudaFreeHost(h_value_);
+      // Each buffer freed once (a second cudaFreeHost of h_value_ failed with "invalid argument",
+      // which the kernel launch's check then reported: every larger image after the first size
+      // failed on CUDA), and forgotten, so that a failed allocation leaves nothing to free twice.
+      for (void** d : {reinterpret_cast<void**>(&d_color_), reinterpret_cast<void**>(&d_depth_),
+                       reinterpret_cast<void**>(&d_value_)}) {
+        if (*d) cudaFree(*d);
+        *d = nullptr;
+      }
+      for (void** h : {reinterpret_cast<void**>(&h_color_), reinterpret_cast<void**>(&h_depth_),
+                       reinterpret_cast<void**>(&h_value_)}) {
+        if (*h) cudaFreeHost(*h);
+        *h = nullptr;
+      }
+      pixels_ = 0;
       GVX_CUDA_CHECK(cudaMalloc(&d_color_, px * 4));
       GVX_CUDA_CHECK(cudaMalloc(&d_value_, px * 4));
       GVX_CUDA_CHECK(cudaMallocHost(&h_value_, px * 4));
@@ -288,6 +295,7 @@ class CudaBackend : public Backend {
     if (h_evicted_) cudaFreeHost(h_evicted_);
     if (h_color_) cudaFreeHost(h_color_);
     if (h_depth_) cudaFreeHost(h_depth_);
+    if (h_value_) cudaFreeHost(h_value_);
     lru_.Free();
     if (stream_) cudaStreamDestroy(stream_);
   }

@@ -9,7 +9,8 @@
 //   - iso and slice against the reference (PSNR),
 //   - CUDA against CPU on the same scenes (RMS <= 1/255), when CUDA is present,
 //   - streaming under a small node pool and brick cache (tile eviction, variant switches)
-//     against fresh renderers with room for everything, on every back end.
+//     against fresh renderers with room for everything, on every back end;
+//   - one renderer through images that grow and shrink, against fresh renderers.
 // Prints a table; exits 1 if any check fails.
 // --differential runs the randomized differential check (server/core/differential.h) over seeds
 // FIRST..FIRST+COUNT-1 instead, on every back end present (CUDA against the reference and
@@ -210,6 +211,42 @@ std::unique_ptr<gvx::Renderer> MakeRenderer(gvx::BrickSource* src, const std::st
 // fresh renderer with room for everything on the same device (RMS <= 1/255; "bit-equal" says
 // whether it is identical), never hold more tiles than the pool has, and evict tiles on the way.
 // CUDA's sequence images are compared with the CPU's (RMS <= 1/255).
+// One renderer through images that grow, shrink and grow again (a client window resized), with
+// depth and values read back: each image matches a fresh renderer's of that size (RMS <= 1/255;
+// bit for bit on the CPU).
+bool ResizeChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
+  const uint32_t sizes[][2] = {{48, 40}, {96, 80}, {64, 64}, {160, 120}};
+  bool ok = true;
+  std::printf("\n%-22s %-6s %8s %9s %7s\n", "resize step", "device", "frames", "bit-equal", "status");
+  for (const std::string& dev : devices) {
+    std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, 0.25, 0);
+    if (!r) return false;
+    for (const auto& wh : sizes) {
+      for (gvx::RenderMode mode : {gvx::RenderMode::kDvr, gvx::RenderMode::kMip}) {
+        gvx::ViewParams v = Corner(src->info(), -1, mode);
+        v.width = wh[0];
+        v.height = wh[1];
+        v.want_depth = true;
+        v.want_value = mode == gvx::RenderMode::kMip;
+        Run got, fresh;
+        std::unique_ptr<gvx::Renderer> f = MakeRenderer(src, dev, 0.25, 0);
+        const bool rendered = f && Converge(r.get(), v, &got) && Converge(f.get(), v, &fresh);
+        const bool equal = rendered && got.img.rgba == fresh.img.rgba && got.img.depth == fresh.img.depth &&
+                           got.img.value == fresh.img.value;
+        // Converged images of one view agree across histories (RMS, as the pressure steps).
+        const bool pass = rendered && got.converged && got.img.rgba.size() == fresh.img.rgba.size() &&
+                          Compare(got.img, fresh.img).rms <= 1.0 / 255;
+        ok = ok && pass;
+        char name[40];
+        std::snprintf(name, sizeof name, "%ux%u %s", wh[0], wh[1], mode == gvx::RenderMode::kDvr ? "dvr" : "mip");
+        std::printf("%-22s %-6s %8d %9s %7s\n", name, dev.c_str(), got.frames, equal ? "yes" : "no",
+                    pass ? "ok" : (rendered ? "FAIL" : "FAIL (render error)"));
+      }
+    }
+  }
+  return ok;
+}
+
 bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
   const gvx::VolumeInfo& info = src->info();
   struct Step { double side; gvx::RenderMode mode; const char* name; };
@@ -520,6 +557,7 @@ int main(int argc, char** argv) {
     s = PhantomStore(p8, 8, "np", &src8);
     if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
     ok = PressureChecks(src8.get(), devices) && ok;
+    ok = ResizeChecks(src8.get(), devices) && ok;
   }
   std::printf("%s\n", ok ? "all render checks passed" : "RENDER CHECKS FAILED");
   return ok ? 0 : 1;
