@@ -20,10 +20,13 @@ namespace {
 
 using cuda::Blocks;
 
+// One kernel per mode: each gets the registers its own code needs (a single kernel over every
+// mode is sized by the largest, iso's, and DVR ran at that occupancy).
+template <RenderMode M>
 __global__ void RenderKernel(RenderParams p) {
   const uint32_t x = blockIdx.x * blockDim.x + threadIdx.x;
   const uint32_t y = blockIdx.y * blockDim.y + threadIdx.y;
-  if (x < p.width && y < p.height) RenderPixel(p, x, y);
+  if (x < p.width && y < p.height) RenderPixelMode<M>(p, x, y);
 }
 
 __global__ void WriteNodesKernel(const uint32_t* index, const Node* nodes, uint32_t n, Node* pool) {
@@ -177,7 +180,13 @@ class CudaBackend : public Backend {
     p.value = value ? d_value_ : nullptr;
     dim3 block(16, 8), grid((p.width + 15) / 16, (p.height + 7) / 8);
     GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
-    RenderKernel<<<grid, block, 0, stream_>>>(p);
+    switch (p.mode) {
+      case RenderMode::kDvr: RenderKernel<RenderMode::kDvr><<<grid, block, 0, stream_>>>(p); break;
+      case RenderMode::kMip: RenderKernel<RenderMode::kMip><<<grid, block, 0, stream_>>>(p); break;
+      case RenderMode::kMinIp: RenderKernel<RenderMode::kMinIp><<<grid, block, 0, stream_>>>(p); break;
+      case RenderMode::kIso: RenderKernel<RenderMode::kIso><<<grid, block, 0, stream_>>>(p); break;
+      case RenderMode::kSlice: RenderKernel<RenderMode::kSlice><<<grid, block, 0, stream_>>>(p); break;
+    }
     GVX_CUDA_CHECK(cudaGetLastError());
     GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
     if (rgba) GVX_CUDA_CHECK(cudaMemcpyAsync(h_color_, d_color_, px * 4, cudaMemcpyDeviceToHost, stream_));
