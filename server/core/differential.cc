@@ -324,7 +324,12 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       size_t worst = 0;
       const double value_err = ValueError(img, ref, &worst);
       if (psnr_out) *psnr_out = std::min(*psnr_out, d.psnr);
-      bool pass = Passes(check, st, d, value_err);
+      // CUDA's texture unit filters with its own 8-bit weights, whose error in a value reaches
+      // about 1.5/255 of the span on the noisy phantom (1.67/255 measured; the CPU's software
+      // filter stays under 0.8/255): twice the CPU's tolerance for the values.
+      ViewCheck dev_check = check;
+      if (opt.devices[k] == "cuda") dev_check.value_tolerance *= 2;
+      bool pass = Passes(dev_check, st, d, value_err);
       char buf[512];
       std::snprintf(buf, sizeof buf,
                     " [%s: PSNR %.2f dB, max %.4f, %zu pixels off of %zu covered, value error %.4g (pixel %zu: "

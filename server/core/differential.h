@@ -15,7 +15,9 @@
 // Thresholds are gvx-render-check's: DVR, MIP/MinIP, slice and slab PSNR >= 40 dB; MIP/MinIP on
 // voxel-aligned orthographic views max error <= 1/255; iso by the share of pixels off by more
 // than 2/255 (a grazing ray whose largest sample is within rounding of the iso value flips
-// whole); devices against each other RMS <= 1/255 (iso: by the pixels off).
+// whole); devices against each other RMS <= 1/255 (iso: by the pixels off); MIP/MinIP and slice
+// values within 1/255 of the span of the reference's (CUDA: 2/255, for the texture unit's own
+// 8-bit filter weights).
 // The seeds decide everything, so a run is deterministic. Used by differential_test (CPU, in
 // ctest) and by gvx-render-check --differential (every device present, the GPU machine).
 #pragma once
