@@ -21,13 +21,9 @@ namespace {
 using cuda::Blocks;
 
 // One kernel per mode: each gets the registers its own code needs (a single kernel over every
-// mode is sized by the largest, iso's, and DVR ran at that occupancy). DVR is held to 80
-// registers, 6 blocks of 128 threads per SM (28 bytes spilled; 633 against 606 fps on an H100,
-// docs/benchmarks.md); the other modes to 5 blocks (iso's 96 registers fit).
-constexpr uint32_t kRenderBlockX = 16, kRenderBlockY = 8;
+// mode is sized by the largest, iso's, and DVR ran at that occupancy).
 template <RenderMode M>
-__global__ void __launch_bounds__(kRenderBlockX * kRenderBlockY, M == RenderMode::kDvr ? 6 : 5)
-    RenderKernel(RenderParams p) {
+__global__ void RenderKernel(RenderParams p) {
   const uint32_t x = blockIdx.x * blockDim.x + threadIdx.x;
   const uint32_t y = blockIdx.y * blockDim.y + threadIdx.y;
   if (x < p.width && y < p.height) RenderPixelMode<M>(p, x, y);
@@ -182,8 +178,7 @@ class CudaBackend : public Backend {
     p.color = d_color_;
     p.depth = depth ? d_depth_ : nullptr;
     p.value = value ? d_value_ : nullptr;
-    dim3 block(kRenderBlockX, kRenderBlockY),
-        grid((p.width + kRenderBlockX - 1) / kRenderBlockX, (p.height + kRenderBlockY - 1) / kRenderBlockY);
+    dim3 block(16, 8), grid((p.width + 15) / 16, (p.height + 7) / 8);
     GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
     switch (p.mode) {
       case RenderMode::kDvr: RenderKernel<RenderMode::kDvr><<<grid, block, 0, stream_>>>(p); break;
