@@ -184,22 +184,6 @@ struct LevelReference {
   std::unique_ptr<Renderer> renderer;
 };
 
-std::string TempStorePath(uint32_t seed, const std::string& tag) {
-  const char* dir = std::getenv("TMPDIR");
-  return std::string(dir && *dir ? dir : "/tmp") + "/gvx_diff_" + std::to_string(getpid()) + "_" +
-         std::to_string(seed) + tag + ".gvx";
-}
-
-Status MakeStore(SlabSource& slabs, uint32_t brick, const std::string& path,
-                 std::unique_ptr<StoreBrickSource>* out) {
-  PrefilterOptions pf;
-  pf.brick_size = brick;
-  Status s = Prefilter(slabs, path, pf, nullptr);
-  if (s.ok()) s = StoreBrickSource::Open(path, out);
-  std::remove(path.c_str());  // the reader keeps the file open
-  return s;
-}
-
 // The checks of one rendered view against the reference (and the first device's image).
 struct ViewCheck {
   bool aligned = false;  // voxel-aligned MIP/MinIP: max error
@@ -228,6 +212,20 @@ double ValueError(const Image& img, const Image& ref, size_t* worst) {
 }
 
 }  // namespace
+
+Status TemporaryStore(SlabSource& slabs, uint32_t brick, const std::string& tag,
+                      std::unique_ptr<StoreBrickSource>* out) {
+  const char* dir = std::getenv("TMPDIR");
+  const std::string path =
+      std::string(dir && *dir ? dir : "/tmp") + "/gvx_" + tag + "_" + std::to_string(getpid()) + ".gvx";
+  PrefilterOptions pf;
+  pf.brick_size = brick;
+  Status s = Prefilter(slabs, path, pf, nullptr);
+  if (!s.ok()) s = Status::Error("prefilter: " + s.message());
+  else s = StoreBrickSource::Open(path, out);
+  std::remove(path.c_str());  // the reader keeps the file open
+  return s;
+}
 
 ImageDiff CompareImages(const Image& a, const Image& ref) {
   ImageDiff d;
@@ -285,7 +283,7 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
   SmoothBlobs blobs(po.dims, m, &g);
   SlabSource& slabs = smooth ? static_cast<SlabSource&>(blobs) : phantom;
   std::unique_ptr<StoreBrickSource> store;
-  GVX_RETURN_IF_ERROR(MakeStore(slabs, brick, TempStorePath(seed, ""), &store));
+  GVX_RETURN_IF_ERROR(TemporaryStore(slabs, brick, "diff_" + std::to_string(seed), &store));
   const VolumeInfo& info = store->info();
   DenseVolume dense;
   GVX_RETURN_IF_ERROR(LoadDense(store.get(), &dense));
@@ -502,7 +500,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       for (int a = 0; a < 3; ++a)
         lr.dense.snap_last[a] = variant != BrickVariant::kMean && info.dims[a] % (1u << level) != 0;
       LevelVolume lv(info, level, &lr.dense);
-      GVX_RETURN_IF_ERROR(MakeStore(lv, brick, TempStorePath(seed, "_l" + std::to_string(level)), &lr.store));
+      GVX_RETURN_IF_ERROR(
+          TemporaryStore(lv, brick, "diff_" + std::to_string(seed) + "_l" + std::to_string(level), &lr.store));
       RendererOptions ro;
       ro.device = "cpu";
       GVX_RETURN_IF_ERROR(Renderer::Create(lr.store.get(), ro, &lr.renderer));

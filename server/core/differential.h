@@ -24,10 +24,13 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <memory>
 #include <string>
 #include <vector>
 
+#include "brickstore/core/slab_source.h"
 #include "brickstore/core/status.h"
+#include "server/core/brick_source.h"
 #include "server/core/renderer.h"
 
 namespace gvx {
@@ -38,6 +41,12 @@ struct ImageDiff {
   size_t covered = 0;  // pixels of `ref` with alpha > 0
 };
 ImageDiff CompareImages(const Image& a, const Image& ref);
+
+// `slabs` pre-filtered into a store with bricks of `brick` under $TMPDIR (or /tmp), named by
+// `tag` and the process id, and opened; the file is removed at once (the reader keeps its
+// descriptor), also when the pre-filter fails.
+Status TemporaryStore(SlabSource& slabs, uint32_t brick, const std::string& tag,
+                      std::unique_ptr<StoreBrickSource>* out);
 
 struct DifferentialOptions {
   std::vector<std::string> devices{"cpu"};  // the first is the one the others are compared with

@@ -78,13 +78,9 @@ std::unique_ptr<StoreBrickSource> FunctionStore(const uint32_t dims[3], uint32_t
     F f_;
     VolumeInfo info_;
   } slabs(dims, f);
-  const std::string path = ::testing::TempDir() + "/gvx_diff_" + std::to_string(getpid()) + "_" + tag + ".gvx";
-  PrefilterOptions pf;
-  pf.brick_size = brick;
-  EXPECT_TRUE(Prefilter(slabs, path, pf, nullptr).ok());
   std::unique_ptr<StoreBrickSource> s;
-  EXPECT_TRUE(StoreBrickSource::Open(path, &s).ok());
-  std::remove(path.c_str());
+  const Status made = TemporaryStore(slabs, brick, std::string("diff_") + tag, &s);
+  EXPECT_TRUE(made.ok()) << made.message();
   return s;
 }
 

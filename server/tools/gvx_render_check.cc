@@ -147,15 +147,7 @@ void ProbeTextureUnit() {
 gvx::Status PhantomStore(const gvx::PhantomOptions& po, uint32_t brick, const char* tag,
                          std::unique_ptr<gvx::StoreBrickSource>* out) {
   gvx::PhantomSource phantom(po);
-  const std::string path =
-      std::string("/tmp/gvx_render_check_") + tag + "_" + std::to_string(getpid()) + ".gvx";
-  gvx::PrefilterOptions pf;
-  pf.brick_size = brick;
-  gvx::Status s = gvx::Prefilter(phantom, path, pf, nullptr);
-  if (!s.ok()) return gvx::Status::Error("prefilter: " + s.message());
-  s = gvx::StoreBrickSource::Open(path, out);
-  std::remove(path.c_str());
-  return s;
+  return gvx::TemporaryStore(phantom, brick, std::string("render_check_") + tag, out);
 }
 
 // The corner views of node_pool_test (test_views.h), 64 x 64 pixels, with a window for MIP and
@@ -211,42 +203,6 @@ std::unique_ptr<gvx::Renderer> MakeRenderer(gvx::BrickSource* src, const std::st
 // fresh renderer with room for everything on the same device (RMS <= 1/255; "bit-equal" says
 // whether it is identical), never hold more tiles than the pool has, and evict tiles on the way.
 // CUDA's sequence images are compared with the CPU's (RMS <= 1/255).
-// One renderer through images that grow, shrink and grow again (a client window resized), with
-// depth and values read back: each image matches a fresh renderer's of that size (RMS <= 1/255;
-// bit for bit on the CPU).
-bool ResizeChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
-  const uint32_t sizes[][2] = {{48, 40}, {96, 80}, {64, 64}, {160, 120}};
-  bool ok = true;
-  std::printf("\n%-22s %-6s %8s %9s %7s\n", "resize step", "device", "frames", "bit-equal", "status");
-  for (const std::string& dev : devices) {
-    std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, 0.25, 0);
-    if (!r) return false;
-    for (const auto& wh : sizes) {
-      for (gvx::RenderMode mode : {gvx::RenderMode::kDvr, gvx::RenderMode::kMip}) {
-        gvx::ViewParams v = Corner(src->info(), -1, mode);
-        v.width = wh[0];
-        v.height = wh[1];
-        v.want_depth = true;
-        v.want_value = mode == gvx::RenderMode::kMip;
-        Run got, fresh;
-        std::unique_ptr<gvx::Renderer> f = MakeRenderer(src, dev, 0.25, 0);
-        const bool rendered = f && Converge(r.get(), v, &got) && Converge(f.get(), v, &fresh);
-        const bool equal = rendered && got.img.rgba == fresh.img.rgba && got.img.depth == fresh.img.depth &&
-                           got.img.value == fresh.img.value;
-        // Converged images of one view agree across histories (RMS, as the pressure steps).
-        const bool pass = rendered && got.converged && got.img.rgba.size() == fresh.img.rgba.size() &&
-                          Compare(got.img, fresh.img).rms <= 1.0 / 255;
-        ok = ok && pass;
-        char name[40];
-        std::snprintf(name, sizeof name, "%ux%u %s", wh[0], wh[1], mode == gvx::RenderMode::kDvr ? "dvr" : "mip");
-        std::printf("%-22s %-6s %8d %9s %7s\n", name, dev.c_str(), got.frames, equal ? "yes" : "no",
-                    pass ? "ok" : (rendered ? "FAIL" : "FAIL (render error)"));
-      }
-    }
-  }
-  return ok;
-}
-
 bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
   const gvx::VolumeInfo& info = src->info();
   struct Step { double side; gvx::RenderMode mode; const char* name; };
@@ -312,6 +268,42 @@ bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devic
                   c == 0 ? "total, view cache" : "total, all cache", dev.c_str(), r->tile_capacity(),
                   worst_tiles, (unsigned long long)r->tiles_freed(), (unsigned long long)flushed,
                   evicted ? "ok" : "FAIL: nothing evicted");
+    }
+  }
+  return ok;
+}
+
+// One renderer through images that grow, shrink and grow again (a client window resized), with
+// depth and values read back: each image matches a fresh renderer's of that size (RMS <= 1/255;
+// bit for bit on the CPU).
+bool ResizeChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
+  const uint32_t sizes[][2] = {{48, 40}, {96, 80}, {64, 64}, {160, 120}};
+  bool ok = true;
+  std::printf("\n%-22s %-6s %8s %9s %7s\n", "resize step", "device", "frames", "bit-equal", "status");
+  for (const std::string& dev : devices) {
+    std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, 0.25, 0);
+    if (!r) return false;
+    for (const auto& wh : sizes) {
+      for (gvx::RenderMode mode : {gvx::RenderMode::kDvr, gvx::RenderMode::kMip}) {
+        gvx::ViewParams v = Corner(src->info(), -1, mode);
+        v.width = wh[0];
+        v.height = wh[1];
+        v.want_depth = true;
+        v.want_value = mode == gvx::RenderMode::kMip;
+        Run got, fresh;
+        std::unique_ptr<gvx::Renderer> f = MakeRenderer(src, dev, 0.25, 0);
+        const bool rendered = f && Converge(r.get(), v, &got) && Converge(f.get(), v, &fresh);
+        const bool equal = rendered && got.img.rgba == fresh.img.rgba && got.img.depth == fresh.img.depth &&
+                           got.img.value == fresh.img.value;
+        // Converged images of one view agree across histories (RMS, as the pressure steps).
+        const bool pass = rendered && got.converged && got.img.rgba.size() == fresh.img.rgba.size() &&
+                          Compare(got.img, fresh.img).rms <= 1.0 / 255;
+        ok = ok && pass;
+        char name[40];
+        std::snprintf(name, sizeof name, "%ux%u %s", wh[0], wh[1], mode == gvx::RenderMode::kDvr ? "dvr" : "mip");
+        std::printf("%-22s %-6s %8d %9s %7s\n", name, dev.c_str(), got.frames, equal ? "yes" : "no",
+                    pass ? "ok" : (rendered ? "FAIL" : "FAIL (render error)"));
+      }
     }
   }
   return ok;
