@@ -104,14 +104,17 @@ class CpuBackend : public Backend {
     const uint32_t tile = 8;
     const uint32_t tx = (p.width + tile - 1) / tile, ty = (p.height + tile - 1) / tile;
     std::atomic<bool> stopped{false};
-    ParallelFor(0, int64_t(tx) * ty, [&](int64_t t) {
-      if (abandon_ && abandon_->load(std::memory_order_relaxed)) {
-        stopped.store(true, std::memory_order_relaxed);
-        return;  // the tiles left stay as they were: the caller drops this image
-      }
-      const uint32_t x0 = uint32_t(t % tx) * tile, y0 = uint32_t(t / tx) * tile;
-      for (uint32_t y = y0; y < y0 + tile && y < p.height; ++y)
-        for (uint32_t x = x0; x < x0 + tile && x < p.width; ++x) RenderPixel(p, x, y);
+    WithMode(p.mode, [&](auto mode) {
+      constexpr RenderMode M = decltype(mode)::kMode;
+      ParallelFor(0, int64_t(tx) * ty, [&](int64_t t) {
+        if (abandon_ && abandon_->load(std::memory_order_relaxed)) {
+          stopped.store(true, std::memory_order_relaxed);
+          return;  // the tiles left stay as they were: the caller drops this image
+        }
+        const uint32_t x0 = uint32_t(t % tx) * tile, y0 = uint32_t(t / tx) * tile;
+        for (uint32_t y = y0; y < y0 + tile && y < p.height; ++y)
+          for (uint32_t x = x0; x < x0 + tile && x < p.width; ++x) RenderPixelMode<M>(p, x, y);
+      });
     });
     abandoned_ = stopped.load();
     if (ms) *ms = Ms(t0);

@@ -137,6 +137,9 @@ GVX_HOSTDEV GVX_INLINE float SampleAtExact(const RenderParams& P, const Descent&
   return MulRn(SampleAtlasExact(P.pool, h.slot, cx, cy, cz), P.value_scale);
 }
 
+// The first multiple of `stride` (a power of two) at or after i.
+GVX_HOSTDEV GVX_INLINE uint32_t AlignUp(uint32_t i, uint32_t stride) { return (i + stride - 1) & ~(stride - 1); }
+
 // floor(log2(x)) for x >= 1, exactly, from the float's exponent bits (same on both devices).
 GVX_HOSTDEV GVX_INLINE int FloorLog2(float x) {
 #if defined(__CUDA_ARCH__)
@@ -500,7 +503,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     // A level-l node samples the grid points whose index is a multiple of 2^l: the positions of
     // one coarse grid along the whole ray, so that a run of level-l nodes samples evenly (no
     // extra sample at each node boundary or after a skip).
-    idx = (idx + stride - 1) & ~(stride - 1);
+    idx = AlignUp(idx, stride);
     float t_exit = CellExit(o, inv_d, h.cell_lo, h.cell_size);
     if (t_exit > t1) t_exit = t1;
     // The point is in this cell by the descent: sample it even where rounding puts the exit
@@ -708,7 +711,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
       // The grid index moves past a run of invisible sub-blocks once, where the run ends.
       auto settle_skip = [&]() {
         if (skip_end > -kInf) {
-          const uint32_t nk = (first_at(skip_end) + stride - 1) & ~(stride - 1);
+          const uint32_t nk = AlignUp(first_at(skip_end), stride);
           if (nk > idx) idx = nk;
           skip_end = -kInf;
         }
@@ -788,13 +791,20 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
   if (P.value) P.value[pix] = value;
 }
 
-GVX_HOSTDEV GVX_INLINE void RenderPixel(const RenderParams& P, uint32_t x, uint32_t y) {
-  switch (P.mode) {
-    case RenderMode::kDvr: RenderPixelMode<RenderMode::kDvr>(P, x, y); break;
-    case RenderMode::kMip: RenderPixelMode<RenderMode::kMip>(P, x, y); break;
-    case RenderMode::kMinIp: RenderPixelMode<RenderMode::kMinIp>(P, x, y); break;
-    case RenderMode::kIso: RenderPixelMode<RenderMode::kIso>(P, x, y); break;
-    case RenderMode::kSlice: RenderPixelMode<RenderMode::kSlice>(P, x, y); break;
+// Calls f(ModeTag<M>{}) for the mode m: the one switch from a mode to its specialised marcher,
+// for the CPU's per-frame loop and the CUDA launch of the mode's kernel alike (host code).
+template <RenderMode M>
+struct ModeTag {
+  static constexpr RenderMode kMode = M;
+};
+template <typename F>
+inline void WithMode(RenderMode m, F&& f) {
+  switch (m) {
+    case RenderMode::kDvr: f(ModeTag<RenderMode::kDvr>{}); break;
+    case RenderMode::kMip: f(ModeTag<RenderMode::kMip>{}); break;
+    case RenderMode::kMinIp: f(ModeTag<RenderMode::kMinIp>{}); break;
+    case RenderMode::kIso: f(ModeTag<RenderMode::kIso>{}); break;
+    case RenderMode::kSlice: f(ModeTag<RenderMode::kSlice>{}); break;
   }
 }
 

@@ -1,7 +1,7 @@
 // The CUDA back end: node pool and stamps in device memory, the brick pool as one 3D cudaArray
 // atlas read through a texture object (hardware trilinear filtering, normalised 8/16-bit or
 // float texels) and written through a surface object, the ray marcher as a kernel over the
-// same RenderPixel as the CPU, the LRU and miss compaction with CUB (device_lru.cuh).
+// same RenderPixelMode as the CPU, the LRU and miss compaction with CUB (device_lru.cuh).
 // Uploads are batched: one pinned staging copy, one host-to-device copy, one scatter kernel.
 #include <cuda_runtime.h>
 
@@ -21,9 +21,13 @@ namespace {
 using cuda::Blocks;
 
 // One kernel per mode: each gets the registers its own code needs (a single kernel over every
-// mode is sized by the largest, iso's, and DVR ran at that occupancy).
+// mode is sized by the largest, iso's, and DVR ran at that occupancy). DVR is held to 80
+// registers, 6 blocks of 128 threads per SM (633 against 606 fps on an H100,
+// docs/benchmarks.md); the other modes to 5 blocks (iso's 96 registers fit).
+constexpr uint32_t kRenderBlockX = 16, kRenderBlockY = 8;
 template <RenderMode M>
-__global__ void RenderKernel(RenderParams p) {
+__global__ void __launch_bounds__(kRenderBlockX * kRenderBlockY, M == RenderMode::kDvr ? 6 : 5)
+    RenderKernel(RenderParams p) {
   const uint32_t x = blockIdx.x * blockDim.x + threadIdx.x;
   const uint32_t y = blockIdx.y * blockDim.y + threadIdx.y;
   if (x < p.width && y < p.height) RenderPixelMode<M>(p, x, y);
@@ -178,15 +182,10 @@ class CudaBackend : public Backend {
     p.color = d_color_;
     p.depth = depth ? d_depth_ : nullptr;
     p.value = value ? d_value_ : nullptr;
-    dim3 block(16, 8), grid((p.width + 15) / 16, (p.height + 7) / 8);
+    dim3 block(kRenderBlockX, kRenderBlockY),
+        grid((p.width + kRenderBlockX - 1) / kRenderBlockX, (p.height + kRenderBlockY - 1) / kRenderBlockY);
     GVX_CUDA_CHECK(cudaEventRecord(ev0_, stream_));
-    switch (p.mode) {
-      case RenderMode::kDvr: RenderKernel<RenderMode::kDvr><<<grid, block, 0, stream_>>>(p); break;
-      case RenderMode::kMip: RenderKernel<RenderMode::kMip><<<grid, block, 0, stream_>>>(p); break;
-      case RenderMode::kMinIp: RenderKernel<RenderMode::kMinIp><<<grid, block, 0, stream_>>>(p); break;
-      case RenderMode::kIso: RenderKernel<RenderMode::kIso><<<grid, block, 0, stream_>>>(p); break;
-      case RenderMode::kSlice: RenderKernel<RenderMode::kSlice><<<grid, block, 0, stream_>>>(p); break;
-    }
+    WithMode(p.mode, [&](auto mode) { RenderKernel<decltype(mode)::kMode><<<grid, block, 0, stream_>>>(p); });
     GVX_CUDA_CHECK(cudaGetLastError());
     GVX_CUDA_CHECK(cudaEventRecord(ev1_, stream_));
     if (rgba) GVX_CUDA_CHECK(cudaMemcpyAsync(h_color_, d_color_, px * 4, cudaMemcpyDeviceToHost, stream_));
