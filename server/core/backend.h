@@ -86,10 +86,11 @@ std::unique_ptr<Backend> MakeCpuBackend();
 // Null when GVX was built without CUDA or no CUDA device is present.
 std::unique_ptr<Backend> MakeCudaBackend();
 bool CudaDeviceAvailable();
-// Samples a side^3 texture of `format` (x fastest) with the CUDA texture unit, set up as the
-// brick pool is, at the points xyz (x, y, z triples, texel centres at +0.5); false with a
-// message where there is no CUDA. For checking the CPU sampler against the hardware.
-bool ProbeTexture(PoolFormat format, uint32_t side, const void* texels,
+// Samples a dims[0] x dims[1] x dims[2] texture of `format` (x fastest) with the CUDA texture
+// unit, set up as the brick pool is, at the points xyz (x, y, z triples, texel centres at
+// +0.5); false with a message where there is no CUDA. For checking the CPU sampler against the
+// hardware.
+bool ProbeTexture(PoolFormat format, const uint32_t dims[3], const void* texels,
                   const std::vector<float>& xyz, std::vector<float>* out, std::string* err);
 
 }  // namespace gvx

@@ -4,7 +4,7 @@
 namespace gvx {
 std::unique_ptr<Backend> MakeCudaBackend() { return nullptr; }
 bool CudaDeviceAvailable() { return false; }
-bool ProbeTexture(PoolFormat, uint32_t, const void*, const std::vector<float>&, std::vector<float>*,
+bool ProbeTexture(PoolFormat, const uint32_t*, const void*, const std::vector<float>&, std::vector<float>*,
                   std::string* err) {
   *err = "built without CUDA";
   return false;

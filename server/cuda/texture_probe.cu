@@ -18,7 +18,7 @@ __global__ void ProbeKernel(cudaTextureObject_t tex, const float* xyz, float* ou
 
 }  // namespace
 
-bool ProbeTexture(PoolFormat format, uint32_t side, const void* texels,
+bool ProbeTexture(PoolFormat format, const uint32_t dims[3], const void* texels,
                   const std::vector<float>& xyz, std::vector<float>* out, std::string* err) {
   if (!CudaDeviceAvailable()) {
     *err = "no CUDA device";
@@ -30,13 +30,13 @@ bool ProbeTexture(PoolFormat format, uint32_t side, const void* texels,
   cudaTextureObject_t tex = 0;
   float *d_xyz = nullptr, *d_out = nullptr;
   const size_t n = xyz.size() / 3;
-  cudaError_t e = cudaMalloc3DArray(&array, &desc, make_cudaExtent(side, side, side));
+  cudaError_t e = cudaMalloc3DArray(&array, &desc, make_cudaExtent(dims[0], dims[1], dims[2]));
   if (e == cudaSuccess) {
     cudaMemcpy3DParms copy;
     std::memset(&copy, 0, sizeof copy);
-    copy.srcPtr = make_cudaPitchedPtr(const_cast<void*>(texels), side * bpv, side, side);
+    copy.srcPtr = make_cudaPitchedPtr(const_cast<void*>(texels), dims[0] * bpv, dims[0], dims[1]);
     copy.dstArray = array;
-    copy.extent = make_cudaExtent(side, side, side);
+    copy.extent = make_cudaExtent(dims[0], dims[1], dims[2]);
     copy.kind = cudaMemcpyHostToDevice;
     e = cudaMemcpy3D(&copy);
   }
