@@ -419,6 +419,32 @@ GVX_HOSTDEV GVX_INLINE bool ClipRay(const RenderParams& P, Vec3 o, Vec3 d, float
   return *t0 < *t1;
 }
 
+// MPR: narrows the clipped ray [t0, t1] to the slice. The plane goes through the look-at point,
+// orthogonal to the view, slice_t mm in front of the eye, so at t = (slice_t - on) / dn along
+// this ray (the same plane for every pixel of a perspective view, not the sphere t = slice_t);
+// a thin slice is one sample there (t_plane), a slab the span of +-slab_half_mm around it.
+// False where the ray misses it. The reference renderer decides with it too, so that both
+// agree on which samples exist where one lies on the slab's end.
+GVX_HOSTDEV GVX_INLINE bool SliceSpan(const RenderParams& P, Vec3 o, Vec3 d, float* t0, float* t1,
+                                      float* t_plane) {
+  const float dn = Dot(P.view_n, d), on = Dot(P.view_n, o) + P.view_d;
+  const float inv = dn > 1e-12f ? 1.0f / dn : 0.0f;
+  *t_plane = (P.slice_t - on) * inv;
+  if (P.slab_half_mm <= 0) {
+    const bool hit = inv > 0 && *t_plane >= *t0 && *t_plane < *t1;
+    *t0 = *t_plane;
+    // One sample, at t_plane: t1 just past it, by more than the float spacing at that distance
+    // (a fixed 1e-3 mm is no step at all beyond 32 m, and the plane came out black).
+    *t1 = *t_plane + fmaxf(1e-3f, fabsf(*t_plane) * 1e-5f);
+    return hit;
+  }
+  const float ta = (P.slice_t - P.slab_half_mm - on) * inv;
+  const float tb = (P.slice_t + P.slab_half_mm - on) * inv;
+  *t0 = ta > *t0 ? ta : *t0;
+  *t1 = tb < *t1 ? tb : *t1;
+  return inv > 0 && *t0 < *t1;
+}
+
 // The marcher for one mode (a template, so each mode compiles to its own tight loop).
 template <RenderMode M>
 GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, uint32_t y) {
@@ -430,27 +456,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
   constexpr bool is_slice = M == RenderMode::kSlice;
   bool hit = ClipRay(P, o, d, &t0, &t1);
   float t_plane = 0;
-  if (hit && is_slice) {
-    // The slab around the plane through the look-at point, orthogonal to the view: slice_t mm
-    // in front of the eye, so at t = (slice_t - on) / dn along this ray (the same plane for
-    // every pixel of a perspective view, not the sphere t = slice_t).
-    const float dn = Dot(P.view_n, d), on = Dot(P.view_n, o) + P.view_d;
-    const float inv = dn > 1e-12f ? 1.0f / dn : 0.0f;
-    t_plane = (P.slice_t - on) * inv;
-    if (P.slab_half_mm <= 0) {
-      hit = inv > 0 && t_plane >= t0 && t_plane < t1;
-      t0 = t_plane;
-      // One sample, at t_plane: t1 just past it, by more than the float spacing at that distance
-      // (a fixed 1e-3 mm is no step at all beyond 32 m, and the plane came out black).
-      t1 = t_plane + fmaxf(1e-3f, fabsf(t_plane) * 1e-5f);
-    } else {
-      const float ta = (P.slice_t - P.slab_half_mm - on) * inv;
-      const float tb = (P.slice_t + P.slab_half_mm - on) * inv;
-      t0 = ta > t0 ? ta : t0;
-      t1 = tb < t1 ? tb : t1;
-      hit = inv > 0 && t0 < t1;
-    }
-  }
+  if (hit && is_slice) hit = SliceSpan(P, o, d, &t0, &t1, &t_plane);
   float depth = kInf;
   GVX_COUNT(rays);
   if (!hit) {

@@ -123,25 +123,24 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     // The same clipping as the marcher, of the marcher's own float ray (decides which samples
     // exist; the double ray rounded to float can differ in the last bit, and a ray grazing an
     // edge then has one sample on one side and none on the other).
-    if (!ClipRay(P, P.world_to_voxel.Point(ray.origin), P.world_to_voxel.Vector(ray.dir), &t0f, &t1f)) return;
-    double t0 = t0f, t1 = t1f;
-    // Slice: the plane slice_t mm in front of the eye plane, orthogonal to the view direction;
-    // along this ray at slice_t / cos(angle to the view direction) from the eye (world, double).
+    const Vec3 of = P.world_to_voxel.Point(ray.origin), df = P.world_to_voxel.Vector(ray.dir);
+    if (!ClipRay(P, of, df, &t0f, &t1f)) return;
+    // Slice: which samples exist is the marcher's decision too (SliceSpan, on the float ray): a
+    // slab's last sample can lie on its end. A thin slice's one sample is taken at the plane,
+    // slice_t / cos(angle to the view direction) from the eye (world, double).
     double tp = 0;
     if (P.mode == RenderMode::kSlice) {
+      float tpf;
+      if (!SliceSpan(P, of, df, &t0f, &t1f, &tpf)) return;
       const double cos_a = double(P.forward.x) * ray.dir.x + double(P.forward.y) * ray.dir.y +
                            double(P.forward.z) * ray.dir.z;
       if (!(cos_a > 0)) return;
       tp = P.slice_t / cos_a;
-      if (P.slab_half_mm <= 0) {
-        if (!(tp >= t0 && tp < t1)) return;
-        t0 = tp;
-        t1 = tp + 1e-3;
-      } else {
-        t0 = std::max(t0, (P.slice_t - P.slab_half_mm) / cos_a);
-        t1 = std::min(t1, (P.slice_t + P.slab_half_mm) / cos_a);
-        if (t0 >= t1) return;
-      }
+    }
+    double t0 = t0f, t1 = t1f;
+    if (P.mode == RenderMode::kSlice && P.slab_half_mm <= 0) {
+      t0 = tp;
+      t1 = tp + 1e-3;
     }
     const D3 view_dir = Mul(FromV(ray.dir), -1);
     auto value = [&](double t) {
@@ -172,9 +171,9 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     for (uint32_t k = 0; k < n + 2; ++k) {
       const double t = t0 + k * dt;
       // Whether sample k exists is decided on the marcher's float grid, as the clipping is: a
-      // view aligned with the voxels puts a sample on the exit face, and the double sum can
-      // fall on the other side of t1 than the float one.
-      if (P.mode != RenderMode::kSlice ? t0f + float(k) * dtf >= t1f : t >= t1) break;
+      // view aligned with the voxels puts a sample on the exit face (a slab's end), and the
+      // double sum can fall on the other side of t1 than the float one.
+      if (P.mode != RenderMode::kSlice || P.slab_half_mm > 0 ? t0f + float(k) * dtf >= t1f : t >= t1) break;
       const double v = value(t);
       if (P.mode == RenderMode::kSlice) {
         if (!any) extreme = v;
