@@ -322,6 +322,11 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       size_t worst = 0;
       const double value_err = ValueError(img, ref, &worst);
       if (psnr_out) *psnr_out = std::min(*psnr_out, d.psnr);
+      tally->worst_value_share.resize(rs.size(), 0.0);
+      tally->lowest_dvr_psnr.resize(rs.size(), 99.0);
+      if (span > 0) tally->worst_value_share[k] = std::max(tally->worst_value_share[k], value_err / span);
+      if (!psnr_out && v.mode == RenderMode::kDvr)
+        tally->lowest_dvr_psnr[k] = std::min(tally->lowest_dvr_psnr[k], d.psnr);
       // CUDA's texture unit filters with its own 8-bit weights, whose error in a value reaches
       // about 1.5/255 of the span on the noisy phantom (1.67/255 measured; the CPU's software
       // filter stays under 0.8/255): twice the CPU's tolerance for the values.

@@ -59,6 +59,10 @@ struct DifferentialTally {
   int failed = 0;                   // views that failed some check
   double worst_parity_rms = 0;      // devices against the first, all modes but iso
   double worst_coarse_psnr = 99;    // the lowest PSNR of a coarse view (any device)
+  // Per device (DifferentialOptions::devices' order): the largest value error of a view
+  // against the reference as a share of the volume's span (MIP, MinIP, slab and slice views),
+  // and the lowest PSNR of a level-0 DVR view against the reference.
+  std::vector<double> worst_value_share, lowest_dvr_psnr;
   std::vector<std::string> failures;
 };
 

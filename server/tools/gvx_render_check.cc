@@ -460,6 +460,9 @@ int Differential(unsigned first, unsigned count) {
   if (opt.devices.size() > 1)
     std::printf("; worst RMS against %s %.5f (iso by pixels)", opt.devices[0].c_str(), t.worst_parity_rms);
   std::printf("\n");
+  for (size_t k = 0; k < opt.devices.size() && k < t.worst_value_share.size(); ++k)
+    std::printf("  %s: worst value error %.2f/255 of the span, lowest level-0 DVR PSNR %.2f dB\n",
+                opt.devices[k].c_str(), 255.0 * t.worst_value_share[k], t.lowest_dvr_psnr[k]);
   std::printf("%s\n", t.failed == 0 ? "all differential checks passed" : "DIFFERENTIAL CHECKS FAILED");
   return t.failed == 0 ? 0 : 1;
 }
