@@ -50,6 +50,7 @@ if(GTest_FOUND AND NOT GVX_CORE_ONLY)
     ${CMAKE_SOURCE_DIR}/server/core/renderer_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/node_pool_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/cpu_simd_test.cc
+    ${CMAKE_SOURCE_DIR}/server/core/sampler_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/differential_test.cc)
   target_link_libraries(gvx_render_test gvx_differential GTest::gtest_main)
   add_test(NAME gvx_render_test COMMAND gvx_render_test)

@@ -37,6 +37,9 @@ struct PoolConfig {
   uint32_t apron = 1;
   uint32_t sub_k = 1;             // sub-blocks per brick axis (see sub_blocks.h)
   uint32_t sub_size = 0;
+  // The largest |stored value| of the volume, 0 where unknown: the CUDA atlas stores integer
+  // texels shifted up to use the format's range (TexelShift in sampler.h).
+  double value_max_abs = 0;
 };
 
 struct EndFrameResult {

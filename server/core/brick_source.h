@@ -40,7 +40,9 @@ class BrickSource {
   // fetched (e.g. the server is down).
   virtual Status Fetch(const std::vector<BrickKey>& keys, uint8_t* out, std::vector<bool>* ok) = 0;
 
-  // Device producers write bricks for keys[i] into pool slot slots[i] on `stream`.
+  // Device producers write bricks for keys[i] into pool slot slots[i] on `stream`, integer
+  // texels as the pool holds them: the stored value divided by pool.texel_scale (TexelShift,
+  // sampler.h).
   virtual bool IsDeviceProducer() const { return false; }
   virtual Status ProduceOnDevice(const BrickKey* keys, const uint32_t* slots, uint32_t n,
                                  const BrickPoolView& pool, void* stream) {

@@ -213,6 +213,7 @@ class CpuBackend : public Backend {
     v.host = pool_.get();
     v.side = cfg_.side;
     v.format = cfg_.format;
+    v.texel_scale = 1.0f;  // texels as stored (TexelShift is the CUDA atlas's)
 #if defined(GVX_HAVE_CPU_SIMD)
     v.cpu_simd = simd_ ? 1u : 0u;
 #endif

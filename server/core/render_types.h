@@ -66,6 +66,7 @@ struct BrickPoolView {
   uint32_t slots[3];       // CUDA: slot grid of the atlas
   uint32_t side;           // S = N + 2A
   PoolFormat format;
+  float texel_scale;       // CUDA: 2^-TexelShift, from an atlas texel to the stored one
   uint32_t cpu_simd;       // CPU: 1 where the AVX2 spans of cpu_simd.h may be used
 };
 

@@ -92,6 +92,8 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
     cfg.node_capacity = uint32_t(cap);
   }
   cfg.apron = pyr.apron;
+  if (info.value_max > info.value_min)
+    cfg.value_max_abs = std::max(std::fabs(info.value_min), std::fabs(info.value_max));
   {
     const uint32_t n = pyr.brick_size;
     const uint32_t sub = n >= 64 ? n / 16 : 4;

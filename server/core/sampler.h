@@ -63,6 +63,40 @@ GVX_HOSTDEV GVX_INLINE Tap CellOf(float x, uint32_t n) {
   return Tap{uint32_t(i), w};
 }
 
+// The CUDA atlas holds integer texels shifted left by TexelShift bits: the most a volume's
+// largest |value| can be shifted and still fit the format (a 12-bit CT in uint16: 4 bits). The
+// texture unit's filter keeps a fixed precision of the format's full range (a smooth uint16
+// volume of values 0..2640 was filtered about 12 bits coarse, docs/benchmarks.md), so the
+// shift gives a volume that uses a small part of the range as many more bits of it. A power of
+// two keeps the stored texel exact: ShiftTexel is undone by a multiplication with 2^-shift
+// (BrickPoolView::texel_scale), in the filter and the point reads of the software filter alike.
+// The CPU pool holds texels as stored.
+inline uint32_t TexelShift(PoolFormat format, double value_max_abs) {
+  double top = 0;
+  switch (format) {
+    case PoolFormat::kU8: top = 255; break;
+    case PoolFormat::kU16: top = 65535; break;
+    case PoolFormat::kI16: top = 32767; break;
+    case PoolFormat::kF32: return 0;
+  }
+  uint32_t s = 0;
+  if (value_max_abs >= 1)
+    while (s < 15 && value_max_abs * double(2u << s) <= top) ++s;
+  return s;
+}
+// Texel v shifted by s bits, saturated to the format's range (a value beyond the volume's
+// recorded range stays the largest the format holds, never wraps).
+template <typename T>
+GVX_HOSTDEV GVX_INLINE T ShiftTexel(T v, uint32_t s) {
+  if (s == 0) return v;
+  const int64_t hi = sizeof(T) == 1 ? 255 : (T(-1) < T(0) ? 32767 : 65535);
+  const int64_t lo = T(-1) < T(0) ? -hi : 0;
+  const int64_t t = int64_t(v) * (int64_t(1) << s);
+  return T(t < lo ? lo : (t > hi ? hi : t));
+}
+template <>
+GVX_HOSTDEV GVX_INLINE float ShiftTexel<float>(float v, uint32_t) { return v; }
+
 #if !defined(__CUDA_ARCH__)
 namespace detail {
 
@@ -185,7 +219,7 @@ GVX_HOSTDEV GVX_INLINE float SampleAtlas(const BrickPoolView& p, uint32_t slot, 
                                          float z) {
 #if defined(__CUDA_ARCH__)
   (void)slot;
-  return tex3D<float>(cudaTextureObject_t(p.texture), x, y, z);
+  return tex3D<float>(cudaTextureObject_t(p.texture), x, y, z) * p.texel_scale;
 #else
   switch (p.format) {
     case PoolFormat::kU8: return detail::Trilinear<uint8_t>(p, slot, x, y, z);
@@ -203,16 +237,16 @@ template <typename T>
 __device__ GVX_INLINE float PointNorm(const BrickPoolView& p, float x, float y, float z);
 template <>
 __device__ GVX_INLINE float PointNorm<uint8_t>(const BrickPoolView& p, float x, float y, float z) {
-  return MulRn(float(tex3D<unsigned char>(cudaTextureObject_t(p.texture_point), x, y, z)), 1.0f / 255.0f);
+  return MulRn(float(tex3D<unsigned char>(cudaTextureObject_t(p.texture_point), x, y, z)) * p.texel_scale, 1.0f / 255.0f);
 }
 template <>
 __device__ GVX_INLINE float PointNorm<int16_t>(const BrickPoolView& p, float x, float y, float z) {
-  const float f = MulRn(float(tex3D<short>(cudaTextureObject_t(p.texture_point), x, y, z)), 1.0f / 32767.0f);
+  const float f = MulRn(float(tex3D<short>(cudaTextureObject_t(p.texture_point), x, y, z)) * p.texel_scale, 1.0f / 32767.0f);
   return f < -1.0f ? -1.0f : f;
 }
 template <>
 __device__ GVX_INLINE float PointNorm<uint16_t>(const BrickPoolView& p, float x, float y, float z) {
-  return MulRn(float(tex3D<unsigned short>(cudaTextureObject_t(p.texture_point), x, y, z)), 1.0f / 65535.0f);
+  return MulRn(float(tex3D<unsigned short>(cudaTextureObject_t(p.texture_point), x, y, z)) * p.texel_scale, 1.0f / 65535.0f);
 }
 template <>
 __device__ GVX_INLINE float PointNorm<float>(const BrickPoolView& p, float x, float y, float z) {

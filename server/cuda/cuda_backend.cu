@@ -5,6 +5,8 @@
 // Uploads are batched: one pinned staging copy, one host-to-device copy, one scatter kernel.
 #include <cuda_runtime.h>
 
+#include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <string>
 #include <vector>
@@ -41,7 +43,7 @@ __global__ void WriteNodesKernel(const uint32_t* index, const Node* nodes, uint3
 // One block per brick: voxels of staging brick j into atlas slot list[j].
 template <typename T>
 __global__ void ScatterBricksKernel(const T* staging, const uint32_t* list, uint32_t side,
-                                    uint32_t sx, uint32_t sy, cudaSurfaceObject_t surf) {
+                                    uint32_t sx, uint32_t sy, uint32_t shift, cudaSurfaceObject_t surf) {
   const uint32_t j = blockIdx.x;
   const uint32_t slot = list[j];
   const uint32_t ox = (slot % sx) * side, oy = (slot / sx % sy) * side, oz = (slot / (sx * sy)) * side;
@@ -49,7 +51,7 @@ __global__ void ScatterBricksKernel(const T* staging, const uint32_t* list, uint
   const T* src = staging + size_t(j) * n;
   for (uint32_t i = threadIdx.x; i < n; i += blockDim.x) {
     const uint32_t x = i % side, y = (i / side) % side, z = i / (side * side);
-    surf3Dwrite(src[i], surf, int((ox + x) * sizeof(T)), int(oy + y), int(oz + z));
+    surf3Dwrite(ShiftTexel(src[i], shift), surf, int((ox + x) * sizeof(T)), int(oy + y), int(oz + z));
   }
 }
 
@@ -72,6 +74,9 @@ class CudaBackend : public Backend {
   Status Init(const PoolConfig& cfg) override {
     cfg_ = cfg;
     bpv_ = PoolFormatBytes(cfg.format);
+    // GVX_TEXEL_SHIFT=0 stores the texels unshifted (for comparisons).
+    const char* no_shift = std::getenv("GVX_TEXEL_SHIFT");
+    shift_ = no_shift && std::string(no_shift) == "0" ? 0 : TexelShift(cfg.format, cfg.value_max_abs);
     GVX_CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
     GVX_CUDA_CHECK(cudaEventCreate(&ev0_));
     GVX_CUDA_CHECK(cudaEventCreate(&ev1_));
@@ -273,7 +278,7 @@ class CudaBackend : public Backend {
     SubRangeKernel<T><<<m, sub_threads, 0, stream_>>>(staged, lru_.list, cfg_.side, cfg_.apron, cfg_.sub_size,
                                                       cfg_.sub_k, d_sub_range_);
     ScatterBricksKernel<T><<<m, 256, 0, stream_>>>(staged, lru_.list, cfg_.side, cfg_.slots[0], cfg_.slots[1],
-                                                   surface_);
+                                                   shift_, surface_);
   }
 
   BrickPoolView Pool() const {
@@ -287,6 +292,7 @@ class CudaBackend : public Backend {
     }
     v.side = cfg_.side;
     v.format = cfg_.format;
+    v.texel_scale = std::ldexp(1.0f, -int(shift_));
     return v;
   }
 
@@ -309,6 +315,7 @@ class CudaBackend : public Backend {
   }
 
   PoolConfig cfg_;
+  uint32_t shift_ = 0;  // TexelShift of the atlas's integer texels
   size_t bpv_ = 1, brick_bytes_ = 0, pixels_ = 0;
   uint32_t atlas_[3] = {0, 0, 0};
   cudaStream_t stream_ = nullptr;
