@@ -65,12 +65,13 @@ GVX_HOSTDEV GVX_INLINE Tap CellOf(float x, uint32_t n) {
 
 // The CUDA atlas holds integer texels shifted left by TexelShift bits: the most a volume's
 // largest |value| can be shifted and still fit the format (a 12-bit CT in uint16: 4 bits). The
-// texture unit's filter keeps a fixed precision of the format's full range (a smooth uint16
-// volume of values 0..2640 was filtered about 12 bits coarse, docs/benchmarks.md), so the
-// shift gives a volume that uses a small part of the range as many more bits of it. A power of
-// two keeps the stored texel exact: ShiftTexel is undone by a multiplication with 2^-shift
-// (BrickPoolView::texel_scale), in the filter and the point reads of the software filter alike.
-// The CPU pool holds texels as stored.
+// texture unit returns the filtered value on the format's own grid (between uint16 texels 1000
+// and 1001 it gives 1000 or 1001, nothing between; gvx-render-check's probe), which on a smooth
+// volume of small range leaves the gradients of half a texel a few steps; the shift gives such
+// a volume that many more bits between two texels. A power of two keeps the stored texel
+// exact: ShiftTexel is undone by a multiplication with 2^-shift (BrickPoolView::texel_scale),
+// in the filter and the point reads of the software filter alike. The CPU pool holds texels as
+// stored (its software filter blends in float).
 inline uint32_t TexelShift(PoolFormat format, double value_max_abs) {
   double top = 0;
   switch (format) {
