@@ -270,6 +270,81 @@ void ProbeTextureWeights() {
               100.0 * exact_q / hw.size(), max_q);
 }
 
+// The same weights along y and z, and how two or three axes combine: random texels in a
+// 2x2x2 cell, at positions whose weight per axis the rows gave, against float lerps with those
+// weights (axes not probed sit on a texel centre). Printed for diagnosis; it fails nothing.
+void ProbeTextureAxes() {
+  const int per_cell = 2048;
+  std::vector<float> w[3];
+  for (int axis = 0; axis < 3; ++axis) {
+    uint32_t dims[3] = {2, 2, 2};
+    dims[axis] = 4096;
+    std::vector<uint16_t> texels(size_t(dims[0]) * dims[1] * dims[2]);
+    for (uint32_t z = 0; z < dims[2]; ++z)
+      for (uint32_t y = 0; y < dims[1]; ++y)
+        for (uint32_t x = 0; x < dims[0]; ++x) {
+          const uint32_t c = axis == 0 ? x : axis == 1 ? y : z;
+          texels[(size_t(z) * dims[1] + y) * dims[0] + x] = c % 2 ? 65535 : 0;
+        }
+    std::vector<float> xyz;
+    for (float b : {0.5f, 2048.5f})
+      for (int k = 0; k < per_cell; ++k)
+        for (int a = 0; a < 3; ++a) xyz.push_back(a == axis ? b + float(k) / per_cell : 0.5f);
+    std::vector<float> hw;
+    std::string err;
+    if (!gvx::ProbeTexture(gvx::PoolFormat::kU16, dims, texels.data(), xyz, &hw, &err)) {
+      std::printf("texture probe: %s\n", err.c_str());
+      return;
+    }
+    double mr = 0, far = 0;
+    for (int k = 0; k < per_cell; ++k) {
+      const double f = double(k) / per_cell, v = hw[size_t(k)], v2 = hw[size_t(per_cell + k)];
+      mr = std::fmax(mr, std::fabs(v - std::floor(f * 256 + 0.5) / 256));
+      far = std::fmax(far, std::fabs(v2 - v));
+      w[axis].push_back(float(v));
+    }
+    std::printf("texture unit weights along %c: max |w - round(256 f)/256| %.6f; at texel 2048 against 0: max %.6f\n",
+                "xyz"[axis], mr, far);
+  }
+  std::vector<uint16_t> cube(8 * 8 * 8);
+  uint32_t seed = 4242;
+  auto rnd = [&]() { seed = seed * 1664525u + 1013904223u; return seed; };
+  for (uint16_t& t : cube) t = uint16_t(rnd() >> 16);
+  const uint32_t cd[3] = {8, 8, 8};
+  auto T = [&](int x, int y, int z) { return float(cube[(size_t(z) * 8 + y) * 8 + x] / 65535.0); };
+  const char* names[] = {"x+y", "x+z", "y+z", "x+y+z"};
+  const int masks[] = {3, 5, 6, 7};
+  for (int c = 0; c < 4; ++c) {
+    std::vector<float> xyz;
+    std::vector<int> ks;
+    for (int i = 0; i < 50000; ++i)
+      for (int a = 0; a < 3; ++a) {
+        const int k = (masks[c] >> a) & 1 ? int(rnd() % uint32_t(per_cell)) : 0;
+        ks.push_back(k);
+        xyz.push_back(3.5f + float(k) / per_cell);
+      }
+    std::vector<float> hw;
+    std::string err;
+    if (!gvx::ProbeTexture(gvx::PoolFormat::kU16, cd, cube.data(), xyz, &hw, &err)) return;
+    size_t exact = 0;
+    double maxd = 0, sumd = 0;
+    for (size_t i = 0; i < hw.size(); ++i) {
+      const float wx = w[0][size_t(ks[3 * i])], wy = w[1][size_t(ks[3 * i + 1])], wz = w[2][size_t(ks[3 * i + 2])];
+      auto lerp = [](float a, float b, float t) { return a + t * (b - a); };
+      const float f = lerp(lerp(lerp(T(3, 3, 3), T(4, 3, 3), wx), lerp(T(3, 4, 3), T(4, 4, 3), wx), wy),
+                           lerp(lerp(T(3, 3, 4), T(4, 3, 4), wx), lerp(T(3, 4, 4), T(4, 4, 4), wx), wy), wz);
+      exact += std::fabs(f - hw[i]) * 65535.0 < 0.5;
+      const double d = std::fabs(double(f) - hw[i]) * 65535.0;
+      maxd = std::fmax(maxd, d);
+      sumd += d;
+    }
+    std::printf("combination %-6s (%zu points): within 0.5/65535 of float lerps with the measured weights %.2f%%, "
+                "mean |d| %.3f, max %.3f /65535\n",
+                names[c], hw.size(), 100.0 * exact / hw.size(), sumd / hw.size(), maxd);
+  }
+  std::printf("\n");
+}
+
 // The phantom pre-filtered into a store with bricks of `brick`, opened; the file is removed at
 // once (the reader keeps its descriptor).
 gvx::Status PhantomStore(const gvx::PhantomOptions& po, uint32_t brick, const char* tag,
@@ -612,6 +687,7 @@ int main(int argc, char** argv) {
     devices.push_back("cuda");
     ProbeTextureUnit();
     ProbeTextureWeights();
+    ProbeTextureAxes();
   }
   bool ok = true;
   std::printf("%-22s %-6s %8s %10s %10s %7s %s\n", "scene", "device", "frames", "PSNR(dB)",
