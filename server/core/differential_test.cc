@@ -52,6 +52,14 @@ TEST(Differential, ConvergedCpuMatchesTheReferenceOnRandomViews) {
               t.views, t.coarse_views, count, t.failed, t.worst_coarse_psnr);
 }
 
+// Seeds beyond the fixed 60 whose views found a fault, kept as regressions: 231, 295 and 461
+// have a coarse slab or thin slice whose last sample lies on the slab's end or the box face,
+// where the reference once decided in double and the marcher in float (one pixel each off,
+// until the reference took the marcher's SliceSpan).
+TEST(Differential, RegressionSeeds) {
+  for (uint32_t seed : {231u, 295u, 461u}) RunSeeds(seed, 1, DifferentialOptions());
+}
+
 // ---- Focused cases of what the differential test found (each failed before its fix). ----
 
 // A uint16 volume of `dims` voxels of 1 mm at the origin (voxel i at i mm), value f(x, y, z),
