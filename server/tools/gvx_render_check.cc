@@ -15,7 +15,6 @@
 // --differential runs the randomized differential check (server/core/differential.h) over seeds
 // FIRST..FIRST+COUNT-1 instead, on every back end present (CUDA against the reference and
 // against the CPU on random views): a line per failed view and a summary per run.
-#include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
@@ -27,7 +26,6 @@
 #include <vector>
 
 #include "brickstore/core/phantom.h"
-#include "brickstore/core/prefilter.h"
 #include "server/core/backend.h"
 #include "server/core/differential.h"
 #include "server/core/reference.h"
@@ -143,17 +141,45 @@ void ProbeTextureUnit() {
 }
 
 
-// The texture unit's filter along one axis, measured: a row of texels alternating 0 and the
-// format's maximum gives the weight it applies at each position of a cell (2048 positions per
-// cell, at cells from the start to the far end of a 4096-texel row, where a coordinate has
-// fewer fraction bits); rows of neighbouring values (1000 and 1001, 30000 and 30001) show the
-// precision of the blend itself; and 2x2x2 cells of random texels at positions whose
-// per-axis weights the row gave show how the three axes combine. Printed for diagnosis; it
-// fails nothing.
+// Probes a row of 4096 texels of `format` along `axis` (2 texels across the others) that
+// alternate between lo (even texels) and hi (odd ones), at per_cell positions of the cell that
+// starts at each of `bases` (texel centres, so a whole cell from an even texel to the next);
+// the other axes sit on a texel centre. *hw: the values, base by base.
+bool ProbeAlternatingRow(gvx::PoolFormat format, int axis, double lo, double hi, const std::vector<float>& bases,
+                         int per_cell, std::vector<float>* hw) {
+  uint32_t dims[3] = {2, 2, 2};
+  dims[axis] = 4096;
+  const uint32_t bpv = gvx::PoolFormatBytes(format);
+  std::vector<uint8_t> texels(size_t(dims[0]) * dims[1] * dims[2] * bpv);
+  for (uint32_t z = 0; z < dims[2]; ++z)
+    for (uint32_t y = 0; y < dims[1]; ++y)
+      for (uint32_t x = 0; x < dims[0]; ++x) {
+        const size_t i = (size_t(z) * dims[1] + y) * dims[0] + x;
+        const double v = (axis == 0 ? x : axis == 1 ? y : z) % 2 ? hi : lo;
+        if (format == gvx::PoolFormat::kU16) reinterpret_cast<uint16_t*>(texels.data())[i] = uint16_t(v);
+        else if (format == gvx::PoolFormat::kU8) texels[i] = uint8_t(v);
+        else reinterpret_cast<float*>(texels.data())[i] = float(v);
+      }
+  std::vector<float> xyz;
+  for (float b : bases)
+    for (int k = 0; k < per_cell; ++k)
+      for (int a = 0; a < 3; ++a) xyz.push_back(a == axis ? b + float(k) / float(per_cell) : 0.5f);
+  std::string err;
+  if (!gvx::ProbeTexture(format, dims, texels.data(), xyz, hw, &err)) {
+    std::printf("texture probe: %s\n", err.c_str());
+    return false;
+  }
+  return true;
+}
+
+// The texture unit's filter along x, measured: rows alternating between 0 and the format's
+// maximum give the weight it applies at each position of a cell (2048 positions per cell, at
+// cells from the start to the far end of a 4096-texel row, in case a coordinate far from the
+// origin kept fewer fraction bits); rows of neighbouring values (1000 and 1001, 30000 and
+// 30001) show the precision of the blend itself. Printed for diagnosis; it fails nothing.
 void ProbeTextureWeights() {
-  const uint32_t nx = 4096, dims[3] = {nx, 2, 2};
   const int per_cell = 2048;
-  const float bases[] = {0.5f, 2.5f, 64.5f, 512.5f, 1024.5f, 2048.5f, 4000.5f};
+  const std::vector<float> bases = {0.5f, 2.5f, 64.5f, 512.5f, 1024.5f, 2048.5f, 4000.5f};
   struct Row { gvx::PoolFormat format; uint32_t lo, hi; const char* name; };
   const Row rows[] = {{gvx::PoolFormat::kU16, 0, 65535, "u16 0/65535"},
                       {gvx::PoolFormat::kU16, 1000, 1001, "u16 1000/1001"},
@@ -164,31 +190,11 @@ void ProbeTextureWeights() {
               per_cell);
   std::printf("%-16s %8s %9s %12s %12s %12s %10s %s\n", "row", "cell at", "distinct", "max|w-rnd|",
               "max|w-trunc|", "max|w-exact|", "w*256 int", "first steps (position of each new w, x256)");
-  std::vector<float> w_u16;  // the first row's weights at base 0.5, for the 3D combination
   for (const Row& row : rows) {
-    const uint32_t bpv = gvx::PoolFormatBytes(row.format);
-    std::vector<uint8_t> texels(size_t(nx) * 4 * bpv);
-    for (size_t i = 0; i < size_t(nx) * 4; ++i) {
-      const uint32_t v = (i % nx) % 2 ? row.hi : row.lo;
-      if (row.format == gvx::PoolFormat::kU16) reinterpret_cast<uint16_t*>(texels.data())[i] = uint16_t(v);
-      else if (row.format == gvx::PoolFormat::kU8) texels[i] = uint8_t(v);
-      else reinterpret_cast<float*>(texels.data())[i] = float(v);
-    }
-    std::vector<float> xyz;
-    for (float b : bases)
-      for (int k = 0; k < per_cell; ++k) {
-        xyz.push_back(b + float(k) / float(per_cell));
-        xyz.push_back(0.5f);
-        xyz.push_back(0.5f);
-      }
     std::vector<float> hw;
-    std::string err;
-    if (!gvx::ProbeTexture(row.format, dims, texels.data(), xyz, &hw, &err)) {
-      std::printf("texture probe: %s\n", err.c_str());
-      return;
-    }
+    if (!ProbeAlternatingRow(row.format, 0, row.lo, row.hi, bases, per_cell, &hw)) return;
     const double scale = row.format == gvx::PoolFormat::kU16 ? 65535.0 : row.format == gvx::PoolFormat::kU8 ? 255.0 : 1.0;
-    for (size_t bi = 0; bi < sizeof bases / sizeof bases[0]; ++bi) {
+    for (size_t bi = 0; bi < bases.size(); ++bi) {
       double mr = 0, mt = 0, me = 0;
       size_t distinct = 0, integral = 0;
       double last = -1;
@@ -196,10 +202,7 @@ void ProbeTextureWeights() {
       int shown = 0;
       for (int k = 0; k < per_cell; ++k) {
         const double v = hw[bi * per_cell + size_t(k)] * scale;
-        // Even cells rise from lo to hi; the base's texel parity decides which way.
-        const bool rising = (int(bases[bi] - 0.5f) % 2) == 0;
-        double w = (v - row.lo) / double(row.hi - row.lo);
-        if (!rising) w = 1.0 - w;
+        const double w = (v - row.lo) / double(row.hi - row.lo);  // every base is an even texel
         const double f = double(k) / per_cell;
         mr = std::fmax(mr, std::fabs(w - std::floor(f * 256 + 0.5) / 256));
         mt = std::fmax(mt, std::fabs(w - std::floor(f * 256) / 256));
@@ -216,86 +219,23 @@ void ProbeTextureWeights() {
           }
           last = w;
         }
-        if (bi == 0 && row.format == gvx::PoolFormat::kU16 && row.hi == 65535) w_u16.push_back(float(w));
       }
       std::printf("%-16s %8.1f %9zu %12.6f %12.6f %12.6f %9.1f%% %s\n", row.name, bases[bi], distinct, mr, mt,
                   me, 100.0 * integral / per_cell, steps.c_str());
     }
   }
-  // 3D: random texels in a 2x2x2 cell, at positions whose weight per axis the first row gave.
-  std::vector<uint16_t> cube(8 * 8 * 8);
-  uint32_t seed = 777;
-  auto rnd = [&]() { seed = seed * 1664525u + 1013904223u; return seed; };
-  for (uint16_t& t : cube) t = uint16_t(rnd() >> 16);
-  const uint32_t cd[3] = {8, 8, 8};
-  std::vector<float> xyz;
-  std::vector<int> ks;
-  for (int i = 0; i < 100000; ++i)
-    for (int a = 0; a < 3; ++a) {
-      const int k = int(rnd() % uint32_t(per_cell));
-      ks.push_back(k);
-      xyz.push_back(3.5f + float(k) / float(per_cell));  // the cell between texels 3 and 4
-    }
-  std::vector<float> hw;
-  std::string err;
-  if (w_u16.size() != size_t(per_cell) || !gvx::ProbeTexture(gvx::PoolFormat::kU16, cd, cube.data(), xyz, &hw, &err))
-    return;
-  auto T = [&](int x, int y, int z) { return double(cube[(size_t(z) * 8 + y) * 8 + x]); };
-  size_t exact_f = 0, exact_d = 0, exact_q = 0;
-  double max_f = 0, max_d = 0, max_q = 0;
-  for (size_t i = 0; i < hw.size(); ++i) {
-    const float wx = w_u16[size_t(ks[3 * i])], wy = w_u16[size_t(ks[3 * i + 1])], wz = w_u16[size_t(ks[3 * i + 2])];
-    auto n = [&](int x, int y, int z) { return float(T(3 + x, 3 + y, 3 + z) / 65535.0); };
-    auto lerp = [](float a, float b, float t) { return a + t * (b - a); };
-    const float f = lerp(lerp(lerp(n(0, 0, 0), n(1, 0, 0), wx), lerp(n(0, 1, 0), n(1, 1, 0), wx), wy),
-                         lerp(lerp(n(0, 0, 1), n(1, 0, 1), wx), lerp(n(0, 1, 1), n(1, 1, 1), wx), wy), wz);
-    double d = 0;
-    for (int z = 0; z < 2; ++z)
-      for (int y = 0; y < 2; ++y)
-        for (int x = 0; x < 2; ++x)
-          d += (x ? wx : 1 - wx) * double(y ? wy : 1 - wy) * (z ? wz : 1 - wz) * T(3 + x, 3 + y, 3 + z);
-    d /= 65535.0;
-    // The blend rounded to 16 bits (a result stored as unorm16).
-    const double q = std::round(d * 65535.0) / 65535.0;
-    exact_f += f == hw[i];
-    exact_d += float(d) == hw[i];
-    exact_q += float(q) == hw[i];
-    max_f = std::fmax(max_f, std::fabs(f - hw[i]) * 65535.0);
-    max_d = std::fmax(max_d, std::fabs(d - hw[i]) * 65535.0);
-    max_q = std::fmax(max_q, std::fabs(q - hw[i]) * 65535.0);
-  }
-  std::printf("3D combination with the measured weights (u16, %zu points): float lerps %.2f%% exact, max %.3f/65535;"
-              " double sum of products %.2f%%, max %.3f; rounded to unorm16 %.2f%%, max %.3f\n\n",
-              hw.size(), 100.0 * exact_f / hw.size(), max_f, 100.0 * exact_d / hw.size(), max_d,
-              100.0 * exact_q / hw.size(), max_q);
 }
 
-// The same weights along y and z, and how two or three axes combine: random texels in a
-// 2x2x2 cell, at positions whose weight per axis the rows gave, against float lerps with those
-// weights (axes not probed sit on a texel centre). Printed for diagnosis; it fails nothing.
+// The weights along each axis (uint16 rows alternating 0 and 65535, near the origin and at
+// texel 2048), and how two or three axes combine: random texels in a 2x2x2 cell, at positions
+// whose weight per axis the rows gave, against float lerps with those weights (axes not probed
+// sit on a texel centre). Printed for diagnosis; it fails nothing.
 void ProbeTextureAxes() {
   const int per_cell = 2048;
   std::vector<float> w[3];
   for (int axis = 0; axis < 3; ++axis) {
-    uint32_t dims[3] = {2, 2, 2};
-    dims[axis] = 4096;
-    std::vector<uint16_t> texels(size_t(dims[0]) * dims[1] * dims[2]);
-    for (uint32_t z = 0; z < dims[2]; ++z)
-      for (uint32_t y = 0; y < dims[1]; ++y)
-        for (uint32_t x = 0; x < dims[0]; ++x) {
-          const uint32_t c = axis == 0 ? x : axis == 1 ? y : z;
-          texels[(size_t(z) * dims[1] + y) * dims[0] + x] = c % 2 ? 65535 : 0;
-        }
-    std::vector<float> xyz;
-    for (float b : {0.5f, 2048.5f})
-      for (int k = 0; k < per_cell; ++k)
-        for (int a = 0; a < 3; ++a) xyz.push_back(a == axis ? b + float(k) / per_cell : 0.5f);
     std::vector<float> hw;
-    std::string err;
-    if (!gvx::ProbeTexture(gvx::PoolFormat::kU16, dims, texels.data(), xyz, &hw, &err)) {
-      std::printf("texture probe: %s\n", err.c_str());
-      return;
-    }
+    if (!ProbeAlternatingRow(gvx::PoolFormat::kU16, axis, 0, 65535, {0.5f, 2048.5f}, per_cell, &hw)) return;
     double mr = 0, far = 0;
     for (int k = 0; k < per_cell; ++k) {
       const double f = double(k) / per_cell, v = hw[size_t(k)], v2 = hw[size_t(per_cell + k)];
