@@ -295,6 +295,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     rs.emplace_back();
     GVX_RETURN_IF_ERROR(Renderer::Create(store.get(), ro, &rs.back()));
   }
+  tally->worst_value_share.resize(rs.size(), 0.0);
+  tally->lowest_dvr_psnr.resize(rs.size(), 99.0);
   double c[3], rad;
   VolumeBounds(info, c, &rad);
   const double span = info.value_max - info.value_min;
@@ -322,10 +324,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       size_t worst = 0;
       const double value_err = ValueError(img, ref, &worst);
       if (psnr_out) *psnr_out = std::min(*psnr_out, d.psnr);
-      tally->worst_value_share.resize(rs.size(), 0.0);
-      tally->lowest_dvr_psnr.resize(rs.size(), 99.0);
       if (span > 0) tally->worst_value_share[k] = std::max(tally->worst_value_share[k], value_err / span);
-      if (!psnr_out && v.mode == RenderMode::kDvr)
+      if (!psnr_out && v.mode == RenderMode::kDvr)  // a level-0 view (coarse ones pass psnr_out)
         tally->lowest_dvr_psnr[k] = std::min(tally->lowest_dvr_psnr[k], d.psnr);
       // CUDA's texture unit filters with its own 8-bit weights, whose error in a value reaches
       // about 1.5/255 of the span on the noisy phantom (1.67/255 measured; the CPU's software
