@@ -62,6 +62,87 @@ struct Scene {
   bool parity_by_pixels = false;
 };
 
+// With GVX_PROBE_DUMP=FILE set, every texture probe is appended to FILE for analysis away from
+// the GPU: per probe a 16-byte tag, the format's bytes per texel, dims[3], the point count n
+// (uint32 each), the texels, then n xyz points and n results (float32).
+void DumpProbe(const char* tag, gvx::PoolFormat format, const uint32_t dims[3], const void* texels,
+               const std::vector<float>& xyz, const std::vector<float>& hw) {
+  const char* path = std::getenv("GVX_PROBE_DUMP");
+  if (!path || !*path) return;
+  FILE* f = std::fopen(path, "ab");
+  if (!f) return;
+  char name[16] = {};
+  std::strncpy(name, tag, sizeof name - 1);
+  const uint32_t head[5] = {gvx::PoolFormatBytes(format), dims[0], dims[1], dims[2], uint32_t(hw.size())};
+  std::fwrite(name, 1, sizeof name, f);
+  std::fwrite(head, sizeof head, 1, f);
+  std::fwrite(texels, head[0], size_t(dims[0]) * dims[1] * dims[2], f);
+  std::fwrite(xyz.data(), sizeof(float), xyz.size(), f);
+  std::fwrite(hw.data(), sizeof(float), hw.size(), f);
+  std::fclose(f);
+}
+
+// A model of the texture unit's trilinear filter for a uint16 3D texture read as normalised
+// float, fitted to the probes below on an H100 and bit-exact there for every point inside the
+// texture (the edges clamp). The fractions along x, y and z become 8-bit weights a, b and c
+// (round half up of 256 f). The cell's total weight, 256, is split along z exactly into
+// 256 - c and c. Each z plane's share V is split along x: the upper texel gets
+// round-half-up(V a / 256), the lower the rest. Each of those shares v is split along y: under
+// the lower x texel the lower y texel gets round-half-up(v (256 - b) / 256), under the upper x
+// texel the upper y texel gets round-half-up(v b / 256), the other one the rest. The eight
+// integer weights sum to 256; the result is round-half-up(sum(weight x texel) / 256), on the
+// texel grid. So it is not three lerps with the 8-bit weights: each texel's weight is a product
+// of them rounded to 1/256, which moves a value by up to about 1/512 of the cell's texel range
+// (140/65535 on random texels), where the CPU's nested lerps move only the sample position.
+// t[z][y][x] are the cell's texels; returns the filtered value in texel units.
+int64_t TextureUnitModelU16(const uint16_t t[2][2][2], int64_t a, int64_t b, int64_t c) {
+  auto rhu = [](int64_t num) { return (2 * num + 256) / 512; };  // round half up of num / 256
+  int64_t sum = 0;
+  for (int z = 0; z < 2; ++z) {
+    const int64_t V = z ? c : 256 - c;
+    const int64_t vx[2] = {V - rhu(V * a), rhu(V * a)};
+    for (int x = 0; x < 2; ++x) {
+      int64_t lo, hi;
+      if (x == 0) { lo = rhu(vx[0] * (256 - b)); hi = vx[0] - lo; }
+      else { hi = rhu(vx[1] * b); lo = vx[1] - hi; }
+      sum += lo * t[z][0][x] + hi * t[z][1][x];
+    }
+  }
+  return (2 * sum + 256) / 512;
+}
+
+// Texels of the cell at (i, j, k) of an n^3 uint16 cube (x fastest), for the model above.
+void CellTexels(const uint16_t* cube, int n, const int i[3], uint16_t t[2][2][2]) {
+  for (int z = 0; z < 2; ++z)
+    for (int y = 0; y < 2; ++y)
+      for (int x = 0; x < 2; ++x) t[z][y][x] = cube[(size_t(i[2] + z) * n + (i[1] + y)) * n + (i[0] + x)];
+}
+
+// How many of the probe's points inside the cube the model gives exactly; *inside: how many
+// points were inside (texel centres 0.5 .. n - 0.5 on every axis).
+size_t ModelExact(const uint16_t* cube, int n, const std::vector<float>& xyz, const std::vector<float>& hw,
+                  size_t* inside) {
+  size_t exact = 0;
+  *inside = 0;
+  for (size_t p = 0; p < hw.size(); ++p) {
+    int i[3], w[3];
+    bool in = true;
+    for (int a = 0; a < 3; ++a) {
+      const float f = xyz[3 * p + a] - 0.5f;
+      in = in && f >= 0 && f < float(n - 1);
+      const int q = int(std::floor(f * 256.0f + 0.5f));
+      i[a] = q >> 8;
+      w[a] = q & 255;
+    }
+    if (!in || i[0] > n - 2 || i[1] > n - 2 || i[2] > n - 2) continue;
+    ++*inside;
+    uint16_t t[2][2][2];
+    CellTexels(cube, n, i, t);
+    exact += double(TextureUnitModelU16(t, w[0], w[1], w[2])) == std::round(double(hw[p]) * 65535.0);
+  }
+  return exact;
+}
+
 // The texture unit against software filters, point by point on random uint16 texels: the CPU
 // sampler (8-bit weights by one rounding) and variants (truncated weights, exact weights, the
 // (1-w)a + wb blend instead of a + w(b-a)). Printed for diagnosis; it fails nothing.
@@ -85,6 +166,7 @@ void ProbeTextureUnit() {
     std::printf("texture probe: %s\n", err.c_str());
     return;
   }
+  DumpProbe("unit", gvx::PoolFormat::kU16, dims, texels.data(), xyz, hw);
   auto texel = [&](int x, int y, int z) {
     auto c = [&](int v) { return v < 0 ? 0 : (v >= int(n) ? int(n) - 1 : v); };
     return texels[(size_t(c(z)) * n + c(y)) * n + c(x)] * (1.0f / 65535.0f);
@@ -137,7 +219,11 @@ void ProbeTextureUnit() {
     exact += r == hw[i];
     maxd = std::fmax(maxd, std::fabs(double(r) - hw[i]) * 65535.0);
   }
-  std::printf("%-20s %12.3f %16.4f\n\n", "gvx CPU sampler", 100.0 * exact / hw.size(), maxd);
+  std::printf("%-20s %12.3f %16.4f\n", "gvx CPU sampler", 100.0 * exact / hw.size(), maxd);
+  size_t inside = 0;
+  const size_t model = ModelExact(texels.data(), int(n), xyz, hw, &inside);
+  std::printf("model of the unit (TextureUnitModelU16): bit-exact at %zu of the %zu points inside (%.3f%%)\n\n",
+              model, inside, inside ? 100.0 * model / inside : 0.0);
 }
 
 
@@ -169,6 +255,7 @@ bool ProbeAlternatingRow(gvx::PoolFormat format, int axis, double lo, double hi,
     std::printf("texture probe: %s\n", err.c_str());
     return false;
   }
+  DumpProbe(axis == 0 ? "row x" : axis == 1 ? "row y" : "row z", format, dims, texels.data(), xyz, *hw);
   return true;
 }
 
@@ -266,6 +353,7 @@ void ProbeTextureAxes() {
     std::vector<float> hw;
     std::string err;
     if (!gvx::ProbeTexture(gvx::PoolFormat::kU16, cd, cube.data(), xyz, &hw, &err)) return;
+    DumpProbe(names[c], gvx::PoolFormat::kU16, cd, cube.data(), xyz, hw);
     size_t exact = 0;
     double maxd = 0, sumd = 0;
     for (size_t i = 0; i < hw.size(); ++i) {
@@ -278,9 +366,12 @@ void ProbeTextureAxes() {
       maxd = std::fmax(maxd, d);
       sumd += d;
     }
+    size_t inside = 0;
+    const size_t model = ModelExact(cube.data(), 8, xyz, hw, &inside);
     std::printf("combination %-6s (%zu points): within 0.5/65535 of float lerps with the measured weights %.2f%%, "
-                "mean |d| %.3f, max %.3f /65535\n",
-                names[c], hw.size(), 100.0 * exact / hw.size(), sumd / hw.size(), maxd);
+                "mean |d| %.3f, max %.3f /65535; the model bit-exact %.3f%%\n",
+                names[c], hw.size(), 100.0 * exact / hw.size(), sumd / hw.size(), maxd,
+                inside ? 100.0 * model / inside : 0.0);
   }
   std::printf("\n");
 }
