@@ -246,6 +246,24 @@ ImageDiff CompareImages(const Image& a, const Image& ref) {
   return d;
 }
 
+// With GVX_DIFF_DUMP=DIR set, a failed view's images (the reference and each device's) are
+// written to DIR as PAM files (RGBA, netpbm P7) named by seed, view and device, for a look at
+// where they differ. The volumes are generated, so nothing in them identifies anybody.
+void DumpImage(const std::string& name, const Image& img) {
+  const char* dir = std::getenv("GVX_DIFF_DUMP");
+  if (!dir || !*dir || img.rgba.empty()) return;
+  const std::string path = std::string(dir) + "/" + name + ".pam";
+  FILE* f = std::fopen(path.c_str(), "wb");
+  if (!f) return;
+  std::fprintf(f, "P7\nWIDTH %u\nHEIGHT %u\nDEPTH 4\nMAXVAL 255\nTUPLTYPE RGB_ALPHA\nENDHDR\n", img.width,
+               img.height);
+  for (uint32_t px : img.rgba) {
+    const unsigned char b[4] = {uint8_t(px), uint8_t(px >> 8), uint8_t(px >> 16), uint8_t(px >> 24)};
+    std::fwrite(b, 1, 4, f);
+  }
+  std::fclose(f);
+}
+
 Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, DifferentialTally* tally) {
   Rng g(seed);
   const uint32_t brick = std::vector<uint32_t>{8, 16, 16, 32}[g.I(0, 3)];
@@ -314,8 +332,9 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     bool ok = true;
     std::string detail;
     Image first;
+    std::vector<Image> imgs(rs.size());
     for (size_t k = 0; k < rs.size(); ++k) {
-      Image img;
+      Image& img = imgs[k];
       FrameStats st;
       const Status rendered = rs[k]->RenderConverged(v, &img, &st);
       if (!rendered.ok())
@@ -357,6 +376,10 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     if (!ok) {
       ++tally->failed;
       tally->failures.push_back("seed " + std::to_string(seed) + " " + what + ", " + where + detail);
+      std::string tag = "seed" + std::to_string(seed) + "_" + what.substr(0, what.find(':'));
+      std::replace(tag.begin(), tag.end(), ' ', '_');
+      DumpImage(tag + "_reference", ref);
+      for (size_t k = 0; k < rs.size(); ++k) DumpImage(tag + "_" + opt.devices[k], imgs[k]);
     }
     return Status::Ok();
   };
