@@ -244,24 +244,39 @@ GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_d
 }
 
 // Central differences of the filtered value at +-half a texel of the sampled brick (the apron
-// keeps every tap inside the slot). On the CPU the six taps share one neighbourhood fetch
-// (CentralDifferences); the arithmetic is the same trilinear interpolation with 8-bit weights.
-#if !defined(__CUDA_ARCH__)
+// keeps every tap inside the slot). On the CPU they come from the 3x3x3 texels around the point
+// fetched once (CentralDifferencesOf, sampler.h); the arithmetic is the same trilinear
+// interpolation with 8-bit weights. On CUDA, GVX_CUDA_GRADIENT selects at build time: 0 (the
+// default) six taps through the texture unit's filter; 1 the CPU's arithmetic over the same 27
+// texels point-sampled from the atlas. With 0, shading of smooth low-contrast tissue can be 40 dB
+// off the reference (two of 720 random views; docs/benchmarks.md). 1 builds and runs the CPU's
+// code, but has not yet run on a GPU, so it is not the default.
+#if !defined(GVX_CUDA_GRADIENT)
+#define GVX_CUDA_GRADIENT 0
+#endif
+
 // The factor from CentralDifferences' (tap+ - tap-), normalised texels, to the gradient in stored
 // units per level-0 voxel: the taps lie +-e = half a texel of the sampled brick apart.
-GVX_INLINE float CentralDifferenceScale(const RenderParams& P, const Descent& h) {
+GVX_HOSTDEV GVX_INLINE float CentralDifferenceScale(const RenderParams& P, const Descent& h) {
   const float e = 0.5f * float(1u << h.slot_level);
   return P.value_scale * 0.5f / e;
 }
-#endif
 
 GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Vec3 p) {
-#if defined(__CUDA_ARCH__)
+#if defined(__CUDA_ARCH__) && GVX_CUDA_GRADIENT == 0
   const float e = 0.5f * float(1u << h.slot_level);
   const float gx = SampleAt(P, h, p + V3(e, 0, 0)) - SampleAt(P, h, p - V3(e, 0, 0));
   const float gy = SampleAt(P, h, p + V3(0, e, 0)) - SampleAt(P, h, p - V3(0, e, 0));
   const float gz = SampleAt(P, h, p + V3(0, 0, e)) - SampleAt(P, h, p - V3(0, 0, e));
   return V3(gx, gy, gz) * (0.5f / e);
+#elif defined(__CUDA_ARCH__)
+  // Slot-local coordinates as on the CPU; the slot's atlas origin is what tex_base adds to them.
+  const float a = float(P.apron);
+  const Vec3 base = V3(a, a, a) - h.slot_lo * h.inv;
+  const Vec3 c = p * h.inv + base;
+  const Vec3 d = h.tex_base - base;
+  const Vec3 org = V3(rintf(d.x), rintf(d.y), rintf(d.z));
+  return CentralDifferencesAtlas(P.pool, org, c.x, c.y, c.z) * CentralDifferenceScale(P, h);
 #else
   const Vec3 c = p * h.inv + h.tex_base;
   return CentralDifferences(P.pool, h.slot, c.x, c.y, c.z) * CentralDifferenceScale(P, h);

@@ -2,8 +2,10 @@
 // texture unit over the 3D atlas (normalised integer or float texels, clamp addressing, linear
 // filtering). On the CPU the pool stores each slot's S^3 texels contiguously (a brick is one
 // 4 KiB-aligned run of memory, so a ray's samples stay in few pages) and a software filter
-// reproduces the texture unit's arithmetic, including its 8-bit fixed-point interpolation
-// weights, so that the two back ends agree closely. Coordinates are "texture coordinates":
+// uses the texture unit's 8-bit fixed-point interpolation weights, so that the two back ends
+// agree closely. The unit goes on to round each texel's weight, a product of the three, to
+// 1/256 and its result to the format's grid (gvx-render-check's TextureUnitModelU16, bit-exact
+// on an H100); the CPU blends in float. Coordinates are "texture coordinates":
 // atlas voxels on CUDA, slot-local voxels on the CPU (SlotTexOrigin gives the slot's origin in
 // them), texel centres at +0.5 (CUDA's unnormalised convention).
 #pragma once
@@ -98,6 +100,74 @@ GVX_HOSTDEV GVX_INLINE T ShiftTexel(T v, uint32_t s) {
 template <>
 GVX_HOSTDEV GVX_INLINE float ShiftTexel<float>(float v, uint32_t) { return v; }
 
+namespace detail {
+GVX_HOSTDEV GVX_INLINE uint32_t ClampIndex(int v, uint32_t n) {
+  return v < 0 ? 0u : (uint32_t(v) >= n ? n - 1 : uint32_t(v));
+}
+
+// The texture unit quantises the fractional position to 8 bits (1/256 steps).
+GVX_HOSTDEV GVX_INLINE float Frac8(float f) { return float(int(f * 256.0f + 0.5f)) * (1.0f / 256.0f); }
+
+// The three differences tap(+0.5) - tap(-0.5) along x, y and z of the filter above at
+// (x, y, z). Along the differenced axis both taps share the fraction b of (f - 0.5) and use the
+// cells j and j + 1 (j = floor(f - 0.5)); along the other axes they use the centre's cell
+// i = floor(f) (i = j or j + 1) and weight. All of it lies in the 3x3x3 texels from j per axis,
+// fetched once. Equal to six Trilinear calls in exact arithmetic.
+// `texel(ix, iy, iz)` gives the normalised texel at slot-local indices, S the slot's side; one
+// source for both devices (the CPU reads its slot array, CUDA the point-sampled atlas).
+template <typename Texel>
+GVX_HOSTDEV GVX_INLINE Vec3 CentralDifferencesOf(const Texel& texel, uint32_t S, float x, float y, float z) {
+  // Per axis: the clamped texels j, j + 1, j + 2 of the differenced taps (j = floor(f - 0.5)),
+  // the centre's cell i and i + 1 (i = floor(f)), and the two 8-bit weights. Scalars only (no
+  // array indexed by the centre's offset), so that CUDA keeps them in registers.
+  struct Axis {
+    uint32_t j0, j1, j2, c0, c1;
+    float a, b;
+  };
+  auto axis = [S](float c) {
+    const float f = c - 0.5f;
+    const float fl = floorf(f);
+    const int i = int(fl);
+    const float h = f - 0.5f;
+    const float hl = floorf(h);
+    const int m = int(hl);
+    return Axis{ClampIndex(m, S), ClampIndex(m + 1, S), ClampIndex(m + 2, S), ClampIndex(i, S),
+                ClampIndex(i + 1, S), Frac8(f - fl), Frac8(h - hl)};
+  };
+  const Axis X = axis(x), Y = axis(y), Z = axis(z);
+  auto lerp = [](float u, float v, float w) { return u + w * (v - u); };
+  // Along one axis: tap(+) - tap(-) over cells j..j+2 with weight bb.
+  auto diff = [](float v0, float v1, float v2, float bb) {
+    return (v1 + bb * (v2 - v1)) - (v0 + bb * (v1 - v0));
+  };
+  // One axis at a time (fewer texels live at once on CUDA); the same arithmetic in each.
+  // dx[y][z], dy[x][z], dz[x][y] are then blended over the two other axes with the centre
+  // weights.
+  auto pick = [](int u, uint32_t c0, uint32_t c1) { return u ? c1 : c0; };
+  float d[2][2];
+  for (int u = 0; u < 2; ++u)
+    for (int v = 0; v < 2; ++v) {
+      const uint32_t yu = pick(u, Y.c0, Y.c1), zv = pick(v, Z.c0, Z.c1);
+      d[u][v] = diff(texel(X.j0, yu, zv), texel(X.j1, yu, zv), texel(X.j2, yu, zv), X.b);
+    }
+  const float gx = lerp(lerp(d[0][0], d[1][0], Y.a), lerp(d[0][1], d[1][1], Y.a), Z.a);
+  for (int u = 0; u < 2; ++u)
+    for (int v = 0; v < 2; ++v) {
+      const uint32_t xu = pick(u, X.c0, X.c1), zv = pick(v, Z.c0, Z.c1);
+      d[u][v] = diff(texel(xu, Y.j0, zv), texel(xu, Y.j1, zv), texel(xu, Y.j2, zv), Y.b);
+    }
+  const float gy = lerp(lerp(d[0][0], d[1][0], X.a), lerp(d[0][1], d[1][1], X.a), Z.a);
+  for (int u = 0; u < 2; ++u)
+    for (int v = 0; v < 2; ++v) {
+      const uint32_t xu = pick(u, X.c0, X.c1), yv = pick(v, Y.c0, Y.c1);
+      d[u][v] = diff(texel(xu, yv, Z.j0), texel(xu, yv, Z.j1), texel(xu, yv, Z.j2), Z.b);
+    }
+  const float gz = lerp(lerp(d[0][0], d[1][0], X.a), lerp(d[0][1], d[1][1], X.a), Y.a);
+  return V3(gx, gy, gz);
+}
+
+}  // namespace detail
+
 #if !defined(__CUDA_ARCH__)
 namespace detail {
 
@@ -115,12 +185,6 @@ inline float Norm<uint16_t>(uint16_t v) { return v * (1.0f / 65535.0f); }
 template <>
 inline float Norm<float>(float v) { return v; }
 
-inline uint32_t ClampIndex(int v, uint32_t n) {
-  return v < 0 ? 0u : (uint32_t(v) >= n ? n - 1 : uint32_t(v));
-}
-
-// The texture unit quantises the fractional position to 8 bits (1/256 steps).
-inline float Frac8(float f) { return float(int(f * 256.0f + 0.5f)) * (1.0f / 256.0f); }
 
 
 template <typename T>
@@ -151,55 +215,14 @@ inline float Trilinear(const BrickPoolView& p, uint32_t slot, float x, float y, 
   return c0 + az * (c1 - c0);
 }
 
-// The three differences tap(+0.5) - tap(-0.5) along x, y and z of the filter above at
-// (x, y, z). Along the differenced axis both taps share the fraction b of (f - 0.5) and use the
-// cells j and j + 1 (j = floor(f - 0.5)); along the other axes they use the centre's cell
-// i = floor(f) (i = j or j + 1) and weight. All of it lies in the 3x3x3 texels from j per axis,
-// fetched once. Equal to six Trilinear calls in exact arithmetic.
+// The CPU's texels for CentralDifferencesOf: slot `slot`'s, normalised.
 template <typename T>
 inline Vec3 CentralDifferences(const BrickPoolView& p, uint32_t slot, float x, float y, float z) {
   const T* data = SlotTexels<T>(p, slot);
   const uint32_t S = p.side;
-  const float f[3] = {x - 0.5f, y - 0.5f, z - 0.5f};
-  uint32_t idx[3][3];  // clamped texel index j + 0..2 per axis
-  int oc[3];           // centre cell within the block: i - j (0 or 1)
-  float a[3], b[3];
-  for (int k = 0; k < 3; ++k) {
-    const float fl = floorf(f[k]);
-    const int i = int(fl);
-    a[k] = Frac8(f[k] - fl);
-    const float h = f[k] - 0.5f;
-    const float hl = floorf(h);
-    const int m = int(hl);
-    b[k] = Frac8(h - hl);
-    oc[k] = i - m;
-    for (int q = 0; q < 3; ++q) idx[k][q] = ClampIndex(m + q, S);
-  }
-  float B[3][3][3];  // [z][y][x]
-  for (int zz = 0; zz < 3; ++zz)
-    for (int yy = 0; yy < 3; ++yy) {
-      const T* row = data + (size_t(idx[2][zz]) * S + idx[1][yy]) * S;
-      for (int xx = 0; xx < 3; ++xx) B[zz][yy][xx] = Norm<T>(row[idx[0][xx]]);
-    }
-  auto lerp = [](float u, float v, float w) { return u + w * (v - u); };
-  // Along one axis: tap(+) - tap(-) over cells j..j+2 with weight bb.
-  auto diff = [](float v0, float v1, float v2, float bb) {
-    return (v1 + bb * (v2 - v1)) - (v0 + bb * (v1 - v0));
-  };
-  const int cx = oc[0], cy = oc[1], cz = oc[2];
-  float dx[2][2], dy[2][2], dz[2][2];
-  for (int u = 0; u < 2; ++u)
-    for (int v = 0; v < 2; ++v) {
-      const float* rx = B[cz + v][cy + u];
-      dx[u][v] = diff(rx[0], rx[1], rx[2], b[0]);
-      dy[u][v] = diff(B[cz + v][0][cx + u], B[cz + v][1][cx + u], B[cz + v][2][cx + u], b[1]);
-      dz[u][v] = diff(B[0][cy + v][cx + u], B[1][cy + v][cx + u], B[2][cy + v][cx + u], b[2]);
-    }
-  // dx[y][z], dy[x][z], dz[x][y]: bilinear over the two other axes with the centre weights.
-  const float gx = lerp(lerp(dx[0][0], dx[1][0], a[1]), lerp(dx[0][1], dx[1][1], a[1]), a[2]);
-  const float gy = lerp(lerp(dy[0][0], dy[1][0], a[0]), lerp(dy[0][1], dy[1][1], a[0]), a[2]);
-  const float gz = lerp(lerp(dz[0][0], dz[1][0], a[0]), lerp(dz[0][1], dz[1][1], a[0]), a[1]);
-  return V3(gx, gy, gz);
+  return CentralDifferencesOf(
+      [&](uint32_t ix, uint32_t iy, uint32_t iz) { return Norm<T>(data[(size_t(iz) * S + iy) * S + ix]); }, S, x,
+      y, z);
 }
 
 }  // namespace detail
@@ -254,6 +277,26 @@ __device__ GVX_INLINE float PointNorm<float>(const BrickPoolView& p, float x, fl
   return tex3D<float>(cudaTextureObject_t(p.texture_point), x, y, z);
 }
 }  // namespace detail
+
+// CentralDifferences on CUDA: the CPU's arithmetic over the 27 texels around the point, read
+// point-sampled from the slot at atlas origin `org` (x, y, z slot-local, as on the CPU).
+template <typename T>
+__device__ GVX_INLINE Vec3 CentralDifferencesAtlas(const BrickPoolView& p, Vec3 org, float x, float y, float z) {
+  return detail::CentralDifferencesOf(
+      [&](uint32_t ix, uint32_t iy, uint32_t iz) {
+        return detail::PointNorm<T>(p, org.x + float(ix) + 0.5f, org.y + float(iy) + 0.5f, org.z + float(iz) + 0.5f);
+      },
+      p.side, x, y, z);
+}
+__device__ GVX_INLINE Vec3 CentralDifferencesAtlas(const BrickPoolView& p, Vec3 org, float x, float y, float z) {
+  switch (p.format) {
+    case PoolFormat::kU8: return CentralDifferencesAtlas<uint8_t>(p, org, x, y, z);
+    case PoolFormat::kI16: return CentralDifferencesAtlas<int16_t>(p, org, x, y, z);
+    case PoolFormat::kU16: return CentralDifferencesAtlas<uint16_t>(p, org, x, y, z);
+    case PoolFormat::kF32: return CentralDifferencesAtlas<float>(p, org, x, y, z);
+  }
+  return V3(0, 0, 0);
+}
 #endif
 
 // The software filter on both devices: the CPU's Trilinear, and on CUDA the same arithmetic
