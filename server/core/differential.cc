@@ -346,9 +346,10 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       if (span > 0) tally->worst_value_share[k] = std::max(tally->worst_value_share[k], value_err / span);
       if (!psnr_out && v.mode == RenderMode::kDvr)  // a level-0 view (coarse ones pass psnr_out)
         tally->lowest_dvr_psnr[k] = std::min(tally->lowest_dvr_psnr[k], d.psnr);
-      // CUDA's texture unit filters with its own 8-bit weights, whose error in a value reaches
-      // about 1.5/255 of the span on the noisy phantom (1.67/255 measured; the CPU's software
-      // filter stays under 0.8/255): twice the CPU's tolerance for the values.
+      // CUDA's texture unit rounds each texel's weight (a product of the 8-bit weights) to
+      // 1/256, which moves a value by up to 1/512 of the cell's range: about 1.5/255 of the span
+      // on the noisy phantom (1.67/255 measured; the CPU's software filter stays under 0.8/255):
+      // twice the CPU's tolerance for the values.
       ViewCheck dev_check = check;
       if (opt.devices[k] == "cuda") dev_check.value_tolerance *= 2;
       bool pass = Passes(dev_check, st, d, value_err);
