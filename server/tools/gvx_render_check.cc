@@ -111,17 +111,17 @@ int64_t TextureUnitModelU16(const uint16_t t[2][2][2], int64_t a, int64_t b, int
   return (2 * sum + 256) / 512;
 }
 
-// Texels of the cell at (i, j, k) of an n^3 uint16 cube (x fastest), for the model above.
-void CellTexels(const uint16_t* cube, int n, const int i[3], uint16_t t[2][2][2]) {
+// Texels of the cell at (i, j, k) of a uint16 texture of dims d (x fastest), for the model above.
+void CellTexels(const uint16_t* tex, const uint32_t d[3], const int i[3], uint16_t t[2][2][2]) {
   for (int z = 0; z < 2; ++z)
     for (int y = 0; y < 2; ++y)
-      for (int x = 0; x < 2; ++x) t[z][y][x] = cube[(size_t(i[2] + z) * n + (i[1] + y)) * n + (i[0] + x)];
+      for (int x = 0; x < 2; ++x) t[z][y][x] = tex[(size_t(i[2] + z) * d[1] + (i[1] + y)) * d[0] + (i[0] + x)];
 }
 
-// How many of the probe's points inside the cube the model gives exactly; *inside: how many
+// How many of the probe's points inside the texture the model gives exactly; *inside: how many
 // points were inside (texel centres 0.5 .. n - 0.5 on every axis).
-size_t ModelExact(const uint16_t* cube, int n, const std::vector<float>& xyz, const std::vector<float>& hw,
-                  size_t* inside) {
+size_t ModelExact(const uint16_t* tex, const uint32_t d[3], const std::vector<float>& xyz,
+                  const std::vector<float>& hw, size_t* inside) {
   size_t exact = 0;
   *inside = 0;
   for (size_t p = 0; p < hw.size(); ++p) {
@@ -129,15 +129,16 @@ size_t ModelExact(const uint16_t* cube, int n, const std::vector<float>& xyz, co
     bool in = true;
     for (int a = 0; a < 3; ++a) {
       const float f = xyz[3 * p + a] - 0.5f;
-      in = in && f >= 0 && f < float(n - 1);
+      in = in && f >= 0 && f < float(d[a] - 1);
       const int q = int(std::floor(f * 256.0f + 0.5f));
       i[a] = q >> 8;
       w[a] = q & 255;
+      in = in && i[a] <= int(d[a]) - 2;
     }
-    if (!in || i[0] > n - 2 || i[1] > n - 2 || i[2] > n - 2) continue;
+    if (!in) continue;
     ++*inside;
     uint16_t t[2][2][2];
-    CellTexels(cube, n, i, t);
+    CellTexels(tex, d, i, t);
     exact += double(TextureUnitModelU16(t, w[0], w[1], w[2])) == std::round(double(hw[p]) * 65535.0);
   }
   return exact;
@@ -221,7 +222,7 @@ void ProbeTextureUnit() {
   }
   std::printf("%-20s %12.3f %16.4f\n", "gvx CPU sampler", 100.0 * exact / hw.size(), maxd);
   size_t inside = 0;
-  const size_t model = ModelExact(texels.data(), int(n), xyz, hw, &inside);
+  const size_t model = ModelExact(texels.data(), dims, xyz, hw, &inside);
   std::printf("model of the unit (TextureUnitModelU16): bit-exact at %zu of the %zu points inside (%.3f%%)\n\n",
               model, inside, inside ? 100.0 * model / inside : 0.0);
 }
@@ -367,13 +368,38 @@ void ProbeTextureAxes() {
       sumd += d;
     }
     size_t inside = 0;
-    const size_t model = ModelExact(cube.data(), 8, xyz, hw, &inside);
+    const size_t model = ModelExact(cube.data(), cd, xyz, hw, &inside);
     std::printf("combination %-6s (%zu points): within 0.5/65535 of float lerps with the measured weights %.2f%%, "
                 "mean |d| %.3f, max %.3f /65535; the model bit-exact %.3f%%\n",
                 names[c], hw.size(), 100.0 * exact / hw.size(), sumd / hw.size(), maxd,
                 inside ? 100.0 * model / inside : 0.0);
   }
-  std::printf("\n");
+  // The same model on a texture shaped like the CUDA atlas (not a power of two on any axis) and
+  // holding a smooth, low-contrast field shifted as the atlas stores it (a 12-bit CT's soft
+  // tissue, 4 bits up), at random points and at their gradient taps (+-0.5 along each axis)
+  // across the whole texture: the DVR gradient's case.
+  const uint32_t ad[3] = {102, 68, 170};
+  std::vector<uint16_t> atlas(size_t(ad[0]) * ad[1] * ad[2]);
+  for (uint32_t z = 0; z < ad[2]; ++z)
+    for (uint32_t y = 0; y < ad[1]; ++y)
+      for (uint32_t x = 0; x < ad[0]; ++x)
+        atlas[(size_t(z) * ad[1] + y) * ad[0] + x] =
+            uint16_t((1064 + int(3 * std::sin(0.11 * x + 0.07 * y) + 2 * std::cos(0.05 * z))) << 4);
+  std::vector<float> xyz;
+  for (int i = 0; i < 50000; ++i) {
+    float c[3];
+    for (int a = 0; a < 3; ++a) c[a] = 1.0f + float(rnd() >> 8) * (1.0f / 16777216.0f) * float(ad[a] - 2);
+    for (int t = 0; t < 7; ++t)
+      for (int a = 0; a < 3; ++a) xyz.push_back(c[a] + (t > 0 && (t - 1) / 2 == a ? (t % 2 ? 0.5f : -0.5f) : 0.0f));
+  }
+  std::vector<float> hw;
+  std::string err;
+  if (!gvx::ProbeTexture(gvx::PoolFormat::kU16, ad, atlas.data(), xyz, &hw, &err)) return;
+  DumpProbe("atlas", gvx::PoolFormat::kU16, ad, atlas.data(), xyz, hw);
+  size_t inside = 0;
+  const size_t model = ModelExact(atlas.data(), ad, xyz, hw, &inside);
+  std::printf("smooth field in a %ux%ux%u texture, points and gradient taps (%zu): the model bit-exact %.3f%%\n\n",
+              ad[0], ad[1], ad[2], hw.size(), inside ? 100.0 * model / inside : 0.0);
 }
 
 // The phantom pre-filtered into a store with bricks of `brick`, opened; the file is removed at
