@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The CUDA DVR gradient, side by side on the GPU machine (through the device tool): the default
+# build (six taps through the texture unit's filter) against -DGVX_CUDA_GRADIENT=1 (the CPU's
+# arithmetic over 27 point-sampled texels, ray_marcher.h). Builds both trees from this checkout,
+# runs the differential check on both, the frame rates interleaved (bench/gpu_variants.sh), the
+# render checks and compute-sanitizer memcheck and racecheck on the second.
+#   bench/gpu_gradient_ab.sh [PHANTOM_N] [ROUNDS]
+# Needs only the CUDA toolkit, CMake and ninja. Results also go to $OUT (default /tmp/gvx_out).
+set -uo pipefail
+N=${1:-2048}; ROUNDS=${2:-2}
+OUT=${OUT:-/tmp/gvx_out}
+ARCH=${CUDA_ARCH:-90}
+T0=$(date +%s)
+step() { echo "== $1 (t=$(( $(date +%s) - T0 )) s)"; }
+mkdir -p "$OUT"
+src=$(pwd)
+work=$(mktemp -d /tmp/gvx_gradient_ab.XXXXXX)
+trap 'rm -rf "$work"' EXIT
+for v in taps texels; do
+  mkdir -p "$work/$v"
+  if git -C "$src" rev-parse --git-dir >/dev/null 2>&1; then
+    git -C "$src" ls-files -co --exclude-standard | grep -v '^build' | tar -C "$src" -cf - -T - | tar -C "$work/$v" -xf -
+  else
+    tar -C "$src" --exclude='./build*' --exclude='./data' -cf - . | tar -C "$work/$v" -xf -
+  fi
+done
+step "building both"
+flags=(-DGVX_CORE_ONLY=ON -DCMAKE_CUDA_ARCHITECTURES=$ARCH)
+( cmake -S "$work/taps" -B "$work/taps/build-gpu" -G Ninja "${flags[@]}" >"$work/taps.cmake.log" 2>&1 &&
+  cmake --build "$work/taps/build-gpu" -j 8 --target gvx-bench gvx-render-check >"$work/taps.build.log" 2>&1 ) &
+p1=$!
+( cmake -S "$work/texels" -B "$work/texels/build-gpu" -G Ninja "${flags[@]}" -DCMAKE_CUDA_FLAGS=-DGVX_CUDA_GRADIENT=1 \
+    >"$work/texels.cmake.log" 2>&1 &&
+  cmake --build "$work/texels/build-gpu" -j 8 --target gvx-bench gvx-render-check >"$work/texels.build.log" 2>&1 ) &
+p2=$!
+wait $p1 || { echo "build of taps failed"; grep -m 20 error "$work/taps.build.log"; exit 1; }
+wait $p2 || { echo "build of texels failed"; grep -m 20 error "$work/texels.build.log"; exit 1; }
+[ "${GVX_AB_BUILD_ONLY:-}" = 1 ] && { step "built (GVX_AB_BUILD_ONLY=1)"; exit 0; }
+for v in texels taps; do
+  step "differential check, $v"
+  "$work/$v/build-gpu/gvx-render-check" --differential 1:60 >"$OUT/differential_$v.txt" 2>&1
+  tail -4 "$OUT/differential_$v.txt"
+  grep '^FAIL' "$OUT/differential_$v.txt" | cut -c 1-160
+done
+step "frame rates"
+GVX_VARIANTS_BUILD=skip bash "$src/bench/gpu_variants.sh" "$N" "$ROUNDS" taps="$work/taps" texels="$work/texels" |
+  tee "$OUT/gradient_variants.txt"
+step "render checks, texels"
+"$work/texels/build-gpu/gvx-render-check" --size 64 >"$OUT/render_check_texels.txt" 2>&1
+echo "render checks rc=$?"
+grep cuda "$OUT/render_check_texels.txt" | head -12
+for tool in memcheck racecheck; do
+  step "compute-sanitizer $tool, texels"
+  compute-sanitizer --tool $tool --error-exitcode 9 "$work/texels/build-gpu/gvx-render-check" --quick \
+    >"$OUT/${tool}_texels.txt" 2>&1
+  echo "$tool rc=$?"; tail -1 "$OUT/${tool}_texels.txt"
+done
+step "done"
