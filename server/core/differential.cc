@@ -331,8 +331,7 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
                       double* psnr_out) -> Status {
     bool ok = true;
     std::string detail;
-    Image first;
-    std::vector<Image> imgs(rs.size());
+    std::vector<Image> imgs(rs.size());  // imgs[0]: the first device's, the others' comparison
     for (size_t k = 0; k < rs.size(); ++k) {
       Image& img = imgs[k];
       FrameStats st;
@@ -361,10 +360,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
                     img.value.empty() ? 0.0 : double(img.value[worst]),
                     ref.value.empty() ? 0.0 : double(ref.value[worst]), span, int(st.converged));
       detail += buf;
-      if (k == 0) {
-        first = img;
-      } else {
-        const ImageDiff p = CompareImages(img, first);
+      if (k > 0) {
+        const ImageDiff p = CompareImages(img, imgs[0]);
         const bool par = check.iso ? p.off <= 2 + p.covered / 50 : p.rms <= 1.0 / 255;
         if (!check.iso) tally->worst_parity_rms = std::max(tally->worst_parity_rms, p.rms);
         std::snprintf(buf, sizeof buf, ", against %s RMS %.5f, %zu pixels off", opt.devices[0].c_str(), p.rms, p.off);
