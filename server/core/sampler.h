@@ -108,13 +108,14 @@ GVX_HOSTDEV GVX_INLINE uint32_t ClampIndex(int v, uint32_t n) {
 // The texture unit quantises the fractional position to 8 bits (1/256 steps).
 GVX_HOSTDEV GVX_INLINE float Frac8(float f) { return float(int(f * 256.0f + 0.5f)) * (1.0f / 256.0f); }
 
-// The three differences tap(+0.5) - tap(-0.5) along x, y and z of the filter above at
-// (x, y, z). Along the differenced axis both taps share the fraction b of (f - 0.5) and use the
+// The three differences tap(+0.5) - tap(-0.5) along x, y and z of the software filter
+// (Trilinear, below) at (x, y, z). Along the differenced axis both taps share the fraction b of (f - 0.5) and use the
 // cells j and j + 1 (j = floor(f - 0.5)); along the other axes they use the centre's cell
 // i = floor(f) (i = j or j + 1) and weight. All of it lies in the 3x3x3 texels from j per axis,
 // fetched once. Equal to six Trilinear calls in exact arithmetic.
 // `texel(ix, iy, iz)` gives the normalised texel at slot-local indices, S the slot's side; one
-// source for both devices (the CPU reads its slot array, CUDA the point-sampled atlas).
+// source for both devices (the CPU reads its slot array; CUDA, when built with
+// GVX_CUDA_GRADIENT=1, the point-sampled atlas: CentralDifferencesAtlas).
 template <typename Texel>
 GVX_HOSTDEV GVX_INLINE Vec3 CentralDifferencesOf(const Texel& texel, uint32_t S, float x, float y, float z) {
   // Per axis: the clamped texels j, j + 1, j + 2 of the differenced taps (j = floor(f - 0.5)),
