@@ -4,6 +4,7 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -254,7 +255,10 @@ void DumpImage(const std::string& name, const Image& img) {
   if (!dir || !*dir || img.rgba.empty()) return;
   const std::string path = std::string(dir) + "/" + name + ".pam";
   FILE* f = std::fopen(path.c_str(), "wb");
-  if (!f) return;
+  if (!f) {
+    std::fprintf(stderr, "GVX_DIFF_DUMP: cannot write %s: %s\n", path.c_str(), std::strerror(errno));
+    return;
+  }
   std::fprintf(f, "P7\nWIDTH %u\nHEIGHT %u\nDEPTH 4\nMAXVAL 255\nTUPLTYPE RGB_ALPHA\nENDHDR\n", img.width,
                img.height);
   for (uint32_t px : img.rgba) {

@@ -17,6 +17,7 @@
 // against the CPU on random views): a line per failed view and a summary per run.
 
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -70,7 +71,10 @@ void DumpProbe(const char* tag, gvx::PoolFormat format, const uint32_t dims[3], 
   const char* path = std::getenv("GVX_PROBE_DUMP");
   if (!path || !*path) return;
   FILE* f = std::fopen(path, "ab");
-  if (!f) return;
+  if (!f) {
+    std::fprintf(stderr, "GVX_PROBE_DUMP: cannot write %s: %s\n", path, std::strerror(errno));
+    return;
+  }
   char name[16] = {};
   std::strncpy(name, tag, sizeof name - 1);
   const uint32_t head[5] = {gvx::PoolFormatBytes(format), dims[0], dims[1], dims[2], uint32_t(hw.size())};
