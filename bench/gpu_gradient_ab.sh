@@ -4,7 +4,8 @@
 # arithmetic over 27 point-sampled texels, ray_marcher.h). Builds both trees from this checkout,
 # runs the differential check on both, the frame rates interleaved (bench/gpu_variants.sh), the
 # render checks and compute-sanitizer memcheck and racecheck on the second. The default build's
-# texture probes run first, their data dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz.
+# texture probes run first, their data dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz. Each
+# sanitizer run stops after GVX_AB_SANITIZER_TIMEOUT seconds (300; rc 124 then).
 #   bench/gpu_gradient_ab.sh [PHANTOM_N] [ROUNDS]
 # Needs only the CUDA toolkit, CMake and ninja. Results also go to $OUT (default /tmp/gvx_out).
 set -uo pipefail
@@ -56,7 +57,8 @@ echo "render checks rc=$?"
 grep cuda "$OUT/render_check_texels.txt" | head -12
 for tool in memcheck racecheck; do
   step "compute-sanitizer $tool, texels"
-  compute-sanitizer --tool $tool --error-exitcode 9 "$work/texels/build-gpu/gvx-render-check" --quick \
+  timeout "${GVX_AB_SANITIZER_TIMEOUT:-300}" \
+    compute-sanitizer --tool $tool --error-exitcode 9 "$work/texels/build-gpu/gvx-render-check" --quick \
     >"$OUT/${tool}_texels.txt" 2>&1
   echo "$tool rc=$?"; tail -1 "$OUT/${tool}_texels.txt"
 done
