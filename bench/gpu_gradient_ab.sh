@@ -4,7 +4,7 @@
 # arithmetic over 27 point-sampled texels, ray_marcher.h). Builds both trees from this checkout,
 # runs the differential check on both, the frame rates interleaved (bench/gpu_variants.sh), the
 # render checks and compute-sanitizer memcheck and racecheck on the second. The default build's
-# texture probes run first, their data dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz. Each
+# texture probes run last, their data dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz. Each
 # sanitizer run stops after GVX_AB_SANITIZER_TIMEOUT seconds (300; rc 124 then).
 #   bench/gpu_gradient_ab.sh [PHANTOM_N] [ROUNDS]
 # Needs only the CUDA toolkit, CMake and ninja. Results also go to $OUT (default /tmp/gvx_out).
@@ -38,10 +38,6 @@ p2=$!
 wait $p1 || { echo "build of taps failed"; grep -m 20 error "$work/taps.build.log"; exit 1; }
 wait $p2 || { echo "build of texels failed"; grep -m 20 error "$work/texels.build.log"; exit 1; }
 [ "${GVX_AB_BUILD_ONLY:-}" = 1 ] && { step "built (GVX_AB_BUILD_ONLY=1)"; exit 0; }
-step "texture probes, taps (GVX_PROBE_DUMP to \$OUT/probe_taps.bin.gz)"
-GVX_PROBE_DUMP="$work/probe_taps.bin" "$work/taps/build-gpu/gvx-render-check" --quick >"$OUT/probe_taps.txt" 2>&1
-echo "probe rc=$?"; grep -E '^(combination|smooth field)' "$OUT/probe_taps.txt"
-[ -f "$work/probe_taps.bin" ] && gzip -c "$work/probe_taps.bin" >"$OUT/probe_taps.bin.gz"
 for v in texels taps; do
   step "differential check, $v"
   "$work/$v/build-gpu/gvx-render-check" --differential 1:60 >"$OUT/differential_$v.txt" 2>&1
@@ -62,4 +58,8 @@ for tool in memcheck racecheck; do
     >"$OUT/${tool}_texels.txt" 2>&1
   echo "$tool rc=$?"; tail -1 "$OUT/${tool}_texels.txt"
 done
+step "texture probes, taps (GVX_PROBE_DUMP to \$OUT/probe_taps.bin.gz)"
+GVX_PROBE_DUMP="$work/probe_taps.bin" "$work/taps/build-gpu/gvx-render-check" --quick >"$OUT/probe_taps.txt" 2>&1
+echo "probe rc=$?"; grep -E '^(combination|smooth field)' "$OUT/probe_taps.txt"
+[ -f "$work/probe_taps.bin" ] && gzip -c "$work/probe_taps.bin" >"$OUT/probe_taps.bin.gz"
 step "done"
