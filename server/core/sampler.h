@@ -186,8 +186,6 @@ inline float Norm<uint16_t>(uint16_t v) { return v * (1.0f / 65535.0f); }
 template <>
 inline float Norm<float>(float v) { return v; }
 
-
-
 template <typename T>
 inline const T* SlotTexels(const BrickPoolView& p, uint32_t slot) {
   return static_cast<const T*>(p.host) + size_t(slot) * p.side * p.side * p.side;
