@@ -72,6 +72,7 @@ enable_testing()
 
 # --- the dependency-free store core -----------------------------------------------------------
 add_library(gvx_store STATIC
+  brickstore/core/atomic_file.cc
   brickstore/core/crc32c.cc
   brickstore/core/codec.cc
   brickstore/core/thread_pool.cc
@@ -125,6 +126,7 @@ if(NOT GVX_CORE_ONLY)
   find_package(GTest)
   if(GTest_FOUND)
     add_executable(gvx_store_test
+      brickstore/core/atomic_file_test.cc
       brickstore/core/store_test.cc
       brickstore/core/prefilter_test.cc)
     target_link_libraries(gvx_store_test gvx_store GTest::gtest_main)

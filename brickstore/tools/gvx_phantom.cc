@@ -15,6 +15,7 @@
 #include <thread>
 #include <vector>
 
+#include "brickstore/core/atomic_file.h"
 #include "brickstore/core/json_writer.h"
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/store_writer.h"
@@ -27,21 +28,6 @@ int Usage(bool asked = false) {
                "usage: gvx-phantom --dims X,Y,Z [--dtype uint8|int16|uint16|float32]\n"
                "         [--fov-mm F] [--seed S] [--quiet] -o NAME.raw\n");
   return asked ? 0 : 2;
-}
-
-bool WriteFileAtomic(const std::string& path, const std::string& data) {
-  std::string tmp = path + ".tmp-" + std::to_string(getpid());
-  FILE* f = std::fopen(tmp.c_str(), "wb");
-  if (!f) return false;
-  bool ok = std::fwrite(data.data(), 1, data.size(), f) == data.size();
-  ok = (std::fflush(f) == 0) && ok;
-  fsync(fileno(f));
-  std::fclose(f);
-  if (!ok || std::rename(tmp.c_str(), path.c_str()) != 0) {
-    unlink(tmp.c_str());
-    return false;
-  }
-  return true;
 }
 
 }  // namespace
@@ -137,7 +123,7 @@ int main(int argc, char** argv) {
   j.Key("rescale").BeginObject().Key("slope").Number(info.rescale_slope).Key("intercept").Number(info.rescale_intercept).EndObject();
   j.Key("window").BeginObject().Key("center").Number(info.window_center).Key("width").Number(info.window_width).EndObject();
   j.EndObject();
-  if (!WriteFileAtomic(out + ".json", j.str() + "\n") ||
+  if (!gvx::WriteFileAtomically(out + ".json", j.str() + "\n").ok() ||
       std::rename(tmp.c_str(), out.c_str()) != 0) {
     std::fprintf(stderr, "gvx-phantom: cannot write %s\n", out.c_str());
     unlink(tmp.c_str());

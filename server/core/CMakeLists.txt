@@ -23,19 +23,22 @@ if(GVX_HAVE_CUDA)
   target_compile_options(gvx_render PRIVATE $<$<COMPILE_LANGUAGE:CUDA>:--expt-relaxed-constexpr -lineinfo>)
 endif()
 
+# Image files (PNG through libpng when found, PPM and PAM always), written atomically.
 find_package(PNG QUIET)
-add_executable(gvx-snap ${CMAKE_SOURCE_DIR}/server/tools/gvx_snap.cc
-                        ${CMAKE_SOURCE_DIR}/server/tools/image_io.cc)
-target_link_libraries(gvx-snap gvx_render)
+add_library(gvx_image_io STATIC ${CMAKE_SOURCE_DIR}/server/tools/image_io.cc)
+target_link_libraries(gvx_image_io PUBLIC gvx_render)
 if(PNG_FOUND)
-  target_compile_definitions(gvx-snap PRIVATE GVX_HAVE_PNG=1)
-  target_link_libraries(gvx-snap PNG::PNG)
+  target_compile_definitions(gvx_image_io PRIVATE GVX_HAVE_PNG=1)
+  target_link_libraries(gvx_image_io PRIVATE PNG::PNG)
 endif()
+
+add_executable(gvx-snap ${CMAKE_SOURCE_DIR}/server/tools/gvx_snap.cc)
+target_link_libraries(gvx-snap gvx_render gvx_image_io)
 
 # The randomized differential check (differential.h): differential_test runs it on the CPU,
 # gvx-render-check --differential on every device present.
 add_library(gvx_differential STATIC ${CMAKE_SOURCE_DIR}/server/core/differential.cc)
-target_link_libraries(gvx_differential PUBLIC gvx_render)
+target_link_libraries(gvx_differential PUBLIC gvx_render PRIVATE gvx_image_io)
 
 # A CPU-vs-CUDA parity and reference check that needs no test framework (runs on the GPU
 # machine, where GoogleTest is absent).
@@ -51,7 +54,11 @@ if(GTest_FOUND AND NOT GVX_CORE_ONLY)
     ${CMAKE_SOURCE_DIR}/server/core/node_pool_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/cpu_simd_test.cc
     ${CMAKE_SOURCE_DIR}/server/core/sampler_test.cc
-    ${CMAKE_SOURCE_DIR}/server/core/differential_test.cc)
-  target_link_libraries(gvx_render_test gvx_differential GTest::gtest_main)
+    ${CMAKE_SOURCE_DIR}/server/core/differential_test.cc
+    ${CMAKE_SOURCE_DIR}/server/tools/image_io_test.cc)
+  target_link_libraries(gvx_render_test gvx_differential gvx_image_io GTest::gtest_main)
+  if(PNG_FOUND)
+    target_compile_definitions(gvx_render_test PRIVATE GVX_HAVE_PNG=1)
+  endif()
   add_test(NAME gvx_render_test COMMAND gvx_render_test)
 endif()

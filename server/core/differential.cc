@@ -4,7 +4,6 @@
 #include <unistd.h>
 
 #include <algorithm>
-#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -19,6 +18,7 @@
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
 #include "server/core/reference.h"
+#include "server/tools/image_io.h"
 
 namespace gvx {
 namespace {
@@ -253,19 +253,8 @@ ImageDiff CompareImages(const Image& a, const Image& ref) {
 void DumpImage(const std::string& name, const Image& img) {
   const char* dir = std::getenv("GVX_DIFF_DUMP");
   if (!dir || !*dir || img.rgba.empty()) return;
-  const std::string path = std::string(dir) + "/" + name + ".pam";
-  FILE* f = std::fopen(path.c_str(), "wb");
-  if (!f) {
-    std::fprintf(stderr, "GVX_DIFF_DUMP: cannot write %s: %s\n", path.c_str(), std::strerror(errno));
-    return;
-  }
-  std::fprintf(f, "P7\nWIDTH %u\nHEIGHT %u\nDEPTH 4\nMAXVAL 255\nTUPLTYPE RGB_ALPHA\nENDHDR\n", img.width,
-               img.height);
-  for (uint32_t px : img.rgba) {
-    const unsigned char b[4] = {uint8_t(px), uint8_t(px >> 8), uint8_t(px >> 16), uint8_t(px >> 24)};
-    std::fwrite(b, 1, 4, f);
-  }
-  std::fclose(f);
+  const Status s = WriteImage(img, std::string(dir) + "/" + name + ".pam");
+  if (!s.ok()) std::fprintf(stderr, "GVX_DIFF_DUMP: %s\n", s.message().c_str());
 }
 
 Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, DifferentialTally* tally) {

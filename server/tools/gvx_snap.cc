@@ -34,6 +34,7 @@ int Usage() {
                "  [--repeat N] [--no-shading]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
                "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]\n"
+               "-o: .png (RGB), .pam (RGBA, netpbm P7) or .ppm (RGB), written atomically\n"
                "--clip-box: keep the box between two corners (patient LPS mm)\n"
                "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)\n"
                "--near, --far: draw only what lies between these distances in front of the eye\n"

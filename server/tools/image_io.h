@@ -1,5 +1,6 @@
-// Writing rendered images: PNG through libpng when built with it, else binary PPM/PGM; raw
-// float32 depth. Files are written atomically (temporary name, then rename).
+// Writing rendered images: PNG through libpng when built with it, binary PPM (RGB) or PAM
+// (RGBA, netpbm P7) by name; raw float32 depth. Every file is written atomically (AtomicFile:
+// a temporary name, fsync, rename), so a failure never leaves a partial image.
 #pragma once
 
 #include <string>
@@ -9,7 +10,8 @@
 
 namespace gvx {
 
-// RGBA8 image to PNG (or .ppm when libpng is absent or the name ends in .ppm).
+// RGBA8 image to RGB PNG; to RGBA PAM when the name ends in .pam; to RGB PPM when it ends in
+// .ppm or when the build has no libpng.
 Status WriteImage(const Image& img, const std::string& path);
 // Depth as raw little-endian float32, row-major, with a JSON sidecar path + ".json".
 Status WriteDepth(const Image& img, const std::string& path);

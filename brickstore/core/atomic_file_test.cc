@@ -1,0 +1,90 @@
+// AtomicFile: a committed file appears whole; an aborted or failed one leaves the directory as
+// it was.
+#include "brickstore/core/atomic_file.h"
+
+#include <dirent.h>
+#include <gtest/gtest.h>
+#include <sys/stat.h>
+#include <unistd.h>
+
+#include <fstream>
+#include <iterator>
+#include <set>
+#include <string>
+
+namespace gvx {
+namespace {
+
+class AtomicFileTest : public ::testing::Test {
+ protected:
+  void SetUp() override {
+    std::string t = ::testing::TempDir() + "/gvx_atomic_XXXXXX";
+    ASSERT_NE(mkdtemp(&t[0]), nullptr);
+    dir_ = t;
+  }
+  void TearDown() override {
+    for (const std::string& n : Names()) {
+      const std::string p = dir_ + "/" + n;
+      if (unlink(p.c_str()) != 0) rmdir(p.c_str());
+    }
+    rmdir(dir_.c_str());
+  }
+  std::set<std::string> Names() const {
+    std::set<std::string> out;
+    DIR* d = opendir(dir_.c_str());
+    while (dirent* e = d ? readdir(d) : nullptr)
+      if (std::string(e->d_name) != "." && std::string(e->d_name) != "..") out.insert(e->d_name);
+    if (d) closedir(d);
+    return out;
+  }
+  std::string Read(const std::string& name) const {
+    std::ifstream f(dir_ + "/" + name, std::ios::binary);
+    return std::string(std::istreambuf_iterator<char>(f), {});
+  }
+  std::string dir_;
+};
+
+TEST_F(AtomicFileTest, CommitWritesWholeFileAndNoTemporary) {
+  AtomicFile f;
+  ASSERT_TRUE(f.Open(dir_ + "/a.bin").ok());
+  f.Write("hello ", 6);
+  // Nothing under the name before the commit, only the hidden temporary.
+  EXPECT_EQ(Names().count("a.bin"), 0u);
+  EXPECT_EQ(Names().size(), 1u);
+  f.Write("world", 5);
+  ASSERT_TRUE(f.Commit().ok());
+  EXPECT_EQ(Names(), std::set<std::string>{"a.bin"});
+  EXPECT_EQ(Read("a.bin"), "hello world");
+}
+
+TEST_F(AtomicFileTest, AbortKeepsTheOldFile) {
+  ASSERT_TRUE(WriteFileAtomically(dir_ + "/a.bin", std::string("old")).ok());
+  {
+    AtomicFile f;
+    ASSERT_TRUE(f.Open(dir_ + "/a.bin").ok());
+    f.Write("new content", 11);
+  }  // destroyed without Commit()
+  EXPECT_EQ(Names(), std::set<std::string>{"a.bin"});
+  EXPECT_EQ(Read("a.bin"), "old");
+}
+
+TEST_F(AtomicFileTest, FailedRenameRemovesTheTemporary) {
+  // The target is a non-empty directory, which rename() cannot replace by a file.
+  ASSERT_EQ(mkdir((dir_ + "/d").c_str(), 0755), 0);
+  ASSERT_TRUE(WriteFileAtomically(dir_ + "/d/inner", std::string("x")).ok());
+  const Status s = WriteFileAtomically(dir_ + "/d", std::string("data"));
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("rename failed"), std::string::npos) << s.message();
+  EXPECT_EQ(Names(), std::set<std::string>{"d"});
+  unlink((dir_ + "/d/inner").c_str());
+}
+
+TEST_F(AtomicFileTest, MissingDirectoryIsAnError) {
+  const Status s = WriteFileAtomically(dir_ + "/no/such/dir/a.bin", std::string("x"));
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("cannot create"), std::string::npos) << s.message();
+  EXPECT_TRUE(Names().empty());
+}
+
+}  // namespace
+}  // namespace gvx
