@@ -6,6 +6,9 @@
 # render checks and compute-sanitizer memcheck and racecheck on the second. The default build's
 # texture probes run last, their data dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz. Each
 # sanitizer run stops after GVX_AB_SANITIZER_TIMEOUT seconds (300; rc 124 then).
+# GVX_AB_MIN_BLOCKS="6 5 4" builds one texels variant per DVR launch bound (GVX_DVR_MIN_BLOCKS,
+# cuda_backend.cu: blocks of 128 threads per SM, so the register cap) into the frame rates; the
+# checks run on the first.
 #   bench/gpu_gradient_ab.sh [PHANTOM_N] [ROUNDS]
 # Needs only the CUDA toolkit, CMake and ninja. Results also go to $OUT (default /tmp/gvx_out).
 set -uo pipefail
@@ -18,7 +21,11 @@ mkdir -p "$OUT"
 src=$(pwd)
 work=$(mktemp -d /tmp/gvx_gradient_ab.XXXXXX)
 trap 'rm -rf "$work"' EXIT
-for v in taps texels; do
+MBS=(${GVX_AB_MIN_BLOCKS:-6})
+texels=()
+for mb in "${MBS[@]}"; do texels+=("texels_mb$mb"); done
+variants=(taps "${texels[@]}")
+for v in "${variants[@]}"; do
   mkdir -p "$work/$v"
   if git -C "$src" rev-parse --git-dir >/dev/null 2>&1; then
     git -C "$src" ls-files -co --exclude-standard | grep -v '^build' | tar -C "$src" -cf - -T - | tar -C "$work/$v" -xf -
@@ -26,35 +33,41 @@ for v in taps texels; do
     tar -C "$src" --exclude='./build*' --exclude='./data' -cf - . | tar -C "$work/$v" -xf -
   fi
 done
-step "building both"
+step "building ${variants[*]}"
 flags=(-DGVX_CORE_ONLY=ON -DCMAKE_CUDA_ARCHITECTURES=$ARCH)
-( cmake -S "$work/taps" -B "$work/taps/build-gpu" -G Ninja "${flags[@]}" >"$work/taps.cmake.log" 2>&1 &&
-  cmake --build "$work/taps/build-gpu" -j 8 --target gvx-bench gvx-render-check >"$work/taps.build.log" 2>&1 ) &
-p1=$!
-( cmake -S "$work/texels" -B "$work/texels/build-gpu" -G Ninja "${flags[@]}" -DCMAKE_CUDA_FLAGS=-DGVX_CUDA_GRADIENT=1 \
-    >"$work/texels.cmake.log" 2>&1 &&
-  cmake --build "$work/texels/build-gpu" -j 8 --target gvx-bench gvx-render-check >"$work/texels.build.log" 2>&1 ) &
-p2=$!
-wait $p1 || { echo "build of taps failed"; grep -m 20 error "$work/taps.build.log"; exit 1; }
-wait $p2 || { echo "build of texels failed"; grep -m 20 error "$work/texels.build.log"; exit 1; }
+jobs=$(( 16 / ${#variants[@]} )); [ "$jobs" -lt 2 ] && jobs=2
+pids=()
+for v in "${variants[@]}"; do
+  if [ "$v" = taps ]; then cflags="-DGVX_CUDA_GRADIENT=0 -DGVX_DVR_MIN_BLOCKS=6"
+  else cflags="-DGVX_CUDA_GRADIENT=1 -DGVX_DVR_MIN_BLOCKS=${v#texels_mb}"; fi
+  ( cmake -S "$work/$v" -B "$work/$v/build-gpu" -G Ninja "${flags[@]}" "-DCMAKE_CUDA_FLAGS=$cflags" \
+      >"$work/$v.cmake.log" 2>&1 &&
+    cmake --build "$work/$v/build-gpu" -j $jobs --target gvx-bench gvx-render-check >"$work/$v.build.log" 2>&1 ) &
+  pids+=($!)
+done
+for k in "${!pids[@]}"; do
+  wait "${pids[$k]}" || { echo "build of ${variants[$k]} failed"; grep -m 20 error "$work/${variants[$k]}.build.log"; exit 1; }
+done
 [ "${GVX_AB_BUILD_ONLY:-}" = 1 ] && { step "built (GVX_AB_BUILD_ONLY=1)"; exit 0; }
-for v in texels taps; do
+first=${texels[0]}
+for v in "$first" taps; do
   step "differential check, $v"
   "$work/$v/build-gpu/gvx-render-check" --differential 1:60 >"$OUT/differential_$v.txt" 2>&1
   tail -4 "$OUT/differential_$v.txt"
   grep '^FAIL' "$OUT/differential_$v.txt" | cut -c 1-160
 done
 step "frame rates"
-GVX_VARIANTS_BUILD=skip bash "$src/bench/gpu_variants.sh" "$N" "$ROUNDS" taps="$work/taps" texels="$work/texels" |
+vargs=(); for v in "${variants[@]}"; do vargs+=("$v=$work/$v"); done
+GVX_VARIANTS_BUILD=skip bash "$src/bench/gpu_variants.sh" "$N" "$ROUNDS" "${vargs[@]}" |
   tee "$OUT/gradient_variants.txt"
-step "render checks, texels"
-"$work/texels/build-gpu/gvx-render-check" --size 64 >"$OUT/render_check_texels.txt" 2>&1
+step "render checks, $first"
+"$work/$first/build-gpu/gvx-render-check" --size 64 >"$OUT/render_check_texels.txt" 2>&1
 echo "render checks rc=$?"
 grep cuda "$OUT/render_check_texels.txt" | head -12
 for tool in memcheck racecheck; do
-  step "compute-sanitizer $tool, texels"
+  step "compute-sanitizer $tool, $first"
   timeout "${GVX_AB_SANITIZER_TIMEOUT:-300}" \
-    compute-sanitizer --tool $tool --error-exitcode 9 "$work/texels/build-gpu/gvx-render-check" --quick \
+    compute-sanitizer --tool $tool --error-exitcode 9 "$work/$first/build-gpu/gvx-render-check" --quick \
     >"$OUT/${tool}_texels.txt" 2>&1
   echo "$tool rc=$?"; tail -1 "$OUT/${tool}_texels.txt"
 done

@@ -26,9 +26,12 @@ using cuda::Blocks;
 // mode is sized by the largest, iso's, and DVR ran at that occupancy). DVR is held to 80
 // registers, 6 blocks of 128 threads per SM (633 against 606 fps on an H100,
 // docs/benchmarks.md); the other modes to 5 blocks (iso's 96 registers fit).
+#if !defined(GVX_DVR_MIN_BLOCKS)
+#define GVX_DVR_MIN_BLOCKS 6
+#endif
 constexpr uint32_t kRenderBlockX = 16, kRenderBlockY = 8;
 template <RenderMode M>
-__global__ void __launch_bounds__(kRenderBlockX * kRenderBlockY, M == RenderMode::kDvr ? 6 : 5)
+__global__ void __launch_bounds__(kRenderBlockX * kRenderBlockY, M == RenderMode::kDvr ? GVX_DVR_MIN_BLOCKS : 5)
     RenderKernel(RenderParams p) {
   const uint32_t x = blockIdx.x * blockDim.x + threadIdx.x;
   const uint32_t y = blockIdx.y * blockDim.y + threadIdx.y;
