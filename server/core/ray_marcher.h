@@ -246,13 +246,13 @@ GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_d
 // Central differences of the filtered value at +-half a texel of the sampled brick (the apron
 // keeps every tap inside the slot). On the CPU they come from the 3x3x3 texels around the point
 // fetched once (CentralDifferencesOf, sampler.h); the arithmetic is the same trilinear
-// interpolation with 8-bit weights. On CUDA, GVX_CUDA_GRADIENT selects at build time: 0 (the
-// default) six taps through the texture unit's filter; 1 the CPU's arithmetic over the same 27
-// texels point-sampled from the atlas. With 0, shading of smooth low-contrast tissue can be 40 dB
-// off the reference (two of 720 random views; docs/benchmarks.md). 1 builds and runs the CPU's
-// code, but has not yet run on a GPU, so it is not the default.
+// interpolation with 8-bit weights. On CUDA, GVX_CUDA_GRADIENT selects at build time: 1 (the
+// default) the CPU's arithmetic over the same 27 texels point-sampled from the atlas, so both
+// devices shade alike; 0 six taps through the texture unit's filter, 1.7x the frame rate, but the
+// filter's low-precision blend puts the shading of smooth low-contrast tissue up to 40 dB off the
+// reference (two of 720 random views fail CPU-CUDA parity; docs/benchmarks.md).
 #if !defined(GVX_CUDA_GRADIENT)
-#define GVX_CUDA_GRADIENT 0
+#define GVX_CUDA_GRADIENT 1
 #endif
 
 // The factor from CentralDifferences' (tap+ - tap-), normalised texels, to the gradient in stored
