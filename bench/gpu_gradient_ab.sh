@@ -1,14 +1,15 @@
 #!/usr/bin/env bash
-# The CUDA DVR gradient, side by side on the GPU machine (through the device tool): the default
-# build (six taps through the texture unit's filter) against -DGVX_CUDA_GRADIENT=1 (the CPU's
-# arithmetic over 27 point-sampled texels, ray_marcher.h). Builds both trees from this checkout,
-# runs the differential check on both, the frame rates interleaved (bench/gpu_variants.sh), the
-# render checks and compute-sanitizer memcheck and racecheck on the second. The default build's
-# texture probes run last, their data dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz. Each
-# sanitizer run stops after GVX_AB_SANITIZER_TIMEOUT seconds (300; rc 124 then).
-# GVX_AB_MIN_BLOCKS="6 5 4" builds one texels variant per DVR launch bound (GVX_DVR_MIN_BLOCKS,
-# cuda_backend.cu: blocks of 128 threads per SM, so the register cap) into the frame rates; the
-# checks run on the first.
+# The CUDA DVR gradient, side by side on the GPU machine (through the device tool): "taps"
+# (-DGVX_CUDA_GRADIENT=0, six taps through the texture unit's filter, 6 blocks per SM) against
+# "texels" (=1, the default: the CPU's arithmetic over 27 point-sampled texels, ray_marcher.h).
+# Builds the trees from this checkout, runs the differential check on both, the frame rates
+# interleaved (bench/gpu_variants.sh), the render checks and compute-sanitizer memcheck and
+# racecheck on the first texels variant. The taps build's texture probes run last, their data
+# dumped (GVX_PROBE_DUMP) to $OUT/probe_taps.bin.gz. Each sanitizer run stops after
+# GVX_AB_SANITIZER_TIMEOUT seconds (300; rc 124 then).
+# GVX_AB_MIN_BLOCKS="4 5 6" builds one texels variant per DVR launch bound (GVX_DVR_MIN_BLOCKS,
+# cuda_backend.cu: blocks of 128 threads per SM, so the register cap; default "4", the build's
+# own) into the frame rates.
 #   bench/gpu_gradient_ab.sh [PHANTOM_N] [ROUNDS]
 # Needs only the CUDA toolkit, CMake and ninja. Results also go to $OUT (default /tmp/gvx_out).
 set -uo pipefail
@@ -21,7 +22,7 @@ mkdir -p "$OUT"
 src=$(pwd)
 work=$(mktemp -d /tmp/gvx_gradient_ab.XXXXXX)
 trap 'rm -rf "$work"' EXIT
-MBS=(${GVX_AB_MIN_BLOCKS:-6})
+MBS=(${GVX_AB_MIN_BLOCKS:-4})
 texels=()
 for mb in "${MBS[@]}"; do texels+=("texels_mb$mb"); done
 variants=(taps "${texels[@]}")
