@@ -270,7 +270,8 @@ GVX_HOSTDEV GVX_INLINE Vec3 Gradient(const RenderParams& P, const Descent& h, Ve
   const float gz = SampleAt(P, h, p + V3(0, 0, e)) - SampleAt(P, h, p - V3(0, 0, e));
   return V3(gx, gy, gz) * (0.5f / e);
 #elif defined(__CUDA_ARCH__)
-  // Slot-local coordinates as on the CPU; the slot's atlas origin is what tex_base adds to them.
+  // Slot-local coordinates as on the CPU; the slot's atlas origin is what tex_base adds to them
+  // (an integer per axis, so rounding recovers it exactly, without SlotTexOrigin's divisions).
   const float a = float(P.apron);
   const Vec3 base = V3(a, a, a) - h.slot_lo * h.inv;
   const Vec3 c = p * h.inv + base;
