@@ -9,15 +9,16 @@
 #include <cstring>
 
 namespace gvx {
-namespace {
 
-std::string DirOf(const std::string& path) {
+void SyncParentDirectory(const std::string& path) {
   const size_t slash = path.find_last_of('/');
-  if (slash == std::string::npos) return ".";
-  return slash == 0 ? "/" : path.substr(0, slash);
+  const std::string dir = slash == std::string::npos ? "." : (slash == 0 ? "/" : path.substr(0, slash));
+  const int dfd = open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+  if (dfd >= 0) {
+    fsync(dfd);
+    close(dfd);
+  }
 }
-
-}  // namespace
 
 AtomicFile::~AtomicFile() { Abort(); }
 
@@ -59,12 +60,7 @@ Status AtomicFile::Commit() {
     return Status::Error(path_ + ": " + why);
   }
   tmp_.clear();
-  // Make the rename itself durable.
-  const int dfd = open(DirOf(path_).c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
-  if (dfd >= 0) {
-    fsync(dfd);
-    close(dfd);
-  }
+  SyncParentDirectory(path_);  // makes the rename itself durable
   return Status::Ok();
 }
 

@@ -36,6 +36,10 @@ class AtomicFile {
   bool failed_ = false;
 };
 
+// fsync of the directory that holds `path`, so that a rename into it survives a crash. Best
+// effort: a directory that cannot be opened is left as it is.
+void SyncParentDirectory(const std::string& path);
+
 // The whole of `data` to `path` through an AtomicFile.
 Status WriteFileAtomically(const std::string& path, const void* data, size_t n);
 inline Status WriteFileAtomically(const std::string& path, const std::string& data) {

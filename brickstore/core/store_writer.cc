@@ -10,6 +10,7 @@
 #include <cstdio>
 #include <cstring>
 
+#include "brickstore/core/atomic_file.h"
 #include "brickstore/core/crc32c.h"
 
 namespace gvx {
@@ -224,14 +225,7 @@ Status StoreWriter::Commit(const VolumeInfo& info, const std::string& meta_json)
   committed_ = true;
   UnregisterCleanup(cleanup_slot_);
   cleanup_slot_ = -1;
-  // Make the rename durable too.
-  size_t slash = path_.find_last_of('/');
-  std::string dir = slash == std::string::npos ? "." : (slash == 0 ? "/" : path_.substr(0, slash));
-  int dfd = open(dir.c_str(), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
-  if (dfd >= 0) {
-    fsync(dfd);
-    close(dfd);
-  }
+  SyncParentDirectory(path_);  // makes the rename durable too
   return Status::Ok();
 }
 

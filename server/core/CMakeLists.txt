@@ -28,7 +28,8 @@ find_package(PNG QUIET)
 add_library(gvx_image_io STATIC ${CMAKE_SOURCE_DIR}/server/tools/image_io.cc)
 target_link_libraries(gvx_image_io PUBLIC gvx_render)
 if(PNG_FOUND)
-  target_compile_definitions(gvx_image_io PRIVATE GVX_HAVE_PNG=1)
+  # PUBLIC: whoever links the writers (image_io_test) knows whether PNG is among them.
+  target_compile_definitions(gvx_image_io PUBLIC GVX_HAVE_PNG=1)
   target_link_libraries(gvx_image_io PRIVATE PNG::PNG)
 endif()
 
@@ -57,8 +58,5 @@ if(GTest_FOUND AND NOT GVX_CORE_ONLY)
     ${CMAKE_SOURCE_DIR}/server/core/differential_test.cc
     ${CMAKE_SOURCE_DIR}/server/tools/image_io_test.cc)
   target_link_libraries(gvx_render_test gvx_differential gvx_image_io GTest::gtest_main)
-  if(PNG_FOUND)
-    target_compile_definitions(gvx_render_test PRIVATE GVX_HAVE_PNG=1)
-  endif()
   add_test(NAME gvx_render_test COMMAND gvx_render_test)
 endif()

@@ -25,9 +25,9 @@ using cuda::Blocks;
 // One kernel per mode: each gets the registers its own code needs (a single kernel over every
 // mode is sized by the largest, iso's, and DVR ran at that occupancy). DVR with the texel
 // gradient (GVX_CUDA_GRADIENT=1) runs 4 blocks of 128 threads per SM, 128 registers without
-// spills (365 fps against 335 at 6 blocks and 326 at 5 on an H200); with the texture unit's taps
-// 6 blocks, 80 registers (633 against 606 fps on an H100; docs/benchmarks.md). The other modes
-// run 5 blocks (iso's 96 registers fit).
+// spills (366 fps against 336 at 6 blocks and 326 at 5, side by side on an H200); with the
+// texture unit's taps 6 blocks, 80 registers (633 against 606 fps on an H100;
+// docs/benchmarks.md). The other modes run 5 blocks (iso's 96 registers fit).
 #if !defined(GVX_DVR_MIN_BLOCKS)
 #if GVX_CUDA_GRADIENT
 #define GVX_DVR_MIN_BLOCKS 4
