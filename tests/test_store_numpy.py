@@ -295,6 +295,37 @@ def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tm
     assert sorted(f.name for f in tmp_path.iterdir()) == ["nohup.gvx", "v.raw", "v.raw.json"]
 
 
+def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp_path):
+    """gvx-phantom writes its raw volume to a hidden temporary: stopped by SIGINT or by the
+    file-size limit (SIGXFSZ) it leaves neither the temporary nor a sidecar, and an earlier
+    volume under the same name is kept as it was."""
+    import resource
+    import signal
+    import subprocess
+
+    out = tmp_path / "p.raw"
+    run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out])
+    before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
+    assert sorted(before) == ["p.raw", "p.raw.json"]
+
+    def small_files():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
+
+    r = subprocess.run([tool("gvx-phantom"), "--dims", "64,64,64", "--quiet", "-o", str(out)],
+                       preexec_fn=small_files, capture_output=True)
+    assert r.returncode == -signal.SIGXFSZ, (r.returncode, r.stderr)
+    assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
+
+    p = subprocess.Popen([tool("gvx-phantom"), "--dims", "512,512,512", "--quiet", "-o", str(out)])
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".p.raw.tmp-*")) and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert p.poll() is None, "finished before the signal could be sent: make the volume larger"
+    p.send_signal(signal.SIGINT)
+    assert p.wait(timeout=60) == -signal.SIGINT
+    assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
+
+
 def test_memory_plan_counts_each_threads_brick_buffers(tmp_path):
     """--memory-gb bounds the worker threads' own brick buffers too (two bricks a thread, 137 MB
     at brick 256 float32): with many threads and big bricks the plan exceeds a small budget and

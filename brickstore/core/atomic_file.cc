@@ -2,13 +2,72 @@
 #include "brickstore/core/atomic_file.h"
 
 #include <fcntl.h>
+#include <signal.h>
 #include <unistd.h>
 
 #include <atomic>
 #include <cerrno>
 #include <cstring>
+#include <mutex>
 
 namespace gvx {
+namespace {
+
+// Temporary paths the signal handler must unlink; fixed-size so that the handler stays
+// async-signal-safe (no allocation, no locks).
+constexpr int kMaxCleanup = 16;
+char g_cleanup_paths[kMaxCleanup][4096];
+volatile sig_atomic_t g_cleanup_used[kMaxCleanup];
+std::mutex g_cleanup_mu;
+
+void CleanupSignal(int sig) {
+  for (int i = 0; i < kMaxCleanup; ++i)
+    if (g_cleanup_used[i]) unlink(g_cleanup_paths[i]);
+  signal(sig, SIG_DFL);
+  raise(sig);
+}
+
+}  // namespace
+
+int RegisterTemporaryFile(const std::string& p) {
+  std::lock_guard<std::mutex> lock(g_cleanup_mu);
+  for (int i = 0; i < kMaxCleanup; ++i) {
+    if (!g_cleanup_used[i] && p.size() < sizeof g_cleanup_paths[i]) {
+      std::memcpy(g_cleanup_paths[i], p.c_str(), p.size() + 1);
+      g_cleanup_used[i] = 1;
+      return i;
+    }
+  }
+  return -1;
+}
+
+void UnregisterTemporaryFile(int slot) {
+  if (slot < 0) return;
+  std::lock_guard<std::mutex> lock(g_cleanup_mu);
+  g_cleanup_used[slot] = 0;
+}
+
+void InstallTemporaryCleanupHandlers() {
+  struct sigaction sa;
+  std::memset(&sa, 0, sizeof sa);
+  sa.sa_handler = CleanupSignal;
+  // Interruptions, crashes inside a library (an assert's abort, a bad pointer, a division by
+  // zero) and the file-size and CPU-time limits.
+  for (int sig : {SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ, SIGXCPU}) {
+    struct sigaction old;
+    if (sigaction(sig, nullptr, &old) == 0 && old.sa_handler == SIG_IGN) continue;
+    sigaction(sig, &sa, nullptr);
+  }
+}
+
+std::string TemporaryPathFor(const std::string& path, const std::string& tag) {
+  const size_t slash = path.find_last_of('/');
+  const std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);
+  std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
+  const size_t extra = 2 + tag.size();  // the leading dot and the dot before the tag
+  if (base.size() + extra > 255) base.resize(255 > extra ? 255 - extra : 0);
+  return dir + "." + base + "." + tag;
+}
 
 void SyncParentDirectory(const std::string& path) {
   const size_t slash = path.find_last_of('/');
@@ -26,15 +85,16 @@ Status AtomicFile::Open(const std::string& path) {
   static std::atomic<unsigned> counter{0};
   Abort();
   path_ = path;
-  // The name stays in the target's directory (rename is atomic only within one file system)
-  // and is unique per process and per call, so concurrent writers never share a temporary.
-  const size_t slash = path.find_last_of('/');
-  const std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);
-  const std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
-  tmp_ = dir + "." + base + ".tmp-" + std::to_string(getpid()) + "-" + std::to_string(counter++);
+  // Unique per process and per call, so concurrent writers never share a temporary.
+  tmp_ = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()) + "-" + std::to_string(counter++));
+  cleanup_slot_ = RegisterTemporaryFile(tmp_);
   f_ = std::fopen(tmp_.c_str(), "wb");
   failed_ = false;
-  if (!f_) return Status::Error(path + ": cannot create: " + std::strerror(errno));
+  if (!f_) {
+    const int err = errno;
+    Forget();
+    return Status::Error(path + ": cannot create: " + std::strerror(err));
+  }
   return Status::Ok();
 }
 
@@ -56,10 +116,10 @@ Status AtomicFile::Commit() {
     why = std::string("rename failed: ") + std::strerror(errno);
   if (!why.empty()) {
     unlink(tmp_.c_str());
-    tmp_.clear();
+    Forget();
     return Status::Error(path_ + ": " + why);
   }
-  tmp_.clear();
+  Forget();
   SyncParentDirectory(path_);  // makes the rename itself durable
   return Status::Ok();
 }
@@ -69,10 +129,14 @@ void AtomicFile::Abort() {
     std::fclose(f_);
     f_ = nullptr;
   }
-  if (!tmp_.empty()) {
-    unlink(tmp_.c_str());
-    tmp_.clear();
-  }
+  if (!tmp_.empty()) unlink(tmp_.c_str());
+  Forget();
+}
+
+void AtomicFile::Forget() {
+  UnregisterTemporaryFile(cleanup_slot_);
+  cleanup_slot_ = -1;
+  tmp_.clear();
 }
 
 Status WriteFileAtomically(const std::string& path, const void* data, size_t n) {

@@ -1,7 +1,8 @@
 // A file that appears under its name whole or not at all: written to a temporary name in the
 // same directory, flushed and fsync'ed, then renamed over the target. A write error, a failed
 // flush or an AtomicFile destroyed before Commit() removes the temporary and leaves any file
-// already at the target untouched. One AtomicFile belongs to one thread.
+// already at the target untouched, and so does a signal once InstallTemporaryCleanupHandlers()
+// has run. One AtomicFile is used by one thread at a time.
 #pragma once
 
 #include <cstdio>
@@ -24,6 +25,8 @@ class AtomicFile {
   FILE* file() const { return f_; }
   // Appends bytes; an error sticks and is reported by Commit().
   void Write(const void* data, size_t n);
+  // Open and no write has failed so far.
+  bool ok() const { return f_ != nullptr && !failed_; }
   // Flushes, syncs, closes and renames; the directory entry is synced too. After an error the
   // temporary is gone and nothing is at `path` that was not there before.
   Status Commit();
@@ -31,10 +34,28 @@ class AtomicFile {
   void Abort();
 
  private:
+  void Forget();  // unregisters and clears the temporary's name (the file is handled already)
   std::string path_, tmp_;
   FILE* f_ = nullptr;
+  int cleanup_slot_ = -1;
   bool failed_ = false;
 };
+
+// The temporary name for `path` with `tag`: `.NAME.TAG` in the same directory (a dotfile, so
+// listings skip it; rename is atomic only within one file system), NAME cut so the whole name
+// keeps within the file system's 255-byte limit.
+std::string TemporaryPathFor(const std::string& path, const std::string& tag);
+
+// Installs handlers for SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ and
+// SIGXCPU that unlink the registered temporary files, then re-raise the signal with its default
+// action (the process ends as it would have: exit status and core dump unchanged). A signal
+// inherited as ignored (nohup, a background job's SIGINT) stays ignored.
+void InstallTemporaryCleanupHandlers();
+// Registers `path` for those handlers until it is unregistered; AtomicFile and StoreWriter do
+// this for their temporaries. Returns the slot, -1 when all 16 are in use (the file is then
+// only removed on orderly failure paths).
+int RegisterTemporaryFile(const std::string& path);
+void UnregisterTemporaryFile(int slot);
 
 // fsync of the directory that holds `path`, so that a rename into it survives a crash. Best
 // effort: a directory that cannot be opened is left as it is.

@@ -4,7 +4,9 @@
 
 #include <dirent.h>
 #include <gtest/gtest.h>
+#include <signal.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <fstream>
@@ -84,6 +86,34 @@ TEST_F(AtomicFileTest, MissingDirectoryIsAnError) {
   EXPECT_FALSE(s.ok());
   EXPECT_NE(s.message().find("cannot create"), std::string::npos) << s.message();
   EXPECT_TRUE(Names().empty());
+}
+
+TEST_F(AtomicFileTest, SignalRemovesTheTemporaryAndStillEndsTheProcess) {
+  ASSERT_TRUE(WriteFileAtomically(dir_ + "/a.bin", std::string("old")).ok());
+  const pid_t pid = fork();
+  ASSERT_GE(pid, 0);
+  if (pid == 0) {  // the child: a write in progress when SIGTERM comes
+    InstallTemporaryCleanupHandlers();
+    AtomicFile f;
+    if (!f.Open(dir_ + "/a.bin").ok()) _exit(3);
+    f.Write("half", 4);
+    raise(SIGTERM);
+    _exit(4);  // not reached: the handler re-raises with the default action
+  }
+  int status = 0;
+  ASSERT_EQ(waitpid(pid, &status, 0), pid);
+  EXPECT_TRUE(WIFSIGNALED(status) && WTERMSIG(status) == SIGTERM) << status;
+  EXPECT_EQ(Names(), std::set<std::string>{"a.bin"});
+  EXPECT_EQ(Read("a.bin"), "old");
+}
+
+TEST(TemporaryPathForTest, HiddenBesideTheTargetAndWithinTheNameLimit) {
+  EXPECT_EQ(TemporaryPathFor("/a/b/v.gvx", "tmp-7"), "/a/b/.v.gvx.tmp-7");
+  EXPECT_EQ(TemporaryPathFor("v.gvx", "tmp-7"), ".v.gvx.tmp-7");
+  const std::string name = TemporaryPathFor("/d/" + std::string(255, 'x'), "tmp-123-4");
+  EXPECT_EQ(name.size(), 3 + 255u);
+  EXPECT_EQ(name.substr(0, 4), "/d/.");
+  EXPECT_EQ(name.substr(name.size() - 10), ".tmp-123-4");
 }
 
 }  // namespace

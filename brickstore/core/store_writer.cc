@@ -2,7 +2,6 @@
 #include "brickstore/core/store_writer.h"
 
 #include <fcntl.h>
-#include <signal.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -17,38 +16,6 @@ namespace gvx {
 namespace {
 
 constexpr uint64_t kWritebackChunk = 64ull << 20;
-
-// Temporary paths the signal handler must unlink; fixed-size so the handler stays
-// async-signal-safe (no allocation, no locks).
-constexpr int kMaxCleanup = 16;
-char g_cleanup_paths[kMaxCleanup][4096];
-volatile sig_atomic_t g_cleanup_used[kMaxCleanup];
-std::mutex g_cleanup_mu;
-
-int RegisterCleanup(const std::string& p) {
-  std::lock_guard<std::mutex> lock(g_cleanup_mu);
-  for (int i = 0; i < kMaxCleanup; ++i) {
-    if (!g_cleanup_used[i] && p.size() < sizeof g_cleanup_paths[i]) {
-      std::memcpy(g_cleanup_paths[i], p.c_str(), p.size() + 1);
-      g_cleanup_used[i] = 1;
-      return i;
-    }
-  }
-  return -1;
-}
-
-void UnregisterCleanup(int slot) {
-  if (slot < 0) return;
-  std::lock_guard<std::mutex> lock(g_cleanup_mu);
-  g_cleanup_used[slot] = 0;
-}
-
-void CleanupSignal(int sig) {
-  for (int i = 0; i < kMaxCleanup; ++i)
-    if (g_cleanup_used[i]) unlink(g_cleanup_paths[i]);
-  signal(sig, SIG_DFL);
-  raise(sig);
-}
 
 Status WriteAll(int fd, const void* data, size_t n, uint64_t offset, const std::string& path) {
   const uint8_t* p = static_cast<const uint8_t*>(data);
@@ -65,37 +32,7 @@ Status WriteAll(int fd, const void* data, size_t n, uint64_t offset, const std::
   return Status::Ok();
 }
 
-std::string TempPathFor(const std::string& path) {
-  size_t slash = path.find_last_of('/');
-  std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);
-  std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
-  const std::string suffix = ".tmp-" + std::to_string(getpid());
-  // Within the file system's 255-byte name limit, so that a long (valid) store name still gets
-  // its temporary file.
-  if (1 + base.size() + suffix.size() > 255) base.resize(255 - 1 - suffix.size());
-  return dir + "." + base + suffix;
-}
-
 }  // namespace
-
-void StoreWriter::InstallCleanupHandlers() {
-  struct sigaction sa;
-  std::memset(&sa, 0, sizeof sa);
-  sa.sa_handler = CleanupSignal;
-  // Interruptions, crashes inside a library (an assert's abort, a bad pointer, a division by
-  // zero) and the file-size and CPU-time limits: the temporary file goes either way; the
-  // re-raised signal then ends the process as it would have (exit status and core dump
-  // unchanged). A signal the process inherited as ignored stays ignored (nohup, a background
-  // job's SIGINT).
-  for (int sig : {SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ, SIGXCPU}) {
-    struct sigaction old;
-    if (sigaction(sig, nullptr, &old) == 0 && old.sa_handler == SIG_IGN) continue;
-    sigaction(sig, &sa, nullptr);
-  }
-}
-
-int StoreWriter::RegisterTemporary(const std::string& path) { return RegisterCleanup(path); }
-void StoreWriter::UnregisterTemporary(int slot) { UnregisterCleanup(slot); }
 
 Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint32_t brick_size,
                            uint32_t apron, uint32_t alignment, std::unique_ptr<StoreWriter>* out,
@@ -109,13 +46,13 @@ Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint
     return Status::Error(path + ": cannot build a pyramid for these dims and brick size");
   w->pyramid_.variants = variants;
   w->path_ = path;
-  w->tmp_path_ = TempPathFor(path);
+  w->tmp_path_ = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()));
   w->alignment_ = alignment;
   w->entries_.assign(w->pyramid_.entry_count(), BrickEntry{});
-  w->cleanup_slot_ = RegisterCleanup(w->tmp_path_);
+  w->cleanup_slot_ = RegisterTemporaryFile(w->tmp_path_);
   w->fd_ = open(w->tmp_path_.c_str(), O_CREAT | O_TRUNC | O_WRONLY | O_CLOEXEC, 0644);
   if (w->fd_ < 0) {
-    UnregisterCleanup(w->cleanup_slot_);
+    UnregisterTemporaryFile(w->cleanup_slot_);
     return Status::Error(path + ": cannot create output: " + std::strerror(errno));
   }
   w->end_ = kHeaderBytes;
@@ -133,7 +70,7 @@ void StoreWriter::Abort() {
     fd_ = -1;
   }
   if (!committed_ && !tmp_path_.empty()) unlink(tmp_path_.c_str());
-  UnregisterCleanup(cleanup_slot_);
+  UnregisterTemporaryFile(cleanup_slot_);
   cleanup_slot_ = -1;
 }
 
@@ -223,7 +160,7 @@ Status StoreWriter::Commit(const VolumeInfo& info, const std::string& meta_json)
     return s;
   }
   committed_ = true;
-  UnregisterCleanup(cleanup_slot_);
+  UnregisterTemporaryFile(cleanup_slot_);
   cleanup_slot_ = -1;
   SyncParentDirectory(path_);  // makes the rename durable too
   return Status::Ok();

@@ -1,7 +1,7 @@
 // StoreWriter: writes one `.gvx` store atomically. Payloads go to a temporary file beside the
 // target (`.NAME.gvx.tmp-PID`); Commit() writes the index, metadata and header, fsyncs and
 // renames into place. Destroying an uncommitted writer removes the temporary file, and so does
-// the signal handler that InstallCleanupHandlers() sets up (interrupts and crashes alike), so a
+// the signal handler that InstallTemporaryCleanupHandlers() (atomic_file.h) sets up (interrupts and crashes alike), so a
 // failed, interrupted or crashed run leaves no store and no debris behind.
 //
 // With `variants` = 3 the store is written as version 2 with a mean, max and min pyramid
@@ -49,18 +49,9 @@ class StoreWriter {
   // renames. After a failure the temporary file is gone and nothing exists at `path`.
   Status Commit(const VolumeInfo& info, const std::string& meta_json);
 
-  // Removes the temporary file if any (also on signals, see InstallCleanupHandlers).
+  // Removes the temporary file if any (also on signals: InstallTemporaryCleanupHandlers in
+  // atomic_file.h).
   void Abort();
-
-  // Installs handlers for SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ and
-  // SIGXCPU that unlink in-progress temporary files, then re-raise the signal with its default
-  // action (the process ends as it would have, e.g. killed by SIGINT or SIGABRT). A signal
-  // inherited as ignored (nohup) is left ignored.
-  static void InstallCleanupHandlers();
-  // For other files written to a temporary name and renamed (gvx-inspect --extract): the same
-  // handlers unlink `path` until it is unregistered. Returns the slot, -1 when all are in use.
-  static int RegisterTemporary(const std::string& path);
-  static void UnregisterTemporary(int slot);
 
  private:
   StoreWriter() = default;

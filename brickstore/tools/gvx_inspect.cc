@@ -1,9 +1,6 @@
 // gvx-inspect STORE [--json] [--extract LEVEL [--variant mean|max|min] -o level.raw] [--verify]
 // Prints a store's metadata (human or JSON), extracts one level of one pyramid as raw voxels
 // (x fastest, native dtype, written atomically), or verifies every payload's checksum.
-#include <fcntl.h>
-#include <unistd.h>
-
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -12,8 +9,8 @@
 #include <mutex>
 #include <vector>
 
+#include "brickstore/core/atomic_file.h"
 #include "brickstore/core/store_reader.h"
-#include "brickstore/core/store_writer.h"
 #include "brickstore/core/thread_pool.h"
 
 namespace {
@@ -92,15 +89,11 @@ int Extract(const gvx::StoreReader& r, uint32_t level, gvx::BrickVariant variant
   const auto& g = p.levels[level];
   const size_t bpv = gvx::DTypeSize(r.info().dtype);
   const uint32_t N = p.brick_size, A = p.apron, S = p.stored_side();
-  std::string tmp = out + ".tmp-" + std::to_string(getpid());
-  // Removed by the signal handlers too, until the rename (main installs them).
-  const int slot = gvx::StoreWriter::RegisterTemporary(tmp);
-  struct Unregister {
-    int slot;
-    ~Unregister() { gvx::StoreWriter::UnregisterTemporary(slot); }
-  } unregister{slot};
-  int fd = open(tmp.c_str(), O_CREAT | O_TRUNC | O_WRONLY, 0644);
-  if (fd < 0) { std::perror(out.c_str()); return 1; }
+  // A temporary beside `out`, renamed at the end; removed on failure and by the signal handlers
+  // (main installs them).
+  gvx::AtomicFile file;
+  gvx::Status opened = file.Open(out);
+  if (!opened.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", opened.message().c_str()); return 1; }
   const size_t row_bytes = size_t(g.dims[0]) * bpv;
   // One brick row (in z) at a time: N slices of the level.
   std::vector<uint8_t> slab(size_t(g.dims[0]) * g.dims[1] * N * bpv);
@@ -125,18 +118,12 @@ int Extract(const gvx::StoreReader& r, uint32_t level, gvx::BrickVariant variant
     });
     if (!err.empty()) {
       std::fprintf(stderr, "gvx-inspect: %s\n", err.c_str());
-      close(fd); unlink(tmp.c_str());
       return 1;
     }
-    size_t n = row_bytes * g.dims[1] * nz;
-    if (write(fd, slab.data(), n) != ssize_t(n)) {
-      std::perror(out.c_str()); close(fd); unlink(tmp.c_str());
-      return 1;
-    }
+    file.Write(slab.data(), row_bytes * g.dims[1] * nz);
   }
-  fsync(fd);
-  close(fd);
-  if (rename(tmp.c_str(), out.c_str()) != 0) { std::perror(out.c_str()); unlink(tmp.c_str()); return 1; }
+  gvx::Status s = file.Commit();
+  if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
   return 0;
 }
 
@@ -181,7 +168,7 @@ int main(int argc, char** argv) {
   if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
   if (extract >= 0) {
     if (out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
-    gvx::StoreWriter::InstallCleanupHandlers();
+    gvx::InstallTemporaryCleanupHandlers();
     return Extract(*r, uint32_t(extract), variant, out);
   }
   if (verify) {

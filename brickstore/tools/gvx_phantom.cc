@@ -2,11 +2,9 @@
 // Generates the CT-like torso phantom out-of-core (a few slices at a time) into NAME.raw and
 // its sidecar NAME.raw.json, both written atomically (temporary file, then rename). The
 // thread pool generates the next chunk of slices while a writer thread writes the last one.
-#include <fcntl.h>
 #include <unistd.h>
 
 #include <algorithm>
-#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -73,41 +71,32 @@ int main(int argc, char** argv) {
   if (!have_dims || out.empty()) return Usage();
   gvx::PhantomSource src(opt);
   const gvx::VolumeInfo& info = src.info();
-  gvx::StoreWriter::InstallCleanupHandlers();
-  const std::string tmp = out + ".tmp-" + std::to_string(getpid());
-  int fd = open(tmp.c_str(), O_CREAT | O_TRUNC | O_WRONLY, 0644);
-  if (fd < 0) { std::perror(out.c_str()); return 1; }
+  gvx::InstallTemporaryCleanupHandlers();
+  // The raw volume goes to a temporary beside `out` (removed on failure and on signals) and is
+  // renamed once its sidecar is in place.
+  gvx::AtomicFile raw;
+  gvx::Status opened = raw.Open(out);
+  if (!opened.ok()) { std::fprintf(stderr, "gvx-phantom: %s\n", opened.message().c_str()); return 1; }
   const size_t slice = size_t(info.dims[0]) * info.dims[1] * gvx::DTypeSize(info.dtype);
   const uint32_t chunk = uint32_t(std::max<size_t>(1, std::min<size_t>(16, (128u << 20) / slice)));
   // Two buffers: the pool generates chunk i+1 while this writer thread writes chunk i.
   std::vector<uint8_t> bufs[2] = {std::vector<uint8_t>(slice * chunk),
                                   std::vector<uint8_t>(slice * chunk)};
   const bool bar = !quiet && isatty(2);
-  bool write_ok = true;
   std::thread writer;
   int cur = 0;
-  for (uint32_t z = 0; z < info.dims[2] && write_ok; z += chunk) {
+  for (uint32_t z = 0; z < info.dims[2] && raw.ok(); z += chunk) {
     const uint32_t n = std::min(chunk, info.dims[2] - z);
     src.ReadSlices(z, n, bufs[cur].data());
     if (writer.joinable()) writer.join();
-    if (!write_ok) break;
-    writer = std::thread([&, b = cur, bytes = slice * n] {
-      size_t done = 0;
-      while (done < bytes) {
-        ssize_t w = write(fd, bufs[b].data() + done, bytes - done);
-        if (w < 0 && errno == EINTR) continue;
-        if (w <= 0) { write_ok = false; return; }
-        done += size_t(w);
-      }
-    });
+    if (!raw.ok()) break;  // a failed write: stop generating, Commit() reports it
+    // The writer thread is the file's only user while it runs (joined before the next one).
+    writer = std::thread([&raw, &bufs, b = cur, bytes = slice * n] { raw.Write(bufs[b].data(), bytes); });
     cur ^= 1;
     if (bar) std::fprintf(stderr, "\r  phantom %3d%%", int(100.0 * (z + n) / info.dims[2]));
   }
   if (writer.joinable()) writer.join();
-  if (!write_ok) { std::perror(out.c_str()); close(fd); unlink(tmp.c_str()); return 1; }
   if (bar) std::fprintf(stderr, "\n");
-  fsync(fd);
-  close(fd);
   gvx::JsonWriter j;
   j.BeginObject();
   j.Key("dims").BeginArray().UInt(info.dims[0]).UInt(info.dims[1]).UInt(info.dims[2]).EndArray();
@@ -123,10 +112,13 @@ int main(int argc, char** argv) {
   j.Key("rescale").BeginObject().Key("slope").Number(info.rescale_slope).Key("intercept").Number(info.rescale_intercept).EndObject();
   j.Key("window").BeginObject().Key("center").Number(info.window_center).Key("width").Number(info.window_width).EndObject();
   j.EndObject();
-  if (!gvx::WriteFileAtomically(out + ".json", j.str() + "\n").ok() ||
-      std::rename(tmp.c_str(), out.c_str()) != 0) {
-    std::fprintf(stderr, "gvx-phantom: cannot write %s\n", out.c_str());
-    unlink(tmp.c_str());
+  gvx::Status s = gvx::WriteFileAtomically(out + ".json", j.str() + "\n");
+  if (s.ok()) {
+    s = raw.Commit();
+    if (!s.ok()) std::remove((out + ".json").c_str());  // no sidecar without its volume
+  }
+  if (!s.ok()) {
+    std::fprintf(stderr, "gvx-phantom: %s\n", s.message().c_str());
     return 1;
   }
   if (!quiet)

@@ -12,6 +12,7 @@
 #include <string>
 
 #include "brickstore/core/prefilter.h"
+#include "brickstore/core/atomic_file.h"
 #include "brickstore/core/store_writer.h"
 #include "brickstore/core/thread_pool.h"
 #include "brickstore/readers/input.h"
@@ -83,7 +84,7 @@ int main(int argc, char** argv) {
   if (input.empty() || output.empty()) return Usage();
   if (opt.memory_gb <= 0) { std::fprintf(stderr, "gvx-prefilter: --memory-gb must be > 0\n"); return 2; }
   if (threads > 0) gvx::ThreadPool::SetDefaultThreads(threads);
-  gvx::StoreWriter::InstallCleanupHandlers();
+  gvx::InstallTemporaryCleanupHandlers();
 
   std::unique_ptr<gvx::SlabSource> src;
   gvx::Status s = gvx::OpenInput(input, in_opt, &src);

@@ -87,7 +87,10 @@ Status WriteDepth(const Image& img, const std::string& path) {
                            std::to_string(img.height) +
                            "], \"dtype\": \"float32\", \"unit\": \"mm from eye\"}\n";
   GVX_RETURN_IF_ERROR(WriteFileAtomically(path + ".json", json));
-  return WriteFileAtomically(path, img.depth.data(), img.depth.size() * sizeof(float));
+  Status s = WriteFileAtomically(path, img.depth.data(), img.depth.size() * sizeof(float));
+  // No description left behind for a depth file that is not there (or is an older one).
+  if (!s.ok()) std::remove((path + ".json").c_str());
+  return s;
 }
 
 }  // namespace gvx

@@ -3,12 +3,15 @@
 #include "server/tools/image_io.h"
 
 #include <gtest/gtest.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <cstring>
 #include <fstream>
 #include <iterator>
 #include <string>
+
+#include "brickstore/core/atomic_file.h"
 
 namespace gvx {
 namespace {
@@ -81,6 +84,21 @@ TEST(ImageIo, ErrorsLeaveNothing) {
   EXPECT_FALSE(WriteImage(empty, p).ok());
   EXPECT_TRUE(Slurp(p).empty());
   EXPECT_FALSE(WriteDepth(TwoByOne(), TempPath("nodepth.f32")).ok());
+}
+
+TEST(ImageIo, FailedDepthWriteLeavesNoSidecar) {
+  // The depth file's name is a non-empty directory, which rename() cannot replace: the sidecar,
+  // written first, must go too.
+  Image img = TwoByOne();
+  img.depth = {1.0f, 2.0f};
+  const std::string p = TempPath("busy.f32");
+  ASSERT_EQ(mkdir(p.c_str(), 0755), 0);
+  ASSERT_TRUE(WriteFileAtomically(p + "/inner", std::string("x")).ok());
+  EXPECT_FALSE(WriteDepth(img, p).ok());
+  struct stat st;
+  EXPECT_NE(stat((p + ".json").c_str(), &st), 0) << "sidecar left without its depth file";
+  unlink((p + "/inner").c_str());
+  rmdir(p.c_str());
 }
 
 }  // namespace
