@@ -543,3 +543,26 @@ def test_openvdb_grid(tmp_path, grid):
     m[:3, :3] *= 0.5
     m[:3, 3] = 0.5 * lo + np.array([10, -20, 30])
     np.testing.assert_allclose(s.patient_matrix, m)
+
+
+@pytest.mark.parametrize("prefix", [0, 16])
+def test_metaimage_header_size_minus_one_takes_the_files_last_bytes(tmp_path, prefix):
+    """HeaderSize = -1 (MetaIO: the voxels are the data file's last bytes) with any prefix."""
+    kji = np.random.default_rng(21).integers(0, 4000, size=(4, 5, 6)).astype(np.int16)
+    (tmp_path / "v.raw").write_bytes(b"P" * prefix + kji.astype("<i2").tobytes())
+    (tmp_path / "v.mhd").write_text("NDims = 3\nDimSize = 6 5 4\nElementType = MET_SHORT\n"
+                                    "HeaderSize = -1\nElementDataFile = v.raw\n")
+    s = prefilter(tmp_path / "v.mhd", tmp_path / "v.gvx")
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
+@pytest.mark.parametrize("etype,np_type", [("MET_LONG", "<i4"), ("MET_ULONG", "<u4")])
+def test_metaimage_long_is_four_bytes(tmp_path, etype, np_type):
+    """MET_LONG and MET_ULONG are MetaIO's 4-byte integers (VTK's reader would type them 8-byte):
+    values past 16 bits come back exactly, in big-endian files too."""
+    kji = np.random.default_rng(22).integers(0, 1_000_000, size=(3, 4, 5)).astype(np_type)
+    (tmp_path / "v.raw").write_bytes(kji.astype(np_type.replace("<", ">")).tobytes())
+    (tmp_path / "v.mhd").write_text(f"NDims = 3\nDimSize = 5 4 3\nElementType = {etype}\n"
+                                    "BinaryDataByteOrderMSB = True\nElementDataFile = v.raw\n")
+    s = prefilter(tmp_path / "v.mhd", tmp_path / "v.gvx")
+    np.testing.assert_array_equal(s.level_array(0), kji.astype(np.float32))

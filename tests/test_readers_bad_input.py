@@ -328,3 +328,81 @@ def test_vdb_truncated(tmp_path):
     with open(tmp_path / "g.vdb", "r+b") as f:
         f.truncate(os.path.getsize(tmp_path / "g.vdb") // 2)
     fails(tmp_path, tmp_path / "g.vdb", "g.vdb", "truncated")
+
+
+def test_metaimage_header_size_minus_one_short_file(tmp_path):
+    (tmp_path / "v.raw").write_bytes(bytes(6 * 5 * 3 * 2))
+    (tmp_path / "v.mhd").write_text("NDims = 3\nDimSize = 6 5 4\nElementType = MET_SHORT\n"
+                                    "HeaderSize = -1\nElementDataFile = v.raw\n")
+    fails(tmp_path, tmp_path / "v.mhd", "v.raw", "truncated")
+
+
+def test_metaimage_local_with_header_size_refused(tmp_path):
+    """MetaIO would read the voxels from byte HeaderSize of the header file, inside its text."""
+    head = b"NDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\nHeaderSize = 7\nElementDataFile = LOCAL\n"
+    (tmp_path / "v.mha").write_bytes(head + bytes(64))
+    fails(tmp_path, tmp_path / "v.mha", "v.mha", "HeaderSize = 7", "LOCAL")
+
+
+def test_metaimage_compressed_long_refused(tmp_path):
+    head, body = compressed_mha(tmp_path)
+    head = head.replace(b"MET_SHORT", b"MET_LONG")
+    (tmp_path / "t.mha").write_bytes(head + body)
+    fails(tmp_path, tmp_path / "t.mha", "t.mha", "compressed MET_LONG")
+
+
+def test_nifti_gz_whose_header_claims_more_than_it_holds(tmp_path):
+    """A tiny .nii.gz whose dims ask for 54 TB is refused from its stream, before the image's
+    memory is asked for (it used to end in std::bad_alloc, exit 134)."""
+    import gzip
+
+    hdr = nib.Nifti1Header()
+    hdr.set_data_shape((30000, 30000, 30000))
+    hdr.set_data_dtype(np.int16)
+    hdr["vox_offset"] = 352
+    (tmp_path / "h.nii.gz").write_bytes(gzip.compress(hdr.binaryblock + bytes(4) + bytes(1000)))
+    fails(tmp_path, tmp_path / "h.nii.gz", "h.nii.gz", "disagree", "30000x30000x30000")
+
+
+def test_nifti_gz_with_more_data_than_its_dims(tmp_path):
+    p = tmp_path / "m.nii"
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.int16), np.eye(4)), p)
+    import gzip
+
+    (tmp_path / "m.nii.gz").write_bytes(gzip.compress(p.read_bytes() + bytes(10)))
+    p.unlink()
+    fails(tmp_path, tmp_path / "m.nii.gz", "m.nii.gz", "disagree")
+
+
+FRACTIONAL_DIMS = {
+    "raw": ("v.raw", '{"dims": [4.9, 4, 4], "dtype": "uint8"}', "dims"),
+    "nrrd": ("v.nhdr", "NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4.9 4 4\nencoding: raw\n"
+             "data file: d.raw\n\n", "sizes"),
+    "mhd": ("v.mhd", "NDims = 3\nDimSize = 4.9 4 4\nElementType = MET_UCHAR\nElementDataFile = d.raw\n",
+            "DimSize"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(FRACTIONAL_DIMS))
+def test_fractional_dims_refused(tmp_path, case):
+    """4.9 is not a size: refused, not read as 4."""
+    name, text, field = FRACTIONAL_DIMS[case]
+    if case == "raw":
+        (tmp_path / name).write_bytes(bytes(64))
+        (tmp_path / (name + ".json")).write_text(text)
+    else:
+        (tmp_path / "d.raw").write_bytes(bytes(64))
+        (tmp_path / name).write_text(text)
+    fails(tmp_path, tmp_path / name, name, field)
+
+
+def test_output_that_is_the_input_is_refused(tmp_path):
+    """-o naming the scan itself (or its raw sidecar) would replace it by the store."""
+    raw = tmp_path / "s.raw"
+    raw.write_bytes(bytes(range(64)))
+    (tmp_path / "s.raw.json").write_text('{"dims": [4, 4, 4], "dtype": "uint8"}')
+    for out in (raw, tmp_path / "." / "s.raw", tmp_path / "s.raw.json"):
+        r = run([tool("gvx-prefilter"), raw, "-o", out, "--quiet"], check=False)
+        assert r.returncode == 2 and "is the input" in r.stderr, (r.returncode, r.stderr)
+    assert raw.read_bytes() == bytes(range(64))
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["s.raw", "s.raw.json"]

@@ -355,3 +355,18 @@ def test_inspect_extract_wants_a_level_number(tmp_path, level):
     r = run([tool("gvx-inspect"), store, "--extract", level, "-o", out], check=False)
     assert r.returncode == 2 and "--extract" in r.stderr, (level, r.returncode, r.stderr)
     assert not out.exists()
+
+
+def test_memory_plan_counts_the_brick_index(tmp_path):
+    """The writer holds the whole brick index until the commit (32 bytes an entry): at brick 4
+    on a 1024^3 volume that is 1.8 GB with the max/min pyramids, which a 1 GiB budget refuses up
+    front; without them (a third of it) the plan fits."""
+    raw = tmp_path / "v.raw"
+    with open(raw, "wb") as f:
+        f.truncate(1024 ** 3)  # sparse: no disk used
+    (tmp_path / "v.raw.json").write_text('{"dims": [1024, 1024, 1024], "dtype": "uint8"}')
+    out = tmp_path / "v.gvx"
+    r = run([tool("gvx-prefilter"), raw, "-o", out, "--quiet", "--brick", "4", "--memory-gb", "1",
+             "--threads", "2"], check=False)
+    assert r.returncode == 1 and "--memory-gb" in r.stderr, r.stderr
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["v.raw", "v.raw.json"]

@@ -543,6 +543,10 @@ uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& op
   // Each worker thread's own brick and compressed-output buffers (EmitBrick), which live as
   // long as the thread: at brick 256 and float32 about 137 MB a thread.
   total += uint64_t(ThreadPool::Default().size()) * 2 * pyr.stored_voxels() * bpv;
+  // The brick index the writer holds until the commit (32 bytes an entry, every pyramid): at
+  // brick 4 on 1024^3 about 0.6 GB.
+  pyr.variants = opt.extremes ? kVariantsWithExtremes : kVariantsMeanOnly;
+  total += pyr.entry_count() * sizeof(BrickEntry);
   return total;
 }
 

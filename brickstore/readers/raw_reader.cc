@@ -39,6 +39,9 @@ Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* 
     if (!j.contains("dims") || !j["dims"].is_array() || j["dims"].size() != 3)
       return Status::Error(sidecar + ": \"dims\" must be an array of 3 positive integers");
     for (int a = 0; a < 3; ++a) {
+      // A whole number only: nlohmann would read 4.9 as 4.
+      if (!j["dims"][a].is_number_integer())
+        return Status::Error(sidecar + ": \"dims\" must be positive integers");
       int64_t d = j["dims"][a].get<int64_t>();
       if (d <= 0 || d > (1 << 20))
         return Status::Error(sidecar + ": \"dims\" must be positive integers");

@@ -5,15 +5,18 @@
 // min pyramids for MIP/MinIP (a version-2 store; --no-extremes writes version 1). Exit 0 on
 // success; 1 on bad input (message names the file and the problem, nothing is left behind); 2 on
 // bad usage.
+#include <sys/stat.h>
+
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <memory>
+#include <new>
 #include <string>
 
-#include "brickstore/core/prefilter.h"
 #include "brickstore/core/atomic_file.h"
-#include "brickstore/core/store_writer.h"
+#include "brickstore/core/prefilter.h"
 #include "brickstore/core/thread_pool.h"
 #include "brickstore/readers/input.h"
 
@@ -86,14 +89,33 @@ int main(int argc, char** argv) {
   if (threads > 0) gvx::ThreadPool::SetDefaultThreads(threads);
   gvx::InstallTemporaryCleanupHandlers();
 
+  // The store must not replace the scan it is made from (or the scan's raw sidecar).
+  struct stat out_st, in_st;
+  if (stat(output.c_str(), &out_st) == 0)
+    for (const std::string& p : {input, input + ".json"})
+      if (stat(p.c_str(), &in_st) == 0 && in_st.st_dev == out_st.st_dev && in_st.st_ino == out_st.st_ino) {
+        std::fprintf(stderr, "gvx-prefilter: the output %s is the input file %s; choose another name\n",
+                     output.c_str(), p.c_str());
+        return 2;
+      }
+
   std::unique_ptr<gvx::SlabSource> src;
-  gvx::Status s = gvx::OpenInput(input, in_opt, &src);
-  if (!s.ok()) {
-    std::fprintf(stderr, "gvx-prefilter: %s\n", s.message().c_str());
+  gvx::PrefilterStats stats;
+  gvx::Status s;
+  try {
+    s = gvx::OpenInput(input, in_opt, &src);
+    if (!s.ok()) {
+      std::fprintf(stderr, "gvx-prefilter: %s\n", s.message().c_str());
+      return 1;
+    }
+    s = gvx::Prefilter(*src, output, opt, &stats);
+  } catch (const std::bad_alloc&) {
+    // A reader that decodes its format whole at open (.nii.gz, compressed MetaImage) asks for
+    // the whole image's memory; the writer's temporary is gone with the unwound stack.
+    std::fprintf(stderr, "gvx-prefilter: %s: out of memory (a .nii.gz or compressed MetaImage "
+                 "is decoded whole: decompress it first)\n", input.c_str());
     return 1;
   }
-  gvx::PrefilterStats stats;
-  s = gvx::Prefilter(*src, output, opt, &stats);
   if (!s.ok()) {
     std::fprintf(stderr, "gvx-prefilter: %s\n", s.message().c_str());
     return 1;

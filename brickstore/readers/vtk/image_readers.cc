@@ -96,6 +96,30 @@ Status CheckRawSize(const std::string& path, int64_t offset, int64_t need, const
   return Status::Ok();
 }
 
+// Three sizes from a header field (NRRD "sizes", MetaImage "DimSize"), each a whole number from
+// 1 to 2^20: "4.9" is refused, not read as 4.
+Status WholeDims(const std::string& path, const std::string& field, const std::vector<double>& v,
+                 uint32_t dims[3]) {
+  if (v.size() != 3) return Status::Error(path + ": " + field + " needs 3 numbers");
+  for (int i = 0; i < 3; ++i) {
+    if (!(v[i] >= 1 && v[i] <= (1 << 20) && v[i] == std::floor(v[i])))
+      return Status::Error(path + ": invalid " + field + ": each size must be a whole number from 1 to " +
+                           std::to_string(1 << 20));
+    dims[i] = uint32_t(v[i]);
+  }
+  return Status::Ok();
+}
+
+// The voxel bytes the dims need, refused past 2^50 (1 PiB), so that the count cannot overflow.
+Status VoxelBytes(const std::string& path, const uint32_t d[3], InType t, int64_t* need) {
+  const double bytes = double(d[0]) * d[1] * d[2] * InTypeSize(t);
+  if (bytes > double(1ull << 50))
+    return Status::Error(path + ": dims " + DimsText(d) + " of " + InTypeName(t) +
+                         " are larger than any volume GVX reads (over 1 PiB)");
+  *need = int64_t(d[0]) * d[1] * d[2] * int64_t(InTypeSize(t));
+  return Status::Ok();
+}
+
 // ---------------------------------------------------------------- NIfTI
 bool NiftiType(int code, InType* t) {
   switch (code) {
@@ -285,6 +309,23 @@ Status OpenVtkImage(VtkVolumeSetup* s, vtkImageAlgorithm* reader) {
   return Status::Ok();
 }
 
+// A raw voxel block of `s->info.dims` and `s->in_type` at byte `offset` of `data`, read by
+// vtkImageReader slab by slab (out-of-core), rows in file order.
+Status OpenRawBlock(VtkVolumeSetup* s, const std::string& data, int64_t offset, bool big_endian) {
+  auto reader = vtkSmartPointer<vtkImageReader>::New();
+  reader->SetFileName(data.c_str());
+  reader->SetFileDimensionality(3);
+  reader->SetDataExtent(0, int(s->info.dims[0]) - 1, 0, int(s->info.dims[1]) - 1, 0,
+                        int(s->info.dims[2]) - 1);
+  reader->SetDataScalarType(VtkTypeOf(s->in_type));
+  reader->SetNumberOfScalarComponents(1);
+  reader->SetHeaderSize(static_cast<unsigned long>(offset));
+  reader->SetFileLowerLeft(1);
+  if (big_endian) reader->SetDataByteOrderToBigEndian();
+  else reader->SetDataByteOrderToLittleEndian();
+  return OpenVtkImage(s, reader);
+}
+
 }  // namespace
 
 Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out) {
@@ -316,14 +357,20 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
   s.info.dims[0] = uint32_t(d[1]);
   s.info.dims[1] = uint32_t(d[2]);
   s.info.dims[2] = uint32_t(d[3]);
-  const int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+  int64_t need = 0;
+  GVX_RETURN_IF_ERROR(VoxelBytes(path, s.info.dims, s.in_type, &need));
   s.read_whole = EndsWithCI(path, ".gz");
   if (!s.read_whole) {
     // An uncompressed .nii: voxels from vox_offset to the end, exactly.
     GVX_RETURN_IF_ERROR(CheckRawSize(path, h->GetVoxOffset(), need, s.info.dims, s.in_type));
+  } else {
+    // .nii.gz: gzip streams cannot seek backwards cheaply, so the whole image is decoded once at
+    // open (not out-of-core). The stream is inflated once first, keeping nothing, so that a
+    // truncated or damaged file, or one whose header claims more voxels than it holds, is
+    // refused before the image's memory is asked for.
+    GVX_RETURN_IF_ERROR(CheckZlibStream(path, 0, -1, int64_t(h->GetVoxOffset()) + need,
+                                        s.info.dims, s.in_type));
   }
-  // .nii.gz: gzip streams cannot seek backwards cheaply, so the whole image is decoded once at
-  // open (not out-of-core); truncation then shows up as a read error before anything is written.
   s.flip_z = reader->GetQFac() < 0;
   // VTK 9.1's NIfTI reader returns wrong voxels for sub-extents when it flips slices (qfac = -1):
   // such files are decoded whole at open (not out-of-core).
@@ -369,12 +416,7 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
   GVX_RETURN_IF_ERROR(ParseInt(path, "dimension", kv["dimension"], &dimension));
   if (dimension != 3)
     return Status::Error(path + ": unsupported: NRRD dimension must be 3 (a scalar volume)");
-  std::vector<double> sizes = Numbers(kv["sizes"]);
-  if (sizes.size() != 3) return Status::Error(path + ": NRRD \"sizes\" must list 3 numbers");
-  for (int i = 0; i < 3; ++i) {
-    if (!(sizes[i] >= 1 && sizes[i] <= (1 << 20))) return Status::Error(path + ": invalid NRRD sizes");
-    s.info.dims[i] = uint32_t(sizes[i]);
-  }
+  GVX_RETURN_IF_ERROR(WholeDims(path, "NRRD \"sizes\"", Numbers(kv["sizes"]), s.info.dims));
   std::string type = Lower(kv["type"]);
   static const std::map<std::string, InType> kTypes = {
       {"signed char", InType::kInt8}, {"int8", InType::kInt8}, {"int8_t", InType::kInt8},
@@ -467,7 +509,8 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
   int64_t skip = 0;
   for (const char* k : {"byte skip", "byteskip"})
     if (kv.count(k)) GVX_RETURN_IF_ERROR(ParseInt(path, k, kv[k], &skip));
-  const int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+  int64_t need = 0;
+  GVX_RETURN_IF_ERROR(VoxelBytes(path, s.info.dims, s.in_type, &need));
   if (skip == -1) {  // the NRRD rule: the voxels are the last `need` bytes of the data file
     const int64_t size = FileSize(data);
     if (size < 0) return Status::Error(data + ": cannot open the voxel data file");
@@ -482,21 +525,9 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
     off += skip;
     GVX_RETURN_IF_ERROR(CheckRawSize(data, off, need, s.info.dims, s.in_type));
   }
-  // The voxels are a plain raw block: vtkImageReader reads it, configured from this header.
-  // (VTK 9.1's vtkNrrdReader would flip rows for LAS spaces, take a first axis of at most 9
-  // samples as vector components, and refuse any byte skip.)
-  auto reader = vtkSmartPointer<vtkImageReader>::New();
-  reader->SetFileName(data.c_str());
-  reader->SetFileDimensionality(3);
-  reader->SetDataExtent(0, int(s.info.dims[0]) - 1, 0, int(s.info.dims[1]) - 1, 0,
-                        int(s.info.dims[2]) - 1);
-  reader->SetDataScalarType(VtkTypeOf(s.in_type));
-  reader->SetNumberOfScalarComponents(1);
-  reader->SetHeaderSize(static_cast<unsigned long>(off));
-  reader->SetFileLowerLeft(1);
-  if (big_endian) reader->SetDataByteOrderToBigEndian();
-  else reader->SetDataByteOrderToLittleEndian();
-  GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
+  // The voxels are a plain raw block. (VTK 9.1's vtkNrrdReader would flip rows for LAS spaces,
+  // take a first axis of at most 9 samples as vector components, and refuse any byte skip.)
+  GVX_RETURN_IF_ERROR(OpenRawBlock(&s, data, off, big_endian));
   s.info.source_format = "nrrd";
   return VtkVolumeSource::Open(std::move(s), out);
 }
@@ -513,12 +544,7 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
   int64_t ndims = 0;
   GVX_RETURN_IF_ERROR(ParseInt(path, "NDims", kv["NDims"], &ndims));
   if (ndims != 3) return Status::Error(path + ": unsupported: MetaImage NDims must be 3");
-  std::vector<double> dims = Numbers(kv["DimSize"]);
-  if (dims.size() != 3) return Status::Error(path + ": MetaImage DimSize needs 3 numbers");
-  for (int i = 0; i < 3; ++i) {
-    if (!(dims[i] >= 1 && dims[i] <= (1 << 20))) return Status::Error(path + ": invalid MetaImage DimSize");
-    s.info.dims[i] = uint32_t(dims[i]);
-  }
+  GVX_RETURN_IF_ERROR(WholeDims(path, "MetaImage DimSize", Numbers(kv["DimSize"]), s.info.dims));
   int64_t channels = 1;
   if (kv.count("ElementNumberOfChannels"))
     GVX_RETURN_IF_ERROR(
@@ -562,47 +588,83 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
     }
   }
   s.info.SetGeometry(spacing, origin, dir);
-  bool compressed = Lower(kv["CompressedData"]) == "true";
-  std::string edf = kv["ElementDataFile"];
-  const int64_t need = int64_t(s.info.VoxelCount()) * int64_t(InTypeSize(s.in_type));
+  const bool compressed = Lower(kv["CompressedData"]) == "true";
+  const std::string edf = kv["ElementDataFile"];
+  const bool local = Lower(edf) == "local";
+  int64_t need = 0;
+  GVX_RETURN_IF_ERROR(VoxelBytes(path, s.info.dims, s.in_type, &need));
+  bool has_header_size = kv.count("HeaderSize") > 0;
+  int64_t header_size = 0;
+  if (has_header_size) GVX_RETURN_IF_ERROR(ParseInt(path, "HeaderSize", kv["HeaderSize"], &header_size));
   std::string data = path;
   int64_t data_offset = offset;
-  if (edf != "LOCAL" && edf != "Local" && edf != "local") {
+  if (local) {
+    // MetaIO would seek to byte HeaderSize of the header file itself, into the header's text.
+    if (has_header_size && header_size != 0 && header_size != offset)
+      return Status::Error(path + ": HeaderSize = " + std::to_string(header_size) +
+                           " with ElementDataFile = LOCAL: the voxels follow the header, at byte " +
+                           std::to_string(offset));
+  } else {
     if (edf.find(' ') != std::string::npos || Lower(edf) == "list")
       return Status::Error(path + ": unsupported: multi-file MetaImage data");
     data = edf[0] == '/' ? edf : Dirname(path) + "/" + edf;
-    data_offset = 0;
-    if (kv.count("HeaderSize")) GVX_RETURN_IF_ERROR(ParseInt(path, "HeaderSize", kv["HeaderSize"], &data_offset));
+    data_offset = header_size;
+    if (header_size == -1) {  // MetaIO's rule: the voxels are the last bytes of the data file
+      if (compressed)
+        return Status::Error(path + ": HeaderSize = -1 with compressed data: the stream's start is unknown");
+      const int64_t size = FileSize(data);
+      if (size < 0) return Status::Error(data + ": cannot open the voxel data file");
+      if (size < need)
+        return Status::Error(data + ": truncated: dims " + DimsText(s.info.dims) + " of " +
+                             InTypeName(s.in_type) + " need " + std::to_string(need) +
+                             " bytes, the file has " + std::to_string(size));
+      data_offset = size - need;
+    } else if (header_size < 0) {
+      return Status::Error(path + ": MetaImage HeaderSize must be -1 or a byte count, not " +
+                           std::to_string(header_size));
+    }
   }
-  if (!compressed) {
-    if (data_offset >= 0) GVX_RETURN_IF_ERROR(CheckRawSize(data, data_offset, need, s.info.dims, s.in_type));
-  } else {
-    // MetaIO (in VTK and ITK alike) misreads a compressed block whose size is not declared.
-    if (!kv.count("CompressedDataSize"))
-      return Status::Error(path + ": unsupported: compressed MetaImage without CompressedDataSize");
-    int64_t packed = 0;
-    GVX_RETURN_IF_ERROR(ParseInt(path, "CompressedDataSize", kv["CompressedDataSize"], &packed));
-    const int64_t size = FileSize(data);
-    if (size < 0) return Status::Error(data + ": cannot open the voxel data file");
-    data_offset = std::max<int64_t>(0, data_offset);
-    if (packed <= 0 || size - data_offset < packed)
-      return Status::Error(data + ": truncated: CompressedDataSize is " + std::to_string(packed) +
-                           " bytes, " + std::to_string(std::max<int64_t>(0, size - data_offset)) +
-                           " follow the header");
-    GVX_RETURN_IF_ERROR(CheckZlibStream(data, data_offset, packed, need, s.info.dims, s.in_type));
-  }
-  // Compressed MetaImage data is one zlib stream, and VTK 9.1's MetaImage reader crashes on
-  // repeated sub-extent updates: MetaImage is decoded whole at open (not out-of-core).
-  s.read_whole = true;
-  auto reader = vtkSmartPointer<vtkMetaImageReader>::New();
-  reader->SetFileName(path.c_str());
-  GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
   s.info.source_format = "metaimage";
   if (kv.count("Modality")) {
     std::string mod = kv["Modality"];
     if (mod.rfind("MET_MOD_", 0) == 0) mod = mod.substr(8);
     if (mod != "UNKNOWN") s.info.modality = mod;
   }
+  if (!compressed) {
+    // A plain raw block: read slab by slab (out-of-core) at exactly the offset checked here.
+    GVX_RETURN_IF_ERROR(CheckRawSize(data, data_offset, need, s.info.dims, s.in_type));
+    bool big_endian = false;
+    for (const char* k : {"BinaryDataByteOrderMSB", "ElementByteOrderMSB"})
+      if (kv.count(k)) big_endian = Lower(kv[k]) == "true";
+    GVX_RETURN_IF_ERROR(OpenRawBlock(&s, data, data_offset, big_endian));
+    return VtkVolumeSource::Open(std::move(s), out);
+  }
+  // VTK's MetaImage reader, which decodes the compressed data, types MET_LONG and MET_ULONG as
+  // the 8-byte C long on this platform, while MetaIO stores 4 bytes.
+  if (s.in_type == InType::kInt32 && kv["ElementType"] != "MET_INT")
+    return Status::Error(path + ": unsupported: compressed " + kv["ElementType"] +
+                         " data (store it uncompressed, or as MET_INT / MET_UINT)");
+  if (s.in_type == InType::kUInt32 && kv["ElementType"] != "MET_UINT")
+    return Status::Error(path + ": unsupported: compressed " + kv["ElementType"] +
+                         " data (store it uncompressed, or as MET_INT / MET_UINT)");
+  // MetaIO (in VTK and ITK alike) misreads a compressed block whose size is not declared.
+  if (!kv.count("CompressedDataSize"))
+    return Status::Error(path + ": unsupported: compressed MetaImage without CompressedDataSize");
+  int64_t packed = 0;
+  GVX_RETURN_IF_ERROR(ParseInt(path, "CompressedDataSize", kv["CompressedDataSize"], &packed));
+  const int64_t size = FileSize(data);
+  if (size < 0) return Status::Error(data + ": cannot open the voxel data file");
+  if (packed <= 0 || size - data_offset < packed)
+    return Status::Error(data + ": truncated: CompressedDataSize is " + std::to_string(packed) +
+                         " bytes, " + std::to_string(std::max<int64_t>(0, size - data_offset)) +
+                         " follow the header");
+  GVX_RETURN_IF_ERROR(CheckZlibStream(data, data_offset, packed, need, s.info.dims, s.in_type));
+  // Compressed MetaImage data is one zlib stream, and VTK 9.1's MetaImage reader crashes on
+  // repeated sub-extent updates: it is decoded whole at open (not out-of-core).
+  s.read_whole = true;
+  auto reader = vtkSmartPointer<vtkMetaImageReader>::New();
+  reader->SetFileName(path.c_str());
+  GVX_RETURN_IF_ERROR(OpenVtkImage(&s, reader));
   return VtkVolumeSource::Open(std::move(s), out);
 }
 
