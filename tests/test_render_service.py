@@ -1619,3 +1619,112 @@ def test_max_pixels_is_bounded_by_the_message_limit(procs):
     brickstore, node = procs
     bad = node("127.0.0.1:1", "--max-pixels", str(8192 * 8192), expect_start=False)
     assert bad.wait(timeout=10) == 2 and "--max-pixels" in bad.stderr() and "13369344" in bad.stderr()
+
+
+# --- Interact streams that never name a session ----------------------------------------------
+
+def silent_streams(addr, n, release, channels=4):
+    """n Interact calls that send nothing until `release` is set (then half-close), over a few
+    channels, each with a 60 s deadline; returns (calls, channels)."""
+    def requests():
+        release.wait(120)
+        return
+        yield
+
+    chans = [grpc.insecure_channel(addr) for _ in range(channels)]
+    calls = [render.pb_grpc.RenderStub(chans[i % channels]).Interact(requests(), timeout=60)
+             for i in range(n)]
+    return calls, chans
+
+
+def wait_until(cond, timeout=30):
+    """Polls cond() for at most `timeout` s; its last value."""
+    deadline = time.monotonic() + timeout
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return cond()
+
+
+def test_idle_streams_beyond_the_cap_are_refused_and_other_calls_go_on(stores, procs):
+    """Interact streams that never send a ViewUpdate, more of them than the node has server
+    threads (3 x --max-sessions + 32 = 38): at most 2 x --max-sessions run, the rest are refused
+    at once with RESOURCE_EXHAUSTED, and ListVolumes, OpenSession, RenderImage and Health still
+    answer. Once the idle streams go, a session's stream is admitted again."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "2", "--first-view-timeout-ms", "600000")
+    release = threading.Event()
+    calls, chans = silent_streams(rn.addr, 60, release)
+    rc = render.connect(rn.addr, timeout=20)
+    try:
+        assert wait_until(lambda: sum(c.done() for c in calls) >= 56)
+        refused = [c for c in calls if c.done()]
+        assert len(refused) == 56
+        assert all(c.code() == grpc.StatusCode.RESOURCE_EXHAUSTED for c in refused)
+        assert "maximum of 4 Interact streams" in refused[0].details()
+        assert rc.health("gvx.render.v1.Render") == "SERVING"
+        assert [v.volume_id for v in rc.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+        s = rc.open_session("ct_a")
+        rgba, _ = rc.render_image("ct_b", size=(32, 32))
+        assert rgba.shape == (32, 32, 4)
+        # The 4 admitted streams still hold their slots: a session's stream is refused.
+        s.set_view(size=(32, 32))
+        code, why = stream_end(s)
+        assert code == grpc.StatusCode.RESOURCE_EXHAUSTED, (code, why)
+    finally:
+        for c in calls:
+            c.cancel()
+        release.set()
+    # Cancelled: the slots come back (the node sees the cancels a moment later).
+    def streams_again():
+        t = render.Session(rc, s.info)
+        t.set_view(size=(32, 32))
+        t.end_stream()
+        code, why = stream_end(t)
+        return code == grpc.StatusCode.OK
+
+    assert wait_until(streams_again)
+    assert "Interact stream(s) refused" in rn.stderr()
+    s.close()
+    rc.close()
+    for ch in chans:
+        ch.close()
+
+
+def test_a_stream_without_a_first_view_is_ended(stores, procs):
+    """An Interact stream whose first ViewUpdate does not come within --first-view-timeout-ms
+    is ended: a last frame carries DEADLINE_EXCEEDED; a client that then closes its side gets
+    that status, one that does not is cancelled. Its slot is free again afterwards, so idle
+    streams cannot keep a session's stream out for longer than the timeout."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "1", "--first-view-timeout-ms", "300")
+    # Two streams, the node's maximum (2 x --max-sessions): one closes its side on the error
+    # frame, the other never does.
+    closes, never = threading.Event(), threading.Event()
+    (polite,), chans_a = silent_streams(rn.addr, 1, closes, channels=1)
+    (rude,), chans_b = silent_streams(rn.addr, 1, never, channels=1)
+    try:
+        for call in (polite, rude):
+            last = next(call)
+            assert last.error_code == grpc.StatusCode.DEADLINE_EXCEEDED.value[0]
+            assert "no ViewUpdate came within 300 ms" in last.error_message
+            assert not last.image
+        closes.set()
+        with pytest.raises(grpc.RpcError) as e:
+            next(polite)
+        assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        assert "no ViewUpdate came within" in e.value.details()  # the node's, not the deadline
+        with pytest.raises(grpc.RpcError) as e:
+            next(rude)
+        assert e.value.code() == grpc.StatusCode.CANCELLED
+        # Both slots are free: a session streams to convergence.
+        rc = render.connect(rn.addr, timeout=20)
+        with rc.open_session("ct_a") as s:
+            s.set_view(size=(48, 48))
+            stream_until_converged(s)
+        rc.close()
+    finally:
+        never.set()
+        for ch in chans_a + chans_b:
+            ch.close()

@@ -1,6 +1,6 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
 //   [--cache-gb X] [--host-cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
-//   [--session-idle-s S]
+//   [--session-idle-s S] [--first-view-timeout-ms MS]
 //   [--tls-cert F --tls-key F] [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure]
 //   [--brickstore-ca F] [--brickstore-client-cert F --brickstore-client-key F]
 //   [--brickstore-token-file F] [--log-requests]
@@ -38,6 +38,7 @@ int Usage(int rc) {
                "         [--host-cache-gb X (2)]\n"
                "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
+               "         [--first-view-timeout-ms MS (10000)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
                "         [--require-auth] [--insecure] [--brickstore-ca FILE]\n"
                "         [--brickstore-client-cert FILE --brickstore-client-key FILE]\n"
@@ -46,6 +47,9 @@ int Usage(int rc) {
                "loaded at once, each with cache-gb / max-volumes GB. A volume without sessions stays\n"
                "loaded until its share is needed for another volume (or --session-idle-s passes);\n"
                "when all max-volumes have sessions, opening another volume is RESOURCE_EXHAUSTED.\n"
+               "At most 2 x --max-sessions Interact streams run at once (more are refused with\n"
+               "RESOURCE_EXHAUSTED); a stream whose first ViewUpdate has not come within\n"
+               "--first-view-timeout-ms ends.\n"
                "--host-cache-gb keeps decoded bricks in host memory (shared the same way), so a\n"
                "brick evicted from the device cache comes back without a brick store fetch; 0: off.\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
@@ -121,6 +125,8 @@ int main(int argc, char** argv) {
     else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, kMaxFramePixels);
     else if (a == "--settle-ms") opt.settle_ms = int(number("--settle-ms", 0, 10000));
     else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
+    else if (a == "--first-view-timeout-ms")
+      opt.first_view_timeout_ms = int(number("--first-view-timeout-ms", 10, 600000));
     else if (a == "--tls-cert") cert_file = value("--tls-cert");
     else if (a == "--tls-key") key_file = value("--tls-key");
     else if (a == "--tls-client-ca") client_ca_file = value("--tls-client-ca");
@@ -208,6 +214,18 @@ int main(int argc, char** argv) {
   builder.RegisterService(&service);
   builder.SetMaxReceiveMessageSize(4 << 20);
   builder.SetMaxSendMessageSize(int(kMaxSendBytes));
+  // Keepalive: a client whose host vanished (no FIN, no RST) would hold its stream's thread
+  // until TCP gave up, hours later. The node pings every 30 s, also on a stream with no data
+  // (a viewer looking at a converged frame), and drops the connection after 10 s without an
+  // answer; clients may ping as often as every 10 s, with or without calls.
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, 30000);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 10000);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10000);
+  // Every running call holds a thread: at most 2 x max_sessions Interact streams
+  // (RenderService::MaxStreams) and max_sessions RenderImage calls, plus 32 for the short calls,
+  // health checks and gRPC's pollers.
   grpc::ResourceQuota quota("gvx-render");
   quota.SetMaxThreads(int(opt.max_sessions) * 3 + 32);
   builder.SetResourceQuota(quota);

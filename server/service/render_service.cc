@@ -838,12 +838,92 @@ grpc::Status RenderService::ApplyUpdate(Session* s, const pb::ViewUpdate& u, boo
   return grpc::Status::OK;
 }
 
+namespace {
+// The last frame of a stream the node ends with an error while the client may still be sending
+// (see Interact): no image, the status in error_code / error_message.
+pb::Frame ErrorFrame(uint64_t number, const grpc::Status& st) {
+  pb::Frame last;
+  last.set_frame_number(number);
+  last.set_error_code(uint32_t(st.error_code()));
+  last.set_error_message(st.error_message());
+  return last;
+}
+
+struct CountGuard {
+  std::atomic<uint32_t>* n;
+  ~CountGuard() { n->fetch_sub(1); }
+};
+}  // namespace
+
+bool RenderService::ReadFirstView(grpc::ServerContext* ctx,
+                                  grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream,
+                                  pb::ViewUpdate* first, grpc::Status* status) {
+  // Read on a helper thread: the synchronous API's Read has no timeout, and only a cancel ends
+  // it, so the handler waits for it with one.
+  std::mutex mu;
+  std::condition_variable cv;
+  bool done = false, got = false;
+  std::thread reader([&] {
+    const bool ok = stream->Read(first);
+    std::lock_guard<std::mutex> l(mu);
+    got = ok;
+    done = true;
+    cv.notify_all();
+  });
+  *status = grpc::Status::OK;
+  std::unique_lock<std::mutex> l(mu);
+  const int limit_ms = opt_.first_view_timeout_ms;
+  if (!cv.wait_for(l, std::chrono::milliseconds(limit_ms), [&] { return done; })) {
+    *status = grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED,
+                           "no ViewUpdate came within " + std::to_string(limit_ms) +
+                               " ms of the stream's start (--first-view-timeout-ms)");
+    // As for the node's other errors on a stream: the status goes out in a last frame, and a
+    // client that closes its side then gets the status itself; one that does not is cancelled.
+    l.unlock();
+    stream->Write(ErrorFrame(0, *status));
+    l.lock();
+    if (!cv.wait_for(l, std::chrono::seconds(2), [&] { return done; })) ctx->TryCancel();
+    if (opt_.log_requests)
+      std::fprintf(stderr, "gvx-render: an Interact stream sent no ViewUpdate in %d ms; ended\n",
+                   limit_ms);
+  }
+  l.unlock();
+  reader.join();
+  return status->ok() && got;
+}
+
+void RenderService::LogRefusedStream() {
+  std::lock_guard<std::mutex> l(log_mu_);
+  ++refused_streams_;
+  const auto now = Clock::now();
+  if (refused_logged_ != Clock::time_point{} && now - refused_logged_ < std::chrono::seconds(10))
+    return;
+  std::fprintf(stderr,
+               "gvx-render: %llu Interact stream(s) refused: %u running, the maximum "
+               "(2 x --max-sessions)\n",
+               (unsigned long long)refused_streams_, MaxStreams());
+  std::fflush(stderr);
+  refused_streams_ = 0;
+  refused_logged_ = now;
+}
+
 grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
                                      grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream) {
   grpc::Status a = CheckAuth(ctx);
   if (!a.ok()) return a;
+  // Each running handler holds a server thread: refused at once beyond MaxStreams(), as the
+  // brick store's AdmitStream refuses streams, so that the other calls keep theirs.
+  if (streams_.fetch_add(1) >= MaxStreams()) {
+    streams_.fetch_sub(1);
+    LogRefusedStream();
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                        "the node runs its maximum of " + std::to_string(MaxStreams()) +
+                            " Interact streams (2 x --max-sessions); end another stream first");
+  }
+  CountGuard guard{&streams_};
   pb::ViewUpdate first;
-  if (!stream->Read(&first)) return grpc::Status::OK;
+  grpc::Status first_st;
+  if (!ReadFirstView(ctx, stream, &first, &first_st)) return first_st;
   if (first.session_id().empty())
     return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
                         "the first ViewUpdate of a stream must carry session_id");
@@ -926,11 +1006,7 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
     // be sending: its reader is blocked in Read, which only a cancel ends, and a cancelled
     // call reaches the client as CANCELLED. So the status goes out first in a last frame, and
     // a client that then closes its side (gvx_client does) gets the status itself.
-    pb::Frame last;
-    last.set_frame_number(++s->frames_sent);
-    last.set_error_code(uint32_t(result.error_code()));
-    last.set_error_message(result.error_message());
-    stream->Write(last);
+    stream->Write(ErrorFrame(++s->frames_sent, result));
     for (int i = 0; i < 40 && !s->reader_done; ++i)
       std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }

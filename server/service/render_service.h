@@ -16,6 +16,13 @@
 // stream's handler thread encodes and writes frames (the newest unsent frame replaces an older
 // unsent one that is not converged; at most 3 wait, the oldest dropped beyond that).
 //
+// Server threads. Every running Interact handler holds one of gRPC's synchronous server
+// threads, so at most MaxStreams() = 2 x max_sessions run at once (more are refused with
+// RESOURCE_EXHAUSTED), and one that names no session within first_view_timeout_ms is ended:
+// idle streams cannot take the threads that the other calls need (gvx_render_main.cc sizes the
+// thread quota as 3 x max_sessions + 32: the streams, the RenderImage calls, and room for the
+// short calls and health checks).
+//
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
 // RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
 // volume's mu (vol_mu_ and mu_ are never held together).
@@ -23,6 +30,8 @@
 
 #include <grpcpp/grpcpp.h>
 
+#include <atomic>
+#include <chrono>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -48,6 +57,9 @@ struct RenderNodeOptions {
   bool require_client_cert = false;  // mutual TLS: calls need a verified client certificate
   int settle_ms = 120;           // no update for this long: the view is still, refine
   int session_idle_s = 600;      // sessions without a stream expire after this long
+  // An Interact stream whose first ViewUpdate has not come this long after it opened is ended
+  // (DEADLINE_EXCEEDED): until then it holds a server thread and names no session.
+  int first_view_timeout_ms = 10000;
   bool log_requests = false;
 };
 
@@ -71,6 +83,9 @@ class RenderService final : public render::v1::Render::Service {
   grpc::Status RenderImage(grpc::ServerContext* ctx, const render::v1::RenderImageRequest* req,
                            render::v1::RenderImageResponse* resp) override;
 
+  // Interact streams that may run at once: one per session, and as many again that have not yet
+  // named theirs (a session's new stream while its old one ends, clients still connecting).
+  uint32_t MaxStreams() const { return 2 * opt_.max_sessions; }
   // Frees sessions that have had no stream for session_idle_s. Called periodically by main.
   void ExpireIdle();
   // Stops every volume's threads (after the gRPC server has shut down).
@@ -96,6 +111,14 @@ class RenderService final : public render::v1::Render::Service {
   void FreeSession(const std::string& id, const char* why);
   // want_value: also the per-pixel value (RenderImage's GRAY16 / GRAY_FLOAT32).
   grpc::Status ApplyUpdate(Session* s, const render::v1::ViewUpdate& u, bool want_value = false);
+  // The stream's first ViewUpdate into *first, waiting at most first_view_timeout_ms. False with
+  // *status OK: the client closed its side first; false with an error: the stream is to end
+  // with it (the client sent nothing in time).
+  bool ReadFirstView(grpc::ServerContext* ctx,
+                     grpc::ServerReaderWriter<render::v1::Frame, render::v1::ViewUpdate>* stream,
+                     render::v1::ViewUpdate* first, grpc::Status* status);
+  // One log line for a refused Interact stream, at most every 10 s (with the count since).
+  void LogRefusedStream();
 
   BrickStoreConnection* conn_;
   RenderNodeOptions opt_;
@@ -103,6 +126,10 @@ class RenderService final : public render::v1::Render::Service {
   std::map<std::string, std::shared_ptr<Session>> sessions_;
   std::mutex vol_mu_;  // volumes_ and their users/last_used (held while a volume is loaded)
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
+  std::atomic<uint32_t> streams_{0};  // running Interact handlers
+  std::mutex log_mu_;                 // the two below
+  uint64_t refused_streams_ = 0;      // since the last log line about them
+  std::chrono::steady_clock::time_point refused_logged_{};
 };
 
 }  // namespace gvx
