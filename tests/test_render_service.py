@@ -1728,3 +1728,44 @@ def test_a_stream_without_a_first_view_is_ended(stores, procs):
         never.set()
         for ch in chans_a + chans_b:
             ch.close()
+
+
+def test_a_session_streams_again_after_its_stream_ends(node):
+    """Session.set_view after the session's stream has ended opens a new stream on the same
+    session (the session outlives its streams): after end_stream, after a bad view (which ends
+    the stream with INVALID_ARGUMENT, not the session), and when views are sent while a
+    half-closed stream is still finishing (they wait for the next stream)."""
+    bs, rn, rc = node
+    with rc.open_session("ct_a") as s:
+        first = s.set_view(size=(48, 48), view="anterior")
+        s.end_stream()
+        got = list(s.frames(timeout=30))
+        assert got[-1].converged and {f.sequence for f in got} == {first}
+        assert list(s.frames(timeout=30)) == []  # that stream is over
+        second = s.set_view(size=(48, 48), view="left")
+        got = stream_until_converged(s)
+        assert {f.sequence for f in got} == {second}
+        # A bad view on the open stream ends it; the next view opens another.
+        s.send_raw(pb.ViewUpdate(session_id=s.session_id, width=48, height=48, mode=42))
+        with pytest.raises(grpc.RpcError) as e:
+            list(s.frames(timeout=30))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        third = s.set_view(size=(48, 48), view="right")
+        got = stream_until_converged(s)
+        assert {f.sequence for f in got} == {third}
+        # The same with a bad first view of a stream.
+        s.end_stream()
+        assert list(s.frames(timeout=30)) == []
+        s.send_raw(pb.ViewUpdate(session_id=s.session_id, width=48, height=48, mode=42))
+        with pytest.raises(grpc.RpcError) as e:
+            list(s.frames(timeout=30))
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        # Views sent while a half-closed stream still runs go out on the next stream.
+        a = s.set_view(size=(48, 48), view="superior")
+        s.end_stream()
+        b = s.set_view(size=(48, 48), view="inferior")
+        s.end_stream()
+        one, two = list(s.frames(timeout=30)), list(s.frames(timeout=30))
+        assert one[-1].converged and {f.sequence for f in one} == {a}
+        assert two[-1].converged and {f.sequence for f in two} == {b}
+        assert two[0].number > one[-1].number  # frame numbers go on over the session's streams

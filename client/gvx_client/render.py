@@ -234,25 +234,49 @@ class StreamError(grpc.RpcError):
 class Session:
     """An open session. ``set_view`` sends a view (the first call opens the Interact stream);
     ``frames`` yields decoded frames; ``end_stream`` half-closes (the node finishes the current
-    view, then ends the stream); ``close`` frees the session on the node."""
+    view, then ends the stream); ``close`` frees the session on the node.
+
+    A stream ends (``end_stream``, a bad view, a node error) but the session may live on: the
+    next ``set_view`` opens a new stream on it, once the old call has finished (views sent
+    before that wait for it), and ``frames`` then goes on with the new stream's frames."""
 
     def __init__(self, client: "RenderClient", resp: "pb.OpenSessionResponse"):
         self.client = client
         self.info = resp
         self.session_id = resp.session_id
-        self._q: "queue.Queue" = queue.Queue()
-        self._seq = 0
-        self._call = None
-        self._box: "queue.Queue" = queue.Queue()
-        self._done = None
         self._lock = threading.Lock()
+        self._seq = 0
+        # Guarded by _lock. The running call (None: none), its outgoing queue, and whether its
+        # client side is still open for views.
+        self._call = None
+        self._q: Optional["queue.Queue"] = None
+        self._open = False
+        # Views for the next stream, sent when the running one has finished; and whether that
+        # stream is half-closed after them (end_stream called meanwhile).
+        self._pending: list = []
+        self._pending_end = False
+        self._streams = 0  # streams started
+        self._ends = 0     # their ends that frames() has reported
+        self._last_end = None  # the last end reported: _END or the grpc.RpcError
+        # Every stream's frames in turn, each stream's end (_END or its error) after them.
+        self._box: "queue.Queue" = queue.Queue()
 
-    def _requests(self):
+    @staticmethod
+    def _requests(q: "queue.Queue"):
         while True:
-            u = self._q.get()
+            u = q.get()
             if u is _END:
                 return
             yield u
+
+    def _send_locked(self, u: "pb.ViewUpdate") -> None:
+        # REQUIRES: self._lock held.
+        if self._call is None:
+            self._start_locked([u], end=False)
+        elif self._open:
+            self._q.put(u)
+        else:  # half-closed, not yet finished: the node allows one stream per session
+            self._pending.append(u)
 
     def set_view(self, update: Optional["pb.ViewUpdate"] = None, **kw) -> int:
         """Sends a view (a ``ViewUpdate`` or ``make_view`` keywords); returns its sequence."""
@@ -262,72 +286,112 @@ class Session:
             self._seq += 1
             u.sequence = self._seq
             u.session_id = self.session_id
-            if self._call is None:
-                self._start()
-        self._q.put(u)
+            self._send_locked(u)
         return u.sequence
 
     def send_raw(self, u: "pb.ViewUpdate") -> None:
         """Sends a message as is (tests: malformed updates)."""
         with self._lock:
-            if self._call is None:
-                self._start()
-        self._q.put(u)
+            self._send_locked(u)
 
-    def _start(self) -> None:
-        # REQUIRES: self._lock held. One pump thread per stream reads the responses.
-        self._call = self.client.stub.Interact(self._requests(), metadata=self.client._md)
-        call, box, q = self._call, self._box, self._q
+    def _start_locked(self, updates: list, end: bool) -> None:
+        # REQUIRES: self._lock held, no call running. One pump thread per stream reads its frames.
+        q: "queue.Queue" = queue.Queue()
+        for u in updates:
+            q.put(u)
+        if end:
+            q.put(_END)
+        call = self.client.stub.Interact(self._requests(q), metadata=self.client._md)
+        self._call, self._q, self._open = call, q, not end
+        self._streams += 1
+        threading.Thread(target=self._pump, args=(call, q), daemon=True).start()
 
-        def pump():
-            try:
-                for f in call:
-                    if f.error_code:
-                        # The node ends the stream (render.proto, Frame.error_code): close our
-                        # side, so that it can return the status instead of cancelling.
-                        box.put(StreamError(f.error_code, f.error_message))
-                        q.put(_END)
-                        return
-                    box.put(f)
-                box.put(_END)
-            except grpc.RpcError as e:
-                box.put(e)
-
-        threading.Thread(target=pump, daemon=True).start()
+    def _pump(self, call, q: "queue.Queue") -> None:
+        end = _END
+        try:
+            for f in call:
+                if f.error_code:
+                    # The node ends the stream (render.proto, Frame.error_code): our side closes
+                    # below, so that it can return the status instead of cancelling.
+                    end = StreamError(f.error_code, f.error_message)
+                    break
+                self._box.put(f)
+        except grpc.RpcError as e:
+            end = e
+        with self._lock:
+            self._open = False  # later views go to the next stream
+        q.put(_END)
+        self._box.put(end)
+        if isinstance(end, StreamError):
+            # The call ends once the node has the half-close (at most 2 s after its error frame
+            # it cancels); a new stream before that would be refused as the session's second.
+            finished = threading.Event()
+            if call.add_callback(finished.set) and not finished.wait(10):
+                call.cancel()
+        with self._lock:
+            self._call, self._q = None, None
+            if self._pending:
+                pending, end_after = self._pending, self._pending_end
+                self._pending, self._pending_end = [], False
+                self._start_locked(pending, end_after)
 
     def frames(self, timeout: Optional[float] = None) -> Iterator[Frame]:
         """Decoded frames as they come. ``timeout``: seconds without a frame before
         ``TimeoutError`` (None: wait forever). Ends when the node ends the stream; raises
-        ``grpc.RpcError`` with the node's status on failure. May be called again to go on."""
-        if self._call is None:
-            raise RuntimeError("set_view first")
+        ``grpc.RpcError`` with the node's status on failure. May be called again to go on: with
+        the next stream's frames after a ``set_view``, else it ends (or raises) again at once."""
+        with self._lock:
+            if self._streams == 0 and not self._pending:
+                raise RuntimeError("set_view first")
         while True:
-            if self._done is not None:
-                if isinstance(self._done, grpc.RpcError):
-                    raise self._done
+            with self._lock:
+                over = self._ends == self._streams and not self._pending
+            if over:
+                if isinstance(self._last_end, grpc.RpcError):
+                    raise self._last_end
                 return
             try:
                 item = self._box.get(timeout=timeout)
             except queue.Empty:
                 raise TimeoutError(f"no frame for {timeout} s")
             if item is _END or isinstance(item, grpc.RpcError):
-                self._done = item
-                continue
+                with self._lock:
+                    self._ends += 1
+                    self._last_end = item
+                if item is not _END:
+                    raise item
+                return
             yield decode_frame(item)
 
     def end_stream(self) -> None:
-        self._q.put(_END)
+        """Half-closes the stream (or the next one, when views wait for it)."""
+        with self._lock:
+            if self._open:
+                self._q.put(_END)
+                self._open = False
+            elif self._pending:
+                self._pending_end = True
+
+    def _drop_locked(self):
+        # REQUIRES: self._lock held. Forgets views not yet sent; the running call, if any.
+        self._pending, self._pending_end = [], False
+        if self._q is not None:
+            self._q.put(_END)
+        self._open = False
+        return self._call
 
     def cancel(self) -> None:
         """Drops the stream as a crashed client would (the node frees the session)."""
-        if self._call is not None:
-            self._call.cancel()
-        self._q.put(_END)
+        with self._lock:
+            call = self._drop_locked()
+        if call is not None:
+            call.cancel()
 
     def close(self) -> None:
-        self._q.put(_END)
-        if self._call is not None:
-            self._call.cancel()
+        with self._lock:
+            call = self._drop_locked()
+        if call is not None:
+            call.cancel()
         try:
             self.client.stub.CloseSession(pb.CloseSessionRequest(session_id=self.session_id),
                                           timeout=self.client.timeout, metadata=self.client._md)
