@@ -1769,3 +1769,26 @@ def test_a_session_streams_again_after_its_stream_ends(node):
         assert one[-1].converged and {f.sequence for f in one} == {a}
         assert two[-1].converged and {f.sequence for f in two} == {b}
         assert two[0].number > one[-1].number  # frame numbers go on over the session's streams
+
+
+def test_a_node_the_brick_store_refuses_answers_unavailable(stores, procs, tmp_path):
+    """A brick store that requires a token and a node started without --brickstore-token-file:
+    viewers get UNAVAILABLE ("render node cannot authenticate to the brick store"), as for a
+    brick store that is down, not UNAUTHENTICATED (their own token is fine) or INTERNAL. With
+    the token the same stack serves."""
+    brickstore, node = procs
+    tok = tmp_path / "bs-token"
+    tok.write_text(TOKEN + "\n")
+    bs = brickstore(stores, 0, "--token-file", tok)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=20)
+    for call in (rc.list_volumes, lambda: rc.open_session("ct_a"),
+                 lambda: rc.render_image("ct_a", size=(32, 32))):
+        with pytest.raises(grpc.RpcError) as e:
+            call()
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE, e.value
+        assert "cannot authenticate to the brick store" in e.value.details()
+    rc.close()
+    good = node(bs.addr, "--brickstore-token-file", tok)
+    assert_serves_the_three_volumes(render.connect(good.addr, timeout=30))
+    assert TOKEN not in rn.stderr() + good.stderr()

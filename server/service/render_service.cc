@@ -29,6 +29,18 @@ namespace {
 double MsSince(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
+// What a viewer gets when a brick store call failed with `code` because the node cannot use
+// the store: UNAVAILABLE, as docs/protocol.md promises, whether the store is down or refuses
+// the node's own credentials (a viewer's UNAUTHENTICATED would wrongly blame the viewer's
+// token). OK for the failures that are the request's own (NOT_FOUND, ...).
+grpc::Status BrickStoreUnusable(grpc::StatusCode code) {
+  if (code == grpc::StatusCode::UNAVAILABLE || code == grpc::StatusCode::DEADLINE_EXCEEDED)
+    return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
+  if (code == grpc::StatusCode::UNAUTHENTICATED || code == grpc::StatusCode::PERMISSION_DENIED)
+    return grpc::Status(grpc::StatusCode::UNAVAILABLE,
+                        "render node cannot authenticate to the brick store");
+  return grpc::Status::OK;
+}
 std::string NewSessionId() {
   std::random_device rd;
   static const char* hex = "0123456789abcdef";
@@ -592,9 +604,10 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
   conn_->Prepare(&cctx, std::chrono::milliseconds(10000));
   grpc::Status s = conn_->stub()->ListVolumes(&cctx, *req, resp);
   conn_->Report(s);
-  if (!s.ok() && (s.error_code() == grpc::StatusCode::UNAVAILABLE ||
-                  s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED))
-    return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
+  if (!s.ok()) {
+    grpc::Status down = BrickStoreUnusable(s.error_code());
+    if (!down.ok()) return down;
+  }
   return s;
 }
 
@@ -645,8 +658,8 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
   if (!s.ok()) {
     if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
       return grpc::Status(code, "unknown volume");
-    if (code == grpc::StatusCode::UNAVAILABLE || code == grpc::StatusCode::DEADLINE_EXCEEDED)
-      return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store unreachable");
+    grpc::Status down = BrickStoreUnusable(code);
+    if (!down.ok()) return down;
     std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
     return grpc::Status(grpc::StatusCode::INTERNAL, "cannot load the volume's index");
   }
