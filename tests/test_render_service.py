@@ -1792,3 +1792,34 @@ def test_a_node_the_brick_store_refuses_answers_unavailable(stores, procs, tmp_p
     good = node(bs.addr, "--brickstore-token-file", tok)
     assert_serves_the_three_volumes(render.connect(good.addr, timeout=30))
     assert TOKEN not in rn.stderr() + good.stderr()
+
+
+def test_slice_vectors_with_huge_components(value_node):
+    """Slice vectors are directions: a normal (0, 0, 1e300) and an up (0, 1e300, 0) give the
+    same plane as (0, 0, 1) and (0, 1, 0) (their length used to overflow to inf, and the render
+    failed with INTERNAL). An origin at z = 1e300, where no camera can be placed, is
+    INVALID_ARGUMENT, not a failed render."""
+    rn, rc = value_node
+    c = [VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]
+
+    def view(normal, up, origin=c):
+        vec = lambda v: pb.Vec3(x=v[0], y=v[1], z=v[2])  # noqa: E731
+        return pb.ViewUpdate(width=40, height=32, mode=pb.RENDER_MODE_SLICE, slice=pb.Slice(
+            origin=vec(origin), normal=vec(normal), up=vec(up)))
+
+    unit, _ = rc.render_image("val_u16", view((0, 0, 1), (0, 1, 0)), pixel_format="float32")
+    huge, _ = rc.render_image("val_u16", view((0, 0, 1e300), (0, 1e300, 0)), pixel_format="float32")
+    assert np.isfinite(unit).mean() > 0.1  # the plane through the volume, framed with room
+    np.testing.assert_array_equal(huge, unit)
+    far = [c[0], c[1], 1e300]
+    for v in (view((0, 0, 1e300), (0, 1e300, 0), far), view((0, 0, 1), (0, 1, 0), far)):
+        with pytest.raises(grpc.RpcError) as e:
+            rc.render_image_frame("val_u16", v)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value
+        # On a stream as well: the view is refused with its status, not a failed render.
+        with rc.open_session("val_u16") as s:
+            s.set_view(v)
+            with pytest.raises(grpc.RpcError) as e:
+                list(s.frames(timeout=30))
+            assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value
+    assert "render failed" not in rn.stderr()

@@ -22,7 +22,9 @@ void Set(double d[3], const pb::Vec3& v) {
   d[1] = v.y();
   d[2] = v.z();
 }
-double Norm(const double v[3]) { return std::sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]); }
+// Scaled (std::hypot), so that finite components as large as 1e300 give a finite length.
+double Norm(const double v[3]) { return std::hypot(v[0], v[1], v[2]); }
+// |a x b| of two unit vectors.
 double CrossNorm(const double a[3], const double b[3]) {
   double c[3] = {a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]};
   return Norm(c);
@@ -112,11 +114,17 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
       const double dist = radius / std::sin(cam.fov_deg * M_PI / 360.0) * 1.05;
       const double nl = Norm(n);
       Set(up, s.up());
-      if (Norm(up) < 1e-9 || CrossNorm(n, up) < 1e-9 * nl * Norm(up))
-        return Bad("slice.up is zero or parallel to slice.normal");
+      const double ul = Norm(up);
+      if (ul < 1e-9) return Bad("slice.up is zero or parallel to slice.normal");
+      // Directions only: as unit vectors, so that their size (1e300 as well as 1) does not matter.
+      for (int i = 0; i < 3; ++i) {
+        n[i] /= nl;
+        up[i] /= ul;
+      }
+      if (CrossNorm(n, up) < 1e-9) return Bad("slice.up is zero or parallel to slice.normal");
       for (int i = 0; i < 3; ++i) {
         cam.center[i] = (i == 0 ? s.origin().x() : i == 1 ? s.origin().y() : s.origin().z());
-        cam.eye[i] = cam.center[i] - n[i] / nl * dist;
+        cam.eye[i] = cam.center[i] - n[i] * dist;
         cam.up[i] = up[i];
       }
     }
@@ -186,6 +194,10 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
   r.encoding = u.encoding();
   if (u.jpeg_quality() > 100) return Bad("jpeg_quality must be 1..100 (0: default)");
   if (u.jpeg_quality()) r.jpeg_quality = int(u.jpeg_quality());
+  // The view as the renderer will check it: the slice block above rewrote the camera after
+  // CheckCamera, and a view it would refuse must be INVALID_ARGUMENT here, not a failed render.
+  if (const Status vs = CheckView(v); !vs.ok())
+    return Bad("the view cannot be rendered: " + vs.message());
   *out = std::move(r);
   return grpc::Status::OK;
 }
