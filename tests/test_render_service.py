@@ -935,6 +935,13 @@ def test_bad_clip_requests_are_refused(value_node):
             rc.render_image("val_u16", aligned_view("mip", **kw), pixel_format="float32")
         assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, kw
         assert what in e.value.details(), kw
+    # One clip plane at most (render.proto, ViewUpdate.clip_planes).
+    two = aligned_view("mip", clip_plane=[0, 0, 1, 10])
+    two.clip_planes.add().CopyFrom(two.clip_planes[0])
+    with pytest.raises(grpc.RpcError) as e:
+        rc.render_image("val_u16", two, pixel_format="float32")
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "one clip plane" in e.value.details()
 
 
 def test_degenerate_cameras_are_refused(value_node):
@@ -1823,3 +1830,22 @@ def test_slice_vectors_with_huge_components(value_node):
                 list(s.frames(timeout=30))
             assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT, e.value
     assert "render failed" not in rn.stderr()
+
+
+def test_snap_cli_exits_3_with_the_newest_frame_when_it_cannot_converge(stores, procs, tmp_path):
+    """A node whose brick cache cannot hold the view never converges it: `python -m gvx_client
+    snap` then writes the newest frame the node had at --timeout, at the asked size, and exits
+    3 (as gvx-snap does), instead of failing with DEADLINE_EXCEEDED."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--cache-gb", "0.00002", "--max-volumes", "1", "--host-cache-gb", "0")
+    out = tmp_path / "nc.png"
+    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                        "--volume", "ct_a", "-o", out, "--size", "300x280", "--timeout", "4"],
+                       capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    assert r.returncode == 3, r.stderr
+    assert "NOT converged" in r.stderr
+    img = np.asarray(Image.open(out))
+    assert img.shape[:2] == (280, 300)
+    assert img[..., :3].max() > 0  # coarse, not empty

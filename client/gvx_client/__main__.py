@@ -5,7 +5,8 @@ slice) writes the values as a 16-bit grey PNG, ``--format float32`` as a ``.npy`
 (float32, NaN where nothing was hit), both in stored units with ``OUT.json`` giving the mapping
 (``stored = pixel * value_slope + value_intercept``, ``modality = stored * rescale_slope +
 rescale_intercept``). Exit status 0 on success, 2 for a usage error, 1 when the node refuses or
-fails, 3 when the image did not converge."""
+fails (or has no frame at all by then), 3 when the image did not converge within ``--timeout``:
+the node's newest frame is written then, as gvx-snap writes its last one."""
 
 from __future__ import annotations
 
@@ -126,7 +127,8 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--tls-ca", help="PEM file of the CA to trust (turns TLS on)")
     p.add_argument("--tls-client-cert", help="PEM client certificate (mutual TLS)")
     p.add_argument("--tls-client-key", help="PEM key of --tls-client-cert")
-    p.add_argument("--timeout", type=_number, default=120.0, help="seconds (default 120)")
+    p.add_argument("--timeout", type=_number, default=120.0,
+                   help="seconds (default 120); not converged by then: the newest frame, exit 3")
     p.add_argument("--stats", action="store_true")
     return p
 
@@ -233,12 +235,18 @@ def snap(argv) -> int:
     except ValueError as e:
         print(f"gvx_client snap: {e}", file=sys.stderr)
         return 2
+    # The node answers with its newest frame when refinement has not finished by timeout_ms
+    # (converged = false: exit 3); the call's own deadline (--timeout) leaves it time to send
+    # it. The node waits at most 300 s whatever it is asked.
+    reserve = min(2.0, 0.1 * args.timeout)
+    timeout_ms = max(1, int(min(args.timeout - reserve, 300.0) * 1000))
     t0 = time.monotonic()
     with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout,
                         tls_cert=args.tls_client_cert, tls_key=args.tls_client_key) as rc:
         try:
             f = rc.render_image_frame(args.volume, view,
-                                      pixel_format="rgba8" if args.format == "rgb" else args.format)
+                                      pixel_format="rgba8" if args.format == "rgb" else args.format,
+                                      timeout_ms=timeout_ms)
         except grpc.RpcError as e:
             print(f"gvx_client snap: {e.code().name}: {e.details()}", file=sys.stderr)
             return 1
