@@ -1849,3 +1849,47 @@ def test_snap_cli_exits_3_with_the_newest_frame_when_it_cannot_converge(stores, 
     img = np.asarray(Image.open(out))
     assert img.shape[:2] == (280, 300)
     assert img[..., :3].max() > 0  # coarse, not empty
+
+
+def test_a_busy_brick_store_is_not_unreachable(stores, procs):
+    """A brick store whose stream slots (--max-streams) are all taken answers the node's
+    fetches with RESOURCE_EXHAUSTED. That is busy, not gone: the node stays connected (frames
+    say brickstore_connected), logs the real code at most every 10 s instead of flapping
+    "unreachable"/"connected" lines, asks again, and converges once the slots are free."""
+    from gvx_client import brickstore as bsc
+    from gvx_client._proto import brickstore_pb2 as bpb
+
+    brickstore, node = procs
+    bs = brickstore(stores, 0, "--max-streams", "2")
+    rn = node(bs.addr)
+    # Two FetchBricks streams read no further than their first payload (uncompressed bricks,
+    # far more than any flow control window) hold both slots.
+    store = bsc.connect(bs.addr)
+    keys = [bpb.BrickKey(level=0, x=i % 4, y=(i // 4) % 4, z=(i // 16) % 4) for i in range(4096)]
+    held = []
+    rc = render.connect(rn.addr, timeout=30)
+    try:
+        for _ in range(2):
+            held.append(store.stub.FetchBricks(bpb.FetchBricksRequest(volume_id="ct_c", keys=keys),
+                                               timeout=120))
+            assert next(held[-1]).ordinal == 0  # admitted
+        with pytest.raises(grpc.RpcError) as e:
+            list(store.stub.FetchBricks(bpb.FetchBricksRequest(volume_id="ct_c", keys=keys[:1]),
+                                        timeout=10))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        s = rc.open_session("ct_a")
+        s.set_view(size=SIZE, view="anterior", quality=2.0)
+        frames = s.frames(timeout=30)
+        assert "brick store busy (RESOURCE_EXHAUSTED)" in wait_for_log(rn, "brick store busy")
+        f = next(f for f in frames if f.stats.misses > 0)  # sent after a refused fetch
+        assert f.stats.brickstore_connected and not f.converged
+    finally:
+        for h in held:
+            h.cancel()
+    stream_until_converged(s, timeout=60)
+    s.close()
+    rc.close()
+    store.close()
+    log = rn.stderr()
+    assert "unreachable" not in log, log
+    assert log.count("gvx-render: brick store connected") == 1, log  # at start only

@@ -14,10 +14,36 @@ namespace gvx {
 namespace pb = gvx::brickstore::v1;
 
 namespace {
+// Failures after which the brick store cannot be used for now: the connection is marked down
+// and backs off. Not RESOURCE_EXHAUSTED: a busy store (its --max-streams running) answered,
+// and the bricks are asked for again (the renderer retries failed bricks a few frames later).
 bool IsTransportFailure(grpc::StatusCode c) {
   return c == grpc::StatusCode::UNAVAILABLE || c == grpc::StatusCode::DEADLINE_EXCEEDED ||
-         c == grpc::StatusCode::UNAUTHENTICATED || c == grpc::StatusCode::RESOURCE_EXHAUSTED ||
+         c == grpc::StatusCode::UNAUTHENTICATED || c == grpc::StatusCode::PERMISSION_DENIED ||
          c == grpc::StatusCode::CANCELLED || c == grpc::StatusCode::UNKNOWN;
+}
+
+const char* CodeName(grpc::StatusCode c) {
+  switch (c) {
+    case grpc::StatusCode::OK: return "OK";
+    case grpc::StatusCode::CANCELLED: return "CANCELLED";
+    case grpc::StatusCode::UNKNOWN: return "UNKNOWN";
+    case grpc::StatusCode::INVALID_ARGUMENT: return "INVALID_ARGUMENT";
+    case grpc::StatusCode::DEADLINE_EXCEEDED: return "DEADLINE_EXCEEDED";
+    case grpc::StatusCode::NOT_FOUND: return "NOT_FOUND";
+    case grpc::StatusCode::ALREADY_EXISTS: return "ALREADY_EXISTS";
+    case grpc::StatusCode::PERMISSION_DENIED: return "PERMISSION_DENIED";
+    case grpc::StatusCode::UNAUTHENTICATED: return "UNAUTHENTICATED";
+    case grpc::StatusCode::RESOURCE_EXHAUSTED: return "RESOURCE_EXHAUSTED";
+    case grpc::StatusCode::FAILED_PRECONDITION: return "FAILED_PRECONDITION";
+    case grpc::StatusCode::ABORTED: return "ABORTED";
+    case grpc::StatusCode::OUT_OF_RANGE: return "OUT_OF_RANGE";
+    case grpc::StatusCode::UNIMPLEMENTED: return "UNIMPLEMENTED";
+    case grpc::StatusCode::INTERNAL: return "INTERNAL";
+    case grpc::StatusCode::UNAVAILABLE: return "UNAVAILABLE";
+    case grpc::StatusCode::DATA_LOSS: return "DATA_LOSS";
+    default: return "status code out of range";
+  }
 }
 }  // namespace
 
@@ -52,15 +78,26 @@ void BrickStoreConnection::Report(const grpc::Status& s) {
   std::lock_guard<std::mutex> l(mu_);
   const bool failed = !s.ok() && IsTransportFailure(s.error_code());
   const bool was = connected_.load();
+  if (s.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) {
+    // Busy, not gone: at most one line every 10 s, with the count of calls it refused.
+    ++busy_refused_;
+    const Clock::time_point now = Clock::now();
+    if (busy_logged_ == Clock::time_point{} || now - busy_logged_ >= std::chrono::seconds(10)) {
+      std::fprintf(stderr,
+                   "gvx-render: brick store busy (RESOURCE_EXHAUSTED): %llu call(s) refused since "
+                   "the last such line; asked again\n",
+                   (unsigned long long)busy_refused_);
+      busy_refused_ = 0;
+      busy_logged_ = now;
+    }
+  }
   if (failed) {
     next_try_ = Clock::now() + backoff_;
     backoff_ = std::min(backoff_ * 2, std::chrono::milliseconds(5000));
     connected_ = false;
     if (was || !ever_reported_)
       std::fprintf(stderr, "gvx-render: brick store unreachable (%s); retrying with backoff\n",
-                   s.error_code() == grpc::StatusCode::UNAUTHENTICATED ? "UNAUTHENTICATED"
-                   : s.error_code() == grpc::StatusCode::DEADLINE_EXCEEDED ? "DEADLINE_EXCEEDED"
-                                                                            : "UNAVAILABLE");
+                   CodeName(s.error_code()));
   } else {
     backoff_ = std::chrono::milliseconds(100);
     connected_ = true;

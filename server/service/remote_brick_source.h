@@ -7,10 +7,13 @@
 // check, lz4/zstd).
 //
 // BrickStoreConnection holds the channel shared by every volume of a render node and the
-// connection state: a call that fails with UNAVAILABLE/DEADLINE_EXCEEDED marks the store
+// connection state: a call that fails because the store cannot be used (UNAVAILABLE,
+// DEADLINE_EXCEEDED, UNAUTHENTICATED, PERMISSION_DENIED, CANCELLED, UNKNOWN) marks the store
 // disconnected, and further calls are refused without touching the network until an
-// exponential backoff (100 ms doubling to 5 s) has passed; the first call that succeeds marks it
-// connected again. Probe() is that first call when nothing else is asking.
+// exponential backoff (100 ms doubling to 5 s) has passed; the first call that the store answers
+// marks it connected again. Probe() is that first call when nothing else is asking. A busy
+// store (RESOURCE_EXHAUSTED: its --max-streams streams are running) answered: it stays
+// connected, the call is simply made again later, and the log says so at most every 10 s.
 //
 // Thread-safety: BrickStoreConnection is thread-safe. A RemoteBrickSource's info()/pyramid()/
 // entry() are immutable after Open(); Fetch() may run on a background thread (one at a time
@@ -47,7 +50,8 @@ class BrickStoreConnection {
   bool connected() const { return connected_.load(); }
   // False while the backoff after a failure has not yet passed: do not call now.
   bool MayTry();
-  // Records the outcome of a call. Only transport failures count as "disconnected".
+  // Records the outcome of a call. Only failures that make the store unusable count as
+  // "disconnected" (not RESOURCE_EXHAUSTED, nor the request's own errors).
   void Report(const grpc::Status& s);
   // A cheap ListVolumes when disconnected and the backoff allows; returns connected().
   bool Probe();
@@ -61,6 +65,8 @@ class BrickStoreConnection {
   bool ever_reported_ = false;
   Clock::time_point next_try_{};
   std::chrono::milliseconds backoff_{100};
+  uint64_t busy_refused_ = 0;     // RESOURCE_EXHAUSTED answers since the last line about them
+  Clock::time_point busy_logged_{};
 };
 
 class RemoteBrickSource : public BrickSource {

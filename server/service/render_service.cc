@@ -30,8 +30,8 @@ double MsSince(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
 // What a viewer gets when a brick store call failed with `code` because the node cannot use
-// the store: UNAVAILABLE, as docs/protocol.md promises, whether the store is down or refuses
-// the node's own credentials (a viewer's UNAUTHENTICATED would wrongly blame the viewer's
+// the store: UNAVAILABLE, as docs/protocol.md promises, whether the store is down, busy, or
+// refuses the node's own credentials (a viewer's UNAUTHENTICATED would wrongly blame the viewer's
 // token). OK for the failures that are the request's own (NOT_FOUND, ...).
 grpc::Status BrickStoreUnusable(grpc::StatusCode code) {
   if (code == grpc::StatusCode::UNAVAILABLE || code == grpc::StatusCode::DEADLINE_EXCEEDED)
@@ -39,6 +39,9 @@ grpc::Status BrickStoreUnusable(grpc::StatusCode code) {
   if (code == grpc::StatusCode::UNAUTHENTICATED || code == grpc::StatusCode::PERMISSION_DENIED)
     return grpc::Status(grpc::StatusCode::UNAVAILABLE,
                         "render node cannot authenticate to the brick store");
+  // Its --max-streams streams are running (a large index comes by GetBrickIndex): for a while.
+  if (code == grpc::StatusCode::RESOURCE_EXHAUSTED)
+    return grpc::Status(grpc::StatusCode::UNAVAILABLE, "brick store busy; try again");
   return grpc::Status::OK;
 }
 std::string NewSessionId() {
