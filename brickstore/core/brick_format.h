@@ -78,6 +78,9 @@ constexpr uint32_t kStoreVersion = 2;          // written when a store has extre
 constexpr uint32_t kStoreVersionMeanOnly = 1;  // written for mean-only stores (--no-extremes)
 constexpr uint32_t kHeaderBytes = 512;
 constexpr uint32_t kMaxLevels = 24;
+// The most bricks per variant that a reader accepts: the exact count, well below the point
+// where `variants` times it (or an index's byte size) could wrap a uint64.
+constexpr uint64_t kMaxBricksPerVariant = uint64_t(1) << 48;
 
 enum class Codec : uint8_t { kNone = 0, kLz4 = 1, kZstd = 2 };
 
@@ -167,7 +170,8 @@ struct BrickKey {
   }
 };
 
-inline uint32_t CeilDiv(uint32_t a, uint32_t b) { return (a + b - 1) / b; }
+// Without overflow: (a + b - 1) / b would wrap for a near 2^32 (a crafted header's dims).
+inline uint32_t CeilDiv(uint32_t a, uint32_t b) { return a / b + (a % b != 0 ? 1 : 0); }
 
 // The level geometry derived from dims and brick size; identical for writer and readers.
 struct LevelGeometry {
@@ -227,7 +231,8 @@ struct PyramidGeometry {
 // Computes the pyramid for level-0 dims and interior brick size N: level l has ceil(d / 2^l)
 // voxels per axis, and levels continue until one brick covers the level. One variant (set
 // `variants` after the call for a store with extremes). Returns false if the inputs are
-// degenerate or need more than kMaxLevels levels.
+// degenerate, need more than kMaxLevels levels or more than kMaxBricksPerVariant bricks (so
+// that no count wraps, whatever a crafted header says).
 inline bool ComputePyramid(const uint32_t dims[3], uint32_t brick_size, uint32_t apron,
                            PyramidGeometry* out) {
   if (brick_size < 2 || dims[0] == 0 || dims[1] == 0 || dims[2] == 0) return false;
@@ -244,10 +249,15 @@ inline bool ComputePyramid(const uint32_t dims[3], uint32_t brick_size, uint32_t
       g.bricks[a] = CeilDiv(d[a], brick_size);
     }
     g.first = first;
+    // An axis has at most 2^31 bricks, so x * y fits 64 bits; the product with z and the sum
+    // are checked against the cap before they could wrap.
+    const uint64_t xy = uint64_t(g.bricks[0]) * g.bricks[1];
+    if (g.bricks[2] != 0 && xy > kMaxBricksPerVariant / g.bricks[2]) return false;
     first += g.count();
+    if (first > kMaxBricksPerVariant) return false;
     p.num_levels = l + 1;
     if (g.bricks[0] == 1 && g.bricks[1] == 1 && g.bricks[2] == 1) break;
-    for (int a = 0; a < 3; ++a) d[a] = (d[a] + 1) / 2;
+    for (int a = 0; a < 3; ++a) d[a] = d[a] / 2 + (d[a] & 1);  // ceil(d / 2), no wrap
   }
   p.total_bricks = first;
   *out = p;

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <array>
 #include <cstdio>
 #include <cstring>
 #include <fstream>
@@ -41,6 +42,48 @@ TEST(Pyramid, LevelsHalveUntilOneBrick) {
     for (int a = 0; a < 3; ++a)  // octree: a parent covers at most 2 children per axis
       EXPECT_LE(p.levels[l].bricks[a], 2 * p.levels[l + 1].bricks[a]);
   for (uint64_t i = 0; i < p.total_bricks; ++i) EXPECT_EQ(p.IndexOf(p.KeyOf(i)), i);
+}
+
+// A crafted header's dims near 2^32 used to wrap CeilDiv, the halving and the brick counts, so
+// that a reader accepted a geometry whose index positions run past its entries. The pyramid is
+// now either exact (checked against 128-bit arithmetic) or refused.
+TEST(Pyramid, CountsNeverWrap) {
+  struct Case {
+    uint32_t dims[3];
+    uint32_t brick;
+  };
+  const Case cases[] = {
+      {{0xFFFFFFFDu, 1, 1}, 4},     {{0xFFFFFFFFu, 1, 1}, 256},  {{0xFFFFFF01u, 3, 2}, 256},
+      {{1u << 31, 1u << 31, 1u << 31}, 4}, {{1u << 31, 1u << 31, 1u << 31}, 256},
+      {{1u << 31, 1u << 31, 64}, 4},
+      {{0xFFFFFFFFu, 0xFFFFFFFFu, 0xFFFFFFFFu}, 256}, {{1u << 20, 1u << 20, 1u << 8}, 256},
+  };
+  for (const Case& c : cases) {
+    unsigned __int128 total = 0;
+    uint64_t d[3] = {c.dims[0], c.dims[1], c.dims[2]};
+    std::vector<std::array<uint64_t, 3>> bricks;
+    for (;;) {
+      std::array<uint64_t, 3> b;
+      for (int a = 0; a < 3; ++a) b[a] = (d[a] + c.brick - 1) / c.brick;
+      bricks.push_back(b);
+      total += (unsigned __int128)b[0] * b[1] * b[2];
+      if (b[0] == 1 && b[1] == 1 && b[2] == 1) break;
+      for (int a = 0; a < 3; ++a) d[a] = (d[a] + 1) / 2;
+    }
+    PyramidGeometry p;
+    const bool ok = ComputePyramid(c.dims, c.brick, 1, &p);
+    const std::string what = std::to_string(c.dims[0]) + "x" + std::to_string(c.dims[1]) + "x" +
+                             std::to_string(c.dims[2]) + " / " + std::to_string(c.brick);
+    if (total > kMaxBricksPerVariant || bricks.size() > kMaxLevels) {
+      EXPECT_FALSE(ok) << what;
+      continue;
+    }
+    ASSERT_TRUE(ok) << what;
+    ASSERT_EQ(p.num_levels, bricks.size()) << what;
+    EXPECT_EQ(p.total_bricks, uint64_t(total)) << what;
+    for (uint32_t l = 0; l < p.num_levels; ++l)
+      for (int a = 0; a < 3; ++a) EXPECT_EQ(p.levels[l].bricks[a], bricks[l][a]) << what;
+  }
 }
 
 class Ramp : public SlabSource {
