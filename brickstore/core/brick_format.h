@@ -81,6 +81,9 @@ constexpr uint32_t kMaxLevels = 24;
 // The most bricks per variant that a reader accepts: the exact count, well below the point
 // where `variants` times it (or an index's byte size) could wrap a uint64.
 constexpr uint64_t kMaxBricksPerVariant = uint64_t(1) << 48;
+// The longest metadata JSON a reader accepts. The writer's is a few KiB; a crafted header must
+// not make a reader allocate what a (sparse) file claims, and GetVolume sends it in one message.
+constexpr uint64_t kMaxMetadataBytes = uint64_t(16) << 20;
 
 enum class Codec : uint8_t { kNone = 0, kLz4 = 1, kZstd = 2 };
 

@@ -88,6 +88,11 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   const uint64_t index_bytes = h.index_count * sizeof(BrickEntry);
   if (!inside(h.index_offset, index_bytes) || !inside(h.meta_offset, h.meta_bytes))
     return Status::Error(path + ": truncated store (index or metadata past end of file)");
+  // A sparse file can be as long as a crafted meta_bytes claims: cap it before allocating.
+  if (h.meta_bytes > kMaxMetadataBytes)
+    return Status::Error(path + ": metadata of " + std::to_string(h.meta_bytes) +
+                         " bytes is over the " + std::to_string(kMaxMetadataBytes >> 20) +
+                         " MiB limit (corrupt store)");
   r->entries_.resize(h.index_count);
   GVX_RETURN_IF_ERROR(ReadAll(r->fd_, r->entries_.data(), index_bytes, h.index_offset, path));
   if (Crc32c(r->entries_.data(), index_bytes) != h.index_crc32c)
@@ -107,13 +112,24 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   GVX_RETURN_IF_ERROR(ReadAll(r->fd_, &r->meta_[0], h.meta_bytes, h.meta_offset, path));
   if (Crc32c(r->meta_.data(), r->meta_.size()) != h.meta_crc32c)
     return Status::Error(path + ": metadata checksum mismatch (corrupt store)");
+  const uint64_t brick_bytes = r->pyramid_.stored_voxels() * DTypeSize(DType(h.dtype));
   for (uint64_t i = 0; i < h.index_count; ++i) {
     const BrickEntry& e = r->entries_[i];
     if (e.codec > uint8_t(Codec::kZstd))
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " has unknown codec");
-    if (!(e.flags & kConstant) && (e.offset > h.index_offset || e.stored_bytes > h.index_offset - e.offset))
+    if (e.flags & kConstant) continue;
+    if (e.offset > h.index_offset || e.stored_bytes > h.index_offset - e.offset)
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
                            " points past the payload area");
+    // Uncompressed is exactly one brick; the writer stores a brick compressed only when that
+    // is smaller. Anything else cannot decode to a brick, so the store is refused up front
+    // rather than served (and sent over the network) brick by failing brick.
+    if (e.codec == uint8_t(Codec::kNone) ? e.stored_bytes != brick_bytes
+                                         : e.stored_bytes >= brick_bytes)
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " stores " +
+                           std::to_string(e.stored_bytes) + " bytes as " +
+                           CodecName(Codec(e.codec)) + ", impossible for a brick of " +
+                           std::to_string(brick_bytes) + " bytes (corrupt store)");
   }
   VolumeInfo& v = r->info_;
   v.dtype = DType(h.dtype);

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <array>
 #include <cstdio>
 #include <cstring>
@@ -244,6 +245,66 @@ TEST(Store, CraftedHeadersAreRefused) {
     const Status s = StoreReader::Open(bad, &r);
     EXPECT_FALSE(s.ok()) << c.what;
     EXPECT_NE(s.message().find(bad), std::string::npos) << c.what << ": " << s.message();
+  }
+  std::remove(path.c_str());
+  std::remove(bad.c_str());
+}
+
+// Header and index fields that are in bounds of the file but still impossible: metadata that a
+// sparse file makes "fit" (Open allocated all of it: 1 TiB threw bad_alloc and aborted
+// gvx-inspect), and an uncompressed payload shorter than a brick (served, then undecodable).
+TEST(Store, OversizedMetadataAndMisSizedPayloadsAreRefused) {
+  Ramp src(20, 18, 12);
+  const std::string path = TempPath("size.gvx"), bad = TempPath("size_bad.gvx");
+  PrefilterOptions opt;
+  opt.brick_size = 8;
+  ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok());
+  std::unique_ptr<StoreReader> good;
+  ASSERT_TRUE(StoreReader::Open(path, &good).ok());
+  std::vector<char> bytes;
+  {
+    std::ifstream f(path, std::ios::binary);
+    bytes.assign(std::istreambuf_iterator<char>(f), {});
+  }
+  auto write = [&](const std::vector<char>& b) {
+    std::ofstream f(bad, std::ios::binary | std::ios::trunc);
+    f.write(b.data(), std::streamsize(b.size()));
+  };
+  {  // metadata of 1 TiB in a sparse file of that length
+    StoreHeader h = good->header();
+    h.meta_bytes = uint64_t(1) << 40;
+    h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+    std::vector<char> b = bytes;
+    std::memcpy(b.data(), &h, sizeof h);
+    write(b);
+    ASSERT_EQ(truncate(bad.c_str(), off_t(h.meta_offset + h.meta_bytes)), 0);
+    std::unique_ptr<StoreReader> r;
+    const Status s = StoreReader::Open(bad, &r);
+    EXPECT_FALSE(s.ok());
+    EXPECT_NE(s.message().find("metadata"), std::string::npos) << s.message();
+  }
+  {  // the first stored brick two bytes short, with every CRC made to match
+    StoreHeader h = good->header();
+    std::vector<BrickEntry> entries = good->entries();
+    uint64_t i = 0;
+    while (entries[i].flags & kConstant) ++i;
+    ASSERT_EQ(entries[i].codec, uint8_t(Codec::kNone));
+    BrickEntry& e = entries[i];
+    e.stored_bytes -= 2;
+    e.crc32c = Crc32c(bytes.data() + e.offset, e.stored_bytes);
+    const uint64_t n0 = good->pyramid().levels[0].count(), t = good->pyramid().total_bricks;
+    for (uint32_t v = 1; v < good->variants(); ++v)
+      std::copy(entries.begin(), entries.begin() + n0, entries.begin() + v * t);
+    h.index_crc32c = Crc32c(entries.data(), entries.size() * sizeof(BrickEntry));
+    h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+    std::vector<char> b = bytes;
+    std::memcpy(b.data(), &h, sizeof h);
+    std::memcpy(b.data() + h.index_offset, entries.data(), entries.size() * sizeof(BrickEntry));
+    write(b);
+    std::unique_ptr<StoreReader> r;
+    const Status s = StoreReader::Open(bad, &r);
+    EXPECT_FALSE(s.ok());
+    EXPECT_NE(s.message().find("brick (level 0"), std::string::npos) << s.message();
   }
   std::remove(path.c_str());
   std::remove(bad.c_str());
