@@ -1,12 +1,16 @@
 // gvx-inspect STORE [--json] [--extract LEVEL [--variant mean|max|min] -o level.raw] [--verify]
 // Prints a store's metadata (human or JSON), extracts one level of one pyramid as raw voxels
-// (x fastest, native dtype, written atomically), or verifies every payload's checksum.
+// (x fastest, native dtype, written atomically), or verifies every payload (its checksum, and
+// that it decodes to exactly one brick). A store that fails any check, or whose sizes this
+// machine cannot allocate, is exit status 1 with a message, never a crash.
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
 #include <nlohmann/json.hpp>
 #include <string>
 #include <mutex>
+#include <new>
+#include <exception>
 #include <vector>
 
 #include "brickstore/core/atomic_file.h"
@@ -129,7 +133,7 @@ int Extract(const gvx::StoreReader& r, uint32_t level, gvx::BrickVariant variant
 
 }  // namespace
 
-int main(int argc, char** argv) {
+int Main(int argc, char** argv) {
   std::string store, out;
   bool json = false, verify = false;
   int extract = -1;
@@ -172,12 +176,14 @@ int main(int argc, char** argv) {
     return Extract(*r, uint32_t(extract), variant, out);
   }
   if (verify) {
-    std::vector<uint8_t> buf;
+    // ReadBrick checks the CRC and then decodes: a payload whose CRC matches but that is not
+    // one brick (a zstd frame of another size, a short lz4 block) fails here too.
+    std::vector<uint8_t> brick(r->brick_bytes());
     uint64_t n = 0;
     for (uint64_t i = 0; i < r->entries().size(); ++i) {
       const gvx::BrickKey k = r->pyramid().KeyOf(i);
       if (k.level == 0 && k.variant != gvx::BrickVariant::kMean) continue;  // the mean's
-      s = r->ReadStored(k, &buf);
+      s = r->ReadBrick(k, brick.data());
       if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
       ++n;
     }
@@ -209,4 +215,17 @@ int main(int argc, char** argv) {
                 v.value_min, v.value_max, window, v.rescale_slope, v.rescale_intercept);
   }
   return 0;
+}
+
+int main(int argc, char** argv) {
+  try {
+    return Main(argc, argv);
+  } catch (const std::bad_alloc&) {
+    // Sizes from a header (a level's extent, a brick) that this machine cannot hold.
+    std::fprintf(stderr, "gvx-inspect: out of memory for this store's sizes\n");
+  } catch (const std::exception&) {
+    // what() is not printed: it may quote the file's bytes.
+    std::fprintf(stderr, "gvx-inspect: failed (exception)\n");
+  }
+  return 1;
 }
