@@ -5,8 +5,12 @@ max/min pool of level 0, bricks with their aprons, and ``--no-extremes`` writes 
 store with the mean only."""
 
 import json
+import os
 import struct
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -370,3 +374,158 @@ def test_memory_plan_counts_the_brick_index(tmp_path):
              "--threads", "2"], check=False)
     assert r.returncode == 1 and "--memory-gb" in r.stderr, r.stderr
     assert sorted(f.name for f in tmp_path.iterdir()) == ["v.raw", "v.raw.json"]
+
+
+# --- Damaged and crafted stores --------------------------------------------------------------
+# Stores under a brick store's root are served to the network and read by gvx-inspect and the
+# render node, so a crafted file must be a clear error in every reader: never a crash, a hang or
+# an allocation of what a header (and a sparse file) claims.
+
+
+def craft(good, path, header=(), meta=None, entries=None, payload=None, extend_to=None):
+    """Writes `good` with changes to `path`, every CRC redone so that only the change is wrong:
+    header fields (offset, struct format, value), new metadata bytes (put where the old ones
+    were, meta_bytes updated), entries (index -> {field: value}) and payload bytes (offset,
+    bytes). The level-0 entries are copied into the other variants as the format requires;
+    `extend_to` makes the file that long (sparse)."""
+    data = bytearray(Path(good).read_bytes())
+    s = Store(str(good))
+    if meta is not None:
+        del data[s.meta_offset :]
+        data += meta
+        struct.pack_into("<Q", data, 72, len(meta))
+    if payload is not None:
+        offset, new = payload
+        data[offset : offset + len(new)] = new
+    if entries:
+        e = s.entries.copy()
+        for i, fields in entries.items():
+            for k, v in fields.items():
+                e[k][i] = v
+        n0 = int(np.prod(s.levels[0].bricks))
+        for v in range(1, s.variants):
+            e[v * s.bricks_per_variant : v * s.bricks_per_variant + n0] = e[:n0]
+        data[s.index_offset : s.index_offset + e.nbytes] = e.tobytes()
+    for offset, fmt, value in header:
+        struct.pack_into(fmt, data, offset, value)
+    io, ic, mo, mb = struct.unpack_from("<4Q", data, 48)
+    data[240:244] = struct.pack("<I", crc32c(bytes(data[io : io + 32 * ic])))
+    data[244:248] = struct.pack("<I", crc32c(bytes(data[mo : mo + mb])))
+    data[508:512] = struct.pack("<I", crc32c(bytes(data[:508])))
+    Path(path).write_bytes(bytes(data))
+    if extend_to is not None:
+        os.truncate(path, extend_to(io, ic, mo, mb))
+    return path
+
+
+def python_store_error(path, verify, level0_brick=None):
+    """Opens `path` with gvx_client.store (and reads a brick) in a child process; returns its
+    outcome line. A child, so that a reader that loops forever fails the test (the timeout is a
+    guard against a hang, not a measurement)."""
+    code = (
+        "import sys\n"
+        "from gvx_client.store import Store\n"
+        "try:\n"
+        f"    s = Store({str(path)!r}, verify={verify})\n"
+        f"    if {level0_brick!r} is not None: s.brick(0, *{level0_brick!r})\n"
+        "    print('OPENED')\n"
+        "except ValueError as e:\n"
+        "    print('ValueError', e)\n"
+        "except BaseException as e:\n"
+        "    print('OTHER', type(e).__name__)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=120)
+    return r.stdout.strip()
+
+
+def small_store(tmp_path, codec="none"):
+    arr = np.random.default_rng(4).integers(0, 3000, size=(20, 18, 24)).astype(np.uint16)
+    raw = tmp_path / "c.raw"
+    write_raw(raw, arr)
+    good = tmp_path / f"good_{codec}.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", good, "--brick", "8", "--codec", codec, "--quiet"])
+    return good
+
+
+def stored_level0_brick(s, codec=None):
+    """The index and (x, y, z) of the first level-0 brick with a payload (of `codec`)."""
+    bx, by, bz = s.levels[0].bricks
+    for i in range(bx * by * bz):
+        e = s.entries[i]
+        if not e["flags"] & 1 and (codec is None or e["codec"] == codec):
+            return i, (i % bx, (i // bx) % by, i // (bx * by))
+    raise AssertionError("no such brick")
+
+
+HEADER_CASES = {
+    "dims 0 (the level loop never reached one brick)": [(32, "<I", 0)],
+    "brick size 0 (a division by zero)": [(20, "<I", 0)],
+    "dtype 9": [(16, "<I", 9)],
+    "header bytes 0": [(12, "<I", 0)],
+    "index count 2^40": [(56, "<Q", 1 << 40)],
+    "dims 2^32 - 1 (geometry of more than 24 levels)": [(32, "<I", 2**32 - 1)],
+}
+
+
+@pytest.mark.parametrize("case", sorted(HEADER_CASES))
+def test_python_reader_refuses_crafted_headers(tmp_path, case):
+    bad = craft(small_store(tmp_path), tmp_path / "bad.gvx", header=HEADER_CASES[case])
+    for verify in (False, True):
+        assert python_store_error(bad, verify).startswith("ValueError"), (case, verify)
+
+
+def test_huge_metadata_is_refused_before_it_is_read(tmp_path):
+    """meta_bytes of 1 TiB in a sparse file that long: gvx-inspect aborted on bad_alloc and the
+    Python reader raised MemoryError (3 GiB would have been read and checksummed)."""
+    good = small_store(tmp_path)
+    bad = craft(good, tmp_path / "bigmeta.gvx", header=[(72, "<Q", 1 << 40)],
+                extend_to=lambda io, ic, mo, mb: mo + mb)
+    for args in ([], ["--verify"], ["--json"]):
+        r = run([tool("gvx-inspect"), bad, *args], check=False)
+        assert r.returncode == 1 and "metadata" in r.stderr, (args, r.returncode, r.stderr)
+    for verify in (False, True):
+        out = python_store_error(bad, verify)
+        assert out.startswith("ValueError") and "metadata" in out, (verify, out)
+
+
+def test_payloads_that_are_not_one_brick_are_refused(tmp_path):
+    """An uncompressed payload two bytes short (every CRC right) was opened and passed
+    --verify; so did a zstd frame of another size, and a zstd frame declaring 1 TiB made the
+    Python reader allocate it."""
+    good = small_store(tmp_path)
+    s = Store(str(good))
+    i, key = stored_level0_brick(s)
+    e = s.entries[i]
+    off, n = int(e["offset"]), int(e["stored_bytes"])
+    payload = good.read_bytes()[off : off + n - 2]
+    short = craft(good, tmp_path / "short.gvx",
+                  entries={i: {"stored_bytes": n - 2, "crc32c": crc32c(payload)}})
+    for args in ([], ["--verify"]):
+        r = run([tool("gvx-inspect"), short, *args], check=False)
+        assert r.returncode == 1 and f"stores {n - 2} bytes as none" in r.stderr, (args, r)
+    assert python_store_error(short, True, key).startswith("ValueError")
+
+    zstandard = pytest.importorskip("zstandard")
+    goodz = small_store(tmp_path, "zstd")
+    s = Store(str(goodz))
+    i, key = stored_level0_brick(s, codec=2)
+    off, n = int(s.entries["offset"][i]), int(s.entries["stored_bytes"][i])
+    other = zstandard.ZstdCompressor().compress(b"\0" * 1000)  # a valid frame, 1000 bytes
+    # A frame header declaring 2^40 bytes (single segment, 8-byte content size), then the
+    # blocks of `other`: a decoder that trusts it allocates 1 TiB before it finds the lie.
+    desc = other[4]
+    assert desc & 0x20, "zstandard wrote a single-segment frame"
+    fcs_len = {0: 1, 1: 2, 2: 4, 3: 8}[desc >> 6]
+    dict_len = {0: 0, 1: 1, 2: 2, 3: 4}[desc & 3]
+    blocks = other[5 + dict_len + fcs_len :]
+    bomb = other[:4] + bytes([(3 << 6) | (desc & 0x3F)]) + other[5 : 5 + dict_len] + \
+        struct.pack("<Q", 1 << 40) + blocks
+    for name, frame in (("wrong_size.gvx", other), ("bomb.gvx", bomb)):
+        assert len(frame) <= n
+        bad = craft(goodz, tmp_path / name, payload=(off, frame),
+                    entries={i: {"stored_bytes": len(frame), "crc32c": crc32c(frame)}})
+        r = run([tool("gvx-inspect"), bad, "--verify"], check=False)
+        assert r.returncode == 1 and "zstd payload is corrupt" in r.stderr, (name, r)
+        assert python_store_error(bad, True, key).startswith("ValueError"), name

@@ -9,6 +9,7 @@ Compressed bricks need the optional ``zstandard`` / ``lz4`` packages.
 from __future__ import annotations
 
 import json
+import os
 import struct
 from dataclasses import dataclass
 
@@ -30,6 +31,11 @@ _ENTRY = np.dtype(
     ]
 )
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
+# What a reader accepts (docs/brick-format.md, "What a reader checks"): a crafted header must not
+# make it loop, divide by zero or allocate what a (sparse) file claims.
+MAX_LEVELS = 24
+MAX_BRICKS_PER_VARIANT = 1 << 48
+MAX_METADATA_BYTES = 16 << 20
 CONSTANT = 1
 SUBTREE_CONSTANT = 2
 
@@ -62,22 +68,45 @@ class Level:
     first: int
 
 
+def _pyramid(dims, brick_size, path):
+    """The levels for level-0 ``dims`` and brick size N, or ValueError when they are not a
+    pyramid of at most MAX_LEVELS levels and MAX_BRICKS_PER_VARIANT bricks."""
+    levels = []
+    d = list(dims)
+    first = 0
+    while True:
+        if len(levels) == MAX_LEVELS:
+            raise ValueError(f"{path}: pyramid geometry needs more than {MAX_LEVELS} levels")
+        b = [-(-x // brick_size) for x in d]
+        levels.append(Level(tuple(d), tuple(b), first))
+        first += b[0] * b[1] * b[2]
+        if first > MAX_BRICKS_PER_VARIANT:
+            raise ValueError(f"{path}: pyramid geometry has too many bricks")
+        if b == [1, 1, 1]:
+            return levels, first
+        d = [(x + 1) // 2 for x in d]
+
+
 class Store:
-    """An open ``.gvx`` store. ``verify=True`` checks the header, index and metadata CRCs and the
-    entries' codecs and payload extents on open, and each brick's CRC when it is read (slow in
-    Python)."""
+    """An open ``.gvx`` store. Opening always checks the header's geometry and that the index
+    and metadata lie inside the file (a damaged or crafted store is a ValueError, never a hang or
+    an unbounded allocation). ``verify=True`` also checks the header, index and metadata CRCs
+    and the entries' codecs and payload extents on open, and each brick's CRC when it is read
+    (slow in Python). A brick that does not decode to exactly one brick is a ValueError."""
 
     def __init__(self, path: str, verify: bool = False):
         self.path = path
         self.verify = verify
         with open(path, "rb") as f:
+            file_bytes = os.fstat(f.fileno()).st_size
             raw = f.read(512)
             if len(raw) < 512:
                 raise ValueError(f"{path}: shorter than a GVX header")
             fields = _HEADER.unpack(raw)
             if fields[0] != b"GVXBRICK":
                 raise ValueError(f"{path}: not a GVX store")
-            (self.version, _, dtype, self.brick_size, self.apron, self.num_levels) = fields[1:7]
+            (self.version, header_bytes, dtype, self.brick_size, self.apron,
+             self.num_levels) = fields[1:7]
             self.dims = tuple(fields[7:10])
             self.alignment = fields[10]
             self.index_offset, self.index_count, self.meta_offset, self.meta_bytes = fields[11:15]
@@ -93,7 +122,26 @@ class Store:
                 raise ValueError(f"{path}: invalid variant count {self.variants}")
             if verify and crc32c(raw[:508]) != fields[-1]:
                 raise ValueError(f"{path}: header checksum mismatch")
+            if dtype not in _DTYPES:
+                raise ValueError(f"{path}: invalid dtype {dtype} in header")
             self.dtype = np.dtype(_DTYPES[dtype])
+            a = self.alignment
+            if (header_bytes != 512 or not 4 <= self.brick_size <= 256
+                    or self.apron > self.brick_size or not 8 <= a <= 1 << 30 or a & (a - 1)
+                    or 0 in self.dims):
+                raise ValueError(f"{path}: invalid brick geometry or layout in header")
+            # The geometry before anything is sized from the header.
+            self.levels, first = _pyramid(self.dims, self.brick_size, path)
+            self.bricks_per_variant = first
+            if len(self.levels) != self.num_levels or first * self.variants != self.index_count:
+                raise ValueError(f"{path}: pyramid geometry disagrees with the header")
+            index_bytes = self.index_count * 32
+            if (self.index_offset > file_bytes or index_bytes > file_bytes - self.index_offset
+                    or self.meta_offset > file_bytes
+                    or self.meta_bytes > file_bytes - self.meta_offset):
+                raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
+            if self.meta_bytes > MAX_METADATA_BYTES:
+                raise ValueError(f"{path}: metadata of {self.meta_bytes} bytes is over the limit")
             f.seek(self.index_offset)
             index = f.read(self.index_count * 32)
             f.seek(self.meta_offset)
@@ -104,8 +152,13 @@ class Store:
                     raise ValueError(f"{path}: brick index checksum mismatch")
                 if len(meta) != self.meta_bytes or crc32c(meta) != meta_crc:
                     raise ValueError(f"{path}: metadata checksum mismatch")
+            if len(index) != index_bytes or len(meta) != self.meta_bytes:
+                raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
             self.entries = np.frombuffer(index, dtype=_ENTRY)
-            self.meta = json.loads(meta.decode("utf-8"))
+            try:
+                self.meta = json.loads(meta.decode("utf-8"))
+            except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, or nested too deep
+                raise ValueError(f"{path}: metadata is not valid JSON") from e
         if verify:
             stored = (self.entries["flags"] & CONSTANT) == 0
             if np.any(self.entries["codec"] > 2):
@@ -113,19 +166,6 @@ class Store:
             end = self.entries["offset"] + self.entries["stored_bytes"].astype(np.uint64)
             if np.any(stored & (end > np.uint64(self.index_offset))):
                 raise ValueError(f"{path}: an entry points past the payload area")
-        self.levels = []
-        d = list(self.dims)
-        first = 0
-        while True:
-            b = [-(-x // self.brick_size) for x in d]
-            self.levels.append(Level(tuple(d), tuple(b), first))
-            first += b[0] * b[1] * b[2]
-            if b == [1, 1, 1]:
-                break
-            d = [(x + 1) // 2 for x in d]
-        self.bricks_per_variant = first
-        if len(self.levels) != self.num_levels or first * self.variants != self.index_count:
-            raise ValueError(f"{path}: pyramid geometry disagrees with the header")
         n0 = self.levels[0].bricks[0] * self.levels[0].bricks[1] * self.levels[0].bricks[2]
         for v in range(1, self.variants):
             if self.entries[v * first : v * first + n0].tobytes() != self.entries[:n0].tobytes():
@@ -156,22 +196,38 @@ class Store:
         s = self.side
         if e["flags"] & CONSTANT:
             return np.full((s, s, s), e["value"], dtype=self.dtype)
+        what = f"{self.path}: {variant} brick {(level, x, y, z)}"
         with open(self.path, "rb") as f:
             f.seek(int(e["offset"]))
             data = f.read(int(e["stored_bytes"]))
+        if len(data) != int(e["stored_bytes"]):
+            raise ValueError(f"{what} is past the end of the file (truncated store?)")
         if self.verify and crc32c(data) != int(e["crc32c"]):
-            raise ValueError(f"{self.path}: {variant} brick {(level, x, y, z)} checksum mismatch")
+            raise ValueError(f"{what} checksum mismatch")
         codec = int(e["codec"])
-        if codec == 1:
-            import lz4.block
+        expected = s**3 * self.dtype.itemsize
+        try:
+            if codec == 1:
+                import lz4.block
 
-            data = lz4.block.decompress(data, uncompressed_size=s**3 * self.dtype.itemsize)
-        elif codec == 2:
-            import zstandard
+                data = lz4.block.decompress(data, uncompressed_size=expected)
+            elif codec == 2:
+                import zstandard
 
-            data = zstandard.ZstdDecompressor().decompress(
-                data, max_output_size=s**3 * self.dtype.itemsize
-            )
+                # A frame that declares its size is decoded into a buffer of that size, whatever
+                # max_output_size says: refuse any other size before allocating it.
+                size = zstandard.frame_content_size(data)
+                if size not in (-1, expected):
+                    raise ValueError(f"zstd frame declares {size} bytes")
+                data = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected)
+            elif codec != 0:
+                raise ValueError(f"unknown codec {codec}")
+        except ImportError:
+            raise
+        except Exception as exc:  # the codecs' own errors (LZ4BlockError, ZstdError)
+            raise ValueError(f"{what}: payload is corrupt ({exc})") from exc
+        if len(data) != expected:
+            raise ValueError(f"{what} decodes to {len(data)} bytes, not {expected}")
         return np.frombuffer(data, dtype=self.dtype).reshape(s, s, s)
 
     def level_array(self, level: int, variant: str = "mean") -> np.ndarray:
