@@ -11,6 +11,7 @@ Every server is killed at the end of its test; every call has a deadline."""
 import os
 import random
 import shutil
+import struct
 import time
 from pathlib import Path
 
@@ -475,6 +476,66 @@ def test_store_with_bricks_over_the_send_limit_is_not_served(tmp_path, server_fa
     s.stop()
     assert "FetchBricks big (mean): 1 keys, 4394000 bytes, 0 errors" in s.stderr()
     assert "went away" not in s.stderr()
+
+
+def recrc(data):
+    """Redoes the index, metadata and header CRCs of a store's bytes (so only a change is wrong)."""
+    io, ic, mo, mb = struct.unpack_from("<4Q", data, 48)
+    data[240:244] = struct.pack("<I", crc32c(bytes(data[io : io + 32 * ic])))
+    data[244:248] = struct.pack("<I", crc32c(bytes(data[mo : mo + mb])))
+    data[508:512] = struct.pack("<I", crc32c(bytes(data[:508])))
+    return bytes(data)
+
+
+def test_damaged_and_crafted_stores_are_not_served(stores, tmp_path, server_factory):
+    """Stores that no reader could use are skipped at load (NOT_FOUND, left out of
+    ListVolumes), the server stays up and serves the good store beside them: an uncompressed
+    payload shorter than a brick (its CRCs right) and metadata that is not UTF-8 were served
+    (the first undecodable by every client, the second breaking GetVolume with an opaque
+    INTERNAL); metadata of 1 TiB in a sparse file, a truncated store, and a store truncated in
+    place while served."""
+    root = tmp_path / "root"
+    root.mkdir()
+    good = (stores / "ct_n.gvx").read_bytes()
+    (root / "good.gvx").write_bytes(good)
+    st = Store(str(stores / "ct_n.gvx"))
+    bx, by, bz = st.levels[0].bricks
+    i = next(i for i in range(bx * by * bz) if not st.entries["flags"][i] & 1)
+    e = st.entries.copy()
+    e["stored_bytes"][i] -= 2
+    off = int(e["offset"][i])
+    e["crc32c"][i] = crc32c(good[off : off + int(e["stored_bytes"][i])])
+    n0, t = bx * by * bz, st.bricks_per_variant
+    for v in range(1, st.variants):
+        e[v * t : v * t + n0] = e[:n0]
+    data = bytearray(good)
+    data[st.index_offset : st.index_offset + e.nbytes] = e.tobytes()
+    (root / "short.gvx").write_bytes(recrc(data))
+    data = bytearray(good[: st.meta_offset]) + b'{"modality": "CT\xff"}'
+    struct.pack_into("<Q", data, 72, len(data) - st.meta_offset)
+    (root / "utf.gvx").write_bytes(recrc(data))
+    data = bytearray(good)
+    struct.pack_into("<Q", data, 72, 1 << 40)
+    (root / "bigmeta.gvx").write_bytes(recrc(data))
+    os.truncate(root / "bigmeta.gvx", st.meta_offset + (1 << 40))
+    (root / "truncated.gvx").write_bytes(good[: len(good) // 2])
+    (root / "cut.gvx").write_bytes(good)
+
+    s = server_factory(root)
+    c = brickstore.connect(s.addr, timeout=10)
+    assert [v.volume_id for v in c.list_volumes()] == ["cut", "good"]
+    c.get_volume("cut")
+    os.truncate(root / "cut.gvx", len(good) - 1)  # in place, while served
+    for vid in ("short", "utf", "bigmeta", "truncated", "cut"):
+        with pytest.raises(grpc.RpcError) as err:
+            c.get_volume(vid)
+        assert err.value.code() == grpc.StatusCode.NOT_FOUND, vid
+    keys = all_keys(st)[:4]
+    got = list(c.fetch_bricks("good", keys))
+    assert [k for k, _, _ in got] == keys
+    assert [v.volume_id for v in c.list_volumes()] == ["good"]
+    assert s.alive()
+    c.close()
 
 
 def file_header_crc(path):

@@ -67,6 +67,12 @@ class StoreReader {
   size_t bytes_per_voxel_ = 0;
 };
 
+// True when `s` is well-formed UTF-8 (no overlong forms, surrogates or code points past
+// U+10FFFF). The brick store checks a store's metadata with it before serving the store: the
+// metadata travels as a protobuf string, and anything else reaches a client as an undecodable
+// GetVolume response.
+bool IsValidUtf8(const std::string& s);
+
 // Fills `n` voxels of dtype at dst with `value` (converted to the dtype).
 void FillConstant(DType dtype, float value, void* dst, size_t n);
 

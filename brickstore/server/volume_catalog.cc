@@ -72,6 +72,9 @@ VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileS
                  name.c_str());
   } else if (!s.ok()) {
     std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
+  } else if (!IsValidUtf8(reader->metadata_json())) {
+    // GetVolume sends it as a protobuf string: no client could decode the response.
+    std::fprintf(stderr, "gvx-brickstore: skipping %s: its metadata is not UTF-8\n", id.c_str());
   } else if (const uint64_t largest = LargestStored(*reader);
              options_.max_message_bytes != 0 &&
              largest + kBrickPayloadOverheadBytes > options_.max_message_bytes) {

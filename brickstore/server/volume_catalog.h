@@ -5,7 +5,8 @@
 // reach a file outside the root. Skipped: dotfiles (the writer's `.NAME.gvx.tmp-PID`), names
 // that break the pattern, anything that is not a regular file (symlinks included), and files
 // that StoreReader refuses or whose opening throws (one bad file never takes the server down),
-// and stores with a brick too large for the send limit (no fetch of it could succeed: the log
+// stores whose metadata is not UTF-8 (GetVolume sends it as a protobuf string), and stores with
+// a brick too large for the send limit (no fetch of it could succeed: the log
 // says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
 // re-opened on every scan, and is retried once it changes. Find stats a known id's file on
 // every call, so a store replaced by rename (the writer's temporary renamed onto NAME.gvx) is
