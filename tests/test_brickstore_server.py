@@ -22,6 +22,7 @@ import pytest
 from conftest import Proc, phantom_store, run, self_signed, tool
 from gvx_client import brickstore
 from gvx_client.store import Store, crc32c
+from test_store_numpy import zstd_frame_declaring
 
 TOKEN = "s3cr3t-token-0123456789abcdef"
 
@@ -159,6 +160,12 @@ def test_fetch_in_order_bytes_as_stored(served, stores, vid):
     assert n_payload > 0
     if vid == "ct_z":
         assert any(c_ == 2 for _, c_, _ in got)  # compressed bytes really passed through
+        # A fetched frame whose header declares 1 TiB is refused, not decoded into 1 TiB.
+        zstandard = pytest.importorskip("zstandard")
+        key = next(k for k, c_, d in got if c_ == 2)
+        bomb = zstd_frame_declaring(zstandard.ZstdCompressor().compress(b"\0" * 1000), 1 << 40)
+        with pytest.raises(ValueError, match="zstd frame declares"):
+            brickstore.decode(vol, key, 2, bomb)
     # The payload's crc32c is the entry's, and ordinals count the request.
     pays = list(c.fetch_payloads(vid, keys[:5]))
     assert [p.ordinal for p in pays] == list(range(5))

@@ -490,6 +490,19 @@ def test_huge_metadata_is_refused_before_it_is_read(tmp_path):
         assert out.startswith("ValueError") and "metadata" in out, (verify, out)
 
 
+def zstd_frame_declaring(frame: bytes, size: int) -> bytes:
+    """``frame`` (single segment) with a header that declares ``size`` bytes (8-byte content
+    size) before the same blocks: a decoder that trusts it allocates ``size`` before it finds
+    the lie."""
+    desc = frame[4]
+    assert desc & 0x20, "zstandard wrote a single-segment frame"
+    fcs_len = {0: 1, 1: 2, 2: 4, 3: 8}[desc >> 6]
+    dict_len = {0: 0, 1: 1, 2: 2, 3: 4}[desc & 3]
+    blocks = frame[5 + dict_len + fcs_len :]
+    return frame[:4] + bytes([(3 << 6) | (desc & 0x3F)]) + frame[5 : 5 + dict_len] + \
+        struct.pack("<Q", size) + blocks
+
+
 def test_payloads_that_are_not_one_brick_are_refused(tmp_path):
     """An uncompressed payload two bytes short (every CRC right) was opened and passed
     --verify; so did a zstd frame of another size, and a zstd frame declaring 1 TiB made the
@@ -513,15 +526,7 @@ def test_payloads_that_are_not_one_brick_are_refused(tmp_path):
     i, key = stored_level0_brick(s, codec=2)
     off, n = int(s.entries["offset"][i]), int(s.entries["stored_bytes"][i])
     other = zstandard.ZstdCompressor().compress(b"\0" * 1000)  # a valid frame, 1000 bytes
-    # A frame header declaring 2^40 bytes (single segment, 8-byte content size), then the
-    # blocks of `other`: a decoder that trusts it allocates 1 TiB before it finds the lie.
-    desc = other[4]
-    assert desc & 0x20, "zstandard wrote a single-segment frame"
-    fcs_len = {0: 1, 1: 2, 2: 4, 3: 8}[desc >> 6]
-    dict_len = {0: 0, 1: 1, 2: 2, 3: 4}[desc & 3]
-    blocks = other[5 + dict_len + fcs_len :]
-    bomb = other[:4] + bytes([(3 << 6) | (desc & 0x3F)]) + other[5 : 5 + dict_len] + \
-        struct.pack("<Q", 1 << 40) + blocks
+    bomb = zstd_frame_declaring(other, 1 << 40)
     for name, frame in (("wrong_size.gvx", other), ("bomb.gvx", bomb)):
         assert len(frame) <= n
         bad = craft(goodz, tmp_path / name, payload=(off, frame),

@@ -23,7 +23,7 @@ import numpy as np
 from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
-from gvx_client.store import _ENTRY, CONSTANT, VARIANTS, Level
+from gvx_client.store import _ENTRY, CONSTANT, VARIANTS, Level, decode_payload
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -194,14 +194,8 @@ def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes,
     e = volume.entries[volume.index(*key, variant=variant)]
     if int(e["flags"]) & CONSTANT:
         return np.full((s, s, s), e["value"], dtype=volume.dtype)
-    if codec == 1:
-        import lz4.block
-
-        data = lz4.block.decompress(data, uncompressed_size=volume.decoded_brick_bytes)
-    elif codec == 2:
-        import zstandard
-
-        data = zstandard.ZstdDecompressor().decompress(data, max_output_size=volume.decoded_brick_bytes)
+    # A crafted or damaged payload is a ValueError, never a buffer of the size its frame claims.
+    data = decode_payload(codec, data, s**3 * volume.dtype.itemsize, f"{variant} brick {tuple(key)}")
     return np.frombuffer(data, dtype=volume.dtype).reshape(s, s, s)
 
 

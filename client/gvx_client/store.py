@@ -87,6 +87,34 @@ def _pyramid(dims, brick_size, path):
         d = [(x + 1) // 2 for x in d]
 
 
+
+def decode_payload(codec: int, data: bytes, expected: int, what: str) -> bytes:
+    """A stored payload (codec 0 none, 1 lz4, 2 zstd) decoded to exactly ``expected`` bytes, one
+    brick; anything else is a ValueError that starts with ``what``."""
+    try:
+        if codec == 1:
+            import lz4.block
+
+            data = lz4.block.decompress(data, uncompressed_size=expected)
+        elif codec == 2:
+            import zstandard
+
+            # A frame that declares its size is decoded into a buffer of that size, whatever
+            # max_output_size says: refuse any other size before allocating it.
+            size = zstandard.frame_content_size(data)
+            if size not in (-1, expected):
+                raise ValueError(f"zstd frame declares {size} bytes")
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected)
+        elif codec != 0:
+            raise ValueError(f"unknown codec {codec}")
+    except ImportError:
+        raise
+    except Exception as exc:  # the codecs' own errors (LZ4BlockError, ZstdError)
+        raise ValueError(f"{what}: payload is corrupt ({exc})") from exc
+    if len(data) != expected:
+        raise ValueError(f"{what} decodes to {len(data)} bytes, not {expected}")
+    return data
+
 class Store:
     """An open ``.gvx`` store. Opening always checks the header's geometry and that the index
     and metadata lie inside the file (a damaged or crafted store is a ValueError, never a hang or
@@ -204,30 +232,7 @@ class Store:
             raise ValueError(f"{what} is past the end of the file (truncated store?)")
         if self.verify and crc32c(data) != int(e["crc32c"]):
             raise ValueError(f"{what} checksum mismatch")
-        codec = int(e["codec"])
-        expected = s**3 * self.dtype.itemsize
-        try:
-            if codec == 1:
-                import lz4.block
-
-                data = lz4.block.decompress(data, uncompressed_size=expected)
-            elif codec == 2:
-                import zstandard
-
-                # A frame that declares its size is decoded into a buffer of that size, whatever
-                # max_output_size says: refuse any other size before allocating it.
-                size = zstandard.frame_content_size(data)
-                if size not in (-1, expected):
-                    raise ValueError(f"zstd frame declares {size} bytes")
-                data = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected)
-            elif codec != 0:
-                raise ValueError(f"unknown codec {codec}")
-        except ImportError:
-            raise
-        except Exception as exc:  # the codecs' own errors (LZ4BlockError, ZstdError)
-            raise ValueError(f"{what}: payload is corrupt ({exc})") from exc
-        if len(data) != expected:
-            raise ValueError(f"{what} decodes to {len(data)} bytes, not {expected}")
+        data = decode_payload(int(e["codec"]), data, s**3 * self.dtype.itemsize, what)
         return np.frombuffer(data, dtype=self.dtype).reshape(s, s, s)
 
     def level_array(self, level: int, variant: str = "mean") -> np.ndarray:
