@@ -137,3 +137,17 @@ def test_cache_too_small_to_converge_still_writes_the_full_image(tmp_path):
     img = np.asarray(Image.open(out))
     assert img.shape[:2] == (280, 300)
     assert img[..., :3].max() > 0  # coarse, not empty
+
+
+def test_size_must_be_exactly_w_x_h(tmp_path):
+    """--size is two whole numbers and nothing else: trailing text, a sign or a third field
+    used to be dropped by sscanf and the image rendered at whatever size came first."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for size in ("64x64junk", "64x64x", "64x+64", " 64x64", "64x64x2", "0x64", "64x0", "-5x10",
+                 "8193x64", "64", "x64", "64.5x64", "4294967360x64"):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--size", size],
+                check=False, timeout=60)
+        assert p.returncode == 2, (size, p.stderr)
+        assert "--size" in p.stderr, (size, p.stderr)
+        assert not out.exists(), size

@@ -11,6 +11,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -80,6 +81,26 @@ bool Numbers(const std::string& t, int n, double* out) {
   return true;
 }
 
+// "WxH": two whole numbers of 1..8192 digits only (no sign, space or trailing text), else false.
+bool ParseSize(const std::string& t, uint32_t* w, uint32_t* h) {
+  const size_t x = t.find('x');
+  if (x == std::string::npos) return false;
+  uint32_t v[2];
+  const std::string part[2] = {t.substr(0, x), t.substr(x + 1)};
+  for (int k = 0; k < 2; ++k) {
+    if (part[k].empty() || part[k].size() > 5) return false;
+    v[k] = 0;
+    for (char c : part[k]) {
+      if (c < '0' || c > '9') return false;
+      v[k] = v[k] * 10 + uint32_t(c - '0');
+    }
+    if (v[k] < 1 || v[k] > 8192) return false;
+  }
+  *w = v[0];
+  *h = v[1];
+  return true;
+}
+
 // A whole number in [lo, 1e6], else exits with a usage error.
 int WholeNumber(const std::string& opt, const std::string& t, int lo) {
   const double n = Number(opt, t);
@@ -113,9 +134,10 @@ int main(int argc, char** argv) {
     if (a == "-o" || a == "--output") out = next();
     else if (a == "--device") device = next();
     else if (a == "--size") {
-      unsigned w, h;
-      if (std::sscanf(next().c_str(), "%ux%u", &w, &h) != 2 || !w || !h || w > 8192 || h > 8192) {
-        std::fprintf(stderr, "gvx-snap: --size wants WxH (at most 8192x8192)\n");
+      uint32_t w, h;
+      const std::string t = next();
+      if (!ParseSize(t, &w, &h)) {
+        std::fprintf(stderr, "gvx-snap: --size wants WxH, each 1..8192, not '%s'\n", t.c_str());
         return 2;
       }
       view.width = w;
