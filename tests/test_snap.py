@@ -151,3 +151,16 @@ def test_size_must_be_exactly_w_x_h(tmp_path):
         assert p.returncode == 2, (size, p.stderr)
         assert "--size" in p.stderr, (size, p.stderr)
         assert not out.exists(), size
+
+
+def test_window_zero_is_refused(tmp_path):
+    """--window 0 is no window at all: it used to be taken as 'no --window given' and the image
+    came out with the store's default window, silently."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for opt in (["--window", "0", "--mode", "mip"], ["--window", "0", "--level", "40"],
+                ["--window", "-0", "--mode", "slice"]):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", *opt], check=False, timeout=60)
+        assert p.returncode == 2, (opt, p.stderr)
+        assert "--window" in p.stderr, (opt, p.stderr)
+        assert not out.exists(), opt

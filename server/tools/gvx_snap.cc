@@ -118,7 +118,7 @@ int main(int argc, char** argv) {
   gvx::ViewParams view;
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
-  bool have_box = false;
+  bool have_box = false, have_window = false;
   double box[6], plane[4], near_mm = 0, far_mm = 0;
   int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
@@ -159,7 +159,7 @@ int main(int argc, char** argv) {
     else if (a == "--mode") {
       if (!ParseMode(next(), &view.mode)) { std::fprintf(stderr, "gvx-snap: unknown mode\n"); return 2; }
     } else if (a == "--preset") preset = next();
-    else if (a == "--window") window = Number(a, next());
+    else if (a == "--window") { window = Number(a, next()); have_window = true; }
     else if (a == "--level") { level = Number(a, next()); have_level = true; }
     else if (a == "--iso") view.iso_value = Number(a, next());
     else if (a == "--slab") view.slab_mm = Number(a, next());
@@ -228,7 +228,7 @@ int main(int argc, char** argv) {
     const gvx::Status bs = gvx::SetPatientClipBox(info, box, box + 3, &view);
     if (!bs.ok()) { std::fprintf(stderr, "gvx-snap: --clip-box: %s\n", bs.message().c_str()); return 2; }
   }
-  if (window != 0 || have_level) {
+  if (have_window || have_level) {
     if (!(window > 0)) { std::fprintf(stderr, "gvx-snap: --window must be > 0 (and --level needs it)\n"); return 2; }
     view.has_window = true;
     view.window_width = window;
