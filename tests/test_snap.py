@@ -164,3 +164,16 @@ def test_window_zero_is_refused(tmp_path):
         assert p.returncode == 2, (opt, p.stderr)
         assert "--window" in p.stderr, (opt, p.stderr)
         assert not out.exists(), opt
+
+
+def test_unknown_choices_name_the_option(tmp_path):
+    """An unknown value of a choice option exits 2 with the option, the value and the choices."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for opt, choices in ((["--mode", "volume"], "dvr"), (["--slab-mode", "max"], "minip"),
+                         (["--descent", "fast"], "paper"), (["--view", "front"], "anterior"),
+                         (["--device", "gpu"], "cuda"), (["--preset", "bone"], "ct-bone")):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, *opt], check=False, timeout=60)
+        assert p.returncode == 2, (opt, p.stderr)
+        assert opt[0] in p.stderr and opt[1] in p.stderr and choices in p.stderr, (opt, p.stderr)
+        assert not out.exists(), opt

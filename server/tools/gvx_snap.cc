@@ -55,6 +55,13 @@ bool ParseMode(const std::string& s, gvx::RenderMode* m) {
   return true;
 }
 
+// A value that is none of an option's choices: a usage error naming the option and the choices.
+int Unknown(const std::string& opt, const std::string& value, const std::string& choices) {
+  std::fprintf(stderr, "gvx-snap: %s: unknown value '%s' (one of %s)\n", opt.c_str(), value.c_str(),
+               choices.c_str());
+  return 2;
+}
+
 // The whole of `t` as one finite number, else exits with a usage error naming the option.
 double Number(const std::string& opt, const std::string& t) {
   char* end = nullptr;
@@ -132,7 +139,11 @@ int main(int argc, char** argv) {
       return argv[++i];
     };
     if (a == "-o" || a == "--output") out = next();
-    else if (a == "--device") device = next();
+    else if (a == "--device") {
+      device = next();
+      if (device != "auto" && device != "cuda" && device != "cpu")
+        return Unknown(a, device, "auto, cuda or cpu");
+    }
     else if (a == "--size") {
       uint32_t w, h;
       const std::string t = next();
@@ -157,7 +168,8 @@ int main(int argc, char** argv) {
       have_camera = true;
     } else if (a == "--ortho") view.camera.ortho = true;
     else if (a == "--mode") {
-      if (!ParseMode(next(), &view.mode)) { std::fprintf(stderr, "gvx-snap: unknown mode\n"); return 2; }
+      const std::string m = next();
+      if (!ParseMode(m, &view.mode)) return Unknown(a, m, "dvr, mip, minip, iso or slice");
     } else if (a == "--preset") preset = next();
     else if (a == "--window") { window = Number(a, next()); have_window = true; }
     else if (a == "--level") { level = Number(a, next()); have_level = true; }
@@ -168,12 +180,12 @@ int main(int argc, char** argv) {
       if (m == "mip") view.slab_mode = gvx::SlabMode::kMip;
       else if (m == "minip") view.slab_mode = gvx::SlabMode::kMinIp;
       else if (m == "avg") view.slab_mode = gvx::SlabMode::kAverage;
-      else { std::fprintf(stderr, "gvx-snap: unknown slab mode\n"); return 2; }
+      else return Unknown(a, m, "mip, minip or avg");
     } else if (a == "--quality") view.quality = Number(a, next());
     else if (a == "--cache-gb") ropt.cache_gb = Number(a, next());
     else if (a == "--descent") {
       const std::string d = next();
-      if (d != "direct" && d != "paper") return Usage();
+      if (d != "direct" && d != "paper") return Unknown(a, d, "direct or paper");
       ropt.refine_to_target = d == "direct";
     } else if (a == "--no-skip-invisible") ropt.skip_invisible = false;
     else if (a == "--no-extremes") ropt.extremes = false;
@@ -221,8 +233,7 @@ int main(int argc, char** argv) {
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
   const gvx::VolumeInfo& info = src->info();
   if (!have_camera && !gvx::NamedView(view_name, info, &view.camera)) {
-    std::fprintf(stderr, "gvx-snap: unknown view '%s'\n", view_name.c_str());
-    return 2;
+    return Unknown("--view", view_name, "anterior, posterior, left, right, superior or inferior");
   }
   if (have_box) {
     const gvx::Status bs = gvx::SetPatientClipBox(info, box, box + 3, &view);
@@ -237,9 +248,8 @@ int main(int argc, char** argv) {
   if (preset.empty()) preset = info.rescale_intercept != 0 || info.value_min < 0 ? "ct-bone" : "grayscale";
   if (!gvx::GetPreset(preset, info, &view.tf)) {
     std::string names;
-    for (auto& n : gvx::PresetNames()) names += " " + n;
-    std::fprintf(stderr, "gvx-snap: unknown preset '%s' (known:%s)\n", preset.c_str(), names.c_str());
-    return 2;
+    for (auto& n : gvx::PresetNames()) names += ", " + n;
+    return Unknown("--preset", preset, names.substr(2));
   }
   if (const gvx::Status vs = gvx::CheckView(view); !vs.ok()) {
     std::fprintf(stderr, "gvx-snap: %s\n", vs.message().c_str());
