@@ -177,3 +177,13 @@ def test_unknown_choices_name_the_option(tmp_path):
         assert p.returncode == 2, (opt, p.stderr)
         assert opt[0] in p.stderr and opt[1] in p.stderr and choices in p.stderr, (opt, p.stderr)
         assert not out.exists(), opt
+
+
+def test_huge_cache_is_the_whole_store_not_eight_slots(tmp_path):
+    """--cache-gb 1e300 is more than the store needs: the cache holds every brick, as with
+    1e6, and the view converges (the byte count used to overflow to a cache of 8 slots)."""
+    store = phantom_store(tmp_path, "ph", (40, 36, 44))
+    big = snap(store, tmp_path / "a.png", "--cache-gb", "1e6")
+    huge = snap(store, tmp_path / "b.png", "--cache-gb", "1e300")
+    assert big["converged"] and huge["converged"]
+    assert huge["slots"] == big["slots"] > 8

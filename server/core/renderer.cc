@@ -59,7 +59,12 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   cfg.side = pyr.stored_side();
   cfg.format = PoolFormat(uint32_t(info.dtype));
   const uint64_t slot_bytes = uint64_t(pyr.stored_voxels()) * DTypeSize(info.dtype);
-  const uint64_t budget = uint64_t(opt.cache_gb * double(1ull << 30));
+  // A budget beyond what uint64 counts (1e300 GB) is the most there is: the cast of a double
+  // out of range is undefined (it came out as a cache of 8 slots).
+  if (!std::isfinite(opt.cache_gb) || !(opt.cache_gb > 0))
+    return Status::Error("cache_gb must be a finite number > 0");
+  const double budget_bytes = opt.cache_gb * double(1ull << 30);
+  const uint64_t budget = budget_bytes >= 0x1p63 ? uint64_t(1) << 63 : uint64_t(budget_bytes);
   uint64_t slots = budget / slot_bytes;
   // Never more slots than bricks that are not constant (the variants' own bricks of levels >= 1
   // included), never fewer than 8.
