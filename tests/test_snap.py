@@ -187,3 +187,19 @@ def test_huge_cache_is_the_whole_store_not_eight_slots(tmp_path):
     huge = snap(store, tmp_path / "b.png", "--cache-gb", "1e300")
     assert big["converged"] and huge["converged"]
     assert huge["slots"] == big["slots"] > 8
+
+
+def test_bad_output_paths_are_refused_before_rendering(tmp_path):
+    """-o and --depth in a folder that is not there, or -o with a name that says no format
+    gvx-snap writes, exit at once with the option named and leave no file at all (a missing
+    --depth folder used to be found after the image had been written)."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    out = tmp_path / "x.png"
+    for args, why in (([ "-o", tmp_path / "no" / "x.png"], "-o"),
+                      (["-o", tmp_path / "x.jpg"], ".png"), (["-o", tmp_path / "x"], ".png"),
+                      (["-o", out, "--depth", tmp_path / "no" / "d.raw"], "--depth")):
+        p = run([tool("gvx-snap"), store, *args, "--device", "cpu", "--size", "32x32"],
+                check=False, timeout=60)
+        assert p.returncode == 2, (args, p.stderr)
+        assert why in p.stderr, (args, p.stderr)
+        assert sorted(f.name for f in tmp_path.iterdir()) == ["ph.gvx", "ph.raw", "ph.raw.json"], args

@@ -18,6 +18,9 @@
 #include <string>
 #include <vector>
 
+#include <sys/stat.h>
+#include <unistd.h>
+
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 #include "server/tools/image_io.h"
@@ -60,6 +63,27 @@ int Unknown(const std::string& opt, const std::string& value, const std::string&
   std::fprintf(stderr, "gvx-snap: %s: unknown value '%s' (one of %s)\n", opt.c_str(), value.c_str(),
                choices.c_str());
   return 2;
+}
+
+bool EndsWith(const std::string& s, const std::string& tail) {
+  return s.size() >= tail.size() && s.compare(s.size() - tail.size(), tail.size(), tail) == 0;
+}
+
+// Whether the folder that `path` names a file in exists and may be written, checked before the
+// render so that a long render does not end on "cannot create"; the message says why not.
+bool FolderWritable(const std::string& opt, const std::string& path) {
+  const size_t slash = path.rfind('/');
+  const std::string dir = slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
+  struct stat st;
+  if (stat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) {
+    std::fprintf(stderr, "gvx-snap: %s %s: there is no folder %s\n", opt.c_str(), path.c_str(), dir.c_str());
+    return false;
+  }
+  if (access(dir.c_str(), W_OK | X_OK) != 0) {
+    std::fprintf(stderr, "gvx-snap: %s %s: folder %s is not writable\n", opt.c_str(), path.c_str(), dir.c_str());
+    return false;
+  }
+  return true;
 }
 
 // The whole of `t` as one finite number, else exits with a usage error naming the option.
@@ -222,6 +246,14 @@ int main(int argc, char** argv) {
     else return Usage();
   }
   if (store.empty() || out.empty()) return Usage();
+  // WriteImage picks the format by name and writes PNG for any other name: a .jpg or a name
+  // without a suffix would hold a PNG.
+  if (!EndsWith(out, ".png") && !EndsWith(out, ".pam") && !EndsWith(out, ".ppm")) {
+    std::fprintf(stderr, "gvx-snap: -o %s: the name must end in .png, .pam or .ppm\n", out.c_str());
+    return 2;
+  }
+  if (!FolderWritable("-o", out) || (!depth_path.empty() && !FolderWritable("--depth", depth_path)))
+    return 2;
   if (const gvx::Status ns = gvx::SetNearFar(near_mm, far_mm, &view.camera); !ns.ok()) {
     std::fprintf(stderr, "gvx-snap: --near/--far: %s\n", ns.message().c_str());
     return 2;
