@@ -203,3 +203,18 @@ def test_bad_output_paths_are_refused_before_rendering(tmp_path):
         assert p.returncode == 2, (args, p.stderr)
         assert why in p.stderr, (args, p.stderr)
         assert sorted(f.name for f in tmp_path.iterdir()) == ["ph.gvx", "ph.raw", "ph.raw.json"], args
+
+
+def test_empty_clip_box_is_refused(tmp_path):
+    """A --clip-box that misses the volume, or has no thickness, leaves nothing to draw: refused
+    with the reason, not rendered as a black image."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    c, ext = store_geometry(store)
+    far = c + 2 * ext
+    for b in ([*far, *(far + 10)], [*c, *(c + [10, 0, 10])], [*(c - 5), *(c - 5)]):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu",
+                 "--clip-box", ",".join(f"{v:.4f}" for v in b)], check=False, timeout=60)
+        assert p.returncode == 2, (b, p.stderr)
+        assert "--clip-box" in p.stderr and "empty" in p.stderr, (b, p.stderr)
+        assert not out.exists(), b

@@ -270,6 +270,13 @@ int main(int argc, char** argv) {
   if (have_box) {
     const gvx::Status bs = gvx::SetPatientClipBox(info, box, box + 3, &view);
     if (!bs.ok()) { std::fprintf(stderr, "gvx-snap: --clip-box: %s\n", bs.message().c_str()); return 2; }
+    // Nothing of the volume inside (the box misses it, or is flat): the image would be empty.
+    for (int k = 0; k < 3; ++k)
+      if (!(view.clip_hi[k] > view.clip_lo[k])) {
+        std::fprintf(stderr, "gvx-snap: --clip-box: the box is empty: it has no thickness along "
+                     "%c or lies outside the volume\n", "xyz"[k]);
+        return 2;
+      }
   }
   if (have_window || have_level) {
     if (!(window > 0)) { std::fprintf(stderr, "gvx-snap: --window must be > 0 (and --level needs it)\n"); return 2; }
