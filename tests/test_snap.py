@@ -218,3 +218,15 @@ def test_empty_clip_box_is_refused(tmp_path):
         assert p.returncode == 2, (b, p.stderr)
         assert "--clip-box" in p.stderr and "empty" in p.stderr, (b, p.stderr)
         assert not out.exists(), b
+
+
+def test_repeat_with_reference_is_refused(tmp_path):
+    """--repeat times warm frames of the octree renderer; with --reference there are none, and
+    the repeats used to be dropped without a word."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    out = tmp_path / "x.png"
+    p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--reference", "--repeat", "2"],
+            check=False, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "--repeat" in p.stderr and "--reference" in p.stderr
+    assert not out.exists()

@@ -246,6 +246,11 @@ int main(int argc, char** argv) {
     else return Usage();
   }
   if (store.empty() || out.empty()) return Usage();
+  if (reference && repeat > 0) {
+    std::fprintf(stderr, "gvx-snap: --repeat times warm frames of the octree renderer; "
+                 "--reference has none\n");
+    return 2;
+  }
   // WriteImage picks the format by name and writes PNG for any other name: a .jpg or a name
   // without a suffix would hold a PNG.
   if (!EndsWith(out, ".png") && !EndsWith(out, ".pam") && !EndsWith(out, ".ppm")) {
