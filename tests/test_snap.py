@@ -230,3 +230,16 @@ def test_repeat_with_reference_is_refused(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "--repeat" in p.stderr and "--reference" in p.stderr
     assert not out.exists()
+
+
+def test_view_and_camera_together_are_refused(tmp_path):
+    """--camera sets the whole camera; a --view beside it used to be dropped without a word
+    (an unknown --view name too)."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for name in ("left", "nowhere"):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--view", name,
+                 "--camera", "0,-500,0,0,0,0,0,0,1"], check=False, timeout=60)
+        assert p.returncode == 2, (name, p.stderr)
+        assert "--view" in p.stderr and "--camera" in p.stderr, (name, p.stderr)
+        assert not out.exists(), name

@@ -149,7 +149,7 @@ int main(int argc, char** argv) {
   gvx::ViewParams view;
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
-  bool have_box = false, have_window = false;
+  bool have_box = false, have_window = false, have_view = false;
   double box[6], plane[4], near_mm = 0, far_mm = 0;
   int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
@@ -177,7 +177,7 @@ int main(int argc, char** argv) {
       }
       view.width = w;
       view.height = h;
-    } else if (a == "--view") view_name = next();
+    } else if (a == "--view") { view_name = next(); have_view = true; }
     else if (a == "--camera") {
       double v[9];
       if (!Numbers(next(), 9, v)) {
@@ -246,6 +246,10 @@ int main(int argc, char** argv) {
     else return Usage();
   }
   if (store.empty() || out.empty()) return Usage();
+  if (have_view && have_camera) {
+    std::fprintf(stderr, "gvx-snap: --view and --camera both set the camera: give one\n");
+    return 2;
+  }
   if (reference && repeat > 0) {
     std::fprintf(stderr, "gvx-snap: --repeat times warm frames of the octree renderer; "
                  "--reference has none\n");
