@@ -243,3 +243,30 @@ def test_view_and_camera_together_are_refused(tmp_path):
         assert p.returncode == 2, (name, p.stderr)
         assert "--view" in p.stderr and "--camera" in p.stderr, (name, p.stderr)
         assert not out.exists(), name
+
+
+def test_reference_too_big_for_memory_is_refused(tmp_path):
+    """--reference holds the whole volume as doubles (8 bytes a voxel: 64 GiB for 2048^3).
+    Where that does not fit it used to die of bad_alloc (abort, exit 134) or the OOM killer;
+    now it exits 1 at once saying how much it needs. The memory is cut with an address-space
+    limit here, below the 56 MiB of doubles this store needs and above what gvx-snap uses
+    before it renders."""
+    import resource
+    import subprocess
+
+    import pytest
+
+    snap_tool = tool("gvx-snap")
+    if "asan" in subprocess.run(["ldd", snap_tool], capture_output=True, text=True).stdout:
+        pytest.skip("AddressSanitizer reserves more address space than any limit leaves")
+    store = phantom_store(tmp_path, "ph", (192, 192, 192))
+    out = tmp_path / "x.png"
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (40 << 20, resource.RLIM_INFINITY))
+
+    p = subprocess.run([snap_tool, str(store), "-o", str(out), "--device", "cpu", "--size", "32x32",
+                        "--reference"], capture_output=True, text=True, preexec_fn=limit, timeout=120)
+    assert p.returncode == 1, (p.returncode, p.stderr)
+    assert "--reference needs" in p.stderr and "GiB" in p.stderr, p.stderr
+    assert not out.exists()

@@ -15,9 +15,11 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <new>
 #include <string>
 #include <vector>
 
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -84,6 +86,15 @@ bool FolderWritable(const std::string& opt, const std::string& path) {
     return false;
   }
   return true;
+}
+
+// The memory this process may use: the machine's, or the address-space limit where one is set.
+double MemoryLimitBytes() {
+  double bytes = double(sysconf(_SC_PHYS_PAGES)) * double(sysconf(_SC_PAGESIZE));
+  struct rlimit rl;
+  if (getrlimit(RLIMIT_AS, &rl) == 0 && rl.rlim_cur != RLIM_INFINITY)
+    bytes = std::min(bytes, double(rl.rlim_cur));
+  return bytes;
 }
 
 // The whole of `t` as one finite number, else exits with a usage error naming the option.
@@ -169,7 +180,7 @@ int main(int argc, char** argv) {
         return Unknown(a, device, "auto, cuda or cpu");
     }
     else if (a == "--size") {
-      uint32_t w, h;
+      uint32_t w = 0, h = 0;
       const std::string t = next();
       if (!ParseSize(t, &w, &h)) {
         std::fprintf(stderr, "gvx-snap: --size wants WxH, each 1..8192, not '%s'\n", t.c_str());
@@ -303,6 +314,19 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-snap: %s\n", vs.message().c_str());
     return 2;
   }
+  if (reference) {
+    // The reference renders from the whole level 0 as doubles (LoadDense): 8 bytes a voxel,
+    // 1 GiB for 512^3, 64 GiB for 2048^3. Refused here, rather than ended by bad_alloc or the
+    // OOM killer half way, when it cannot fit in 3/4 of the memory this process may use.
+    const double need = 8.0 * info.dims[0] * double(info.dims[1]) * info.dims[2];
+    const double have = MemoryLimitBytes();
+    if (need > 0.75 * have) {
+      std::fprintf(stderr, "gvx-snap: --reference needs %.2f GiB for the volume as doubles; this "
+                   "process may use %.2f GiB (render without --reference)\n",
+                   need / double(1ull << 30), have / double(1ull << 30));
+      return 1;
+    }
+  }
   std::unique_ptr<gvx::Renderer> r;
   s = gvx::Renderer::Create(src.get(), ropt, &r);
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
@@ -311,9 +335,13 @@ int main(int argc, char** argv) {
   auto t0 = std::chrono::steady_clock::now();
   int frames = 0;
   if (reference) {
-    gvx::DenseVolume vol;
-    s = gvx::LoadDense(src.get(), &vol);
-    if (s.ok()) gvx::RenderReference(*r, vol, view, &img);
+    try {
+      gvx::DenseVolume vol;
+      s = gvx::LoadDense(src.get(), &vol);
+      if (s.ok()) gvx::RenderReference(*r, vol, view, &img);
+    } catch (const std::bad_alloc&) {
+      s = gvx::Status::Error("--reference: out of memory for the volume as doubles");
+    }
     st.converged = true;
   } else {
     s = r->RenderConverged(view, &img, &st, max_frames);
