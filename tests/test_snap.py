@@ -270,3 +270,25 @@ def test_reference_too_big_for_memory_is_refused(tmp_path):
     assert p.returncode == 1, (p.returncode, p.stderr)
     assert "--reference needs" in p.stderr and "GiB" in p.stderr, p.stderr
     assert not out.exists()
+
+
+def test_help_lists_every_option_and_goes_to_stdout():
+    """--help exits 0 with the usage on stdout (it went to stderr: `gvx-snap --help | less`
+    showed nothing), names every option the parser takes (read from gvx_snap.cc) and the exit
+    codes; every gvx-snap option README.md's tool table names is a real one."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    p = run([tool("gvx-snap"), "--help"], timeout=30)
+    assert p.returncode == 0 and "usage: gvx-snap" in p.stdout
+    source = (root / "server/tools/gvx_snap.cc").read_text()
+    parsed = set(re.findall(r'a == "(-[-a-z]+)"', source))
+    assert {"--size", "--camera", "--repeat", "--near"} <= parsed  # the pattern still matches
+    for opt in parsed:
+        assert re.search(rf"(?<![-\w]){re.escape(opt)}(?![-\w])", p.stdout), opt
+    assert "exit: 0" in p.stdout and " 3 " in p.stdout
+    readme = (root / "README.md").read_text()
+    row = next(line for line in readme.splitlines() if line.startswith("| `gvx-snap "))
+    for opt in re.findall(r"(?<![-\w])(--?[a-z][-a-z]*)", row):
+        assert opt in parsed, opt

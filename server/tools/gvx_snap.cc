@@ -29,8 +29,9 @@
 
 namespace {
 
-int Usage() {
-  std::fprintf(stderr,
+// The usage: on stdout for --help (exit 0), on stderr for a usage error (exit 2).
+int Usage(std::FILE* to = stderr) {
+  std::fprintf(to,
                "usage: gvx-snap STORE -o OUT.png [--device auto|cuda|cpu] [--size WxH]\n"
                "  [--view anterior|posterior|left|right|superior|inferior]\n"
                "  [--camera EX,EY,EZ,CX,CY,CZ,UX,UY,UZ] [--ortho]\n"
@@ -40,13 +41,33 @@ int Usage() {
                "  [--repeat N] [--no-shading]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
                "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]\n"
-               "-o: .png (RGB), .pam (RGBA, netpbm P7) or .ppm (RGB), written atomically\n"
-               "--clip-box: keep the box between two corners (patient LPS mm)\n"
+               "-o, --output: .png (RGB), .pam (RGBA, netpbm P7) or .ppm (RGB), written atomically\n"
+               "  into a folder that must exist\n"
+               "--device: auto (default) takes CUDA where there is a GPU, else the CPU\n"
+               "--size: 1..8192 a side (default 512x512)\n"
+               "--view (default anterior) or --camera (patient LPS mm), not both\n"
+               "--preset: ct-bone (default for CT), ct-soft-tissue, ct-vessels, ct-lung,\n"
+               "  mr-default, grayscale (default otherwise); DVR only\n"
+               "--window W --level L: MIP/MinIP/slice window in modality units, W > 0\n"
+               "  (default: the store's)\n"
+               "--iso HU: iso mode's surface (default 300); --slab MM >= 0: slice thickness\n"
+               "--quality Q > 0: level of detail, larger is finer (default 1)\n"
+               "--cache-gb X > 0: brick cache (default 1); --max-frames N (default 400)\n"
+               "--depth OUT.raw: float32 mm from the eye, with OUT.raw.json\n"
+               "--reference: the double-precision brute-force renderer; holds the volume as\n"
+               "  doubles (8 bytes a voxel), refused where that does not fit in memory\n"
+               "--stats: one JSON line on stdout; --repeat N: N warm frames of the converged\n"
+               "  view, their median in --stats (not with --reference)\n"
+               "--clip-box: keep the box between two corners (patient LPS mm); it must keep\n"
+               "  some of the volume\n"
                "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)\n"
                "--near, --far: draw only what lies between these distances in front of the eye\n"
                "  (mm, planes perpendicular to the view direction)\n"
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
-               "  max/min pyramids\n");
+               "  max/min pyramids\n"
+               "-h, --help: this text, on stdout\n"
+               "exit: 0 converged image written, 3 written but not converged (cache or\n"
+               "  --max-frames too small), 2 bad usage, 1 failure (store, device, memory, write)\n");
   return 2;
 }
 
@@ -251,7 +272,7 @@ int main(int argc, char** argv) {
       const gvx::Status cs = gvx::SetPatientClipPlane(plane, plane[3], &view);
       if (!cs.ok()) { std::fprintf(stderr, "gvx-snap: --clip-plane: %s\n", cs.message().c_str()); return 2; }
     }
-    else if (a == "-h" || a == "--help") { Usage(); return 0; }
+    else if (a == "-h" || a == "--help") { Usage(stdout); return 0; }
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
     else if (store.empty()) store = a;
     else return Usage();
