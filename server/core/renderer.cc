@@ -602,12 +602,19 @@ Status CheckView(const ViewParams& v) {
       if (!std::isfinite(x)) return false;
     return true;
   };
+  // Values in modality units or mm that the marcher takes as floats: finite and well inside
+  // float range (a window of 1e39 became inf - (-inf) and drew black, not the grey it asks for).
+  auto in_range = [](std::initializer_list<double> xs) {
+    for (double x : xs)
+      if (!(std::fabs(x) <= 1e30)) return false;
+    return true;
+  };
   if (!finite({v.quality}) || !(v.quality > 0)) return Status::Error("quality must be > 0");
   if (!finite({v.step_factor}) || !(v.step_factor > 0)) return Status::Error("step factor must be > 0");
-  if (v.has_window && (!finite({v.window_center, v.window_width}) || !(v.window_width > 0)))
-    return Status::Error("window width must be > 0 and the level finite");
-  if (!finite({v.iso_value})) return Status::Error("iso value must be finite");
-  if (!finite({v.slab_mm}) || v.slab_mm < 0) return Status::Error("slab thickness must be >= 0 mm");
+  if (v.has_window && (!in_range({v.window_center, v.window_width}) || !(v.window_width > 0)))
+    return Status::Error("window width must be in (0, 1e30] and the level finite, within 1e30");
+  if (!in_range({v.iso_value})) return Status::Error("iso value must be finite, within 1e30");
+  if (!in_range({v.slab_mm}) || v.slab_mm < 0) return Status::Error("slab thickness must be 0..1e30 mm");
   if (!finite({v.clip_lo[0], v.clip_lo[1], v.clip_lo[2], v.clip_hi[0], v.clip_hi[1], v.clip_hi[2]}))
     return Status::Error("clip box must be finite");
   if (v.clip_plane && !finite({v.clip_normal[0], v.clip_normal[1], v.clip_normal[2], v.clip_offset}))

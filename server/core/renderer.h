@@ -89,7 +89,8 @@ struct ViewParams {
 
 // Whether a view can be rendered: CheckCamera, an image of 1..16384 pixels a side, finite
 // numbers where numbers are given (quality and step > 0, a window width > 0 where a window is
-// set, slab >= 0, depth_alpha in (0, 1]). The renderer refuses a view that fails it.
+// set, slab >= 0, depth_alpha in (0, 1]); window, level, iso value and slab within 1e30, as the
+// marcher takes them as floats. The renderer refuses a view that fails it.
 Status CheckView(const ViewParams& v);
 
 // Clipping given in patient space (LPS mm), as the render protocol, gvx-snap and the client give

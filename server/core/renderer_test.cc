@@ -825,6 +825,11 @@ TEST_F(RendererTest, ViewsThatCannotBeRenderedAreRefusedWithTheReason) {
       {"step", [](ViewParams* v) { v->step_factor = -0.5; }},
       {"window", [](ViewParams* v) { v->has_window = true; v->window_width = 0; }},
       {"slab", [](ViewParams* v) { v->slab_mm = -1; }},
+      // Past float range: the marcher's window became inf - (-inf) and drew black.
+      {"window", [](ViewParams* v) { v->has_window = true; v->window_width = 1e39; }},
+      {"window", [](ViewParams* v) { v->has_window = true; v->window_width = 400; v->window_center = -1e39; }},
+      {"iso value", [](ViewParams* v) { v->iso_value = 1e39; }},
+      {"slab", [](ViewParams* v) { v->slab_mm = 1e39; }},
       {"clip box", [](ViewParams* v) { v->clip_hi[2] = INFINITY; }},
       {"depth_alpha", [](ViewParams* v) { v->depth_alpha = 0; }},
   };
