@@ -292,3 +292,17 @@ def test_help_lists_every_option_and_goes_to_stdout():
     row = next(line for line in readme.splitlines() if line.startswith("| `gvx-snap "))
     for opt in re.findall(r"(?<![-\w])(--?[a-z][-a-z]*)", row):
         assert opt in parsed, opt
+
+
+def test_out_of_range_numbers_name_their_option(tmp_path):
+    """A number out of its option's range exits 2 naming the option (the message used to be
+    CheckView's 'quality must be > 0', which names no option), at once, with no file."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for opt in (["--quality", "0"], ["--quality", "-1"], ["--slab", "-2", "--mode", "slice"],
+                ["--window", "1e39", "--mode", "mip"], ["--level", "-1e39", "--window", "400"],
+                ["--iso", "1e39", "--mode", "iso"], ["--slab", "1e39", "--mode", "slice"]):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", *opt], check=False, timeout=60)
+        assert p.returncode == 2, (opt, p.stderr)
+        assert f"{opt[0]} must be" in p.stderr, (opt, p.stderr)
+        assert not out.exists(), opt

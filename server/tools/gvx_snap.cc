@@ -129,6 +129,19 @@ double Number(const std::string& opt, const std::string& t) {
   return x;
 }
 
+// A number of `t` that is >= lo (> lo unless lo_closed) and at most 1e30 (the marcher's floats
+// carry it), else exits with a usage error naming the option and `want`.
+double InRange(const std::string& opt, const std::string& t, double lo, bool lo_closed,
+               const char* want) {
+  const double x = Number(opt, t);
+  if (!(lo_closed ? x >= lo : x > lo) || !(x <= 1e30)) {
+    std::fprintf(stderr, "gvx-snap: %s must be %s and at most 1e30, not %s\n", opt.c_str(), want,
+                 t.c_str());
+    std::exit(2);
+  }
+  return x;
+}
+
 // Exactly n comma-separated finite numbers, each parsed whole, into out; false otherwise.
 bool Numbers(const std::string& t, int n, double* out) {
   size_t at = 0;
@@ -227,17 +240,17 @@ int main(int argc, char** argv) {
       const std::string m = next();
       if (!ParseMode(m, &view.mode)) return Unknown(a, m, "dvr, mip, minip, iso or slice");
     } else if (a == "--preset") preset = next();
-    else if (a == "--window") { window = Number(a, next()); have_window = true; }
-    else if (a == "--level") { level = Number(a, next()); have_level = true; }
-    else if (a == "--iso") view.iso_value = Number(a, next());
-    else if (a == "--slab") view.slab_mm = Number(a, next());
+    else if (a == "--window") { window = InRange(a, next(), 0, false, "> 0"); have_window = true; }
+    else if (a == "--level") { level = InRange(a, next(), -1e30, true, "within 1e30"); have_level = true; }
+    else if (a == "--iso") view.iso_value = InRange(a, next(), -1e30, true, "within 1e30");
+    else if (a == "--slab") view.slab_mm = InRange(a, next(), 0, true, ">= 0 (mm)");
     else if (a == "--slab-mode") {
       std::string m = next();
       if (m == "mip") view.slab_mode = gvx::SlabMode::kMip;
       else if (m == "minip") view.slab_mode = gvx::SlabMode::kMinIp;
       else if (m == "avg") view.slab_mode = gvx::SlabMode::kAverage;
       else return Unknown(a, m, "mip, minip or avg");
-    } else if (a == "--quality") view.quality = Number(a, next());
+    } else if (a == "--quality") view.quality = InRange(a, next(), 0, false, "> 0");
     else if (a == "--cache-gb") ropt.cache_gb = Number(a, next());
     else if (a == "--descent") {
       const std::string d = next();
