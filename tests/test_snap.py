@@ -306,3 +306,15 @@ def test_out_of_range_numbers_name_their_option(tmp_path):
         assert p.returncode == 2, (opt, p.stderr)
         assert f"{opt[0]} must be" in p.stderr, (opt, p.stderr)
         assert not out.exists(), opt
+
+
+def test_depth_onto_the_image_is_refused(tmp_path):
+    """--depth naming the -o file used to overwrite the image with raw floats right after it
+    was written, exit 0."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    out = tmp_path / "x.ppm"
+    p = run([tool("gvx-snap"), store, "-o", out, "--depth", out, "--device", "cpu", "--size", "32x32"],
+            check=False, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "--depth" in p.stderr and "-o" in p.stderr, p.stderr
+    assert not out.exists()

@@ -306,6 +306,12 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-snap: -o %s: the name must end in .png, .pam or .ppm\n", out.c_str());
     return 2;
   }
+  // The depth file is written after the image and would replace it (its .json cannot be the
+  // image: the image's name ends in .png, .pam or .ppm).
+  if (!depth_path.empty() && depth_path == out) {
+    std::fprintf(stderr, "gvx-snap: --depth %s would overwrite the -o image\n", depth_path.c_str());
+    return 2;
+  }
   if (!FolderWritable("-o", out) || (!depth_path.empty() && !FolderWritable("--depth", depth_path)))
     return 2;
   if (const gvx::Status ns = gvx::SetNearFar(near_mm, far_mm, &view.camera); !ns.ok()) {
