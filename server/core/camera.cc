@@ -29,8 +29,11 @@ void VolumeBounds(const VolumeInfo& info, double center[3], double* radius) {
 Status CheckCamera(const Camera& cam) {
   double f[3], u[3], ff = 0, uu = 0;
   for (int i = 0; i < 3; ++i) {
-    if (!std::isfinite(cam.eye[i]) || !std::isfinite(cam.center[i]) || !std::isfinite(cam.up[i]))
-      return Status::Error("camera eye, center and up must be finite");
+    // Within 1e30 mm: past that the squares below overflow to inf and the camera was refused
+    // as "up parallel to the view", which it was not.
+    if (!(std::fabs(cam.eye[i]) <= 1e30) || !(std::fabs(cam.center[i]) <= 1e30) ||
+        !(std::fabs(cam.up[i]) <= 1e30))
+      return Status::Error("camera eye, center and up must be finite, within 1e30 mm");
     f[i] = cam.center[i] - cam.eye[i];
     u[i] = cam.up[i];
     ff += f[i] * f[i];

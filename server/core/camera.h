@@ -24,7 +24,7 @@ struct Camera {
   double near_mm = 0, far_mm = 0;
 };
 
-// Whether the camera can make an image: finite vectors, the eye apart from the centre, an up
+// Whether the camera can make an image: finite vectors (within 1e30 mm), the eye apart from the centre, an up
 // vector that is not zero and not along the view direction, a perspective field of view in
 // (0, 170) degrees or an orthographic height >= 0 (0: framed). The message says what is wrong.
 Status CheckCamera(const Camera& cam);

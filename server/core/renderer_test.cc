@@ -816,6 +816,7 @@ TEST_F(RendererTest, ViewsThatCannotBeRenderedAreRefusedWithTheReason) {
       {"parallel", [](ViewParams* v) { for (int i = 0; i < 3; ++i) v->camera.up[i] = v->camera.center[i] - v->camera.eye[i]; }},
       {"up is zero", [](ViewParams* v) { v->camera.up[0] = v->camera.up[1] = v->camera.up[2] = 0; }},
       {"finite", [](ViewParams* v) { v->camera.eye[1] = NAN; }},
+      {"finite", [](ViewParams* v) { v->camera.eye[1] = -1e300; }},  // was "up ... parallel"
       {"field of view", [](ViewParams* v) { v->camera.fov_deg = 0; }},
       {"field of view", [](ViewParams* v) { v->camera.fov_deg = 180; }},
       {"orthographic", [](ViewParams* v) { v->camera.ortho = true; v->camera.ortho_height = -1; }},
