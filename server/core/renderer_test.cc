@@ -1513,5 +1513,36 @@ TEST_F(RendererTest, AnAbandonedFrameIsNeverConvergedAndTheNextFramesConverge) {
   EXPECT_EQ(img.rgba, ref.rgba);
 }
 
+
+// The grey presets ramp over the store's window (or value range) in modality units. With a
+// negative rescale slope the stored window's low end is the modality high end: the ramp must
+// be the same as that of a positive-slope store with the same modality window (it collapsed
+// to [lo, lo + 1], a step at the window's top, instead).
+TEST(Presets, GreyRampsFollowTheModalityWindowUnderANegativeSlope) {
+  VolumeInfo pos, neg;
+  pos.rescale_slope = 1;
+  pos.rescale_intercept = -1000;  // stored 800..1200 -> HU -200..200
+  pos.has_window = true;
+  pos.window_center = 1000;
+  pos.window_width = 400;
+  pos.value_min = 0;
+  pos.value_max = 3000;
+  neg = pos;
+  neg.rescale_slope = -1;
+  neg.rescale_intercept = 1000;  // stored 800..1200 -> HU 200..-200
+  for (bool windowed : {true, false}) {
+    pos.has_window = neg.has_window = windowed;
+    if (!windowed) neg.rescale_intercept = 2000;  // stored 0..3000 -> HU 2000..-1000, as pos
+    for (const char* name : {"grayscale", "mr-default"}) {
+      TransferFunction a, b;
+      ASSERT_TRUE(GetPreset(name, pos, &a));
+      ASSERT_TRUE(GetPreset(name, neg, &b));
+      ASSERT_EQ(a.points.size(), b.points.size());
+      for (size_t i = 0; i < a.points.size(); ++i)
+        EXPECT_DOUBLE_EQ(a.points[i].value, b.points[i].value) << name << " windowed " << windowed << " " << i;
+    }
+  }
+}
+
 }  // namespace
 }  // namespace gvx

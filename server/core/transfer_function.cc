@@ -3,6 +3,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <utility>
 
 namespace gvx {
 
@@ -66,6 +67,8 @@ bool GetPreset(const std::string& name, const VolumeInfo& info, TransferFunction
       lo = info.value_min * info.rescale_slope + info.rescale_intercept;
       hi = info.value_max * info.rescale_slope + info.rescale_intercept;
     }
+    // A negative rescale slope maps the stored window's top to the modality bottom.
+    if (lo > hi) std::swap(lo, hi);
     if (!(hi > lo)) hi = lo + 1;
     const double q = lo + 0.15 * (hi - lo);
     tf.points = {{q, 0.0f, 0.0f, 0.0f, 0.0f}, {hi, 1.0f, 1.0f, 1.0f, 0.25f}};
