@@ -318,3 +318,16 @@ def test_depth_onto_the_image_is_refused(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "--depth" in p.stderr and "-o" in p.stderr, p.stderr
     assert not out.exists()
+
+
+def test_missing_or_extra_arguments_say_which(tmp_path):
+    """No STORE, no -o, or a second STORE: exit 2 with a first line that says which (it used
+    to be the bare usage text)."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    out = tmp_path / "x.png"
+    for args, why in (([ "-o", out], "no STORE"), ([store], "no -o"),
+                      ([store, store, "-o", out], "one STORE only")):
+        p = run([tool("gvx-snap"), *args, "--device", "cpu"], check=False, timeout=60)
+        assert p.returncode == 2, (args, p.stderr)
+        assert why in p.stderr.splitlines()[0], (args, p.stderr)
+        assert not out.exists(), args

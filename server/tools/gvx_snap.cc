@@ -288,9 +288,15 @@ int main(int argc, char** argv) {
     else if (a == "-h" || a == "--help") { Usage(stdout); return 0; }
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
     else if (store.empty()) store = a;
-    else return Usage();
+    else {
+      std::fprintf(stderr, "gvx-snap: one STORE only: '%s' and '%s' given\n", store.c_str(), a.c_str());
+      return Usage();
+    }
   }
-  if (store.empty() || out.empty()) return Usage();
+  if (store.empty() || out.empty()) {
+    std::fprintf(stderr, "gvx-snap: %s\n", store.empty() ? "no STORE given" : "no -o OUT given");
+    return Usage();
+  }
   if (have_view && have_camera) {
     std::fprintf(stderr, "gvx-snap: --view and --camera both set the camera: give one\n");
     return 2;
