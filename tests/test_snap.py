@@ -331,3 +331,15 @@ def test_missing_or_extra_arguments_say_which(tmp_path):
         assert p.returncode == 2, (args, p.stderr)
         assert why in p.stderr.splitlines()[0], (args, p.stderr)
         assert not out.exists(), args
+
+
+def test_second_clip_plane_is_refused(tmp_path):
+    """The renderer has one clip plane: a second --clip-plane used to replace the first
+    without a word, where the user meant two cuts."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    out = tmp_path / "x.png"
+    p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--clip-plane", "1,0,0,0",
+             "--clip-plane", "0,1,0,0"], check=False, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "--clip-plane" in p.stderr and "one plane" in p.stderr, p.stderr
+    assert not out.exists()

@@ -60,7 +60,8 @@ int Usage(std::FILE* to = stderr) {
                "  view, their median in --stats (not with --reference)\n"
                "--clip-box: keep the box between two corners (patient LPS mm); it must keep\n"
                "  some of the volume\n"
-               "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)\n"
+               "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm);\n"
+               "  one plane at most\n"
                "--near, --far: draw only what lies between these distances in front of the eye\n"
                "  (mm, planes perpendicular to the view direction)\n"
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
@@ -278,6 +279,11 @@ int main(int argc, char** argv) {
       }
       (a == "--near" ? near_mm : far_mm) = mm;
     } else if (a == "--clip-plane") {
+      // The renderer keeps one plane: a second would silently replace the first, not add a cut.
+      if (view.clip_plane) {
+        std::fprintf(stderr, "gvx-snap: --clip-plane: one plane only (the renderer has one)\n");
+        return 2;
+      }
       if (!Numbers(next(), 4, plane)) {
         std::fprintf(stderr, "gvx-snap: --clip-plane wants 4 numbers NX,NY,NZ,OFFSET\n");
         return 2;
