@@ -41,8 +41,8 @@ int Usage(std::FILE* to = stderr) {
                "  [--repeat N] [--no-shading]\n"
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
                "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]\n"
-               "-o, --output: .png (RGB), .pam (RGBA, netpbm P7) or .ppm (RGB), written atomically\n"
-               "  into a folder that must exist\n"
+               "-o, --output: .png (RGB), .pam (RGBA, netpbm P7) or .ppm (RGB), written\n"
+               "  atomically into a folder that must exist\n"
                "--device: auto (default) takes CUDA where there is a GPU, else the CPU\n"
                "--size: 1..8192 a side (default 512x512)\n"
                "--view (default anterior) or --camera (patient LPS mm), not both\n"
@@ -68,7 +68,8 @@ int Usage(std::FILE* to = stderr) {
                "  max/min pyramids\n"
                "-h, --help: this text, on stdout\n"
                "exit: 0 converged image written, 3 written but not converged (cache or\n"
-               "  --max-frames too small), 2 bad usage, 1 failure (store, device, memory, write)\n");
+               "  --max-frames too small), 2 bad usage, 1 failure (store, device, memory,\n"
+               "  write)\n");
   return 2;
 }
 
@@ -97,14 +98,17 @@ bool EndsWith(const std::string& s, const std::string& tail) {
 // render so that a long render does not end on "cannot create"; the message says why not.
 bool FolderWritable(const std::string& opt, const std::string& path) {
   const size_t slash = path.rfind('/');
-  const std::string dir = slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
+  const std::string dir =
+      slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
   struct stat st;
   if (stat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) {
-    std::fprintf(stderr, "gvx-snap: %s %s: there is no folder %s\n", opt.c_str(), path.c_str(), dir.c_str());
+    std::fprintf(stderr, "gvx-snap: %s %s: there is no folder %s\n", opt.c_str(), path.c_str(),
+                 dir.c_str());
     return false;
   }
   if (access(dir.c_str(), W_OK | X_OK) != 0) {
-    std::fprintf(stderr, "gvx-snap: %s %s: folder %s is not writable\n", opt.c_str(), path.c_str(), dir.c_str());
+    std::fprintf(stderr, "gvx-snap: %s %s: folder %s is not writable\n", opt.c_str(),
+                 path.c_str(), dir.c_str());
     return false;
   }
   return true;
@@ -242,7 +246,10 @@ int main(int argc, char** argv) {
       if (!ParseMode(m, &view.mode)) return Unknown(a, m, "dvr, mip, minip, iso or slice");
     } else if (a == "--preset") preset = next();
     else if (a == "--window") { window = InRange(a, next(), 0, false, "> 0"); have_window = true; }
-    else if (a == "--level") { level = InRange(a, next(), -1e30, true, "within 1e30"); have_level = true; }
+    else if (a == "--level") {
+      level = InRange(a, next(), -1e30, true, "within 1e30");
+      have_level = true;
+    }
     else if (a == "--iso") view.iso_value = InRange(a, next(), -1e30, true, "within 1e30");
     else if (a == "--slab") view.slab_mm = InRange(a, next(), 0, true, ">= 0 (mm)");
     else if (a == "--slab-mode") {
@@ -295,7 +302,8 @@ int main(int argc, char** argv) {
     else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-snap: unknown option %s\n", a.c_str()); return Usage(); }
     else if (store.empty()) store = a;
     else {
-      std::fprintf(stderr, "gvx-snap: one STORE only: '%s' and '%s' given\n", store.c_str(), a.c_str());
+      std::fprintf(stderr, "gvx-snap: one STORE only: '%s' and '%s' given\n", store.c_str(),
+                   a.c_str());
       return Usage();
     }
   }
