@@ -38,7 +38,7 @@
 namespace gvx {
 
 struct RendererOptions {
-  double cache_gb = 1.0;            // brick pool budget
+  double cache_gb = 1.0;            // brick pool budget (GiB, finite > 0; capped at 2^63 bytes)
   std::string device = "auto";      // auto | cuda | cpu
   uint32_t max_uploads_per_frame = 2048;
   uint32_t max_misses = 16382;      // list + its two counters: at most 64 KiB to the host
