@@ -313,11 +313,14 @@ def test_depth_onto_the_image_is_refused(tmp_path):
     was written, exit 0."""
     store = phantom_store(tmp_path, "ph", (24, 24, 24))
     out = tmp_path / "x.ppm"
-    p = run([tool("gvx-snap"), store, "-o", out, "--depth", out, "--device", "cpu", "--size", "32x32"],
-            check=False, timeout=60)
-    assert p.returncode == 2, p.stderr
-    assert "--depth" in p.stderr and "-o" in p.stderr, p.stderr
-    assert not out.exists()
+    (tmp_path / "sub").mkdir()
+    # The same file, also spelt another way (through "sub/..").
+    for depth in (out, tmp_path / "sub" / ".." / "x.ppm"):
+        p = run([tool("gvx-snap"), store, "-o", out, "--depth", depth, "--device", "cpu",
+                 "--size", "32x32"], check=False, timeout=60)
+        assert p.returncode == 2, (depth, p.stderr)
+        assert "--depth" in p.stderr and "-o" in p.stderr, p.stderr
+        assert not out.exists()
 
 
 def test_missing_or_extra_arguments_say_which(tmp_path):

@@ -10,6 +10,7 @@
 // the converged view N more times (a benchmark of the warm frame; --stats gives their median).
 #include <algorithm>
 #include <chrono>
+#include <climits>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -96,6 +97,18 @@ bool EndsWith(const std::string& s, const std::string& tail) {
 
 // Whether the folder that `path` names a file in exists and may be written, checked before the
 // render so that a long render does not end on "cannot create"; the message says why not.
+// `path` with its folder resolved (symbolic links, ".", ".."), so that two spellings of one
+// file compare equal; `path` itself when the folder cannot be resolved.
+std::string ResolvedPath(const std::string& path) {
+  const size_t slash = path.rfind('/');
+  const std::string dir =
+      slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
+  const std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
+  char buf[PATH_MAX];
+  if (!realpath(dir.c_str(), buf)) return path;
+  return std::string(buf) + "/" + base;
+}
+
 bool FolderWritable(const std::string& opt, const std::string& path) {
   const size_t slash = path.rfind('/');
   const std::string dir =
@@ -328,12 +341,12 @@ int main(int argc, char** argv) {
   }
   // The depth file is written after the image and would replace it (its .json cannot be the
   // image: the image's name ends in .png, .pam or .ppm).
-  if (!depth_path.empty() && depth_path == out) {
+  if (!FolderWritable("-o", out) || (!depth_path.empty() && !FolderWritable("--depth", depth_path)))
+    return 2;
+  if (!depth_path.empty() && ResolvedPath(depth_path) == ResolvedPath(out)) {
     std::fprintf(stderr, "gvx-snap: --depth %s would overwrite the -o image\n", depth_path.c_str());
     return 2;
   }
-  if (!FolderWritable("-o", out) || (!depth_path.empty() && !FolderWritable("--depth", depth_path)))
-    return 2;
   if (const gvx::Status ns = gvx::SetNearFar(near_mm, far_mm, &view.camera); !ns.ok()) {
     std::fprintf(stderr, "gvx-snap: --near/--far: %s\n", ns.message().c_str());
     return 2;
