@@ -156,3 +156,20 @@ def test_cli_output_folder_must_exist(tmp_path, listener):
     (tmp_path / "dir").mkdir()
     r = cli(tmp_path, listener, output=tmp_path / "dir")
     assert_usage_error(r, tmp_path, listener, "-o", "is a folder", files=["dir"])
+
+
+@pytest.mark.parametrize("size", ["64x64junk", "+64x64", " 64x64", "64x64x2", "64X"])
+def test_cli_size_is_digits_only(tmp_path, listener, size):
+    """As gvx-snap: --size is WxH in digits, nothing more (int() took "+64" and " 64")."""
+    assert_usage_error(cli(tmp_path, listener, "--size", size), tmp_path, listener, "--size")
+
+
+def test_cli_view_and_camera_together_are_refused(tmp_path, listener):
+    r = cli(tmp_path, listener, "--view", "left", "--camera", "0,-500,0,0,0,0,0,0,1")
+    assert_usage_error(r, tmp_path, listener, "--view", "--camera")
+
+
+def test_cli_second_clip_plane_is_refused(tmp_path, listener):
+    """argparse kept the last one silently; the renderer has one plane."""
+    r = cli(tmp_path, listener, "--clip-plane", "0,0,1,0", "--clip-plane", "1,0,0,5")
+    assert_usage_error(r, tmp_path, listener, "--clip-plane")

@@ -14,6 +14,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 import time
 
@@ -30,10 +31,11 @@ def _number(s: str) -> float:
 
 
 def _size(s: str):
-    try:
-        w, h = (int(x) for x in s.lower().split("x"))
-    except ValueError:
+    # Digits only, as gvx-snap takes it: "64x64junk", "+64x64" or " 64x64" are not a size.
+    m = re.fullmatch(r"([0-9]+)x([0-9]+)", s)
+    if not m:
         raise argparse.ArgumentTypeError("--size wants WxH")
+    w, h = int(m.group(1)), int(m.group(2))
     if not (0 < w <= 8192 and 0 < h <= 8192):
         raise argparse.ArgumentTypeError("--size wants WxH (at most 8192x8192)")
     return w, h
@@ -96,7 +98,7 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--volume", required=True)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--size", type=_size, default=(512, 512))
-    p.add_argument("--view", default="anterior",
+    p.add_argument("--view", default=None,
                    choices=["anterior", "posterior", "left", "right", "superior", "inferior"])
     p.add_argument("--camera", type=_numbers(9, "--camera", "EYE,CENTER,UP"))
     p.add_argument("--ortho", action="store_true")
@@ -119,6 +121,7 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--far", type=_number, metavar="MM",
                    help="draw only what lies at most MM in front of the eye")
     p.add_argument("--clip-plane", type=_numbers(4, "--clip-plane", "NX,NY,NZ,OFFSET"), metavar="NX,NY,NZ,OFFSET",
+                   action="append",
                    help="keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm)")
     p.add_argument("--format", default="rgb", choices=["rgb", "gray16", "float32"],
                    help="rgb: RGB PNG (default); gray16: 16-bit PNG of the values; float32: .npy "
@@ -166,6 +169,17 @@ def _check_output(option: str, path: str) -> bool:
 
 def snap(argv) -> int:
     args = parse_snap(argv)
+    if args.view is not None and args.camera is not None:
+        print("gvx_client snap: --view and --camera both set the camera: give one", file=sys.stderr)
+        return 2
+    if args.view is None:
+        args.view = "anterior"
+    if args.clip_plane is not None:
+        if len(args.clip_plane) > 1:
+            print("gvx_client snap: one --clip-plane only (the renderer has one plane)",
+                  file=sys.stderr)
+            return 2
+        args.clip_plane = args.clip_plane[0]
     if args.window is not None and not args.window > 0:
         print("gvx_client snap: --window must be > 0 (the window width)", file=sys.stderr)
         return 2
