@@ -58,9 +58,15 @@ Status EncodePng(const Image& img, const std::string& path, AtomicFile* out) {
 Status WriteImage(const Image& img, const std::string& path) {
   if (img.rgba.size() != size_t(img.width) * img.height)
     return Status::Error(path + ": image has no pixels to write");
+  const bool pam = EndsWith(path, ".pam");
+#ifndef GVX_HAVE_PNG
+  // Not PPM bytes under a name that says PNG.
+  if (!pam && !EndsWith(path, ".ppm"))
+    return Status::Error(path + ": this build has no PNG writer (libpng was not found): write "
+                         ".ppm or .pam");
+#endif
   AtomicFile out;
   GVX_RETURN_IF_ERROR(out.Open(path));
-  const bool pam = EndsWith(path, ".pam");
 #ifdef GVX_HAVE_PNG
   if (!pam && !EndsWith(path, ".ppm")) {
     GVX_RETURN_IF_ERROR(EncodePng(img, path, &out));

@@ -56,6 +56,12 @@ TEST(ImageIo, PngSignature) {
   EXPECT_EQ(Slurp(p).substr(0, 8), std::string("\x89PNG\r\n\x1a\n", 8));
   unlink(p.c_str());
 }
+#else
+TEST(ImageIo, PngNameWithoutPngWriterIsAnError) {
+  const std::string p = TempPath("a.png");
+  EXPECT_FALSE(WriteImage(TwoByOne(), p).ok());
+  EXPECT_TRUE(Slurp(p).empty());
+}
 #endif
 
 TEST(ImageIo, DepthAndSidecar) {
