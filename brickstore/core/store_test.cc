@@ -199,24 +199,34 @@ TEST(Store, VersionOneHasTheMeanOnlyAndVersionTwoAllThree) {
   std::remove(p2.c_str());
 }
 
+// A small ramp store (bricks of 8) at `path`, opened, and its bytes: the base that the crafted
+// stores below change.
+void WriteRampStore(const std::string& path, std::unique_ptr<StoreReader>* good,
+                    std::vector<char>* bytes) {
+  Ramp src(20, 18, 12);
+  PrefilterOptions opt;
+  opt.brick_size = 8;
+  ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok());
+  ASSERT_TRUE(StoreReader::Open(path, good).ok());
+  std::ifstream f(path, std::ios::binary);
+  bytes->assign(std::istreambuf_iterator<char>(f), {});
+}
+
+void WriteBytes(const std::string& path, const std::vector<char>& b) {
+  std::ofstream f(path, std::ios::binary | std::ios::trunc);
+  f.write(b.data(), std::streamsize(b.size()));
+}
+
 // Crafted headers (CRC made to match, as a hostile or buggy writer could) are refused with a
 // message: offsets and sizes that wrap past 2^64, an index larger than the file, brick
 // geometry the writer cannot produce. They used to pass the bounds checks by overflow and make
 // Open allocate without bound (and so take a brick store serving the folder down).
 TEST(Store, CraftedHeadersAreRefused) {
-  Ramp src(20, 18, 12);
   const std::string path = TempPath("craft.gvx"), bad = TempPath("craft_bad.gvx");
-  PrefilterOptions opt;
-  opt.brick_size = 8;
-  ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok());
   std::unique_ptr<StoreReader> good;
-  ASSERT_TRUE(StoreReader::Open(path, &good).ok());
-  const StoreHeader base = good->header();
   std::vector<char> bytes;
-  {
-    std::ifstream f(path, std::ios::binary);
-    bytes.assign(std::istreambuf_iterator<char>(f), {});
-  }
+  ASSERT_NO_FATAL_FAILURE(WriteRampStore(path, &good, &bytes));
+  const StoreHeader base = good->header();
   struct Case {
     const char* what;
     void (*change)(StoreHeader*);
@@ -237,10 +247,7 @@ TEST(Store, CraftedHeadersAreRefused) {
     h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
     std::vector<char> b = bytes;
     std::memcpy(b.data(), &h, sizeof h);
-    {
-      std::ofstream f(bad, std::ios::binary | std::ios::trunc);
-      f.write(b.data(), std::streamsize(b.size()));
-    }
+    WriteBytes(bad, b);
     std::unique_ptr<StoreReader> r;
     const Status s = StoreReader::Open(bad, &r);
     EXPECT_FALSE(s.ok()) << c.what;
@@ -254,29 +261,17 @@ TEST(Store, CraftedHeadersAreRefused) {
 // sparse file makes "fit" (Open allocated all of it: 1 TiB threw bad_alloc and aborted
 // gvx-inspect), and an uncompressed payload shorter than a brick (served, then undecodable).
 TEST(Store, OversizedMetadataAndMisSizedPayloadsAreRefused) {
-  Ramp src(20, 18, 12);
   const std::string path = TempPath("size.gvx"), bad = TempPath("size_bad.gvx");
-  PrefilterOptions opt;
-  opt.brick_size = 8;
-  ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok());
   std::unique_ptr<StoreReader> good;
-  ASSERT_TRUE(StoreReader::Open(path, &good).ok());
   std::vector<char> bytes;
-  {
-    std::ifstream f(path, std::ios::binary);
-    bytes.assign(std::istreambuf_iterator<char>(f), {});
-  }
-  auto write = [&](const std::vector<char>& b) {
-    std::ofstream f(bad, std::ios::binary | std::ios::trunc);
-    f.write(b.data(), std::streamsize(b.size()));
-  };
+  ASSERT_NO_FATAL_FAILURE(WriteRampStore(path, &good, &bytes));
   {  // metadata of 1 TiB in a sparse file of that length
     StoreHeader h = good->header();
     h.meta_bytes = uint64_t(1) << 40;
     h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
     std::vector<char> b = bytes;
     std::memcpy(b.data(), &h, sizeof h);
-    write(b);
+    WriteBytes(bad, b);
     ASSERT_EQ(truncate(bad.c_str(), off_t(h.meta_offset + h.meta_bytes)), 0);
     std::unique_ptr<StoreReader> r;
     const Status s = StoreReader::Open(bad, &r);
@@ -300,7 +295,7 @@ TEST(Store, OversizedMetadataAndMisSizedPayloadsAreRefused) {
     std::vector<char> b = bytes;
     std::memcpy(b.data(), &h, sizeof h);
     std::memcpy(b.data() + h.index_offset, entries.data(), entries.size() * sizeof(BrickEntry));
-    write(b);
+    WriteBytes(bad, b);
     std::unique_ptr<StoreReader> r;
     const Status s = StoreReader::Open(bad, &r);
     EXPECT_FALSE(s.ok());
