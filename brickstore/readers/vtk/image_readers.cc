@@ -641,10 +641,7 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
   }
   // VTK's MetaImage reader, which decodes the compressed data, types MET_LONG and MET_ULONG as
   // the 8-byte C long on this platform, while MetaIO stores 4 bytes.
-  if (s.in_type == InType::kInt32 && kv["ElementType"] != "MET_INT")
-    return Status::Error(path + ": unsupported: compressed " + kv["ElementType"] +
-                         " data (store it uncompressed, or as MET_INT / MET_UINT)");
-  if (s.in_type == InType::kUInt32 && kv["ElementType"] != "MET_UINT")
+  if (kv["ElementType"] == "MET_LONG" || kv["ElementType"] == "MET_ULONG")
     return Status::Error(path + ": unsupported: compressed " + kv["ElementType"] +
                          " data (store it uncompressed, or as MET_INT / MET_UINT)");
   // MetaIO (in VTK and ITK alike) misreads a compressed block whose size is not declared.
