@@ -476,6 +476,23 @@ def test_python_reader_refuses_crafted_headers(tmp_path, case):
         assert python_store_error(bad, verify).startswith("ValueError"), (case, verify)
 
 
+def test_apron_wider_than_16_is_refused(tmp_path):
+    """An apron is at most 16 voxels (one brick then at most 288^3 voxels): at brick 256 an apron
+    of 256 would make one brick 1.8 GB to read, send and allocate. The apron of a brick-32 store
+    set to 17 (CRCs redone) is refused by both readers for its geometry."""
+    arr = np.random.default_rng(5).integers(0, 3000, size=(20, 18, 24)).astype(np.uint16)
+    raw = tmp_path / "a.raw"
+    write_raw(raw, arr)
+    good = tmp_path / "brick32.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", good, "--brick", "32", "--quiet"])
+    bad = craft(good, tmp_path / "apron17.gvx", header=[(24, "<I", 17)])
+    r = run([tool("gvx-inspect"), bad], check=False)
+    assert r.returncode == 1 and "brick geometry" in r.stderr, (r.returncode, r.stderr)
+    for verify in (False, True):
+        out = python_store_error(bad, verify)
+        assert out.startswith("ValueError") and "brick geometry" in out, (verify, out)
+
+
 def test_huge_metadata_is_refused_before_it_is_read(tmp_path):
     """meta_bytes of 1 TiB in a sparse file that long: gvx-inspect aborted on bad_alloc and the
     Python reader raised MemoryError (3 GiB would have been read and checksummed)."""

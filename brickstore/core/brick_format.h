@@ -78,6 +78,12 @@ constexpr uint32_t kStoreVersion = 2;          // written when a store has extre
 constexpr uint32_t kStoreVersionMeanOnly = 1;  // written for mean-only stores (--no-extremes)
 constexpr uint32_t kHeaderBytes = 512;
 constexpr uint32_t kMaxLevels = 24;
+// Interior brick sizes a store may have, and the widest apron: at brick 256 and float32 one
+// stored brick is then at most 288^3 x 4 bytes (96 MB), so a crafted header cannot make a brick
+// store or a render node read, send or allocate gigabytes for one brick.
+constexpr uint32_t kMinBrickSize = 4;
+constexpr uint32_t kMaxBrickSize = 256;
+constexpr uint32_t kMaxApron = 16;
 // The most bricks per variant that a reader accepts: the exact count, well below the point
 // where `variants` times it (or an index's byte size) could wrap a uint64.
 constexpr uint64_t kMaxBricksPerVariant = uint64_t(1) << 48;

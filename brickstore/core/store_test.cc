@@ -257,6 +257,44 @@ TEST(Store, CraftedHeadersAreRefused) {
   std::remove(bad.c_str());
 }
 
+// The apron is capped (kMaxApron) so that one brick stays bounded: the pre-filter and the writer
+// refuse a wider one, and a reader refuses a header that claims one, though its geometry is
+// otherwise consistent (the brick counts do not depend on the apron).
+TEST(Store, ApronWiderThanTheCapIsRefused) {
+  const std::string path = TempPath("apron16.gvx"), bad = TempPath("apron17.gvx");
+  Ramp src(20, 18, 12);
+  PrefilterOptions opt;
+  opt.brick_size = 32;
+  opt.apron = kMaxApron;
+  ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok());
+  std::unique_ptr<StoreReader> good;
+  ASSERT_TRUE(StoreReader::Open(path, &good).ok());
+  EXPECT_EQ(good->pyramid().apron, kMaxApron);
+
+  opt.apron = kMaxApron + 1;
+  Status s = Prefilter(src, bad, opt, nullptr);
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("apron"), std::string::npos) << s.message();
+  std::unique_ptr<StoreWriter> w;
+  s = StoreWriter::Create(bad, src.info(), 32, kMaxApron + 1, 64, &w);
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("apron"), std::string::npos) << s.message();
+
+  std::ifstream f(path, std::ios::binary);
+  std::vector<char> bytes((std::istreambuf_iterator<char>(f)), {});
+  StoreHeader h = good->header();
+  h.apron = kMaxApron + 1;
+  h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+  std::memcpy(bytes.data(), &h, sizeof h);
+  WriteBytes(bad, bytes);
+  std::unique_ptr<StoreReader> r;
+  s = StoreReader::Open(bad, &r);
+  EXPECT_FALSE(s.ok());
+  EXPECT_NE(s.message().find("brick geometry"), std::string::npos) << s.message();
+  std::remove(path.c_str());
+  std::remove(bad.c_str());
+}
+
 // Header and index fields that are in bounds of the file but still impossible: metadata that a
 // sparse file makes "fit" (Open allocated all of it: 1 TiB threw bad_alloc and aborted
 // gvx-inspect), and an uncompressed payload shorter than a brick (served, then undecodable).

@@ -155,7 +155,7 @@ class Store:
             self.dtype = np.dtype(_DTYPES[dtype])
             a = self.alignment
             if (header_bytes != 512 or not 4 <= self.brick_size <= 256
-                    or self.apron > self.brick_size or not 8 <= a <= 1 << 30 or a & (a - 1)
+                    or self.apron > min(self.brick_size, 16) or not 8 <= a <= 1 << 30 or a & (a - 1)
                     or 0 in self.dims):
                 raise ValueError(f"{path}: invalid brick geometry or layout in header")
             # The geometry before anything is sized from the header.

@@ -172,6 +172,11 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   info.window_width = v.window_width();
   info.rescale_slope = v.rescale_slope() != 0 ? v.rescale_slope() : 1.0;
   info.rescale_intercept = v.rescale_intercept();
+  // The store reader's bounds, so that a brick store that is not GVX's cannot make this node
+  // size its pool or its fetch buffers from an unbounded brick.
+  if (v.brick_size() < kMinBrickSize || v.brick_size() > kMaxBrickSize ||
+      v.apron() > kMaxApron || v.apron() > v.brick_size())
+    return Status::Error("volume has a brick size or apron outside what a store can hold");
   if (!ComputePyramid(info.dims, v.brick_size(), v.apron(), &r->pyr_))
     return Status::Error("degenerate volume geometry");
   // A server that predates variants sends neither the count nor all_variants: the mean only.
