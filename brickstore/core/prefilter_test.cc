@@ -165,7 +165,9 @@ void CheckPyramid(const StoreReader& store, const RandomSource& src, BrickVarian
         }
   }
   EXPECT_GT(constant, 0u);
-  if (stats) EXPECT_EQ(constant, stats->constant_bricks);
+  if (stats) {
+    EXPECT_EQ(constant, stats->constant_bricks);
+  }
   EXPECT_EQ(r->info().value_min, -1200);
 }
 

@@ -34,6 +34,12 @@ Status Renderer::Create(BrickSource* source, const RendererOptions& opt,
   // the pre-filter checked it, or from another writer, may still have a singular one).
   const std::string why = GeometryProblem(info);
   if (!why.empty()) return Status::Error("the volume's geometry is singular: " + why);
+  // The trilinear filter and the gradient read up to one texel past a brick's interior on each
+  // side; with no apron they would read the neighbouring slot's texels (measured: DVR 30 dB from
+  // the reference instead of 65).
+  if (pyr.apron < 1 || pyr.apron > kMaxApron)
+    return Status::Error("the store's bricks have an apron of " + std::to_string(pyr.apron) +
+                         " voxels; the renderer needs 1 to " + std::to_string(kMaxApron));
   if (opt.device == "cuda") {
     r->backend_ = MakeCudaBackend();
     if (!r->backend_) return Status::Error("--device cuda: no CUDA device (or GVX built without CUDA)");
