@@ -10,3 +10,11 @@
 #define GVX_HOSTDEV
 #define GVX_INLINE inline __attribute__((always_inline))
 #endif
+
+// GVX_UNROLL before a loop with constant bounds unrolls it fully, so that arrays indexed by its
+// counter stay in registers on CUDA.
+#if defined(__CUDACC__)
+#define GVX_UNROLL _Pragma("unroll")
+#else
+#define GVX_UNROLL _Pragma("GCC unroll 27")
+#endif

@@ -119,10 +119,10 @@ GVX_HOSTDEV GVX_INLINE float Frac8(float f) { return float(int(f * 256.0f + 0.5f
 template <typename Texel>
 GVX_HOSTDEV GVX_INLINE Vec3 CentralDifferencesOf(const Texel& texel, uint32_t S, float x, float y, float z) {
   // Per axis: the clamped texels j, j + 1, j + 2 of the differenced taps (j = floor(f - 0.5)),
-  // the centre's cell i and i + 1 (i = floor(f)), and the two 8-bit weights. Scalars only (no
-  // array indexed by the centre's offset), so that CUDA keeps them in registers.
+  // the centre's cell i = floor(f), which is j or j + 1 (o = i - j), and the two 8-bit weights.
   struct Axis {
-    uint32_t j0, j1, j2, c0, c1;
+    uint32_t j[3];
+    bool o;
     float a, b;
   };
   auto axis = [S](float c) {
@@ -132,36 +132,45 @@ GVX_HOSTDEV GVX_INLINE Vec3 CentralDifferencesOf(const Texel& texel, uint32_t S,
     const float h = f - 0.5f;
     const float hl = floorf(h);
     const int m = int(hl);
-    return Axis{ClampIndex(m, S), ClampIndex(m + 1, S), ClampIndex(m + 2, S), ClampIndex(i, S),
-                ClampIndex(i + 1, S), Frac8(f - fl), Frac8(h - hl)};
+    return Axis{{ClampIndex(m, S), ClampIndex(m + 1, S), ClampIndex(m + 2, S)}, i != m, Frac8(f - fl),
+                Frac8(h - hl)};
   };
   const Axis X = axis(x), Y = axis(y), Z = axis(z);
+  // The 27 texels, each fetched once; t[z][y][x] with constant indices only, so that CUDA keeps
+  // them in registers. The centre's cells i, i + 1 of an axis are then entries o, o + 1, picked
+  // by selects (an index computed at run time would put the array in local memory).
+  float t[3][3][3];
+  GVX_UNROLL for (int c = 0; c < 3; ++c)
+    GVX_UNROLL for (int b = 0; b < 3; ++b)
+      GVX_UNROLL for (int a = 0; a < 3; ++a) t[c][b][a] = texel(X.j[a], Y.j[b], Z.j[c]);
+  auto sel = [](bool o, float v0, float v1) { return o ? v1 : v0; };
   auto lerp = [](float u, float v, float w) { return u + w * (v - u); };
   // Along one axis: tap(+) - tap(-) over cells j..j+2 with weight bb.
   auto diff = [](float v0, float v1, float v2, float bb) {
     return (v1 + bb * (v2 - v1)) - (v0 + bb * (v1 - v0));
   };
-  // One axis at a time (fewer texels live at once on CUDA); the same arithmetic in each.
-  // dx[y][z], dy[x][z], dz[x][y] are then blended over the two other axes with the centre
-  // weights.
-  auto pick = [](int u, uint32_t c0, uint32_t c1) { return u ? c1 : c0; };
-  float d[2][2];
-  for (int u = 0; u < 2; ++u)
-    for (int v = 0; v < 2; ++v) {
-      const uint32_t yu = pick(u, Y.c0, Y.c1), zv = pick(v, Z.c0, Z.c1);
-      d[u][v] = diff(texel(X.j0, yu, zv), texel(X.j1, yu, zv), texel(X.j2, yu, zv), X.b);
+  // d[u][v]: the difference along the axis at the centre's cell u of the first other axis and v
+  // of the second, blended over those two axes with the centre weights.
+  float d[2][2], r[3];
+  GVX_UNROLL for (int u = 0; u < 2; ++u)
+    GVX_UNROLL for (int v = 0; v < 2; ++v) {
+      GVX_UNROLL for (int k = 0; k < 3; ++k)
+        r[k] = sel(Z.o, sel(Y.o, t[v][u][k], t[v][u + 1][k]), sel(Y.o, t[v + 1][u][k], t[v + 1][u + 1][k]));
+      d[u][v] = diff(r[0], r[1], r[2], X.b);
     }
   const float gx = lerp(lerp(d[0][0], d[1][0], Y.a), lerp(d[0][1], d[1][1], Y.a), Z.a);
-  for (int u = 0; u < 2; ++u)
-    for (int v = 0; v < 2; ++v) {
-      const uint32_t xu = pick(u, X.c0, X.c1), zv = pick(v, Z.c0, Z.c1);
-      d[u][v] = diff(texel(xu, Y.j0, zv), texel(xu, Y.j1, zv), texel(xu, Y.j2, zv), Y.b);
+  GVX_UNROLL for (int u = 0; u < 2; ++u)
+    GVX_UNROLL for (int v = 0; v < 2; ++v) {
+      GVX_UNROLL for (int k = 0; k < 3; ++k)
+        r[k] = sel(Z.o, sel(X.o, t[v][k][u], t[v][k][u + 1]), sel(X.o, t[v + 1][k][u], t[v + 1][k][u + 1]));
+      d[u][v] = diff(r[0], r[1], r[2], Y.b);
     }
   const float gy = lerp(lerp(d[0][0], d[1][0], X.a), lerp(d[0][1], d[1][1], X.a), Z.a);
-  for (int u = 0; u < 2; ++u)
-    for (int v = 0; v < 2; ++v) {
-      const uint32_t xu = pick(u, X.c0, X.c1), yv = pick(v, Y.c0, Y.c1);
-      d[u][v] = diff(texel(xu, yv, Z.j0), texel(xu, yv, Z.j1), texel(xu, yv, Z.j2), Z.b);
+  GVX_UNROLL for (int u = 0; u < 2; ++u)
+    GVX_UNROLL for (int v = 0; v < 2; ++v) {
+      GVX_UNROLL for (int k = 0; k < 3; ++k)
+        r[k] = sel(Y.o, sel(X.o, t[k][v][u], t[k][v][u + 1]), sel(X.o, t[k][v + 1][u], t[k][v + 1][u + 1]));
+      d[u][v] = diff(r[0], r[1], r[2], Z.b);
     }
   const float gz = lerp(lerp(d[0][0], d[1][0], X.a), lerp(d[0][1], d[1][1], X.a), Y.a);
   return V3(gx, gy, gz);
