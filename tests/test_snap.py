@@ -346,3 +346,31 @@ def test_second_clip_plane_is_refused(tmp_path):
     assert p.returncode == 2, p.stderr
     assert "--clip-plane" in p.stderr and "one plane" in p.stderr, p.stderr
     assert not out.exists()
+
+
+def test_options_the_mode_does_not_read_are_noted_and_change_nothing(tmp_path):
+    """A --preset with --mode mip (or --window with DVR, --iso outside iso, ...) is rendered
+    all the same, with a note on stderr naming the option and the mode; the image is the one
+    without it. Options the mode reads get no note."""
+    store = phantom_store(tmp_path, "ph", (32, 28, 36))
+    cases = [
+        (["--mode", "mip"], ["--preset", "ct-soft-tissue", "--iso", "100", "--no-shading"],
+         ["--preset", "--iso", "--no-shading"]),
+        (["--mode", "dvr"], ["--window", "400", "--level", "40", "--slab", "5"],
+         ["--window/--level", "--slab"]),
+        (["--mode", "slice"], ["--slab-mode", "minip"], ["--slab-mode"]),
+    ]
+    for mode, extra, named in cases:
+        plain, noted = tmp_path / "plain.png", tmp_path / "noted.png"
+        run([tool("gvx-snap"), store, "-o", plain, "--device", "cpu", "--size", "48x40", *mode])
+        p = run([tool("gvx-snap"), store, "-o", noted, "--device", "cpu", "--size", "48x40",
+                 *mode, *extra])
+        notes = [ln for ln in p.stderr.splitlines() if "has no effect" in ln]
+        assert len(notes) == len(named), (mode, p.stderr)
+        for opt, ln in zip(named, notes):
+            assert opt in ln and f"in {mode[1]} mode" in ln, (opt, ln)
+        assert np.array_equal(np.asarray(Image.open(plain)), np.asarray(Image.open(noted))), mode
+    used = run([tool("gvx-snap"), store, "-o", tmp_path / "u.png", "--device", "cpu", "--size",
+                "48x40", "--mode", "slice", "--slab", "4", "--slab-mode", "minip", "--window",
+                "400", "--level", "40"])
+    assert "has no effect" not in used.stderr, used.stderr

@@ -67,6 +67,8 @@ int Usage(std::FILE* to = stderr) {
                "  (mm, planes perpendicular to the view direction)\n"
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
                "  max/min pyramids\n"
+               "an option the mode does not read (--preset outside DVR, --window in DVR, ...)\n"
+               "  is noted on stderr and changes nothing\n"
                "-h, --help: this text, on stdout\n"
                "exit: 0 converged image written, 3 written but not converged (cache or\n"
                "  --max-frames too small), 2 bad usage, 1 failure (store, device, memory,\n"
@@ -213,6 +215,7 @@ int main(int argc, char** argv) {
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
   bool have_box = false, have_window = false, have_view = false;
+  bool have_iso = false, have_slab = false, have_slab_mode = false;
   double box[6], plane[4], near_mm = 0, far_mm = 0;
   int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
@@ -263,9 +266,14 @@ int main(int argc, char** argv) {
       level = InRange(a, next(), -1e30, true, "within 1e30");
       have_level = true;
     }
-    else if (a == "--iso") view.iso_value = InRange(a, next(), -1e30, true, "within 1e30");
-    else if (a == "--slab") view.slab_mm = InRange(a, next(), 0, true, ">= 0 (mm)");
-    else if (a == "--slab-mode") {
+    else if (a == "--iso") {
+      view.iso_value = InRange(a, next(), -1e30, true, "within 1e30");
+      have_iso = true;
+    } else if (a == "--slab") {
+      view.slab_mm = InRange(a, next(), 0, true, ">= 0 (mm)");
+      have_slab = true;
+    } else if (a == "--slab-mode") {
+      have_slab_mode = true;
       std::string m = next();
       if (m == "mip") view.slab_mode = gvx::SlabMode::kMip;
       else if (m == "minip") view.slab_mode = gvx::SlabMode::kMinIp;
@@ -352,6 +360,26 @@ int main(int argc, char** argv) {
     return 2;
   }
   if (ropt.cache_gb <= 0) { std::fprintf(stderr, "gvx-snap: --cache-gb must be > 0\n"); return 2; }
+  {
+    // Options the chosen mode does not read: rendered all the same (a script may pass one set
+    // of options to every mode), with a note so that a typo'd mode is not mistaken for a look.
+    using gvx::RenderMode;
+    const RenderMode m = view.mode;
+    static const char* const kModeNames[] = {"dvr", "mip", "minip", "iso", "slice"};
+    const bool windowed = m == RenderMode::kMip || m == RenderMode::kMinIp || m == RenderMode::kSlice;
+    const struct { bool given, used; const char* what; } notes[] = {
+        {!preset.empty(), m == RenderMode::kDvr, "--preset (DVR's transfer function)"},
+        {have_window || have_level, windowed, "--window/--level (MIP, MinIP and slice)"},
+        {have_iso, m == RenderMode::kIso, "--iso (iso mode's surface)"},
+        {have_slab, m == RenderMode::kSlice, "--slab (slice mode)"},
+        {have_slab_mode, m == RenderMode::kSlice && view.slab_mm > 0, "--slab-mode (slice mode with --slab > 0)"},
+        {!view.shading, m == RenderMode::kDvr || m == RenderMode::kIso, "--no-shading (DVR and iso)"},
+    };
+    for (const auto& n : notes)
+      if (n.given && !n.used)
+        std::fprintf(stderr, "gvx-snap: note: %s has no effect in %s mode\n", n.what,
+                     kModeNames[uint32_t(m)]);
+  }
   ropt.device = device;
   std::unique_ptr<gvx::StoreBrickSource> src;
   gvx::Status s = gvx::StoreBrickSource::Open(store, &src);
