@@ -198,52 +198,6 @@ TEST_F(RendererTest, ConvergedMatchesReference) {
   EXPECT_GT(20 * std::log10(1 / std::max(rms, 1e-9)), 40.0);
 }
 
-// Aprons other than the default: 2 renders as well as 1 (the marcher reads the apron from the
-// store), and 0 is refused at Create rather than filtered across slot borders.
-TEST(RendererApron, WiderApronMatchesReferenceAndNoApronIsRefused) {
-  PhantomOptions po;
-  po.dims[0] = 48; po.dims[1] = 40; po.dims[2] = 56;
-  po.fov_mm = 300;
-  for (uint32_t apron : {0u, 2u}) {
-    PhantomSource ph(po);
-    const std::string path = ::testing::TempDir() + "/gvx_apron_" + std::to_string(getpid()) +
-                             "_" + std::to_string(apron) + ".gvx";
-    PrefilterOptions pf;
-    pf.brick_size = 16;
-    pf.apron = apron;
-    ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok());
-    std::unique_ptr<StoreBrickSource> src;
-    ASSERT_TRUE(StoreBrickSource::Open(path, &src).ok());
-    std::remove(path.c_str());  // the reader keeps the file open
-    RendererOptions o;
-    o.device = "cpu";
-    std::unique_ptr<Renderer> r;
-    const Status s = Renderer::Create(src.get(), o, &r);
-    if (apron == 0) {
-      EXPECT_FALSE(s.ok());
-      EXPECT_NE(s.message().find("apron of 0"), std::string::npos) << s.message();
-      continue;
-    }
-    ASSERT_TRUE(s.ok()) << s.message();
-    DenseVolume vol;
-    ASSERT_TRUE(LoadDense(src.get(), &vol).ok());
-    for (RenderMode mode : {RenderMode::kDvr, RenderMode::kIso}) {
-      ViewParams v;
-      NamedView("anterior", src->info(), &v.camera);
-      v.width = v.height = 80;
-      v.quality = 8;
-      v.mode = mode;
-      GetPreset("ct-bone", src->info(), &v.tf);
-      Image img, ref;
-      FrameStats st;
-      ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
-      ASSERT_TRUE(st.converged);
-      RenderReference(*r, vol, v, &ref);
-      EXPECT_GT(20 * std::log10(1 / std::max(Rms(img, ref), 1e-9)), 40.0) << int(mode);
-    }
-  }
-}
-
 TEST_F(RendererTest, ValueOutputMatchesReferenceForMipMinIpAndSlab) {
   RendererOptions o;
   o.device = "cpu";
@@ -788,16 +742,63 @@ class TestVolume : public SlabSource {
   std::vector<uint16_t> v_;
 };
 
-std::unique_ptr<StoreBrickSource> MakeStore(SlabSource& src, bool extremes, const char* name) {
+std::unique_ptr<StoreBrickSource> MakeStore(SlabSource& src, const PrefilterOptions& pf,
+                                            const char* name) {
   const std::string path = ::testing::TempDir() + "/gvx_x_" + std::to_string(getpid()) + "_" + name;
-  PrefilterOptions pf;
-  pf.brick_size = 8;  // 64 -> 32 -> 16 -> 8 voxels: levels 0..3
-  pf.extremes = extremes;
   EXPECT_TRUE(Prefilter(src, path, pf, nullptr).ok());
   std::unique_ptr<StoreBrickSource> s;
   EXPECT_TRUE(StoreBrickSource::Open(path, &s).ok());
   std::remove(path.c_str());  // the reader keeps the file open
   return s;
+}
+
+std::unique_ptr<StoreBrickSource> MakeStore(SlabSource& src, bool extremes, const char* name) {
+  PrefilterOptions pf;
+  pf.brick_size = 8;  // 64 -> 32 -> 16 -> 8 voxels: levels 0..3
+  pf.extremes = extremes;
+  return MakeStore(src, pf, name);
+}
+
+// Aprons other than the default: 2 renders as well as 1 (the marcher reads the apron from the
+// store), and 0 is refused at Create rather than filtered across slot borders.
+TEST(RendererApron, WiderApronMatchesReferenceAndNoApronIsRefused) {
+  PhantomOptions po;
+  po.dims[0] = 48; po.dims[1] = 40; po.dims[2] = 56;
+  po.fov_mm = 300;
+  for (uint32_t apron : {0u, 2u}) {
+    PhantomSource ph(po);
+    PrefilterOptions pf;
+    pf.brick_size = 16;
+    pf.apron = apron;
+    std::unique_ptr<StoreBrickSource> src = MakeStore(ph, pf, apron ? "apron2.gvx" : "apron0.gvx");
+    ASSERT_TRUE(src);
+    RendererOptions o;
+    o.device = "cpu";
+    std::unique_ptr<Renderer> r;
+    const Status s = Renderer::Create(src.get(), o, &r);
+    if (apron == 0) {
+      EXPECT_FALSE(s.ok());
+      EXPECT_NE(s.message().find("apron of 0"), std::string::npos) << s.message();
+      continue;
+    }
+    ASSERT_TRUE(s.ok()) << s.message();
+    DenseVolume vol;
+    ASSERT_TRUE(LoadDense(src.get(), &vol).ok());
+    for (RenderMode mode : {RenderMode::kDvr, RenderMode::kIso}) {
+      ViewParams v;
+      NamedView("anterior", src->info(), &v.camera);
+      v.width = v.height = 80;
+      v.quality = 8;
+      v.mode = mode;
+      GetPreset("ct-bone", src->info(), &v.tf);
+      Image img, ref;
+      FrameStats st;
+      ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+      ASSERT_TRUE(st.converged);
+      RenderReference(*r, vol, v, &ref);
+      EXPECT_GT(20 * std::log10(1 / std::max(Rms(img, ref), 1e-9)), 40.0) << int(mode);
+    }
+  }
 }
 
 // Orthographic, looking along +z, 16 x 16 pixels over the 64 mm volume: 4 mm per pixel, so the
