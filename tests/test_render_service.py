@@ -207,6 +207,45 @@ def test_snap_cli_equals_gvx_snap(node, stores, tmp_path, opts):
     assert want.std() > 0
 
 
+def test_snap_cli_refuses_an_empty_clip_box(stores, procs, tmp_path):
+    """A --clip-box that keeps none of the volume (outside it, flat along an axis, a point) is
+    refused by python -m gvx_client snap as by gvx-snap (tests/test_snap.py): exit 2, the reason
+    naming the option, no file and no image asked of the node (it would render an empty one).
+    Corners given in the other order are a box all the same, as for gvx-snap."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--log-requests")  # logs every RenderImage session's end
+    store = stores / "ct_b.gvx"
+    c, ext = store_geometry(store)
+
+    def both(box, out):
+        arg = ",".join(f"{v:.4f}" for v in box)
+        svc = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                              "--volume", "ct_b", "-o", out, "--size", "48x40", "--clip-box", arg],
+                             capture_output=True, text=True, timeout=120,
+                             env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+        core = run([tool("gvx-snap"), store, "-o", tmp_path / "core.png", "--device", "cpu",
+                    "--size", "48x40", "--clip-box", arg], check=False, timeout=120)
+        return svc, core
+
+    far = c + 2 * ext
+    for box in ([*far, *(far + 10)], [*c, *(c + [10, 0, 10])], [*(c - 5), *(c - 5)]):
+        out = tmp_path / "svc.png"
+        svc, core = both(box, out)
+        assert core.returncode == 2 and "empty" in core.stderr, (box, core.stderr)
+        assert svc.returncode == 2, (box, svc.stderr)
+        last = svc.stderr.strip().splitlines()[-1]
+        assert "--clip-box" in last and "the box is empty" in last, (box, svc.stderr)
+        assert not out.exists() and not (tmp_path / "core.png").exists(), box
+    assert "RenderImage done" not in rn.stderr()
+    lo, hi = c - 0.3 * ext, c + 0.35 * ext
+    svc, core = both([*hi, *lo], tmp_path / "svc.png")
+    assert svc.returncode == 0 and core.returncode == 0, (svc.stderr, core.stderr)
+    a = np.asarray(Image.open(tmp_path / "svc.png").convert("RGB")).astype(np.float64)
+    assert rms(a, np.asarray(Image.open(tmp_path / "core.png")).astype(np.float64)) <= 1.0
+    assert a.mean() > 1  # the box keeps part of the phantom
+
+
 def test_render_image_depth(node, stores, tmp_path):
     bs, rn, rc = node
     f = rc.render_image_frame("ct_c", size=(64, 64), view="left", mode="iso", iso=200, depth=True)

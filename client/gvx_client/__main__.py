@@ -6,7 +6,12 @@ slice) writes the values as a 16-bit grey PNG, ``--format float32`` as a ``.npy`
 (``stored = pixel * value_slope + value_intercept``, ``modality = stored * rescale_slope +
 rescale_intercept``). Exit status 0 on success, 2 for a usage error, 1 when the node refuses or
 fails (or has no frame at all by then), 3 when the image did not converge within ``--timeout``:
-the node's newest frame is written then, as gvx-snap writes its last one."""
+the node's newest frame is written then, as gvx-snap writes its last one.
+
+Usage errors are found before connecting, but for one: a ``--clip-box`` that keeps none of the
+volume (no thickness along a voxel axis, or outside the volume) is refused with exit 2, as
+gvx-snap refuses it, once the CLI knows the volume's geometry; for that it opens a session and
+closes it again before asking for the image."""
 
 from __future__ import annotations
 
@@ -115,7 +120,8 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-shading", action="store_true")
     p.add_argument("--depth", metavar="OUT.raw")
     p.add_argument("--clip-box", type=_numbers(6, "--clip-box", "X0,Y0,Z0,X1,Y1,Z1"), metavar="X0,Y0,Z0,X1,Y1,Z1",
-                   help="keep the box between two corners (patient LPS mm)")
+                   help="keep the box between two corners (patient LPS mm); it must keep some "
+                        "of the volume")
     p.add_argument("--near", type=_number, metavar="MM",
                    help="draw only what lies at least MM in front of the eye")
     p.add_argument("--far", type=_number, metavar="MM",
@@ -257,6 +263,22 @@ def snap(argv) -> int:
     t0 = time.monotonic()
     with render.connect(args.render, token=token, tls_ca=args.tls_ca, timeout=args.timeout,
                         tls_cert=args.tls_client_cert, tls_key=args.tls_client_key) as rc:
+        if args.clip_box is not None:
+            # gvx-snap refuses a box that keeps none of the volume (flat, or outside it) rather
+            # than render an empty image; that needs the volume's geometry, which a session's
+            # answer carries (RenderImage's comes only with the image).
+            try:
+                s = rc.open_session(args.volume, client_name="gvx_client snap")
+            except grpc.RpcError as e:
+                print(f"gvx_client snap: {e.code().name}: {e.details()}", file=sys.stderr)
+                return 1
+            s.close()
+            lo, hi = render.clip_box_extent(s.info, args.clip_box)
+            for k in range(3):
+                if not hi[k] > lo[k]:
+                    print("gvx_client snap: --clip-box: the box is empty: it has no thickness "
+                          f"along {'xyz'[k]} or lies outside the volume", file=sys.stderr)
+                    return 2
         try:
             f = rc.render_image_frame(args.volume, view,
                                       pixel_format="rgba8" if args.format == "rgb" else args.format,

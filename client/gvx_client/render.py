@@ -138,6 +138,22 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
     return u
 
 
+def clip_box_extent(info: "pb.OpenSessionResponse", box: Sequence[float]):
+    """What a clip box keeps of a session's volume, as the render core computes it
+    (``gvx::SetPatientClipBox``): the voxel-axis box around the 8 corners of ``box`` (6 numbers,
+    two opposite corners in patient LPS mm, in either order), as fractions of the volume's voxel
+    box, cut to it. Returns ``(lo, hi)``, 3 floats each (x, y, z voxel axes); the box keeps
+    nothing where ``not hi[k] > lo[k]`` on some axis (flat along it, or outside the volume)."""
+    b = _numbers(box, 6, "clip_box", "two corners x, y, z (mm)")
+    m = np.asarray(info.patient_matrix, dtype=np.float64).reshape(4, 4)
+    inv = np.linalg.inv(m[:3, :3])
+    corners = np.array([[b[3] if c & 1 else b[0], b[4] if c & 2 else b[1],
+                         b[5] if c & 4 else b[2]] for c in range(8)])
+    idx = (corners - m[:3, 3]) @ inv.T  # voxel indices, voxel i's centre at i
+    f = (idx + 0.5) / np.asarray(info.volume.dims, dtype=np.float64)
+    return np.maximum(0.0, f.min(axis=0)), np.minimum(1.0, f.max(axis=0))
+
+
 @dataclass
 class Frame:
     """One received frame: ``rgba`` is (height, width, 4) uint8 (JPEG frames: alpha 255; None
