@@ -1776,6 +1776,100 @@ def test_a_stream_without_a_first_view_is_ended(stores, procs):
             ch.close()
 
 
+def small_window_channel(addr):
+    """A channel whose streams' flow-control windows stay at HTTP/2's initial 64 KiB: no BDP
+    probing, which would let the client's transport take in more of the frames than it reads
+    (and so a node's writes block sooner, at a size that does not depend on earlier traffic)."""
+    return grpc.insecure_channel(addr, options=[("grpc.http2.bdp_probe", 0),
+                                                ("grpc.max_receive_message_length", 256 << 20)])
+
+
+def unread_stream(channel, session, view, release):
+    """An Interact call on `session` that sends `view` and then nothing until `release` is set,
+    and whose frames nobody reads."""
+    u = pb.ViewUpdate()
+    u.CopyFrom(view)
+    u.session_id, u.sequence = session.session_id, 1
+
+    def requests():
+        yield u
+        release.wait(120)
+
+    return render.pb_grpc.RenderStub(channel).Interact(requests())
+
+
+def open_when_free(rc, vid, timeout=20):
+    """A session on `vid` as soon as the node has a free slot (None after `timeout` s)."""
+    got = []
+
+    def try_open():
+        try:
+            got.append(rc.open_session(vid))
+        except grpc.RpcError as e:
+            assert e.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, e
+        return bool(got)
+
+    return got[0] if wait_until(try_open, timeout) else None
+
+
+def test_a_client_that_reads_no_frames_is_ended(stores, procs):
+    """A client that sends a view and then never reads: once a frame fills the stream's
+    flow-control window the node's write blocks, and --write-stall-timeout-ms later the node
+    ends the stream with DEADLINE_EXCEEDED naming the option and frees the session, so a new
+    one opens under --max-sessions 1. Not ended: a client that reads such frames through the
+    same small window (each write waits for it, but not for long), and one that reads nothing
+    but has had only small frames (they fit the window: a quiet stream is not a stalled one)."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "1", "--write-stall-timeout-ms", "2000")
+    ch = small_window_channel(rn.addr)
+    rc = render.RenderClient(ch, timeout=20)
+    # 1024 x 1024 RAW RGBA with depth: 8 MiB, one converged frame; 128 windows of 64 KiB.
+    big = render.make_view(size=(1024, 1024), encoding="raw", depth=True, delivery="full")
+    release = threading.Event()
+    calls = []
+    try:
+        with rc.open_session("ct_a") as s:
+            for view in ("anterior", "left"):  # the second with the bricks resident
+                big.named_view = view
+                s.set_view(big)
+                assert stream_until_converged(s, timeout=60)[-1].rgba.shape == (1024, 1024, 4)
+        # Small frames, never read: nothing blocks, so nothing ends (2 x the bound).
+        s = open_when_free(rc, "ct_a")
+        calls.append(unread_stream(ch, s, render.make_view(size=(32, 32)), release))
+        time.sleep(4)
+        with pytest.raises(grpc.RpcError) as e:
+            rc.open_session("ct_b")
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "frame write stalled" not in rn.stderr()
+        calls[-1].cancel()
+        # Large frames, never read: ended, and the session freed.
+        s = open_when_free(rc, "ct_a")
+        assert s is not None
+        t0 = time.monotonic()
+        calls.append(unread_stream(ch, s, big, release))
+        t = open_when_free(rc, "ct_b", timeout=60)
+        assert t is not None, "the stalled stream's session was not freed"
+        assert time.monotonic() - t0 >= 2.0  # not before the bound
+        # The status came with the node's cancel; grpcio hands it over once the client reads
+        # (the frame it had in part is dropped).
+        with pytest.raises(grpc.RpcError) as e:
+            for _ in calls[-1]:
+                pass
+        assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED, e.value
+        assert "--write-stall-timeout-ms" in e.value.details(), e.value.details()
+        t.set_view(size=(48, 48))
+        stream_until_converged(t)
+        t.close()
+    finally:
+        release.set()
+        for c in calls:
+            c.cancel()
+        ch.close()
+    assert rn.stderr().count("frame write stalled") == 1
+    assert "could not be sent for 2000 ms" in rn.stderr()
+
+
 def test_a_session_streams_again_after_its_stream_ends(node):
     """Session.set_view after the session's stream has ended opens a new stream on the same
     session (the session outlives its streams): after end_stream, after a bad view (which ends

@@ -1,6 +1,6 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
 //   [--cache-gb X] [--host-cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
-//   [--session-idle-s S] [--first-view-timeout-ms MS]
+//   [--session-idle-s S] [--first-view-timeout-ms MS] [--write-stall-timeout-ms MS]
 //   [--tls-cert F --tls-key F] [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure]
 //   [--brickstore-ca F] [--brickstore-client-cert F --brickstore-client-key F]
 //   [--brickstore-token-file F] [--log-requests]
@@ -11,6 +11,11 @@
 // client certificates verified against --tls-client-ca, or both), unless --insecure is given
 // explicitly; otherwise the process exits with status 2 and says why. Tokens are never
 // printed; logs carry volume ids, counts and durations only.
+//
+// Streams that hold a server thread without use are ended: one whose first ViewUpdate has not
+// come within --first-view-timeout-ms, and one whose client reads no frames, once a frame's
+// write has been blocked (flow control full) for --write-stall-timeout-ms (DEADLINE_EXCEEDED,
+// its session freed).
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
@@ -38,7 +43,7 @@ int Usage(int rc) {
                "         [--host-cache-gb X (2)]\n"
                "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
-               "         [--first-view-timeout-ms MS (10000)]\n"
+               "         [--first-view-timeout-ms MS (10000)] [--write-stall-timeout-ms MS (30000)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
                "         [--require-auth] [--insecure] [--brickstore-ca FILE]\n"
                "         [--brickstore-client-cert FILE --brickstore-client-key FILE]\n"
@@ -49,7 +54,10 @@ int Usage(int rc) {
                "when all max-volumes have sessions, opening another volume is RESOURCE_EXHAUSTED.\n"
                "At most 2 x --max-sessions Interact streams run at once (more are refused with\n"
                "RESOURCE_EXHAUSTED); a stream whose first ViewUpdate has not come within\n"
-               "--first-view-timeout-ms ends.\n"
+               "--first-view-timeout-ms ends. A stream whose client reads no frames ends\n"
+               "(DEADLINE_EXCEEDED, its session freed) once one frame could not be sent for\n"
+               "--write-stall-timeout-ms (flow control full); it must exceed the time the largest\n"
+               "frame takes on the slowest client's link.\n"
                "--host-cache-gb keeps decoded bricks in host memory (shared the same way), so a\n"
                "brick evicted from the device cache comes back without a brick store fetch; 0: off.\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
@@ -127,6 +135,8 @@ int main(int argc, char** argv) {
     else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
     else if (a == "--first-view-timeout-ms")
       opt.first_view_timeout_ms = int(number("--first-view-timeout-ms", 10, 600000));
+    else if (a == "--write-stall-timeout-ms")
+      opt.write_stall_timeout_ms = int(number("--write-stall-timeout-ms", 10, 3600000));
     else if (a == "--tls-cert") cert_file = value("--tls-cert");
     else if (a == "--tls-key") key_file = value("--tls-key");
     else if (a == "--tls-client-ca") client_ca_file = value("--tls-client-ca");

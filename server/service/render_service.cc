@@ -2,6 +2,8 @@
 // encoding and the gRPC methods.
 #include "server/service/render_service.h"
 
+#include <grpc/grpc.h>
+#include <grpcpp/alarm.h>
 #include <png.h>
 
 #include <algorithm>
@@ -869,6 +871,83 @@ struct CountGuard {
   std::atomic<uint32_t>* n;
   ~CountGuard() { n->fetch_sub(1); }
 };
+
+// The frame writes of one Interact stream, each bounded in time. A client that stops reading
+// lets the stream's flow-control window fill, and then the synchronous Write blocks until the
+// client reads or goes: for ever, with the handler's thread and the session held. So each Write
+// arms a grpc::Alarm; if it goes off while that Write is still blocked, the call is cancelled
+// with DEADLINE_EXCEEDED, which makes the Write return false. The status cannot go out in a
+// last frame as the node's other errors do (the frame would queue behind the blocked one), and
+// ServerContext::TryCancel always says CANCELLED; a cancel with a status of our own reaches the
+// client as that status, since a server's transport sends it in trailers, which flow control
+// does not hold back.
+//
+// Thread-safety: Write and Stalled are called by the handler's thread only. The alarm's
+// callback runs on a gRPC thread, possibly after the handler has returned: it shares State,
+// and cancels only while the call is still the handler's (State::call, cleared on destruction)
+// and the write it was armed for is still running.
+class BoundedWriter {
+ public:
+  BoundedWriter(grpc::ServerContext* ctx,
+                grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream, int limit_ms)
+      : st_(std::make_shared<State>()), stream_(stream), limit_ms_(limit_ms) {
+    st_->call = ctx->c_call();
+    st_->why = "a frame could not be sent for " + std::to_string(limit_ms) +
+               " ms: the client reads no frames (--write-stall-timeout-ms)";
+  }
+  ~BoundedWriter() {
+    std::lock_guard<std::mutex> l(st_->mu);
+    st_->call = nullptr;
+  }
+  BoundedWriter(const BoundedWriter&) = delete;
+  BoundedWriter& operator=(const BoundedWriter&) = delete;
+
+  // stream->Write(frame); false when the client is gone or the write stalled (Stalled()).
+  bool Write(const pb::Frame& frame) {
+    uint64_t id;
+    {
+      std::lock_guard<std::mutex> l(st_->mu);
+      id = st_->running = ++st_->writes;
+    }
+    grpc::Alarm alarm;  // destroyed (so cancelled) once the Write has returned
+    alarm.Set(gpr_time_add(gpr_now(GPR_CLOCK_MONOTONIC),
+                           gpr_time_from_millis(limit_ms_, GPR_TIMESPAN)),
+              [st = st_, id](bool fired) {
+                if (!fired) return;
+                std::lock_guard<std::mutex> l(st->mu);
+                if (!st->call || st->running != id) return;
+                st->stalled = true;
+                grpc_call_cancel_with_status(st->call, GRPC_STATUS_DEADLINE_EXCEEDED,
+                                             st->why.c_str(), nullptr);
+              });
+    const bool ok = stream_->Write(frame);
+    std::lock_guard<std::mutex> l(st_->mu);
+    st_->running = 0;
+    return ok;
+  }
+  // Whether a write stalled, and the call was cancelled for it.
+  bool Stalled() const {
+    std::lock_guard<std::mutex> l(st_->mu);
+    return st_->stalled;
+  }
+  // The status the call was cancelled with when Stalled().
+  grpc::Status StallStatus() const {
+    return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, st_->why);
+  }
+
+ private:
+  struct State {
+    std::mutex mu;  // the fields below
+    grpc_call* call = nullptr;  // null once the handler is done with the call
+    std::string why;            // the status message (set before the first write)
+    uint64_t writes = 0;        // writes begun
+    uint64_t running = 0;       // the number of the write under way; 0: none
+    bool stalled = false;
+  };
+  std::shared_ptr<State> st_;
+  grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream_;
+  int limit_ms_;
+};
 }  // namespace
 
 bool RenderService::ReadFirstView(grpc::ServerContext* ctx,
@@ -979,6 +1058,7 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
   });
   grpc::Status result = grpc::Status::OK;
   bool client_gone = false;
+  BoundedWriter writer(ctx, stream, opt_.write_stall_timeout_ms);
   for (;;) {
     OutFrame f;
     {
@@ -1012,7 +1092,7 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
       result = e;
       break;
     }
-    if (!stream->Write(frame)) {
+    if (!writer.Write(frame)) {
       client_gone = true;
       break;
     }
@@ -1022,7 +1102,7 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
     // be sending: its reader is blocked in Read, which only a cancel ends, and a cancelled
     // call reaches the client as CANCELLED. So the status goes out first in a last frame, and
     // a client that then closes its side (gvx_client does) gets the status itself.
-    stream->Write(ErrorFrame(++s->frames_sent, result));
+    writer.Write(ErrorFrame(++s->frames_sent, result));
     for (int i = 0; i < 40 && !s->reader_done; ++i)
       std::this_thread::sleep_for(std::chrono::milliseconds(50));
   }
@@ -1033,7 +1113,18 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
     std::lock_guard<std::mutex> l(mu_);
     s->last_active = Clock::now();
   }
-  if (client_gone || ctx->IsCancelled()) FreeSession(s->id, "client gone");
+  if (writer.Stalled()) {
+    // The client is there but reads nothing: as for one that went away, its session goes.
+    std::fprintf(stderr,
+                 "gvx-render: an Interact stream's frame could not be sent for %d ms (its client "
+                 "reads no frames); stream ended (--write-stall-timeout-ms)\n",
+                 opt_.write_stall_timeout_ms);
+    std::fflush(stderr);
+    FreeSession(s->id, "frame write stalled");
+    return writer.StallStatus();  // what the client got with the cancel
+  } else if (client_gone || ctx->IsCancelled()) {
+    FreeSession(s->id, "client gone");
+  }
   return result;
 }
 

@@ -21,7 +21,9 @@
 // RESOURCE_EXHAUSTED), and one that names no session within first_view_timeout_ms is ended:
 // idle streams cannot take the threads that the other calls need (gvx_render_main.cc sizes the
 // thread quota as 3 x max_sessions + 32: the streams, the RenderImage calls, and room for the
-// short calls and health checks).
+// short calls and health checks). A stream whose client stops reading is ended once one frame's
+// Write has been blocked for write_stall_timeout_ms (flow control holds it back), so that such
+// a client cannot hold a thread and a session for ever either.
 //
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
 // RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
@@ -60,6 +62,11 @@ struct RenderNodeOptions {
   // An Interact stream whose first ViewUpdate has not come this long after it opened is ended
   // (DEADLINE_EXCEEDED): until then it holds a server thread and names no session.
   int first_view_timeout_ms = 10000;
+  // A frame's Write on an Interact stream still blocked this long after it began (the client
+  // reads no frames and the stream's flow-control window is full) ends the stream with
+  // DEADLINE_EXCEEDED and frees its session: otherwise the stream would hold its server thread
+  // and its session slot for as long as the client stays connected.
+  int write_stall_timeout_ms = 30000;
   bool log_requests = false;
 };
 
