@@ -11,7 +11,9 @@ process is killed at the end of its test; every wait is bounded."""
 
 import os
 import re
+import select
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -1868,6 +1870,55 @@ def test_a_client_that_reads_no_frames_is_ended(stores, procs):
         ch.close()
     assert rn.stderr().count("frame write stalled") == 1
     assert "could not be sent for 2000 ms" in rn.stderr()
+
+
+# A viewer that opens a session, streams one view to convergence, says so and then stays
+# connected with its stream open and quiet (as a viewer looking at a converged image).
+QUIET_VIEWER = """
+import sys, time
+from gvx_client import render
+rc = render.connect(sys.argv[1], timeout=30)
+s = rc.open_session("ct_a")
+s.set_view(size=(48, 48))
+for f in s.frames(timeout=30):
+    if f.converged:
+        break
+print("converged", flush=True)
+time.sleep(120)
+"""
+
+
+def test_keepalive_finds_a_peer_that_stopped_answering(stores, procs):
+    """A client process stopped with SIGSTOP keeps its TCP connection (the kernel still ACKs)
+    but answers no HTTP/2 ping, as a host that vanished without closing: the node's keepalive
+    (here --keepalive-time-ms 1000, --keepalive-timeout-ms 2000) drops the connection, which
+    ends the stream and frees the session, well within 10 s. While the client runs, its quiet
+    stream outlives many keepalive periods (it answers the pings)."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "1", "--keepalive-time-ms", "1000",
+              "--keepalive-timeout-ms", "2000")
+    viewer = subprocess.Popen([sys.executable, "-c", QUIET_VIEWER, rn.addr], stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    rc = render.connect(rn.addr, timeout=20)
+    try:
+        ready, _, _ = select.select([viewer.stdout], [], [], 60)
+        assert ready and viewer.stdout.readline().strip() == "converged"
+        time.sleep(4)  # four keepalive periods, answered
+        with pytest.raises(grpc.RpcError) as e:
+            rc.open_session("ct_b")
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert "session on ct_a closed" not in rn.stderr()
+        viewer.send_signal(signal.SIGSTOP)
+        t = open_when_free(rc, "ct_b", timeout=10)
+        assert t is not None, "the stopped client's session was not freed"
+        t.close()
+    finally:
+        viewer.kill()
+        viewer.wait(10)
+        viewer.stdout.close()
+    assert "session on ct_a closed (client gone)" in rn.stderr()
+    rc.close()
 
 
 def test_a_session_streams_again_after_its_stream_ends(node):

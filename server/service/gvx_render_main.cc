@@ -1,6 +1,7 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
 //   [--cache-gb X] [--host-cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
 //   [--session-idle-s S] [--first-view-timeout-ms MS] [--write-stall-timeout-ms MS]
+//   [--keepalive-time-ms MS] [--keepalive-timeout-ms MS]
 //   [--tls-cert F --tls-key F] [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure]
 //   [--brickstore-ca F] [--brickstore-client-cert F --brickstore-client-key F]
 //   [--brickstore-token-file F] [--log-requests]
@@ -15,7 +16,9 @@
 // Streams that hold a server thread without use are ended: one whose first ViewUpdate has not
 // come within --first-view-timeout-ms, and one whose client reads no frames, once a frame's
 // write has been blocked (flow control full) for --write-stall-timeout-ms (DEADLINE_EXCEEDED,
-// its session freed).
+// its session freed). A client whose host vanished (no FIN, no RST) is found by keepalive pings:
+// the node pings every --keepalive-time-ms and drops a connection whose ping is not answered
+// within --keepalive-timeout-ms, which ends its streams and frees their sessions.
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
@@ -44,6 +47,7 @@ int Usage(int rc) {
                "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
                "         [--first-view-timeout-ms MS (10000)] [--write-stall-timeout-ms MS (30000)]\n"
+               "         [--keepalive-time-ms MS (30000)] [--keepalive-timeout-ms MS (10000)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
                "         [--require-auth] [--insecure] [--brickstore-ca FILE]\n"
                "         [--brickstore-client-cert FILE --brickstore-client-key FILE]\n"
@@ -58,6 +62,10 @@ int Usage(int rc) {
                "(DEADLINE_EXCEEDED, its session freed) once one frame could not be sent for\n"
                "--write-stall-timeout-ms (flow control full); it must exceed the time the largest\n"
                "frame takes on the slowest client's link.\n"
+               "Keepalive: the node pings each client connection every --keepalive-time-ms\n"
+               "(also on quiet streams and idle connections) and drops it when a ping is not\n"
+               "answered within --keepalive-timeout-ms, ending its streams and freeing their\n"
+               "sessions: a client whose host vanished is found within about the sum of the two.\n"
                "--host-cache-gb keeps decoded bricks in host memory (shared the same way), so a\n"
                "brick evicted from the device cache comes back without a brick store fetch; 0: off.\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
@@ -89,6 +97,7 @@ int main(int argc, char** argv) {
   std::string brickstore, listen = "127.0.0.1:50052", cert_file, key_file, client_ca_file,
                           token_file, bs_ca, bs_cert, bs_key, bs_token_file;
   bool insecure = false, require_auth = false;
+  int keepalive_time_ms = 30000, keepalive_timeout_ms = 10000;
   gvx::RenderNodeOptions opt;
   opt.limits.max_pixels = 3840ull * 2160;
   for (int i = 1; i < argc; ++i) {
@@ -137,6 +146,10 @@ int main(int argc, char** argv) {
       opt.first_view_timeout_ms = int(number("--first-view-timeout-ms", 10, 600000));
     else if (a == "--write-stall-timeout-ms")
       opt.write_stall_timeout_ms = int(number("--write-stall-timeout-ms", 10, 3600000));
+    else if (a == "--keepalive-time-ms")
+      keepalive_time_ms = int(number("--keepalive-time-ms", 1000, 7200000));
+    else if (a == "--keepalive-timeout-ms")
+      keepalive_timeout_ms = int(number("--keepalive-timeout-ms", 100, 600000));
     else if (a == "--tls-cert") cert_file = value("--tls-cert");
     else if (a == "--tls-key") key_file = value("--tls-key");
     else if (a == "--tls-client-ca") client_ca_file = value("--tls-client-ca");
@@ -225,11 +238,12 @@ int main(int argc, char** argv) {
   builder.SetMaxReceiveMessageSize(4 << 20);
   builder.SetMaxSendMessageSize(int(kMaxSendBytes));
   // Keepalive: a client whose host vanished (no FIN, no RST) would hold its stream's thread
-  // until TCP gave up, hours later. The node pings every 30 s, also on a stream with no data
-  // (a viewer looking at a converged frame), and drops the connection after 10 s without an
-  // answer; clients may ping as often as every 10 s, with or without calls.
-  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, 30000);
-  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, 10000);
+  // until TCP gave up, hours later. The node pings every --keepalive-time-ms (30 s), also on a
+  // stream with no data (a viewer looking at a converged frame), and drops the connection after
+  // --keepalive-timeout-ms (10 s) without an answer; clients may ping as often as every 10 s,
+  // with or without calls.
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, keepalive_time_ms);
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, keepalive_timeout_ms);
   builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
   builder.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
   builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10000);
