@@ -173,3 +173,11 @@ def test_cli_second_clip_plane_is_refused(tmp_path, listener):
     """argparse kept the last one silently; the renderer has one plane."""
     r = cli(tmp_path, listener, "--clip-plane", "0,0,1,0", "--clip-plane", "1,0,0,5")
     assert_usage_error(r, tmp_path, listener, "--clip-plane")
+
+
+@pytest.mark.parametrize("option, value", [
+    ("--clip-box", "nan,0,0,10,10,10"), ("--clip-box", "0,0,0,inf,10,10"),
+    ("--clip-plane", "0,0,1,nan"), ("--camera", "inf,-500,0,0,0,0,0,0,1")])
+def test_cli_non_finite_numbers_are_refused(tmp_path, listener, option, value):
+    """As gvx-snap: nan and inf are not coordinates (the node answered INVALID_ARGUMENT, exit 1)."""
+    assert_usage_error(cli(tmp_path, listener, option, value), tmp_path, listener, option)
