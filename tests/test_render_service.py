@@ -248,6 +248,38 @@ def test_snap_cli_refuses_an_empty_clip_box(stores, procs, tmp_path):
     assert a.mean() > 1  # the box keeps part of the phantom
 
 
+def test_snap_cli_notes_options_the_mode_does_not_read(stores, procs, tmp_path):
+    """As gvx-snap: --preset with --mode mip, --window with DVR (and the like) are rendered all
+    the same, with a note naming the option and the mode; the image is the one without them,
+    and the options a mode reads get no note."""
+    brickstore, node = procs
+    rn = node(brickstore(stores).addr)
+
+    def svc(out, *opts):
+        r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                            "--volume", "ct_b", "-o", out, "--size", "48x40", *opts],
+                           capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+        assert r.returncode == 0, (opts, r.stderr)
+        return [ln for ln in r.stderr.splitlines() if "has no effect" in ln]
+
+    for mode, extra, named in (
+            (["--mode", "mip"], ["--preset", "ct-soft-tissue", "--iso", "100", "--no-shading"],
+             ["--preset", "--iso", "--no-shading"]),
+            (["--mode", "dvr"], ["--window", "400", "--level", "40", "--slab", "5"],
+             ["--window/--level", "--slab"]),
+            (["--mode", "slice"], ["--slab-mode", "minip"], ["--slab-mode"])):
+        assert svc(tmp_path / "plain.png", *mode) == []
+        notes = svc(tmp_path / "noted.png", *mode, *extra)
+        assert len(notes) == len(named), (mode, notes)
+        for opt, ln in zip(named, notes):
+            assert opt in ln and f"in {mode[1]} mode" in ln, (opt, ln)
+        a = np.asarray(Image.open(tmp_path / "plain.png"))
+        assert np.array_equal(a, np.asarray(Image.open(tmp_path / "noted.png"))), mode
+    assert svc(tmp_path / "u.png", "--mode", "slice", "--slab", "4", "--slab-mode", "minip",
+               "--window", "400", "--level", "40") == []
+
+
 def test_render_image_depth(node, stores, tmp_path):
     bs, rn, rc = node
     f = rc.render_image_frame("ct_c", size=(64, 64), view="left", mode="iso", iso=200, depth=True)

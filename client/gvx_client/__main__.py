@@ -113,9 +113,9 @@ def snap_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset")
     p.add_argument("--window", type=_number)
     p.add_argument("--level", type=_number)
-    p.add_argument("--iso", type=_number, default=300.0)
-    p.add_argument("--slab", type=_number, default=0.0)
-    p.add_argument("--slab-mode", default="mip", choices=["mip", "minip", "avg"])
+    p.add_argument("--iso", type=_number, help="iso mode's surface (default 300)")
+    p.add_argument("--slab", type=_number, help="slice thickness in mm (default 0)")
+    p.add_argument("--slab-mode", choices=["mip", "minip", "avg"], help="default mip")
     p.add_argument("--quality", type=_number)
     p.add_argument("--no-shading", action="store_true")
     p.add_argument("--depth", metavar="OUT.raw")
@@ -173,6 +173,25 @@ def _check_output(option: str, path: str) -> bool:
     return why is None
 
 
+def _note_unread_options(args) -> None:
+    """Notes on stderr the options that the chosen mode does not read (rendered all the same),
+    as gvx-snap does: a script may pass one set of options to every mode."""
+    m = args.mode
+    notes = [
+        (args.preset is not None, m == "dvr", "--preset (DVR's transfer function)"),
+        (args.window is not None or args.level is not None, m in ("mip", "minip", "slice"),
+         "--window/--level (MIP, MinIP and slice)"),
+        (args.iso is not None, m == "iso", "--iso (iso mode's surface)"),
+        (args.slab is not None, m == "slice", "--slab (slice mode)"),
+        (args.slab_mode is not None, m == "slice" and (args.slab or 0) > 0,
+         "--slab-mode (slice mode with --slab > 0)"),
+        (args.no_shading, m in ("dvr", "iso"), "--no-shading (DVR and iso)"),
+    ]
+    for given, used, what in notes:
+        if given and not used:
+            print(f"gvx_client snap: note: {what} has no effect in {m} mode", file=sys.stderr)
+
+
 def snap(argv) -> int:
     args = parse_snap(argv)
     if args.view is not None and args.camera is not None:
@@ -192,6 +211,10 @@ def snap(argv) -> int:
     if args.level is not None and args.window is None:
         print("gvx_client snap: --level needs --window W > 0", file=sys.stderr)
         return 2
+    _note_unread_options(args)
+    args.iso = 300.0 if args.iso is None else args.iso
+    args.slab = 0.0 if args.slab is None else args.slab
+    args.slab_mode = args.slab_mode or "mip"
     if args.quality is not None and not args.quality > 0:
         print("gvx_client snap: --quality must be > 0", file=sys.stderr)
         return 2
