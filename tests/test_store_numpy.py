@@ -320,7 +320,10 @@ def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp
     assert r.returncode == -signal.SIGXFSZ, (r.returncode, r.stderr)
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
-    p = subprocess.Popen([tool("gvx-phantom"), "--dims", "512,512,512", "--quiet", "-o", str(out)])
+    # SIGINT at its default in the child: a shell that runs the tests in the background (`&`)
+    # hands them SIGINT ignored, and gvx-phantom rightly leaves an ignored signal ignored.
+    p = subprocess.Popen([tool("gvx-phantom"), "--dims", "512,512,512", "--quiet", "-o", str(out)],
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".p.raw.tmp-*")) and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.002)
