@@ -52,9 +52,14 @@ def _numbers(n: int, what: str, names: str):
     def parse(s: str):
         from gvx_client import render  # imported where used, as snap() does
         try:
-            return render._numbers(s.split(","), n, what, names)
+            v = render._numbers(s.split(","), n, what, names)
         except ValueError:
+            v = None
+        # Finite ones only, as gvx-snap reads them: nan or inf would reach the node as a view it
+        # refuses (make_view itself passes them on, so that the node's own checks can be tested).
+        if v is None or not all(math.isfinite(x) for x in v):
             raise argparse.ArgumentTypeError(f"{what} wants {n} numbers {names}") from None
+        return v
     return parse
 
 

@@ -22,7 +22,6 @@ A ``RenderClient`` is thread-safe (one channel). A ``Session`` belongs to one th
 from __future__ import annotations
 
 import io
-import math
 import queue
 import threading
 from dataclasses import dataclass
@@ -63,13 +62,8 @@ def _enum(table, value, what):
 
 
 def _numbers(values: Sequence[float], n: int, what: str, meaning: str):
-    # Finite ones only: nan or inf would reach the node as a view it refuses (or, as a clip box,
-    # one that keeps nothing), as gvx-snap refuses them up front.
-    try:
-        v = [float(x) for x in values]
-    except (TypeError, ValueError):
-        v = []
-    if len(v) != n or not all(math.isfinite(x) for x in v):
+    v = [float(x) for x in values]
+    if len(v) != n:
         raise ValueError(f"{what} wants {n} numbers: {meaning}")
     return v
 
