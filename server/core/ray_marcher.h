@@ -248,7 +248,7 @@ GVX_HOSTDEV GVX_INLINE float Shade(const RenderParams& P, Vec3 grad, Vec3 view_d
 // fetched once (CentralDifferencesOf, sampler.h); the arithmetic is the same trilinear
 // interpolation with 8-bit weights. On CUDA, GVX_CUDA_GRADIENT selects at build time: 1 (the
 // default) the CPU's arithmetic over the same 27 texels point-sampled from the atlas, so both
-// devices shade alike; 0 six taps through the texture unit's filter, 1.7x the frame rate, but the
+// devices shade alike; 0 six taps through the texture unit's filter, 1.6x the frame rate, but the
 // filter's low-precision blend puts the shading of smooth low-contrast tissue up to 40 dB off the
 // reference (two of 720 random views fail CPU-CUDA parity; docs/benchmarks.md).
 #if !defined(GVX_CUDA_GRADIENT)
