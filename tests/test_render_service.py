@@ -27,7 +27,8 @@ import pytest
 from PIL import Image
 
 from conftest import ROOT, Proc, phantom_store, psnr, run, self_signed, store_geometry, tool
-from gvx_client import render
+from gvx_client import brickstore, render
+from gvx_client._proto import brickstore_pb2_grpc
 from gvx_client._proto import render_pb2 as pb
 
 TOKEN = "render-t0ken-0123456789abcdef"
@@ -278,6 +279,65 @@ def test_snap_cli_notes_options_the_mode_does_not_read(stores, procs, tmp_path):
         assert np.array_equal(a, np.asarray(Image.open(tmp_path / "noted.png"))), mode
     assert svc(tmp_path / "u.png", "--mode", "slice", "--slab", "4", "--slab-mode", "minip",
                "--window", "400", "--level", "40") == []
+
+
+class _ApronProxy(brickstore_pb2_grpc.BrickStoreServicer):
+    """A brick store in front of a real one that changes each Volume's apron: what a server
+    that is not GVX's could send."""
+
+    def __init__(self, addr, apron):
+        self.stub = brickstore_pb2_grpc.BrickStoreStub(grpc.insecure_channel(addr))
+        self.apron = apron
+
+    def ListVolumes(self, request, context):
+        return self.stub.ListVolumes(request)
+
+    def GetVolume(self, request, context):
+        v = self.stub.GetVolume(request)
+        v.apron = self.apron
+        return v
+
+    def GetBrickIndex(self, request, context):
+        yield from self.stub.GetBrickIndex(request)
+
+    def FetchBricks(self, request, context):
+        yield from self.stub.FetchBricks(request)
+
+
+def test_volume_with_an_apron_beyond_the_cap_is_refused(stores, procs):
+    """A brick store that claims an apron of 17 (the format's cap is 16; one brick at brick 256
+    and apron 256 would be 1.8 GB): the render node refuses to open a session on it, naming the
+    brick geometry in its log, and so does the Python brick store client; the same proxy with the store's
+    own apron serves a session as usual."""
+    from concurrent import futures
+
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    for apron, ok in ((1, True), (17, False)):
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+        brickstore_pb2_grpc.add_BrickStoreServicer_to_server(_ApronProxy(bs.addr, apron), server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        try:
+            rn = node(f"127.0.0.1:{port}")
+            rc = render.connect(rn.addr, timeout=30)
+            try:
+                if ok:
+                    with rc.open_session("ct_b") as s:
+                        assert list(s.info.volume.dims) == [64, 48, 40]
+                    continue
+                with pytest.raises(grpc.RpcError) as e:
+                    rc.open_session("ct_b")
+                assert e.value.code() == grpc.StatusCode.INTERNAL, e.value
+                assert "cannot load the volume" in e.value.details(), e.value.details()
+                assert "brick size or apron outside" in rn.stderr(), rn.stderr()
+                c = brickstore.connect(f"127.0.0.1:{port}", timeout=10)
+                with pytest.raises(RuntimeError, match="apron 17"):
+                    c.get_volume("ct_b")
+            finally:
+                rc.close()
+        finally:
+            server.stop(0)
 
 
 def test_render_image_depth(node, stores, tmp_path):

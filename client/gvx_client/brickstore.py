@@ -110,6 +110,11 @@ class BrickStoreClient(GrpcClient):
         """Geometry and the whole brick index (fetched in chunks if it was not inlined): every
         variant's, or with ``all_variants=False`` the mean's alone (what older clients get)."""
         v = self.get_volume_message(volume_id, all_variants=all_variants)
+        # A store's bounds (docs/brick-format.md): a server that is not GVX's must not make this
+        # client size a brick (np.full of a constant one) from an unbounded side.
+        if not 4 <= v.brick_size <= 256 or v.apron > min(v.brick_size, 16):
+            raise RuntimeError(f"{volume_id}: brick size {v.brick_size} or apron {v.apron} "
+                               "outside what a store can hold")
         if v.index_inline:
             raw = v.index_entries
         else:
