@@ -374,3 +374,7 @@ def test_options_the_mode_does_not_read_are_noted_and_change_nothing(tmp_path):
                 "48x40", "--mode", "slice", "--slab", "4", "--slab-mode", "minip", "--window",
                 "400", "--level", "40"])
     assert "has no effect" not in used.stderr, used.stderr
+    # A run refused later (--level without --window) prints its error, and no notes first.
+    bad = run([tool("gvx-snap"), store, "-o", tmp_path / "b.png", "--mode", "mip", "--preset",
+               "ct-bone", "--level", "40"], check=False)
+    assert bad.returncode == 2 and "has no effect" not in bad.stderr, bad.stderr

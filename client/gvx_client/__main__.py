@@ -178,9 +178,10 @@ def _check_output(option: str, path: str) -> bool:
     return why is None
 
 
-def _note_unread_options(args) -> None:
-    """Notes on stderr the options that the chosen mode does not read (rendered all the same),
-    as gvx-snap does: a script may pass one set of options to every mode."""
+def _unread_options(args) -> list:
+    """The notes on the options that the chosen mode does not read (rendered all the same), as
+    gvx-snap prints them once every check has passed: a script may pass one set of options to
+    every mode. Taken before the defaults fill in --iso, --slab and --slab-mode."""
     m = args.mode
     notes = [
         (args.preset is not None, m == "dvr", "--preset (DVR's transfer function)"),
@@ -192,9 +193,8 @@ def _note_unread_options(args) -> None:
          "--slab-mode (slice mode with --slab > 0)"),
         (args.no_shading, m in ("dvr", "iso"), "--no-shading (DVR and iso)"),
     ]
-    for given, used, what in notes:
-        if given and not used:
-            print(f"gvx_client snap: note: {what} has no effect in {m} mode", file=sys.stderr)
+    return [f"gvx_client snap: note: {what} has no effect in {m} mode"
+            for given, used, what in notes if given and not used]
 
 
 def snap(argv) -> int:
@@ -216,7 +216,7 @@ def snap(argv) -> int:
     if args.level is not None and args.window is None:
         print("gvx_client snap: --level needs --window W > 0", file=sys.stderr)
         return 2
-    _note_unread_options(args)
+    unread = _unread_options(args)
     args.iso = 300.0 if args.iso is None else args.iso
     args.slab = 0.0 if args.slab is None else args.slab
     args.slab_mode = args.slab_mode or "mip"
@@ -307,6 +307,8 @@ def snap(argv) -> int:
                     print("gvx_client snap: --clip-box: the box is empty: it has no thickness "
                           f"along {'xyz'[k]} or lies outside the volume", file=sys.stderr)
                     return 2
+        for note in unread:
+            print(note, file=sys.stderr)
         try:
             f = rc.render_image_frame(args.volume, view,
                                       pixel_format="rgba8" if args.format == "rgb" else args.format,

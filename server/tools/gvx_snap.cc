@@ -215,7 +215,7 @@ int main(int argc, char** argv) {
   gvx::RendererOptions ropt;
   bool reference = false, stats_json = false, have_camera = false, have_level = false;
   bool have_box = false, have_window = false, have_view = false;
-  bool have_iso = false, have_slab = false, have_slab_mode = false;
+  bool have_iso = false, have_slab = false, have_slab_mode = false, have_preset = false;
   double box[6], plane[4], near_mm = 0, far_mm = 0;
   int max_frames = 400, repeat = 0;
   double window = 0, level = 0;
@@ -260,7 +260,7 @@ int main(int argc, char** argv) {
     else if (a == "--mode") {
       const std::string m = next();
       if (!ParseMode(m, &view.mode)) return Unknown(a, m, "dvr, mip, minip, iso or slice");
-    } else if (a == "--preset") preset = next();
+    } else if (a == "--preset") { preset = next(); have_preset = true; }
     else if (a == "--window") { window = InRange(a, next(), 0, false, "> 0"); have_window = true; }
     else if (a == "--level") {
       level = InRange(a, next(), -1e30, true, "within 1e30");
@@ -360,26 +360,6 @@ int main(int argc, char** argv) {
     return 2;
   }
   if (ropt.cache_gb <= 0) { std::fprintf(stderr, "gvx-snap: --cache-gb must be > 0\n"); return 2; }
-  {
-    // Options the chosen mode does not read: rendered all the same (a script may pass one set
-    // of options to every mode), with a note so that a typo'd mode is not mistaken for a look.
-    using gvx::RenderMode;
-    const RenderMode m = view.mode;
-    static const char* const kModeNames[] = {"dvr", "mip", "minip", "iso", "slice"};
-    const bool windowed = m == RenderMode::kMip || m == RenderMode::kMinIp || m == RenderMode::kSlice;
-    const struct { bool given, used; const char* what; } notes[] = {
-        {!preset.empty(), m == RenderMode::kDvr, "--preset (DVR's transfer function)"},
-        {have_window || have_level, windowed, "--window/--level (MIP, MinIP and slice)"},
-        {have_iso, m == RenderMode::kIso, "--iso (iso mode's surface)"},
-        {have_slab, m == RenderMode::kSlice, "--slab (slice mode)"},
-        {have_slab_mode, m == RenderMode::kSlice && view.slab_mm > 0, "--slab-mode (slice mode with --slab > 0)"},
-        {!view.shading, m == RenderMode::kDvr || m == RenderMode::kIso, "--no-shading (DVR and iso)"},
-    };
-    for (const auto& n : notes)
-      if (n.given && !n.used)
-        std::fprintf(stderr, "gvx-snap: note: %s has no effect in %s mode\n", n.what,
-                     kModeNames[uint32_t(m)]);
-  }
   ropt.device = device;
   std::unique_ptr<gvx::StoreBrickSource> src;
   gvx::Status s = gvx::StoreBrickSource::Open(store, &src);
@@ -414,6 +394,26 @@ int main(int argc, char** argv) {
   if (const gvx::Status vs = gvx::CheckView(view); !vs.ok()) {
     std::fprintf(stderr, "gvx-snap: %s\n", vs.message().c_str());
     return 2;
+  }
+  {
+    // Options the chosen mode does not read: rendered all the same (a script may pass one set
+    // of options to every mode), with a note so that a typo'd mode is not mistaken for a look.
+    using gvx::RenderMode;
+    const RenderMode m = view.mode;
+    static const char* const kModeNames[] = {"dvr", "mip", "minip", "iso", "slice"};
+    const bool windowed = m == RenderMode::kMip || m == RenderMode::kMinIp || m == RenderMode::kSlice;
+    const struct { bool given, used; const char* what; } notes[] = {
+        {have_preset, m == RenderMode::kDvr, "--preset (DVR's transfer function)"},
+        {have_window || have_level, windowed, "--window/--level (MIP, MinIP and slice)"},
+        {have_iso, m == RenderMode::kIso, "--iso (iso mode's surface)"},
+        {have_slab, m == RenderMode::kSlice, "--slab (slice mode)"},
+        {have_slab_mode, m == RenderMode::kSlice && view.slab_mm > 0, "--slab-mode (slice mode with --slab > 0)"},
+        {!view.shading, m == RenderMode::kDvr || m == RenderMode::kIso, "--no-shading (DVR and iso)"},
+    };
+    for (const auto& n : notes)
+      if (n.given && !n.used)
+        std::fprintf(stderr, "gvx-snap: note: %s has no effect in %s mode\n", n.what,
+                     kModeNames[uint32_t(m)]);
   }
   if (reference) {
     // The reference renders from the whole level 0 as doubles (LoadDense): 8 bytes a voxel,
