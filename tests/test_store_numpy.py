@@ -321,9 +321,13 @@ def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
     # SIGINT at its default in the child: a shell that runs the tests in the background (`&`)
-    # hands them SIGINT ignored, and gvx-phantom rightly leaves an ignored signal ignored.
-    p = subprocess.Popen([tool("gvx-phantom"), "--dims", "512,512,512", "--quiet", "-o", str(out)],
-                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # hands them SIGINT ignored, and gvx-phantom rightly leaves an ignored signal ignored. A
+    # small Python that resets it and execs the tool (a default disposition survives exec;
+    # preexec_fn is unsafe once the test process has threads).
+    reset = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+             "os.execv(sys.argv[1], sys.argv[1:])")
+    p = subprocess.Popen([sys.executable, "-c", reset, str(tool("gvx-phantom")), "--dims",
+                          "512,512,512", "--quiet", "-o", str(out)])
     deadline = time.monotonic() + 60
     while not list(tmp_path.glob(".p.raw.tmp-*")) and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.002)
