@@ -920,6 +920,9 @@ class BoundedWriter {
                 grpc_call_cancel_with_status(st->call, GRPC_STATUS_DEADLINE_EXCEEDED,
                                              st->why.c_str(), nullptr);
               });
+    // A Write that completes just as the alarm fires may still see the call cancelled before
+    // `running` is cleared below; the next Write then fails and the stream ends as stalled,
+    // which is within the bound the option documents.
     const bool ok = stream_->Write(frame);
     std::lock_guard<std::mutex> l(st_->mu);
     st_->running = 0;
