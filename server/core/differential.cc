@@ -215,12 +215,13 @@ double ValueError(const Image& img, const Image& ref, size_t* worst) {
 }  // namespace
 
 Status TemporaryStore(SlabSource& slabs, uint32_t brick, const std::string& tag,
-                      std::unique_ptr<StoreBrickSource>* out) {
+                      std::unique_ptr<StoreBrickSource>* out, uint32_t apron) {
   const char* dir = std::getenv("TMPDIR");
   const std::string path =
       std::string(dir && *dir ? dir : "/tmp") + "/gvx_" + tag + "_" + std::to_string(getpid()) + ".gvx";
   PrefilterOptions pf;
   pf.brick_size = brick;
+  pf.apron = apron;
   Status s = Prefilter(slabs, path, pf, nullptr);
   if (!s.ok()) s = Status::Error("prefilter: " + s.message());
   else s = StoreBrickSource::Open(path, out);

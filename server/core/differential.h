@@ -42,11 +42,11 @@ struct ImageDiff {
 };
 ImageDiff CompareImages(const Image& a, const Image& ref);
 
-// `slabs` pre-filtered into a store with bricks of `brick` under $TMPDIR (or /tmp), named by
-// `tag` and the process id, and opened; the file is removed at once (the reader keeps its
-// descriptor), also when the pre-filter fails.
+// `slabs` pre-filtered into a store with bricks of `brick` (and aprons of `apron` voxels) under
+// $TMPDIR (or /tmp), named by `tag` and the process id, and opened; the file is removed at once
+// (the reader keeps its descriptor), also when the pre-filter fails.
 Status TemporaryStore(SlabSource& slabs, uint32_t brick, const std::string& tag,
-                      std::unique_ptr<StoreBrickSource>* out);
+                      std::unique_ptr<StoreBrickSource>* out, uint32_t apron = 1);
 
 struct DifferentialOptions {
   std::vector<std::string> devices{"cpu"};  // the first is the one the others are compared with

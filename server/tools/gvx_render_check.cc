@@ -7,6 +7,7 @@
 //   - MIP and MinIP on voxel-aligned orthographic views against the reference (max error
 //     <= 1/255),
 //   - iso and slice against the reference (PSNR),
+//   - a DVR and an iso scene again on the same phantom stored with aprons of 2 voxels,
 //   - CUDA against CPU on the same scenes (RMS <= 1/255), when CUDA is present,
 //   - streaming under a small node pool and brick cache (tile eviction, variant switches)
 //     against fresh renderers with room for everything, on every back end;
@@ -61,6 +62,9 @@ struct Scene {
   // hits on one device and misses on the other, flipping that pixel whole; parity is then
   // judged by the share of such pixels (<= 0.1%), not by RMS.
   bool parity_by_pixels = false;
+  // The store the scene renders and its level 0 for the reference (main's phantom when null).
+  gvx::StoreBrickSource* store = nullptr;
+  const gvx::DenseVolume* dense = nullptr;
 };
 
 // With GVX_PROBE_DUMP=FILE set, every texture probe is appended to FILE for analysis away from
@@ -406,12 +410,12 @@ void ProbeTextureAxes() {
               ad[0], ad[1], ad[2], hw.size(), inside ? 100.0 * model / inside : 0.0);
 }
 
-// The phantom pre-filtered into a store with bricks of `brick`, opened; the file is removed at
-// once (the reader keeps its descriptor).
+// The phantom pre-filtered into a store with bricks of `brick` (aprons of `apron`), opened; the
+// file is removed at once (the reader keeps its descriptor).
 gvx::Status PhantomStore(const gvx::PhantomOptions& po, uint32_t brick, const char* tag,
-                         std::unique_ptr<gvx::StoreBrickSource>* out) {
+                         std::unique_ptr<gvx::StoreBrickSource>* out, uint32_t apron = 1) {
   gvx::PhantomSource phantom(po);
-  return gvx::TemporaryStore(phantom, brick, std::string("render_check_") + tag, out);
+  return gvx::TemporaryStore(phantom, brick, std::string("render_check_") + tag, out, apron);
 }
 
 // The corner views of node_pool_test (test_views.h), 64 x 64 pixels, with a window for MIP and
@@ -753,14 +757,33 @@ int main(int argc, char** argv) {
   bool ok = true;
   std::printf("%-22s %-6s %8s %10s %10s %7s %s\n", "scene", "device", "frames", "PSNR(dB)",
               "max err", "status", "vs cpu RMS");
+  // The same phantom with aprons of 2 voxels (the marcher reads the apron from the store: slot
+  // origins, the filter's and the gradient's reach, TapsInSlot), for a DVR and an iso scene.
+  std::unique_ptr<gvx::StoreBrickSource> src_a2;
+  gvx::DenseVolume dense_a2;
+  s = PhantomStore(po, 16, "apron2", &src_a2, 2);
+  if (s.ok()) s = gvx::LoadDense(src_a2.get(), &dense_a2);
+  if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
+  for (const Scene& base : std::vector<Scene>(scenes)) {
+    if (base.name != "dvr-bone-persp" && base.name != "iso-300") continue;
+    Scene sc = base;
+    sc.name += "-apron2";
+    sc.store = src_a2.get();
+    sc.dense = &dense_a2;
+    scenes.push_back(sc);
+  }
+  for (Scene& sc : scenes) {
+    if (!sc.store) sc.store = src.get();
+    if (!sc.dense) sc.dense = &dense;
+  }
   for (const Scene& sc : scenes) {
     gvx::Image ref;
     std::unique_ptr<gvx::Renderer> any;
     gvx::RendererOptions ro;
     ro.device = "cpu";
     ro.cache_gb = 0.25;
-    gvx::Renderer::Create(src.get(), ro, &any);
-    gvx::RenderReference(*any, dense, sc.view, &ref);
+    gvx::Renderer::Create(sc.store, ro, &any);
+    gvx::RenderReference(*any, *sc.dense, sc.view, &ref);
     // A scene that shows next to nothing would pass any comparison: at least 2% of the
     // reference's pixels must be covered.
     size_t covered = 0;
@@ -777,7 +800,7 @@ int main(int argc, char** argv) {
       o.device = dev;
       o.cache_gb = 0.25;
       std::unique_ptr<gvx::Renderer> r;
-      s = gvx::Renderer::Create(src.get(), o, &r);
+      s = gvx::Renderer::Create(sc.store, o, &r);
       if (!s.ok()) { std::fprintf(stderr, "%s: %s\n", dev.c_str(), s.message().c_str()); return 1; }
       gvx::Image img;
       gvx::FrameStats st;
