@@ -70,6 +70,7 @@
 
 #include <cstdint>
 #include <cstring>
+#include <string>
 
 namespace gvx {
 
@@ -84,6 +85,18 @@ constexpr uint32_t kMaxLevels = 24;
 constexpr uint32_t kMinBrickSize = 4;
 constexpr uint32_t kMaxBrickSize = 256;
 constexpr uint32_t kMaxApron = 16;
+// Whether an interior brick size and apron are ones a store may have (the bounds above, and an
+// apron no wider than the brick): what the writer, every reader and the render node check.
+inline bool BrickGeometryInBounds(uint32_t brick_size, uint32_t apron) {
+  return brick_size >= kMinBrickSize && brick_size <= kMaxBrickSize && apron <= kMaxApron &&
+         apron <= brick_size;
+}
+// The rule BrickGeometryInBounds checks, as an error message says it.
+inline std::string BrickGeometryBoundsText() {
+  return "brick size must be between " + std::to_string(kMinBrickSize) + " and " +
+         std::to_string(kMaxBrickSize) + ", and the apron at most " + std::to_string(kMaxApron) +
+         " voxels and at most the brick size";
+}
 // The most bricks per variant that a reader accepts: the exact count, well below the point
 // where `variants` times it (or an index's byte size) could wrap a uint64.
 constexpr uint64_t kMaxBricksPerVariant = uint64_t(1) << 48;

@@ -633,12 +633,8 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
   if (!CodecAvailable(opt.codec))
     return Status::Error(std::string("codec '") + CodecName(opt.codec) +
                          "' is not available in this build");
-  if (opt.brick_size < kMinBrickSize || opt.brick_size > kMaxBrickSize)
-    return Status::Error("brick size must be between " + std::to_string(kMinBrickSize) + " and " +
-                         std::to_string(kMaxBrickSize));
-  if (opt.apron > kMaxApron || opt.apron > opt.brick_size)
-    return Status::Error("apron must be at most " + std::to_string(kMaxApron) +
-                         " voxels and at most the brick size");
+  if (!BrickGeometryInBounds(opt.brick_size, opt.apron))
+    return Status::Error(BrickGeometryBoundsText());
   GVX_RETURN_IF_ERROR(CheckGeometry(info));
   PrefilterStats stats;
   stats.planned_memory_bytes = PrefilterMemoryBytes(info, opt);

@@ -96,9 +96,8 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   if (!IsValidDType(h.dtype)) return Status::Error(path + ": invalid dtype in header");
   // What the writer can produce, before anything is sized from the header: a crafted header
   // must not make the reader (or a brick store serving it) allocate without bound.
-  if (h.header_bytes != kHeaderBytes || h.brick_size < kMinBrickSize ||
-      h.brick_size > kMaxBrickSize || h.apron > h.brick_size || h.apron > kMaxApron || h.alignment < 8 || h.alignment > (1u << 30) ||
-      (h.alignment & (h.alignment - 1)) != 0)
+  if (h.header_bytes != kHeaderBytes || !BrickGeometryInBounds(h.brick_size, h.apron) ||
+      h.alignment < 8 || h.alignment > (1u << 30) || (h.alignment & (h.alignment - 1)) != 0)
     return Status::Error(path + ": invalid brick geometry or layout in header (corrupt store)");
   // Version 1 has the mean pyramid only (its `variants` bytes are reserved zero).
   const uint32_t variants = h.version == kStoreVersionMeanOnly ? kVariantsMeanOnly : h.variants;

@@ -41,11 +41,7 @@ Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint
     return Status::Error("alignment must be a power of two >= 8");
   if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
     return Status::Error("a store has 1 (mean) or 3 (mean, max, min) variants");
-  if (brick_size < kMinBrickSize || brick_size > kMaxBrickSize || apron > brick_size ||
-      apron > kMaxApron)
-    return Status::Error("brick size must be between " + std::to_string(kMinBrickSize) + " and " +
-                         std::to_string(kMaxBrickSize) + ", and the apron at most " +
-                         std::to_string(kMaxApron) + " and at most the brick size");
+  if (!BrickGeometryInBounds(brick_size, apron)) return Status::Error(BrickGeometryBoundsText());
   std::unique_ptr<StoreWriter> w(new StoreWriter());
   if (!ComputePyramid(info.dims, brick_size, apron, &w->pyramid_))
     return Status::Error(path + ": cannot build a pyramid for these dims and brick size");

@@ -23,7 +23,8 @@ import numpy as np
 from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
-from gvx_client.store import _ENTRY, CONSTANT, VARIANTS, Level, decode_payload
+from gvx_client.store import (_ENTRY, CONSTANT, VARIANTS, Level, brick_geometry_in_bounds,
+                              decode_payload)
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -112,7 +113,7 @@ class BrickStoreClient(GrpcClient):
         v = self.get_volume_message(volume_id, all_variants=all_variants)
         # A store's bounds (docs/brick-format.md): a server that is not GVX's must not make this
         # client size a brick (np.full of a constant one) from an unbounded side.
-        if not 4 <= v.brick_size <= 256 or v.apron > min(v.brick_size, 16):
+        if not brick_geometry_in_bounds(v.brick_size, v.apron):
             raise RuntimeError(f"{volume_id}: brick size {v.brick_size} or apron {v.apron} "
                                "outside what a store can hold")
         if v.index_inline:

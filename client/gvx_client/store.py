@@ -36,6 +36,13 @@ _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
 MAX_LEVELS = 24
 MAX_BRICKS_PER_VARIANT = 1 << 48
 MAX_METADATA_BYTES = 16 << 20
+MIN_BRICK_SIZE, MAX_BRICK_SIZE, MAX_APRON = 4, 256, 16
+
+
+def brick_geometry_in_bounds(brick_size: int, apron: int) -> bool:
+    """Whether an interior brick size and apron are ones a store may have (at most 288^3 voxels
+    a brick): what every reader checks before sizing anything from them."""
+    return MIN_BRICK_SIZE <= brick_size <= MAX_BRICK_SIZE and apron <= min(brick_size, MAX_APRON)
 CONSTANT = 1
 SUBTREE_CONSTANT = 2
 
@@ -154,8 +161,8 @@ class Store:
                 raise ValueError(f"{path}: invalid dtype {dtype} in header")
             self.dtype = np.dtype(_DTYPES[dtype])
             a = self.alignment
-            if (header_bytes != 512 or not 4 <= self.brick_size <= 256
-                    or self.apron > min(self.brick_size, 16) or not 8 <= a <= 1 << 30 or a & (a - 1)
+            if (header_bytes != 512 or not brick_geometry_in_bounds(self.brick_size, self.apron)
+                    or not 8 <= a <= 1 << 30 or a & (a - 1)
                     or 0 in self.dims):
                 raise ValueError(f"{path}: invalid brick geometry or layout in header")
             # The geometry before anything is sized from the header.

@@ -174,8 +174,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   info.rescale_intercept = v.rescale_intercept();
   // The store reader's bounds, so that a brick store that is not GVX's cannot make this node
   // size its pool or its fetch buffers from an unbounded brick.
-  if (v.brick_size() < kMinBrickSize || v.brick_size() > kMaxBrickSize ||
-      v.apron() > kMaxApron || v.apron() > v.brick_size())
+  if (!BrickGeometryInBounds(v.brick_size(), v.apron()))
     return Status::Error("volume has a brick size or apron outside what a store can hold");
   if (!ComputePyramid(info.dims, v.brick_size(), v.apron(), &r->pyr_))
     return Status::Error("degenerate volume geometry");
