@@ -76,14 +76,16 @@ int Usage(std::FILE* to = stderr) {
   return 2;
 }
 
+// --mode's names, indexed by gvx::RenderMode.
+constexpr const char* kModeNames[] = {"dvr", "mip", "minip", "iso", "slice"};
+
 bool ParseMode(const std::string& s, gvx::RenderMode* m) {
-  if (s == "dvr") *m = gvx::RenderMode::kDvr;
-  else if (s == "mip") *m = gvx::RenderMode::kMip;
-  else if (s == "minip") *m = gvx::RenderMode::kMinIp;
-  else if (s == "iso") *m = gvx::RenderMode::kIso;
-  else if (s == "slice") *m = gvx::RenderMode::kSlice;
-  else return false;
-  return true;
+  for (uint32_t i = 0; i < sizeof kModeNames / sizeof kModeNames[0]; ++i)
+    if (s == kModeNames[i]) {
+      *m = gvx::RenderMode(i);
+      return true;
+    }
+  return false;
 }
 
 // A value that is none of an option's choices: a usage error naming the option and the choices.
@@ -93,28 +95,26 @@ int Unknown(const std::string& opt, const std::string& value, const std::string&
   return 2;
 }
 
-bool EndsWith(const std::string& s, const std::string& tail) {
-  return s.size() >= tail.size() && s.compare(s.size() - tail.size(), tail.size(), tail) == 0;
+// The folder that `path` names a file in ("." for a bare name).
+std::string FolderOf(const std::string& path) {
+  const size_t slash = path.rfind('/');
+  return slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
 }
 
-// Whether the folder that `path` names a file in exists and may be written, checked before the
-// render so that a long render does not end on "cannot create"; the message says why not.
 // `path` with its folder resolved (symbolic links, ".", ".."), so that two spellings of one
 // file compare equal; `path` itself when the folder cannot be resolved.
 std::string ResolvedPath(const std::string& path) {
   const size_t slash = path.rfind('/');
-  const std::string dir =
-      slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
   const std::string base = slash == std::string::npos ? path : path.substr(slash + 1);
   char buf[PATH_MAX];
-  if (!realpath(dir.c_str(), buf)) return path;
+  if (!realpath(FolderOf(path).c_str(), buf)) return path;
   return std::string(buf) + "/" + base;
 }
 
+// Whether the folder that `path` names a file in exists and may be written, checked before the
+// render so that a long render does not end on "cannot create"; the message says why not.
 bool FolderWritable(const std::string& opt, const std::string& path) {
-  const size_t slash = path.rfind('/');
-  const std::string dir =
-      slash == std::string::npos ? "." : slash == 0 ? "/" : path.substr(0, slash);
+  const std::string dir = FolderOf(path);
   struct stat st;
   if (stat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) {
     std::fprintf(stderr, "gvx-snap: %s %s: there is no folder %s\n", opt.c_str(), path.c_str(),
@@ -343,7 +343,7 @@ int main(int argc, char** argv) {
   }
   // WriteImage picks the format by name and writes PNG for any other name: a .jpg or a name
   // without a suffix would hold a PNG.
-  if (!EndsWith(out, ".png") && !EndsWith(out, ".pam") && !EndsWith(out, ".ppm")) {
+  if (!gvx::IsImageName(out)) {
     std::fprintf(stderr, "gvx-snap: -o %s: the name must end in .png, .pam or .ppm\n", out.c_str());
     return 2;
   }
@@ -400,7 +400,6 @@ int main(int argc, char** argv) {
     // of options to every mode), with a note so that a typo'd mode is not mistaken for a look.
     using gvx::RenderMode;
     const RenderMode m = view.mode;
-    static const char* const kModeNames[] = {"dvr", "mip", "minip", "iso", "slice"};
     const bool windowed = m == RenderMode::kMip || m == RenderMode::kMinIp || m == RenderMode::kSlice;
     const struct { bool given, used; const char* what; } notes[] = {
         {have_preset, m == RenderMode::kDvr, "--preset (DVR's transfer function)"},

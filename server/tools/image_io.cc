@@ -55,6 +55,10 @@ Status EncodePng(const Image& img, const std::string& path, AtomicFile* out) {
 
 }  // namespace
 
+bool IsImageName(const std::string& path) {
+  return EndsWith(path, ".png") || EndsWith(path, ".pam") || EndsWith(path, ".ppm");
+}
+
 Status WriteImage(const Image& img, const std::string& path) {
   if (img.rgba.size() != size_t(img.width) * img.height)
     return Status::Error(path + ": image has no pixels to write");

@@ -10,8 +10,11 @@
 
 namespace gvx {
 
-// RGBA8 image to RGB PNG; to RGBA PAM when the name ends in .pam; to RGB PPM when it ends in
-// .ppm or when the build has no libpng.
+// Whether `path` names an image WriteImage writes by its own format: it ends in .png, .pam or
+// .ppm.
+bool IsImageName(const std::string& path);
+// RGBA8 image to RGBA PAM when the name ends in .pam, to RGB PPM when it ends in .ppm, else to
+// RGB PNG; a build without libpng refuses the PNG case.
 Status WriteImage(const Image& img, const std::string& path);
 // Depth as raw little-endian float32, row-major, with a JSON sidecar path + ".json".
 Status WriteDepth(const Image& img, const std::string& path);
