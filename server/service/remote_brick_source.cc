@@ -80,16 +80,11 @@ void BrickStoreConnection::Report(const grpc::Status& s) {
   const bool was = connected_.load();
   if (s.error_code() == grpc::StatusCode::RESOURCE_EXHAUSTED) {
     // Busy, not gone: at most one line every 10 s, with the count of calls it refused.
-    ++busy_refused_;
-    const Clock::time_point now = Clock::now();
-    if (busy_logged_ == Clock::time_point{} || now - busy_logged_ >= std::chrono::seconds(10)) {
+    if (const uint64_t refused = busy_log_.Count())
       std::fprintf(stderr,
                    "gvx-render: brick store busy (RESOURCE_EXHAUSTED): %llu call(s) refused since "
                    "the last such line; asked again\n",
-                   (unsigned long long)busy_refused_);
-      busy_refused_ = 0;
-      busy_logged_ = now;
-    }
+                   (unsigned long long)refused);
   }
   if (failed) {
     next_try_ = Clock::now() + backoff_;

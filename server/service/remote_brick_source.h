@@ -35,6 +35,7 @@
 
 #include "gvx/brickstore/v1/brickstore.grpc.pb.h"
 #include "server/core/brick_source.h"
+#include "server/service/log_throttle.h"
 
 namespace gvx {
 
@@ -65,8 +66,7 @@ class BrickStoreConnection {
   bool ever_reported_ = false;
   Clock::time_point next_try_{};
   std::chrono::milliseconds backoff_{100};
-  uint64_t busy_refused_ = 0;     // RESOURCE_EXHAUSTED answers since the last line about them
-  Clock::time_point busy_logged_{};
+  LogThrottle busy_log_{std::chrono::seconds(10)};  // RESOURCE_EXHAUSTED answers
 };
 
 class RemoteBrickSource : public BrickSource {

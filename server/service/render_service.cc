@@ -992,17 +992,13 @@ bool RenderService::ReadFirstView(grpc::ServerContext* ctx,
 
 void RenderService::LogRefusedStream() {
   std::lock_guard<std::mutex> l(log_mu_);
-  ++refused_streams_;
-  const auto now = Clock::now();
-  if (refused_logged_ != Clock::time_point{} && now - refused_logged_ < std::chrono::seconds(10))
-    return;
+  const uint64_t refused = refused_log_.Count();
+  if (refused == 0) return;
   std::fprintf(stderr,
                "gvx-render: %llu Interact stream(s) refused: %u running, the maximum "
                "(2 x --max-sessions)\n",
-               (unsigned long long)refused_streams_, MaxStreams());
+               (unsigned long long)refused, MaxStreams());
   std::fflush(stderr);
-  refused_streams_ = 0;
-  refused_logged_ = now;
 }
 
 grpc::Status RenderService::Interact(grpc::ServerContext* ctx,

@@ -41,6 +41,7 @@
 
 #include "gvx/render/v1/render.grpc.pb.h"
 #include "server/core/renderer.h"
+#include "server/service/log_throttle.h"
 #include "server/service/remote_brick_source.h"
 #include "server/service/view_convert.h"
 
@@ -134,9 +135,8 @@ class RenderService final : public render::v1::Render::Service {
   std::mutex vol_mu_;  // volumes_ and their users/last_used (held while a volume is loaded)
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
   std::atomic<uint32_t> streams_{0};  // running Interact handlers
-  std::mutex log_mu_;                 // the two below
-  uint64_t refused_streams_ = 0;      // since the last log line about them
-  std::chrono::steady_clock::time_point refused_logged_{};
+  std::mutex log_mu_;                 // refused_log_
+  LogThrottle refused_log_{std::chrono::seconds(10)};  // refused Interact streams
 };
 
 }  // namespace gvx
