@@ -181,6 +181,15 @@ def oblique_camera(path):
     return ",".join(f"{v:.6f}" for v in [*eye, *c, 0, 0, 1])
 
 
+def snap_cli(rn, volume, out, *opts):
+    """``python -m gvx_client snap`` against node ``rn`` for ``volume`` into ``out``: the
+    completed process (exit code and output captured, not checked)."""
+    return subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                           "--volume", volume, "-o", out, *[str(o) for o in opts]],
+                          capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+
+
 def clip_args(path):
     """An oblique clip plane through the store's centre and a box around it, as gvx-snap's
     --clip-plane NX,NY,NZ,OFFSET and --clip-box X0,Y0,Z0,X1,Y1,Z1 take them (mm)."""
@@ -198,10 +207,7 @@ def test_snap_cli_equals_gvx_snap(node, stores, tmp_path, opts):
     clips = clip_args(stores / "ct_b.gvx")
     opts = [oblique_camera(stores / "ct_b.gvx") if o == "CAM" else clips.get(o, o) for o in opts]
     out = tmp_path / "svc.png"
-    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
-                        "--volume", "ct_b", "-o", out, *size, *opts],
-                       capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    r = snap_cli(rn, "ct_b", out, *size, *opts)
     assert r.returncode == 0, r.stderr
     got = np.asarray(Image.open(out).convert("RGB")).astype(np.float64)
     want = snap(stores, "ct_b", tmp_path / "core.png", *size, "--device", "cpu", *opts)
@@ -223,10 +229,7 @@ def test_snap_cli_refuses_an_empty_clip_box(stores, procs, tmp_path):
 
     def both(box, out):
         arg = ",".join(f"{v:.4f}" for v in box)
-        svc = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
-                              "--volume", "ct_b", "-o", out, "--size", "48x40", "--clip-box", arg],
-                             capture_output=True, text=True, timeout=120,
-                             env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+        svc = snap_cli(rn, "ct_b", out, "--size", "48x40", "--clip-box", arg)
         core = run([tool("gvx-snap"), store, "-o", tmp_path / "core.png", "--device", "cpu",
                     "--size", "48x40", "--clip-box", arg], check=False, timeout=120)
         return svc, core
@@ -257,10 +260,7 @@ def test_snap_cli_notes_options_the_mode_does_not_read(stores, procs, tmp_path):
     rn = node(brickstore(stores).addr)
 
     def svc(out, *opts):
-        r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
-                            "--volume", "ct_b", "-o", out, "--size", "48x40", *opts],
-                           capture_output=True, text=True, timeout=120,
-                           env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+        r = snap_cli(rn, "ct_b", out, "--size", "48x40", *opts)
         assert r.returncode == 0, (opts, r.stderr)
         return [ln for ln in r.stderr.splitlines() if "has no effect" in ln]
 
@@ -1106,13 +1106,10 @@ def test_snap_cli_value_formats(value_node, value_stores, tmp_path):
     x, y, z = VALUE_DIMS
     c = [VALUE_ORIGIN[i] + (VALUE_DIMS[i] - 1) / 2 for i in range(3)]
     cam = ",".join(str(v) for v in [c[0], c[1] - 200, c[2], *c, 0, 0, 1])
-    env = {**os.environ, "PYTHONPATH": str(ROOT / "client")}
 
     def cli(out, *opts):
-        return subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
-                               "--volume", "val_i16", "-o", out, "--size", f"{x}x{z}", "--camera",
-                               cam, "--ortho-height", str(z), "--quality", "2", *opts],
-                              capture_output=True, text=True, timeout=120, env=env)
+        return snap_cli(rn, "val_i16", out, "--size", f"{x}x{z}", "--camera", cam,
+                        "--ortho-height", z, "--quality", "2", *opts)
 
     png = tmp_path / "mip16.png"
     r = cli(png, "--mode", "mip", "--format", "gray16")
@@ -1225,11 +1222,8 @@ def test_mutual_tls_instead_of_token(stores, procs, tmp_path):
         c.close()
     # The CLI presents a client certificate too.
     out = tmp_path / "cli.png"
-    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr, "--volume",
-                        "ct_a", "-o", out, "--size", "32x32", "--tls-ca", pki.ca,
-                        "--tls-client-cert", pki.client_cert, "--tls-client-key", pki.client_key],
-                       capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    r = snap_cli(rn, "ct_a", out, "--size", "32x32", "--tls-ca", pki.ca,
+                 "--tls-client-cert", pki.client_cert, "--tls-client-key", pki.client_key)
     assert r.returncode == 0, r.stderr
     assert Image.open(out).size == (32, 32)
     # A node without a client certificate cannot load volumes from that brick store.
@@ -2116,10 +2110,7 @@ def test_snap_cli_exits_3_with_the_newest_frame_when_it_cannot_converge(stores, 
     bs = brickstore(stores)
     rn = node(bs.addr, "--cache-gb", "0.00002", "--max-volumes", "1", "--host-cache-gb", "0")
     out = tmp_path / "nc.png"
-    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
-                        "--volume", "ct_a", "-o", out, "--size", "300x280", "--timeout", "4"],
-                       capture_output=True, text=True, timeout=120,
-                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    r = snap_cli(rn, "ct_a", out, "--size", "300x280", "--timeout", "4")
     assert r.returncode == 3, r.stderr
     assert "NOT converged" in r.stderr
     img = np.asarray(Image.open(out))
