@@ -429,6 +429,29 @@ def test_dicom_deidentify_name_inside_replacement_text(tmp_path):
     assert desc.startswith("CT THORAX / CT contrast"), desc
 
 
+@pytest.mark.parametrize("name", ["DOE, JANE", "DOE,JANE", "Doe^Jane", "Jane Doe"])
+def test_dicom_deidentify_hand_typed_names_dates_and_other_ids(tmp_path, name):
+    """Names typed as "LAST, FIRST" (no ^), the birth date in the spellings people type it,
+    other patient IDs and the accession number are all removed from the descriptions."""
+    positions, iop = series_geometry(4)
+    paths = write_series(tmp_path / "dcm", positions, iop, [np.full((6, 5), 3)] * 4, name=name,
+                         pid="P79", description="Jane DOE liver 19700131 1970-01-31 "
+                         "31.01.1970 998877 A-4411 P79")
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        ds.PatientBirthDate = "19700131"
+        ds.OtherPatientIDs = ["998877", "X12"]
+        ds.AccessionNumber = "A-4411"
+        ds.save_as(p)
+    s = prefilter(tmp_path / "dcm", tmp_path / "g.gvx")
+    raw = open(tmp_path / "g.gvx", "rb").read()
+    for word in (b"Jane", b"JANE", b"DOE", b"Doe", b"19700131", b"31.01.1970", b"1970-01-31",
+                 b"998877", b"A-4411", b"P79"):
+        assert word not in raw, word
+    desc = s.meta["description"]
+    assert desc == "CT THORAX / [removed] [removed] liver" + " [removed]" * 6, desc
+
+
 @pytest.mark.parametrize("charset", ["ISO_IR 192", "ISO_IR 100"])
 def test_dicom_deidentify_non_ascii_name(tmp_path, charset):
     """MÜLLER^JÖRG is removed from "Müller knee (jörg)" whatever the case of its non-ASCII

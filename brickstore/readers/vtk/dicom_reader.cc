@@ -40,6 +40,7 @@
 #include <vtkStringArray.h>
 
 #include <algorithm>
+#include <cctype>
 #include <climits>
 #include <cmath>
 #include <cstdlib>
@@ -120,29 +121,85 @@ std::string RemoveFolded(const std::string& text, const std::string& part) {
   return out + text.substr(copied);
 }
 
-// Removes any patient name component or ID from free text (descriptions are copied otherwise).
-// All three are UTF-8 (vtk-dicom converts from the SpecificCharacterSet). Text that vtk-dicom
-// could not convert (U+FFFD replacement characters) cannot be matched reliably, so it is dropped.
-std::string Deidentify(std::string text, const std::string& name, const std::string& id) {
-  static const char kReplacement[] = "\xEF\xBF\xBD";
-  if (text.find(kReplacement) != std::string::npos || name.find(kReplacement) != std::string::npos ||
-      id.find(kReplacement) != std::string::npos)
-    return std::string();
-  std::vector<std::string> parts;
+// What Deidentify looks for in free text: the patient's names, IDs and birth date, as UTF-8
+// (vtk-dicom converts from the SpecificCharacterSet).
+struct PatientIdentifiers {
+  std::vector<std::string> names;  // PatientName, OtherPatientNames, PatientBirthName, ...
+  std::vector<std::string> ids;    // PatientID, OtherPatientIDs, AccessionNumber
+  std::string birth_date;          // PatientBirthDate (YYYYMMDD) or empty
+};
+
+PatientIdentifiers IdentifiersOf(vtkDICOMMetaData* md) {
+  PatientIdentifiers p;
+  if (!md) return p;
+  for (const DC::EnumType t : {DC::PatientName, DC::OtherPatientNames, DC::PatientBirthName,
+                               DC::PatientMotherBirthName})
+    p.names.push_back(Str(md->Get(0, t)));
+  for (const DC::EnumType t : {DC::PatientID, DC::OtherPatientIDs, DC::AccessionNumber})
+    p.ids.push_back(Str(md->Get(0, t)));
+  p.birth_date = Str(md->Get(0, DC::PatientBirthDate));
+  return p;
+}
+
+// Appends the pieces of `value` between separators that are 2 characters or longer.
+void AppendWords(const std::string& value, bool (*is_separator)(unsigned char),
+                 std::vector<std::string>* out) {
   std::string cur;
   size_t chars = 0;
-  for (char c : name + "^" + id) {
-    if (c == '^' || c == ' ' || c == '=') {
-      if (chars >= 2) parts.push_back(cur);
+  for (char c : value + " ") {
+    const unsigned char u = static_cast<unsigned char>(c);
+    if (is_separator(u)) {
+      if (chars >= 2) out->push_back(cur);
       cur.clear();
       chars = 0;
     } else {
       cur += c;
-      if ((static_cast<unsigned char>(c) & 0xC0) != 0x80) ++chars;
+      if ((u & 0xC0) != 0x80) ++chars;
     }
   }
-  if (chars >= 2) parts.push_back(cur);
-  for (const std::string& p : parts) text = RemoveFolded(text, p);
+}
+
+// Removes the patient's identifiers from free text (descriptions are copied otherwise):
+// - each word of every name, split at any ASCII space or punctuation: the ^ and = of DICOM
+//   person names and the commas, dots and hyphens of hand-typed ones ("DOE, JANE");
+// - every ID whole, and each of its values (IDs keep their own punctuation: "PID-12345");
+// - the birth date as YYYYMMDD and in the ways people type it (1970-01-31, 31.01.1970,
+//   01/31/1970, ...).
+// Matching ignores case and word boundaries, so it may remove more than the identifier itself.
+// Text that vtk-dicom could not convert (U+FFFD replacement characters) cannot be matched
+// reliably, so it is dropped.
+std::string Deidentify(std::string text, const PatientIdentifiers& p) {
+  static const char kReplacement[] = "\xEF\xBF\xBD";
+  std::vector<std::string> needles;
+  for (const std::string& n : p.names)
+    AppendWords(n, [](unsigned char c) { return c < 0x80 && (std::isspace(c) || std::ispunct(c)); },
+                &needles);
+  for (const std::string& id : p.ids) {
+    std::string trimmed = id;
+    while (!trimmed.empty() && trimmed.back() == ' ') trimmed.pop_back();
+    if (trimmed.size() >= 2) needles.push_back(trimmed);
+    AppendWords(id, [](unsigned char c) { return c == '\\' || (c < 0x80 && std::isspace(c)); },
+                &needles);
+  }
+  const std::string& d = p.birth_date;
+  if (d.size() >= 8 && std::all_of(d.begin(), d.begin() + 8, [](char c) { return std::isdigit(
+                                                                      static_cast<unsigned char>(c)); })) {
+    const std::string y = d.substr(0, 4), m = d.substr(4, 2), dd = d.substr(6, 2);
+    needles.push_back(y + m + dd);
+    for (const char* sep : {"-", ".", "/", " "}) {
+      needles.push_back(y + sep + m + sep + dd);
+      needles.push_back(dd + sep + m + sep + y);
+      needles.push_back(m + sep + dd + sep + y);
+    }
+    needles.push_back(dd + m + y);
+  }
+  for (const std::string& n : needles)
+    if (n.find(kReplacement) != std::string::npos) return std::string();
+  if (text.find(kReplacement) != std::string::npos) return std::string();
+  // Longest first, so that a whole value goes before a shorter piece of it could split it.
+  std::stable_sort(needles.begin(), needles.end(),
+                   [](const std::string& a, const std::string& b) { return a.size() > b.size(); });
+  for (const std::string& n : needles) text = RemoveFolded(text, n);
   return text;
 }
 
@@ -230,15 +287,12 @@ std::string SeriesLabel(vtkDICOMDirectory* dir, int s) {
   std::string number = Str(rec.Get(DC::SeriesNumber));
   std::string mod = Str(rec.Get(DC::Modality));
   std::string desc = Str(rec.Get(DC::SeriesDescription));
-  std::string name, id;
   if (md) {
     if (number.empty()) number = Str(md->Get(DC::SeriesNumber));
     if (mod.empty()) mod = Str(md->Get(DC::Modality));
     if (desc.empty()) desc = Str(md->Get(DC::SeriesDescription));
-    name = Str(md->Get(DC::PatientName));
-    id = Str(md->Get(DC::PatientID));
   }
-  desc = Deidentify(desc, name, id);
+  desc = Deidentify(desc, IdentifiersOf(md));
   vtkStringArray* f = dir->GetFileNamesForSeries(s);
   return "series number " + (number.empty() ? std::string("?") : number) + " (" +
          (mod.empty() ? std::string("?") : mod) + ", '" + desc + "', " +
@@ -572,10 +626,10 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     info.window_center = wc.GetDouble(0);
     info.window_width = ww.GetDouble(0);
   }
-  std::string name = Str(md->Get(0, DC::PatientName)), id = Str(md->Get(0, DC::PatientID));
+  const PatientIdentifiers who = IdentifiersOf(md);
   info.modality = Str(md->Get(0, DC::Modality));
-  std::string study = Deidentify(Str(md->Get(0, DC::StudyDescription)), name, id);
-  std::string series = Deidentify(Str(md->Get(0, DC::SeriesDescription)), name, id);
+  std::string study = Deidentify(Str(md->Get(0, DC::StudyDescription)), who);
+  std::string series = Deidentify(Str(md->Get(0, DC::SeriesDescription)), who);
   info.description = study.empty() ? series : series.empty() ? study : study + " / " + series;
   info.source_format = "dicom";
   src->extra_.push_back({"dicom_series_number", Str(md->Get(0, DC::SeriesNumber))});
@@ -584,8 +638,8 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   src->extra_.push_back({"dicom_transfer_syntax", Str(md->Get(0, DC::TransferSyntaxUID))});
   src->extra_.push_back({"dicom_images", std::to_string(count)});
   if (opt.keep_phi) {
-    src->extra_.push_back({"patient_name", name});
-    src->extra_.push_back({"patient_id", id});
+    src->extra_.push_back({"patient_name", Str(md->Get(0, DC::PatientName))});
+    src->extra_.push_back({"patient_id", Str(md->Get(0, DC::PatientID))});
   }
   *out = std::move(src);
   return Status::Ok();
