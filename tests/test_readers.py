@@ -144,6 +144,27 @@ def test_nifti_gz_and_scaling(tmp_path):
     np.testing.assert_allclose(s.patient_matrix, LPS @ back.affine, atol=1e-4)
 
 
+def test_nifti_gz_of_several_gzip_members(tmp_path):
+    """A .nii.gz made of concatenated gzip members (cat a.gz b.gz, bgzip) is one file to
+    nibabel and to zlib's gzread; trailing bytes that start no member are ignored, and a
+    truncated later member is still refused."""
+    import gzip
+
+    data = np.arange(8 * 9 * 10, dtype=np.int16).reshape(8, 9, 10)
+    nib.save(nib.Nifti1Image(data, np.diag([0.5, 0.6, 0.7, 1.0])), tmp_path / "m.nii")
+    raw = (tmp_path / "m.nii").read_bytes()
+    parts = gzip.compress(raw[:1000]) + gzip.compress(raw[1000:])
+    (tmp_path / "m.nii.gz").write_bytes(parts + b"\0" * 7)
+    np.testing.assert_array_equal(np.asanyarray(nib.load(tmp_path / "m.nii.gz").dataobj), data)
+    s = prefilter(tmp_path / "m.nii.gz", tmp_path / "m.gvx")
+    np.testing.assert_array_equal(s.level_array(0), as_kji(data))
+    (tmp_path / "t.nii.gz").write_bytes(parts[:-30])
+    r = run([tool("gvx-prefilter"), tmp_path / "t.nii.gz", "-o", tmp_path / "t.gvx", "--quiet"],
+            check=False, timeout=60)
+    assert r.returncode != 0 and "truncated" in r.stderr, r.stderr
+    assert not (tmp_path / "t.gvx").exists()
+
+
 def test_nilearn_mni152_template(tmp_path, monkeypatch):
     monkeypatch.setenv("NILEARN_DATA", str(tmp_path / "nilearn"))
     datasets = pytest.importorskip("nilearn.datasets")

@@ -254,9 +254,12 @@ int VtkTypeOf(InType t) {
 
 // Inflates the zlib (or gzip) stream in `path` from `offset` (`limit` bytes, or to the end when
 // negative), keeping nothing, to prove that it is complete and holds exactly `need` bytes: VTK
-// 9.1's MetaImage reader decodes a truncated or damaged stream without reporting an error.
+// 9.1's MetaImage reader decodes a truncated or damaged stream without reporting an error. With
+// `members`, gzip members that follow the first are inflated too (a .nii.gz written by
+// concatenating gzip files, or bgzip's blocks, as zlib's gzread reads them); bytes after the last
+// member that do not start another are ignored, as gzread ignores them.
 Status CheckZlibStream(const std::string& path, int64_t offset, int64_t limit, int64_t need,
-                       const uint32_t d[3], InType t) {
+                       const uint32_t d[3], InType t, bool members = false) {
   std::FILE* f = std::fopen(path.c_str(), "rb");
   if (!f) return Status::Error(path + ": cannot open the voxel data file");
   if (fseeko(f, off_t(offset), SEEK_SET) != 0) {
@@ -269,12 +272,19 @@ Status CheckZlibStream(const std::string& path, int64_t offset, int64_t limit, i
   std::vector<unsigned char> in(1 << 18), sink(1 << 20);
   int64_t total = 0, left = limit < 0 ? std::numeric_limits<int64_t>::max() : limit;
   int ret = Z_OK;
-  while (ret != Z_STREAM_END && left > 0) {
-    const size_t n = std::fread(in.data(), 1, size_t(std::min<int64_t>(left, in.size())), f);
-    if (n == 0) break;
-    left -= int64_t(n);
-    z.next_in = in.data();
-    z.avail_in = uInt(n);
+  for (;;) {
+    if (z.avail_in == 0) {
+      if (left <= 0) break;
+      const size_t n = std::fread(in.data(), 1, size_t(std::min<int64_t>(left, in.size())), f);
+      if (n == 0) break;
+      left -= int64_t(n);
+      z.next_in = in.data();
+      z.avail_in = uInt(n);
+    }
+    if (ret == Z_STREAM_END) {  // a member ended and input follows
+      if (!members || z.next_in[0] != 0x1f) break;  // not the first byte of a gzip header
+      inflateReset(&z);
+    }
     do {
       z.next_out = sink.data();
       z.avail_out = uInt(sink.size());
@@ -282,6 +292,7 @@ Status CheckZlibStream(const std::string& path, int64_t offset, int64_t limit, i
       total += int64_t(sink.size() - z.avail_out);
     } while (ret == Z_OK && z.avail_out == 0);
     if (ret != Z_OK && ret != Z_STREAM_END && ret != Z_BUF_ERROR) break;
+    if (ret == Z_STREAM_END && !members) break;
   }
   inflateEnd(&z);
   std::fclose(f);
@@ -369,7 +380,7 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
     // truncated or damaged file, or one whose header claims more voxels than it holds, is
     // refused before the image's memory is asked for.
     GVX_RETURN_IF_ERROR(CheckZlibStream(path, 0, -1, int64_t(h->GetVoxOffset()) + need,
-                                        s.info.dims, s.in_type));
+                                        s.info.dims, s.in_type, /*members=*/true));
   }
   s.flip_z = reader->GetQFac() < 0;
   // VTK 9.1's NIfTI reader returns wrong voxels for sub-extents when it flips slices (qfac = -1):
