@@ -305,6 +305,20 @@ def test_nan_names_the_input(tmp_path):
     fails(tmp_path, tmp_path / "inf.raw", "inf.raw: input contains NaN or infinite values at slice 2")
 
 
+@pytest.mark.parametrize("header_bytes, words", [
+    ("-5", ['"header_bytes" must be a whole number >= 0']),
+    ("2.5", ['"header_bytes" must be a whole number >= 0']),
+    ('"8"', ['"header_bytes" must be a whole number >= 0']),
+    # 2^64 - 60: with the 60 voxel bytes the sum wrapped to 0, the size of an empty file.
+    ("18446744073709551556", ["header_bytes 18446744073709551556", "more bytes than any file"]),
+])
+def test_raw_header_bytes_out_of_range(tmp_path, header_bytes, words):
+    (tmp_path / "h.raw").write_bytes(b"" if header_bytes.startswith("184") else bytes(120))
+    (tmp_path / "h.raw.json").write_text(
+        '{"dims": [5, 4, 3], "dtype": "uint8", "header_bytes": %s}' % header_bytes)
+    fails(tmp_path, tmp_path / "h.raw", "h.raw", *words)
+
+
 def test_float64_beyond_float32(tmp_path):
     f = np.zeros((6, 5, 4))
     f[1, 1, 2] = 1e39

@@ -23,7 +23,17 @@ Status RawSlabSource::Open(const std::string& path, const VolumeInfo& info, bool
   if (s->fd_ < 0) return Status::Error(path + ": cannot open: " + std::strerror(errno));
   struct stat st;
   if (fstat(s->fd_, &st) != 0) return Status::Error(path + ": cannot stat");
-  const uint64_t want = header_bytes + info.VoxelCount() * DTypeSize(info.dtype);
+  uint64_t voxel_bytes = 0, want = 0;
+  const bool wraps = __builtin_mul_overflow(uint64_t(info.dims[0]) * info.dims[1], info.dims[2],
+                                            &voxel_bytes) ||
+                     __builtin_mul_overflow(voxel_bytes, uint64_t(DTypeSize(info.dtype)),
+                                            &voxel_bytes) ||
+                     __builtin_add_overflow(header_bytes, voxel_bytes, &want);
+  if (wraps)
+    return Status::Error(path + ": header_bytes " + std::to_string(header_bytes) + " plus dims " +
+                         std::to_string(info.dims[0]) + "x" + std::to_string(info.dims[1]) + "x" +
+                         std::to_string(info.dims[2]) + " of " + DTypeName(info.dtype) +
+                         " is more bytes than any file holds");
   if (uint64_t(st.st_size) != want) {
     return Status::Error(path + ": file size " + std::to_string(st.st_size) +
                          " bytes disagrees with dims " + std::to_string(info.dims[0]) + "x" +

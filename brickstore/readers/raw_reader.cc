@@ -72,7 +72,11 @@ Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* 
         return Status::Error(sidecar + ": \"byte_order\" must be \"little\" or \"big\"");
       big_endian = bo == "big";
     }
-    if (j.contains("header_bytes")) header_bytes = j["header_bytes"].get<uint64_t>();
+    if (j.contains("header_bytes")) {
+      if (!j["header_bytes"].is_number_unsigned())  // nlohmann's uint64 of -5 is 2^64 - 5
+        return Status::Error(sidecar + ": \"header_bytes\" must be a whole number >= 0");
+      header_bytes = j["header_bytes"].get<uint64_t>();
+    }
     if (j.contains("modality")) info.modality = j["modality"].get<std::string>();
     if (j.contains("description")) info.description = j["description"].get<std::string>();
     if (j.contains("rescale")) {
