@@ -16,9 +16,11 @@
 // Streams that hold a server thread without use are ended: one whose first ViewUpdate has not
 // come within --first-view-timeout-ms, and one whose client reads no frames, once a frame's
 // write has been blocked (flow control full) for --write-stall-timeout-ms (DEADLINE_EXCEEDED,
-// its session freed). A client whose host vanished (no FIN, no RST) is found by keepalive pings:
-// the node pings every --keepalive-time-ms and drops a connection whose ping is not answered
-// within --keepalive-timeout-ms, which ends its streams and frees their sessions.
+// its session freed); so is a RenderImage call whose answer has not gone out that long after
+// the image was done (DEADLINE_EXCEEDED, its server thread freed). A client whose host vanished
+// (no FIN, no RST) is found by keepalive pings: the node pings every --keepalive-time-ms and
+// drops a connection whose ping is not answered within --keepalive-timeout-ms, which ends its
+// streams and frees their sessions.
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
@@ -61,7 +63,10 @@ int Usage(int rc) {
                "--first-view-timeout-ms ends. A stream whose client reads no frames ends\n"
                "(DEADLINE_EXCEEDED, its session freed) once one frame could not be sent for\n"
                "--write-stall-timeout-ms (flow control full); it must exceed the time the largest\n"
-               "frame takes on the slowest client's link.\n"
+               "frame takes on the slowest client's link. A RenderImage answer not sent within\n"
+               "--write-stall-timeout-ms of the image being done ends the call the same way\n"
+               "(DEADLINE_EXCEEDED, its server thread freed); the render before it is bounded by\n"
+               "the call's deadline and timeout_ms only.\n"
                "Keepalive: the node pings each client connection every --keepalive-time-ms\n"
                "(also on quiet streams and idle connections) and drops it when a ping is not\n"
                "answered within --keepalive-timeout-ms, ending its streams and freeing their\n"
@@ -235,6 +240,9 @@ int main(int argc, char** argv) {
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
+  // The bound on RenderImage's answer (--write-stall-timeout-ms), which gRPC sends after the
+  // handler has returned: an interceptor sees that send, the handler does not.
+  builder.experimental().SetInterceptorCreators(service.Interceptors());
   builder.SetMaxReceiveMessageSize(4 << 20);
   builder.SetMaxSendMessageSize(int(kMaxSendBytes));
   // Keepalive: a client whose host vanished (no FIN, no RST) would hold its stream's thread

@@ -951,7 +951,126 @@ class BoundedWriter {
   grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream_;
   int limit_ms_;
 };
+
+// The send of one RenderImage answer, bounded in time as BoundedWriter bounds a frame's Write.
+// The synchronous API sends a unary call's answer after the handler has returned, and the server
+// thread then waits for that send: a client that gives the answer no flow-control window (but
+// answers pings, so keepalive keeps it) would hold the thread for as long as it stays connected.
+// RenderImage itself never sees the send, and may not touch its ServerContext once it returns;
+// an interceptor does see it and lives exactly as long as the call's ServerContext. So at
+// PRE_SEND_MESSAGE (the handler has returned an image; error statuses carry no message and
+// flow control does not hold them back) it arms a grpc::Alarm, and if that goes off before the
+// send has completed (POST_SEND_MESSAGE) the call is cancelled with DEADLINE_EXCEEDED, which
+// ends the send and frees the thread. As for BoundedWriter, the status reaches the client in
+// trailers, which flow control does not hold back. The bound counts from the handler's return,
+// so a long render (up to the request's timeout) is not cut short.
+//
+// Lifetime and thread-safety: Intercept and the destructor run on the call's server thread; the
+// alarm's callback on a gRPC thread, at any time until the alarm is destroyed. The interceptor
+// holds a reference on the core call from Arm to Disarm, so the callback's cancel (under
+// State::mu, only while State::call is set) always has a live call, whenever gRPC destroys the
+// ServerContext. Disarm (at POST_SEND_MESSAGE, or at the latest when gRPC destroys the
+// interceptor with the ServerContext; never from inside the alarm's callback) clears
+// State::call, destroys the alarm and drops the reference; a callback that fires meanwhile
+// finds State::call null and does nothing.
+class AnswerSendBound final : public grpc::experimental::Interceptor {
+ public:
+  AnswerSendBound(grpc::experimental::ServerRpcInfo* info, int limit_ms)
+      : info_(info), st_(std::make_shared<State>()), limit_ms_(limit_ms) {
+    st_->why = "the RenderImage answer could not be sent for " + std::to_string(limit_ms) +
+               " ms: the client reads nothing (--write-stall-timeout-ms)";
+  }
+  ~AnswerSendBound() override {
+    Disarm();
+    std::lock_guard<std::mutex> l(st_->mu);
+    if (st_->stalled) {
+      std::fprintf(stderr,
+                   "gvx-render: a RenderImage answer could not be sent for %d ms (its client "
+                   "reads nothing); call ended (--write-stall-timeout-ms)\n",
+                   limit_ms_);
+      std::fflush(stderr);
+    }
+  }
+  AnswerSendBound(const AnswerSendBound&) = delete;
+  AnswerSendBound& operator=(const AnswerSendBound&) = delete;
+
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    using Hook = grpc::experimental::InterceptionHookPoints;
+    if (methods->QueryInterceptionHookPoint(Hook::PRE_SEND_MESSAGE)) Arm();
+    if (methods->QueryInterceptionHookPoint(Hook::POST_SEND_MESSAGE)) Disarm();
+    methods->Proceed();
+  }
+
+ private:
+  struct State {
+    std::mutex mu;              // the fields below
+    grpc_call* call = nullptr;  // referenced while armed; null once the send is over
+    std::string why;            // the status message (set before arming)
+    bool stalled = false;       // the alarm went off during the send and cancelled the call
+  };
+
+  void Arm() {
+    grpc_call* call = info_->server_context()->c_call();
+    if (alarm_ || !call) return;  // one message per unary call
+    grpc_call_ref(call);
+    {
+      std::lock_guard<std::mutex> l(st_->mu);
+      st_->call = call;
+    }
+    alarm_ = std::make_unique<grpc::Alarm>();
+    alarm_->Set(gpr_time_add(gpr_now(GPR_CLOCK_MONOTONIC),
+                             gpr_time_from_millis(limit_ms_, GPR_TIMESPAN)),
+                [st = st_](bool fired) {
+                  if (!fired) return;
+                  std::lock_guard<std::mutex> l(st->mu);
+                  if (!st->call) return;
+                  st->stalled = true;
+                  grpc_call_cancel_with_status(st->call, GRPC_STATUS_DEADLINE_EXCEEDED,
+                                               st->why.c_str(), nullptr);
+                });
+  }
+  // A send that completes just as the alarm fires may still be cancelled (a no-op on a call
+  // that is over) and logged as stalled: within the bound the option documents.
+  void Disarm() {
+    grpc_call* call;
+    {
+      std::lock_guard<std::mutex> l(st_->mu);
+      call = st_->call;
+      st_->call = nullptr;
+    }
+    alarm_.reset();  // cancels it if it has not gone off
+    if (call) grpc_call_unref(call);
+  }
+
+  grpc::experimental::ServerRpcInfo* info_;  // owns this interceptor
+  std::shared_ptr<State> st_;
+  std::unique_ptr<grpc::Alarm> alarm_;  // set from Arm to Disarm
+  int limit_ms_;
+};
+
+class AnswerSendBoundFactory final : public grpc::experimental::ServerInterceptorFactoryInterface {
+ public:
+  explicit AnswerSendBoundFactory(int limit_ms)
+      : method_(std::string("/") + pb::Render::service_full_name() + "/RenderImage"),
+        limit_ms_(limit_ms) {}
+  grpc::experimental::Interceptor* CreateServerInterceptor(
+      grpc::experimental::ServerRpcInfo* info) override {
+    if (method_ != info->method()) return nullptr;  // the other calls: no interceptor
+    return new AnswerSendBound(info, limit_ms_);
+  }
+
+ private:
+  const std::string method_;
+  int limit_ms_;
+};
 }  // namespace
+
+std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
+RenderService::Interceptors() const {
+  std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> v;
+  v.push_back(std::make_unique<AnswerSendBoundFactory>(opt_.write_stall_timeout_ms));
+  return v;
+}
 
 bool RenderService::ReadFirstView(grpc::ServerContext* ctx,
                                   grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream,
@@ -1192,6 +1311,7 @@ grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::Rend
     if (s->has_error) st = s->error;
   }
   FreeSession(s->id, "RenderImage done");
+  // gRPC sends the answer after this returns; AnswerSendBound (Interceptors()) bounds that send.
   if (!st.ok()) return st;
   if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
   if (!converged && (!req->timeout_ms() || !have))

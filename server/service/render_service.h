@@ -23,7 +23,9 @@
 // thread quota as 3 x max_sessions + 32: the streams, the RenderImage calls, and room for the
 // short calls and health checks). A stream whose client stops reading is ended once one frame's
 // Write has been blocked for write_stall_timeout_ms (flow control holds it back), so that such
-// a client cannot hold a thread and a session for ever either.
+// a client cannot hold a thread and a session for ever either; and a RenderImage call whose
+// answer has not gone out write_stall_timeout_ms after the handler returned is cancelled (see
+// Interceptors()), freeing its thread.
 //
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
 // RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
@@ -31,6 +33,7 @@
 #pragma once
 
 #include <grpcpp/grpcpp.h>
+#include <grpcpp/support/server_interceptor.h>
 
 #include <atomic>
 #include <chrono>
@@ -38,6 +41,7 @@
 #include <memory>
 #include <mutex>
 #include <string>
+#include <vector>
 
 #include "gvx/render/v1/render.grpc.pb.h"
 #include "server/core/renderer.h"
@@ -66,7 +70,9 @@ struct RenderNodeOptions {
   // A frame's Write on an Interact stream still blocked this long after it began (the client
   // reads no frames and the stream's flow-control window is full) ends the stream with
   // DEADLINE_EXCEEDED and frees its session: otherwise the stream would hold its server thread
-  // and its session slot for as long as the client stays connected.
+  // and its session slot for as long as the client stays connected. Likewise a RenderImage
+  // answer not sent this long after the handler returned (gRPC sends it afterwards, on the
+  // call's server thread): the call is cancelled with DEADLINE_EXCEEDED.
   int write_stall_timeout_ms = 30000;
   bool log_requests = false;
 };
@@ -94,6 +100,12 @@ class RenderService final : public render::v1::Render::Service {
   // Interact streams that may run at once: one per session, and as many again that have not yet
   // named theirs (a session's new stream while its old one ends, clients still connecting).
   uint32_t MaxStreams() const { return 2 * opt_.max_sessions; }
+  // The interceptors the server must install (ServerBuilder::experimental()
+  // .SetInterceptorCreators) for the bound on RenderImage's answer: once the handler has returned
+  // an image, a send still blocked write_stall_timeout_ms later (the client gives it no
+  // flow-control window) cancels the call with DEADLINE_EXCEEDED, freeing its server thread.
+  std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
+  Interceptors() const;
   // Frees sessions that have had no stream for session_idle_s. Called periodically by main.
   void ExpireIdle();
   // Stops every volume's threads (after the gRPC server has shut down).
