@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.parse
 from pathlib import Path
 
 import grpc
@@ -1956,6 +1957,272 @@ def test_a_client_that_reads_no_frames_is_ended(stores, procs):
         ch.close()
     assert rn.stderr().count("frame write stalled") == 1
     assert "could not be sent for 2000 ms" in rn.stderr()
+
+
+# --- A raw HTTP/2 client: RenderImage answers that the client takes into no window ------------
+
+H2_DATA, H2_HEADERS, H2_RST_STREAM, H2_SETTINGS, H2_PING, H2_GOAWAY = 0, 1, 3, 4, 6, 7
+H2_WINDOW_UPDATE, H2_CONTINUATION = 8, 9
+H2_END_STREAM = H2_ACK = 0x1
+H2_END_HEADERS, H2_PADDED, H2_PRIORITY = 0x4, 0x8, 0x20
+
+
+def h2_frame(kind, flags, stream, payload=b""):
+    return (len(payload).to_bytes(3, "big") + bytes([kind, flags]) + stream.to_bytes(4, "big")
+            + payload)
+
+
+def hpack_int(value, prefix_bits):
+    """An HPACK integer (RFC 7541 5.1), the bits above its prefix zero."""
+    limit = (1 << prefix_bits) - 1
+    if value < limit:
+        return bytes([value])
+    out = [limit]
+    value -= limit
+    while value >= 128:
+        out.append(value % 128 + 128)
+        value //= 128
+    return bytes(out + [value])
+
+
+def hpack_literal(name, value):
+    """A header field as a literal without indexing, with a new name, no Huffman coding (RFC
+    7541 6.2.2)."""
+    name, value = name.encode(), value.encode()
+    return b"\0" + hpack_int(len(name), 7) + name + hpack_int(len(value), 7) + value
+
+
+class HpackDecoder:
+    """Enough of RFC 7541 to read gRPC's answer headers: indexed and literal fields, the dynamic
+    table and its size updates. Static-table names other than those below, and Huffman-coded
+    strings, come out as placeholders (gRPC writes grpc-status and grpc-message uncoded)."""
+
+    STATIC = {8: (":status", "200"), 31: ("content-type", "")}
+
+    def __init__(self):
+        self.table = []  # the dynamic table, newest first
+        self.max_size = 4096
+
+    @staticmethod
+    def _int(data, i, prefix_bits):
+        limit = (1 << prefix_bits) - 1
+        value, i = data[i] & limit, i + 1
+        if value < limit:
+            return value, i
+        shift = 0
+        while True:
+            b, i = data[i], i + 1
+            value += (b & 127) << shift
+            shift += 7
+            if not b & 128:
+                return value, i
+
+    def _string(self, data, i):
+        huffman = data[i] & 0x80
+        n, i = self._int(data, i, 7)
+        return ("<huffman>" if huffman else data[i:i + n].decode("latin-1")), i + n
+
+    def _entry(self, index):
+        if index > 61:
+            return self.table[index - 62]
+        return self.STATIC.get(index, (f"static:{index}", ""))
+
+    def _evict(self):
+        while sum(32 + len(n) + len(v) for n, v in self.table) > self.max_size:
+            self.table.pop()
+
+    def decode(self, block):
+        fields, i = [], 0
+        while i < len(block):
+            b = block[i]
+            if b & 0x80:  # indexed field
+                index, i = self._int(block, i, 7)
+                fields.append(self._entry(index))
+            elif b & 0x40 or not b & 0x20:  # literal: with incremental indexing, without, never
+                indexed = bool(b & 0x40)
+                index, i = self._int(block, i, 6 if indexed else 4)
+                if index:
+                    name = self._entry(index)[0]
+                else:
+                    name, i = self._string(block, i)
+                value, i = self._string(block, i)
+                fields.append((name, value))
+                if indexed:
+                    self.table.insert(0, (name, value))
+                    self._evict()
+            else:  # dynamic table size update
+                self.max_size, i = self._int(block, i, 5)
+                self._evict()
+        return fields
+
+
+class RawRenderImage:
+    """One RenderImage call (stream 1) on a connection of its own, written as raw HTTP/2 so that
+    the test, not a gRPC library, decides what the client does: it offers the answer a stream
+    window of `window` bytes and, unless `read`, never opens it further (no WINDOW_UPDATE), while
+    its reader thread answers every PING (so the node's keepalive finds it alive) and SETTINGS.
+    What comes on stream 1 is kept: the header blocks (as dicts, with the time they came), the
+    DATA bytes, a RST_STREAM; and whether the connection went away (GOAWAY, EOF)."""
+
+    def __init__(self, addr, request, window, read):
+        host, port = addr.rsplit(":", 1)
+        self.read = read
+        self.cond = threading.Condition()
+        self.headers = []       # (monotonic time, {name: value}, END_STREAM)
+        self.data = b""         # stream 1's DATA payloads (the gRPC-framed answer)
+        self.reset = None       # RST_STREAM's error code
+        self.gone = None        # why the connection ended: "GOAWAY ...", "EOF", an OSError
+        self.pings = 0          # PINGs answered
+        self._block, self._end_stream = b"", False  # a header block until END_HEADERS
+        self._hpack = HpackDecoder()
+        self._stop = threading.Event()
+        self.sock = socket.create_connection((host, int(port)), timeout=10)
+        self.sock.settimeout(0.2)
+        method = pb.DESCRIPTOR.services_by_name["Render"].methods_by_name["RenderImage"]
+        path = f"/{method.containing_service.full_name}/{method.name}"
+        block = b"".join(hpack_literal(n, v) for n, v in [
+            (":method", "POST"), (":scheme", "http"), (":path", path), (":authority", addr),
+            ("content-type", "application/grpc"), ("te", "trailers")])
+        body = request.SerializeToString()
+        settings = (2).to_bytes(2, "big") + (0).to_bytes(4, "big")  # ENABLE_PUSH 0
+        settings += (4).to_bytes(2, "big") + window.to_bytes(4, "big")  # INITIAL_WINDOW_SIZE
+        out = (b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + h2_frame(H2_SETTINGS, 0, 0, settings)
+               + h2_frame(H2_HEADERS, H2_END_HEADERS, 1, block)
+               + h2_frame(H2_DATA, H2_END_STREAM, 1, b"\0" + len(body).to_bytes(4, "big") + body))
+        if read:  # room for the whole answer at once, on the stream and the connection
+            out += h2_frame(H2_WINDOW_UPDATE, 0, 1, (1 << 30).to_bytes(4, "big"))
+            out += h2_frame(H2_WINDOW_UPDATE, 0, 0, (1 << 30).to_bytes(4, "big"))
+        self.sock.sendall(out)
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self):
+        buf = b""
+        while not self._stop.is_set():
+            try:
+                chunk = self.sock.recv(1 << 16)
+            except socket.timeout:
+                continue
+            except OSError as e:
+                chunk, why = b"", repr(e)
+            else:
+                why = "EOF"
+            if not chunk:
+                with self.cond:
+                    self.gone = self.gone or why
+                    self.cond.notify_all()
+                return
+            buf += chunk
+            while len(buf) >= 9 and len(buf) >= 9 + int.from_bytes(buf[:3], "big"):
+                n = int.from_bytes(buf[:3], "big")
+                kind, flags = buf[3], buf[4]
+                stream = int.from_bytes(buf[5:9], "big") & 0x7FFFFFFF
+                payload, buf = buf[9:9 + n], buf[9 + n:]
+                with self.cond:
+                    self._frame(kind, flags, stream, payload)
+                    self.cond.notify_all()
+
+    def _frame(self, kind, flags, stream, payload):
+        if kind == H2_SETTINGS and not flags & H2_ACK:
+            self.sock.sendall(h2_frame(H2_SETTINGS, H2_ACK, 0))
+        elif kind == H2_PING and not flags & H2_ACK:
+            self.sock.sendall(h2_frame(H2_PING, H2_ACK, 0, payload))
+            self.pings += 1
+        elif kind == H2_GOAWAY:
+            self.gone = f"GOAWAY {int.from_bytes(payload[4:8], 'big')}"
+        elif stream != 1:
+            pass
+        elif kind == H2_RST_STREAM:
+            self.reset = int.from_bytes(payload[:4], "big")
+        elif kind in (H2_DATA, H2_HEADERS, H2_CONTINUATION):
+            if kind != H2_CONTINUATION and flags & H2_PADDED:
+                payload = payload[1:len(payload) - payload[0]]
+            if kind == H2_DATA:
+                self.data += payload
+                return
+            if kind == H2_HEADERS:
+                if flags & H2_PRIORITY:
+                    payload = payload[5:]
+                self._end_stream = bool(flags & H2_END_STREAM)
+            self._block += payload
+            if flags & H2_END_HEADERS:
+                fields = dict(self._hpack.decode(self._block))
+                self.headers.append((time.monotonic(), fields, self._end_stream))
+                self._block = b""
+
+    def ended(self):
+        """Whether stream 1 has ended: trailers (a header block with END_STREAM), a
+        RST_STREAM, or the connection gone."""
+        return (any(end for _, _, end in self.headers) or self.reset is not None
+                or self.gone is not None)
+
+    def wait(self, cond, timeout):
+        """Waits at most `timeout` s for cond() (called under the lock); its last value."""
+        with self.cond:
+            return self.cond.wait_for(cond, timeout)
+
+    def trailers(self):
+        """(time, fields) of the header block that ended stream 1; None if none did."""
+        return next(((t, h) for t, h, end in self.headers if end), None)
+
+    def close(self):
+        self._stop.set()
+        self.thread.join(5)
+        self.sock.close()
+
+
+def test_a_render_image_client_that_takes_no_answer_is_ended(stores, procs):
+    """RenderImage's answer goes out after the handler has returned, and the node's server
+    thread waits for that send. A client that answers pings (so keepalive keeps it) but gives
+    the answer no flow-control window held that thread for as long as it stayed connected; with
+    --write-stall-timeout-ms 2000 the node cancels the call 2 s after its handler returned: the
+    raw HTTP/2 client sees trailers with grpc-status 4 (DEADLINE_EXCEEDED) naming the option,
+    its connection stays up, other calls go on, and the node logs it once. The same raw client,
+    opening its window, gets the whole image (grpc-status 0), and so does gvx_client."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "1", "--write-stall-timeout-ms", "2000")
+    window = 16
+    req = pb.RenderImageRequest(volume_id="ct_a", encoding=pb.IMAGE_ENCODING_PNG)
+    req.view.CopyFrom(render.make_view(size=(512, 512)))
+    reader = RawRenderImage(rn.addr, req, window, read=True)
+    try:
+        assert reader.wait(reader.ended, 60), "no answer to the raw RenderImage in 60 s"
+        assert reader.trailers() is not None, (reader.headers, reader.reset, reader.gone)
+        assert reader.trailers()[1].get("grpc-status") == "0", reader.headers
+        answer = pb.RenderImageResponse.FromString(reader.data[5:])
+        assert int.from_bytes(reader.data[1:5], "big") == len(reader.data) - 5
+        assert (answer.frame.width, answer.frame.height) == (512, 512) and answer.frame.converged
+        assert len(reader.data) > 100 * window  # far more than the window the other one gives
+    finally:
+        reader.close()
+    stalled = RawRenderImage(rn.addr, req, window, read=False)
+    rc = render.connect(rn.addr, timeout=30)
+    try:
+        # The answer's headers go out with its first bytes, once the handler has returned.
+        assert stalled.wait(lambda: stalled.headers or stalled.ended(), 60), "no answer in 60 s"
+        t_returned = stalled.headers[0][0]
+        ended = stalled.wait(stalled.ended, 15)
+        assert ended, (f"the node did not end, within 15 s of its handler's return, a RenderImage "
+                       f"call whose answer the client takes no more of ({len(stalled.data)} bytes "
+                       f"taken, {stalled.pings} pings answered)")
+        assert stalled.trailers() is not None, (stalled.headers, stalled.reset, stalled.gone)
+        t_end, trailers = stalled.trailers()
+        assert trailers.get("grpc-status") == "4", trailers
+        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        assert "--write-stall-timeout-ms" in why and "2000 ms" in why, why
+        assert t_end - t_returned >= 1.9, t_end - t_returned  # not before the bound
+        assert len(stalled.data) <= window
+        # The node cancelled the call, not the connection, and its thread is free: other calls
+        # go on while the client stays connected (and answers pings).
+        rgba, _ = rc.render_image("ct_b", size=(64, 64))
+        assert rgba.shape == (64, 64, 4)
+        assert stalled.gone is None, stalled.gone
+    finally:
+        stalled.close()
+        rc.close()
+    log = rn.stderr()
+    assert log.count("a RenderImage answer could not be sent for 2000 ms") == 1, log
 
 
 # A viewer that opens a session, streams one view to convergence, says so and then stays
