@@ -2221,6 +2221,8 @@ def test_a_render_image_client_that_takes_no_answer_is_ended(stores, procs):
     finally:
         stalled.close()
         rc.close()
+    # The line is written when gRPC destroys the call, which may come just after the trailers.
+    wait_for_log(rn, "a RenderImage answer could not be sent for 2000 ms")
     log = rn.stderr()
     assert log.count("a RenderImage answer could not be sent for 2000 ms") == 1, log
 
