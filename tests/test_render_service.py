@@ -398,6 +398,57 @@ def test_two_sessions_two_volumes(node, stores, tmp_path):
         assert rms(rgb(results[vid].rgba), want) <= 1.0
 
 
+def test_two_views_that_do_not_fit_together_settle(stores, procs):
+    """Two sessions on one volume, each viewing one half of it (clip planes), with a cache
+    (46 brick slots) that holds either half's bricks but not both. Each frame protected only its
+    own bricks, so each session's frame evicted the other's and asked for its own again: both
+    rendered some 480 frames a second and fetched about 6 MB a second for as long as they
+    stayed open. The sessions' frames of one round now share a usage stamp: what does not fit
+    renders coarser, and the fetching stops."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-volumes", "1", "--cache-gb", "0.0005", "--host-cache-gb", "0")
+    rc = render.connect(rn.addr, timeout=60)
+    late = {}  # session -> (frames, bytes fetched) from 8 s to 12 s after the views were set
+
+    def watch(k, sess):
+        t0 = time.monotonic()
+        frames = fetched = 0
+        try:
+            for f in sess.frames(timeout=15):
+                t = time.monotonic() - t0
+                if t > 12:
+                    break
+                if t > 8:
+                    frames += 1
+                    fetched += f.stats.bytes_fetched
+        except TimeoutError:  # quiet: a converged view that has nothing new to send
+            pass
+        late[k] = (frames, fetched)
+
+    sessions = {k: rc.open_session("ct_a") for k in ("left", "right")}
+    try:
+        info = sessions["left"].info
+        m = np.asarray(info.patient_matrix, dtype=np.float64).reshape(4, 4)
+        centre = m @ np.append((np.asarray(info.volume.dims) - 1) / 2.0, 1.0)
+        for k, sign in (("left", 1.0), ("right", -1.0)):  # x >= centre, x <= centre (LPS)
+            sessions[k].set_view(size=(96, 96), view="anterior", quality=4.0,
+                                 clip_plane=(sign, 0.0, 0.0, sign * centre[0]))
+        ts = [threading.Thread(target=watch, args=kv) for kv in sessions.items()]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join(timeout=40)
+        assert set(late) == {"left", "right"}, late
+        for k, (frames, fetched) in late.items():
+            assert fetched == 0, f"session {k} still fetched {fetched} bytes in 4 s: {late}"
+            assert frames < 100, f"session {k} still rendered {frames} frames in 4 s: {late}"
+    finally:
+        for sess in sessions.values():
+            sess.close()
+        rc.close()
+
+
 def test_brickstore_killed_and_restarted(stores, procs, tmp_path):
     brickstore, node = procs
     port = free_port()

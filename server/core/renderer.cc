@@ -796,6 +796,15 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
 }
 
 Status Renderer::RenderOnly(const ViewParams& view, Image* out, FrameStats* st) {
+  // frame_ is the next frame's stamp; a frame of the same moment takes the last one's again.
+  const bool same = view.same_stamp && frame_ > 1;
+  if (same) --frame_;
+  Status s = RenderOnlyStamped(view, out, st);
+  if (!s.ok() && same) ++frame_;  // a frame that failed did not advance it
+  return s;
+}
+
+Status Renderer::RenderOnlyStamped(const ViewParams& view, Image* out, FrameStats* st) {
   GVX_RETURN_IF_ERROR(CheckView(view));
   if (view.mode == RenderMode::kIso && source_->info().rescale_slope < 0)
     return Status::Error("iso surfaces of a volume with a negative rescale slope are not supported");

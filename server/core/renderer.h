@@ -85,6 +85,12 @@ struct ViewParams {
   bool want_value = false;           // MIP/MinIP/slice: the pixel's value (stored units)
   float depth_alpha = 0.5f;
   bool image_to_host = true;         // false: leave the frame on the device (benchmarks)
+  // Another view of the same moment as the previous frame (the render node sets it for the
+  // second and later sessions of a volume in one round): the frame keeps the previous frame's
+  // usage stamp, so the LRU counts a brick that either frame used as used now, and the views of
+  // several sessions do not evict each other's bricks. A view whose bricks do not fit beside the
+  // others' renders coarser instead. Ignored by a renderer's first frame.
+  bool same_stamp = false;
 };
 
 // Whether a view can be rendered: CheckCamera, an image of 1..16384 pixels a side, finite
@@ -182,6 +188,7 @@ class Renderer {
   uint64_t tiles_freed() const { return tiles_freed_; }
 
  private:
+  Status RenderOnlyStamped(const ViewParams& view, Image* out, FrameStats* stats);
   Renderer() = default;
   // Node writes are collected per TakeRequests call and sent in one WriteNodes; a node written
   // twice in one batch keeps its last value (the device applies a batch in no set order).

@@ -1338,6 +1338,60 @@ TEST_F(RendererTest, InterleavedViewsOfTwoPyramidsWithLateDeliveriesBothConverge
   }
 }
 
+// Two views of one renderer, as two sessions of the render node take turns, each of one half of
+// the volume, with a cache that holds either half's bricks but not both. When each frame
+// protected only its own bricks, each view's frame evicted the other's and asked for its own
+// again, for as long as both stayed: uploads never stopped (400 in the 20 rounds counted here).
+// With the second view's frames sharing the first's usage stamp (ViewParams::same_stamp), what
+// does not fit renders coarser and the uploads stop.
+TEST_F(RendererTest, TwoViewsThatDoNotFitTogetherSettleWhenTheyShareAStamp) {
+  ViewParams v[2] = {View("anterior", 64), View("anterior", 64)};
+  v[0].clip_hi[0] = 0.5;
+  v[1].clip_lo[0] = 0.5;
+  // Each view's working set alone, from the uploads of a fresh renderer with room for all.
+  uint64_t alone[2];
+  for (int s = 0; s < 2; ++s) {
+    RendererOptions big;
+    big.cache_gb = 1;
+    const Converged c = ConvergeOnCpu(src_.get(), big, v[s]);
+    ASSERT_TRUE(c.converged);
+    alone[s] = c.uploaded;
+  }
+  const uint64_t slots = std::max(alone[0], alone[1]) + 1;
+  uint64_t late_uploads[2] = {0, 0};  // rounds 100-119, without and with the shared stamp
+  for (int share = 0; share < 2; ++share) {
+    RendererOptions o;
+    o.device = "cpu";
+    o.cache_gb = CacheGbForSlots(double(slots));
+    std::unique_ptr<Renderer> r;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+    Image img;
+    for (int round = 0; round < 120; ++round)
+      for (int s = 0; s < 2; ++s) {
+        ViewParams view = v[s];
+        view.same_stamp = share && s == 1;
+        FrameStats st;
+        ASSERT_TRUE(r->RenderOnly(view, &img, &st).ok());
+        const auto req = r->TakeRequests(r->pool_config().max_uploads, &st);
+        if (req.empty()) continue;
+        std::vector<uint32_t> nodes;
+        std::vector<BrickKey> keys;
+        for (const auto& q : req) {
+          nodes.push_back(q.first);
+          keys.push_back(q.second);
+        }
+        std::vector<uint8_t> bricks(keys.size() * r->brick_bytes());
+        std::vector<bool> ok;
+        ASSERT_TRUE(src_->Fetch(keys, bricks.data(), &ok).ok());
+        FrameStats ds;
+        ASSERT_TRUE(r->Deliver(nodes, bricks.data(), ok, &ds).ok());
+        if (round >= 100) late_uploads[share] += ds.uploaded;
+      }
+  }
+  // The harness shows the churn without the shared stamp, and none with it.
+  EXPECT_GT(late_uploads[0], 20u) << slots << " slots";
+  EXPECT_EQ(late_uploads[1], 0u) << slots << " slots";
+}
 
 // A renderer warm from an MPR slab whose cache is nearly full of bricks the next view's transfer
 // function hides: the rays used to stamp those bricks as used (Descend stamped every brick it

@@ -15,6 +15,7 @@
 #include <cstring>
 #include <deque>
 #include <random>
+#include <set>
 #include <thread>
 #include <vector>
 
@@ -139,6 +140,12 @@ struct VolumeRt {
   std::condition_variable cv, fetch_cv;
   std::vector<std::shared_ptr<Session>> sessions;
   size_t rr = 0;
+  // The sessions rendered since the renderer's usage stamp last advanced (compared, never
+  // dereferenced). The sessions' frames of one round share a stamp (ViewParams::same_stamp), so
+  // that the LRU keeps every session's bricks: with separate stamps, two views whose bricks did
+  // not fit in the cache together evicted each other's for as long as both stayed open. A
+  // session's second frame starts the next round.
+  std::set<const Session*> round;
   bool stop = false;
   // Fetch hand-off.
   bool job_ready = false, fetch_busy = false, result_ready = false;
@@ -328,6 +335,9 @@ struct VolumeRt {
         v.width = std::max(1u, uint32_t(v.width / div));
         v.height = std::max(1u, uint32_t(v.height / div));
       }
+      v.same_stamp = !round.empty() && !round.count(s);
+      if (!v.same_stamp) round.clear();
+      round.insert(s);
       const uint64_t seq = s->cur.sequence;
       rendering_full = s->phase == Phase::kRefining && !s->oneshot ? s : nullptr;
       abandon.store(false);
