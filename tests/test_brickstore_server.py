@@ -10,6 +10,7 @@ Every server is killed at the end of its test; every call has a deadline."""
 
 import os
 import random
+import re
 import shutil
 import struct
 import time
@@ -483,6 +484,41 @@ def test_store_with_bricks_over_the_send_limit_is_not_served(tmp_path, server_fa
     s.stop()
     assert "FetchBricks big (mean): 1 keys, 4394000 bytes, 0 errors" in s.stderr()
     assert "went away" not in s.stderr()
+
+
+def test_read_ahead_is_bounded_in_bytes(tmp_path, server_factory):
+    """A FetchBricks stream reads ahead of what it has sent at most --read-ahead-mb of stored
+    bytes (and always one brick): 32 bricks of the largest size (288^3 float32) would otherwise
+    be 3 GB per stream. The bricks come back the same, in order, under any bound."""
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    # 8 level-0 bricks of 66^3 uint16, uncompressed: 574,992 bytes each as stored.
+    shutil.copy(phantom_store(src, "b", (128, 128, 128), "none", 64), root / "b.gvx")
+    st = Store(str(root / "b.gvx"))
+    keys = [(0, x, y, z) for z in range(2) for y in range(2) for x in range(2)]
+    size = {k: int(st.entry(*k)["stored_bytes"]) for k in keys}
+    assert all(v == 66 ** 3 * 2 for v in size.values()), size
+    raw = (root / "b.gvx").read_bytes()
+    peaks = {}
+    for mb in (None, 1, 2):
+        s = server_factory(root, "--log-requests", *(["--read-ahead-mb", mb] if mb else []))
+        c = brickstore.connect(s.addr, timeout=10)
+        got = list(c.fetch_bricks("b", keys))
+        c.close()
+        assert [g[0] for g in got] == keys
+        for key, _, data in got:
+            off = int(st.entry(*key)["offset"])
+            assert data == raw[off:off + size[key]]
+        s.stop()
+        m = re.search(r"FetchBricks b \(mean\): 8 keys, \d+ bytes, 0 errors, [\d.]+ ms, "
+                      r"read ahead at most (\d+) bytes", s.stderr())
+        assert m, s.stderr()
+        peaks[mb] = int(m.group(1))
+    one = 66 ** 3 * 2
+    assert peaks[None] == 8 * one, peaks   # 128 MiB: the whole request at once
+    assert peaks[1] == one, peaks          # 1 MiB holds one brick
+    assert peaks[2] == 3 * one, peaks      # 2 MiB holds three (1,724,976 bytes)
 
 
 def recrc(data):

@@ -1,6 +1,7 @@
 // BrickStoreService implementation.
 #include "brickstore/server/brickstore_service.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <deque>
@@ -252,23 +253,35 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
                               std::to_string(k.z()) + ") is outside the volume");
   }
 
-  // Reads run on the pool up to read_window bricks ahead; writes go out in request order.
-  std::deque<std::future<pb::BrickPayload>> window;
+  // Reads run on the pool up to read_window bricks and read_ahead_bytes stored bytes ahead
+  // (at least one brick); writes go out in request order.
+  std::deque<std::pair<std::future<pb::BrickPayload>, uint64_t>> window;  // read, stored bytes
   int next = 0;
-  uint64_t bytes = 0;
+  uint64_t bytes = 0, ahead = 0, ahead_peak = 0;
   uint32_t errors = 0;
   bool client_gone = false;
-  auto submit = [&] {
-    BrickKey k = keys[next];
-    uint32_t ordinal = uint32_t(next);
-    window.push_back(pool_->Submit([r, k, ordinal] { return ReadPayload(*r, k, ordinal); }));
-    ++next;
+  auto stored = [&](int i) {
+    const BrickEntry& e = r->entry(keys[i]);
+    return (e.flags & kConstant) ? uint64_t(0) : uint64_t(e.stored_bytes);
   };
-  while (next < n && window.size() < limits_.read_window) submit();
+  auto fill = [&] {
+    while (next < n && window.size() < limits_.read_window &&
+           (window.empty() || ahead + stored(next) <= limits_.read_ahead_bytes)) {
+      BrickKey k = keys[next];
+      uint32_t ordinal = uint32_t(next);
+      const uint64_t b = stored(next);
+      window.emplace_back(pool_->Submit([r, k, ordinal] { return ReadPayload(*r, k, ordinal); }), b);
+      ahead += b;
+      ahead_peak = std::max(ahead_peak, ahead);
+      ++next;
+    }
+  };
+  fill();
   while (!window.empty()) {
-    pb::BrickPayload p = window.front().get();
+    pb::BrickPayload p = window.front().first.get();
+    ahead -= window.front().second;
     window.pop_front();
-    if (next < n && !client_gone) submit();
+    if (!client_gone) fill();
     if (client_gone) continue;  // drain what is in flight, send nothing more
     if (p.ByteSizeLong() > limits_.max_message_bytes) {
       // gRPC would refuse it and cancel the whole call. The catalog does not serve stores
@@ -285,9 +298,11 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
   }
   if (log_requests_)
     std::fprintf(
-        stderr, "gvx-brickstore: FetchBricks %s (%s): %d keys, %llu bytes, %u errors, %.1f ms%s\n",
+        stderr,
+        "gvx-brickstore: FetchBricks %s (%s): %d keys, %llu bytes, %u errors, %.1f ms, read "
+        "ahead at most %llu bytes%s\n",
         req->volume_id().c_str(), VariantName(BrickVariant(variant)), n, (unsigned long long)bytes,
-        errors, MsSince(t0), client_gone ? " (client went away)" : "");
+        errors, MsSince(t0), (unsigned long long)ahead_peak, client_gone ? " (client went away)" : "");
   if (client_gone) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
   return grpc::Status::OK;
 }

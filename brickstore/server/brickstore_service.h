@@ -44,6 +44,10 @@ struct BrickStoreLimits {
   uint32_t max_keys = 4096;          // keys per FetchBricks request, at most kMaxKeysCap
   uint32_t max_streams = 16;         // concurrent FetchBricks + GetBrickIndex streams
   uint32_t read_window = 32;         // bricks read ahead of the stream, per stream
+  // Stored bytes read ahead of the stream, per stream (--read-ahead-mb): a brick is read only
+  // while those in the window and it stay within this, and always when the window is empty.
+  // 32 bricks of 288^3 float32 would be 3 GB per stream otherwise.
+  uint64_t read_ahead_bytes = 128ull << 20;
   size_t max_inline_index_bytes = 16u << 20;  // GetVolume inlines smaller indices
   size_t index_chunk_bytes = 1u << 20;        // GetBrickIndex chunk size
   size_t max_message_bytes = 64u << 20;       // the send limit (--max-message-mb)

@@ -1,6 +1,7 @@
 // gvx-brickstore --root DIR [--listen 127.0.0.1:PORT] [--tls-cert F --tls-key F]
 //   [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure] [--max-keys N] [--max-streams N]
-//   [--max-message-mb N] [--read-threads N] [--rescan-seconds S] [--log-requests]
+//   [--max-message-mb N] [--read-ahead-mb N] [--read-threads N] [--rescan-seconds S]
+//   [--log-requests]
 // Serves the `.gvx` stores under DIR over gRPC (gvx.brickstore.v1 + grpc.health.v1).
 //
 // Security policy, checked before listening: a non-loopback address (or --require-auth) needs
@@ -38,12 +39,13 @@ int Usage(int rc) {
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
                "         [--require-auth]\n"
                "         [--insecure] [--max-keys N (4096, at most 131072)] [--max-streams N (16)]\n"
-               "         [--max-message-mb N (64)] [--read-threads N] [--rescan-seconds S (5)]\n"
-               "         [--log-requests]\n"
+               "         [--max-message-mb N (64)] [--read-ahead-mb N (128)] [--read-threads N]\n"
+               "         [--rescan-seconds S (5)] [--log-requests]\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
                "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
                "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
-               "file as well, both are required.\n");
+               "file as well, both are required. --read-ahead-mb: stored bytes each FetchBricks\n"
+               "stream reads ahead of what it has sent (at least one brick).\n");
   return rc;
 }
 
@@ -62,7 +64,7 @@ int main(int argc, char** argv) {
   std::string root, listen = "127.0.0.1:50051", cert_file, key_file, client_ca_file, token_file;
   bool insecure = false, require_auth = false, log_requests = false;
   gvx::BrickStoreLimits limits;
-  uint32_t max_message_mb = 64, rescan_seconds = 5;
+  uint32_t max_message_mb = 64, rescan_seconds = 5, read_ahead_mb = 128;
   uint32_t read_threads = std::max(4u, 2 * std::thread::hardware_concurrency());
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
@@ -91,6 +93,7 @@ int main(int argc, char** argv) {
     else if (a == "--max-keys") number("--max-keys", 1, gvx::kMaxKeysCap, &limits.max_keys);
     else if (a == "--max-streams") number("--max-streams", 1, 4096, &limits.max_streams);
     else if (a == "--max-message-mb") number("--max-message-mb", 4, 2047, &max_message_mb);
+    else if (a == "--read-ahead-mb") number("--read-ahead-mb", 1, 65536, &read_ahead_mb);
     else if (a == "--read-threads") number("--read-threads", 1, 1024, &read_threads);
     else if (a == "--rescan-seconds") number("--rescan-seconds", 1, 86400, &rescan_seconds);
     else if (a == "-h" || a == "--help") return Usage(0);
@@ -131,6 +134,7 @@ int main(int argc, char** argv) {
 
   const int max_message = int(max_message_mb) << 20;
   limits.max_message_bytes = size_t(max_message);
+  limits.read_ahead_bytes = uint64_t(read_ahead_mb) << 20;
   gvx::VolumeCatalogOptions catalog_options;
   catalog_options.max_message_bytes = uint64_t(max_message);  // stores it cannot send are skipped
   gvx::VolumeCatalog catalog(root, catalog_options);
