@@ -1403,14 +1403,7 @@ def test_a_stalled_brick_store_does_not_hold_up_loaded_volumes(stores, procs):
     rc = render.connect(rn.addr, timeout=60)
     first = rc.render_image("ct_a", size=(32, 32))[0]  # loaded, its bricks resident
     done = []
-    os.kill(bs.proc.pid, signal.SIGSTOP)
-    # The stop takes a moment to reach every thread on a loaded machine; until then the store
-    # might still answer the ct_b call.
-    tasks = Path(f"/proc/{bs.proc.pid}/task")
-    deadline = time.monotonic() + 10
-    while time.monotonic() < deadline and not all(
-            (t / "stat").read_text().rsplit(")", 1)[1].split()[0] in "tT" for t in tasks.iterdir()):
-        time.sleep(0.01)
+    sigstop(bs)
     try:
         t = threading.Thread(target=lambda: done.append(("ct_b", _try_open(rc, "ct_b"))))
         t.start()
@@ -1430,6 +1423,66 @@ def _try_open(rc, vid):
         return "ok"
     except grpc.RpcError as e:
         return e.code().name
+
+
+def sigstop(proc):
+    """SIGSTOPs the process and waits (at most 10 s) until every thread of it has stopped: on a
+    loaded machine the stop takes a moment to reach them all, and until then it might answer."""
+    os.kill(proc.proc.pid, signal.SIGSTOP)
+    tasks = Path(f"/proc/{proc.proc.pid}/task")
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and not all(
+            (t / "stat").read_text().rsplit(")", 1)[1].split()[0] in "tT" for t in tasks.iterdir()):
+        time.sleep(0.01)
+
+
+def short_call_answers(rc):
+    """Whether a CloseSession (of no session) is answered OK within 2 s: a server thread was
+    free for it."""
+    try:
+        rc.stub.CloseSession(pb.CloseSessionRequest(session_id="0" * 32), timeout=2)
+        return True
+    except grpc.RpcError:
+        return False
+
+
+def test_opens_on_a_stalled_brick_store_end_with_their_callers(stores, procs):
+    """OpenSession calls for a volume not loaded while the brick store does not answer, more of
+    them than the node has server threads (3 x --max-sessions + 32 = 44): first each with a 1 s
+    deadline, then each cancelled by its client. The open's brick store calls carry the
+    caller's deadline and cancellation, so each call's server thread is free once its caller
+    has given up: a short call and a RenderImage on a loaded volume are answered right after,
+    instead of RESOURCE_EXHAUSTED for the 30 s that each open waited on GetVolume."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "4")
+    rc = render.connect(rn.addr, timeout=60)
+    first = rc.render_image("ct_c", size=(32, 32))[0]  # loaded, its bricks resident
+    sigstop(bs)
+    try:
+        opens = [rc.stub.OpenSession.future(pb.OpenSessionRequest(volume_id="ct_a"), timeout=1)
+                 for _ in range(60)]
+        assert wait_until(lambda: all(f.done() for f in opens), 20), "opens still running"
+        codes = {f.code() for f in opens}
+        assert codes <= {grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED}, codes
+        assert wait_until(lambda: short_call_answers(rc), 10), \
+            "no server thread free 10 s after the opens' deadlines"
+
+        opens = [rc.stub.OpenSession.future(pb.OpenSessionRequest(volume_id="ct_a"), timeout=60)
+                 for _ in range(60)]
+        time.sleep(1)  # the opens reach the node (those beyond its threads are refused)
+        assert sum(not f.done() for f in opens) >= 30, "the opens did not wait on the store"
+        for f in opens:
+            f.cancel()
+        assert wait_until(lambda: short_call_answers(rc), 10), \
+            "no server thread free 10 s after the opens were cancelled"
+        # The loaded volume renders from its cache (the check of its store gives up after 2 s).
+        np.testing.assert_array_equal(rc.render_image("ct_c", size=(32, 32), timeout=5)[0], first)
+    finally:
+        os.kill(bs.proc.pid, signal.SIGCONT)
+    with rc.open_session("ct_a") as s:  # the store answers again: the volume opens
+        assert list(s.info.volume.dims) == [64, 64, 64]
+    rc.close()
 
 
 def test_non_finite_slice_normal_is_refused(value_node):

@@ -68,6 +68,22 @@ void BrickStoreConnection::Prepare(grpc::ClientContext* ctx,
   if (!token_.empty()) ctx->AddMetadata("authorization", "Bearer " + token_);
 }
 
+std::unique_ptr<grpc::ClientContext> BrickStoreConnection::PrepareFor(
+    const grpc::ServerContextBase* caller, std::chrono::milliseconds deadline) const {
+  if (!caller) {
+    auto ctx = std::make_unique<grpc::ClientContext>();
+    Prepare(ctx.get(), deadline);
+    return ctx;
+  }
+  // Propagation links this call to the caller's: the caller's cancel cancels it, and gRPC uses
+  // the sooner of the two deadlines. The context is given that sooner deadline too, so that
+  // ReportFor can tell whose deadline ran out.
+  std::unique_ptr<grpc::ClientContext> ctx = grpc::ClientContext::FromServerContext(*caller);
+  Prepare(ctx.get(), deadline);
+  ctx->set_deadline(std::min(ctx->deadline(), caller->deadline()));
+  return ctx;
+}
+
 bool BrickStoreConnection::MayTry() {
   if (connected_.load()) return true;
   std::lock_guard<std::mutex> l(mu_);
@@ -102,6 +118,20 @@ void BrickStoreConnection::Report(const grpc::Status& s) {
   std::fflush(stderr);
 }
 
+void BrickStoreConnection::ReportFor(const grpc::ServerContextBase* caller,
+                                     const grpc::ClientContext& ctx, const grpc::Status& s) {
+  if (caller) {
+    const grpc::StatusCode c = s.error_code();
+    const bool callers_deadline =
+        c == grpc::StatusCode::DEADLINE_EXCEEDED && caller->deadline() <= ctx.deadline();
+    const bool callers_cancel = c == grpc::StatusCode::CANCELLED &&
+                                (caller->IsCancelled() ||
+                                 std::chrono::system_clock::now() >= caller->deadline());
+    if (callers_deadline || callers_cancel) return;
+  }
+  Report(s);
+}
+
 bool BrickStoreConnection::Probe() {
   if (connected_.load() || !MayTry()) return connected_.load();
   grpc::ClientContext ctx;
@@ -112,18 +142,19 @@ bool BrickStoreConnection::Probe() {
 }
 
 Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& volume_id,
+                               const grpc::ServerContextBase* caller,
                                std::unique_ptr<RemoteBrickSource>* out,
                                grpc::StatusCode* code) {
   *code = grpc::StatusCode::INTERNAL;
   pb::Volume v;
   {
-    grpc::ClientContext ctx;
-    conn->Prepare(&ctx, std::chrono::milliseconds(30000));
+    std::unique_ptr<grpc::ClientContext> ctx =
+        conn->PrepareFor(caller, std::chrono::milliseconds(30000));
     pb::GetVolumeRequest req;
     req.set_volume_id(volume_id);
     req.set_all_variants(true);
-    grpc::Status s = conn->stub()->GetVolume(&ctx, req, &v);
-    conn->Report(s);
+    grpc::Status s = conn->stub()->GetVolume(ctx.get(), req, &v);
+    conn->ReportFor(caller, *ctx, s);
     if (!s.ok()) {
       *code = s.error_code();
       return Status::Error("GetVolume: " + s.error_message());
@@ -131,13 +162,13 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   }
   std::string index = v.index_entries();
   if (!v.index_inline()) {
-    grpc::ClientContext ctx;
-    conn->Prepare(&ctx, std::chrono::milliseconds(60000));
+    std::unique_ptr<grpc::ClientContext> ctx =
+        conn->PrepareFor(caller, std::chrono::milliseconds(60000));
     pb::GetBrickIndexRequest req;
     req.set_volume_id(volume_id);
     req.set_all_variants(true);
     req.set_expect_header_crc32c(v.header_crc32c());  // the index of the store GetVolume saw
-    auto reader = conn->stub()->GetBrickIndex(&ctx, req);
+    auto reader = conn->stub()->GetBrickIndex(ctx.get(), req);
     pb::BrickIndexChunk chunk;
     index.clear();
     while (reader->Read(&chunk)) {
@@ -145,7 +176,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
       index += chunk.index_entries();
     }
     grpc::Status s = reader->Finish();
-    conn->Report(s);
+    conn->ReportFor(caller, *ctx, s);
     if (!s.ok()) {
       *code = s.error_code();
       return Status::Error("GetBrickIndex: " + s.error_message());
@@ -211,17 +242,18 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
 }
 
 Status RemoteBrickSource::CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
-                                           uint32_t* crc, grpc::StatusCode* code) {
-  grpc::ClientContext ctx;
+                                           const grpc::ServerContextBase* caller, uint32_t* crc,
+                                           grpc::StatusCode* code) {
   // Short: every open of a loaded volume waits on this call, and a stalled brick store must not
   // hold those up (nor outlast a RenderImage's deadline) when the cache could answer them.
-  conn->Prepare(&ctx, std::chrono::milliseconds(2000));
+  std::unique_ptr<grpc::ClientContext> ctx =
+      conn->PrepareFor(caller, std::chrono::milliseconds(2000));
   pb::GetVolumeRequest req;
   req.set_volume_id(volume_id);
   req.set_omit_index(true);
   pb::Volume v;
-  grpc::Status s = conn->stub()->GetVolume(&ctx, req, &v);
-  conn->Report(s);
+  grpc::Status s = conn->stub()->GetVolume(ctx.get(), req, &v);
+  conn->ReportFor(caller, *ctx, s);
   *code = s.error_code();
   if (!s.ok()) return Status::Error("GetVolume: " + s.error_message());
   *crc = v.header_crc32c();

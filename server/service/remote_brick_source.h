@@ -2,7 +2,9 @@
 // volume's geometry and whole brick index once, every variant's (GetVolume, or GetBrickIndex
 // when the index is not inlined, both with all_variants) and checks it (pyramid, counts, index
 // CRC-32C); a server that predates variants answers with the mean's alone, and the source then
-// has one variant. Fetch() sends one FetchBricks per variant among the keys (one per call, as
+// has one variant. Open's calls are made for an incoming call (an OpenSession or RenderImage)
+// and carry its deadline and cancellation: a client that gives up frees the server thread its
+// call holds, however long the brick store takes. Fetch() sends one FetchBricks per variant among the keys (one per call, as
 // the renderer asks for one variant at a time) and decodes the payloads (constant fill, CRC-32C
 // check, lz4/zstd).
 //
@@ -48,12 +50,22 @@ class BrickStoreConnection {
   brickstore::v1::BrickStore::Stub* stub() { return stub_.get(); }
   // Adds the bearer token (if any) and a deadline.
   void Prepare(grpc::ClientContext* ctx, std::chrono::milliseconds deadline) const;
+  // A context for a call made on behalf of the incoming call `caller` (null: none): Prepare's,
+  // with the caller's deadline when that is sooner, and cancelled when the caller is (gRPC's
+  // propagation from a server call).
+  std::unique_ptr<grpc::ClientContext> PrepareFor(const grpc::ServerContextBase* caller,
+                                                  std::chrono::milliseconds deadline) const;
   bool connected() const { return connected_.load(); }
   // False while the backoff after a failure has not yet passed: do not call now.
   bool MayTry();
   // Records the outcome of a call. Only failures that make the store unusable count as
   // "disconnected" (not RESOURCE_EXHAUSTED, nor the request's own errors).
   void Report(const grpc::Status& s);
+  // Report for a call made with PrepareFor(caller, ...): a call that ended because its caller
+  // gave up (cancelled, or out of its own deadline) says nothing about the store, and is not
+  // recorded.
+  void ReportFor(const grpc::ServerContextBase* caller, const grpc::ClientContext& ctx,
+                 const grpc::Status& s);
   // A cheap ListVolumes when disconnected and the backoff allows; returns connected().
   bool Probe();
 
@@ -71,9 +83,12 @@ class BrickStoreConnection {
 
 class RemoteBrickSource : public BrickSource {
  public:
-  // Reads the volume's description. On failure `*grpc_code` is the status code of the call (or
-  // INTERNAL for a malformed answer) and the Status says why (no patient data).
+  // Reads the volume's description for the incoming call `caller` (null: none), within its
+  // deadline (and at most 30 s for GetVolume, 60 s for GetBrickIndex). On failure `*grpc_code`
+  // is the status code of the call (or INTERNAL for a malformed answer) and the Status says why
+  // (no patient data).
   static Status Open(BrickStoreConnection* conn, const std::string& volume_id,
+                     const grpc::ServerContextBase* caller,
                      std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* grpc_code);
 
   const VolumeInfo& info() const override { return info_; }
@@ -90,9 +105,11 @@ class RemoteBrickSource : public BrickSource {
   // True once the brick store answered a fetch with NOT_FOUND: no store is under this id now.
   bool removed() const { return removed_.load(); }
   // The header CRC-32C of the store under `volume_id` now (GetVolume without the index, 2 s
-  // deadline); the status code of the call in *grpc_code.
+  // deadline, or the sooner deadline of the incoming call `caller`); the status code of the
+  // call in *grpc_code.
   static Status CurrentHeaderCrc(BrickStoreConnection* conn, const std::string& volume_id,
-                                 uint32_t* crc, grpc::StatusCode* grpc_code);
+                                 const grpc::ServerContextBase* caller, uint32_t* crc,
+                                 grpc::StatusCode* grpc_code);
 
   const std::string& volume_id() const { return id_; }
   const brickstore::v1::VolumeSummary& summary() const { return summary_; }

@@ -615,10 +615,10 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
                                         bpb::ListVolumesResponse* resp) {
   grpc::Status a = CheckAuth(ctx);
   if (!a.ok()) return a;
-  grpc::ClientContext cctx;
-  conn_->Prepare(&cctx, std::chrono::milliseconds(10000));
-  grpc::Status s = conn_->stub()->ListVolumes(&cctx, *req, resp);
-  conn_->Report(s);
+  std::unique_ptr<grpc::ClientContext> cctx =
+      conn_->PrepareFor(ctx, std::chrono::milliseconds(10000));
+  grpc::Status s = conn_->stub()->ListVolumes(cctx.get(), *req, resp);
+  conn_->ReportFor(ctx, *cctx, s);
   if (!s.ok()) {
     grpc::Status down = BrickStoreUnusable(s.error_code());
     if (!down.ok()) return down;
@@ -626,7 +626,8 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
   return s;
 }
 
-grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out) {
+grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const std::string& id,
+                                        std::shared_ptr<VolumeRt>* out) {
   std::shared_ptr<VolumeRt> loaded;
   {
     std::lock_guard<std::mutex> l(vol_mu_);
@@ -641,7 +642,7 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
     // store that cannot be reached leaves the loaded volume in use (its cache serves it).
     uint32_t crc = 0;
     grpc::StatusCode code;
-    const bool answered = RemoteBrickSource::CurrentHeaderCrc(conn_, id, &crc, &code).ok();
+    const bool answered = RemoteBrickSource::CurrentHeaderCrc(conn_, id, ctx, &crc, &code).ok();
     const bool gone = code == grpc::StatusCode::NOT_FOUND;
     const bool same = !gone && (!answered || crc == 0 || crc == loaded->src->header_crc32c());
     std::lock_guard<std::mutex> l(vol_mu_);
@@ -662,14 +663,15 @@ grpc::Status RenderService::GetVolumeRt(const std::string& id, std::shared_ptr<V
   }
   // The volume's description from the brick store, without holding vol_mu_ (a slow or stalled
   // store must not hold up calls on volumes already loaded) and before any loaded volume is
-  // freed for it (an unknown id costs nothing).
+  // freed for it (an unknown id costs nothing); within the caller's deadline, so that callers
+  // who gave up do not keep the server threads.
   std::unique_ptr<RemoteBrickSource> src;
   grpc::StatusCode code;
-  Status s = RemoteBrickSource::Open(conn_, id, &src, &code);
+  Status s = RemoteBrickSource::Open(conn_, id, ctx, &src, &code);
   // The store was replaced between Open's GetVolume and its GetBrickIndex (which names the
   // header it expects): the new one is complete, so read it again.
   for (int again = 0; again < 2 && code == grpc::StatusCode::FAILED_PRECONDITION; ++again)
-    s = RemoteBrickSource::Open(conn_, id, &src, &code);
+    s = RemoteBrickSource::Open(conn_, id, ctx, &src, &code);
   if (!s.ok()) {
     if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
       return grpc::Status(code, "unknown volume");
@@ -752,8 +754,8 @@ void RenderService::ReleaseVolume(VolumeRt* v) {
   if (v->users > 0 && --v->users == 0) v->last_used = Clock::now();
 }
 
-grpc::Status RenderService::NewSession(const std::string& volume_id, bool oneshot,
-                                       std::shared_ptr<Session>* out) {
+grpc::Status RenderService::NewSession(const grpc::ServerContext* ctx, const std::string& volume_id,
+                                       bool oneshot, std::shared_ptr<Session>* out) {
   {
     std::lock_guard<std::mutex> l(mu_);
     if (sessions_.size() >= opt_.max_sessions)
@@ -762,7 +764,7 @@ grpc::Status RenderService::NewSession(const std::string& volume_id, bool onesho
                               " sessions");
   }
   std::shared_ptr<VolumeRt> vol;
-  grpc::Status st = GetVolumeRt(volume_id, &vol);
+  grpc::Status st = GetVolumeRt(ctx, volume_id, &vol);
   if (!st.ok()) return st;
   auto s = std::make_shared<Session>();
   s->id = NewSessionId();
@@ -822,7 +824,7 @@ grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
   grpc::Status a = CheckAuth(ctx);
   if (!a.ok()) return a;
   std::shared_ptr<Session> s;
-  grpc::Status st = NewSession(req->volume_id(), false, &s);
+  grpc::Status st = NewSession(ctx, req->volume_id(), false, &s);
   if (!st.ok()) return st;
   const RemoteBrickSource& src = *s->vol->src;
   const VolumeInfo& info = src.info();
@@ -1289,7 +1291,7 @@ grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::Rend
     return grpc::Status(grpc::StatusCode::INVALID_ARGUMENT,
                         "RGBA_FLOAT32 and GRAY_FLOAT32 need RAW encoding (PNG holds no floats)");
   std::shared_ptr<Session> s;
-  grpc::Status st = NewSession(req->volume_id(), true, &s);
+  grpc::Status st = NewSession(ctx, req->volume_id(), true, &s);
   if (!st.ok()) return st;
   pb::ViewUpdate view = req->view();
   view.set_encoding(enc);

@@ -25,7 +25,9 @@
 // Write has been blocked for write_stall_timeout_ms (flow control holds it back), so that such
 // a client cannot hold a thread and a session for ever either; and a RenderImage call whose
 // answer has not gone out write_stall_timeout_ms after the handler returned is cancelled (see
-// Interceptors()), freeing its thread.
+// Interceptors()), freeing its thread. The brick store calls that open a volume carry the
+// deadline and cancellation of the call that opens it, so opens that wait on a stalled brick
+// store hold their threads no longer than their clients wait.
 //
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
 // RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
@@ -114,9 +116,11 @@ class RenderService final : public render::v1::Render::Service {
  private:
   grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
   // The volume's runtime, loaded if needed (freeing an unused one when max_volumes are
-  // loaded; RESOURCE_EXHAUSTED when every loaded volume has sessions). Counts one user: the
-  // caller owes a ReleaseVolume.
-  grpc::Status GetVolumeRt(const std::string& id, std::shared_ptr<VolumeRt>* out);
+  // loaded; RESOURCE_EXHAUSTED when every loaded volume has sessions), for the incoming call
+  // `ctx`: its brick store calls carry that call's deadline and cancellation. Counts one user:
+  // the caller owes a ReleaseVolume.
+  grpc::Status GetVolumeRt(const grpc::ServerContext* ctx, const std::string& id,
+                           std::shared_ptr<VolumeRt>* out);
   void ReleaseVolume(VolumeRt* v);
   // REQUIRES: vol_mu_ held, the volume has no users (or, from RetireVolumeLocked, only sessions
   // that have ended).
@@ -126,7 +130,8 @@ class RenderService final : public render::v1::Render::Service {
   // sessions): out of volumes_ (the next session loads the new store), its threads stopped and
   // its caches freed now; sessions not yet freed keep the stopped runtime. REQUIRES: vol_mu_ held.
   void RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it);
-  grpc::Status NewSession(const std::string& volume_id, bool oneshot, std::shared_ptr<Session>* out);
+  grpc::Status NewSession(const grpc::ServerContext* ctx, const std::string& volume_id,
+                          bool oneshot, std::shared_ptr<Session>* out);
   std::shared_ptr<Session> FindSession(const std::string& id);
   void FreeSession(const std::string& id, const char* why);
   // want_value: also the per-pixel value (RenderImage's GRAY16 / GRAY_FLOAT32).
