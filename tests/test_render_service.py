@@ -1786,6 +1786,61 @@ class BrickStoreProxy:
         self._channel.close()
 
 
+def test_freeing_a_volume_whose_fetch_waits_holds_up_no_other_call(stores, procs):
+    """A volume without sessions whose FetchBricks waits on a brick store that does not answer
+    it is freed for another volume (--max-volumes 2): the free cancels that call and stops the
+    volume's threads without holding the node's volume lock, so the open that needed the slot
+    answers within its 7 s deadline (the stalled call would have held it for its 10 s), and a
+    RenderImage on the other loaded volume within its 5 s meanwhile. The cancelled call does not
+    mark the brick store unreachable."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    stall, stalled, release = threading.Event(), threading.Event(), threading.Event()
+
+    def before(method):
+        if method == "FetchBricks" and stall.is_set():
+            stalled.set()
+            release.wait(60)
+
+    proxy = BrickStoreProxy(bs.addr, before)
+    try:
+        rn = node(proxy.addr, "--max-volumes", "2")
+        rc = render.connect(rn.addr, timeout=60)
+        keep = rc.open_session("ct_c")  # holds ct_c, its view's bricks resident
+        keep.set_view(size=(32, 32))
+        stream_until_converged(keep)
+        first = rc.render_image("ct_c", size=(32, 32))[0]
+        stall.set()
+        s = rc.open_session("ct_a")  # 2 of 2 loaded
+        s.set_view(size=(64, 64))
+        assert stalled.wait(20), "ct_a asked for no bricks"
+        s.close()  # ct_a: no sessions, its fetch waiting on the store
+        done = {}
+
+        def open_b():
+            try:
+                rc.stub.OpenSession(pb.OpenSessionRequest(volume_id="ct_b"), timeout=7)
+                done["ct_b"] = "OK"
+            except grpc.RpcError as e:
+                done["ct_b"] = e.code().name
+
+        t = threading.Thread(target=open_b)
+        t.start()
+        time.sleep(0.5)  # the open frees ct_a
+        again = rc.render_image("ct_c", size=(32, 32), timeout=5)[0]
+        t.join(30)
+        assert done == {"ct_b": "OK"}, done
+        np.testing.assert_array_equal(first, again)
+        log = rn.stderr()
+        assert "volume ct_a freed (its cache share was needed for another volume)" in log, log
+        assert "unreachable" not in log, log
+        keep.close()
+        rc.close()
+    finally:
+        release.set()
+        proxy.stop()
+
+
 def test_a_store_replaced_between_the_two_calls_of_an_open(procs, tmp_path):
     """A store replaced under its id after the node's GetVolume and before its GetBrickIndex
     (an index too large to come inline): the brick store refuses the index of the header the

@@ -288,6 +288,12 @@ Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   return Status::Ok();
 }
 
+void RemoteBrickSource::CancelFetches() {
+  std::lock_guard<std::mutex> l(calls_mu_);
+  cancelled_ = true;
+  for (grpc::ClientContext* c : calls_) c->TryCancel();
+}
+
 Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<BrickKey>& keys,
                                        const std::vector<size_t>& pick, uint8_t* out,
                                        std::vector<bool>* ok, size_t* arrived_total) {
@@ -305,6 +311,11 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
     pk->set_x(k.x);
     pk->set_y(k.y);
     pk->set_z(k.z);
+  }
+  {
+    std::lock_guard<std::mutex> l(calls_mu_);
+    if (cancelled_) return Status::Error("fetch cancelled");
+    calls_.push_back(&ctx);
   }
   auto reader = conn_->stub()->FetchBricks(&ctx, req);
   pb::BrickPayload p;
@@ -333,6 +344,11 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
     ++arrived;
   }
   grpc::Status s = reader->Finish();
+  {
+    std::lock_guard<std::mutex> l(calls_mu_);
+    calls_.erase(std::find(calls_.begin(), calls_.end(), &ctx));
+    if (cancelled_) return Status::Error("fetch cancelled");
+  }
   conn_->Report(s);
   if (s.error_code() == grpc::StatusCode::FAILED_PRECONDITION) {
     replaced_ = true;

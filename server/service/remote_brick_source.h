@@ -19,7 +19,8 @@
 //
 // Thread-safety: BrickStoreConnection is thread-safe. A RemoteBrickSource's info()/pyramid()/
 // entry() are immutable after Open(); Fetch() may run on a background thread (one at a time
-// per source is the intended use, concurrent calls are safe).
+// per source is the intended use, concurrent calls are safe); CancelFetches() may be called from
+// any thread.
 //
 // A store replaced under the same id (re-processed and written again): every fetch carries the
 // header CRC of the store Open read, and the brick store refuses it with FAILED_PRECONDITION
@@ -116,6 +117,10 @@ class RemoteBrickSource : public BrickSource {
   // Payload bytes received so far (as stored, i.e. compressed).
   uint64_t bytes_fetched() const { return bytes_.load(); }
   bool connected() const { return conn_->connected(); }
+  // Cancels the FetchBricks calls in flight (TryCancel) and makes later fetches fail at once:
+  // for a volume being freed, whose fetch thread must not wait out a stalled store's 10 s. A
+  // call it cancelled is not reported to the connection (the store did nothing wrong).
+  void CancelFetches();
 
  private:
   BrickStoreConnection* conn_ = nullptr;
@@ -128,6 +133,9 @@ class RemoteBrickSource : public BrickSource {
   uint32_t max_keys_ = 4096;  // keys per FetchBricks request (the server's --max-keys)
   uint32_t header_crc_ = 0;
   std::atomic<bool> replaced_{false}, removed_{false};
+  std::mutex calls_mu_;                      // calls_, cancelled_
+  std::vector<grpc::ClientContext*> calls_;  // the FetchBricks calls in flight
+  bool cancelled_ = false;                   // CancelFetches was called
   // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i].
   Status FetchVariant(BrickVariant v, const std::vector<BrickKey>& keys,
                       const std::vector<size_t>& pick, uint8_t* out, std::vector<bool>* ok,

@@ -196,9 +196,11 @@ struct VolumeRt {
     {
       std::lock_guard<std::mutex> l(mu);
       stop = true;
+      abandon.store(true);  // a frame being rendered stops part-way
       cv.notify_all();
       fetch_cv.notify_all();
     }
+    src->CancelFetches();  // the fetch thread may wait in a FetchBricks (up to 10 s)
     if (render_thread.joinable()) render_thread.join();
     if (fetch_thread.joinable()) fetch_thread.join();
   }
@@ -628,15 +630,17 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
 
 grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const std::string& id,
                                         std::shared_ptr<VolumeRt>* out) {
-  std::shared_ptr<VolumeRt> loaded;
+  std::shared_ptr<VolumeRt> loaded, retired;
   {
     std::lock_guard<std::mutex> l(vol_mu_);
     auto it = volumes_.find(id);
     if (it != volumes_.end()) {
-      if (it->second->replaced) RetireVolumeLocked(it);
+      if (it->second->replaced) retired = UnloadLocked(it);
       else loaded = it->second;
     }
   }
+  // Its cache goes now, before the new store's is allocated (the node stays within --cache-gb).
+  if (retired) FreeVolume(std::move(retired), "replaced on the brick store");
   if (loaded) {
     // Is the store under this id still the one loaded? One GetVolume without the index. A brick
     // store that cannot be reached leaves the loaded volume in use (its cache serves it).
@@ -645,20 +649,23 @@ grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const st
     const bool answered = RemoteBrickSource::CurrentHeaderCrc(conn_, id, ctx, &crc, &code).ok();
     const bool gone = code == grpc::StatusCode::NOT_FOUND;
     const bool same = !gone && (!answered || crc == 0 || crc == loaded->src->header_crc32c());
-    std::lock_guard<std::mutex> l(vol_mu_);
-    auto it = volumes_.find(id);
-    if (same && it != volumes_.end() && it->second == loaded && !loaded->replaced) {
-      ++loaded->users;
-      *out = loaded;
-      return grpc::Status::OK;
-    }
-    if (!same) {
-      {
-        std::lock_guard<std::mutex> vl(loaded->mu);
-        loaded->MarkReplacedLocked(gone);
+    {
+      std::lock_guard<std::mutex> l(vol_mu_);
+      auto it = volumes_.find(id);
+      if (same && it != volumes_.end() && it->second == loaded && !loaded->replaced) {
+        ++loaded->users;
+        *out = loaded;
+        return grpc::Status::OK;
       }
-      if (it != volumes_.end() && it->second == loaded) RetireVolumeLocked(it);
+      if (!same) {
+        {
+          std::lock_guard<std::mutex> vl(loaded->mu);
+          loaded->MarkReplacedLocked(gone);
+        }
+        if (it != volumes_.end() && it->second == loaded) retired = UnloadLocked(it);
+      }
     }
+    if (retired) FreeVolume(std::move(retired), "replaced on the brick store");
     if (gone) return grpc::Status(grpc::StatusCode::NOT_FOUND, "unknown volume");
   }
   // The volume's description from the brick store, without holding vol_mu_ (a slow or stalled
@@ -680,26 +687,38 @@ grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const st
     std::fprintf(stderr, "gvx-render: volume %s: %s\n", id.c_str(), s.message().c_str());
     return grpc::Status(grpc::StatusCode::INTERNAL, "cannot load the volume's index");
   }
-  std::lock_guard<std::mutex> l(vol_mu_);
-  auto it = volumes_.find(id);
-  if (it != volumes_.end()) {  // another call loaded it meanwhile
-    ++it->second->users;
-    *out = it->second;
-    return grpc::Status::OK;
-  }
-  if (volumes_.size() >= opt_.max_volumes) {
-    // A slot is needed: free the volume unused the longest, if one has no sessions.
+  std::unique_lock<std::mutex> l(vol_mu_);
+  for (;;) {
+    auto it = volumes_.find(id);
+    if (it != volumes_.end()) {  // another call loaded it meanwhile
+      ++it->second->users;
+      *out = it->second;
+      return grpc::Status::OK;
+    }
+    if (volumes_.size() + unloading_ < opt_.max_volumes) break;
+    // A slot is needed: free the volume unused the longest, if one has no sessions. It is
+    // stopped with vol_mu_ released (calls on the other volumes go on meanwhile), so then look
+    // again: another call may have loaded this id, or taken the slot.
     auto victim = volumes_.end();
     for (auto i = volumes_.begin(); i != volumes_.end(); ++i)
       if (i->second->users == 0 &&
           (victim == volumes_.end() || i->second->last_used < victim->second->last_used))
         victim = i;
-    if (victim == volumes_.end())
+    if (victim != volumes_.end()) {
+      std::shared_ptr<VolumeRt> freed = UnloadLocked(victim);
+      l.unlock();
+      FreeVolume(std::move(freed), "its cache share was needed for another volume");
+      l.lock();
+      continue;
+    }
+    if (unloading_ == 0)
       return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
                           "the node has its maximum of " + std::to_string(opt_.max_volumes) +
                               " volumes open (--max-volumes), each with sessions; close the "
                               "sessions of another volume first");
-    FreeVolumeLocked(victim, "its cache share was needed for another volume");
+    // A volume without sessions is being freed by another call: its slot may be this one's.
+    const uint64_t freed = volumes_freed_;
+    unload_cv_.wait(l, [&] { return volumes_freed_ != freed; });
   }
   auto v = std::make_shared<VolumeRt>();
   v->id = id;
@@ -728,25 +747,29 @@ grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const st
   return grpc::Status::OK;
 }
 
-void RenderService::FreeVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it,
-                                     const char* why) {
+std::shared_ptr<VolumeRt> RenderService::UnloadLocked(
+    std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it) {
   std::shared_ptr<VolumeRt> v = it->second;
   volumes_.erase(it);
-  v->Stop();  // its threads are idle: no session is left to render for
+  ++unloading_;
+  return v;
+}
+
+void RenderService::FreeVolume(std::shared_ptr<VolumeRt> v, const char* why) {
+  // No session renders on it any more (none is left, or its store was replaced and they have
+  // ended): its fetch is cancelled and its threads joined. Sessions not yet freed keep the
+  // stopped runtime: their calls use only its src and refuse views (replaced); nothing touches
+  // the renderer once its threads have stopped.
+  v->Stop();
+  v->renderer.reset();  // before the host cache it reads from
+  v->host.reset();
+  std::lock_guard<std::mutex> l(vol_mu_);
+  --unloading_;
+  ++volumes_freed_;
+  unload_cv_.notify_all();
   std::fprintf(stderr, "gvx-render: volume %s freed (%s), %zu loaded\n", v->id.c_str(), why,
                volumes_.size());
   std::fflush(stderr);
-}
-
-void RenderService::RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it) {
-  // Its sessions have ended (MarkReplacedLocked) and its threads render nothing more, so its
-  // cache goes now, before the new store's is allocated (the node stays within --cache-gb).
-  // Sessions not yet freed keep the stopped runtime: their calls use only its src and refuse
-  // views (replaced); nothing touches the renderer once its threads have stopped.
-  std::shared_ptr<VolumeRt> v = it->second;
-  FreeVolumeLocked(it, "replaced on the brick store");
-  v->renderer.reset();  // before the host cache it reads from
-  v->host.reset();
 }
 
 void RenderService::ReleaseVolume(VolumeRt* v) {
@@ -1349,14 +1372,20 @@ void RenderService::ExpireIdle() {
   // Volumes without sessions keep their cache for the next one, until a slot is needed or
   // they have been unused for session_idle_s. A replaced one that a fetch found (so still in
   // volumes_, unlike one found by an open) is of no use to anyone: retired now.
-  std::lock_guard<std::mutex> l(vol_mu_);
-  const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
-  for (auto it = volumes_.begin(); it != volumes_.end();) {
-    auto next = std::next(it);
-    if (it->second->replaced) RetireVolumeLocked(it);
-    else if (it->second->users == 0 && it->second->last_used < limit) FreeVolumeLocked(it, "idle");
-    it = next;
+  std::vector<std::pair<std::shared_ptr<VolumeRt>, const char*>> freed;
+  {
+    std::lock_guard<std::mutex> l(vol_mu_);
+    const auto limit = Clock::now() - std::chrono::seconds(opt_.session_idle_s);
+    for (auto it = volumes_.begin(); it != volumes_.end();) {
+      auto next = std::next(it);
+      if (it->second->replaced)
+        freed.emplace_back(UnloadLocked(it), "replaced on the brick store");
+      else if (it->second->users == 0 && it->second->last_used < limit)
+        freed.emplace_back(UnloadLocked(it), "idle");
+      it = next;
+    }
   }
+  for (auto& f : freed) FreeVolume(std::move(f.first), f.second);
 }
 
 }  // namespace gvx

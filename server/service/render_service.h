@@ -39,6 +39,7 @@
 
 #include <atomic>
 #include <chrono>
+#include <condition_variable>
 #include <map>
 #include <memory>
 #include <mutex>
@@ -122,14 +123,16 @@ class RenderService final : public render::v1::Render::Service {
   grpc::Status GetVolumeRt(const grpc::ServerContext* ctx, const std::string& id,
                            std::shared_ptr<VolumeRt>* out);
   void ReleaseVolume(VolumeRt* v);
-  // REQUIRES: vol_mu_ held, the volume has no users (or, from RetireVolumeLocked, only sessions
-  // that have ended).
-  void FreeVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it,
-                        const char* why);
-  // A volume whose store was replaced on the brick store (MarkReplacedLocked has ended its
-  // sessions): out of volumes_ (the next session loads the new store), its threads stopped and
-  // its caches freed now; sessions not yet freed keep the stopped runtime. REQUIRES: vol_mu_ held.
-  void RetireVolumeLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it);
+  // Takes a volume out of volumes_ (the next session on its id loads it again) for FreeVolume,
+  // which the caller owes once it has released vol_mu_; until then the volume still counts
+  // against max_volumes (unloading_), so the node stays within --cache-gb. REQUIRES: vol_mu_
+  // held; the volume has no users, or its store was replaced on the brick store and
+  // MarkReplacedLocked has ended its sessions.
+  std::shared_ptr<VolumeRt> UnloadLocked(std::map<std::string, std::shared_ptr<VolumeRt>>::iterator it);
+  // Stops a volume from UnloadLocked (its FetchBricks in flight cancelled, its threads joined)
+  // and frees its renderer and host cache; sessions not yet freed keep the stopped runtime.
+  // REQUIRES: vol_mu_ not held (the calls on other volumes must not wait for the stop).
+  void FreeVolume(std::shared_ptr<VolumeRt> v, const char* why);
   grpc::Status NewSession(const grpc::ServerContext* ctx, const std::string& volume_id,
                           bool oneshot, std::shared_ptr<Session>* out);
   std::shared_ptr<Session> FindSession(const std::string& id);
@@ -149,8 +152,13 @@ class RenderService final : public render::v1::Render::Service {
   RenderNodeOptions opt_;
   std::mutex mu_;  // sessions_
   std::map<std::string, std::shared_ptr<Session>> sessions_;
-  std::mutex vol_mu_;  // volumes_ and their users/last_used (held while a volume is loaded)
+  // volumes_ and their users/last_used, unloading_, volumes_freed_; held while a volume is
+  // loaded (its renderer created), never while one is stopped.
+  std::mutex vol_mu_;
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
+  uint32_t unloading_ = 0;      // volumes out of volumes_ that FreeVolume has not yet freed
+  uint64_t volumes_freed_ = 0;  // FreeVolume calls done (unload_cv_ is notified at each)
+  std::condition_variable unload_cv_;
   std::atomic<uint32_t> streams_{0};  // running Interact handlers
   std::mutex log_mu_;                 // refused_log_
   LogThrottle refused_log_{std::chrono::seconds(10)};  // refused Interact streams
