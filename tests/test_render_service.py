@@ -1367,6 +1367,30 @@ def test_fetches_respect_the_brick_stores_max_keys(stores, procs):
     assert rms(images[0], images[1]) == 0
 
 
+def test_a_brick_store_restarted_with_a_lower_max_keys(stores, procs):
+    """The brick store restarts (same address) with --max-keys 4 under a session opened when it
+    took 4096: its first refusal (INVALID_ARGUMENT, "too many keys") makes the node read the
+    limit again and ask in requests of at most 4 keys, with one log line, so a larger view
+    converges instead of asking for the same refused batch for ever."""
+    brickstore, node = procs
+    port = free_port()
+    bs = brickstore(stores, port)
+    rn = node(bs.addr)
+    rc = render.connect(rn.addr, timeout=30)
+    s = rc.open_session("ct_a")
+    s.set_view(size=(32, 32), view="anterior")
+    stream_until_converged(s)  # coarse bricks only
+    bs.kill()
+    brickstore(stores, port, "--max-keys", "4")
+    s.set_view(size=(160, 160), view="anterior", quality=2.0)  # dozens of bricks more
+    frames = stream_until_converged(s)
+    assert max(f.stats.misses for f in frames) > 4, "the view needed no large request"
+    log = rn.stderr()
+    assert log.count("the brick store now takes at most 4 keys per FetchBricks") == 1, log
+    s.close()
+    rc.close()
+
+
 def test_unknown_volume_frees_nothing_and_gets_its_own_error(stores, procs):
     """With every volume slot in use, an unknown or malformed volume id is answered NOT_FOUND /
     INVALID_ARGUMENT (not RESOURCE_EXHAUSTED), and with a slot free to reuse it frees no loaded
@@ -1784,6 +1808,52 @@ class BrickStoreProxy:
     def stop(self):
         self._server.stop(None)
         self._channel.close()
+
+
+class _RefusingProxy(BrickStoreProxy):
+    """A BrickStoreProxy that refuses every FetchBricks with INVALID_ARGUMENT (not the limit:
+    the store's --max-keys stays as GetVolume says)."""
+
+    def _stream(self, name, upstream):
+        if name != "FetchBricks":
+            return super()._stream(name, upstream)
+
+        def handle(request, context):
+            self.calls.append((name, grpc.StatusCode.INVALID_ARGUMENT))
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "refused by the test")
+            yield
+        return handle
+
+
+def test_a_fetch_refused_for_another_reason_is_not_asked_about_in_a_loop(stores, procs):
+    """A FetchBricks refused with INVALID_ARGUMENT when the store's limit has not gone down: the
+    node reads the limit again at most once a second (not once per refused request, as often as
+    the renderer retries its bricks), asks nothing more of the store, and logs the refusal."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    proxy = _RefusingProxy(bs.addr)
+    try:
+        rn = node(proxy.addr)
+        rc = render.connect(rn.addr, timeout=30)
+        s = rc.open_session("ct_a")
+        s.set_view(size=(64, 64), view="anterior")
+        t0 = time.monotonic()
+        for f in s.frames(timeout=10):
+            assert not f.converged
+            if time.monotonic() - t0 > 3:
+                break
+        elapsed = time.monotonic() - t0
+        refused = sum(c[0] == "FetchBricks" for c in proxy.calls)
+        rereads = sum(c[0] == "GetVolume" for c in proxy.calls) - 1  # the open's
+        assert refused >= 2, proxy.calls
+        assert 1 <= rereads <= elapsed + 2, (rereads, refused, elapsed)
+        log = wait_for_log(rn, "FetchBricks refused (INVALID_ARGUMENT)")
+        assert "refused by the test" in log, log
+        assert "now takes at most" not in log, log
+        s.close()
+        rc.close()
+    finally:
+        proxy.stop()
 
 
 def test_freeing_a_volume_whose_fetch_waits_holds_up_no_other_call(stores, procs):

@@ -232,7 +232,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   sm.set_brick_count(v.brick_count());
   sm.set_variants(variants);
   sm.set_file_bytes(v.file_bytes());
-  r->max_keys_ = v.max_keys() ? v.max_keys() : 4096;
+  r->max_keys_.store(v.max_keys() ? v.max_keys() : 4096);
   r->header_crc_ = v.header_crc32c();
   sm.set_modality(MetadataModality(v.metadata_json()));
   info.modality = sm.modality();
@@ -275,17 +275,57 @@ Status RemoteBrickSource::Fetch(const std::vector<BrickKey>& keys, uint8_t* out,
   size_t arrived = 0;
   Status first_error = Status::Ok();
   // Each request holds at most the server's --max-keys keys (a larger one would be refused
-  // whole, and the bricks asked for again for ever).
+  // whole, and the bricks asked for again for ever). The limit read at Open may have gone down
+  // since (the store restarted with a lower --max-keys): a request refused INVALID_ARGUMENT
+  // reads it again, and goes again in smaller requests if it was too large.
   for (uint32_t v = 0; v < kVariantsWithExtremes; ++v) {
-    for (size_t at = 0; at < pick[v].size(); at += max_keys_) {
-      const size_t end = std::min(pick[v].size(), at + size_t(max_keys_));
+    for (size_t at = 0; at < pick[v].size();) {
+      const size_t end = std::min(pick[v].size(), at + size_t(max_keys_.load()));
       const std::vector<size_t> part(pick[v].begin() + at, pick[v].begin() + end);
-      Status s = FetchVariant(BrickVariant(v), keys, part, out, ok, &arrived);
+      grpc::StatusCode code;
+      Status s = FetchVariant(BrickVariant(v), keys, part, out, ok, &arrived, &code);
+      if (code == grpc::StatusCode::INVALID_ARGUMENT && MaxKeysWentDown(part.size(), s)) continue;
       if (!s.ok() && first_error.ok()) first_error = s;
+      at = end;
     }
   }
   if (arrived == 0 && !first_error.ok()) return first_error;
   return Status::Ok();
+}
+
+bool RemoteBrickSource::MaxKeysWentDown(size_t sent, const Status& refusal) {
+  {
+    std::lock_guard<std::mutex> l(limit_mu_);
+    const auto now = std::chrono::steady_clock::now();
+    if (now < next_limit_read_) return false;
+    next_limit_read_ = now + std::chrono::seconds(1);
+  }
+  grpc::ClientContext ctx;
+  conn_->Prepare(&ctx, std::chrono::milliseconds(2000));
+  pb::GetVolumeRequest req;
+  req.set_volume_id(id_);
+  req.set_omit_index(true);
+  pb::Volume v;
+  grpc::Status s = conn_->stub()->GetVolume(&ctx, req, &v);
+  conn_->Report(s);
+  if (!s.ok()) return false;
+  const uint32_t limit = v.max_keys() ? v.max_keys() : 4096;
+  const uint32_t was = max_keys_.exchange(limit);
+  std::lock_guard<std::mutex> l(limit_mu_);
+  if (limit < sent) {
+    std::fprintf(stderr,
+                 "gvx-render: volume %s: the brick store now takes at most %u keys per FetchBricks "
+                 "(--max-keys; %u before); asking again in smaller requests\n",
+                 id_.c_str(), limit, was);
+  } else if (const uint64_t n = refused_log_.Count()) {
+    // Not the limit: the request's own fault, asked again only as the renderer retries bricks.
+    std::fprintf(stderr,
+                 "gvx-render: volume %s: %llu FetchBricks refused (INVALID_ARGUMENT) since the "
+                 "last such line: %s\n",
+                 id_.c_str(), (unsigned long long)n, refusal.message().c_str());
+  }
+  std::fflush(stderr);
+  return limit < sent;
 }
 
 void RemoteBrickSource::CancelFetches() {
@@ -296,7 +336,9 @@ void RemoteBrickSource::CancelFetches() {
 
 Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<BrickKey>& keys,
                                        const std::vector<size_t>& pick, uint8_t* out,
-                                       std::vector<bool>* ok, size_t* arrived_total) {
+                                       std::vector<bool>* ok, size_t* arrived_total,
+                                       grpc::StatusCode* code) {
+  *code = grpc::StatusCode::CANCELLED;
   const size_t bb = brick_bytes();
   grpc::ClientContext ctx;
   conn_->Prepare(&ctx, std::chrono::milliseconds(10000));
@@ -350,6 +392,7 @@ Status RemoteBrickSource::FetchVariant(BrickVariant variant, const std::vector<B
     if (cancelled_) return Status::Error("fetch cancelled");
   }
   conn_->Report(s);
+  *code = s.error_code();
   if (s.error_code() == grpc::StatusCode::FAILED_PRECONDITION) {
     replaced_ = true;
     return Status::Error("the volume was replaced on the brick store");

@@ -4,9 +4,11 @@
 // CRC-32C); a server that predates variants answers with the mean's alone, and the source then
 // has one variant. Open's calls are made for an incoming call (an OpenSession or RenderImage)
 // and carry its deadline and cancellation: a client that gives up frees the server thread its
-// call holds, however long the brick store takes. Fetch() sends one FetchBricks per variant among the keys (one per call, as
-// the renderer asks for one variant at a time) and decodes the payloads (constant fill, CRC-32C
-// check, lz4/zstd).
+// call holds, however long the brick store takes. Fetch() sends one FetchBricks per variant
+// among the keys (one per call, as the renderer asks for one variant at a time), in requests of
+// at most the store's --max-keys (Volume.max_keys, read at Open and again when a request is
+// refused with INVALID_ARGUMENT: the store may have restarted with a lower limit), and decodes
+// the payloads (constant fill, CRC-32C check, lz4/zstd).
 //
 // BrickStoreConnection holds the channel shared by every volume of a render node and the
 // connection state: a call that fails because the store cannot be used (UNAVAILABLE,
@@ -130,16 +132,27 @@ class RemoteBrickSource : public BrickSource {
   std::vector<BrickEntry> entries_;
   brickstore::v1::VolumeSummary summary_;
   std::atomic<uint64_t> bytes_{0};
-  uint32_t max_keys_ = 4096;  // keys per FetchBricks request (the server's --max-keys)
+  std::atomic<uint32_t> max_keys_{4096};  // keys per FetchBricks request (the server's --max-keys)
+  std::mutex limit_mu_;                    // next_limit_read_, refused_log_
+  std::chrono::steady_clock::time_point next_limit_read_{};  // MaxKeysWentDown's next read
+  LogThrottle refused_log_{std::chrono::seconds(10)};  // refusals that were not the limit
   uint32_t header_crc_ = 0;
   std::atomic<bool> replaced_{false}, removed_{false};
   std::mutex calls_mu_;                      // calls_, cancelled_
   std::vector<grpc::ClientContext*> calls_;  // the FetchBricks calls in flight
   bool cancelled_ = false;                   // CancelFetches was called
-  // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i].
+  // One FetchBricks for the keys keys[pick[i]], all of variant `v`; fills out / ok at pick[i];
+  // the call's status code in *code (CANCELLED when CancelFetches stopped it).
   Status FetchVariant(BrickVariant v, const std::vector<BrickKey>& keys,
                       const std::vector<size_t>& pick, uint8_t* out, std::vector<bool>* ok,
-                      size_t* arrived);
+                      size_t* arrived, grpc::StatusCode* code);
+  // After a FetchBricks of `sent` keys was refused with INVALID_ARGUMENT (`refusal`): reads the
+  // store's --max-keys again (GetVolume without the index) into max_keys_. True when it is now
+  // below `sent` (one log line), so the keys go again in smaller requests; false when the
+  // request was refused for something else (logged at most every 10 s), the store did not
+  // answer, or it was read less than a second ago, so that a refusal that persists is not
+  // asked about again and again.
+  bool MaxKeysWentDown(size_t sent, const Status& refusal);
 };
 
 }  // namespace gvx
