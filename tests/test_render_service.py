@@ -1856,6 +1856,66 @@ def test_a_fetch_refused_for_another_reason_is_not_asked_about_in_a_loop(stores,
         proxy.stop()
 
 
+class _IndexCountingProxy(BrickStoreProxy):
+    """A BrickStoreProxy that counts in `index_reads` the GetVolume calls that ask for the index
+    (omit_index false: a volume's open, not the check of a loaded one)."""
+
+    def __init__(self, upstream, before=lambda method: None):
+        self.index_reads = []
+        super().__init__(upstream, before)
+
+    def _unary(self, name, upstream):
+        handle = super()._unary(name, upstream)
+        if name != "GetVolume":
+            return handle
+        from gvx_client._proto import brickstore_pb2
+
+        def counted(request, context):
+            if not brickstore_pb2.GetVolumeRequest.FromString(request).omit_index:
+                self.index_reads.append(1)
+            return handle(request, context)
+        return counted
+
+
+def test_concurrent_opens_of_a_volume_read_its_index_once(stores, procs):
+    """OpenSession calls for one volume not yet loaded, at once, while the brick store is slow
+    to answer: one open at a time per volume id, the others wait for it and share the volume it
+    loaded, so the index is read once for 8 sessions, not once per call. When the open under way
+    fails (its client's 1.5 s deadline passes first), the next waiting call opens in its turn."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    arrived, release = threading.Event(), threading.Event()
+
+    def before(method):
+        if method == "GetVolume":
+            arrived.set()
+            release.wait(30)
+
+    proxy = _IndexCountingProxy(bs.addr, before)
+    try:
+        rn = node(proxy.addr, "--max-sessions", "16")
+        rc = render.connect(rn.addr, timeout=30)
+        req = pb.OpenSessionRequest(volume_id="ct_a")
+        short = rc.stub.OpenSession.future(req, timeout=1.5)
+        assert arrived.wait(10), "the open did not reach the brick store"
+        opens = [rc.stub.OpenSession.future(req, timeout=30) for _ in range(7)]
+        assert wait_until(lambda: short.done(), 10)
+        assert short.code() == grpc.StatusCode.DEADLINE_EXCEEDED, short.code()
+        assert wait_until(lambda: len(proxy.index_reads) >= 2, 10), "no other call opened"
+        time.sleep(0.5)  # any further open would reach the store now
+        release.set()
+        ids = {f.result().session_id for f in opens}
+        assert len(ids) == 7, ids
+        assert len(proxy.index_reads) == 2, proxy.index_reads
+        assert rn.stderr().count("volume ct_a loaded") == 1, rn.stderr()
+        for i in ids:
+            rc.stub.CloseSession(pb.CloseSessionRequest(session_id=i), timeout=10)
+        rc.close()
+    finally:
+        release.set()
+        proxy.stop()
+
+
 def test_freeing_a_volume_whose_fetch_waits_holds_up_no_other_call(stores, procs):
     """A volume without sessions whose FetchBricks waits on a brick store that does not answer
     it is freed for another volume (--max-volumes 2): the free cancels that call and stops the

@@ -628,46 +628,102 @@ grpc::Status RenderService::ListVolumes(grpc::ServerContext* ctx,
   return s;
 }
 
+// An open of one volume id in progress (GetVolumeRt); guarded by vol_mu_.
+struct PendingOpen {
+  bool done = false;
+  std::shared_ptr<VolumeRt> vol;  // what it loaded; null when it failed
+};
+
+grpc::Status RenderService::WaitForOpenLocked(const grpc::ServerContext* ctx,
+                                              const PendingOpen& open,
+                                              std::unique_lock<std::mutex>* l) {
+  while (!open.done) {
+    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    if (std::chrono::system_clock::now() >= ctx->deadline())
+      return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED,
+                          "the volume was still being opened at the call's deadline");
+    // Woken when the open is done; a cancel or the deadline wakes nothing, so look every 100 ms.
+    open_cv_.wait_for(*l, std::chrono::milliseconds(100));
+  }
+  return grpc::Status::OK;
+}
+
 grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const std::string& id,
                                         std::shared_ptr<VolumeRt>* out) {
-  std::shared_ptr<VolumeRt> loaded, retired;
-  {
-    std::lock_guard<std::mutex> l(vol_mu_);
-    auto it = volumes_.find(id);
-    if (it != volumes_.end()) {
-      if (it->second->replaced) retired = UnloadLocked(it);
-      else loaded = it->second;
+  for (;;) {
+    std::shared_ptr<VolumeRt> loaded, retired;
+    {
+      std::unique_lock<std::mutex> l(vol_mu_);
+      // One open per id at a time: calls that want an id being opened wait for that open and
+      // share what it loaded (the index is read once); if it failed, the next call tries.
+      auto o = opening_.find(id);
+      if (o != opening_.end()) {
+        const std::shared_ptr<PendingOpen> open = o->second;
+        grpc::Status w = WaitForOpenLocked(ctx, *open, &l);
+        if (!w.ok()) return w;
+        auto it = volumes_.find(id);
+        const std::shared_ptr<VolumeRt>& v = open->vol;
+        if (v && it != volumes_.end() && it->second == v && !v->replaced) {
+          ++v->users;
+          *out = v;
+          return grpc::Status::OK;
+        }
+        continue;  // it failed, or what it loaded is gone already: open it again
+      }
+      auto it = volumes_.find(id);
+      if (it != volumes_.end()) {
+        if (it->second->replaced) retired = UnloadLocked(it);
+        else loaded = it->second;
+      }
     }
-  }
-  // Its cache goes now, before the new store's is allocated (the node stays within --cache-gb).
-  if (retired) FreeVolume(std::move(retired), "replaced on the brick store");
-  if (loaded) {
-    // Is the store under this id still the one loaded? One GetVolume without the index. A brick
-    // store that cannot be reached leaves the loaded volume in use (its cache serves it).
-    uint32_t crc = 0;
-    grpc::StatusCode code;
-    const bool answered = RemoteBrickSource::CurrentHeaderCrc(conn_, id, ctx, &crc, &code).ok();
-    const bool gone = code == grpc::StatusCode::NOT_FOUND;
-    const bool same = !gone && (!answered || crc == 0 || crc == loaded->src->header_crc32c());
+    // Its cache goes now, before the new store's is allocated (the node stays within
+    // --cache-gb).
+    if (retired) FreeVolume(std::move(retired), "replaced on the brick store");
+    if (loaded) {
+      // Is the store under this id still the one loaded? One GetVolume without the index. A
+      // brick store that cannot be reached leaves the loaded volume in use (its cache serves it).
+      uint32_t crc = 0;
+      grpc::StatusCode code;
+      const bool answered = RemoteBrickSource::CurrentHeaderCrc(conn_, id, ctx, &crc, &code).ok();
+      const bool gone = code == grpc::StatusCode::NOT_FOUND;
+      const bool same = !gone && (!answered || crc == 0 || crc == loaded->src->header_crc32c());
+      {
+        std::lock_guard<std::mutex> l(vol_mu_);
+        auto it = volumes_.find(id);
+        if (same && it != volumes_.end() && it->second == loaded && !loaded->replaced) {
+          ++loaded->users;
+          *out = loaded;
+          return grpc::Status::OK;
+        }
+        if (!same) {
+          {
+            std::lock_guard<std::mutex> vl(loaded->mu);
+            loaded->MarkReplacedLocked(gone);
+          }
+          if (it != volumes_.end() && it->second == loaded) retired = UnloadLocked(it);
+        }
+      }
+      if (retired) FreeVolume(std::move(retired), "replaced on the brick store");
+      if (gone) return grpc::Status(grpc::StatusCode::NOT_FOUND, "unknown volume");
+    }
+    std::shared_ptr<PendingOpen> mine;
     {
       std::lock_guard<std::mutex> l(vol_mu_);
-      auto it = volumes_.find(id);
-      if (same && it != volumes_.end() && it->second == loaded && !loaded->replaced) {
-        ++loaded->users;
-        *out = loaded;
-        return grpc::Status::OK;
-      }
-      if (!same) {
-        {
-          std::lock_guard<std::mutex> vl(loaded->mu);
-          loaded->MarkReplacedLocked(gone);
-        }
-        if (it != volumes_.end() && it->second == loaded) retired = UnloadLocked(it);
-      }
+      if (opening_.count(id) || volumes_.count(id)) continue;  // another call came first
+      mine = opening_[id] = std::make_shared<PendingOpen>();
     }
-    if (retired) FreeVolume(std::move(retired), "replaced on the brick store");
-    if (gone) return grpc::Status(grpc::StatusCode::NOT_FOUND, "unknown volume");
+    grpc::Status st = LoadVolume(ctx, id, out);
+    std::lock_guard<std::mutex> l(vol_mu_);
+    mine->done = true;
+    if (st.ok()) mine->vol = *out;
+    opening_.erase(id);
+    open_cv_.notify_all();
+    return st;
   }
+}
+
+grpc::Status RenderService::LoadVolume(const grpc::ServerContext* ctx, const std::string& id,
+                                       std::shared_ptr<VolumeRt>* out) {
   // The volume's description from the brick store, without holding vol_mu_ (a slow or stalled
   // store must not hold up calls on volumes already loaded) and before any loaded volume is
   // freed for it (an unknown id costs nothing); within the caller's deadline, so that callers
@@ -690,7 +746,7 @@ grpc::Status RenderService::GetVolumeRt(const grpc::ServerContext* ctx, const st
   std::unique_lock<std::mutex> l(vol_mu_);
   for (;;) {
     auto it = volumes_.find(id);
-    if (it != volumes_.end()) {  // another call loaded it meanwhile
+    if (it != volumes_.end()) {  // not while this call holds the id's open (GetVolumeRt)
       ++it->second->users;
       *out = it->second;
       return grpc::Status::OK;

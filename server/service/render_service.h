@@ -82,6 +82,7 @@ struct RenderNodeOptions {
 
 struct VolumeRt;
 struct Session;
+struct PendingOpen;
 
 class RenderService final : public render::v1::Render::Service {
  public:
@@ -118,10 +119,20 @@ class RenderService final : public render::v1::Render::Service {
   grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
   // The volume's runtime, loaded if needed (freeing an unused one when max_volumes are
   // loaded; RESOURCE_EXHAUSTED when every loaded volume has sessions), for the incoming call
-  // `ctx`: its brick store calls carry that call's deadline and cancellation. Counts one user:
-  // the caller owes a ReleaseVolume.
+  // `ctx`: its brick store calls carry that call's deadline and cancellation. One call at a
+  // time loads an id; the others wait for it (within their own deadline) and share the volume
+  // it loaded, or try in turn if it failed. Counts one user: the caller owes a ReleaseVolume.
   grpc::Status GetVolumeRt(const grpc::ServerContext* ctx, const std::string& id,
                            std::shared_ptr<VolumeRt>* out);
+  // GetVolumeRt's load: reads the volume from the brick store, takes a slot (freeing the
+  // volume without sessions unused the longest if need be) and starts its runtime.
+  // REQUIRES: this call holds the id's entry in opening_.
+  grpc::Status LoadVolume(const grpc::ServerContext* ctx, const std::string& id,
+                          std::shared_ptr<VolumeRt>* out);
+  // Waits until `open` is done, or the call is cancelled or out of time (that status).
+  // REQUIRES: *l holds vol_mu_.
+  grpc::Status WaitForOpenLocked(const grpc::ServerContext* ctx, const PendingOpen& open,
+                                 std::unique_lock<std::mutex>* l);
   void ReleaseVolume(VolumeRt* v);
   // Takes a volume out of volumes_ (the next session on its id loads it again) for FreeVolume,
   // which the caller owes once it has released vol_mu_; until then the volume still counts
@@ -152,13 +163,15 @@ class RenderService final : public render::v1::Render::Service {
   RenderNodeOptions opt_;
   std::mutex mu_;  // sessions_
   std::map<std::string, std::shared_ptr<Session>> sessions_;
-  // volumes_ and their users/last_used, unloading_, volumes_freed_; held while a volume is
-  // loaded (its renderer created), never while one is stopped.
+  // volumes_ and their users/last_used, unloading_, volumes_freed_, opening_; held while a
+  // volume's renderer is created, never while one is stopped or read from the brick store.
   std::mutex vol_mu_;
   std::map<std::string, std::shared_ptr<VolumeRt>> volumes_;
   uint32_t unloading_ = 0;      // volumes out of volumes_ that FreeVolume has not yet freed
   uint64_t volumes_freed_ = 0;  // FreeVolume calls done (unload_cv_ is notified at each)
   std::condition_variable unload_cv_;
+  std::map<std::string, std::shared_ptr<PendingOpen>> opening_;  // ids being loaded
+  std::condition_variable open_cv_;  // notified when an open in opening_ is done
   std::atomic<uint32_t> streams_{0};  // running Interact handlers
   std::mutex log_mu_;                 // refused_log_
   LogThrottle refused_log_{std::chrono::seconds(10)};  // refused Interact streams
