@@ -449,17 +449,26 @@ def test_two_views_that_do_not_fit_together_settle(stores, procs):
         rc.close()
 
 
-def test_brickstore_killed_and_restarted(stores, procs, tmp_path):
+def coarse_session_then_store_killed(stores, procs):
+    """A brick store on a port of its own and a node; a session of ct_a whose small view has
+    converged with coarse levels only; then the brick store killed. (port, node, client,
+    session)."""
     brickstore, node = procs
     port = free_port()
     bs = brickstore(stores, port)
     rn = node(bs.addr)
     rc = render.connect(rn.addr, timeout=30)
     s = rc.open_session("ct_a")
-    # A small view converges with coarse levels only...
     s.set_view(size=(32, 32), view="anterior")
     stream_until_converged(s)
     bs.kill()
+    return port, rn, rc, s
+
+
+def test_brickstore_killed_and_restarted(stores, procs, tmp_path):
+    brickstore, _ = procs
+    # A small view converges with coarse levels only, and the brick store is killed...
+    port, rn, rc, s = coarse_session_then_store_killed(stores, procs)
     # ...then a large one needs level 0, which is not cached: frames keep coming from the
     # cache, coarser, and say the brick store is gone.
     seq = s.set_view(size=(160, 160), view="anterior", quality=2.0)
@@ -1372,15 +1381,8 @@ def test_a_brick_store_restarted_with_a_lower_max_keys(stores, procs):
     took 4096: its first refusal (INVALID_ARGUMENT, "too many keys") makes the node read the
     limit again and ask in requests of at most 4 keys, with one log line, so a larger view
     converges instead of asking for the same refused batch for ever."""
-    brickstore, node = procs
-    port = free_port()
-    bs = brickstore(stores, port)
-    rn = node(bs.addr)
-    rc = render.connect(rn.addr, timeout=30)
-    s = rc.open_session("ct_a")
-    s.set_view(size=(32, 32), view="anterior")
-    stream_until_converged(s)  # coarse bricks only
-    bs.kill()
+    brickstore, _ = procs
+    port, rn, rc, s = coarse_session_then_store_killed(stores, procs)
     brickstore(stores, port, "--max-keys", "4")
     s.set_view(size=(160, 160), view="anterior", quality=2.0)  # dozens of bricks more
     frames = stream_until_converged(s)
@@ -1877,6 +1879,20 @@ class _IndexCountingProxy(BrickStoreProxy):
         return counted
 
 
+def holding(method, armed=None):
+    """A brick store proxy's `before` hook that holds every call of `method` (only while the
+    event `armed` is set, when given) until `release` is set; `arrived` is set by the first one
+    held. Returns (hook, arrived, release)."""
+    arrived, release = threading.Event(), threading.Event()
+
+    def before(m):
+        if m == method and (armed is None or armed.is_set()):
+            arrived.set()
+            release.wait(60)
+
+    return before, arrived, release
+
+
 def test_concurrent_opens_of_a_volume_read_its_index_once(stores, procs):
     """OpenSession calls for one volume not yet loaded, at once, while the brick store is slow
     to answer: one open at a time per volume id, the others wait for it and share the volume it
@@ -1884,13 +1900,7 @@ def test_concurrent_opens_of_a_volume_read_its_index_once(stores, procs):
     fails (its client's 1.5 s deadline passes first), the next waiting call opens in its turn."""
     brickstore, node = procs
     bs = brickstore(stores)
-    arrived, release = threading.Event(), threading.Event()
-
-    def before(method):
-        if method == "GetVolume":
-            arrived.set()
-            release.wait(30)
-
+    before, arrived, release = holding("GetVolume")
     proxy = _IndexCountingProxy(bs.addr, before)
     try:
         rn = node(proxy.addr, "--max-sessions", "16")
@@ -1925,13 +1935,8 @@ def test_freeing_a_volume_whose_fetch_waits_holds_up_no_other_call(stores, procs
     mark the brick store unreachable."""
     brickstore, node = procs
     bs = brickstore(stores)
-    stall, stalled, release = threading.Event(), threading.Event(), threading.Event()
-
-    def before(method):
-        if method == "FetchBricks" and stall.is_set():
-            stalled.set()
-            release.wait(60)
-
+    stall = threading.Event()
+    before, stalled, release = holding("FetchBricks", stall)
     proxy = BrickStoreProxy(bs.addr, before)
     try:
         rn = node(proxy.addr, "--max-volumes", "2")
