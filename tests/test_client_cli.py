@@ -6,6 +6,7 @@ CLI connected. Rendering through a real node is tested in test_render_service.py
 
 import os
 import socket
+import stat
 import subprocess
 import sys
 
@@ -181,3 +182,43 @@ def test_cli_second_clip_plane_is_refused(tmp_path, listener):
 def test_cli_non_finite_numbers_are_refused(tmp_path, listener, option, value):
     """As gvx-snap: nan and inf are not coordinates (the node answered INVALID_ARGUMENT, exit 1)."""
     assert_usage_error(cli(tmp_path, listener, option, value), tmp_path, listener, option)
+
+
+def test_cli_output_that_is_not_a_regular_file_is_kept(tmp_path, listener):
+    """-o or --depth onto a FIFO (or a device: -o /dev/null run as root) was replaced by the
+    rename with a regular file; it is refused and left as it is."""
+    os.mkfifo(tmp_path / "fifo.png")
+    r = cli(tmp_path, listener, output=tmp_path / "fifo.png")
+    assert_usage_error(r, tmp_path, listener, "-o", "not a regular file", files=["fifo.png"])
+    r = cli(tmp_path, listener, "--depth", tmp_path / "fifo.png")
+    assert_usage_error(r, tmp_path, listener, "--depth", "not a regular file", files=["fifo.png"])
+    assert stat.S_ISFIFO(os.stat(tmp_path / "fifo.png").st_mode)
+
+
+@pytest.mark.parametrize("depth, fmt", [("out.png", "rgb"), ("./out.png", "rgb"),
+                                        ("out.png.json", "gray16"), ("out", "rgb")])
+def test_cli_depth_may_not_overwrite_the_image(tmp_path, listener, depth, fmt):
+    """--depth naming -o, or -o's .json, wrote raw depth over it; refused, as gvx-snap refuses
+    it. (--depth out's sidecar out.json is no output's name: that one goes ahead.)"""
+    r = cli(tmp_path, listener, "--depth", depth, "--mode", "mip", "--format", fmt,
+            "--timeout", "1")
+    if depth == "out":
+        assert r.returncode == 1 and "DEADLINE_EXCEEDED" in r.stderr, r.stderr
+        return
+    assert_usage_error(r, tmp_path, listener, "--depth", "would overwrite")
+
+
+@pytest.mark.parametrize("output, fmt, want", [
+    ("x.ppm", "rgb", "*.png"), ("x.jpg", "rgb", "*.png"), ("noext", "rgb", "*.png"),
+    ("x.npy", "gray16", "*.png"), ("f.png", "float32", "*.npy")])
+def test_cli_output_name_says_what_is_written(tmp_path, listener, output, fmt, want):
+    """-o x.ppm or x.jpg got a PNG under that name, and --format float32 -o f.png a .npy."""
+    r = cli(tmp_path, listener, "--mode", "mip", "--format", fmt, output=output)
+    assert_usage_error(r, tmp_path, listener, "-o", want)
+
+
+@pytest.mark.parametrize("timeout", ["1e10", "86401"])
+def test_cli_timeout_at_most_a_day(tmp_path, listener, timeout):
+    """A --timeout of 1e10 s overflowed gRPC's deadline: the call failed at once (exit 1)."""
+    r = cli(tmp_path, listener, "--timeout", timeout)
+    assert_usage_error(r, tmp_path, listener, "--timeout", "at most 86400")

@@ -282,6 +282,38 @@ def test_snap_cli_notes_options_the_mode_does_not_read(stores, procs, tmp_path):
                "--window", "400", "--level", "40") == []
 
 
+def test_snap_cli_views_the_node_refuses_and_failed_writes(stores, procs, tmp_path):
+    """A view the node refuses as INVALID_ARGUMENT (an unknown preset, eye = centre, a clip
+    plane without a normal) is a usage error as gvx-snap's checks make it: exit 2 with the
+    node's reason, no file (it was exit 1). A write that fails (here the file size limit, under
+    the depth) prints one line, exit 1, and leaves neither the image nor the depth (it printed a
+    traceback and kept the image)."""
+    import resource
+
+    brickstore, node = procs
+    rn = node(brickstore(stores).addr)
+    out = tmp_path / "o" / "v.png"
+    out.parent.mkdir()
+    for opts in (["--preset", "nosuch"], ["--camera", "0,0,0,0,0,0,0,0,1"],
+                 ["--clip-plane", "0,0,0,5"]):
+        r = snap_cli(rn, "ct_b", out, "--size", "48x40", *opts)
+        assert r.returncode == 2 and "INVALID_ARGUMENT" in r.stderr, (opts, r.stderr)
+        assert "Traceback" not in r.stderr and os.listdir(out.parent) == [], opts
+    r = snap_cli(rn, "ct_b", out, "--size", "48x40")
+    assert r.returncode == 0, r.stderr
+    os.remove(out)
+    # 48x40 PNG: some kB; the depth: 7,680 bytes. A 4 kB file size limit stops the depth.
+    limit = lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))  # noqa: E731
+    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", rn.addr,
+                        "--volume", "ct_b", "-o", out, "--size", "48x40", "--mode", "mip",
+                        "--depth", out.parent / "d.raw"],
+                       capture_output=True, text=True, timeout=120, preexec_fn=limit,
+                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "cannot write" in r.stderr and "nothing written" in r.stderr, r.stderr
+    assert os.listdir(out.parent) == [], os.listdir(out.parent)
+
+
 class _ApronProxy(brickstore_pb2_grpc.BrickStoreServicer):
     """A brick store in front of a real one that changes each Volume's apron: what a server
     that is not GVX's could send."""

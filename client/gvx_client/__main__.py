@@ -8,10 +8,14 @@ rescale_intercept``). Exit status 0 on success, 2 for a usage error, 1 when the 
 fails (or has no frame at all by then), 3 when the image did not converge within ``--timeout``:
 the node's newest frame is written then, as gvx-snap writes its last one.
 
-Usage errors are found before connecting, but for one: a ``--clip-box`` that keeps none of the
+Usage errors are found before connecting, but for two: a ``--clip-box`` that keeps none of the
 volume (no thickness along a voxel axis, or outside the volume) is refused with exit 2, as
-gvx-snap refuses it, once the CLI knows the volume's geometry; for that it opens a session and
-closes it again before asking for the image."""
+gvx-snap refuses it, once the CLI knows the volume's geometry (for that it opens a session and
+closes it again before asking for the image); and a view the node refuses as INVALID_ARGUMENT
+(an unknown preset, eye = centre, a clip plane without a normal, a number out of the node's
+range) exits 2 with the node's reason. ``-o`` is named ``*.png`` (``*.npy`` for float32); no
+output may be a device or FIFO, or overwrite another. The files are written to temporary names
+and renamed together: a failed write leaves none of them."""
 
 from __future__ import annotations
 
@@ -63,23 +67,34 @@ def _numbers(n: int, what: str, names: str):
     return parse
 
 
-def _write_atomic(path: str, write) -> None:
-    """write(tmp) to a temporary name beside `path`, then renamed to it: a failure leaves
-    neither a half-written `path` nor the temporary file."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
+class _Staged:
+    """Files written to temporary names beside their paths, then all renamed at once by
+    commit(): a failure while writing any of them leaves none of them, nor a temporary file."""
+
+    def __init__(self):
+        self.files = []  # (temporary name, path)
+
+    def write(self, path: str, write) -> None:
+        tmp = f"{path}.tmp-{os.getpid()}"
+        self.files.append((tmp, path))
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
+    def write_json(self, path: str, obj) -> None:
+        def write(tmp):
+            with open(tmp, "w") as j:
+                json.dump(obj, j)
+        self.write(path, write)
 
-def _write_json(path: str, obj) -> None:
-    def write(tmp):
-        with open(tmp, "w") as j:
-            json.dump(obj, j)
-    _write_atomic(path, write)
+    def commit(self) -> None:
+        for tmp, path in self.files:
+            os.replace(tmp, path)
+        self.files = []
+
+    def discard(self) -> None:
+        for tmp, _ in self.files:
+            if os.path.exists(tmp):
+                os.remove(tmp)
+        self.files = []
 
 
 # Options whose value is a number or a list of numbers that may start with "-": argparse would
@@ -169,6 +184,9 @@ def _check_output(option: str, path: str) -> bool:
     why = None
     if os.path.isdir(path):
         why = "is a folder"
+    elif os.path.exists(path) and not os.path.isfile(path):
+        # A device, FIFO or socket: the rename would replace it (say /dev/null) by a file.
+        why = "is not a regular file (a device, FIFO or socket); it is not replaced"
     elif not os.path.isdir(folder):
         why = f"output folder does not exist: {folder}"
     elif not os.access(folder, os.W_OK | os.X_OK):
@@ -197,6 +215,42 @@ def _unread_options(args) -> list:
             for given, used, what in notes if given and not used]
 
 
+def _stage_outputs(staged, args, f, np, Image):
+    """Writes frame f's image (by --format), its .json where it has one, and the depth with its
+    .json, to `staged`'s temporary names; the image array."""
+    if args.format == "rgb":
+        img = np.ascontiguousarray(f.rgba[:, :, :3])
+        staged.write(args.output, lambda tmp: Image.fromarray(img, "RGB").save(tmp, format="PNG"))
+    elif args.format == "gray16":
+        img = np.ascontiguousarray(f.value, dtype=np.uint16)
+        staged.write(args.output, lambda tmp: Image.fromarray(img).save(tmp, format="PNG"))
+    else:
+        img = np.ascontiguousarray(f.value, dtype="<f4")
+
+        def write_npy(tmp):
+            with open(tmp, "wb") as out:
+                np.save(out, img)
+        staged.write(args.output, write_npy)
+    if args.format != "rgb":
+        m = f.message
+        meta = {"dims": [img.shape[1], img.shape[0]], "format": args.format,
+                "units": "stored", "value_slope": m.value_slope,
+                "value_intercept": m.value_intercept, "rescale_slope": m.rescale_slope,
+                "rescale_intercept": m.rescale_intercept,
+                "no_hit": "0" if args.format == "gray16" else "NaN"}
+        staged.write_json(args.output + ".json", meta)
+    if args.depth:
+        def write_depth(tmp):
+            # Through a Python file, whose short writes raise (ndarray.tofile left a file cut
+            # short by a full disk or a size limit without a word).
+            with open(tmp, "wb") as out:
+                out.write(f.depth.astype("<f4").tobytes())
+        staged.write(args.depth, write_depth)
+        staged.write_json(args.depth + ".json", {"dims": [f.depth.shape[1], f.depth.shape[0]],
+                                                 "dtype": "float32", "unit": "mm from eye"})
+    return img
+
+
 def snap(argv) -> int:
     args = parse_snap(argv)
     if args.view is not None and args.camera is not None:
@@ -223,8 +277,10 @@ def snap(argv) -> int:
     if args.quality is not None and not args.quality > 0:
         print("gvx_client snap: --quality must be > 0", file=sys.stderr)
         return 2
-    if not args.timeout > 0:
-        print("gvx_client snap: --timeout must be > 0 (seconds)", file=sys.stderr)
+    if not 0 < args.timeout <= 86400:
+        # gRPC's deadline overflows at about 1e10 s and the call then fails at once.
+        print("gvx_client snap: --timeout must be > 0 and at most 86400 (seconds)",
+              file=sys.stderr)
         return 2
     if args.format != "rgb" and args.mode not in ("mip", "minip", "slice"):
         print(f"gvx_client snap: --format {args.format} needs --mode mip, minip or slice",
@@ -252,8 +308,24 @@ def snap(argv) -> int:
             return 2
     if not _check_output("-o", args.output):
         return 2
+    # The file -o gets, by --format: as gvx-snap does, a name that says another kind is refused.
+    suffix = ".npy" if args.format == "float32" else ".png"
+    if not args.output.lower().endswith(suffix):
+        print(f"gvx_client snap: -o {args.output}: --format {args.format} writes a {suffix} "
+              f"file: name it *{suffix}", file=sys.stderr)
+        return 2
     if args.depth and not _check_output("--depth", args.depth):
         return 2
+    if args.depth:
+        # No output may overwrite another (the image, its .json, the depth, the depth's .json).
+        named = [("-o", args.output)] + ([("the -o sidecar", args.output + ".json")]
+                                         if args.format != "rgb" else [])
+        for what, path in named:
+            for other in (args.depth, args.depth + ".json"):
+                if os.path.realpath(other) == os.path.realpath(path):
+                    print(f"gvx_client snap: --depth {args.depth} would overwrite {what} "
+                          f"({path})", file=sys.stderr)
+                    return 2
     import grpc
     import numpy as np
     from PIL import Image
@@ -315,32 +387,19 @@ def snap(argv) -> int:
                                       timeout_ms=timeout_ms)
         except grpc.RpcError as e:
             print(f"gvx_client snap: {e.code().name}: {e.details()}", file=sys.stderr)
-            return 1
-    if args.format == "rgb":
-        img = np.ascontiguousarray(f.rgba[:, :, :3])
-        _write_atomic(args.output, lambda tmp: Image.fromarray(img, "RGB").save(tmp, format="PNG"))
-    elif args.format == "gray16":
-        img = np.ascontiguousarray(f.value, dtype=np.uint16)
-        _write_atomic(args.output, lambda tmp: Image.fromarray(img).save(tmp, format="PNG"))
-    else:
-        img = np.ascontiguousarray(f.value, dtype="<f4")
-
-        def write_npy(tmp):
-            with open(tmp, "wb") as out:
-                np.save(out, img)
-        _write_atomic(args.output, write_npy)
-    if args.format != "rgb":
-        m = f.message
-        meta = {"dims": [img.shape[1], img.shape[0]], "format": args.format,
-                "units": "stored", "value_slope": m.value_slope,
-                "value_intercept": m.value_intercept, "rescale_slope": m.rescale_slope,
-                "rescale_intercept": m.rescale_intercept,
-                "no_hit": "0" if args.format == "gray16" else "NaN"}
-        _write_json(args.output + ".json", meta)
-    if args.depth:
-        _write_atomic(args.depth, lambda tmp: f.depth.astype("<f4").tofile(tmp))
-        _write_json(args.depth + ".json", {"dims": [f.depth.shape[1], f.depth.shape[0]],
-                                           "dtype": "float32", "unit": "mm from eye"})
+            # The node refuses a view it cannot render (an unknown preset, eye = centre, a
+            # clip plane with no normal, numbers out of its range) as INVALID_ARGUMENT: a
+            # usage error, as gvx-snap's own checks of the same view are.
+            return 2 if e.code() == grpc.StatusCode.INVALID_ARGUMENT else 1
+    staged = _Staged()
+    try:
+        img = _stage_outputs(staged, args, f, np, Image)
+        staged.commit()
+    except OSError as e:
+        staged.discard()
+        print(f"gvx_client snap: cannot write {e.filename or args.output}: "
+              f"{e.strerror or e}; nothing written", file=sys.stderr)
+        return 1
     secs = time.monotonic() - t0
     if args.stats:
         print(json.dumps({"converged": f.converged, "seconds": round(secs, 3),
