@@ -2,6 +2,7 @@
 file (or folder) and the problem, and leave nothing (no store, no temporary file) behind."""
 
 import os
+import stat
 
 import numpy as np
 import pytest
@@ -408,6 +409,21 @@ def test_fractional_dims_refused(tmp_path, case):
         (tmp_path / "d.raw").write_bytes(bytes(64))
         (tmp_path / name).write_text(text)
     fails(tmp_path, tmp_path / name, name, field)
+
+
+def test_output_that_is_not_a_regular_file_is_refused(tmp_path):
+    """-o naming a FIFO (or a device: /dev/null run as root) was replaced by the store, and a
+    folder failed at the rename after the whole pre-filter; both are refused before reading."""
+    raw = tmp_path / "s.raw"
+    raw.write_bytes(bytes(range(64)))
+    (tmp_path / "s.raw.json").write_text('{"dims": [4, 4, 4], "dtype": "uint8"}')
+    os.mkfifo(tmp_path / "f.gvx")
+    (tmp_path / "d.gvx").mkdir()
+    for out, why in ((tmp_path / "f.gvx", "not a regular file"), (tmp_path / "d.gvx", "is a folder")):
+        r = run([tool("gvx-prefilter"), raw, "-o", out, "--quiet"], check=False)
+        assert r.returncode == 2 and why in r.stderr, (r.returncode, r.stderr)
+    assert stat.S_ISFIFO(os.stat(tmp_path / "f.gvx").st_mode)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["d.gvx", "f.gvx", "s.raw", "s.raw.json"]
 
 
 def test_output_that_is_the_input_is_refused(tmp_path):

@@ -2,6 +2,8 @@
 median of those warm frames, without changing the image it writes."""
 
 import json
+import os
+import stat
 
 import numpy as np
 from PIL import Image
@@ -203,6 +205,19 @@ def test_bad_output_paths_are_refused_before_rendering(tmp_path):
         assert p.returncode == 2, (args, p.stderr)
         assert why in p.stderr, (args, p.stderr)
         assert sorted(f.name for f in tmp_path.iterdir()) == ["ph.gvx", "ph.raw", "ph.raw.json"], args
+
+
+def test_outputs_that_are_not_regular_files_are_kept(tmp_path):
+    """-o or --depth naming a FIFO (or a device: -o /dev/null run as root) was replaced by the
+    rename with a regular file after the render; refused at once, and left as it is."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    os.mkfifo(tmp_path / "f.png")
+    for args in (["-o", tmp_path / "f.png"], ["-o", tmp_path / "x.png", "--depth", tmp_path / "f.png"]):
+        p = run([tool("gvx-snap"), store, *args, "--device", "cpu", "--size", "32x32"],
+                check=False, timeout=60)
+        assert p.returncode == 2 and "not a regular file" in p.stderr, (args, p.stderr)
+        assert stat.S_ISFIFO(os.stat(tmp_path / "f.png").st_mode)
+        assert not (tmp_path / "x.png").exists()
 
 
 def test_empty_clip_box_is_refused(tmp_path):

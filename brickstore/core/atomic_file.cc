@@ -3,6 +3,7 @@
 
 #include <fcntl.h>
 #include <signal.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <atomic>
@@ -60,6 +61,14 @@ void InstallTemporaryCleanupHandlers() {
   }
 }
 
+Status CheckReplaceable(const std::string& path) {
+  struct stat st;
+  if (stat(path.c_str(), &st) != 0 || S_ISREG(st.st_mode)) return Status::Ok();
+  return Status::Error(path + (S_ISDIR(st.st_mode) ? ": is a folder"
+                                                   : ": is not a regular file (a device, FIFO or "
+                                                     "socket); it is not replaced"));
+}
+
 std::string TemporaryPathFor(const std::string& path, const std::string& tag) {
   const size_t slash = path.find_last_of('/');
   const std::string dir = slash == std::string::npos ? "" : path.substr(0, slash + 1);
@@ -84,6 +93,7 @@ AtomicFile::~AtomicFile() { Abort(); }
 Status AtomicFile::Open(const std::string& path) {
   static std::atomic<unsigned> counter{0};
   Abort();
+  GVX_RETURN_IF_ERROR(CheckReplaceable(path));
   path_ = path;
   // Unique per process and per call, so concurrent writers never share a temporary.
   tmp_ = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()) + "-" + std::to_string(counter++));

@@ -41,6 +41,12 @@ class AtomicFile {
   bool failed_ = false;
 };
 
+// Ok when `path` does not exist or is a regular file (or a link to one), which a rename may
+// replace; otherwise an error naming it: a device, FIFO or socket would be replaced by a file
+// (say /dev/null, written by root), and a folder cannot be. AtomicFile::Open and
+// StoreWriter::Create check it; tools check it before long work.
+Status CheckReplaceable(const std::string& path);
+
 // The temporary name for `path` with `tag`: `.NAME.TAG` in the same directory (a dotfile, so
 // listings skip it; rename is atomic only within one file system), NAME cut so the whole name
 // keeps within the file system's 255-byte limit.

@@ -71,14 +71,37 @@ TEST_F(AtomicFileTest, AbortKeepsTheOldFile) {
 }
 
 TEST_F(AtomicFileTest, FailedRenameRemovesTheTemporary) {
-  // The target is a non-empty directory, which rename() cannot replace by a file.
+  // The target becomes a non-empty directory after Open (which refuses one that is there
+  // already), and rename() cannot replace it by a file.
+  AtomicFile f;
+  ASSERT_TRUE(f.Open(dir_ + "/d").ok());
+  f.Write("data", 4);
   ASSERT_EQ(mkdir((dir_ + "/d").c_str(), 0755), 0);
   ASSERT_TRUE(WriteFileAtomically(dir_ + "/d/inner", std::string("x")).ok());
-  const Status s = WriteFileAtomically(dir_ + "/d", std::string("data"));
+  const Status s = f.Commit();
   EXPECT_FALSE(s.ok());
   EXPECT_NE(s.message().find("rename failed"), std::string::npos) << s.message();
   EXPECT_EQ(Names(), std::set<std::string>{"d"});
   unlink((dir_ + "/d/inner").c_str());
+}
+
+TEST_F(AtomicFileTest, AFifoOrAFolderIsNotReplaced) {
+  // A rename would put a regular file where a FIFO or a device was (say /dev/null, as root).
+  ASSERT_EQ(mkfifo((dir_ + "/p").c_str(), 0644), 0);
+  ASSERT_EQ(mkdir((dir_ + "/d").c_str(), 0755), 0);
+  for (const char* name : {"/p", "/d"}) {
+    const Status s = WriteFileAtomically(dir_ + name, std::string("data"));
+    EXPECT_FALSE(s.ok()) << name;
+    EXPECT_NE(s.message().find(name[1] == 'p' ? "not a regular file" : "is a folder"),
+              std::string::npos) << s.message();
+  }
+  EXPECT_EQ(Names(), (std::set<std::string>{"d", "p"}));
+  struct stat st;
+  ASSERT_EQ(stat((dir_ + "/p").c_str(), &st), 0);
+  EXPECT_TRUE(S_ISFIFO(st.st_mode));
+  EXPECT_TRUE(CheckReplaceable(dir_ + "/none").ok());
+  rmdir((dir_ + "/d").c_str());
+  unlink((dir_ + "/p").c_str());
 }
 
 TEST_F(AtomicFileTest, MissingDirectoryIsAnError) {

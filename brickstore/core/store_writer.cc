@@ -42,6 +42,7 @@ Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint
   if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
     return Status::Error("a store has 1 (mean) or 3 (mean, max, min) variants");
   if (!BrickGeometryInBounds(brick_size, apron)) return Status::Error(BrickGeometryBoundsText());
+  GVX_RETURN_IF_ERROR(CheckReplaceable(path));
   std::unique_ptr<StoreWriter> w(new StoreWriter());
   if (!ComputePyramid(info.dims, brick_size, apron, &w->pyramid_))
     return Status::Error(path + ": cannot build a pyramid for these dims and brick size");

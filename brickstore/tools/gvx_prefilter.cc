@@ -98,6 +98,10 @@ int main(int argc, char** argv) {
                      output.c_str(), p.c_str());
         return 2;
       }
+  if (const gvx::Status rs = gvx::CheckReplaceable(output); !rs.ok()) {
+    std::fprintf(stderr, "gvx-prefilter: %s\n", rs.message().c_str());
+    return 2;
+  }
 
   std::unique_ptr<gvx::SlabSource> src;
   gvx::PrefilterStats stats;

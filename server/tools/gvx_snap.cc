@@ -24,6 +24,7 @@
 #include <sys/stat.h>
 #include <unistd.h>
 
+#include "brickstore/core/atomic_file.h"
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 #include "server/tools/image_io.h"
@@ -351,6 +352,13 @@ int main(int argc, char** argv) {
   // image: the image's name ends in .png, .pam or .ppm).
   if (!FolderWritable("-o", out) || (!depth_path.empty() && !FolderWritable("--depth", depth_path)))
     return 2;
+  for (const std::string& p : {out, depth_path, depth_path.empty() ? "" : depth_path + ".json"}) {
+    if (p.empty()) continue;
+    if (const gvx::Status rs = gvx::CheckReplaceable(p); !rs.ok()) {
+      std::fprintf(stderr, "gvx-snap: %s\n", rs.message().c_str());
+      return 2;
+    }
+  }
   if (!depth_path.empty() && ResolvedPath(depth_path) == ResolvedPath(out)) {
     std::fprintf(stderr, "gvx-snap: --depth %s would overwrite the -o image\n", depth_path.c_str());
     return 2;
