@@ -481,6 +481,36 @@ def test_two_views_that_do_not_fit_together_settle(stores, procs):
         rc.close()
 
 
+def test_client_reconnects_soon_after_the_node_is_back(stores, procs):
+    """A node down for 20 s and started again on the same port: the client's calls work again
+    within a few seconds. With gRPC's default reconnect back-off (growing to 120 s) they kept
+    failing with UNAVAILABLE for 8-14 s after the node was back; gvx_client caps it at 2 s."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    port = free_port()
+    rn = node(bs.addr, "--listen", f"127.0.0.1:{port}")
+    rc = render.connect(rn.addr, timeout=5)
+    assert [v.volume_id for v in rc.list_volumes()][:1] == ["ct_a"]
+    rn.kill()
+    t_down = time.monotonic()
+    while time.monotonic() - t_down < 20:  # calls fail meanwhile, as the back-off grows
+        with pytest.raises(grpc.RpcError):
+            rc.list_volumes()
+        time.sleep(0.5)
+    rn = node(bs.addr, "--listen", f"127.0.0.1:{port}")
+    t_up = time.monotonic()
+    while True:
+        try:
+            rc.list_volumes()
+            break
+        except grpc.RpcError:
+            assert time.monotonic() - t_up < 30, "no call worked within 30 s of the node's return"
+            time.sleep(0.1)
+    back = time.monotonic() - t_up
+    assert back < 5, f"calls failed for {back:.1f} s after the node was back"
+    rc.close()
+
+
 def coarse_session_then_store_killed(stores, procs):
     """A brick store on a port of its own and a node; a session of ct_a whose small view has
     converged with coarse levels only; then the brick store killed. (port, node, client,

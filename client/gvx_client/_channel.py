@@ -16,14 +16,30 @@ def _read(path: Optional[str]) -> Optional[bytes]:
         return f.read()
 
 
+# Reconnect back-off: gRPC's default grows to 120 s, so a client whose server was down for half
+# a minute kept failing for some 14 s after the server was back; at most 2 s here.
+RECONNECT_BACKOFF_MS = (500, 2000)  # initial, max
+
+
 def open_channel(addr: str, max_receive: int, tls_ca: Optional[str] = None,
                  tls_server_name: Optional[str] = None, tls_cert: Optional[str] = None,
-                 tls_key: Optional[str] = None) -> grpc.Channel:
+                 tls_key: Optional[str] = None, keepalive_ms: Optional[int] = None) -> grpc.Channel:
     """A channel to ``addr`` ("host:port"). TLS when ``tls_ca`` (PEM file of the CA to trust;
     without it the system's roots) or a client certificate is given; ``tls_cert`` and
-    ``tls_key`` (PEM files, together) are the client certificate presented for mutual TLS."""
+    ``tls_key`` (PEM files, together) are the client certificate presented for mutual TLS.
+    ``keepalive_ms``: ping the server that often during calls (10 s for the answer), so that a
+    stream from a server whose host vanished ends instead of waiting for ever; None: no pings
+    (a server that does not allow them answers too many with GOAWAY)."""
     options = [("grpc.max_receive_message_length", max_receive),
-               ("grpc.max_send_message_length", 16 << 20)]
+               ("grpc.max_send_message_length", 16 << 20),
+               # (not min_reconnect_backoff_ms: gRPC takes it as each connection attempt's
+               # timeout too, and 500 ms would fail a slow TLS handshake)
+               ("grpc.initial_reconnect_backoff_ms", RECONNECT_BACKOFF_MS[0]),
+               ("grpc.max_reconnect_backoff_ms", RECONNECT_BACKOFF_MS[1])]
+    if keepalive_ms:
+        options += [("grpc.keepalive_time_ms", int(keepalive_ms)),
+                    ("grpc.keepalive_timeout_ms", 10000),
+                    ("grpc.keepalive_permit_without_calls", 0)]
     if tls_server_name:
         options.append(("grpc.ssl_target_name_override", tls_server_name))
     if bool(tls_cert) != bool(tls_key):

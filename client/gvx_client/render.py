@@ -476,5 +476,8 @@ def connect(addr: str, token: Optional[str] = None, tls_ca: Optional[str] = None
     CA (or self-signed certificate) to trust, which turns TLS on; ``token``: bearer token;
     ``tls_cert``/``tls_key``: PEM files of a client certificate for a node that requires
     mutual TLS (``gvx-render --tls-client-ca``)."""
-    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name, tls_cert, tls_key)
+    # The node allows a client's pings every 10 s (gvx-render --keepalive-*); one every 30 s
+    # during calls ends a stream whose node's host vanished.
+    channel = open_channel(addr, MAX_MESSAGE_BYTES, tls_ca, tls_server_name, tls_cert, tls_key,
+                           keepalive_ms=30000)
     return RenderClient(channel, token=token, timeout=timeout)
