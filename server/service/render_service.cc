@@ -963,6 +963,33 @@ struct CountGuard {
   ~CountGuard() { n->fetch_sub(1); }
 };
 
+// What a write-stall alarm (BoundedWriter, AnswerSendBound) shares with its owner: the alarm's
+// callback runs on a gRPC thread, possibly after the owner's handler has returned.
+struct StallWatch {
+  std::mutex mu;              // the fields below
+  grpc_call* call = nullptr;  // the call an alarm may cancel; null once its owner is done with it
+  std::string why;            // the status message (set before the first alarm)
+  uint64_t armed = 0;         // the arming under way (the owner's count); 0: none
+  bool stalled = false;       // an alarm went off and cancelled the call
+};
+
+// Sets `alarm` to go off `limit_ms` from now and then, under w->mu, cancel w->call with
+// DEADLINE_EXCEEDED and w->why, if the call is still set and w->armed is still `armed` (the
+// write or send it was set for has not ended). Destroying the alarm cancels it.
+void SetStallAlarm(grpc::Alarm* alarm, const std::shared_ptr<StallWatch>& w, uint64_t armed,
+                   int limit_ms) {
+  alarm->Set(gpr_time_add(gpr_now(GPR_CLOCK_MONOTONIC),
+                          gpr_time_from_millis(limit_ms, GPR_TIMESPAN)),
+             [w, armed](bool fired) {
+               if (!fired) return;
+               std::lock_guard<std::mutex> l(w->mu);
+               if (!w->call || w->armed != armed) return;
+               w->stalled = true;
+               grpc_call_cancel_with_status(w->call, GRPC_STATUS_DEADLINE_EXCEEDED,
+                                            w->why.c_str(), nullptr);
+             });
+}
+
 // The frame writes of one Interact stream, each bounded in time. A client that stops reading
 // lets the stream's flow-control window fill, and then the synchronous Write blocks until the
 // client reads or goes: for ever, with the handler's thread and the session held. So each Write
@@ -974,14 +1001,14 @@ struct CountGuard {
 // does not hold back.
 //
 // Thread-safety: Write and Stalled are called by the handler's thread only. The alarm's
-// callback runs on a gRPC thread, possibly after the handler has returned: it shares State,
-// and cancels only while the call is still the handler's (State::call, cleared on destruction)
-// and the write it was armed for is still running.
+// callback runs on a gRPC thread, possibly after the handler has returned: it shares the
+// StallWatch, and cancels only while the call is still the handler's (StallWatch::call,
+// cleared on destruction) and the write it was armed for is still running.
 class BoundedWriter {
  public:
   BoundedWriter(grpc::ServerContext* ctx,
                 grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream, int limit_ms)
-      : st_(std::make_shared<State>()), stream_(stream), limit_ms_(limit_ms) {
+      : st_(std::make_shared<StallWatch>()), stream_(stream), limit_ms_(limit_ms) {
     st_->call = ctx->c_call();
     st_->why = "a frame could not be sent for " + std::to_string(limit_ms) +
                " ms: the client reads no frames (--write-stall-timeout-ms)";
@@ -995,28 +1022,19 @@ class BoundedWriter {
 
   // stream->Write(frame); false when the client is gone or the write stalled (Stalled()).
   bool Write(const pb::Frame& frame) {
-    uint64_t id;
+    const uint64_t id = ++writes_;
     {
       std::lock_guard<std::mutex> l(st_->mu);
-      id = st_->running = ++st_->writes;
+      st_->armed = id;
     }
     grpc::Alarm alarm;  // destroyed (so cancelled) once the Write has returned
-    alarm.Set(gpr_time_add(gpr_now(GPR_CLOCK_MONOTONIC),
-                           gpr_time_from_millis(limit_ms_, GPR_TIMESPAN)),
-              [st = st_, id](bool fired) {
-                if (!fired) return;
-                std::lock_guard<std::mutex> l(st->mu);
-                if (!st->call || st->running != id) return;
-                st->stalled = true;
-                grpc_call_cancel_with_status(st->call, GRPC_STATUS_DEADLINE_EXCEEDED,
-                                             st->why.c_str(), nullptr);
-              });
+    SetStallAlarm(&alarm, st_, id, limit_ms_);
     // A Write that completes just as the alarm fires may still see the call cancelled before
-    // `running` is cleared below; the next Write then fails and the stream ends as stalled,
+    // `armed` is cleared below; the next Write then fails and the stream ends as stalled,
     // which is within the bound the option documents.
     const bool ok = stream_->Write(frame);
     std::lock_guard<std::mutex> l(st_->mu);
-    st_->running = 0;
+    st_->armed = 0;
     return ok;
   }
   // Whether a write stalled, and the call was cancelled for it.
@@ -1030,17 +1048,10 @@ class BoundedWriter {
   }
 
  private:
-  struct State {
-    std::mutex mu;  // the fields below
-    grpc_call* call = nullptr;  // null once the handler is done with the call
-    std::string why;            // the status message (set before the first write)
-    uint64_t writes = 0;        // writes begun
-    uint64_t running = 0;       // the number of the write under way; 0: none
-    bool stalled = false;
-  };
-  std::shared_ptr<State> st_;
+  std::shared_ptr<StallWatch> st_;  // armed: the number of the write under way
   grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream_;
   int limit_ms_;
+  uint64_t writes_ = 0;  // writes begun
 };
 
 // The send of one RenderImage answer, bounded in time as BoundedWriter bounds a frame's Write.
@@ -1059,15 +1070,15 @@ class BoundedWriter {
 // Lifetime and thread-safety: Intercept and the destructor run on the call's server thread; the
 // alarm's callback on a gRPC thread, at any time until the alarm is destroyed. The interceptor
 // holds a reference on the core call from Arm to Disarm, so the callback's cancel (under
-// State::mu, only while State::call is set) always has a live call, whenever gRPC destroys the
-// ServerContext. Disarm (at POST_SEND_MESSAGE, or at the latest when gRPC destroys the
-// interceptor with the ServerContext; never from inside the alarm's callback) clears
-// State::call, destroys the alarm and drops the reference; a callback that fires meanwhile
-// finds State::call null and does nothing.
+// StallWatch::mu, only while StallWatch::call is set) always has a live call, whenever gRPC
+// destroys the ServerContext. Disarm (at POST_SEND_MESSAGE, or at the latest when gRPC destroys
+// the interceptor with the ServerContext; never from inside the alarm's callback) clears
+// StallWatch::call, destroys the alarm and drops the reference; a callback that fires meanwhile
+// finds StallWatch::call null and does nothing.
 class AnswerSendBound final : public grpc::experimental::Interceptor {
  public:
   AnswerSendBound(grpc::experimental::ServerRpcInfo* info, int limit_ms)
-      : info_(info), st_(std::make_shared<State>()), limit_ms_(limit_ms) {
+      : info_(info), st_(std::make_shared<StallWatch>()), limit_ms_(limit_ms) {
     st_->why = "the RenderImage answer could not be sent for " + std::to_string(limit_ms) +
                " ms: the client reads nothing (--write-stall-timeout-ms)";
   }
@@ -1093,13 +1104,6 @@ class AnswerSendBound final : public grpc::experimental::Interceptor {
   }
 
  private:
-  struct State {
-    std::mutex mu;              // the fields below
-    grpc_call* call = nullptr;  // referenced while armed; null once the send is over
-    std::string why;            // the status message (set before arming)
-    bool stalled = false;       // the alarm went off during the send and cancelled the call
-  };
-
   void Arm() {
     grpc_call* call = info_->server_context()->c_call();
     if (alarm_ || !call) return;  // one message per unary call
@@ -1107,18 +1111,10 @@ class AnswerSendBound final : public grpc::experimental::Interceptor {
     {
       std::lock_guard<std::mutex> l(st_->mu);
       st_->call = call;
+      st_->armed = 1;
     }
     alarm_ = std::make_unique<grpc::Alarm>();
-    alarm_->Set(gpr_time_add(gpr_now(GPR_CLOCK_MONOTONIC),
-                             gpr_time_from_millis(limit_ms_, GPR_TIMESPAN)),
-                [st = st_](bool fired) {
-                  if (!fired) return;
-                  std::lock_guard<std::mutex> l(st->mu);
-                  if (!st->call) return;
-                  st->stalled = true;
-                  grpc_call_cancel_with_status(st->call, GRPC_STATUS_DEADLINE_EXCEEDED,
-                                               st->why.c_str(), nullptr);
-                });
+    SetStallAlarm(alarm_.get(), st_, 1, limit_ms_);
   }
   // A send that completes just as the alarm fires may still be cancelled (a no-op on a call
   // that is over) and logged as stalled: within the bound the option documents.
@@ -1134,7 +1130,7 @@ class AnswerSendBound final : public grpc::experimental::Interceptor {
   }
 
   grpc::experimental::ServerRpcInfo* info_;  // owns this interceptor
-  std::shared_ptr<State> st_;
+  std::shared_ptr<StallWatch> st_;  // call: referenced while armed; null once the send is over
   std::unique_ptr<grpc::Alarm> alarm_;  // set from Arm to Disarm
   int limit_ms_;
 };
