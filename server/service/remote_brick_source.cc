@@ -45,6 +45,24 @@ const char* CodeName(grpc::StatusCode c) {
     default: return "status code out of range";
   }
 }
+
+// The keys a FetchBricks request may carry (the store's --max-keys; 4096 from a store that does
+// not say).
+uint32_t MaxKeysOf(const pb::Volume& v) { return v.max_keys() ? v.max_keys() : 4096; }
+
+// The volume's description without its index (one GetVolume, at most 2 s, or the sooner
+// deadline of the incoming call `caller`; null: none), reported to the connection.
+grpc::Status VolumeWithoutIndex(BrickStoreConnection* conn, const std::string& volume_id,
+                                const grpc::ServerContextBase* caller, pb::Volume* v) {
+  std::unique_ptr<grpc::ClientContext> ctx =
+      conn->PrepareFor(caller, std::chrono::milliseconds(2000));
+  pb::GetVolumeRequest req;
+  req.set_volume_id(volume_id);
+  req.set_omit_index(true);
+  grpc::Status s = conn->stub()->GetVolume(ctx.get(), req, v);
+  conn->ReportFor(caller, *ctx, s);
+  return s;
+}
 }  // namespace
 
 BrickStoreConnection::BrickStoreConnection(const std::string& target,
@@ -232,7 +250,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   sm.set_brick_count(v.brick_count());
   sm.set_variants(variants);
   sm.set_file_bytes(v.file_bytes());
-  r->max_keys_.store(v.max_keys() ? v.max_keys() : 4096);
+  r->max_keys_.store(MaxKeysOf(v));
   r->header_crc_ = v.header_crc32c();
   sm.set_modality(MetadataModality(v.metadata_json()));
   info.modality = sm.modality();
@@ -246,14 +264,8 @@ Status RemoteBrickSource::CurrentHeaderCrc(BrickStoreConnection* conn, const std
                                            grpc::StatusCode* code) {
   // Short: every open of a loaded volume waits on this call, and a stalled brick store must not
   // hold those up (nor outlast a RenderImage's deadline) when the cache could answer them.
-  std::unique_ptr<grpc::ClientContext> ctx =
-      conn->PrepareFor(caller, std::chrono::milliseconds(2000));
-  pb::GetVolumeRequest req;
-  req.set_volume_id(volume_id);
-  req.set_omit_index(true);
   pb::Volume v;
-  grpc::Status s = conn->stub()->GetVolume(ctx.get(), req, &v);
-  conn->ReportFor(caller, *ctx, s);
+  const grpc::Status s = VolumeWithoutIndex(conn, volume_id, caller, &v);
   *code = s.error_code();
   if (!s.ok()) return Status::Error("GetVolume: " + s.error_message());
   *crc = v.header_crc32c();
@@ -300,16 +312,9 @@ bool RemoteBrickSource::MaxKeysWentDown(size_t sent, const Status& refusal) {
     if (now < next_limit_read_) return false;
     next_limit_read_ = now + std::chrono::seconds(1);
   }
-  grpc::ClientContext ctx;
-  conn_->Prepare(&ctx, std::chrono::milliseconds(2000));
-  pb::GetVolumeRequest req;
-  req.set_volume_id(id_);
-  req.set_omit_index(true);
   pb::Volume v;
-  grpc::Status s = conn_->stub()->GetVolume(&ctx, req, &v);
-  conn_->Report(s);
-  if (!s.ok()) return false;
-  const uint32_t limit = v.max_keys() ? v.max_keys() : 4096;
+  if (!VolumeWithoutIndex(conn_, id_, nullptr, &v).ok()) return false;
+  const uint32_t limit = MaxKeysOf(v);
   const uint32_t was = max_keys_.exchange(limit);
   std::lock_guard<std::mutex> l(limit_mu_);
   if (limit < sent) {
