@@ -265,11 +265,11 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
     return (e.flags & kConstant) ? uint64_t(0) : uint64_t(e.stored_bytes);
   };
   auto fill = [&] {
-    while (next < n && window.size() < limits_.read_window &&
-           (window.empty() || ahead + stored(next) <= limits_.read_ahead_bytes)) {
+    while (next < n && window.size() < limits_.read_window) {
+      const uint64_t b = stored(next);
+      if (!window.empty() && ahead + b > limits_.read_ahead_bytes) break;
       BrickKey k = keys[next];
       uint32_t ordinal = uint32_t(next);
-      const uint64_t b = stored(next);
       window.emplace_back(pool_->Submit([r, k, ordinal] { return ReadPayload(*r, k, ordinal); }), b);
       ahead += b;
       ahead_peak = std::max(ahead_peak, ahead);
