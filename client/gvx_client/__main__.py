@@ -215,9 +215,12 @@ def _unread_options(args) -> list:
             for given, used, what in notes if given and not used]
 
 
-def _stage_outputs(staged, args, f, np, Image):
+def _stage_outputs(staged, args, f):
     """Writes frame f's image (by --format), its .json where it has one, and the depth with its
     .json, to `staged`'s temporary names; the image array."""
+    import numpy as np
+    from PIL import Image
+
     if args.format == "rgb":
         img = np.ascontiguousarray(f.rgba[:, :, :3])
         staged.write(args.output, lambda tmp: Image.fromarray(img, "RGB").save(tmp, format="PNG"))
@@ -393,7 +396,7 @@ def snap(argv) -> int:
             return 2 if e.code() == grpc.StatusCode.INVALID_ARGUMENT else 1
     staged = _Staged()
     try:
-        img = _stage_outputs(staged, args, f, np, Image)
+        img = _stage_outputs(staged, args, f)
         staged.commit()
     except OSError as e:
         staged.discard()

@@ -16,8 +16,8 @@ def _read(path: Optional[str]) -> Optional[bytes]:
         return f.read()
 
 
-# Reconnect back-off: gRPC's default grows to 120 s, so a client whose server was down for half
-# a minute kept failing for some 14 s after the server was back; at most 2 s here.
+# Reconnect back-off: gRPC's default grows to 120 s, so a client whose server was down for 20 s
+# or more kept failing for 8-14 s after the server was back; at most 2 s here.
 RECONNECT_BACKOFF_MS = (500, 2000)  # initial, max
 
 

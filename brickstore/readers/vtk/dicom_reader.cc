@@ -182,8 +182,8 @@ std::string Deidentify(std::string text, const PatientIdentifiers& p) {
                 &needles);
   }
   const std::string& d = p.birth_date;
-  if (d.size() >= 8 && std::all_of(d.begin(), d.begin() + 8, [](char c) { return std::isdigit(
-                                                                      static_cast<unsigned char>(c)); })) {
+  const auto digit = [](char c) { return std::isdigit(static_cast<unsigned char>(c)) != 0; };
+  if (d.size() >= 8 && std::all_of(d.begin(), d.begin() + 8, digit)) {
     const std::string y = d.substr(0, 4), m = d.substr(4, 2), dd = d.substr(6, 2);
     needles.push_back(y + m + dd);
     for (const char* sep : {"-", ".", "/", " "}) {
