@@ -416,6 +416,62 @@ def test_unread_index_streams_take_stream_slots(tmp_path, server_factory):
     c.close()
 
 
+# A client that opens a FetchBricks stream, reads one payload and stops its own process: to the
+# server it is a client whose host vanished (its TCP still acknowledges, nothing answers pings).
+_VANISHING_CLIENT = """
+import os, signal, sys
+import grpc
+from gvx_client import brickstore
+ch = grpc.insecure_channel(sys.argv[1], options=[("grpc.http2.bdp_probe", 0)])
+keys = [brickstore.pb.BrickKey(level=0, x=x, y=y, z=z)
+        for z in range(4) for y in range(4) for x in range(4)] * 8
+stream = brickstore.pb_grpc.BrickStoreStub(ch).FetchBricks(
+    brickstore.pb.FetchBricksRequest(volume_id="ct_z", keys=keys))
+next(stream)
+print("reading", flush=True)
+os.kill(os.getpid(), signal.SIGSTOP)
+"""
+
+
+def test_vanished_client_gives_its_stream_slot_back(stores, server_factory):
+    """A client whose host vanishes mid-stream (here: a stopped process, which answers no
+    keepalive ping) held its --max-streams slot for ever: its stream's Write waited on a full
+    flow-control window, and after --max-streams such clients every FetchBricks was
+    RESOURCE_EXHAUSTED until a restart. The server now pings (--keepalive-time-ms) and drops a
+    connection whose ping goes unanswered (--keepalive-timeout-ms), freeing the slot."""
+    import subprocess
+    import sys
+
+    s = server_factory(stores, "--max-streams", 1, "--keepalive-time-ms", 1000,
+                       "--keepalive-timeout-ms", 500)
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(Path(__file__).resolve().parents[1] / "client"), os.environ.get("PYTHONPATH", "")]))
+    child = subprocess.Popen([sys.executable, "-c", _VANISHING_CLIENT, s.addr],
+                             stdout=subprocess.PIPE, env=env)
+    c = brickstore.connect(s.addr, timeout=5)
+    try:
+        assert child.stdout.readline() == b"reading\n"
+        # The slot is taken while the client is stopped ...
+        with pytest.raises(grpc.RpcError) as e:
+            list(c.fetch_bricks("ct_z", [(0, 0, 0, 0)]))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        # ... and given back once a ping goes unanswered (1 s + 0.5 s, with room).
+        deadline = time.monotonic() + 15
+        while True:
+            try:
+                assert len(list(c.fetch_bricks("ct_z", [(0, 0, 0, 0)]))) == 1
+                break
+            except grpc.RpcError as e:
+                if e.code() != grpc.StatusCode.RESOURCE_EXHAUSTED or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+    finally:
+        c.close()
+        child.kill()  # SIGKILL ends a stopped process too
+        child.wait(timeout=10)
+    assert s.alive()
+
+
 def test_max_keys_fits_the_receive_limit(stores, server_factory):
     """--max-keys is at most 131072: a request of that many keys in their largest encoding
     (every field a 5-byte varint: 26 bytes a key) still fits the server's 4 MiB receive limit,

@@ -1,7 +1,7 @@
 // gvx-brickstore --root DIR [--listen 127.0.0.1:PORT] [--tls-cert F --tls-key F]
 //   [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure] [--max-keys N] [--max-streams N]
 //   [--max-message-mb N] [--read-ahead-mb N] [--read-threads N] [--rescan-seconds S]
-//   [--log-requests]
+//   [--keepalive-time-ms MS] [--keepalive-timeout-ms MS] [--log-requests]
 // Serves the `.gvx` stores under DIR over gRPC (gvx.brickstore.v1 + grpc.health.v1).
 //
 // Security policy, checked before listening: a non-loopback address (or --require-auth) needs
@@ -9,6 +9,10 @@
 // verified against --tls-client-ca (mutual TLS), or both (then both are required); unless
 // --insecure is given explicitly; otherwise the process exits with status 2 and says why. The
 // token is never printed.
+// A stream holds one of --max-streams slots until it ends. A client whose host vanished (no FIN,
+// no RST) is found by keepalive pings: the server pings every --keepalive-time-ms and drops a
+// connection whose ping is not answered within --keepalive-timeout-ms, which ends its streams
+// and gives their slots back.
 // The main thread waits for SIGINT/SIGTERM (rescanning the root every --rescan-seconds), then
 // marks health NOT_SERVING and shuts down with a grace period.
 #include <grpcpp/grpcpp.h>
@@ -40,12 +44,16 @@ int Usage(int rc) {
                "         [--require-auth]\n"
                "         [--insecure] [--max-keys N (4096, at most 131072)] [--max-streams N (16)]\n"
                "         [--max-message-mb N (64)] [--read-ahead-mb N (128)] [--read-threads N]\n"
-               "         [--rescan-seconds S (5)] [--log-requests]\n"
+               "         [--rescan-seconds S (5)] [--keepalive-time-ms MS (30000)]\n"
+               "         [--keepalive-timeout-ms MS (10000)] [--log-requests]\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
                "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
                "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
                "file as well, both are required. --read-ahead-mb: stored bytes each FetchBricks\n"
-               "stream reads ahead of what it has sent (at least one brick).\n");
+               "stream reads ahead of what it has sent (at least one brick). Keepalive: the\n"
+               "server pings each client connection every --keepalive-time-ms and drops it when\n"
+               "a ping is not answered within --keepalive-timeout-ms, ending its streams and\n"
+               "freeing their --max-streams slots.\n");
   return rc;
 }
 
@@ -65,6 +73,7 @@ int main(int argc, char** argv) {
   bool insecure = false, require_auth = false, log_requests = false;
   gvx::BrickStoreLimits limits;
   uint32_t max_message_mb = 64, rescan_seconds = 5, read_ahead_mb = 128;
+  uint32_t keepalive_time_ms = 30000, keepalive_timeout_ms = 10000;
   uint32_t read_threads = std::max(4u, 2 * std::thread::hardware_concurrency());
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
@@ -96,6 +105,10 @@ int main(int argc, char** argv) {
     else if (a == "--read-ahead-mb") number("--read-ahead-mb", 1, 65536, &read_ahead_mb);
     else if (a == "--read-threads") number("--read-threads", 1, 1024, &read_threads);
     else if (a == "--rescan-seconds") number("--rescan-seconds", 1, 86400, &rescan_seconds);
+    else if (a == "--keepalive-time-ms")
+      number("--keepalive-time-ms", 1000, 7200000, &keepalive_time_ms);
+    else if (a == "--keepalive-timeout-ms")
+      number("--keepalive-timeout-ms", 100, 600000, &keepalive_timeout_ms);
     else if (a == "-h" || a == "--help") return Usage(0);
     else {
       std::fprintf(stderr, "gvx-brickstore: unknown argument '%s'\n", a.c_str());
@@ -154,6 +167,18 @@ int main(int argc, char** argv) {
   builder.RegisterService(&service);
   builder.SetMaxReceiveMessageSize(gvx::kMaxRequestBytes);  // fits --max-keys' largest request
   builder.SetMaxSendMessageSize(max_message);
+  // Keepalive: a stream whose client's host vanished (no FIN, no RST) would otherwise hold its
+  // thread and its --max-streams slot for ever: blocked in Write on a full flow-control window,
+  // the server sends nothing that TCP could find undelivered, so after --max-streams such
+  // clients every stream was refused until a restart. The server pings every
+  // --keepalive-time-ms (30 s), also on connections without data or calls, and drops the
+  // connection after --keepalive-timeout-ms (10 s) without an answer; clients may ping as often
+  // as every 10 s, with or without calls.
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIME_MS, int(keepalive_time_ms));
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_TIMEOUT_MS, int(keepalive_timeout_ms));
+  builder.AddChannelArgument(GRPC_ARG_KEEPALIVE_PERMIT_WITHOUT_CALLS, 1);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MAX_PINGS_WITHOUT_DATA, 0);
+  builder.AddChannelArgument(GRPC_ARG_HTTP2_MIN_RECV_PING_INTERVAL_WITHOUT_DATA_MS, 10000);
   // Streams (FetchBricks and GetBrickIndex together, at most max_streams) can each hold a
   // thread for as long as their client is slow to read; the rest of the quota keeps unary
   // calls, health checks and the refusal of extra streams answered meanwhile.
