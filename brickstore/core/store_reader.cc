@@ -78,11 +78,18 @@ StoreReader::~StoreReader() {
 Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* out) {
   std::unique_ptr<StoreReader> r(new StoreReader());
   r->path_ = path;
-  r->fd_ = open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  // O_NONBLOCK: opening a FIFO for reading blocks until a writer comes, and a brick store
+  // stats a name before opening it, so a FIFO renamed onto a store's name in between hung the
+  // opening thread for ever (with the catalog's scan lock, every later scan too). On a regular
+  // file the flag changes nothing; anything else is refused right after the open.
+  r->fd_ = open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NONBLOCK);
   if (r->fd_ < 0) return Status::Error(path + ": cannot open: " + std::strerror(errno));
   struct stat st;
   if (fstat(r->fd_, &st) != 0) return Status::Error(path + ": cannot stat");
+  if (!S_ISREG(st.st_mode)) return Status::Error(path + ": not a regular file");
   r->file_bytes_ = uint64_t(st.st_size);
+  r->file_device_ = uint64_t(st.st_dev);
+  r->file_inode_ = uint64_t(st.st_ino);
   if (r->file_bytes_ < kHeaderBytes)
     return Status::Error(path + ": not a GVX store (file is shorter than the header)");
   StoreHeader& h = r->header_;

@@ -1,6 +1,7 @@
 // StoreReader: random access to the bricks of one `.gvx` store by (variant, level, x, y, z).
 // Open() validates the header, the index and the metadata (magic, version, CRCs, offsets inside
 // the file) so that a damaged store is refused up front; ReadBrick() verifies each payload's CRC.
+// Only a regular file (or a symlink to one) opens; anything else is refused without blocking.
 // Version-1 stores have the mean variant only (pyramid().variants == 1); a key of another
 // variant is then invalid, and callers that want extremes fall back to the mean themselves.
 //
@@ -31,6 +32,10 @@ class StoreReader {
   const VolumeInfo& info() const { return info_; }
   const std::string& metadata_json() const { return meta_; }
   uint64_t file_bytes() const { return file_bytes_; }
+  // The identity of the file opened (fstat of the descriptor, so of a symlink's target): lets a
+  // caller that stat-ed a name check that it opened that file and not one renamed over it since.
+  uint64_t file_device() const { return file_device_; }
+  uint64_t file_inode() const { return file_inode_; }
 
   // 1 (mean) or 3 (mean, max, min).
   uint32_t variants() const { return pyramid_.variants; }
@@ -58,6 +63,8 @@ class StoreReader {
   std::string path_;
   int fd_ = -1;
   uint64_t file_bytes_ = 0;
+  uint64_t file_device_ = 0;
+  uint64_t file_inode_ = 0;
   StoreHeader header_{};
   PyramidGeometry pyramid_;
   VolumeInfo info_;

@@ -1,14 +1,19 @@
 // Unit tests of the store format pieces: CRC-32C, pyramid arithmetic, writer/reader round trip,
 // corruption and truncation detection, atomic commit.
+#include <fcntl.h>
 #include <gtest/gtest.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <array>
+#include <chrono>
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <future>
 #include <iterator>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -365,6 +370,24 @@ TEST(Store, FailedRunLeavesNothingBehind) {
   // The folder is empty: no store, no temporary file.
   EXPECT_EQ(system(("test -z \"$(ls -A " + dir + ")\"").c_str()), 0);
   system(("rm -rf " + dir).c_str());
+}
+
+// A FIFO under a store's name (a brick store stats the name, then opens it) is refused at
+// once: opening it for reading used to wait for a writer for ever.
+TEST(Store, AFifoIsRefusedWithoutBlocking) {
+  const std::string path = ::testing::TempDir() + "/gvx_fifo_" + std::to_string(getpid()) + ".gvx";
+  ASSERT_EQ(mkfifo(path.c_str(), 0600), 0);
+  auto opening = std::async(std::launch::async, [&] {
+    std::unique_ptr<StoreReader> r;
+    return StoreReader::Open(path, &r);
+  });
+  const bool returned = opening.wait_for(std::chrono::seconds(5)) == std::future_status::ready;
+  if (!returned) close(open(path.c_str(), O_WRONLY | O_NONBLOCK));  // a writer unblocks it
+  EXPECT_TRUE(returned) << "StoreReader::Open blocked on a FIFO";
+  Status s = opening.get();
+  EXPECT_FALSE(s.ok());
+  if (returned) EXPECT_NE(s.message().find("not a regular file"), std::string::npos) << s.message();
+  std::remove(path.c_str());
 }
 
 }  // namespace
