@@ -45,6 +45,7 @@ VolumeCatalog::VolumeCatalog(std::string root, VolumeCatalogOptions options)
 
 VolumeCatalog::FileStamp VolumeCatalog::StampOf(const struct stat& st) {
   FileStamp stamp;
+  stamp.device = st.st_dev;
   stamp.inode = st.st_ino;
   stamp.size = st.st_size;
   stamp.mtime_ns = int64_t(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
@@ -67,11 +68,36 @@ VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileS
     threw = true;
     reader.reset();
   }
+  // The name is opened after it was stat-ed, and open() follows symlinks: if what the reader
+  // opened is not the file stat-ed, the name changed in between. A regular file under the name
+  // now that is the one opened is an ordinary replacement (served under its own stamp);
+  // anything else (a symlink renamed onto the name, which may lead out of the root) is refused,
+  // under a stamp no file has, so that the next lookup stats and opens the name anew.
+  bool swapped = false;
+  if (!threw && s.ok() &&
+      (uint64_t(stamp.device) != reader->file_device() ||
+       uint64_t(stamp.inode) != reader->file_inode())) {
+    const std::string path = root_ + "/" + name;
+    struct stat st;
+    if (lstat(path.c_str(), &st) == 0 && S_ISREG(st.st_mode) &&
+        uint64_t(st.st_dev) == reader->file_device() &&
+        uint64_t(st.st_ino) == reader->file_inode()) {
+      e.stamp = StampOf(st);
+    } else {
+      swapped = true;
+      e.stamp.size = -1;
+    }
+  }
   if (threw) {
     std::fprintf(stderr, "gvx-brickstore: skipping %s: opening it failed (exception)\n",
                  name.c_str());
   } else if (!s.ok()) {
     std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
+  } else if (swapped) {
+    std::fprintf(stderr,
+                 "gvx-brickstore: skipping %s: its name was changed to another file while it "
+                 "was opened\n",
+                 id.c_str());
   } else if (!IsValidUtf8(reader->metadata_json())) {
     // GetVolume sends it as a protobuf string: no client could decode the response.
     std::fprintf(stderr, "gvx-brickstore: skipping %s: its metadata is not UTF-8\n", id.c_str());

@@ -2,12 +2,14 @@
 // that is under its name now. The id is the file name without `.gvx` and must match
 // [A-Za-z0-9_-][A-Za-z0-9._-]{0,127}; a request's id is looked up in the scanned map, and only
 // an id a scan found there is ever turned back into a path (to stat it), so no request can
-// reach a file outside the root. Skipped: dotfiles (the writer's `.NAME.gvx.tmp-PID`), names
-// that break the pattern, anything that is not a regular file (symlinks included), and files
-// that StoreReader refuses or whose opening throws (one bad file never takes the server down),
-// stores whose metadata is not UTF-8 (GetVolume sends it as a protobuf string), and stores with
-// a brick too large for the send limit (no fetch of it could succeed: the log
-// says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
+// reach a file outside the root; and a reader is served only if it opened the very file that
+// was stat-ed there (same device and inode), so a symlink renamed onto the name between the
+// stat and the open is never followed out of the root. Skipped: dotfiles (the writer's
+// `.NAME.gvx.tmp-PID`), names that break the pattern, anything that is not a regular file
+// (symlinks included), and files that StoreReader refuses or whose opening throws (one bad file
+// never takes the server down), stores whose metadata is not UTF-8 (GetVolume sends it as a
+// protobuf string), and stores with a brick too large for the send limit (no fetch of it could
+// succeed: the log says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
 // re-opened on every scan, and is retried once it changes. Find stats a known id's file on
 // every call, so a store replaced by rename (the writer's temporary renamed onto NAME.gvx) is
 // served from a fresh reader at the next lookup, not only after the next scan, and a removed
@@ -73,11 +75,12 @@ class VolumeCatalog {
 
  private:
   struct FileStamp {
+    dev_t device = 0;
     ino_t inode = 0;
-    off_t size = 0;
+    off_t size = 0;  // -1: matches no file (see OpenEntry)
     int64_t mtime_ns = 0;
     bool operator==(const FileStamp& o) const {
-      return inode == o.inode && size == o.size && mtime_ns == o.mtime_ns;
+      return device == o.device && inode == o.inode && size == o.size && mtime_ns == o.mtime_ns;
     }
   };
   struct Entry {
@@ -86,9 +89,9 @@ class VolumeCatalog {
   };
 
   static FileStamp StampOf(const struct stat& st);
-  // Opens ROOT/ID.gvx (whose stat gave `stamp`) with the checks above, logging what it serves
+  // Opens ROOT/ID.gvx (whose lstat gave `stamp`) with the checks above, logging what it serves
   // or why it skips the file; `replaces`: a reader of an earlier file of this id was served.
-  // Takes no lock.
+  // The entry's stamp is that of the file the reader opened. Takes no lock.
   Entry OpenEntry(const std::string& id, const FileStamp& stamp, bool replaces) const;
 
   std::string root_;

@@ -10,8 +10,10 @@
 #include <algorithm>
 #include <cstdio>
 #include <fstream>
+#include <functional>
 #include <iterator>
 #include <new>
+#include <utility>
 #include <vector>
 
 #include "brickstore/core/crc32c.h"
@@ -226,6 +228,80 @@ TEST(VolumeCatalog, FindStopsServingAFileReplacedByJunk) {
   EXPECT_EQ(opens, 2);
   EXPECT_TRUE(catalog.List().empty());
   std::remove((root + "/v.gvx").c_str());
+  rmdir(root.c_str());
+}
+
+// The catalog serves the file it stat-ed under the root, never what the name leads to when it
+// is opened: a symlink renamed onto the name between the stat and the open (here by the open
+// hook, so the race is certain) served a store outside the root, listed after a scan, and after
+// a lookup served for as long as the stat-ed file was put back unchanged. A regular store
+// renamed onto the name in that moment (an ordinary replacement) is served, under its own stamp.
+TEST(VolumeCatalog, ServesOnlyTheFileItStatted) {
+  const std::string root = MakeRoot("swap");
+  const std::string v = root + "/v.gvx", outside = root + "_outside.gvx";
+  WritePhantomStore(v, 16);
+  WritePhantomStore(outside, 24);
+  auto rename_or_fail = [](const std::string& from, const std::string& to) {
+    ASSERT_EQ(std::rename(from.c_str(), to.c_str()), 0) << from << " -> " << to;
+  };
+  auto link_outside_onto_v = [&] {
+    ASSERT_EQ(symlink(outside.c_str(), (root + "/.link").c_str()), 0);
+    rename_or_fail(root + "/.link", v);
+  };
+  // What the next open does instead of StoreReader::Open alone (once).
+  std::function<Status(const std::string&, std::unique_ptr<StoreReader>*)> next_open;
+  int opens = 0;
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::hours(1);
+  options.open = [&](const std::string& path, std::unique_ptr<StoreReader>* out) {
+    ++opens;
+    if (next_open) return std::exchange(next_open, nullptr)(path, out);
+    return StoreReader::Open(path, out);
+  };
+  VolumeCatalog catalog(root, options);
+
+  // A scan: the symlink comes between its stat and its open.
+  next_open = [&](const std::string& path, std::unique_ptr<StoreReader>* out) {
+    link_outside_onto_v();
+    return StoreReader::Open(path, out);
+  };
+  EXPECT_EQ(catalog.Rescan(), 0u);
+  EXPECT_TRUE(catalog.List().empty());
+
+  // A lookup of a known id whose file changed: the symlink comes between its stat and its
+  // open, and the stat-ed file is put back after.
+  ASSERT_EQ(std::remove(v.c_str()), 0);
+  WritePhantomStore(v, 16);
+  ASSERT_EQ(catalog.Rescan(), 1u);
+  WritePhantomStore(v, 32);  // renamed onto v.gvx: another inode
+  next_open = [&](const std::string& path, std::unique_ptr<StoreReader>* out) {
+    rename_or_fail(v, root + "/.keep");
+    link_outside_onto_v();
+    Status s = StoreReader::Open(path, out);
+    rename_or_fail(root + "/.keep", v);
+    return s;
+  };
+  std::shared_ptr<const StoreReader> r = catalog.Find("v");
+  EXPECT_TRUE(r == nullptr) << "served the store outside the root";
+  r = catalog.Find("v");  // the file stat-ed then, unchanged since
+  ASSERT_NE(r, nullptr);
+  EXPECT_EQ(r->header().dims[0], 32u) << "served the store outside the root";
+
+  // An ordinary replacement in that moment: the new store, and no re-open at the next lookup.
+  WritePhantomStore(root + "/.next", 40);
+  WritePhantomStore(v, 16);
+  next_open = [&](const std::string& path, std::unique_ptr<StoreReader>* out) {
+    rename_or_fail(root + "/.next", v);
+    return StoreReader::Open(path, out);
+  };
+  r = catalog.Find("v");
+  ASSERT_NE(r, nullptr);
+  EXPECT_EQ(r->header().dims[0], 40u);
+  const int opened = opens;
+  EXPECT_TRUE(catalog.Find("v") == r);
+  EXPECT_EQ(opens, opened);
+  std::remove(v.c_str());
+  std::remove(outside.c_str());
   rmdir(root.c_str());
 }
 
