@@ -637,6 +637,65 @@ def test_damaged_and_crafted_stores_are_not_served(stores, tmp_path, server_fact
     c.close()
 
 
+def with_metadata(good, meta):
+    """A store's bytes with its metadata replaced by ``meta`` (a dict; CRCs redone)."""
+    import json
+
+    io, ic, mo, mb = struct.unpack_from("<4Q", good, 48)
+    raw = json.dumps(meta).encode()
+    data = bytearray(good[:mo]) + raw
+    struct.pack_into("<Q", data, 72, len(raw))
+    return recrc(data)
+
+
+def test_metadata_and_index_fit_the_send_limit(tmp_path, server_factory):
+    """GetVolume and ListVolumes answers fit --max-message-mb, whatever the metadata: a store
+    whose metadata alone does not fit is skipped at load (one log line naming the flag, as for
+    too large bricks), where every GetVolume of it failed with gRPC's opaque "Sent message
+    larger than max"; an index that does not fit beside the metadata goes by GetBrickIndex
+    (the client does that by itself), where GetVolume failed; and a "modality" too long to be
+    one is left out of the summary, where two stores with 3 MiB of it broke ListVolumes for
+    every volume."""
+    import json
+
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    good = phantom_store(src, "good", (32, 32, 32), "none", 16).read_bytes()
+    meta = json.loads(good[struct.unpack_from("<Q", good, 64)[0]:][
+        : struct.unpack_from("<Q", good, 72)[0]])
+    (root / "good.gvx").write_bytes(good)
+    (root / "huge_meta.gvx").write_bytes(with_metadata(good, dict(meta, notes="n" * (5 << 20))))
+    for name in ("long_modality_1", "long_modality_2"):
+        (root / f"{name}.gvx").write_bytes(with_metadata(good, dict(meta, modality="M" * (3 << 20))))
+    # An index of 1.5 MB (all variants) under 3 MiB of metadata: 4.5 MiB together.
+    many = phantom_store(src, "many", (96, 96, 96), "lz4", 4).read_bytes()
+    mmeta = json.loads(many[struct.unpack_from("<Q", many, 64)[0]:][
+        : struct.unpack_from("<Q", many, 72)[0]])
+    (root / "many.gvx").write_bytes(with_metadata(many, dict(mmeta, notes="n" * (3 << 20))))
+    st = Store(str(root / "many.gvx"))
+    assert 1 << 20 < st.entries.nbytes < 2 << 20
+
+    s = server_factory(root, "--max-message-mb", 4)
+    assert re.search(r"skipping huge_meta: its metadata of 52\d{5} bytes does not fit the 4 MiB "
+                     r"message limit; raise --max-message-mb to 6 or more", s.stderr()), s.stderr()
+    c = brickstore.connect(s.addr, timeout=10)
+    vols = {v.volume_id: v for v in c.list_volumes()}
+    assert sorted(vols) == ["good", "long_modality_1", "long_modality_2", "many"]
+    assert vols["good"].modality == "CT" and vols["long_modality_1"].modality == ""
+    with pytest.raises(grpc.RpcError) as err:
+        c.get_volume("huge_meta")
+    assert err.value.code() == grpc.StatusCode.NOT_FOUND
+    assert json.loads(c.get_volume("long_modality_1").metadata_json)["modality"] == "M" * (3 << 20)
+    v = c.get_volume_message("many", all_variants=True)
+    assert not v.index_inline and not v.index_entries
+    info = c.get_volume("many")  # by GetBrickIndex
+    assert info.entries.tobytes() == st.entries.tobytes()
+    assert c.get_volume_message("many").index_inline  # the mean's index alone fits
+    assert c.get_volume_message("good", all_variants=True).index_inline
+    c.close()
+
+
 def file_header_crc(path):
     """CRC-32C of a store file's header bytes [0, 508), computed here from the file."""
     head = Path(path).read_bytes()[:512]

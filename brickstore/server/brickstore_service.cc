@@ -28,7 +28,11 @@ std::string MetadataModality(const std::string& metadata_json) {
   const nlohmann::json j = nlohmann::json::parse(metadata_json, nullptr, /*allow_exceptions=*/false);
   if (!j.is_object()) return std::string();
   const auto it = j.find("modality");
-  return it != j.end() && it->is_string() ? it->get<std::string>() : std::string();
+  if (it == j.end() || !it->is_string()) return std::string();
+  // Every summary of ListVolumes carries it: a crafted store's megabytes of "modality" made the
+  // whole list too large to send. A DICOM modality (a CS value) is at most 16 characters.
+  const std::string& m = it->get_ref<const std::string&>();
+  return m.size() <= kMaxModalityBytes ? m : std::string();
 }
 
 namespace {
@@ -179,7 +183,11 @@ grpc::Status BrickStoreService::GetVolume(grpc::ServerContext* ctx,
   v->set_rescale_slope(r->info().rescale_slope);
   v->set_rescale_intercept(r->info().rescale_intercept);
   size_t index_bytes = (all ? p.entry_count() : p.total_bricks) * sizeof(BrickEntry);
-  bool inline_index = !req->omit_index() && index_bytes <= limits_.max_inline_index_bytes;
+  // Inlined only where it fits the send limit beside everything else (the metadata may be up to
+  // 16 MiB): otherwise gRPC refused the answer, where GetBrickIndex could have sent the index.
+  // The index field adds its tag and length (6 bytes at most), index_inline 2.
+  bool inline_index = !req->omit_index() && index_bytes <= limits_.max_inline_index_bytes &&
+                      v->ByteSizeLong() + index_bytes + 8 <= limits_.max_message_bytes;
   v->set_index_inline(inline_index);
   if (inline_index) v->set_index_entries(r->entries().data(), index_bytes);
   return grpc::Status::OK;

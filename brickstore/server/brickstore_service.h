@@ -24,7 +24,9 @@
 namespace gvx {
 
 // The "modality" string of a store's metadata JSON ("CT", "MR", ...), or "" when it has none
-// (or the JSON is not an object): the VolumeSummary's modality.
+// (or the JSON is not an object, or the string is longer than kMaxModalityBytes): the
+// VolumeSummary's modality.
+constexpr size_t kMaxModalityBytes = 64;
 std::string MetadataModality(const std::string& metadata_json);
 
 // The server's receive limit. Requests are small; the largest is a FetchBricksRequest, whose

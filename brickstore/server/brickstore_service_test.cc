@@ -8,6 +8,7 @@
 #include <unistd.h>
 
 #include <cstdio>
+#include <string>
 
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
@@ -26,6 +27,16 @@ TEST(MetadataModality, IsEmptyWhereTheMetadataHasNone) {
   EXPECT_EQ(MetadataModality(R"(["modality", "CT"])"), "");  // not an object
   EXPECT_EQ(MetadataModality("{\"modality\": \"CT\""), "");  // truncated JSON
   EXPECT_EQ(MetadataModality(""), "");
+}
+
+// Every VolumeSummary of ListVolumes carries the modality, so one crafted store with a long
+// "modality" made the whole list larger than the send limit. A DICOM modality is at most 16
+// characters; anything over 64 bytes is not one.
+TEST(MetadataModality, IsEmptyWhereItIsTooLongToBeOne) {
+  EXPECT_EQ(MetadataModality(R"({"modality": ")" + std::string(64, 'M') + "\"}"),
+            std::string(64, 'M'));
+  EXPECT_EQ(MetadataModality(R"({"modality": ")" + std::string(65, 'M') + "\"}"), "");
+  EXPECT_EQ(MetadataModality(R"({"modality": ")" + std::string(5 << 20, 'M') + "\"}"), "");
 }
 
 // The catalog does not serve a store whose bricks exceed the send limit; should the service

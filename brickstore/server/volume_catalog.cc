@@ -101,6 +101,18 @@ VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileS
   } else if (!IsValidUtf8(reader->metadata_json())) {
     // GetVolume sends it as a protobuf string: no client could decode the response.
     std::fprintf(stderr, "gvx-brickstore: skipping %s: its metadata is not UTF-8\n", id.c_str());
+  } else if (const uint64_t meta = reader->metadata_json().size();
+             options_.max_message_bytes != 0 &&
+             meta + kVolumeOverheadBytes > options_.max_message_bytes) {
+    // GetVolume sends the metadata whole, even without the index: gRPC would refuse every
+    // answer with an opaque RESOURCE_EXHAUSTED.
+    const uint64_t need_mb = (meta + kVolumeOverheadBytes + (1u << 20) - 1) >> 20;
+    std::fprintf(stderr,
+                 "gvx-brickstore: skipping %s: its metadata of %llu bytes does not fit the %llu "
+                 "MiB message limit; raise --max-message-mb to %llu or more\n",
+                 id.c_str(), (unsigned long long)meta,
+                 (unsigned long long)(options_.max_message_bytes >> 20),
+                 (unsigned long long)need_mb);
   } else if (const uint64_t largest = LargestStored(*reader);
              options_.max_message_bytes != 0 &&
              largest + kBrickPayloadOverheadBytes > options_.max_message_bytes) {

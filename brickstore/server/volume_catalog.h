@@ -8,8 +8,8 @@
 // `.NAME.gvx.tmp-PID`), names that break the pattern, anything that is not a regular file
 // (symlinks included), and files that StoreReader refuses or whose opening throws (one bad file
 // never takes the server down), stores whose metadata is not UTF-8 (GetVolume sends it as a
-// protobuf string), and stores with a brick too large for the send limit (no fetch of it could
-// succeed: the log says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
+// protobuf string), and stores with a brick or metadata too large for the send limit (no fetch
+// or GetVolume of it could succeed: the log says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
 // re-opened on every scan, and is retried once it changes. Find stats a known id's file on
 // every call, so a store replaced by rename (the writer's temporary renamed onto NAME.gvx) is
 // served from a fresh reader at the next lookup, not only after the next scan, and a removed
@@ -43,13 +43,17 @@ bool IsValidVolumeId(const std::string& id);
 // What a BrickPayload message adds to its brick's stored bytes (key, ordinal, codec, flags,
 // value, CRC, sizes, variant and the data field's tag and length: under 100 bytes), with room.
 constexpr uint64_t kBrickPayloadOverheadBytes = 1024;
+// What a Volume message adds to its metadata and index (geometry, matrix, at most 33 levels,
+// window, CRCs: under 3 KiB), with room.
+constexpr uint64_t kVolumeOverheadBytes = 16 << 10;
 
 struct VolumeCatalogOptions {
   // A lookup miss rescans at most this often (bounds the work a client can cause by asking for
   // unknown ids).
   std::chrono::milliseconds min_rescan_interval{200};
   // The server's send limit in bytes (0: none). A store is served only if its largest stored
-  // brick plus kBrickPayloadOverheadBytes fits.
+  // brick plus kBrickPayloadOverheadBytes fits, and its metadata plus kVolumeOverheadBytes (the
+  // GetVolume answer without the index).
   uint64_t max_message_bytes = 0;
   // Opens one store; null: StoreReader::Open. Tests inject failures here.
   std::function<Status(const std::string& path, std::unique_ptr<StoreReader>* out)> open;

@@ -114,15 +114,37 @@ TEST(VolumeCatalog, SkipsAFileWhoseOpeningThrows) {
 // the send limit: exactly at the limit it is, one byte less and it is skipped.
 TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
   const std::string root = MakeRoot("limit");
-  WritePhantomStore(root + "/v.gvx", 32, 16);
+  WritePhantomStore(root + "/v.gvx", 64, 32);
   std::unique_ptr<StoreReader> r;
   ASSERT_TRUE(StoreReader::Open(root + "/v.gvx", &r).ok());
   uint64_t largest = 0;
   for (const BrickEntry& e : r->entries())
     if (!(e.flags & kConstant)) largest = std::max<uint64_t>(largest, e.stored_bytes);
-  ASSERT_GT(largest, 0u);
+  // Bricks large enough that the brick, not the metadata, is what meets the limit.
+  ASSERT_GT(largest, r->metadata_json().size() + kVolumeOverheadBytes);
   VolumeCatalogOptions options;
   options.max_message_bytes = largest + kBrickPayloadOverheadBytes;
+  EXPECT_EQ(VolumeCatalog(root, options).Rescan(), 1u);
+  options.max_message_bytes -= 1;
+  VolumeCatalog tight(root, options);
+  EXPECT_EQ(tight.Rescan(), 0u);
+  EXPECT_EQ(tight.Find("v"), nullptr);
+  std::remove((root + "/v.gvx").c_str());
+  rmdir(root.c_str());
+}
+
+// A store is served only if its metadata, with the rest of a GetVolume answer, fits the send
+// limit: GetVolume sends it whole (even without the index), so otherwise every GetVolume of it
+// failed with gRPC's own RESOURCE_EXHAUSTED.
+TEST(VolumeCatalog, SkipsAStoreWithMetadataOverTheSendLimit) {
+  const std::string root = MakeRoot("meta_limit");
+  WritePhantomStore(root + "/v.gvx", 32, 16);
+  std::unique_ptr<StoreReader> r;
+  ASSERT_TRUE(StoreReader::Open(root + "/v.gvx", &r).ok());
+  const uint64_t meta = r->metadata_json().size();
+  ASSERT_GT(meta, 0u);
+  VolumeCatalogOptions options;
+  options.max_message_bytes = meta + kVolumeOverheadBytes;
   EXPECT_EQ(VolumeCatalog(root, options).Rescan(), 1u);
   options.max_message_bytes -= 1;
   VolumeCatalog tight(root, options);
