@@ -49,6 +49,7 @@ VolumeCatalog::FileStamp VolumeCatalog::StampOf(const struct stat& st) {
   stamp.inode = st.st_ino;
   stamp.size = st.st_size;
   stamp.mtime_ns = int64_t(st.st_mtim.tv_sec) * 1000000000 + st.st_mtim.tv_nsec;
+  stamp.ctime_ns = int64_t(st.st_ctim.tv_sec) * 1000000000 + st.st_ctim.tv_nsec;
   return stamp;
 }
 

@@ -9,8 +9,9 @@
 // (symlinks included), and files that StoreReader refuses or whose opening throws (one bad file
 // never takes the server down), stores whose metadata is not UTF-8 (GetVolume sends it as a
 // protobuf string), and stores with a brick or metadata too large for the send limit (no fetch
-// or GetVolume of it could succeed: the log says which flag to raise). Every file is remembered by inode/size/mtime: a refused one is not
-// re-opened on every scan, and is retried once it changes. Find stats a known id's file on
+// or GetVolume of it could succeed: the log says which flag to raise). Every file is remembered
+// by inode/size/mtime/ctime: a refused one is not re-opened on every scan, and is retried once
+// it changes. Find stats a known id's file on
 // every call, so a store replaced by rename (the writer's temporary renamed onto NAME.gvx) is
 // served from a fresh reader at the next lookup, not only after the next scan, and a removed
 // one is NOT_FOUND at once; streams holding the old reader finish undisturbed (it keeps its
@@ -83,8 +84,12 @@ class VolumeCatalog {
     ino_t inode = 0;
     off_t size = 0;  // -1: matches no file (see OpenEntry)
     int64_t mtime_ns = 0;
+    // A file rewritten in place with its mtime put back (utimensat, a restore, a copy keeping
+    // times) keeps inode, size and mtime; its change time moves, and no caller can set it.
+    int64_t ctime_ns = 0;
     bool operator==(const FileStamp& o) const {
-      return device == o.device && inode == o.inode && size == o.size && mtime_ns == o.mtime_ns;
+      return device == o.device && inode == o.inode && size == o.size && mtime_ns == o.mtime_ns &&
+             ctime_ns == o.ctime_ns;
     }
   };
   struct Entry {

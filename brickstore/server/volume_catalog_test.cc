@@ -3,6 +3,7 @@
 // serves the file under the id now (replaced by rename, removed).
 #include "brickstore/server/volume_catalog.h"
 
+#include <fcntl.h>
 #include <gtest/gtest.h>
 #include <sys/stat.h>
 #include <unistd.h>
@@ -224,6 +225,62 @@ TEST(VolumeCatalog, FindServesTheFileUnderTheIdNow) {
     std::vector<uint8_t> stored;
     EXPECT_TRUE(old_reader->ReadStored(old_reader->pyramid().KeyOf(i), &stored).ok()) << i;
   }
+  rmdir(root.c_str());
+}
+
+// A store rewritten in place (same inode) with another of the same size, its mtime put back
+// (a restore, `touch -r`, a copy tool that keeps times): inode, size and mtime all stayed, so
+// the old reader was served for ever, its header CRC vouching for a file that no longer had it
+// and every brick failing its CRC. The change time, which no caller can set, tells.
+TEST(VolumeCatalog, FindServesAFileRewrittenInPlaceWithItsMtimePutBack) {
+  const std::string root = MakeRoot("inplace");
+  const std::string path = root + "/v.gvx", other = root + "/.other";
+  PhantomOptions po;
+  po.dims[0] = po.dims[1] = po.dims[2] = 16;
+  PrefilterOptions pf;
+  pf.brick_size = 8;
+  {
+    PhantomSource ph(po);
+    ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok());
+  }
+  po.seed = 99;  // the same geometry and size, other voxels
+  {
+    PhantomSource ph(po);
+    ASSERT_TRUE(Prefilter(ph, other, pf, nullptr).ok());
+  }
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::hours(1);
+  VolumeCatalog catalog(root, options);
+  ASSERT_EQ(catalog.Rescan(), 1u);
+  std::shared_ptr<const StoreReader> old_reader = catalog.Find("v");
+  ASSERT_NE(old_reader, nullptr);
+  struct stat before;
+  ASSERT_EQ(stat(path.c_str(), &before), 0);
+  std::string bytes;
+  {
+    std::ifstream in(other, std::ios::binary);
+    bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  }
+  ASSERT_EQ(bytes.size(), size_t(before.st_size));
+  {
+    std::fstream out(path, std::ios::in | std::ios::out | std::ios::binary);  // no truncation
+    out.write(bytes.data(), std::streamsize(bytes.size()));
+    ASSERT_TRUE(out.good());
+  }
+  const struct timespec times[2] = {before.st_atim, before.st_mtim};
+  ASSERT_EQ(utimensat(AT_FDCWD, path.c_str(), times, 0), 0);
+  struct stat after;
+  ASSERT_EQ(stat(path.c_str(), &after), 0);
+  ASSERT_EQ(after.st_ino, before.st_ino);
+  ASSERT_EQ(after.st_mtim.tv_nsec, before.st_mtim.tv_nsec);
+  std::shared_ptr<const StoreReader> now = catalog.Find("v");
+  ASSERT_NE(now, nullptr);
+  EXPECT_NE(now, old_reader);
+  EXPECT_NE(now->header().header_crc32c, old_reader->header().header_crc32c);
+  std::vector<uint8_t> brick(now->brick_bytes());
+  EXPECT_TRUE(now->ReadBrick(BrickKey{0, 1, 1, 1}, brick.data()).ok());
+  std::remove(path.c_str());
+  std::remove(other.c_str());
   rmdir(root.c_str());
 }
 
