@@ -69,10 +69,11 @@ def store_geometry(path):
 class Proc:
     """A server process whose stderr goes to a file; waits for its "listening ... port N"."""
 
-    def __init__(self, argv, log, expect_start=True):
+    def __init__(self, argv, log, expect_start=True, **popen_kw):
         self.log = Path(log)
         self.logf = open(self.log, "ab")
-        self.proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=self.logf)
+        self.proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL,
+                                     stderr=self.logf, **popen_kw)
         self.port = None
         if not expect_start:
             return

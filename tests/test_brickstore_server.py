@@ -637,6 +637,49 @@ def test_damaged_and_crafted_stores_are_not_served(stores, tmp_path, server_fact
     c.close()
 
 
+@pytest.mark.parametrize("soft, hard", [(128, 128), (128, 4096)])
+def test_more_stores_than_open_files(tmp_path, soft, hard):
+    """Every served store holds an open file. With more stores than the open file limit (1024
+    by default; here 128 and 200 stores) gRPC found no descriptor for its eventfd and the
+    server aborted at start. It now raises its soft limit to the hard one (then serves all),
+    and under a hard limit serves at most three quarters of it, logging how many it left out
+    and which limit to raise, and answers every call."""
+    import resource
+
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    one = phantom_store(src, "one", (16, 16, 16), "none", 8)
+    for i in range(200):
+        os.link(one, root / f"s{i:03d}.gvx")
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+
+    argv = [tool("gvx-brickstore"), "--root", root, "--listen", "127.0.0.1:0"]
+    s = Proc(argv, tmp_path / "server.log", preexec_fn=limit)  # raises if it does not start
+    try:
+        c = brickstore.connect(s.addr, timeout=10)
+        vols = c.list_volumes()
+        if hard >= 4096:
+            assert len(vols) == 200
+            assert "open file limit 4096" in s.stderr()
+        else:
+            assert len(vols) == 64  # 128 less a quarter, at least 64, for gRPC and streams
+            assert ("not serving 136 more stores: at most 64 are served, each holding an open "
+                    "file (raise the open file limit, ulimit -n)") in s.stderr()
+            assert "not a valid store" not in s.stderr()
+        assert len(list(c.fetch_bricks(vols[-1].volume_id, [(0, 0, 0, 0)]))) == 1
+        chans = [brickstore.connect(s.addr, timeout=10) for _ in range(20)]
+        assert all(len(x.list_volumes()) == len(vols) for x in chans)
+        for x in chans:
+            x.close()
+        c.close()
+        assert s.alive()
+    finally:
+        s.stop()
+
+
 def with_metadata(good, meta):
     """A store's bytes with its metadata replaced by ``meta`` (a dict; CRCs redone)."""
     import json

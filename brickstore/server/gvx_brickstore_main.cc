@@ -19,6 +19,7 @@
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>
 #include <signal.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 
 #include <cerrno>
@@ -64,6 +65,22 @@ bool ParseUint(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
   if (errno || !end || *end || v < lo || v > hi) return false;
   *out = uint32_t(v);
   return true;
+}
+
+// Raises the soft open file limit to the hard one and returns the limit then in force. Every
+// served store holds an open file, and 1024 (the usual soft default) is easily reached by a
+// folder of stores: gRPC then could not open its eventfd and aborted at start.
+uint64_t RaiseOpenFileLimit() {
+  rlimit lim;
+  if (getrlimit(RLIMIT_NOFILE, &lim) != 0) return 0;
+  if (lim.rlim_cur != lim.rlim_max) {
+    rlimit raised = lim;
+    // An unlimited hard limit is not a value setrlimit takes for open files (the kernel's
+    // nr_open caps it); 1 Mi is what such systems allow by default.
+    raised.rlim_cur = lim.rlim_max == RLIM_INFINITY ? rlim_t(1) << 20 : lim.rlim_max;
+    if (setrlimit(RLIMIT_NOFILE, &raised) == 0) lim = raised;
+  }
+  return lim.rlim_cur == RLIM_INFINITY ? 0 : uint64_t(lim.rlim_cur);
 }
 
 }  // namespace
@@ -150,6 +167,12 @@ int main(int argc, char** argv) {
   limits.read_ahead_bytes = uint64_t(read_ahead_mb) << 20;
   gvx::VolumeCatalogOptions catalog_options;
   catalog_options.max_message_bytes = uint64_t(max_message);  // stores it cannot send are skipped
+  // A quarter of the open files (at least 64) stay for gRPC's sockets and eventfds, the
+  // streams' readers of replaced stores and the rest.
+  const uint64_t open_files = RaiseOpenFileLimit();
+  if (open_files != 0)
+    catalog_options.max_stores = size_t(std::max<uint64_t>(
+        1, open_files - std::min(open_files, std::max<uint64_t>(64, open_files / 4))));
   gvx::VolumeCatalog catalog(root, catalog_options);
   size_t served = catalog.Rescan();
   gvx::TaskPool pool{int(read_threads)};
@@ -194,11 +217,12 @@ int main(int argc, char** argv) {
   // The "listening" line is what scripts wait for; the port is the real one (for :0).
   std::fprintf(stderr,
                "gvx-brickstore: listening on %s port %d (%s%s%s), %zu volumes, %u read threads, "
-               "max %u keys, %u streams\n",
+               "max %u keys, %u streams, at most %zu stores (open file limit %llu)\n",
                listen.c_str(), port, tls ? "TLS" : "plaintext",
                mtls ? ", client certificate required" : "",
                sec.token.empty() ? "" : ", bearer token required", served, read_threads,
-               limits.max_keys, limits.max_streams);
+               limits.max_keys, limits.max_streams, catalog_options.max_stores,
+               (unsigned long long)open_files);
   std::fflush(stderr);
 
   for (;;) {

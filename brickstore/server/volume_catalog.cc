@@ -141,6 +141,9 @@ size_t VolumeCatalog::Rescan() {
     old = entries_;
   }
   std::map<std::string, Entry> next;
+  // New and changed files, opened after the unchanged ones are counted (by id, for a stable
+  // choice under max_stores): first the name's stamp, then whether it replaces a served reader.
+  std::map<std::string, std::pair<FileStamp, bool>> changed;
   DIR* dir = opendir(root_.c_str());
   if (!dir) {
     std::fprintf(stderr, "gvx-brickstore: cannot read the root folder\n");
@@ -163,15 +166,35 @@ size_t VolumeCatalog::Rescan() {
         next[id] = it->second;
         continue;
       }
-      next[id] = OpenEntry(id, stamp, it != old.end() && it->second.reader);
+      changed[id] = {stamp, it != old.end() && it->second.reader != nullptr};
     }
     closedir(dir);
+  }
+  size_t served = 0;
+  for (const auto& kv : next) served += kv.second.reader ? 1 : 0;
+  size_t over_cap = 0;
+  for (const auto& kv : changed) {
+    // A new store beyond max_stores is left out of the map (so it is looked at again by the
+    // next scan); one replacing a served reader takes that reader's place.
+    if (options_.max_stores != 0 && served >= options_.max_stores && !kv.second.second) {
+      ++over_cap;
+      continue;
+    }
+    Entry e = OpenEntry(kv.first, kv.second.first, kv.second.second);
+    served += e.reader ? 1 : 0;
+    next[kv.first] = std::move(e);
+  }
+  if (over_cap != over_cap_logged_) {
+    if (over_cap != 0)
+      std::fprintf(stderr,
+                   "gvx-brickstore: not serving %zu more stores: at most %zu are served, each "
+                   "holding an open file (raise the open file limit, ulimit -n)\n",
+                   over_cap, options_.max_stores);
+    over_cap_logged_ = over_cap;
   }
   for (const auto& kv : old)
     if (kv.second.reader && !next.count(kv.first))
       std::fprintf(stderr, "gvx-brickstore: volume %s removed\n", kv.first.c_str());
-  size_t served = 0;
-  for (const auto& kv : next) served += kv.second.reader ? 1 : 0;
   std::lock_guard<std::mutex> lock(mu_);
   entries_ = std::move(next);
   last_scan_ = std::chrono::steady_clock::now();

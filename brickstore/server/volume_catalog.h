@@ -56,6 +56,11 @@ struct VolumeCatalogOptions {
   // brick plus kBrickPayloadOverheadBytes fits, and its metadata plus kVolumeOverheadBytes (the
   // GetVolume answer without the index).
   uint64_t max_message_bytes = 0;
+  // The most stores served at once (0: no cap). Each served reader holds an open file; past
+  // the process's open file limit gRPC can open no socket or eventfd and aborts, so the server
+  // sets this below that limit. New stores beyond it are not served (logged when the count
+  // changes) and looked at again by every scan; a replaced store takes its old reader's place.
+  size_t max_stores = 0;
   // Opens one store; null: StoreReader::Open. Tests inject failures here.
   std::function<Status(const std::string& path, std::unique_ptr<StoreReader>* out)> open;
 };
@@ -106,6 +111,7 @@ class VolumeCatalog {
   std::string root_;
   VolumeCatalogOptions options_;
   std::mutex scan_mu_;  // one scan at a time
+  size_t over_cap_logged_ = 0;  // stores left out for max_stores at the last log; scan_mu_
   mutable std::mutex mu_;
   std::map<std::string, Entry> entries_;
   std::chrono::steady_clock::time_point last_scan_{};

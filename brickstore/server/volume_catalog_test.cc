@@ -155,6 +155,32 @@ TEST(VolumeCatalog, SkipsAStoreWithMetadataOverTheSendLimit) {
   rmdir(root.c_str());
 }
 
+// At most max_stores are served (each holds an open file): the ones served stay, new ones
+// beyond the cap are left out and taken once room is made, and a replaced one stays served.
+TEST(VolumeCatalog, ServesAtMostMaxStores) {
+  const std::string root = MakeRoot("cap");
+  WritePhantomStore(root + "/a.gvx");
+  WritePhantomStore(root + "/b.gvx");
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::milliseconds(0);
+  options.max_stores = 2;
+  VolumeCatalog catalog(root, options);
+  ASSERT_EQ(catalog.Rescan(), 2u);
+  WritePhantomStore(root + "/c.gvx");
+  EXPECT_EQ(catalog.Rescan(), 2u);
+  EXPECT_EQ(catalog.Find("c"), nullptr);
+  ASSERT_NE(catalog.Find("a"), nullptr);
+  WritePhantomStore(root + "/b.gvx", 24);  // replaced: keeps its place
+  EXPECT_EQ(catalog.Rescan(), 2u);
+  ASSERT_NE(catalog.Find("b"), nullptr);
+  EXPECT_EQ(catalog.Find("b")->header().dims[0], 24u);
+  ASSERT_EQ(std::remove((root + "/a.gvx").c_str()), 0);
+  ASSERT_NE(catalog.Find("c"), nullptr);  // a miss rescans: room now
+  EXPECT_EQ(catalog.List().size(), 2u);
+  for (const char* name : {"/b.gvx", "/c.gvx"}) std::remove((root + name).c_str());
+  rmdir(root.c_str());
+}
+
 // A store replaced by rename under the same id (the writer's temporary renamed onto NAME.gvx)
 // is served from its new file at the next lookup, with no rescan in between, and a removed one
 // is gone at once; a reader taken before still reads the old file's bricks.
