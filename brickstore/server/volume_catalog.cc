@@ -6,7 +6,9 @@
 #include <sys/stat.h>
 
 #include <algorithm>
+#include <cerrno>
 #include <cstdio>
+#include <cstring>
 #include <exception>
 
 namespace gvx {
@@ -27,6 +29,18 @@ uint64_t LargestStored(const StoreReader& r) {
   for (const BrickEntry& e : r.entries())
     if (!(e.flags & kConstant)) largest = std::max<uint64_t>(largest, e.stored_bytes);
   return largest;
+}
+
+// True when StoreReader::Open failed for want of a file descriptor (the process's or the
+// system's open file limit), not because of the file: its message ends in the open's strerror.
+bool OutOfDescriptors(const Status& s) {
+  for (int err : {EMFILE, ENFILE}) {
+    const std::string tail = std::string(": cannot open: ") + std::strerror(err);
+    const std::string& m = s.message();
+    if (m.size() >= tail.size() && m.compare(m.size() - tail.size(), tail.size(), tail) == 0)
+      return true;
+  }
+  return false;
 }
 
 }  // namespace
@@ -92,6 +106,14 @@ VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileS
   if (threw) {
     std::fprintf(stderr, "gvx-brickstore: skipping %s: opening it failed (exception)\n",
                  name.c_str());
+  } else if (!s.ok() && OutOfDescriptors(s)) {
+    // Nothing is wrong with the file: remembered as refused under its stamp, it was never
+    // served until it changed. A stamp no file has makes the next lookup or scan try again.
+    e.stamp.size = -1;
+    std::fprintf(stderr,
+                 "gvx-brickstore: skipping %s for now: no file descriptor free (raise the open "
+                 "file limit, ulimit -n)\n",
+                 id.c_str());
   } else if (!s.ok()) {
     std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
   } else if (swapped) {

@@ -5,6 +5,7 @@
 
 #include <fcntl.h>
 #include <gtest/gtest.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
@@ -178,6 +179,37 @@ TEST(VolumeCatalog, ServesAtMostMaxStores) {
   ASSERT_NE(catalog.Find("c"), nullptr);  // a miss rescans: room now
   EXPECT_EQ(catalog.List().size(), 2u);
   for (const char* name : {"/b.gvx", "/c.gvx"}) std::remove((root + name).c_str());
+  rmdir(root.c_str());
+}
+
+// A store that could not be opened for want of a file descriptor (EMFILE: the process's open
+// file limit reached, say by many client connections) is not invalid: it was remembered as
+// refused, under its unchanged stamp, and never served until its file changed. It is now
+// opened again by the next lookup or scan.
+TEST(VolumeCatalog, AStoreNotOpenedForWantOfDescriptorsIsRetried) {
+  const std::string root = MakeRoot("emfile");
+  WritePhantomStore(root + "/v.gvx", 16);
+  VolumeCatalogOptions options;
+  options.min_rescan_interval = std::chrono::hours(1);
+  VolumeCatalog catalog(root, options);
+  ASSERT_EQ(catalog.Rescan(), 1u);
+  WritePhantomStore(root + "/v.gvx", 24);  // replaced: the next lookup opens it
+  rlimit saved;
+  ASSERT_EQ(getrlimit(RLIMIT_NOFILE, &saved), 0);
+  const int lowest_free = dup(0);
+  ASSERT_GE(lowest_free, 0);
+  close(lowest_free);
+  rlimit none_free = saved;
+  none_free.rlim_cur = rlim_t(lowest_free);
+  ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &none_free), 0);
+  std::shared_ptr<const StoreReader> r = catalog.Find("v");  // EMFILE
+  ASSERT_EQ(setrlimit(RLIMIT_NOFILE, &saved), 0);
+  ASSERT_EQ(r, nullptr);
+  r = catalog.Find("v");  // the same file, unchanged, and descriptors to spare
+  ASSERT_NE(r, nullptr);
+  EXPECT_EQ(r->header().dims[0], 24u);
+  EXPECT_EQ(catalog.Rescan(), 1u);
+  std::remove((root + "/v.gvx").c_str());
   rmdir(root.c_str());
 }
 
