@@ -11,11 +11,11 @@
 // protobuf string), and stores with a brick or metadata too large for the send limit (no fetch
 // or GetVolume of it could succeed: the log says which flag to raise). Every file is remembered
 // by inode/size/mtime/ctime: a refused one is not re-opened on every scan, and is retried once
-// it changes (one that could not be opened for want of a file descriptor, at every lookup). Find stats a known id's file on
-// every call, so a store replaced by rename (the writer's temporary renamed onto NAME.gvx) is
-// served from a fresh reader at the next lookup, not only after the next scan, and a removed
-// one is NOT_FOUND at once; streams holding the old reader finish undisturbed (it keeps its
-// descriptor of the old file).
+// it changes (one that could not be opened for want of a file descriptor, at every lookup).
+// Find stats a known id's file on every call, so a store replaced by rename (the writer's
+// temporary renamed onto NAME.gvx) is served from a fresh reader at the next lookup, not only
+// after the next scan, and a removed one is NOT_FOUND at once; streams holding the old reader
+// finish undisturbed (it keeps its descriptor of the old file).
 //
 // Thread-safety: all methods are thread-safe; readers are shared_ptr and immutable. Stores are
 // opened outside the map's lock: when lookups and scans race over one changed file, each may
