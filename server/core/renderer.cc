@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <cstring>
 #include <initializer_list>
 
@@ -817,11 +818,16 @@ Status Renderer::RenderOnlyStamped(const ViewParams& view, Image* out, FrameStat
     ReplaceRootBrick();  // its copy may have come with the last batch
   st->variant = variant_;
   st->tiles_live = tiles_live_;
-  // Re-tabulate the transfer function only when it changes.
+  // Re-tabulate the transfer function only when it changes. The key holds every number exactly
+  // (%a): std::to_string's 6 decimals made a point moved by less than 1e-6 the same key, and on
+  // a volume of small modality values (slope 1e-9) the new ramp was drawn with the old table.
   std::string key = view.tf.name + "/" + std::to_string(view.tf.points.size());
-  for (const TfPoint& q : view.tf.points)
-    key += "/" + std::to_string(q.value) + "," + std::to_string(q.r) + "," + std::to_string(q.g) +
-           "," + std::to_string(q.b) + "," + std::to_string(q.a);
+  for (const TfPoint& q : view.tf.points) {
+    char buf[160];
+    std::snprintf(buf, sizeof buf, "/%a,%a,%a,%a,%a", q.value, double(q.r), double(q.g),
+                  double(q.b), double(q.a));
+    key += buf;
+  }
   if (key != tf_key_) {
     tf_table_ = Tabulate(view.tf, source_->info());
     backend_->SetTransferFunction(tf_table_);

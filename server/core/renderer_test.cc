@@ -1645,5 +1645,49 @@ TEST(Presets, GreyRampsFollowTheModalityWindowUnderANegativeSlope) {
   }
 }
 
+
+// The renderer re-tabulates the transfer function only when it changes, and told changes apart
+// by a key of its points printed with 6 decimals: on a volume whose modality values are small
+// (a rescale slope of 1e-9: 0..4e-6, as an ADC map in m^2/s), two custom ramps 0.4e-6 apart
+// printed alike, and the second view was drawn with the first one's table.
+TEST(RendererTransferFunction, APointMovedBelowSixDecimalsIsANewTable) {
+  VolumeInfo info;
+  info.dtype = DType::kUInt16;
+  info.dims[0] = info.dims[1] = info.dims[2] = 32;
+  info.rescale_slope = 1e-9;
+  std::vector<uint16_t> v(info.VoxelCount());
+  for (uint32_t z = 0; z < 32; ++z)
+    for (uint32_t y = 0; y < 32; ++y)
+      for (uint32_t x = 0; x < 32; ++x) v[(size_t(z) * 32 + y) * 32 + x] = uint16_t(x * 125);
+  ArraySlabs slabs(info, std::move(v));
+  PrefilterOptions pf;
+  pf.brick_size = 16;
+  std::unique_ptr<StoreBrickSource> src = MakeStore(slabs, pf, "tiny_units.gvx");
+  ASSERT_TRUE(src);
+  ViewParams a;
+  ASSERT_TRUE(NamedView("anterior", src->info(), &a.camera));
+  a.width = a.height = 32;
+  a.shading = false;
+  a.tf.name = "custom";
+  a.tf.points = {{1.0e-6, 1, 1, 1, 0}, {2.0e-6, 1, 1, 1, 1}};
+  ViewParams b = a;
+  b.tf.points = {{1.4e-6, 1, 1, 1, 0}, {2.4e-6, 1, 1, 1, 1}};
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r, fresh;
+  ASSERT_TRUE(Renderer::Create(src.get(), o, &r).ok());
+  ASSERT_TRUE(Renderer::Create(src.get(), o, &fresh).ok());
+  Image ia, ib, want;
+  FrameStats st;
+  ASSERT_TRUE(r->RenderConverged(a, &ia, &st).ok());
+  ASSERT_TRUE(st.converged);
+  ASSERT_TRUE(r->RenderConverged(b, &ib, &st).ok());
+  ASSERT_TRUE(st.converged);
+  ASSERT_TRUE(fresh->RenderConverged(b, &want, &st).ok());
+  ASSERT_TRUE(st.converged);
+  ASSERT_NE(ia.rgba, want.rgba);  // the two ramps do look different
+  EXPECT_EQ(ib.rgba, want.rgba);
+}
+
 }  // namespace
 }  // namespace gvx
