@@ -393,3 +393,31 @@ def test_options_the_mode_does_not_read_are_noted_and_change_nothing(tmp_path):
     bad = run([tool("gvx-snap"), store, "-o", tmp_path / "b.png", "--mode", "mip", "--preset",
                "ct-bone", "--level", "40"], check=False)
     assert bad.returncode == 2 and "has no effect" not in bad.stderr, bad.stderr
+
+
+def test_unreadable_bricks_are_named_as_the_reason_a_view_does_not_converge(tmp_path):
+    """A store with a corrupt brick payload: MIP needs every brick, so the view cannot converge.
+    gvx-snap said the cache was too small ("a larger --cache-gb") though the cache held every
+    brick; it now says that bricks could not be read, and --stats counts them."""
+    import struct
+
+    store = phantom_store(tmp_path, "ph", (40, 40, 40), brick=32)
+    data = bytearray(store.read_bytes())
+    index_offset = struct.unpack_from("<Q", data, 48)[0]
+    # The second half of the payloads (some bricks, not the header or the index) overwritten.
+    mid = (512 + index_offset) // 2
+    data[mid:index_offset] = b"\xff" * (index_offset - mid)
+    bad = tmp_path / "bad.gvx"
+    bad.write_bytes(bytes(data))
+    args = ["--device", "cpu", "--size", "48x48", "--mode", "mip", "--max-frames", "20"]
+    p = run([tool("gvx-snap"), bad, "-o", tmp_path / "x.png", *args], check=False)
+    assert p.returncode == 3, p.stderr
+    assert "could not be read" in p.stderr and "--cache-gb" not in p.stderr, p.stderr
+    s = run([tool("gvx-snap"), bad, "-o", tmp_path / "y.png", "--stats", *args], check=False)
+    assert s.returncode == 3, s.stderr
+    stats = json.loads(s.stdout.strip().splitlines()[-1])
+    assert not stats["converged"] and stats["failed_bricks"] >= 1, stats
+    # The intact store converges and counts none.
+    good = run([tool("gvx-snap"), store, "-o", tmp_path / "z.png", "--stats", *args])
+    stats = json.loads(good.stdout.strip().splitlines()[-1])
+    assert stats["converged"] and stats["failed_bricks"] == 0, stats

@@ -186,6 +186,10 @@ class Renderer {
   uint32_t tiles_live() const { return tiles_live_; }
   uint32_t tile_capacity() const { return (cfg_.node_capacity - 1) / 8; }  // (the root apart)
   uint64_t tiles_freed() const { return tiles_freed_; }
+  // Nodes whose last fetch failed (the source could not deliver their bricks; retried every 8
+  // frames, coarser data meanwhile): a view that does not converge while some are failing waits
+  // on the source, not on the cache.
+  uint32_t failing_bricks() const { return uint32_t(failed_.size()); }
 
  private:
   Status RenderOnlyStamped(const ViewParams& view, Image* out, FrameStats* stats);

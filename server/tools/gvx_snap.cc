@@ -72,8 +72,8 @@ int Usage(std::FILE* to = stderr) {
                "  is noted on stderr and changes nothing\n"
                "-h, --help: this text, on stdout\n"
                "exit: 0 converged image written, 3 written but not converged (cache or\n"
-               "  --max-frames too small), 2 bad usage, 1 failure (store, device, memory,\n"
-               "  write)\n");
+               "  --max-frames too small, or bricks the store could not deliver), 2 bad usage,\n"
+               "  1 failure (store, device, memory, write)\n");
   return 2;
 }
 
@@ -480,17 +480,24 @@ int main(int argc, char** argv) {
   if (stats_json) {
     std::printf("{\"device\": \"%s\", \"frames\": %d, \"converged\": %s, \"seconds\": %.3f, "
                 "\"last_render_ms\": %.3f, \"slots\": %u, \"reference\": %s, "
-                "\"variant\": \"%s\", \"repeats\": %zu, \"repeat_render_ms\": %.3f}\n",
+                "\"variant\": \"%s\", \"repeats\": %zu, \"repeat_render_ms\": %.3f, "
+                "\"failed_bricks\": %u}\n",
                 reference ? "reference" : r->device_name().c_str(), frames,
                 st.converged ? "true" : "false", secs, st.render_ms, r->pool_config().slot_count,
                 reference ? "true" : "false",
                 gvx::VariantName(reference ? gvx::BrickVariant::kMean : st.variant),
-                repeat_ms.size(), repeat_median);
+                repeat_ms.size(), repeat_median, reference ? 0u : r->failing_bricks());
   } else {
     std::fprintf(stderr, "gvx-snap: %s (%ux%u) on %s, %d frames, %s, %.2f s\n", out.c_str(),
                  img.width, img.height, reference ? "reference" : r->device_name().c_str(),
                  frames, st.converged ? "converged" : "NOT converged", secs);
-    if (!st.converged && !reference)
+    // Bricks the store cannot deliver keep a view from converging whatever the cache: say so,
+    // rather than send the user after a larger --cache-gb.
+    if (!st.converged && !reference && r->failing_bricks() > 0)
+      std::fprintf(stderr, "gvx-snap: %u bricks could not be read from the store (gvx-inspect "
+                   "--verify names them); the image shows coarser data there\n",
+                   r->failing_bricks());
+    else if (!st.converged && !reference)
       std::fprintf(stderr, "gvx-snap: the brick cache holds %u bricks; where the view needs more, "
                    "it shows coarser data (a larger --cache-gb, or --max-frames if it was still "
                    "refining)\n", r->pool_config().slot_count);
