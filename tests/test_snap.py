@@ -421,3 +421,31 @@ def test_unreadable_bricks_are_named_as_the_reason_a_view_does_not_converge(tmp_
     good = run([tool("gvx-snap"), store, "-o", tmp_path / "z.png", "--stats", *args])
     stats = json.loads(good.stdout.strip().splitlines()[-1])
     assert stats["converged"] and stats["failed_bricks"] == 0, stats
+
+
+def test_iso_on_a_negative_rescale_slope_is_refused_for_the_reference_too(tmp_path):
+    """Iso surfaces are found in stored units, which a negative slope turns around. The octree
+    renderer refused them only once the renderer was made (exit 1, though nothing was wrong with
+    the store), and --reference drew the volume's whole box as the surface and exited 0. Both
+    are now refused up front as bad usage for this store, writing nothing."""
+    dims = (30, 20, 9)
+    z, y, x = np.meshgrid(*(np.arange(n) for n in dims[::-1]), indexing="ij")
+    hu = np.where((x - 15) ** 2 + (y - 10) ** 2 + 4 * (z - 4) ** 2 < 36, 700, -1000)
+    raw = tmp_path / "neg.raw"
+    (-hu).astype("<i2").tofile(raw)  # stored = -HU: slope -1
+    meta = {"dims": list(dims), "dtype": "int16", "spacing": [1, 1, 1], "origin": [0, 0, 0],
+            "direction": [1, 0, 0, 0, 1, 0, 0, 0, 1], "byte_order": "little", "modality": "CT",
+            "rescale": {"slope": -1, "intercept": 0}}
+    (tmp_path / "neg.raw.json").write_text(json.dumps(meta))
+    store = tmp_path / "neg.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", store, "--brick", "8", "--quiet"])
+    for extra in ([], ["--reference"]):
+        out = tmp_path / f"iso{len(extra)}.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--size", "32x32",
+                 "--mode", "iso", *extra], check=False)
+        assert p.returncode == 2, (extra, p.returncode, p.stderr)
+        assert "negative" in p.stderr and "slope" in p.stderr, (extra, p.stderr)
+        assert not out.exists(), extra
+    # The other modes of that store render.
+    run([tool("gvx-snap"), store, "-o", tmp_path / "mip.png", "--device", "cpu", "--size", "32x32",
+         "--mode", "mip"])

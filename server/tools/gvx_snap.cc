@@ -52,7 +52,8 @@ int Usage(std::FILE* to = stderr) {
                "  mr-default, grayscale (default otherwise); DVR only\n"
                "--window W --level L: MIP/MinIP/slice window in modality units, W > 0\n"
                "  (default: the store's)\n"
-               "--iso HU: iso mode's surface (default 300); --slab MM >= 0: slice thickness\n"
+               "--iso HU: iso mode's surface (default 300; iso mode is refused for a store\n"
+               "  with a negative rescale slope); --slab MM >= 0: slice thickness\n"
                "--quality Q > 0: level of detail, larger is finer (default 1)\n"
                "--cache-gb X > 0: brick cache (default 1); --max-frames N (default 400)\n"
                "--depth OUT.raw: float32 mm from the eye, with OUT.raw.json\n"
@@ -401,6 +402,15 @@ int main(int argc, char** argv) {
   }
   if (const gvx::Status vs = gvx::CheckView(view); !vs.ok()) {
     std::fprintf(stderr, "gvx-snap: %s\n", vs.message().c_str());
+    return 2;
+  }
+  // Iso surfaces are found in stored units, where a negative rescale slope turns "at least the
+  // iso value" around: the octree renderer refuses them (after the store was opened and the
+  // renderer made, exit 1), and --reference drew the volume's whole box as the surface (exit 0).
+  // Refused here for both, as bad usage for this store.
+  if (view.mode == gvx::RenderMode::kIso && info.rescale_slope < 0) {
+    std::fprintf(stderr, "gvx-snap: --mode iso: not supported for this store, whose rescale slope "
+                 "is negative (%g)\n", info.rescale_slope);
     return 2;
   }
   {
