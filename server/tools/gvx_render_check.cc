@@ -20,6 +20,7 @@
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
@@ -579,15 +580,40 @@ bool ResizeChecks(gvx::BrickSource* src, const std::vector<std::string>& devices
 
 }  // namespace
 
+// "FIRST:COUNT" as two whole numbers of digits only, COUNT >= 1, with the last seed
+// FIRST + COUNT - 1 a uint32 seed; false otherwise. (sscanf's %u took "-1" as 4294967295, and
+// the loop's FIRST + COUNT wrapped: no seed ran and the check reported that all had passed.)
+bool ParseSeedRange(const char* t, uint32_t* first, uint32_t* count) {
+  uint64_t v[2] = {0, 0};
+  int part = 0, digits = 0;
+  for (const char* c = t;; ++c) {
+    if (*c >= '0' && *c <= '9') {
+      if (++digits > 10) return false;
+      v[part] = v[part] * 10 + uint64_t(*c - '0');
+    } else if ((*c == ':' && part == 0) || (*c == '\0' && part == 1)) {
+      if (digits == 0) return false;
+      if (*c == '\0') break;
+      part = 1;
+      digits = 0;
+    } else {
+      return false;
+    }
+  }
+  if (v[1] == 0 || v[0] + v[1] - 1 > UINT32_MAX) return false;
+  *first = uint32_t(v[0]);
+  *count = uint32_t(v[1]);
+  return true;
+}
+
 // The randomized differential check over `count` seeds from `first`, on every device present.
-int Differential(unsigned first, unsigned count) {
+int Differential(uint32_t first, uint32_t count) {
   gvx::DifferentialOptions opt;
   if (gvx::CudaDeviceAvailable()) opt.devices.push_back("cuda");
   gvx::DifferentialTally t;
-  for (unsigned s = first; s < first + count; ++s) {
-    const gvx::Status st = gvx::RunDifferentialSeed(s, opt, &t);
+  for (uint64_t s = first; s < uint64_t(first) + count; ++s) {
+    const gvx::Status st = gvx::RunDifferentialSeed(uint32_t(s), opt, &t);
     if (!st.ok()) {
-      std::fprintf(stderr, "gvx-render-check: seed %u: %s\n", s, st.message().c_str());
+      std::fprintf(stderr, "gvx-render-check: seed %u: %s\n", uint32_t(s), st.message().c_str());
       return 1;
     }
   }
@@ -636,10 +662,11 @@ int main(int argc, char** argv) {
         return 2;
       }
     } else if (a == "--differential" && i + 1 < argc) {
-      unsigned first = 0, count = 0;
-      char tail = 0;
-      if (std::sscanf(argv[++i], "%u:%u%c", &first, &count, &tail) != 2 || count == 0) {
-        std::fprintf(stderr, "gvx-render-check: --differential wants FIRST:COUNT, e.g. 1:60\n");
+      uint32_t first = 0, count = 0;
+      if (!ParseSeedRange(argv[++i], &first, &count)) {
+        std::fprintf(stderr, "gvx-render-check: --differential wants FIRST:COUNT, whole numbers "
+                     "with COUNT >= 1 and FIRST + COUNT - 1 <= 4294967295, e.g. 1:60, not '%s'\n",
+                     argv[i]);
         return 2;
       }
       return Differential(first, count);
