@@ -99,7 +99,7 @@ Status AtomicFile::Open(const std::string& path) {
   tmp_ = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()) + "-" + std::to_string(counter++));
   cleanup_slot_ = RegisterTemporaryFile(tmp_);
   f_ = std::fopen(tmp_.c_str(), "wb");
-  failed_ = false;
+  error_.clear();
   if (!f_) {
     const int err = errno;
     Forget();
@@ -109,16 +109,19 @@ Status AtomicFile::Open(const std::string& path) {
 }
 
 void AtomicFile::Write(const void* data, size_t n) {
-  if (!f_ || failed_) return;
-  if (n && std::fwrite(data, 1, n, f_) != n) failed_ = true;
+  if (!ok()) return;
+  if (n && std::fwrite(data, 1, n, f_) != n)
+    error_ = std::string("write failed: ") + std::strerror(errno);
 }
 
 Status AtomicFile::Commit() {
   if (!f_) return Status::Error(path_ + ": not open");
-  std::string why;
-  if (failed_ || std::ferror(f_)) why = "write failed";
-  else if (std::fflush(f_) != 0) why = std::string("flush failed: ") + std::strerror(errno);
-  else if (fsync(fileno(f_)) != 0) why = std::string("fsync failed: ") + std::strerror(errno);
+  std::string why = error_;
+  if (why.empty() && std::ferror(f_)) why = "write failed";
+  if (why.empty() && std::fflush(f_) != 0)
+    why = std::string("flush failed: ") + std::strerror(errno);
+  if (why.empty() && fsync(fileno(f_)) != 0)
+    why = std::string("fsync failed: ") + std::strerror(errno);
   const int closed = std::fclose(f_);
   f_ = nullptr;
   if (why.empty() && closed != 0) why = std::string("close failed: ") + std::strerror(errno);

@@ -26,7 +26,7 @@ class AtomicFile {
   // Appends bytes; an error sticks and is reported by Commit().
   void Write(const void* data, size_t n);
   // Open and no write has failed so far.
-  bool ok() const { return f_ != nullptr && !failed_; }
+  bool ok() const { return f_ != nullptr && error_.empty(); }
   // Flushes, syncs, closes and renames; the directory entry is synced too. After an error the
   // temporary is gone and nothing is at `path` that was not there before.
   Status Commit();
@@ -38,7 +38,9 @@ class AtomicFile {
   std::string path_, tmp_;
   FILE* f_ = nullptr;
   int cleanup_slot_ = -1;
-  bool failed_ = false;
+  // The first failure, with its cause ("write failed: No space left on device"); empty while
+  // all is well. Kept here because errno is long overwritten by the time Commit() reports it.
+  std::string error_;
 };
 
 // Ok when `path` does not exist or is a regular file (or a link to one), which a rename may

@@ -5,10 +5,14 @@
 #include <dirent.h>
 #include <gtest/gtest.h>
 #include <signal.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <cerrno>
+#include <cstdio>
+#include <cstring>
 #include <fstream>
 #include <iterator>
 #include <set>
@@ -108,6 +112,30 @@ TEST_F(AtomicFileTest, MissingDirectoryIsAnError) {
   const Status s = WriteFileAtomically(dir_ + "/no/such/dir/a.bin", std::string("x"));
   EXPECT_FALSE(s.ok());
   EXPECT_NE(s.message().find("cannot create"), std::string::npos) << s.message();
+  EXPECT_TRUE(Names().empty());
+}
+
+// A write that the file system refuses is reported with its cause: the error used to be a
+// bare "write failed", whatever the disk said (full, over the file-size limit, I/O error).
+TEST_F(AtomicFileTest, FailedWriteNamesItsCause) {
+  const pid_t pid = fork();
+  ASSERT_GE(pid, 0);
+  if (pid == 0) {  // the child: a file-size limit, its signal ignored, so write() gets EFBIG
+    struct rlimit lim = {64 << 10, 64 << 10};
+    if (setrlimit(RLIMIT_FSIZE, &lim) != 0) _exit(3);
+    signal(SIGXFSZ, SIG_IGN);
+    AtomicFile f;
+    if (!f.Open(dir_ + "/a.bin").ok()) _exit(4);
+    const std::string mb(1 << 20, 'x');
+    f.Write(mb.data(), mb.size());
+    const Status s = f.Commit();
+    if (s.ok()) _exit(5);
+    std::fprintf(stderr, "%s\n", s.message().c_str());
+    _exit(s.message().find(std::strerror(EFBIG)) != std::string::npos ? 0 : 6);
+  }
+  int status = 0;
+  ASSERT_EQ(waitpid(pid, &status, 0), pid);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0) << status;
   EXPECT_TRUE(Names().empty());
 }
 
