@@ -337,6 +337,32 @@ def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
 
+def test_phantom_failed_write_keeps_the_earlier_volume_and_its_sidecar(tmp_path):
+    """A gvx-phantom run whose volume cannot be written (the file-size limit with its signal
+    ignored, so that write() fails as on a full disk) exits 1 naming the volume and the cause,
+    and an earlier volume and sidecar under the same name are kept as they were. The sidecar
+    used to be replaced before the volume was flushed, and removed when that failed: the
+    earlier volume was left without one (and a signal during the flush left it with the new
+    run's sidecar)."""
+    import resource
+    import signal
+    import subprocess
+
+    out = tmp_path / "p.raw"
+    run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out])
+    before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
+
+    def small_files_no_signal():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (100_000, 100_000))
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+    r = subprocess.run([tool("gvx-phantom"), "--dims", "64,64,64", "--quiet", "-o", str(out)],
+                       preexec_fn=small_files_no_signal, capture_output=True, text=True)
+    assert r.returncode == 1, (r.returncode, r.stderr)
+    assert f"{out}: write failed: File too large" in r.stderr, r.stderr
+    assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
+
+
 def test_memory_plan_counts_each_threads_brick_buffers(tmp_path):
     """--memory-gb bounds the worker threads' own brick buffers too (two bricks a thread, 137 MB
     at brick 256 float32): with many threads and big bricks the plan exceeds a small budget and

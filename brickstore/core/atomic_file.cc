@@ -114,6 +114,15 @@ void AtomicFile::Write(const void* data, size_t n) {
     error_ = std::string("write failed: ") + std::strerror(errno);
 }
 
+bool AtomicFile::Sync() {
+  if (!ok()) return false;
+  if (std::fflush(f_) != 0)
+    error_ = std::string("flush failed: ") + std::strerror(errno);
+  else if (fsync(fileno(f_)) != 0)
+    error_ = std::string("fsync failed: ") + std::strerror(errno);
+  return ok();
+}
+
 Status AtomicFile::Commit() {
   if (!f_) return Status::Error(path_ + ": not open");
   std::string why = error_;

@@ -27,6 +27,11 @@ class AtomicFile {
   void Write(const void* data, size_t n);
   // Open and no write has failed so far.
   bool ok() const { return f_ != nullptr && error_.empty(); }
+  // Flushes and fsyncs what was written so far, so that a Commit() after it has little left to
+  // do but the rename: a tool that replaces two files together (gvx-phantom's volume and
+  // sidecar) keeps the time between the two renames short. A failure sticks, as a write's
+  // does, and Commit() reports it. Returns ok().
+  bool Sync();
   // Flushes, syncs, closes and renames; the directory entry is synced too. After an error the
   // temporary is gone and nothing is at `path` that was not there before.
   Status Commit();

@@ -97,6 +97,15 @@ int main(int argc, char** argv) {
   }
   if (writer.joinable()) writer.join();
   if (bar) std::fprintf(stderr, "\n");
+  // The volume's bytes reach the disk (the long part of its commit: seconds for a large one)
+  // before its sidecar replaces an earlier one, so that a failed write (a full disk) or a
+  // signal meanwhile leaves an earlier volume and its sidecar as they were, not the old volume
+  // with the new sidecar or with none. Only the two renames below lie between them.
+  if (!raw.Sync()) {
+    const gvx::Status s = raw.Commit();  // reports the error and removes the temporary
+    std::fprintf(stderr, "gvx-phantom: %s\n", s.message().c_str());
+    return 1;
+  }
   gvx::JsonWriter j;
   j.BeginObject();
   j.Key("dims").BeginArray().UInt(info.dims[0]).UInt(info.dims[1]).UInt(info.dims[2]).EndArray();
