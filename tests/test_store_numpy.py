@@ -363,6 +363,35 @@ def test_phantom_failed_write_keeps_the_earlier_volume_and_its_sidecar(tmp_path)
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
 
+def test_phantom_signal_between_sidecar_and_volume_renames_is_held(tmp_path):
+    """A SIGTERM that comes once the new sidecar has replaced the earlier one is held until the
+    volume is renamed too, and then ends the run: what is on disk is the earlier pair or the new
+    one. It used to end the run between the two renames, leaving the new sidecar beside the
+    earlier volume (which gvx-prefilter then refuses: the file size disagrees with the dims)."""
+    import signal
+    import subprocess
+
+    out = tmp_path / "p.raw"
+    side = tmp_path / "p.raw.json"
+    run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out])
+    earlier = side.stat().st_ino
+    p = subprocess.Popen([tool("gvx-phantom"), "--dims", "384,384,384", "--quiet", "-o", str(out)])
+    deadline = time.monotonic() + 120
+    while p.poll() is None and time.monotonic() < deadline:
+        try:
+            if side.stat().st_ino != earlier:  # the new sidecar is in place
+                p.send_signal(signal.SIGTERM)
+                break
+        except FileNotFoundError:
+            pass
+        time.sleep(0.0002)
+    rc = p.wait(timeout=120)
+    assert rc in (0, -signal.SIGTERM), rc
+    dims = json.loads(side.read_text())["dims"]
+    assert out.stat().st_size == dims[0] * dims[1] * dims[2] * 2, (dims, out.stat().st_size, rc)
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["p.raw", "p.raw.json"]
+
+
 def test_memory_plan_counts_each_threads_brick_buffers(tmp_path):
     """--memory-gb bounds the worker threads' own brick buffers too (two bricks a thread, 137 MB
     at brick 256 float32): with many threads and big bricks the plan exceeds a small budget and

@@ -21,7 +21,19 @@ char g_cleanup_paths[kMaxCleanup][4096];
 volatile sig_atomic_t g_cleanup_used[kMaxCleanup];
 std::mutex g_cleanup_mu;
 
+// ScopedInterruptDeferral's state. Lock-free atomics, so that the handler may use them.
+std::atomic<bool> g_defer_interrupts{false};
+std::atomic<int> g_deferred_signal{0};
+static_assert(std::atomic<bool>::is_always_lock_free && std::atomic<int>::is_always_lock_free,
+              "the signal handler needs lock-free atomics");
+
 void CleanupSignal(int sig) {
+  if ((sig == SIGINT || sig == SIGTERM || sig == SIGHUP) && g_defer_interrupts.load()) {
+    g_deferred_signal.store(sig);
+    // Checked again: when the deferral ended meanwhile, its end may have missed the signal
+    // just stored, so it is handled here and now.
+    if (g_defer_interrupts.load()) return;
+  }
   for (int i = 0; i < kMaxCleanup; ++i)
     if (g_cleanup_used[i]) unlink(g_cleanup_paths[i]);
   signal(sig, SIG_DFL);
@@ -29,6 +41,13 @@ void CleanupSignal(int sig) {
 }
 
 }  // namespace
+
+ScopedInterruptDeferral::ScopedInterruptDeferral() { g_defer_interrupts.store(true); }
+
+ScopedInterruptDeferral::~ScopedInterruptDeferral() {
+  g_defer_interrupts.store(false);
+  if (const int sig = g_deferred_signal.exchange(0)) raise(sig);
+}
 
 int RegisterTemporaryFile(const std::string& p) {
   std::lock_guard<std::mutex> lock(g_cleanup_mu);

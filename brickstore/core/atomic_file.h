@@ -64,6 +64,17 @@ std::string TemporaryPathFor(const std::string& path, const std::string& tag);
 // action (the process ends as it would have: exit status and core dump unchanged). A signal
 // inherited as ignored (nohup, a background job's SIGINT) stays ignored.
 void InstallTemporaryCleanupHandlers();
+// While one lives, a SIGINT, SIGTERM or SIGHUP that those handlers catch (on any thread) is
+// held, and handled as usual (temporaries removed, the process ended) when it is destroyed: for
+// a step that a signal must not cut in two, such as gvx-phantom's two renames of a volume and
+// its sidecar. Crash signals are never held (their handlers must not return). One at a time.
+class ScopedInterruptDeferral {
+ public:
+  ScopedInterruptDeferral();
+  ~ScopedInterruptDeferral();
+  ScopedInterruptDeferral(const ScopedInterruptDeferral&) = delete;
+  ScopedInterruptDeferral& operator=(const ScopedInterruptDeferral&) = delete;
+};
 // Registers `path` for those handlers until it is unregistered; AtomicFile and StoreWriter do
 // this for their temporaries. Returns the slot, -1 when all 16 are in use (the file is then
 // only removed on orderly failure paths).

@@ -158,6 +158,31 @@ TEST_F(AtomicFileTest, SignalRemovesTheTemporaryAndStillEndsTheProcess) {
   EXPECT_EQ(Read("a.bin"), "old");
 }
 
+// An interrupt during a deferral is handled when it ends: the commit inside it completes, and
+// the process still ends by the signal.
+TEST_F(AtomicFileTest, DeferredInterruptEndsTheProcessAfterTheCommit) {
+  ASSERT_TRUE(WriteFileAtomically(dir_ + "/a.bin", std::string("old")).ok());
+  const pid_t pid = fork();
+  ASSERT_GE(pid, 0);
+  if (pid == 0) {
+    InstallTemporaryCleanupHandlers();
+    AtomicFile f;
+    if (!f.Open(dir_ + "/a.bin").ok()) _exit(3);
+    f.Write("new", 3);
+    {
+      ScopedInterruptDeferral deferral;
+      raise(SIGTERM);
+      if (!f.Commit().ok()) _exit(4);
+    }
+    _exit(5);  // not reached: the held SIGTERM ends the process
+  }
+  int status = 0;
+  ASSERT_EQ(waitpid(pid, &status, 0), pid);
+  EXPECT_TRUE(WIFSIGNALED(status) && WTERMSIG(status) == SIGTERM) << status;
+  EXPECT_EQ(Names(), std::set<std::string>{"a.bin"});
+  EXPECT_EQ(Read("a.bin"), "new");
+}
+
 TEST(TemporaryPathForTest, HiddenBesideTheTargetAndWithinTheNameLimit) {
   EXPECT_EQ(TemporaryPathFor("/a/b/v.gvx", "tmp-7"), "/a/b/.v.gvx.tmp-7");
   EXPECT_EQ(TemporaryPathFor("v.gvx", "tmp-7"), ".v.gvx.tmp-7");

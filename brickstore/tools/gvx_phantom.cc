@@ -121,10 +121,16 @@ int main(int argc, char** argv) {
   j.Key("rescale").BeginObject().Key("slope").Number(info.rescale_slope).Key("intercept").Number(info.rescale_intercept).EndObject();
   j.Key("window").BeginObject().Key("center").Number(info.window_center).Key("width").Number(info.window_width).EndObject();
   j.EndObject();
-  gvx::Status s = gvx::WriteFileAtomically(out + ".json", j.str() + "\n");
-  if (s.ok()) {
-    s = raw.Commit();
-    if (!s.ok()) std::remove((out + ".json").c_str());  // no sidecar without its volume
+  gvx::Status s;
+  {
+    // A signal between the two renames would leave the new sidecar beside the earlier volume:
+    // it is held until both are done (a few milliseconds with the directory syncs).
+    gvx::ScopedInterruptDeferral both_or_neither;
+    s = gvx::WriteFileAtomically(out + ".json", j.str() + "\n");
+    if (s.ok()) {
+      s = raw.Commit();
+      if (!s.ok()) std::remove((out + ".json").c_str());  // no sidecar without its volume
+    }
   }
   if (!s.ok()) {
     std::fprintf(stderr, "gvx-phantom: %s\n", s.message().c_str());
