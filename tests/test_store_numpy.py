@@ -266,6 +266,25 @@ def test_phantom_bad_option_values_are_usage_errors(tmp_path, args):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("dims", ["-5,4,4", "4,4,4junk", "4x,4,4", "4,4", "4,,4", "0,4,4",
+                                  "4,4,5000000000", "4,4,1048577", " 4,4,4", "+4,4,4"])
+def test_phantom_bad_dims_are_usage_errors(tmp_path, dims):
+    """gvx-phantom parses --dims whole, each from 1 to 2^20 (what gvx-prefilter's raw reader
+    takes): "-5,4,4" was read as 4294967291 wide and the run killed for memory, "4,4,4junk" and
+    "4,4,5000000000" were taken as something else."""
+    out = tmp_path / "p.raw"
+    r = run([tool("gvx-phantom"), "--dims", dims, "--quiet", "-o", out], check=False, timeout=60)
+    assert r.returncode == 2 and "--dims" in r.stderr, (dims, r.returncode, r.stderr)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_phantom_dims_at_the_bounds(tmp_path):
+    out = tmp_path / "p.raw"
+    run([tool("gvx-phantom"), "--dims", "1048576,1,1", "--quiet", "-o", out])
+    assert out.stat().st_size == 1048576 * 2
+    assert json.loads((tmp_path / "p.raw.json").read_text())["dims"] == [1048576, 1, 1]
+
+
 def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tmp_path):
     """Started with SIGHUP ignored (as by nohup), gvx-prefilter keeps it ignored and finishes;
     stopped by the file-size limit (SIGXFSZ), it leaves no temporary file behind."""

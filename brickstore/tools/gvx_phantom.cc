@@ -5,6 +5,8 @@
 #include <unistd.h>
 
 #include <algorithm>
+#include <cctype>
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -37,12 +39,26 @@ int main(int argc, char** argv) {
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     if (a == "--dims" && i + 1 < argc) {
-      unsigned x, y, z;
-      if (std::sscanf(argv[++i], "%u,%u,%u", &x, &y, &z) != 3 || !x || !y || !z) {
-        std::fprintf(stderr, "gvx-phantom: --dims wants X,Y,Z positive integers\n");
+      // Parsed whole and bounded by what gvx-prefilter's raw reader takes (1 to 2^20 a side):
+      // sscanf's %u read "-5" as 4294967291 (the run was killed for memory) and let "4x" or
+      // trailing text through.
+      const char* v = argv[++i];
+      const char* p = v;
+      bool good = true;
+      for (int k = 0; k < 3 && good; ++k) {
+        char* end = nullptr;
+        errno = 0;
+        const unsigned long long d = std::isdigit(static_cast<unsigned char>(*p))
+                                         ? std::strtoull(p, &end, 10) : 0;
+        good = d >= 1 && d <= (1u << 20) && errno == 0 && *end == (k < 2 ? ',' : '\0');
+        if (good) opt.dims[k] = uint32_t(d);
+        p = good ? end + 1 : p;
+      }
+      if (!good) {
+        std::fprintf(stderr, "gvx-phantom: --dims wants X,Y,Z, whole numbers from 1 to %u, not "
+                     "'%s'\n", 1u << 20, v);
         return 2;
       }
-      opt.dims[0] = x; opt.dims[1] = y; opt.dims[2] = z;
       have_dims = true;
     } else if (a == "--dtype" && i + 1 < argc) {
       if (!gvx::ParseDType(argv[++i], &opt.dtype)) {
