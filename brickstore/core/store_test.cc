@@ -2,11 +2,15 @@
 // corruption and truncation detection, atomic commit.
 #include <fcntl.h>
 #include <gtest/gtest.h>
+#include <signal.h>
+#include <sys/resource.h>
 #include <sys/stat.h>
+#include <sys/wait.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <array>
+#include <cerrno>
 #include <chrono>
 #include <cstdio>
 #include <cstring>
@@ -388,6 +392,35 @@ TEST(Store, AFifoIsRefusedWithoutBlocking) {
   EXPECT_FALSE(s.ok());
   if (returned) EXPECT_NE(s.message().find("not a regular file"), std::string::npos) << s.message();
   std::remove(path.c_str());
+}
+
+// A write that the file system refuses (a full disk; here the file-size limit with its signal
+// ignored) fails the run with the output's name and the cause, and leaves the folder empty.
+// The message used to name the temporary (".out.gvx.tmp-PID"), which is gone by then.
+TEST(Store, FailedWriteNamesTheOutputAndTheCause) {
+  const std::string dir = ::testing::TempDir() + "/gvx_efbig_" + std::to_string(getpid());
+  ASSERT_EQ(system(("rm -rf " + dir + " && mkdir -p " + dir).c_str()), 0);
+  const std::string path = dir + "/out.gvx";
+  const pid_t pid = fork();
+  ASSERT_GE(pid, 0);
+  if (pid == 0) {
+    struct rlimit lim = {256 << 10, 256 << 10};
+    if (setrlimit(RLIMIT_FSIZE, &lim) != 0) _exit(3);
+    signal(SIGXFSZ, SIG_IGN);
+    Ramp src(64, 64, 64);
+    PrefilterOptions opt;
+    opt.brick_size = 8;
+    const Status s = Prefilter(src, path, opt, nullptr);
+    if (s.ok()) _exit(4);
+    std::fprintf(stderr, "%s\n", s.message().c_str());
+    const std::string want = path + ": write failed: " + std::strerror(EFBIG);
+    _exit(s.message().find(want) == 0 ? 0 : 5);
+  }
+  int status = 0;
+  ASSERT_EQ(waitpid(pid, &status, 0), pid);
+  EXPECT_TRUE(WIFEXITED(status) && WEXITSTATUS(status) == 0) << status;
+  EXPECT_EQ(system(("test -z \"$(ls -A " + dir + ")\"").c_str()), 0);
+  system(("rm -rf " + dir).c_str());
 }
 
 }  // namespace

@@ -17,6 +17,8 @@ namespace {
 
 constexpr uint64_t kWritebackChunk = 64ull << 20;
 
+// `path` is the output's own name: a failure removes the temporary, so a message naming it
+// (".NAME.gvx.tmp-PID") would point at a file that is not there.
 Status WriteAll(int fd, const void* data, size_t n, uint64_t offset, const std::string& path) {
   const uint8_t* p = static_cast<const uint8_t*>(data);
   while (n > 0) {
@@ -85,7 +87,7 @@ Status StoreWriter::PutPayload(uint64_t index, const uint8_t* data, size_t n) {
     end_ = offset + n;
     payload_bytes_ += n;
   }
-  GVX_RETURN_IF_ERROR(WriteAll(fd_, data, n, offset, tmp_path_));
+  GVX_RETURN_IF_ERROR(WriteAll(fd_, data, n, offset, path_));
   // Start write-back of what is behind us in large chunks, so the final fsync has little left
   // to do (and dirty pages do not pile up). Asynchronous: SYNC_FILE_RANGE_WRITE only queues.
   uint64_t from = 0, to = 0;
@@ -145,9 +147,9 @@ Status StoreWriter::Commit(const VolumeInfo& info, const std::string& meta_json)
   h.meta_crc32c = Crc32c(meta_json.data(), meta_json.size());
   h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
 
-  Status s = WriteAll(fd_, entries_.data(), index_bytes, h.index_offset, tmp_path_);
-  if (s.ok()) s = WriteAll(fd_, meta_json.data(), meta_json.size(), h.meta_offset, tmp_path_);
-  if (s.ok()) s = WriteAll(fd_, &h, sizeof h, 0, tmp_path_);
+  Status s = WriteAll(fd_, entries_.data(), index_bytes, h.index_offset, path_);
+  if (s.ok()) s = WriteAll(fd_, meta_json.data(), meta_json.size(), h.meta_offset, path_);
+  if (s.ok()) s = WriteAll(fd_, &h, sizeof h, 0, path_);
   if (s.ok() && fsync(fd_) != 0)
     s = Status::Error(path_ + ": fsync failed: " + std::strerror(errno));
   if (!s.ok()) {
