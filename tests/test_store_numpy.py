@@ -285,6 +285,17 @@ def test_phantom_dims_at_the_bounds(tmp_path):
     assert json.loads((tmp_path / "p.raw.json").read_text())["dims"] == [1048576, 1, 1]
 
 
+def test_phantom_slices_larger_than_memory_are_refused(tmp_path):
+    """A phantom whose slices cannot be held (2^20 x 2^20 uint16 is 2.2 TB a slice) exits 1 with
+    a message and leaves nothing; an uncaught bad_alloc used to abort it (exit 134)."""
+    out = tmp_path / "p.raw"
+    r = run([tool("gvx-phantom"), "--dims", "1048576,1048576,4", "--quiet", "-o", out],
+            check=False, timeout=60)
+    assert r.returncode == 1 and "out of memory" in r.stderr and "1048576x1048576" in r.stderr, (
+        r.returncode, r.stderr)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tmp_path):
     """Started with SIGHUP ignored (as by nohup), gvx-prefilter keeps it ignored and finishes;
     stopped by the file-size limit (SIGXFSZ), it leaves no temporary file behind."""

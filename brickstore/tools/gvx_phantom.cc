@@ -11,6 +11,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <cstring>
+#include <new>
 #include <string>
 #include <thread>
 #include <vector>
@@ -88,16 +89,32 @@ int main(int argc, char** argv) {
   gvx::PhantomSource src(opt);
   const gvx::VolumeInfo& info = src.info();
   gvx::InstallTemporaryCleanupHandlers();
+  const size_t slice = size_t(info.dims[0]) * info.dims[1] * gvx::DTypeSize(info.dtype);
+  const uint32_t chunk = uint32_t(std::max<size_t>(1, std::min<size_t>(16, (128u << 20) / slice)));
+  // Two buffers: the pool generates chunk i+1 while this writer thread writes chunk i. A slice
+  // of the widest volumes is terabytes (2^20 x 2^20 voxels): that is refused with a message,
+  // where an uncaught bad_alloc used to abort the run (exit 134, a core dump).
+  std::vector<uint8_t> bufs[2];
+  const double buf_bytes = double(slice) * chunk;
+  const double machine_bytes = double(sysconf(_SC_PHYS_PAGES)) * double(sysconf(_SC_PAGESIZE));
+  bool fits = !(machine_bytes > 0 && 2 * buf_bytes > machine_bytes);
+  try {
+    for (auto& b : bufs)
+      if (fits) b.resize(slice * chunk);
+  } catch (const std::bad_alloc&) {
+    fits = false;
+  }
+  if (!fits) {
+    std::fprintf(stderr, "gvx-phantom: out of memory: the generator holds 2 x %u slices of %ux%u "
+                 "%s, %.3g GB, and this machine has %.3g GB\n", chunk, info.dims[0], info.dims[1],
+                 gvx::DTypeName(info.dtype), 2 * buf_bytes / 1e9, machine_bytes / 1e9);
+    return 1;
+  }
   // The raw volume goes to a temporary beside `out` (removed on failure and on signals) and is
   // renamed once its sidecar is in place.
   gvx::AtomicFile raw;
   gvx::Status opened = raw.Open(out);
   if (!opened.ok()) { std::fprintf(stderr, "gvx-phantom: %s\n", opened.message().c_str()); return 1; }
-  const size_t slice = size_t(info.dims[0]) * info.dims[1] * gvx::DTypeSize(info.dtype);
-  const uint32_t chunk = uint32_t(std::max<size_t>(1, std::min<size_t>(16, (128u << 20) / slice)));
-  // Two buffers: the pool generates chunk i+1 while this writer thread writes chunk i.
-  std::vector<uint8_t> bufs[2] = {std::vector<uint8_t>(slice * chunk),
-                                  std::vector<uint8_t>(slice * chunk)};
   const bool bar = !quiet && isatty(2);
   std::thread writer;
   int cur = 0;
