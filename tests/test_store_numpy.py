@@ -438,6 +438,19 @@ def test_memory_plan_counts_each_threads_brick_buffers(tmp_path):
     assert Store(str(out)).dims == (8, 8, 8)
 
 
+def test_memory_plan_refusal_quotes_the_budget_as_given(tmp_path):
+    """The refusal quotes --memory-gb as it was given: 0.001 was printed as "0.00", a budget
+    that seems to hold nothing."""
+    arr = np.zeros((8, 8, 8), dtype=np.uint16)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    out = tmp_path / "v.gvx"
+    r = run([tool("gvx-prefilter"), raw, "-o", out, "--quiet", "--brick", "256", "--threads", "1",
+             "--memory-gb", "0.001"], check=False)
+    assert r.returncode == 1 and "more than --memory-gb 0.001 " in r.stderr, r.stderr
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("level", ["x", "-1", "1.5", ""])
 def test_inspect_extract_wants_a_level_number(tmp_path, level):
     """gvx-inspect --extract parses its level whole: "x" used to extract level 0 and "-1" to

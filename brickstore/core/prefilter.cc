@@ -642,7 +642,7 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
   if (stats.planned_memory_bytes > budget + budget / 4 + (64ull << 20)) {
     char buf[240];
     std::snprintf(buf, sizeof buf,
-                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %.2f "
+                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %g "
                   "(a larger --memory-gb, or fewer --threads or a smaller --brick, which each "
                   "thread holds two of)",
                   double(stats.planned_memory_bytes) / (1ull << 30), opt.memory_gb);
