@@ -656,3 +656,17 @@ def test_payloads_that_are_not_one_brick_are_refused(tmp_path):
         r = run([tool("gvx-inspect"), bad, "--verify"], check=False)
         assert r.returncode == 1 and "zstd payload is corrupt" in r.stderr, (name, r)
         assert python_store_error(bad, True, key).startswith("ValueError"), name
+
+
+def test_crc32c_vectorised_equals_the_byte_loop():
+    """crc32c takes inputs of 64 KiB and more through numpy (rows side by side, folded through
+    the zero-extension tables); it must give the byte loop's value at every length, tail or
+    none, and the check value of CRC-32C."""
+    from gvx_client.store import _VECTOR_MIN_BYTES, _crc32c_update
+
+    assert crc32c(b"123456789") == 0xE3069283
+    rng = np.random.default_rng(5)
+    for n in (_VECTOR_MIN_BYTES - 1, _VECTOR_MIN_BYTES, 65537, 100003, 256 * 256, 300000):
+        data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
+        assert crc32c(data) == _crc32c_update(0xFFFFFFFF, data) ^ 0xFFFFFFFF, n
+    assert crc32c(bytes(1 << 17)) == _crc32c_update(0xFFFFFFFF, bytes(1 << 17)) ^ 0xFFFFFFFF
