@@ -841,3 +841,118 @@ def test_header_crc_and_a_store_replaced_under_its_id(stores, tmp_path, server_f
         c.get_volume_message("v")
     assert e.value.code() == grpc.StatusCode.NOT_FOUND
     c.close()
+
+
+class _IndexProxy(brickstore.pb_grpc.BrickStoreServicer):
+    """A brick store in front of a real one whose index answers are changed as a server that is
+    not GVX's, or a damaged link, could change them: ``volume(v)`` edits each Volume;
+    ``chunked`` sends the index by GetBrickIndex only, re-cut into chunks of 5 entries that
+    ``chunks(list)`` may reorder or edit. FetchBricks passes through."""
+
+    def __init__(self, addr, volume=None, chunked=False, chunks=None):
+        self.channel = grpc.insecure_channel(addr)
+        self.stub = brickstore.pb_grpc.BrickStoreStub(self.channel)
+        self.volume, self.chunked, self.chunks = volume, chunked, chunks
+
+    def GetVolume(self, request, context):
+        v = self.stub.GetVolume(request, timeout=10)
+        if self.chunked:
+            v.index_inline = False
+            v.index_entries = b""
+        if self.volume:
+            self.volume(v)
+        return v
+
+    def GetBrickIndex(self, request, context):
+        raw = b"".join(c.index_entries for c in self.stub.GetBrickIndex(request, timeout=10))
+        step = 5 * 32
+        out = [brickstore.pb.BrickIndexChunk(first=i // 32, index_entries=raw[i:i + step])
+               for i in range(0, len(raw), step)]
+        yield from (self.chunks(out) if self.chunks else out)
+
+    def FetchBricks(self, request, context):
+        yield from self.stub.FetchBricks(request, timeout=10)
+
+
+@pytest.fixture
+def index_proxy(served):
+    """Starts an _IndexProxy (its keyword arguments) in front of the served store; returns a
+    brick store client connected to it."""
+    from concurrent import futures
+
+    started = []
+
+    def make(**kw):
+        proxy = _IndexProxy(served[0].addr, **kw)
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+        brickstore.pb_grpc.add_BrickStoreServicer_to_server(proxy, server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        client = brickstore.connect(f"127.0.0.1:{port}", timeout=10)
+        started.append((server, proxy, client))
+        return client
+
+    yield make
+    for server, proxy, client in started:
+        client.close()
+        server.stop(0)
+        proxy.channel.close()
+
+
+def _flip_entry_byte(v):
+    b = bytearray(v.index_entries)
+    b[3 * 32 + 20] ^= 0x40  # entry 3's max: still a plausible entry
+    v.index_entries = bytes(b)
+
+
+def _swap(i, j, renumber=False):
+    def change(chunks):
+        chunks[i], chunks[j] = chunks[j], chunks[i]
+        if renumber:  # firsts that agree with the new order: only the CRC can tell
+            n = 0
+            for c in chunks:
+                c.first, n = n, n + len(c.index_entries) // 32
+        return chunks
+    return change
+
+
+def _half_entry(chunks):
+    chunks[0].index_entries, chunks[1].index_entries = (
+        chunks[0].index_entries + chunks[1].index_entries[:16], chunks[1].index_entries[16:])
+    return chunks
+
+
+def _repeat(chunks):
+    return chunks[:2] + [chunks[1]] + chunks[3:]
+
+
+@pytest.mark.parametrize("kw, error", [
+    (dict(volume=_flip_entry_byte), r"ct_z: brick index fails its CRC-32C \(0x[0-9a-f]{8} "
+                                     r"received, 0x[0-9a-f]{8} announced\)"),
+    (dict(chunked=True, chunks=_swap(0, 1)),
+     r"ct_z: brick index chunks out of order \(a chunk starts at entry 5, 0 entries received\)"),
+    (dict(chunked=True, chunks=_swap(1, 2, renumber=True)), r"ct_z: brick index fails its CRC"),
+    (dict(chunked=True, chunks=_repeat), r"ct_z: brick index chunks out of order \(a chunk "
+                                         r"starts at entry 5, 10 entries received\)"),
+    (dict(chunked=True, chunks=lambda c: c[:1] + c[2:]), r"ct_z: brick index chunks out of order"),
+    (dict(chunked=True, chunks=lambda c: c[:-1]), r"ct_z: index has \d+ bytes, expected"),
+    (dict(chunked=True, chunks=_half_entry), r"ct_z: a brick index chunk of 176 bytes is not "
+                                             r"whole 32-byte entries"),
+    (dict(chunked=True), None),
+    (dict(), None),
+])
+def test_client_checks_the_index_crc_and_chunk_order(index_proxy, stores, kw, error):
+    """get_volume checks Volume.index_crc32c and BrickIndexChunk.first: an index with a byte
+    changed, or whose chunks come reordered, repeated, dropped or cut mid-entry, is a
+    BrickIndexError naming the volume. The client used to return such an index as it came, so
+    decode() then took other bricks' entries without a word. Unchanged, either path (inline or
+    GetBrickIndex) gives the file's index."""
+    c = index_proxy(**kw)
+    if error:
+        with pytest.raises(brickstore.BrickIndexError, match=error):
+            c.get_volume("ct_z")
+        return
+    st = Store(str(stores / "ct_z.gvx"))
+    assert c.get_volume("ct_z").entries.tobytes() == st.entries.tobytes()
+    assert c.get_volume("ct_z", all_variants=False).entries.tobytes() == \
+           st.entries[:st.bricks_per_variant].tobytes()

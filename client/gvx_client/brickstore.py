@@ -24,7 +24,7 @@ from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
 from gvx_client.store import (_ENTRY, CONSTANT, VARIANTS, Level, brick_geometry_in_bounds,
-                              decode_payload)
+                              crc32c, decode_payload)
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -87,6 +87,27 @@ class VolumeInfo:
 _CODE_BY_VALUE = {c.value[0]: c for c in grpc.StatusCode}
 
 
+class BrickIndexError(RuntimeError):
+    """The brick index a server sent is not the one it describes (wrong size, CRC mismatch,
+    chunks out of order): nothing of it is used."""
+
+
+def _join_index_chunks(volume_id: str, chunks) -> bytes:
+    """The index bytes of a GetBrickIndex stream, each chunk checked to start where the ones
+    before it end (``BrickIndexChunk.first``) and to hold whole entries."""
+    parts, received = [], 0
+    for c in chunks:
+        if c.first != received:
+            raise BrickIndexError(f"{volume_id}: brick index chunks out of order (a chunk "
+                                  f"starts at entry {c.first}, {received} entries received)")
+        if len(c.index_entries) % _ENTRY.itemsize:
+            raise BrickIndexError(f"{volume_id}: a brick index chunk of {len(c.index_entries)} "
+                                  f"bytes is not whole {_ENTRY.itemsize}-byte entries")
+        parts.append(c.index_entries)
+        received += len(c.index_entries) // _ENTRY.itemsize
+    return b"".join(parts)
+
+
 class BrickStoreClient(GrpcClient):
     """A connection to one gvx-brickstore. Use :func:`connect`."""
 
@@ -109,7 +130,9 @@ class BrickStoreClient(GrpcClient):
 
     def get_volume(self, volume_id: str, all_variants: bool = True) -> VolumeInfo:
         """Geometry and the whole brick index (fetched in chunks if it was not inlined): every
-        variant's, or with ``all_variants=False`` the mean's alone (what older clients get)."""
+        variant's, or with ``all_variants=False`` the mean's alone (what older clients get).
+        An index that is not the one the server announced (its size, ``index_crc32c``, the
+        chunks' ``first``) is a :class:`BrickIndexError` naming the volume."""
         v = self.get_volume_message(volume_id, all_variants=all_variants)
         # A store's bounds (docs/brick-format.md): a server that is not GVX's must not make this
         # client size a brick (np.full of a constant one) from an unbounded side.
@@ -125,12 +148,18 @@ class BrickStoreClient(GrpcClient):
                                         expect_header_crc32c=v.header_crc32c),
                 timeout=self.timeout, metadata=self._md
             )
-            raw = b"".join(c.index_entries for c in chunks)
-        entries = np.frombuffer(raw, dtype=_ENTRY)
+            raw = _join_index_chunks(volume_id, chunks)
         variants = max(1, v.variants) if v.all_variants else 1
-        if len(entries) != variants * v.brick_count:
-            raise RuntimeError(f"{volume_id}: index has {len(entries)} entries, "
-                               f"expected {variants * v.brick_count}")
+        if len(raw) != variants * v.brick_count * _ENTRY.itemsize:
+            raise BrickIndexError(f"{volume_id}: index has {len(raw)} bytes, expected "
+                                  f"{variants * v.brick_count} entries of {_ENTRY.itemsize}")
+        # The CRC the server took of the index it meant to send: bytes damaged or reassembled
+        # in the wrong order would otherwise become entries that point at other bricks.
+        crc = crc32c(raw)
+        if crc != v.index_crc32c:
+            raise BrickIndexError(f"{volume_id}: brick index fails its CRC-32C (0x{crc:08x} "
+                                  f"received, 0x{v.index_crc32c:08x} announced)")
+        entries = np.frombuffer(raw, dtype=_ENTRY)
         return VolumeInfo(
             volume_id=v.volume_id,
             dtype=np.dtype(_DTYPES[v.dtype]),
