@@ -8,7 +8,9 @@
 #include <algorithm>
 #include <cerrno>
 #include <cmath>
+#include <cstdio>
 #include <cstring>
+#include <limits>
 
 #include "brickstore/core/codec.h"
 #include "brickstore/core/crc32c.h"
@@ -36,6 +38,33 @@ std::string KeyString(const BrickKey& k) {
   return std::string(k.variant == BrickVariant::kMean ? "" : VariantName(k.variant)) +
          (k.variant == BrickVariant::kMean ? "" : " ") + "brick (level " + std::to_string(k.level) +
          ", " + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
+}
+
+// Whether an integer dtype T holds `v` exactly: a whole number within T's range.
+template <typename T>
+bool IsWholeValueOf(float v) {
+  return v >= float(std::numeric_limits<T>::lowest()) &&
+         v <= float(std::numeric_limits<T>::max()) && v == std::trunc(v);
+}
+
+// Whether every voxel of a brick of `dtype` can equal `value` (a constant entry's): FillConstant
+// converts it to the dtype, and a NaN, an infinity or a value outside an integer type's range
+// makes that conversion undefined behaviour. The writer takes it from a voxel, so it always is.
+bool IsVoxelValue(DType dtype, float value) {
+  if (!std::isfinite(value)) return false;
+  switch (dtype) {
+    case DType::kUInt8: return IsWholeValueOf<uint8_t>(value);
+    case DType::kInt16: return IsWholeValueOf<int16_t>(value);
+    case DType::kUInt16: return IsWholeValueOf<uint16_t>(value);
+    case DType::kFloat32: return true;
+  }
+  return false;
+}
+
+std::string FloatString(float v) {
+  char buf[32];
+  std::snprintf(buf, sizeof buf, "%.9g", double(v));
+  return buf;
 }
 
 }  // namespace
@@ -154,7 +183,24 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
     const BrickEntry& e = r->entries_[i];
     if (e.codec > uint8_t(Codec::kZstd))
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " has unknown codec");
-    if (e.flags & kConstant) continue;
+    if (e.flags & ~uint8_t(kConstant | kSubtreeConstant))
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
+                           " has unknown flag bits (flags " + std::to_string(unsigned(e.flags)) +
+                           ", corrupt store)");
+    if (e.flags & kConstant) {
+      // What the writer writes for a constant brick: no payload, and a value of the dtype
+      // (it becomes every voxel of the brick).
+      if (e.offset != 0 || e.stored_bytes != 0 || e.crc32c != 0 || e.codec != 0)
+        return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
+                             " is constant but has a payload offset, size, CRC or codec "
+                             "(corrupt store)");
+      if (!IsVoxelValue(DType(h.dtype), e.value))
+        return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
+                             " is constant with value " + FloatString(e.value) +
+                             ", which is not a " + DTypeName(DType(h.dtype)) +
+                             " value (corrupt store)");
+      continue;
+    }
     if (e.offset > h.index_offset || e.stored_bytes > h.index_offset - e.offset)
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
                            " points past the payload area");

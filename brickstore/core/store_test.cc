@@ -15,8 +15,10 @@
 #include <cstdio>
 #include <cstring>
 #include <fstream>
+#include <functional>
 #include <future>
 #include <iterator>
+#include <limits>
 #include <memory>
 #include <string>
 #include <vector>
@@ -347,6 +349,127 @@ TEST(Store, OversizedMetadataAndMisSizedPayloadsAreRefused) {
     const Status s = StoreReader::Open(bad, &r);
     EXPECT_FALSE(s.ok());
     EXPECT_NE(s.message().find("brick (level 0"), std::string::npos) << s.message();
+  }
+  std::remove(path.c_str());
+  std::remove(bad.c_str());
+}
+
+// A volume of `dtype` whose voxels x < 16 are all 7: bricks there are constant entries.
+class HalfFlat : public SlabSource {
+ public:
+  HalfFlat(DType dtype, uint32_t x, uint32_t y, uint32_t z) {
+    info_.dtype = dtype;
+    info_.dims[0] = x; info_.dims[1] = y; info_.dims[2] = z;
+  }
+  const VolumeInfo& info() const override { return info_; }
+  Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override {
+    size_t i = 0;
+    for (uint32_t k = 0; k < n; ++k)
+      for (uint32_t y = 0; y < info_.dims[1]; ++y)
+        for (uint32_t x = 0; x < info_.dims[0]; ++x, ++i) {
+          const uint32_t v = x < 16 ? 7 : (x + 2 * y + 3 * (z0 + k)) % 200 + 10;
+          switch (info_.dtype) {
+            case DType::kUInt8: static_cast<uint8_t*>(dst)[i] = uint8_t(v); break;
+            case DType::kInt16: static_cast<int16_t*>(dst)[i] = int16_t(v); break;
+            case DType::kUInt16: static_cast<uint16_t*>(dst)[i] = uint16_t(v); break;
+            case DType::kFloat32: static_cast<float*>(dst)[i] = float(v); break;
+          }
+        }
+    return Status::Ok();
+  }
+  VolumeInfo info_;
+};
+
+// The reader opened a store whose constant entry held NaN, an infinity or a value outside its
+// integer dtype (FillConstant's conversion of it is undefined behaviour), a payload extent or
+// CRC, or unknown flag bits: a brick store serves stores it did not write. Each is now refused
+// at open, naming the brick; the writer's own stores, and other values of the dtype, open.
+TEST(Store, ConstantEntriesMustBeWhatTheWriterWrites) {
+  const std::string path = TempPath("const.gvx"), bad = TempPath("const_bad.gvx");
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  const float inf = std::numeric_limits<float>::infinity();
+  struct Case {
+    DType dtype;
+    const char* what;
+    std::function<void(BrickEntry*)> change;
+    const char* error;  // nullptr: the store opens
+  };
+  const Case cases[] = {
+      {DType::kUInt16, "unchanged", [](BrickEntry*) {}, nullptr},
+      {DType::kUInt16, "value 0", [](BrickEntry* e) { e->value = 0; }, nullptr},
+      {DType::kUInt16, "value 65535", [](BrickEntry* e) { e->value = 65535; }, nullptr},
+      {DType::kUInt16, "value NaN", [&](BrickEntry* e) { e->value = nan; },
+       "is constant with value nan, which is not a uint16 value"},
+      {DType::kUInt16, "value inf", [&](BrickEntry* e) { e->value = -inf; },
+       "is constant with value -inf, which is not a uint16 value"},
+      {DType::kUInt16, "value 65536", [](BrickEntry* e) { e->value = 65536; },
+       "is constant with value 65536, which is not a uint16 value"},
+      {DType::kUInt16, "value -1", [](BrickEntry* e) { e->value = -1; },
+       "is constant with value -1, which is not a uint16 value"},
+      {DType::kUInt16, "value 7.5", [](BrickEntry* e) { e->value = 7.5f; },
+       "is constant with value 7.5, which is not a uint16 value"},
+      {DType::kUInt8, "value 255", [](BrickEntry* e) { e->value = 255; }, nullptr},
+      {DType::kUInt8, "value 256", [](BrickEntry* e) { e->value = 256; },
+       "is constant with value 256, which is not a uint8 value"},
+      {DType::kInt16, "value -32768", [](BrickEntry* e) { e->value = -32768; }, nullptr},
+      {DType::kInt16, "value -32769", [](BrickEntry* e) { e->value = -32769; },
+       "is constant with value -32769, which is not a int16 value"},
+      {DType::kFloat32, "value 1e30", [](BrickEntry* e) { e->value = 1e30f; }, nullptr},
+      {DType::kFloat32, "value NaN", [&](BrickEntry* e) { e->value = nan; },
+       "is constant with value nan, which is not a float32 value"},
+      {DType::kFloat32, "value inf", [&](BrickEntry* e) { e->value = inf; },
+       "is constant with value inf, which is not a float32 value"},
+      {DType::kUInt16, "offset", [](BrickEntry* e) { e->offset = 4096; },
+       "is constant but has a payload offset, size, CRC or codec"},
+      {DType::kUInt16, "stored_bytes", [](BrickEntry* e) { e->stored_bytes = 100; },
+       "is constant but has a payload offset, size, CRC or codec"},
+      {DType::kUInt16, "crc32c", [](BrickEntry* e) { e->crc32c = 1; },
+       "is constant but has a payload offset, size, CRC or codec"},
+      {DType::kUInt16, "codec", [](BrickEntry* e) { e->codec = uint8_t(Codec::kZstd); },
+       "is constant but has a payload offset, size, CRC or codec"},
+      {DType::kUInt16, "flag bit 2", [](BrickEntry* e) { e->flags |= 4; },
+       "has unknown flag bits (flags 7, corrupt store)"},
+  };
+  for (const Case& c : cases) {
+    HalfFlat src(c.dtype, 40, 24, 20);
+    PrefilterOptions opt;
+    opt.brick_size = 8;
+    ASSERT_TRUE(Prefilter(src, path, opt, nullptr).ok()) << c.what;
+    std::unique_ptr<StoreReader> good;
+    ASSERT_TRUE(StoreReader::Open(path, &good).ok()) << c.what;
+    std::ifstream f(path, std::ios::binary);
+    std::vector<char> bytes((std::istreambuf_iterator<char>(f)), {});
+    StoreHeader h = good->header();
+    std::vector<BrickEntry> entries = good->entries();
+    const uint64_t n0 = good->pyramid().levels[0].count(), t = good->pyramid().total_bricks;
+    // Level-0 brick (0, 0, 0): x 0 to 8 with its apron, all 7. What the writer wrote there.
+    BrickEntry& e = entries[0];
+    ASSERT_EQ(e.flags & kConstant, kConstant) << c.what;
+    EXPECT_EQ(e.value, 7.0f);
+    EXPECT_EQ(e.offset, 0u);
+    EXPECT_EQ(e.stored_bytes, 0u);
+    EXPECT_EQ(e.crc32c, 0u);
+    EXPECT_EQ(e.codec, 0u);
+    c.change(&e);
+    ASSERT_EQ(good->variants(), kVariantsWithExtremes);
+    for (uint32_t v = 1; v < good->variants(); ++v)  // the level-0 copies, as the writer keeps
+      std::copy(entries.begin(), entries.begin() + n0, entries.begin() + v * t);
+    h.index_crc32c = Crc32c(entries.data(), entries.size() * sizeof(BrickEntry));
+    h.header_crc32c = Crc32c(&h, offsetof(StoreHeader, header_crc32c));
+    std::memcpy(bytes.data(), &h, sizeof h);
+    std::memcpy(bytes.data() + h.index_offset, entries.data(), entries.size() * sizeof(BrickEntry));
+    WriteBytes(bad, bytes);
+    std::unique_ptr<StoreReader> r;
+    const Status s = StoreReader::Open(bad, &r);
+    if (!c.error) {
+      EXPECT_TRUE(s.ok()) << c.what << ": " << s.message();
+      continue;
+    }
+    EXPECT_FALSE(s.ok()) << c.what;
+    EXPECT_EQ(s.message(), bad + ": brick (level 0, 0, 0, 0) " + c.error +
+                               (std::string(c.error).find("corrupt") == std::string::npos
+                                    ? " (corrupt store)" : ""))
+        << c.what;
   }
   std::remove(path.c_str());
   std::remove(bad.c_str());
