@@ -543,8 +543,9 @@ uint64_t PrefilterMemoryBytes(const VolumeInfo& info, const PrefilterOptions& op
   // Each worker thread's own brick and compressed-output buffers (EmitBrick), which live as
   // long as the thread: at brick 256 and float32 about 137 MB a thread.
   total += uint64_t(ThreadPool::Default().size()) * 2 * pyr.stored_voxels() * bpv;
-  // The brick index the writer holds until the commit (32 bytes an entry, every pyramid): at
-  // brick 4 on 1024^3 about 0.6 GB.
+  // The brick index the writer holds until the commit (32 bytes an entry, every pyramid,
+  // level 0 repeated in each): at brick 4 on 1024^3, 19,173,961 bricks a pyramid, 0.61 GB for
+  // the mean alone and 1.84 GB with the max and min pyramids.
   pyr.variants = opt.extremes ? kVariantsWithExtremes : kVariantsMeanOnly;
   total += pyr.entry_count() * sizeof(BrickEntry);
   return total;
