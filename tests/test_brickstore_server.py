@@ -956,3 +956,19 @@ def test_client_checks_the_index_crc_and_chunk_order(index_proxy, stores, kw, er
     assert c.get_volume("ct_z").entries.tobytes() == st.entries.tobytes()
     assert c.get_volume("ct_z", all_variants=False).entries.tobytes() == \
            st.entries[:st.bricks_per_variant].tobytes()
+
+
+def test_volume_info_refuses_keys_outside_the_pyramid(served, stores):
+    """VolumeInfo.index, and so decode(), with a key outside the pyramid is a KeyError naming
+    the volume: (0, 4, 0, 0) of a 4-brick-wide level used to be brick (0, 0, 1, 0)'s entry, so
+    decode() went by another brick's flags and constant value."""
+    _, c = served
+    vol = c.get_volume("ct_z")
+    assert vol.levels[0].bricks == (4, 4, 4)
+    for key in [(0, 4, 0, 0), (0, 0, 4, 0), (0, 0, 0, -1), (-1, 0, 0, 0),
+                (vol.num_levels, 0, 0, 0)]:
+        with pytest.raises(KeyError, match="ct_z: no "):
+            vol.index(*key)
+        with pytest.raises(KeyError, match="ct_z: no "):
+            brickstore.decode(vol, key, 0, b"", variant="max")
+    assert vol.index(vol.num_levels - 1, 0, 0, 0, "min") == 3 * vol.brick_count - 1

@@ -670,3 +670,22 @@ def test_crc32c_vectorised_equals_the_byte_loop():
         data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
         assert crc32c(data) == _crc32c_update(0xFFFFFFFF, data) ^ 0xFFFFFFFF, n
     assert crc32c(bytes(1 << 17)) == _crc32c_update(0xFFFFFFFF, bytes(1 << 17)) ^ 0xFFFFFFFF
+
+
+def test_keys_outside_the_pyramid_are_refused(tmp_path):
+    """Store.index/entry/brick (and so level_array's callers) with a key outside the pyramid
+    is a KeyError naming the store. An x one past its level's row used to give the next row's
+    brick, and level -1 the root, without a word."""
+    from conftest import phantom_store
+
+    st = Store(str(phantom_store(tmp_path, "p", dims=(40, 24, 20), codec="none")))
+    bx, by, bz = st.levels[0].bricks
+    assert (bx, by, bz) == (3, 2, 2)
+    for key in [(0, bx, 0, 0), (0, 0, by, 0), (0, 0, 0, bz), (0, -1, 0, 0), (-1, 0, 0, 0),
+                (st.num_levels, 0, 0, 0), (1, 2, 0, 0)]:
+        with pytest.raises(KeyError, match=str(tmp_path / "p.gvx")):
+            st.brick(*key)
+        with pytest.raises(KeyError):
+            st.entry(*key, variant="max")
+    assert st.brick(0, bx - 1, by - 1, bz - 1).shape == (st.side,) * 3
+    assert st.index(st.num_levels - 1, 0, 0, 0, "min") == 3 * st.bricks_per_variant - 1

@@ -24,7 +24,7 @@ from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
 from gvx_client.store import (_ENTRY, CONSTANT, VARIANTS, Level, brick_geometry_in_bounds,
-                              crc32c, decode_payload)
+                              crc32c, decode_payload, level_position)
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -77,11 +77,10 @@ class VolumeInfo:
 
     def index(self, level: int, x: int, y: int, z: int, variant: str = "mean") -> int:
         """Position of the brick's entry in ``entries`` (variant-major, as in the file)."""
-        lv = self.levels[level]
         v = VARIANTS.index(variant)
         if v >= self.variants:
             raise KeyError(f"{self.volume_id}: no {variant} pyramid")
-        return v * self.brick_count + lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+        return v * self.brick_count + level_position(self.levels, level, x, y, z, self.volume_id)
 
 
 _CODE_BY_VALUE = {c.value[0]: c for c in grpc.StatusCode}

@@ -122,6 +122,19 @@ class Level:
     first: int
 
 
+def level_position(levels, level: int, x: int, y: int, z: int, what: str) -> int:
+    """Position of brick (level, x, y, z) within one variant's entries (``levels``' ``first``
+    plus z, y, x order), or KeyError starting with ``what`` for a key outside the pyramid: an x
+    past its level's row would be another brick's entry, and a negative level Python's last."""
+    if not 0 <= level < len(levels):
+        raise KeyError(f"{what}: no level {level} (the pyramid has {len(levels)})")
+    lv = levels[level]
+    if not all(0 <= c < n for c, n in zip((x, y, z), lv.bricks)):
+        raise KeyError(f"{what}: no brick {(level, x, y, z)} (level {level} has "
+                       f"{lv.bricks[0]}x{lv.bricks[1]}x{lv.bricks[2]} bricks)")
+    return lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+
+
 def _pyramid(dims, brick_size, path):
     """The levels for level-0 ``dims`` and brick size N, or ValueError when they are not a
     pyramid of at most MAX_LEVELS levels and MAX_BRICKS_PER_VARIANT bricks."""
@@ -265,9 +278,8 @@ class Store:
         """Position of the brick's entry in the (variant-major) index."""
         if variant not in self.variant_names:
             raise KeyError(f"{self.path}: no {variant} pyramid in this store")
-        lv = self.levels[level]
         v = VARIANTS.index(variant)
-        return v * self.bricks_per_variant + lv.first + (z * lv.bricks[1] + y) * lv.bricks[0] + x
+        return v * self.bricks_per_variant + level_position(self.levels, level, x, y, z, self.path)
 
     def entry(self, level, x, y, z, variant="mean"):
         return self.entries[self.index(level, x, y, z, variant)]
