@@ -972,3 +972,32 @@ def test_volume_info_refuses_keys_outside_the_pyramid(served, stores):
         with pytest.raises(KeyError, match="ct_z: no "):
             brickstore.decode(vol, key, 0, b"", variant="max")
     assert vol.index(vol.num_levels - 1, 0, 0, 0, "min") == 3 * vol.brick_count - 1
+
+
+def _set(**fields):
+    def change(v):
+        for name, value in fields.items():
+            if name == "level1_first":
+                v.levels[1].first = value
+            elif name == "level0_bricks":
+                v.levels[0].bricks[0] = value
+            else:
+                setattr(v, name, value)
+    return change
+
+
+@pytest.mark.parametrize("change, error", [
+    (_set(level1_first=63), r"ct_z: volume levels or brick count do not match its dims "
+                            r"\(64, 64, 64\) and brick size 16"),
+    (_set(level0_bricks=5), r"ct_z: volume levels or brick count do not match"),
+    (_set(dtype=9), r"ct_z: malformed Volume message \(dtype 9, 3 dims, 16 matrix numbers\)"),
+    (_set(decoded_brick_bytes=1000), r"ct_z: decoded brick size 1000 does not match"),
+])
+def test_client_checks_the_volume_geometry(index_proxy, change, error):
+    """get_volume checks a Volume's levels, brick count, dtype and decoded brick size against
+    its dims and brick size, as the render node does. A level's `first` one less than the
+    geometry's (with a good index) used to be taken as sent, so that VolumeInfo.index picked
+    the neighbouring brick's entry; dtype 9 was a bare KeyError."""
+    c = index_proxy(volume=change)
+    with pytest.raises(RuntimeError, match=error):
+        c.get_volume("ct_z")

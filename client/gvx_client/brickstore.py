@@ -24,7 +24,7 @@ from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
 from gvx_client.store import (_ENTRY, CONSTANT, VARIANTS, Level, brick_geometry_in_bounds,
-                              crc32c, decode_payload, level_position)
+                              _pyramid, crc32c, decode_payload, level_position)
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -91,6 +91,31 @@ class BrickIndexError(RuntimeError):
     chunks out of order): nothing of it is used."""
 
 
+def _check_geometry(volume_id: str, v) -> List[Level]:
+    """The levels of a Volume message, checked as the render node checks them: a known dtype,
+    and levels, brick count and decoded brick size that follow from the dims and brick size.
+    ``VolumeInfo.index`` goes by the levels' ``first``, so a wrong one would pick other
+    bricks' entries; an unknown dtype was a bare KeyError."""
+    if v.dtype not in _DTYPES or len(v.dims) != 3 or len(v.patient_matrix) != 16:
+        raise RuntimeError(f"{volume_id}: malformed Volume message (dtype {v.dtype}, "
+                           f"{len(v.dims)} dims, {len(v.patient_matrix)} matrix numbers)")
+    if 0 in v.dims:
+        raise RuntimeError(f"{volume_id}: volume dims {tuple(v.dims)} have a zero side")
+    try:
+        levels, count = _pyramid(tuple(v.dims), v.brick_size, volume_id)
+    except ValueError as e:
+        raise RuntimeError(str(e)) from None
+    sent = [Level(tuple(l.dims), tuple(l.bricks), l.first) for l in v.levels]
+    if sent != levels or v.brick_count != count:
+        raise RuntimeError(f"{volume_id}: volume levels or brick count do not match its dims "
+                           f"{tuple(v.dims)} and brick size {v.brick_size}")
+    side = v.brick_size + 2 * v.apron
+    if v.decoded_brick_bytes != side**3 * np.dtype(_DTYPES[v.dtype]).itemsize:
+        raise RuntimeError(f"{volume_id}: decoded brick size {v.decoded_brick_bytes} does not "
+                           f"match the geometry")
+    return levels
+
+
 def _join_index_chunks(volume_id: str, chunks) -> bytes:
     """The index bytes of a GetBrickIndex stream, each chunk checked to start where the ones
     before it end (``BrickIndexChunk.first``) and to hold whole entries."""
@@ -138,6 +163,7 @@ class BrickStoreClient(GrpcClient):
         if not brick_geometry_in_bounds(v.brick_size, v.apron):
             raise RuntimeError(f"{volume_id}: brick size {v.brick_size} or apron {v.apron} "
                                "outside what a store can hold")
+        levels = _check_geometry(volume_id, v)
         if v.index_inline:
             raw = v.index_entries
         else:
@@ -166,7 +192,7 @@ class BrickStoreClient(GrpcClient):
             patient_matrix=np.array(v.patient_matrix, dtype=np.float64).reshape(4, 4),
             brick_size=v.brick_size,
             apron=v.apron,
-            levels=[Level(tuple(l.dims), tuple(l.bricks), l.first) for l in v.levels],
+            levels=levels,
             brick_count=v.brick_count,
             value_min=v.value_min,
             value_max=v.value_max,
