@@ -844,15 +844,16 @@ def test_header_crc_and_a_store_replaced_under_its_id(stores, tmp_path, server_f
 
 
 class _IndexProxy(brickstore.pb_grpc.BrickStoreServicer):
-    """A brick store in front of a real one whose index answers are changed as a server that is
-    not GVX's, or a damaged link, could change them: ``volume(v)`` edits each Volume;
-    ``chunked`` sends the index by GetBrickIndex only, re-cut into chunks of 5 entries that
-    ``chunks(list)`` may reorder or edit. FetchBricks passes through."""
+    """A brick store in front of a real one whose answers are changed as a server that is not
+    GVX's, or a damaged link, could change them: ``volume(v)`` edits each Volume; ``chunked``
+    sends the index by GetBrickIndex only, re-cut into chunks of 5 entries that
+    ``chunks(list)`` may reorder or edit; ``payloads(list)`` edits a FetchBricks stream."""
 
-    def __init__(self, addr, volume=None, chunked=False, chunks=None):
+    def __init__(self, addr, volume=None, chunked=False, chunks=None, payloads=None):
         self.channel = grpc.insecure_channel(addr)
         self.stub = brickstore.pb_grpc.BrickStoreStub(self.channel)
         self.volume, self.chunked, self.chunks = volume, chunked, chunks
+        self.payloads = payloads
 
     def GetVolume(self, request, context):
         v = self.stub.GetVolume(request, timeout=10)
@@ -871,7 +872,8 @@ class _IndexProxy(brickstore.pb_grpc.BrickStoreServicer):
         yield from (self.chunks(out) if self.chunks else out)
 
     def FetchBricks(self, request, context):
-        yield from self.stub.FetchBricks(request, timeout=10)
+        out = list(self.stub.FetchBricks(request, timeout=10))
+        yield from (self.payloads(out) if self.payloads else out)
 
 
 @pytest.fixture
@@ -1001,3 +1003,41 @@ def test_client_checks_the_volume_geometry(index_proxy, change, error):
     c = index_proxy(volume=change)
     with pytest.raises(RuntimeError, match=error):
         c.get_volume("ct_z")
+
+
+def _mean_echo(payloads):
+    for p in payloads:
+        p.variant = 0  # what a server that ignores FetchBricksRequest.variant sends
+    return payloads
+
+
+@pytest.mark.parametrize("payloads, variant, error", [
+    (lambda ps: ps[:-1], "mean", r"ct_z: FetchBricks ended after 3 of 4 payloads"),
+    (lambda ps: [ps[1], ps[0]] + ps[2:], "mean",
+     r"ct_z: FetchBricks payload 0 is the mean brick \(1, 1, 0, 0\) \(ordinal 1\); the mean "
+     r"brick \(1, 0, 0, 0\) was asked for"),
+    (lambda ps: ps + ps[:1], "mean", r"ct_z: FetchBricks payload 4 is .*; no more was asked"),
+    (_mean_echo, "max", r"ct_z: FetchBricks payload 0 is the mean brick \(1, 0, 0, 0\) "
+                        r"\(ordinal 0\); the max brick \(1, 0, 0, 0\) was asked for"),
+    (None, "max", None),
+    (None, "mean", None),
+])
+def test_fetch_bricks_checks_the_stream(index_proxy, stores, payloads, variant, error):
+    """fetch_bricks holds a stream to one payload per key in the order asked: a stream that
+    ends early with an OK status, a payload out of order or past the last key, or one of
+    another variant is a BrickStreamError naming the volume. It used to yield what came: three
+    bricks for four keys without a word, the bricks in the wrong places, or a server's mean
+    bricks for the max pyramid asked for."""
+    c = index_proxy(payloads=payloads)
+    keys = [(1, 0, 0, 0), (1, 1, 0, 0), (1, 0, 1, 0), (2, 0, 0, 0)]
+    if error:
+        with pytest.raises(brickstore.BrickStreamError, match=error):
+            list(c.fetch_bricks("ct_z", keys, variant=variant))
+        return
+    st = Store(str(stores / "ct_z.gvx"))
+    vol = c.get_volume("ct_z")
+    got = list(c.fetch_bricks("ct_z", iter(keys), variant=variant))
+    assert [k for k, _, _ in got] == keys
+    for key, codec, data in got:
+        np.testing.assert_array_equal(brickstore.decode(vol, key, codec, data, variant),
+                                      st.brick(*key, variant=variant))

@@ -86,6 +86,11 @@ class VolumeInfo:
 _CODE_BY_VALUE = {c.value[0]: c for c in grpc.StatusCode}
 
 
+class BrickStreamError(RuntimeError):
+    """A FetchBricks stream that is not one payload per key in the order asked: it ended early
+    (without an error status) or sent a payload of another key, ordinal or variant."""
+
+
 class BrickIndexError(RuntimeError):
     """The brick index a server sent is not the one it describes (wrong size, CRC mismatch,
     chunks out of order): nothing of it is used."""
@@ -226,16 +231,34 @@ class BrickStoreClient(GrpcClient):
                      expect_header_crc32c: int = 0) -> Iterator[Tuple[Key, int, bytes]]:
         """Yields ``(key, codec, stored_bytes)`` of pyramid ``variant`` in the order asked;
         raises :class:`BrickFetchError` at a brick the server could not read, ``grpc.RpcError``
-        when the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...).
+        when the whole call fails (INVALID_ARGUMENT, NOT_FOUND, UNAUTHENTICATED, ...), and
+        :class:`BrickStreamError` at a payload that is not the next key's, or at the end of a
+        stream that ended (as if successfully) before every key had its payload.
         ``expect_header_crc32c``: non-zero, the ``header_crc32c`` of the ``Volume`` message the
         keys were chosen from (``get_volume_message``); if the store under ``volume_id`` has
         been replaced since, the call fails with FAILED_PRECONDITION and yields nothing."""
-        for p in self.fetch_payloads(volume_id, keys, timeout, variant, expect_header_crc32c):
+        asked = [tuple(int(c) for c in k) for k in keys]
+        want_variant = VARIANTS.index(variant)
+        n = 0
+        for p in self.fetch_payloads(volume_id, asked, timeout, variant, expect_header_crc32c):
             key = (p.key.level, p.key.x, p.key.y, p.key.z)
+            # One payload per key, in the order asked (the protocol's promise): a payload out
+            # of place, of another key or pyramid (a server that ignores `variant` sends the
+            # mean) would be taken for the brick asked for there.
+            if (n >= len(asked) or p.ordinal != n or key != asked[n]
+                    or p.variant != want_variant):
+                got = VARIANTS[p.variant] if p.variant < len(VARIANTS) else f"variant {p.variant}"
+                want = f"the {variant} brick {asked[n]}" if n < len(asked) else "no more"
+                raise BrickStreamError(f"{volume_id}: FetchBricks payload {n} is the {got} brick "
+                                       f"{key} (ordinal {p.ordinal}); {want} was asked for")
+            n += 1
             if p.error_code:
                 raise BrickFetchError(key, _CODE_BY_VALUE.get(p.error_code, grpc.StatusCode.UNKNOWN),
                                       p.error_message)
             yield key, int(p.codec), p.data
+        if n != len(asked):
+            raise BrickStreamError(f"{volume_id}: FetchBricks ended after {n} of "
+                                   f"{len(asked)} payloads")
 
     def health(self, service: str = "") -> str:
         """The grpc.health.v1 status name ("SERVING", ...) of ``service`` ("" = the server)."""
