@@ -689,3 +689,46 @@ def test_keys_outside_the_pyramid_are_refused(tmp_path):
             st.entry(*key, variant="max")
     assert st.brick(0, bx - 1, by - 1, bz - 1).shape == (st.side,) * 3
     assert st.index(st.num_levels - 1, 0, 0, 0, "min") == 3 * st.bricks_per_variant - 1
+
+
+@pytest.mark.parametrize("dtype, fields, error", [
+    (np.uint16, {"value": np.nan}, "is constant with value nan, which is not a uint16 value"),
+    (np.uint16, {"value": 1e9}, "is constant with value 1e+09, which is not a uint16 value"),
+    (np.uint16, {"value": -1.0}, "is constant with value -1, which is not a uint16 value"),
+    (np.uint16, {"value": 7.5}, "is constant with value 7.5, which is not a uint16 value"),
+    (np.uint8, {"value": 256.0}, "is constant with value 256, which is not a uint8 value"),
+    (np.float32, {"value": np.inf}, "is constant with value inf, which is not a float32 value"),
+    (np.uint16, {"offset": 4096}, "is constant but has a payload offset, size, CRC or codec"),
+    (np.uint16, {"codec": 2}, "is constant but has a payload offset, size, CRC or codec"),
+    (np.uint16, {"flags": 3 | 8}, "has unknown flag bits (flags 11, corrupt store)"),
+    (np.uint16, {"value": 65535.0}, None),
+    (np.float32, {"value": -1e30}, None),
+])
+def test_constant_entries_are_checked_by_both_readers(tmp_path, dtype, fields, error):
+    """A constant entry that is not what the writer writes (a value that is not one of the
+    dtype, a payload extent or codec, unknown flag bits), CRCs made to match: gvx-inspect (the
+    C++ reader, as the brick store opens stores) refuses the store naming the brick, and the
+    Python reader refuses it with verify=True and refuses the brick on reading. Both used to
+    fill the brick with the dtype conversion of whatever the value was: NaN as 0, 1e9 as
+    51712 in uint16. Other values of the dtype are still read."""
+    arr = np.zeros((20, 24, 40), dtype=dtype)
+    arr[:, :, 16:] = (np.arange(20 * 24 * 24).reshape(20, 24, 24) % 200 + 10).astype(dtype)
+    write_raw(tmp_path / "c.raw", arr)
+    good = tmp_path / "good.gvx"
+    run([tool("gvx-prefilter"), tmp_path / "c.raw", "-o", good, "--brick", "8", "--codec", "none",
+         "--quiet"])
+    e = Store(str(good)).entries[0]
+    assert e["flags"] == 3 and e["value"] == 0 and e["offset"] == e["stored_bytes"] == 0
+    bad = craft(good, tmp_path / "bad.gvx", entries={0: fields})
+    r = run([tool("gvx-inspect"), bad, "--extract", "0", "-o", tmp_path / "l0.raw"], check=False)
+    if error is None:
+        assert r.returncode == 0, r.stderr
+        assert Store(str(bad), verify=True).brick(0, 0, 0, 0)[0, 0, 0] == fields["value"]
+        return
+    assert r.returncode == 1 and f"{bad}: brick (level 0, 0, 0, 0) {error}" in r.stderr, r.stderr
+    assert not (tmp_path / "l0.raw").exists()
+    with pytest.raises(ValueError, match=f"{bad}: "):
+        Store(str(bad), verify=True)
+    if "value" in fields:
+        with pytest.raises(ValueError, match=r"brick \(0, 0, 0, 0\) is constant with value"):
+            Store(str(bad)).brick(0, 0, 0, 0)

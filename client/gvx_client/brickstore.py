@@ -24,7 +24,8 @@ from gvx_client._channel import GrpcClient, open_channel
 from gvx_client._proto import brickstore_pb2 as pb
 from gvx_client._proto import brickstore_pb2_grpc as pb_grpc
 from gvx_client.store import (_ENTRY, CONSTANT, VARIANTS, Level, brick_geometry_in_bounds,
-                              _pyramid, crc32c, decode_payload, level_position)
+                              _pyramid, constant_brick, crc32c, decode_payload,
+                              level_position)
 
 MAX_MESSAGE_BYTES = 256 << 20
 _DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
@@ -276,7 +277,8 @@ def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes,
     s = volume.side
     e = volume.entries[volume.index(*key, variant=variant)]
     if int(e["flags"]) & CONSTANT:
-        return np.full((s, s, s), e["value"], dtype=volume.dtype)
+        return constant_brick(e["value"], volume.dtype, s,
+                              f"{volume.volume_id}: {variant} brick {tuple(key)}")
     # A crafted or damaged payload is a ValueError, never a buffer of the size its frame claims.
     data = decode_payload(codec, data, s**3 * volume.dtype.itemsize, f"{variant} brick {tuple(key)}")
     return np.frombuffer(data, dtype=volume.dtype).reshape(s, s, s)

@@ -155,6 +155,28 @@ def _pyramid(dims, brick_size, path):
 
 
 
+def is_voxel_value(value: float, dtype: np.dtype) -> bool:
+    """Whether every voxel of ``dtype`` can equal a constant entry's ``value``: finite, and for
+    an integer dtype a whole number within its range (numpy's cast of anything else is
+    platform-dependent garbage: NaN to uint16 gave 0, 1e9 gave 51712 in the C++ reader)."""
+    v = float(value)
+    if not np.isfinite(v):
+        return False
+    if np.issubdtype(dtype, np.integer):
+        info = np.iinfo(dtype)
+        return info.min <= v <= info.max and v == int(v)
+    return True
+
+
+def constant_brick(value: float, dtype: np.dtype, side: int, what: str) -> np.ndarray:
+    """A constant brick of ``side``^3 voxels, or ValueError starting with ``what`` when
+    ``value`` is not a voxel value of ``dtype``."""
+    if not is_voxel_value(value, dtype):
+        raise ValueError(f"{what} is constant with value {float(value)!r}, which is not a "
+                         f"{np.dtype(dtype).name} value")
+    return np.full((side, side, side), value, dtype=dtype)
+
+
 def decode_payload(codec: int, data: bytes, expected: int, what: str) -> bytes:
     """A stored payload (codec 0 none, 1 lz4, 2 zstd) decoded to exactly ``expected`` bytes, one
     brick; anything else is a ValueError that starts with ``what``."""
@@ -186,8 +208,9 @@ class Store:
     """An open ``.gvx`` store. Opening always checks the header's geometry and that the index
     and metadata lie inside the file (a damaged or crafted store is a ValueError, never a hang or
     an unbounded allocation). ``verify=True`` also checks the header, index and metadata CRCs
-    and the entries' codecs and payload extents on open, and each brick's CRC when it is read
-    (slow in Python). A brick that does not decode to exactly one brick is a ValueError."""
+    and the entries' codecs, flags, payload extents and constant entries on open, and each
+    brick's CRC when it is read (slow in Python). A brick that does not decode to exactly one
+    brick, or a constant one whose value is not of the dtype, is a ValueError."""
 
     def __init__(self, path: str, verify: bool = False):
         self.path = path
@@ -255,9 +278,27 @@ class Store:
             except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, or nested too deep
                 raise ValueError(f"{path}: metadata is not valid JSON") from e
         if verify:
-            stored = (self.entries["flags"] & CONSTANT) == 0
+            flags = self.entries["flags"]
+            stored = (flags & CONSTANT) == 0
             if np.any(self.entries["codec"] > 2):
                 raise ValueError(f"{path}: an entry has an unknown codec")
+            if np.any(flags & ~np.uint8(CONSTANT | SUBTREE_CONSTANT)):
+                raise ValueError(f"{path}: an entry has unknown flag bits")
+            # A constant entry as the writer writes it: no payload, a value of the dtype.
+            const = self.entries[~stored]
+            if np.any(const["offset"] != 0) or np.any(const["stored_bytes"] != 0) or \
+                    np.any(const["crc32c"] != 0) or np.any(const["codec"] != 0):
+                raise ValueError(f"{path}: a constant entry has a payload offset, size, CRC "
+                                 "or codec")
+            values = const["value"].astype(np.float64)
+            bad = ~np.isfinite(values)
+            if np.issubdtype(self.dtype, np.integer):
+                info = np.iinfo(self.dtype)
+                with np.errstate(invalid="ignore"):
+                    bad |= (values < info.min) | (values > info.max) | (values != np.trunc(values))
+            if np.any(bad):
+                raise ValueError(f"{path}: a constant entry has value {float(values[bad][0])!r}, "
+                                 f"which is not a {self.dtype.name} value")
             end = self.entries["offset"] + self.entries["stored_bytes"].astype(np.uint64)
             if np.any(stored & (end > np.uint64(self.index_offset))):
                 raise ValueError(f"{path}: an entry points past the payload area")
@@ -288,9 +329,9 @@ class Store:
         """The decoded brick as an array indexed [k, j, i] (z, y, x), apron included."""
         e = self.entry(level, x, y, z, variant)
         s = self.side
-        if e["flags"] & CONSTANT:
-            return np.full((s, s, s), e["value"], dtype=self.dtype)
         what = f"{self.path}: {variant} brick {(level, x, y, z)}"
+        if e["flags"] & CONSTANT:
+            return constant_brick(e["value"], self.dtype, s, what)
         with open(self.path, "rb") as f:
             f.seek(int(e["offset"]))
             data = f.read(int(e["stored_bytes"]))
