@@ -222,3 +222,23 @@ def test_cli_timeout_at_most_a_day(tmp_path, listener, timeout):
     """A --timeout of 1e10 s overflowed gRPC's deadline: the call failed at once (exit 1)."""
     r = cli(tmp_path, listener, "--timeout", timeout)
     assert_usage_error(r, tmp_path, listener, "--timeout", "at most 86400")
+
+
+def test_cli_token_must_be_printable_ascii(tmp_path, listener):
+    """A token that gRPC cannot send as a header value (non-ASCII, a control character) is a
+    usage error naming the token file, found before connecting; it used to be exit 1 with
+    "INTERNAL: Invalid metadata" under a log line of gRPC's. The clients refuse it at connect."""
+    from gvx_client import brickstore, render
+
+    (tmp_path / "accents").write_text("t\u00f6k\u00e9n-0123456789abcdef\n")
+    (tmp_path / "control").write_bytes(b"tok\x01en-0123456789abcdef\n")
+    files = ["accents", "control"]
+    for name, char in (("accents", "'\u00f6'"), ("control", "'\\x01'")):
+        r = cli(tmp_path, listener, "--token-file", tmp_path / name)
+        assert_usage_error(r, tmp_path, listener, "--token-file", name, f"the token holds {char}",
+                           "printable ASCII", files=files)
+        assert "Invalid metadata" not in r.stderr, r.stderr
+    for connect in (brickstore.connect, render.connect):
+        with pytest.raises(ValueError, match="only printable ASCII"):
+            connect(listener.addr, token="t\u00f6ken")
+        connect(listener.addr, token="good-token 0123456789~").close()

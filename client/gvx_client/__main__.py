@@ -309,6 +309,12 @@ def snap(argv) -> int:
             print(f"gvx_client snap: --token-file {args.token_file}: no token on its first line",
                   file=sys.stderr)
             return 2
+        from gvx_client._channel import token_problem
+
+        why = token_problem(token)
+        if why:
+            print(f"gvx_client snap: --token-file {args.token_file}: {why}", file=sys.stderr)
+            return 2
     if not _check_output("-o", args.output):
         return 2
     # The file -o gets, by --format: as gvx-snap does, a name that says another kind is refused.

@@ -52,10 +52,25 @@ def open_channel(addr: str, max_receive: int, tls_ca: Optional[str] = None,
     return grpc.insecure_channel(addr, options=options)
 
 
+def token_problem(token: str) -> Optional[str]:
+    """Why ``token`` cannot be sent as ``authorization: Bearer <token>``, or None. gRPC takes
+    only printable ASCII in a text header value; anything else failed every call with
+    INTERNAL "Invalid metadata" (and a log line of gRPC's own), never reaching the server."""
+    bad = next((c for c in token if not " " <= c <= "~"), None)
+    if bad is not None:
+        return (f"the token holds {bad!r}: only printable ASCII can travel in the authorization "
+                "header")
+    return None
+
+
 class GrpcClient:
     """A channel, a stub over it, the call timeout and the bearer token as call metadata."""
 
     def __init__(self, channel: grpc.Channel, stub, token: Optional[str], timeout: float):
+        why = token_problem(token) if token else None
+        if why:
+            channel.close()
+            raise ValueError(why)
         self.channel = channel
         self.stub = stub
         self.timeout = timeout
