@@ -242,3 +242,21 @@ def test_cli_token_must_be_printable_ascii(tmp_path, listener):
         with pytest.raises(ValueError, match="only printable ASCII"):
             connect(listener.addr, token="t\u00f6ken")
         connect(listener.addr, token="good-token 0123456789~").close()
+
+
+@pytest.mark.parametrize("addr", ["127.0.0.1:99999", "127.0.0.1:0", "127.0.0.1:", "127.0.0.1",
+                                  ":50052", "", "127.0.0.1:5e3", "127.0.0.1:+80"])
+def test_cli_render_address_wants_a_port(tmp_path, listener, addr):
+    """--render is HOST:PORT with a port from 1 to 65535, checked before connecting: gRPC
+    connected ":99999" to port 34463 (modulo 65536), and "" failed as UNKNOWN with exit 1."""
+    r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", addr,
+                        "--volume", "ct_a", "-o", "out.png", "--timeout", "3"],
+                       cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "PYTHONPATH": str(ROOT / "client")})
+    assert_usage_error(r, tmp_path, listener, "--render", "HOST:PORT")
+
+
+@pytest.mark.parametrize("addr", ["127.0.0.1:50052", "localhost:1", "[::1]:65535",
+                                  "unix:/tmp/gvx.sock", "dns:///localhost:50052"])
+def test_cli_render_address_forms(addr):
+    assert parse_snap(["--render", addr, "--volume", "v", "-o", "o.png"]).render == addr

@@ -50,6 +50,18 @@ def _size(s: str):
     return w, h
 
 
+def _address(s: str) -> str:
+    """An argparse type: HOST:PORT with a port from 1 to 65535 (``[v6]:PORT`` too), or a gRPC
+    target with a scheme (``unix:PATH``, ``dns:///HOST:PORT``) as given. gRPC itself took a port
+    past 65535 modulo 65536 (":99999" connected to 34463) and an empty one as 443."""
+    if s.startswith("unix:") or "://" in s:
+        return s
+    host, _, port = s.rpartition(":")
+    if not host or not re.fullmatch(r"[0-9]{1,5}", port) or not 0 < int(port) <= 65535:
+        raise argparse.ArgumentTypeError(f"wants HOST:PORT (a port from 1 to 65535), not {s!r}")
+    return s
+
+
 def _numbers(n: int, what: str, names: str):
     """An argparse type: n comma-separated numbers ("--camera wants 9 numbers EYE,CENTER,UP"),
     counted and converted as render.make_view does."""
@@ -119,7 +131,7 @@ def _join_number_lists(argv):
 def snap_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m gvx_client snap",
                                 description="Render one converged image through a gvx-render node.")
-    p.add_argument("--render", required=True, metavar="HOST:PORT")
+    p.add_argument("--render", required=True, metavar="HOST:PORT", type=_address)
     p.add_argument("--volume", required=True)
     p.add_argument("-o", "--output", required=True)
     p.add_argument("--size", type=_size, default=(512, 512))
