@@ -314,20 +314,20 @@ def test_snap_cli_views_the_node_refuses_and_failed_writes(stores, procs, tmp_pa
     assert os.listdir(out.parent) == [], os.listdir(out.parent)
 
 
-class _ApronProxy(brickstore_pb2_grpc.BrickStoreServicer):
-    """A brick store in front of a real one that changes each Volume's apron: what a server
-    that is not GVX's could send."""
+class _VolumeProxy(brickstore_pb2_grpc.BrickStoreServicer):
+    """A brick store in front of a real one that edits each Volume (``edit(v)``): what a
+    server that is not GVX's could send."""
 
-    def __init__(self, addr, apron):
+    def __init__(self, addr, edit):
         self.stub = brickstore_pb2_grpc.BrickStoreStub(grpc.insecure_channel(addr))
-        self.apron = apron
+        self.edit = edit
 
     def ListVolumes(self, request, context):
         return self.stub.ListVolumes(request)
 
     def GetVolume(self, request, context):
         v = self.stub.GetVolume(request)
-        v.apron = self.apron
+        self.edit(v)
         return v
 
     def GetBrickIndex(self, request, context):
@@ -337,22 +337,29 @@ class _ApronProxy(brickstore_pb2_grpc.BrickStoreServicer):
         yield from self.stub.FetchBricks(request)
 
 
+def serve_proxy(proxy):
+    """Starts a gRPC server for a BrickStoreServicer on a loopback port; returns it and its
+    address."""
+    from concurrent import futures
+
+    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+    brickstore_pb2_grpc.add_BrickStoreServicer_to_server(proxy, server)
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    return server, f"127.0.0.1:{port}"
+
+
 def test_volume_with_an_apron_beyond_the_cap_is_refused(stores, procs):
     """A brick store that claims an apron of 17 (the format's cap is 16; one brick at brick 256
     and apron 256 would be 1.8 GB): the render node refuses to open a session on it, naming the
     brick geometry in its log, and so does the Python brick store client; the same proxy with the store's
     own apron serves a session as usual."""
-    from concurrent import futures
-
     brickstore_proc, node = procs
     bs = brickstore_proc(stores)
     for apron, ok in ((1, True), (17, False)):
-        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
-        brickstore_pb2_grpc.add_BrickStoreServicer_to_server(_ApronProxy(bs.addr, apron), server)
-        port = server.add_insecure_port("127.0.0.1:0")
-        server.start()
+        server, addr = serve_proxy(_VolumeProxy(bs.addr, lambda v: setattr(v, "apron", apron)))
         try:
-            rn = node(f"127.0.0.1:{port}")
+            rn = node(addr)
             rc = render.connect(rn.addr, timeout=30)
             try:
                 if ok:
@@ -364,13 +371,50 @@ def test_volume_with_an_apron_beyond_the_cap_is_refused(stores, procs):
                 assert e.value.code() == grpc.StatusCode.INTERNAL, e.value
                 assert "cannot load the volume" in e.value.details(), e.value.details()
                 assert "brick size or apron outside" in rn.stderr(), rn.stderr()
-                c = brickstore.connect(f"127.0.0.1:{port}", timeout=10)
+                c = brickstore.connect(addr, timeout=10)
                 with pytest.raises(RuntimeError, match="apron 17"):
                     c.get_volume("ct_b")
             finally:
                 rc.close()
         finally:
             server.stop(0)
+
+
+def _constant_value_nan(v):
+    """Makes the first brick of the inline index constant with the value NaN, with the index's
+    CRC made to match: a well-formed answer that no GVX brick store sends."""
+    from gvx_client.store import _ENTRY, crc32c
+
+    entries = np.frombuffer(v.index_entries, dtype=_ENTRY).copy()
+    assert entries.size, "the index is not inline"
+    first = entries[0:1]
+    first["flags"], first["value"] = 1, np.nan
+    first["offset"] = first["stored_bytes"] = first["codec"] = first["crc32c"] = 0
+    entries[0:1] = first
+    v.index_entries = entries.tobytes()
+    v.index_crc32c = crc32c(v.index_entries)
+
+
+def test_volume_with_a_constant_brick_of_no_voxel_value_is_refused(stores, procs):
+    """An index whose CRC matches but whose constant brick holds NaN (for a uint16 volume): the
+    render node refuses the volume, naming why in its log, instead of filling the brick through a
+    conversion whose result is undefined."""
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    server, addr = serve_proxy(_VolumeProxy(bs.addr, _constant_value_nan))
+    try:
+        rn = node(addr)
+        rc = render.connect(rn.addr, timeout=30)
+        try:
+            with pytest.raises(grpc.RpcError) as e:
+                rc.open_session("ct_b")
+            assert e.value.code() == grpc.StatusCode.INTERNAL, e.value
+            assert "cannot load the volume" in e.value.details(), e.value.details()
+            assert "constant brick whose value is not a voxel value" in rn.stderr(), rn.stderr()
+        finally:
+            rc.close()
+    finally:
+        server.stop(0)
 
 
 def test_render_image_depth(node, stores, tmp_path):

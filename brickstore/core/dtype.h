@@ -1,8 +1,10 @@
 // Voxel data types of GVX stores and their properties. Header-only, host and device safe.
 #pragma once
 
+#include <cmath>
 #include <cstddef>
 #include <cstdint>
+#include <limits>
 #include <string>
 
 namespace gvx {
@@ -40,5 +42,28 @@ inline bool ParseDType(const std::string& s, DType* out) {
 }
 
 inline bool IsValidDType(uint32_t v) { return v >= 1 && v <= 4; }
+
+// Whether an integer dtype T holds `v` exactly: a whole number within T's range.
+template <typename T>
+inline bool IsWholeValueOf(float v) {
+  return v >= float(std::numeric_limits<T>::lowest()) &&
+         v <= float(std::numeric_limits<T>::max()) && v == std::trunc(v);
+}
+
+// Whether every voxel of a brick of `dtype` can equal `value` (a constant index entry's):
+// FillConstant converts it to the dtype, and a NaN, an infinity or a value outside an integer
+// type's range makes that conversion undefined behaviour. The writer takes it from a voxel, so
+// it always is; a damaged store, or an index from a server that is not a GVX brick store, need
+// not be.
+inline bool IsVoxelValue(DType dtype, float value) {
+  if (!std::isfinite(value)) return false;
+  switch (dtype) {
+    case DType::kUInt8: return IsWholeValueOf<uint8_t>(value);
+    case DType::kInt16: return IsWholeValueOf<int16_t>(value);
+    case DType::kUInt16: return IsWholeValueOf<uint16_t>(value);
+    case DType::kFloat32: return true;
+  }
+  return false;
+}
 
 }  // namespace gvx

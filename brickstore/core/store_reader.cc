@@ -10,7 +10,6 @@
 #include <cmath>
 #include <cstdio>
 #include <cstring>
-#include <limits>
 
 #include "brickstore/core/codec.h"
 #include "brickstore/core/crc32c.h"
@@ -38,27 +37,6 @@ std::string KeyString(const BrickKey& k) {
   return std::string(k.variant == BrickVariant::kMean ? "" : VariantName(k.variant)) +
          (k.variant == BrickVariant::kMean ? "" : " ") + "brick (level " + std::to_string(k.level) +
          ", " + std::to_string(k.x) + ", " + std::to_string(k.y) + ", " + std::to_string(k.z) + ")";
-}
-
-// Whether an integer dtype T holds `v` exactly: a whole number within T's range.
-template <typename T>
-bool IsWholeValueOf(float v) {
-  return v >= float(std::numeric_limits<T>::lowest()) &&
-         v <= float(std::numeric_limits<T>::max()) && v == std::trunc(v);
-}
-
-// Whether every voxel of a brick of `dtype` can equal `value` (a constant entry's): FillConstant
-// converts it to the dtype, and a NaN, an infinity or a value outside an integer type's range
-// makes that conversion undefined behaviour. The writer takes it from a voxel, so it always is.
-bool IsVoxelValue(DType dtype, float value) {
-  if (!std::isfinite(value)) return false;
-  switch (dtype) {
-    case DType::kUInt8: return IsWholeValueOf<uint8_t>(value);
-    case DType::kInt16: return IsWholeValueOf<int16_t>(value);
-    case DType::kUInt16: return IsWholeValueOf<uint16_t>(value);
-    case DType::kFloat32: return true;
-  }
-  return false;
 }
 
 std::string FloatString(float v) {

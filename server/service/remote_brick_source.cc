@@ -241,6 +241,12 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     return Status::Error("decoded brick size does not match the geometry");
   r->entries_.resize(p.entry_count());
   std::memcpy(r->entries_.data(), index.data(), index.size());
+  // The CRC proves the index arrived as sent, not that a GVX brick store sent it: a constant
+  // entry's value becomes every voxel of its brick through FillConstant, whose conversion of a
+  // NaN or of a value outside an integer dtype is undefined behaviour.
+  for (const BrickEntry& e : r->entries_)
+    if ((e.flags & kConstant) && !IsVoxelValue(info.dtype, e.value))
+      return Status::Error("brick index has a constant brick whose value is not a voxel value");
   pb::VolumeSummary& sm = r->summary_;
   sm.set_volume_id(volume_id);
   for (int a = 0; a < 3; ++a) sm.add_dims(info.dims[a]);
