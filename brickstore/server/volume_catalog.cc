@@ -43,6 +43,18 @@ bool OutOfDescriptors(const Status& s) {
   return false;
 }
 
+// Logs that store `id` is skipped because `what` (`bytes`, sent with `overhead` more in one
+// answer) does not fit the send limit, and the --max-message-mb that would take it.
+void LogOverLimit(const std::string& id, const char* what, const char* how, uint64_t bytes,
+                  uint64_t overhead, uint64_t limit) {
+  const uint64_t need_mb = (bytes + overhead + (1u << 20) - 1) >> 20;
+  std::fprintf(stderr,
+               "gvx-brickstore: skipping %s: %s of %llu bytes%s does not fit the %llu MiB message "
+               "limit; raise --max-message-mb to %llu or more\n",
+               id.c_str(), what, (unsigned long long)bytes, how,
+               (unsigned long long)(limit >> 20), (unsigned long long)need_mb);
+}
+
 }  // namespace
 
 bool IsValidVolumeId(const std::string& id) {
@@ -129,23 +141,12 @@ VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileS
              meta + kVolumeOverheadBytes > options_.max_message_bytes) {
     // GetVolume sends the metadata whole, even without the index: gRPC would refuse every
     // answer with an opaque RESOURCE_EXHAUSTED.
-    const uint64_t need_mb = (meta + kVolumeOverheadBytes + (1u << 20) - 1) >> 20;
-    std::fprintf(stderr,
-                 "gvx-brickstore: skipping %s: its metadata of %llu bytes does not fit the %llu "
-                 "MiB message limit; raise --max-message-mb to %llu or more\n",
-                 id.c_str(), (unsigned long long)meta,
-                 (unsigned long long)(options_.max_message_bytes >> 20),
-                 (unsigned long long)need_mb);
+    LogOverLimit(id, "its metadata", "", meta, kVolumeOverheadBytes, options_.max_message_bytes);
   } else if (const uint64_t largest = LargestStored(*reader);
              options_.max_message_bytes != 0 &&
              largest + kBrickPayloadOverheadBytes > options_.max_message_bytes) {
-    const uint64_t need_mb = (largest + kBrickPayloadOverheadBytes + (1u << 20) - 1) >> 20;
-    std::fprintf(stderr,
-                 "gvx-brickstore: skipping %s: a brick of %llu bytes as stored does not fit "
-                 "the %llu MiB message limit; raise --max-message-mb to %llu or more\n",
-                 id.c_str(), (unsigned long long)largest,
-                 (unsigned long long)(options_.max_message_bytes >> 20),
-                 (unsigned long long)need_mb);
+    LogOverLimit(id, "a brick", " as stored", largest, kBrickPayloadOverheadBytes,
+                 options_.max_message_bytes);
   } else {
     e.reader = std::shared_ptr<const StoreReader>(std::move(reader));
     std::fprintf(stderr, "gvx-brickstore: serving volume %s (%llu bricks)%s\n", id.c_str(),

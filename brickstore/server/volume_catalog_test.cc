@@ -112,6 +112,20 @@ TEST(VolumeCatalog, SkipsAFileWhoseOpeningThrows) {
   rmdir(root.c_str());
 }
 
+// The one store under `root` (v.gvx) is served with a send limit of `limit` bytes and skipped
+// with one byte less; then the store and the folder are removed.
+void ExpectServedOnlyWithin(const std::string& root, uint64_t limit) {
+  VolumeCatalogOptions options;
+  options.max_message_bytes = limit;
+  EXPECT_EQ(VolumeCatalog(root, options).Rescan(), 1u);
+  options.max_message_bytes -= 1;
+  VolumeCatalog tight(root, options);
+  EXPECT_EQ(tight.Rescan(), 0u);
+  EXPECT_EQ(tight.Find("v"), nullptr);
+  std::remove((root + "/v.gvx").c_str());
+  rmdir(root.c_str());
+}
+
 // A store is served only if its largest stored brick, with the message's other fields, fits
 // the send limit: exactly at the limit it is, one byte less and it is skipped.
 TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
@@ -124,15 +138,7 @@ TEST(VolumeCatalog, SkipsAStoreWithABrickOverTheSendLimit) {
     if (!(e.flags & kConstant)) largest = std::max<uint64_t>(largest, e.stored_bytes);
   // Bricks large enough that the brick, not the metadata, is what meets the limit.
   ASSERT_GT(largest, r->metadata_json().size() + kVolumeOverheadBytes);
-  VolumeCatalogOptions options;
-  options.max_message_bytes = largest + kBrickPayloadOverheadBytes;
-  EXPECT_EQ(VolumeCatalog(root, options).Rescan(), 1u);
-  options.max_message_bytes -= 1;
-  VolumeCatalog tight(root, options);
-  EXPECT_EQ(tight.Rescan(), 0u);
-  EXPECT_EQ(tight.Find("v"), nullptr);
-  std::remove((root + "/v.gvx").c_str());
-  rmdir(root.c_str());
+  ExpectServedOnlyWithin(root, largest + kBrickPayloadOverheadBytes);
 }
 
 // A store is served only if its metadata, with the rest of a GetVolume answer, fits the send
@@ -145,15 +151,7 @@ TEST(VolumeCatalog, SkipsAStoreWithMetadataOverTheSendLimit) {
   ASSERT_TRUE(StoreReader::Open(root + "/v.gvx", &r).ok());
   const uint64_t meta = r->metadata_json().size();
   ASSERT_GT(meta, 0u);
-  VolumeCatalogOptions options;
-  options.max_message_bytes = meta + kVolumeOverheadBytes;
-  EXPECT_EQ(VolumeCatalog(root, options).Rescan(), 1u);
-  options.max_message_bytes -= 1;
-  VolumeCatalog tight(root, options);
-  EXPECT_EQ(tight.Rescan(), 0u);
-  EXPECT_EQ(tight.Find("v"), nullptr);
-  std::remove((root + "/v.gvx").c_str());
-  rmdir(root.c_str());
+  ExpectServedOnlyWithin(root, meta + kVolumeOverheadBytes);
 }
 
 // At most max_stores are served (each holds an open file): the ones served stay, new ones
