@@ -69,6 +69,13 @@ Status ReadTokenFile(const std::string& path, std::string* token) {
   if (t.empty()) return Status::Error("token file " + path + " is empty");
   if (t.size() < 16)
     return Status::Error("token in " + path + " is shorter than 16 characters; use a random one");
+  // Clients send it as an HTTP/2 header value, which holds printable ASCII only: a token with
+  // any other byte (UTF-8, a control character) was accepted here and then matched no call,
+  // since no client can send it. The byte itself is not named, to keep the token out of logs.
+  for (size_t i = 0; i < t.size(); ++i)
+    if (t[i] < ' ' || t[i] > '~')
+      return Status::Error("token in " + path + " holds a byte that is not printable ASCII (at " +
+                           "character " + std::to_string(i + 1) + "); clients cannot send it");
   *token = t;
   return Status::Ok();
 }

@@ -52,6 +52,17 @@ TEST(Auth, TokenFile) {
   }
   ASSERT_TRUE(ReadTokenFile(path, &token).ok());
   EXPECT_EQ(token, "abcdefghijklmnopqrstu");
+  // Bytes no client can send in a header (UTF-8, control characters) are refused, unnamed.
+  for (const char* bad : {"abcdefgh\xc3\xa9ijklmnopq", "abcdefgh\x01ijklmnopqr", "abcdefgh\x7fijklmnopq"}) {
+    { std::ofstream(path) << bad << "\n"; }
+    s = ReadTokenFile(path, &token);
+    EXPECT_FALSE(s.ok()) << bad;
+    EXPECT_NE(s.message().find("not printable ASCII (at character 9)"), std::string::npos)
+        << s.message();
+    EXPECT_EQ(s.message().find("abcdefgh"), std::string::npos) << "the token leaked into the error";
+  }
+  { std::ofstream(path) << "abcd efgh~ijkl!mnop\n"; }  // spaces and punctuation are fine
+  EXPECT_TRUE(ReadTokenFile(path, &token).ok());
   std::remove(path.c_str());
 }
 
