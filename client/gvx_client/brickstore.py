@@ -28,7 +28,8 @@ from gvx_client.store import (_ENTRY, CONSTANT, VARIANTS, Level, brick_geometry_
                               level_position)
 
 MAX_MESSAGE_BYTES = 256 << 20
-_DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
+# Stores and the wire are little-endian whatever the host (docs/brick-format.md).
+_DTYPES = {1: np.dtype("u1"), 2: np.dtype("<i2"), 3: np.dtype("<u2"), 4: np.dtype("<f4")}
 
 Key = Tuple[int, int, int, int]
 

@@ -30,7 +30,8 @@ _ENTRY = np.dtype(
         ("crc32c", "<u4"),
     ]
 )
-_DTYPES = {1: np.uint8, 2: np.int16, 3: np.uint16, 4: np.float32}
+# Stores and the wire are little-endian whatever the host (docs/brick-format.md).
+_DTYPES = {1: np.dtype("u1"), 2: np.dtype("<i2"), 3: np.dtype("<u2"), 4: np.dtype("<f4")}
 # What a reader accepts (docs/brick-format.md, "What a reader checks"): a crafted header must not
 # make it loop, divide by zero or allocate what a (sparse) file claims.
 MAX_LEVELS = 24
