@@ -110,6 +110,45 @@ def test_nifti_zero_pixdim_is_one_mm(tmp_path, xform):
     np.testing.assert_array_equal(s.level_array(0), as_kji(data))
 
 
+def patch_header(path, version, **fields):
+    """Overwrites header fields of a saved NIfTI in place (nibabel refuses to write some of the
+    values tested here); offsets and types come from nibabel's header layout."""
+    hdr_cls = nib.Nifti1Header if version == 1 else nib.Nifti2Header
+    layout = hdr_cls.template_dtype
+    b = bytearray(path.read_bytes())
+    for name, value in fields.items():
+        dt, offset = layout.fields[name][:2]
+        b[offset:offset + dt.itemsize] = np.array(value, dt.newbyteorder("<")).tobytes()
+    path.write_bytes(bytes(b))
+
+
+@pytest.mark.parametrize("version", [1, 2])
+@pytest.mark.parametrize("bcd", [(0.8, 0.8, 0.0), (0.0, 0.6, 1.2), (0.0, 0.0, 1.0)])
+def test_nifti_quaternion_of_length_one_or_more_is_a_half_turn(tmp_path, version, bcd):
+    """b^2 + c^2 + d^2 >= 1 leaves a = 0: a 180-degree turn about (b, c, d) normalised, as
+    nifti1_io's nifti_quatern_to_mat44 (and so ITK) reads it. The matrix is quadratic in b, c, d,
+    so an axis longer than 1 used to scale every voxel axis by its squared length (2.56 for
+    (0.8, 0.8, 0))."""
+    data = np.arange(5 * 6 * 7, dtype=np.int16).reshape(5, 6, 7)
+    cls = nib.Nifti1Image if version == 1 else nib.Nifti2Image
+    img = cls(data, None)
+    img.set_sform(None, code=0)
+    img.set_qform(np.array([[2.0, 0, 0, 10], [0, 3, 0, -20], [0, 0, 4, 30], [0, 0, 0, 1]]), code=1)
+    path = tmp_path / "q.nii"
+    nib.save(img, path)
+    patch_header(path, version, quatern_b=bcd[0], quatern_c=bcd[1], quatern_d=bcd[2])
+    u = np.array(bcd, np.float32).astype(float)  # as the header holds them
+    u /= np.linalg.norm(u)
+    want = np.eye(4)
+    want[:3, :3] = (2 * np.outer(u, u) - np.eye(3)) @ np.diag([2.0, 3.0, 4.0])
+    want[:3, 3] = [10, -20, 30]
+    s = prefilter(path, tmp_path / "q.gvx")
+    np.testing.assert_allclose(s.patient_matrix, LPS @ want, atol=1e-5)
+    sitk = pytest.importorskip("SimpleITK")
+    if version == 1:  # this SimpleITK build's NIfTI-2 support is not relied on
+        np.testing.assert_allclose(s.patient_matrix, sitk_matrix(sitk.ReadImage(str(path))), atol=1e-5)
+
+
 @pytest.mark.parametrize("dtype,expect", [(np.uint8, np.uint8), (np.int16, np.int16), (np.uint16, np.uint16),
                                            (np.float32, np.float32), (np.int8, np.int16), (np.int32, np.int16),
                                            (np.uint32, np.uint16), (np.float64, np.float32)])

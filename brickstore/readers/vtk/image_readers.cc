@@ -18,6 +18,8 @@
 //          qform_code > 0, else the base affine diag(-dx, dy, dz) centred on the volume. The
 //          result maps into RAS; GVX negates its first two rows to get LPS. A pixdim of 0 is
 //          1 mm (nibabel and ITK agree); a negative one without an sform is refused (they differ).
+//          A quaternion (b, c, d) of length 1 or more is normalised (a 180-degree turn), as in
+//          nifti1_io.
 //   NRRD:  "space directions" (columns, spacing included) and "space origin", converted from the
 //          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal.
 //   MetaImage: ITK's convention: world is LPS; TransformMatrix lists the direction cosine of each
@@ -156,6 +158,16 @@ void NiftiAffine(vtkNIFTIImageHeader* h, double a[16]) {
     double b = h->GetQuaternB(), c = h->GetQuaternC(), d = h->GetQuaternD();
     double w2 = 1.0 - (b * b + c * c + d * d);
     double w = w2 > 0 ? std::sqrt(w2) : 0.0;
+    if (w2 < 1e-7) {
+      // (b, c, d) of length 1 or more: a 180-degree turn about that axis. The matrix below is
+      // quadratic in b, c, d, so an axis longer than 1 would scale every voxel axis by its
+      // squared length; it is normalised first, as nifti1_io (and so ITK) does.
+      const double len = std::sqrt(b * b + c * c + d * d);
+      b /= len;
+      c /= len;
+      d /= len;
+      w = 0.0;
+    }
     double R[3][3] = {{w * w + b * b - c * c - d * d, 2 * (b * c - w * d), 2 * (b * d + w * c)},
                       {2 * (b * c + w * d), w * w + c * c - b * b - d * d, 2 * (c * d - w * b)},
                       {2 * (b * d - w * c), 2 * (c * d + w * b), w * w + d * d - c * c - b * b}};
