@@ -149,6 +149,34 @@ def test_nifti_quaternion_of_length_one_or_more_is_a_half_turn(tmp_path, version
         np.testing.assert_allclose(s.patient_matrix, sitk_matrix(sitk.ReadImage(str(path))), atol=1e-5)
 
 
+@pytest.mark.parametrize("form", ["qform", "sform", "neither"])
+@pytest.mark.parametrize("unit,to_mm", [("meter", 1000.0), ("mm", 1.0), ("micron", 0.001),
+                                        ("unknown", 1.0)])
+def test_nifti_spatial_unit_is_converted_to_mm(tmp_path, form, unit, to_mm):
+    """xyzt_units gives the unit of pixdim, the qform offsets and the sform (NIfTI-1 header
+    notes); the store is in mm, so metres and microns are converted, as ITK does. They were
+    taken as mm: a 2 mm scan written in metres became 1000 times too small."""
+    data = np.arange(5 * 6 * 7, dtype=np.int16).reshape(5, 6, 7)
+    aff = oblique_affine(spacing=(0.002, 0.003, 0.004), origin=(0.01, -0.02, 0.03))
+    img = nib.Nifti1Image(data, None)
+    img.set_qform(aff if form == "qform" else None, code=1 if form == "qform" else 0)
+    img.set_sform(aff if form == "sform" else None, code=1 if form == "sform" else 0)
+    if form == "neither":
+        img.header.set_zooms((0.002, 0.003, 0.004))
+    img.header.set_xyzt_units(xyz=unit, t="sec")
+    path = tmp_path / "u.nii"
+    nib.save(img, path)
+    back = nib.load(path)  # nibabel's affine is in the file's unit
+    want = LPS @ back.affine
+    want[:3, :] *= to_mm
+    s = prefilter(path, tmp_path / "u.gvx")
+    np.testing.assert_allclose(s.patient_matrix, want, rtol=1e-6, atol=1e-9)
+    if form == "qform":
+        sitk = pytest.importorskip("SimpleITK")
+        np.testing.assert_allclose(s.patient_matrix, sitk_matrix(sitk.ReadImage(str(path))),
+                                   rtol=1e-5, atol=1e-9)
+
+
 @pytest.mark.parametrize("dtype,expect", [(np.uint8, np.uint8), (np.int16, np.int16), (np.uint16, np.uint16),
                                            (np.float32, np.float32), (np.int8, np.int16), (np.int32, np.int16),
                                            (np.uint32, np.uint16), (np.float64, np.float32)])

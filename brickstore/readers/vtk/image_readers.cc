@@ -19,7 +19,7 @@
 //          result maps into RAS; GVX negates its first two rows to get LPS. A pixdim of 0 is
 //          1 mm (nibabel and ITK agree); a negative one without an sform is refused (they differ).
 //          A quaternion (b, c, d) of length 1 or more is normalised (a 180-degree turn), as in
-//          nifti1_io.
+//          nifti1_io. Metres and microns (xyzt_units) are converted to mm, as ITK converts them.
 //   NRRD:  "space directions" (columns, spacing included) and "space origin", converted from the
 //          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal.
 //   MetaImage: ITK's convention: world is LPS; TransformMatrix lists the direction cosine of each
@@ -407,9 +407,15 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
                              "] is negative (readers disagree on whether it flips the axis)");
   double a[16];
   NiftiAffine(h, a);
+  // The affine is in the file's spatial unit (xyzt_units bits 0-2: 1 metre, 2 mm, 3 micron;
+  // 0, unknown, is taken as mm). The store is in mm, so metres and microns are converted, as
+  // ITK converts them; taken as mm they made the volume 1000 times too small or too large.
+  const int space_unit = h->GetXYZTUnits() & 0x07;
+  const double to_mm = space_unit == 1 ? 1000.0 : space_unit == 3 ? 0.001 : 1.0;
   for (int c = 0; c < 4; ++c) {
-    a[0 * 4 + c] = -a[0 * 4 + c];
-    a[1 * 4 + c] = -a[1 * 4 + c];
+    a[0 * 4 + c] = -a[0 * 4 + c] * to_mm;
+    a[1 * 4 + c] = -a[1 * 4 + c] * to_mm;
+    a[2 * 4 + c] *= to_mm;
   }
   std::copy(a, a + 16, s.info.patient_matrix);
   double slope = h->GetSclSlope(), inter = h->GetSclInter();
