@@ -89,6 +89,19 @@ def test_dicom_one_slice_without_position(tmp_path):
     fails(tmp_path, tmp_path / "dcm", "img003.dcm", "ImagePositionPatient")
 
 
+def test_dicom_several_files_without_positions(tmp_path):
+    """Several files, none with ImagePositionPatient: nothing says their order, their head-foot
+    direction or where they are. They were stacked in the folder's order along +normal from
+    origin 0, so a feet-first series (positions falling with InstanceNumber) came out upside
+    down. One file of several frames still stacks in frame order (test_pydicom_multiframe)."""
+    paths = dicom(tmp_path, n=4, step=(0, 0, -2.0))
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        del ds.ImagePositionPatient
+        ds.save_as(p)
+    fails(tmp_path, tmp_path / "dcm", "dcm", "no ImagePositionPatient", "4 files")
+
+
 def test_dicom_pixel_spacing_differs(tmp_path):
     paths = dicom(tmp_path, n=6)
     ds = pydicom.dcmread(paths[4])

@@ -12,7 +12,8 @@
 // column direction (the Rows index, top row first), k along increasing n. So the patient matrix
 // has columns row*dx, col*dy, step, and origin = IPP of the first sorted slice (DICOM is LPS).
 // A series whose slices share one position (a single image or a multi-frame file without
-// per-frame positions) uses SpacingBetweenSlices, else 1 mm, along n. Orientation, PixelSpacing
+// per-frame positions) uses SpacingBetweenSlices, else 1 mm, along n; several files without any
+// position are refused (nothing orders or places them). Orientation, PixelSpacing
 // and the presence of positions must agree across the series; a folder where they differ is an
 // error naming the odd file, never a silently re-sorted or re-spaced volume.
 //
@@ -482,6 +483,13 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
                              (im.frame > 0 ? " (frame " + std::to_string(im.frame) + ")" : "") +
                              ", while other images of the series have one: the slice cannot be "
                              "placed (inconsistent DICOM folder)");
+  // Frames of one file have an order of their own; separate files without positions do not:
+  // stacking them in the directory's order along +n would pick their order, their head-foot
+  // direction and their origin for them.
+  if (with_pos == 0 && src->files_.size() > 1)
+    return Status::Error(folder + ": no ImagePositionPatient in any of the " +
+                         std::to_string(src->files_.size()) +
+                         " files of the series: the slices cannot be ordered or placed");
   for (const Image& im : images) {
     for (int a = 0; a < 6; ++a)
       if (std::fabs(im.iop[a] - images[0].iop[a]) > 1e-4)
