@@ -351,6 +351,28 @@ def test_metaimage_matches_simpleitk(tmp_path, compress):
     np.testing.assert_array_equal(s.level_array(0), kji)
 
 
+@pytest.mark.parametrize("keys", [("Position", "Origin"), ("Origin", "Position"),
+                                  ("Offset", "Origin"), ("Origin", "Offset"),
+                                  ("Position", "Offset"), ("Origin", "Position", "Offset")])
+def test_metaimage_origin_synonyms_take_metaio_precedence(tmp_path, keys):
+    """Origin, Offset and Position are synonyms; MetaIO reads them in turn, each overwriting the
+    last, so Origin wins over Offset, and Offset over Position, whatever their order in the
+    header. GVX took the first of Offset, Position, Origin: with Origin beside another, a
+    different voxel (0, 0, 0) position than ITK's."""
+    sitk = pytest.importorskip("SimpleITK")
+    kji = np.arange(5 * 6 * 7, dtype=np.uint8).reshape(5, 6, 7)
+    kji.tofile(tmp_path / "v.raw")
+    values = {"Origin": "7 8 9", "Offset": "1 2 3", "Position": "4 5 6"}
+    lines = "".join(f"{k} = {values[k]}\n" for k in keys)
+    (tmp_path / "v.mhd").write_text(
+        "ObjectType = Image\nNDims = 3\nDimSize = 7 6 5\nElementType = MET_UCHAR\n" + lines +
+        "ElementDataFile = v.raw\n")
+    want = next(values[k] for k in ("Origin", "Offset", "Position") if k in keys)
+    s = prefilter(tmp_path / "v.mhd", tmp_path / "v.gvx")
+    np.testing.assert_allclose(s.patient_matrix[:3, 3], [float(v) for v in want.split()])
+    np.testing.assert_allclose(s.patient_matrix, sitk_matrix(sitk.ReadImage(str(tmp_path / "v.mhd"))))
+
+
 def test_metaimage_detached_mhd(tmp_path):
     rng = np.random.default_rng(9)
     kji = rng.integers(0, 255, size=(5, 7, 9)).astype(np.uint8)

@@ -598,7 +598,8 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
     if (v.size() != 3) return Status::Error(path + ": MetaImage " + sp_key + " needs 3 numbers");
     std::copy(v.begin(), v.end(), spacing);
   }
-  for (const char* k : {"Offset", "Position", "Origin"}) {
+  // MetaIO reads the three synonyms in turn, the later overwriting: Origin wins, then Offset.
+  for (const char* k : {"Origin", "Offset", "Position"}) {
     if (kv.count(k)) {
       std::vector<double> v = Numbers(kv[k]);
       if (v.size() != 3) return Status::Error(path + ": MetaImage " + k + " needs 3 numbers");
