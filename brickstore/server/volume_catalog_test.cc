@@ -33,9 +33,11 @@ std::string MakeRoot(const char* what) {
 }
 
 // A side^3 phantom store with bricks of `brick` voxels at `path`.
-void WritePhantomStore(const std::string& path, uint32_t side = 16, uint32_t brick = 8) {
+void WritePhantomStore(const std::string& path, uint32_t side = 16, uint32_t brick = 8,
+                       uint32_t seed = PhantomOptions().seed) {
   PhantomOptions po;
   po.dims[0] = po.dims[1] = po.dims[2] = side;
+  po.seed = seed;
   PhantomSource ph(po);
   PrefilterOptions pf;
   pf.brick_size = brick;
@@ -291,19 +293,8 @@ TEST(VolumeCatalog, FindServesTheFileUnderTheIdNow) {
 TEST(VolumeCatalog, FindServesAFileRewrittenInPlaceWithItsMtimePutBack) {
   const std::string root = MakeRoot("inplace");
   const std::string path = root + "/v.gvx", other = root + "/.other";
-  PhantomOptions po;
-  po.dims[0] = po.dims[1] = po.dims[2] = 16;
-  PrefilterOptions pf;
-  pf.brick_size = 8;
-  {
-    PhantomSource ph(po);
-    ASSERT_TRUE(Prefilter(ph, path, pf, nullptr).ok());
-  }
-  po.seed = 99;  // the same geometry and size, other voxels
-  {
-    PhantomSource ph(po);
-    ASSERT_TRUE(Prefilter(ph, other, pf, nullptr).ok());
-  }
+  WritePhantomStore(path);
+  WritePhantomStore(other, 16, 8, 99);  // the same geometry and size, other voxels
   VolumeCatalogOptions options;
   options.min_rescan_interval = std::chrono::hours(1);
   VolumeCatalog catalog(root, options);
