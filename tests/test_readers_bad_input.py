@@ -102,6 +102,37 @@ def test_dicom_several_files_without_positions(tmp_path):
     fails(tmp_path, tmp_path / "dcm", "dcm", "no ImagePositionPatient", "4 files")
 
 
+def test_dicom_defaults_the_files_do_not_state_are_noted(tmp_path):
+    """A series without PixelSpacing or ImageOrientationPatient is read with 1 mm pixels and
+    axial slices, as before, but no longer silently: gvx-prefilter prints a note for each (with
+    --quiet too) and the store's metadata keeps them ("notes"), so that a distance measured on
+    it is not taken for millimetres. A series that states both has no notes."""
+    from gvx_client.store import Store
+
+    for drop, want in (((), []),
+                       (("PixelSpacing", "ImageOrientationPatient"),
+                        ["no PixelSpacing: 1 mm pixels assumed",
+                         "no ImageOrientationPatient: axial slices assumed"])):
+        src = tmp_path / f"dcm_{len(drop)}"
+        paths = dicom(src, n=4)
+        for p in paths:
+            ds = pydicom.dcmread(p)
+            for tag in drop:
+                delattr(ds, tag)
+            ds.save_as(p)
+        out = tmp_path / f"x{len(drop)}.gvx"
+        r = run([tool("gvx-prefilter"), src / "dcm", "-o", out, "--quiet"], check=False)
+        assert r.returncode == 0, r.stderr
+        notes = Store(str(out)).meta.get("notes", [])
+        assert len(notes) == len(want), notes
+        for n, w in zip(notes, want):
+            assert n.startswith(w), notes
+            assert f"gvx-prefilter: note: {n}" in r.stderr, r.stderr
+        spacing = (1.0, 1.0) if drop else (0.6, 0.7)  # PixelSpacing is [row, column] = [dy, dx]
+        m = Store(str(out)).patient_matrix
+        assert np.allclose(np.linalg.norm(m[:3, :2], axis=0), spacing), m
+
+
 def test_dicom_pixel_spacing_differs(tmp_path):
     paths = dicom(tmp_path, n=6)
     ds = pydicom.dcmread(paths[4])

@@ -603,6 +603,11 @@ std::string BuildMetadataJson(const VolumeInfo& info, const PyramidGeometry& pyr
   j.Key("modality").String(info.modality);
   j.Key("description").String(info.description);
   j.Key("source_format").String(info.source_format);
+  if (!info.notes.empty()) {
+    j.Key("notes").BeginArray();
+    for (const std::string& n : info.notes) j.String(n);
+    j.EndArray();
+  }
   j.Key("brick_counts").BeginObject();
   j.Key("total").UInt(stats.total_bricks);
   j.Key("constant").UInt(stats.constant_bricks);

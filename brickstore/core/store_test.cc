@@ -513,7 +513,9 @@ TEST(Store, AFifoIsRefusedWithoutBlocking) {
   EXPECT_TRUE(returned) << "StoreReader::Open blocked on a FIFO";
   Status s = opening.get();
   EXPECT_FALSE(s.ok());
-  if (returned) EXPECT_NE(s.message().find("not a regular file"), std::string::npos) << s.message();
+  if (returned) {
+    EXPECT_NE(s.message().find("not a regular file"), std::string::npos) << s.message();
+  }
   std::remove(path.c_str());
 }
 

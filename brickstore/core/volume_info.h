@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <cstdio>
 #include <string>
+#include <vector>
 
 #include "brickstore/core/dtype.h"
 
@@ -26,6 +27,10 @@ struct VolumeInfo {
   std::string modality;      // "CT", "MR", ... or empty
   std::string description;   // de-identified study/series description
   std::string source_format; // "raw", "nifti", "dicom", ...
+  // What a reader assumed where the file said nothing that geometry needs (DICOM without
+  // PixelSpacing: 1 mm pixels). Printed by gvx-prefilter and kept in the store's metadata
+  // ("notes"), so that nobody takes an assumed spacing for a measured one.
+  std::vector<std::string> notes;
 
   // Column norms of the matrix: the voxel spacing in mm along i, j, k.
   double Spacing(int axis) const {

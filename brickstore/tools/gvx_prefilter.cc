@@ -112,6 +112,9 @@ int main(int argc, char** argv) {
       std::fprintf(stderr, "gvx-prefilter: %s\n", s.message().c_str());
       return 1;
     }
+    // Printed with --quiet too: an assumed spacing must not pass for a measured one.
+    for (const std::string& note : src->info().notes)
+      std::fprintf(stderr, "gvx-prefilter: note: %s\n", note.c_str());
     s = gvx::Prefilter(*src, output, opt, &stats);
   } catch (const std::bad_alloc&) {
     // A reader that decodes its format whole at open (.nii.gz, compressed MetaImage) asks for

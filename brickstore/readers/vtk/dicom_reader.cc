@@ -77,7 +77,7 @@ struct Image {
   double iop[6] = {1, 0, 0, 0, 1, 0};
   double proj = 0;
   double slope = 1, inter = 0;
-  bool has_pos = false;
+  bool has_pos = false, has_iop = false;
   int spacing_values = 0;  // PixelSpacing: row spacing, column spacing
   double spacing[2] = {1, 1};
 };
@@ -453,8 +453,10 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
       for (int a = 0; a < 3; ++a) im.pos[a] = ipp.GetDouble(a);
       im.has_pos = true;
     }
-    if (iop.GetNumberOfValues() == 6)
+    if (iop.GetNumberOfValues() == 6) {
       for (int a = 0; a < 6; ++a) im.iop[a] = iop.GetDouble(a);
+      im.has_iop = true;
+    }
     if (ps.GetNumberOfValues() == 2) {
       im.spacing_values = 2;
       for (int a = 0; a < 2; ++a) im.spacing[a] = ps.GetDouble(a);
@@ -514,6 +516,13 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   std::stable_sort(images.begin(), images.end(),
                    [](const Image& a, const Image& b) { return a.proj < b.proj; });
 
+  // Defaults the file does not state are kept as notes (VolumeInfo::notes), never silently.
+  if (images[0].spacing_values == 0)
+    src->info_.notes.push_back("no PixelSpacing: 1 mm pixels assumed (distances in the slice "
+                               "plane are not in mm)");
+  if (!images[0].has_iop)
+    src->info_.notes.push_back("no ImageOrientationPatient: axial slices assumed (rows along "
+                               "patient left, columns along posterior)");
   const double dy = images[0].spacing[0];  // spacing between rows
   const double dx = images[0].spacing[1];  // spacing between columns
   if (!(dx > 0 && dy > 0)) return Status::Error(f0 + ": invalid PixelSpacing");
@@ -526,7 +535,11 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   }
   if (stacked) {
     const vtkDICOMValue& sbs = md->Get(0, DC::SpacingBetweenSlices);
-    double dz = sbs.IsValid() && sbs.AsDouble() > 0 ? sbs.AsDouble() : 1.0;
+    const bool have_sbs = sbs.IsValid() && sbs.AsDouble() > 0;
+    double dz = have_sbs ? sbs.AsDouble() : 1.0;
+    if (!have_sbs && count > 1)
+      src->info_.notes.push_back("no slice positions and no SpacingBetweenSlices: slices 1 mm "
+                                 "apart assumed (distances across slices are not in mm)");
     for (int a = 0; a < 3; ++a) step[a] = n[a] * dz;
     if (!positions_known || count > 1)
       for (size_t k = 0; k < count; ++k)
