@@ -417,6 +417,44 @@ def test_volume_with_a_constant_brick_of_no_voxel_value_is_refused(stores, procs
         server.stop(0)
 
 
+def test_notes_of_the_store_reach_the_client(stores, procs, tmp_path):
+    """A DICOM series without PixelSpacing is stored with 1 mm pixels and a note saying so
+    (gvx-prefilter); the node passes the store's notes on, in OpenSession's answer and in
+    RenderImage's, and ``python -m gvx_client snap`` prints them, so that the image's distances
+    are not taken for millimetres. A store without notes gives none."""
+    pytest.importorskip("pydicom")
+    import pydicom
+    from test_readers import series_geometry, write_series
+
+    root = tmp_path / "root"
+    root.mkdir()
+    shutil.copy(stores / "ct_b.gvx", root / "ct_b.gvx")
+    pos, iop = series_geometry(8, step=(0, 0, 2.0))
+    paths = write_series(tmp_path / "dcm", pos, iop, [np.full((24, 20), 40 * k, np.int16)
+                                                    for k in range(8)])
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        del ds.PixelSpacing
+        ds.save_as(p)
+    run([tool("gvx-prefilter"), tmp_path / "dcm", "-o", root / "nospacing.gvx", "--quiet"])
+    brickstore_proc, node = procs
+    rn = node(brickstore_proc(root).addr)
+    with render.connect(rn.addr, timeout=30) as rc:
+        with rc.open_session("nospacing") as s:
+            notes = list(s.info.notes)
+        with rc.open_session("ct_b") as s:
+            assert list(s.info.notes) == []
+        assert len(notes) == 1 and notes[0].startswith("no PixelSpacing: 1 mm pixels assumed"), notes
+        view = render.make_view(size=(32, 32), mode="mip")
+        assert rc.render_image_frame("nospacing", view, timeout_ms=20000).notes == tuple(notes)
+        assert rc.render_image_frame("ct_b", view, timeout_ms=20000).notes == ()
+    r = snap_cli(rn, "nospacing", tmp_path / "n.png", "--size", "32x32", "--mode", "mip")
+    assert r.returncode == 0, r.stderr
+    assert f"gvx_client snap: note: {notes[0]}" in r.stderr, r.stderr
+    r = snap_cli(rn, "ct_b", tmp_path / "b.png", "--size", "32x32")
+    assert r.returncode == 0 and "note:" not in r.stderr, r.stderr
+
+
 def test_render_image_depth(node, stores, tmp_path):
     bs, rn, rc = node
     f = rc.render_image_frame("ct_c", size=(64, 64), view="left", mode="iso", iso=200, depth=True)

@@ -16,6 +16,7 @@
 #include <cstdint>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "brickstore/server/task_pool.h"
 #include "brickstore/server/volume_catalog.h"
@@ -28,6 +29,12 @@ namespace gvx {
 // VolumeSummary's modality.
 constexpr size_t kMaxModalityBytes = 64;
 std::string MetadataModality(const std::string& metadata_json);
+
+// The "notes" strings of a store's metadata JSON (what its reader assumed where the input did
+// not say, e.g. "no PixelSpacing: 1 mm pixels assumed"), for clients to show beside the image.
+// At most kMaxNotes, each cut to kMaxNoteBytes at a UTF-8 boundary; none where the JSON has none.
+constexpr size_t kMaxNotes = 8, kMaxNoteBytes = 256;
+std::vector<std::string> MetadataNotes(const std::string& metadata_json);
 
 // The server's receive limit. Requests are small; the largest is a FetchBricksRequest, whose
 // keys take at most kMaxKeyWireBytes each on the wire (the field's tag and length byte, then

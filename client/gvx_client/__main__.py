@@ -412,6 +412,8 @@ def snap(argv) -> int:
             # clip plane with no normal, numbers out of its range) as INVALID_ARGUMENT: a
             # usage error, as gvx-snap's own checks of the same view are.
             return 2 if e.code() == grpc.StatusCode.INVALID_ARGUMENT else 1
+    for note in f.notes:  # an assumed spacing must not pass for a measured one
+        print(f"gvx_client snap: note: {note}", file=sys.stderr)
     staged = _Staged()
     try:
         img = _stage_outputs(staged, args, f)

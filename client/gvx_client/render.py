@@ -172,6 +172,9 @@ class Frame:
     view_size: Tuple[int, int]
     message: "pb.Frame"
     value: Optional[np.ndarray] = None
+    # RenderImage only: what the store's reader assumed where the scan did not say ("no
+    # PixelSpacing: 1 mm pixels assumed"); a session has them in ``Session.info.notes``.
+    notes: Tuple[str, ...] = ()
 
     def stored(self) -> np.ndarray:
         """The value image in stored units (float64), NaN where the ray hit nothing (GRAY16:
@@ -449,7 +452,9 @@ class RenderClient(GrpcClient):
                                     timeout_ms=timeout_ms)
         req.view.CopyFrom(update if update is not None else make_view(**kw))
         resp = self.stub.RenderImage(req, timeout=timeout or self.timeout, metadata=self._md)
-        return decode_frame(resp.frame)
+        f = decode_frame(resp.frame)
+        f.notes = tuple(resp.notes)
+        return f
 
     def render_image(self, volume: str, update: Optional["pb.ViewUpdate"] = None, **kw):
         """One converged image: ``(image, depth)``. ``image`` is rgba (h, w, 4) uint8, or for

@@ -260,6 +260,7 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   r->header_crc_ = v.header_crc32c();
   sm.set_modality(MetadataModality(v.metadata_json()));
   info.modality = sm.modality();
+  info.notes = MetadataNotes(v.metadata_json());
   *out = std::move(r);
   *code = grpc::StatusCode::OK;
   return Status::Ok();

@@ -917,6 +917,7 @@ grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
   for (const std::string& p : PresetNames()) resp->add_presets(p);
   resp->set_rescale_slope(info.rescale_slope);
   resp->set_rescale_intercept(info.rescale_intercept);
+  for (const std::string& n : info.notes) resp->add_notes(n);
   size_t open;
   {
     std::lock_guard<std::mutex> l(mu_);
@@ -1403,6 +1404,7 @@ grpc::Status RenderService::RenderImage(grpc::ServerContext* ctx, const pb::Rend
   if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
   if (!converged && (!req->timeout_ms() || !have))
     return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, "refinement did not finish in time");
+  for (const std::string& n : s->vol->src->info().notes) resp->add_notes(n);
   return BuildFrame(best, 1, pf, &s->vol->src->info(), resp->mutable_frame());
 }
 
