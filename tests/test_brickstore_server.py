@@ -386,7 +386,12 @@ def test_unread_index_streams_take_stream_slots(tmp_path, server_factory):
         assert len(refused) == len(calls) - n  # n streams are held, every other one refused
         for x in refused:
             assert x.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
-            assert "too many concurrent" in x.details()
+            # The service's own refusal, or gRPC's where the calls came faster than the
+            # refusing handlers gave their threads back (seen in one fresh-clone CI run on the
+            # 2-core VM):
+            # either way refused at once, without a thread held.
+            assert ("too many concurrent" in x.details()
+                    or x.details() == "Server Threadpool Exhausted"), x.details()
         time.sleep(0.2)
         assert sum(x.done() for x in calls) == len(calls) - n  # the held ones are still held
         # Unary calls are answered meanwhile; a FetchBricks stream waits for a slot like them.
