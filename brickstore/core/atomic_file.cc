@@ -144,12 +144,9 @@ bool AtomicFile::Sync() {
 
 Status AtomicFile::Commit() {
   if (!f_) return Status::Error(path_ + ": not open");
+  if (error_.empty() && std::ferror(f_)) error_ = "write failed";
+  Sync();  // flush and fsync, unless a failure came first; a failure of its own sticks
   std::string why = error_;
-  if (why.empty() && std::ferror(f_)) why = "write failed";
-  if (why.empty() && std::fflush(f_) != 0)
-    why = std::string("flush failed: ") + std::strerror(errno);
-  if (why.empty() && fsync(fileno(f_)) != 0)
-    why = std::string("fsync failed: ") + std::strerror(errno);
   const int closed = std::fclose(f_);
   f_ = nullptr;
   if (why.empty() && closed != 0) why = std::string("close failed: ") + std::strerror(errno);
