@@ -658,15 +658,14 @@ def test_payloads_that_are_not_one_brick_are_refused(tmp_path):
         assert python_store_error(bad, True, key).startswith("ValueError"), name
 
 
-def test_crc32c_vectorised_equals_the_byte_loop():
-    """crc32c takes inputs of 64 KiB and more through numpy (rows side by side, folded through
-    the zero-extension tables); it must give the byte loop's value at every length, tail or
-    none, and the check value of CRC-32C."""
-    from gvx_client.store import _VECTOR_MIN_BYTES, _crc32c_update
+def test_crc32c_equals_the_byte_loop():
+    """crc32c (google-crc32c where installed) gives the byte loop's value at every length, and
+    the check value of CRC-32C."""
+    from gvx_client.store import _crc32c_update
 
     assert crc32c(b"123456789") == 0xE3069283
     rng = np.random.default_rng(5)
-    for n in (_VECTOR_MIN_BYTES - 1, _VECTOR_MIN_BYTES, 65537, 100003, 256 * 256, 300000):
+    for n in ((1 << 16) - 1, 1 << 16, 65537, 100003, 256 * 256, 300000):
         data = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
         assert crc32c(data) == _crc32c_update(0xFFFFFFFF, data) ^ 0xFFFFFFFF, n
     assert crc32c(bytes(1 << 17)) == _crc32c_update(0xFFFFFFFF, bytes(1 << 17)) ^ 0xFFFFFFFF

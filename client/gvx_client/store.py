@@ -68,52 +68,18 @@ def _crc32c_update(crc: int, data) -> int:
     return crc
 
 
-_TABLE_NP = np.array(_TABLE, dtype=np.uint32)
-# Below this many bytes the byte loop is fast enough (a few ms) and the vectorised path's set-up
-# would cost more than it saves.
-_VECTOR_MIN_BYTES = 1 << 16
-
-
-def _crc32c_rows(rows: np.ndarray) -> np.ndarray:
-    """The CRC register of each row of ``rows`` (uint8, K x L) from 0, one column at a time for
-    all rows at once: L numpy steps instead of K * L Python ones."""
-    cols = np.ascontiguousarray(rows.T)
-    crc = np.zeros(rows.shape[0], dtype=np.uint32)
-    for col in cols:
-        crc = _TABLE_NP[(crc ^ col) & 0xFF] ^ (crc >> 8)
-    return crc
+try:  # Google's CRC-32C (C, with its own fallback): in requirements.txt and the "net" extra
+    import google_crc32c as _google_crc32c
+except ImportError:  # numpy alone: the byte loop, about 0.14 s per MiB
+    _google_crc32c = None
 
 
 def crc32c(data: bytes) -> int:
-    """CRC-32C of ``data``. Pure Python and numpy: a client checks a whole brick index with it
-    (16 MiB took over 2 s byte by byte; vectorised it takes well under one)."""
-    n = len(data)
-    if n < _VECTOR_MIN_BYTES:
-        return _crc32c_update(0xFFFFFFFF, data) ^ 0xFFFFFFFF
-    # Split data into K rows of L bytes (and a tail). The register update is linear over GF(2):
-    # running a row from register r gives Z(r) ^ R(row), where R(row) is the row run from 0 and
-    # Z appends L zero bytes. So the rows run from 0 side by side, then fold left to right
-    # through Z, which is applied as four byte tables built from Z of the 32 single bits.
-    length = max(1, int(n ** 0.5))
-    k = n // length
-    buf = np.frombuffer(data, dtype=np.uint8, count=k * length).reshape(k, length)
-    row_crcs = _crc32c_rows(buf)
-    z_bits = np.left_shift(np.uint32(1), np.arange(32, dtype=np.uint32))
-    for _ in range(length):  # zero bytes: the register update without data
-        z_bits = _TABLE_NP[z_bits & 0xFF] ^ (z_bits >> 8)
-    values = np.arange(256, dtype=np.uint32)
-    tables = []
-    for byte in range(4):
-        t = np.zeros(256, dtype=np.uint32)
-        for bit in range(8):
-            t ^= np.where(((values >> bit) & 1) == 1, z_bits[8 * byte + bit], 0).astype(np.uint32)
-        tables.append(t.tolist())
-    t0, t1, t2, t3 = tables
-    crc = 0xFFFFFFFF
-    for r in row_crcs.tolist():
-        crc = (t0[crc & 0xFF] ^ t1[(crc >> 8) & 0xFF] ^ t2[(crc >> 16) & 0xFF]
-               ^ t3[crc >> 24] ^ r)
-    return _crc32c_update(crc, memoryview(data)[k * length:].tobytes()) ^ 0xFFFFFFFF
+    """CRC-32C of ``data``: google-crc32c's where it is installed (a client checks a whole brick
+    index with it; 16 MiB took over 2 s byte by byte), else the byte loop."""
+    if _google_crc32c is not None:
+        return _google_crc32c.value(bytes(data))
+    return _crc32c_update(0xFFFFFFFF, data) ^ 0xFFFFFFFF
 
 
 @dataclass
