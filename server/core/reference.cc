@@ -236,7 +236,7 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
       c = Pack(cr, cg, cb, ca);
     }
     out->rgba[size_t(pix)] = c;
-    if (view.want_depth) out->depth[size_t(pix)] = float(depth);
+    if (view.want_depth) out->depth[size_t(pix)] = float(depth + P.eye_shift_mm);
     if (view.want_value) out->value[size_t(pix)] = float(value_out);
   });
 }

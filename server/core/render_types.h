@@ -118,6 +118,10 @@ struct RenderParams {
   Vec3 view_n;
   float view_d;
   float near_mm, far_mm;
+  // Host only: mm from the camera's own eye to `eye` along forward. An orthographic eye far away
+  // is moved up to the volume (the same rays, without the eye's float rounding); near_mm,
+  // far_mm, view_d and slice_t count from the moved eye, and the host adds this to the depths.
+  double eye_shift_mm;
   // Pools and streaming state.
   const float* sub_range;        // per slot, sub_k^3 (min, max) pairs of its sub-blocks
   // DVR, optional (CPU): per slot, sub_words 64-bit words, bit b set where sub-block b has

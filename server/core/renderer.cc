@@ -702,7 +702,29 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
   up[0] = r[1] * f[2] - r[2] * f[1];
   up[1] = r[2] * f[0] - r[0] * f[2];
   up[2] = r[0] * f[1] - r[1] * f[0];
-  p.eye = ToVec(v.camera.eye);
+  // An orthographic view is the same from anywhere on its line of sight, so an eye farther than
+  // eight radii of the volume's bounding sphere is moved up to four to six radii along forward
+  // (in double): in float, the ray origins of an eye 1e6 mm away carry 0.06 mm of rounding into
+  // every sample position, and 1 mm at 1e7 mm. The distances measured from the eye (near, far,
+  // the slice, depth) shift by the same amount. Nearer eyes stay where they are (their images
+  // bit for bit as before), and the shift is a whole multiple of a power of two at least the
+  // radius, so an eye whose coordinates are short binary numbers keeps them.
+  double eye[3] = {v.camera.eye[0], v.camera.eye[1], v.camera.eye[2]};
+  double shift = 0;
+  if (v.camera.ortho) {
+    double c[3], rad;
+    VolumeBounds(info, c, &rad);
+    rad = std::max(rad, 1e-3);
+    double along = 0;
+    for (int i = 0; i < 3; ++i) along += (c[i] - eye[i]) * f[i];
+    if (along > 8 * rad) {
+      const double q = std::exp2(std::ceil(std::log2(rad)));
+      shift = std::floor((along - 4 * rad) / q) * q;
+      for (int i = 0; i < 3; ++i) eye[i] += shift * f[i];
+    }
+  }
+  p.eye_shift_mm = shift;
+  p.eye = ToVec(eye);
   p.forward = ToVec(f);
   p.right = ToVec(r);
   p.up = ToVec(up);
@@ -767,7 +789,7 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
   p.iso_color = V3(v.iso_color[0], v.iso_color[1], v.iso_color[2]);
   p.shading = v.shading ? 1 : 0;
   p.slab_half_mm = float(v.slab_mm / 2);
-  p.slice_t = float(fl);
+  p.slice_t = float(fl - shift);
   p.depth_alpha = v.depth_alpha;
   p.clip_lo = V3(float(v.clip_lo[0] * info.dims[0]), float(v.clip_lo[1] * info.dims[1]),
                  float(v.clip_lo[2] * info.dims[2]));
@@ -788,10 +810,11 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
     p.clip_plane_on = 1;
   }
   // Distance in front of the eye: f.(w - eye).
-  to_voxel_plane(f, -(f[0] * v.camera.eye[0] + f[1] * v.camera.eye[1] + f[2] * v.camera.eye[2]),
-                 &p.view_n, &p.view_d);
-  p.near_mm = v.camera.near_mm > 0 ? float(v.camera.near_mm) : 0.0f;
-  p.far_mm = v.camera.far_mm > 0 ? float(v.camera.far_mm) : kInf;
+  to_voxel_plane(f, -(f[0] * eye[0] + f[1] * eye[1] + f[2] * eye[2]), &p.view_n, &p.view_d);
+  // A near plane behind the moved eye cuts nothing (0: none); a far plane there cuts everything
+  // (0 keeps nothing in front of the eye, the volume included).
+  p.near_mm = v.camera.near_mm > 0 ? float(std::max(0.0, v.camera.near_mm - shift)) : 0.0f;
+  p.far_mm = v.camera.far_mm > 0 ? float(std::max(0.0, v.camera.far_mm - shift)) : kInf;
   p.frame = frame_;
   return p;
 }
@@ -864,6 +887,9 @@ Status Renderer::RenderOnlyStamped(const ViewParams& view, Image* out, FrameStat
                                        view.want_depth ? out->depth.data() : nullptr,
                                        view.want_value ? out->value.data() : nullptr,
                                        &st->render_ms));
+  if (view.want_depth && p.eye_shift_mm > 0)
+    for (float& d : out->depth)
+      if (d < kInf) d = float(double(d) + p.eye_shift_mm);
   st->abandoned = backend_->Abandoned();
   // The LRU and miss list advance for an abandoned frame as for any other: what its rays did
   // use and ask for is right, only the rest of the image is missing.

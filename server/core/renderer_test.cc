@@ -1475,6 +1475,72 @@ TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
   }
 }
 
+// An orthographic camera draws the same picture from any distance on its line of sight: the
+// eye may sit a kilometre or more away (as a client that puts ortho cameras "at infinity" does)
+// and still give the image of an eye just outside the volume, with depths larger by the
+// difference and the near and far planes where they were asked for. The ray origins used to
+// carry the eye's float rounding (0.06 mm at 1e6 mm, 1 mm at 1e7), and those images were wrong.
+TEST_F(RendererTest, AnOrthographicEyeFarAwayDrawsTheSameImage) {
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> r;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+  DenseVolume vol;
+  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  double c[3], rad;
+  VolumeBounds(src_->info(), c, &rad);
+  // An oblique line of sight, so that no coordinate of the eye is the centre's.
+  const double dir[3] = {0.48, -0.8, 0.36};  // unit length
+  struct Case { RenderMode mode; bool near_far; };
+  for (Case k : {Case{RenderMode::kDvr, false}, Case{RenderMode::kMip, false},
+                 Case{RenderMode::kSlice, false}, Case{RenderMode::kDvr, true}}) {
+    Image base;
+    for (double dist : {1000.0, 1e6, 1e7, 1e9}) {
+      ViewParams v = View("anterior", 48);
+      v.mode = k.mode;
+      v.want_depth = true;
+      v.camera.ortho = true;
+      v.camera.ortho_height = 2.2 * rad;
+      for (int i = 0; i < 3; ++i) {
+        v.camera.center[i] = c[i];
+        v.camera.eye[i] = c[i] - dist * dir[i];
+      }
+      v.camera.up[0] = 0; v.camera.up[1] = 0; v.camera.up[2] = 1;
+      if (k.near_far) {  // keep the middle third of the volume's depth
+        v.camera.near_mm = dist - rad / 3;
+        v.camera.far_mm = dist + rad / 3;
+      }
+      Image img, ref;
+      FrameStats st;
+      ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+      ASSERT_TRUE(st.converged);
+      const std::string what = std::string("mode ") + std::to_string(int(k.mode)) +
+                               (k.near_far ? " near/far" : "") + ", eye " + std::to_string(dist) + " mm away";
+      size_t lit = 0;
+      for (uint32_t px : img.rgba) lit += (px >> 24) > 0;
+      EXPECT_GT(lit, img.rgba.size() / 10) << what;
+      RenderReference(*r, vol, v, &ref);
+      EXPECT_GT(20 * std::log10(1 / std::max(Rms(img, ref), 1e-9)), 40.0) << what;
+      if (dist == 1000.0) {
+        base = img;
+        continue;
+      }
+      EXPECT_LT(Rms(img, base), 1.0 / 255) << what;
+      // Depths: larger by the difference of the distances, to the float resolution at dist.
+      size_t both = 0;
+      for (size_t i = 0; i < img.depth.size(); ++i) {
+        const bool a = std::isfinite(img.depth[i]), b = std::isfinite(base.depth[i]);
+        if (!a || !b) continue;
+        ++both;
+        const double want = base.depth[i] + (dist - 1000.0);
+        EXPECT_NEAR(img.depth[i], want, 2.0 + want * 2e-7) << what << ", pixel " << i;
+        if (HasFailure()) return;
+      }
+      EXPECT_GT(both, lit / 2) << what;
+    }
+  }
+}
+
 // The same scan stored with a negative rescale slope (stored = C - HU) renders as with a
 // positive one: MIP and MinIP still mean the largest and smallest modality value (they swap in
 // stored units), and the window's grey ramp follows the slope (it used to collapse to black and

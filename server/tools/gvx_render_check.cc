@@ -719,6 +719,20 @@ int main(int argc, char** argv) {
       nf.view.camera.near_mm = dist - 0.3 * rad;
       nf.view.camera.far_mm = dist + 0.25 * rad;
       scenes.push_back(nf);
+      // An orthographic camera 1e7 mm away on the same line of sight, with near and far planes
+      // as above: the host moves its eye up to the volume (float ray origins so far away put
+      // every sample a millimetre off), and both devices must still draw the volume.
+      Scene far = nf;
+      far.name = "dvr-ortho-far-near-far";
+      far.view.camera.ortho = true;
+      far.view.camera.ortho_height = 2.1 * rad;
+      const double k = 1e7 / dist;
+      for (int i = 0; i < 3; ++i)
+        far.view.camera.eye[i] = c[i] + (sc.view.camera.eye[i] - c[i]) * k;
+      far.view.camera.near_mm = 1e7 - 0.3 * rad;
+      far.view.camera.far_mm = 1e7 + 0.25 * rad;
+      far.psnr_min = 55;  // 63.7 dB on the CPU; 41.1 before the eye was moved
+      scenes.push_back(far);
     }
     sc.name = "dvr-soft-left";
     gvx::NamedView("left", info, &sc.view.camera);
