@@ -1452,13 +1452,17 @@ TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
   ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
   DenseVolume vol;
   ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
-  for (double dist : {3000.0, 40000.0}) {
+  // Orthographic eyes that far are moved up to the volume (AnOrthographicEyeFarAwayDrawsTheSame
+  // Image); a perspective eye as far away, with a field of view that the volume fills, is not.
+  for (double dist : {3000.0, 40000.0, -40000.0}) {
     ViewParams v = View("anterior", 48);
     v.mode = RenderMode::kSlice;
-    v.camera.ortho = true;
     double c[3], rad;
     VolumeBounds(src_->info(), c, &rad);
+    v.camera.ortho = dist > 0;
     v.camera.ortho_height = 2.2 * rad;
+    dist = std::fabs(dist);
+    v.camera.fov_deg = 2 * std::atan(1.1 * rad / dist) * 180 / M_PI;
     for (int i = 0; i < 3; ++i) v.camera.center[i] = c[i];
     v.camera.eye[0] = c[0];
     v.camera.eye[1] = c[1] - dist;
@@ -1470,8 +1474,10 @@ TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
     RenderReference(*r, vol, v, &ref);
     size_t lit = 0;
     for (uint32_t px : img.rgba) lit += (px & 0xFF) > 0;
-    EXPECT_GT(lit, img.rgba.size() / 10) << "eye " << dist << " mm away";
-    EXPECT_GT(20 * std::log10(1 / std::max(Rms(img, ref), 1e-9)), 40.0) << "eye " << dist << " mm away";
+    const std::string what = std::string(v.camera.ortho ? "orthographic" : "perspective") +
+                             " eye " + std::to_string(dist) + " mm away";
+    EXPECT_GT(lit, img.rgba.size() / 10) << what;
+    EXPECT_GT(20 * std::log10(1 / std::max(Rms(img, ref), 1e-9)), 40.0) << what;
   }
 }
 
