@@ -64,6 +64,14 @@ class RendererTest : public ::testing::Test {
     return img;
   }
 
+  // A fresh CPU renderer over the test store, and its level 0 for the reference renderer.
+  void CpuRendererAndDense(std::unique_ptr<Renderer>* r, DenseVolume* vol) {
+    RendererOptions o;
+    o.device = "cpu";
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, r).ok());
+    ASSERT_TRUE(LoadDense(src_.get(), vol).ok());
+  }
+
   double CacheGbForSlots(double slots) {
     return slots * src_->brick_bytes() / double(1ull << 30);
   }
@@ -199,12 +207,10 @@ TEST_F(RendererTest, ConvergedMatchesReference) {
 }
 
 TEST_F(RendererTest, ValueOutputMatchesReferenceForMipMinIpAndSlab) {
-  RendererOptions o;
-  o.device = "cpu";
   std::unique_ptr<Renderer> r;
-  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
   DenseVolume vol;
-  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  CpuRendererAndDense(&r, &vol);
+  if (HasFatalFailure()) return;
   const double span = src_->info().value_max - src_->info().value_min;
   for (RenderMode mode : {RenderMode::kMip, RenderMode::kMinIp, RenderMode::kSlice}) {
     ViewParams v = View("left", 64);
@@ -1446,12 +1452,10 @@ TEST(RendererWarm, ConvergesAfterAModeChangeWithAFullCache) {
 // A thin MPR far from the eye: its one sample per ray must survive the float spacing at that
 // distance (t1 = t_plane + 1e-3 mm was no step at all beyond 32 m, and the plane came out black).
 TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
-  RendererOptions o;
-  o.device = "cpu";
   std::unique_ptr<Renderer> r;
-  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
   DenseVolume vol;
-  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  CpuRendererAndDense(&r, &vol);
+  if (HasFatalFailure()) return;
   // Orthographic eyes that far are moved up to the volume (AnOrthographicEyeFarAwayDrawsTheSame
   // Image); a perspective eye as far away, with a field of view that the volume fills, is not.
   for (double dist : {3000.0, 40000.0, -40000.0}) {
@@ -1487,12 +1491,10 @@ TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
 // difference and the near and far planes where they were asked for. The ray origins used to
 // carry the eye's float rounding (0.06 mm at 1e6 mm, 1 mm at 1e7), and those images were wrong.
 TEST_F(RendererTest, AnOrthographicEyeFarAwayDrawsTheSameImage) {
-  RendererOptions o;
-  o.device = "cpu";
   std::unique_ptr<Renderer> r;
-  ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
   DenseVolume vol;
-  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  CpuRendererAndDense(&r, &vol);
+  if (HasFatalFailure()) return;
   double c[3], rad;
   VolumeBounds(src_->info(), c, &rad);
   // An oblique line of sight, so that no coordinate of the eye is the centre's.
