@@ -34,7 +34,7 @@ for r in $(seq 1 "$ROUNDS"); do
   for i in "${!names[@]}"; do
     row=$("${dirs[$i]}/build-gpu/gvx-bench" --store "$store" --sizes 1920x1080 --orbit 2 --no-dense \
           --no-cold-jump 2>&1 | grep -E '^\| 1920x1080 \|' | head -1)
-    # | size | fps p50 | fps p95 | fps p50 with image | kernel p50 | ...
-    echo "$row" | awk -F'|' -v r="$r" -v n="${names[$i]}" '{printf "| %s | %s | %s | %s | %s |\n", r, n, $3, $4, $6}'
+    # | size | fps p50 | fps p95 | fps p50 with image | ... with image, pinned | kernel p50 | ...
+    echo "$row" | awk -F'|' -v r="$r" -v n="${names[$i]}" '{printf "| %s | %s | %s | %s | %s |\n", r, n, $3, $4, $7}'
   done
 done

@@ -394,7 +394,7 @@ int main(int argc, char** argv) {
     std::string name;
     double p50, p95, converge_ms, miss_bytes_max, lru_us, upload_gbs, mem_gib;
     uint32_t converge_frames;
-    double p50_host, kernel_ms;
+    double p50_host, kernel_ms, p50_pinned;
   };
   std::vector<Row> rows;
   struct JumpRow {
@@ -411,7 +411,7 @@ int main(int argc, char** argv) {
     std::unique_ptr<Renderer> r;
     s = Renderer::Create(&cache, ro, &r);
     if (!s.ok()) { std::fprintf(stderr, "%s\n", s.message().c_str()); return 1; }
-    std::vector<double> frame_ms, frame_ms_host, lru_us, render_ms;
+    std::vector<double> frame_ms, frame_ms_host, frame_ms_pinned, lru_us, render_ms;
     double miss_max = 0, up_bytes = 0, up_ms = 0;
     Image img;
     FrameStats fs;
@@ -429,6 +429,13 @@ int main(int argc, char** argv) {
         r->RenderFrame(v, &img, &fs);
         frame_ms_host.push_back((Now() - t) * 1e3);
       }
+      v.image_in_backend = true;  // the image left in the back end's pinned buffer
+      for (int f = 0; f < 8; ++f) {
+        double t = Now();
+        r->RenderFrame(v, &img, &fs);
+        frame_ms_pinned.push_back((Now() - t) * 1e3);
+      }
+      v.image_in_backend = false;
       v.image_to_host = false;
       for (int f = 0; f < 8; ++f) {
         double t = Now();
@@ -494,23 +501,26 @@ int main(int argc, char** argv) {
                         r->pool_config().node_capacity * 21.0) / double(1ull << 30);
     // Converged fps uses the time of a whole frame: render, LRU update, miss read-back and the
     // image copy to the host (what a render node does per frame).
-    std::vector<double> fps, fps_host;
+    std::vector<double> fps, fps_host, fps_pinned;
     for (double ms : frame_ms) fps.push_back(1000.0 / ms);
     for (double ms : frame_ms_host) fps_host.push_back(1000.0 / ms);
+    for (double ms : frame_ms_pinned) fps_pinned.push_back(1000.0 / ms);
     rows.push_back({std::to_string(w) + "x" + std::to_string(h), Percentile(fps, 0.5),
                     Percentile(fps, 0.05), converge_ms, miss_max, Percentile(lru_us, 0.5),
                     up_ms > 0 ? up_bytes / (up_ms * 1e-3) / 1e9 : 0, mem, frames,
-                    Percentile(fps_host, 0.5), Percentile(render_ms, 0.5)});
+                    Percentile(fps_host, 0.5), Percentile(render_ms, 0.5), Percentile(fps_pinned, 0.5)});
   }
   std::printf("\nGigaVoxels render core, CUDA, DVR ct-bone preset, orbit of %u views, cache %.1f GiB\n",
               orbit, cache_gb);
   std::printf("fps: whole converged frames (render + LRU update + miss list to the host), median and\n"
-              "5th percentile over the orbit; 'with image' adds the RGBA8 copy to host memory.\n");
-  std::printf("| size | fps p50 | fps p95 (5th pct) | fps p50 with image | ray-march kernel p50 | converge after jump | frames | miss list max | LRU+misses (p50) | upload | GPU memory |\n");
-  std::printf("|---|---|---|---|---|---|---|---|---|---|---|\n");
+              "5th percentile over the orbit; 'with image' adds the RGBA8 copy into the caller's image\n"
+              "in host memory, 'with image, pinned' the copy into the back end's pinned host buffer only\n"
+              "(ViewParams::image_in_backend, what the render node reads its frames from).\n");
+  std::printf("| size | fps p50 | fps p95 (5th pct) | fps p50 with image | fps p50 with image, pinned | ray-march kernel p50 | converge after jump | frames | miss list max | LRU+misses (p50) | upload | GPU memory |\n");
+  std::printf("|---|---|---|---|---|---|---|---|---|---|---|---|\n");
   for (const Row& r : rows)
-    std::printf("| %s | %.0f | %.0f | %.0f | %.2f ms | %.0f ms | %u | %.0f B | %.1f us | %.1f GB/s | %.2f GiB |\n",
-                r.name.c_str(), r.p50, r.p95, r.p50_host, r.kernel_ms, r.converge_ms,
+    std::printf("| %s | %.0f | %.0f | %.0f | %.0f | %.2f ms | %.0f ms | %u | %.0f B | %.1f us | %.1f GB/s | %.2f GiB |\n",
+                r.name.c_str(), r.p50, r.p95, r.p50_host, r.p50_pinned, r.kernel_ms, r.converge_ms,
                 r.converge_frames, r.miss_bytes_max, r.lru_us, r.upload_gbs, r.mem_gib);
 
   std::printf("\nJump to a far-side view (azimuth 220, from above), DVR ct-bone, GPU cache %.1f GiB, "

@@ -68,6 +68,11 @@ class CpuBackend : public Backend {
     vis_valid_ = false;  // and so do the sub-block visibility bits
   }
 
+  uint32_t* HostImageBuffer(size_t px) override {
+    if (scratch_.size() < px) scratch_.resize(px);
+    return scratch_.data();
+  }
+
   Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
     auto t0 = std::chrono::steady_clock::now();
     p.nodes = nodes_.data();
@@ -94,10 +99,7 @@ class CpuBackend : public Backend {
     p.tf = tf_.View();
     p.tf.alpha_corr = alpha_corr_.data();
     p.tf.corr_levels = kCorrectedLevels;
-    if (!rgba) {  // the caller does not want the image back: render into our own buffer
-      scratch_.resize(size_t(p.width) * p.height);
-      rgba = scratch_.data();
-    }
+    if (!rgba) rgba = HostImageBuffer(size_t(p.width) * p.height);  // not wanted back
     p.color = rgba;
     p.depth = depth;
     p.value = value;

@@ -858,11 +858,23 @@ Status Renderer::RenderOnlyStamped(const ViewParams& view, Image* out, FrameStat
   }
   out->width = view.width;
   out->height = view.height;
-  out->rgba.resize(size_t(view.width) * view.height);
-  if (view.want_depth) out->depth.resize(out->rgba.size());
+  const size_t px = size_t(view.width) * view.height;
+  const bool in_backend = view.image_to_host && view.image_in_backend;
+  if (in_backend) out->rgba.clear();
+  else out->rgba.resize(px);
+  if (view.want_depth) out->depth.resize(px);
   else out->depth.clear();
-  if (view.want_value) out->value.resize(out->rgba.size());
+  if (view.want_value) out->value.resize(px);
   else out->value.clear();
+  host_image_ = nullptr;
+  uint32_t* rgba = nullptr;
+  if (in_backend) {
+    rgba = backend_->HostImageBuffer(px);
+    if (!rgba) return Status::Error("no host buffer for a " + std::to_string(view.width) + "x" +
+                                    std::to_string(view.height) + " image");
+  } else if (view.image_to_host) {
+    rgba = out->rgba.data();
+  }
   RenderParams p = BuildParams(view);
   // What the host needs of this view to answer its requests (refine_to_target, skip_invisible).
   last_params_ = p;
@@ -883,10 +895,11 @@ Status Renderer::RenderOnlyStamped(const ViewParams& view, Image* out, FrameStat
     UnmaskAll();  // before this frame renders: masks belong to one transfer function
     mask_key_ = mask_key;
   }
-  GVX_RETURN_IF_ERROR(backend_->Render(p, view.image_to_host ? out->rgba.data() : nullptr,
+  GVX_RETURN_IF_ERROR(backend_->Render(p, rgba,
                                        view.want_depth ? out->depth.data() : nullptr,
                                        view.want_value ? out->value.data() : nullptr,
                                        &st->render_ms));
+  if (in_backend) host_image_ = rgba;
   if (view.want_depth && p.eye_shift_mm > 0)
     for (float& d : out->depth)
       if (d < kInf) d = float(double(d) + p.eye_shift_mm);

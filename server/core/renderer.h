@@ -85,6 +85,10 @@ struct ViewParams {
   bool want_value = false;           // MIP/MinIP/slice: the pixel's value (stored units)
   float depth_alpha = 0.5f;
   bool image_to_host = true;         // false: leave the frame on the device (benchmarks)
+  // With image_to_host: the RGBA stays in the back end's own host buffer (pinned on CUDA), read
+  // through Renderer::host_image() until the next frame, and Image::rgba is left empty. Saves a
+  // host copy of the frame (0.9 ms at 1920x1080) for a caller that copies or encodes it anyway.
+  bool image_in_backend = false;
   // Another view of the same moment as the previous frame (the render node sets it for the
   // second and later sessions of a volume in one round): the frame keeps the previous frame's
   // usage stamp, so the LRU counts a brick that either frame used as used now, and the views of
@@ -173,6 +177,9 @@ class Renderer {
   BrickVariant VariantFor(const ViewParams& view) const;
   BrickVariant variant() const { return variant_; }  // the last frame's
   const PoolConfig& pool_config() const { return cfg_; }
+  // The last frame's RGBA (width x height of that view) where it was rendered with
+  // image_in_backend; null otherwise. Valid until the next frame.
+  const uint32_t* host_image() const { return host_image_; }
   BrickSource* source() const { return source_; }
   size_t brick_bytes() const { return source_->brick_bytes(); }
   uint32_t frame() const { return frame_; }
@@ -251,6 +258,7 @@ class Renderer {
   BrickSource* source_ = nullptr;
   RendererOptions opt_;
   PoolConfig cfg_;
+  const uint32_t* host_image_ = nullptr;  // the last frame's, with image_in_backend
   std::unique_ptr<Backend> backend_;
   std::vector<BrickKey> keys_;    // per node
   std::vector<uint32_t> child_;   // host mirror of Node::child

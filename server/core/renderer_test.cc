@@ -1549,6 +1549,45 @@ TEST_F(RendererTest, AnOrthographicEyeFarAwayDrawsTheSameImage) {
   }
 }
 
+// A frame left in the back end's host buffer (image_in_backend) is the frame that would have
+// been copied into the image, bit for bit, at every frame of a convergence and after a change of
+// size; the image's own pixels stay empty then, and host_image() is null for a frame without it.
+TEST_F(RendererTest, AFrameLeftInTheBackEndsBufferIsTheSameFrame) {
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> a, b;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &a).ok());
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &b).ok());
+  for (uint32_t size : {40u, 64u, 24u}) {
+    ViewParams v = View(size == 64 ? "left" : "anterior", size);
+    v.height = size + 3;
+    v.want_depth = true;
+    ViewParams w = v;
+    w.image_in_backend = true;
+    FrameStats sa, sb;
+    for (int f = 0; f < 50 && !(sa.converged && sb.converged); ++f) {
+      Image ia, ib;
+      ASSERT_TRUE(a->RenderFrame(v, &ia, &sa).ok());
+      ASSERT_TRUE(b->RenderFrame(w, &ib, &sb).ok());
+      ASSERT_EQ(a->host_image(), nullptr);
+      ASSERT_NE(b->host_image(), nullptr);
+      EXPECT_TRUE(ib.rgba.empty());
+      EXPECT_EQ(ib.width, v.width);
+      EXPECT_EQ(ib.height, v.height);
+      ASSERT_EQ(ia.rgba.size(), size_t(v.width) * v.height);
+      EXPECT_TRUE(std::equal(ia.rgba.begin(), ia.rgba.end(), b->host_image())) << "size " << size << ", frame " << f;
+      EXPECT_EQ(ia.depth, ib.depth);  // depth and value still come in the image
+      EXPECT_EQ(sa.converged, sb.converged);
+    }
+    EXPECT_TRUE(sa.converged && sb.converged);
+  }
+  Image img;
+  FrameStats st;
+  ASSERT_TRUE(b->RenderFrame(View("anterior", 16), &img, &st).ok());
+  EXPECT_EQ(b->host_image(), nullptr);
+  EXPECT_EQ(img.rgba.size(), 16u * 16u);
+}
+
 // The same scan stored with a negative rescale slope (stored = C - HU) renders as with a
 // positive one: MIP and MinIP still mean the largest and smallest modality value (they swap in
 // stored units), and the window's grey ramp follows the slope (it used to collapse to black and

@@ -149,31 +149,38 @@ class CudaBackend : public Backend {
     corr_step_ = -1;  // the corrected opacity follows on the next Render
   }
 
+  // Device and pinned host buffers for images of px pixels.
+  Status EnsurePixels(size_t px) {
+    if (px <= pixels_) return Status::Ok();
+    // Each buffer freed once (a second cudaFreeHost of h_value_ failed with "invalid argument",
+    // which the kernel launch's check then reported: every larger image after the first size
+    // failed on CUDA), and forgotten, so that a failed allocation leaves nothing to free twice.
+    for (void** d : {reinterpret_cast<void**>(&d_color_), reinterpret_cast<void**>(&d_depth_),
+                     reinterpret_cast<void**>(&d_value_)}) {
+      if (*d) cudaFree(*d);
+      *d = nullptr;
+    }
+    for (void** h : {reinterpret_cast<void**>(&h_color_), reinterpret_cast<void**>(&h_depth_),
+                     reinterpret_cast<void**>(&h_value_)}) {
+      if (*h) cudaFreeHost(*h);
+      *h = nullptr;
+    }
+    pixels_ = 0;
+    GVX_CUDA_CHECK(cudaMalloc(&d_color_, px * 4));
+    GVX_CUDA_CHECK(cudaMalloc(&d_value_, px * 4));
+    GVX_CUDA_CHECK(cudaMallocHost(&h_value_, px * 4));
+    GVX_CUDA_CHECK(cudaMalloc(&d_depth_, px * 4));
+    GVX_CUDA_CHECK(cudaMallocHost(&h_color_, px * 4));
+    GVX_CUDA_CHECK(cudaMallocHost(&h_depth_, px * 4));
+    pixels_ = px;
+    return Status::Ok();
+  }
+
+  uint32_t* HostImageBuffer(size_t px) override { return EnsurePixels(px).ok() ? h_color_ : nullptr; }
+
   Status Render(RenderParams p, uint32_t* rgba, float* depth, float* value, double* ms) override {
     const size_t px = size_t(p.width) * p.height;
-    if (px > pixels_) {
-      // Each buffer freed once (a second cudaFreeHost of h_value_ failed with "invalid argument",
-      // which the kernel launch's check then reported: every larger image after the first size
-      // failed on CUDA), and forgotten, so that a failed allocation leaves nothing to free twice.
-      for (void** d : {reinterpret_cast<void**>(&d_color_), reinterpret_cast<void**>(&d_depth_),
-                       reinterpret_cast<void**>(&d_value_)}) {
-        if (*d) cudaFree(*d);
-        *d = nullptr;
-      }
-      for (void** h : {reinterpret_cast<void**>(&h_color_), reinterpret_cast<void**>(&h_depth_),
-                       reinterpret_cast<void**>(&h_value_)}) {
-        if (*h) cudaFreeHost(*h);
-        *h = nullptr;
-      }
-      pixels_ = 0;
-      GVX_CUDA_CHECK(cudaMalloc(&d_color_, px * 4));
-      GVX_CUDA_CHECK(cudaMalloc(&d_value_, px * 4));
-      GVX_CUDA_CHECK(cudaMallocHost(&h_value_, px * 4));
-      GVX_CUDA_CHECK(cudaMalloc(&d_depth_, px * 4));
-      GVX_CUDA_CHECK(cudaMallocHost(&h_color_, px * 4));
-      GVX_CUDA_CHECK(cudaMallocHost(&h_depth_, px * 4));
-      pixels_ = px;
-    }
+    GVX_RETURN_IF_ERROR(EnsurePixels(px));
     p.nodes = nodes_;
     p.node_brick = node_brick_;
     p.request = request_;
@@ -209,7 +216,7 @@ class CudaBackend : public Backend {
     float t = 0;
     cudaEventElapsedTime(&t, ev0_, ev1_);
     if (ms) *ms = t;
-    if (rgba) std::memcpy(rgba, h_color_, px * 4);
+    if (rgba && rgba != h_color_) std::memcpy(rgba, h_color_, px * 4);
     if (depth) std::memcpy(depth, h_depth_, px * 4);
     if (value) std::memcpy(value, h_value_, px * 4);
     return Status::Ok();

@@ -548,7 +548,10 @@ bool PressureChecks(gvx::BrickSource* src, const std::vector<std::string>& devic
 bool ResizeChecks(gvx::BrickSource* src, const std::vector<std::string>& devices) {
   const uint32_t sizes[][2] = {{48, 40}, {96, 80}, {64, 64}, {160, 120}};
   bool ok = true;
-  std::printf("\n%-22s %-6s %8s %9s %7s\n", "resize step", "device", "frames", "bit-equal", "status");
+  // "in backend": the converged view once more with the image left in the back end's host
+  // buffer (image_in_backend, pinned on CUDA) is the same image bit for bit.
+  std::printf("\n%-22s %-6s %8s %9s %10s %7s\n", "resize step", "device", "frames", "bit-equal", "in backend",
+              "status");
   for (const std::string& dev : devices) {
     std::unique_ptr<gvx::Renderer> r = MakeRenderer(src, dev, 0.25, 0);
     if (!r) return false;
@@ -564,14 +567,25 @@ bool ResizeChecks(gvx::BrickSource* src, const std::vector<std::string>& devices
         const bool rendered = f && Converge(r.get(), v, &got) && Converge(f.get(), v, &fresh);
         const bool equal = rendered && got.img.rgba == fresh.img.rgba && got.img.depth == fresh.img.depth &&
                            got.img.value == fresh.img.value;
+        bool in_backend = false;
+        if (rendered) {
+          gvx::ViewParams w = v;
+          w.image_in_backend = true;
+          gvx::Image kept;
+          gvx::FrameStats st;
+          in_backend = r->RenderFrame(w, &kept, &st).ok() && st.converged && kept.rgba.empty() &&
+                       r->host_image() &&
+                       std::equal(got.img.rgba.begin(), got.img.rgba.end(), r->host_image()) &&
+                       kept.depth == got.img.depth && kept.value == got.img.value;
+        }
         // Converged images of one view agree across histories (RMS, as the pressure steps).
         const bool pass = rendered && got.converged && got.img.rgba.size() == fresh.img.rgba.size() &&
-                          Compare(got.img, fresh.img).rms <= 1.0 / 255;
+                          Compare(got.img, fresh.img).rms <= 1.0 / 255 && in_backend;
         ok = ok && pass;
         char name[40];
         std::snprintf(name, sizeof name, "%ux%u %s", wh[0], wh[1], mode == gvx::RenderMode::kDvr ? "dvr" : "mip");
-        std::printf("%-22s %-6s %8d %9s %7s\n", name, dev.c_str(), got.frames, equal ? "yes" : "no",
-                    pass ? "ok" : (rendered ? "FAIL" : "FAIL (render error)"));
+        std::printf("%-22s %-6s %8d %9s %10s %7s\n", name, dev.c_str(), got.frames, equal ? "yes" : "no",
+                    in_backend ? "yes" : "no", pass ? "ok" : (rendered ? "FAIL" : "FAIL (render error)"));
       }
     }
   }
