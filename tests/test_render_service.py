@@ -1670,6 +1670,28 @@ def test_non_finite_slice_normal_is_refused(value_node):
     assert f.converged
 
 
+def test_a_slice_plane_moves_only_a_slice_view(value_node):
+    """A viewer that goes from an MPR back to MIP or DVR may keep the view's ``slice`` (the proto
+    uses it in SLICE mode only): the view is drawn from its own camera, exactly as without the
+    slice. The slice's normal used to place the camera of every mode, so the MIP came from the
+    side of the plane instead of the front."""
+    rn, rc = value_node
+    plane = pb.Slice(origin=pb.Vec3(x=0, y=0, z=10), normal=pb.Vec3(x=1), up=pb.Vec3(z=1))
+    for mode, kw in (("mip", dict(pixel_format="float32")), ("dvr", {})):
+        u = aligned_view(mode)
+        plain = rc.render_image_frame("val_u16", u, **kw)
+        u.slice.CopyFrom(plane)
+        with_plane = rc.render_image_frame("val_u16", u, **kw)
+        a, b = (f.value if f.value is not None else f.rgba for f in (plain, with_plane))
+        np.testing.assert_array_equal(b, a, err_msg=mode)
+    # In SLICE mode the plane still places the view: seen along +x, not from the front.
+    u = aligned_view("slice")
+    front, _ = rc.render_image("val_u16", u, pixel_format="float32")
+    u.slice.CopyFrom(plane)
+    side, _ = rc.render_image("val_u16", u, pixel_format="float32")
+    assert not np.array_equal(np.isnan(front), np.isnan(side))
+
+
 def test_transfer_points_in_stored_units_with_a_negative_rescale_slope(procs, tmp_path):
     """On a store whose rescale slope is negative, transfer-function points sorted in stored units
     (the protocol's default units) are accepted, and render as the same points given in modality

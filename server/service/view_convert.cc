@@ -106,7 +106,10 @@ grpc::Status ConvertView(const pb::ViewUpdate& u, const VolumeInfo& info,
     double n[3];
     Set(n, s.normal());
     if (!Finite(s.normal())) return Bad("slice.normal must be finite");
-    if (Norm(n) > 1e-9) {  // else (unset) the plane through the camera's centre
+    // Only a SLICE view is placed by its plane (render.proto: the slice is used when the mode
+    // is SLICE): a DVR, MIP, MinIP or ISO view that still carries a viewer's MPR plane keeps its
+    // own camera. Else (normal unset) the plane through the camera's centre.
+    if (v.mode == RenderMode::kSlice && Norm(n) > 1e-9) {
       // The plane through `origin`, seen along +normal from a distance that frames the volume.
       if (!Finite(s.origin()) || !Finite(s.up())) return Bad("slice vectors must be finite");
       double c[3], radius, up[3];
