@@ -1587,6 +1587,35 @@ def test_a_stalled_brick_store_does_not_hold_up_loaded_volumes(stores, procs):
     np.testing.assert_array_equal(first, again)
 
 
+def test_an_open_whose_client_gave_up_holds_no_session(stores, procs):
+    """OpenSession on a loaded volume while the brick store is stalled: the check of its store
+    waits out the caller's 1 s deadline, and the session would then be opened for a client that
+    has given up (it never learns the id), holding a session slot for --session-idle-s (600 s).
+    Two such calls on a node of --max-sessions 2 left it refusing every open with
+    RESOURCE_EXHAUSTED for ten minutes; now each is freed at once and the node opens two."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "2")
+    rc = render.connect(rn.addr, timeout=60)
+    rc.render_image("ct_a", size=(32, 32))  # loaded
+    sigstop(bs)
+    try:
+        for _ in range(2):
+            with pytest.raises(grpc.RpcError) as e:
+                rc.stub.OpenSession(pb.OpenSessionRequest(volume_id="ct_a"), timeout=1)
+            assert e.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        # The node's handlers finish just after the client's deadline: wait for both outcomes.
+        assert wait_until(lambda: len(re.findall(r"session opened on ct_a|session on ct_a closed",
+                                                 rn.stderr())) >= 2, 20), rn.stderr()
+    finally:
+        os.kill(bs.proc.pid, signal.SIGCONT)
+    sessions = [rc.open_session("ct_a") for _ in range(2)]
+    for s in sessions:
+        s.close()
+    assert "session on ct_a closed (its client gave up" in rn.stderr()
+    rc.close()
+
+
 def _try_open(rc, vid):
     try:
         rc.open_session(vid).close()

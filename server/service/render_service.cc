@@ -905,6 +905,15 @@ grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
   std::shared_ptr<Session> s;
   grpc::Status st = NewSession(ctx, req->volume_id(), false, &s);
   if (!st.ok()) return st;
+  // A client that gave up meanwhile (its deadline passed while the volume loaded, or while the
+  // check of a loaded volume's store waited on a stalled brick store; or it cancelled) never
+  // learns the session's id: it would hold a session slot until --session-idle-s.
+  const bool late = std::chrono::system_clock::now() >= ctx->deadline();
+  if (late || ctx->IsCancelled()) {
+    FreeSession(s->id, "its client gave up before the session was opened");
+    return grpc::Status(late ? grpc::StatusCode::DEADLINE_EXCEEDED : grpc::StatusCode::CANCELLED,
+                        "the call ended before the session was opened");
+  }
   const RemoteBrickSource& src = *s->vol->src;
   const VolumeInfo& info = src.info();
   resp->set_session_id(s->id);
