@@ -787,6 +787,19 @@ def test_refuses_insecure_exposure(stores, procs, tmp_path, args):
     assert "refusing" in err and "TLS" in err and TOKEN not in err
 
 
+@pytest.mark.parametrize("listen", ["127.0.0.1:99999", "[::1]:65536", "127.0.0.1", "127.0.0.1:",
+                                    "127.0.0.1: 80"])
+def test_a_listen_address_without_a_valid_port_is_refused(procs, listen):
+    """A --listen whose port is missing or out of range is a usage error (exit 2, saying so):
+    gRPC itself listened on 99999 mod 65536 = 34463, or on 443 for an address without a port,
+    and the node printed "listening on 127.0.0.1:99999 port 34463"."""
+    brickstore, node = procs
+    rn = node("127.0.0.1:1", "--listen", listen, expect_start=False)
+    assert rn.wait(timeout=10) == 2
+    assert "--listen" in rn.stderr() and "[0, 65535]" in rn.stderr(), rn.stderr()
+    assert "listening" not in rn.stderr()
+
+
 def test_tls_and_token(stores, procs, tmp_path):
     brickstore, node = procs
     bs = brickstore(stores)

@@ -36,6 +36,18 @@ bool IsLoopbackAddress(const std::string& listen) {
   return false;
 }
 
+Status CheckListenAddress(const std::string& listen) {
+  if (listen.rfind("unix:", 0) == 0 || listen.rfind("unix-abstract:", 0) == 0) return Status::Ok();
+  const size_t colon = listen.rfind(':');
+  const std::string port = colon == std::string::npos ? "" : listen.substr(colon + 1);
+  bool ok = colon != std::string::npos && !port.empty() && port.size() <= 5;
+  for (char c : port) ok = ok && c >= '0' && c <= '9';
+  if (!ok || std::stoul(port) > 65535)
+    return Status::Error("--listen " + listen.substr(0, 256) +
+                         ": wants HOST:PORT, [IPv6]:PORT or unix:PATH, PORT in [0, 65535]");
+  return Status::Ok();
+}
+
 bool ConstantTimeEquals(const std::string& a, const std::string& b) {
   // Walk the longer length so that the time does not reveal a matching prefix; a length
   // difference is folded into the result instead of returning early.
@@ -166,6 +178,7 @@ bool ReadWholeFile(const std::string& path, std::string* out) {
 }
 
 Status SetUpServerSecurity(const ServerSecurityFlags& f, ServerSecurity* out) {
+  GVX_RETURN_IF_ERROR(CheckListenAddress(f.listen));
   if (f.cert_file.empty() != f.key_file.empty())
     return Status::Error("--tls-cert and --tls-key go together");
   if (!f.client_ca_file.empty() && f.cert_file.empty())

@@ -19,6 +19,11 @@ namespace gvx {
 // a host name, an interface address) counts as non-loopback.
 bool IsLoopbackAddress(const std::string& listen);
 
+// Whether `listen` names its port: "unix:..." and "unix-abstract:..." pass; anything else must
+// end in ":PORT", PORT decimal in [0, 65535]. gRPC itself takes "127.0.0.1" as
+// port 443 and 99999 as 99999 mod 65536, so a typo listened on an unexpected port.
+Status CheckListenAddress(const std::string& listen);
+
 // Compares a and b in time that depends only on their lengths (not on where they differ).
 bool ConstantTimeEquals(const std::string& a, const std::string& b);
 
