@@ -800,6 +800,16 @@ def test_a_listen_address_without_a_valid_port_is_refused(procs, listen):
     assert "listening" not in rn.stderr()
 
 
+@pytest.mark.parametrize("args", [["--settle-ms", ""], ["--settle-ms", "-0"],
+                                  ["--max-sessions", " 4"], ["--session-idle-s", "+60"]])
+def test_a_number_flag_wants_digits(procs, args):
+    """An empty value (a shell variable that was not set) is a usage error, not 0."""
+    brickstore, node = procs
+    rn = node("127.0.0.1:1", *args, expect_start=False)
+    assert rn.wait(timeout=10) == 2
+    assert f"{args[0]} wants an integer" in rn.stderr(), rn.stderr()
+
+
 def test_tls_and_token(stores, procs, tmp_path):
     brickstore, node = procs
     bs = brickstore(stores)

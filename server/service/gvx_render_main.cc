@@ -83,6 +83,8 @@ int Usage(int rc) {
 }
 
 bool ParseUint(const char* s, uint64_t lo, uint64_t hi, uint64_t* out) {
+  // Digits only: strtoull takes "" as 0 and "-0" or " 5" as numbers.
+  if (!(*s >= '0' && *s <= '9')) return false;
   char* end = nullptr;
   errno = 0;
   unsigned long long v = std::strtoull(s, &end, 10);
