@@ -491,6 +491,49 @@ def test_latest_wins(node, stores):
     assert len(answered) < n / 2, f"stale views were queued: {sorted(answered)}"
 
 
+def test_a_dragging_session_does_not_starve_the_others_of_its_volume(node, stores):
+    """A client that drags (a new view every few ms, far faster than the CPU node renders) goes
+    first with each new view, but the other sessions of the same volume still get frames: a
+    RenderImage of that volume converges while the drag goes on (it used to wait until the drag
+    stopped, and ended DEADLINE_EXCEEDED), and so does a second viewer's session."""
+    bs, rn, rc = node
+    stop = threading.Event()
+    dragged = []
+
+    with rc.open_session("ct_a") as drag, rc.open_session("ct_a") as other:
+        def dragging():
+            i = 0
+            while not stop.is_set():
+                a = i * 0.05
+                drag.set_view(size=(256, 256), camera=[300 * np.cos(a), 300 * np.sin(a), 0, 0, 0, 0, 0, 0, 1])
+                i += 1
+                time.sleep(0.005)
+
+        def draining():
+            try:
+                for f in drag.frames(timeout=60):
+                    dragged.append(f.sequence)
+                    if stop.is_set():
+                        break
+            except Exception:
+                pass
+
+        threads = [threading.Thread(target=dragging, daemon=True), threading.Thread(target=draining, daemon=True)]
+        for t in threads:
+            t.start()
+        try:
+            time.sleep(1.0)
+            f = rc.render_image_frame("ct_a", size=(96, 96), view="left", timeout=45)
+            assert f.converged
+            other.set_view(size=(96, 96), view="anterior")
+            assert stream_until_converged(other, timeout=45)[-1].converged
+            assert dragged, "the dragging session got no frames"
+        finally:
+            stop.set()
+            for t in threads:
+                t.join(timeout=10)
+
+
 def test_two_sessions_two_volumes(node, stores, tmp_path):
     bs, rn, rc = node
     results = {}

@@ -293,11 +293,20 @@ struct VolumeRt {
       auto wake = now + std::chrono::seconds(1);
       std::shared_ptr<Session> pick;
       const size_t n = sessions.size();
-      // Newest views first, then refinement, round robin among sessions.
-      for (int pass = 0; pass < 2 && !pick; ++pass)
+      // Newest views first, then refinement, round robin among sessions; but a session that is
+      // due and has had no frame for kStarveMs goes before anyone's new view, so that while one
+      // client drags (a new view every few ms) the other sessions of its volume, and RenderImage
+      // calls, still converge (they used to wait for the drag to end, RenderImage past its
+      // deadline).
+      constexpr auto kStarve = std::chrono::milliseconds(100);
+      for (int pass = 0; pass < 3 && !pick; ++pass)
         for (size_t k = 0; k < n && !pick; ++k) {
           auto& s = sessions[(rr + k) % n];
-          if (pass == 0 ? s->has_pending : Due(s.get(), now, &wake)) {
+          const bool take = pass == 0   ? !s->has_pending && now - s->last_render >= kStarve &&
+                                              Due(s.get(), now, &wake)
+                            : pass == 1 ? s->has_pending
+                                        : Due(s.get(), now, &wake);
+          if (take) {
             pick = s;
             rr = (rr + k + 1) % std::max<size_t>(n, 1);
           }
