@@ -97,14 +97,18 @@ endif()
 add_executable(gvx-phantom brickstore/tools/gvx_phantom.cc)
 target_link_libraries(gvx-phantom gvx_store)
 
+# --- the store's metadata JSON (nlohmann_json): its notes, for the services ------------------
+if(NOT GVX_CORE_ONLY)
+  find_package(nlohmann_json 3 REQUIRED)
+  add_subdirectory(brickstore/metadata)
+endif()
+
 # --- the render core (CPU) and its CUDA back end ----------------------------------------------
 if(EXISTS ${CMAKE_SOURCE_DIR}/server/core/CMakeLists.txt)
   add_subdirectory(server/core)
 endif()
 
 if(NOT GVX_CORE_ONLY)
-  find_package(nlohmann_json 3 REQUIRED)
-
   # Readers: raw always; VTK (NIfTI, NRRD, MetaImage, DICOM) and OpenVDB when found.
   add_library(gvx_readers STATIC
     brickstore/readers/input.cc

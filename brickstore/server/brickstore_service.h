@@ -30,12 +30,6 @@ namespace gvx {
 constexpr size_t kMaxModalityBytes = 64;
 std::string MetadataModality(const std::string& metadata_json);
 
-// The "notes" strings of a store's metadata JSON (what its reader assumed where the input did
-// not say, e.g. "no PixelSpacing: 1 mm pixels assumed"), for clients to show beside the image.
-// At most kMaxNotes, each cut to kMaxNoteBytes at a UTF-8 boundary; none where the JSON has none.
-constexpr size_t kMaxNotes = 8, kMaxNoteBytes = 256;
-std::vector<std::string> MetadataNotes(const std::string& metadata_json);
-
 // The server's receive limit. Requests are small; the largest is a FetchBricksRequest, whose
 // keys take at most kMaxKeyWireBytes each on the wire (the field's tag and length byte, then
 // four uint32 fields of a tag byte and a varint of up to 5 bytes), plus the volume id (up to

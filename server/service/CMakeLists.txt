@@ -45,7 +45,7 @@ add_library(gvx_render_service STATIC
   render_service.cc)
 target_include_directories(gvx_render_service PRIVATE ${GVX_TURBOJPEG_INCLUDE})
 target_link_libraries(gvx_render_service PUBLIC gvx_render gvx_proto gvx_brickstore_service
-                      gvx_image_encode ${GVX_TURBOJPEG_LIBRARY} PNG::PNG)
+                      gvx_metadata gvx_image_encode ${GVX_TURBOJPEG_LIBRARY} PNG::PNG)
 
 add_executable(gvx-render gvx_render_main.cc)
 target_link_libraries(gvx-render gvx_render_service)

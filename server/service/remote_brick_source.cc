@@ -8,6 +8,7 @@
 #include "brickstore/core/codec.h"
 #include "brickstore/core/crc32c.h"
 #include "brickstore/core/store_reader.h"
+#include "brickstore/metadata/metadata_notes.h"
 #include "brickstore/server/brickstore_service.h"
 
 namespace gvx {
