@@ -97,11 +97,20 @@ endif()
 add_executable(gvx-phantom brickstore/tools/gvx_phantom.cc)
 target_link_libraries(gvx-phantom gvx_store)
 
-# --- the store's metadata JSON (nlohmann_json): its notes, for the services ------------------
+# --- the store's metadata JSON (nlohmann_json): its notes, for gvx-snap and the services ------
+# Required outside the core; in the core-only build taken where found, so that gvx-snap prints a
+# store's notes there too (without it, gvx-snap is built without them and says so).
 if(NOT GVX_CORE_ONLY)
   find_package(nlohmann_json 3 REQUIRED)
+else()
+  find_package(nlohmann_json 3 QUIET)
+endif()
+set(GVX_HAVE_METADATA OFF)
+if(nlohmann_json_FOUND)
+  set(GVX_HAVE_METADATA ON)
   add_subdirectory(brickstore/metadata)
 endif()
+message(STATUS "GVX: store notes in gvx-snap ${GVX_HAVE_METADATA}")
 
 # --- the render core (CPU) and its CUDA back end ----------------------------------------------
 if(EXISTS ${CMAKE_SOURCE_DIR}/server/core/CMakeLists.txt)

@@ -6,6 +6,7 @@ import os
 import stat
 
 import numpy as np
+import pytest
 from PIL import Image
 
 from conftest import phantom_store, psnr, run, store_geometry, tool
@@ -449,3 +450,40 @@ def test_iso_on_a_negative_rescale_slope_is_refused_for_the_reference_too(tmp_pa
     # The other modes of that store render.
     run([tool("gvx-snap"), store, "-o", tmp_path / "mip.png", "--device", "cpu", "--size", "32x32",
          "--mode", "mip"])
+
+
+def test_store_notes_are_printed_once_before_the_render(tmp_path):
+    """A DICOM series without PixelSpacing is stored with 1 mm pixels and a note saying so
+    (gvx-prefilter); gvx-snap prints the store's notes on stderr as "gvx-snap: note:" lines,
+    once and before the render (not per frame, nor per --repeat), and --stats carries them, so
+    that the image's distances are not taken for millimetres. A store without notes gives none
+    ("notes": [] in --stats)."""
+    pytest.importorskip("pydicom")
+    import pydicom
+    from gvx_client.store import Store
+    from test_readers import series_geometry, write_series
+
+    pos, iop = series_geometry(8, step=(0, 0, 2.0))
+    paths = write_series(tmp_path / "dcm", pos, iop, [np.full((24, 20), 40 * k, np.int16)
+                                                    for k in range(8)])
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        del ds.PixelSpacing
+        ds.save_as(p)
+    noted = tmp_path / "nospacing.gvx"
+    run([tool("gvx-prefilter"), tmp_path / "dcm", "-o", noted, "--quiet"])
+    want = Store(str(noted)).meta.get("notes", [])
+    assert len(want) == 1 and want[0].startswith("no PixelSpacing: 1 mm pixels assumed"), want
+    plain = phantom_store(tmp_path, "ph", (24, 20, 28))
+    base = ["--device", "cpu", "--size", "32x32", "--mode", "mip"]
+    for store, notes in ((noted, want), (plain, [])):
+        p = run([tool("gvx-snap"), store, "-o", tmp_path / "x.png", *base])
+        lines = p.stderr.splitlines()
+        assert [ln for ln in lines if "note:" in ln] == [f"gvx-snap: note: {n}" for n in notes], p.stderr
+        summary = [i for i, ln in enumerate(lines) if "converged" in ln]
+        assert summary and all(lines.index(f"gvx-snap: note: {n}") < summary[0] for n in notes), p.stderr
+        p = run([tool("gvx-snap"), store, "-o", tmp_path / "x.png", *base, "--stats", "--repeat", "3"])
+        assert [ln for ln in p.stderr.splitlines() if "note:" in ln] == \
+            [f"gvx-snap: note: {n}" for n in notes], p.stderr
+        st = json.loads(p.stdout.strip().splitlines()[-1])
+        assert st["converged"] and st["repeats"] == 3 and st["notes"] == notes, st

@@ -1,5 +1,6 @@
 # What the tools and services read of a store's metadata JSON beyond the header (its notes).
-# Needs nlohmann_json: the top level adds this folder only outside the core-only build.
+# Needs nlohmann_json: the top level adds this folder only where it is found, before the render
+# core, so that gvx-snap can link it (if(TARGET gvx_metadata)).
 add_library(gvx_metadata STATIC ${CMAKE_CURRENT_SOURCE_DIR}/metadata_notes.cc)
 target_link_libraries(gvx_metadata PRIVATE nlohmann_json::nlohmann_json)
 

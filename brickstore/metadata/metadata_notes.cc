@@ -25,4 +25,8 @@ std::vector<std::string> MetadataNotes(const std::string& metadata_json) {
   return notes;
 }
 
+std::string NotesJsonArray(const std::vector<std::string>& notes) {
+  return nlohmann::json(notes).dump(-1, ' ', false, nlohmann::json::error_handler_t::replace);
+}
+
 }  // namespace gvx

@@ -1,4 +1,4 @@
-// MetadataNotes on well-formed, malformed and oversized metadata.
+// MetadataNotes and NotesJsonArray on well-formed, malformed and oversized metadata.
 #include "brickstore/metadata/metadata_notes.h"
 
 #include <gtest/gtest.h>
@@ -25,6 +25,13 @@ TEST(MetadataNotes, ReadsTheStoresNotesBounded) {
   const std::vector<std::string> cut = MetadataNotes(R"({"notes": [")" + utf8 + R"("]})");
   ASSERT_EQ(cut.size(), 1u);
   EXPECT_EQ(cut[0], std::string(255, 'a'));
+}
+
+TEST(NotesJsonArray, EscapesAndNeverThrows) {
+  EXPECT_EQ(NotesJsonArray({}), "[]");
+  EXPECT_EQ(NotesJsonArray({"a \"b\"", "c\nd"}), R"(["a \"b\"","c\nd"])");
+  // Invalid UTF-8 is replaced (U+FFFD), not thrown on.
+  EXPECT_EQ(NotesJsonArray({"x\xff"}), "[\"x\xef\xbf\xbd\"]");
 }
 
 }  // namespace

@@ -35,6 +35,12 @@ endif()
 
 add_executable(gvx-snap ${CMAKE_SOURCE_DIR}/server/tools/gvx_snap.cc)
 target_link_libraries(gvx-snap gvx_render gvx_image_io)
+# The store's notes (an assumed pixel spacing, ...) need the metadata library (nlohmann_json);
+# without it gvx-snap says that it cannot show them.
+if(TARGET gvx_metadata)
+  target_compile_definitions(gvx-snap PRIVATE GVX_HAVE_METADATA_NOTES=1)
+  target_link_libraries(gvx-snap gvx_metadata)
+endif()
 
 # The randomized differential check (differential.h): differential_test runs it on the CPU,
 # gvx-render-check --differential on every device present.

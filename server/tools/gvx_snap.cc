@@ -8,6 +8,9 @@
 // Renders one converged image of a store, without any server. --reference uses the
 // double-precision brute-force renderer instead of the octree ray marcher. --repeat N renders
 // the converged view N more times (a benchmark of the warm frame; --stats gives their median).
+// The store's notes (what its reader assumed, e.g. 1 mm pixels for DICOM without PixelSpacing)
+// go to stderr as "gvx-snap: note: ..." lines before the render, and into --stats as "notes";
+// a build without nlohmann_json (GVX_HAVE_METADATA_NOTES undefined) cannot read them and says so.
 #include <algorithm>
 #include <chrono>
 #include <climits>
@@ -25,6 +28,9 @@
 #include <unistd.h>
 
 #include "brickstore/core/atomic_file.h"
+#ifdef GVX_HAVE_METADATA_NOTES
+#include "brickstore/metadata/metadata_notes.h"
+#endif
 #include "server/core/reference.h"
 #include "server/core/renderer.h"
 #include "server/tools/image_io.h"
@@ -71,6 +77,9 @@ int Usage(std::FILE* to = stderr) {
                "  max/min pyramids\n"
                "an option the mode does not read (--preset outside DVR, --window in DVR, ...)\n"
                "  is noted on stderr and changes nothing\n"
+               "the store's notes (what its reader assumed where the scan did not say, e.g.\n"
+               "  1 mm pixels for DICOM without PixelSpacing) are printed on stderr as\n"
+               "  'gvx-snap: note:' lines before the render, and are --stats' \"notes\"\n"
                "-h, --help: this text, on stdout\n"
                "exit: 0 converged image written, 3 written but not converged (cache or\n"
                "  --max-frames too small, or bricks the store could not deliver), 2 bad usage,\n"
@@ -207,6 +216,28 @@ int WholeNumber(const std::string& opt, const std::string& t, int lo) {
     std::exit(2);
   }
   return int(n);
+}
+
+// The store's notes, printed once before the render: a radiologist must not take an assumed
+// spacing for a measured one. Returns the "notes" value of --stats: the JSON array, or null
+// where this build cannot read them. Control characters are printed as '?', so that each note
+// stays one line and a crafted store cannot send terminal escape sequences.
+std::string PrintStoreNotes(const std::string& metadata_json) {
+#ifdef GVX_HAVE_METADATA_NOTES
+  const std::vector<std::string> notes = gvx::MetadataNotes(metadata_json);
+  for (std::string n : notes) {
+    for (char& c : n)
+      if (static_cast<unsigned char>(c) < 0x20 || c == 0x7f) c = '?';
+    std::fprintf(stderr, "gvx-snap: note: %s\n", n.c_str());
+  }
+  return gvx::NotesJsonArray(notes);
+#else
+  // No JSON parser in this build; a store that may have notes is not rendered as if it had none.
+  if (metadata_json.find("\"notes\"") != std::string::npos)
+    std::fprintf(stderr, "gvx-snap: note: the store may hold notes (what its reader assumed, "
+                 "such as the pixel spacing) that this build cannot read (no nlohmann_json)\n");
+  return "null";
+#endif
 }
 
 }  // namespace
@@ -445,6 +476,7 @@ int main(int argc, char** argv) {
       return 1;
     }
   }
+  const std::string notes_json = PrintStoreNotes(src->reader().metadata_json());
   std::unique_ptr<gvx::Renderer> r;
   s = gvx::Renderer::Create(src.get(), ropt, &r);
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
@@ -491,12 +523,13 @@ int main(int argc, char** argv) {
     std::printf("{\"device\": \"%s\", \"frames\": %d, \"converged\": %s, \"seconds\": %.3f, "
                 "\"last_render_ms\": %.3f, \"slots\": %u, \"reference\": %s, "
                 "\"variant\": \"%s\", \"repeats\": %zu, \"repeat_render_ms\": %.3f, "
-                "\"failed_bricks\": %u}\n",
+                "\"failed_bricks\": %u, \"notes\": %s}\n",
                 reference ? "reference" : r->device_name().c_str(), frames,
                 st.converged ? "true" : "false", secs, st.render_ms, r->pool_config().slot_count,
                 reference ? "true" : "false",
                 gvx::VariantName(reference ? gvx::BrickVariant::kMean : st.variant),
-                repeat_ms.size(), repeat_median, reference ? 0u : r->failing_bricks());
+                repeat_ms.size(), repeat_median, reference ? 0u : r->failing_bricks(),
+                notes_json.c_str());
   } else {
     std::fprintf(stderr, "gvx-snap: %s (%ux%u) on %s, %d frames, %s, %.2f s\n", out.c_str(),
                  img.width, img.height, reference ? "reference" : r->device_name().c_str(),
