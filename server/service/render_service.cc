@@ -332,6 +332,9 @@ struct VolumeRt {
       }
       s->new_data = false;
       ViewParams v = s->cur.view;
+      // The frame's pixels stay in the renderer's host buffer (pinned on CUDA) and are copied
+      // once, into the frame that goes out, instead of twice (into `img`, then into it).
+      v.image_in_backend = true;
       const bool reduced = s->phase == Phase::kMoving && reduce;
       if (reduced) {
         // At least half size; smaller when the last moving frames say half size would take
@@ -404,7 +407,13 @@ struct VolumeRt {
         f.stats.set_brickstore_connected(connected);
         f.stats.set_abandoned_frames(s->abandoned_frames);
         if (emit) {
-          f.img = img;  // keep `img`'s buffer for the next frame
+          // `img` keeps its depth and value buffers for the next frame.
+          f.img.width = img.width;
+          f.img.height = img.height;
+          const uint32_t* px = renderer->host_image();
+          f.img.rgba.assign(px, px + size_t(img.width) * img.height);
+          f.img.depth = img.depth;
+          f.img.value = img.value;
           s->abandoned_frames = 0;
           s->Push(std::move(f), finished);
         } else {
