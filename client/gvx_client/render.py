@@ -22,6 +22,8 @@ A ``RenderClient`` is thread-safe (one channel). A ``Session`` belongs to one th
 from __future__ import annotations
 
 import io
+import math
+import numbers
 import queue
 import threading
 from dataclasses import dataclass
@@ -68,6 +70,20 @@ def _numbers(values: Sequence[float], n: int, what: str, meaning: str):
     return v
 
 
+def _image_size(size) -> Tuple[int, int]:
+    # The node reads a width or height of 0 as its default, 512: (0, 32), or (0.5, 0.5) cut to
+    # (0, 0), came back 512 wide; a string such as "64x64" was read as (6, 4).
+    try:
+        w, h = size
+    except (TypeError, ValueError):
+        w = h = None
+    for v in (w, h):
+        if (isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v)
+                or v != int(v) or v < 1):
+            raise ValueError(f"size wants (width, height), two whole numbers >= 1, not {size!r}")
+    return int(w), int(h)
+
+
 def _set_vec(msg: "pb.Vec3", xyz: Sequence[float]) -> None:
     msg.x, msg.y, msg.z = xyz
 
@@ -84,7 +100,8 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
               clip_plane: Optional[Sequence[float]] = None,
               near: Optional[float] = None, far: Optional[float] = None,
               sequence: int = 0) -> "pb.ViewUpdate":
-    """A ``ViewUpdate`` from gvx-snap's options. ``camera``: 9 numbers eye, center, up (LPS mm);
+    """A ``ViewUpdate`` from gvx-snap's options. ``size``: (width, height) in pixels, whole
+    numbers >= 1 (else ``ValueError``). ``camera``: 9 numbers eye, center, up (LPS mm);
     otherwise the named ``view``. ``ortho_height``: the orthographic view's height in mm
     (implies ``ortho``; None: fitted to the volume). ``quality`` is gvx-snap's LOD factor;
     ``delivery`` the stream's quality mode (None/"auto", "interactive", "full").
@@ -93,7 +110,8 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
     ``near``, ``far``: distances (mm) in front of the eye between which the view is drawn."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r}")
-    u = pb.ViewUpdate(sequence=sequence, width=int(size[0]), height=int(size[1]), mode=MODES[mode],
+    width, height = _image_size(size)
+    u = pb.ViewUpdate(sequence=sequence, width=width, height=height, mode=MODES[mode],
                       iso_value=float(iso), want_depth=bool(depth), modality_units=True,
                       no_shading=not shading, quality=QUALITIES[delivery],
                       encoding=ENCODINGS[encoding], jpeg_quality=int(jpeg_quality))
