@@ -25,3 +25,14 @@ def test_make_view_takes_whole_number_sizes():
                        ((np.int64(3), np.uint16(5)), (3, 5)), ([1, 1], (1, 1))):
         u = render.make_view(size=size)
         assert (u.width, u.height) == want, size
+
+
+@pytest.mark.parametrize("kw, what", [
+    (dict(mode="MIP"), "mode"), (dict(delivery="fast"), "delivery"),
+    (dict(encoding="webp"), "encoding"), (dict(slab=2, slab_mode="max"), "slab_mode"),
+    (dict(slab_mode="average"), "slab_mode")])
+def test_make_view_names_an_unknown_name(kw, what):
+    """Unknown names of delivery, encoding and slab_mode were a bare KeyError ('fast'), where
+    an unknown mode was a ValueError that said what it was."""
+    with pytest.raises(ValueError, match=f"unknown {what} '{list(kw.values())[-1]}'"):
+        render.make_view(**kw)

@@ -55,12 +55,17 @@ PIXEL_FORMATS = {None: pb.PIXEL_FORMAT_RGBA8, "rgba8": pb.PIXEL_FORMAT_RGBA8,
 VALUE_FORMATS = (pb.PIXEL_FORMAT_GRAY16, pb.PIXEL_FORMAT_GRAY_FLOAT32)
 
 
-def _enum(table, value, what):
-    if isinstance(value, int) and not isinstance(value, bool):
-        return value
+def _name(table, value, what):
+    # (make_view(delivery="fast") raised a KeyError that named the value alone.)
     if value not in table:
         raise ValueError(f"unknown {what} {value!r} (known: {', '.join(k for k in table if k)})")
     return table[value]
+
+
+def _enum(table, value, what):
+    if isinstance(value, int) and not isinstance(value, bool):
+        return value
+    return _name(table, value, what)
 
 
 def _numbers(values: Sequence[float], n: int, what: str, meaning: str):
@@ -113,8 +118,9 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
     width, height = _image_size(size)
     u = pb.ViewUpdate(sequence=sequence, width=width, height=height, mode=MODES[mode],
                       iso_value=float(iso), want_depth=bool(depth), modality_units=True,
-                      no_shading=not shading, quality=QUALITIES[delivery],
-                      encoding=ENCODINGS[encoding], jpeg_quality=int(jpeg_quality))
+                      no_shading=not shading, quality=_name(QUALITIES, delivery, "delivery"),
+                      encoding=_name(ENCODINGS, encoding, "encoding"),
+                      jpeg_quality=int(jpeg_quality))
     if camera is not None:
         c = _numbers(camera, 9, "camera", "eye, center, up")
         _set_vec(u.camera.eye, c[0:3])
@@ -141,7 +147,7 @@ def make_view(size: Tuple[int, int] = (512, 512), view: Optional[str] = "anterio
         u.window.center = float(level or 0.0)
     if slab or slab_mode != "mip":
         u.slice.slab_thickness_mm = float(slab)
-        u.slice.slab_mode = SLAB_MODES[slab_mode]
+        u.slice.slab_mode = _name(SLAB_MODES, slab_mode, "slab_mode")
     if quality is not None:
         u.lod_quality = float(quality)
     if clip_box is not None:
