@@ -260,3 +260,20 @@ def test_cli_render_address_wants_a_port(tmp_path, listener, addr):
                                   "unix:/tmp/gvx.sock", "dns:///localhost:50052"])
 def test_cli_render_address_forms(addr):
     assert parse_snap(["--render", addr, "--volume", "v", "-o", "o.png"]).render == addr
+
+
+@pytest.mark.parametrize("sidecar, args", [
+    ("out.png.json", ["--mode", "mip", "--format", "gray16"]),
+    ("d.raw.json", ["--depth", "d.raw"])])
+@pytest.mark.parametrize("kind", ["folder", "fifo"])
+def test_cli_sidecar_that_cannot_be_replaced_is_refused(tmp_path, listener, sidecar, args, kind):
+    """A .json sidecar (of -o with --format gray16/float32, or of --depth) that is a folder
+    failed only at its rename, after the image had replaced -o: exit 1 saying "nothing
+    written" with out.png there; a FIFO was replaced by a file. Refused before connecting, as
+    -o and --depth are."""
+    if kind == "folder":
+        (tmp_path / sidecar).mkdir()
+    else:
+        os.mkfifo(tmp_path / sidecar)
+    r = cli(tmp_path, listener, *args)
+    assert_usage_error(r, tmp_path, listener, "sidecar", sidecar, files=[sidecar])

@@ -337,6 +337,13 @@ def snap(argv) -> int:
         return 2
     if args.depth and not _check_output("--depth", args.depth):
         return 2
+    # The .json sidecars too: one that was a folder failed only at its rename, after the image
+    # had replaced -o ("nothing written", yet -o was new).
+    sidecars = ([("the -o sidecar", args.output + ".json")] if args.format != "rgb" else []) + \
+        ([("the --depth sidecar", args.depth + ".json")] if args.depth else [])
+    for what, path in sidecars:
+        if not _check_output(what, path):
+            return 2
     if args.depth:
         # No output may overwrite another (the image, its .json, the depth, the depth's .json).
         named = [("-o", args.output)] + ([("the -o sidecar", args.output + ".json")]
