@@ -9,6 +9,7 @@ forwarding proxy), two sessions on two volumes at once, TLS + bearer token (acce
 refused), the start-up security policy, bad requests, limits and client disconnects. Every
 process is killed at the end of its test; every wait is bounded."""
 
+import io
 import os
 import re
 import select
@@ -19,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 import urllib.parse
 from pathlib import Path
 
@@ -29,7 +31,7 @@ from PIL import Image
 
 from conftest import ROOT, Proc, phantom_store, psnr, run, self_signed, store_geometry, tool
 from gvx_client import brickstore, render
-from gvx_client._proto import brickstore_pb2_grpc
+from gvx_client._proto import brickstore_pb2_grpc, render_pb2_grpc
 from gvx_client._proto import render_pb2 as pb
 
 TOKEN = "render-t0ken-0123456789abcdef"
@@ -312,6 +314,57 @@ def test_snap_cli_views_the_node_refuses_and_failed_writes(stores, procs, tmp_pa
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
     assert "cannot write" in r.stderr and "nothing written" in r.stderr, r.stderr
     assert os.listdir(out.parent) == [], os.listdir(out.parent)
+
+
+class _RenderImageProxy(render_pb2_grpc.RenderServicer):
+    """A render node in front of a real one that edits each RenderImage answer (``edit(resp)``):
+    what a node that misbehaves could send. Its other calls are UNIMPLEMENTED."""
+
+    def __init__(self, addr, edit):
+        self.stub = render_pb2_grpc.RenderStub(grpc.insecure_channel(addr))
+        self.edit = edit
+
+    def RenderImage(self, request, context):
+        resp = self.stub.RenderImage(request, timeout=context.time_remaining())
+        self.edit(resp)
+        return resp
+
+
+def test_snap_cli_a_frame_that_is_not_what_it_says(stores, procs, tmp_path):
+    """A node whose answer holds a depth of the wrong length, or an image of another size than
+    the frame says: python -m gvx_client snap printed numpy's traceback ("cannot reshape"), or
+    wrote the image of the other size; now one line, exit 1, and no file."""
+    from concurrent import futures
+
+    brickstore, node = procs
+    rn = node(brickstore(stores).addr)
+
+    def short_depth(resp):
+        resp.frame.depth = resp.frame.depth[:-4]
+
+    def other_size(resp):
+        im = Image.open(io.BytesIO(resp.frame.image))
+        b = io.BytesIO()
+        im.resize((im.width - 1, im.height)).save(b, format="PNG")
+        resp.frame.image = b.getvalue()
+
+    out = tmp_path / "o" / "v.png"
+    out.parent.mkdir()
+    for edit, why in ((short_depth, "its depth holds 7676 bytes, not the 7680"),
+                      (other_size, "its image decodes to 47x40 pixels, not 48x40")):
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+        render_pb2_grpc.add_RenderServicer_to_server(_RenderImageProxy(rn.addr, edit), server)
+        port = server.add_insecure_port("127.0.0.1:0")
+        server.start()
+        try:
+            proxy = types.SimpleNamespace(addr=f"127.0.0.1:{port}")
+            r = snap_cli(proxy, "ct_b", out, "--size", "48x40", "--depth", out.parent / "d.raw")
+        finally:
+            server.stop(None)
+        assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr
+        last = r.stderr.strip().splitlines()[-1]
+        assert "bad frame from the node" in last and why in last, r.stderr
+        assert os.listdir(out.parent) == [], os.listdir(out.parent)
 
 
 class _VolumeProxy(brickstore_pb2_grpc.BrickStoreServicer):

@@ -419,6 +419,10 @@ def snap(argv) -> int:
             # clip plane with no normal, numbers out of its range) as INVALID_ARGUMENT: a
             # usage error, as gvx-snap's own checks of the same view are.
             return 2 if e.code() == grpc.StatusCode.INVALID_ARGUMENT else 1
+        except render.FrameError as e:  # a node that misbehaves: one line, not a traceback
+            print(f"gvx_client snap: bad frame from the node: {e}; nothing written",
+                  file=sys.stderr)
+            return 1
     for note in f.notes:  # an assumed spacing must not pass for a measured one
         print(f"gvx_client snap: note: {note}", file=sys.stderr)
     staged = _Staged()

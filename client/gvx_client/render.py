@@ -218,35 +218,64 @@ class Frame:
         return self.stored() * (m.rescale_slope or 1.0) + m.rescale_intercept
 
 
+class FrameError(ValueError):
+    """A frame that does not hold what its header says (a misbehaving node): an image or depth
+    that is not ``width`` x ``height`` pixels of its format, or an image that does not decode."""
+
+
+def _raw(f: "pb.Frame", data: bytes, dtype: str, shape: tuple, what: str) -> np.ndarray:
+    want = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if len(data) != want:
+        per = f"{shape[2]} {np.dtype(dtype).name}" if len(shape) == 3 else np.dtype(dtype).name
+        raise FrameError(f"frame {f.frame_number}: its {what} holds {len(data)} bytes, not the "
+                         f"{want} of {f.width}x{f.height} pixels of {per}")
+    return np.frombuffer(data, dtype).reshape(shape)
+
+
+def _decoded(f: "pb.Frame", rgba: bool) -> np.ndarray:
+    from PIL import Image
+
+    try:
+        im = Image.open(io.BytesIO(f.image))
+        a = np.asarray(im.convert("RGBA") if rgba else im)
+    except (OSError, ValueError, SyntaxError, Image.DecompressionBombError) as e:
+        raise FrameError(f"frame {f.frame_number}: its image does not decode: {e}") from None
+    want = (f.height, f.width, 4) if rgba else (f.height, f.width)
+    if a.shape != want:
+        got = f"{a.shape[1]}x{a.shape[0]} pixels" if a.ndim >= 2 else f"{a.shape}"
+        if a.ndim == 3 and not rgba:
+            got += f" of {a.shape[2]} channels"
+        raise FrameError(f"frame {f.frame_number}: its image decodes to {got}, not "
+                         f"{f.width}x{f.height}{'' if rgba else ' of one channel'}")
+    return a
+
+
 def decode_frame(f: "pb.Frame") -> Frame:
-    """Decodes a ``Frame`` message (JPEG/PNG with Pillow, RAW by its pixel format)."""
+    """Decodes a ``Frame`` message (JPEG/PNG with Pillow, RAW by its pixel format). Raises
+    ``FrameError`` when the image or the depth is not ``width`` x ``height`` pixels (a PNG
+    of another size, bytes of the wrong length) or the image does not decode."""
     w, h = f.width, f.height
     value = None
     rgba = None
     if f.pixel_format == pb.PIXEL_FORMAT_GRAY16:
         if f.encoding == pb.IMAGE_ENCODING_PNG:
-            from PIL import Image
-
-            value = np.asarray(Image.open(io.BytesIO(f.image))).astype(np.uint16)
+            value = _decoded(f, rgba=False).astype(np.uint16)
         else:
-            value = np.frombuffer(f.image, "<u2").reshape(h, w)
+            value = _raw(f, f.image, "<u2", (h, w), "image")
     elif f.pixel_format == pb.PIXEL_FORMAT_GRAY_FLOAT32:
-        value = np.frombuffer(f.image, "<f4").reshape(h, w)
+        value = _raw(f, f.image, "<f4", (h, w), "image")
     elif f.encoding in (pb.IMAGE_ENCODING_JPEG, pb.IMAGE_ENCODING_PNG):
-        from PIL import Image
-
-        im = Image.open(io.BytesIO(f.image))
-        rgba = np.asarray(im.convert("RGBA"))
+        rgba = _decoded(f, rgba=True)
     elif f.pixel_format in (pb.PIXEL_FORMAT_RGBA8, pb.PIXEL_FORMAT_UNSPECIFIED):
-        rgba = np.frombuffer(f.image, np.uint8).reshape(h, w, 4)
+        rgba = _raw(f, f.image, np.uint8, (h, w, 4), "image")
     elif f.pixel_format == pb.PIXEL_FORMAT_GRAY8:
-        g = np.frombuffer(f.image, np.uint8).reshape(h, w)
+        g = _raw(f, f.image, np.uint8, (h, w), "image")
         rgba = np.dstack([g, g, g, np.full_like(g, 255)])
     elif f.pixel_format == pb.PIXEL_FORMAT_RGBA_FLOAT32:
-        rgba = np.frombuffer(f.image, "<f4").reshape(h, w, 4)
+        rgba = _raw(f, f.image, "<f4", (h, w, 4), "image")
     else:
-        raise ValueError(f"unsupported pixel format {f.pixel_format}")
-    depth = np.frombuffer(f.depth, "<f4").reshape(h, w) if f.depth else None
+        raise FrameError(f"unsupported pixel format {f.pixel_format}")
+    depth = _raw(f, f.depth, "<f4", (h, w), "depth") if f.depth else None
     return Frame(number=f.frame_number, sequence=f.sequence, converged=f.converged, rgba=rgba,
                  depth=depth, stats=f.stats, encoding=f.encoding, nbytes=len(f.image) + len(f.depth),
                  view_size=(f.view_width or w, f.view_height or h), message=f, value=value)
@@ -381,8 +410,10 @@ class Session:
     def frames(self, timeout: Optional[float] = None) -> Iterator[Frame]:
         """Decoded frames as they come. ``timeout``: seconds without a frame before
         ``TimeoutError`` (None: wait forever). Ends when the node ends the stream; raises
-        ``grpc.RpcError`` with the node's status on failure. May be called again to go on: with
-        the next stream's frames after a ``set_view``, else it ends (or raises) again at once."""
+        ``grpc.RpcError`` with the node's status on failure, ``FrameError`` for a frame that
+        does not hold what it says (the frames after it stay: call again to read them). May be
+        called again to go on: with the next stream's frames after a ``set_view``, else it ends
+        (or raises) again at once."""
         with self._lock:
             if self._streams == 0 and not self._pending:
                 raise RuntimeError("set_view first")
