@@ -316,6 +316,27 @@ def test_snap_cli_views_the_node_refuses_and_failed_writes(stores, procs, tmp_pa
     assert os.listdir(out.parent) == [], os.listdir(out.parent)
 
 
+def test_snap_cli_interrupted_while_writing_leaves_no_file(node, tmp_path, monkeypatch):
+    """Ctrl-C (or any error that is not an OSError) while the files were written left the
+    image's temporary file (v.png.tmp-PID) beside -o; only an OSError removed it."""
+    from gvx_client import __main__ as cli
+
+    bs, rn, rc = node
+    real_save = Image.Image.save
+
+    def save_then_interrupt(self, fp, *args, **kw):
+        real_save(self, fp, *args, **kw)  # the whole PNG under its temporary name, then ^C
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Image.Image, "save", save_then_interrupt)
+    out = tmp_path / "o" / "v.png"
+    out.parent.mkdir()
+    with pytest.raises(KeyboardInterrupt):
+        cli.snap(["--render", rn.addr, "--volume", "ct_b", "-o", out, "--size", "48x40",
+                  "--depth", out.parent / "d.raw"])
+    assert os.listdir(out.parent) == [], os.listdir(out.parent)
+
+
 class _RenderImageProxy(render_pb2_grpc.RenderServicer):
     """A render node in front of a real one that edits each RenderImage answer (``edit(resp)``):
     what a node that misbehaves could send. Its other calls are UNIMPLEMENTED."""

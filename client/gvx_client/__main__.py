@@ -430,10 +430,11 @@ def snap(argv) -> int:
         img = _stage_outputs(staged, args, f)
         staged.commit()
     except OSError as e:
-        staged.discard()
         print(f"gvx_client snap: cannot write {e.filename or args.output}: "
               f"{e.strerror or e}; nothing written", file=sys.stderr)
         return 1
+    finally:
+        staged.discard()  # after any failure, Ctrl-C included: no temporary file is left
     secs = time.monotonic() - t0
     if args.stats:
         print(json.dumps({"converged": f.converged, "seconds": round(secs, 3),
