@@ -255,6 +255,22 @@ def test_snap_cli_refuses_an_empty_clip_box(stores, procs, tmp_path):
     assert a.mean() > 1  # the box keeps part of the phantom
 
 
+def test_snap_cli_exit_for_a_volume_id_is_the_same_with_a_clip_box(stores, procs, tmp_path):
+    """--clip-box makes the CLI open a session first, for the volume's geometry; a malformed
+    volume id (INVALID_ARGUMENT from the node) was exit 2 without --clip-box and 1 with it.
+    An unknown one is NOT_FOUND, exit 1, either way. No file in any case."""
+    brickstore, node = procs
+    rn = node(brickstore(stores).addr)
+    box = clip_args(stores / "ct_b.gvx")["BOX"]
+    out = tmp_path / "o" / "v.png"
+    out.parent.mkdir()
+    for vid, code, want in (("../ct_b", "INVALID_ARGUMENT", 2), ("nosuch", "NOT_FOUND", 1)):
+        for extra in ([], ["--clip-box", box]):
+            r = snap_cli(rn, vid, out, "--size", "48x40", *extra)
+            assert r.returncode == want and code in r.stderr, (vid, extra, r.stderr)
+            assert "Traceback" not in r.stderr and os.listdir(out.parent) == [], (vid, extra)
+
+
 def test_snap_cli_notes_options_the_mode_does_not_read(stores, procs, tmp_path):
     """As gvx-snap: --preset with --mode mip, --window with DVR (and the like) are rendered all
     the same, with a note naming the option and the mode; the image is the one without them,

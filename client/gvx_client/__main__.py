@@ -399,7 +399,9 @@ def snap(argv) -> int:
                 s = rc.open_session(args.volume, client_name="gvx_client snap")
             except grpc.RpcError as e:
                 print(f"gvx_client snap: {e.code().name}: {e.details()}", file=sys.stderr)
-                return 1
+                # As for RenderImage below: a malformed volume id was exit 2 without --clip-box
+                # and 1 with it.
+                return 2 if e.code() == grpc.StatusCode.INVALID_ARGUMENT else 1
             s.close()
             lo, hi = render.clip_box_extent(s.info, args.clip_box)
             for k in range(3):
