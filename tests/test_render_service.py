@@ -2962,6 +2962,19 @@ def test_a_session_streams_again_after_its_stream_ends(node):
         assert two[0].number > one[-1].number  # frame numbers go on over the session's streams
 
 
+def test_a_session_closes_after_its_client_did(node):
+    """Session.close (and so its ``with`` block's end) after the RenderClient's close raised
+    grpc's ValueError ("Cannot invoke RPC on closed channel!"); a second close went the same."""
+    bs, rn, rc = node
+    c = render.connect(rn.addr, timeout=30)
+    s = c.open_session("ct_a")
+    s.set_view(size=(32, 32))
+    c.close()
+    s.close()
+    s.close()
+    assert rc.render_image("ct_a", size=(16, 16))[0].shape == (16, 16, 4)
+
+
 def test_a_node_the_brick_store_refuses_answers_unavailable(stores, procs, tmp_path):
     """A brick store that requires a token and a node started without --brickstore-token-file:
     viewers get UNAVAILABLE ("render node cannot authenticate to the brick store"), as for a

@@ -462,6 +462,8 @@ class Session:
             call.cancel()
 
     def close(self) -> None:
+        """Frees the session on the node; may be called again, and after its client's
+        ``close`` (the node then frees it itself, as an idle session)."""
         with self._lock:
             call = self._drop_locked()
         if call is not None:
@@ -469,7 +471,7 @@ class Session:
         try:
             self.client.stub.CloseSession(pb.CloseSessionRequest(session_id=self.session_id),
                                           timeout=self.client.timeout, metadata=self.client._md)
-        except grpc.RpcError:
+        except (grpc.RpcError, ValueError):  # ValueError: grpc's "closed channel"
             pass
 
     def __enter__(self):
