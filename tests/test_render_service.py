@@ -10,6 +10,7 @@ refused), the start-up security policy, bad requests, limits and client disconne
 process is killed at the end of its test; every wait is bounded."""
 
 import io
+import json
 import os
 import re
 import select
@@ -543,6 +544,11 @@ def test_notes_of_the_store_reach_the_client(stores, procs, tmp_path):
     assert f"gvx_client snap: note: {notes[0]}" in r.stderr, r.stderr
     r = snap_cli(rn, "ct_b", tmp_path / "b.png", "--size", "32x32")
     assert r.returncode == 0 and "note:" not in r.stderr, r.stderr
+    # --stats carries them as gvx-snap's does.
+    for vid, want in (("nospacing", notes), ("ct_b", [])):
+        r = snap_cli(rn, vid, tmp_path / "s.png", "--size", "32x32", "--mode", "mip", "--stats")
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout.splitlines()[-1])["notes"] == want, r.stdout
 
 
 def test_render_image_depth(node, stores, tmp_path):

@@ -440,7 +440,8 @@ def snap(argv) -> int:
     secs = time.monotonic() - t0
     if args.stats:
         print(json.dumps({"converged": f.converged, "seconds": round(secs, 3),
-                          "render_ms": f.stats.render_ms, "bytes": f.nbytes}))
+                          "render_ms": f.stats.render_ms, "bytes": f.nbytes,
+                          "notes": list(f.notes)}))
     else:
         print(f"gvx_client snap: {args.output} ({img.shape[1]}x{img.shape[0]}) via {args.render}, "
               f"{'converged' if f.converged else 'NOT converged'}, {secs:.2f} s", file=sys.stderr)
