@@ -933,6 +933,13 @@ def _repeat(chunks):
     return chunks[:2] + [chunks[1]] + chunks[3:]
 
 
+def _one_chunk_too_many(chunks):
+    """The index, then one chunk more whose first follows on: longer than the geometry allows."""
+    last = chunks[-1]
+    return chunks + [brickstore.pb.BrickIndexChunk(
+        first=last.first + len(last.index_entries) // 32, index_entries=last.index_entries)]
+
+
 @pytest.mark.parametrize("kw, error", [
     (dict(volume=_flip_entry_byte), r"ct_z: brick index fails its CRC-32C \(0x[0-9a-f]{8} "
                                      r"received, 0x[0-9a-f]{8} announced\)"),
@@ -945,6 +952,9 @@ def _repeat(chunks):
     (dict(chunked=True, chunks=lambda c: c[:-1]), r"ct_z: index has \d+ bytes, expected"),
     (dict(chunked=True, chunks=_half_entry), r"ct_z: a brick index chunk of 176 bytes is not "
                                              r"whole 32-byte entries"),
+    (dict(chunked=True, chunks=_one_chunk_too_many),
+     r"ct_z: the brick index stream sent more than the \d+ bytes of the volume's index \(\d+ "
+     r"bytes received\); stream cancelled"),
     (dict(chunked=True), None),
     (dict(), None),
 ])
@@ -952,8 +962,10 @@ def test_client_checks_the_index_crc_and_chunk_order(index_proxy, stores, kw, er
     """get_volume checks Volume.index_crc32c and BrickIndexChunk.first: an index with a byte
     changed, or whose chunks come reordered, repeated, dropped or cut mid-entry, is a
     BrickIndexError naming the volume. The client used to return such an index as it came, so
-    decode() then took other bricks' entries without a word. Unchanged, either path (inline or
-    GetBrickIndex) gives the file's index."""
+    decode() then took other bricks' entries without a word. A stream longer than the geometry
+    allows is refused at the chunk that passes it (it used to be kept whole, however long, and
+    refused only then). Unchanged, either path (inline or GetBrickIndex) gives the file's
+    index."""
     c = index_proxy(**kw)
     if error:
         with pytest.raises(brickstore.BrickIndexError, match=error):
@@ -999,12 +1011,16 @@ def _set(**fields):
     (_set(level0_bricks=5), r"ct_z: volume levels or brick count do not match"),
     (_set(dtype=9), r"ct_z: malformed Volume message \(dtype 9, 3 dims, 16 matrix numbers\)"),
     (_set(decoded_brick_bytes=1000), r"ct_z: decoded brick size 1000 does not match"),
+    (_set(variants=2), r"ct_z: volume has 2 variants \(1 or 3\)"),
+    (_set(variants=2**32 - 1), r"ct_z: volume has 4294967295 variants"),
 ])
 def test_client_checks_the_volume_geometry(index_proxy, change, error):
     """get_volume checks a Volume's levels, brick count, dtype and decoded brick size against
     its dims and brick size, as the render node does. A level's `first` one less than the
     geometry's (with a good index) used to be taken as sent, so that VolumeInfo.index picked
-    the neighbouring brick's entry; dtype 9 was a bare KeyError."""
+    the neighbouring brick's entry; dtype 9 was a bare KeyError. A variant count other than 1
+    or 3 is refused before the index is read: the index's size, which bounds what a
+    GetBrickIndex stream may send, follows from it."""
     c = index_proxy(volume=change)
     with pytest.raises(RuntimeError, match=error):
         c.get_volume("ct_z")

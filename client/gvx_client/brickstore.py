@@ -123,19 +123,32 @@ def _check_geometry(volume_id: str, v) -> List[Level]:
     return levels
 
 
-def _join_index_chunks(volume_id: str, chunks) -> bytes:
+def _join_index_chunks(volume_id: str, chunks, expected: int) -> bytes:
     """The index bytes of a GetBrickIndex stream, each chunk checked to start where the ones
-    before it end (``BrickIndexChunk.first``) and to hold whole entries."""
+    before it end (``BrickIndexChunk.first``) and to hold whole entries. A stream that sends
+    more than the ``expected`` bytes the volume's geometry allows is refused at the chunk that
+    passes it and cancelled, so that a server that is not GVX's cannot make this client hold
+    more than that and one message."""
     parts, received = [], 0
-    for c in chunks:
-        if c.first != received:
-            raise BrickIndexError(f"{volume_id}: brick index chunks out of order (a chunk "
-                                  f"starts at entry {c.first}, {received} entries received)")
-        if len(c.index_entries) % _ENTRY.itemsize:
-            raise BrickIndexError(f"{volume_id}: a brick index chunk of {len(c.index_entries)} "
-                                  f"bytes is not whole {_ENTRY.itemsize}-byte entries")
-        parts.append(c.index_entries)
-        received += len(c.index_entries) // _ENTRY.itemsize
+    try:
+        for c in chunks:
+            if c.first != received:
+                raise BrickIndexError(f"{volume_id}: brick index chunks out of order (a chunk "
+                                      f"starts at entry {c.first}, {received} entries received)")
+            if len(c.index_entries) % _ENTRY.itemsize:
+                raise BrickIndexError(f"{volume_id}: a brick index chunk of "
+                                      f"{len(c.index_entries)} bytes is not whole "
+                                      f"{_ENTRY.itemsize}-byte entries")
+            have = received * _ENTRY.itemsize + len(c.index_entries)
+            if have > expected:
+                raise BrickIndexError(f"{volume_id}: the brick index stream sent more than the "
+                                      f"{expected} bytes of the volume's index ({have} bytes "
+                                      "received); stream cancelled")
+            parts.append(c.index_entries)
+            received += len(c.index_entries) // _ENTRY.itemsize
+    except BrickIndexError:
+        chunks.cancel()
+        raise
     return b"".join(parts)
 
 
@@ -171,6 +184,12 @@ class BrickStoreClient(GrpcClient):
             raise RuntimeError(f"{volume_id}: brick size {v.brick_size} or apron {v.apron} "
                                "outside what a store can hold")
         levels = _check_geometry(volume_id, v)
+        # A server that predates variants sends neither the count nor all_variants: the mean only.
+        variants = max(1, v.variants) if v.all_variants else 1
+        if variants not in (1, len(VARIANTS)):
+            raise RuntimeError(f"{volume_id}: volume has {variants} variants (1 or "
+                               f"{len(VARIANTS)})")
+        expected = variants * v.brick_count * _ENTRY.itemsize
         if v.index_inline:
             raw = v.index_entries
         else:
@@ -180,9 +199,8 @@ class BrickStoreClient(GrpcClient):
                                         expect_header_crc32c=v.header_crc32c),
                 timeout=self.timeout, metadata=self._md
             )
-            raw = _join_index_chunks(volume_id, chunks)
-        variants = max(1, v.variants) if v.all_variants else 1
-        if len(raw) != variants * v.brick_count * _ENTRY.itemsize:
+            raw = _join_index_chunks(volume_id, chunks, expected)
+        if len(raw) != expected:
             raise BrickIndexError(f"{volume_id}: index has {len(raw)} bytes, expected "
                                   f"{variants * v.brick_count} entries of {_ENTRY.itemsize}")
         # The CRC the server took of the index it meant to send: bytes damaged or reassembled
