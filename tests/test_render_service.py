@@ -508,6 +508,105 @@ def test_volume_with_a_constant_brick_of_no_voxel_value_is_refused(stores, procs
         server.stop(0)
 
 
+class _LongIndexProxy(_VolumeProxy):
+    """A brick store in front of a real one that sends every index by GetBrickIndex (none
+    inline), and while ``flood`` is set follows the true index with up to ``extra`` chunks of
+    1 MiB of entries whose ``first`` follow on: an index far longer than the volume's geometry
+    allows, as a server that is not GVX's could send without end. ``sent`` counts the extra
+    chunks its streams gave gRPC; ``ended`` is set when such a stream is over."""
+
+    def __init__(self, addr, extra):
+        super().__init__(addr, self._not_inline)
+        self.flood, self.extra, self.sent = True, extra, 0
+        self.ended = threading.Event()
+
+    @staticmethod
+    def _not_inline(v):
+        v.index_inline = False
+        v.index_entries = b""
+
+    def GetBrickIndex(self, request, context):
+        from gvx_client._proto import brickstore_pb2
+
+        first = 0
+        for c in self.stub.GetBrickIndex(request):
+            first += len(c.index_entries) // 32
+            yield c
+        if not self.flood:
+            return
+        context.add_callback(self.ended.set)
+        zeros = bytes(1 << 20)
+        for _ in range(self.extra):
+            self.sent += 1
+            yield brickstore_pb2.BrickIndexChunk(first=first, index_entries=zeros)
+            first += len(zeros) // 32
+
+
+def _peak_rss_kb(proc):
+    """The process's peak resident set (VmHWM of /proc/PID/status), in KiB."""
+    status = Path(f"/proc/{proc.proc.pid}/status").read_text()
+    return int(re.search(r"^VmHWM:\s+(\d+) kB", status, re.M).group(1))
+
+
+def test_an_index_longer_than_the_geometry_is_refused_as_it_comes(stores, procs, tmp_path):
+    """A brick store (here a proxy in front of a real one) whose GetBrickIndex goes on past the
+    index the volume's geometry allows, with 256 MiB more: the render node refuses the open
+    (INTERNAL, "cannot load the volume's index") at the chunk that passes the index's size,
+    naming the volume and the sizes in its log, and cancels the stream, so it takes only what
+    gRPC had in flight (not the 256 MiB) and its peak memory stays far below them. It used to
+    append every chunk before it checked the size, so a stream without end grew it until it was
+    killed. The brick store is not taken for down: the same node then opens the volume from an
+    honest stream and renders it as the render core does. The Python client refuses it too."""
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    honest = brickstore.connect(bs.addr, timeout=10)
+    want = len(honest.get_volume("ct_b").entries) * 32  # every variant's, as the node asks
+    honest.close()
+    extra = 256
+    proxy = _LongIndexProxy(bs.addr, extra)
+    server, addr = serve_proxy(proxy)
+    try:
+        rn = node(addr)
+        rc = render.connect(rn.addr, timeout=30)
+        try:
+            peak_before = _peak_rss_kb(rn)
+            with pytest.raises(grpc.RpcError) as e:
+                rc.open_session("ct_b")
+            assert e.value.code() == grpc.StatusCode.INTERNAL, e.value
+            assert "cannot load the volume" in e.value.details(), e.value.details()
+            assert proxy.ended.wait(30), "the proxy's index stream did not end"
+            assert proxy.sent < extra // 4, proxy.sent  # cancelled: gRPC's windows, no more
+            grown_mb = (_peak_rss_kb(rn) - peak_before) / 1024
+            assert grown_mb < extra // 4, grown_mb
+            log = rn.stderr()
+            assert re.search(rf"volume ct_b: the brick store's GetBrickIndex stream sent more "
+                             rf"than the {want} bytes of the volume's index \(\d+ entries of 32 "
+                             rf"bytes\): \d+ bytes received; stream cancelled", log), log
+            assert "unreachable" not in log, log
+            c = brickstore.connect(addr, timeout=30)
+            proxy.ended.clear()
+            with pytest.raises(brickstore.BrickIndexError,
+                               match=rf"ct_b: the brick index stream sent more than the {want} "
+                                     r"bytes of the volume's index \(\d+ bytes received\); "
+                                     r"stream cancelled"):
+                c.get_volume("ct_b")
+            assert proxy.ended.wait(30), "the proxy's index stream did not end"
+            assert proxy.sent < 2 * (extra // 4), proxy.sent
+            c.close()
+            proxy.flood = False
+            with rc.open_session("ct_b") as s:
+                s.set_view(size=(64, 64), view="anterior", quality=2.0)
+                last = stream_until_converged(s)[-1]
+            core = snap(stores, "ct_b", tmp_path / "core.png", "--size", "64x64", "--device",
+                        "cpu", "--view", "anterior", "--quality", "2")
+            assert rms(rgb(last.rgba), core) <= 1.0
+            assert core.mean() > 5
+        finally:
+            rc.close()
+    finally:
+        server.stop(0)
+
+
 def test_notes_of_the_store_reach_the_client(stores, procs, tmp_path):
     """A DICOM series without PixelSpacing is stored with 1 mm pixels and a note saying so
     (gvx-prefilter); the node passes the store's notes on, in OpenSession's answer and in

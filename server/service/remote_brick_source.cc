@@ -179,28 +179,6 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
       return Status::Error("GetVolume: " + s.error_message());
     }
   }
-  std::string index = v.index_entries();
-  if (!v.index_inline()) {
-    std::unique_ptr<grpc::ClientContext> ctx =
-        conn->PrepareFor(caller, std::chrono::milliseconds(60000));
-    pb::GetBrickIndexRequest req;
-    req.set_volume_id(volume_id);
-    req.set_all_variants(true);
-    req.set_expect_header_crc32c(v.header_crc32c());  // the index of the store GetVolume saw
-    auto reader = conn->stub()->GetBrickIndex(ctx.get(), req);
-    pb::BrickIndexChunk chunk;
-    index.clear();
-    while (reader->Read(&chunk)) {
-      if (chunk.first() * 32 != index.size()) return Status::Error("index chunks out of order");
-      index += chunk.index_entries();
-    }
-    grpc::Status s = reader->Finish();
-    conn->ReportFor(caller, *ctx, s);
-    if (!s.ok()) {
-      *code = s.error_code();
-      return Status::Error("GetBrickIndex: " + s.error_message());
-    }
-  }
   std::unique_ptr<RemoteBrickSource> r(new RemoteBrickSource());
   r->conn_ = conn;
   r->id_ = volume_id;
@@ -234,7 +212,54 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   for (uint32_t l = 0; l < p.num_levels; ++l)
     if (v.levels(int(l)).first() != p.levels[l].first)
       return Status::Error("volume level offsets do not match its geometry");
-  if (index.size() != p.entry_count() * sizeof(BrickEntry))
+  // The index's size follows from the geometry just checked: a GetBrickIndex stream that sends
+  // more is refused at the chunk that passes it (and cancelled), so a brick store that is not
+  // GVX's, or a proxy in between, cannot make this node hold more than that and one message.
+  const uint64_t expected = p.entry_count() * sizeof(BrickEntry);
+  std::string index = v.index_entries();
+  if (!v.index_inline()) {
+    std::unique_ptr<grpc::ClientContext> ctx =
+        conn->PrepareFor(caller, std::chrono::milliseconds(60000));
+    pb::GetBrickIndexRequest req;
+    req.set_volume_id(volume_id);
+    req.set_all_variants(true);
+    req.set_expect_header_crc32c(v.header_crc32c());  // the index of the store GetVolume saw
+    auto reader = conn->stub()->GetBrickIndex(ctx.get(), req);
+    pb::BrickIndexChunk chunk;
+    index.clear();
+    std::string refused;
+    while (reader->Read(&chunk)) {
+      if (chunk.first() != index.size() / sizeof(BrickEntry) ||
+          index.size() % sizeof(BrickEntry) != 0) {
+        refused = "brick index chunks out of order";
+        break;
+      }
+      if (chunk.index_entries().size() > expected - index.size()) {
+        refused = "the brick store's GetBrickIndex stream sent more than the " +
+                  std::to_string(expected) + " bytes of the volume's index (" +
+                  std::to_string(p.entry_count()) + " entries of " +
+                  std::to_string(sizeof(BrickEntry)) + " bytes): " +
+                  std::to_string(index.size() + chunk.index_entries().size()) +
+                  " bytes received; stream cancelled";
+        break;
+      }
+      index += chunk.index_entries();
+    }
+    if (!refused.empty()) {
+      // Not reported to the connection: the store answered, and the CANCELLED of our own
+      // cancel is no sign that it is down.
+      ctx->TryCancel();
+      reader->Finish();
+      return Status::Error(refused);
+    }
+    grpc::Status s = reader->Finish();
+    conn->ReportFor(caller, *ctx, s);
+    if (!s.ok()) {
+      *code = s.error_code();
+      return Status::Error("GetBrickIndex: " + s.error_message());
+    }
+  }
+  if (index.size() != expected)
     return Status::Error("brick index has the wrong size");
   if (Crc32c(index.data(), index.size()) != v.index_crc32c())
     return Status::Error("brick index fails its CRC-32C");

@@ -89,7 +89,9 @@ class RemoteBrickSource : public BrickSource {
   // Reads the volume's description for the incoming call `caller` (null: none), within its
   // deadline (and at most 30 s for GetVolume, 60 s for GetBrickIndex). On failure `*grpc_code`
   // is the status code of the call (or INTERNAL for a malformed answer) and the Status says why
-  // (no patient data).
+  // (no patient data). The geometry is checked before the index is read, and a GetBrickIndex
+  // stream longer than the index it gives is cancelled at the chunk that passes it (INTERNAL),
+  // so at most the index and one message are held.
   static Status Open(BrickStoreConnection* conn, const std::string& volume_id,
                      const grpc::ServerContextBase* caller,
                      std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* grpc_code);
