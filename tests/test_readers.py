@@ -448,6 +448,18 @@ def series_geometry(n=6, step=(0, 0, 2.5), origin=(-100, -80, 40), iop=(1, 0, 0,
     return [np.array(origin) + k * np.array(step) for k in range(n)], iop
 
 
+def series_without_pixel_spacing(folder):
+    """An 8-slice axial series of 24x20 pixels, 2 mm apart, none with PixelSpacing (gvx-prefilter
+    stores it with 1 mm pixels and a note saying so); its paths."""
+    pos, iop = series_geometry(8, step=(0, 0, 2.0))
+    paths = write_series(folder, pos, iop, [np.full((24, 20), 40 * k, np.int16) for k in range(8)])
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        del ds.PixelSpacing
+        ds.save_as(p)
+    return paths
+
+
 def expected_from_pydicom(paths):
     dss = [pydicom.dcmread(p) for p in paths]
     row = np.array(dss[0].ImageOrientationPatient[:3], float)

@@ -613,19 +613,12 @@ def test_notes_of_the_store_reach_the_client(stores, procs, tmp_path):
     RenderImage's, and ``python -m gvx_client snap`` prints them, so that the image's distances
     are not taken for millimetres. A store without notes gives none."""
     pytest.importorskip("pydicom")
-    import pydicom
-    from test_readers import series_geometry, write_series
+    from test_readers import series_without_pixel_spacing
 
     root = tmp_path / "root"
     root.mkdir()
     shutil.copy(stores / "ct_b.gvx", root / "ct_b.gvx")
-    pos, iop = series_geometry(8, step=(0, 0, 2.0))
-    paths = write_series(tmp_path / "dcm", pos, iop, [np.full((24, 20), 40 * k, np.int16)
-                                                    for k in range(8)])
-    for p in paths:
-        ds = pydicom.dcmread(p)
-        del ds.PixelSpacing
-        ds.save_as(p)
+    series_without_pixel_spacing(tmp_path / "dcm")
     run([tool("gvx-prefilter"), tmp_path / "dcm", "-o", root / "nospacing.gvx", "--quiet"])
     brickstore_proc, node = procs
     rn = node(brickstore_proc(root).addr)

@@ -459,17 +459,10 @@ def test_store_notes_are_printed_once_before_the_render(tmp_path):
     that the image's distances are not taken for millimetres. A store without notes gives none
     ("notes": [] in --stats)."""
     pytest.importorskip("pydicom")
-    import pydicom
     from gvx_client.store import Store
-    from test_readers import series_geometry, write_series
+    from test_readers import series_without_pixel_spacing
 
-    pos, iop = series_geometry(8, step=(0, 0, 2.0))
-    paths = write_series(tmp_path / "dcm", pos, iop, [np.full((24, 20), 40 * k, np.int16)
-                                                    for k in range(8)])
-    for p in paths:
-        ds = pydicom.dcmread(p)
-        del ds.PixelSpacing
-        ds.save_as(p)
+    series_without_pixel_spacing(tmp_path / "dcm")
     noted = tmp_path / "nospacing.gvx"
     run([tool("gvx-prefilter"), tmp_path / "dcm", "-o", noted, "--quiet"])
     want = Store(str(noted)).meta.get("notes", [])
