@@ -354,6 +354,32 @@ def test_snap_cli_interrupted_while_writing_leaves_no_file(node, tmp_path, monke
     assert os.listdir(out.parent) == [], os.listdir(out.parent)
 
 
+def test_snap_cli_terminated_while_writing_leaves_no_file(node, tmp_path):
+    """SIGTERM (a job killed by its scheduler, a closed terminal's SIGHUP) while the files were
+    written: the process died at once and left the image's temporary file beside -o; the
+    command now ends as SystemExit(128 + signal) where it stands, and its clean-up runs."""
+    bs, rn, rc = node
+    out = tmp_path / "o" / "v.png"
+    out.parent.mkdir()
+    script = f"""
+import os, runpy, signal, sys
+from PIL import Image
+real_save = Image.Image.save
+def save_then_terminated(self, fp, *args, **kw):
+    real_save(self, fp, *args, **kw)  # the whole PNG under its temporary name, then SIGTERM
+    os.kill(os.getpid(), signal.SIGTERM)
+Image.Image.save = save_then_terminated
+sys.argv = ["gvx_client", "snap", "--render", {rn.addr!r}, "--volume", "ct_b", "-o", {str(out)!r},
+            "--size", "48x40", "--depth", {str(out.parent / "d.raw")!r}]
+runpy.run_module("gvx_client", run_name="__main__")  # python -m gvx_client, Image.save patched
+"""
+    env = {**os.environ, "PYTHONPATH": str(ROOT / "client")}
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                       env=env)
+    assert r.returncode == 128 + signal.SIGTERM, (r.returncode, r.stderr)
+    assert os.listdir(out.parent) == [], os.listdir(out.parent)
+
+
 class _RenderImageProxy(render_pb2_grpc.RenderServicer):
     """A render node in front of a real one that edits each RenderImage answer (``edit(resp)``):
     what a node that misbehaves could send. Its other calls are UNIMPLEMENTED."""

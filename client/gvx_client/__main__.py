@@ -24,6 +24,7 @@ import json
 import math
 import os
 import re
+import signal
 import sys
 import time
 
@@ -460,5 +461,16 @@ def main(argv=None) -> int:
     return 2
 
 
+def _exit_on_signals() -> None:
+    """SIGTERM and SIGHUP end the command as SystemExit(128 + signal) where it stands, so that
+    its clean-up runs: a snap killed while it wrote left its temporary files beside -o."""
+    def stop(signum, _frame):
+        raise SystemExit(128 + signum)
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, stop)
+
+
 if __name__ == "__main__":
+    _exit_on_signals()
     sys.exit(main())
