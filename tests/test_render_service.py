@@ -380,6 +380,30 @@ runpy.run_module("gvx_client", run_name="__main__")  # python -m gvx_client, Ima
     assert os.listdir(out.parent) == [], os.listdir(out.parent)
 
 
+def test_snap_cli_does_not_write_through_a_planted_temporary_name(node, tmp_path):
+    """The temporary names beside -o were predictable (-o's name, ".tmp-", the pid) and opened
+    without exclusive creation: a symlink planted there by someone else was written through
+    (its target got the PNG) and then renamed onto -o. Now the names cannot be guessed and are
+    created exclusively; the planted links and their targets are left as they were."""
+    from gvx_client import __main__ as cli
+
+    bs, rn, rc = node
+    out = tmp_path / "o" / "v.png"
+    out.parent.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("not yours")
+    planted = [out.parent / f"{name}.tmp-{os.getpid()}" for name in ("v.png", "d.raw", "d.raw.json")]
+    for p in planted:
+        p.symlink_to(victim)
+    assert cli.snap(["--render", rn.addr, "--volume", "ct_b", "-o", str(out), "--size", "48x40",
+                     "--depth", str(out.parent / "d.raw")]) == 0
+    assert victim.read_text() == "not yours"
+    assert not out.is_symlink() and Image.open(out).size == (48, 40)
+    assert all(p.is_symlink() for p in planted)
+    assert sorted(os.listdir(out.parent)) == sorted(["v.png", "d.raw", "d.raw.json"] +
+                                                    [p.name for p in planted])
+
+
 class _RenderImageProxy(render_pb2_grpc.RenderServicer):
     """A render node in front of a real one that edits each RenderImage answer (``edit(resp)``):
     what a node that misbehaves could send. Its other calls are UNIMPLEMENTED."""

@@ -20,10 +20,12 @@ and renamed together: a failed write leaves none of them."""
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import math
 import os
 import re
+import secrets
 import signal
 import sys
 import time
@@ -88,7 +90,18 @@ class _Staged:
         self.files = []  # (temporary name, path)
 
     def write(self, path: str, write) -> None:
-        tmp = f"{path}.tmp-{os.getpid()}"
+        # A name no one can guess, created here and only here (O_EXCL follows no link): a
+        # predictable name that someone else had planted as a symlink was written through,
+        # into the link's target, and the link then renamed onto -o.
+        for _ in range(8):
+            tmp = f"{path}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+            try:
+                os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                break
+            except FileExistsError:
+                continue
+        else:
+            raise FileExistsError(errno.EEXIST, "no free temporary name beside it", path)
         self.files.append((tmp, path))
         write(tmp)
 
