@@ -294,7 +294,7 @@ struct VolumeRt {
       std::shared_ptr<Session> pick;
       const size_t n = sessions.size();
       // Newest views first, then refinement, round robin among sessions; but a session that is
-      // due and has had no frame for kStarveMs goes before anyone's new view, so that while one
+      // due and has had no frame for kStarve goes before anyone's new view, so that while one
       // client drags (a new view every few ms) the other sessions of its volume, and RenderImage
       // calls, still converge (they used to wait for the drag to end, RenderImage past its
       // deadline).
