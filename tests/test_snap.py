@@ -480,3 +480,25 @@ def test_store_notes_are_printed_once_before_the_render(tmp_path):
             [f"gvx-snap: note: {n}" for n in notes], p.stderr
         st = json.loads(p.stdout.strip().splitlines()[-1])
         assert st["converged"] and st["repeats"] == 3 and st["notes"] == notes, st
+
+
+def test_outputs_onto_the_store_are_refused(tmp_path):
+    """-o, --depth or the depth's .json naming the STORE (spelt another way, or a hard link)
+    used to replace the store with the image or the raw depth after the render, exit 0."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    before = (tmp_path / "ph.gvx").read_bytes()
+    (tmp_path / "sub").mkdir()
+    os.link(store, tmp_path / "d.raw.json")
+    os.link(store, tmp_path / "s.png")
+    out = tmp_path / "x.png"
+    for st, args in ((store, ["-o", out, "--depth", store]),
+                     (store, ["-o", out, "--depth", tmp_path / "sub" / ".." / "ph.gvx"]),
+                     (store, ["-o", out, "--depth", tmp_path / "d.raw"]),
+                     (tmp_path / "s.png", ["-o", tmp_path / "s.png"])):
+        p = run([tool("gvx-snap"), st, *args, "--device", "cpu", "--size", "32x32"],
+                check=False, timeout=60)
+        assert p.returncode == 2, (args, p.stderr)
+        assert "STORE" in p.stderr, (args, p.stderr)
+        assert (tmp_path / "ph.gvx").read_bytes() == before, args
+        assert not out.exists(), args
+

@@ -21,6 +21,7 @@
 #include <cstring>
 #include <new>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include <sys/resource.h>
@@ -50,7 +51,8 @@ int Usage(std::FILE* to = stderr) {
                "  [--descent direct|paper] [--no-skip-invisible] [--no-extremes]\n"
                "  [--clip-box X0,Y0,Z0,X1,Y1,Z1] [--clip-plane NX,NY,NZ,OFFSET] [--near MM] [--far MM]\n"
                "-o, --output: .png (RGB), .pam (RGBA, netpbm P7) or .ppm (RGB), written\n"
-               "  atomically into a folder that must exist\n"
+               "  atomically into a folder that must exist; -o, --depth and its .json may not\n"
+               "  be the STORE\n"
                "--device: auto (default) takes CUDA where there is a GPU, else the CPU\n"
                "--size: 1..8192 a side (default 512x512)\n"
                "--view (default anterior) or --camera (patient LPS mm), not both\n"
@@ -138,6 +140,13 @@ bool FolderWritable(const std::string& opt, const std::string& path) {
     return false;
   }
   return true;
+}
+
+// Whether `a` and `b` name one existing file (the same inode: another spelling, a link).
+bool SameFile(const std::string& a, const std::string& b) {
+  struct stat sa, sb;
+  return stat(a.c_str(), &sa) == 0 && stat(b.c_str(), &sb) == 0 && sa.st_dev == sb.st_dev &&
+         sa.st_ino == sb.st_ino;
 }
 
 // The memory this process may use: the machine's, or the address-space limit where one is set.
@@ -388,6 +397,16 @@ int main(int argc, char** argv) {
     if (p.empty()) continue;
     if (const gvx::Status rs = gvx::CheckReplaceable(p); !rs.ok()) {
       std::fprintf(stderr, "gvx-snap: %s\n", rs.message().c_str());
+      return 2;
+    }
+  }
+  // The store is read until the render ends; an output renamed over it would replace it.
+  for (const auto& [opt, p] : {std::pair<const char*, std::string>{"-o", out},
+                               {"--depth", depth_path},
+                               {"--depth's sidecar", depth_path.empty() ? "" : depth_path + ".json"}}) {
+    if (!p.empty() && SameFile(p, store)) {
+      std::fprintf(stderr, "gvx-snap: %s %s is the STORE: it would be overwritten\n", opt,
+                   p.c_str());
       return 2;
     }
   }
