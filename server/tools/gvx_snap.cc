@@ -535,6 +535,8 @@ int main(int argc, char** argv) {
     const size_t n = repeat_ms.size();
     repeat_median = n % 2 ? repeat_ms[n / 2] : 0.5 * (repeat_ms[n / 2 - 1] + repeat_ms[n / 2]);
   }
+  // A signal while the files are written removes their temporaries (AtomicFile registers them).
+  gvx::InstallTemporaryCleanupHandlers();
   s = gvx::WriteImage(img, out);
   if (s.ok() && !depth_path.empty()) s = gvx::WriteDepth(img, depth_path);
   if (!s.ok()) { std::fprintf(stderr, "gvx-snap: %s\n", s.message().c_str()); return 1; }
