@@ -466,6 +466,25 @@ def test_inspect_extract_wants_a_level_number(tmp_path, level):
     assert not out.exists()
 
 
+def test_inspect_extract_onto_the_store_is_refused(tmp_path):
+    """gvx-inspect --extract -o naming the STORE (spelt another way, or a hard link) used to
+    replace the store with the level's raw voxels, exit 0."""
+    arr = np.arange(8 * 8 * 8, dtype=np.uint16).reshape(8, 8, 8)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, arr)
+    store = tmp_path / "v.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", store, "--quiet"])
+    before = store.read_bytes()
+    (tmp_path / "sub").mkdir()
+    os.link(store, tmp_path / "l.raw")
+    for out in (store, tmp_path / "sub" / ".." / "v.gvx", tmp_path / "l.raw"):
+        r = run([tool("gvx-inspect"), store, "--extract", "0", "-o", out], check=False)
+        assert r.returncode == 2 and "STORE" in r.stderr, (out, r.returncode, r.stderr)
+        assert store.read_bytes() == before, out
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["l.raw", "sub", "v.gvx", "v.raw",
+                                                          "v.raw.json"]
+
+
 def test_memory_plan_counts_the_brick_index(tmp_path):
     """The writer holds the whole brick index until the commit (32 bytes an entry): at brick 4
     on a 1024^3 volume that is 1.8 GB with the max/min pyramids, which a 1 GiB budget refuses up
