@@ -485,6 +485,27 @@ def test_inspect_extract_onto_the_store_is_refused(tmp_path):
                                                           "v.raw.json"]
 
 
+def test_inspect_help_goes_to_stdout_and_usage_errors_say_which(tmp_path):
+    """gvx-inspect --help printed the bare usage on stderr (`gvx-inspect --help | less` showed
+    nothing); an unknown option, a missing value, a bad --variant, a second or no STORE gave
+    the same bare usage, exit 2, without saying what was wrong."""
+    p = run([tool("gvx-inspect"), "--help"])
+    assert "usage: gvx-inspect" in p.stdout and "exit:" in p.stdout and "--verify" in p.stdout
+    raw = tmp_path / "v.raw"
+    write_raw(raw, np.zeros((8, 8, 8), dtype=np.uint16))
+    store = tmp_path / "v.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", store, "--quiet"])
+    out = tmp_path / "l.raw"
+    for args, why in (([store, "--bogus"], "unknown option --bogus"),
+                      ([store, "--extract"], "--extract needs a value"),
+                      ([store, "--extract", "0", "-o"], "-o needs a value"),
+                      ([store, "--extract", "0", "--variant", "avg", "-o", out], "--variant"),
+                      ([store, store], "one STORE only"), (["--json"], "no STORE")):
+        r = run([tool("gvx-inspect"), *args], check=False)
+        assert r.returncode == 2 and why in r.stderr.splitlines()[0], (args, r.returncode, r.stderr)
+        assert not out.exists(), args
+
+
 def test_memory_plan_counts_the_brick_index(tmp_path):
     """The writer holds the whole brick index until the commit (32 bytes an entry): at brick 4
     on a 1024^3 volume that is 1.8 GB with the max/min pyramids, which a 1 GiB budget refuses up

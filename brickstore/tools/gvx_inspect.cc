@@ -21,10 +21,18 @@
 
 namespace {
 
-int Usage() {
-  std::fprintf(stderr,
+// The usage: on stdout for --help (exit 0), on stderr for a usage error (exit 2).
+int Usage(std::FILE* to = stderr) {
+  std::fprintf(to,
                "usage: gvx-inspect STORE [--json] [--verify]\n"
-               "         [--extract LEVEL [--variant mean|max|min] -o OUT.raw]\n");
+               "         [--extract LEVEL [--variant mean|max|min] -o OUT.raw]\n"
+               "with no option: a summary of the store; --json: its metadata and geometry\n"
+               "--verify: reads every brick (checksum, and that it decodes to one brick)\n"
+               "--extract LEVEL: one level (0 = full resolution) of the --variant pyramid\n"
+               "  (default mean) as raw voxels (x fastest, native dtype), written atomically\n"
+               "  to -o, --output\n"
+               "-h, --help: this text, on stdout\n"
+               "exit: 0 done, 2 bad usage, 1 failure (store, memory, write)\n");
   return 2;
 }
 
@@ -142,18 +150,29 @@ int Main(int argc, char** argv) {
   gvx::BrickVariant variant = gvx::BrickVariant::kMean;
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
+    auto next = [&]() -> const char* {
+      if (i + 1 >= argc) {
+        std::fprintf(stderr, "gvx-inspect: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      return argv[++i];
+    };
     if (a == "--json") json = true;
-    else if (a == "--variant" && i + 1 < argc) {
-      std::string v = argv[++i];
+    else if (a == "--variant") {
+      std::string v = next();
       if (v == "mean") variant = gvx::BrickVariant::kMean;
       else if (v == "max") variant = gvx::BrickVariant::kMax;
       else if (v == "min") variant = gvx::BrickVariant::kMin;
-      else return Usage();
+      else {
+        std::fprintf(stderr, "gvx-inspect: --variant: unknown value '%s' (one of mean, max or min)\n",
+                     v.c_str());
+        return 2;
+      }
     }
     else if (a == "--verify") verify = true;
-    else if (a == "--extract" && i + 1 < argc) {
+    else if (a == "--extract") {
       // A whole, non-negative level number: "x" or "-1" is a usage error, not level 0.
-      const char* v = argv[++i];
+      const char* v = next();
       char* end = nullptr;
       const unsigned long l = std::strtoul(v, &end, 10);
       if (!*v || *end || v[0] == '-' || l > 64) {
@@ -162,13 +181,23 @@ int Main(int argc, char** argv) {
       }
       extract = int(l);
     }
-    else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
-    else if (a == "-h" || a == "--help") { Usage(); return 0; }
-    else if (!a.empty() && a[0] == '-') return Usage();
+    else if (a == "-o" || a == "--output") out = next();
+    else if (a == "-h" || a == "--help") { Usage(stdout); return 0; }
+    else if (!a.empty() && a[0] == '-') {
+      std::fprintf(stderr, "gvx-inspect: unknown option %s\n", a.c_str());
+      return Usage();
+    }
     else if (store.empty()) store = a;
-    else return Usage();
+    else {
+      std::fprintf(stderr, "gvx-inspect: one STORE only: '%s' and '%s' given\n", store.c_str(),
+                   a.c_str());
+      return Usage();
+    }
   }
-  if (store.empty()) return Usage();
+  if (store.empty()) {
+    std::fprintf(stderr, "gvx-inspect: no STORE given\n");
+    return Usage();
+  }
   std::unique_ptr<gvx::StoreReader> r;
   gvx::Status s = gvx::StoreReader::Open(store, &r);
   if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
