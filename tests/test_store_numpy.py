@@ -506,6 +506,26 @@ def test_inspect_help_goes_to_stdout_and_usage_errors_say_which(tmp_path):
         assert not out.exists(), args
 
 
+def test_inspect_options_it_would_drop_are_refused(tmp_path):
+    """--verify beside --extract verified nothing and --json beside --verify printed no JSON,
+    both exit 0; --variant or -o without --extract were dropped without a word; --extract
+    without -o on a store that does not open was exit 1, not bad usage."""
+    raw = tmp_path / "v.raw"
+    write_raw(raw, np.zeros((8, 8, 8), dtype=np.uint16))
+    store = tmp_path / "v.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", store, "--quiet"])
+    out = tmp_path / "l.raw"
+    for args, why in (([store, "--verify", "--extract", "0", "-o", out], "one of"),
+                      ([store, "--json", "--verify"], "one of"),
+                      ([store, "--json", "--extract", "0", "-o", out], "one of"),
+                      ([store, "-o", out], "-o goes with --extract"),
+                      ([store, "--variant", "max"], "--variant goes with --extract"),
+                      ([tmp_path / "none.gvx", "--extract", "0"], "needs -o")):
+        r = run([tool("gvx-inspect"), *args], check=False)
+        assert r.returncode == 2 and why in r.stderr, (args, r.returncode, r.stderr)
+        assert not out.exists(), args
+
+
 def test_memory_plan_counts_the_brick_index(tmp_path):
     """The writer holds the whole brick index until the commit (32 bytes an entry): at brick 4
     on a 1024^3 volume that is 1.8 GB with the max/min pyramids, which a 1 GiB budget refuses up

@@ -1,4 +1,4 @@
-// gvx-inspect STORE [--json] [--extract LEVEL [--variant mean|max|min] -o level.raw] [--verify]
+// gvx-inspect STORE [--json | --verify | --extract LEVEL [--variant mean|max|min] -o level.raw]
 // Prints a store's metadata (human or JSON), extracts one level of one pyramid as raw voxels
 // (x fastest, native dtype, written atomically), or verifies every payload (its checksum, and
 // that it decodes to exactly one brick). A store that fails any check, or whose sizes this
@@ -24,13 +24,14 @@ namespace {
 // The usage: on stdout for --help (exit 0), on stderr for a usage error (exit 2).
 int Usage(std::FILE* to = stderr) {
   std::fprintf(to,
-               "usage: gvx-inspect STORE [--json] [--verify]\n"
-               "         [--extract LEVEL [--variant mean|max|min] -o OUT.raw]\n"
+               "usage: gvx-inspect STORE [--json | --verify |\n"
+               "         --extract LEVEL [--variant mean|max|min] -o OUT.raw]\n"
                "with no option: a summary of the store; --json: its metadata and geometry\n"
                "--verify: reads every brick (checksum, and that it decodes to one brick)\n"
                "--extract LEVEL: one level (0 = full resolution) of the --variant pyramid\n"
                "  (default mean) as raw voxels (x fastest, native dtype), written atomically\n"
                "  to -o, --output\n"
+               "one of --json, --verify and --extract at a time\n"
                "-h, --help: this text, on stdout\n"
                "exit: 0 done, 2 bad usage, 1 failure (store, memory, write)\n");
   return 2;
@@ -148,6 +149,7 @@ int Main(int argc, char** argv) {
   bool json = false, verify = false;
   int extract = -1;
   gvx::BrickVariant variant = gvx::BrickVariant::kMean;
+  bool have_variant = false;
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     auto next = [&]() -> const char* {
@@ -160,6 +162,7 @@ int Main(int argc, char** argv) {
     if (a == "--json") json = true;
     else if (a == "--variant") {
       std::string v = next();
+      have_variant = true;
       if (v == "mean") variant = gvx::BrickVariant::kMean;
       else if (v == "max") variant = gvx::BrickVariant::kMax;
       else if (v == "min") variant = gvx::BrickVariant::kMin;
@@ -198,11 +201,21 @@ int Main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-inspect: no STORE given\n");
     return Usage();
   }
+  // Each does one thing: the rest would be dropped without a word (--verify beside --extract
+  // verified nothing, --json beside --verify printed no JSON).
+  if (int(json) + int(verify) + int(extract >= 0) > 1) {
+    std::fprintf(stderr, "gvx-inspect: give one of --json, --verify or --extract\n");
+    return 2;
+  }
+  if (extract >= 0 && out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
+  if (extract < 0 && (have_variant || !out.empty())) {
+    std::fprintf(stderr, "gvx-inspect: %s goes with --extract\n", have_variant ? "--variant" : "-o");
+    return 2;
+  }
   std::unique_ptr<gvx::StoreReader> r;
   gvx::Status s = gvx::StoreReader::Open(store, &r);
   if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
   if (extract >= 0) {
-    if (out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
     // The store is read to the end of the extraction; renamed over it, the level replaced it.
     struct stat so, ss;
     if (stat(out.c_str(), &so) == 0 && stat(store.c_str(), &ss) == 0 && so.st_dev == ss.st_dev &&
