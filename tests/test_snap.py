@@ -530,3 +530,17 @@ def test_sigterm_while_the_image_is_written_leaves_no_temporary(tmp_path):
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=120) == -signal.SIGTERM
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
+
+
+def test_second_clip_box_is_refused(tmp_path):
+    """A second --clip-box used to replace the first without a word, where the user meant the
+    volume cut by both (as a second --clip-plane was, before it was refused)."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    c, ext = store_geometry(store)
+    box = ",".join(f"{v:.4f}" for v in [*(c - ext / 4), *(c + ext / 4)])
+    out = tmp_path / "x.png"
+    p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--clip-box", box,
+             "--clip-box", box], check=False, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert "--clip-box" in p.stderr and "one box" in p.stderr, p.stderr
+    assert not out.exists()

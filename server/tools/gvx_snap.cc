@@ -70,7 +70,7 @@ int Usage(std::FILE* to = stderr) {
                "--stats: one JSON line on stdout; --repeat N: N warm frames of the converged\n"
                "  view, their median in --stats (not with --reference)\n"
                "--clip-box: keep the box between two corners (patient LPS mm); it must keep\n"
-               "  some of the volume\n"
+               "  some of the volume; one box at most\n"
                "--clip-plane: keep the half-space NX*x + NY*y + NZ*z >= OFFSET (LPS mm);\n"
                "  one plane at most\n"
                "--near, --far: draw only what lies between these distances in front of the eye\n"
@@ -336,6 +336,11 @@ int main(int argc, char** argv) {
     else if (a == "--repeat") repeat = WholeNumber(a, next(), 0);
     else if (a == "--no-shading") view.shading = false;
     else if (a == "--clip-box") {
+      // One box: a second would silently replace the first, not cut the volume again.
+      if (have_box) {
+        std::fprintf(stderr, "gvx-snap: --clip-box: one box only (a second would replace the first)\n");
+        return 2;
+      }
       if (!Numbers(next(), 6, box)) {
         std::fprintf(stderr, "gvx-snap: --clip-box wants 6 numbers X0,Y0,Z0,X1,Y1,Z1 (mm)\n");
         return 2;
