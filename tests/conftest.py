@@ -6,7 +6,9 @@ import datetime
 import ipaddress
 import os
 import re
+import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -30,6 +32,24 @@ def tool(name: str) -> str:
 def run(args, check=True, **kw):
     """Runs a tool, returning CompletedProcess with text output."""
     return subprocess.run([str(a) for a in args], capture_output=True, text=True, check=check, **kw)
+
+
+def signal_while_writing(argv, folder, pattern, sig, timeout):
+    """Runs argv with `sig` at its default disposition, sends it `sig` as soon as a file matching
+    `pattern` (its temporary) appears in `folder`, and returns its exit status. A shell that runs
+    the tests in the background hands them SIGINT ignored, and a tool rightly leaves an ignored
+    signal ignored: a small Python resets it and execs the tool (a default disposition survives
+    exec; preexec_fn is unsafe once the test process has threads)."""
+    reset = (f"import os, signal, sys; signal.signal({int(sig)}, signal.SIG_DFL); "
+             "os.execv(sys.argv[1], sys.argv[1:])")
+    p = subprocess.Popen([sys.executable, "-c", reset, *[str(a) for a in argv]],
+                         stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + timeout
+    while not list(folder.glob(pattern)) and p.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.002)
+    assert p.poll() is None, "finished before the signal could be sent: give it more to write"
+    p.send_signal(sig)
+    return p.wait(timeout=timeout)
 
 
 def phantom_store(work, name, dims=(64, 64, 64), codec=None, brick=16, seed=None, extra=(),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from conftest import phantom_store, psnr, run, store_geometry, tool
+from conftest import phantom_store, psnr, run, signal_while_writing, store_geometry, tool
 
 
 def snap(store, out, *args):
@@ -509,26 +509,14 @@ def test_sigterm_while_the_image_is_written_leaves_no_temporary(tmp_path):
     (.x.png.tmp-...) beside -o; it is removed, the process ends by the signal, and an earlier
     image under the name is kept as it was."""
     import signal
-    import subprocess
-    import sys
-    import time
 
     store = phantom_store(tmp_path, "ph", (24, 24, 24))
     out = tmp_path / "x.png"
     run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--size", "16x16"])
     before = {f.name: f.read_bytes() for f in tmp_path.iterdir()}
-    # SIGTERM at its default in the child (a default disposition survives exec).
-    reset = ("import os, signal, sys; signal.signal(signal.SIGTERM, signal.SIG_DFL); "
-             "os.execv(sys.argv[1], sys.argv[1:])")
-    p = subprocess.Popen([sys.executable, "-c", reset, str(tool("gvx-snap")), str(store), "-o",
-                          str(out), "--device", "cpu", "--size", "4096x4096", "--max-frames", "1"],
-                         stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 120
-    while not list(tmp_path.glob(".x.png.*")) and p.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    assert p.poll() is None, "finished before the signal could be sent: make the image larger"
-    p.send_signal(signal.SIGTERM)
-    assert p.wait(timeout=120) == -signal.SIGTERM
+    argv = [tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--size", "4096x4096",
+            "--max-frames", "1"]
+    assert signal_while_writing(argv, tmp_path, ".x.png.*", signal.SIGTERM, 120) == -signal.SIGTERM
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import run, tool
+from conftest import run, signal_while_writing, tool
 from gvx_client.store import Store, crc32c, pool2, reduce2
 
 
@@ -350,20 +350,8 @@ def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp
     assert r.returncode == -signal.SIGXFSZ, (r.returncode, r.stderr)
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
-    # SIGINT at its default in the child: a shell that runs the tests in the background (`&`)
-    # hands them SIGINT ignored, and gvx-phantom rightly leaves an ignored signal ignored. A
-    # small Python that resets it and execs the tool (a default disposition survives exec;
-    # preexec_fn is unsafe once the test process has threads).
-    reset = ("import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-             "os.execv(sys.argv[1], sys.argv[1:])")
-    p = subprocess.Popen([sys.executable, "-c", reset, str(tool("gvx-phantom")), "--dims",
-                          "512,512,512", "--quiet", "-o", str(out)])
-    deadline = time.monotonic() + 60
-    while not list(tmp_path.glob(".p.raw.tmp-*")) and p.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    assert p.poll() is None, "finished before the signal could be sent: make the volume larger"
-    p.send_signal(signal.SIGINT)
-    assert p.wait(timeout=60) == -signal.SIGINT
+    argv = [tool("gvx-phantom"), "--dims", "512,512,512", "--quiet", "-o", out]
+    assert signal_while_writing(argv, tmp_path, ".p.raw.tmp-*", signal.SIGINT, 60) == -signal.SIGINT
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
 
