@@ -119,7 +119,12 @@ def test_bad_view_options_are_refused(tmp_path):
                      (["--window", "abc"], "--window"), (["--level", "40"], "--window"),
                      (["--iso", "x"], "--iso"), (["--slab", "-2", "--mode", "slice"], "slab"),
                      (["--cache-gb", "1e-x"], "--cache-gb"), (["--max-frames", "0"], "--max-frames"),
-                     (["--repeat", "1.5"], "--repeat")):
+                     (["--repeat", "1.5"], "--repeat"),
+                     # strtod alone took these as numbers: hexadecimal, leading space, words
+                     (["--max-frames", "0x10"], "--max-frames"), (["--quality", " 2"], "--quality"),
+                     (["--cache-gb", "infinity"], "--cache-gb"), (["--repeat", "0x1"], "--repeat"),
+                     (["--camera", "0,-500,0,0,0,0,0,0, 1"], "--camera"),
+                     (["--far", "1e31"], "--far")):
         out = tmp_path / "x.png"
         p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", *opt], check=False, timeout=60)
         assert p.returncode == 2, (opt, p.stderr)

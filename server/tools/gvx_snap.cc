@@ -158,11 +158,20 @@ double MemoryLimitBytes() {
   return bytes;
 }
 
-// The whole of `t` as one finite number, else exits with a usage error naming the option.
-double Number(const std::string& opt, const std::string& t) {
+// Whether `t` is one decimal number and nothing else: digits, a sign, a point and an exponent
+// only (strtod alone also takes leading spaces, hexadecimal such as "0x10", and "inf"), and
+// finite; its value in *x.
+bool DecimalNumber(const std::string& t, double* x) {
+  if (t.empty() || t.find_first_not_of("0123456789+-.eE") != std::string::npos) return false;
   char* end = nullptr;
-  const double x = std::strtod(t.c_str(), &end);
-  if (t.empty() || *end != '\0' || !std::isfinite(x)) {
+  *x = std::strtod(t.c_str(), &end);
+  return *end == '\0' && std::isfinite(*x);
+}
+
+// The whole of `t` as one finite decimal number, else exits with a usage error naming the option.
+double Number(const std::string& opt, const std::string& t) {
+  double x = 0;
+  if (!DecimalNumber(t, &x)) {
     std::fprintf(stderr, "gvx-snap: %s wants a number, not '%s'\n", opt.c_str(), t.c_str());
     std::exit(2);
   }
@@ -188,10 +197,7 @@ bool Numbers(const std::string& t, int n, double* out) {
   for (int i = 0; i < n; ++i) {
     const size_t comma = i + 1 < n ? t.find(',', at) : t.size();
     if (comma == std::string::npos) return false;
-    const std::string field = t.substr(at, comma - at);
-    char* end = nullptr;
-    out[i] = std::strtod(field.c_str(), &end);
-    if (field.empty() || *end != '\0' || !std::isfinite(out[i])) return false;
+    if (!DecimalNumber(t.substr(at, comma - at), &out[i])) return false;
     at = comma + 1;
   }
   return true;
@@ -347,12 +353,7 @@ int main(int argc, char** argv) {
       }
       have_box = true;
     } else if (a == "--near" || a == "--far") {
-      const double mm = Number(a, next());
-      if (mm <= 0) {
-        std::fprintf(stderr, "gvx-snap: %s wants a distance > 0 (mm)\n", a.c_str());
-        return 2;
-      }
-      (a == "--near" ? near_mm : far_mm) = mm;
+      (a == "--near" ? near_mm : far_mm) = InRange(a, next(), 0, false, "a distance > 0 (mm)");
     } else if (a == "--clip-plane") {
       // The renderer keeps one plane: a second would silently replace the first, not add a cut.
       if (view.clip_plane) {
