@@ -480,3 +480,38 @@ def test_output_that_is_the_input_is_refused(tmp_path):
         assert r.returncode == 2 and "is the input" in r.stderr, (r.returncode, r.stderr)
     assert raw.read_bytes() == bytes(range(64))
     assert sorted(f.name for f in tmp_path.iterdir()) == ["s.raw", "s.raw.json"]
+
+
+def test_output_that_is_any_file_of_the_input_is_refused(tmp_path):
+    """-o naming a file that the scan is read from, other than INPUT and INPUT.json, used to
+    replace it by the store (exit 0): the stem sidecar (s.raw -> s.json), a NRRD or MetaImage
+    header's detached data file, a slice of the DICOM folder (named through the folder, a .dcm,
+    a hard link or a symbolic link). Refused with exit 2, every file as it was."""
+    (tmp_path / "s.raw").write_bytes(bytes(range(64)))
+    (tmp_path / "s.json").write_text('{"dims": [4, 4, 4], "dtype": "uint8"}')
+    (tmp_path / "n.bin").write_bytes(bytes(range(64)))
+    (tmp_path / "n.nhdr").write_text("NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\n"
+                                     "encoding: raw\ndata file: n.bin\n\n")
+    (tmp_path / "m.bin").write_bytes(bytes(range(64)))
+    (tmp_path / "m.mhd").write_text("NDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+                                    "ElementDataFile = m.bin\n")
+    paths = dicom(tmp_path)
+    (tmp_path / "sub").mkdir()
+    os.link(paths[4], tmp_path / "sub" / "hard.gvx")
+    os.symlink(paths[1], tmp_path / "sub" / "soft.gvx")
+    dcm = tmp_path / "dcm"
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    for src, out in ((tmp_path / "s.raw", tmp_path / "s.json"),
+                     (tmp_path / "s.raw", tmp_path / "sub" / ".." / "s.json"),
+                     (tmp_path / "n.nhdr", tmp_path / "n.bin"),
+                     (tmp_path / "m.mhd", tmp_path / "m.bin"),
+                     (dcm, paths[2]),
+                     (dcm, dcm / ".." / "dcm" / "img000.dcm"),
+                     (paths[0], paths[3]),
+                     (dcm, tmp_path / "sub" / "hard.gvx"),
+                     (dcm, tmp_path / "sub" / "soft.gvx")):
+        r = run([tool("gvx-prefilter"), src, "-o", out, "--quiet"], check=False)
+        assert r.returncode == 2, (src, out, r.returncode, r.stderr)
+        assert "input" in r.stderr.splitlines()[0], (src, out, r.stderr)
+    assert {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.rglob(".*")) == []  # no temporary left

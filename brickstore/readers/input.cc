@@ -4,11 +4,16 @@
 // come through here.
 #include "brickstore/readers/input.h"
 
+#include <dirent.h>
 #include <sys/stat.h>
 
 #include <algorithm>
+#include <climits>
 #include <cmath>
 #include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <vector>
 
 namespace gvx {
 namespace {
@@ -63,7 +68,88 @@ class FiniteCheckedSource : public SlabSource {
   std::string path_;
   std::unique_ptr<SlabSource> src_;
 };
+std::string Dirname(const std::string& p) {
+  const size_t slash = p.find_last_of('/');
+  return slash == std::string::npos ? "." : slash == 0 ? "/" : p.substr(0, slash);
+}
+
+std::string Trimmed(const std::string& s) {
+  const size_t b = s.find_first_not_of(" \t\r"), e = s.find_last_not_of(" \t\r");
+  return b == std::string::npos ? "" : s.substr(b, e - b + 1);
+}
+
+// The detached data file that a NRRD or MetaImage header names ("" for none or attached data),
+// relative to the header's folder, found as the readers find it: NRRD "data file" or "datafile"
+// (any case) before the blank line, MetaImage "ElementDataFile" (LOCAL: attached).
+std::string DetachedDataFile(const std::string& header, bool nrrd) {
+  std::ifstream f(header, std::ios::binary);
+  std::string line;
+  for (int n = 0; n < 4096 && std::getline(f, line); ++n) {
+    const std::string t = Trimmed(line);
+    if (nrrd && n > 0 && t.empty()) break;
+    const size_t sep = t.find(nrrd ? ':' : '=');
+    if (sep == std::string::npos) continue;
+    std::string key = Trimmed(t.substr(0, sep)), value = Trimmed(t.substr(sep + 1));
+    if (nrrd && !value.empty() && value[0] == '=') value = Trimmed(value.substr(1));
+    if (nrrd) std::transform(key.begin(), key.end(), key.begin(), ::tolower);
+    if (nrrd ? key == "data file" || key == "datafile" : key == "ElementDataFile") {
+      std::string lower = value;
+      std::transform(lower.begin(), lower.end(), lower.begin(), ::tolower);
+      if (value.empty() || (!nrrd && lower == "local")) return "";
+      return value[0] == '/' ? value : Dirname(header) + "/" + value;
+    }
+  }
+  return "";
+}
+
+// The absolute path with every link resolved; "" when it cannot be resolved.
+std::string Resolved(const std::string& p) {
+  char buf[PATH_MAX];
+  return realpath(p.c_str(), buf) ? std::string(buf) : std::string();
+}
 }  // namespace
+
+Status CheckOutputIsNotInput(const std::string& input, const std::string& output) {
+  struct stat out_st, in_st;
+  if (stat(output.c_str(), &out_st) != 0) return Status::Ok();  // nothing there to replace
+  auto same = [&](const std::string& p) {
+    return stat(p.c_str(), &in_st) == 0 && in_st.st_dev == out_st.st_dev &&
+           in_st.st_ino == out_st.st_ino;
+  };
+  auto refuse = [&](const std::string& p) {
+    return Status::Error("the output " + output + " is the input file " + p +
+                         "; choose another name");
+  };
+  std::vector<std::string> files = {input};
+  const bool folder = stat(input.c_str(), &in_st) == 0 && S_ISDIR(in_st.st_mode);
+  if (folder || EndsWith(input, ".dcm")) {
+    // Every file of the DICOM folder is part of the scan, or may be: each is parsed, and a
+    // DICOMDIR names files below the folder too.
+    const std::string dir = folder ? input : Dirname(input);
+    const std::string out_real = Resolved(output), dir_real = Resolved(dir);
+    if (!out_real.empty() && !dir_real.empty() &&
+        out_real.compare(0, dir_real.size() + 1, dir_real + "/") == 0)
+      return Status::Error("the output " + output + " is a file in the input's DICOM folder " +
+                           dir + "; choose another name");
+    if (DIR* d = opendir(dir.c_str())) {  // hard links from elsewhere to its files
+      while (const dirent* e = readdir(d)) files.push_back(dir + "/" + e->d_name);
+      closedir(d);
+    }
+  } else if (EndsWith(input, ".nhdr") || EndsWith(input, ".nrrd")) {
+    files.push_back(DetachedDataFile(input, true));
+  } else if (EndsWith(input, ".mhd") || EndsWith(input, ".mha")) {
+    files.push_back(DetachedDataFile(input, false));
+  } else if (!EndsWith(input, ".nii") && !EndsWith(input, ".nii.gz") && !EndsWith(input, ".vdb")) {
+    // Raw: the sidecar is INPUT.json, else INPUT with its extension replaced by .json.
+    files.push_back(input + ".json");
+    const size_t dot = input.find_last_of('.'), slash = input.find_last_of('/');
+    if (dot != std::string::npos && (slash == std::string::npos || dot > slash))
+      files.push_back(input.substr(0, dot) + ".json");
+  }
+  for (const std::string& p : files)
+    if (!p.empty() && same(p)) return refuse(p);
+  return Status::Ok();
+}
 
 Status OpenInput(const std::string& path, const InputOptions& opt,
                  std::unique_ptr<SlabSource>* out) {

@@ -21,6 +21,14 @@ struct InputOptions {
 Status OpenInput(const std::string& path, const InputOptions& opt,
                  std::unique_ptr<SlabSource>* out);
 
+// Ok unless `output` exists and is one of the files that OpenInput(input) reads or may read,
+// under any spelling, hard link or symbolic link: the input itself; a raw file's sidecar (either
+// spelling); a NRRD or MetaImage header's detached data file; for DICOM (a folder, or a .dcm
+// file), any file of that folder or below it (a DICOMDIR may name files in subfolders).
+// Otherwise an error naming both, for a tool to refuse before it starts: a rename over any of
+// them would replace the patient's scan. Reads headers and a folder listing only.
+Status CheckOutputIsNotInput(const std::string& input, const std::string& output);
+
 // The individual readers (each returns a clear error when its library is not built in).
 Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* out);
 Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out);

@@ -5,8 +5,6 @@
 // min pyramids for MIP/MinIP (a version-2 store; --no-extremes writes version 1). Exit 0 on
 // success; 1 on bad input (message names the file and the problem, nothing is left behind); 2 on
 // bad usage.
-#include <sys/stat.h>
-
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -89,15 +87,11 @@ int main(int argc, char** argv) {
   if (threads > 0) gvx::ThreadPool::SetDefaultThreads(threads);
   gvx::InstallTemporaryCleanupHandlers();
 
-  // The store must not replace the scan it is made from (or the scan's raw sidecar).
-  struct stat out_st, in_st;
-  if (stat(output.c_str(), &out_st) == 0)
-    for (const std::string& p : {input, input + ".json"})
-      if (stat(p.c_str(), &in_st) == 0 && in_st.st_dev == out_st.st_dev && in_st.st_ino == out_st.st_ino) {
-        std::fprintf(stderr, "gvx-prefilter: the output %s is the input file %s; choose another name\n",
-                     output.c_str(), p.c_str());
-        return 2;
-      }
+  // The store must not replace the scan it is made from, nor any file the scan is read from.
+  if (const gvx::Status ns = gvx::CheckOutputIsNotInput(input, output); !ns.ok()) {
+    std::fprintf(stderr, "gvx-prefilter: %s\n", ns.message().c_str());
+    return 2;
+  }
   if (const gvx::Status rs = gvx::CheckReplaceable(output); !rs.ok()) {
     std::fprintf(stderr, "gvx-prefilter: %s\n", rs.message().c_str());
     return 2;
