@@ -240,11 +240,14 @@ def test_verify_refuses_a_damaged_index_metadata_or_entry(tmp_path):
 
 @pytest.mark.parametrize("args", [["--brick", "abc"], ["--brick", "3"], ["--brick", "16x"],
                                   ["--brick", "300"], ["--level", "0"], ["--level", "2.5"],
-                                  ["--memory-gb", "lots"], ["--memory-gb", "0"], ["--threads", "-1"]])
+                                  ["--memory-gb", "lots"], ["--memory-gb", "0"], ["--threads", "-1"],
+                                  ["--brick", " 16"], ["--brick", "0x10"], ["--threads", "0x2"],
+                                  ["--memory-gb", "0x1p2"], ["--memory-gb", "infinity"],
+                                  ["--memory-gb", "1e309"], ["--level", ""]])
 def test_bad_option_values_are_usage_errors(tmp_path, args):
-    """gvx-prefilter parses every number option whole and within its range: a bad value is a
-    usage error (exit 2) naming the option, and nothing is written (atoi used to read "abc" as 0
-    and "16x" as 16)."""
+    """gvx-prefilter parses every number option whole, decimal and within its range: a bad value
+    is a usage error (exit 2) naming the option, and nothing is written (atoi used to read "abc"
+    as 0 and "16x" as 16; strtod then took " 16" and "0x10" as 16)."""
     arr = np.zeros((4, 4, 4), dtype=np.uint16)
     raw = tmp_path / "v.raw"
     write_raw(raw, arr)
@@ -256,10 +259,13 @@ def test_bad_option_values_are_usage_errors(tmp_path, args):
 
 
 @pytest.mark.parametrize("args", [["--seed", "abc"], ["--seed", "3x"], ["--seed", "-1"],
-                                  ["--fov-mm", "0"], ["--fov-mm", "nan"], ["--fov-mm", "5mm"]])
+                                  ["--fov-mm", "0"], ["--fov-mm", "nan"], ["--fov-mm", "5mm"],
+                                  ["--seed", " 5"], ["--seed", "0x10"], ["--seed", ""],
+                                  ["--fov-mm", "0x1p8"], ["--fov-mm", "infinity"],
+                                  ["--fov-mm", "1e309"], ["--fov-mm", " 300"]])
 def test_phantom_bad_option_values_are_usage_errors(tmp_path, args):
-    """gvx-phantom parses --seed and --fov-mm whole: a bad value exits 2 naming the option and
-    writes nothing."""
+    """gvx-phantom parses --seed and --fov-mm whole and decimal (strtod alone took " 5" and
+    "0x10"): a bad value exits 2 naming the option and writes nothing."""
     out = tmp_path / "p.raw"
     r = run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out, *args], check=False)
     assert r.returncode == 2 and args[0] in r.stderr, (args, r.returncode, r.stderr)

@@ -67,12 +67,13 @@ int main(int argc, char** argv) {
         return 2;
       }
     } else if ((a == "--fov-mm" || a == "--seed") && i + 1 < argc) {
-      // Parsed whole: "abc" or "3x" is a usage error, not 0 or 3.
+      // Parsed whole and decimal only: "abc" or "3x" is a usage error, not 0 or 3, and so are
+      // " 5", "0x10" and "inf", which strtod alone takes.
       const char* v = argv[++i];
       char* end = nullptr;
       const double x = std::strtod(v, &end);
       const bool seed = a == "--seed";
-      if (!*v || *end || !std::isfinite(x) || (seed ? (x < 0 || x > 4294967295.0 || x != std::floor(x)) : !(x > 0))) {
+      if (!*v || std::strspn(v, "0123456789+-.eE") != std::strlen(v) || *end || !std::isfinite(x) || (seed ? (x < 0 || x > 4294967295.0 || x != std::floor(x)) : !(x > 0))) {
         std::fprintf(stderr, "gvx-phantom: %s wants %s, not '%s'\n", a.c_str(),
                      seed ? "a whole number from 0 to 2^32 - 1" : "a number of mm > 0", v);
         return 2;

@@ -50,11 +50,13 @@ int main(int argc, char** argv) {
       return argv[++i];
     };
     // A number option's value, parsed whole (no trailing text) and within [lo, hi]; else exit 2.
+    // Decimal only: digits, a sign, a point and an exponent (strtod alone also takes leading
+    // spaces, hexadecimal such as "0x10", and "inf").
     auto number = [&](double lo, double hi, bool whole) -> double {
       const char* v = next();
       char* end = nullptr;
       const double x = std::strtod(v, &end);
-      if (!*v || *end || !std::isfinite(x) || x < lo || x > hi || (whole && x != std::floor(x))) {
+      if (!*v || std::strspn(v, "0123456789+-.eE") != std::strlen(v) || *end || !std::isfinite(x) || x < lo || x > hi || (whole && x != std::floor(x))) {
         std::fprintf(stderr, "gvx-prefilter: %s wants %s in [%g, %g], not '%s'\n", a.c_str(),
                      whole ? "a whole number" : "a number", lo, hi, v);
         std::exit(2);
