@@ -262,10 +262,12 @@ def test_bad_option_values_are_usage_errors(tmp_path, args):
                                   ["--fov-mm", "0"], ["--fov-mm", "nan"], ["--fov-mm", "5mm"],
                                   ["--seed", " 5"], ["--seed", "0x10"], ["--seed", ""],
                                   ["--fov-mm", "0x1p8"], ["--fov-mm", "infinity"],
-                                  ["--fov-mm", "1e309"], ["--fov-mm", " 300"]])
+                                  ["--fov-mm", "1e309"], ["--fov-mm", " 300"],
+                                  ["--fov-mm", "1e300"], ["--fov-mm", "1e-300"]])
 def test_phantom_bad_option_values_are_usage_errors(tmp_path, args):
     """gvx-phantom parses --seed and --fov-mm whole and decimal (strtod alone took " 5" and
-    "0x10"): a bad value exits 2 naming the option and writes nothing."""
+    "0x10"), --fov-mm from 0.001 to 1e6 mm (1e300 wrote "spacing": null, 1e-300 a spacing of
+    0, both unreadable): a bad value exits 2 naming the option and writes nothing."""
     out = tmp_path / "p.raw"
     r = run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out, *args], check=False)
     assert r.returncode == 2 and args[0] in r.stderr, (args, r.returncode, r.stderr)

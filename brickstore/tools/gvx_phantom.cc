@@ -27,7 +27,8 @@ namespace {
 int Usage(bool asked = false) {
   std::fprintf(asked ? stdout : stderr,
                "usage: gvx-phantom --dims X,Y,Z [--dtype uint8|int16|uint16|float32]\n"
-               "         [--fov-mm F] [--seed S] [--quiet] -o NAME.raw\n");
+               "         [--fov-mm F] [--seed S] [--quiet] -o NAME.raw\n"
+               "--fov-mm F: the field of view across x, 0.001 to 1e6 mm (default 500)\n");
   return asked ? 0 : 2;
 }
 
@@ -73,9 +74,12 @@ int main(int argc, char** argv) {
       char* end = nullptr;
       const double x = std::strtod(v, &end);
       const bool seed = a == "--seed";
-      if (!*v || std::strspn(v, "0123456789+-.eE") != std::strlen(v) || *end || !std::isfinite(x) || (seed ? (x < 0 || x > 4294967295.0 || x != std::floor(x)) : !(x > 0))) {
+      if (!*v || std::strspn(v, "0123456789+-.eE") != std::strlen(v) || *end || !std::isfinite(x) || (seed ? (x < 0 || x > 4294967295.0 || x != std::floor(x)) : !(x >= 1e-3 && x <= 1e6))) {
+        // The field of view is held to 1 um .. 1 km: 1e300 made the spacing's product overflow
+        // (the sidecar said "spacing": null) and 1e-300 made it 0, both written with exit 0
+        // and unreadable by gvx-prefilter.
         std::fprintf(stderr, "gvx-phantom: %s wants %s, not '%s'\n", a.c_str(),
-                     seed ? "a whole number from 0 to 2^32 - 1" : "a number of mm > 0", v);
+                     seed ? "a whole number from 0 to 2^32 - 1" : "a number of mm from 0.001 to 1e6", v);
         return 2;
       }
       if (seed) opt.seed = uint32_t(x);
