@@ -502,6 +502,33 @@ def test_inspect_help_goes_to_stdout_and_usage_errors_say_which(tmp_path):
         assert not out.exists(), args
 
 
+def test_prefilter_and_phantom_help_go_to_stdout_and_usage_errors_say_which(tmp_path):
+    """gvx-prefilter --help printed its usage on stderr (exit 0: `| less` showed nothing); a
+    second INPUT, no INPUT or no -o gave the bare usage, and so did every usage error of
+    gvx-phantom (an unknown option, a missing value, no --dims or -o), without saying what."""
+    for name in ("gvx-prefilter", "gvx-phantom"):
+        p = run([tool(name), "--help"])
+        assert p.stdout.startswith(f"usage: {name}") and p.stderr == "", (name, p.stderr)
+    raw = tmp_path / "v.raw"
+    write_raw(raw, np.zeros((4, 4, 4), dtype=np.uint16))
+    out = tmp_path / "o.gvx"
+    for name, args, why in (
+            ("gvx-prefilter", [raw, raw, "-o", out], "one INPUT only"),
+            ("gvx-prefilter", ["-o", out], "no INPUT"),
+            ("gvx-prefilter", [raw], "no output"),
+            ("gvx-prefilter", [raw, "-o", out, "--bogus"], "unknown option --bogus"),
+            ("gvx-prefilter", [raw, "-o", out, "--brick"], "--brick needs a value"),
+            ("gvx-phantom", ["--dims", "4,4,4", "-o", out, "--bogus"], "unknown option --bogus"),
+            ("gvx-phantom", ["-o", out, "--dims"], "--dims needs a value"),
+            ("gvx-phantom", ["--dims", "4,4,4", "-o"], "-o needs a value"),
+            ("gvx-phantom", ["--dims", "4,4,4", "-o", out, "extra"], "unexpected argument 'extra'"),
+            ("gvx-phantom", ["-o", out], "no --dims"),
+            ("gvx-phantom", ["--dims", "4,4,4"], "no output")):
+        r = run([tool(name), *args], check=False)
+        assert r.returncode == 2 and why in r.stderr.splitlines()[0], (args, r.returncode, r.stderr)
+        assert not out.exists(), args
+
+
 def test_inspect_options_it_would_drop_are_refused(tmp_path):
     """--verify beside --extract verified nothing and --json beside --verify printed no JSON,
     both exit 0; --variant or -o without --extract were dropped without a word; --extract

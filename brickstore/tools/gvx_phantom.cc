@@ -32,6 +32,12 @@ int Usage(bool asked = false) {
   return asked ? 0 : 2;
 }
 
+// A usage error: a line that names the problem, then the usage text (exit 2).
+int UsageError(const std::string& problem) {
+  std::fprintf(stderr, "gvx-phantom: %s\n", problem.c_str());
+  return Usage();
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -88,9 +94,14 @@ int main(int argc, char** argv) {
     else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
     else if (a == "--quiet" || a == "-q") quiet = true;
     else if (a == "-h" || a == "--help") return Usage(true);
-    else return Usage();
+    else if (a == "--dims" || a == "--dtype" || a == "--fov-mm" || a == "--seed" || a == "-o" ||
+             a == "--output")
+      return UsageError(a + " needs a value");
+    else if (!a.empty() && a[0] == '-') return UsageError("unknown option " + a);
+    else return UsageError("unexpected argument '" + a + "'");
   }
-  if (!have_dims || out.empty()) return Usage();
+  if (!have_dims) return UsageError("no --dims given");
+  if (out.empty()) return UsageError("no output given (-o NAME.raw)");
   gvx::PhantomSource src(opt);
   const gvx::VolumeInfo& info = src.info();
   gvx::InstallTemporaryCleanupHandlers();

@@ -20,8 +20,10 @@
 
 namespace {
 
-int Usage() {
-  std::fprintf(stderr,
+// The usage text: on stdout with exit 0 when asked for (--help), else on stderr with exit 2,
+// after a line that names the problem.
+int Usage(bool asked = false) {
+  std::fprintf(asked ? stdout : stderr,
                "usage: gvx-prefilter INPUT -o OUT.gvx [--brick N] [--codec none|lz4|zstd]\n"
                "         [--level L] [--memory-gb X] [--threads N] [--no-extremes]\n"
                "         [--keep-phi] [--vdb-grid NAME] [--series NUMBER] [--quiet]\n"
@@ -29,7 +31,12 @@ int Usage() {
                "--no-extremes: the mean pyramid only (no max/min pyramids for MIP/MinIP)\n"
                "INPUT: a raw file with INPUT.json, .nii/.nii.gz, .nrrd/.nhdr, .mha/.mhd,\n"
                "       .vdb, or a DICOM folder\n");
-  return 2;
+  return asked ? 0 : 2;
+}
+
+int UsageError(const std::string& problem) {
+  std::fprintf(stderr, "gvx-prefilter: %s\n", problem.c_str());
+  return Usage();
 }
 
 }  // namespace
@@ -79,12 +86,13 @@ int main(int argc, char** argv) {
     else if (a == "--vdb-grid") in_opt.vdb_grid = next();
     else if (a == "--series") in_opt.dicom_series = next();
     else if (a == "--quiet" || a == "-q") opt.progress = false;
-    else if (a == "-h" || a == "--help") { Usage(); return 0; }
-    else if (!a.empty() && a[0] == '-') { std::fprintf(stderr, "gvx-prefilter: unknown option %s\n", a.c_str()); return Usage(); }
+    else if (a == "-h" || a == "--help") return Usage(true);
+    else if (!a.empty() && a[0] == '-') return UsageError("unknown option " + a);
     else if (input.empty()) input = a;
-    else return Usage();
+    else return UsageError("one INPUT only: '" + input + "' and '" + a + "'");
   }
-  if (input.empty() || output.empty()) return Usage();
+  if (input.empty()) return UsageError("no INPUT given");
+  if (output.empty()) return UsageError("no output given (-o OUT.gvx)");
   if (opt.memory_gb <= 0) { std::fprintf(stderr, "gvx-prefilter: --memory-gb must be > 0\n"); return 2; }
   if (threads > 0) gvx::ThreadPool::SetDefaultThreads(threads);
   gvx::InstallTemporaryCleanupHandlers();
