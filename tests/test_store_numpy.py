@@ -389,6 +389,27 @@ def test_phantom_failed_write_keeps_the_earlier_volume_and_its_sidecar(tmp_path)
     assert {f.name: f.read_bytes() for f in tmp_path.iterdir()} == before
 
 
+def test_phantom_output_onto_a_store_or_a_sidecar_is_refused(tmp_path):
+    """-o naming an existing brick store (or a store under NAME.raw.json), or a .json (the
+    sidecar of a volume beside it: v.raw.json, or v.json of v.raw) used to replace it by raw
+    voxels, exit 0; a sidecar name that is a folder failed only after the whole volume was
+    generated. All are refused (exit 2) before any work, every file as it was."""
+    write_raw(tmp_path / "v.raw", np.zeros((4, 4, 4), dtype=np.uint16))
+    (tmp_path / "v.json").write_text((tmp_path / "v.raw.json").read_text())
+    store = tmp_path / "s.gvx"
+    run([tool("gvx-prefilter"), tmp_path / "v.raw", "-o", store, "--quiet"])
+    os.link(store, tmp_path / "t.raw.json")
+    (tmp_path / "d.raw.json").mkdir()
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    for out, why in ((store, "brick store"), (tmp_path / "t.raw", "brick store"),
+                     (tmp_path / "v.raw.json", ".json"), (tmp_path / "v.JSON", ".json"),
+                     (tmp_path / "d.raw", "folder")):
+        r = run([tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out], check=False)
+        assert r.returncode == 2 and why in r.stderr.splitlines()[0], (out, r.returncode, r.stderr)
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*before, "d.raw.json"])
+
+
 def test_phantom_signal_between_sidecar_and_volume_renames_is_held(tmp_path):
     """A SIGTERM that comes once the new sidecar has replaced the earlier one is held until the
     volume is renamed too, and then ends the run: what is on disk is the earlier pair or the new

@@ -2,6 +2,7 @@
 // Generates the CT-like torso phantom out-of-core (a few slices at a time) into NAME.raw and
 // its sidecar NAME.raw.json, both written atomically (temporary file, then rename). The
 // thread pool generates the next chunk of slices while a writer thread writes the last one.
+#include <strings.h>
 #include <unistd.h>
 
 #include <algorithm>
@@ -17,6 +18,7 @@
 #include <vector>
 
 #include "brickstore/core/atomic_file.h"
+#include "brickstore/core/brick_format.h"
 #include "brickstore/core/json_writer.h"
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/store_writer.h"
@@ -102,6 +104,30 @@ int main(int argc, char** argv) {
   }
   if (!have_dims) return UsageError("no --dims given");
   if (out.empty()) return UsageError("no output given (-o NAME.raw)");
+  // Before the long work: -o or its sidecar where no file can go (a folder, a FIFO) used to
+  // fail after the whole volume was generated; an existing brick store, and a .json (the
+  // sidecar of a volume beside it: -o scan.raw.json, or scan.json of scan.raw), were replaced
+  // by raw voxels, exit 0, and the store or the scan lost.
+  if (out.size() >= 5 && strcasecmp(out.c_str() + out.size() - 5, ".json") == 0) {
+    std::fprintf(stderr, "gvx-phantom: -o %s names a .json file, where sidecars go; name the "
+                 "volume NAME.raw\n", out.c_str());
+    return 2;
+  }
+  for (const std::string& p : {out, out + ".json"}) {
+    if (const gvx::Status rs = gvx::CheckReplaceable(p); !rs.ok()) {
+      std::fprintf(stderr, "gvx-phantom: %s\n", rs.message().c_str());
+      return 2;
+    }
+    char magic[8] = {};
+    if (FILE* f = std::fopen(p.c_str(), "rb")) {
+      const size_t n = std::fread(magic, 1, sizeof magic, f);
+      std::fclose(f);
+      if (n == sizeof magic && std::memcmp(magic, gvx::kStoreMagic, sizeof magic) == 0) {
+        std::fprintf(stderr, "gvx-phantom: %s is a brick store; choose another name\n", p.c_str());
+        return 2;
+      }
+    }
+  }
   gvx::PhantomSource src(opt);
   const gvx::VolumeInfo& info = src.info();
   gvx::InstallTemporaryCleanupHandlers();
