@@ -526,7 +526,9 @@ def test_inspect_help_goes_to_stdout_and_usage_errors_say_which(tmp_path):
 def test_prefilter_and_phantom_help_go_to_stdout_and_usage_errors_say_which(tmp_path):
     """gvx-prefilter --help printed its usage on stderr (exit 0: `| less` showed nothing); a
     second INPUT, no INPUT or no -o gave the bare usage, and so did every usage error of
-    gvx-phantom (an unknown option, a missing value, no --dims or -o), without saying what."""
+    gvx-phantom (an unknown option, a missing value, no --dims or -o), without saying what. A
+    second -o, --brick, --dims or --seed replaced the first without a word (gvx-snap refuses a
+    second --clip-box); it is refused."""
     for name in ("gvx-prefilter", "gvx-phantom"):
         p = run([tool(name), "--help"])
         assert p.stdout.startswith(f"usage: {name}") and p.stderr == "", (name, p.stderr)
@@ -544,7 +546,13 @@ def test_prefilter_and_phantom_help_go_to_stdout_and_usage_errors_say_which(tmp_
             ("gvx-phantom", ["--dims", "4,4,4", "-o"], "-o needs a value"),
             ("gvx-phantom", ["--dims", "4,4,4", "-o", out, "extra"], "unexpected argument 'extra'"),
             ("gvx-phantom", ["-o", out], "no --dims"),
-            ("gvx-phantom", ["--dims", "4,4,4"], "no output")):
+            ("gvx-phantom", ["--dims", "4,4,4"], "no output"),
+            ("gvx-prefilter", [raw, "-o", out, "--output", tmp_path / "p.gvx"], "given twice"),
+            ("gvx-prefilter", [raw, "-o", out, "--brick", "8", "--brick", "16"], "--brick given twice"),
+            ("gvx-phantom", ["--dims", "4,4,4", "--dims", "8,8,8", "-o", out], "--dims given twice"),
+            ("gvx-phantom", ["--dims", "4,4,4", "--seed", "1", "--seed", "2", "-o", out],
+             "--seed given twice"),
+            ("gvx-phantom", ["--dims", "4,4,4", "-o", out, "-o", tmp_path / "p.raw"], "-o given twice")):
         r = run([tool(name), *args], check=False)
         assert r.returncode == 2 and why in r.stderr.splitlines()[0], (args, r.returncode, r.stderr)
         assert not out.exists(), args

@@ -13,6 +13,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <new>
+#include <set>
 #include <string>
 #include <thread>
 #include <vector>
@@ -46,8 +47,12 @@ int main(int argc, char** argv) {
   gvx::PhantomOptions opt;
   std::string out;
   bool quiet = false, have_dims = false;
+  std::set<std::string> given;  // options with a value: a second one would replace the first
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
+    if ((a == "--dims" || a == "--dtype" || a == "--fov-mm" || a == "--seed" || a == "-o" ||
+         a == "--output") && !given.insert(a == "--output" ? "-o" : a).second)
+      return UsageError(a + " given twice");
     if (a == "--dims" && i + 1 < argc) {
       // Parsed whole and bounded by what gvx-prefilter's raw reader takes (1 to 2^20 a side):
       // sscanf's %u read "-5" as 4294967291 (the run was killed for memory) and let "4x" or

@@ -11,6 +11,7 @@
 #include <cstring>
 #include <memory>
 #include <new>
+#include <set>
 #include <string>
 
 #include "brickstore/core/atomic_file.h"
@@ -47,11 +48,16 @@ int main(int argc, char** argv) {
   gvx::InputOptions in_opt;
   opt.progress = true;
   int threads = 0;
+  std::set<std::string> given;  // options with a value: a second one would replace the first
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
     auto next = [&]() -> const char* {
       if (i + 1 >= argc) {
         std::fprintf(stderr, "gvx-prefilter: %s needs a value\n", a.c_str());
+        std::exit(2);
+      }
+      if (!given.insert(a == "--output" ? "-o" : a).second) {
+        std::fprintf(stderr, "gvx-prefilter: %s given twice\n", a.c_str());
         std::exit(2);
       }
       return argv[++i];
