@@ -12,7 +12,6 @@
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
-#include <fstream>
 #include <vector>
 
 namespace gvx {
@@ -71,35 +70,6 @@ class FiniteCheckedSource : public SlabSource {
 std::string Dirname(const std::string& p) {
   const size_t slash = p.find_last_of('/');
   return slash == std::string::npos ? "." : slash == 0 ? "/" : p.substr(0, slash);
-}
-
-std::string Trimmed(const std::string& s) {
-  const size_t b = s.find_first_not_of(" \t\r"), e = s.find_last_not_of(" \t\r");
-  return b == std::string::npos ? "" : s.substr(b, e - b + 1);
-}
-
-// The detached data file that a NRRD or MetaImage header names ("" for none or attached data),
-// relative to the header's folder, found as the readers find it: NRRD "data file" or "datafile"
-// (any case) before the blank line, MetaImage "ElementDataFile" (LOCAL: attached).
-std::string DetachedDataFile(const std::string& header, bool nrrd) {
-  std::ifstream f(header, std::ios::binary);
-  std::string line;
-  for (int n = 0; n < 4096 && std::getline(f, line); ++n) {
-    const std::string t = Trimmed(line);
-    if (nrrd && n > 0 && t.empty()) break;
-    const size_t sep = t.find(nrrd ? ':' : '=');
-    if (sep == std::string::npos) continue;
-    std::string key = Trimmed(t.substr(0, sep)), value = Trimmed(t.substr(sep + 1));
-    if (nrrd && !value.empty() && value[0] == '=') value = Trimmed(value.substr(1));
-    if (nrrd) std::transform(key.begin(), key.end(), key.begin(), ::tolower);
-    if (nrrd ? key == "data file" || key == "datafile" : key == "ElementDataFile") {
-      std::string lower = value;
-      std::transform(lower.begin(), lower.end(), lower.begin(), ::tolower);
-      if (value.empty() || (!nrrd && lower == "local")) return "";
-      return value[0] == '/' ? value : Dirname(header) + "/" + value;
-    }
-  }
-  return "";
 }
 
 // The absolute path with every link resolved; "" when it cannot be resolved.

@@ -39,4 +39,9 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
                        std::unique_ptr<SlabSource>* out);
 Status OpenVdb(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out);
 
+// The detached voxel data file that a NRRD (nrrd = true) or MetaImage header names, as its
+// reader resolves it (relative to the header's folder); "" where the voxels are in the header's
+// own file, the header cannot be read, or this build has no such reader.
+std::string DetachedDataFile(const std::string& header, bool nrrd);
+
 }  // namespace gvx

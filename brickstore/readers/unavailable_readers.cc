@@ -15,6 +15,7 @@ Status OpenMetaImage(const std::string& p, const InputOptions&, std::unique_ptr<
 Status OpenDicomFolder(const std::string& p, const InputOptions&, std::unique_ptr<SlabSource>*) {
   return Status::Error(p + ": DICOM needs GVX built with VTK and vtk-dicom (-DGVX_WITH_VTK=ON)");
 }
+std::string DetachedDataFile(const std::string&, bool) { return ""; }  // nothing reads them here
 #endif
 #ifndef GVX_HAVE_OPENVDB
 Status OpenVdb(const std::string& p, const InputOptions&, std::unique_ptr<SlabSource>*) {

@@ -434,6 +434,23 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
   return VtkVolumeSource::Open(std::move(s), out);
 }
 
+std::string DetachedDataFile(const std::string& header, bool nrrd) {
+  std::map<std::string, std::string> kv;
+  int64_t offset = 0;
+  if (!ReadKeyValues(header, nrrd, &kv, &offset).ok()) return "";
+  const char* keys[] = {"data file", "datafile"};
+  std::string df;
+  if (nrrd) {
+    for (const char* k : keys)
+      if (df.empty() && kv.count(k)) df = kv[k];
+  } else {
+    df = kv["ElementDataFile"];
+    if (Lower(df) == "local") df.clear();
+  }
+  if (df.empty()) return "";
+  return df[0] == '/' ? df : Dirname(header) + "/" + df;
+}
+
 Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out) {
   std::map<std::string, std::string> kv;
   int64_t offset = 0;
