@@ -485,6 +485,11 @@ def test_store_notes_are_printed_once_before_the_render(tmp_path):
             [f"gvx-snap: note: {n}" for n in notes], p.stderr
         st = json.loads(p.stdout.strip().splitlines()[-1])
         assert st["converged"] and st["repeats"] == 3 and st["notes"] == notes, st
+        # An option the mode does not read is a warning, never one of the note lines.
+        p = run([tool("gvx-snap"), store, "-o", tmp_path / "x.png", *base, "--preset", "ct-bone"])
+        assert [ln for ln in p.stderr.splitlines() if "note:" in ln] == \
+            [f"gvx-snap: note: {n}" for n in notes], p.stderr
+        assert "gvx-snap: warning: --preset" in p.stderr, p.stderr
 
 
 def test_outputs_onto_the_store_are_refused(tmp_path):

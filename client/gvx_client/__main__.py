@@ -237,7 +237,8 @@ def _unread_options(args) -> list:
          "--slab-mode (slice mode with --slab > 0)"),
         (args.no_shading, m in ("dvr", "iso"), "--no-shading (DVR and iso)"),
     ]
-    return [f"gvx_client snap: note: {what} has no effect in {m} mode"
+    # "warning:", not "note:": the note lines are the store's (what its reader assumed).
+    return [f"gvx_client snap: warning: {what} has no effect in {m} mode"
             for given, used, what in notes if given and not used]
 
 

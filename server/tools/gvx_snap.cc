@@ -78,7 +78,7 @@ int Usage(std::FILE* to = stderr) {
                "--no-extremes: MIP/MinIP sample the mean pyramid even where the store has\n"
                "  max/min pyramids\n"
                "an option the mode does not read (--preset outside DVR, --window in DVR, ...)\n"
-               "  is noted on stderr and changes nothing\n"
+               "  is a warning on stderr and changes nothing\n"
                "the store's notes (what its reader assumed where the scan did not say, e.g.\n"
                "  1 mm pixels for DICOM without PixelSpacing) are printed on stderr as\n"
                "  'gvx-snap: note:' lines before the render, and are --stats' \"notes\"\n"
@@ -485,7 +485,8 @@ int main(int argc, char** argv) {
     };
     for (const auto& n : notes)
       if (n.given && !n.used)
-        std::fprintf(stderr, "gvx-snap: note: %s has no effect in %s mode\n", n.what,
+        // "warning:", not "note:": the note lines are the store's (what its reader assumed).
+        std::fprintf(stderr, "gvx-snap: warning: %s has no effect in %s mode\n", n.what,
                      kModeNames[uint32_t(m)]);
   }
   if (reference) {
