@@ -468,6 +468,23 @@ def test_memory_plan_refusal_quotes_the_budget_as_given(tmp_path):
     assert not out.exists()
 
 
+def test_memory_plan_refusal_names_the_brick_index_where_it_is_the_cause(tmp_path):
+    """At --brick 4 the brick index (32 bytes a brick and pyramid) is most of the plan: the
+    refusal said "a smaller --brick", which makes it worse; it now names the index and a larger
+    --brick. (A sparse 448^3 uint16 raw: the plan is refused before a voxel is read.)"""
+    raw = tmp_path / "v.raw"
+    with open(raw, "wb") as f:
+        f.truncate(448 * 448 * 448 * 2)
+    (tmp_path / "v.raw.json").write_text(json.dumps({"dims": [448, 448, 448], "dtype": "uint16",
+                                                     "spacing": [1, 1, 1]}))
+    out = tmp_path / "v.gvx"
+    r = run([tool("gvx-prefilter"), raw, "-o", out, "--quiet", "--brick", "4", "--threads", "1",
+             "--memory-gb", "0.05"], check=False)
+    assert r.returncode == 1 and "a larger --brick" in r.stderr, r.stderr
+    assert "brick index of --brick 4" in r.stderr and "smaller --brick" not in r.stderr, r.stderr
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("level", ["x", "-1", "1.5", ""])
 def test_inspect_extract_wants_a_level_number(tmp_path, level):
     """gvx-inspect --extract parses its level whole: "x" used to extract level 0 and "-1" to

@@ -646,12 +646,28 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
   stats.planned_memory_bytes = PrefilterMemoryBytes(info, opt);
   const uint64_t budget = uint64_t(opt.memory_gb * (1ull << 30));
   if (stats.planned_memory_bytes > budget + budget / 4 + (64ull << 20)) {
-    char buf[240];
+    // Where the brick index (32 bytes a brick) is most of the plan, small bricks are the cause
+    // and a larger --brick the cure; elsewhere the threads' bricks and slabs are.
+    PyramidGeometry pyr;
+    uint64_t index_bytes = 0;
+    if (ComputePyramid(info.dims, opt.brick_size, opt.apron, &pyr)) {
+      pyr.variants = opt.extremes ? kVariantsWithExtremes : kVariantsMeanOnly;
+      index_bytes = pyr.entry_count() * sizeof(BrickEntry);
+    }
+    char hint[200];
+    if (index_bytes * 2 > stats.planned_memory_bytes)
+      std::snprintf(hint, sizeof hint,
+                    "a larger --memory-gb, or a larger --brick: the brick index of --brick %u, "
+                    "32 bytes a brick, is %.2f GiB of it",
+                    opt.brick_size, double(index_bytes) / (1ull << 30));
+    else
+      std::snprintf(hint, sizeof hint,
+                    "a larger --memory-gb, or fewer --threads or a smaller --brick, which each "
+                    "thread holds two of");
+    char buf[400];
     std::snprintf(buf, sizeof buf,
-                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %g "
-                  "(a larger --memory-gb, or fewer --threads or a smaller --brick, which each "
-                  "thread holds two of)",
-                  double(stats.planned_memory_bytes) / (1ull << 30), opt.memory_gb);
+                  "pre-filtering this input needs about %.2f GiB, more than --memory-gb %g (%s)",
+                  double(stats.planned_memory_bytes) / (1ull << 30), opt.memory_gb, hint);
     return Status::Error(buf);
   }
   std::unique_ptr<StoreWriter> writer;
