@@ -207,7 +207,10 @@ int Main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-inspect: give one of --json, --verify or --extract\n");
     return 2;
   }
-  if (extract >= 0 && out.empty()) { std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n"); return 2; }
+  if (extract >= 0 && out.empty()) {
+    std::fprintf(stderr, "gvx-inspect: --extract needs -o OUT.raw\n");
+    return 2;
+  }
   if (extract < 0 && (have_variant || !out.empty())) {
     std::fprintf(stderr, "gvx-inspect: %s goes with --extract\n", have_variant ? "--variant" : "-o");
     return 2;

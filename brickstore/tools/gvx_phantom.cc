@@ -87,7 +87,10 @@ int main(int argc, char** argv) {
       char* end = nullptr;
       const double x = std::strtod(v, &end);
       const bool seed = a == "--seed";
-      if (!*v || std::strspn(v, "0123456789+-.eE") != std::strlen(v) || *end || !std::isfinite(x) || (seed ? (x < 0 || x > 4294967295.0 || x != std::floor(x)) : !(x >= 1e-3 && x <= 1e6))) {
+      const bool decimal = *v && std::strspn(v, "0123456789+-.eE") == std::strlen(v);
+      const bool in_range = seed ? x >= 0 && x <= 4294967295.0 && x == std::floor(x)
+                                 : x >= 1e-3 && x <= 1e6;
+      if (!decimal || *end || !std::isfinite(x) || !in_range) {
         // The field of view is held to 1 um .. 1 km: 1e300 made the spacing's product overflow
         // (the sidecar said "spacing": null) and 1e-300 made it 0, both written with exit 0
         // and unreadable by gvx-prefilter.

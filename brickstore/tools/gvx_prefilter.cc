@@ -69,7 +69,9 @@ int main(int argc, char** argv) {
       const char* v = next();
       char* end = nullptr;
       const double x = std::strtod(v, &end);
-      if (!*v || std::strspn(v, "0123456789+-.eE") != std::strlen(v) || *end || !std::isfinite(x) || x < lo || x > hi || (whole && x != std::floor(x))) {
+      const bool decimal = *v && std::strspn(v, "0123456789+-.eE") == std::strlen(v);
+      if (!decimal || *end || !std::isfinite(x) || x < lo || x > hi ||
+          (whole && x != std::floor(x))) {
         std::fprintf(stderr, "gvx-prefilter: %s wants %s in [%g, %g], not '%s'\n", a.c_str(),
                      whole ? "a whole number" : "a number", lo, hi, v);
         std::exit(2);
