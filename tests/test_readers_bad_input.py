@@ -486,7 +486,8 @@ def test_output_that_is_any_file_of_the_input_is_refused(tmp_path):
     """-o naming a file that the scan is read from, other than INPUT and INPUT.json, used to
     replace it by the store (exit 0): the stem sidecar (s.raw -> s.json), a NRRD or MetaImage
     header's detached data file, a slice of the DICOM folder (named through the folder, a .dcm,
-    a hard link or a symbolic link). Refused with exit 2, every file as it was."""
+    a hard link or a symbolic link), or a new file in that folder. Refused with exit 2, every
+    file as it was."""
     (tmp_path / "s.raw").write_bytes(bytes(range(64)))
     (tmp_path / "s.json").write_text('{"dims": [4, 4, 4], "dtype": "uint8"}')
     (tmp_path / "n.bin").write_bytes(bytes(range(64)))
@@ -509,7 +510,10 @@ def test_output_that_is_any_file_of_the_input_is_refused(tmp_path):
                      (dcm, dcm / ".." / "dcm" / "img000.dcm"),
                      (paths[0], paths[3]),
                      (dcm, tmp_path / "sub" / "hard.gvx"),
-                     (dcm, tmp_path / "sub" / "soft.gvx")):
+                     (dcm, tmp_path / "sub" / "soft.gvx"),
+                     # a new store inside the DICOM folder: the next run over it would parse it
+                     (dcm, dcm / "new.gvx"),
+                     (paths[0], tmp_path / "sub" / ".." / "dcm" / "new.gvx")):
         r = run([tool("gvx-prefilter"), src, "-o", out, "--quiet"], check=False)
         assert r.returncode == 2, (src, out, r.returncode, r.stderr)
         assert "input" in r.stderr.splitlines()[0], (src, out, r.stderr)

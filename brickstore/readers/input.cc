@@ -81,7 +81,25 @@ std::string Resolved(const std::string& p) {
 
 Status CheckOutputIsNotInput(const std::string& input, const std::string& output) {
   struct stat out_st, in_st;
-  if (stat(output.c_str(), &out_st) != 0) return Status::Ok();  // nothing there to replace
+  const bool folder = stat(input.c_str(), &in_st) == 0 && S_ISDIR(in_st.st_mode);
+  const bool dicom = folder || EndsWith(input, ".dcm");
+  const bool exists = stat(output.c_str(), &out_st) == 0;
+  if (dicom) {
+    // Every file of the DICOM folder is part of the scan, or may be: each is parsed, and a
+    // DICOMDIR names files below the folder too. A new store there would be parsed with the
+    // slices by the next run over the folder, so the folder is no place for it either.
+    const std::string dir = folder ? input : Dirname(input);
+    const size_t slash = output.find_last_of('/');
+    const std::string out_real =
+        exists ? Resolved(output)
+               : Resolved(Dirname(output)) + "/" +
+                     (slash == std::string::npos ? output : output.substr(slash + 1));
+    const std::string dir_real = Resolved(dir);
+    if (!dir_real.empty() && out_real.compare(0, dir_real.size() + 1, dir_real + "/") == 0)
+      return Status::Error("the output " + output + " is a file in the input's DICOM folder " +
+                           dir + "; choose another name");
+  }
+  if (!exists) return Status::Ok();  // nothing there to replace
   auto same = [&](const std::string& p) {
     return stat(p.c_str(), &in_st) == 0 && in_st.st_dev == out_st.st_dev &&
            in_st.st_ino == out_st.st_ino;
@@ -91,16 +109,8 @@ Status CheckOutputIsNotInput(const std::string& input, const std::string& output
                          "; choose another name");
   };
   std::vector<std::string> files = {input};
-  const bool folder = stat(input.c_str(), &in_st) == 0 && S_ISDIR(in_st.st_mode);
-  if (folder || EndsWith(input, ".dcm")) {
-    // Every file of the DICOM folder is part of the scan, or may be: each is parsed, and a
-    // DICOMDIR names files below the folder too.
+  if (dicom) {
     const std::string dir = folder ? input : Dirname(input);
-    const std::string out_real = Resolved(output), dir_real = Resolved(dir);
-    if (!out_real.empty() && !dir_real.empty() &&
-        out_real.compare(0, dir_real.size() + 1, dir_real + "/") == 0)
-      return Status::Error("the output " + output + " is a file in the input's DICOM folder " +
-                           dir + "; choose another name");
     if (DIR* d = opendir(dir.c_str())) {  // hard links from elsewhere to its files
       while (const dirent* e = readdir(d)) files.push_back(dir + "/" + e->d_name);
       closedir(d);
