@@ -34,22 +34,60 @@ def run(args, check=True, **kw):
     return subprocess.run([str(a) for a in args], capture_output=True, text=True, check=check, **kw)
 
 
-def signal_while_writing(argv, folder, pattern, sig, timeout):
-    """Runs argv with `sig` at its default disposition, sends it `sig` as soon as a file matching
-    `pattern` (its temporary) appears in `folder`, and returns its exit status. A shell that runs
-    the tests in the background hands them SIGINT ignored, and a tool rightly leaves an ignored
-    signal ignored: a small Python resets it and execs the tool (a default disposition survives
-    exec; preexec_fn is unsafe once the test process has threads)."""
+def signal_while_writing(argv, folder, pattern, sig, timeout, attempts=5):
+    """Runs argv with `sig` at its default disposition, sends it `sig` while it writes its
+    temporary (a file matching `pattern` in `folder`), and returns its exit status. A shell that
+    runs the tests in the background hands them SIGINT ignored, and a tool rightly leaves an
+    ignored signal ignored: a small Python resets it and execs the tool (a default disposition
+    survives exec; preexec_fn is unsafe once the test process has threads).
+
+    "While it writes" is made certain, not left to the scheduler: once the temporary appears the
+    tool is stopped (SIGSTOP) and `folder` is looked at while nothing moves. The temporary still
+    there and every other file as it was before the run means the write is under way; `sig` is
+    sent then, and the tool handles it as it continues, before anything else. A tool found past
+    that point (a busy machine may not run this loop until the write is over: renamed, or the
+    tool gone) is let go; the folder is put back as it was and the run tried again, up to
+    `attempts` times, and then the test is skipped rather than failed. No temporary within
+    `timeout` s fails the test."""
     reset = (f"import os, signal, sys; signal.signal({int(sig)}, signal.SIG_DFL); "
              "os.execv(sys.argv[1], sys.argv[1:])")
-    p = subprocess.Popen([sys.executable, "-c", reset, *[str(a) for a in argv]],
-                         stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + timeout
-    while not list(folder.glob(pattern)) and p.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    assert p.poll() is None, "finished before the signal could be sent: give it more to write"
-    p.send_signal(sig)
-    return p.wait(timeout=timeout)
+    before = {f.name: f.read_bytes() for f in folder.iterdir() if f.is_file()}
+    assert all(f.is_file() for f in folder.iterdir()), "signal_while_writing keeps plain files only"
+
+    def untouched():  # apart from the temporaries of `pattern`
+        now = {f.name for f in folder.iterdir()} - {f.name for f in folder.glob(pattern)}
+        return now == set(before) and all((folder / n).read_bytes() == b for n, b in before.items())
+
+    for attempt in range(attempts):
+        p = subprocess.Popen([sys.executable, "-c", reset, *[str(a) for a in argv]],
+                             stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + timeout
+        while not list(folder.glob(pattern)) and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.002)
+        if p.poll() is None and not list(folder.glob(pattern)):
+            p.kill()
+            p.wait()
+            pytest.fail(f"{argv[0]} wrote no {pattern} within {timeout} s")
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGSTOP)
+            _, status = os.waitpid(p.pid, os.WUNTRACED)  # every thread stopped, or the tool gone
+            if os.WIFSTOPPED(status):
+                caught = bool(list(folder.glob(pattern))) and untouched()
+                if caught:
+                    os.kill(p.pid, sig)  # pending until SIGCONT, then handled first
+                os.kill(p.pid, signal.SIGCONT)
+                if caught:
+                    return p.wait(timeout=timeout)
+            else:
+                p.returncode = os.waitstatus_to_exitcode(status)
+        p.wait(timeout=timeout)  # finished before it could be caught writing: put back, again
+        for f in folder.iterdir():
+            if f.name not in before:
+                f.unlink()
+        for n, b in before.items():
+            if (folder / n).read_bytes() != b:
+                (folder / n).write_bytes(b)
+    pytest.skip(f"{argv[0]} finished its write before it could be signalled, {attempts} times")
 
 
 def phantom_store(work, name, dims=(64, 64, 64), codec=None, brick=16, seed=None, extra=(),
