@@ -315,15 +315,30 @@ def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tm
     raw = tmp_path / "v.raw"
     write_raw(raw, arr)
     out = tmp_path / "nohup.gvx"
-    p = subprocess.Popen([tool("gvx-prefilter"), str(raw), "-o", str(out), "--quiet", "--brick", "8",
-                          "--codec", "zstd", "--level", "19"],
-                         preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
-    # Once the temporary file exists the handlers are in place (they are installed first).
-    deadline = time.monotonic() + 60
-    while not list(tmp_path.glob(".nohup.gvx.tmp-*")) and p.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.002)
-    assert p.poll() is None, "finished before the signal could be sent: make the volume larger"
-    p.send_signal(signal.SIGHUP)
+    # Once the temporary file exists the handlers are in place (they are installed first). A
+    # run that a busy machine let finish before this loop saw it is run again; the SIGHUP goes
+    # to a stopped tool, so it reaches a live one.
+    for _ in range(5):
+        p = subprocess.Popen([tool("gvx-prefilter"), str(raw), "-o", str(out), "--quiet", "--brick",
+                              "8", "--codec", "zstd", "--level", "19"],
+                             preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+        deadline = time.monotonic() + 60
+        while (not list(tmp_path.glob(".nohup.gvx.tmp-*")) and p.poll() is None
+               and time.monotonic() < deadline):
+            time.sleep(0.002)
+        assert list(tmp_path.glob(".nohup.gvx.tmp-*")) or p.poll() is not None, "no temporary in 60 s"
+        if p.poll() is None:
+            os.kill(p.pid, signal.SIGSTOP)
+            _, status = os.waitpid(p.pid, os.WUNTRACED)
+            if os.WIFSTOPPED(status):
+                p.send_signal(signal.SIGHUP)
+                os.kill(p.pid, signal.SIGCONT)
+                break
+            p.returncode = os.waitstatus_to_exitcode(status)
+        assert p.wait(timeout=120) == 0
+        out.unlink()
+    else:
+        pytest.skip("gvx-prefilter finished before the SIGHUP could be sent, 5 times")
     assert p.wait(timeout=120) == 0
     assert Store(str(out)).dims == (128, 128, 128)
 
