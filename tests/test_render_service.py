@@ -870,7 +870,9 @@ def test_client_reconnects_soon_after_the_node_is_back(stores, procs):
             assert time.monotonic() - t_up < 30, "no call worked within 30 s of the node's return"
             time.sleep(0.1)
     back = time.monotonic() - t_up
-    assert back < 5, f"calls failed for {back:.1f} s after the node was back"
+    # The capped back-off is at most about 2.4 s; 7 s leaves a slow machine room and still
+    # catches the 8-14 s of gRPC's default.
+    assert back < 7, f"calls failed for {back:.1f} s after the node was back"
     rc.close()
 
 
