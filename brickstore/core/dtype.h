@@ -66,4 +66,15 @@ inline bool IsVoxelValue(DType dtype, float value) {
   return false;
 }
 
+// Writes `v`, converted to `dtype` (truncated toward zero for an integer type; REQUIRES: within
+// its range), as element i of the voxel array `dst` of that dtype.
+inline void StoreVoxel(DType dtype, void* dst, size_t i, double v) {
+  switch (dtype) {
+    case DType::kUInt8: static_cast<uint8_t*>(dst)[i] = uint8_t(v); break;
+    case DType::kInt16: static_cast<int16_t*>(dst)[i] = int16_t(v); break;
+    case DType::kUInt16: static_cast<uint16_t*>(dst)[i] = uint16_t(v); break;
+    case DType::kFloat32: static_cast<float*>(dst)[i] = float(v); break;
+  }
+}
+
 }  // namespace gvx

@@ -24,6 +24,7 @@
 #include <vector>
 
 #include "brickstore/core/crc32c.h"
+#include "brickstore/core/dtype.h"
 #include "brickstore/core/prefilter.h"
 #include "brickstore/core/store_reader.h"
 #include "brickstore/core/store_writer.h"
@@ -368,12 +369,7 @@ class HalfFlat : public SlabSource {
       for (uint32_t y = 0; y < info_.dims[1]; ++y)
         for (uint32_t x = 0; x < info_.dims[0]; ++x, ++i) {
           const uint32_t v = x < 16 ? 7 : (x + 2 * y + 3 * (z0 + k)) % 200 + 10;
-          switch (info_.dtype) {
-            case DType::kUInt8: static_cast<uint8_t*>(dst)[i] = uint8_t(v); break;
-            case DType::kInt16: static_cast<int16_t*>(dst)[i] = int16_t(v); break;
-            case DType::kUInt16: static_cast<uint16_t*>(dst)[i] = uint16_t(v); break;
-            case DType::kFloat32: static_cast<float*>(dst)[i] = float(v); break;
-          }
+          StoreVoxel(info_.dtype, dst, i, v);
         }
     return Status::Ok();
   }

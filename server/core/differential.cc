@@ -15,6 +15,7 @@
 #include <utility>
 #include <vector>
 
+#include "brickstore/core/dtype.h"
 #include "brickstore/core/phantom.h"
 #include "brickstore/core/prefilter.h"
 #include "server/core/reference.h"
@@ -161,15 +162,8 @@ class LevelVolume : public SlabSource {
   const VolumeInfo& info() const override { return info_; }
   Status ReadSlices(uint32_t z0, uint32_t n, void* dst) override {
     const size_t plane = size_t(info_.dims[0]) * info_.dims[1];
-    for (size_t i = 0; i < plane * n; ++i) {
-      const double v = data_->v[size_t(z0) * plane + i];
-      switch (info_.dtype) {
-        case DType::kUInt8: static_cast<uint8_t*>(dst)[i] = uint8_t(v); break;
-        case DType::kInt16: static_cast<int16_t*>(dst)[i] = int16_t(v); break;
-        case DType::kUInt16: static_cast<uint16_t*>(dst)[i] = uint16_t(v); break;
-        case DType::kFloat32: static_cast<float*>(dst)[i] = float(v); break;
-      }
-    }
+    for (size_t i = 0; i < plane * n; ++i)
+      StoreVoxel(info_.dtype, dst, i, data_->v[size_t(z0) * plane + i]);
     return Status::Ok();
   }
 
