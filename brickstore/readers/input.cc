@@ -14,6 +14,8 @@
 #include <cstdlib>
 #include <vector>
 
+#include "brickstore/core/cli_args.h"
+
 namespace gvx {
 namespace {
 bool EndsWith(std::string s, const std::string& suffix) {
@@ -100,10 +102,6 @@ Status CheckOutputIsNotInput(const std::string& input, const std::string& output
                            dir + "; choose another name");
   }
   if (!exists) return Status::Ok();  // nothing there to replace
-  auto same = [&](const std::string& p) {
-    return stat(p.c_str(), &in_st) == 0 && in_st.st_dev == out_st.st_dev &&
-           in_st.st_ino == out_st.st_ino;
-  };
   auto refuse = [&](const std::string& p) {
     return Status::Error("the output " + output + " is the input file " + p +
                          "; choose another name");
@@ -127,7 +125,7 @@ Status CheckOutputIsNotInput(const std::string& input, const std::string& output
       files.push_back(input.substr(0, dot) + ".json");
   }
   for (const std::string& p : files)
-    if (!p.empty() && same(p)) return refuse(p);
+    if (!p.empty() && SameFile(p, output)) return refuse(p);
   return Status::Ok();
 }
 

@@ -13,9 +13,8 @@
 #include <exception>
 #include <vector>
 
-#include <sys/stat.h>
-
 #include "brickstore/core/atomic_file.h"
+#include "brickstore/core/cli_args.h"
 #include "brickstore/core/store_reader.h"
 #include "brickstore/core/thread_pool.h"
 
@@ -220,9 +219,7 @@ int Main(int argc, char** argv) {
   if (!s.ok()) { std::fprintf(stderr, "gvx-inspect: %s\n", s.message().c_str()); return 1; }
   if (extract >= 0) {
     // The store is read to the end of the extraction; renamed over it, the level replaced it.
-    struct stat so, ss;
-    if (stat(out.c_str(), &so) == 0 && stat(store.c_str(), &ss) == 0 && so.st_dev == ss.st_dev &&
-        so.st_ino == ss.st_ino) {
+    if (gvx::SameFile(out, store)) {
       std::fprintf(stderr, "gvx-inspect: -o %s is the STORE: it would be overwritten\n",
                    out.c_str());
       return 2;

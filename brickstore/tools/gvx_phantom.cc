@@ -19,6 +19,7 @@
 #include <vector>
 
 #include "brickstore/core/atomic_file.h"
+#include "brickstore/core/cli_args.h"
 #include "brickstore/core/brick_format.h"
 #include "brickstore/core/json_writer.h"
 #include "brickstore/core/phantom.h"
@@ -84,13 +85,12 @@ int main(int argc, char** argv) {
       // Parsed whole and decimal only: "abc" or "3x" is a usage error, not 0 or 3, and so are
       // " 5", "0x10" and "inf", which strtod alone takes.
       const char* v = argv[++i];
-      char* end = nullptr;
-      const double x = std::strtod(v, &end);
       const bool seed = a == "--seed";
-      const bool decimal = *v && std::strspn(v, "0123456789+-.eE") == std::strlen(v);
+      double x = 0;
+      const bool decimal = gvx::DecimalNumber(v, &x);
       const bool in_range = seed ? x >= 0 && x <= 4294967295.0 && x == std::floor(x)
                                  : x >= 1e-3 && x <= 1e6;
-      if (!decimal || *end || !std::isfinite(x) || !in_range) {
+      if (!decimal || !in_range) {
         // The field of view is held to 1 um .. 1 km: 1e300 made the spacing's product overflow
         // (the sidecar said "spacing": null) and 1e-300 made it 0, both written with exit 0
         // and unreadable by gvx-prefilter.

@@ -15,6 +15,7 @@
 #include <string>
 
 #include "brickstore/core/atomic_file.h"
+#include "brickstore/core/cli_args.h"
 #include "brickstore/core/prefilter.h"
 #include "brickstore/core/thread_pool.h"
 #include "brickstore/readers/input.h"
@@ -67,11 +68,8 @@ int main(int argc, char** argv) {
     // spaces, hexadecimal such as "0x10", and "inf").
     auto number = [&](double lo, double hi, bool whole) -> double {
       const char* v = next();
-      char* end = nullptr;
-      const double x = std::strtod(v, &end);
-      const bool decimal = *v && std::strspn(v, "0123456789+-.eE") == std::strlen(v);
-      if (!decimal || *end || !std::isfinite(x) || x < lo || x > hi ||
-          (whole && x != std::floor(x))) {
+      double x = 0;
+      if (!gvx::DecimalNumber(v, &x) || x < lo || x > hi || (whole && x != std::floor(x))) {
         std::fprintf(stderr, "gvx-prefilter: %s wants %s in [%g, %g], not '%s'\n", a.c_str(),
                      whole ? "a whole number" : "a number", lo, hi, v);
         std::exit(2);

@@ -29,6 +29,7 @@
 #include <unistd.h>
 
 #include "brickstore/core/atomic_file.h"
+#include "brickstore/core/cli_args.h"
 #ifdef GVX_HAVE_METADATA_NOTES
 #include "brickstore/metadata/metadata_notes.h"
 #endif
@@ -142,13 +143,6 @@ bool FolderWritable(const std::string& opt, const std::string& path) {
   return true;
 }
 
-// Whether `a` and `b` name one existing file (the same inode: another spelling, a link).
-bool SameFile(const std::string& a, const std::string& b) {
-  struct stat sa, sb;
-  return stat(a.c_str(), &sa) == 0 && stat(b.c_str(), &sb) == 0 && sa.st_dev == sb.st_dev &&
-         sa.st_ino == sb.st_ino;
-}
-
 // The memory this process may use: the machine's, or the address-space limit where one is set.
 double MemoryLimitBytes() {
   double bytes = double(sysconf(_SC_PHYS_PAGES)) * double(sysconf(_SC_PAGESIZE));
@@ -158,20 +152,10 @@ double MemoryLimitBytes() {
   return bytes;
 }
 
-// Whether `t` is one decimal number and nothing else: digits, a sign, a point and an exponent
-// only (strtod alone also takes leading spaces, hexadecimal such as "0x10", and "inf"), and
-// finite; its value in *x.
-bool DecimalNumber(const std::string& t, double* x) {
-  if (t.empty() || t.find_first_not_of("0123456789+-.eE") != std::string::npos) return false;
-  char* end = nullptr;
-  *x = std::strtod(t.c_str(), &end);
-  return *end == '\0' && std::isfinite(*x);
-}
-
 // The whole of `t` as one finite decimal number, else exits with a usage error naming the option.
 double Number(const std::string& opt, const std::string& t) {
   double x = 0;
-  if (!DecimalNumber(t, &x)) {
+  if (!gvx::DecimalNumber(t, &x)) {
     std::fprintf(stderr, "gvx-snap: %s wants a number, not '%s'\n", opt.c_str(), t.c_str());
     std::exit(2);
   }
@@ -197,7 +181,7 @@ bool Numbers(const std::string& t, int n, double* out) {
   for (int i = 0; i < n; ++i) {
     const size_t comma = i + 1 < n ? t.find(',', at) : t.size();
     if (comma == std::string::npos) return false;
-    if (!DecimalNumber(t.substr(at, comma - at), &out[i])) return false;
+    if (!gvx::DecimalNumber(t.substr(at, comma - at), &out[i])) return false;
     at = comma + 1;
   }
   return true;
@@ -410,7 +394,7 @@ int main(int argc, char** argv) {
   for (const auto& [opt, p] : {std::pair<const char*, std::string>{"-o", out},
                                {"--depth", depth_path},
                                {"--depth's sidecar", depth_path.empty() ? "" : depth_path + ".json"}}) {
-    if (!p.empty() && SameFile(p, store)) {
+    if (!p.empty() && gvx::SameFile(p, store)) {
       std::fprintf(stderr, "gvx-snap: %s %s is the STORE: it would be overwritten\n", opt,
                    p.c_str());
       return 2;
