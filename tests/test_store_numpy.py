@@ -875,3 +875,32 @@ def test_constant_entries_are_checked_by_both_readers(tmp_path, dtype, fields, e
     if "value" in fields:
         with pytest.raises(ValueError, match=r"brick \(0, 0, 0, 0\) is constant with value"):
             Store(str(bad)).brick(0, 0, 0, 0)
+
+
+
+def test_a_store_replaced_under_its_name_is_read_from_the_file_opened(tmp_path):
+    """A Store reads its bricks from the file it opened, as the C++ reader does: the writer
+    replaces a store by renaming a new file onto its name, and the reader used to open the name
+    again for every brick, so a notebook holding a Store across a second gvx-prefilter run got
+    the old index with the new file's payloads: the new scan's voxels, without a word."""
+    rng = np.random.default_rng(8)
+    old = rng.integers(0, 3000, size=(20, 18, 24)).astype(np.uint16)
+    new = (old + 1000).astype(np.uint16)  # the same layout, other voxels
+    path = tmp_path / "s.gvx"
+    for verify in (False, True):
+        write_raw(tmp_path / "v.raw", old)
+        run([tool("gvx-prefilter"), tmp_path / "v.raw", "-o", path, "--brick", "8", "--codec",
+             "none", "--quiet"])
+        st = Store(str(path), verify=verify)
+        write_raw(tmp_path / "v.raw", new)
+        run([tool("gvx-prefilter"), tmp_path / "v.raw", "-o", path, "--brick", "8", "--codec",
+             "none", "--quiet"])
+        np.testing.assert_array_equal(st.level_array(0), old)
+        np.testing.assert_array_equal(Store(str(path)).level_array(0), new)
+        st.close()
+        with pytest.raises(ValueError, match="closed"):
+            st.brick(0, 0, 0, 0)
+    with Store(str(path)) as st:  # a context manager closes it
+        assert st.brick(0, 0, 0, 0).shape == (st.side,) * 3
+    with pytest.raises(ValueError, match="closed"):
+        st.brick(0, 0, 0, 0)

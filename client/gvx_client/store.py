@@ -3,13 +3,15 @@
 It shares no code with the C++ reader, so tests use it as an independent check of what the
 pre-filter wrote. Reads are by (level, x, y, z) and variant (``"mean"``, and for version-2
 stores with extremes ``"max"`` and ``"min"``); ``level_array`` reassembles a whole level.
-Compressed bricks need the optional ``zstandard`` / ``lz4`` packages.
+Compressed bricks need the optional ``zstandard`` / ``lz4`` packages. A ``Store`` may be read
+from several threads at once (positioned reads of one file descriptor); ``close`` it last.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import stat
 import struct
 from dataclasses import dataclass
 
@@ -172,78 +174,126 @@ def decode_payload(codec: int, data: bytes, expected: int, what: str) -> bytes:
     return data
 
 class Store:
-    """An open ``.gvx`` store. Opening always checks the header's geometry and that the index
-    and metadata lie inside the file (a damaged or crafted store is a ValueError, never a hang or
-    an unbounded allocation). ``verify=True`` also checks the header, index and metadata CRCs
-    and the entries' codecs, flags, payload extents and constant entries on open, and each
-    brick's CRC when it is read (slow in Python). A brick that does not decode to exactly one
-    brick, or a constant one whose value is not of the dtype, is a ValueError."""
+    """An open ``.gvx`` store, read through the file it opened until ``close()`` (or the end
+    of a ``with`` block): a store replaced under its name meanwhile, as the writer replaces one
+    (a new file renamed onto the name), is not mixed in. Opening always checks the header's
+    geometry and that the index and metadata lie inside the file (a damaged or crafted store is
+    a ValueError, never a hang or an unbounded allocation). ``verify=True`` also checks the
+    header, index and metadata CRCs and the entries' codecs, flags, payload extents and constant
+    entries on open, and each brick's CRC when it is read (slow in Python). A brick that does
+    not decode to exactly one brick, or a constant one whose value is not of the dtype, is a
+    ValueError."""
 
     def __init__(self, path: str, verify: bool = False):
         self.path = path
         self.verify = verify
-        with open(path, "rb") as f:
-            file_bytes = os.fstat(f.fileno()).st_size
-            raw = f.read(512)
-            if len(raw) < 512:
-                raise ValueError(f"{path}: shorter than a GVX header")
-            fields = _HEADER.unpack(raw)
-            if fields[0] != b"GVXBRICK":
-                raise ValueError(f"{path}: not a GVX store")
-            (self.version, header_bytes, dtype, self.brick_size, self.apron,
-             self.num_levels) = fields[1:7]
-            self.dims = tuple(fields[7:10])
-            self.alignment = fields[10]
-            self.index_offset, self.index_count, self.meta_offset, self.meta_bytes = fields[11:15]
-            self.patient_matrix = np.array(fields[15:31], dtype=np.float64).reshape(4, 4)
-            self.value_min, self.value_max, self.window_center, self.window_width = fields[31:35]
-            self.rescale_slope = fields[37] or 1.0
-            self.rescale_intercept = fields[38]
-            if self.version not in (1, 2):
-                raise ValueError(f"{path}: unsupported store version {self.version}")
-            # Version 1 has the mean pyramid only (the field's bytes are reserved zero there).
-            self.variants = 1 if self.version == 1 else fields[39]
-            if self.variants not in (1, 3):
-                raise ValueError(f"{path}: invalid variant count {self.variants}")
-            if verify and crc32c(raw[:508]) != fields[-1]:
-                raise ValueError(f"{path}: header checksum mismatch")
-            if dtype not in _DTYPES:
-                raise ValueError(f"{path}: invalid dtype {dtype} in header")
-            self.dtype = np.dtype(_DTYPES[dtype])
-            a = self.alignment
-            if (header_bytes != 512 or not brick_geometry_in_bounds(self.brick_size, self.apron)
-                    or not 8 <= a <= 1 << 30 or a & (a - 1)
-                    or 0 in self.dims):
-                raise ValueError(f"{path}: invalid brick geometry or layout in header")
-            # The geometry before anything is sized from the header.
-            self.levels, first = _pyramid(self.dims, self.brick_size, path)
-            self.bricks_per_variant = first
-            if len(self.levels) != self.num_levels or first * self.variants != self.index_count:
-                raise ValueError(f"{path}: pyramid geometry disagrees with the header")
-            index_bytes = self.index_count * 32
-            if (self.index_offset > file_bytes or index_bytes > file_bytes - self.index_offset
-                    or self.meta_offset > file_bytes
-                    or self.meta_bytes > file_bytes - self.meta_offset):
-                raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
-            if self.meta_bytes > MAX_METADATA_BYTES:
-                raise ValueError(f"{path}: metadata of {self.meta_bytes} bytes is over the limit")
-            f.seek(self.index_offset)
-            index = f.read(self.index_count * 32)
-            f.seek(self.meta_offset)
-            meta = f.read(self.meta_bytes)
-            if verify:
-                index_crc, meta_crc = fields[35:37]
-                if len(index) != self.index_count * 32 or crc32c(index) != index_crc:
-                    raise ValueError(f"{path}: brick index checksum mismatch")
-                if len(meta) != self.meta_bytes or crc32c(meta) != meta_crc:
-                    raise ValueError(f"{path}: metadata checksum mismatch")
-            if len(index) != index_bytes or len(meta) != self.meta_bytes:
-                raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
-            self.entries = np.frombuffer(index, dtype=_ENTRY)
-            try:
-                self.meta = json.loads(meta.decode("utf-8"))
-            except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, or nested too deep
-                raise ValueError(f"{path}: metadata is not valid JSON") from e
+        self._fd = None  # (for __del__ when the open fails)
+        # Held open until close(): the writer replaces a store by renaming a new file onto its
+        # name, and bricks read by name again would be the new file's under the old index.
+        # O_NONBLOCK: opening a FIFO for reading would wait for a writer (no effect on files).
+        self._fd = os.open(path, os.O_RDONLY | getattr(os, "O_CLOEXEC", 0)
+                           | getattr(os, "O_NONBLOCK", 0))
+        try:
+            st = os.fstat(self._fd)
+            if not stat.S_ISREG(st.st_mode):
+                raise ValueError(f"{path}: not a regular file")
+            self._open(st.st_size)
+        except BaseException:
+            self.close()
+            raise
+
+    def _read(self, offset: int, n: int) -> bytes:
+        """Up to ``n`` bytes at ``offset`` of the file opened (short at its end)."""
+        if self._fd is None:
+            raise ValueError(f"{self.path}: the store is closed")
+        parts = []
+        while n > 0:  # pread may return less than asked for (large reads, signals)
+            b = os.pread(self._fd, n, offset)
+            if not b:
+                break
+            parts.append(b)
+            offset += len(b)
+            n -= len(b)
+        return b"".join(parts)
+
+    def close(self) -> None:
+        """Closes the file; reading a brick afterwards is a ValueError. Idempotent."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:  # at interpreter exit os may be gone already
+            pass
+
+    def _open(self, file_bytes: int) -> None:
+        path, verify = self.path, self.verify
+        raw = self._read(0, 512)
+        if len(raw) < 512:
+            raise ValueError(f"{path}: shorter than a GVX header")
+        fields = _HEADER.unpack(raw)
+        if fields[0] != b"GVXBRICK":
+            raise ValueError(f"{path}: not a GVX store")
+        (self.version, header_bytes, dtype, self.brick_size, self.apron,
+         self.num_levels) = fields[1:7]
+        self.dims = tuple(fields[7:10])
+        self.alignment = fields[10]
+        self.index_offset, self.index_count, self.meta_offset, self.meta_bytes = fields[11:15]
+        self.patient_matrix = np.array(fields[15:31], dtype=np.float64).reshape(4, 4)
+        self.value_min, self.value_max, self.window_center, self.window_width = fields[31:35]
+        self.rescale_slope = fields[37] or 1.0
+        self.rescale_intercept = fields[38]
+        if self.version not in (1, 2):
+            raise ValueError(f"{path}: unsupported store version {self.version}")
+        # Version 1 has the mean pyramid only (the field's bytes are reserved zero there).
+        self.variants = 1 if self.version == 1 else fields[39]
+        if self.variants not in (1, 3):
+            raise ValueError(f"{path}: invalid variant count {self.variants}")
+        if verify and crc32c(raw[:508]) != fields[-1]:
+            raise ValueError(f"{path}: header checksum mismatch")
+        if dtype not in _DTYPES:
+            raise ValueError(f"{path}: invalid dtype {dtype} in header")
+        self.dtype = np.dtype(_DTYPES[dtype])
+        a = self.alignment
+        if (header_bytes != 512 or not brick_geometry_in_bounds(self.brick_size, self.apron)
+                or not 8 <= a <= 1 << 30 or a & (a - 1)
+                or 0 in self.dims):
+            raise ValueError(f"{path}: invalid brick geometry or layout in header")
+        # The geometry before anything is sized from the header.
+        self.levels, first = _pyramid(self.dims, self.brick_size, path)
+        self.bricks_per_variant = first
+        if len(self.levels) != self.num_levels or first * self.variants != self.index_count:
+            raise ValueError(f"{path}: pyramid geometry disagrees with the header")
+        index_bytes = self.index_count * 32
+        if (self.index_offset > file_bytes or index_bytes > file_bytes - self.index_offset
+                or self.meta_offset > file_bytes
+                or self.meta_bytes > file_bytes - self.meta_offset):
+            raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
+        if self.meta_bytes > MAX_METADATA_BYTES:
+            raise ValueError(f"{path}: metadata of {self.meta_bytes} bytes is over the limit")
+        index = self._read(self.index_offset, index_bytes)
+        meta = self._read(self.meta_offset, self.meta_bytes)
+        if verify:
+            index_crc, meta_crc = fields[35:37]
+            if len(index) != self.index_count * 32 or crc32c(index) != index_crc:
+                raise ValueError(f"{path}: brick index checksum mismatch")
+            if len(meta) != self.meta_bytes or crc32c(meta) != meta_crc:
+                raise ValueError(f"{path}: metadata checksum mismatch")
+        if len(index) != index_bytes or len(meta) != self.meta_bytes:
+            raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
+        self.entries = np.frombuffer(index, dtype=_ENTRY)
+        try:
+            self.meta = json.loads(meta.decode("utf-8"))
+        except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, or nested too deep
+            raise ValueError(f"{path}: metadata is not valid JSON") from e
         if verify:
             flags = self.entries["flags"]
             stored = (flags & CONSTANT) == 0
@@ -299,9 +349,7 @@ class Store:
         what = f"{self.path}: {variant} brick {(level, x, y, z)}"
         if e["flags"] & CONSTANT:
             return constant_brick(e["value"], self.dtype, s, what)
-        with open(self.path, "rb") as f:
-            f.seek(int(e["offset"]))
-            data = f.read(int(e["stored_bytes"]))
+        data = self._read(int(e["offset"]), int(e["stored_bytes"]))
         if len(data) != int(e["stored_bytes"]):
             raise ValueError(f"{what} is past the end of the file (truncated store?)")
         if self.verify and crc32c(data) != int(e["crc32c"]):
