@@ -904,3 +904,33 @@ def test_a_store_replaced_under_its_name_is_read_from_the_file_opened(tmp_path):
         assert st.brick(0, 0, 0, 0).shape == (st.side,) * 3
     with pytest.raises(ValueError, match="closed"):
         st.brick(0, 0, 0, 0)
+
+
+
+def test_an_entry_is_checked_before_its_payload_is_read(tmp_path):
+    """Reading a brick checks its entry's codec, extent and size first (with or without
+    verify), so that a crafted entry is a ValueError naming the brick and costs at most one
+    brick's bytes: an offset of 2^63 - 1 was an OSError (EINVAL) from the read. verify=True
+    checks every entry's size on open, as gvx-inspect does: an uncompressed payload two bytes
+    short opened and failed only when read, and an extent whose end wraps past 2^64 passed."""
+    good = small_store(tmp_path)
+    s = Store(str(good))
+    i, key = stored_level0_brick(s)
+    n = int(s.entries["stored_bytes"][i])
+    assert n == s.side**3 * s.dtype.itemsize
+    far = craft(good, tmp_path / "far.gvx", entries={i: {"offset": (1 << 63) - 1}})
+    with pytest.raises(ValueError, match=rf"brick \(0, {key[0]}, {key[1]}, {key[2]}\) points "
+                                         "past the payload area"):
+        Store(str(far)).brick(0, *key)
+    short = craft(good, tmp_path / "short.gvx", entries={i: {"stored_bytes": n - 2}})
+    with pytest.raises(ValueError, match=f"stores {n - 2} bytes as none, impossible for a brick"):
+        Store(str(short)).brick(0, *key)
+    with pytest.raises(ValueError, match=rf"{short}: mean brick \(0, {key[0]}, {key[1]}, "
+                                         rf"{key[2]}\) stores {n - 2} bytes as none"):
+        Store(str(short), verify=True)
+    wraps = craft(good, tmp_path / "wraps.gvx", entries={i: {"offset": (1 << 64) - 16}})
+    with pytest.raises(ValueError, match="points past the payload area"):
+        Store(str(wraps), verify=True)
+    r = run([tool("gvx-inspect"), wraps], check=False)  # the C++ reader agrees
+    assert r.returncode == 1 and "points past the payload area" in r.stderr, r.stderr
+    assert Store(str(good), verify=True).key_of(i) == ("mean", 0, *key)

@@ -48,6 +48,7 @@ def brick_geometry_in_bounds(brick_size: int, apron: int) -> bool:
     return MIN_BRICK_SIZE <= brick_size <= MAX_BRICK_SIZE and apron <= min(brick_size, MAX_APRON)
 CONSTANT = 1
 SUBTREE_CONSTANT = 2
+CODEC_NAMES = {0: "none", 1: "lz4", 2: "zstd"}  # entry codec ids (docs/brick-format.md, 5)
 
 
 def _crc32c_table():
@@ -179,10 +180,11 @@ class Store:
     (a new file renamed onto the name), is not mixed in. Opening always checks the header's
     geometry and that the index and metadata lie inside the file (a damaged or crafted store is
     a ValueError, never a hang or an unbounded allocation). ``verify=True`` also checks the
-    header, index and metadata CRCs and the entries' codecs, flags, payload extents and constant
-    entries on open, and each brick's CRC when it is read (slow in Python). A brick that does
-    not decode to exactly one brick, or a constant one whose value is not of the dtype, is a
-    ValueError."""
+    header, index and metadata CRCs and every entry's codec, flags, payload extent and size and
+    constant value on open, and each brick's CRC when it is read (slow in Python). Reading a
+    brick checks its own entry's codec, extent and size first, with or without ``verify``, so
+    that it reads at most one brick's bytes. A brick that does not decode to exactly one brick,
+    or a constant one whose value is not of the dtype, is a ValueError."""
 
     def __init__(self, path: str, verify: bool = False):
         self.path = path
@@ -316,9 +318,19 @@ class Store:
             if np.any(bad):
                 raise ValueError(f"{path}: a constant entry has value {float(values[bad][0])!r}, "
                                  f"which is not a {self.dtype.name} value")
-            end = self.entries["offset"] + self.entries["stored_bytes"].astype(np.uint64)
-            if np.any(stored & (end > np.uint64(self.index_offset))):
+            # Compared without overflow: offset + stored_bytes wraps in uint64.
+            offset, size = self.entries["offset"], self.entries["stored_bytes"].astype(np.uint64)
+            end = np.uint64(self.index_offset)
+            if np.any(stored & ((offset > end) | (size > end - np.minimum(offset, end)))):
                 raise ValueError(f"{path}: an entry points past the payload area")
+            codec = self.entries["codec"]
+            impossible = stored & np.where(codec == 0, size != self.brick_bytes,
+                                           size >= self.brick_bytes)
+            if np.any(impossible):
+                i = int(np.flatnonzero(impossible)[0])
+                variant, *key = self.key_of(i)
+                raise ValueError(f"{path}: {variant} brick {tuple(key)} "
+                                 f"{self._payload_problem(self.entries[i])} (corrupt store)")
         n0 = self.levels[0].bricks[0] * self.levels[0].bricks[1] * self.levels[0].bricks[2]
         for v in range(1, self.variants):
             if self.entries[v * first : v * first + n0].tobytes() != self.entries[:n0].tobytes():
@@ -327,6 +339,35 @@ class Store:
     @property
     def side(self) -> int:
         return self.brick_size + 2 * self.apron
+
+    @property
+    def brick_bytes(self) -> int:
+        """Bytes of one decoded brick: side^3 voxels of the dtype, apron included."""
+        return self.side**3 * self.dtype.itemsize
+
+    def key_of(self, i: int) -> tuple:
+        """(variant, level, x, y, z) of index entry ``i`` (the inverse of ``index``)."""
+        v, p = divmod(int(i), self.bricks_per_variant)
+        level = max(l for l, lv in enumerate(self.levels) if lv.first <= p)
+        lv = self.levels[level]
+        yz, x = divmod(p - lv.first, lv.bricks[0])
+        z, y = divmod(yz, lv.bricks[1])
+        return VARIANTS[v], level, x, y, z
+
+    def _payload_problem(self, e):
+        """Why stored entry ``e`` cannot hold one brick, or None (docs/brick-format.md,
+        section 4): an unknown codec, a payload reaching past the payload area, or a size no
+        brick has in its codec. Checked before anything is read for it, so that a crafted
+        entry costs at most one brick's bytes."""
+        codec, offset, n = int(e["codec"]), int(e["offset"]), int(e["stored_bytes"])
+        if codec not in CODEC_NAMES:
+            return f"has unknown codec {codec}"
+        if offset > self.index_offset or n > self.index_offset - offset:
+            return "points past the payload area"
+        if n != self.brick_bytes if codec == 0 else n >= self.brick_bytes:
+            return (f"stores {n} bytes as {CODEC_NAMES[codec]}, impossible for a brick of "
+                    f"{self.brick_bytes} bytes")
+        return None
 
     @property
     def variant_names(self) -> tuple:
@@ -349,12 +390,15 @@ class Store:
         what = f"{self.path}: {variant} brick {(level, x, y, z)}"
         if e["flags"] & CONSTANT:
             return constant_brick(e["value"], self.dtype, s, what)
+        why = self._payload_problem(e)
+        if why:
+            raise ValueError(f"{what} {why} (corrupt store)")
         data = self._read(int(e["offset"]), int(e["stored_bytes"]))
         if len(data) != int(e["stored_bytes"]):
             raise ValueError(f"{what} is past the end of the file (truncated store?)")
         if self.verify and crc32c(data) != int(e["crc32c"]):
             raise ValueError(f"{what} checksum mismatch")
-        data = decode_payload(int(e["codec"]), data, s**3 * self.dtype.itemsize, what)
+        data = decode_payload(int(e["codec"]), data, self.brick_bytes, what)
         return np.frombuffer(data, dtype=self.dtype).reshape(s, s, s)
 
     def level_array(self, level: int, variant: str = "mean") -> np.ndarray:
