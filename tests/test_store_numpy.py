@@ -934,3 +934,21 @@ def test_an_entry_is_checked_before_its_payload_is_read(tmp_path):
     r = run([tool("gvx-inspect"), wraps], check=False)  # the C++ reader agrees
     assert r.returncode == 1 and "points past the payload area" in r.stderr, r.stderr
     assert Store(str(good), verify=True).key_of(i) == ("mean", 0, *key)
+
+
+
+def test_a_missing_codec_package_is_named(tmp_path, monkeypatch):
+    """An lz4 brick read without the lz4 package (not in requirements.txt) is an ImportError
+    that names the store, the brick and the package to install, not a bare 'No module named'."""
+    store = tmp_path / "l.gvx"
+    arr = np.random.default_rng(1).integers(0, 50, size=(16, 16, 16)).astype(np.uint16)
+    write_raw(tmp_path / "l.raw", arr)
+    run([tool("gvx-prefilter"), tmp_path / "l.raw", "-o", store, "--brick", "8", "--codec", "lz4",
+         "--quiet"])
+    s = Store(str(store))
+    i, key = stored_level0_brick(s, codec=1)
+    monkeypatch.setitem(sys.modules, "lz4", None)  # as if not installed
+    monkeypatch.setitem(sys.modules, "lz4.block", None)
+    with pytest.raises(ImportError, match=rf"{store}: mean brick \(0, {key[0]}, {key[1]}, "
+                                          rf"{key[2]}\) is lz4-compressed: .*pip install lz4"):
+        s.brick(0, *key)

@@ -9,6 +9,7 @@ from several threads at once (positioned reads of one file descriptor); ``close`
 
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import stat
@@ -151,6 +152,13 @@ def decode_payload(codec: int, data: bytes, expected: int, what: str) -> bytes:
     """A stored payload (codec 0 none, 1 lz4, 2 zstd) decoded to exactly ``expected`` bytes, one
     brick; anything else is a ValueError that starts with ``what``."""
     try:
+        package = {1: "lz4", 2: "zstandard"}.get(codec)
+        if package:
+            try:
+                importlib.import_module("lz4.block" if codec == 1 else package)
+            except ImportError as exc:
+                raise ImportError(f"{what} is {CODEC_NAMES[codec]}-compressed: reading it needs "
+                                  f"the {package} package (pip install {package})") from exc
         if codec == 1:
             import lz4.block
 
