@@ -877,7 +877,6 @@ def test_constant_entries_are_checked_by_both_readers(tmp_path, dtype, fields, e
             Store(str(bad)).brick(0, 0, 0, 0)
 
 
-
 def test_a_store_replaced_under_its_name_is_read_from_the_file_opened(tmp_path):
     """A Store reads its bricks from the file it opened, as the C++ reader does: the writer
     replaces a store by renaming a new file onto its name, and the reader used to open the name
@@ -904,7 +903,6 @@ def test_a_store_replaced_under_its_name_is_read_from_the_file_opened(tmp_path):
         assert st.brick(0, 0, 0, 0).shape == (st.side,) * 3
     with pytest.raises(ValueError, match="closed"):
         st.brick(0, 0, 0, 0)
-
 
 
 def test_an_entry_is_checked_before_its_payload_is_read(tmp_path):
@@ -936,7 +934,6 @@ def test_an_entry_is_checked_before_its_payload_is_read(tmp_path):
     assert Store(str(good), verify=True).key_of(i) == ("mean", 0, *key)
 
 
-
 def test_a_missing_codec_package_is_named(tmp_path, monkeypatch):
     """An lz4 brick read without the lz4 package (not in requirements.txt) is an ImportError
     that names the store, the brick and the package to install, not a bare 'No module named'."""
@@ -952,3 +949,12 @@ def test_a_missing_codec_package_is_named(tmp_path, monkeypatch):
     with pytest.raises(ImportError, match=rf"{store}: mean brick \(0, {key[0]}, {key[1]}, "
                                           rf"{key[2]}\) is lz4-compressed: .*pip install lz4"):
         s.brick(0, *key)
+
+
+def test_level_array_outside_the_pyramid_is_a_key_error(tmp_path):
+    """level_array with a level the store does not have is a KeyError naming the store, as
+    brick's is (level == num_levels was an IndexError, -1 the root)."""
+    s = Store(str(small_store(tmp_path)))
+    for level in (s.num_levels, -1):
+        with pytest.raises(KeyError, match=f"{tmp_path}.*no level {level}"):
+            s.level_array(level)

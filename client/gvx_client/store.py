@@ -411,6 +411,8 @@ class Store:
 
     def level_array(self, level: int, variant: str = "mean") -> np.ndarray:
         """The whole level of one pyramid as an array [z, y, x] of the store's dtype."""
+        if not 0 <= level < len(self.levels):
+            raise KeyError(f"{self.path}: no level {level} (the pyramid has {len(self.levels)})")
         lv = self.levels[level]
         n, a = self.brick_size, self.apron
         out = np.empty(lv.dims[::-1], dtype=self.dtype)
