@@ -958,3 +958,27 @@ def test_level_array_outside_the_pyramid_is_a_key_error(tmp_path):
     for level in (s.num_levels, -1):
         with pytest.raises(KeyError, match=f"{tmp_path}.*no level {level}"):
             s.level_array(level)
+
+
+def test_a_zstd_payload_with_bytes_after_its_frame_is_refused(tmp_path):
+    """A zstd payload that is one brick's frame and then more bytes (junk, or a second frame,
+    CRCs made to match) is not one frame (docs/brick-format.md, section 5): the C++ reader
+    refuses it (ZSTD_decompress reads on past the first frame), while the Python reader stopped
+    after the first frame and returned the brick as if nothing followed."""
+    zstandard = pytest.importorskip("zstandard")
+    good = small_store(tmp_path, "zstd")
+    s = Store(str(good))
+    i, key = stored_level0_brick(s, codec=2)
+    off, n = int(s.entries["offset"][i]), int(s.entries["stored_bytes"][i])
+    payload = good.read_bytes()[off : off + n]
+    second = zstandard.ZstdCompressor().compress(b"x")
+    for name, extra in (("junk.gvx", b"junk"), ("two.gvx", second)):
+        longer = payload + extra
+        assert len(longer) < s.brick_bytes and off + len(longer) <= s.index_offset
+        bad = craft(good, tmp_path / name, payload=(off, longer),
+                    entries={i: {"stored_bytes": len(longer), "crc32c": crc32c(longer)}})
+        r = run([tool("gvx-inspect"), bad, "--verify"], check=False)
+        assert r.returncode == 1 and "zstd payload is corrupt" in r.stderr, (name, r.stderr)
+        with pytest.raises(ValueError, match=rf"brick \(0, {key[0]}, {key[1]}, {key[2]}\): "
+                                             "payload is corrupt"):
+            Store(str(bad), verify=True).brick(0, *key)

@@ -171,7 +171,11 @@ def decode_payload(codec: int, data: bytes, expected: int, what: str) -> bytes:
             size = zstandard.frame_content_size(data)
             if size not in (-1, expected):
                 raise ValueError(f"zstd frame declares {size} bytes")
-            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected)
+            # One frame (docs/brick-format.md, section 5) and nothing after it: python-zstandard
+            # stops after the first frame and ignored what followed, where ZSTD_decompress in
+            # the C++ reader refuses junk there or a second frame past the brick's size.
+            data = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected,
+                                                           allow_extra_data=False)
         elif codec != 0:
             raise ValueError(f"unknown codec {codec}")
     except ImportError:
