@@ -6,6 +6,7 @@ store with the mean only."""
 
 import json
 import os
+import pickle
 import struct
 import subprocess
 import sys
@@ -901,6 +902,8 @@ def test_a_store_replaced_under_its_name_is_read_from_the_file_opened(tmp_path):
             st.brick(0, 0, 0, 0)
     with Store(str(path)) as st:  # a context manager closes it
         assert st.brick(0, 0, 0, 0).shape == (st.side,) * 3
+        with pytest.raises(TypeError, match="open the store again"):  # its descriptor
+            pickle.dumps(st)
     with pytest.raises(ValueError, match="closed"):
         st.brick(0, 0, 0, 0)
 

@@ -242,6 +242,11 @@ class Store:
     def __exit__(self, *exc):
         self.close()
 
+    def __getstate__(self):
+        # The descriptor number would name another file, or none, in another process.
+        raise TypeError(f"{self.path}: a Store holds an open file and cannot be pickled; open "
+                        "the store again in the other process")
+
     def __del__(self):
         try:
             self.close()
