@@ -1062,3 +1062,48 @@ def test_fetch_bricks_checks_the_stream(index_proxy, stores, payloads, variant, 
     for key, codec, data in got:
         np.testing.assert_array_equal(brickstore.decode(vol, key, codec, data, variant),
                                       st.brick(*key, variant=variant))
+
+
+@pytest.mark.parametrize("which", ["cert", "key", "token", "client-ca", "brickstore-ca"])
+@pytest.mark.parametrize("bad", ["missing", "folder", "empty", "not PEM"])
+def test_an_unusable_key_certificate_or_token_file_is_named(tmp_path, which, bad):
+    """A TLS certificate, key, client CA, token or (render node) brick store CA that is missing,
+    a folder, empty or not PEM (in a container: a secrets file the service's user cannot read,
+    or a folder the runtime made for a name that was not there) exits 2 before listening, with
+    a line naming the flag, the file and what is wrong. It used to be "cannot read the TLS key
+    or certificate file" (which, and why?), "token file F is empty" for a folder, and for an
+    empty or non-PEM file "cannot listen on 0.0.0.0:0" (exit 1) after gRPC's own errors; a bad
+    --brickstore-ca started a node that could never connect."""
+    if bad == "not PEM" and which == "token":
+        pytest.skip("a token is not PEM")
+    cert, key = self_signed(tmp_path)
+    token = tmp_path / "token"
+    token.write_text("0123456789abcdef0123\n")
+    f = tmp_path / "bad"
+    if bad == "folder":
+        f.mkdir()
+    elif bad == "empty":
+        f.write_bytes(b"")
+    elif bad == "not PEM":
+        f.write_bytes(b"\x30\x82\x01\x0a" + os.urandom(64))  # as a DER file starts
+    paths = {"cert": cert, "key": key, "token": token, "client-ca": cert, "brickstore-ca": cert}
+    paths[which] = f
+    root = tmp_path / "root"
+    root.mkdir()
+    server = [tool("gvx-brickstore"), "--root", root]
+    flag = {"cert": "--tls-cert", "key": "--tls-key", "token": "token file",
+            "client-ca": "--tls-client-ca", "brickstore-ca": "the CA file"}[which]
+    if which == "brickstore-ca":
+        server = [tool("gvx-render"), "--brickstore", "127.0.0.1:1", "--device", "cpu",
+                  "--brickstore-ca", paths[which]]
+    args = [*server, "--listen", "0.0.0.0:0", "--tls-cert", paths["cert"], "--tls-key",
+            paths["key"], "--token-file", paths["token"]]
+    if which == "client-ca":
+        args += ["--tls-client-ca", paths[which]]
+    r = run(args, check=False, timeout=60)
+    why = {"missing": "No such file or directory", "folder": "is not a regular file (a folder)",
+           "empty": "is empty", "not PEM": "is not PEM"}[bad]
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    line = r.stderr.strip().splitlines()[-1]
+    assert flag in line and str(f) in line and why in line, r.stderr
+    assert "listening" not in r.stderr and "0123456789abcdef0123" not in r.stderr

@@ -2,10 +2,13 @@
 #include "brickstore/server/auth.h"
 
 #include <arpa/inet.h>
+#include <fcntl.h>
+#include <sys/stat.h>
+#include <unistd.h>
 
+#include <cerrno>
 #include <cstdint>
-#include <fstream>
-#include <sstream>
+#include <cstring>
 
 namespace gvx {
 
@@ -70,11 +73,58 @@ bool BearerMatches(const std::string& header_value, const std::string& token) {
   return prefix_ok & token_ok;
 }
 
+Status ReadSmallFile(const std::string& what, const std::string& path, std::string* out) {
+  constexpr size_t kMaxBytes = 1 << 20;  // a certificate chain, a key or a token is far less
+  // O_NONBLOCK: a FIFO under the name would block the open until a writer came.
+  const int fd = open(path.c_str(), O_RDONLY | O_CLOEXEC | O_NONBLOCK);
+  if (fd < 0)
+    return Status::Error("cannot read " + what + " " + path + ": " + std::strerror(errno));
+  struct stat st;
+  if (fstat(fd, &st) != 0) {
+    const int e = errno;
+    close(fd);
+    return Status::Error("cannot read " + what + " " + path + ": " + std::strerror(e));
+  }
+  if (!S_ISREG(st.st_mode)) {
+    close(fd);
+    return Status::Error(what + " " + path + " is not a regular file" +
+                         (S_ISDIR(st.st_mode) ? " (a folder)" : ""));
+  }
+  out->clear();
+  char buf[8192];
+  for (;;) {
+    const ssize_t r = read(fd, buf, sizeof buf);
+    if (r < 0 && errno == EINTR) continue;
+    if (r < 0) {
+      const int e = errno;
+      close(fd);
+      return Status::Error("cannot read " + what + " " + path + ": " + std::strerror(e));
+    }
+    if (r == 0) break;
+    out->append(buf, size_t(r));
+    if (out->size() > kMaxBytes) {
+      close(fd);
+      return Status::Error(what + " " + path + " is over 1 MiB");
+    }
+  }
+  close(fd);
+  return Status::Ok();
+}
+
+Status ReadPemFile(const std::string& what, const std::string& path, std::string* out) {
+  GVX_RETURN_IF_ERROR(ReadSmallFile(what, path, out));
+  // gRPC takes any bytes here and fails only when it builds the server (which then said
+  // "cannot listen") or the first connection, without naming the file.
+  if (out->find("-----BEGIN ") == std::string::npos)
+    return Status::Error(what + " " + path + (out->empty() ? " is empty" : " is not PEM") +
+                         " (no -----BEGIN line; openssl converts a DER file to PEM)");
+  return Status::Ok();
+}
+
 Status ReadTokenFile(const std::string& path, std::string* token) {
-  std::ifstream in(path);
-  if (!in) return Status::Error("cannot read token file " + path);
-  std::string line;
-  std::getline(in, line);
+  std::string text;
+  GVX_RETURN_IF_ERROR(ReadSmallFile("token file", path, &text));
+  const std::string line = text.substr(0, text.find('\n'));
   size_t b = line.find_first_not_of(" \t\r\n");
   size_t e = line.find_last_not_of(" \t\r\n");
   std::string t = b == std::string::npos ? std::string() : line.substr(b, e - b + 1);
@@ -137,12 +187,11 @@ Status ServerCredentialsFromFiles(const std::string& cert_file, const std::strin
   }
   grpc::SslServerCredentialsOptions opts;
   grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
-  if (!ReadWholeFile(key_file, &pair.private_key) || !ReadWholeFile(cert_file, &pair.cert_chain))
-    return Status::Error("cannot read the TLS key or certificate file");
+  GVX_RETURN_IF_ERROR(ReadPemFile("--tls-cert", cert_file, &pair.cert_chain));
+  GVX_RETURN_IF_ERROR(ReadPemFile("--tls-key", key_file, &pair.private_key));
   opts.pem_key_cert_pairs.push_back(pair);
   if (!client_ca_file.empty()) {
-    if (!ReadWholeFile(client_ca_file, &opts.pem_root_certs) || opts.pem_root_certs.empty())
-      return Status::Error("cannot read --tls-client-ca " + client_ca_file);
+    GVX_RETURN_IF_ERROR(ReadPemFile("--tls-client-ca", client_ca_file, &opts.pem_root_certs));
     opts.client_certificate_request = GRPC_SSL_REQUEST_AND_REQUIRE_CLIENT_CERTIFICATE_AND_VERIFY;
   }
   *out = grpc::SslServerCredentials(opts);
@@ -159,22 +208,14 @@ Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string
     return Status::Ok();
   }
   grpc::SslCredentialsOptions o;
-  if (!ca_file.empty() && !ReadWholeFile(ca_file, &o.pem_root_certs))
-    return Status::Error("cannot read the CA file " + ca_file);
-  if (!cert_file.empty() &&
-      (!ReadWholeFile(cert_file, &o.pem_cert_chain) || !ReadWholeFile(key_file, &o.pem_private_key)))
-    return Status::Error("cannot read the client certificate or key file");
+  if (!ca_file.empty())
+    GVX_RETURN_IF_ERROR(ReadPemFile("the CA file", ca_file, &o.pem_root_certs));
+  if (!cert_file.empty()) {
+    GVX_RETURN_IF_ERROR(ReadPemFile("the client certificate", cert_file, &o.pem_cert_chain));
+    GVX_RETURN_IF_ERROR(ReadPemFile("the client key", key_file, &o.pem_private_key));
+  }
   *out = grpc::SslCredentials(o);
   return Status::Ok();
-}
-
-bool ReadWholeFile(const std::string& path, std::string* out) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) return false;
-  std::ostringstream ss;
-  ss << in.rdbuf();
-  *out = ss.str();
-  return true;
 }
 
 Status SetUpServerSecurity(const ServerSecurityFlags& f, ServerSecurity* out) {

@@ -31,7 +31,7 @@ bool ConstantTimeEquals(const std::string& a, const std::string& b);
 // "Bearer " + token. Constant-time in the token's contents.
 bool BearerMatches(const std::string& header_value, const std::string& token);
 
-// Reads a token file: its first line, surrounding whitespace removed. Refuses an empty token,
+// Reads a token file (ReadSmallFile's errors): its first line, surrounding whitespace removed. Refuses an empty token,
 // and one shorter than 16 characters (too easy to guess). The token never enters the message.
 Status ReadTokenFile(const std::string& path, std::string* token);
 
@@ -81,7 +81,14 @@ struct ServerSecurity {
 // for the user (the server then exits with 2).
 Status SetUpServerSecurity(const ServerSecurityFlags& flags, ServerSecurity* out);
 
-// The whole of a file (TLS keys and certificates). False if it cannot be read.
-bool ReadWholeFile(const std::string& path, std::string* out);
+// The whole of a regular file of at most 1 MiB (a token, key or certificate), or an error that
+// names `what` (e.g. the flag that gave it), the path and the cause ("Permission denied", "is
+// not a regular file (a folder)"); never the file's contents.
+Status ReadSmallFile(const std::string& what, const std::string& path, std::string* out);
+
+// ReadSmallFile for a PEM file (TLS certificate, key or CA), which must hold a "-----BEGIN "
+// line: an empty or DER file is refused here, naming it, where gRPC would fail only when the
+// server is built ("cannot listen") or at the first connection.
+Status ReadPemFile(const std::string& what, const std::string& path, std::string* out);
 
 }  // namespace gvx
