@@ -673,7 +673,7 @@ def test_more_stores_than_open_files(tmp_path, soft, hard):
             assert len(vols) == 64  # 128 less a quarter, at least 64, for gRPC and streams
             assert ("not serving 136 more stores: at most 64 are served, each holding an open "
                     "file (raise the open file limit, ulimit -n)") in s.stderr()
-            assert "not a valid store" not in s.stderr()
+            assert "skipping" not in s.stderr()
         assert len(list(c.fetch_bricks(vols[-1].volume_id, [(0, 0, 0, 0)]))) == 1
         chans = [brickstore.connect(s.addr, timeout=10) for _ in range(20)]
         assert all(len(x.list_volumes()) == len(vols) for x in chans)
@@ -1107,3 +1107,25 @@ def test_an_unusable_key_certificate_or_token_file_is_named(tmp_path, which, bad
     line = r.stderr.strip().splitlines()[-1]
     assert flag in line and str(f) in line and why in line, r.stderr
     assert "listening" not in r.stderr and "0123456789abcdef0123" not in r.stderr
+
+
+def test_a_skipped_store_is_logged_with_the_reason(tmp_path, server_factory):
+    """A file under the root that the server does not serve is logged with the reader's reason
+    (naming the file), so that an operator can tell a damaged store from one the server's user
+    may not read (a container's user is not the files' owner): it was "skipping ID: not a
+    valid store" whatever the cause."""
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    good = phantom_store(src, "good", (32, 32, 32), "none", 16).read_bytes()
+    (root / "good.gvx").write_bytes(good)
+    (root / "cut.gvx").write_bytes(good[:5000])
+    (root / "text.gvx").write_text("not a store\n" * 100)
+    s = server_factory(root)
+    c = brickstore.connect(s.addr, timeout=10)
+    assert [v.volume_id for v in c.list_volumes()] == ["good"]
+    c.close()
+    log = s.stderr()
+    assert (f"skipping cut: {root}/cut.gvx: truncated store (index or metadata past end of "
+            "file)") in log, log
+    assert f"skipping text: {root}/text.gvx: not a GVX store (bad magic)" in log, log

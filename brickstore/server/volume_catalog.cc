@@ -127,7 +127,10 @@ VolumeCatalog::Entry VolumeCatalog::OpenEntry(const std::string& id, const FileS
                  "file limit, ulimit -n)\n",
                  id.c_str());
   } else if (!s.ok()) {
-    std::fprintf(stderr, "gvx-brickstore: skipping %s: not a valid store\n", id.c_str());
+    // The reader's reason (it names the file and says what is wrong with it, never quoting the
+    // metadata): "not a valid store" alone hid a store the server's user may not read, as in
+    // a container whose user is not the files' owner.
+    std::fprintf(stderr, "gvx-brickstore: skipping %s: %s\n", id.c_str(), s.message().c_str());
   } else if (swapped) {
     std::fprintf(stderr,
                  "gvx-brickstore: skipping %s: its name was changed to another file while it "
