@@ -52,7 +52,8 @@ for b in "${bins[@]}"; do
 done
 
 # --format docker keeps HEALTHCHECK (the OCI format has no field for it).
-pb() { podman build --format docker --pull=never -q -f "$ctx/$1" -t "$2:$tag" "$ctx" >/dev/null; }
+pb() { podman build --format docker --pull=never -q --build-arg "GVX_IMAGE_TAG=$tag" \
+         -f "$ctx/$1" -t "$2:$tag" "$ctx" >/dev/null; }
 pb Dockerfile.base gvx-base
 pb Dockerfile.brickstore gvx-brickstore
 pb Dockerfile.render gvx-render

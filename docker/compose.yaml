@@ -5,12 +5,14 @@
 #                render, localhost, 127.0.0.1), ca.crt (what signed it) and token (bearer token,
 #                16+ characters), mounted read-only at /secrets      (default ./secrets)
 #   GVX_RENDER_PORT  host port (127.0.0.1 only) of the render node  (default 50052)
+#   GVX_IMAGE_TAG    tag of the gvx-brickstore and gvx-render images, as built by
+#                    build_images.sh with the same variable                 (default latest)
 # Both services listen on 0.0.0.0 inside the network, so both use TLS + the bearer token.
 version: "3.8"
 
 services:
   brickstore:
-    image: localhost/gvx-brickstore:latest
+    image: localhost/gvx-brickstore:${GVX_IMAGE_TAG:-latest}
     command: ["--root", "/stores", "--listen", "0.0.0.0:50051",
               "--tls-cert", "/secrets/tls.crt", "--tls-key", "/secrets/tls.key",
               "--token-file", "/secrets/token", "--require-auth"]
@@ -24,7 +26,7 @@ services:
     restart: "no"
 
   render:
-    image: localhost/gvx-render:latest
+    image: localhost/gvx-render:${GVX_IMAGE_TAG:-latest}
     command: ["--brickstore", "brickstore:50051", "--device", "cpu",
               "--listen", "0.0.0.0:50052",
               "--brickstore-ca", "/secrets/ca.crt", "--brickstore-token-file", "/secrets/token",

@@ -147,6 +147,12 @@ def _wait_healthy(stack, deadline_s=90):
     raise AssertionError(f"stack not healthy within {deadline_s} s: {last}\n{stack.logs()}")
 
 
+def _untag(images, env):
+    """Removes this run's tags; the layers stay where another tag (:latest) shares them."""
+    subprocess.run(["podman", "rmi", "--ignore", *images], env=env, capture_output=True,
+                   timeout=120, check=False)
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
     _require()
@@ -155,11 +161,17 @@ def stack(tmp_path_factory):
     stores.mkdir()
     _make_store(work, stores)
     token = _secrets(work / "secrets")
+    # Images of a tag of this run's own: the test neither runs nor replaces the :latest images
+    # that `podman-compose up` runs for the user (or another run's, on a shared machine).
+    tag = f"test{os.getpid()}"
     env = {**os.environ, "CONTAINERS_CONF": str(DOCKER / "containers.conf"),
-           "GVX_STORES": str(stores), "GVX_SECRETS": str(work / "secrets")}
+           "GVX_STORES": str(stores), "GVX_SECRETS": str(work / "secrets"), "GVX_IMAGE_TAG": tag}
     t0 = time.monotonic()
     r = subprocess.run(["bash", str(DOCKER / "build_images.sh"), str(BUILD)], env=env,
                        capture_output=True, text=True, timeout=900)
+    images = [f"localhost/{name}:{tag}" for name in ("gvx-render", "gvx-brickstore", "gvx-base")]
+    if r.returncode != 0:
+        _untag(images, env)
     assert r.returncode == 0, f"build_images.sh failed:\n{r.stdout}\n{r.stderr}"
     TIMINGS["build_images"] = time.monotonic() - t0
     port = _free_port()
@@ -177,6 +189,7 @@ def stack(tmp_path_factory):
         s.down()
         TIMINGS["down"] = time.monotonic() - t2
         shutil.rmtree(work / "secrets", ignore_errors=True)  # the throwaway key and token
+        _untag(images, env)
         print("\ntest_containers timings (s): "
               + ", ".join(f"{k} {v:.1f}" for k, v in TIMINGS.items()))
         assert not s.containers(), "containers left behind"
@@ -246,6 +259,11 @@ def test_unprivileged_and_read_only(stack):
             r = stack.podman("exec", name, "test", "-e", path, check=False)
             assert r.returncode != 0, (svc, path, "exists")
     info = json.loads(stack.podman("inspect", stack.container("brickstore")).stdout)[0]
+    # compose.yaml runs the images of GVX_IMAGE_TAG (it ran :latest whatever was built).
+    tag = stack.env["GVX_IMAGE_TAG"]
+    assert info["ImageName"] == f"localhost/gvx-brickstore:{tag}", info["ImageName"]
+    render_info = json.loads(stack.podman("inspect", stack.container("render")).stdout)[0]
+    assert render_info["ImageName"] == f"localhost/gvx-render:{tag}", render_info["ImageName"]
     mounts = {m["Destination"]: m["RW"] for m in info["Mounts"]}
     assert mounts == {"/stores": False, "/secrets": False}, mounts
     assert info["HostConfig"]["ReadonlyRootfs"] is True
