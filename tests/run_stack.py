@@ -3,6 +3,11 @@ stores and a render node (GPU when present, else CPU), renders one converged ima
 services with `python -m gvx_client snap`, prints what happened, and stops both servers.
 
     python tests/run_stack.py BUILD_DIR STORE.gvx OUT.png
+
+The store is served under the volume id "demo" whatever its file is called: a file name is not
+always a volume id (letters, digits, '_', '-', '.'), and it may name the patient, which the
+servers' logs should not. When the render fails, both servers' logs are printed, then the
+script exits with status 1.
 """
 
 import os
@@ -15,9 +20,12 @@ import time
 from pathlib import Path
 
 
+VOLUME = "demo"
+
+
 def start(argv, log):
-    f = open(log, "wb")
-    p = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=f)
+    with open(log, "wb") as f:  # the child keeps its own descriptor
+        p = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL, stderr=f)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         m = re.findall(r"listening on \S+ port (\d+)", Path(log).read_text(errors="replace"))
@@ -47,10 +55,11 @@ def main():
     try:
         root = work / "stores"
         root.mkdir()
+        served = root / f"{VOLUME}.gvx"
         try:  # the brick store serves regular files only
-            os.link(store.resolve(), root / store.name)
+            os.link(store.resolve(), served)
         except OSError:
-            shutil.copy(store, root / store.name)
+            shutil.copy(store, served)
         bs, bs_port = start([build / "gvx-brickstore", "--root", root, "--listen", "127.0.0.1:0"],
                             work / "brickstore.log")
         procs.append(bs)
@@ -59,9 +68,15 @@ def main():
         procs.append(rn)
         print(f"brick store on 127.0.0.1:{bs_port}, render node on 127.0.0.1:{rn_port}")
         t = time.monotonic()
-        subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render", f"127.0.0.1:{rn_port}",
-                        "--volume", store.stem, "-o", out, "--size", "512x512", "--view", "anterior",
-                        "--mode", "dvr", "--preset", "ct-bone"], check=True, timeout=300)
+        r = subprocess.run([sys.executable, "-m", "gvx_client", "snap", "--render",
+                            f"127.0.0.1:{rn_port}", "--volume", VOLUME, "-o", out, "--size",
+                            "512x512", "--view", "anterior", "--mode", "dvr", "--preset",
+                            "ct-bone"], timeout=300)
+        if r.returncode != 0:  # the servers' logs say why; they go with the folder below
+            for name in ("brickstore.log", "render.log"):
+                print(f"--- {name}\n{(work / name).read_text(errors='replace')}", file=sys.stderr)
+            raise SystemExit(f"run_stack.py: rendering {store} through the services failed "
+                             f"(exit {r.returncode}); the servers' logs are above")
         print(f"rendered {out} through the services in {time.monotonic() - t:.2f} s")
     finally:
         stop(procs)
