@@ -1129,3 +1129,29 @@ def test_a_skipped_store_is_logged_with_the_reason(tmp_path, server_factory):
     assert (f"skipping cut: {root}/cut.gvx: truncated store (index or metadata past end of "
             "file)") in log, log
     assert f"skipping text: {root}/text.gvx: not a GVX store (bad magic)" in log, log
+
+
+def test_gvx_names_left_out_are_counted_in_the_log(tmp_path, server_factory):
+    """A *.gvx whose name is not a volume id ("my scan.gvx") or that is a symbolic link was left
+    out of ListVolumes without a word; the log now counts them, once until the counts change,
+    without the names (a name that is no id may be a patient's)."""
+    root, src = tmp_path / "root", tmp_path / "src"
+    root.mkdir()
+    src.mkdir()
+    good = phantom_store(src, "good", (32, 32, 32), "none", 16)
+    shutil.copy(good, root / "good.gvx")
+    shutil.copy(good, root / "Doe, John.gvx")
+    os.symlink(good, root / "linked.gvx")
+    shutil.copy(good, root / ".tmp.gvx")  # dotfiles (the writer's temporaries) are not counted
+    s = server_factory(root)
+    c = brickstore.connect(s.addr, timeout=10)
+    for _ in range(2):  # each ListVolumes rescans the root
+        assert [v.volume_id for v in c.list_volumes()] == ["good"]
+    c.close()
+    log = s.stderr()
+    ids = ("not serving 1 *.gvx file(s) whose name is not a volume id (1 to 128 of A-Z a-z 0-9 "
+           "_ - ., not starting with '.'); rename them")
+    links = ("not serving 1 *.gvx name(s) that are not regular files (symbolic links are not "
+             "followed")
+    assert log.count(ids) == 1 and log.count(links) == 1, log
+    assert "Doe" not in log and "linked" not in log, log

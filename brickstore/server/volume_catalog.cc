@@ -170,6 +170,7 @@ size_t VolumeCatalog::Rescan() {
   // New and changed files, opened after the unchanged ones are counted (by id, for a stable
   // choice under max_stores): first the name's stamp, then whether it replaces a served reader.
   std::map<std::string, std::pair<FileStamp, bool>> changed;
+  size_t bad_ids = 0, not_regular = 0;  // *.gvx names left out, counted for the log
   DIR* dir = opendir(root_.c_str());
   if (!dir) {
     std::fprintf(stderr, "gvx-brickstore: cannot read the root folder\n");
@@ -182,10 +183,16 @@ size_t VolumeCatalog::Rescan() {
           name.compare(name.size() - kSuffixLen, kSuffixLen, kSuffix) != 0)
         continue;
       std::string id = name.substr(0, name.size() - kSuffixLen);
-      if (!IsValidVolumeId(id)) continue;
+      if (!IsValidVolumeId(id)) {
+        ++bad_ids;
+        continue;
+      }
       struct stat st;
       if (fstatat(dfd, name.c_str(), &st, AT_SYMLINK_NOFOLLOW) != 0) continue;
-      if (!S_ISREG(st.st_mode)) continue;  // no symlinks (they could lead outside the root)
+      if (!S_ISREG(st.st_mode)) {  // no symlinks (they could lead outside the root)
+        ++not_regular;
+        continue;
+      }
       const FileStamp stamp = StampOf(st);
       auto it = old.find(id);
       if (it != old.end() && it->second.stamp == stamp) {
@@ -217,6 +224,22 @@ size_t VolumeCatalog::Rescan() {
                    "holding an open file (raise the open file limit, ulimit -n)\n",
                    over_cap, options_.max_stores);
     over_cap_logged_ = over_cap;
+  }
+  // Left out without a word, such a file was simply missing from ListVolumes. Counted, not
+  // named: a name that is not an id may be a patient's, and the operator can list the folder.
+  if (bad_ids != bad_ids_logged_ || not_regular != not_regular_logged_) {
+    if (bad_ids != 0)
+      std::fprintf(stderr,
+                   "gvx-brickstore: not serving %zu *.gvx file(s) whose name is not a volume id "
+                   "(1 to 128 of A-Z a-z 0-9 _ - ., not starting with '.'); rename them\n",
+                   bad_ids);
+    if (not_regular != 0)
+      std::fprintf(stderr,
+                   "gvx-brickstore: not serving %zu *.gvx name(s) that are not regular files "
+                   "(symbolic links are not followed; copy or hard-link the store instead)\n",
+                   not_regular);
+    bad_ids_logged_ = bad_ids;
+    not_regular_logged_ = not_regular;
   }
   for (const auto& kv : old)
     if (kv.second.reader && !next.count(kv.first))

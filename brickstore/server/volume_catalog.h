@@ -112,6 +112,9 @@ class VolumeCatalog {
   VolumeCatalogOptions options_;
   std::mutex scan_mu_;  // one scan at a time
   size_t over_cap_logged_ = 0;  // stores left out for max_stores at the last log; scan_mu_
+  // *.gvx names of the root left out, at the last log (scan_mu_): not a volume id; not a
+  // regular file (a symbolic link, a folder).
+  size_t bad_ids_logged_ = 0, not_regular_logged_ = 0;
   mutable std::mutex mu_;
   std::map<std::string, Entry> entries_;
   std::chrono::steady_clock::time_point last_scan_{};
