@@ -69,6 +69,10 @@ def _make_store(work: Path, stores: Path):
     phantom_store(work, "ct_a", codec="zstd", seed=1, out=stores / "ct_a.gvx")
     for p in [stores, *stores.rglob("*")]:
         p.chmod(0o755 if p.is_dir() else 0o644)
+    # A store the containers' user may not read (the host's owner only): skipped, with the
+    # reason in the log.
+    shutil.copy(stores / "ct_a.gvx", stores / "private.gvx")
+    (stores / "private.gvx").chmod(0o600)
 
 
 class Stack:
@@ -268,8 +272,10 @@ def test_unprivileged_and_read_only(stack):
     assert mounts == {"/stores": False, "/secrets": False}, mounts
     assert info["HostConfig"]["ReadonlyRootfs"] is True
     r = stack.podman("exec", stack.container("brickstore"), "ls", "/stores")
-    assert r.stdout.split() == ["ct_a.gvx"]
+    assert r.stdout.split() == ["ct_a.gvx", "private.gvx"]
     log = stack.logs()
+    # Without root or CAP_DAC_OVERRIDE the service cannot read a 0600 store, and says so.
+    assert "skipping private: /stores/private.gvx: cannot open: Permission denied" in log, log
     assert "listening on 0.0.0.0:50051" in log and "TLS, bearer token required" in log
     assert "brick store connected" in log or "brick store brickstore:50051 connected" in log
     assert stack.token not in log
