@@ -31,6 +31,7 @@ constexpr float kInf = 3.0e38f;
 
 struct Ray {
   Vec3 origin, dir;  // world, dir unit length
+  float eye_t;       // mm from the camera's own eye to origin along dir (0 but for a moved eye)
 };
 
 GVX_HOSTDEV GVX_INLINE Ray GenerateRay(const RenderParams& P, float px, float py) {
@@ -39,10 +40,23 @@ GVX_HOSTDEV GVX_INLINE Ray GenerateRay(const RenderParams& P, float px, float py
   const float ndc_y = (1.0f - 2.0f * py / float(P.height));
   const float aspect = float(P.width) / float(P.height);
   Ray r;
+  r.eye_t = 0.0f;
   if (P.ortho_half_height > 0) {
     r.origin = P.eye + P.right * (ndc_x * P.ortho_half_height * aspect) +
                P.up * (ndc_y * P.ortho_half_height);
     r.dir = P.forward;
+  } else if (P.start_shift_mm > 0) {
+    // A perspective eye far away (BuildParams moved `eye` along forward): the ray starts where
+    // it crosses the plane through `eye`, so that no float coordinate here is far from the
+    // volume. The direction is the same as from the camera's eye; start_shift_mm * |d| is the
+    // part of the ray in front of the plane, which the footprint and the depth add back.
+    r.origin = P.eye + P.right * (ndc_x * P.start_half_height * aspect) +
+               P.up * (ndc_y * P.start_half_height);
+    const Vec3 d = P.forward + P.right * (ndc_x * P.tan_half_fov * aspect) +
+                   P.up * (ndc_y * P.tan_half_fov);
+    const float len = Length(d);
+    r.dir = d * (1.0f / len);
+    r.eye_t = P.start_shift_mm * len;
   } else {
     r.origin = P.eye;
     r.dir = Normalize(P.forward + P.right * (ndc_x * P.tan_half_fov * aspect) +
@@ -151,6 +165,8 @@ GVX_HOSTDEV GVX_INLINE int FloorLog2(float x) {
   return int((bits >> 23) & 0xFFu) - 127;
 }
 
+// The level whose voxels match the pixel's footprint at `t` mm from the camera's own eye along
+// the ray (for a ray that starts in front of it, t along the ray plus Ray::eye_t).
 GVX_HOSTDEV GVX_INLINE int LodLevel(const RenderParams& P, float t) {
   const float footprint = P.ortho_half_height > 0
                               ? 2.0f * P.ortho_half_height / float(P.height)
@@ -511,7 +527,7 @@ GVX_HOSTDEV GVX_INLINE void RenderPixelMode(const RenderParams& P, uint32_t x, u
     const float t = t0 + float(idx) * dt0;
     if (t >= t1) break;
     const uint32_t idx_start = idx;
-    const int want = LodLevel(P, t);
+    const int want = LodLevel(P, t + ray.eye_t);
     const Vec3 p = o + d * t;
     const Descent h = Descend<M>(P, p, want, extreme);
     GVX_COUNT(descents);

@@ -82,7 +82,6 @@ namespace {
 struct D3 { double x, y, z; };
 D3 Add(D3 a, D3 b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
 D3 Mul(D3 a, double s) { return {a.x * s, a.y * s, a.z * s}; }
-D3 FromV(Vec3 v) { return {v.x, v.y, v.z}; }
 
 uint32_t Pack(double r, double g, double b, double a) {
   auto q = [](double x) -> uint32_t {
@@ -110,10 +109,45 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
   m.InverseAffine(&inv);
   const double dt = P.step_factor * P.min_spacing;
   const double alpha_scale = dt;  // opacity is per millimetre
+  // A perspective eye that BuildParams moved (the marcher's rays start on a plane near the
+  // volume): here the rays come from the camera's own eye, in double, each sample as far from
+  // that eye as the marcher's sample is plus the part of the ray before the plane.
+  const bool far_eye = P.start_shift_mm > 0;
+  const Camera& cam = view.camera;
+  double fw[3], rw[3], uw[3], fl = 0;
+  {
+    for (int i = 0; i < 3; ++i) fw[i] = cam.center[i] - cam.eye[i];
+    fl = std::sqrt(fw[0] * fw[0] + fw[1] * fw[1] + fw[2] * fw[2]);
+    for (double& c : fw) c /= fl;
+    const double rr[3] = {fw[1] * cam.up[2] - fw[2] * cam.up[1],
+                          fw[2] * cam.up[0] - fw[0] * cam.up[2],
+                          fw[0] * cam.up[1] - fw[1] * cam.up[0]};
+    const double rl = std::sqrt(rr[0] * rr[0] + rr[1] * rr[1] + rr[2] * rr[2]);
+    for (int i = 0; i < 3; ++i) rw[i] = rr[i] / rl;
+    uw[0] = rw[1] * fw[2] - rw[2] * fw[1];
+    uw[1] = rw[2] * fw[0] - rw[0] * fw[2];
+    uw[2] = rw[0] * fw[1] - rw[1] * fw[0];
+  }
+  const double tan_half = std::tan(cam.fov_deg * M_PI / 360.0);
+  const double aspect = double(view.width) / double(view.height);
   ParallelFor(0, int64_t(view.width) * view.height, [&](int64_t pix) {
     const uint32_t x = uint32_t(pix % view.width), y = uint32_t(pix / view.width);
     const Ray ray = GenerateRay(P, float(x) + 0.5f, float(y) + 0.5f);
     double ow[3] = {ray.origin.x, ray.origin.y, ray.origin.z}, dw[3] = {ray.dir.x, ray.dir.y, ray.dir.z};
+    double before = 0;  // far_eye: mm from the camera's eye to the marcher's ray start
+    double len = 1;     // far_eye: |direction| with a forward component of 1
+    if (far_eye) {
+      const double sx = (2.0 * (x + 0.5) / view.width - 1.0) * tan_half * aspect;
+      const double sy = (1.0 - 2.0 * (y + 0.5) / view.height) * tan_half;
+      double dd[3];
+      for (int i = 0; i < 3; ++i) dd[i] = fw[i] + sx * rw[i] + sy * uw[i];
+      len = std::sqrt(dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]);
+      for (int i = 0; i < 3; ++i) {
+        ow[i] = cam.eye[i];
+        dw[i] = dd[i] / len;
+      }
+      before = P.eye_shift_mm * len;
+    }
     double oc[3], dc[3];
     inv.Apply(ow, oc);
     inv.ApplyVector(dw, dc);
@@ -135,14 +169,14 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
       const double cos_a = double(P.forward.x) * ray.dir.x + double(P.forward.y) * ray.dir.y +
                            double(P.forward.z) * ray.dir.z;
       if (!(cos_a > 0)) return;
-      tp = P.slice_t / cos_a;
+      tp = far_eye ? fl * len : P.slice_t / cos_a;
     }
-    double t0 = t0f, t1 = t1f;
+    double t0 = t0f + before, t1 = t1f + before;
     if (P.mode == RenderMode::kSlice && P.slab_half_mm <= 0) {
       t0 = tp;
       t1 = tp + 1e-3;
     }
-    const D3 view_dir = Mul(FromV(ray.dir), -1);
+    const D3 view_dir = {-dw[0], -dw[1], -dw[2]};
     auto value = [&](double t) {
       const D3 p = Add(o, Mul(d, t));
       return vol.Sample(p.x, p.y, p.z);
@@ -236,7 +270,7 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
       c = Pack(cr, cg, cb, ca);
     }
     out->rgba[size_t(pix)] = c;
-    if (view.want_depth) out->depth[size_t(pix)] = float(depth + P.eye_shift_mm);
+    if (view.want_depth) out->depth[size_t(pix)] = float(depth + (far_eye ? 0.0 : P.eye_shift_mm));
     if (view.want_value) out->value[size_t(pix)] = float(value_out);
   });
 }

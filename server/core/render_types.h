@@ -118,10 +118,17 @@ struct RenderParams {
   Vec3 view_n;
   float view_d;
   float near_mm, far_mm;
-  // Host only: mm from the camera's own eye to `eye` along forward. An orthographic eye far away
-  // is moved up to the volume (the same rays, without the eye's float rounding); near_mm,
-  // far_mm, view_d and slice_t count from the moved eye, and the host adds this to the depths.
+  // Host only: mm from the camera's own eye to `eye` along forward. An eye far away is moved up
+  // to the volume (the same rays, without the eye's float rounding); near_mm, far_mm, view_d and
+  // slice_t count from the plane through the moved eye perpendicular to forward, and the host
+  // adds the distance from the camera's eye to each ray's start to the depths (EyeToRayStart).
   double eye_shift_mm;
+  // Perspective, eye moved (0 otherwise): the rays do not start at `eye` but where they cross
+  // the plane through it perpendicular to forward, eye + start_half_height * (ndc_x * aspect *
+  // right + ndc_y * up), with start_half_height = eye_shift_mm * tan_half_fov; start_shift_mm is
+  // eye_shift_mm as a float. A ray whose direction, scaled to a forward component of 1, is d
+  // starts start_shift_mm * |d| from the camera's own eye: its footprint grows with t plus that.
+  float start_shift_mm, start_half_height;
   // Pools and streaming state.
   const float* sub_range;        // per slot, sub_k^3 (min, max) pairs of its sub-blocks
   // DVR, optional (CPU): per slot, sub_words 64-bit words, bit b set where sub-block b has
@@ -139,7 +146,7 @@ struct RenderParams {
   uint32_t max_level_used;       // (unused on device) coarsest level allowed
   // Outputs.
   uint32_t* color;               // RGBA8 packed, row-major, y = 0 at the top
-  float* depth;                  // mm from the eye, +inf where nothing
+  float* depth;                  // mm from the ray's start (the eye unless moved), +inf: nothing
   float* value;                  // MIP/MinIP/slice: the value in stored units, 0 where nothing
 };
 

@@ -682,6 +682,16 @@ Status SetNearFar(double near_mm, double far_mm, Camera* cam) {
   return Status::Ok();
 }
 
+double EyeToRayStart(const RenderParams& p, uint32_t x, uint32_t y) {
+  if (!(p.eye_shift_mm > 0)) return 0;
+  if (p.ortho_half_height > 0) return p.eye_shift_mm;
+  // The pixel's direction as GenerateRay makes it, in double.
+  const double aspect = double(p.width) / double(p.height);
+  const double tx = (2.0 * (x + 0.5) / p.width - 1.0) * p.tan_half_fov * aspect;
+  const double ty = (1.0 - 2.0 * (y + 0.5) / p.height) * p.tan_half_fov;
+  return p.eye_shift_mm * std::sqrt(1.0 + tx * tx + ty * ty);
+}
+
 RenderParams Renderer::BuildParams(const ViewParams& v) const {
   const VolumeInfo& info = source_->info();
   const PyramidGeometry& pyr = source_->pyramid();
@@ -702,16 +712,21 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
   up[0] = r[1] * f[2] - r[2] * f[1];
   up[1] = r[2] * f[0] - r[0] * f[2];
   up[2] = r[0] * f[1] - r[1] * f[0];
-  // An orthographic view is the same from anywhere on its line of sight, so an eye farther than
-  // eight radii of the volume's bounding sphere is moved up to four to six radii along forward
-  // (in double): in float, the ray origins of an eye 1e6 mm away carry 0.06 mm of rounding into
-  // every sample position, and 1 mm at 1e7 mm. The distances measured from the eye (near, far,
-  // the slice, depth) shift by the same amount. Nearer eyes stay where they are (their images
-  // bit for bit as before), and the shift is a whole multiple of a power of two at least the
+  // An eye farther than eight radii of the volume's bounding sphere is moved up to four to six
+  // radii along forward (in double): in float, the ray origins of an eye 1e6 mm away carry 0.06
+  // mm of rounding into every sample position, and 60 mm at 1e9 mm. An orthographic view is
+  // the same from anywhere on its line of sight. A perspective ray starts instead where it
+  // crosses the plane through the moved eye perpendicular to forward (GenerateRay), its
+  // direction the one from the camera's eye, so it is the same ray; only its first
+  // eye_shift_mm * |d| (d: the direction with a forward component of 1) is not marched, where
+  // nothing of the volume lies. The distances measured from the eye (near, far, the slice)
+  // shift by eye_shift_mm, the planes being perpendicular to forward too; the footprint (LodLevel)
+  // and the depths add the ray's own part. Nearer eyes stay where they are (their images bit
+  // for bit as before), and the shift is a whole multiple of a power of two at least the
   // radius, so an eye whose coordinates are short binary numbers keeps them.
   double eye[3] = {v.camera.eye[0], v.camera.eye[1], v.camera.eye[2]};
   double shift = 0;
-  if (v.camera.ortho) {
+  {
     double c[3], rad;
     VolumeBounds(info, c, &rad);
     rad = std::max(rad, 1e-3);
@@ -723,12 +738,17 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
       for (int i = 0; i < 3; ++i) eye[i] += shift * f[i];
     }
   }
+  const double tan_half_fov = std::tan(v.camera.fov_deg * M_PI / 360.0);
   p.eye_shift_mm = shift;
   p.eye = ToVec(eye);
   p.forward = ToVec(f);
   p.right = ToVec(r);
   p.up = ToVec(up);
-  p.tan_half_fov = float(std::tan(v.camera.fov_deg * M_PI / 360.0));
+  p.tan_half_fov = float(tan_half_fov);
+  if (!v.camera.ortho && shift > 0) {
+    p.start_shift_mm = float(shift);
+    p.start_half_height = float(shift * tan_half_fov);
+  }
   if (v.camera.ortho) {
     double h = v.camera.ortho_height;
     if (h <= 0) {
@@ -901,8 +921,11 @@ Status Renderer::RenderOnlyStamped(const ViewParams& view, Image* out, FrameStat
                                        &st->render_ms));
   if (in_backend) host_image_ = rgba;
   if (view.want_depth && p.eye_shift_mm > 0)
-    for (float& d : out->depth)
-      if (d < kInf) d = float(double(d) + p.eye_shift_mm);
+    for (uint32_t y = 0; y < view.height; ++y)
+      for (uint32_t x = 0; x < view.width; ++x) {
+        float& d = out->depth[size_t(y) * view.width + x];
+        if (d < kInf) d = float(double(d) + EyeToRayStart(p, x, y));
+      }
   st->abandoned = backend_->Abandoned();
   // The LRU and miss list advance for an abandoned frame as for any other: what its rays did
   // use and ask for is right, only the rest of the image is missing.

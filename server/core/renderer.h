@@ -115,6 +115,12 @@ Status SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams*
 // The camera's near and far planes (mm in front of the eye, 0: none).
 Status SetNearFar(double near_mm, double far_mm, Camera* cam);
 
+// mm from the camera's own eye to where pixel (x, y)'s ray starts, in double: 0 for an eye that
+// BuildParams left in place, eye_shift_mm for an orthographic one it moved, eye_shift_mm * |d|
+// for a perspective one (d: the pixel's direction with a forward component of 1). The marcher's
+// depths count from the ray's start; the host adds this to them.
+double EyeToRayStart(const RenderParams& p, uint32_t x, uint32_t y);
+
 struct Image {
   uint32_t width = 0, height = 0;
   std::vector<uint32_t> rgba;  // RGBA8 packed (R in the low byte), row 0 at the top

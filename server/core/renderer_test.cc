@@ -1456,8 +1456,10 @@ TEST_F(RendererTest, ThinMprFarFromTheEyeIsNotBlack) {
   DenseVolume vol;
   CpuRendererAndDense(&r, &vol);
   if (HasFatalFailure()) return;
-  // Orthographic eyes that far are moved up to the volume (AnOrthographicEyeFarAwayDrawsTheSame
-  // Image); a perspective eye as far away, with a field of view that the volume fills, is not.
+  // Orthographic and perspective eyes this far (beyond 8 radii, 2100 mm here) are now moved up
+  // to the volume (AnOrthographicEyeFarAwayDrawsTheSameImage, APerspectiveEyeFarAwayDrawsWhat
+  // ItsRaysSee), so the rays here meet the plane 4 to 6 radii from their start; the step past
+  // t_plane still matters where 8 radii are over 32 m.
   for (double dist : {3000.0, 40000.0, -40000.0}) {
     ViewParams v = View("anterior", 48);
     v.mode = RenderMode::kSlice;
@@ -1545,6 +1547,117 @@ TEST_F(RendererTest, AnOrthographicEyeFarAwayDrawsTheSameImage) {
         if (HasFailure()) return;
       }
       EXPECT_GT(both, lit / 2) << what;
+    }
+  }
+}
+
+// A perspective camera far away with a field of view that the volume fills (a telephoto eye
+// 1e6 to 1e9 mm off, a stand-in some clients use for an orthographic view): its
+// float ray origins used to carry the eye's rounding (|eye| * 6e-8: 0.6 mm at 1e7 mm, 60 mm at
+// 1e9 mm) into every sample, and the image was wrong. The rays now start on a plane near the
+// volume (BuildParams, GenerateRay). The eye sits on an oblique line of sight at 400 mm (a
+// near camera, left where it is) and at 1e6, 1e7 and 1e9 mm, its field of view framing the same
+// 2.2 radii at the volume's centre; DVR, MIP, a thin MPR, a slab, near and far planes and an iso
+// surface are checked three ways:
+//   - against the reference renderer, whose rays come from the camera's own eye in double, at
+//     the 40 dB the differential check asks of every near view (iso: 30 dB, gvx-render-check's
+//     bar for first hits, where a sample either side of the threshold flips a pixel);
+//   - against an orthographic camera near the volume, the limit of perspective as the eye
+//     recedes: at 1e6 mm a point a radius (262 mm) off the centre plane is drawn at most
+//     1.1 radii * 262 / (1e6 - 262) = 0.08 mm from where the orthographic camera draws it (1.2%
+//     of a voxel), so the images must agree as the orthographic test's do, RMS < 1/255;
+//   - depths against the reference's, to 0.05 mm (the software filter's part of an iso hit, as
+//     in IsoShadingNextToABrickFace...) plus one float step of the distance (2^-23 of it: each
+//     renderer rounds its depth to float once), in 95% of the pixels (a DVR or MIP depth is a
+//     sample's, and a near tie can pick the next one).
+// At quality 0.7 the footprint asks for level 1 at the volume: the far views must then match the
+// orthographic limit at that quality, which differs from level 0 by far more than 1/255 (a
+// footprint from the rays' start on the plane, not from the eye, would draw level 0).
+TEST_F(RendererTest, APerspectiveEyeFarAwayDrawsWhatItsRaysSee) {
+  DenseVolume vol;
+  ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
+  double c[3], rad;
+  VolumeBounds(src_->info(), c, &rad);
+  const double dir[3] = {0.48, -0.8, 0.36};  // unit length
+  RendererOptions o;
+  o.device = "cpu";
+  struct Case { RenderMode mode; bool near_far; double quality, slab_mm; };
+  Image fine_limit;  // the first case's orthographic limit (DVR, level 0)
+  for (Case k : {Case{RenderMode::kDvr, false, 8, 0}, Case{RenderMode::kMip, false, 8, 0},
+                 Case{RenderMode::kSlice, false, 8, 0}, Case{RenderMode::kSlice, false, 8, 60},
+                 Case{RenderMode::kDvr, true, 8, 0}, Case{RenderMode::kIso, false, 8, 0},
+                 Case{RenderMode::kDvr, false, 0.7, 0}}) {
+    const bool coarse = k.quality < 1;
+    ViewParams base = View("anterior", 48);
+    base.mode = k.mode;
+    base.quality = k.quality;
+    base.slab_mm = k.slab_mm;
+    base.want_depth = true;
+    base.camera.up[0] = 0; base.camera.up[1] = 0; base.camera.up[2] = 1;
+    // The orthographic limit, its eye near enough to stay where it is.
+    ViewParams ortho = base;
+    ortho.camera.ortho = true;
+    ortho.camera.ortho_height = 2.2 * rad;
+    for (int i = 0; i < 3; ++i) {
+      ortho.camera.center[i] = c[i];
+      ortho.camera.eye[i] = c[i] - 4 * rad * dir[i];
+    }
+    if (k.near_far) {  // keep the middle third of the volume's depth
+      ortho.camera.near_mm = 4 * rad - rad / 3;
+      ortho.camera.far_mm = 4 * rad + rad / 3;
+    }
+    std::unique_ptr<Renderer> lr;
+    ASSERT_TRUE(Renderer::Create(src_.get(), o, &lr).ok());
+    Image limit;
+    FrameStats st;
+    ASSERT_TRUE(lr->RenderConverged(ortho, &limit, &st).ok());
+    ASSERT_TRUE(st.converged);
+    if (fine_limit.rgba.empty()) fine_limit = limit;
+    if (coarse) {
+      EXPECT_GT(Rms(limit, fine_limit), 4.0 / 255);  // the levels do differ
+    }
+    for (double dist : {400.0, 1e6, 1e7, 1e9}) {
+      ViewParams v = base;
+      v.camera.fov_deg = 2 * std::atan(1.1 * rad / dist) * 180 / M_PI;
+      for (int i = 0; i < 3; ++i) {
+        v.camera.center[i] = c[i];
+        v.camera.eye[i] = c[i] - dist * dir[i];
+      }
+      if (k.near_far) {
+        v.camera.near_mm = dist - rad / 3;
+        v.camera.far_mm = dist + rad / 3;
+      }
+      std::unique_ptr<Renderer> r;
+      ASSERT_TRUE(Renderer::Create(src_.get(), o, &r).ok());
+      Image img;
+      ASSERT_TRUE(r->RenderConverged(v, &img, &st).ok());
+      ASSERT_TRUE(st.converged);
+      const std::string what = std::string("mode ") + std::to_string(int(k.mode)) +
+                               (k.slab_mm > 0 ? " slab" : "") + (k.near_far ? " near/far" : "") +
+                               (coarse ? " coarse" : "") +
+                               ", eye " + std::to_string(dist) + " mm away";
+      size_t lit = 0;
+      for (uint32_t px : img.rgba) lit += (px >> 24) > 0;
+      EXPECT_GT(lit, img.rgba.size() / 20) << what;
+      if (dist != 400.0) {
+        EXPECT_LT(Rms(img, limit), 1.0 / 255) << what;
+      }
+      if (coarse) continue;  // the reference is level 0
+      Image ref;
+      RenderReference(*r, vol, v, &ref);
+      const double psnr = 20 * std::log10(1 / std::max(Rms(img, ref), 1e-9));
+      EXPECT_GT(psnr, k.mode == RenderMode::kIso ? 30.0 : 40.0) << what;
+      size_t both = 0, close = 0;
+      for (size_t i = 0; i < img.depth.size(); ++i) {
+        if (!std::isfinite(img.depth[i]) || !std::isfinite(ref.depth[i])) continue;
+        ++both;
+        close += std::fabs(double(img.depth[i]) - ref.depth[i]) <= 0.05 + ref.depth[i] * 0x1p-23;
+      }
+      EXPECT_GT(both, lit / 2) << what;
+      EXPECT_GE(close, both * 95 / 100) << what << ": " << both - close << " of " << both;
+      std::printf("  %s: %.2f dB against the reference, RMS %.5f against the orthographic "
+                  "limit, %zu of %zu depths within 0.05 mm + 2^-23\n",
+                  what.c_str(), psnr, Rms(img, limit), close, both);
     }
   }
 }
