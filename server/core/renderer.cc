@@ -399,6 +399,23 @@ void Renderer::WantedLevels(const BrickKey& k, int* finest, int* coarsest) const
     near2 += nd * nd;
     far2 += fd * fd;
   }
+  if (P.start_shift_mm > 0) {
+    // The rays start on the plane through the moved eye (eye_voxel_) and their footprints grow
+    // from the camera's own eye, eye_shift_mm behind it: a point lies at least eye_shift_mm plus
+    // its distance in front of the plane from that eye (exact, the plane's normal in mm), and
+    // at most eye_shift_mm plus its distance from the moved eye.
+    double least = P.view_d;
+    const double n[3] = {P.view_n.x, P.view_n.y, P.view_n.z};
+    for (int i = 0; i < 3; ++i) {
+      const double a = lo[i], b = std::min(lo[i] + size, std::max(dims[i], lo[i]));
+      least += n[i] * (n[i] > 0 ? a : b);
+    }
+    // The marcher's float sum of the two parts can round across a bound by an ulp (64 mm at
+    // 1e9 mm): a relative margin of 1e-6 keeps its levels inside these.
+    *finest = LodLevel(P, float((P.eye_shift_mm + std::max(0.0, least)) * (1 - 1e-6)));
+    *coarsest = LodLevel(P, float((P.eye_shift_mm + std::sqrt(far2) * max_spacing_) * (1 + 1e-6)));
+    return;
+  }
   // Voxel distance to mm: at least the smallest spacing, at most the largest (exact bounds for
   // orthonormal direction cosines; a sheared matrix can only cost an extra frame).
   *finest = LodLevel(P, float(std::sqrt(near2) * P.min_spacing));
@@ -412,6 +429,9 @@ bool Renderer::InFrustum(const BrickKey& k) const {
   const bool ortho = P.ortho_half_height > 0;
   const double tx = ortho ? P.ortho_half_height * aspect : P.tan_half_fov * aspect;
   const double ty = ortho ? P.ortho_half_height : P.tan_half_fov;
+  // A perspective frustum's apex is the camera's own eye, eye_shift_mm behind eye_voxel_ where
+  // BuildParams moved it (0 otherwise).
+  const double back = ortho ? 0.0 : P.eye_shift_mm;
   // Per frustum plane, whether every corner lies outside it.
   bool out[5] = {true, true, true, true, true};
   for (int c = 0; c < 8; ++c) {
@@ -420,7 +440,7 @@ bool Renderer::InFrustum(const BrickKey& k) const {
                          k.z * double(size) + ((c & 4) ? size : 0) - eye_voxel_.z};
     double q[3];
     frustum_inv_.ApplyVector(v, q);
-    const double x = q[0], y = q[1], z = q[2];
+    const double x = q[0], y = q[1], z = q[2] + back;
     const double sx = ortho ? tx : tx * z, sy = ortho ? ty : ty * z;
     const double m = 1e-3 * (std::fabs(sx) + std::fabs(sy)) + 1e-3;  // rounding slack
     out[0] = out[0] && x > sx + m;

@@ -1572,7 +1572,10 @@ TEST_F(RendererTest, AnOrthographicEyeFarAwayDrawsTheSameImage) {
 //     sample's, and a near tie can pick the next one).
 // At quality 0.7 the footprint asks for level 1 at the volume: the far views must then match the
 // orthographic limit at that quality, which differs from level 0 by far more than 1/255 (a
-// footprint from the rays' start on the plane, not from the eye, would draw level 0).
+// footprint from the rays' start on the plane, not from the eye, would draw level 0). A fresh
+// renderer converges on each far view in as many frames, with as many tiles, as on the limit:
+// bounds measured from the moved eye took 5 frames instead of 3 and, at quality 0.7, 6 tiles
+// instead of 1 (refinement to levels no ray asks for).
 TEST_F(RendererTest, APerspectiveEyeFarAwayDrawsWhatItsRaysSee) {
   DenseVolume vol;
   ASSERT_TRUE(LoadDense(src_.get(), &vol).ok());
@@ -1612,6 +1615,7 @@ TEST_F(RendererTest, APerspectiveEyeFarAwayDrawsWhatItsRaysSee) {
     FrameStats st;
     ASSERT_TRUE(lr->RenderConverged(ortho, &limit, &st).ok());
     ASSERT_TRUE(st.converged);
+    const uint32_t limit_frames = st.frames_rendered;
     if (fine_limit.rgba.empty()) fine_limit = limit;
     if (coarse) {
       EXPECT_GT(Rms(limit, fine_limit), 4.0 / 255);  // the levels do differ
@@ -1641,6 +1645,10 @@ TEST_F(RendererTest, APerspectiveEyeFarAwayDrawsWhatItsRaysSee) {
       EXPECT_GT(lit, img.rgba.size() / 20) << what;
       if (dist != 400.0) {
         EXPECT_LT(Rms(img, limit), 1.0 / 255) << what;
+        // The host's refinement bounds (frustum, distance from the eye) count from the
+        // camera's own eye too: the far view converges as the limit does, with no tile more.
+        EXPECT_EQ(st.frames_rendered, limit_frames) << what;
+        EXPECT_EQ(r->tiles_live(), lr->tiles_live()) << what;
       }
       if (coarse) continue;  // the reference is level 0
       Image ref;
