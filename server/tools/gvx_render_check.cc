@@ -747,6 +747,21 @@ int main(int argc, char** argv) {
       far.view.camera.far_mm = 1e7 + 0.25 * rad;
       far.psnr_min = 55;  // 63.7 dB on the CPU; 41.1 before the eye was moved
       scenes.push_back(far);
+      // A perspective camera 1e9 mm away on that line of sight, its field of view framing what
+      // the near camera frames at the centre, with the near and far planes: its rays start on a
+      // plane near the volume (float origins at 1e9 mm are 60 mm off), and their footprints,
+      // depths and the planes count from the eye.
+      Scene tele = nf;
+      tele.name = "dvr-persp-far-near-far";
+      const double kt = 1e9 / dist;
+      for (int i = 0; i < 3; ++i)
+        tele.view.camera.eye[i] = c[i] + (sc.view.camera.eye[i] - c[i]) * kt;
+      tele.view.camera.fov_deg =
+          2 * std::atan(dist * std::tan(sc.view.camera.fov_deg * M_PI / 360) / 1e9) * 180 / M_PI;
+      tele.view.camera.near_mm = 1e9 - 0.3 * rad;
+      tele.view.camera.far_mm = 1e9 + 0.25 * rad;
+      tele.psnr_min = 55;  // 69.8 dB on the CPU; 17.2 before the rays started near the volume
+      scenes.push_back(tele);
     }
     sc.name = "dvr-soft-left";
     gvx::NamedView("left", info, &sc.view.camera);
