@@ -124,8 +124,14 @@ def store_geometry(path):
     return centre, np.abs(m[:3, :3] @ np.array(st.dims, dtype=np.float64))
 
 
+# The servers' start line: "listening on ADDR port N (" on TCP (N the port bound), "listening
+# on unix socket PATH (" on a unix socket (PATH absolute); see docs/protocol.md, "Security".
+LISTENING = re.compile(r"listening on (?:\S+ port (\d+)|unix socket (.+?)) \((?:TLS|plaintext)")
+
+
 class Proc:
-    """A server process whose stderr goes to a file; waits for its "listening ... port N"."""
+    """A server process whose stderr goes to a file; waits for its "listening ..." line (a TCP
+    port, or a unix socket's path)."""
 
     def __init__(self, argv, log, expect_start=True, **popen_kw):
         self.log = Path(log)
@@ -133,13 +139,16 @@ class Proc:
         self.proc = subprocess.Popen([str(a) for a in argv], stdout=subprocess.DEVNULL,
                                      stderr=self.logf, **popen_kw)
         self.port = None
+        self.socket = None  # the unix socket's path, for a server on one
         if not expect_start:
             return
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
-            m = re.findall(r"listening on \S+ port (\d+)", self.stderr())
+            m = LISTENING.findall(self.stderr())
             if m:
-                self.port = int(m[-1])
+                port, self.socket = m[-1]
+                self.port = int(port) if port else None
+                self.socket = self.socket or None
                 return
             if self.proc.poll() is not None:
                 break
@@ -149,7 +158,7 @@ class Proc:
 
     @property
     def addr(self):
-        return f"127.0.0.1:{self.port}"
+        return f"unix:{self.socket}" if self.socket else f"127.0.0.1:{self.port}"
 
     def stderr(self):
         return self.log.read_text(errors="replace")

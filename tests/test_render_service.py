@@ -19,6 +19,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import types
@@ -1081,6 +1082,73 @@ def test_a_listen_address_without_a_valid_port_is_refused(procs, listen):
     assert rn.wait(timeout=10) == 2
     assert "--listen" in rn.stderr() and "[0, 65535]" in rn.stderr(), rn.stderr()
     assert "listening" not in rn.stderr()
+
+
+def test_servers_on_unix_sockets_name_the_socket_in_their_listening_line(stores, tmp_path):
+    """With --listen unix:PATH both servers' listening lines said "port 1" (what gRPC reports
+    for a unix socket), which a script took for TCP port 1. Each now names the socket's path,
+    absolute (a relative PATH is taken in the server's working folder, as gRPC binds it), and
+    clients reach both servers through the paths printed; the TCP line keeps its form."""
+    # A short folder: a unix socket's path holds at most 107 bytes, pytest's tmp_path may not.
+    short = Path(tempfile.mkdtemp(prefix="gvx-unix-", dir="/tmp"))
+    started = []
+    try:
+        bs = Proc([tool("gvx-brickstore"), "--root", stores, "--listen", f"unix:{short}/bs.sock"],
+                  tmp_path / "bs.log")
+        started.append(bs)
+        rn = Proc([tool("gvx-render"), "--brickstore", f"unix:{short}/bs.sock", "--device", "cpu",
+                   "--listen", "unix:rn.sock"], tmp_path / "rn.log", cwd=short)
+        started.append(rn)
+        tcp = Proc([tool("gvx-render"), "--brickstore", bs.addr, "--device", "cpu",
+                    "--listen", "127.0.0.1:0"], tmp_path / "tcp.log")
+        started.append(tcp)
+        assert (bs.socket, rn.socket) == (f"{short}/bs.sock", f"{short}/rn.sock")
+        at = re.escape(str(short))
+        assert re.search(rf"^gvx-brickstore: listening on unix socket {at}/bs\.sock "
+                         rf"\(plaintext\), 3 volumes", bs.stderr(), re.M), bs.stderr()
+        assert re.search(rf"^gvx-render: listening on unix socket {at}/rn\.sock "
+                         rf"\(plaintext\), device ", rn.stderr(), re.M), rn.stderr()
+        for p in started[:2]:
+            assert " port " not in p.stderr(), p.stderr()
+        assert re.search(rf"^gvx-render: listening on 127\.0\.0\.1:0 port {tcp.port} "
+                         rf"\(plaintext\), device ", tcp.stderr(), re.M), tcp.stderr()
+        for node_proc in (rn, tcp):
+            rc = render.connect(node_proc.addr, timeout=30)
+            try:
+                assert [v.volume_id for v in rc.list_volumes()] == ["ct_a", "ct_b", "ct_c"]
+                assert rc.render_image("ct_b", size=(32, 32))[0].shape == (32, 32, 4)
+            finally:
+                rc.close()
+    finally:
+        for p in reversed(started):
+            p.stop()
+        shutil.rmtree(short, ignore_errors=True)
+
+
+@pytest.mark.parametrize("server", ["gvx-brickstore", "gvx-render"])
+@pytest.mark.parametrize("listen, why", [
+    ("unix:", "names no path"),
+    ("unix-abstract:", "names no path"),
+    ("unix://host/x.sock", "host"),
+    ("unix:/tmp/gvx%41.sock", "'%'"),
+    ("unix:/tmp/gvx.sock?x", "'?'"),
+    ("unix:/tmp/" + "s" * 120 + ".sock", "at most 107 bytes"),
+])
+def test_a_unix_listen_address_the_line_could_not_name_is_refused(stores, tmp_path, server,
+                                                                   listen, why):
+    """A unix address whose socket the listening line could not name as gRPC binds it is a
+    usage error (exit 2, saying why) of both servers: gRPC reads "unix:PATH" as a URI (it would
+    bind /tmp/gvxA.sock for "unix:/tmp/gvx%41.sock", and drop "?x"), and a path too long for a
+    unix socket address, or none, could not be listened on at all."""
+    argv = ([tool("gvx-brickstore"), "--root", stores] if server == "gvx-brickstore" else
+            [tool("gvx-render"), "--brickstore", "127.0.0.1:1", "--device", "cpu"])
+    p = Proc(argv + ["--listen", listen], tmp_path / "s.log", expect_start=False)
+    try:
+        assert p.wait(timeout=10) == 2
+    finally:
+        p.stop()
+    err = p.stderr()
+    assert "--listen" in err and why in err and "listening" not in err, err
 
 
 @pytest.mark.parametrize("args", [["--settle-ms", ""], ["--settle-ms", "-0"],

@@ -3,7 +3,9 @@
 
 #include <arpa/inet.h>
 #include <fcntl.h>
+#include <limits.h>
 #include <sys/stat.h>
+#include <sys/un.h>
 #include <unistd.h>
 
 #include <cerrno>
@@ -39,8 +41,44 @@ bool IsLoopbackAddress(const std::string& listen) {
   return false;
 }
 
+namespace {
+
+constexpr char kUnix[] = "unix:", kUnixAbstract[] = "unix-abstract:";
+// The longest path (or abstract name) a unix socket address holds: sun_path less its NUL.
+constexpr size_t kMaxUnixPath = sizeof(sockaddr_un::sun_path) - 1;
+
+bool StartsWith(const std::string& s, const char* prefix) { return s.rfind(prefix, 0) == 0; }
+
+// The socket path (or abstract name) of a unix `listen`: what follows the prefix, with the
+// leading slashes of "unix:///PATH" made one (the same file; gRPC 1.51 binds the path as given).
+std::string UnixPath(const std::string& listen) {
+  if (StartsWith(listen, kUnixAbstract)) return listen.substr(sizeof kUnixAbstract - 1);
+  std::string path = listen.substr(sizeof kUnix - 1);
+  if (StartsWith(path, "//")) path.erase(0, path.find_first_not_of('/') - 1);
+  return path;
+}
+
+}  // namespace
+
 Status CheckListenAddress(const std::string& listen) {
-  if (listen.rfind("unix:", 0) == 0 || listen.rfind("unix-abstract:", 0) == 0) return Status::Ok();
+  if (StartsWith(listen, kUnix) || StartsWith(listen, kUnixAbstract)) {
+    const std::string what = "--listen " + listen.substr(0, 256) + ": ";
+    if (StartsWith(listen, "unix://") && !StartsWith(listen, "unix:///"))
+      return Status::Error(what + "a unix socket address names no host (unix:PATH or "
+                           "unix:///PATH)");
+    const std::string path = UnixPath(listen);
+    if (path.empty()) return Status::Error(what + "names no path");
+    if (path.find_first_of("%?#") != std::string::npos)
+      return Status::Error(what + "'%', '?' and '#' are URI syntax to gRPC, which would bind "
+                           "another socket than the path names; choose a path without them");
+    // As given: that is what gRPC binds ("///tmp/x" for "unix:///tmp/x").
+    const size_t bound = listen.size() - (StartsWith(listen, kUnix) ? sizeof kUnix
+                                                                     : sizeof kUnixAbstract) + 1;
+    if (bound > kMaxUnixPath)
+      return Status::Error(what + "a unix socket path holds at most " +
+                           std::to_string(kMaxUnixPath) + " bytes, not " + std::to_string(bound));
+    return Status::Ok();
+  }
   const size_t colon = listen.rfind(':');
   const std::string port = colon == std::string::npos ? "" : listen.substr(colon + 1);
   bool ok = colon != std::string::npos && !port.empty() && port.size() <= 5;
@@ -49,6 +87,15 @@ Status CheckListenAddress(const std::string& listen) {
     return Status::Error("--listen " + listen.substr(0, 256) +
                          ": wants HOST:PORT, [IPv6]:PORT or unix:PATH, PORT in [0, 65535]");
   return Status::Ok();
+}
+
+std::string ListeningEndpoint(const std::string& listen, int bound_port) {
+  if (StartsWith(listen, kUnixAbstract)) return "abstract unix socket " + UnixPath(listen);
+  if (!StartsWith(listen, kUnix)) return listen + " port " + std::to_string(bound_port);
+  std::string path = UnixPath(listen);
+  char cwd[PATH_MAX];
+  if (path[0] != '/' && getcwd(cwd, sizeof cwd)) path = std::string(cwd) + "/" + path;
+  return "unix socket " + path;
 }
 
 bool ConstantTimeEquals(const std::string& a, const std::string& b) {

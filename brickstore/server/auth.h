@@ -19,10 +19,20 @@ namespace gvx {
 // a host name, an interface address) counts as non-loopback.
 bool IsLoopbackAddress(const std::string& listen);
 
-// Whether `listen` names its port: "unix:..." and "unix-abstract:..." pass; anything else must
-// end in ":PORT", PORT decimal in [0, 65535]. gRPC itself takes "127.0.0.1" as
-// port 443 and 99999 as 99999 mod 65536, so a typo listened on an unexpected port.
+// Whether `listen` names its port, or a unix socket that the listening line can name.
+// "unix:PATH" and "unix-abstract:NAME" need a PATH (NAME) of 1 to 107 bytes (a socket
+// address's), without '%', '?' or '#' (gRPC reads these addresses as URIs: it binds
+// /tmp/gvxA.sock for "unix:/tmp/gvx%41.sock"), and "unix://" only as "unix:///PATH" (no host).
+// Anything else must end in ":PORT", PORT decimal in [0, 65535]. gRPC itself takes "127.0.0.1"
+// as port 443 and 99999 as 99999 mod 65536, so a typo listened on an unexpected port.
 Status CheckListenAddress(const std::string& listen);
+
+// What the servers' listening line says they listen on, for a `listen` that passed
+// CheckListenAddress and the port gRPC reported bound: "HOST:PORT port N" on TCP (the form
+// scripts parse; N is the real port, for ":0"), "unix socket PATH" (PATH absolute: a relative
+// one is taken in the working folder, as gRPC binds it) or "abstract unix socket NAME". gRPC
+// reports port 1 for any unix socket, which the line used to print as "port 1".
+std::string ListeningEndpoint(const std::string& listen, int bound_port);
 
 // Compares a and b in time that depends only on their lengths (not on where they differ).
 bool ConstantTimeEquals(const std::string& a, const std::string& b);

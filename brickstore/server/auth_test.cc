@@ -1,7 +1,10 @@
-// Unit tests of the server's security helpers: loopback detection and the token check.
+// Unit tests of the server's security helpers: loopback detection, listen addresses and
+// the listening line, and the token check.
 #include "brickstore/server/auth.h"
 
 #include <gtest/gtest.h>
+
+#include <unistd.h>
 
 #include <cstdio>
 #include <fstream>
@@ -22,6 +25,33 @@ TEST(Auth, Loopback) {
   EXPECT_FALSE(IsLoopbackAddress("example.org:50051"));
   EXPECT_FALSE(IsLoopbackAddress("::1:50051"));  // ambiguous without brackets
   EXPECT_FALSE(IsLoopbackAddress("[::ffff:10.0.0.1]:1"));
+}
+
+TEST(Auth, ListenAddresses) {
+  for (const char* ok : {"127.0.0.1:0", "[::1]:65535", "unix:/tmp/x.sock", "unix:x.sock",
+                         "unix:///tmp/x.sock", "unix-abstract:gvx"})
+    EXPECT_TRUE(CheckListenAddress(ok).ok()) << ok;
+  const std::string long_path = "unix:/tmp/" + std::string(103, 's');  // 108 bytes bound
+  for (const std::string& bad : {std::string("127.0.0.1"), std::string("127.0.0.1:65536"),
+                                 std::string("unix:"), std::string("unix:///"),
+                                 std::string("unix-abstract:"), std::string("unix://host/x"),
+                                 std::string("unix:/tmp/a%41"), std::string("unix:/tmp/a?b"),
+                                 std::string("unix:/tmp/a#b"), long_path})
+    EXPECT_FALSE(CheckListenAddress(bad).ok()) << bad;
+  EXPECT_TRUE(CheckListenAddress(long_path.substr(0, long_path.size() - 1)).ok());
+}
+
+// The TCP line is what scripts have parsed all along ("listening on \S+ port (\d+)"): unchanged.
+// A unix socket is named by its path, absolute, where it used to be "port 1".
+TEST(Auth, ListeningEndpoint) {
+  EXPECT_EQ(ListeningEndpoint("127.0.0.1:0", 34463), "127.0.0.1:0 port 34463");
+  EXPECT_EQ(ListeningEndpoint("[::1]:50051", 50051), "[::1]:50051 port 50051");
+  EXPECT_EQ(ListeningEndpoint("unix:/tmp/x.sock", 1), "unix socket /tmp/x.sock");
+  EXPECT_EQ(ListeningEndpoint("unix:///tmp/x.sock", 1), "unix socket /tmp/x.sock");
+  EXPECT_EQ(ListeningEndpoint("unix-abstract:gvx", 1), "abstract unix socket gvx");
+  char cwd[4096];
+  ASSERT_NE(getcwd(cwd, sizeof cwd), nullptr);
+  EXPECT_EQ(ListeningEndpoint("unix:x.sock", 1), "unix socket " + std::string(cwd) + "/x.sock");
 }
 
 TEST(Auth, Bearer) {

@@ -40,7 +40,7 @@ namespace {
 
 int Usage(int rc) {
   std::fprintf(rc ? stderr : stdout,
-               "usage: gvx-brickstore --root DIR [--listen HOST:PORT (127.0.0.1:50051)]\n"
+               "usage: gvx-brickstore --root DIR [--listen HOST:PORT|unix:PATH (127.0.0.1:50051)]\n"
                "         [--tls-cert FILE --tls-key FILE] [--tls-client-ca FILE] [--token-file FILE]\n"
                "         [--require-auth]\n"
                "         [--insecure] [--max-keys N (4096, at most 131072)] [--max-streams N (16)]\n"
@@ -214,11 +214,12 @@ int main(int argc, char** argv) {
     return 1;
   }
   server->GetHealthCheckService()->SetServingStatus("gvx.brickstore.v1.BrickStore", true);
-  // The "listening" line is what scripts wait for; the port is the real one (for :0).
+  // The "listening" line is what scripts wait for: the real port (for :0), or the socket's path
+  // (docs/protocol.md, "Security").
   std::fprintf(stderr,
-               "gvx-brickstore: listening on %s port %d (%s%s%s), %zu volumes, %u read threads, "
+               "gvx-brickstore: listening on %s (%s%s%s), %zu volumes, %u read threads, "
                "max %u keys, %u streams, at most %zu stores (open file limit %llu)\n",
-               listen.c_str(), port, tls ? "TLS" : "plaintext",
+               gvx::ListeningEndpoint(listen, port).c_str(), tls ? "TLS" : "plaintext",
                mtls ? ", client certificate required" : "",
                sec.token.empty() ? "" : ", bearer token required", served, read_threads,
                limits.max_keys, limits.max_streams, catalog_options.max_stores,

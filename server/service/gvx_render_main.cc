@@ -43,7 +43,8 @@ namespace {
 
 int Usage(int rc) {
   std::fprintf(rc ? stderr : stdout,
-               "usage: gvx-render --brickstore HOST:PORT [--listen HOST:PORT (127.0.0.1:50052)]\n"
+               "usage: gvx-render --brickstore HOST:PORT\n"
+               "         [--listen HOST:PORT|unix:PATH (127.0.0.1:50052)]\n"
                "         [--device auto|cuda|cpu] [--cache-gb X (4)] [--max-volumes N (4)]\n"
                "         [--host-cache-gb X (2)]\n"
                "         [--max-sessions N (16)]\n"
@@ -269,11 +270,13 @@ int main(int argc, char** argv) {
     return 1;
   }
   server->GetHealthCheckService()->SetServingStatus("gvx.render.v1.Render", true);
+  // The "listening" line is what scripts wait for: the real port (for :0), or the socket's path
+  // (docs/protocol.md, "Security").
   std::fprintf(stderr,
-               "gvx-render: listening on %s port %d (%s%s%s), device %s, cache %.2f GB for at most %u "
+               "gvx-render: listening on %s (%s%s%s), device %s, cache %.2f GB for at most %u "
                "volumes (%.2f GB each), host cache %.2f GB, max %u sessions, max %llu pixels, "
                "brick store %s\n",
-               listen.c_str(), port, tls ? "TLS" : "plaintext",
+               gvx::ListeningEndpoint(listen, port).c_str(), tls ? "TLS" : "plaintext",
                opt.require_client_cert ? ", client certificate required" : "",
                opt.token.empty() ? "" : ", bearer token required", opt.renderer.device.c_str(),
                opt.cache_gb, opt.max_volumes, opt.cache_gb / opt.max_volumes, opt.host_cache_gb,
