@@ -2822,7 +2822,7 @@ def test_a_client_that_reads_no_frames_is_ended(stores, procs):
     assert "could not be sent for 2000 ms" in rn.stderr()
 
 
-# --- A raw HTTP/2 client: RenderImage answers that the client takes into no window ------------
+# --- A raw HTTP/2 client: answers that the client takes into no window ------------------------
 
 H2_DATA, H2_HEADERS, H2_RST_STREAM, H2_SETTINGS, H2_PING, H2_GOAWAY = 0, 1, 3, 4, 6, 7
 H2_WINDOW_UPDATE, H2_CONTINUATION = 8, 9
@@ -2919,15 +2919,16 @@ class HpackDecoder:
         return fields
 
 
-class RawRenderImage:
-    """One RenderImage call (stream 1) on a connection of its own, written as raw HTTP/2 so that
-    the test, not a gRPC library, decides what the client does: it offers the answer a stream
-    window of `window` bytes and, unless `read`, never opens it further (no WINDOW_UPDATE), while
-    its reader thread answers every PING (so the node's keepalive finds it alive) and SETTINGS.
+class RawUnaryCall:
+    """One unary call of the render service (`method`, stream 1) on a connection of its own,
+    written as raw HTTP/2 so that the test, not a gRPC library, decides what the client does: it
+    offers the answer a stream window of `window` bytes and, unless `read`, never opens it
+    further (no WINDOW_UPDATE), while its reader thread answers every PING (so the node's
+    keepalive finds it alive) and SETTINGS. `timeout` (e.g. "3S"): the call's grpc-timeout.
     What comes on stream 1 is kept: the header blocks (as dicts, with the time they came), the
     DATA bytes, a RST_STREAM; and whether the connection went away (GOAWAY, EOF)."""
 
-    def __init__(self, addr, request, window, read):
+    def __init__(self, addr, request, window, read, method="RenderImage", timeout=None):
         host, port = addr.rsplit(":", 1)
         self.read = read
         self.cond = threading.Condition()
@@ -2941,11 +2942,13 @@ class RawRenderImage:
         self._stop = threading.Event()
         self.sock = socket.create_connection((host, int(port)), timeout=10)
         self.sock.settimeout(0.2)
-        method = pb.DESCRIPTOR.services_by_name["Render"].methods_by_name["RenderImage"]
-        path = f"/{method.containing_service.full_name}/{method.name}"
-        block = b"".join(hpack_literal(n, v) for n, v in [
-            (":method", "POST"), (":scheme", "http"), (":path", path), (":authority", addr),
-            ("content-type", "application/grpc"), ("te", "trailers")])
+        rpc = pb.DESCRIPTOR.services_by_name["Render"].methods_by_name[method]
+        path = f"/{rpc.containing_service.full_name}/{rpc.name}"
+        fields = [(":method", "POST"), (":scheme", "http"), (":path", path), (":authority", addr),
+                  ("content-type", "application/grpc"), ("te", "trailers")]
+        if timeout:
+            fields.append(("grpc-timeout", timeout))
+        block = b"".join(hpack_literal(n, v) for n, v in fields)
         body = request.SerializeToString()
         settings = (2).to_bytes(2, "big") + (0).to_bytes(4, "big")  # ENABLE_PUSH 0
         settings += (4).to_bytes(2, "big") + window.to_bytes(4, "big")  # INITIAL_WINDOW_SIZE
@@ -3048,7 +3051,7 @@ def test_a_render_image_client_that_takes_no_answer_is_ended(stores, procs):
     window = 16
     req = pb.RenderImageRequest(volume_id="ct_a", encoding=pb.IMAGE_ENCODING_PNG)
     req.view.CopyFrom(render.make_view(size=(512, 512)))
-    reader = RawRenderImage(rn.addr, req, window, read=True)
+    reader = RawUnaryCall(rn.addr, req, window, read=True)
     try:
         assert reader.wait(reader.ended, 60), "no answer to the raw RenderImage in 60 s"
         assert reader.trailers() is not None, (reader.headers, reader.reset, reader.gone)
@@ -3059,7 +3062,7 @@ def test_a_render_image_client_that_takes_no_answer_is_ended(stores, procs):
         assert len(reader.data) > 100 * window  # far more than the window the other one gives
     finally:
         reader.close()
-    stalled = RawRenderImage(rn.addr, req, window, read=False)
+    stalled = RawUnaryCall(rn.addr, req, window, read=False)
     rc = render.connect(rn.addr, timeout=30)
     try:
         # The answer's headers go out with its first bytes, once the handler has returned.
@@ -3088,6 +3091,35 @@ def test_a_render_image_client_that_takes_no_answer_is_ended(stores, procs):
     wait_for_log(rn, "a RenderImage answer could not be sent for 2000 ms")
     log = rn.stderr()
     assert log.count("a RenderImage answer could not be sent for 2000 ms") == 1, log
+
+
+def test_an_open_whose_answer_never_reaches_its_client_holds_no_session(stores, procs):
+    """OpenSession's answer goes out after its handler has returned. A client whose deadline
+    passes after the handler's own check of it (test_an_open_whose_client_gave_up_holds_no_
+    session) but before the answer is sent never learns the session's id, and the session held
+    a slot until --session-idle-s (600 s). That moment is made certain here rather than left to
+    timing: a raw HTTP/2 client gives the answer no flow-control window, so the send waits until
+    the call's 5 s deadline passes and gRPC ends the call. The node then frees the session at
+    once (one log line naming why), and under --max-sessions 1 another client opens one."""
+    brickstore, node = procs
+    bs = brickstore(stores)
+    rn = node(bs.addr, "--max-sessions", "1")
+    rc = render.connect(rn.addr, timeout=30)
+    rc.render_image("ct_a", size=(32, 32))  # loaded: the open's handler takes milliseconds
+    raw = RawUnaryCall(rn.addr, pb.OpenSessionRequest(volume_id="ct_a"), 0, read=False,
+                       method="OpenSession", timeout="5S")
+    try:
+        assert raw.wait(raw.ended, 30), "the call did not end at its deadline"
+        assert raw.data == b"", raw.data  # nothing of the answer reached the client
+        log = wait_for_log(rn, "session on ct_a closed (its answer did not reach its client")
+        assert "session opened on ct_a, 1 open" in log, log
+        assert "session on ct_a closed (its answer did not reach its client" in log, log
+        assert "gave up before the session was opened" not in log, log  # the handler's check passed
+    finally:
+        raw.close()
+    with rc.open_session("ct_b") as s:  # the slot is free again
+        assert list(s.info.volume.dims) == [64, 48, 40]
+    rc.close()
 
 
 # A viewer that opens a session, streams one view to convergence, says so and then stays

@@ -243,8 +243,9 @@ int main(int argc, char** argv) {
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
-  // The bound on RenderImage's answer (--write-stall-timeout-ms), which gRPC sends after the
-  // handler has returned: an interceptor sees that send, the handler does not.
+  // The bound on RenderImage's answer (--write-stall-timeout-ms), and the release of a session
+  // whose OpenSession answer could not be sent: gRPC sends both after the handler has returned,
+  // and an interceptor sees that send, the handler does not.
   builder.experimental().SetInterceptorCreators(service.Interceptors());
   builder.SetMaxReceiveMessageSize(4 << 20);
   builder.SetMaxSendMessageSize(int(kMaxSendBytes));

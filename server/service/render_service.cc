@@ -14,6 +14,7 @@
 #include <cstdio>
 #include <cstring>
 #include <deque>
+#include <functional>
 #include <random>
 #include <set>
 #include <thread>
@@ -925,7 +926,8 @@ grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
   if (!st.ok()) return st;
   // A client that gave up meanwhile (its deadline passed while the volume loaded, or while the
   // check of a loaded volume's store waited on a stalled brick store; or it cancelled) never
-  // learns the session's id: it would hold a session slot until --session-idle-s.
+  // learns the session's id: it would hold a session slot until --session-idle-s. One that
+  // gives up after this check, before gRPC has sent the answer, is OpenAnswerWatch's.
   const bool late = std::chrono::system_clock::now() >= ctx->deadline();
   if (late || ctx->IsCancelled()) {
     FreeSession(s->id, "its client gave up before the session was opened");
@@ -1178,12 +1180,67 @@ class AnswerSendBoundFactory final : public grpc::experimental::ServerIntercepto
   const std::string method_;
   int limit_ms_;
 };
+
+// OpenSession's answer, like RenderImage's, is sent by gRPC after the handler has returned. The
+// handler frees the session of a client that gave up before it returned; one whose deadline
+// passes (or who cancels) after that, while the answer waits to be sent (the client gives it no
+// flow-control window, or the moment merely falls between the two), never learns the session's
+// id, and the session would hold its slot until --session-idle-s. This interceptor sees the
+// send: at PRE_SEND_MESSAGE it notes the session id the answer carries, and at
+// POST_SEND_MESSAGE, if the send failed (gRPC ended the call at its deadline or on the client's
+// cancel, and the answer never went out whole), it frees that session. An answer that did go
+// out but reached a client whose own clock had already given up (the bytes in flight) cannot be
+// told apart here; that session goes at --session-idle-s as before.
+//
+// Thread-safety: Intercept runs on the call's server thread; `unsent` is called from there.
+class OpenAnswerWatch final : public grpc::experimental::Interceptor {
+ public:
+  explicit OpenAnswerWatch(const std::function<void(const std::string&)>* unsent)
+      : unsent_(unsent) {}
+
+  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
+    using Hook = grpc::experimental::InterceptionHookPoints;
+    if (methods->QueryInterceptionHookPoint(Hook::PRE_SEND_MESSAGE)) {
+      // The synchronous API hands the answer over unserialized (SendMessagePtr).
+      const auto* answer = static_cast<const pb::OpenSessionResponse*>(methods->GetSendMessage());
+      if (answer) session_id_ = answer->session_id();
+    }
+    if (methods->QueryInterceptionHookPoint(Hook::POST_SEND_MESSAGE) && !session_id_.empty() &&
+        !methods->GetSendMessageStatus())
+      (*unsent_)(session_id_);
+    methods->Proceed();
+  }
+
+ private:
+  const std::function<void(const std::string&)>* unsent_;  // owned by the factory
+  std::string session_id_;  // the answer's, once it is being sent
+};
+
+class OpenAnswerWatchFactory final
+    : public grpc::experimental::ServerInterceptorFactoryInterface {
+ public:
+  explicit OpenAnswerWatchFactory(std::function<void(const std::string&)> unsent)
+      : method_(std::string("/") + pb::Render::service_full_name() + "/OpenSession"),
+        unsent_(std::move(unsent)) {}
+  grpc::experimental::Interceptor* CreateServerInterceptor(
+      grpc::experimental::ServerRpcInfo* info) override {
+    if (method_ != info->method()) return nullptr;
+    return new OpenAnswerWatch(&unsent_);
+  }
+
+ private:
+  const std::string method_;
+  const std::function<void(const std::string&)> unsent_;
+};
 }  // namespace
 
 std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
-RenderService::Interceptors() const {
+RenderService::Interceptors() {
   std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> v;
   v.push_back(std::make_unique<AnswerSendBoundFactory>(opt_.write_stall_timeout_ms));
+  v.push_back(std::make_unique<OpenAnswerWatchFactory>([this](const std::string& id) {
+    FreeSession(id, "its answer did not reach its client: the call ended before it was sent");
+  }));
   return v;
 }
 

@@ -105,11 +105,16 @@ class RenderService final : public render::v1::Render::Service {
   // named theirs (a session's new stream while its old one ends, clients still connecting).
   uint32_t MaxStreams() const { return 2 * opt_.max_sessions; }
   // The interceptors the server must install (ServerBuilder::experimental()
-  // .SetInterceptorCreators) for the bound on RenderImage's answer: once the handler has returned
-  // an image, a send still blocked write_stall_timeout_ms later (the client gives it no
-  // flow-control window) cancels the call with DEADLINE_EXCEEDED, freeing its server thread.
+  // .SetInterceptorCreators), which see the sends gRPC makes after a handler has returned:
+  // - the bound on RenderImage's answer: once the handler has returned an image, a send still
+  //   blocked write_stall_timeout_ms later (the client gives it no flow-control window) cancels
+  //   the call with DEADLINE_EXCEEDED, freeing its server thread;
+  // - OpenSession's answer: a send that fails (the call ended at its deadline or on the
+  //   client's cancel before the answer went out) frees the session, whose id the client never
+  //   got, instead of leaving it to hold a slot until session_idle_s.
+  // They call into this service: it must outlive the server.
   std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
-  Interceptors() const;
+  Interceptors();
   // Frees sessions that have had no stream for session_idle_s. Called periodically by main.
   void ExpireIdle();
   // Stops every volume's threads (after the gRPC server has shut down).
