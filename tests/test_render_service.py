@@ -658,6 +658,95 @@ def test_an_index_longer_than_the_geometry_is_refused_as_it_comes(stores, procs,
         server.stop(0)
 
 
+class _ClaimingProxy(_VolumeProxy):
+    """A brick store in front of a real one whose GetVolume claims other level-0 dims (``dims``,
+    with the levels and the brick count that follow from them, so that the geometry checks
+    pass; the index not inline), as a store of a volume that large would. ``index_calls``
+    counts its GetBrickIndex calls, which it passes on to the real store."""
+
+    def __init__(self, addr, dims):
+        super().__init__(addr, self._claim)
+        self.dims, self.index_calls = dims, 0
+
+    def _claim(self, v):
+        from gvx_client.store import _pyramid
+
+        levels, count = _pyramid(self.dims, v.brick_size, "claimed")
+        v.ClearField("dims")
+        v.dims.extend(self.dims)
+        v.ClearField("levels")
+        for lv in levels:
+            v.levels.add(dims=lv.dims, bricks=lv.bricks, first=lv.first)
+        v.brick_count = count
+        v.index_inline = False
+        v.index_entries = b""
+
+    def GetBrickIndex(self, request, context):
+        self.index_calls += 1
+        yield from self.stub.GetBrickIndex(request)
+
+
+def claimed_index_mib(bs_addr, vid, dims):
+    """The MiB of every variant's index that a volume `vid` of level-0 `dims` would have."""
+    from gvx_client.store import _pyramid
+
+    c = brickstore.connect(bs_addr, timeout=10)
+    v = c.get_volume_message(vid, all_variants=True)
+    c.close()
+    return _pyramid(dims, v.brick_size, vid)[1] * max(1, v.variants) * 32 / (1 << 20)
+
+
+def test_an_index_over_max_index_mb_is_refused_before_it_is_read(stores, procs):
+    """A brick store whose geometry claims an enormous brick count (524288 voxels a side in
+    bricks of 16, an index of 3.9 PB; every geometry check passes, as it would for
+    a volume that large): the node asked for the index and took it as it came, as far as the
+    geometry allowed, until it ran out of memory. Now --max-index-mb (default 4096) is checked
+    against the size that follows from the geometry before any of the index is asked for or
+    allocated: RESOURCE_EXHAUSTED naming the option, one log line with the volume id and the
+    sizes, no GetBrickIndex, and the store not taken for down. A claimed index of about 100 MiB
+    is refused under --max-index-mb 64 and asked for under 128 (the real store's index then has
+    the wrong size: INTERNAL)."""
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    huge, large = (1 << 19,) * 3, (1600,) * 3
+    mib = claimed_index_mib(bs.addr, "ct_b", large)
+    assert 64 < mib < 128, mib
+    assert claimed_index_mib(bs.addr, "ct_b", huge) > 3e9
+    for dims, flags, refused in ((huge, (), True), (large, ("--max-index-mb", "64"), True),
+                                 (large, ("--max-index-mb", "128"), False)):
+        proxy = _ClaimingProxy(bs.addr, dims)
+        server, addr = serve_proxy(proxy)
+        rn = node(addr, *flags)
+        rc = render.connect(rn.addr, timeout=30)
+        try:
+            with pytest.raises(grpc.RpcError) as e:
+                rc.open_session("ct_b")
+            log = rn.stderr()
+            if not refused:
+                assert e.value.code() == grpc.StatusCode.INTERNAL, e.value
+                assert "brick index has the wrong size" in log, log
+                assert proxy.index_calls == 1
+                continue
+            limit = flags[1] if flags else "4096"
+            assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, e.value
+            assert f"--max-index-mb ({limit})" in e.value.details(), e.value.details()
+            assert proxy.index_calls == 0
+            x, y, z = dims
+            assert re.search(rf"gvx-render: volume ct_b: its brick index would take \d+ bytes "
+                             rf"\([\d.e+]+ MiB: \d+ entries of 32 bytes, for {x}x{y}x{z} voxels "
+                             rf"in bricks of 16\), more than --max-index-mb {limit}; not loaded",
+                             log), log
+            assert "unreachable" not in log, log
+            # The node goes on: the store's own geometry opens.
+            proxy.dims = (64, 48, 40)
+            with rc.open_session("ct_b") as s:
+                assert list(s.info.volume.dims) == [64, 48, 40]
+        finally:
+            rc.close()
+            rn.stop()
+            server.stop(0)
+
+
 def test_notes_of_the_store_reach_the_client(stores, procs, tmp_path):
     """A DICOM series without PixelSpacing is stored with 1 mm pixels and a note saying so
     (gvx-prefilter); the node passes the store's notes on, in OpenSession's answer and in
@@ -1152,9 +1241,11 @@ def test_a_unix_listen_address_the_line_could_not_name_is_refused(stores, tmp_pa
 
 
 @pytest.mark.parametrize("args", [["--settle-ms", ""], ["--settle-ms", "-0"],
-                                  ["--max-sessions", " 4"], ["--session-idle-s", "+60"]])
+                                  ["--max-sessions", " 4"], ["--session-idle-s", "+60"],
+                                  ["--max-index-mb", "0"], ["--max-index-mb", "1048577"]])
 def test_a_number_flag_wants_digits(procs, args):
-    """An empty value (a shell variable that was not set) is a usage error, not 0."""
+    """An empty value (a shell variable that was not set) is a usage error, not 0; so is one
+    out of the flag's range."""
     brickstore, node = procs
     rn = node("127.0.0.1:1", *args, expect_start=False)
     assert rn.wait(timeout=10) == 2

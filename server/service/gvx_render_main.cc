@@ -1,5 +1,6 @@
 // gvx-render --brickstore HOST:PORT [--listen 127.0.0.1:PORT] [--device auto|cuda|cpu]
-//   [--cache-gb X] [--host-cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N] [--settle-ms MS]
+//   [--cache-gb X] [--host-cache-gb X] [--max-volumes N] [--max-sessions N] [--max-pixels N]
+//   [--max-index-mb N] [--settle-ms MS]
 //   [--session-idle-s S] [--first-view-timeout-ms MS] [--write-stall-timeout-ms MS]
 //   [--keepalive-time-ms MS] [--keepalive-timeout-ms MS]
 //   [--tls-cert F --tls-key F] [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure]
@@ -46,7 +47,7 @@ int Usage(int rc) {
                "usage: gvx-render --brickstore HOST:PORT\n"
                "         [--listen HOST:PORT|unix:PATH (127.0.0.1:50052)]\n"
                "         [--device auto|cuda|cpu] [--cache-gb X (4)] [--max-volumes N (4)]\n"
-               "         [--host-cache-gb X (2)]\n"
+               "         [--host-cache-gb X (2)] [--max-index-mb N (4096)]\n"
                "         [--max-sessions N (16)]\n"
                "         [--max-pixels N (8294400)] [--settle-ms MS (120)] [--session-idle-s S (600)]\n"
                "         [--first-view-timeout-ms MS (10000)] [--write-stall-timeout-ms MS (30000)]\n"
@@ -74,6 +75,10 @@ int Usage(int rc) {
                "sessions: a client whose host vanished is found within about the sum of the two.\n"
                "--host-cache-gb keeps decoded bricks in host memory (shared the same way), so a\n"
                "brick evicted from the device cache comes back without a brick store fetch; 0: off.\n"
+               "--max-index-mb: the largest brick index (32 bytes a brick of each pyramid) of a\n"
+               "volume the node opens, at most 1048576; it is held while the volume is loaded.\n"
+               "A larger one, known from the volume's geometry before it is read, is refused\n"
+               "(RESOURCE_EXHAUSTED).\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
                "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
                "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
@@ -148,6 +153,7 @@ int main(int argc, char** argv) {
     } else if (a == "--max-volumes") opt.max_volumes = uint32_t(number("--max-volumes", 1, 1024));
     else if (a == "--max-sessions") opt.max_sessions = uint32_t(number("--max-sessions", 1, 4096));
     else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, kMaxFramePixels);
+    else if (a == "--max-index-mb") opt.max_index_mb = number("--max-index-mb", 1, 1u << 20);
     else if (a == "--settle-ms") opt.settle_ms = int(number("--settle-ms", 0, 10000));
     else if (a == "--session-idle-s") opt.session_idle_s = int(number("--session-idle-s", 1, 86400 * 7));
     else if (a == "--first-view-timeout-ms")

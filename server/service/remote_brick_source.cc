@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <cstdio>
 #include <cstring>
+#include <new>
 
 #include "brickstore/core/codec.h"
 #include "brickstore/core/crc32c.h"
@@ -161,10 +162,11 @@ bool BrickStoreConnection::Probe() {
 }
 
 Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& volume_id,
-                               const grpc::ServerContextBase* caller,
-                               std::unique_ptr<RemoteBrickSource>* out,
-                               grpc::StatusCode* code) {
+                               const grpc::ServerContextBase* caller, uint64_t max_index_bytes,
+                               std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* code,
+                               bool* index_too_large) {
   *code = grpc::StatusCode::INTERNAL;
+  *index_too_large = false;
   pb::Volume v;
   {
     std::unique_ptr<grpc::ClientContext> ctx =
@@ -216,6 +218,19 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   // more is refused at the chunk that passes it (and cancelled), so a brick store that is not
   // GVX's, or a proxy in between, cannot make this node hold more than that and one message.
   const uint64_t expected = p.entry_count() * sizeof(BrickEntry);
+  // A volume that large may be real; whether this node holds its index is the node's choice
+  // (--max-index-mb), made before a byte of it is asked for or allocated.
+  if (expected > max_index_bytes) {
+    *index_too_large = true;
+    char mib[32];
+    std::snprintf(mib, sizeof mib, "%.1f", double(expected) / double(1 << 20));
+    return Status::Error("its brick index would take " + std::to_string(expected) + " bytes (" +
+                         mib + " MiB: " + std::to_string(p.entry_count()) + " entries of " +
+                         std::to_string(sizeof(BrickEntry)) + " bytes, for " +
+                         std::to_string(info.dims[0]) + "x" + std::to_string(info.dims[1]) + "x" +
+                         std::to_string(info.dims[2]) + " voxels in bricks of " +
+                         std::to_string(p.brick_size) + ")");
+  }
   std::string index = v.index_entries();
   if (!v.index_inline()) {
     std::unique_ptr<grpc::ClientContext> ctx =
@@ -227,6 +242,14 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     auto reader = conn->stub()->GetBrickIndex(ctx.get(), req);
     pb::BrickIndexChunk chunk;
     index.clear();
+    // All of it at once (within max_index_bytes): no doubling past it as it comes. A limit set
+    // above what the machine has fails this open, not the node.
+    try {
+      index.reserve(size_t(expected));
+    } catch (const std::bad_alloc&) {
+      return Status::Error("out of memory for its brick index of " + std::to_string(expected) +
+                           " bytes (--max-index-mb is set above what this machine has)");
+    }
     std::string refused;
     while (reader->Read(&chunk)) {
       if (chunk.first() != index.size() / sizeof(BrickEntry) ||
@@ -265,7 +288,12 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     return Status::Error("brick index fails its CRC-32C");
   if (v.decoded_brick_bytes() != r->brick_bytes())
     return Status::Error("decoded brick size does not match the geometry");
-  r->entries_.resize(p.entry_count());
+  try {
+    r->entries_.resize(p.entry_count());
+  } catch (const std::bad_alloc&) {
+    return Status::Error("out of memory for its brick index of " + std::to_string(expected) +
+                         " bytes (--max-index-mb is set above what this machine has)");
+  }
   std::memcpy(r->entries_.data(), index.data(), index.size());
   // The CRC proves the index arrived as sent, not that a GVX brick store sent it: a constant
   // entry's value becomes every voxel of its brick through FillConstant, whose conversion of a

@@ -91,10 +91,15 @@ class RemoteBrickSource : public BrickSource {
   // is the status code of the call (or INTERNAL for a malformed answer) and the Status says why
   // (no patient data). The geometry is checked before the index is read, and a GetBrickIndex
   // stream longer than the index it gives is cancelled at the chunk that passes it (INTERNAL),
-  // so at most the index and one message are held.
+  // so at most the index and one message are held. An index larger than `max_index_bytes`
+  // (the size follows from the geometry: 32 bytes a brick of each variant) is refused before
+  // any of it is asked for or allocated: *index_too_large is then true (false otherwise),
+  // *grpc_code INTERNAL, and the Status gives the sizes. While the index comes the source holds
+  // it twice (as received, then as entries); once after Open.
   static Status Open(BrickStoreConnection* conn, const std::string& volume_id,
-                     const grpc::ServerContextBase* caller,
-                     std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* grpc_code);
+                     const grpc::ServerContextBase* caller, uint64_t max_index_bytes,
+                     std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* grpc_code,
+                     bool* index_too_large);
 
   const VolumeInfo& info() const override { return info_; }
   const PyramidGeometry& pyramid() const override { return pyr_; }

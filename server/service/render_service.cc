@@ -749,11 +749,24 @@ grpc::Status RenderService::LoadVolume(const grpc::ServerContext* ctx, const std
   // who gave up do not keep the server threads.
   std::unique_ptr<RemoteBrickSource> src;
   grpc::StatusCode code;
-  Status s = RemoteBrickSource::Open(conn_, id, ctx, &src, &code);
+  bool too_large;
+  const uint64_t max_index_bytes = opt_.max_index_mb << 20;
+  Status s = RemoteBrickSource::Open(conn_, id, ctx, max_index_bytes, &src, &code, &too_large);
   // The store was replaced between Open's GetVolume and its GetBrickIndex (which names the
   // header it expects): the new one is complete, so read it again.
   for (int again = 0; again < 2 && code == grpc::StatusCode::FAILED_PRECONDITION; ++again)
-    s = RemoteBrickSource::Open(conn_, id, ctx, &src, &code);
+    s = RemoteBrickSource::Open(conn_, id, ctx, max_index_bytes, &src, &code, &too_large);
+  if (too_large) {
+    // Not the store's fault, nor a state that passes: this node's limit. The sizes only (no
+    // patient data), in the log and for the client.
+    const std::string limit = std::to_string(opt_.max_index_mb);
+    std::fprintf(stderr, "gvx-render: volume %s: %s, more than --max-index-mb %s; not loaded\n",
+                 id.c_str(), s.message().c_str(), limit.c_str());
+    std::fflush(stderr);
+    return grpc::Status(grpc::StatusCode::RESOURCE_EXHAUSTED,
+                        "the volume is too large for this node: " + s.message() +
+                            ", more than its --max-index-mb (" + limit + ")");
+  }
   if (!s.ok()) {
     if (code == grpc::StatusCode::NOT_FOUND || code == grpc::StatusCode::INVALID_ARGUMENT)
       return grpc::Status(code, "unknown volume");
