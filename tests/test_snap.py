@@ -187,14 +187,32 @@ def test_unknown_choices_name_the_option(tmp_path):
         assert not out.exists(), opt
 
 
-def test_huge_cache_is_the_whole_store_not_eight_slots(tmp_path):
-    """--cache-gb 1e300 is more than the store needs: the cache holds every brick, as with
-    1e6, and the view converges (the byte count used to overflow to a cache of 8 slots)."""
+def test_the_largest_cache_is_the_whole_store(tmp_path):
+    """--cache-gb 4096, the most it takes, is more than the store needs: the cache holds every
+    brick, as with 1, and the view converges. (A budget past what uint64 counts, which the byte
+    count overflowed to a cache of 8 slots, is Renderer::Create's to saturate: renderer_test,
+    ABudgetBeyondUint64HoldsEveryBrick.)"""
     store = phantom_store(tmp_path, "ph", (40, 36, 44))
-    big = snap(store, tmp_path / "a.png", "--cache-gb", "1e6")
-    huge = snap(store, tmp_path / "b.png", "--cache-gb", "1e300")
-    assert big["converged"] and huge["converged"]
-    assert huge["slots"] == big["slots"] > 8
+    one = snap(store, tmp_path / "a.png", "--cache-gb", "1")
+    most = snap(store, tmp_path / "b.png", "--cache-gb", "4096")
+    assert one["converged"] and most["converged"]
+    assert most["slots"] == one["slots"] > 8
+
+
+def test_cache_gb_above_the_bound_is_refused(tmp_path):
+    """--cache-gb had no upper bound: 1e300 was taken, and so was 40000 typed for 4.0000 (a
+    budget of 40 TB the renderer then trimmed to the store without a word). It is held to
+    (0, 4096], the bound of gvx-render's --cache-gb: beyond it, exit 2 with the option and the
+    range, at once and with no file; 4096 itself renders (test_the_largest_cache_is_the_whole_
+    store)."""
+    store = phantom_store(tmp_path, "ph", (24, 24, 24))
+    for value in ("4096.5", "5000", "40000", "1e6", "1e300", "0", "-1"):
+        out = tmp_path / "x.png"
+        p = run([tool("gvx-snap"), store, "-o", out, "--device", "cpu", "--cache-gb", value],
+                check=False, timeout=60)
+        assert p.returncode == 2, (value, p.stderr)
+        assert "--cache-gb wants a number in (0, 4096]" in p.stderr, (value, p.stderr)
+        assert not out.exists(), value
 
 
 def test_bad_output_paths_are_refused_before_rendering(tmp_path):

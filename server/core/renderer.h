@@ -37,6 +37,11 @@
 
 namespace gvx {
 
+// The most --cache-gb the tools take (gvx-render's budget over all its volumes, gvx-snap's for
+// one): 4 TiB of brick pool is beyond any machine they run on, so a larger value is a typo
+// (40000 for 4.0000) to refuse, not a budget. Renderer::Create itself takes any finite one.
+constexpr double kMaxCacheGb = 4096;
+
 struct RendererOptions {
   double cache_gb = 1.0;            // brick pool budget (GiB, finite > 0; capped at 2^63 bytes)
   std::string device = "auto";      // auto | cuda | cpu

@@ -156,6 +156,21 @@ TEST_F(RendererTest, SingularGeometryIsRefused) {
   EXPECT_NE(s.message().find("geometry is singular"), std::string::npos) << s.message();
 }
 
+// A budget past what uint64 counts saturates: every brick, as a large finite one gives. (The
+// tools no longer take one, --cache-gb is at most kMaxCacheGb; the API still does, and the byte
+// count used to overflow to a cache of 8 slots.)
+TEST_F(RendererTest, ABudgetBeyondUint64HoldsEveryBrick) {
+  RendererOptions o;
+  o.device = "cpu";
+  std::unique_ptr<Renderer> large, huge;
+  o.cache_gb = kMaxCacheGb;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &large).ok());
+  o.cache_gb = 1e300;
+  ASSERT_TRUE(Renderer::Create(src_.get(), o, &huge).ok());
+  EXPECT_EQ(huge->pool_config().slot_count, large->pool_config().slot_count);
+  EXPECT_GT(large->pool_config().slot_count, 8u);
+}
+
 TEST_F(RendererTest, EachBrickFetchedOnceWhenTheCacheHoldsEverything) {
   KeyCountingSource counting(src_.get());
   RendererOptions o;

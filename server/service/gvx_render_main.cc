@@ -138,8 +138,8 @@ int main(int argc, char** argv) {
       char* end = nullptr;
       const char* v = value("--cache-gb");
       opt.cache_gb = std::strtod(v, &end);
-      if (!end || *end || !(opt.cache_gb > 0) || opt.cache_gb > 4096) {
-        std::fprintf(stderr, "gvx-render: --cache-gb wants a number in (0, 4096]\n");
+      if (!end || *end || !(opt.cache_gb > 0) || opt.cache_gb > gvx::kMaxCacheGb) {
+        std::fprintf(stderr, "gvx-render: --cache-gb wants a number in (0, %g]\n", gvx::kMaxCacheGb);
         return 2;
       }
     } else if (a == "--host-cache-gb") {

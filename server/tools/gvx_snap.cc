@@ -64,7 +64,8 @@ int Usage(std::FILE* to = stderr) {
                "--iso HU: iso mode's surface (default 300; iso mode is refused for a store\n"
                "  with a negative rescale slope); --slab MM >= 0: slice thickness\n"
                "--quality Q > 0: level of detail, larger is finer (default 1)\n"
-               "--cache-gb X > 0: brick cache (default 1); --max-frames N (default 400)\n"
+               "--cache-gb X: brick cache, GB, in (0, 4096] (default 1)\n"
+               "--max-frames N (default 400)\n"
                "--depth OUT.raw: float32 mm from the eye, with OUT.raw.json\n"
                "--reference: the double-precision brute-force renderer; holds the volume as\n"
                "  doubles (8 bytes a voxel), refused where that does not fit in memory\n"
@@ -312,7 +313,16 @@ int main(int argc, char** argv) {
       else if (m == "avg") view.slab_mode = gvx::SlabMode::kAverage;
       else return Unknown(a, m, "mip, minip or avg");
     } else if (a == "--quality") view.quality = InRange(a, next(), 0, false, "> 0");
-    else if (a == "--cache-gb") ropt.cache_gb = Number(a, next());
+    else if (a == "--cache-gb") {
+      // The bound of gvx-render's --cache-gb (kMaxCacheGb), with its message.
+      const std::string t = next();
+      ropt.cache_gb = Number(a, t);
+      if (!(ropt.cache_gb > 0) || ropt.cache_gb > gvx::kMaxCacheGb) {
+        std::fprintf(stderr, "gvx-snap: --cache-gb wants a number in (0, %g], not %s\n",
+                     gvx::kMaxCacheGb, t.c_str());
+        return 2;
+      }
+    }
     else if (a == "--descent") {
       const std::string d = next();
       if (d != "direct" && d != "paper") return Unknown(a, d, "direct or paper");
@@ -408,7 +418,6 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "gvx-snap: --near/--far: %s\n", ns.message().c_str());
     return 2;
   }
-  if (ropt.cache_gb <= 0) { std::fprintf(stderr, "gvx-snap: --cache-gb must be > 0\n"); return 2; }
   ropt.device = device;
   std::unique_ptr<gvx::StoreBrickSource> src;
   gvx::Status s = gvx::StoreBrickSource::Open(store, &src);
