@@ -993,6 +993,26 @@ def test_volume_info_refuses_keys_outside_the_pyramid(served, stores):
     assert vol.index(vol.num_levels - 1, 0, 0, 0, "min") == 3 * vol.brick_count - 1
 
 
+def test_decoded_bricks_are_read_only_stored_or_constant(served):
+    """brickstore.decode returns a read-only array for a constant brick as for a stored one (a
+    view of the payload's bytes), as Store.brick does: a constant brick was a writable np.full."""
+    _, c = served
+    vol = c.get_volume("ct_z")
+    (key, codec, data), = c.fetch_bricks("ct_z", [(0, 1, 1, 1)])
+    assert data  # a stored brick
+    e = vol.entries.copy()
+    e[0]["flags"], e[0]["codec"], e[0]["value"] = 1, 0, 7.0  # brick (0, 0, 0, 0) made constant
+    e[0]["offset"] = e[0]["stored_bytes"] = e[0]["crc32c"] = 0
+    vol.entries = e
+    stored, constant = (brickstore.decode(vol, key, codec, data),
+                        brickstore.decode(vol, (0, 0, 0, 0), 0, b""))
+    for b in (stored, constant):
+        assert not b.flags.writeable
+        with pytest.raises(ValueError, match="read-only"):
+            b[0, 0, 0] = 1
+    assert constant[0, 0, 0] == 7
+
+
 def _set(**fields):
     def change(v):
         for name, value in fields.items():

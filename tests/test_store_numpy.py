@@ -985,3 +985,25 @@ def test_a_zstd_payload_with_bytes_after_its_frame_is_refused(tmp_path):
         with pytest.raises(ValueError, match=rf"brick \(0, {key[0]}, {key[1]}, {key[2]}\): "
                                              "payload is corrupt"):
             Store(str(bad), verify=True).brick(0, *key)
+
+
+def test_bricks_are_read_only_stored_or_constant(tmp_path):
+    """Store.brick returns a read-only array for a constant brick as for a stored one (a view of
+    the bytes read): a constant brick was a writable np.full, so code that wrote into the bricks
+    it got worked on a constant region and failed on the first stored brick."""
+    arr = np.zeros((16, 16, 24), dtype=np.uint16)
+    arr[:, :, 16:] = (np.arange(16 * 16 * 8).reshape(16, 16, 8) % 200 + 10).astype(np.uint16)
+    write_raw(tmp_path / "c.raw", arr)
+    store = tmp_path / "c.gvx"
+    run([tool("gvx-prefilter"), tmp_path / "c.raw", "-o", store, "--brick", "8", "--codec", "none",
+         "--quiet"])
+    s = Store(str(store))
+    i, key = stored_level0_brick(s)
+    assert s.entry(0, 0, 0, 0)["flags"] & 1 and not s.entry(0, *key)["flags"] & 1
+    for b in (s.brick(0, 0, 0, 0), s.brick(0, *key)):
+        assert not b.flags.writeable
+        with pytest.raises(ValueError, match="read-only"):
+            b[0, 0, 0] = 1
+        c = b.copy()  # a copy is the caller's to write
+        c[0, 0, 0] = 1
+

@@ -291,8 +291,8 @@ class BrickStoreClient(GrpcClient):
 
 def decode(volume: VolumeInfo, key: Key, codec: int, data: bytes,
            variant: str = "mean") -> np.ndarray:
-    """One fetched brick of pyramid ``variant`` as voxels [z, y, x] (apron included); constant
-    bricks from the index."""
+    """One fetched brick of pyramid ``variant`` as voxels [z, y, x] (apron included), read-only;
+    constant bricks from the index."""
     s = volume.side
     e = volume.entries[volume.index(*key, variant=variant)]
     if int(e["flags"]) & CONSTANT:

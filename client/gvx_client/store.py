@@ -140,12 +140,15 @@ def is_voxel_value(value: float, dtype: np.dtype) -> bool:
 
 
 def constant_brick(value: float, dtype: np.dtype, side: int, what: str) -> np.ndarray:
-    """A constant brick of ``side``^3 voxels, or ValueError starting with ``what`` when
-    ``value`` is not a voxel value of ``dtype``."""
+    """A constant brick of ``side``^3 voxels, read-only as a decoded payload's is (a view of the
+    bytes read), or ValueError starting with ``what`` when ``value`` is not a voxel value of
+    ``dtype``."""
     if not is_voxel_value(value, dtype):
         raise ValueError(f"{what} is constant with value {float(value)!r}, which is not a "
                          f"{np.dtype(dtype).name} value")
-    return np.full((side, side, side), value, dtype=dtype)
+    brick = np.full((side, side, side), value, dtype=dtype)
+    brick.flags.writeable = False
+    return brick
 
 
 def decode_payload(codec: int, data: bytes, expected: int, what: str) -> bytes:
@@ -401,7 +404,8 @@ class Store:
         return self.entries[self.index(level, x, y, z, variant)]
 
     def brick(self, level: int, x: int, y: int, z: int, variant: str = "mean") -> np.ndarray:
-        """The decoded brick as an array indexed [k, j, i] (z, y, x), apron included."""
+        """The decoded brick as an array indexed [k, j, i] (z, y, x), apron included.
+        Read-only, stored or constant alike (``.copy()`` it to write into it)."""
         e = self.entry(level, x, y, z, variant)
         s = self.side
         what = f"{self.path}: {variant} brick {(level, x, y, z)}"
