@@ -1007,3 +1007,69 @@ def test_bricks_are_read_only_stored_or_constant(tmp_path):
         c = b.copy()  # a copy is the caller's to write
         c[0, 0, 0] = 1
 
+
+def test_opening_maps_the_index_instead_of_reading_it(tmp_path):
+    """Opening a Store maps the brick index of the file it opened rather than reading it: at
+    brick size 4 the index is 32 bytes a brick, gigabytes for a large volume, and opening read
+    it all into memory (and copied the level-0 entries twice more to compare the variants'
+    copies). Measured in a child process as the growth of its anonymous resident memory
+    (RssAnon: the map's pages are the file's, not the process's), with and without verify, which
+    scans the index in pieces. A 57 MB index grew it by 57 MB without verify and 81 MB with."""
+    status = Path("/proc/self/status")
+    if not status.exists() or "RssAnon:" not in status.read_text():
+        pytest.skip("no RssAnon in /proc/self/status")
+    raw = tmp_path / "z.raw"
+    with open(raw, "wb") as f:
+        f.truncate(512 * 512 * 128)  # zeros, sparse: every brick constant, the index full size
+    (tmp_path / "z.raw.json").write_text('{"dims": [512, 512, 128], "dtype": "uint8"}')
+    store = tmp_path / "z.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", store, "--brick", "4", "--quiet"])
+    code = (
+        "import sys\n"
+        "from gvx_client.store import Store\n"
+        "def anon():\n"
+        "    for line in open('/proc/self/status'):\n"
+        "        if line.startswith('RssAnon:'):\n"
+        "            return int(line.split()[1]) * 1024\n"
+        "before = anon()\n"
+        "st = Store(sys.argv[1], verify=sys.argv[2] == '1')\n"
+        "assert st.entry(0, 0, 0, 0, 'max')['flags'] & 1\n"
+        "print(anon() - before, st.entries.nbytes)\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(sys.path))
+    for verify in ("0", "1"):
+        r = subprocess.run([sys.executable, "-c", code, str(store), verify], capture_output=True,
+                           text=True, env=env, check=True)
+        grew, index_bytes = map(int, r.stdout.split())
+        assert index_bytes > 50 << 20
+        assert grew < index_bytes // 8, (verify, grew, index_bytes)
+    # Closing unmaps it, and a copy taken before outlives it.
+    st = Store(str(store))
+    kept = st.entries[:4].copy()
+    st.close()
+    assert st.entries is None and kept["flags"][0] & 1
+
+
+def test_level0_copies_are_checked_when_looked_up_without_verify(tmp_path):
+    """Opening without verify no longer compares every max and min level-0 entry with the mean's
+    (that read the whole index); a copy that differs is refused when it is looked up, and by
+    verify=True on open, as before."""
+    good = small_store(tmp_path)
+    s = Store(str(good))
+    i, key = stored_level0_brick(s)
+    data = bytearray(good.read_bytes())
+    at = s.index_offset + 32 * (s.bricks_per_variant + i) + 20  # the max copy's "max" field
+    data[at : at + 4] = struct.pack("<f", 1e9)
+    io, ic = s.index_offset, s.index_count
+    data[240:244] = struct.pack("<I", crc32c(bytes(data[io : io + 32 * ic])))
+    data[508:512] = struct.pack("<I", crc32c(bytes(data[:508])))
+    bad = tmp_path / "copies.gvx"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="level-0 entries of variant max differ"):
+        Store(str(bad), verify=True)
+    t = Store(str(bad))
+    np.testing.assert_array_equal(t.brick(0, *key), s.brick(0, *key))  # the mean's is right
+    np.testing.assert_array_equal(t.brick(0, *key, "min"), s.brick(0, *key))
+    with pytest.raises(ValueError, match=rf"level-0 entries of variant max differ \(brick "
+                                         rf"\(0, {key[0]}, {key[1]}, {key[2]}\)\)"):
+        t.brick(0, *key, "max")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import mmap
 import os
 import stat
 import struct
@@ -41,6 +42,8 @@ MAX_LEVELS = 24
 MAX_BRICKS_PER_VARIANT = 1 << 48
 MAX_METADATA_BYTES = 16 << 20
 MIN_BRICK_SIZE, MAX_BRICK_SIZE, MAX_APRON = 4, 256, 16
+# Entries that verify=True checks at a time: its temporaries stay a few MiB whatever the index.
+_VERIFY_CHUNK = 1 << 16
 
 
 def brick_geometry_in_bounds(brick_size: int, apron: int) -> bool:
@@ -78,12 +81,14 @@ except ImportError:  # numpy alone: the byte loop, about 0.14 s per MiB
     _google_crc32c = None
 
 
-def crc32c(data: bytes) -> int:
-    """CRC-32C of ``data``: google-crc32c's where it is installed (a client checks a whole brick
-    index with it; 16 MiB took over 2 s byte by byte), else the byte loop."""
+def crc32c(data: bytes, crc: int = 0) -> int:
+    """CRC-32C of ``data``, or of the bytes before it and then ``data`` where ``crc`` is theirs
+    (so that a large buffer is checked in pieces): google-crc32c's where it is installed (a
+    client checks a whole brick index with it; 16 MiB took over 2 s byte by byte), else the
+    byte loop."""
     if _google_crc32c is not None:
-        return _google_crc32c.value(bytes(data))
-    return _crc32c_update(0xFFFFFFFF, data) ^ 0xFFFFFFFF
+        return _google_crc32c.extend(crc, bytes(data))
+    return _crc32c_update(crc ^ 0xFFFFFFFF, data) ^ 0xFFFFFFFF
 
 
 @dataclass
@@ -199,12 +204,22 @@ class Store:
     constant value on open, and each brick's CRC when it is read (slow in Python). Reading a
     brick checks its own entry's codec, extent and size first, with or without ``verify``, so
     that it reads at most one brick's bytes. A brick that does not decode to exactly one brick,
-    or a constant one whose value is not of the dtype, is a ValueError."""
+    or a constant one whose value is not of the dtype, is a ValueError.
+
+    ``entries`` is a read-only map of the file's brick index (32 bytes a brick; gigabytes for a
+    large volume at brick size 4), not a copy: opening reads the header and the metadata, and
+    the index's pages are read as they are used. ``verify=True`` scans it in pieces. Without
+    ``verify``, a max or min level-0 entry is compared with the mean's (its copy) when it is
+    looked up through ``entry`` or ``brick``, rather than all of them on open. The store is
+    replaced by renaming, never rewritten in place, by the writer: a file truncated in place
+    under an open Store makes a later look-up past the new end a SIGBUS, as with any map."""
 
     def __init__(self, path: str, verify: bool = False):
         self.path = path
         self.verify = verify
         self._fd = None  # (for __del__ when the open fails)
+        self._map = None
+        self.entries = None
         # Held open until close(): the writer replaces a store by renaming a new file onto its
         # name, and bricks read by name again would be the new file's under the old index.
         # O_NONBLOCK: opening a FIFO for reading would wait for a writer (no effect on files).
@@ -234,8 +249,17 @@ class Store:
         return b"".join(parts)
 
     def close(self) -> None:
-        """Closes the file; reading a brick afterwards is a ValueError. Idempotent."""
+        """Closes the file and unmaps the index (``entries`` is None afterwards); reading a
+        brick afterwards is a ValueError. Idempotent. Arrays taken from ``entries`` (slices,
+        rows) keep the map until they are gone; copies do not."""
         fd, self._fd = self._fd, None
+        m, self._map = self._map, None
+        self.entries = None
+        if m is not None:
+            try:
+                m.close()
+            except BufferError:  # a caller's view of entries: the map goes with the last one
+                pass
         if fd is not None:
             os.close(fd)
 
@@ -301,60 +325,80 @@ class Store:
             raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
         if self.meta_bytes > MAX_METADATA_BYTES:
             raise ValueError(f"{path}: metadata of {self.meta_bytes} bytes is over the limit")
-        index = self._read(self.index_offset, index_bytes)
         meta = self._read(self.meta_offset, self.meta_bytes)
+        if len(meta) != self.meta_bytes:
+            raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
+        # The index is mapped, not read: at brick size 4 it is gigabytes. The map is of the
+        # descriptor opened (the file, not the name), from the page its offset lies in.
+        start = self.index_offset - self.index_offset % mmap.ALLOCATIONGRANULARITY
+        self._map = mmap.mmap(self._fd, self.index_offset + index_bytes - start,
+                              access=mmap.ACCESS_READ, offset=start)
+        self.entries = np.frombuffer(self._map, dtype=_ENTRY, count=self.index_count,
+                                     offset=self.index_offset - start)
         if verify:
             index_crc, meta_crc = fields[35:37]
-            if len(index) != self.index_count * 32 or crc32c(index) != index_crc:
+            raw_index = self.entries.view(np.uint8)
+            crc, step = 0, _VERIFY_CHUNK * _ENTRY.itemsize
+            for lo in range(0, index_bytes, step):
+                crc = crc32c(raw_index[lo : lo + step], crc)
+            if crc != index_crc:
                 raise ValueError(f"{path}: brick index checksum mismatch")
-            if len(meta) != self.meta_bytes or crc32c(meta) != meta_crc:
+            if crc32c(meta) != meta_crc:
                 raise ValueError(f"{path}: metadata checksum mismatch")
-        if len(index) != index_bytes or len(meta) != self.meta_bytes:
-            raise ValueError(f"{path}: truncated store (index or metadata past end of file)")
-        self.entries = np.frombuffer(index, dtype=_ENTRY)
         try:
             self.meta = json.loads(meta.decode("utf-8"))
         except (ValueError, RecursionError) as e:  # bad UTF-8 or JSON, or nested too deep
             raise ValueError(f"{path}: metadata is not valid JSON") from e
         if verify:
-            flags = self.entries["flags"]
-            stored = (flags & CONSTANT) == 0
-            if np.any(self.entries["codec"] > 2):
-                raise ValueError(f"{path}: an entry has an unknown codec")
-            if np.any(flags & ~np.uint8(CONSTANT | SUBTREE_CONSTANT)):
-                raise ValueError(f"{path}: an entry has unknown flag bits")
-            # A constant entry as the writer writes it: no payload, a value of the dtype.
-            const = self.entries[~stored]
-            if np.any(const["offset"] != 0) or np.any(const["stored_bytes"] != 0) or \
-                    np.any(const["crc32c"] != 0) or np.any(const["codec"] != 0):
-                raise ValueError(f"{path}: a constant entry has a payload offset, size, CRC "
-                                 "or codec")
-            values = const["value"].astype(np.float64)
-            bad = ~np.isfinite(values)
-            if np.issubdtype(self.dtype, np.integer):
-                info = np.iinfo(self.dtype)
-                with np.errstate(invalid="ignore"):
-                    bad |= (values < info.min) | (values > info.max) | (values != np.trunc(values))
-            if np.any(bad):
-                raise ValueError(f"{path}: a constant entry has value {float(values[bad][0])!r}, "
-                                 f"which is not a {self.dtype.name} value")
-            # Compared without overflow: offset + stored_bytes wraps in uint64.
-            offset, size = self.entries["offset"], self.entries["stored_bytes"].astype(np.uint64)
-            end = np.uint64(self.index_offset)
-            if np.any(stored & ((offset > end) | (size > end - np.minimum(offset, end)))):
-                raise ValueError(f"{path}: an entry points past the payload area")
-            codec = self.entries["codec"]
-            impossible = stored & np.where(codec == 0, size != self.brick_bytes,
-                                           size >= self.brick_bytes)
-            if np.any(impossible):
-                i = int(np.flatnonzero(impossible)[0])
-                variant, *key = self.key_of(i)
-                raise ValueError(f"{path}: {variant} brick {tuple(key)} "
-                                 f"{self._payload_problem(self.entries[i])} (corrupt store)")
-        n0 = self.levels[0].bricks[0] * self.levels[0].bricks[1] * self.levels[0].bricks[2]
-        for v in range(1, self.variants):
-            if self.entries[v * first : v * first + n0].tobytes() != self.entries[:n0].tobytes():
-                raise ValueError(f"{path}: level-0 entries of variant {VARIANTS[v]} differ")
+            for lo in range(0, self.index_count, _VERIFY_CHUNK):
+                self._verify_entries(lo, self.entries[lo : lo + _VERIFY_CHUNK])
+            n0 = int(np.prod(self.levels[0].bricks))
+            for v in range(1, self.variants):
+                for lo in range(0, n0, _VERIFY_CHUNK):
+                    hi = min(lo + _VERIFY_CHUNK, n0)
+                    copy = self.entries[v * first + lo : v * first + hi].view(np.uint8)
+                    if not np.array_equal(copy, self.entries[lo:hi].view(np.uint8)):
+                        raise ValueError(f"{path}: level-0 entries of variant {VARIANTS[v]} "
+                                         "differ")
+
+    def _verify_entries(self, lo: int, entries: np.ndarray) -> None:
+        """verify=True's rules of docs/brick-format.md, section 4, for ``entries``, index
+        entries ``lo`` on."""
+        path = self.path
+        flags = entries["flags"]
+        stored = (flags & CONSTANT) == 0
+        if np.any(entries["codec"] > 2):
+            raise ValueError(f"{path}: an entry has an unknown codec")
+        if np.any(flags & ~np.uint8(CONSTANT | SUBTREE_CONSTANT)):
+            raise ValueError(f"{path}: an entry has unknown flag bits")
+        # A constant entry as the writer writes it: no payload, a value of the dtype.
+        const = entries[~stored]
+        if np.any(const["offset"] != 0) or np.any(const["stored_bytes"] != 0) or \
+                np.any(const["crc32c"] != 0) or np.any(const["codec"] != 0):
+            raise ValueError(f"{path}: a constant entry has a payload offset, size, CRC "
+                             "or codec")
+        values = const["value"].astype(np.float64)
+        bad = ~np.isfinite(values)
+        if np.issubdtype(self.dtype, np.integer):
+            info = np.iinfo(self.dtype)
+            with np.errstate(invalid="ignore"):
+                bad |= (values < info.min) | (values > info.max) | (values != np.trunc(values))
+        if np.any(bad):
+            raise ValueError(f"{path}: a constant entry has value {float(values[bad][0])!r}, "
+                             f"which is not a {self.dtype.name} value")
+        # Compared without overflow: offset + stored_bytes wraps in uint64.
+        offset, size = entries["offset"], entries["stored_bytes"].astype(np.uint64)
+        end = np.uint64(self.index_offset)
+        if np.any(stored & ((offset > end) | (size > end - np.minimum(offset, end)))):
+            raise ValueError(f"{path}: an entry points past the payload area")
+        codec = entries["codec"]
+        impossible = stored & np.where(codec == 0, size != self.brick_bytes,
+                                       size >= self.brick_bytes)
+        if np.any(impossible):
+            i = lo + int(np.flatnonzero(impossible)[0])
+            variant, *key = self.key_of(i)
+            raise ValueError(f"{path}: {variant} brick {tuple(key)} "
+                             f"{self._payload_problem(self.entries[i])} (corrupt store)")
 
     @property
     def side(self) -> int:
@@ -401,7 +445,20 @@ class Store:
         return v * self.bricks_per_variant + level_position(self.levels, level, x, y, z, self.path)
 
     def entry(self, level, x, y, z, variant="mean"):
-        return self.entries[self.index(level, x, y, z, variant)]
+        """The brick's index entry (a record of ``entries``). A level-0 entry of the max or min
+        pyramid is checked against the mean's, of which it is a copy (docs/brick-format.md,
+        section 3): ``verify=True`` checks them all on open, and opening without it reads no
+        entry."""
+        if self._fd is None:
+            raise ValueError(f"{self.path}: the store is closed")
+        i = self.index(level, x, y, z, variant)
+        e = self.entries[i]
+        if level == 0 and variant != "mean":
+            mean = self.entries[i - VARIANTS.index(variant) * self.bricks_per_variant]
+            if e.tobytes() != mean.tobytes():
+                raise ValueError(f"{self.path}: level-0 entries of variant {variant} differ "
+                                 f"(brick {(level, x, y, z)})")
+        return e
 
     def brick(self, level: int, x: int, y: int, z: int, variant: str = "mean") -> np.ndarray:
         """The decoded brick as an array indexed [k, j, i] (z, y, x), apron included.
