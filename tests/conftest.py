@@ -3,6 +3,7 @@ waits for its "listening" line (``Proc``), small phantom stores (``phantom_store
 certificate authority (``Pki``) for mutual TLS."""
 
 import datetime
+import importlib
 import ipaddress
 import os
 import re
@@ -27,6 +28,19 @@ def tool(name: str) -> str:
             pytest.fail(f"GVX_REQUIRE_TOOLS=1 but {name} is not built in {BUILD}")
         pytest.skip(f"{name} not built in {BUILD}")
     return str(path)
+
+
+def require_module(name: str):
+    """The module ``name``, as pytest.importorskip; under make test (GVX_REQUIRE_TOOLS=1) a
+    missing one fails the test instead: make test installs requirements.txt into the venv it
+    runs, so a package it lacks is one that requirements.txt does not name."""
+    if os.environ.get("GVX_REQUIRE_TOOLS") == "1":
+        try:
+            return importlib.import_module(name)
+        except ImportError as e:
+            pytest.fail(f"GVX_REQUIRE_TOOLS=1 but {name} cannot be imported ({e}); is it in "
+                        "requirements.txt?")
+    return pytest.importorskip(name)
 
 
 def run(args, check=True, **kw):

@@ -938,8 +938,9 @@ def test_an_entry_is_checked_before_its_payload_is_read(tmp_path):
 
 
 def test_a_missing_codec_package_is_named(tmp_path, monkeypatch):
-    """An lz4 brick read without the lz4 package (not in requirements.txt) is an ImportError
-    that names the store, the brick and the package to install, not a bare 'No module named'."""
+    """An lz4 brick read without the lz4 package (an optional one: requirements.txt and the
+    client's net extra have it) is an ImportError that names the store, the brick and the
+    package to install, not a bare 'No module named'."""
     store = tmp_path / "l.gvx"
     arr = np.random.default_rng(1).integers(0, 50, size=(16, 16, 16)).astype(np.uint16)
     write_raw(tmp_path / "l.raw", arr)
@@ -952,6 +953,37 @@ def test_a_missing_codec_package_is_named(tmp_path, monkeypatch):
     with pytest.raises(ImportError, match=rf"{store}: mean brick \(0, {key[0]}, {key[1]}, "
                                           rf"{key[2]}\) is lz4-compressed: .*pip install lz4"):
         s.brick(0, *key)
+
+
+def test_lz4_store_reads_as_the_uncompressed_one(tmp_path):
+    """A store written with --codec lz4 (a phantom: its bricks compress) reads with the Python
+    reader (lz4.block, its own decoder) voxel for voxel as the same volume written with
+    --codec none does, every brick of every pyramid with its apron, and its levels as
+    gvx-inspect --extract writes them. No test read an lz4 payload in Python: lz4 was in no
+    requirements file, so the reader's lz4 path was never run."""
+    from conftest import phantom_store, require_module
+
+    require_module("lz4.block")  # make test fails it without lz4, rather than skipping
+
+    dims = (40, 36, 28)
+    lz4 = Store(str(phantom_store(tmp_path, "l", dims=dims, codec="lz4", brick=8, seed=3)),
+                verify=True)
+    none = Store(str(phantom_store(tmp_path, "n", dims=dims, codec="none", brick=8, seed=3)))
+    codecs = lz4.entries["codec"][(lz4.entries["flags"] & 1) == 0]
+    assert np.count_nonzero(codecs == 1) > len(codecs) // 2, np.bincount(codecs)
+    assert np.all(none.entries["codec"] == 0) and lz4.variant_names == none.variant_names
+    for variant in lz4.variant_names:
+        for level, lv in enumerate(lz4.levels):
+            for z in range(lv.bricks[2]):
+                for y in range(lv.bricks[1]):
+                    for x in range(lv.bricks[0]):
+                        np.testing.assert_array_equal(lz4.brick(level, x, y, z, variant),
+                                                      none.brick(level, x, y, z, variant))
+    for level in range(lz4.num_levels):
+        out = tmp_path / f"l{level}.raw"
+        run([tool("gvx-inspect"), tmp_path / "l.gvx", "--extract", level, "-o", out])
+        got = lz4.level_array(level)
+        np.testing.assert_array_equal(np.fromfile(out, dtype=lz4.dtype).reshape(got.shape), got)
 
 
 def test_level_array_outside_the_pyramid_is_a_key_error(tmp_path):

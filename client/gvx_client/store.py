@@ -3,8 +3,9 @@
 It shares no code with the C++ reader, so tests use it as an independent check of what the
 pre-filter wrote. Reads are by (level, x, y, z) and variant (``"mean"``, and for version-2
 stores with extremes ``"max"`` and ``"min"``); ``level_array`` reassembles a whole level.
-Compressed bricks need the optional ``zstandard`` / ``lz4`` packages. A ``Store`` may be read
-from several threads at once (positioned reads of one file descriptor); ``close`` it last.
+Compressed bricks need the optional ``zstandard`` / ``lz4`` packages (in requirements.txt and
+the client's ``net`` extra). A ``Store`` may be read from several threads at once (positioned
+reads of one file descriptor, and a read-only map of its index); ``close`` it last.
 """
 
 from __future__ import annotations
