@@ -20,7 +20,7 @@ import grpc
 import numpy as np
 import pytest
 
-from conftest import Proc, phantom_store, run, self_signed, tool
+from conftest import Proc, phantom_store, run, self_signed, self_signed_pem, tool
 from gvx_client import brickstore
 from gvx_client.store import Store, crc32c
 from test_store_numpy import zstd_frame_declaring
@@ -1127,6 +1127,47 @@ def test_an_unusable_key_certificate_or_token_file_is_named(tmp_path, which, bad
     line = r.stderr.strip().splitlines()[-1]
     assert flag in line and str(f) in line and why in line, r.stderr
     assert "listening" not in r.stderr and "0123456789abcdef0123" not in r.stderr
+
+
+@pytest.mark.parametrize("server", ["gvx-brickstore", "gvx-render", "gvx-render client"])
+@pytest.mark.parametrize("case", ["another key", "swapped"])
+def test_a_certificate_and_key_that_do_not_match_are_named(tmp_path, server, case):
+    """A --tls-cert and --tls-key that are each valid PEM but not a pair (the key of another
+    certificate, or the two files swapped) exit 2 before listening, with a line naming both
+    files: gRPC refused the pair only when the server was built, logging "Invalid private key"
+    without a file name, and the server then said "cannot listen on 0.0.0.0:0" (exit 1). The
+    render node's client certificate for the brick store (--brickstore-client-cert and -key)
+    is checked alike; a pair that did not match started a node that failed every handshake."""
+    cert, key = self_signed(tmp_path)
+    other = tmp_path / "other.key"
+    other.write_bytes(self_signed_pem()[1])  # a valid key, of another certificate
+    bad_cert, bad_key = (cert, other) if case == "another key" else (key, cert)
+    token = tmp_path / "token"
+    token.write_text("0123456789abcdef0123\n")
+    root = tmp_path / "root"
+    root.mkdir()
+    tls = ["--listen", "0.0.0.0:0", "--token-file", token]
+    if server == "gvx-brickstore":
+        args = [tool("gvx-brickstore"), "--root", root, *tls, "--tls-cert", bad_cert,
+                "--tls-key", bad_key]
+        flags = ("--tls-cert", "--tls-key")
+    else:
+        args = [tool("gvx-render"), "--brickstore", "127.0.0.1:1", "--device", "cpu", *tls]
+        if server == "gvx-render":
+            args += ["--tls-cert", bad_cert, "--tls-key", bad_key]
+            flags = ("--tls-cert", "--tls-key")
+        else:
+            args += ["--tls-cert", cert, "--tls-key", key, "--brickstore-ca", cert,
+                     "--brickstore-client-cert", bad_cert, "--brickstore-client-key", bad_key]
+            flags = ("the client certificate", "the client key")
+    r = run(args, check=False, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    line = r.stderr.strip().splitlines()[-1]
+    if case == "another key":
+        assert f"{flags[1]} {bad_key} does not match {flags[0]} {bad_cert}" in line, r.stderr
+    else:  # the key file given as the certificate is named first
+        assert f"{flags[0]} {bad_cert} holds no PEM certificate" in line, r.stderr
+    assert "listening" not in r.stderr and "cannot listen" not in r.stderr
 
 
 def test_a_skipped_store_is_logged_with_the_reason(tmp_path, server_factory):

@@ -67,6 +67,29 @@ add_library(gvx_brickstore_service STATIC
   brickstore_service.cc
   task_pool.cc)
 target_link_libraries(gvx_brickstore_service PUBLIC gvx_proto gvx_store PRIVATE nlohmann_json::nlohmann_json)
+# A TLS certificate and key that do not match are named before gRPC sees them (auth.cc,
+# CheckKeyPair), with the OpenSSL that gRPC is built on and links: Debian's gRPC lists
+# OpenSSL::Crypto (CMake) or openssl (pkg-config) among its own libraries. A gRPC on BoringSSL
+# lists neither, and OpenSSL is then not linked beside it (the two export the same symbols).
+set(gvx_grpc_openssl OFF)
+if(TARGET gRPC::grpc)
+  get_target_property(gvx_grpc_core_libs gRPC::grpc INTERFACE_LINK_LIBRARIES)
+  if(gvx_grpc_core_libs AND "OpenSSL::Crypto" IN_LIST gvx_grpc_core_libs
+     AND TARGET OpenSSL::Crypto)
+    set(gvx_grpc_openssl ON)
+    target_link_libraries(gvx_brickstore_service PRIVATE OpenSSL::Crypto)
+  endif()
+elseif(GVX_GRPCPP_FOUND AND "crypto" IN_LIST GVX_GRPCPP_LIBRARIES)
+  set(gvx_grpc_openssl ON)  # PkgConfig::GVX_GRPCPP already links it, with its include path
+endif()
+option(GVX_TLS_PAIR_CHECK "Check that --tls-key matches --tls-cert (where gRPC links OpenSSL)" ON)
+if(gvx_grpc_openssl AND GVX_TLS_PAIR_CHECK)
+  target_compile_definitions(gvx_brickstore_service PRIVATE GVX_TLS_PAIR_CHECK=1)
+else()
+  target_compile_definitions(gvx_brickstore_service PRIVATE GVX_TLS_PAIR_CHECK=0)
+endif()
+message(STATUS "GVX: gRPC links OpenSSL: ${gvx_grpc_openssl}, "
+               "GVX_TLS_PAIR_CHECK=${GVX_TLS_PAIR_CHECK}")
 
 add_executable(gvx-brickstore gvx_brickstore_main.cc)
 target_link_libraries(gvx-brickstore gvx_brickstore_service)

@@ -12,6 +12,14 @@
 #include <cstdint>
 #include <cstring>
 
+#if GVX_TLS_PAIR_CHECK  // OpenSSL, which gRPC is built on and links (Debian); see CMakeLists.txt
+#include <openssl/bio.h>
+#include <openssl/err.h>
+#include <openssl/evp.h>
+#include <openssl/pem.h>
+#include <openssl/x509.h>
+#endif
+
 namespace gvx {
 
 bool IsLoopbackAddress(const std::string& listen) {
@@ -224,6 +232,60 @@ grpc::Status CheckCallAuth(const grpc::ServerContext* ctx, const std::string& to
   return grpc::Status::OK;
 }
 
+bool CanCheckKeyPair() { return GVX_TLS_PAIR_CHECK; }
+
+#if GVX_TLS_PAIR_CHECK
+namespace {
+
+// No passphrase, and never a prompt on the terminal (OpenSSL's default callback asks for one):
+// gRPC loads the key with an empty one too, so an encrypted key cannot serve either way.
+int NoPassphrase(char*, int, int, void*) { return 0; }
+
+}  // namespace
+
+Status CheckKeyPair(const std::string& cert_what, const std::string& cert_file,
+                    const std::string& cert_pem, const std::string& key_what,
+                    const std::string& key_file, const std::string& key_pem) {
+  // PEM files are at most 1 MiB (ReadSmallFile), so their sizes fit an int.
+  BIO* cert_bio = BIO_new_mem_buf(cert_pem.data(), int(cert_pem.size()));
+  // As gRPC reads them: the leaf with PEM_read_bio_X509_AUX (a TRUSTED CERTIFICATE too), the
+  // key with PEM_read_bio_PrivateKey.
+  X509* cert = cert_bio ? PEM_read_bio_X509_AUX(cert_bio, nullptr, NoPassphrase, nullptr) : nullptr;
+  BIO_free(cert_bio);
+  BIO* key_bio = BIO_new_mem_buf(key_pem.data(), int(key_pem.size()));
+  EVP_PKEY* key =
+      key_bio ? PEM_read_bio_PrivateKey(key_bio, nullptr, NoPassphrase, nullptr) : nullptr;
+  BIO_free(key_bio);
+  // The leaf, the chain's first certificate, is the one whose key the server must hold.
+  const bool match = cert && key && X509_check_private_key(cert, key) == 1;
+  X509_free(cert);
+  EVP_PKEY_free(key);
+  ERR_clear_error();  // OpenSSL's error queue is per thread, and gRPC reads it after its calls
+  if (!cert)
+    return Status::Error(cert_what + " " + cert_file +
+                         " holds no PEM certificate (-----BEGIN CERTIFICATE-----)");
+  if (!key)
+    return Status::Error(key_what + " " + key_file +
+                         " holds no PEM private key that can be read without a passphrase "
+                         "(an encrypted key cannot be used)");
+  if (!match)
+    return Status::Error(key_what + " " + key_file + " does not match " + cert_what + " " +
+                         cert_file + " (it is not the private key of that certificate)");
+  return Status::Ok();
+}
+#else
+Status CheckKeyPair(const std::string&, const std::string&, const std::string&, const std::string&,
+                    const std::string&, const std::string&) {
+  return Status::Ok();  // gRPC refuses a pair that does not match, without naming the files
+}
+#endif
+
+std::string CannotListenHint(const ServerSecurityFlags& f) {
+  if (f.cert_file.empty() || CanCheckKeyPair()) return "";
+  return " (if gRPC's errors above are about the TLS credentials: --tls-cert " + f.cert_file +
+         " and --tls-key " + f.key_file + " may not be a matching certificate and key)";
+}
+
 Status ServerCredentialsFromFiles(const std::string& cert_file, const std::string& key_file,
                                   const std::string& client_ca_file,
                                   std::shared_ptr<grpc::ServerCredentials>* out) {
@@ -236,6 +298,10 @@ Status ServerCredentialsFromFiles(const std::string& cert_file, const std::strin
   grpc::SslServerCredentialsOptions::PemKeyCertPair pair;
   GVX_RETURN_IF_ERROR(ReadPemFile("--tls-cert", cert_file, &pair.cert_chain));
   GVX_RETURN_IF_ERROR(ReadPemFile("--tls-key", key_file, &pair.private_key));
+  // gRPC refuses a key that is not the certificate's only when the server is built, logging
+  // "Invalid private key" without a file name; the server then said only "cannot listen".
+  GVX_RETURN_IF_ERROR(CheckKeyPair("--tls-cert", cert_file, pair.cert_chain, "--tls-key", key_file,
+                                   pair.private_key));
   opts.pem_key_cert_pairs.push_back(pair);
   if (!client_ca_file.empty()) {
     GVX_RETURN_IF_ERROR(ReadPemFile("--tls-client-ca", client_ca_file, &opts.pem_root_certs));
@@ -260,6 +326,9 @@ Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string
   if (!cert_file.empty()) {
     GVX_RETURN_IF_ERROR(ReadPemFile("the client certificate", cert_file, &o.pem_cert_chain));
     GVX_RETURN_IF_ERROR(ReadPemFile("the client key", key_file, &o.pem_private_key));
+    // A pair that does not match fails only in each TLS handshake with the server.
+    GVX_RETURN_IF_ERROR(CheckKeyPair("the client certificate", cert_file, o.pem_cert_chain,
+                                     "the client key", key_file, o.pem_private_key));
   }
   *out = grpc::SslCredentials(o);
   return Status::Ok();

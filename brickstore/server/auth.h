@@ -62,17 +62,30 @@ grpc::Status CheckCallAuth(const grpc::ServerContext* ctx, const std::string& to
 
 // Server credentials from PEM files: plaintext when cert_file is empty; TLS with the
 // certificate chain and key otherwise; with client_ca_file also mutual TLS (every client must
-// present a certificate that verifies against that CA, or the handshake fails).
+// present a certificate that verifies against that CA, or the handshake fails). The key must
+// be the chain's first certificate's (CheckKeyPair).
 Status ServerCredentialsFromFiles(const std::string& cert_file, const std::string& key_file,
                                   const std::string& client_ca_file,
                                   std::shared_ptr<grpc::ServerCredentials>* out);
 
 // Client channel credentials from PEM files: plaintext when all three are empty; otherwise TLS
 // trusting ca_file (the system's roots when empty) and, with cert_file and key_file, presenting
-// that client certificate (for a server with mutual TLS).
+// that client certificate (for a server with mutual TLS), whose key must match it
+// (CheckKeyPair).
 Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string& cert_file,
                                    const std::string& key_file,
                                    std::shared_ptr<grpc::ChannelCredentials>* out);
+
+// Whether the PEM certificate chain `cert_pem` (from `cert_what` `cert_file`, e.g.
+// "--tls-cert" and its path) holds a certificate and `key_pem` an unencrypted private key, and
+// that key is the private key of the chain's first certificate: an error naming both files
+// otherwise. Parsed and compared by OpenSSL, the library gRPC is built on, so that only
+// builds on a gRPC that links OpenSSL check (CanCheckKeyPair; elsewhere this returns Ok and
+// gRPC refuses a bad pair when the server is built, without naming the files).
+Status CheckKeyPair(const std::string& cert_what, const std::string& cert_file,
+                    const std::string& cert_pem, const std::string& key_what,
+                    const std::string& key_file, const std::string& key_pem);
+bool CanCheckKeyPair();
 
 // The security flags both servers take, and what they come to.
 struct ServerSecurityFlags {
@@ -90,6 +103,11 @@ struct ServerSecurity {
 // listening policy), reads the token file and builds the credentials. The error is the message
 // for the user (the server then exits with 2).
 Status SetUpServerSecurity(const ServerSecurityFlags& flags, ServerSecurity* out);
+
+// What a server adds to its "cannot listen on ADDR" line when gRPC did not build it: where the
+// certificate and key could not be compared beforehand (!CanCheckKeyPair) and TLS is on, that
+// they may not match, naming both files; "" otherwise.
+std::string CannotListenHint(const ServerSecurityFlags& flags);
 
 // The whole of a regular file of at most 1 MiB (a token, key or certificate), or an error that
 // names `what` (e.g. the flag that gave it), the path and the cause ("Permission denied", "is

@@ -143,10 +143,11 @@ int main(int argc, char** argv) {
   }
 
   // --- the security policy ---------------------------------------------------------------------
+  const gvx::ServerSecurityFlags security_flags{listen,     cert_file,    key_file, client_ca_file,
+                                                token_file, require_auth, insecure};
   gvx::ServerSecurity sec;
   {
-    gvx::Status s = gvx::SetUpServerSecurity(
-        {listen, cert_file, key_file, client_ca_file, token_file, require_auth, insecure}, &sec);
+    gvx::Status s = gvx::SetUpServerSecurity(security_flags, &sec);
     if (!s.ok()) {
       std::fprintf(stderr, "gvx-brickstore: %s\n", s.message().c_str());
       return 2;
@@ -210,7 +211,8 @@ int main(int argc, char** argv) {
   builder.SetResourceQuota(quota);
   std::unique_ptr<grpc::Server> server = builder.BuildAndStart();
   if (!server || port == 0) {
-    std::fprintf(stderr, "gvx-brickstore: cannot listen on %s\n", listen.c_str());
+    std::fprintf(stderr, "gvx-brickstore: cannot listen on %s%s\n", listen.c_str(),
+                 gvx::CannotListenHint(security_flags).c_str());
     return 1;
   }
   server->GetHealthCheckService()->SetServingStatus("gvx.brickstore.v1.BrickStore", true);
