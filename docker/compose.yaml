@@ -8,7 +8,7 @@
 #   GVX_IMAGE_TAG    tag of the gvx-brickstore and gvx-render images, as built by
 #                    build_images.sh with the same variable                 (default latest)
 # Both services listen on 0.0.0.0 inside the network, so both use TLS + the bearer token.
-version: "3.8"
+# No top-level version: the Compose Specification made it obsolete (Compose v2 warns about it).
 
 services:
   brickstore:
