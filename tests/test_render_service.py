@@ -50,9 +50,9 @@ def free_port():
 def procs(tmp_path):
     started = []
 
-    def brickstore(root, port=0, *args):
+    def brickstore(root, port=0, *args, expect_start=True):
         p = Proc([tool("gvx-brickstore"), "--root", root, "--listen", f"127.0.0.1:{port}", *args],
-                 tmp_path / f"bs-{len(started)}.log")
+                 tmp_path / f"bs-{len(started)}.log", expect_start=expect_start)
         started.append(p)
         return p
 
@@ -1240,16 +1240,42 @@ def test_a_unix_listen_address_the_line_could_not_name_is_refused(stores, tmp_pa
     assert "--listen" in err and why in err and "listening" not in err, err
 
 
-@pytest.mark.parametrize("args", [["--settle-ms", ""], ["--settle-ms", "-0"],
-                                  ["--max-sessions", " 4"], ["--session-idle-s", "+60"],
-                                  ["--max-index-mb", "0"], ["--max-index-mb", "1048577"]])
-def test_a_number_flag_wants_digits(procs, args):
+@pytest.mark.parametrize("server, args, want", [
+    ("gvx-render", ["--settle-ms", ""], "an integer in [0, 10000]"),
+    ("gvx-render", ["--settle-ms", "-0"], "an integer in [0, 10000]"),
+    ("gvx-render", ["--max-sessions", " 4"], "an integer in [1, 4096]"),
+    ("gvx-render", ["--session-idle-s", "+60"], "an integer in [1, 604800]"),
+    ("gvx-render", ["--max-index-mb", "0"], "an integer in [1, 1048576]"),
+    ("gvx-render", ["--max-index-mb", "1048577"], "an integer in [1, 1048576]"),
+    # The float flags took whatever strtod takes: leading spaces, hexadecimal, inf and nan.
+    ("gvx-render", ["--cache-gb", " 5"], "a number in (0, 4096]"),
+    ("gvx-render", ["--cache-gb", "0x10"], "a number in (0, 4096]"),
+    ("gvx-render", ["--cache-gb", "inf"], "a number in (0, 4096]"),
+    ("gvx-render", ["--cache-gb", "1e300"], "a number in (0, 4096]"),
+    ("gvx-render", ["--cache-gb", ""], "a number in (0, 4096]"),
+    ("gvx-render", ["--cache-gb", "0"], "a number in (0, 4096]"),
+    ("gvx-render", ["--host-cache-gb", " 2"], "a number in [0, 65536]"),
+    ("gvx-render", ["--host-cache-gb", "0x10"], "a number in [0, 65536]"),
+    ("gvx-render", ["--host-cache-gb", "nan"], "a number in [0, 65536]"),
+    ("gvx-render", ["--host-cache-gb", "1e300"], "a number in [0, 65536]"),
+    ("gvx-render", ["--host-cache-gb", "-1"], "a number in [0, 65536]"),
+    # gvx-brickstore's integer flags took what strtoul takes.
+    ("gvx-brickstore", ["--max-streams", " 4"], "an integer in [1, 4096]"),
+    ("gvx-brickstore", ["--max-streams", "+4"], "an integer in [1, 4096]"),
+    ("gvx-brickstore", ["--rescan-seconds", ""], "an integer in [1, 86400]"),
+    ("gvx-brickstore", ["--read-threads", "0x10"], "an integer in [1, 1024]"),
+])
+def test_a_number_flag_wants_digits(procs, tmp_path, server, args, want):
     """An empty value (a shell variable that was not set) is a usage error, not 0; so is one
-    out of the flag's range."""
+    out of the flag's range, and one that strtod or strtoul would read but is no plain decimal
+    number (" 5", "0x10", "inf"): exit 2, naming the flag and the value as given."""
     brickstore, node = procs
-    rn = node("127.0.0.1:1", *args, expect_start=False)
-    assert rn.wait(timeout=10) == 2
-    assert f"{args[0]} wants an integer" in rn.stderr(), rn.stderr()
+    if server == "gvx-render":
+        p = node("127.0.0.1:1", *args, expect_start=False)
+    else:
+        p = brickstore(tmp_path, 0, *args, expect_start=False)
+    assert p.wait(timeout=10) == 2
+    assert f"{server}: {args[0]} wants {want}, not '{args[1]}'" in p.stderr(), p.stderr()
 
 
 def test_tls_and_token(stores, procs, tmp_path):

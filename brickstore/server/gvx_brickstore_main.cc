@@ -59,6 +59,8 @@ int Usage(int rc) {
 }
 
 bool ParseUint(const char* s, uint32_t lo, uint32_t hi, uint32_t* out) {
+  // Digits only, as gvx-render's: strtoul takes " 5", "+5" and "-0" as numbers too.
+  if (!(*s >= '0' && *s <= '9')) return false;
   char* end = nullptr;
   errno = 0;
   unsigned long v = std::strtoul(s, &end, 10);
@@ -102,8 +104,10 @@ int main(int argc, char** argv) {
       return argv[++i];
     };
     auto number = [&](const char* name, uint32_t lo, uint32_t hi, uint32_t* out) {
-      if (!ParseUint(value(name), lo, hi, out)) {
-        std::fprintf(stderr, "gvx-brickstore: %s wants an integer in [%u, %u]\n", name, lo, hi);
+      const char* t = value(name);
+      if (!ParseUint(t, lo, hi, out)) {
+        std::fprintf(stderr, "gvx-brickstore: %s wants an integer in [%u, %u], not '%s'\n", name,
+                     lo, hi, t);
         std::exit(2);
       }
     };

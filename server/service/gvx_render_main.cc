@@ -36,6 +36,7 @@
 #include <string>
 #include <thread>
 
+#include "brickstore/core/cli_args.h"
 #include "brickstore/server/auth.h"
 #include "server/service/remote_brick_source.h"
 #include "server/service/render_service.h"
@@ -123,34 +124,33 @@ int main(int argc, char** argv) {
       return argv[++i];
     };
     auto number = [&](const char* name, uint64_t lo, uint64_t hi) -> uint64_t {
+      const char* t = value(name);
       uint64_t v;
-      if (!ParseUint(value(name), lo, hi, &v)) {
-        std::fprintf(stderr, "gvx-render: %s wants an integer in [%llu, %llu]\n", name,
-                     (unsigned long long)lo, (unsigned long long)hi);
+      if (!ParseUint(t, lo, hi, &v)) {
+        std::fprintf(stderr, "gvx-render: %s wants an integer in [%llu, %llu], not '%s'\n", name,
+                     (unsigned long long)lo, (unsigned long long)hi, t);
         std::exit(2);
       }
       return v;
     };
+    // A decimal number in (lo, hi], or [lo, hi] when lo_closed. DecimalNumber, as gvx-snap's:
+    // strtod alone takes " 5", "0x10", "inf" and "nan" too.
+    auto real = [&](const char* name, double lo, bool lo_closed, double hi) -> double {
+      const char* t = value(name);
+      double x = 0;
+      if (!gvx::DecimalNumber(t, &x) || !(lo_closed ? x >= lo : x > lo) || !(x <= hi)) {
+        std::fprintf(stderr, "gvx-render: %s wants a number in %c%g, %g], not '%s'\n", name,
+                     lo_closed ? '[' : '(', lo, hi, t);
+        std::exit(2);
+      }
+      return x;
+    };
     if (a == "--brickstore") brickstore = value("--brickstore");
     else if (a == "--listen") listen = value("--listen");
     else if (a == "--device") opt.renderer.device = value("--device");
-    else if (a == "--cache-gb") {
-      char* end = nullptr;
-      const char* v = value("--cache-gb");
-      opt.cache_gb = std::strtod(v, &end);
-      if (!end || *end || !(opt.cache_gb > 0) || opt.cache_gb > gvx::kMaxCacheGb) {
-        std::fprintf(stderr, "gvx-render: --cache-gb wants a number in (0, %g]\n", gvx::kMaxCacheGb);
-        return 2;
-      }
-    } else if (a == "--host-cache-gb") {
-      char* end = nullptr;
-      const char* v = value("--host-cache-gb");
-      opt.host_cache_gb = std::strtod(v, &end);
-      if (!end || *end || !(opt.host_cache_gb >= 0) || opt.host_cache_gb > 65536) {
-        std::fprintf(stderr, "gvx-render: --host-cache-gb wants a number in [0, 65536]\n");
-        return 2;
-      }
-    } else if (a == "--max-volumes") opt.max_volumes = uint32_t(number("--max-volumes", 1, 1024));
+    else if (a == "--cache-gb") opt.cache_gb = real("--cache-gb", 0, false, gvx::kMaxCacheGb);
+    else if (a == "--host-cache-gb") opt.host_cache_gb = real("--host-cache-gb", 0, true, 65536);
+    else if (a == "--max-volumes") opt.max_volumes = uint32_t(number("--max-volumes", 1, 1024));
     else if (a == "--max-sessions") opt.max_sessions = uint32_t(number("--max-sessions", 1, 4096));
     else if (a == "--max-pixels") opt.limits.max_pixels = number("--max-pixels", 1, kMaxFramePixels);
     else if (a == "--max-index-mb") opt.max_index_mb = number("--max-index-mb", 1, 1u << 20);
