@@ -3042,6 +3042,7 @@ class RawUnaryCall:
     offers the answer a stream window of `window` bytes and, unless `read`, never opens it
     further (no WINDOW_UPDATE), while its reader thread answers every PING (so the node's
     keepalive finds it alive) and SETTINGS. `timeout` (e.g. "3S"): the call's grpc-timeout.
+    `method` may also name another service's ("grpc.health.v1.Health/Check").
     What comes on stream 1 is kept: the header blocks (as dicts, with the time they came), the
     DATA bytes, a RST_STREAM; and whether the connection went away (GOAWAY, EOF)."""
 
@@ -3059,19 +3060,22 @@ class RawUnaryCall:
         self._stop = threading.Event()
         self.sock = socket.create_connection((host, int(port)), timeout=10)
         self.sock.settimeout(0.2)
-        rpc = pb.DESCRIPTOR.services_by_name["Render"].methods_by_name[method]
-        path = f"/{rpc.containing_service.full_name}/{rpc.name}"
+        if "/" in method:
+            path = f"/{method}"
+        else:
+            rpc = pb.DESCRIPTOR.services_by_name["Render"].methods_by_name[method]
+            path = f"/{rpc.containing_service.full_name}/{rpc.name}"
         fields = [(":method", "POST"), (":scheme", "http"), (":path", path), (":authority", addr),
                   ("content-type", "application/grpc"), ("te", "trailers")]
         if timeout:
             fields.append(("grpc-timeout", timeout))
         block = b"".join(hpack_literal(n, v) for n, v in fields)
-        body = request.SerializeToString()
         settings = (2).to_bytes(2, "big") + (0).to_bytes(4, "big")  # ENABLE_PUSH 0
         settings += (4).to_bytes(2, "big") + window.to_bytes(4, "big")  # INITIAL_WINDOW_SIZE
         out = (b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + h2_frame(H2_SETTINGS, 0, 0, settings)
-               + h2_frame(H2_HEADERS, H2_END_HEADERS, 1, block)
-               + h2_frame(H2_DATA, H2_END_STREAM, 1, b"\0" + len(body).to_bytes(4, "big") + body))
+               + h2_frame(H2_HEADERS, H2_END_HEADERS, 1, block))
+        body = request.SerializeToString()
+        out += h2_frame(H2_DATA, H2_END_STREAM, 1, b"\0" + len(body).to_bytes(4, "big") + body)
         if read:  # room for the whole answer at once, on the stream and the connection
             out += h2_frame(H2_WINDOW_UPDATE, 0, 1, (1 << 30).to_bytes(4, "big"))
             out += h2_frame(H2_WINDOW_UPDATE, 0, 0, (1 << 30).to_bytes(4, "big"))
@@ -3235,6 +3239,61 @@ def test_an_open_whose_answer_never_reaches_its_client_holds_no_session(stores, 
     finally:
         raw.close()
     with rc.open_session("ct_b") as s:  # the slot is free again
+        assert list(s.info.volume.dims) == [64, 48, 40]
+    rc.close()
+
+
+def _health_check_request():
+    from grpc_health.v1 import health_pb2
+
+    return health_pb2.HealthCheckRequest(service="gvx.render.v1.Render")
+
+
+@pytest.mark.parametrize("method, request_of", [
+    ("OpenSession", lambda: pb.OpenSessionRequest(volume_id="ct_a")),
+    ("ListVolumes", lambda: brickstore.pb.ListVolumesRequest()),
+    ("CloseSession", lambda: pb.CloseSessionRequest(session_id="0" * 32)),
+    ("grpc.health.v1.Health/Check", _health_check_request),
+])
+def test_a_unary_client_that_takes_no_answer_and_sets_no_deadline_is_ended(stores, procs,
+                                                                          method, request_of):
+    """--write-stall-timeout-ms bounded only RenderImage's answer (test_a_render_image_client_
+    that_takes_no_answer_is_ended). Every unary answer is sent after its handler has returned,
+    and even CloseSession's empty one is 5 bytes of DATA that flow control holds back: a client
+    that gives the answer no window and sets no deadline held the call (for the synchronous
+    methods, a server thread) for as long as it stayed connected, answering pings. The node now
+    ends each such call once its answer has waited the bound: trailers with grpc-status 4
+    (DEADLINE_EXCEEDED) naming the method and the option, its connection left up, one log
+    line. An OpenSession so ended frees the session it opened (its client never got the id):
+    under --max-sessions 1 another client opens one."""
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    rn = node(bs.addr, "--max-sessions", "1", "--write-stall-timeout-ms", "1000")
+    rc = render.connect(rn.addr, timeout=30)
+    rc.render_image("ct_a", size=(32, 32))  # loaded: the open's handler takes milliseconds
+    raw = RawUnaryCall(rn.addr, request_of(), 0, read=False, method=method)
+    try:
+        ended = raw.wait(raw.ended, 30)
+        assert ended, (f"the node did not end the {method} call whose client takes none of its "
+                       f"answer ({raw.pings} pings answered)")
+        assert raw.trailers() is not None, (raw.headers, raw.reset, raw.gone)
+        trailers = raw.trailers()[1]
+        assert trailers.get("grpc-status") == "4", trailers
+        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        assert f"the {method} answer could not be sent for 1000 ms" in why, why
+        assert "--write-stall-timeout-ms" in why, why
+        assert raw.data == b"", raw.data  # nothing of the answer reached the client
+        assert raw.gone is None, raw.gone  # the call was ended, not the connection
+        line = f" {method} answer could not be sent for 1000 ms (its client reads nothing)"
+        log = wait_for_log(rn, line)
+        assert log.count(line) == 1, log
+        if method == "OpenSession":
+            log = wait_for_log(rn, "session on ct_a closed (its answer did not reach its client")
+            assert "session opened on ct_a, 1 open" in log, log
+            assert "session on ct_a closed (its answer did not reach its client" in log, log
+    finally:
+        raw.close()
+    with rc.open_session("ct_b") as s:  # the one session slot is free
         assert list(s.info.volume.dims) == [64, 48, 40]
     rc.close()
 

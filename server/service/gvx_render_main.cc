@@ -17,8 +17,9 @@
 // Streams that hold a server thread without use are ended: one whose first ViewUpdate has not
 // come within --first-view-timeout-ms, and one whose client reads no frames, once a frame's
 // write has been blocked (flow control full) for --write-stall-timeout-ms (DEADLINE_EXCEEDED,
-// its session freed); so is a RenderImage call whose answer has not gone out that long after
-// the image was done (DEADLINE_EXCEEDED, its server thread freed). A client whose host vanished
+// its session freed); so is a unary call (RenderImage, OpenSession, ListVolumes, CloseSession,
+// health Check) whose answer has not gone out that long after its handler returned
+// (DEADLINE_EXCEEDED, its server thread freed; a session that OpenSession opened is freed too). A client whose host vanished
 // (no FIN, no RST) is found by keepalive pings: the node pings every --keepalive-time-ms and
 // drops a connection whose ping is not answered within --keepalive-timeout-ms, which ends its
 // streams and frees their sessions.
@@ -66,10 +67,12 @@ int Usage(int rc) {
                "--first-view-timeout-ms ends. A stream whose client reads no frames ends\n"
                "(DEADLINE_EXCEEDED, its session freed) once one frame could not be sent for\n"
                "--write-stall-timeout-ms (flow control full); it must exceed the time the largest\n"
-               "frame takes on the slowest client's link. A RenderImage answer not sent within\n"
-               "--write-stall-timeout-ms of the image being done ends the call the same way\n"
-               "(DEADLINE_EXCEEDED, its server thread freed); the render before it is bounded by\n"
-               "the call's deadline and timeout_ms only.\n"
+               "frame takes on the slowest client's link. The answer of a unary call\n"
+               "(RenderImage, OpenSession, ListVolumes, CloseSession, health Check) not sent\n"
+               "within --write-stall-timeout-ms of its handler's return ends the call the same\n"
+               "way (DEADLINE_EXCEEDED, its server thread freed, and the session an OpenSession\n"
+               "opened); RenderImage's render before it is bounded by the call's deadline and\n"
+               "timeout_ms only.\n"
                "Keepalive: the node pings each client connection every --keepalive-time-ms\n"
                "(also on quiet streams and idle connections) and drops it when a ping is not\n"
                "answered within --keepalive-timeout-ms, ending its streams and freeing their\n"
@@ -250,9 +253,9 @@ int main(int argc, char** argv) {
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
-  // The bound on RenderImage's answer (--write-stall-timeout-ms), and the release of a session
-  // whose OpenSession answer could not be sent: gRPC sends both after the handler has returned,
-  // and an interceptor sees that send, the handler does not.
+  // The bound on every unary call's answer (--write-stall-timeout-ms), and the release of a
+  // session whose OpenSession answer could not be sent: gRPC sends an answer after the handler
+  // has returned, and an interceptor sees that send, the handler does not.
   builder.experimental().SetInterceptorCreators(service.Interceptors());
   builder.SetMaxReceiveMessageSize(4 << 20);
   builder.SetMaxSendMessageSize(int(kMaxSendBytes));

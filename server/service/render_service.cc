@@ -940,7 +940,8 @@ grpc::Status RenderService::OpenSession(grpc::ServerContext* ctx,
   // A client that gave up meanwhile (its deadline passed while the volume loaded, or while the
   // check of a loaded volume's store waited on a stalled brick store; or it cancelled) never
   // learns the session's id: it would hold a session slot until --session-idle-s. One that
-  // gives up after this check, before gRPC has sent the answer, is OpenAnswerWatch's.
+  // gives up after this check, before gRPC has sent the answer, or that takes none of the
+  // answer until AnswerSendBound ends the call, is OpenAnswerWatch's.
   const bool late = std::chrono::system_clock::now() >= ctx->deadline();
   if (late || ctx->IsCancelled()) {
     FreeSession(s->id, "its client gave up before the session was opened");
@@ -1097,42 +1098,60 @@ class BoundedWriter {
   uint64_t writes_ = 0;  // writes begun
 };
 
-// The send of one RenderImage answer, bounded in time as BoundedWriter bounds a frame's Write.
-// The synchronous API sends a unary call's answer after the handler has returned, and the server
-// thread then waits for that send: a client that gives the answer no flow-control window (but
-// answers pings, so keepalive keeps it) would hold the thread for as long as it stays connected.
-// RenderImage itself never sees the send, and may not touch its ServerContext once it returns;
-// an interceptor does see it and lives exactly as long as the call's ServerContext. So at
-// PRE_SEND_MESSAGE (the handler has returned an image; error statuses carry no message and
-// flow control does not hold them back) it arms a grpc::Alarm, and if that goes off before the
-// send has completed (POST_SEND_MESSAGE) the call is cancelled with DEADLINE_EXCEEDED, which
-// ends the send and frees the thread. As for BoundedWriter, the status reaches the client in
-// trailers, which flow control does not hold back. The bound counts from the handler's return,
-// so a long render (up to the request's timeout) is not cut short.
+// The method a call's interceptor reports: the Render service's by its own name
+// ("OpenSession"), others' with their service ("grpc.health.v1.Health/Check").
+std::string MethodName(const char* path) {
+  const std::string render = std::string("/") + pb::Render::service_full_name() + "/";
+  const std::string p = path ? path : "";
+  if (p.compare(0, render.size(), render) == 0) return p.substr(render.size());
+  return p.empty() || p[0] != '/' ? p : p.substr(1);
+}
+
+// The send of one unary call's answer (RenderImage, OpenSession, ListVolumes, CloseSession,
+// grpc.health.v1's Check: every unary method the server has), bounded in time as BoundedWriter
+// bounds a frame's Write. The synchronous API sends a unary call's answer after the handler has
+// returned, and the server thread then waits for that send: a client that gives the answer no
+// flow-control window (but answers pings, so keepalive keeps it) and sets no deadline would hold
+// the thread for as long as it stays connected. Even an empty answer (CloseSession's) is 5
+// bytes of DATA, which the window holds back. The handler itself never sees the send, and may
+// not touch its ServerContext once it returns; an interceptor does see it and lives exactly as
+// long as the call's ServerContext. So at PRE_SEND_MESSAGE (the handler has returned an answer;
+// error statuses carry no message and flow control does not hold them back) it arms a
+// grpc::Alarm, and if that goes off before the send has completed (POST_SEND_MESSAGE) the call is
+// cancelled with DEADLINE_EXCEEDED, which ends the send and frees the thread. As for
+// BoundedWriter, the status reaches the client in trailers, which flow control does not hold
+// back. The bound counts from the handler's return, so a long render (up to the request's
+// timeout) is not cut short. The send so ended has failed, so OpenAnswerWatch frees the session
+// of an OpenSession answer ended this way.
 //
-// Lifetime and thread-safety: Intercept and the destructor run on the call's server thread; the
-// alarm's callback on a gRPC thread, at any time until the alarm is destroyed. The interceptor
-// holds a reference on the core call from Arm to Disarm, so the callback's cancel (under
-// StallWatch::mu, only while StallWatch::call is set) always has a live call, whenever gRPC
-// destroys the ServerContext. Disarm (at POST_SEND_MESSAGE, or at the latest when gRPC destroys
-// the interceptor with the ServerContext; never from inside the alarm's callback) clears
-// StallWatch::call, destroys the alarm and drops the reference; a callback that fires meanwhile
-// finds StallWatch::call null and does nothing.
+// Lifetime and thread-safety: Intercept and the destructor run on the call's server thread (for
+// a callback-API method such as the health service's, on a gRPC thread); the alarm's callback on
+// a gRPC thread, at any time until the alarm is destroyed. The interceptor holds a reference on
+// the core call from Arm to Disarm, so the callback's cancel (under StallWatch::mu, only while
+// StallWatch::call is set) always has a live call, whenever gRPC destroys the ServerContext.
+// Disarm (at POST_SEND_MESSAGE, or at the latest when gRPC destroys the interceptor with the
+// ServerContext; never from inside the alarm's callback) clears StallWatch::call, destroys the
+// alarm and drops the reference; a callback that fires meanwhile finds StallWatch::call null and
+// does nothing.
 class AnswerSendBound final : public grpc::experimental::Interceptor {
  public:
   AnswerSendBound(grpc::experimental::ServerRpcInfo* info, int limit_ms)
-      : info_(info), st_(std::make_shared<StallWatch>()), limit_ms_(limit_ms) {
-    st_->why = "the RenderImage answer could not be sent for " + std::to_string(limit_ms) +
+      : info_(info),
+        st_(std::make_shared<StallWatch>()),
+        method_(MethodName(info->method())),
+        limit_ms_(limit_ms) {
+    st_->why = "the " + method_ + " answer could not be sent for " + std::to_string(limit_ms) +
                " ms: the client reads nothing (--write-stall-timeout-ms)";
   }
   ~AnswerSendBound() override {
     Disarm();
     std::lock_guard<std::mutex> l(st_->mu);
     if (st_->stalled) {
+      const bool vowel = std::strchr("AEIOUaeiou", method_.empty() ? 'x' : method_[0]) != nullptr;
       std::fprintf(stderr,
-                   "gvx-render: a RenderImage answer could not be sent for %d ms (its client "
-                   "reads nothing); call ended (--write-stall-timeout-ms)\n",
-                   limit_ms_);
+                   "gvx-render: %s %s answer could not be sent for %d ms (its client reads "
+                   "nothing); call ended (--write-stall-timeout-ms)\n",
+                   vowel ? "an" : "a", method_.c_str(), limit_ms_);
       std::fflush(stderr);
     }
   }
@@ -1175,22 +1194,23 @@ class AnswerSendBound final : public grpc::experimental::Interceptor {
   grpc::experimental::ServerRpcInfo* info_;  // owns this interceptor
   std::shared_ptr<StallWatch> st_;  // call: referenced while armed; null once the send is over
   std::unique_ptr<grpc::Alarm> alarm_;  // set from Arm to Disarm
+  const std::string method_;            // for the status and the log line
   int limit_ms_;
 };
 
+// Installs AnswerSendBound on every unary call. The streaming ones send through handlers that
+// bound each write themselves (BoundedWriter: Interact), or hold no server thread (the health
+// service's Watch, a callback-API method).
 class AnswerSendBoundFactory final : public grpc::experimental::ServerInterceptorFactoryInterface {
  public:
-  explicit AnswerSendBoundFactory(int limit_ms)
-      : method_(std::string("/") + pb::Render::service_full_name() + "/RenderImage"),
-        limit_ms_(limit_ms) {}
+  explicit AnswerSendBoundFactory(int limit_ms) : limit_ms_(limit_ms) {}
   grpc::experimental::Interceptor* CreateServerInterceptor(
       grpc::experimental::ServerRpcInfo* info) override {
-    if (method_ != info->method()) return nullptr;  // the other calls: no interceptor
+    if (info->type() != grpc::experimental::ServerRpcInfo::Type::UNARY) return nullptr;
     return new AnswerSendBound(info, limit_ms_);
   }
 
  private:
-  const std::string method_;
   int limit_ms_;
 };
 
@@ -1201,7 +1221,8 @@ class AnswerSendBoundFactory final : public grpc::experimental::ServerIntercepto
 // id, and the session would hold its slot until --session-idle-s. This interceptor sees the
 // send: at PRE_SEND_MESSAGE it notes the session id the answer carries, and at
 // POST_SEND_MESSAGE, if the send failed (gRPC ended the call at its deadline or on the client's
-// cancel, and the answer never went out whole), it frees that session. An answer that did go
+// cancel, or AnswerSendBound cancelled it at --write-stall-timeout-ms, and the answer never went
+// out whole), it frees that session. An answer that did go
 // out but reached a client whose own clock had already given up (the bytes in flight) cannot be
 // told apart here; that session goes at --session-idle-s as before.
 //

@@ -23,9 +23,9 @@
 // thread quota as 3 x max_sessions + 32: the streams, the RenderImage calls, and room for the
 // short calls and health checks). A stream whose client stops reading is ended once one frame's
 // Write has been blocked for write_stall_timeout_ms (flow control holds it back), so that such
-// a client cannot hold a thread and a session for ever either; and a RenderImage call whose
-// answer has not gone out write_stall_timeout_ms after the handler returned is cancelled (see
-// Interceptors()), freeing its thread. The brick store calls that open a volume carry the
+// a client cannot hold a thread and a session for ever either; and a unary call
+// (RenderImage, OpenSession, ...) whose answer has not gone out write_stall_timeout_ms after the
+// handler returned is cancelled (see Interceptors()), freeing its thread. The brick store calls that open a volume carry the
 // deadline and cancellation of the call that opens it, so opens that wait on a stalled brick
 // store hold their threads no longer than their clients wait.
 //
@@ -112,12 +112,13 @@ class RenderService final : public render::v1::Render::Service {
   uint32_t MaxStreams() const { return 2 * opt_.max_sessions; }
   // The interceptors the server must install (ServerBuilder::experimental()
   // .SetInterceptorCreators), which see the sends gRPC makes after a handler has returned:
-  // - the bound on RenderImage's answer: once the handler has returned an image, a send still
-  //   blocked write_stall_timeout_ms later (the client gives it no flow-control window) cancels
-  //   the call with DEADLINE_EXCEEDED, freeing its server thread;
-  // - OpenSession's answer: a send that fails (the call ended at its deadline or on the
-  //   client's cancel before the answer went out) frees the session, whose id the client never
-  //   got, instead of leaving it to hold a slot until session_idle_s.
+  // - the bound on every unary call's answer (RenderImage, OpenSession, ListVolumes,
+  //   CloseSession, the health service's Check): once the handler has returned one, a send
+  //   still blocked write_stall_timeout_ms later (the client gives it no flow-control window)
+  //   cancels the call with DEADLINE_EXCEEDED, freeing its server thread;
+  // - OpenSession's answer: a send that fails (the call ended at its deadline, on the client's
+  //   cancel, or at that bound, before the answer went out) frees the session, whose id the
+  //   client never got, instead of leaving it to hold a slot until session_idle_s.
   // They call into this service: it must outlive the server.
   std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
   Interceptors();
