@@ -3042,7 +3042,9 @@ class RawUnaryCall:
     offers the answer a stream window of `window` bytes and, unless `read`, never opens it
     further (no WINDOW_UPDATE), while its reader thread answers every PING (so the node's
     keepalive finds it alive) and SETTINGS. `timeout` (e.g. "3S"): the call's grpc-timeout.
-    `method` may also name another service's ("grpc.health.v1.Health/Check").
+    `method` may also name another service's ("grpc.health.v1.Health/Check"). `request` None:
+    nothing is sent after the headers and the client's side stays open (a streaming call whose
+    client has sent no message yet).
     What comes on stream 1 is kept: the header blocks (as dicts, with the time they came), the
     DATA bytes, a RST_STREAM; and whether the connection went away (GOAWAY, EOF)."""
 
@@ -3074,8 +3076,9 @@ class RawUnaryCall:
         settings += (4).to_bytes(2, "big") + window.to_bytes(4, "big")  # INITIAL_WINDOW_SIZE
         out = (b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + h2_frame(H2_SETTINGS, 0, 0, settings)
                + h2_frame(H2_HEADERS, H2_END_HEADERS, 1, block))
-        body = request.SerializeToString()
-        out += h2_frame(H2_DATA, H2_END_STREAM, 1, b"\0" + len(body).to_bytes(4, "big") + body)
+        if request is not None:
+            body = request.SerializeToString()
+            out += h2_frame(H2_DATA, H2_END_STREAM, 1, b"\0" + len(body).to_bytes(4, "big") + body)
         if read:  # room for the whole answer at once, on the stream and the connection
             out += h2_frame(H2_WINDOW_UPDATE, 0, 1, (1 << 30).to_bytes(4, "big"))
             out += h2_frame(H2_WINDOW_UPDATE, 0, 0, (1 << 30).to_bytes(4, "big"))
@@ -3296,6 +3299,44 @@ def test_a_unary_client_that_takes_no_answer_and_sets_no_deadline_is_ended(store
     with rc.open_session("ct_b") as s:  # the one session slot is free
         assert list(s.info.volume.dims) == [64, 48, 40]
     rc.close()
+
+
+def test_a_stream_that_sends_no_view_and_reads_nothing_is_ended(stores, procs):
+    """An Interact stream whose first ViewUpdate does not come within --first-view-timeout-ms
+    gets its status in a last frame, written without a bound: a client that sends nothing and
+    gives the stream no flow-control window blocked that write, and held the stream's server
+    thread (one of the 2 x --max-sessions), for as long as it stayed connected. The write is now
+    bounded as every frame's is: --write-stall-timeout-ms later the stream ends with
+    DEADLINE_EXCEEDED naming both options, one log line, and other streams go on."""
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    rn = node(bs.addr, "--max-sessions", "1", "--first-view-timeout-ms", "500",
+              "--write-stall-timeout-ms", "1000")
+    raw = RawUnaryCall(rn.addr, None, 0, read=False, method="Interact")
+    try:
+        ended = raw.wait(raw.ended, 30)
+        assert ended, (f"the node did not end a stream that sent nothing and reads nothing "
+                       f"({raw.pings} pings answered)")
+        assert raw.trailers() is not None, (raw.headers, raw.reset, raw.gone)
+        trailers = raw.trailers()[1]
+        assert trailers.get("grpc-status") == "4", trailers
+        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        assert "no ViewUpdate came within 500 ms" in why and "--first-view-timeout-ms" in why, why
+        assert "could not be sent for 1000 ms" in why and "--write-stall-timeout-ms" in why, why
+        assert raw.data == b"", raw.data
+        assert raw.gone is None, raw.gone
+        line = "an Interact stream sent no ViewUpdate in 500 ms, and its last frame could not"
+        log = wait_for_log(rn, line)
+        assert log.count(line) == 1, log
+    finally:
+        raw.close()
+    rc = render.connect(rn.addr, timeout=30)
+    try:
+        with rc.open_session("ct_b") as s:
+            s.set_view(size=(32, 32))
+            stream_until_converged(s)
+    finally:
+        rc.close()
 
 
 # A viewer that opens a session, streams one view to convergence, says so and then stays

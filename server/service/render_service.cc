@@ -1050,12 +1050,15 @@ void SetStallAlarm(grpc::Alarm* alarm, const std::shared_ptr<StallWatch>& w, uin
 // cleared on destruction) and the write it was armed for is still running.
 class BoundedWriter {
  public:
+  // `why`: the status message of a stalled write's cancel; empty: "a frame could not be sent".
   BoundedWriter(grpc::ServerContext* ctx,
-                grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream, int limit_ms)
+                grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream, int limit_ms,
+                const std::string& why = "")
       : st_(std::make_shared<StallWatch>()), stream_(stream), limit_ms_(limit_ms) {
     st_->call = ctx->c_call();
-    st_->why = "a frame could not be sent for " + std::to_string(limit_ms) +
-               " ms: the client reads no frames (--write-stall-timeout-ms)";
+    st_->why = !why.empty() ? why
+                            : "a frame could not be sent for " + std::to_string(limit_ms) +
+                                  " ms: the client reads no frames (--write-stall-timeout-ms)";
   }
   ~BoundedWriter() {
     std::lock_guard<std::mutex> l(st_->mu);
@@ -1302,13 +1305,30 @@ bool RenderService::ReadFirstView(grpc::ServerContext* ctx,
                                " ms of the stream's start (--first-view-timeout-ms)");
     // As for the node's other errors on a stream: the status goes out in a last frame, and a
     // client that closes its side then gets the status itself; one that does not is cancelled.
+    // The frame's write is bounded as every frame's is: a client that sends nothing and gives
+    // the stream no flow-control window would block it, and hold this thread, for as long as
+    // it stays connected.
     l.unlock();
-    stream->Write(ErrorFrame(0, *status));
+    const int stall_ms = opt_.write_stall_timeout_ms;
+    BoundedWriter writer(ctx, stream, stall_ms,
+                         status->error_message() + "; the frame saying so could not be sent for " +
+                             std::to_string(stall_ms) +
+                             " ms: the client reads nothing (--write-stall-timeout-ms)");
+    writer.Write(ErrorFrame(0, *status));
     l.lock();
     if (!cv.wait_for(l, std::chrono::seconds(2), [&] { return done; })) ctx->TryCancel();
-    if (opt_.log_requests)
+    if (writer.Stalled()) {
+      std::fprintf(stderr,
+                   "gvx-render: an Interact stream sent no ViewUpdate in %d ms, and its last "
+                   "frame could not be sent for %d ms (its client reads nothing); stream ended "
+                   "(--write-stall-timeout-ms)\n",
+                   limit_ms, stall_ms);
+      std::fflush(stderr);
+      *status = writer.StallStatus();  // what the client got with the cancel
+    } else if (opt_.log_requests) {
       std::fprintf(stderr, "gvx-render: an Interact stream sent no ViewUpdate in %d ms; ended\n",
                    limit_ms);
+    }
   }
   l.unlock();
   reader.join();

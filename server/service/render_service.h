@@ -23,7 +23,8 @@
 // thread quota as 3 x max_sessions + 32: the streams, the RenderImage calls, and room for the
 // short calls and health checks). A stream whose client stops reading is ended once one frame's
 // Write has been blocked for write_stall_timeout_ms (flow control holds it back), so that such
-// a client cannot hold a thread and a session for ever either; and a unary call
+// a client cannot hold a thread and a session for ever either (the last frame that tells a
+// stream its first ViewUpdate did not come is bounded the same way); and a unary call
 // (RenderImage, OpenSession, ...) whose answer has not gone out write_stall_timeout_ms after the
 // handler returned is cancelled (see Interceptors()), freeing its thread. The brick store calls that open a volume carry the
 // deadline and cancellation of the call that opens it, so opens that wait on a stalled brick
