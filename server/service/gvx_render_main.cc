@@ -19,10 +19,10 @@
 // write has been blocked (flow control full) for --write-stall-timeout-ms (DEADLINE_EXCEEDED,
 // its session freed); so is a unary call (RenderImage, OpenSession, ListVolumes, CloseSession,
 // health Check) whose answer has not gone out that long after its handler returned
-// (DEADLINE_EXCEEDED, its server thread freed; a session that OpenSession opened is freed too). A client whose host vanished
-// (no FIN, no RST) is found by keepalive pings: the node pings every --keepalive-time-ms and
-// drops a connection whose ping is not answered within --keepalive-timeout-ms, which ends its
-// streams and frees their sessions.
+// (DEADLINE_EXCEEDED, its server thread freed; a session that OpenSession opened is freed too). A
+// client whose host vanished (no FIN, no RST) is found by keepalive pings: the node pings every
+// --keepalive-time-ms and drops a connection whose ping is not answered within
+// --keepalive-timeout-ms, which ends its streams and frees their sessions.
 #include <grpcpp/grpcpp.h>
 #include <grpcpp/health_check_service_interface.h>
 #include <grpcpp/resource_quota.h>

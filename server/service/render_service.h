@@ -26,9 +26,9 @@
 // a client cannot hold a thread and a session for ever either (the last frame that tells a
 // stream its first ViewUpdate did not come is bounded the same way); and a unary call
 // (RenderImage, OpenSession, ...) whose answer has not gone out write_stall_timeout_ms after the
-// handler returned is cancelled (see Interceptors()), freeing its thread. The brick store calls that open a volume carry the
-// deadline and cancellation of the call that opens it, so opens that wait on a stalled brick
-// store hold their threads no longer than their clients wait.
+// handler returned is cancelled (see Interceptors()), freeing its thread. The brick store calls
+// that open a volume carry the deadline and cancellation of the call that opens it, so opens that
+// wait on a stalled brick store hold their threads no longer than their clients wait.
 //
 // Thread-safety: the gRPC methods may be called from any number of threads. Lock order:
 // RenderService::mu_ -> a volume's mu -> a session's out_mu; RenderService::vol_mu_ -> a
