@@ -65,7 +65,8 @@ add_library(gvx_brickstore_service STATIC
   auth.cc
   volume_catalog.cc
   brickstore_service.cc
-  task_pool.cc)
+  task_pool.cc
+  write_stall.cc)
 target_link_libraries(gvx_brickstore_service PUBLIC gvx_proto gvx_store PRIVATE nlohmann_json::nlohmann_json)
 # A TLS certificate and key that do not match are named before gRPC sees them (auth.cc,
 # CheckKeyPair), with the OpenSSL that gRPC is built on and links: Debian's gRPC lists

@@ -2,8 +2,6 @@
 // encoding and the gRPC methods.
 #include "server/service/render_service.h"
 
-#include <grpc/grpc.h>
-#include <grpcpp/alarm.h>
 #include <png.h>
 
 #include <algorithm>
@@ -21,6 +19,7 @@
 #include <vector>
 
 #include "brickstore/server/auth.h"
+#include "brickstore/server/write_stall.h"
 #include "server/core/transfer_function.h"
 #include "server/service/image_encode.h"
 
@@ -1007,215 +1006,11 @@ struct CountGuard {
   ~CountGuard() { n->fetch_sub(1); }
 };
 
-// What a write-stall alarm (BoundedWriter, AnswerSendBound) shares with its owner: the alarm's
-// callback runs on a gRPC thread, possibly after the owner's handler has returned.
-struct StallWatch {
-  std::mutex mu;              // the fields below
-  grpc_call* call = nullptr;  // the call an alarm may cancel; null once its owner is done with it
-  std::string why;            // the status message (set before the first alarm)
-  uint64_t armed = 0;         // the arming under way (the owner's count); 0: none
-  bool stalled = false;       // an alarm went off and cancelled the call
-};
-
-// Sets `alarm` to go off `limit_ms` from now and then, under w->mu, cancel w->call with
-// DEADLINE_EXCEEDED and w->why, if the call is still set and w->armed is still `armed` (the
-// write or send it was set for has not ended). Destroying the alarm cancels it.
-void SetStallAlarm(grpc::Alarm* alarm, const std::shared_ptr<StallWatch>& w, uint64_t armed,
-                   int limit_ms) {
-  alarm->Set(gpr_time_add(gpr_now(GPR_CLOCK_MONOTONIC),
-                          gpr_time_from_millis(limit_ms, GPR_TIMESPAN)),
-             [w, armed](bool fired) {
-               if (!fired) return;
-               std::lock_guard<std::mutex> l(w->mu);
-               if (!w->call || w->armed != armed) return;
-               w->stalled = true;
-               grpc_call_cancel_with_status(w->call, GRPC_STATUS_DEADLINE_EXCEEDED,
-                                            w->why.c_str(), nullptr);
-             });
+// The status of an Interact stream's frame write that stalled (BoundedWriter's `why`).
+std::string FrameStallWhy(int limit_ms) {
+  return "a frame could not be sent for " + std::to_string(limit_ms) +
+         " ms: the client reads no frames (--write-stall-timeout-ms)";
 }
-
-// The frame writes of one Interact stream, each bounded in time. A client that stops reading
-// lets the stream's flow-control window fill, and then the synchronous Write blocks until the
-// client reads or goes: for ever, with the handler's thread and the session held. So each Write
-// arms a grpc::Alarm; if it goes off while that Write is still blocked, the call is cancelled
-// with DEADLINE_EXCEEDED, which makes the Write return false. The status cannot go out in a
-// last frame as the node's other errors do (the frame would queue behind the blocked one), and
-// ServerContext::TryCancel always says CANCELLED; a cancel with a status of our own reaches the
-// client as that status, since a server's transport sends it in trailers, which flow control
-// does not hold back.
-//
-// Thread-safety: Write and Stalled are called by the handler's thread only. The alarm's
-// callback runs on a gRPC thread, possibly after the handler has returned: it shares the
-// StallWatch, and cancels only while the call is still the handler's (StallWatch::call,
-// cleared on destruction) and the write it was armed for is still running.
-class BoundedWriter {
- public:
-  // `why`: the status message of a stalled write's cancel; empty: "a frame could not be sent".
-  BoundedWriter(grpc::ServerContext* ctx,
-                grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream, int limit_ms,
-                const std::string& why = "")
-      : st_(std::make_shared<StallWatch>()), stream_(stream), limit_ms_(limit_ms) {
-    st_->call = ctx->c_call();
-    st_->why = !why.empty() ? why
-                            : "a frame could not be sent for " + std::to_string(limit_ms) +
-                                  " ms: the client reads no frames (--write-stall-timeout-ms)";
-  }
-  ~BoundedWriter() {
-    std::lock_guard<std::mutex> l(st_->mu);
-    st_->call = nullptr;
-  }
-  BoundedWriter(const BoundedWriter&) = delete;
-  BoundedWriter& operator=(const BoundedWriter&) = delete;
-
-  // stream->Write(frame); false when the client is gone or the write stalled (Stalled()).
-  bool Write(const pb::Frame& frame) {
-    const uint64_t id = ++writes_;
-    {
-      std::lock_guard<std::mutex> l(st_->mu);
-      st_->armed = id;
-    }
-    grpc::Alarm alarm;  // destroyed (so cancelled) once the Write has returned
-    SetStallAlarm(&alarm, st_, id, limit_ms_);
-    // A Write that completes just as the alarm fires may still see the call cancelled before
-    // `armed` is cleared below; the next Write then fails and the stream ends as stalled,
-    // which is within the bound the option documents.
-    const bool ok = stream_->Write(frame);
-    std::lock_guard<std::mutex> l(st_->mu);
-    st_->armed = 0;
-    return ok;
-  }
-  // Whether a write stalled, and the call was cancelled for it.
-  bool Stalled() const {
-    std::lock_guard<std::mutex> l(st_->mu);
-    return st_->stalled;
-  }
-  // The status the call was cancelled with when Stalled().
-  grpc::Status StallStatus() const {
-    return grpc::Status(grpc::StatusCode::DEADLINE_EXCEEDED, st_->why);
-  }
-
- private:
-  std::shared_ptr<StallWatch> st_;  // armed: the number of the write under way
-  grpc::ServerReaderWriter<pb::Frame, pb::ViewUpdate>* stream_;
-  int limit_ms_;
-  uint64_t writes_ = 0;  // writes begun
-};
-
-// The method a call's interceptor reports: the Render service's by its own name
-// ("OpenSession"), others' with their service ("grpc.health.v1.Health/Check").
-std::string MethodName(const char* path) {
-  const std::string render = std::string("/") + pb::Render::service_full_name() + "/";
-  const std::string p = path ? path : "";
-  if (p.compare(0, render.size(), render) == 0) return p.substr(render.size());
-  return p.empty() || p[0] != '/' ? p : p.substr(1);
-}
-
-// The send of one unary call's answer (RenderImage, OpenSession, ListVolumes, CloseSession,
-// grpc.health.v1's Check: every unary method the server has), bounded in time as BoundedWriter
-// bounds a frame's Write. The synchronous API sends a unary call's answer after the handler has
-// returned, and the server thread then waits for that send: a client that gives the answer no
-// flow-control window (but answers pings, so keepalive keeps it) and sets no deadline would hold
-// the thread for as long as it stays connected. Even an empty answer (CloseSession's) is 5
-// bytes of DATA, which the window holds back. The handler itself never sees the send, and may
-// not touch its ServerContext once it returns; an interceptor does see it and lives exactly as
-// long as the call's ServerContext. So at PRE_SEND_MESSAGE (the handler has returned an answer;
-// error statuses carry no message and flow control does not hold them back) it arms a
-// grpc::Alarm, and if that goes off before the send has completed (POST_SEND_MESSAGE) the call is
-// cancelled with DEADLINE_EXCEEDED, which ends the send and frees the thread. As for
-// BoundedWriter, the status reaches the client in trailers, which flow control does not hold
-// back. The bound counts from the handler's return, so a long render (up to the request's
-// timeout) is not cut short. The send so ended has failed, so OpenAnswerWatch frees the session
-// of an OpenSession answer ended this way.
-//
-// Lifetime and thread-safety: Intercept and the destructor run on the call's server thread (for
-// a callback-API method such as the health service's, on a gRPC thread); the alarm's callback on
-// a gRPC thread, at any time until the alarm is destroyed. The interceptor holds a reference on
-// the core call from Arm to Disarm, so the callback's cancel (under StallWatch::mu, only while
-// StallWatch::call is set) always has a live call, whenever gRPC destroys the ServerContext.
-// Disarm (at POST_SEND_MESSAGE, or at the latest when gRPC destroys the interceptor with the
-// ServerContext; never from inside the alarm's callback) clears StallWatch::call, destroys the
-// alarm and drops the reference; a callback that fires meanwhile finds StallWatch::call null and
-// does nothing.
-class AnswerSendBound final : public grpc::experimental::Interceptor {
- public:
-  AnswerSendBound(grpc::experimental::ServerRpcInfo* info, int limit_ms)
-      : info_(info),
-        st_(std::make_shared<StallWatch>()),
-        method_(MethodName(info->method())),
-        limit_ms_(limit_ms) {
-    st_->why = "the " + method_ + " answer could not be sent for " + std::to_string(limit_ms) +
-               " ms: the client reads nothing (--write-stall-timeout-ms)";
-  }
-  ~AnswerSendBound() override {
-    Disarm();
-    std::lock_guard<std::mutex> l(st_->mu);
-    if (st_->stalled) {
-      const bool vowel = std::strchr("AEIOUaeiou", method_.empty() ? 'x' : method_[0]) != nullptr;
-      std::fprintf(stderr,
-                   "gvx-render: %s %s answer could not be sent for %d ms (its client reads "
-                   "nothing); call ended (--write-stall-timeout-ms)\n",
-                   vowel ? "an" : "a", method_.c_str(), limit_ms_);
-      std::fflush(stderr);
-    }
-  }
-  AnswerSendBound(const AnswerSendBound&) = delete;
-  AnswerSendBound& operator=(const AnswerSendBound&) = delete;
-
-  void Intercept(grpc::experimental::InterceptorBatchMethods* methods) override {
-    using Hook = grpc::experimental::InterceptionHookPoints;
-    if (methods->QueryInterceptionHookPoint(Hook::PRE_SEND_MESSAGE)) Arm();
-    if (methods->QueryInterceptionHookPoint(Hook::POST_SEND_MESSAGE)) Disarm();
-    methods->Proceed();
-  }
-
- private:
-  void Arm() {
-    grpc_call* call = info_->server_context()->c_call();
-    if (alarm_ || !call) return;  // one message per unary call
-    grpc_call_ref(call);
-    {
-      std::lock_guard<std::mutex> l(st_->mu);
-      st_->call = call;
-      st_->armed = 1;
-    }
-    alarm_ = std::make_unique<grpc::Alarm>();
-    SetStallAlarm(alarm_.get(), st_, 1, limit_ms_);
-  }
-  // A send that completes just as the alarm fires may still be cancelled (a no-op on a call
-  // that is over) and logged as stalled: within the bound the option documents.
-  void Disarm() {
-    grpc_call* call;
-    {
-      std::lock_guard<std::mutex> l(st_->mu);
-      call = st_->call;
-      st_->call = nullptr;
-    }
-    alarm_.reset();  // cancels it if it has not gone off
-    if (call) grpc_call_unref(call);
-  }
-
-  grpc::experimental::ServerRpcInfo* info_;  // owns this interceptor
-  std::shared_ptr<StallWatch> st_;  // call: referenced while armed; null once the send is over
-  std::unique_ptr<grpc::Alarm> alarm_;  // set from Arm to Disarm
-  const std::string method_;            // for the status and the log line
-  int limit_ms_;
-};
-
-// Installs AnswerSendBound on every unary call. The streaming ones send through handlers that
-// bound each write themselves (BoundedWriter: Interact), or hold no server thread (the health
-// service's Watch, a callback-API method).
-class AnswerSendBoundFactory final : public grpc::experimental::ServerInterceptorFactoryInterface {
- public:
-  explicit AnswerSendBoundFactory(int limit_ms) : limit_ms_(limit_ms) {}
-  grpc::experimental::Interceptor* CreateServerInterceptor(
-      grpc::experimental::ServerRpcInfo* info) override {
-    if (info->type() != grpc::experimental::ServerRpcInfo::Type::UNARY) return nullptr;
-    return new AnswerSendBound(info, limit_ms_);
-  }
-
- private:
-  int limit_ms_;
-};
 
 // OpenSession's answer, like RenderImage's, is sent by gRPC after the handler has returned. The
 // handler frees the session of a client that gave up before it returned; one whose deadline
@@ -1274,7 +1069,8 @@ class OpenAnswerWatchFactory final
 std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
 RenderService::Interceptors() {
   std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> v;
-  v.push_back(std::make_unique<AnswerSendBoundFactory>(opt_.write_stall_timeout_ms));
+  v.push_back(std::make_unique<AnswerSendBoundFactory>(opt_.write_stall_timeout_ms, "gvx-render",
+                                                      pb::Render::service_full_name()));
   v.push_back(std::make_unique<OpenAnswerWatchFactory>([this](const std::string& id) {
     FreeSession(id, "its answer did not reach its client: the call ended before it was sent");
   }));
@@ -1402,7 +1198,8 @@ grpc::Status RenderService::Interact(grpc::ServerContext* ctx,
   });
   grpc::Status result = grpc::Status::OK;
   bool client_gone = false;
-  BoundedWriter writer(ctx, stream, opt_.write_stall_timeout_ms);
+  BoundedWriter writer(ctx, stream, opt_.write_stall_timeout_ms,
+                       FrameStallWhy(opt_.write_stall_timeout_ms));
   for (;;) {
     OutFrame f;
     {
