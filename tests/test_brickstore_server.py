@@ -14,6 +14,7 @@ import re
 import shutil
 import struct
 import time
+import urllib.parse
 from pathlib import Path
 
 import grpc
@@ -1216,3 +1217,87 @@ def test_gvx_names_left_out_are_counted_in_the_log(tmp_path, server_factory):
              "followed")
     assert log.count(ids) == 1 and log.count(links) == 1, log
     assert "Doe" not in log and "linked" not in log, log
+
+
+def _raw_h2():
+    # The raw HTTP/2 client of the render node's write-stall tests, which give an answer no
+    # flow-control window while answering pings.
+    from test_render_service import RawUnaryCall
+
+    return RawUnaryCall
+
+
+def _bs_health_request():
+    from grpc_health.v1 import health_pb2
+
+    return health_pb2.HealthCheckRequest(service="gvx.brickstore.v1.BrickStore")
+
+
+_BS = "gvx.brickstore.v1.BrickStore"
+
+
+@pytest.mark.parametrize("method, request_of, stream", [
+    ("GetBrickIndex", lambda: brickstore.pb.GetBrickIndexRequest(volume_id="ct_z"), True),
+    ("FetchBricks", lambda: brickstore.pb.FetchBricksRequest(
+        volume_id="ct_z", keys=[brickstore.pb.BrickKey(level=0, x=0, y=0, z=0)]), True),
+    ("ListVolumes", lambda: brickstore.pb.ListVolumesRequest(), False),
+    ("GetVolume", lambda: brickstore.pb.GetVolumeRequest(volume_id="ct_z"), False),
+    ("grpc.health.v1.Health/Check", _bs_health_request, False),
+])
+def test_a_client_that_takes_no_answer_is_ended(stores, server_factory, method, request_of,
+                                                stream):
+    """A client that answers pings (so keepalive keeps it) but gives a call no flow-control
+    window and sets no deadline held the call for as long as it stayed connected: a
+    GetBrickIndex or FetchBricks stream blocked in Write with its server thread and its
+    --max-streams slot, a unary call's server thread waiting to send the answer. The server
+    now ends each such call once a write (or the answer's send) has waited
+    --write-stall-timeout-ms: trailers with grpc-status 4 (DEADLINE_EXCEEDED) naming the
+    option, the connection left up, one log line naming the method (not the volume). Under
+    --max-streams 1 the slot is free again: another stream is served, and so are other calls."""
+    s = server_factory(stores, "--max-streams", 1, "--write-stall-timeout-ms", 1000)
+    path = method if "/" in method else f"{_BS}/{method}"
+    raw = _raw_h2()(s.addr, request_of(), 0, read=False, method=path)
+    try:
+        ended = raw.wait(raw.ended, 30)
+        assert ended, (f"the server did not end the {method} call whose client takes none of "
+                       f"its answer ({raw.pings} pings answered)")
+        assert raw.trailers() is not None, (raw.headers, raw.reset, raw.gone)
+        trailers = raw.trailers()[1]
+        assert trailers.get("grpc-status") == "4", trailers
+        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        what = f"a {method} message" if stream else f"the {method} answer"
+        assert f"{what} could not be sent for 1000 ms" in why, why
+        assert "--write-stall-timeout-ms" in why, why
+        assert raw.data == b"", raw.data  # nothing of the answer reached the client
+        assert raw.gone is None, raw.gone  # the call was ended, not the connection
+        line = (f"a {method} stream's message could not be sent for 1000 ms (its client reads "
+                f"nothing); stream ended" if stream else
+                f" {method} answer could not be sent for 1000 ms (its client reads nothing)")
+        deadline = time.monotonic() + 10  # the line may come just after the trailers
+        while line not in s.stderr() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        log = s.stderr()
+        assert log.count(line) == 1, log
+        assert not [x for x in log.splitlines() if "could not be sent" in x and "ct_z" in x], log
+        # The one stream slot is free and the server is up: a stream and a unary call succeed
+        # while the stalled client stays connected.
+        c = brickstore.connect(s.addr, timeout=10)
+        try:
+            assert len(list(c.fetch_bricks("ct_z", [(0, 0, 0, 0)]))) == 1
+            assert sorted(v.volume_id for v in c.list_volumes()) == ["ct_n", "ct_z"]
+        finally:
+            c.close()
+        assert raw.gone is None, raw.gone
+    finally:
+        raw.close()
+    assert s.alive()
+
+
+@pytest.mark.parametrize("value", ["9", "3600001", " 50", "+50", "0x10", "50ms", ""])
+def test_write_stall_timeout_takes_plain_digits_in_range(stores, server_factory, value):
+    """--write-stall-timeout-ms is an integer in [10, 3600000], as gvx-render's, written in
+    plain digits as the server's other integer flags: anything else exits 2 naming it."""
+    s = server_factory(stores, "--write-stall-timeout-ms", value, expect_start=False)
+    assert s.wait(timeout=10) == 2
+    assert (f"--write-stall-timeout-ms wants an integer in [10, 3600000], not '{value}'"
+            in s.stderr()), s.stderr()

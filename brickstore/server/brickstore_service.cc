@@ -130,6 +130,30 @@ grpc::Status BrickStoreService::Resolve(const std::string& id,
   return grpc::Status::OK;
 }
 
+std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
+BrickStoreService::Interceptors() const {
+  std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>> v;
+  v.push_back(std::make_unique<AnswerSendBoundFactory>(
+      limits_.write_stall_timeout_ms, "gvx-brickstore", pb::BrickStore::service_full_name()));
+  return v;
+}
+
+std::string BrickStoreService::StallWhy(const char* method) const {
+  return std::string("a ") + method + " message could not be sent for " +
+         std::to_string(limits_.write_stall_timeout_ms) +
+         " ms: the client reads nothing (--write-stall-timeout-ms)";
+}
+
+// The method and the bound only: the volume id stays out of this line (log_requests' lines
+// carry it), and nothing of the client's.
+void BrickStoreService::LogStall(const char* method) const {
+  std::fprintf(stderr,
+               "gvx-brickstore: a %s stream's message could not be sent for %d ms (its client "
+               "reads nothing); stream ended (--write-stall-timeout-ms)\n",
+               method, limits_.write_stall_timeout_ms);
+  std::fflush(stderr);
+}
+
 grpc::Status BrickStoreService::ListVolumes(grpc::ServerContext* ctx,
                                             const pb::ListVolumesRequest*,
                                             pb::ListVolumesResponse* resp) {
@@ -211,14 +235,20 @@ grpc::Status BrickStoreService::GetBrickIndex(grpc::ServerContext* ctx,
   const size_t per_chunk = std::max<size_t>(1, limits_.index_chunk_bytes / sizeof(BrickEntry));
   const auto& entries = r->entries();
   const size_t count = req->all_variants() ? entries.size() : r->pyramid().total_bricks;
+  BoundedWriter bounded(ctx, writer, limits_.write_stall_timeout_ms, StallWhy("GetBrickIndex"));
   for (size_t first = 0; first < count; first += per_chunk) {
-    if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
+    if (ctx->IsCancelled()) break;
     size_t n = std::min(per_chunk, count - first);
     pb::BrickIndexChunk chunk;
     chunk.set_first(first);
     chunk.set_index_entries(&entries[first], n * sizeof(BrickEntry));
-    if (!writer->Write(chunk)) break;
+    if (!bounded.Write(chunk)) break;
   }
+  if (bounded.Stalled()) {
+    LogStall("GetBrickIndex");
+    return bounded.StallStatus();  // what the client got with the cancel
+  }
+  if (ctx->IsCancelled()) return grpc::Status(grpc::StatusCode::CANCELLED, "cancelled");
   return grpc::Status::OK;
 }
 
@@ -268,6 +298,7 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
   uint64_t bytes = 0, ahead = 0, ahead_peak = 0;
   uint32_t errors = 0;
   bool client_gone = false;
+  BoundedWriter bounded(ctx, writer, limits_.write_stall_timeout_ms, StallWhy("FetchBricks"));
   auto stored = [&](int i) {
     const BrickEntry& e = r->entry(keys[i]);
     return (e.flags & kConstant) ? uint64_t(0) : uint64_t(e.stored_bytes);
@@ -301,8 +332,9 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
     }
     bytes += p.data().size();
     errors += p.error_code() != 0;
-    // Every payload fits the send limit, so a failed write is the client going away.
-    if (ctx->IsCancelled() || !writer->Write(p)) client_gone = true;
+    // Every payload fits the send limit, so a failed write is the client going away, or one
+    // that reads nothing (bounded.Stalled()).
+    if (ctx->IsCancelled() || !bounded.Write(p)) client_gone = true;
   }
   if (log_requests_)
     std::fprintf(
@@ -311,6 +343,10 @@ grpc::Status BrickStoreService::FetchBricks(grpc::ServerContext* ctx,
         "ahead at most %llu bytes%s\n",
         req->volume_id().c_str(), VariantName(BrickVariant(variant)), n, (unsigned long long)bytes,
         errors, MsSince(t0), (unsigned long long)ahead_peak, client_gone ? " (client went away)" : "");
+  if (bounded.Stalled()) {
+    LogStall("FetchBricks");
+    return bounded.StallStatus();  // what the client got with the cancel
+  }
   if (client_gone) return grpc::Status(grpc::StatusCode::CANCELLED, "client went away");
   return grpc::Status::OK;
 }

@@ -5,7 +5,9 @@
 // stored (compressed bytes pass through; StoreReader::ReadStored verifies each CRC). Concurrent
 // streams (FetchBricks and GetBrickIndex together) are capped; beyond the cap a call gets
 // RESOURCE_EXHAUSTED at once instead of queueing, so streams whose clients do not read can hold
-// at most max_streams of the server's threads.
+// at most max_streams of the server's threads, and each stream write is bounded in time
+// (write_stall_timeout_ms, BoundedWriter), so that such a client gives its slot back: unary
+// answers are bounded the same way by the interceptor the server installs (Interceptors()).
 //
 // Thread-safety: gRPC calls the handlers from many threads; the service's own state is the
 // catalog (thread-safe), the pool (thread-safe) and atomic counters. Logs carry volume ids,
@@ -20,6 +22,7 @@
 
 #include "brickstore/server/task_pool.h"
 #include "brickstore/server/volume_catalog.h"
+#include "brickstore/server/write_stall.h"
 #include "gvx/brickstore/v1/brickstore.grpc.pb.h"
 
 namespace gvx {
@@ -54,6 +57,12 @@ struct BrickStoreLimits {
   size_t max_inline_index_bytes = 16u << 20;  // GetVolume inlines smaller indices
   size_t index_chunk_bytes = 1u << 20;        // GetBrickIndex chunk size
   size_t max_message_bytes = 64u << 20;       // the send limit (--max-message-mb)
+  // A stream write (GetBrickIndex, FetchBricks) still blocked this long after it began (the
+  // client reads nothing and the stream's flow-control window is full), or a unary answer not
+  // sent this long after its handler returned, ends the call with DEADLINE_EXCEEDED
+  // (--write-stall-timeout-ms): otherwise the call would hold its server thread (and a stream
+  // its max_streams slot) for as long as the client stays connected, answering pings.
+  int write_stall_timeout_ms = 30000;
 };
 
 class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service {
@@ -76,6 +85,12 @@ class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service 
                            const gvx::brickstore::v1::FetchBricksRequest* req,
                            grpc::ServerWriter<gvx::brickstore::v1::BrickPayload>* writer) override;
 
+  // The interceptors the server must install (ServerBuilder::experimental()
+  // .SetInterceptorCreators): the bound on every unary call's answer (ListVolumes, GetVolume,
+  // the health service's Check), which gRPC sends after the handler has returned.
+  std::vector<std::unique_ptr<grpc::experimental::ServerInterceptorFactoryInterface>>
+  Interceptors() const;
+
  private:
   grpc::Status CheckAuth(grpc::ServerContext* ctx) const;
   // Takes one of the max_streams stream slots (OK), or RESOURCE_EXHAUSTED when all are taken.
@@ -83,6 +98,9 @@ class BrickStoreService final : public gvx::brickstore::v1::BrickStore::Service 
   grpc::Status AdmitStream();
   // Resolves an id: INVALID_ARGUMENT for a malformed id, NOT_FOUND for an unknown one.
   grpc::Status Resolve(const std::string& id, std::shared_ptr<const StoreReader>* out);
+  // The stream `method`'s BoundedWriter status message, and its log line once it stalled.
+  std::string StallWhy(const char* method) const;
+  void LogStall(const char* method) const;
 
   VolumeCatalog* catalog_;
   TaskPool* pool_;

@@ -1,7 +1,8 @@
 // gvx-brickstore --root DIR [--listen 127.0.0.1:PORT] [--tls-cert F --tls-key F]
 //   [--tls-client-ca F] [--token-file F] [--require-auth] [--insecure] [--max-keys N] [--max-streams N]
 //   [--max-message-mb N] [--read-ahead-mb N] [--read-threads N] [--rescan-seconds S]
-//   [--keepalive-time-ms MS] [--keepalive-timeout-ms MS] [--log-requests]
+//   [--keepalive-time-ms MS] [--keepalive-timeout-ms MS] [--write-stall-timeout-ms MS]
+//   [--log-requests]
 // Serves the `.gvx` stores under DIR over gRPC (gvx.brickstore.v1 + grpc.health.v1).
 //
 // Security policy, checked before listening: a non-loopback address (or --require-auth) needs
@@ -12,7 +13,10 @@
 // A stream holds one of --max-streams slots until it ends. A client whose host vanished (no FIN,
 // no RST) is found by keepalive pings: the server pings every --keepalive-time-ms and drops a
 // connection whose ping is not answered within --keepalive-timeout-ms, which ends its streams
-// and gives their slots back.
+// and gives their slots back. A client that is there (it answers pings) but reads nothing is
+// ended instead once a stream write, or a unary call's answer, has been blocked (flow control
+// full) for --write-stall-timeout-ms (DEADLINE_EXCEEDED, one log line naming the method), which
+// frees the call's thread and the stream's slot.
 // The main thread waits for SIGINT/SIGTERM (rescanning the root every --rescan-seconds), then
 // marks health NOT_SERVING and shuts down with a grace period.
 #include <grpcpp/grpcpp.h>
@@ -46,7 +50,8 @@ int Usage(int rc) {
                "         [--insecure] [--max-keys N (4096, at most 131072)] [--max-streams N (16)]\n"
                "         [--max-message-mb N (64)] [--read-ahead-mb N (128)] [--read-threads N]\n"
                "         [--rescan-seconds S (5)] [--keepalive-time-ms MS (30000)]\n"
-               "         [--keepalive-timeout-ms MS (10000)] [--log-requests]\n"
+               "         [--keepalive-timeout-ms MS (10000)]\n"
+               "         [--write-stall-timeout-ms MS (30000)] [--log-requests]\n"
                "A non-loopback --listen (or --require-auth) needs --tls-cert, --tls-key and\n"
                "--token-file or --tls-client-ca, unless --insecure is given. --tls-client-ca:\n"
                "clients must present a certificate signed by that CA (mutual TLS); with a token\n"
@@ -54,7 +59,12 @@ int Usage(int rc) {
                "stream reads ahead of what it has sent (at least one brick). Keepalive: the\n"
                "server pings each client connection every --keepalive-time-ms and drops it when\n"
                "a ping is not answered within --keepalive-timeout-ms, ending its streams and\n"
-               "freeing their --max-streams slots.\n");
+               "freeing their --max-streams slots. A client that answers pings but reads\n"
+               "nothing is ended (DEADLINE_EXCEEDED, the stream's slot freed) once one message\n"
+               "of a GetBrickIndex or FetchBricks stream, or the answer of a unary call\n"
+               "(ListVolumes, GetVolume, health Check) after its handler's return, could not be\n"
+               "sent for --write-stall-timeout-ms (10 to 3600000; flow control full); it must\n"
+               "exceed the time the largest message takes on the slowest client's link.\n");
   return rc;
 }
 
@@ -93,6 +103,7 @@ int main(int argc, char** argv) {
   gvx::BrickStoreLimits limits;
   uint32_t max_message_mb = 64, rescan_seconds = 5, read_ahead_mb = 128;
   uint32_t keepalive_time_ms = 30000, keepalive_timeout_ms = 10000;
+  uint32_t write_stall_timeout_ms = 30000;
   uint32_t read_threads = std::max(4u, 2 * std::thread::hardware_concurrency());
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
@@ -130,6 +141,8 @@ int main(int argc, char** argv) {
       number("--keepalive-time-ms", 1000, 7200000, &keepalive_time_ms);
     else if (a == "--keepalive-timeout-ms")
       number("--keepalive-timeout-ms", 100, 600000, &keepalive_timeout_ms);
+    else if (a == "--write-stall-timeout-ms")
+      number("--write-stall-timeout-ms", 10, 3600000, &write_stall_timeout_ms);
     else if (a == "-h" || a == "--help") return Usage(0);
     else {
       std::fprintf(stderr, "gvx-brickstore: unknown argument '%s'\n", a.c_str());
@@ -170,6 +183,7 @@ int main(int argc, char** argv) {
   const int max_message = int(max_message_mb) << 20;
   limits.max_message_bytes = size_t(max_message);
   limits.read_ahead_bytes = uint64_t(read_ahead_mb) << 20;
+  limits.write_stall_timeout_ms = int(write_stall_timeout_ms);
   gvx::VolumeCatalogOptions catalog_options;
   catalog_options.max_message_bytes = uint64_t(max_message);  // stores it cannot send are skipped
   // A quarter of the open files (at least 64) stay for gRPC's sockets and eventfds, the
@@ -193,6 +207,9 @@ int main(int argc, char** argv) {
   builder.AddChannelArgument(GRPC_ARG_ALLOW_REUSEPORT, 0);
   builder.AddListeningPort(listen, sec.creds, &port);
   builder.RegisterService(&service);
+  // The bound on every unary call's answer (--write-stall-timeout-ms): gRPC sends an answer
+  // after the handler has returned, and an interceptor sees that send, the handler does not.
+  builder.experimental().SetInterceptorCreators(service.Interceptors());
   builder.SetMaxReceiveMessageSize(gvx::kMaxRequestBytes);  // fits --max-keys' largest request
   builder.SetMaxSendMessageSize(max_message);
   // Keepalive: a stream whose client's host vanished (no FIN, no RST) would otherwise hold its
