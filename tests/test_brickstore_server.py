@@ -1113,7 +1113,7 @@ def test_an_unusable_key_certificate_or_token_file_is_named(tmp_path, which, bad
     root.mkdir()
     server = [tool("gvx-brickstore"), "--root", root]
     flag = {"cert": "--tls-cert", "key": "--tls-key", "token": "token file",
-            "client-ca": "--tls-client-ca", "brickstore-ca": "the CA file"}[which]
+            "client-ca": "--tls-client-ca", "brickstore-ca": "--brickstore-ca"}[which]
     if which == "brickstore-ca":
         server = [tool("gvx-render"), "--brickstore", "127.0.0.1:1", "--device", "cpu",
                   "--brickstore-ca", paths[which]]
@@ -1160,7 +1160,7 @@ def test_a_certificate_and_key_that_do_not_match_are_named(tmp_path, server, cas
         else:
             args += ["--tls-cert", cert, "--tls-key", key, "--brickstore-ca", cert,
                      "--brickstore-client-cert", bad_cert, "--brickstore-client-key", bad_key]
-            flags = ("the client certificate", "the client key")
+            flags = ("--brickstore-client-cert", "--brickstore-client-key")
     r = run(args, check=False, timeout=60)
     assert r.returncode == 2, (r.returncode, r.stderr)
     line = r.stderr.strip().splitlines()[-1]

@@ -321,14 +321,17 @@ Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string
     return Status::Ok();
   }
   grpc::SslCredentialsOptions o;
+  // Named by the render node's flags (its only caller), as the servers' own are: "the CA
+  // file" did not say which of the node's CAs (--tls-client-ca, --brickstore-ca) it was.
   if (!ca_file.empty())
-    GVX_RETURN_IF_ERROR(ReadPemFile("the CA file", ca_file, &o.pem_root_certs));
+    GVX_RETURN_IF_ERROR(ReadPemFile("--brickstore-ca", ca_file, &o.pem_root_certs));
   if (!cert_file.empty()) {
-    GVX_RETURN_IF_ERROR(ReadPemFile("the client certificate", cert_file, &o.pem_cert_chain));
-    GVX_RETURN_IF_ERROR(ReadPemFile("the client key", key_file, &o.pem_private_key));
+    GVX_RETURN_IF_ERROR(
+        ReadPemFile("--brickstore-client-cert", cert_file, &o.pem_cert_chain));
+    GVX_RETURN_IF_ERROR(ReadPemFile("--brickstore-client-key", key_file, &o.pem_private_key));
     // A pair that does not match fails only in each TLS handshake with the server.
-    GVX_RETURN_IF_ERROR(CheckKeyPair("the client certificate", cert_file, o.pem_cert_chain,
-                                     "the client key", key_file, o.pem_private_key));
+    GVX_RETURN_IF_ERROR(CheckKeyPair("--brickstore-client-cert", cert_file, o.pem_cert_chain,
+                                     "--brickstore-client-key", key_file, o.pem_private_key));
   }
   *out = grpc::SslCredentials(o);
   return Status::Ok();

@@ -71,7 +71,8 @@ Status ServerCredentialsFromFiles(const std::string& cert_file, const std::strin
 // Client channel credentials from PEM files: plaintext when all three are empty; otherwise TLS
 // trusting ca_file (the system's roots when empty) and, with cert_file and key_file, presenting
 // that client certificate (for a server with mutual TLS), whose key must match it
-// (CheckKeyPair).
+// (CheckKeyPair). Errors name the files by gvx-render's flags (--brickstore-ca,
+// --brickstore-client-cert, --brickstore-client-key), as docs/protocol.md says.
 Status ChannelCredentialsFromFiles(const std::string& ca_file, const std::string& cert_file,
                                    const std::string& key_file,
                                    std::shared_ptr<grpc::ChannelCredentials>* out);
