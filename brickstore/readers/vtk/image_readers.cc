@@ -224,6 +224,17 @@ Status ReadKeyValues(const std::string& path, bool nrrd, std::map<std::string, s
   return Status::Ok();
 }
 
+// The detached data file a NRRD header names ("data file", else "datafile"), as written; ""
+// where the voxels follow the header in its own file.
+std::string NrrdDataFile(std::map<std::string, std::string>& kv) {
+  return kv.count("data file") ? kv["data file"] : kv.count("datafile") ? kv["datafile"] : "";
+}
+
+// A data file that `header` names, as its reader opens it: relative to the header's folder.
+std::string BesideHeader(const std::string& header, const std::string& name) {
+  return name[0] == '/' ? name : Dirname(header) + "/" + name;
+}
+
 std::vector<double> Numbers(const std::string& s) {
   std::vector<double> v;
   std::string t = s;
@@ -438,17 +449,9 @@ std::string DetachedDataFile(const std::string& header, bool nrrd) {
   std::map<std::string, std::string> kv;
   int64_t offset = 0;
   if (!ReadKeyValues(header, nrrd, &kv, &offset).ok()) return "";
-  const char* keys[] = {"data file", "datafile"};
-  std::string df;
-  if (nrrd) {
-    for (const char* k : keys)
-      if (df.empty() && kv.count(k)) df = kv[k];
-  } else {
-    df = kv["ElementDataFile"];
-    if (Lower(df) == "local") df.clear();
-  }
-  if (df.empty()) return "";
-  return df[0] == '/' ? df : Dirname(header) + "/" + df;
+  std::string df = nrrd ? NrrdDataFile(kv) : kv["ElementDataFile"];
+  if (!nrrd && Lower(df) == "local") df.clear();
+  return df.empty() ? "" : BesideHeader(header, df);
 }
 
 Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out) {
@@ -545,11 +548,11 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
   std::copy(m, m + 16, s.info.patient_matrix);
   std::string data = path;
   int64_t off = offset;
-  std::string df = kv.count("data file") ? kv["data file"] : kv.count("datafile") ? kv["datafile"] : "";
+  const std::string df = NrrdDataFile(kv);
   if (!df.empty()) {
     if (df.find(' ') != std::string::npos || Lower(df).rfind("list", 0) == 0)
       return Status::Error(path + ": unsupported: multi-file NRRD data");
-    data = df[0] == '/' ? df : Dirname(path) + "/" + df;
+    data = BesideHeader(path, df);
     off = 0;
   }
   int64_t skip = 0;
@@ -654,7 +657,7 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
   } else {
     if (edf.find(' ') != std::string::npos || Lower(edf) == "list")
       return Status::Error(path + ": unsupported: multi-file MetaImage data");
-    data = edf[0] == '/' ? edf : Dirname(path) + "/" + edf;
+    data = BesideHeader(path, edf);
     data_offset = header_size;
     if (header_size == -1) {  // MetaIO's rule: the voxels are the last bytes of the data file
       if (compressed)
