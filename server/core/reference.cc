@@ -114,20 +114,8 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
   // that eye as the marcher's sample is plus the part of the ray before the plane.
   const bool far_eye = P.start_shift_mm > 0;
   const Camera& cam = view.camera;
-  double fw[3], rw[3], uw[3], fl = 0;
-  {
-    for (int i = 0; i < 3; ++i) fw[i] = cam.center[i] - cam.eye[i];
-    fl = std::sqrt(fw[0] * fw[0] + fw[1] * fw[1] + fw[2] * fw[2]);
-    for (double& c : fw) c /= fl;
-    const double rr[3] = {fw[1] * cam.up[2] - fw[2] * cam.up[1],
-                          fw[2] * cam.up[0] - fw[0] * cam.up[2],
-                          fw[0] * cam.up[1] - fw[1] * cam.up[0]};
-    const double rl = std::sqrt(rr[0] * rr[0] + rr[1] * rr[1] + rr[2] * rr[2]);
-    for (int i = 0; i < 3; ++i) rw[i] = rr[i] / rl;
-    uw[0] = rw[1] * fw[2] - rw[2] * fw[1];
-    uw[1] = rw[2] * fw[0] - rw[0] * fw[2];
-    uw[2] = rw[0] * fw[1] - rw[1] * fw[0];
-  }
+  double fw[3], rw[3], uw[3];
+  const double fl = CameraBasis(cam, fw, rw, uw);
   const double tan_half = std::tan(cam.fov_deg * M_PI / 360.0);
   const double aspect = double(view.width) / double(view.height);
   ParallelFor(0, int64_t(view.width) * view.height, [&](int64_t pix) {

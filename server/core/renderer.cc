@@ -712,6 +712,21 @@ double EyeToRayStart(const RenderParams& p, uint32_t x, uint32_t y) {
   return p.eye_shift_mm * std::sqrt(1.0 + tx * tx + ty * ty);
 }
 
+double CameraBasis(const Camera& cam, double f[3], double r[3], double up[3]) {
+  for (int i = 0; i < 3; ++i) f[i] = cam.center[i] - cam.eye[i];
+  const double fl = std::sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
+  for (int i = 0; i < 3; ++i) f[i] /= fl;
+  r[0] = f[1] * cam.up[2] - f[2] * cam.up[1];
+  r[1] = f[2] * cam.up[0] - f[0] * cam.up[2];
+  r[2] = f[0] * cam.up[1] - f[1] * cam.up[0];
+  const double rl = std::sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
+  for (int i = 0; i < 3; ++i) r[i] /= rl;
+  up[0] = r[1] * f[2] - r[2] * f[1];
+  up[1] = r[2] * f[0] - r[0] * f[2];
+  up[2] = r[0] * f[1] - r[1] * f[0];
+  return fl;
+}
+
 RenderParams Renderer::BuildParams(const ViewParams& v) const {
   const VolumeInfo& info = source_->info();
   const PyramidGeometry& pyr = source_->pyramid();
@@ -719,19 +734,8 @@ RenderParams Renderer::BuildParams(const ViewParams& v) const {
   std::memset(&p, 0, sizeof p);
   p.width = v.width;
   p.height = v.height;
-  // Camera basis.
   double f[3], up[3], r[3];
-  for (int i = 0; i < 3; ++i) f[i] = v.camera.center[i] - v.camera.eye[i];
-  double fl = std::sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2]);
-  for (double& x : f) x /= fl;
-  r[0] = f[1] * v.camera.up[2] - f[2] * v.camera.up[1];
-  r[1] = f[2] * v.camera.up[0] - f[0] * v.camera.up[2];
-  r[2] = f[0] * v.camera.up[1] - f[1] * v.camera.up[0];
-  double rl = std::sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
-  for (double& x : r) x /= rl;
-  up[0] = r[1] * f[2] - r[2] * f[1];
-  up[1] = r[2] * f[0] - r[0] * f[2];
-  up[2] = r[0] * f[1] - r[1] * f[0];
+  const double fl = CameraBasis(v.camera, f, r, up);
   // An eye farther than eight radii of the volume's bounding sphere is moved up to four to six
   // radii along forward (in double): in float, the ray origins of an eye 1e6 mm away carry 0.06
   // mm of rounding into every sample position, and 60 mm at 1e9 mm. An orthographic view is

@@ -120,6 +120,11 @@ Status SetPatientClipPlane(const double normal[3], double offset_mm, ViewParams*
 // The camera's near and far planes (mm in front of the eye, 0: none).
 Status SetNearFar(double near_mm, double far_mm, Camera* cam);
 
+// The camera's basis in patient mm, in double: unit forward (eye to center), right (forward x
+// up, normalised) and the true up (right x forward); returns |center - eye|. BuildParams and
+// the reference renderer both take a view's basis from here.
+double CameraBasis(const Camera& cam, double forward[3], double right[3], double up[3]);
+
 // mm from the camera's own eye to where pixel (x, y)'s ray starts, in double: 0 for an eye that
 // BuildParams left in place, eye_shift_mm for an orthographic one it moved, eye_shift_mm * |d|
 // for a perspective one (d: the pixel's direction with a forward component of 1). The marcher's
