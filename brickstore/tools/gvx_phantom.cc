@@ -51,8 +51,9 @@ int main(int argc, char** argv) {
   std::set<std::string> given;  // options with a value: a second one would replace the first
   for (int i = 1; i < argc; ++i) {
     std::string a = argv[i];
-    if ((a == "--dims" || a == "--dtype" || a == "--fov-mm" || a == "--seed" || a == "-o" ||
-         a == "--output") && !given.insert(a == "--output" ? "-o" : a).second)
+    const bool takes_value = a == "--dims" || a == "--dtype" || a == "--fov-mm" ||
+                             a == "--seed" || a == "-o" || a == "--output";
+    if (takes_value && !given.insert(a == "--output" ? "-o" : a).second)
       return UsageError(a + " given twice");
     if (a == "--dims" && i + 1 < argc) {
       // Parsed whole and bounded by what gvx-prefilter's raw reader takes (1 to 2^20 a side):
@@ -104,9 +105,7 @@ int main(int argc, char** argv) {
     else if ((a == "-o" || a == "--output") && i + 1 < argc) out = argv[++i];
     else if (a == "--quiet" || a == "-q") quiet = true;
     else if (a == "-h" || a == "--help") return Usage(true);
-    else if (a == "--dims" || a == "--dtype" || a == "--fov-mm" || a == "--seed" || a == "-o" ||
-             a == "--output")
-      return UsageError(a + " needs a value");
+    else if (takes_value) return UsageError(a + " needs a value");
     else if (!a.empty() && a[0] == '-') return UsageError("unknown option " + a);
     else return UsageError("unexpected argument '" + a + "'");
   }
