@@ -354,16 +354,15 @@ def snap(argv) -> int:
         return 2
     # The .json sidecars too: one that was a folder failed only at its rename, after the image
     # had replaced -o ("nothing written", yet -o was new).
-    sidecars = ([("the -o sidecar", args.output + ".json")] if args.format != "rgb" else []) + \
-        ([("the --depth sidecar", args.depth + ".json")] if args.depth else [])
+    image_sidecar = [("the -o sidecar", args.output + ".json")] if args.format != "rgb" else []
+    sidecars = image_sidecar + ([("the --depth sidecar", args.depth + ".json")] if args.depth
+                                else [])
     for what, path in sidecars:
         if not _check_output(what, path):
             return 2
     if args.depth:
         # No output may overwrite another (the image, its .json, the depth, the depth's .json).
-        named = [("-o", args.output)] + ([("the -o sidecar", args.output + ".json")]
-                                         if args.format != "rgb" else [])
-        for what, path in named:
+        for what, path in [("-o", args.output)] + image_sidecar:
             for other in (args.depth, args.depth + ".json"):
                 if os.path.realpath(other) == os.path.realpath(path):
                     print(f"gvx_client snap: --depth {args.depth} would overwrite {what} "
