@@ -14,7 +14,6 @@ import re
 import shutil
 import struct
 import time
-import urllib.parse
 from pathlib import Path
 
 import grpc
@@ -1227,6 +1226,12 @@ def _raw_h2():
     return RawUnaryCall
 
 
+def _wait_for_log():
+    from test_render_service import wait_for_log
+
+    return wait_for_log
+
+
 def _bs_health_request():
     from grpc_health.v1 import health_pb2
 
@@ -1261,10 +1266,7 @@ def test_a_client_that_takes_no_answer_is_ended(stores, server_factory, method, 
         ended = raw.wait(raw.ended, 30)
         assert ended, (f"the server did not end the {method} call whose client takes none of "
                        f"its answer ({raw.pings} pings answered)")
-        assert raw.trailers() is not None, (raw.headers, raw.reset, raw.gone)
-        trailers = raw.trailers()[1]
-        assert trailers.get("grpc-status") == "4", trailers
-        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        _, why = raw.deadline_exceeded()
         what = f"a {method} message" if stream else f"the {method} answer"
         assert f"{what} could not be sent for 1000 ms" in why, why
         assert "--write-stall-timeout-ms" in why, why
@@ -1273,10 +1275,7 @@ def test_a_client_that_takes_no_answer_is_ended(stores, server_factory, method, 
         line = (f"a {method} stream's message could not be sent for 1000 ms (its client reads "
                 f"nothing); stream ended" if stream else
                 f" {method} answer could not be sent for 1000 ms (its client reads nothing)")
-        deadline = time.monotonic() + 10  # the line may come just after the trailers
-        while line not in s.stderr() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        log = s.stderr()
+        log = _wait_for_log()(s, line)  # the line may come just after the trailers
         assert log.count(line) == 1, log
         assert not [x for x in log.splitlines() if "could not be sent" in x and "ct_z" in x], log
         # The one stream slot is free and the server is up: a stream and a unary call succeed

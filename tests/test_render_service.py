@@ -3155,6 +3155,14 @@ class RawUnaryCall:
         """(time, fields) of the header block that ended stream 1; None if none did."""
         return next(((t, h) for t, h, end in self.headers if end), None)
 
+    def deadline_exceeded(self):
+        """Asserts that stream 1 ended in trailers with grpc-status 4 (DEADLINE_EXCEEDED, as the
+        servers' write-stall bound ends a call) and returns (their time, the status message)."""
+        assert self.trailers() is not None, (self.headers, self.reset, self.gone)
+        t, trailers = self.trailers()
+        assert trailers.get("grpc-status") == "4", trailers
+        return t, urllib.parse.unquote(trailers.get("grpc-message", ""))
+
     def close(self):
         self._stop.set()
         self.thread.join(5)
@@ -3196,10 +3204,7 @@ def test_a_render_image_client_that_takes_no_answer_is_ended(stores, procs):
         assert ended, (f"the node did not end, within 15 s of its handler's return, a RenderImage "
                        f"call whose answer the client takes no more of ({len(stalled.data)} bytes "
                        f"taken, {stalled.pings} pings answered)")
-        assert stalled.trailers() is not None, (stalled.headers, stalled.reset, stalled.gone)
-        t_end, trailers = stalled.trailers()
-        assert trailers.get("grpc-status") == "4", trailers
-        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        t_end, why = stalled.deadline_exceeded()
         assert "--write-stall-timeout-ms" in why and "2000 ms" in why, why
         assert t_end - t_returned >= 1.9, t_end - t_returned  # not before the bound
         assert len(stalled.data) <= window
@@ -3279,10 +3284,7 @@ def test_a_unary_client_that_takes_no_answer_and_sets_no_deadline_is_ended(store
         ended = raw.wait(raw.ended, 30)
         assert ended, (f"the node did not end the {method} call whose client takes none of its "
                        f"answer ({raw.pings} pings answered)")
-        assert raw.trailers() is not None, (raw.headers, raw.reset, raw.gone)
-        trailers = raw.trailers()[1]
-        assert trailers.get("grpc-status") == "4", trailers
-        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        _, why = raw.deadline_exceeded()
         assert f"the {method} answer could not be sent for 1000 ms" in why, why
         assert "--write-stall-timeout-ms" in why, why
         assert raw.data == b"", raw.data  # nothing of the answer reached the client
@@ -3317,10 +3319,7 @@ def test_a_stream_that_sends_no_view_and_reads_nothing_is_ended(stores, procs):
         ended = raw.wait(raw.ended, 30)
         assert ended, (f"the node did not end a stream that sent nothing and reads nothing "
                        f"({raw.pings} pings answered)")
-        assert raw.trailers() is not None, (raw.headers, raw.reset, raw.gone)
-        trailers = raw.trailers()[1]
-        assert trailers.get("grpc-status") == "4", trailers
-        why = urllib.parse.unquote(trailers.get("grpc-message", ""))
+        _, why = raw.deadline_exceeded()
         assert "no ViewUpdate came within 500 ms" in why and "--first-view-timeout-ms" in why, why
         assert "could not be sent for 1000 ms" in why and "--write-stall-timeout-ms" in why, why
         assert raw.data == b"", raw.data
