@@ -373,6 +373,46 @@ def test_metaimage_origin_synonyms_take_metaio_precedence(tmp_path, keys):
     np.testing.assert_allclose(s.patient_matrix, sitk_matrix(sitk.ReadImage(str(tmp_path / "v.mhd"))))
 
 
+@pytest.mark.parametrize("lines,big", [
+    (["BinaryDataByteOrderMSB = T"], True), (["BinaryDataByteOrderMSB = t"], True),
+    (["BinaryDataByteOrderMSB = 1"], True), (["ElementByteOrderMSB = 1"], True),
+    (["BinaryDataByteOrderMSB = TRUE"], True), (["BinaryDataByteOrderMSB = 0"], False),
+    (["BinaryDataByteOrderMSB = yes"], False),
+    (["BinaryDataByteOrderMSB = True", "ElementByteOrderMSB = False"], True),
+    (["ElementByteOrderMSB = False", "BinaryDataByteOrderMSB = True"], True),
+    (["ElementByteOrderMSB = True", "BinaryDataByteOrderMSB = False"], False)])
+def test_metaimage_byte_order_as_metaio_reads_it(tmp_path, lines, big):
+    """MetaIO takes a boolean field as true when its value starts with T, t or 1, and
+    BinaryDataByteOrderMSB over its synonym ElementByteOrderMSB. GVX took only 'true' (any case)
+    as true, and the later of the two keys: a big-endian file marked 'T' or '1' was read
+    little-endian, every voxel byte-swapped."""
+    sitk = pytest.importorskip("SimpleITK")
+    kji = np.random.default_rng(23).integers(-2000, 3000, size=(5, 7, 6)).astype(np.int16)
+    kji.astype(">i2" if big else "<i2").tofile(tmp_path / "v.raw")
+    (tmp_path / "v.mhd").write_text("ObjectType = Image\nNDims = 3\nDimSize = 6 7 5\n"
+                                    "ElementType = MET_SHORT\n" + "".join(f"{l}\n" for l in lines) +
+                                    "ElementDataFile = v.raw\n")
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(sitk.ReadImage(str(tmp_path / "v.mhd"))), kji)
+    s = prefilter(tmp_path / "v.mhd", tmp_path / "v.gvx")
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
+def test_metaimage_compressed_flag_as_metaio_reads_it(tmp_path):
+    """CompressedData = T is compressed to MetaIO (first letter T, t or 1), as True is."""
+    import zlib
+
+    sitk = pytest.importorskip("SimpleITK")
+    kji = np.random.default_rng(24).integers(-2000, 3000, size=(5, 7, 6)).astype(np.int16)
+    packed = zlib.compress(kji.astype("<i2").tobytes())
+    (tmp_path / "v.mha").write_bytes(
+        "ObjectType = Image\nNDims = 3\nDimSize = 6 7 5\nElementType = MET_SHORT\n"
+        f"CompressedData = T\nCompressedDataSize = {len(packed)}\nElementDataFile = LOCAL\n"
+        .encode() + packed)
+    np.testing.assert_array_equal(sitk.GetArrayFromImage(sitk.ReadImage(str(tmp_path / "v.mha"))), kji)
+    s = prefilter(tmp_path / "v.mha", tmp_path / "v.gvx")
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
 def test_metaimage_detached_mhd(tmp_path):
     rng = np.random.default_rng(9)
     kji = rng.integers(0, 255, size=(5, 7, 9)).astype(np.uint8)

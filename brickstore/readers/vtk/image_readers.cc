@@ -235,6 +235,13 @@ std::string BesideHeader(const std::string& header, const std::string& name) {
   return name[0] == '/' ? name : Dirname(header) + "/" + name;
 }
 
+// A MetaImage boolean field as MetaIO reads it: true when the value starts with T, t or 1
+// ("True", "T", "1"), false otherwise (and when absent).
+bool MetaBool(std::map<std::string, std::string>& kv, const std::string& key) {
+  const std::string v = kv.count(key) ? kv[key] : "";
+  return !v.empty() && (v[0] == 'T' || v[0] == 't' || v[0] == '1');
+}
+
 std::vector<double> Numbers(const std::string& s) {
   std::vector<double> v;
   std::string t = s;
@@ -638,7 +645,7 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
     }
   }
   s.info.SetGeometry(spacing, origin, dir);
-  const bool compressed = Lower(kv["CompressedData"]) == "true";
+  const bool compressed = MetaBool(kv, "CompressedData");
   const std::string edf = kv["ElementDataFile"];
   const bool local = Lower(edf) == "local";
   int64_t need = 0;
@@ -683,9 +690,9 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
   if (!compressed) {
     // A plain raw block: read slab by slab (out-of-core) at exactly the offset checked here.
     GVX_RETURN_IF_ERROR(CheckRawSize(data, data_offset, need, s.info.dims, s.in_type));
-    bool big_endian = false;
-    for (const char* k : {"BinaryDataByteOrderMSB", "ElementByteOrderMSB"})
-      if (kv.count(k)) big_endian = Lower(kv[k]) == "true";
+    // MetaIO takes BinaryDataByteOrderMSB over its synonym ElementByteOrderMSB.
+    const bool big_endian = MetaBool(kv, kv.count("BinaryDataByteOrderMSB")
+                                             ? "BinaryDataByteOrderMSB" : "ElementByteOrderMSB");
     GVX_RETURN_IF_ERROR(OpenRawBlock(&s, data, data_offset, big_endian));
     return VtkVolumeSource::Open(std::move(s), out);
   }
