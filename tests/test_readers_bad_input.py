@@ -238,6 +238,18 @@ def test_nrrd_ascii_refused(tmp_path, detached):
         fails(tmp_path, tmp_path / "v.nrrd", "v.nrrd", "ASCII NRRD is not supported", "raw")
 
 
+
+@pytest.mark.parametrize("value", ["False", "F", "0"])
+def test_metaimage_ascii_refused(tmp_path, value):
+    """BinaryData = False (MetaIO: the voxels are text) is refused, as ASCII NRRD is. It was read
+    as raw bytes: one-digit MET_SHORT labels written 'd ' are two bytes a voxel, so the size
+    check passed and the store held the characters' codes (8224 for '  ', 12576 for '1 ')."""
+    labels = np.random.default_rng(25).integers(0, 10, size=4 * 4 * 4)
+    (tmp_path / "v.txt").write_text("".join(f"{v} " for v in labels))  # 128 bytes = 64 x int16
+    (tmp_path / "v.mhd").write_text("NDims = 3\nDimSize = 4 4 4\nElementType = MET_SHORT\n"
+                                    f"BinaryData = {value}\nElementDataFile = v.txt\n")
+    fails(tmp_path, tmp_path / "v.mhd", "v.mhd", "ASCII MetaImage is not supported", "binary")
+
 NON_NUMERIC = {
     "nrrd_dimension": ("a.nrrd", "NRRD0004\ntype: short\ndimension: three\nsizes: 4 4 4\n"
                        "encoding: raw\nendian: little\n\n" + "\0" * 128, "dimension"),

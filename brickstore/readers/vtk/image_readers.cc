@@ -645,6 +645,10 @@ Status OpenMetaImage(const std::string& path, const InputOptions& opt,
     }
   }
   s.info.SetGeometry(spacing, origin, dir);
+  // BinaryData = False: the voxels are text, which would pass for raw bytes of the same length.
+  if (kv.count("BinaryData") && !MetaBool(kv, "BinaryData"))
+    return Status::Error(path + ": ASCII MetaImage is not supported (BinaryData = " +
+                         kv["BinaryData"] + "); convert it to binary data");
   const bool compressed = MetaBool(kv, "CompressedData");
   const std::string edf = kv["ElementDataFile"];
   const bool local = Lower(edf) == "local";
