@@ -553,6 +553,30 @@ def test_dicom_series_geometry(tmp_path, kind):
     assert b"Doe" not in raw and b"PID-12345" not in raw
 
 
+@pytest.mark.parametrize("decimals", [2, 3])
+def test_dicom_oblique_positions_written_to_few_decimals(tmp_path, decimals):
+    """An oblique series whose ImagePositionPatient is written to 2 or 3 decimals (as some
+    scanners and converters write DS values) is read: each position is off its true place by up
+    to half the last digit per coordinate, so along an oblique normal the gaps between slices
+    vary by about 0.002 mm (3 decimals) or 0.02 mm (2), and the positions wander sideways as
+    much. Each gap was held to 0.001 of the median and each step to 0.001 mm sideways, so such a
+    series was refused as 'varying slice spacing' or 'tilted gantry'. Now each slice must lie
+    within 0.02 mm of its place on the stack (and sideways of the first slice's normal)."""
+    r = oblique_affine(spacing=(1, 1, 1), angles=(0.31, -0.17, 0.23))[:3, :3]
+    iop = [round(float(v), 6) for v in list(r[:, 0]) + list(r[:, 1])]
+    nrm = np.cross(r[:, 0], r[:, 1])
+    rng = np.random.default_rng(26)
+    for trial in range(4):
+        o = rng.uniform(-150, 150, 3)
+        positions = [np.round(o + k * 1.25 * nrm, decimals) for k in range(40)]
+        folder = tmp_path / f"dcm{trial}"
+        paths = write_series(folder, positions, iop, [np.full((4, 3), k) for k in range(40)])
+        s = prefilter(folder, tmp_path / f"o{trial}.gvx")
+        want_m, want_v = expected_from_pydicom(paths)
+        np.testing.assert_allclose(s.patient_matrix, want_m, atol=1e-3)
+        np.testing.assert_array_equal(s.level_array(0), want_v)
+
+
 def test_dicom_ct_hu_int16_from_12bit(tmp_path):
     rng = np.random.default_rng(11)
     positions, iop = series_geometry(5)

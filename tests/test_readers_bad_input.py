@@ -57,6 +57,16 @@ def test_dicom_varying_spacing(tmp_path):
     fails(tmp_path, tmp_path / "dcm", "varying slice spacing", str(tmp_path / "dcm"))
 
 
+def test_dicom_slow_drift_off_the_stack(tmp_path):
+    """Gaps each within 0.1 % of the median can still add up: 60 gaps 0.0009 mm long, then 60
+    as short, put the middle slice 0.054 mm off the even stack the matrix describes; it was
+    read. Each slice is held to its place on the stack (0.02 mm), not each gap to the median."""
+    gaps = [2.0009] * 60 + [1.9991] * 60
+    pos = [np.array([0, 0, z]) for z in np.concatenate([[0.0], np.cumsum(gaps)])]
+    dicom(tmp_path, positions=pos)
+    fails(tmp_path, tmp_path / "dcm", "varying slice spacing", str(tmp_path / "dcm"))
+
+
 def test_dicom_tilted_gantry(tmp_path):
     pos = [np.array([0, 0.5 * k, 2.0 * k], float) for k in range(6)]
     dicom(tmp_path, positions=pos)

@@ -553,23 +553,36 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     for (size_t k = 1; k < count; ++k) {
       const Image& a = images[k - 1];
       const Image& b = images[k];
-      const double g = gaps[k - 1];
-      if (g < 1e-4)
+      if (gaps[k - 1] < 1e-4)
         return Status::Error(src->files_[b.file] + ": duplicate slice position (same "
                                                    "ImagePositionPatient as " +
                              src->files_[a.file] + "); several acquisitions in one series?");
-      // The step must be along the normal: anything sideways is a tilted gantry or a shear.
-      double d[3] = {b.pos[0] - a.pos[0], b.pos[1] - a.pos[1], b.pos[2] - a.pos[2]};
-      double side = 0;
-      for (int i = 0; i < 3; ++i) side += (d[i] - g * n[i]) * (d[i] - g * n[i]);
-      side = std::sqrt(side);
-      if (side > 1e-3 * g + 1e-3)
-        return Status::Error(src->files_[b.file] + ": tilted gantry (or sheared series): the "
-                             "slice positions move " + Fmt(side) + " mm sideways per " + Fmt(g) +
-                             " mm step, so the stack is not orthogonal to the slice normal "
-                             "(row x column); resample the series first");
     }
-    const double tol = std::max(1e-3, 1e-3 * median);
+    // Each slice is held to its place on the even stack that the matrix describes, within
+    // kPlaceTol (or 0.1 % of the step): that bounds the error of every voxel's position, however
+    // many slices, and passes positions written to a few decimals (DS values rounded to 0.01 mm
+    // are up to 0.009 mm off along an oblique normal). Judging each gap against the median
+    // instead refused such series and let small deviations add up along a long one.
+    constexpr double kPlaceTol = 0.02;  // mm
+    const double tol = std::max(kPlaceTol, 1e-3 * median);
+    const double dz_mean = (images.back().proj - images.front().proj) / double(count - 1);
+    const double n_len = std::sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2]);
+    for (size_t k = 1; k < count; ++k) {
+      // The stack must run along the normal: anything sideways is a tilted gantry or a shear.
+      const Image& b = images[k];
+      const double along = (b.proj - images[0].proj) / n_len;
+      double side = 0;
+      for (int i = 0; i < 3; ++i) {
+        const double d = b.pos[i] - images[0].pos[i] - along * n[i] / n_len;
+        side += d * d;
+      }
+      side = std::sqrt(side);
+      if (side > 1e-3 * along + kPlaceTol)
+        return Status::Error(src->files_[b.file] + ": tilted gantry (or sheared series): the "
+                             "slice positions move " + Fmt(side) + " mm sideways over " +
+                             Fmt(along) + " mm along the slice normal, so the stack is not "
+                             "orthogonal to it (row x column); resample the series first");
+    }
     for (size_t k = 1; k < count; ++k) {
       const double g = gaps[k - 1];
       if (std::fabs(g - median) <= tol) continue;
@@ -580,10 +593,22 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
                              src->files_[images[k].file] + " where the slice spacing is " +
                              Fmt(median) + " mm (about " + std::to_string(int(std::round(ratio)) - 1) +
                              " slice(s) missing)");
-      return Status::Error(folder + ": varying slice spacing: " + Fmt(g) + " mm between " +
-                           src->files_[images[k - 1].file] + " and " +
+    }
+    size_t worst = 0;
+    double worst_off = 0;
+    for (size_t k = 1; k < count; ++k) {
+      const double off = std::fabs(images[k].proj - images[0].proj - double(k) * dz_mean);
+      if (off > worst_off) { worst_off = off; worst = k; }
+    }
+    if (worst_off > tol) {
+      // Name the gap next to the worst slice that differs most from the median.
+      size_t k = worst;
+      if (k + 1 < count && std::fabs(gaps[k] - median) > std::fabs(gaps[k - 1] - median)) ++k;
+      return Status::Error(folder + ": varying slice spacing: " + Fmt(gaps[k - 1]) +
+                           " mm between " + src->files_[images[k - 1].file] + " and " +
                            src->files_[images[k].file] + ", " + Fmt(median) +
-                           " mm elsewhere (resample the series first)");
+                           " mm elsewhere, so " + src->files_[images[worst].file] + " lies " +
+                           Fmt(worst_off) + " mm off an even stack (resample the series first)");
     }
     const double dz = (images.back().proj - images.front().proj) / double(count - 1);
     for (int a = 0; a < 3; ++a) step[a] = n[a] * dz;
