@@ -316,6 +316,25 @@ def test_nrrd_spaces_match_simpleitk(tmp_path, space, sizes):
     np.testing.assert_array_equal(s.level_array(0), kji)
 
 
+@pytest.mark.parametrize("centers", [None, "cell cell cell", "node node node", "cell node ???"])
+@pytest.mark.parametrize("spacings", ["0.5 0.6 1.7", "-0.5 0.6 1.7"])
+def test_nrrd_spacings_with_axis_mins_match_simpleitk(tmp_path, centers, spacings):
+    """Without space directions, 'axis mins' places the first sample as teem and ITK read it:
+    at the axis min for a node-centred axis, half a spacing past it for a cell-centred one (the
+    default). GVX left the origin at 0."""
+    sitk = pytest.importorskip("SimpleITK")
+    kji = np.random.default_rng(27).integers(0, 3000, size=(5, 7, 6)).astype(np.int16)
+    lines = f"spacings: {spacings}\naxis mins: 10 20 30\n"
+    if centers:
+        lines += f"centers: {centers}\n"
+    path = tmp_path / "v.nrrd"
+    path.write_bytes(("NRRD0004\ntype: short\ndimension: 3\nsizes: 6 7 5\nendian: little\n"
+                      "encoding: raw\n" + lines + "\n").encode() + kji.tobytes())
+    s = prefilter(path, tmp_path / "v.gvx")
+    np.testing.assert_allclose(s.patient_matrix, sitk_matrix(sitk.ReadImage(str(path))), atol=1e-9)
+    np.testing.assert_array_equal(s.level_array(0), kji)
+
+
 @pytest.mark.parametrize("skip", ["100", "-1"])
 def test_nrrd_byte_skip(tmp_path, skip):
     """byte skip N skips N bytes of the data file; -1 takes its last sizes x type bytes."""

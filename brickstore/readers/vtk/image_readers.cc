@@ -21,7 +21,8 @@
 //          A quaternion (b, c, d) of length 1 or more is normalised (a 180-degree turn), as in
 //          nifti1_io. Metres and microns (xyzt_units) are converted to mm, as ITK converts them.
 //   NRRD:  "space directions" (columns, spacing included) and "space origin", converted from the
-//          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal.
+//          declared space (RAS, LAS, LPS) into LPS; without them, "spacings" on the diagonal
+//          and "axis mins" (plus half a spacing on a cell-centred axis) as the origin.
 //   MetaImage: ITK's convention: world is LPS; TransformMatrix lists the direction cosine of each
 //          voxel axis in turn (three numbers per axis); Offset is the first voxel's position.
 // Header values that must be numbers and are not are errors naming the file and the field.
@@ -551,6 +552,20 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
     std::vector<double> sp = Numbers(kv["spacings"]);
     if (sp.size() != 3) return Status::Error(path + ": NRRD \"spacings\" needs 3 numbers");
     for (int i = 0; i < 3; ++i) m[i * 5] = sp[i];
+    // "axis mins" places the first sample, as teem's nrrdOriginCalculate (and so ITK) reads it:
+    // at the min on a node-centred axis, half a spacing past it on a cell-centred one (the
+    // default when "centers" is absent or unknown).
+    if (kv.count("axis mins")) {
+      std::vector<double> lo = Numbers(kv["axis mins"]);
+      if (lo.size() != 3) return Status::Error(path + ": NRRD \"axis mins\" needs 3 numbers");
+      std::vector<std::string> centers;
+      std::istringstream is(kv.count("centers") ? kv["centers"] : kv["centerings"]);
+      for (std::string c; is >> c;) centers.push_back(Lower(c));
+      for (int i = 0; i < 3; ++i) {
+        const bool node = size_t(i) < centers.size() && centers[i] == "node";
+        m[i * 4 + 3] = lo[i] + (node ? 0.0 : 0.5 * sp[i]);
+      }
+    }
   }
   std::copy(m, m + 16, s.info.patient_matrix);
   std::string data = path;
