@@ -54,7 +54,7 @@ first=${texels[0]}
 for v in "$first" taps; do
   step "differential check, $v"
   "$work/$v/build-gpu/gvx-render-check" --differential 1:60 >"$OUT/differential_$v.txt" 2>&1
-  tail -4 "$OUT/differential_$v.txt"
+  tail -7 "$OUT/differential_$v.txt"
   grep '^FAIL' "$OUT/differential_$v.txt" | cut -c 1-160
 done
 step "frame rates"

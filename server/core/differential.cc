@@ -145,6 +145,28 @@ Status RandomClip(Rng* g, double lo_max, double min_width, double plane_shift, c
   return Status::Ok();
 }
 
+// How far away a far view's eye is: log-uniform from 6 radii (BuildParams moves an eye more
+// than 8 radii off, so a few lie either side of that) to 1e9 mm.
+double FarDistance(Rng* g, double rad) {
+  const double lo = std::log(6 * rad), hi = std::max(lo, std::log(1e9));
+  return std::exp(g->U(lo, hi));
+}
+
+// `cam` seen from `dist` mm away on its line of sight (the centre plus `dir` times dist); a
+// perspective camera's field of view then frames `height` mm at its centre, as an orthographic
+// camera's height does.
+void PutEyeAt(double dist, const double dir[3], double height, Camera* cam) {
+  for (int k = 0; k < 3; ++k) cam->eye[k] = cam->center[k] + dir[k] * dist;
+  if (!cam->ortho) cam->fov_deg = 2 * std::atan(height / (2 * dist)) * 180 / M_PI;
+}
+
+// mm from the camera's eye to its centre.
+double EyeDistance(const Camera& cam) {
+  double l = 0;
+  for (int k = 0; k < 3; ++k) l += (cam.center[k] - cam.eye[k]) * (cam.center[k] - cam.eye[k]);
+  return std::sqrt(l);
+}
+
 // One level of a store's pyramid (one variant) as a volume of its own: level l's voxel j has its
 // centre at level-0 index 2^l (j + 1/2) - 1/2, so its patient matrix is the store's with axes
 // 2^l times as long and the origin moved by 2^(l-1) - 1/2 voxels.
@@ -301,8 +323,10 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     rs.emplace_back();
     GVX_RETURN_IF_ERROR(Renderer::Create(store.get(), ro, &rs.back()));
   }
-  tally->worst_value_share.resize(rs.size(), 0.0);
-  tally->lowest_dvr_psnr.resize(rs.size(), 99.0);
+  for (DifferentialFigures* fig : {&tally->near, &tally->far}) {
+    fig->worst_value_share.resize(rs.size(), 0.0);
+    fig->lowest_dvr_psnr.resize(rs.size(), 99.0);
+  }
   double c[3], rad;
   VolumeBounds(info, c, &rad);
   const double span = info.value_max - info.value_min;
@@ -313,10 +337,17 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
                 DTypeName(info.dtype), brick, info.dims[0], info.dims[1], info.dims[2], sp[0], sp[1], sp[2],
                 orient, smooth ? "smooth" : "phantom");
 
+  // A far view's eye in the tally: whether BuildParams moved it, and how far away it is.
+  auto count_far_eye = [&](const ViewParams& v) {
+    if (rs[0]->BuildParams(v).eye_shift_mm > 0)
+      ++(v.camera.ortho ? tally->far_moved_orthographic : tally->far_moved_perspective);
+    tally->farthest_eye_mm = std::max(tally->farthest_eye_mm, EyeDistance(v.camera));
+  };
+
   // Renders `v` on every device, compares each with `ref` and with the first device's image,
-  // and tallies the view; `what` names it in a failure.
+  // and tallies the view in `fig` (a level-0 view, or a coarse one); `what` names it in a failure.
   auto run_view = [&](const ViewParams& v, const Image& ref, const ViewCheck& check, const std::string& what,
-                      double* psnr_out) -> Status {
+                      bool coarse, DifferentialFigures* fig) -> Status {
     bool ok = true;
     std::string detail;
     std::vector<Image> imgs(rs.size());  // imgs[0]: the first device's, the others' comparison
@@ -329,10 +360,10 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       const ImageDiff d = CompareImages(img, ref);
       size_t worst = 0;
       const double value_err = ValueError(img, ref, &worst);
-      if (psnr_out) *psnr_out = std::min(*psnr_out, d.psnr);
-      if (span > 0) tally->worst_value_share[k] = std::max(tally->worst_value_share[k], value_err / span);
-      if (!psnr_out && v.mode == RenderMode::kDvr)  // a level-0 view (coarse ones pass psnr_out)
-        tally->lowest_dvr_psnr[k] = std::min(tally->lowest_dvr_psnr[k], d.psnr);
+      if (coarse) fig->worst_coarse_psnr = std::min(fig->worst_coarse_psnr, d.psnr);
+      if (span > 0) fig->worst_value_share[k] = std::max(fig->worst_value_share[k], value_err / span);
+      if (!coarse && v.mode == RenderMode::kDvr)
+        fig->lowest_dvr_psnr[k] = std::min(fig->lowest_dvr_psnr[k], d.psnr);
       // CUDA's texture unit rounds each texel's weight (a product of the 8-bit weights) to
       // 1/256, which moves a value by up to 1/512 of the cell's range: about 1.5/255 of the span
       // on the noisy phantom (1.67/255 measured; the CPU's software filter stays under 0.8/255):
@@ -351,7 +382,7 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       if (k > 0) {
         const ImageDiff p = CompareImages(img, imgs[0]);
         const bool par = check.iso ? p.off <= 2 + p.covered / 50 : p.rms <= 1.0 / 255;
-        if (!check.iso) tally->worst_parity_rms = std::max(tally->worst_parity_rms, p.rms);
+        if (!check.iso) fig->worst_parity_rms = std::max(fig->worst_parity_rms, p.rms);
         std::snprintf(buf, sizeof buf, ", against %s RMS %.5f, %zu pixels off", opt.devices[0].c_str(), p.rms, p.off);
         detail += buf;
         pass = pass && par;
@@ -360,7 +391,7 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       ok = ok && pass;
     }
     if (!ok) {
-      ++tally->failed;
+      ++fig->failed;
       tally->failures.push_back("seed " + std::to_string(seed) + " " + what + ", " + where + detail);
       std::string tag = "seed" + std::to_string(seed) + "_" + what.substr(0, what.find(':'));
       std::replace(tag.begin(), tag.end(), ' ', '_');
@@ -370,14 +401,19 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     return Status::Ok();
   };
 
-  for (int vi = 0; vi < opt.views; ++vi) {
+  // Far views come after the others, from a generator of their own (so the views before stay
+  // those of the seed): drawn as those are, then seen from far away.
+  Rng gf(seed * 2246822519u + 0x165667B1u);
+  for (int vi = 0; vi < opt.views + opt.far_views; ++vi) {
+    const bool far = vi >= opt.views;
+    Rng& r = far ? gf : g;
     ViewParams v;
-    v.width = g.I(24, 56);
-    v.height = g.I(24, 56);
-    int kind = g.I(0, 7);
+    v.width = r.I(24, 56);
+    v.height = r.I(24, 56);
+    int kind = r.I(0, 7);
     // Aligned: orthographic along voxel axis a, pixels on the voxel centres of axes b and c
     // (which need equal spacings for square pixels).
-    int a = g.I(0, 2), b = (a + 1) % 3, cc = (a + 2) % 3;
+    int a = r.I(0, 2), b = (a + 1) % 3, cc = (a + 2) % 3;
     if (kind == 7 && sp[b] != sp[cc]) {
       if (sp[a] == sp[b]) std::swap(a, cc);
       else if (sp[a] == sp[cc]) std::swap(a, b);
@@ -390,46 +426,53 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
              : kind == 3 ? RenderMode::kMinIp
              : kind == 4 ? RenderMode::kIso
              : kind <= 6 ? RenderMode::kSlice
-                         : (g.I(0, 1) ? RenderMode::kMip : RenderMode::kMinIp);
+                         : (r.I(0, 1) ? RenderMode::kMip : RenderMode::kMinIp);
     if (kind == 6) {
-      v.slab_mm = g.U(1, 20);
-      v.slab_mode = SlabMode(g.I(0, 2));
+      v.slab_mm = r.U(1, 20);
+      v.slab_mode = SlabMode(r.I(0, 2));
     }
-    const char* preset = presets[g.I(0, 5)];
+    const char* preset = presets[r.I(0, 5)];
     if (!GetPreset(preset, info, &v.tf)) return Status::Error(std::string("no preset ") + preset);
-    v.shading = g.I(0, 3) != 0;
-    v.step_factor = std::vector<double>{0.5, 0.5, 0.3, 0.7, 1.0}[g.I(0, 4)];
+    v.shading = r.I(0, 3) != 0;
+    v.step_factor = std::vector<double>{0.5, 0.5, 0.3, 0.7, 1.0}[r.I(0, 4)];
     v.quality = 1e4;  // level 0 everywhere: the converged image is the reference's
-    v.iso_value = g.U(-300, 800);
-    if (g.I(0, 1)) {
+    v.iso_value = r.U(-300, 800);
+    if (r.I(0, 1)) {
       v.has_window = true;
-      v.window_center = g.U(-500, 800);
-      v.window_width = g.U(100, 2000);
+      v.window_center = r.U(-500, 800);
+      v.window_width = r.U(100, 2000);
     }
     Camera& cam = v.camera;
-    cam.ortho = g.I(0, 2) == 0;
+    cam.ortho = r.I(0, 2) == 0;
     double dir[3];
-    RandomDirection(&g, dir);
-    const int place = g.I(0, 2);  // far, close, inside
-    const double dist = place == 0 ? g.U(1.5, 4) * rad : place == 1 ? g.U(1.0, 1.5) * rad : g.U(0.05, 0.7) * rad;
+    RandomDirection(&r, dir);
+    const int place = r.I(0, 2);  // far, close, inside
+    const double dist = place == 0 ? r.U(1.5, 4) * rad : place == 1 ? r.U(1.0, 1.5) * rad : r.U(0.05, 0.7) * rad;
     for (int k = 0; k < 3; ++k) {
-      cam.center[k] = c[k] + g.U(-0.3, 0.3) * rad;
+      cam.center[k] = c[k] + r.U(-0.3, 0.3) * rad;
       cam.eye[k] = cam.center[k] + dir[k] * dist;
     }
-    for (double& x : cam.up) x = g.N();
-    cam.fov_deg = g.U(10, 90);
-    if (cam.ortho) cam.ortho_height = g.I(0, 3) == 0 ? 0 : g.U(0.3, 2.2) * rad;
-    if (g.I(0, 3) == 0) {
-      const double n = g.U(0, dist), f = n + g.U(0.1, 2) * rad;
-      cam.near_mm = g.I(0, 1) ? n : 0;
-      cam.far_mm = g.I(0, 1) ? f : 0;
+    for (double& x : cam.up) x = r.N();
+    cam.fov_deg = r.U(10, 90);
+    if (cam.ortho) cam.ortho_height = r.I(0, 3) == 0 ? 0 : r.U(0.3, 2.2) * rad;
+    if (r.I(0, 3) == 0) {
+      const double n = r.U(0, dist), f = n + r.U(0.1, 2) * rad;
+      cam.near_mm = r.I(0, 1) ? n : 0;
+      cam.far_mm = r.I(0, 1) ? f : 0;
     }
-    GVX_RETURN_IF_ERROR(RandomClip(&g, 0.5, 0.1, 0.5, c, rad, &v));
+    if (far) {  // the same line of sight from far away, near and far planes about the volume
+      const double d = FarDistance(&r, rad);
+      PutEyeAt(d, dir, r.U(0.3, 2.2) * rad, &cam);
+      const double n = d - r.U(-0.5, 1.5) * rad, f = n + r.U(0.1, 2) * rad;
+      if (cam.near_mm > 0) cam.near_mm = n;
+      if (cam.far_mm > 0) cam.far_mm = f;
+    }
+    GVX_RETURN_IF_ERROR(RandomClip(&r, 0.5, 0.1, 0.5, c, rad, &v));
     if (kind == 7) {
       cam = Camera();
       cam.ortho = true;
-      const int sa = g.I(0, 1) ? 1 : -1, sc = g.I(0, 1) ? 1 : -1;
-      const double back = g.U(1.2, 3) * rad;
+      const int sa = r.I(0, 1) ? 1 : -1, sc = r.I(0, 1) ? 1 : -1;
+      const double back = far ? FarDistance(&r, rad) : r.U(1.2, 3) * rad;
       for (int k = 0; k < 3; ++k) {
         cam.center[k] = c[k];
         cam.eye[k] = c[k] - sa * R[k * 3 + a] * back;
@@ -445,8 +488,8 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
       }
       // gvx-render-check's window: the 8-bit weights along the ray stay within 1/255 of it.
       v.has_window = true;
-      v.window_width = g.U(1600, 3000);
-      v.window_center = g.U(-300, 600);
+      v.window_width = r.U(1600, 3000);
+      v.window_center = r.U(-300, 600);
     }
     if (!CheckView(v).ok()) continue;  // (an up vector along the view: rare)
     v.want_value = v.mode == RenderMode::kMip || v.mode == RenderMode::kMinIp || v.mode == RenderMode::kSlice;
@@ -458,53 +501,68 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     check.smooth = smooth;
     check.value_tolerance = span / 255;
     char what[256];
-    std::snprintf(what, sizeof what, "view %d: %s %s, %ux%u %s, slab mode %d", vi, kinds[kind], preset, v.width,
-                  v.height, cam.ortho ? "ortho" : "persp", int(v.slab_mode));
-    GVX_RETURN_IF_ERROR(run_view(v, ref, check, what, nullptr));
-    ++tally->views;
+    std::snprintf(what, sizeof what, "%sview %d: %s %s, %ux%u %s, slab mode %d", far ? "far " : "", vi, kinds[kind],
+                  preset, v.width, v.height, cam.ortho ? "ortho" : "persp", int(v.slab_mode));
+    if (far) {
+      count_far_eye(v);
+      const size_t n = std::strlen(what);
+      std::snprintf(what + n, sizeof what - n, ", eye %.4g mm away", EyeDistance(cam));
+    }
+    GVX_RETURN_IF_ERROR(run_view(v, ref, check, what, false, far ? &tally->far : &tally->near));
+    ++(far ? tally->far : tally->near).views;
   }
 
   // Coarse views, from a generator of their own (so the level-0 views above stay those of the
-  // seed): orthographic, so that the footprint asks for one level along the whole ray.
+  // seed): orthographic (or perspective from far away), so that the footprint asks for one
+  // level along the whole ray.
   const uint32_t top = store->pyramid().num_levels - 1;
-  if (top < 1 || opt.coarse_views <= 0) return Status::Ok();
-  Rng gc(seed * 2654435761u + 0x7F4A7C15u);
+  if (top < 1 || opt.coarse_views + opt.far_coarse_views <= 0) return Status::Ok();
+  Rng gc(seed * 2654435761u + 0x7F4A7C15u), gcf(seed * 3266489917u + 0x27D4EB2Fu);
   std::map<std::pair<uint32_t, int>, LevelReference> levels;
   const double min_sp = std::min({sp[0], sp[1], sp[2]});
   const char* coarse_kinds[] = {"dvr", "mip", "minip", "slab", "slice"};
-  for (int vi = 0; vi < opt.coarse_views; ++vi) {
-    const uint32_t level = uint32_t(gc.I(1, int(std::min(2u, top))));
-    const int kind = gc.I(0, 4);
+  for (int vi = 0; vi < opt.coarse_views + opt.far_coarse_views; ++vi) {
+    const bool far = vi >= opt.coarse_views;
+    Rng& r = far ? gcf : gc;  // far views after the others, as above
+    const uint32_t level = uint32_t(r.I(1, int(std::min(2u, top))));
+    const int kind = r.I(0, 4);
     ViewParams v;
-    v.width = gc.I(24, 56);
-    v.height = gc.I(24, 56);
+    v.width = r.I(24, 56);
+    v.height = r.I(24, 56);
     v.mode = kind == 0 ? RenderMode::kDvr : kind == 1 ? RenderMode::kMip : kind == 2 ? RenderMode::kMinIp
                                                                                      : RenderMode::kSlice;
     if (kind == 3) {
-      v.slab_mm = gc.U(2, 12) * double(1u << level) * min_sp;
-      v.slab_mode = SlabMode(gc.I(0, 2));
+      v.slab_mm = r.U(2, 12) * double(1u << level) * min_sp;
+      v.slab_mode = SlabMode(r.I(0, 2));
     }
-    const char* preset = presets[gc.I(0, 5)];
+    const char* preset = presets[r.I(0, 5)];
     if (!GetPreset(preset, info, &v.tf)) return Status::Error(std::string("no preset ") + preset);
-    v.shading = gc.I(0, 3) != 0;
-    v.step_factor = std::vector<double>{0.5, 0.7, 1.0}[gc.I(0, 2)];
+    v.shading = r.I(0, 3) != 0;
+    v.step_factor = std::vector<double>{0.5, 0.7, 1.0}[r.I(0, 2)];
     v.has_window = true;
-    v.window_center = gc.U(-300, 600);
-    v.window_width = gc.U(600, 3000);
+    v.window_center = r.U(-300, 600);
+    v.window_width = r.U(600, 3000);
     Camera& cam = v.camera;
     cam.ortho = true;
     double dir[3];
-    RandomDirection(&gc, dir);
-    const double dist = gc.U(1.5, 3) * rad;
+    RandomDirection(&r, dir);
+    const double dist = r.U(1.5, 3) * rad;
     for (int k = 0; k < 3; ++k) {
-      cam.center[k] = c[k] + gc.U(-0.2, 0.2) * rad;
+      cam.center[k] = c[k] + r.U(-0.2, 0.2) * rad;
       cam.eye[k] = cam.center[k] + dir[k] * dist;
     }
-    for (double& x : cam.up) x = gc.N();
-    cam.ortho_height = gc.U(0.6, 2.2) * rad;
+    for (double& x : cam.up) x = r.N();
+    cam.ortho_height = r.U(0.6, 2.2) * rad;
+    // Far away, half of them perspective: the field of view frames ortho_height at the centre,
+    // where the footprint is then the orthographic one (and within 1.35 radii of 6 radii or
+    // more, at most a quarter larger or smaller: the same level).
+    if (far) {
+      cam.ortho = r.I(0, 1) != 0;
+      PutEyeAt(FarDistance(&r, rad), dir, cam.ortho_height, &cam);
+    }
     // The pixel is 1.5 x 2^level times the smallest spacing at this quality: level `level`.
     v.quality = cam.ortho_height / v.height / (min_sp * double(1u << level) * 1.5);
-    GVX_RETURN_IF_ERROR(RandomClip(&gc, 0.4, 0.3, 0.3, c, rad, &v));
+    GVX_RETURN_IF_ERROR(RandomClip(&r, 0.4, 0.3, 0.3, c, rad, &v));
     if (!CheckView(v).ok()) continue;
     v.want_value = v.mode != RenderMode::kDvr;
     const BrickVariant variant = rs[0]->VariantFor(v);
@@ -533,10 +591,16 @@ Status RunDifferentialSeed(uint32_t seed, const DifferentialOptions& opt, Differ
     ViewCheck check;
     check.value_tolerance = span / 255;
     char what[256];
-    std::snprintf(what, sizeof what, "coarse view %d: level %u, %s %s, %ux%u, slab mode %d", vi, level,
-                  coarse_kinds[kind], preset, v.width, v.height, int(v.slab_mode));
-    GVX_RETURN_IF_ERROR(run_view(v, ref, check, what, &tally->worst_coarse_psnr));
-    ++tally->coarse_views;
+    std::snprintf(what, sizeof what, "%scoarse view %d: level %u, %s %s, %ux%u, slab mode %d", far ? "far " : "", vi,
+                  level, coarse_kinds[kind], preset, v.width, v.height, int(v.slab_mode));
+    if (far) {
+      count_far_eye(v);
+      const size_t n = std::strlen(what);
+      std::snprintf(what + n, sizeof what - n, ", %s, eye %.4g mm away", cam.ortho ? "ortho" : "persp",
+                    EyeDistance(cam));
+    }
+    GVX_RETURN_IF_ERROR(run_view(v, ref, check, what, true, far ? &tally->far : &tally->near));
+    ++(far ? tally->far : tally->near).coarse_views;
   }
   return Status::Ok();
 }

@@ -11,6 +11,13 @@
 //   - coarse views: orthographic, at a quality that asks for level 1 or 2 everywhere, against
 //     the reference over that level's bricks (the mean, or the max or min pyramid the mode
 //     reads) taken as a volume of its own, with voxels 2^level times as large.
+// Each set has views with the eye within about 4 radii (of the volume's bounding sphere) and a
+// few with it far away (far_views, far_coarse_views: 3 of a seed's 19 views), drawn as the
+// others are but from generators of their own (the near views stay those of the seed), then
+// seen from 6 radii to 1e9 mm along their line of sight, log-uniformly (BuildParams moves an eye
+// past 8 radii up to the volume): a perspective eye with a field of view that frames 0.3 to
+// 2.2 radii at the centre (a telephoto), near and far planes about the volume; half the far
+// coarse views are perspective, their footprint at the volume that of the level.
 // Every device given renders every view; the devices are also compared with each other.
 // Thresholds are gvx-render-check's: DVR, MIP/MinIP, slice and slab PSNR >= 40 dB; MIP/MinIP on
 // voxel-aligned orthographic views max error <= 1/255; iso by the share of pixels off by more
@@ -50,11 +57,14 @@ Status TemporaryStore(SlabSource& slabs, uint32_t brick, const std::string& tag,
 
 struct DifferentialOptions {
   std::vector<std::string> devices{"cpu"};  // the first is the one the others are compared with
-  int views = 12;                           // level-0 views per seed
-  int coarse_views = 4;                     // views at level 1 or 2 per seed
+  int views = 12;                           // level-0 views per seed, the eye near
+  int coarse_views = 4;                     // views at level 1 or 2 per seed, the eye near
+  int far_views = 2;                        // level-0 views per seed, the eye far away
+  int far_coarse_views = 1;                 // views at level 1 or 2 per seed, the eye far away
 };
 
-struct DifferentialTally {
+// The figures of one set of views (those with the eye near, or far away).
+struct DifferentialFigures {
   int views = 0, coarse_views = 0;  // views rendered (by each device)
   int failed = 0;                   // views that failed some check
   double worst_parity_rms = 0;      // devices against the first, all modes but iso
@@ -63,7 +73,16 @@ struct DifferentialTally {
   // against the reference as a share of the volume's span (MIP, MinIP, slab and slice views),
   // and the lowest PSNR of a level-0 DVR view against the reference.
   std::vector<double> worst_value_share, lowest_dvr_psnr;
+};
+
+struct DifferentialTally {
+  DifferentialFigures near, far;
+  // Far views whose eye BuildParams moved up to the volume (the rest lay within 8 radii), by
+  // projection, and the farthest eye's distance from the view's centre.
+  int far_moved_perspective = 0, far_moved_orthographic = 0;
+  double farthest_eye_mm = 0;
   std::vector<std::string> failures;
+  int failed() const { return near.failed + far.failed; }
 };
 
 // Runs one seed; an error only where the volume or a renderer could not be made.

@@ -11,6 +11,7 @@
 #include <cstring>
 #include <memory>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "brickstore/core/phantom.h"
@@ -45,11 +46,56 @@ TEST(Differential, ConvergedCpuMatchesTheReferenceOnRandomViews) {
     if (std::sscanf(e, "%u:%u", &f, &c) == 2) first = f, count = c;
   }
   const DifferentialTally t = RunSeeds(first, count, DifferentialOptions());
-  EXPECT_GT(t.views, int(count) * 10);
-  EXPECT_GT(t.coarse_views, int(count) * 3);
+  EXPECT_GT(t.near.views, int(count) * 10);
+  EXPECT_GT(t.near.coarse_views, int(count) * 3);
+  EXPECT_GT(t.far.views, int(count));
+  EXPECT_GT(t.far.coarse_views, int(count) / 2);
   std::printf("  differential: %d level-0 and %d coarse views of %u volumes, %d off the reference "
-              "(lowest coarse PSNR %.1f dB)\n",
-              t.views, t.coarse_views, count, t.failed, t.worst_coarse_psnr);
+              "(lowest coarse PSNR %.1f dB); eye far away: %d and %d, %d off (%.1f dB)\n",
+              t.near.views, t.near.coarse_views, count, t.near.failed, t.near.worst_coarse_psnr, t.far.views,
+              t.far.coarse_views, t.far.failed, t.far.worst_coarse_psnr);
+}
+
+// The far views are what they are for: eyes that BuildParams moves up to the volume, perspective
+// and orthographic, level-0 and coarse, up to the generator's 1e9 mm (seeds 1-30, far views
+// alone); and each set is the same with the other or without it (seeds 1-6: the same figures).
+TEST(Differential, FarViewsPutTheEyeFarAway) {
+  DifferentialOptions far_only;
+  far_only.views = far_only.coarse_views = 0;
+  DifferentialTally far;
+  for (uint32_t seed = 1; seed <= 30; ++seed) ASSERT_TRUE(RunDifferentialSeed(seed, far_only, &far).ok()) << seed;
+  for (const std::string& f : far.failures) ADD_FAILURE() << f;
+  EXPECT_EQ(far.near.views + far.near.coarse_views, 0);
+  // 2 level-0 views and (on a volume of more than one level) one coarse view per seed.
+  EXPECT_GT(far.far.views, 50);
+  EXPECT_GT(far.far.coarse_views, 10);
+  EXPECT_GT(far.far_moved_perspective, 20);
+  EXPECT_GT(far.far_moved_orthographic, 10);
+  EXPECT_GT(far.far_moved_perspective + far.far_moved_orthographic,
+            (far.far.views + far.far.coarse_views) * 9 / 10);
+  EXPECT_GT(far.farthest_eye_mm, 1e8);
+  EXPECT_LE(far.farthest_eye_mm, 1e9);
+  std::printf("  far views: %d level-0 and %d coarse, %d perspective and %d orthographic eyes moved, "
+              "the farthest %.3g mm away\n",
+              far.far.views, far.far.coarse_views, far.far_moved_perspective,
+              far.far_moved_orthographic, far.farthest_eye_mm);
+
+  DifferentialOptions near_only;
+  near_only.far_views = near_only.far_coarse_views = 0;
+  DifferentialTally near, both, far6;
+  for (uint32_t seed = 1; seed <= 6; ++seed) {
+    ASSERT_TRUE(RunDifferentialSeed(seed, near_only, &near).ok()) << seed;
+    ASSERT_TRUE(RunDifferentialSeed(seed, DifferentialOptions(), &both).ok()) << seed;
+    ASSERT_TRUE(RunDifferentialSeed(seed, far_only, &far6).ok()) << seed;
+  }
+  EXPECT_EQ(near.far.views + near.far.coarse_views, 0);
+  for (auto [a, b] : {std::make_pair(&both.near, &near.near), std::make_pair(&both.far, &far6.far)}) {
+    EXPECT_EQ(a->views, b->views);
+    EXPECT_EQ(a->coarse_views, b->coarse_views);
+    EXPECT_EQ(a->worst_coarse_psnr, b->worst_coarse_psnr);
+    EXPECT_EQ(a->worst_value_share, b->worst_value_share);
+    EXPECT_EQ(a->lowest_dvr_psnr, b->lowest_dvr_psnr);
+  }
 }
 
 // Seeds beyond the fixed 60 whose views found a fault, kept as regressions: 231, 295 and 461

@@ -15,7 +15,8 @@
 // Prints a table; exits 1 if any check fails.
 // --differential runs the randomized differential check (server/core/differential.h) over seeds
 // FIRST..FIRST+COUNT-1 instead, on every back end present (CUDA against the reference and
-// against the CPU on random views): a line per failed view and a summary per run.
+// against the CPU on random views): a line per failed view and a summary per run, of the views
+// with the eye near and of those with it far away.
 
 #include <algorithm>
 #include <cerrno>
@@ -634,17 +635,25 @@ int Differential(uint32_t first, uint32_t count) {
   for (const std::string& f : t.failures) std::printf("FAIL %s\n", f.c_str());
   std::string devs;
   for (const std::string& d : opt.devices) devs += (devs.empty() ? "" : "+") + d;
-  std::printf("differential, seeds %u..%u on %s: %d level-0 and %d coarse views, %d failed; lowest coarse "
-              "PSNR %.2f dB",
-              first, first + count - 1, devs.c_str(), t.views, t.coarse_views, t.failed, t.worst_coarse_psnr);
-  if (opt.devices.size() > 1)
-    std::printf("; worst RMS against %s %.5f (iso by pixels)", opt.devices[0].c_str(), t.worst_parity_rms);
-  std::printf("\n");
-  for (size_t k = 0; k < opt.devices.size() && k < t.worst_value_share.size(); ++k)
-    std::printf("  %s: worst value error %.2f/255 of the span, lowest level-0 DVR PSNR %.2f dB\n",
-                opt.devices[k].c_str(), 255.0 * t.worst_value_share[k], t.lowest_dvr_psnr[k]);
-  std::printf("%s\n", t.failed == 0 ? "all differential checks passed" : "DIFFERENTIAL CHECKS FAILED");
-  return t.failed == 0 ? 0 : 1;
+  // One paragraph per set of views: the eye near, then far away.
+  auto print = [&](const gvx::DifferentialFigures& f) {
+    std::printf("%d level-0 and %d coarse views, %d failed; lowest coarse PSNR %.2f dB", f.views, f.coarse_views,
+                f.failed, f.worst_coarse_psnr);
+    if (opt.devices.size() > 1)
+      std::printf("; worst RMS against %s %.5f (iso by pixels)", opt.devices[0].c_str(), f.worst_parity_rms);
+    std::printf("\n");
+    for (size_t k = 0; k < opt.devices.size() && k < f.worst_value_share.size(); ++k)
+      std::printf("  %s: worst value error %.2f/255 of the span, lowest level-0 DVR PSNR %.2f dB\n",
+                  opt.devices[k].c_str(), 255.0 * f.worst_value_share[k], f.lowest_dvr_psnr[k]);
+  };
+  std::printf("differential, seeds %u..%u on %s: ", first, first + count - 1, devs.c_str());
+  print(t.near);
+  std::printf("far eyes (6 radii to 1e9 mm; %d perspective and %d orthographic moved up to the volume, the "
+              "farthest %.3g mm away): ",
+              t.far_moved_perspective, t.far_moved_orthographic, t.farthest_eye_mm);
+  print(t.far);
+  std::printf("%s\n", t.failed() == 0 ? "all differential checks passed" : "DIFFERENTIAL CHECKS FAILED");
+  return t.failed() == 0 ? 0 : 1;
 }
 
 int main(int argc, char** argv) {
