@@ -109,10 +109,12 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
   m.InverseAffine(&inv);
   const double dt = P.step_factor * P.min_spacing;
   const double alpha_scale = dt;  // opacity is per millimetre
-  // A perspective eye that BuildParams moved (the marcher's rays start on a plane near the
-  // volume): here the rays come from the camera's own eye, in double, each sample as far from
-  // that eye as the marcher's sample is plus the part of the ray before the plane.
-  const bool far_eye = P.start_shift_mm > 0;
+  // An eye that BuildParams moved (the marcher's rays start on a plane near the volume): here
+  // the rays come from the camera's own eye, in double, each sample as far from that eye as the
+  // marcher's sample is plus the part of the ray before the plane; an orthographic ray from the
+  // point of the camera's own image plane, along forward.
+  const bool far_eye = P.eye_shift_mm > 0;
+  const bool ortho = P.ortho_half_height > 0;
   const Camera& cam = view.camera;
   double fw[3], rw[3], uw[3];
   const double fl = CameraBasis(cam, fw, rw, uw);
@@ -124,7 +126,16 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     double ow[3] = {ray.origin.x, ray.origin.y, ray.origin.z}, dw[3] = {ray.dir.x, ray.dir.y, ray.dir.z};
     double before = 0;  // far_eye: mm from the camera's eye to the marcher's ray start
     double len = 1;     // far_eye: |direction| with a forward component of 1
-    if (far_eye) {
+    if (far_eye && ortho) {
+      const double h = P.ortho_half_height;
+      const double sx = (2.0 * (x + 0.5) / view.width - 1.0) * h * aspect;
+      const double sy = (1.0 - 2.0 * (y + 0.5) / view.height) * h;
+      for (int i = 0; i < 3; ++i) {
+        ow[i] = cam.eye[i] + sx * rw[i] + sy * uw[i];
+        dw[i] = fw[i];
+      }
+      before = P.eye_shift_mm;
+    } else if (far_eye) {
       const double sx = (2.0 * (x + 0.5) / view.width - 1.0) * tan_half * aspect;
       const double sy = (1.0 - 2.0 * (y + 0.5) / view.height) * tan_half;
       double dd[3];
@@ -258,7 +269,7 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
       c = Pack(cr, cg, cb, ca);
     }
     out->rgba[size_t(pix)] = c;
-    if (view.want_depth) out->depth[size_t(pix)] = float(depth + (far_eye ? 0.0 : P.eye_shift_mm));
+    if (view.want_depth) out->depth[size_t(pix)] = float(depth);
     if (view.want_value) out->value[size_t(pix)] = float(value_out);
   });
 }
