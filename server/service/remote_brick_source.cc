@@ -231,8 +231,31 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
                          std::to_string(info.dims[2]) + " voxels in bricks of " +
                          std::to_string(p.brick_size) + ")");
   }
-  std::string index = v.index_entries();
-  if (!v.index_inline()) {
+  // The index is received straight into the entries, allocated once at the size the geometry
+  // gives (within max_index_bytes), so that the node holds it once, and one message of it, while
+  // it comes (gathered in a string first, it was held twice). A limit set above what the machine
+  // has fails this open, not the node. `r` is this call's alone until it is handed out at the
+  // end, so an open that fails frees what it received and leaves nothing behind.
+  try {
+    r->entries_.resize(p.entry_count());
+  } catch (const std::bad_alloc&) {
+    return Status::Error("out of memory for its brick index of " + std::to_string(expected) +
+                         " bytes (--max-index-mb is set above what this machine has)");
+  }
+  char* const index = reinterpret_cast<char*>(r->entries_.data());
+  uint64_t received = 0;
+  uint32_t crc = 0;
+  // REQUIRES: received + bytes.size() <= expected.
+  const auto take = [&](const std::string& bytes) {
+    std::memcpy(index + received, bytes.data(), bytes.size());
+    crc = Crc32c(bytes.data(), bytes.size(), crc);
+    received += bytes.size();
+  };
+  if (v.index_inline()) {
+    if (v.index_entries().size() != expected)
+      return Status::Error("brick index has the wrong size");
+    take(v.index_entries());
+  } else {
     std::unique_ptr<grpc::ClientContext> ctx =
         conn->PrepareFor(caller, std::chrono::milliseconds(60000));
     pb::GetBrickIndexRequest req;
@@ -241,32 +264,22 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
     req.set_expect_header_crc32c(v.header_crc32c());  // the index of the store GetVolume saw
     auto reader = conn->stub()->GetBrickIndex(ctx.get(), req);
     pb::BrickIndexChunk chunk;
-    index.clear();
-    // All of it at once (within max_index_bytes): no doubling past it as it comes. A limit set
-    // above what the machine has fails this open, not the node.
-    try {
-      index.reserve(size_t(expected));
-    } catch (const std::bad_alloc&) {
-      return Status::Error("out of memory for its brick index of " + std::to_string(expected) +
-                           " bytes (--max-index-mb is set above what this machine has)");
-    }
     std::string refused;
     while (reader->Read(&chunk)) {
-      if (chunk.first() != index.size() / sizeof(BrickEntry) ||
-          index.size() % sizeof(BrickEntry) != 0) {
+      if (chunk.first() != received / sizeof(BrickEntry) || received % sizeof(BrickEntry) != 0) {
         refused = "brick index chunks out of order";
         break;
       }
-      if (chunk.index_entries().size() > expected - index.size()) {
+      if (chunk.index_entries().size() > expected - received) {
         refused = "the brick store's GetBrickIndex stream sent more than the " +
                   std::to_string(expected) + " bytes of the volume's index (" +
                   std::to_string(p.entry_count()) + " entries of " +
                   std::to_string(sizeof(BrickEntry)) + " bytes): " +
-                  std::to_string(index.size() + chunk.index_entries().size()) +
+                  std::to_string(received + chunk.index_entries().size()) +
                   " bytes received; stream cancelled";
         break;
       }
-      index += chunk.index_entries();
+      take(chunk.index_entries());
     }
     if (!refused.empty()) {
       // Not reported to the connection: the store answered, and the CANCELLED of our own
@@ -281,20 +294,11 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
       *code = s.error_code();
       return Status::Error("GetBrickIndex: " + s.error_message());
     }
+    if (received != expected) return Status::Error("brick index has the wrong size");
   }
-  if (index.size() != expected)
-    return Status::Error("brick index has the wrong size");
-  if (Crc32c(index.data(), index.size()) != v.index_crc32c())
-    return Status::Error("brick index fails its CRC-32C");
+  if (crc != v.index_crc32c()) return Status::Error("brick index fails its CRC-32C");
   if (v.decoded_brick_bytes() != r->brick_bytes())
     return Status::Error("decoded brick size does not match the geometry");
-  try {
-    r->entries_.resize(p.entry_count());
-  } catch (const std::bad_alloc&) {
-    return Status::Error("out of memory for its brick index of " + std::to_string(expected) +
-                         " bytes (--max-index-mb is set above what this machine has)");
-  }
-  std::memcpy(r->entries_.data(), index.data(), index.size());
   // The CRC proves the index arrived as sent, not that a GVX brick store sent it: a constant
   // entry's value becomes every voxel of its brick through FillConstant, whose conversion of a
   // NaN or of a value outside an integer dtype is undefined behaviour.

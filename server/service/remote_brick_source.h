@@ -94,8 +94,9 @@ class RemoteBrickSource : public BrickSource {
   // so at most the index and one message are held. An index larger than `max_index_bytes`
   // (the size follows from the geometry: 32 bytes a brick of each variant) is refused before
   // any of it is asked for or allocated: *index_too_large is then true (false otherwise),
-  // *grpc_code INTERNAL, and the Status gives the sizes. While the index comes the source holds
-  // it twice (as received, then as entries); once after Open.
+  // *grpc_code INTERNAL, and the Status gives the sizes. The index is received into the
+  // source's entries as it comes, so it is held once (and one message of it) while it is read,
+  // and once after Open; an Open that fails frees it and sets nothing in *out.
   static Status Open(BrickStoreConnection* conn, const std::string& volume_id,
                      const grpc::ServerContextBase* caller, uint64_t max_index_bytes,
                      std::unique_ptr<RemoteBrickSource>* out, grpc::StatusCode* grpc_code,

@@ -62,11 +62,12 @@ struct RenderNodeOptions {
   // Decoded bricks kept in host memory over all volumes (HostBrickCache between the renderer and
   // the brick store; each volume gets host_cache_gb / max_volumes); 0: none.
   double host_cache_gb = 2.0;
-  // The largest brick index (MiB, every variant's) of a volume the node opens: it is held for
-  // as long as the volume is loaded (twice while it is read), at most max_volumes at once. Its
-  // size follows from the volume's geometry, checked before any of it is read; a larger one's
-  // open is RESOURCE_EXHAUSTED. 4096 MiB holds the index of about 10,000^3 voxels in bricks of
-  // 32 with max/min pyramids (docs/protocol.md, "Limits").
+  // The largest brick index (MiB, every variant's) of a volume the node opens: it is held once
+  // (received in place) from its open for as long as the volume is loaded, at most max_volumes
+  // at once and one more for each open in progress. Its size follows from the volume's
+  // geometry, checked before any of it is read; a larger one's open is RESOURCE_EXHAUSTED.
+  // 4096 MiB holds the index of about 10,000^3 voxels in bricks of 32 with max/min pyramids
+  // (docs/protocol.md, "Limits").
   uint64_t max_index_mb = 4096;
   uint32_t max_sessions = 16;    // sessions (and running RenderImage calls) per node
   ViewLimits limits;
