@@ -747,6 +747,122 @@ def test_an_index_over_max_index_mb_is_refused_before_it_is_read(stores, procs):
             server.stop(0)
 
 
+class _ChunkingProxy(_VolumeProxy):
+    """A brick store in front of a real one that passes each Volume through ``volume(v)`` and,
+    where ``chunked`` is set, sends its index by GetBrickIndex (none inline) in chunks of 1, 2,
+    3, 5 and 7 entries in turn (the real store sends chunks of 1 MiB, one for these volumes),
+    passed through ``chunks(list)``."""
+
+    def __init__(self, addr):
+        super().__init__(addr, self._edit)
+        self.volume = self.chunks = None
+        self.chunked = True
+
+    def _edit(self, v):
+        if self.chunked:
+            v.index_inline = False
+            v.index_entries = b""
+        if self.volume:
+            self.volume(v)
+
+    def GetBrickIndex(self, request, context):
+        from gvx_client._proto import brickstore_pb2
+
+        raw = b"".join(c.index_entries for c in self.stub.GetBrickIndex(request))
+        out, at, sizes = [], 0, (1, 2, 3, 5, 7)
+        while at < len(raw):
+            n = sizes[len(out) % len(sizes)] * 32
+            out.append(brickstore_pb2.BrickIndexChunk(first=at // 32, index_entries=raw[at:at + n]))
+            at += n
+        yield from (self.chunks(out) if self.chunks else out)
+
+
+def _flip_index_byte(v):
+    if not v.index_entries:  # a GetVolume that omits the index
+        return
+    b = bytearray(v.index_entries)
+    b[3 * 32 + 20] ^= 0x40  # entry 3's max: still a plausible entry
+    v.index_entries = bytes(b)
+
+
+def _half_entry(chunks):
+    """16 bytes of the second chunk sent with the first: the second starts mid-entry."""
+    chunks[0].index_entries, chunks[1].index_entries = (
+        chunks[0].index_entries + chunks[1].index_entries[:16], chunks[1].index_entries[16:])
+    return chunks
+
+
+def _swapped(chunks):
+    """Chunks 1 and 2 swapped, with firsts that agree with the new order: only the CRC tells."""
+    chunks[1], chunks[2] = chunks[2], chunks[1]
+    n = 0
+    for c in chunks:
+        c.first, n = n, n + len(c.index_entries) // 32
+    return chunks
+
+
+def _one_entry_too_many(chunks):
+    from gvx_client._proto import brickstore_pb2
+
+    last = chunks[-1]
+    return chunks + [brickstore_pb2.BrickIndexChunk(
+        first=last.first + len(last.index_entries) // 32, index_entries=last.index_entries[:32])]
+
+
+def test_the_index_is_checked_as_it_arrives_in_many_chunks(stores, procs):
+    """The node receives a GetBrickIndex stream straight into the entries it keeps (it used to
+    gather it in a copy first), so the checks of each chunk and of the whole are made on those:
+    an index that comes in many chunks of a few entries (none on a 1 MiB boundary) opens and
+    renders as the same volume read inline does, image for image; one whose chunk starts mid
+    entry or out of order, one cut short or one entry long, one whose chunks come reordered
+    with firsts to match, or an inline index with a byte changed or an entry missing, is
+    INTERNAL ("cannot load the volume's index") with the reason in the log, and nothing of it
+    is loaded: the same node then opens the honest stream."""
+    brickstore_proc, node = procs
+    bs = brickstore_proc(stores)
+    proxy = _ChunkingProxy(bs.addr)
+    server, addr = serve_proxy(proxy)
+    direct = node(bs.addr)
+    rn = node(addr)
+    rc = render.connect(rn.addr, timeout=30)
+    dc = render.connect(direct.addr, timeout=30)
+    refusals = [
+        (dict(chunks=_half_entry), "brick index chunks out of order"),
+        (dict(chunks=lambda c: c[:1] + c[2:]), "brick index chunks out of order"),
+        (dict(chunks=_swapped), "brick index fails its CRC-32C"),
+        (dict(chunks=lambda c: c[:-1]), "brick index has the wrong size"),
+        (dict(chunks=_one_entry_too_many),
+         "the brick store's GetBrickIndex stream sent more than the"),
+        (dict(chunked=False, volume=_flip_index_byte), "brick index fails its CRC-32C"),
+        (dict(chunked=False, volume=lambda v: setattr(v, "index_entries", v.index_entries[32:])),
+         "brick index has the wrong size"),
+    ]
+    try:
+        for edit, why in refusals:
+            proxy.chunked, proxy.volume, proxy.chunks = True, None, None
+            for k, val in edit.items():
+                setattr(proxy, k, val)
+            with pytest.raises(grpc.RpcError) as e:
+                rc.open_session("ct_b")
+            assert e.value.code() == grpc.StatusCode.INTERNAL, (edit, e.value)
+            assert "cannot load the volume" in e.value.details(), e.value.details()
+            log = rn.stderr()
+            assert f"gvx-render: volume ct_b: {why}" in log, (edit, log)
+        assert "volume ct_b loaded" not in log and "unreachable" not in log, log
+        proxy.chunked, proxy.volume, proxy.chunks = True, None, None
+        for vid in ("ct_b", "ct_a"):
+            view = dict(size=(64, 48), view="anterior", quality=2.0)
+            got, _ = rc.render_image(vid, **view)
+            want, _ = dc.render_image(vid, **view)
+            assert got.tobytes() == want.tobytes(), vid
+            assert rgb(got).mean() > 5, vid
+        assert rn.stderr().count("volume ct_b loaded") == 1, rn.stderr()
+    finally:
+        rc.close()
+        dc.close()
+        server.stop(0)
+
+
 def test_notes_of_the_store_reach_the_client(stores, procs, tmp_path):
     """A DICOM series without PixelSpacing is stored with 1 mm pixels and a note saying so
     (gvx-prefilter); the node passes the store's notes on, in OpenSession's answer and in
