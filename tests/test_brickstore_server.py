@@ -1084,18 +1084,25 @@ def test_fetch_bricks_checks_the_stream(index_proxy, stores, payloads, variant, 
                                       st.brick(*key, variant=variant))
 
 
-@pytest.mark.parametrize("which", ["cert", "key", "token", "client-ca", "brickstore-ca"])
-@pytest.mark.parametrize("bad", ["missing", "folder", "empty", "not PEM"])
+_UNUSABLE_FILES = (
+    [(which, bad) for which in ("cert", "key", "client-ca", "brickstore-ca")
+     for bad in ("missing", "folder", "empty", "not PEM")] +
+    [(which, bad) for which in ("token", "render token", "brickstore-token")
+     for bad in ("missing", "folder", "empty", "short", "not ASCII")])
+
+
+@pytest.mark.parametrize("which, bad", _UNUSABLE_FILES)
 def test_an_unusable_key_certificate_or_token_file_is_named(tmp_path, which, bad):
-    """A TLS certificate, key, client CA, token or (render node) brick store CA that is missing,
-    a folder, empty or not PEM (in a container: a secrets file the service's user cannot read,
-    or a folder the runtime made for a name that was not there) exits 2 before listening, with
-    a line naming the flag, the file and what is wrong. It used to be "cannot read the TLS key
-    or certificate file" (which, and why?), "token file F is empty" for a folder, and for an
-    empty or non-PEM file "cannot listen on 0.0.0.0:0" (exit 1) after gRPC's own errors; a bad
-    --brickstore-ca started a node that could never connect."""
-    if bad == "not PEM" and which == "token":
-        pytest.skip("a token is not PEM")
+    """A TLS certificate, key, client CA, token (gvx-brickstore's or gvx-render's --token-file,
+    gvx-render's --brickstore-token-file) or (render node) brick store CA that is missing, a
+    folder, empty or not PEM (in a container: a secrets file the service's user cannot read, or
+    a folder the runtime made for a name that was not there), or a token that is too short or
+    not printable ASCII, exits 2 before listening, with a line naming the flag, the file and
+    what is wrong. It used to be "cannot read the TLS key or certificate file" (which, and
+    why?), "token file F is empty" for a folder, and for an empty or non-PEM file "cannot listen
+    on 0.0.0.0:0" (exit 1) after gRPC's own errors; a bad --brickstore-ca started a node that
+    could never connect. A token file's line said "token file F" or "token in F", whichever
+    flag gave F (gvx-render takes two)."""
     cert, key = self_signed(tmp_path)
     token = tmp_path / "token"
     token.write_text("0123456789abcdef0123\n")
@@ -1106,27 +1113,37 @@ def test_an_unusable_key_certificate_or_token_file_is_named(tmp_path, which, bad
         f.write_bytes(b"")
     elif bad == "not PEM":
         f.write_bytes(b"\x30\x82\x01\x0a" + os.urandom(64))  # as a DER file starts
-    paths = {"cert": cert, "key": key, "token": token, "client-ca": cert, "brickstore-ca": cert}
-    paths[which] = f
+    elif bad == "short":
+        f.write_text("zq9xzq9x\n")
+    elif bad == "not ASCII":
+        f.write_bytes("zq9xzq9x\u00e9zq9xzq9x\n".encode())
+    paths = {"cert": cert, "key": key, "token": token, "client-ca": cert, "brickstore-ca": cert,
+             "brickstore-token": token}
+    paths["token" if which == "render token" else which] = f
     root = tmp_path / "root"
     root.mkdir()
     server = [tool("gvx-brickstore"), "--root", root]
-    flag = {"cert": "--tls-cert", "key": "--tls-key", "token": "token file",
-            "client-ca": "--tls-client-ca", "brickstore-ca": "--brickstore-ca"}[which]
-    if which == "brickstore-ca":
+    flag = {"cert": "--tls-cert", "key": "--tls-key", "token": "--token-file",
+            "render token": "--token-file", "client-ca": "--tls-client-ca",
+            "brickstore-ca": "--brickstore-ca",
+            "brickstore-token": "--brickstore-token-file"}[which]
+    if which in ("brickstore-ca", "render token", "brickstore-token"):
         server = [tool("gvx-render"), "--brickstore", "127.0.0.1:1", "--device", "cpu",
-                  "--brickstore-ca", paths[which]]
+                  "--brickstore-ca", paths["brickstore-ca"], "--brickstore-token-file",
+                  paths["brickstore-token"]]
     args = [*server, "--listen", "0.0.0.0:0", "--tls-cert", paths["cert"], "--tls-key",
             paths["key"], "--token-file", paths["token"]]
     if which == "client-ca":
         args += ["--tls-client-ca", paths[which]]
     r = run(args, check=False, timeout=60)
     why = {"missing": "No such file or directory", "folder": "is not a regular file (a folder)",
-           "empty": "is empty", "not PEM": "is not PEM"}[bad]
+           "empty": "is empty", "not PEM": "is not PEM",
+           "short": "is shorter than 16 characters", "not ASCII": "is not printable ASCII"}[bad]
     assert r.returncode == 2, (r.returncode, r.stderr)
     line = r.stderr.strip().splitlines()[-1]
-    assert flag in line and str(f) in line and why in line, r.stderr
+    assert f"{flag} {f}" in line and why in line, r.stderr
     assert "listening" not in r.stderr and "0123456789abcdef0123" not in r.stderr
+    assert "zq9x" not in r.stderr, r.stderr
 
 
 @pytest.mark.parametrize("server", ["gvx-brickstore", "gvx-render", "gvx-render client"])

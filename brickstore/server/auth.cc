@@ -176,22 +176,23 @@ Status ReadPemFile(const std::string& what, const std::string& path, std::string
   return Status::Ok();
 }
 
-Status ReadTokenFile(const std::string& path, std::string* token) {
+Status ReadTokenFile(const std::string& what, const std::string& path, std::string* token) {
   std::string text;
-  GVX_RETURN_IF_ERROR(ReadSmallFile("token file", path, &text));
+  GVX_RETURN_IF_ERROR(ReadSmallFile(what, path, &text));
   const std::string line = text.substr(0, text.find('\n'));
   size_t b = line.find_first_not_of(" \t\r\n");
   size_t e = line.find_last_not_of(" \t\r\n");
   std::string t = b == std::string::npos ? std::string() : line.substr(b, e - b + 1);
-  if (t.empty()) return Status::Error("token file " + path + " is empty");
+  const std::string file = what + " " + path;
+  if (t.empty()) return Status::Error(file + " is empty");
   if (t.size() < 16)
-    return Status::Error("token in " + path + " is shorter than 16 characters; use a random one");
+    return Status::Error("token in " + file + " is shorter than 16 characters; use a random one");
   // Clients send it as an HTTP/2 header value, which holds printable ASCII only: a token with
   // any other byte (UTF-8, a control character) was accepted here and then matched no call,
   // since no client can send it. The byte itself is not named, to keep the token out of logs.
   for (size_t i = 0; i < t.size(); ++i)
     if (t[i] < ' ' || t[i] > '~')
-      return Status::Error("token in " + path + " holds a byte that is not printable ASCII (at " +
+      return Status::Error("token in " + file + " holds a byte that is not printable ASCII (at " +
                            "character " + std::to_string(i + 1) + "); clients cannot send it");
   *token = t;
   return Status::Ok();
@@ -349,7 +350,8 @@ Status SetUpServerSecurity(const ServerSecurityFlags& f, ServerSecurity* out) {
   GVX_RETURN_IF_ERROR(CheckListenPolicy(f.listen, f.require_auth, out->tls, have_token,
                                         out->client_cert, f.insecure, &out->warning));
   out->token.clear();
-  if (have_token) GVX_RETURN_IF_ERROR(ReadTokenFile(f.token_file, &out->token));
+  if (have_token)
+    GVX_RETURN_IF_ERROR(ReadTokenFile("--token-file", f.token_file, &out->token));
   return ServerCredentialsFromFiles(f.cert_file, f.key_file, f.client_ca_file, &out->creds);
 }
 

@@ -41,9 +41,12 @@ bool ConstantTimeEquals(const std::string& a, const std::string& b);
 // "Bearer " + token. Constant-time in the token's contents.
 bool BearerMatches(const std::string& header_value, const std::string& token);
 
-// Reads a token file (ReadSmallFile's errors): its first line, surrounding whitespace removed. Refuses an empty token,
-// and one shorter than 16 characters (too easy to guess). The token never enters the message.
-Status ReadTokenFile(const std::string& path, std::string* token);
+// Reads a token file (ReadSmallFile's errors): its first line, surrounding whitespace removed.
+// Refuses an empty token, one shorter than 16 characters (too easy to guess) and one with a byte
+// that is not printable ASCII. Errors name the file by `what`, the flag that gave it
+// ("--token-file", gvx-render's "--brickstore-token-file"), and its path, as the PEM files' do;
+// the token never enters the message.
+Status ReadTokenFile(const std::string& what, const std::string& path, std::string* token);
 
 // The listening policy: a non-loopback address, or require_auth, needs TLS and a way to
 // authenticate clients: a bearer token, or client certificates (mutual TLS, have_client_ca),

@@ -73,26 +73,32 @@ TEST(Auth, TokenFile) {
   {
     std::ofstream(path) << "  zq9x\n";
   }
-  Status s = ReadTokenFile(path, &token);
+  Status s = ReadTokenFile("--token-file", path, &token);
   EXPECT_FALSE(s.ok());
   EXPECT_NE(s.message().find("shorter than 16"), std::string::npos) << s.message();
   EXPECT_EQ(s.message().find("zq9x"), std::string::npos) << "the token leaked into the error";
+  // Named by the flag that gave the file, as the PEM files are.
+  EXPECT_NE(s.message().find("token in --token-file " + path + " "), std::string::npos)
+      << s.message();
+  { std::ofstream(path) << " \n"; }
+  s = ReadTokenFile("--brickstore-token-file", path, &token);
+  EXPECT_EQ(s.message(), "--brickstore-token-file " + path + " is empty");
   {
     std::ofstream(path) << "  abcdefghijklmnopqrstu \nsecond line\n";
   }
-  ASSERT_TRUE(ReadTokenFile(path, &token).ok());
+  ASSERT_TRUE(ReadTokenFile("--token-file", path, &token).ok());
   EXPECT_EQ(token, "abcdefghijklmnopqrstu");
   // Bytes no client can send in a header (UTF-8, control characters) are refused, unnamed.
   for (const char* bad : {"abcdefgh\xc3\xa9ijklmnopq", "abcdefgh\x01ijklmnopqr", "abcdefgh\x7fijklmnopq"}) {
     { std::ofstream(path) << bad << "\n"; }
-    s = ReadTokenFile(path, &token);
+    s = ReadTokenFile("--token-file", path, &token);
     EXPECT_FALSE(s.ok()) << bad;
     EXPECT_NE(s.message().find("not printable ASCII (at character 9)"), std::string::npos)
         << s.message();
     EXPECT_EQ(s.message().find("abcdefgh"), std::string::npos) << "the token leaked into the error";
   }
   { std::ofstream(path) << "abcd efgh~ijkl!mnop\n"; }  // spaces and punctuation are fine
-  EXPECT_TRUE(ReadTokenFile(path, &token).ok());
+  EXPECT_TRUE(ReadTokenFile("--token-file", path, &token).ok());
   std::remove(path.c_str());
 }
 

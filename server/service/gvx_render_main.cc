@@ -221,7 +221,7 @@ int main(int argc, char** argv) {
   opt.require_client_cert = sec.client_cert;
   std::string bs_token;
   if (!bs_token_file.empty()) {
-    gvx::Status s = gvx::ReadTokenFile(bs_token_file, &bs_token);
+    gvx::Status s = gvx::ReadTokenFile("--brickstore-token-file", bs_token_file, &bs_token);
     if (!s.ok()) {
       std::fprintf(stderr, "gvx-render: brick store token: %s\n", s.message().c_str());
       return 2;
