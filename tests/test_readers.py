@@ -739,6 +739,80 @@ def test_pydicom_multiframe(tmp_path, name):
     assert np.linalg.norm(s.patient_matrix[:3, 2]) == pytest.approx(float(ds.SpacingBetweenSlices))
 
 
+def write_enhanced_multiframe(path, pixels, *, sbs, where, iop=(1, 0, 0, 0, 1, 0), spacing=(0.7, 0.6)):
+    """One Enhanced CT file of len(pixels) frames (each rows x cols) with no plane positions;
+    PixelSpacing and SpacingBetweenSlices in the PixelMeasuresSequence of the shared functional
+    groups (where="shared") or of every frame's (where="per_frame")."""
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.sequence import Sequence
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2.1"  # Enhanced CT Image Storage
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = meta.MediaStorageSOPClassUID
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.StudyInstanceUID = generate_uid()
+    ds.SeriesInstanceUID = generate_uid()
+    ds.SeriesNumber = 5
+    ds.Modality = "CT"
+    ds.NumberOfFrames = len(pixels)
+    ds.Rows, ds.Columns = pixels[0].shape
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.BitsAllocated = ds.BitsStored = 16
+    ds.HighBit = 15
+    ds.PixelRepresentation = 1
+
+    def groups():
+        measures = Dataset()
+        measures.PixelSpacing = list(spacing)
+        measures.SliceThickness = 99.0  # deliberately wrong: never the slice step
+        measures.SpacingBetweenSlices = sbs
+        orient = Dataset()
+        orient.ImageOrientationPatient = [float(v) for v in iop]
+        g = Dataset()
+        g.PixelMeasuresSequence = Sequence([measures])
+        g.PlaneOrientationSequence = Sequence([orient])
+        return g
+
+    if where == "shared":
+        ds.SharedFunctionalGroupsSequence = Sequence([groups()])
+        ds.PerFrameFunctionalGroupsSequence = Sequence([Dataset() for _ in pixels])
+    else:
+        ds.SharedFunctionalGroupsSequence = Sequence([Dataset()])
+        ds.PerFrameFunctionalGroupsSequence = Sequence([groups() for _ in pixels])
+    ds.PixelData = np.stack(pixels).astype("<i2").tobytes()
+    ds.save_as(path, enforce_file_format=True)
+
+
+@pytest.mark.parametrize("where", ["shared", "per_frame"])
+def test_enhanced_multiframe_spacing_between_slices_in_pixel_measures(tmp_path, where):
+    """An enhanced multi-frame file without plane positions stacks its frames at the
+    SpacingBetweenSlices of its PixelMeasuresSequence (shared or per-frame functional groups),
+    as pydicom reads it, with no note that 1 mm was assumed."""
+    px = np.random.default_rng(31).integers(-1000, 1500, size=(5, 12, 10))
+    r = oblique_affine(spacing=(1, 1, 1))[:3, :3]
+    iop = list(r[:, 0]) + list(r[:, 1])
+    (tmp_path / "in").mkdir()
+    write_enhanced_multiframe(tmp_path / "in" / "mf.dcm", list(px), sbs=2.75, where=where, iop=iop)
+    s = prefilter(tmp_path / "in" / "mf.dcm", tmp_path / "mf.gvx")
+    ds = pydicom.dcmread(tmp_path / "in" / "mf.dcm")
+    groups = (ds.SharedFunctionalGroupsSequence[0] if where == "shared"
+              else ds.PerFrameFunctionalGroupsSequence[0])
+    sbs = float(groups.PixelMeasuresSequence[0].SpacingBetweenSlices)
+    dy, dx = (float(v) for v in groups.PixelMeasuresSequence[0].PixelSpacing)
+    assert s.dims == (10, 12, 5)
+    np.testing.assert_array_equal(s.level_array(0), ds.pixel_array)
+    np.testing.assert_allclose(s.patient_matrix[:3, 0], r[:, 0] * dx, atol=1e-6)
+    np.testing.assert_allclose(s.patient_matrix[:3, 1], r[:, 1] * dy, atol=1e-6)
+    np.testing.assert_allclose(s.patient_matrix[:3, 2], np.cross(r[:, 0], r[:, 1]) * sbs, atol=1e-6)
+    assert not any("SpacingBetweenSlices" in n for n in s.meta.get("notes", []))
+
+
 # ------------------------------------------------------------------ OpenVDB
 
 

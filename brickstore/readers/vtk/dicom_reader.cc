@@ -534,7 +534,10 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     if (all_same && src->files_.size() == 1) stacked = true;  // multi-frame, one position
   }
   if (stacked) {
-    const vtkDICOMValue& sbs = md->Get(0, DC::SpacingBetweenSlices);
+    // Per (file, frame): vtk-dicom looks in the frame's and the shared functional groups (an
+    // enhanced file keeps it in PixelMeasuresSequence), then in the dataset itself.
+    const vtkDICOMValue& sbs =
+        md->Get(images[0].file, images[0].frame, DC::SpacingBetweenSlices);
     const bool have_sbs = sbs.IsValid() && sbs.AsDouble() > 0;
     double dz = have_sbs ? sbs.AsDouble() : 1.0;
     if (!have_sbs && count > 1)
