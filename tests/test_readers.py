@@ -826,12 +826,12 @@ def vdb_expected():
     return vals
 
 
-@pytest.mark.parametrize("grid", ["", "density", "dens64"])
+@pytest.mark.parametrize("grid", ["density", "dens64"])
 def test_openvdb_grid(tmp_path, grid):
     """Grids written by gvx-vdb-testgen (see vdb_testgen.cc): active bbox, background, transform."""
     run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
-    extra = ["--vdb-grid", grid] if grid else []
-    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx", *extra)
+    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx", "--vdb-grid", grid)
+    assert s.meta["description"] == grid
     vals = vdb_expected()
     coords = np.array(list(vals))
     lo, hi = coords.min(axis=0), coords.max(axis=0)
@@ -868,3 +868,55 @@ def test_metaimage_long_is_four_bytes(tmp_path, etype, np_type):
                                     "BinaryDataByteOrderMSB = True\nElementDataFile = v.raw\n")
     s = prefilter(tmp_path / "v.mhd", tmp_path / "v.gvx")
     np.testing.assert_array_equal(s.level_array(0), kji.astype(np.float32))
+
+
+def test_openvdb_default_grid_is_the_first_float_or_double_by_name(tmp_path):
+    """Without --vdb-grid the grid taken is the float or double one whose name sorts first, as
+    OpenVDB lists a file's grids: gvx-vdb-testgen writes density, dens64, labels, affine, tiles
+    in that order, and "affine" is taken."""
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx")
+    assert s.meta["description"] == "affine" and s.dims == (5, 4, 4)
+
+
+def test_openvdb_affine_transform_and_negative_index_bounds(tmp_path):
+    """The "affine" grid of gvx-vdb-testgen: every index bound negative, a rotating, shearing,
+    non-uniform affine map. The matrix is OpenVDB's world = (x, y, z, 1) * M, transposed, shifted
+    to the active bbox minimum; voxels off the active set read as the value they hold (42 where
+    set off with it), untouched ones as the background."""
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx", "--vdb-grid", "affine")
+    lo, hi = np.array([-7, -5, -9]), np.array([-3, -2, -6])
+    assert s.dims == tuple(int(v) for v in hi - lo + 1)
+    want = np.full(tuple((hi - lo + 1)[::-1]), 1.5, np.float32)
+    for x in range(lo[0], hi[0] + 1):
+        for y in range(lo[1], hi[1] + 1):
+            for z in range(lo[2], hi[2] + 1):
+                if (x + y + z) % 2 == 0:
+                    want[z - lo[2], y - lo[1], x - lo[0]] = x - 2 * y + 0.5 * z
+                elif (x - y) % 3 == 0:
+                    want[z - lo[2], y - lo[1], x - lo[0]] = 42.0
+    np.testing.assert_array_equal(s.level_array(0), want)
+    vdb = np.array([[0.6, 0.3, 0.0, 0.0], [-0.2, 0.9, 0.1, 0.0], [0.05, -0.1, 1.7, 0.0],
+                    [-12.0, 7.5, 101.0, 1.0]])
+    world = lambda ijk: np.append(ijk, 1.0) @ vdb  # noqa: E731
+    m = s.patient_matrix
+    for ijk in ([0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [4, 3, 3], [2, 1, 3]):
+        np.testing.assert_allclose(m @ np.append(ijk, 1.0), world(lo + np.array(ijk)), atol=1e-9)
+
+
+def test_openvdb_tiles_and_inactive_values(tmp_path):
+    """The "tiles" grid: an active 8^3 tile is part of the bbox and reads as its value; an
+    inactive tile inside the bbox reads as its own value (7), not the background (0), as
+    OpenVDB's accessors and samplers read it; space no node covers reads as the background."""
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    s = prefilter(tmp_path / "g.vdb", tmp_path / "g.gvx", "--vdb-grid", "tiles")
+    assert s.dims == (17, 8, 8)
+    want = np.zeros((8, 8, 17), np.float32)  # [z + 8, y, x - 8]
+    want[:, :, 0:8] = 2.5
+    want[:, :, 8:16] = 7.0
+    want[7, 7, 16] = 9.0
+    np.testing.assert_array_equal(s.level_array(0), want)
+    m = np.eye(4)
+    m[:3, 3] = [8, 0, -8]
+    np.testing.assert_allclose(s.patient_matrix, m)

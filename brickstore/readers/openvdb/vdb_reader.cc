@@ -1,7 +1,7 @@
 // OpenVDB reader: one float or double grid of a .vdb file becomes a dense float32 volume over the
-// grid's active-voxel bounding box; inactive space (tiles or voxels that are off, and untouched
-// space) reads as the grid's background value. double grids are converted to float32, which is
-// not lossless (documented; no store type holds doubles).
+// grid's active-voxel bounding box; each voxel reads as the tree's value there (copyToDense): an
+// inactive voxel or tile as the value it holds, untouched space as the background. double grids
+// are converted to float32, which is not lossless (documented; no store type holds doubles).
 //
 // Geometry: VDB world space is taken as LPS millimetres. Store voxel (i, j, k) is VDB index
 // coordinate bbox.min + (i, j, k) (VDB index coordinates name voxel centres, as DICOM and NIfTI
@@ -60,7 +60,8 @@ Status OpenVdb(const std::string& path, const InputOptions& opt, std::unique_ptr
       names += (names.empty() ? "" : ", ") + std::string("'") + *it + "'";
     }
     if (want.empty()) {
-      // The first float or double grid, by metadata only (nothing loaded yet).
+      // The first float or double grid by name (io::File keeps its grids in a map by name, not
+      // in file order), by metadata only (nothing loaded yet).
       openvdb::GridPtrVecPtr metas = file.readAllGridMetadata();
       for (const auto& g : *metas) {
         if (g->isType<openvdb::FloatGrid>() || g->isType<openvdb::DoubleGrid>()) {

@@ -5,6 +5,15 @@
 //       voxel size 0.5, then translation (10, -20, 30).
 //   "dens64" (double): the same voxels and transform.
 //   "labels" (int32): one active voxel (unsupported type).
+//   "affine" (float, background 1.5): voxel (x, y, z), x in [-7, -3], y in [-5, -2], z in
+//       [-9, -6] (all index bounds negative), is active when (x + y + z) is even, with value
+//       x - 2y + 0.5z; of the others, those with (x - y) % 3 == 0 are inactive with value 42
+//       (not the background); transform: the affine map with rows (0.6, 0.3, 0, 0),
+//       (-0.2, 0.9, 0.1, 0), (0.05, -0.1, 1.7, 0), (-12, 7.5, 101, 1) (OpenVDB's row-vector
+//       convention: world = (x, y, z, 1) * M).
+//   "tiles" (float, background 0, unit transform): an active 8^3 tile of 2.5 over [8, 15] x
+//       [0, 7] x [-8, -1], an inactive 8^3 tile of 7 over [16, 23] x [0, 7] x [-8, -1] and one
+//       active voxel of 9 at (24, 7, -1).
 #include <openvdb/openvdb.h>
 
 #include <cstdio>
@@ -36,7 +45,28 @@ int main(int argc, char** argv) {
   auto i = openvdb::Int32Grid::create(0);
   i->getAccessor().setValueOn(openvdb::Coord(1, 2, 3), 7);
   i->setName("labels");
-  openvdb::GridPtrVec grids{f, d, i};
+
+  auto aff = openvdb::FloatGrid::create(1.5f);
+  auto aa = aff->getAccessor();
+  for (int x = -7; x <= -3; ++x)
+    for (int y = -5; y <= -2; ++y)
+      for (int z = -9; z <= -6; ++z) {
+        if (((x + y + z) % 2 + 2) % 2 == 0)
+          aa.setValueOn(openvdb::Coord(x, y, z), float(x - 2 * y + 0.5 * z));
+        else if (((x - y) % 3 + 3) % 3 == 0)
+          aa.setValueOff(openvdb::Coord(x, y, z), 42.0f);
+      }
+  const openvdb::math::Mat4d m(0.6, 0.3, 0.0, 0.0, -0.2, 0.9, 0.1, 0.0, 0.05, -0.1, 1.7, 0.0,
+                               -12.0, 7.5, 101.0, 1.0);
+  aff->setTransform(openvdb::math::Transform::createLinearTransform(m));
+  aff->setName("affine");
+
+  auto t = openvdb::FloatGrid::create(0.0f);
+  t->tree().addTile(1, openvdb::Coord(8, 0, -8), 2.5f, true);
+  t->tree().addTile(1, openvdb::Coord(16, 0, -8), 7.0f, false);
+  t->getAccessor().setValueOn(openvdb::Coord(24, 7, -1), 9.0f);
+  t->setName("tiles");
+  openvdb::GridPtrVec grids{f, d, i, aff, t};
   openvdb::io::File(argv[1]).write(grids);
   return 0;
 }
