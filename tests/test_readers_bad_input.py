@@ -404,6 +404,20 @@ def test_vdb_unsupported_grid_type(tmp_path):
     assert os.listdir(outdir) == []
 
 
+def test_vdb_double_beyond_float32(tmp_path):
+    """A double grid's value beyond the float32 range is refused as float64 NIfTI's is, naming
+    the value, not as a NaN or infinity (converting it to float was undefined behaviour)."""
+    run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
+    outdir = tmp_path / "out"
+    outdir.mkdir()
+    r = run([tool("gvx-prefilter"), tmp_path / "g.vdb", "-o", outdir / "x.gvx", "--vdb-grid", "big64",
+             "--quiet"], check=False)
+    assert r.returncode == 1, r.stderr
+    for w in ("g.vdb", "1e+300", "slice 0", "overflows float32"):
+        assert w in r.stderr
+    assert "NaN" not in r.stderr and os.listdir(outdir) == []
+
+
 def test_vdb_truncated(tmp_path):
     run([tool("gvx-vdb-testgen"), tmp_path / "g.vdb"])
     with open(tmp_path / "g.vdb", "r+b") as f:

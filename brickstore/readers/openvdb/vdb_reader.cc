@@ -1,7 +1,8 @@
 // OpenVDB reader: one float or double grid of a .vdb file becomes a dense float32 volume over the
 // grid's active-voxel bounding box; each voxel reads as the tree's value there (copyToDense): an
 // inactive voxel or tile as the value it holds, untouched space as the background. double grids
-// are converted to float32, which is not lossless (documented; no store type holds doubles).
+// are converted to float32, which is not lossless (documented; no store type holds doubles), and
+// a value beyond the float32 range is an error.
 //
 // Geometry: VDB world space is taken as LPS millimetres. Store voxel (i, j, k) is VDB index
 // coordinate bbox.min + (i, j, k) (VDB index coordinates name voxel centres, as DICOM and NIfTI
@@ -13,6 +14,11 @@
 #include <openvdb/io/File.h>
 #include <openvdb/openvdb.h>
 #include <openvdb/tools/Dense.h>
+
+#include <cmath>
+#include <cstdio>
+#include <string>
+#include <vector>
 
 #include "brickstore/readers/input.h"
 
@@ -28,9 +34,37 @@ class VdbSource : public SlabSource {
       openvdb::CoordBBox slab(openvdb::Coord(lo.x(), lo.y(), lo.z() + int(z0)),
                               openvdb::Coord(bbox_.max().x(), bbox_.max().y(),
                                              lo.z() + int(z0 + count) - 1));
-      openvdb::tools::Dense<float, openvdb::tools::LayoutXYZ> dense(slab, static_cast<float*>(dst));
-      if (float_grid_) openvdb::tools::copyToDense(*float_grid_, dense);
-      else openvdb::tools::copyToDense(*double_grid_, dense);
+      if (float_grid_) {
+        openvdb::tools::Dense<float, openvdb::tools::LayoutXYZ> dense(slab,
+                                                                      static_cast<float*>(dst));
+        openvdb::tools::copyToDense(*float_grid_, dense);
+        return Status::Ok();
+      }
+      // A double grid goes through a double slice, so that a value beyond float32 is named
+      // (converting it to float is undefined behaviour) as the other readers name it.
+      const size_t slice_voxels = size_t(info_.dims[0]) * info_.dims[1];
+      scratch_.resize(slice_voxels);
+      for (uint32_t i = 0; i < count; ++i) {
+        const int z = lo.z() + int(z0 + i);
+        openvdb::CoordBBox one(openvdb::Coord(lo.x(), lo.y(), z),
+                               openvdb::Coord(bbox_.max().x(), bbox_.max().y(), z));
+        openvdb::tools::Dense<double, openvdb::tools::LayoutXYZ> dense(one, scratch_.data());
+        openvdb::tools::copyToDense(*double_grid_, dense);
+        float* out = static_cast<float*>(dst) + i * slice_voxels;
+        for (size_t v = 0; v < slice_voxels; ++v) {
+          const double d = scratch_[v];
+          // From 2^128 - 2^103 on (half an ulp past FLT_MAX) a double rounds to infinity.
+          if (std::fabs(d) >= 0x1.ffffffp+127 && std::isfinite(d)) {
+            char b[32];
+            std::snprintf(b, sizeof b, "%.6g", d);
+            return Status::Error(path_ + ": value " + b + " at slice " + std::to_string(z0 + i) +
+                                 " of grid '" + grid_name_ +
+                                 "' overflows float32, the store's type for double grids "
+                                 "(|value| <= 3.4e+38)");
+          }
+          out[v] = float(d);  // NaN and infinities stay so; the pre-filter refuses them
+        }
+      }
     } catch (const std::exception& e) {
       return Status::Error(path_ + ": reading grid '" + grid_name_ + "': " + e.what());
     }
@@ -42,6 +76,7 @@ class VdbSource : public SlabSource {
   openvdb::DoubleGrid::Ptr double_grid_;
   openvdb::CoordBBox bbox_;
   VolumeInfo info_;
+  std::vector<double> scratch_;  // one slice of a double grid
 };
 
 }  // namespace

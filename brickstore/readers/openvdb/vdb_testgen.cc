@@ -14,6 +14,8 @@
 //   "tiles" (float, background 0, unit transform): an active 8^3 tile of 2.5 over [8, 15] x
 //       [0, 7] x [-8, -1], an inactive 8^3 tile of 7 over [16, 23] x [0, 7] x [-8, -1] and one
 //       active voxel of 9 at (24, 7, -1).
+//   "big64" (double, background 0, unit transform): active voxels of 1 at (0, 0, 0), 1e300 at
+//       (1, 0, 0) and -1e39 at (0, 0, 1), beyond the float32 range.
 #include <openvdb/openvdb.h>
 
 #include <cstdio>
@@ -66,7 +68,14 @@ int main(int argc, char** argv) {
   t->tree().addTile(1, openvdb::Coord(16, 0, -8), 7.0f, false);
   t->getAccessor().setValueOn(openvdb::Coord(24, 7, -1), 9.0f);
   t->setName("tiles");
-  openvdb::GridPtrVec grids{f, d, i, aff, t};
+
+  auto big = openvdb::DoubleGrid::create(0.0);
+  auto ba = big->getAccessor();
+  ba.setValueOn(openvdb::Coord(0, 0, 0), 1.0);
+  ba.setValueOn(openvdb::Coord(1, 0, 0), 1e300);
+  ba.setValueOn(openvdb::Coord(0, 0, 1), -1e39);
+  big->setName("big64");
+  openvdb::GridPtrVec grids{f, d, i, aff, t, big};
   openvdb::io::File(argv[1]).write(grids);
   return 0;
 }
