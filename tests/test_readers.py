@@ -9,6 +9,7 @@ compared with nibabel's affine (RAS -> LPS by negating the first two rows), Simp
 headers, and pydicom's positions and orientations.
 """
 
+import json
 import os
 import shutil
 
@@ -920,3 +921,47 @@ def test_openvdb_tiles_and_inactive_values(tmp_path):
     m = np.eye(4)
     m[:3, 3] = [8, 0, -8]
     np.testing.assert_allclose(s.patient_matrix, m)
+
+
+# ------------------------------------------------------------------ raw
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "int16", "uint16", "float32"])
+@pytest.mark.parametrize("order", ["little", "big"])
+def test_raw_sidecar_matches_numpy(tmp_path, dtype, order):
+    """Raw voxels with every sidecar key: byte order, a header skip, non-cubic dims, an oblique
+    direction (columns are the voxel axes: a transposed matrix would differ), spacing, origin,
+    and the copied fields. Level 0 equals numpy's reading of the same bytes; the matrix equals
+    direction @ diag(spacing) with the origin as its last column. The sidecar is found as
+    scan.json beside scan.raw."""
+    rng = np.random.default_rng(41)
+    kji = rng.integers(0, 250, size=(5, 7, 9))
+    if dtype == "int16":
+        kji = kji * 120 - 15000
+    elif dtype == "uint16":
+        kji = kji * 260 + 7
+    kji = kji.astype(dtype)
+    if dtype == "float32":
+        kji = kji * np.float32(-0.37) + np.float32(1e-3)
+    header = bytes(range(37))
+    (tmp_path / "scan.raw").write_bytes(header + kji.astype(kji.dtype.newbyteorder("<" if order == "little" else ">")).tobytes())
+    direction = oblique_affine(spacing=(1, 1, 1))[:3, :3]
+    spacing, origin = [0.8, 1.3, 2.1], [-12.5, 33.0, 7.25]
+    (tmp_path / "scan.json").write_text(json.dumps({
+        "dims": [9, 7, 5], "dtype": dtype, "spacing": spacing, "origin": origin,
+        "direction": [float(v) for v in direction.ravel()], "byte_order": order,
+        "header_bytes": len(header), "modality": "MR", "description": "knee T1",
+        "rescale": {"slope": 2.5, "intercept": -4}, "window": {"center": 90, "width": 60}}))
+    s = prefilter(tmp_path / "scan.raw", tmp_path / "scan.gvx")
+    assert s.dims == (9, 7, 5) and s.dtype == np.dtype(dtype)
+    np.testing.assert_array_equal(s.level_array(0), kji)
+    want = np.eye(4)
+    want[:3, :3] = direction @ np.diag(spacing)
+    want[:3, 3] = origin
+    np.testing.assert_allclose(s.patient_matrix, want, atol=1e-12)
+    for ijk in ([1, 0, 0], [0, 1, 0], [0, 0, 1], [8, 6, 4]):  # voxel centres, as documented
+        np.testing.assert_allclose(s.patient_matrix @ np.append(ijk, 1.0),
+                                   np.append(origin + direction @ (np.array(ijk) * spacing), 1.0))
+    assert (s.meta["modality"], s.meta["description"]) == ("MR", "knee T1")
+    assert (s.rescale_slope, s.rescale_intercept) == (2.5, -4.0)
+    assert (s.window_center, s.window_width) == (90.0, 60.0)
