@@ -1,6 +1,7 @@
 """Bad input to the readers: each case must fail with a non-zero exit, a message that names the
 file (or folder) and the problem, and leave nothing (no store, no temporary file) behind."""
 
+import json
 import os
 import stat
 
@@ -384,6 +385,17 @@ def test_raw_header_bytes_out_of_range(tmp_path, header_bytes, words):
     (tmp_path / "h.raw.json").write_text(
         '{"dims": [5, 4, 3], "dtype": "uint8", "header_bytes": %s}' % header_bytes)
     fails(tmp_path, tmp_path / "h.raw", "h.raw", *words)
+
+
+@pytest.mark.parametrize("key, value", [("spacing", [0.5, 0.5, 2.0, 3.0]), ("spacing", [0.5, 0.5]),
+                                        ("origin", [1, 2, 3, 4]), ("origin", 5),
+                                        ("direction", [1, 0, 0, 0, 1, 0, 0, 0, 1, 0])])
+def test_raw_geometry_arrays_of_the_wrong_length(tmp_path, key, value):
+    """spacing and origin are three numbers and direction nine: a fourth spacing (a 4-D
+    pixdim copied over) is not silently dropped."""
+    (tmp_path / "g.raw").write_bytes(bytes(60))
+    (tmp_path / "g.raw.json").write_text(json.dumps({"dims": [5, 4, 3], "dtype": "uint8", key: value}))
+    fails(tmp_path, tmp_path / "g.raw", "g.raw.json", f'"{key}" must')
 
 
 def test_float64_beyond_float32(tmp_path):

@@ -54,14 +54,25 @@ Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* 
                            "' (use uint8, int16, uint16 or float32)");
     double spacing[3] = {1, 1, 1}, origin[3] = {0, 0, 0};
     double dir[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
-    if (j.contains("spacing"))
-      for (int a = 0; a < 3; ++a) spacing[a] = j["spacing"].at(a).get<double>();
+    // Exactly as many numbers as the geometry has: a fourth spacing (a 4-D pixdim copied over)
+    // is an error, not dropped.
+    auto numbers = [&](const char* key, size_t n) {
+      return j[key].is_array() && j[key].size() == n;
+    };
+    if (j.contains("spacing")) {
+      if (!numbers("spacing", 3))
+        return Status::Error(sidecar + ": \"spacing\" must be an array of 3 positive numbers");
+      for (int a = 0; a < 3; ++a) spacing[a] = j["spacing"][a].get<double>();
+    }
     for (double s : spacing)
       if (!(s > 0)) return Status::Error(sidecar + ": \"spacing\" must be positive");
-    if (j.contains("origin"))
-      for (int a = 0; a < 3; ++a) origin[a] = j["origin"].at(a).get<double>();
+    if (j.contains("origin")) {
+      if (!numbers("origin", 3))
+        return Status::Error(sidecar + ": \"origin\" must be an array of 3 numbers");
+      for (int a = 0; a < 3; ++a) origin[a] = j["origin"][a].get<double>();
+    }
     if (j.contains("direction")) {
-      if (j["direction"].size() != 9)
+      if (!numbers("direction", 9))
         return Status::Error(sidecar + ": \"direction\" must have 9 numbers");
       for (int a = 0; a < 9; ++a) dir[a] = j["direction"][a].get<double>();
     }
