@@ -1105,3 +1105,98 @@ def test_level0_copies_are_checked_when_looked_up_without_verify(tmp_path):
     with pytest.raises(ValueError, match=rf"level-0 entries of variant max differ \(brick "
                                          rf"\(0, {key[0]}, {key[1]}, {key[2]}\)\)"):
         t.brick(0, *key, "max")
+
+
+def mip_reference(a, kind):
+    """One level of the pyramid by the rule of docs/brick-format.md ("Mip rule"), written
+    independently of gvx_client's reduce2/pool2: voxel v takes the level-l voxels 2v + d,
+    d in {0, 1}^3, that exist (not separably); the mean sums them exactly (int64 or float64)
+    and rounds half away from zero for integers; max/min take their extreme. ``a`` is [z, y, x]."""
+    out_shape = tuple((n + 1) // 2 for n in a.shape)
+    wide = np.int64 if np.issubdtype(a.dtype, np.integer) else np.float64
+    total = np.zeros(out_shape, wide)
+    count = np.zeros(out_shape, np.int64)
+    ext = a[0::2, 0::2, 0::2].copy()  # voxel 2v always exists
+    op = np.maximum if kind == "max" else np.minimum
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                part = a[dz::2, dy::2, dx::2]  # the v whose 2v + d exists
+                sl = tuple(slice(0, n) for n in part.shape)
+                total[sl] += part.astype(wide)
+                count[sl] += 1
+                ext[sl] = op(ext[sl], part)
+    if kind != "mean":
+        return ext
+    if wide is np.float64:
+        return (total / count).astype(np.float32)
+    pos = (2 * total + count) // (2 * count)
+    neg = -((-2 * total + count) // (2 * count))
+    return np.where(total >= 0, pos, neg).astype(a.dtype)
+
+
+EXTREME_VALUES = {np.uint8: (0, 255), np.int16: (-32768, 32767), np.uint16: (0, 65535),
+                  np.float32: (-3.0e38, 3.0e38)}
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint16, np.float32])
+def test_every_brick_of_every_pyramid_matches_the_documented_rule(tmp_path, dtype):
+    """37 x 50 x 23 voxels (odd on two axes, so every edge case of the mip rule occurs), with the
+    dtype's extreme values and halves that round: every brick of every level and variant, apron
+    included, equals the numpy rule; each entry's range is exactly the range rule (its own stored
+    voxels united with its children's ranges), so it bounds every level-0 voxel below it, which
+    is what empty-space skipping relies on; the flags follow from the voxels and the range."""
+    rng = np.random.default_rng(17)
+    lo, hi = EXTREME_VALUES[dtype]
+    if dtype == np.float32:
+        arr = (rng.standard_normal((23, 50, 37)) * 1000).astype(np.float32)
+        arr[rng.random(arr.shape) < 0.01] = np.float32(hi)
+        arr[rng.random(arr.shape) < 0.01] = np.float32(lo)
+        arr[0, 0, :8] = np.float32(1e-42)  # subnormals
+    else:
+        arr = rng.integers(lo, int(hi) + 1, size=(23, 50, 37)).astype(dtype)
+        arr[rng.random(arr.shape) < 0.05] = hi
+        arr[rng.random(arr.shape) < 0.05] = lo
+        arr[:, :, 3:5] = np.array([hi, lo], dtype)  # pairs whose mean is .5 off a whole number
+    arr[10:23, 20:50, 16:37] = arr.flat[5]  # constant bricks and subtrees
+    raw = tmp_path / "p.raw"
+    write_raw(raw, arr)
+    out = tmp_path / "p.gvx"
+    run([tool("gvx-prefilter"), raw, "-o", out, "--brick", "8", "--quiet"])
+    s = Store(str(out), verify=True)
+    n, a, side = s.brick_size, s.apron, s.side
+    assert s.dtype == dtype and s.dims == (37, 50, 23)
+    ranges = {}
+    for name in s.variant_names:
+        level = arr
+        for l in range(s.num_levels):
+            lv = s.levels[l]
+            assert tuple(lv.dims) == level.shape[::-1]
+            for bz in range(lv.bricks[2]):
+                for by in range(lv.bricks[1]):
+                    for bx in range(lv.bricks[0]):
+                        b = s.brick(l, bx, by, bz, name)
+                        idx = [np.clip(np.arange(c * n - a, c * n - a + side), 0, d - 1)
+                               for c, d in ((bz, level.shape[0]), (by, level.shape[1]), (bx, level.shape[2]))]
+                        np.testing.assert_array_equal(b, level[np.ix_(*idx)], err_msg=f"{name} l{l} {bx},{by},{bz}")
+                        rmin, rmax = float(b.min()), float(b.max())
+                        for cz in (2 * bz, 2 * bz + 1):
+                            for cy in (2 * by, 2 * by + 1):
+                                for cx in (2 * bx, 2 * bx + 1):
+                                    if l > 0 and (cx, cy, cz) in ranges.get((name, l - 1), {}):
+                                        c = ranges[(name, l - 1)][(cx, cy, cz)]
+                                        rmin, rmax = min(rmin, c[0]), max(rmax, c[1])
+                        ranges.setdefault((name, l), {})[(bx, by, bz)] = (rmin, rmax)
+                        e = s.entry(l, bx, by, bz, name)
+                        assert (float(e["min"]), float(e["max"])) == (rmin, rmax)
+                        # Every level-0 voxel of the brick's footprint is within its range.
+                        f = 2**l
+                        foot = arr[bz * n * f:(bz + 1) * n * f, by * n * f:(by + 1) * n * f,
+                                   bx * n * f:(bx + 1) * n * f]
+                        assert e["min"] <= foot.min() and e["max"] >= foot.max()
+                        assert bool(e["flags"] & 1) == bool(b.min() == b.max())
+                        assert bool(e["flags"] & 2) == (rmin == rmax)
+            level = mip_reference(level, name)
+    for name in s.variant_names:
+        root = s.entry(s.num_levels - 1, 0, 0, 0, name)
+        assert (root["min"], root["max"]) == (arr.min(), arr.max()) == (s.value_min, s.value_max)
