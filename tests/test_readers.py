@@ -198,6 +198,33 @@ def test_nifti_types(tmp_path, dtype, expect):
     np.testing.assert_array_equal(s.level_array(0), as_kji(data).astype(expect))
 
 
+@pytest.mark.parametrize("dtype,vals,slope,inter,expect", [
+    (np.int16, [-3000, 3000], 2, -5, np.int16),      # type range beyond int16: scanned, fits
+    (np.uint16, [0, 4000], 1, -1024, np.int16),      # CT kept as HU + 1024
+    (np.uint16, [0, 65535], 1, -1024, np.float32),   # fits neither 16-bit type
+    (np.int32, [-2**24, 2**24], 1, 0, np.float32),   # +-2^24: still exact in float32
+    (np.uint8, [0, 255], 2, 0, np.int16),
+    (np.uint8, [3, 200], -1, 255, np.uint8),
+    (np.int8, [-128, 127], 1, 128, np.uint8),
+    (np.uint32, [0, 70000], 1, 0, np.float32),
+])
+def test_nifti_integer_scaling_takes_the_smallest_type_of_the_range(tmp_path, dtype, vals, slope,
+                                                                    inter, expect):
+    """An integer slope and intercept keep integers: the store type is the smallest that holds
+    the scaled range of the values (the type table of docs/input-formats.md), and every value
+    equals nibabel's scaled one exactly."""
+    data = np.zeros((4, 3, 2), dtype)
+    data.flat[:2] = vals
+    img = nib.Nifti1Image(data, np.eye(4))
+    img.header.set_data_dtype(dtype)
+    img.header.set_slope_inter(slope, inter)
+    nib.save(img, tmp_path / "t.nii")
+    s = prefilter(tmp_path / "t.nii", tmp_path / "t.gvx")
+    assert s.dtype == np.dtype(expect)
+    want = as_kji(nib.load(tmp_path / "t.nii").get_fdata())
+    np.testing.assert_array_equal(s.level_array(0).astype(np.float64), want)
+
+
 def test_nifti_gz_and_scaling(tmp_path):
     rng = np.random.default_rng(5)
     data = rng.integers(0, 1000, size=(11, 9, 8)).astype(np.int16)
@@ -607,6 +634,27 @@ def test_dicom_ct_hu_int16_from_12bit(tmp_path):
     m, v = expected_from_pydicom(paths)
     np.testing.assert_array_equal(s.level_array(0), v)
     np.testing.assert_allclose(s.patient_matrix, m, atol=1e-6)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_dicom_bits_above_bits_stored_are_not_values(tmp_path, signed):
+    """BitsStored 12 of 16: the store type comes from the 12-bit range (int16 for unsigned pixels
+    minus 1024), and pixels with bits set above bit 11 are read as pydicom reads them (masked,
+    or sign-extended from bit 11), so they stay inside that range instead of wrapping."""
+    positions, iop = series_geometry(3)
+    px = [np.full((4, 5), 100, np.int64) for _ in range(3)]
+    px[1][0, :4] = [-5, 0x0FFB, 2047, -2048] if signed else [0xFFFF, 0x1000, 4095, 0xF064]
+    paths = write_series(tmp_path / "dcm", positions, iop, px, slope=1, intercept=-1024,
+                         signed=signed)
+    for p in paths:
+        ds = pydicom.dcmread(p)
+        ds.BitsStored, ds.HighBit = 12, 11
+        ds.save_as(p)
+    s = prefilter(tmp_path / "dcm", tmp_path / "d.gvx")
+    assert s.dtype == np.int16
+    _, want = expected_from_pydicom(paths)
+    np.testing.assert_array_equal(s.level_array(0), want)
+    assert want.min() >= (-2048 if signed else 0) - 1024 and want.max() <= (2047 if signed else 4095) - 1024
 
 
 def test_dicom_phi_only_with_keep_phi(tmp_path):
