@@ -353,6 +353,53 @@ def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tm
     assert sorted(f.name for f in tmp_path.iterdir()) == ["nohup.gvx", "v.raw", "v.raw.json"]
 
 
+# Plants symbolic links at the temporary names a tool would take for this pid (formats of
+# `pid` and `n`, the per-process counter), then execs the tool under the same pid.
+PLANT_THEN_EXEC = """
+import os, sys
+folder, victim, patterns = sys.argv[1], sys.argv[2], sys.argv[3].split(",")
+for pattern in patterns:
+    for n in range(4):
+        name = os.path.join(folder, pattern.format(pid=os.getpid(), n=n))
+        if not os.path.lexists(name):
+            os.symlink(victim, name)
+os.execv(sys.argv[4], sys.argv[4:])
+"""
+
+
+def test_writers_do_not_write_through_a_planted_temporary_name(tmp_path):
+    """The temporaries beside the output (.NAME.gvx.tmp-PID of the store writer,
+    .NAME.tmp-PID-N of AtomicFile) had predictable names and were opened without exclusive
+    creation: a symbolic link planted there (by anyone who can write the folder, while the tool
+    runs as root) was followed, its target truncated and given the store, and the link renamed
+    onto -o. Two runs in separate pid namespaces (two containers writing one volume, each tool
+    pid 1) shared one temporary the same way, and the first to commit had its store overwritten
+    by the other. Now the names cannot be guessed and are created exclusively: the planted
+    links and their target stay as they were, and the outputs are regular files."""
+    write_raw(tmp_path / "v.raw", np.arange(4096, dtype=np.uint16).reshape(16, 16, 16))
+    out = tmp_path / "o"
+    out.mkdir()
+    victim = tmp_path / "victim.txt"
+    victim.write_text("not yours")
+
+    def planted_run(patterns, argv):
+        r = subprocess.run([sys.executable, "-c", PLANT_THEN_EXEC, str(out), str(victim),
+                            ",".join(patterns), *[str(a) for a in argv]],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+
+    planted_run([".s.gvx.tmp-{pid}"],
+                [tool("gvx-prefilter"), tmp_path / "v.raw", "-o", out / "s.gvx", "--quiet"])
+    planted_run([".p.raw.tmp-{pid}-{n}", ".p.raw.json.tmp-{pid}-{n}"],
+                [tool("gvx-phantom"), "--dims", "8,8,8", "--quiet", "-o", out / "p.raw"])
+    assert victim.read_text() == "not yours"
+    for name in ("s.gvx", "p.raw", "p.raw.json"):
+        assert (out / name).is_file() and not (out / name).is_symlink(), name
+    assert Store(str(out / "s.gvx")).dims == (16, 16, 16)
+    links = [p for p in out.iterdir() if p.is_symlink()]
+    assert len(links) == 1 + 2 * 4 and all(os.readlink(p) == str(victim) for p in links)
+
+
 def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp_path):
     """gvx-phantom writes its raw volume to a hidden temporary: stopped by SIGINT or by the
     file-size limit (SIGXFSZ) it leaves neither the temporary nor a sidecar, and an earlier

@@ -3,11 +3,14 @@
 
 #include <fcntl.h>
 #include <signal.h>
+#include <sys/random.h>
 #include <sys/stat.h>
 #include <unistd.h>
 
 #include <atomic>
 #include <cerrno>
+#include <chrono>
+#include <cstdint>
 #include <cstring>
 #include <mutex>
 
@@ -97,6 +100,35 @@ std::string TemporaryPathFor(const std::string& path, const std::string& tag) {
   return dir + "." + base + "." + tag;
 }
 
+int CreateTemporaryFile(const std::string& path, mode_t mode, std::string* tmp, int* slot) {
+  static std::atomic<uint64_t> counter{0};
+  for (int attempt = 0; attempt < 100; ++attempt) {
+    uint64_t r = 0;
+    if (getrandom(&r, sizeof r, GRND_NONBLOCK) != ssize_t(sizeof r)) {
+      // No entropy yet (early boot): unpredictable enough with the clock, and O_EXCL keeps it
+      // safe either way.
+      const auto now = std::chrono::steady_clock::now().time_since_epoch().count();
+      r = uint64_t(now) * 0x9E3779B97F4A7C15ull + counter.fetch_add(1);
+    }
+    char hex[17];
+    std::snprintf(hex, sizeof hex, "%016llx", static_cast<unsigned long long>(r));
+    const std::string name = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()) + "-" + hex);
+    // Registered first, so that a signal between the open and the registration leaves nothing.
+    const int s = RegisterTemporaryFile(name);
+    const int fd = open(name.c_str(), O_CREAT | O_EXCL | O_NOFOLLOW | O_WRONLY | O_CLOEXEC, mode);
+    if (fd >= 0) {
+      *tmp = name;
+      *slot = s;
+      return fd;
+    }
+    const int err = errno;
+    UnregisterTemporaryFile(s);
+    errno = err;
+    if (err != EEXIST) return -1;
+  }
+  return -1;  // errno is EEXIST
+}
+
 void SyncParentDirectory(const std::string& path) {
   const size_t slash = path.find_last_of('/');
   const std::string dir = slash == std::string::npos ? "." : (slash == 0 ? "/" : path.substr(0, slash));
@@ -110,18 +142,18 @@ void SyncParentDirectory(const std::string& path) {
 AtomicFile::~AtomicFile() { Abort(); }
 
 Status AtomicFile::Open(const std::string& path) {
-  static std::atomic<unsigned> counter{0};
   Abort();
   GVX_RETURN_IF_ERROR(CheckReplaceable(path));
   path_ = path;
-  // Unique per process and per call, so concurrent writers never share a temporary.
-  tmp_ = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()) + "-" + std::to_string(counter++));
-  cleanup_slot_ = RegisterTemporaryFile(tmp_);
-  f_ = std::fopen(tmp_.c_str(), "wb");
   error_.clear();
+  // A fresh name, created exclusively: concurrent writers never share a temporary.
+  const int fd = CreateTemporaryFile(path, 0666, &tmp_, &cleanup_slot_);
+  if (fd < 0) return Status::Error(path + ": cannot create: " + std::strerror(errno));
+  f_ = fdopen(fd, "wb");
   if (!f_) {
     const int err = errno;
-    Forget();
+    close(fd);
+    Abort();
     return Status::Error(path + ": cannot create: " + std::strerror(err));
   }
   return Status::Ok();

@@ -5,6 +5,8 @@
 // has run. One AtomicFile is used by one thread at a time.
 #pragma once
 
+#include <sys/types.h>
+
 #include <cstdio>
 #include <string>
 
@@ -58,6 +60,14 @@ Status CheckReplaceable(const std::string& path);
 // listings skip it; rename is atomic only within one file system), NAME cut so the whole name
 // keeps within the file system's 255-byte limit.
 std::string TemporaryPathFor(const std::string& path, const std::string& tag);
+
+// Creates a new temporary file beside `path`, `.NAME.tmp-PID-RANDOM` (TemporaryPathFor; 16
+// random hex digits), with O_EXCL and O_NOFOLLOW: a name that exists already (a symbolic link
+// planted by someone who can write the folder, a run in another pid namespace with the same
+// pid) is never opened, another name is drawn instead. The name is registered for the signal
+// handlers before the file exists. Returns the descriptor (write-only, close-on-exec, `mode`
+// less the umask), `*tmp` and `*slot` set; or -1 with errno set and nothing registered.
+int CreateTemporaryFile(const std::string& path, mode_t mode, std::string* tmp, int* slot);
 
 // Installs handlers for SIGINT, SIGTERM, SIGHUP, SIGABRT, SIGSEGV, SIGBUS, SIGFPE, SIGXFSZ and
 // SIGXCPU that unlink the registered temporary files, then re-raise the signal with its default

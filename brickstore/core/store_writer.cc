@@ -18,7 +18,7 @@ namespace {
 constexpr uint64_t kWritebackChunk = 64ull << 20;
 
 // `path` is the output's own name: a failure removes the temporary, so a message naming it
-// (".NAME.gvx.tmp-PID") would point at a file that is not there.
+// (".NAME.gvx.tmp-PID-RANDOM") would point at a file that is not there.
 Status WriteAll(int fd, const void* data, size_t n, uint64_t offset, const std::string& path) {
   const uint8_t* p = static_cast<const uint8_t*>(data);
   while (n > 0) {
@@ -50,15 +50,10 @@ Status StoreWriter::Create(const std::string& path, const VolumeInfo& info, uint
     return Status::Error(path + ": cannot build a pyramid for these dims and brick size");
   w->pyramid_.variants = variants;
   w->path_ = path;
-  w->tmp_path_ = TemporaryPathFor(path, "tmp-" + std::to_string(getpid()));
   w->alignment_ = alignment;
   w->entries_.assign(w->pyramid_.entry_count(), BrickEntry{});
-  w->cleanup_slot_ = RegisterTemporaryFile(w->tmp_path_);
-  w->fd_ = open(w->tmp_path_.c_str(), O_CREAT | O_TRUNC | O_WRONLY | O_CLOEXEC, 0644);
-  if (w->fd_ < 0) {
-    UnregisterTemporaryFile(w->cleanup_slot_);
-    return Status::Error(path + ": cannot create output: " + std::strerror(errno));
-  }
+  w->fd_ = CreateTemporaryFile(path, 0644, &w->tmp_path_, &w->cleanup_slot_);
+  if (w->fd_ < 0) return Status::Error(path + ": cannot create output: " + std::strerror(errno));
   w->end_ = kHeaderBytes;
   *out = std::move(w);
   return Status::Ok();

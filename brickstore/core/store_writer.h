@@ -1,8 +1,9 @@
 // StoreWriter: writes one `.gvx` store atomically. Payloads go to a temporary file beside the
-// target (`.NAME.gvx.tmp-PID`); Commit() writes the index, metadata and header, fsyncs and
-// renames into place. Destroying an uncommitted writer removes the temporary file, and so does
-// the signal handler that InstallTemporaryCleanupHandlers() (atomic_file.h) sets up (interrupts and crashes alike), so a
-// failed, interrupted or crashed run leaves no store and no debris behind.
+// target (`.NAME.gvx.tmp-PID-RANDOM`, created exclusively: atomic_file.h); Commit() writes the
+// index, metadata and header, fsyncs and renames into place. Destroying an uncommitted writer
+// removes the temporary file, and so does the signal handler that
+// InstallTemporaryCleanupHandlers() (atomic_file.h) sets up (interrupts and crashes alike), so
+// a failed, interrupted or crashed run leaves no store and no debris behind.
 //
 // With `variants` = 3 the store is written as version 2 with a mean, max and min pyramid
 // (brick_format.h); the caller fills every variant's entries (EntryIndex) and points the max

@@ -5,7 +5,7 @@
 // reach a file outside the root; and a reader is served only if it opened the very file that
 // was stat-ed there (same device and inode), so a symlink renamed onto the name between the
 // stat and the open is never followed out of the root. Skipped: dotfiles (the writer's
-// `.NAME.gvx.tmp-PID`), names that break the pattern, anything that is not a regular file
+// `.NAME.gvx.tmp-PID-RANDOM`), names that break the pattern, anything that is not a regular file
 // (symlinks included), and files that StoreReader refuses or whose opening throws (one bad file
 // never takes the server down), stores whose metadata is not UTF-8 (GetVolume sends it as a
 // protobuf string), and stores with a brick or metadata too large for the send limit (no fetch
