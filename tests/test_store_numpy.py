@@ -400,6 +400,30 @@ def test_writers_do_not_write_through_a_planted_temporary_name(tmp_path):
     assert len(links) == 1 + 2 * 4 and all(os.readlink(p) == str(victim) for p in links)
 
 
+def test_prefilter_progress_in_a_log_is_a_line_every_tenth(tmp_path):
+    """With stderr a log file (not a terminal) gvx-prefilter drew no progress at all, so a long
+    run under a scheduler showed nothing until its summary. It now writes a plain line at each
+    tenth of the slices read, `gvx-prefilter: 30% (slice 12 of 40)`, ten lines however large
+    the input and no carriage returns; --quiet leaves them out (the summary stays)."""
+    write_raw(tmp_path / "v.raw", np.arange(16 * 16 * 40, dtype=np.uint16).reshape(40, 16, 16))
+    for quiet in (False, True):
+        log = tmp_path / "log.txt"
+        with open(log, "w") as f:
+            subprocess.run([tool("gvx-prefilter"), str(tmp_path / "v.raw"), "-o",
+                            str(tmp_path / "v.gvx"), "--brick", "8"] + ["--quiet"] * quiet,
+                           stderr=f, check=True, timeout=120)
+        text = log.read_text()
+        assert "\r" not in text, repr(text)
+        lines = text.splitlines()
+        progress = [ln for ln in lines if "% (slice" in ln]
+        assert lines[-2].startswith("gvx-prefilter: 16x16x40 uint16 -> "), lines
+        if quiet:
+            assert progress == [] and len(lines) == 2, lines
+            continue
+        assert progress == [f"gvx-prefilter: {10 * k}% (slice {4 * k} of 40)" for k in range(1, 11)]
+        assert lines[:10] == progress, lines
+
+
 def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp_path):
     """gvx-phantom writes its raw volume to a hidden temporary: stopped by SIGINT or by the
     file-size limit (SIGXFSZ) it leaves neither the temporary nor a sidecar, and an earlier

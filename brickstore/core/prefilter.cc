@@ -110,12 +110,23 @@ void MinMax(const T* p, size_t n, T* lo, T* hi) {
   MinMaxLoop(p, n, lo, hi);
 }
 
+// On a terminal a bar redrawn in place; elsewhere (a log file, a pipe) a plain line at each
+// tenth, so that a log shows how far a long run got in ten lines, not a hundred \r-joined ones.
 class Progress {
  public:
-  explicit Progress(bool on) : on_(on && isatty(2)) {}
-  void Update(double frac) {
-    if (!on_) return;
-    int pct = int(frac * 100);
+  explicit Progress(bool on) : on_(on), tty_(on && isatty(2)) {}
+  // `done` of `total` slices read.
+  void Update(uint64_t done, uint64_t total) {
+    if (!on_ || total == 0) return;
+    const int pct = int(done * 100 / total);
+    if (!tty_) {
+      if (pct / 10 == last_ / 10 || pct < 10) return;
+      last_ = pct;
+      std::fprintf(stderr, "gvx-prefilter: %d%% (slice %llu of %llu)\n", pct / 10 * 10,
+                   static_cast<unsigned long long>(done), static_cast<unsigned long long>(total));
+      std::fflush(stderr);
+      return;
+    }
     if (pct == last_) return;
     last_ = pct;
     int bar = pct / 4;
@@ -124,11 +135,11 @@ class Progress {
     std::fflush(stderr);
   }
   void Done() {
-    if (on_) std::fprintf(stderr, "\n");
+    if (tty_) std::fprintf(stderr, "\n");
   }
 
  private:
-  bool on_;
+  bool on_, tty_;
   int last_ = -1;
 };
 
@@ -505,7 +516,7 @@ Status Run(SlabSource& src, const PyramidGeometry& pyr, const PrefilterOptions& 
                                std::to_string(z));
     }
     GVX_RETURN_IF_ERROR(pyramid.Push(BrickVariant::kMean, 0, z, std::move(slice)));
-    progress->Update(double(z + 1) / info.dims[2]);
+    progress->Update(z + 1, info.dims[2]);
   }
   if (!pyramid.Complete()) return Status::Error("internal: pyramid incomplete after input");
   for (uint32_t v = 0; v < pyr.variants; ++v) {
