@@ -353,6 +353,42 @@ def test_prefilter_keeps_an_ignored_sighup_and_cleans_up_at_a_file_size_limit(tm
     assert sorted(f.name for f in tmp_path.iterdir()) == ["nohup.gvx", "v.raw", "v.raw.json"]
 
 
+def test_prefilter_failed_or_terminated_keeps_the_earlier_store(tmp_path):
+    """An earlier store under -o is kept byte for byte when a run onto it fails: a write the
+    file system refuses (the file-size limit with SIGXFSZ ignored, so that pwrite fails as on a
+    full disk) exits 1 naming -o and the cause, and SIGTERM while the temporary is written
+    ends the run by the signal; neither leaves a temporary beside it."""
+    import resource
+    import signal
+
+    src = tmp_path / "in"
+    src.mkdir()
+    write_raw(src / "small.raw", np.arange(4096, dtype=np.uint16).reshape(16, 16, 16))
+    arr = np.random.default_rng(4).integers(0, 4000, size=(128, 128, 128)).astype(np.uint16)
+    write_raw(src / "big.raw", arr)
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    out = out_dir / "s.gvx"
+    run([tool("gvx-prefilter"), src / "small.raw", "-o", out, "--quiet"])
+    before = out.read_bytes()
+
+    def small_files_no_signal():
+        resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+    r = subprocess.run([tool("gvx-prefilter"), str(src / "big.raw"), "-o", str(out), "--quiet"],
+                       preexec_fn=small_files_no_signal, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 1, (r.returncode, r.stderr)
+    assert f"gvx-prefilter: {out}: write failed: File too large" in r.stderr, r.stderr
+    assert os.listdir(out_dir) == ["s.gvx"] and out.read_bytes() == before
+
+    argv = [tool("gvx-prefilter"), src / "big.raw", "-o", out, "--quiet", "--brick", "8",
+            "--codec", "zstd", "--level", "19"]
+    assert signal_while_writing(argv, out_dir, ".s.gvx.tmp-*", signal.SIGTERM, 60) == -signal.SIGTERM
+    assert os.listdir(out_dir) == ["s.gvx"] and out.read_bytes() == before
+
+
 # Plants symbolic links at the temporary names a tool would take for this pid (formats of
 # `pid` and `n`, the per-process counter), then execs the tool under the same pid.
 PLANT_THEN_EXEC = """
