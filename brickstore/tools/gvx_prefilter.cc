@@ -3,8 +3,8 @@
 //                [--series NUMBER] [--quiet]
 // Pre-filters a scan into a brick store: the mean pyramid and, unless --no-extremes, the max and
 // min pyramids for MIP/MinIP (a version-2 store; --no-extremes writes version 1). Exit 0 on
-// success; 1 on bad input (message names the file and the problem, nothing is left behind); 2 on
-// bad usage.
+// success; 1 on bad input or a failed write (message names the file and the problem, nothing is
+// left behind, an earlier store at OUT is kept); 2 on bad usage.
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
