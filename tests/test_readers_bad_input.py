@@ -179,6 +179,18 @@ def test_library_crash_leaves_no_temporary_file(tmp_path):
     assert os.listdir(tmp_path / "out") == [], (r.returncode, r.stderr[-300:])
 
 
+def test_output_folder_is_tried_before_the_input_is_read(tmp_path):
+    """A missing output folder is named before the input is opened (reading a large DICOM
+    folder can take minutes): here the input does not exist either, and the error is the
+    output's. The probe it writes leaves nothing behind (fails() checks the folder is empty)."""
+    r = run([tool("gvx-prefilter"), tmp_path / "no_such_scan.nii", "-o",
+             tmp_path / "no_such_folder" / "x.gvx", "--quiet"], check=False)
+    assert r.returncode == 1, (r.returncode, r.stderr)
+    assert "no_such_folder/x.gvx: cannot create output: No such file or directory" in r.stderr, r.stderr
+    assert "no_such_scan" not in r.stderr, r.stderr
+    fails(tmp_path, tmp_path / "no_such_scan.nii", "no_such_scan")
+
+
 def test_nifti_truncated(tmp_path):
     p = tmp_path / "t.nii"
     nib.save(nib.Nifti1Image(np.zeros((10, 10, 10), np.int16), np.eye(4)), p)
@@ -385,6 +397,16 @@ def test_raw_header_bytes_out_of_range(tmp_path, header_bytes, words):
     (tmp_path / "h.raw.json").write_text(
         '{"dims": [5, 4, 3], "dtype": "uint8", "header_bytes": %s}' % header_bytes)
     fails(tmp_path, tmp_path / "h.raw", "h.raw", *words)
+
+
+@pytest.mark.parametrize("width", [0, -400])
+def test_raw_window_without_a_positive_width(tmp_path, width):
+    """A sidecar window of width 0 or less was stored as given; the renderers ignore such a
+    window, so it is an error in the sidecar, named."""
+    (tmp_path / "w.raw").write_bytes(bytes(60))
+    (tmp_path / "w.raw.json").write_text(
+        json.dumps({"dims": [5, 4, 3], "dtype": "uint8", "window": {"center": 40, "width": width}}))
+    fails(tmp_path, tmp_path / "w.raw", "w.raw.json", '"window" needs a width > 0')
 
 
 @pytest.mark.parametrize("key, value", [("spacing", [0.5, 0.5, 2.0, 3.0]), ("spacing", [0.5, 0.5]),

@@ -100,6 +100,10 @@ Status OpenRawWithSidecar(const std::string& path, std::unique_ptr<SlabSource>* 
       info.has_window = true;
       info.window_center = j["window"].at("center").get<double>();
       info.window_width = j["window"].at("width").get<double>();
+      // A width of 0 or less is no window (the renderers would ignore it): an error in the
+      // sidecar, not a value to keep in the store.
+      if (!(info.window_width > 0))
+        return Status::Error(sidecar + ": \"window\" needs a width > 0");
     }
   } catch (const std::exception& e) {
     return Status::Error(sidecar + ": " + e.what());

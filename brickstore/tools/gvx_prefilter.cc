@@ -5,6 +5,9 @@
 // min pyramids for MIP/MinIP (a version-2 store; --no-extremes writes version 1). Exit 0 on
 // success; 1 on bad input or a failed write (message names the file and the problem, nothing is
 // left behind, an earlier store at OUT is kept); 2 on bad usage.
+#include <unistd.h>
+
+#include <cerrno>
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -111,6 +114,23 @@ int main(int argc, char** argv) {
   if (const gvx::Status rs = gvx::CheckReplaceable(output); !rs.ok()) {
     std::fprintf(stderr, "gvx-prefilter: %s\n", rs.message().c_str());
     return 2;
+  }
+
+  // The output's folder is tried before the input is opened (a large DICOM folder can take
+  // minutes to read): a temporary is created there and removed again, so a missing or
+  // unwritable folder, or a read-only file system, is named at once, as the write would name it.
+  {
+    std::string probe;
+    int slot = -1;
+    const int fd = gvx::CreateTemporaryFile(output, 0600, &probe, &slot);
+    if (fd < 0) {
+      std::fprintf(stderr, "gvx-prefilter: %s: cannot create output: %s\n", output.c_str(),
+                   std::strerror(errno));
+      return 1;
+    }
+    close(fd);
+    unlink(probe.c_str());
+    gvx::UnregisterTemporaryFile(slot);
   }
 
   std::unique_ptr<gvx::SlabSource> src;
