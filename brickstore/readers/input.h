@@ -14,7 +14,7 @@ namespace gvx {
 
 struct InputOptions {
   bool keep_phi = false;  // keep patient name/ID in the store's metadata
-  std::string vdb_grid;   // OpenVDB: grid name (default: the first float grid)
+  std::string vdb_grid;   // OpenVDB: grid name (default: the float or double grid first by name)
   std::string dicom_series;  // DICOM: SeriesNumber to take when a folder holds several
 };
 
