@@ -248,7 +248,7 @@ TEST(VolumeCatalog, FindServesTheFileUnderTheIdNow) {
   ASSERT_TRUE(old_reader->ReadBrick(key, old_brick.data()).ok());
 
   // Another store (other dims, seed and brick size) under the same name. Prefilter writes
-  // `.v.gvx.tmp-PID` and renames it onto v.gvx.
+  // `.v.gvx.tmp-PID-RANDOM` and renames it onto v.gvx.
   po.dims[0] = 24;
   po.seed = 99;
   pf.brick_size = 4;
