@@ -80,6 +80,7 @@ add_library(gvx_store STATIC
   brickstore/core/store_writer.cc
   brickstore/core/store_reader.cc
   brickstore/core/prefilter.cc
+  brickstore/core/progress.cc
   brickstore/core/phantom.cc)
 find_package(Threads REQUIRED)
 target_link_libraries(gvx_store PUBLIC Threads::Threads)

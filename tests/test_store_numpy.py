@@ -460,6 +460,66 @@ def test_prefilter_progress_in_a_log_is_a_line_every_tenth(tmp_path):
         assert lines[:10] == progress, lines
 
 
+def on_a_terminal(argv, timeout=120):
+    """Runs argv with its stderr on a pseudo-terminal (stdout discarded) and returns what it
+    drew there, the terminal's \r\n turned back into \n; the exit status must be 0."""
+    import pty
+    import select
+
+    master, slave = pty.openpty()
+    try:
+        p = subprocess.Popen([str(a) for a in argv], stdin=subprocess.DEVNULL,
+                             stdout=subprocess.DEVNULL, stderr=slave)
+    finally:
+        os.close(slave)
+    out, deadline = b"", time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            if not select.select([master], [], [], 1)[0]:
+                continue
+            try:
+                b = os.read(master, 65536)
+            except OSError:  # EIO: the child's end is closed
+                break
+            if not b:
+                break
+            out += b
+    finally:
+        os.close(master)
+    assert p.wait(timeout=max(1, deadline - time.monotonic())) == 0, out
+    return out.decode().replace("\r\n", "\n")
+
+
+def test_prefilter_names_its_last_stage_in_a_log_and_on_a_terminal(tmp_path):
+    """After the last slice gvx-prefilter still writes the brick index, fsyncs and renames
+    (seconds on a GB-sized store), and its bar sat at 100% saying nothing meanwhile, as if
+    hung. A log now has the line `gvx-prefilter: writing the index and syncing` after the ten
+    progress lines and before the summary; on a terminal the bar's last redraw says the same
+    after its 100%. --quiet shows neither (the summary stays)."""
+    write_raw(tmp_path / "v.raw", np.arange(16 * 16 * 40, dtype=np.uint16).reshape(40, 16, 16))
+    argv = [tool("gvx-prefilter"), tmp_path / "v.raw", "-o", tmp_path / "v.gvx", "--brick", "8"]
+    r = subprocess.run([str(a) for a in argv], capture_output=True, text=True, check=True,
+                       timeout=120)
+    lines = r.stderr.splitlines()
+    assert lines[10] == "gvx-prefilter: writing the index and syncing", lines
+    assert lines[9] == "gvx-prefilter: 100% (slice 40 of 40)", lines
+    assert lines[11].startswith("gvx-prefilter: 16x16x40 uint16 -> "), lines
+    assert len(lines) == 13 and [ln for ln in lines if "syncing" in ln] == [lines[10]], lines
+
+    drawn = on_a_terminal(argv)
+    bar_line, rest = drawn.split("\n", 1)
+    redraws = bar_line.split("\r")
+    assert redraws[0] == "" and redraws[-2] == "  pre-filter [" + "#" * 25 + "] 100%", redraws
+    assert redraws[-1] == "  pre-filter [" + "#" * 25 + "] 100%, writing the index and syncing"
+    assert sum("syncing" in x for x in redraws) == 1, redraws
+    assert rest.startswith("gvx-prefilter: 16x16x40 uint16 -> ") and "\r" not in rest, drawn
+    assert "syncing" not in rest, drawn
+
+    quiet = on_a_terminal(argv + ["--quiet"])
+    assert quiet.startswith("gvx-prefilter: 16x16x40 uint16 -> ") and "\r" not in quiet, quiet
+    assert "syncing" not in quiet and "pre-filter [" not in quiet, quiet
+
+
 def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp_path):
     """gvx-phantom writes its raw volume to a hidden temporary: stopped by SIGINT or by the
     file-size limit (SIGXFSZ) it leaves neither the temporary nor a sidecar, and an earlier

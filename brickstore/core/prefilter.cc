@@ -5,8 +5,6 @@
 // subtrees at the end, bottom-up, so that every brick bounds all finer data below it.
 #include "brickstore/core/prefilter.h"
 
-#include <unistd.h>
-
 #include <algorithm>
 #include <atomic>
 #include <chrono>
@@ -24,6 +22,7 @@
 
 #include "brickstore/core/codec.h"
 #include "brickstore/core/json_writer.h"
+#include "brickstore/core/progress.h"
 #include "brickstore/core/store_writer.h"
 #include "brickstore/core/thread_pool.h"
 
@@ -109,39 +108,6 @@ void MinMax(const T* p, size_t n, T* lo, T* hi) {
 #endif
   MinMaxLoop(p, n, lo, hi);
 }
-
-// On a terminal a bar redrawn in place; elsewhere (a log file, a pipe) a plain line at each
-// tenth, so that a log shows how far a long run got in ten lines, not a hundred \r-joined ones.
-class Progress {
- public:
-  explicit Progress(bool on) : on_(on), tty_(on && isatty(2)) {}
-  // `done` of `total` slices read.
-  void Update(uint64_t done, uint64_t total) {
-    if (!on_ || total == 0) return;
-    const int pct = int(done * 100 / total);
-    if (!tty_) {
-      if (pct / 10 == last_ / 10 || pct < 10) return;
-      last_ = pct;
-      std::fprintf(stderr, "gvx-prefilter: %d%% (slice %llu of %llu)\n", pct / 10 * 10,
-                   static_cast<unsigned long long>(done), static_cast<unsigned long long>(total));
-      std::fflush(stderr);
-      return;
-    }
-    if (pct == last_) return;
-    last_ = pct;
-    int bar = pct / 4;
-    std::fprintf(stderr, "\r  pre-filter [%.*s%*s] %3d%%", bar,
-                 "#########################", 25 - bar, "", pct);
-    std::fflush(stderr);
-  }
-  void Done() {
-    if (tty_) std::fprintf(stderr, "\n");
-  }
-
- private:
-  bool on_, tty_;
-  int last_ = -1;
-};
 
 template <typename T>
 class Pyramid {
@@ -686,7 +652,7 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
       out_path, info, opt.brick_size, opt.apron, opt.alignment, &writer,
       opt.extremes ? kVariantsWithExtremes : kVariantsMeanOnly));
   const PyramidGeometry pyr = writer->pyramid();
-  Progress progress(opt.progress);
+  Progress progress(opt.progress, "gvx-prefilter", "pre-filter");
   Status s;
   RunCounts n;
   switch (info.dtype) {
@@ -695,8 +661,9 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
     case DType::kUInt16: s = Run<uint16_t>(source, pyr, opt, writer.get(), &progress, &n); break;
     case DType::kFloat32: s = Run<float>(source, pyr, opt, writer.get(), &progress, &n); break;
   }
-  progress.Done();
-  if (!s.ok()) return s;  // writer's destructor removes the temporary file
+  if (!s.ok()) return s;  // writer's destructor removes the temporary file, progress's ends the bar
+  // The index, the fsync and the rename take seconds on a large store, after the last slice.
+  progress.Stage("writing the index and syncing");
   writer->ShareLevel0();
   CloseRanges(pyr, writer.get());
   const BrickEntry& root = writer->entry(pyr.total_bricks - 1);  // the mean root
@@ -716,6 +683,7 @@ Status Prefilter(SlabSource& source, const std::string& out_path, const Prefilte
   }
   std::string meta = BuildMetadataJson(info, pyr, opt, stats, source.ExtraMetadata());
   GVX_RETURN_IF_ERROR(writer->Commit(info, meta));
+  progress.Done();
   stats.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   stats.file_bytes = 0;
   if (FILE* f = std::fopen(out_path.c_str(), "rb")) {

@@ -24,7 +24,7 @@ struct PrefilterOptions {
   int codec_level = 1;
   uint32_t alignment = 4096;
   double memory_gb = 4.0;  // budget for slabs and in-flight bricks
-  bool progress = false;   // on stderr: a bar on a terminal, else a line a tenth
+  bool progress = false;   // on stderr: a bar on a terminal, else a line a tenth (progress.h)
   bool extremes = true;    // also the max and min pyramids (gvx-prefilter --no-extremes: off)
 };
 
