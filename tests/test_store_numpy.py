@@ -520,6 +520,41 @@ def test_prefilter_names_its_last_stage_in_a_log_and_on_a_terminal(tmp_path):
     assert "syncing" not in quiet and "pre-filter [" not in quiet, quiet
 
 
+def test_phantom_progress_in_a_log_is_a_line_every_tenth(tmp_path):
+    """gvx-phantom drew its percentage only on a terminal, so a `make run` or benchmark log
+    showed nothing while a large phantom was generated. With stderr not a terminal it now
+    writes what gvx-prefilter writes: a line when the slices generated first reach a new tenth
+    (here 16 slices at a time, 200 slices, so each tenth once), then `gvx-phantom: syncing the
+    volume to disk` before its `wrote` line; --quiet writes nothing at all."""
+    out = tmp_path / "p.raw"
+    r = subprocess.run([tool("gvx-phantom"), "--dims", "8,8,200", "-o", str(out)],
+                       capture_output=True, text=True, check=True, timeout=120)
+    assert "\r" not in r.stderr, repr(r.stderr)
+    lines = r.stderr.splitlines()
+    progress = [ln for ln in lines if "% (slice" in ln]
+    assert lines[:10] == progress and len(lines) == 12, lines
+    seen = []
+    for ln in progress:
+        pct, done = ln.removeprefix("gvx-phantom: ").removesuffix(" of 200)").split("% (slice ")
+        seen.append((int(pct), int(done)))
+    assert [pct for pct, _ in seen] == list(range(10, 101, 10)), lines
+    assert all(pct == done * 10 // 200 * 10 for pct, done in seen), lines
+    assert [d for _, d in seen] == sorted(set(d for _, d in seen)) and seen[-1][1] == 200, lines
+    assert lines[10] == "gvx-phantom: syncing the volume to disk", lines
+    assert lines[11] == f"gvx-phantom: wrote {out} (8x8x200 uint16) and {out}.json", lines
+
+    r = subprocess.run([tool("gvx-phantom"), "--dims", "8,8,200", "--quiet", "-o", str(out)],
+                       capture_output=True, text=True, check=True, timeout=120)
+    assert r.stderr == "", r.stderr
+
+    drawn = on_a_terminal([tool("gvx-phantom"), "--dims", "8,8,200", "-o", out])
+    bar_line, rest = drawn.split("\n", 1)
+    redraws = bar_line.split("\r")
+    assert redraws[-2] == "  phantom [" + "#" * 25 + "] 100%", redraws
+    assert redraws[-1] == "  phantom [" + "#" * 25 + "] 100%, syncing the volume to disk", redraws
+    assert rest == f"gvx-phantom: wrote {out} (8x8x200 uint16) and {out}.json\n", drawn
+
+
 def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp_path):
     """gvx-phantom writes its raw volume to a hidden temporary: stopped by SIGINT or by the
     file-size limit (SIGXFSZ) it leaves neither the temporary nor a sidecar, and an earlier

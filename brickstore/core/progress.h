@@ -1,6 +1,6 @@
-// Progress of a long tool run (gvx-prefilter's) on stderr. On a terminal a bar redrawn in
-// place; elsewhere (a log file, a pipe) a plain line at each tenth, so that a log shows how
-// far a long run got in ten lines, not a hundred \r-joined ones. The last stage
+// Progress of a long tool run (gvx-prefilter's, gvx-phantom's) on stderr. On a terminal a bar
+// redrawn in place; elsewhere (a log file, a pipe) a plain line at each tenth, so that a log
+// shows how far a long run got in ten lines, not a hundred \r-joined ones. The last stage
 // (writing an index, fsync, rename: seconds on a large file) is named, on the bar's line or on
 // a line of its own, so that a bar at 100% does not look hung. Off, it prints nothing.
 // One Progress is used by one thread at a time.

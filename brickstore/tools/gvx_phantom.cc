@@ -1,7 +1,9 @@
-// gvx-phantom --dims X,Y,Z [--dtype uint16] [--fov-mm F] [--seed S] -o NAME.raw
+// gvx-phantom --dims X,Y,Z [--dtype uint16] [--fov-mm F] [--seed S] [--quiet] -o NAME.raw
 // Generates the CT-like torso phantom out-of-core (a few slices at a time) into NAME.raw and
 // its sidecar NAME.raw.json, both written atomically (temporary file, then rename). The
 // thread pool generates the next chunk of slices while a writer thread writes the last one.
+// Progress on stderr is gvx-prefilter's (progress.h: a bar on a terminal, else a line at each
+// tenth of the slices), then the final fsync is named; --quiet prints nothing but errors.
 #include <strings.h>
 #include <unistd.h>
 
@@ -23,6 +25,7 @@
 #include "brickstore/core/brick_format.h"
 #include "brickstore/core/json_writer.h"
 #include "brickstore/core/phantom.h"
+#include "brickstore/core/progress.h"
 #include "brickstore/core/store_writer.h"
 
 namespace {
@@ -164,7 +167,8 @@ int main(int argc, char** argv) {
   gvx::AtomicFile raw;
   gvx::Status opened = raw.Open(out);
   if (!opened.ok()) { std::fprintf(stderr, "gvx-phantom: %s\n", opened.message().c_str()); return 1; }
-  const bool bar = !quiet && isatty(2);
+  // A bar on a terminal, else a line at each tenth of the slices generated (progress.h).
+  gvx::Progress progress(!quiet, "gvx-phantom", "phantom");
   std::thread writer;
   int cur = 0;
   for (uint32_t z = 0; z < info.dims[2] && raw.ok(); z += chunk) {
@@ -175,15 +179,17 @@ int main(int argc, char** argv) {
     // The writer thread is the file's only user while it runs (joined before the next one).
     writer = std::thread([&raw, &bufs, b = cur, bytes = slice * n] { raw.Write(bufs[b].data(), bytes); });
     cur ^= 1;
-    if (bar) std::fprintf(stderr, "\r  phantom %3d%%", int(100.0 * (z + n) / info.dims[2]));
+    progress.Update(z + n, info.dims[2]);
   }
   if (writer.joinable()) writer.join();
-  if (bar) std::fprintf(stderr, "\n");
+  if (raw.ok()) progress.Stage("syncing the volume to disk");
   // The volume's bytes reach the disk (the long part of its commit: seconds for a large one)
   // before its sidecar replaces an earlier one, so that a failed write (a full disk) or a
   // signal meanwhile leaves an earlier volume and its sidecar as they were, not the old volume
   // with the new sidecar or with none. Only the two renames below lie between them.
-  if (!raw.Sync()) {
+  const bool synced = raw.Sync();
+  progress.Done();
+  if (!synced) {
     const gvx::Status s = raw.Commit();  // reports the error and removes the temporary
     std::fprintf(stderr, "gvx-phantom: %s\n", s.message().c_str());
     return 1;
