@@ -555,6 +555,35 @@ def test_phantom_progress_in_a_log_is_a_line_every_tenth(tmp_path):
     assert rest == f"gvx-phantom: wrote {out} (8x8x200 uint16) and {out}.json\n", drawn
 
 
+def test_prefilter_output_that_is_a_symbolic_link_replaces_the_link(tmp_path):
+    """-o naming a symbolic link to a file replaces the link itself by the new store (a
+    regular file), as `mv` onto a link does; the file it pointed to, in another folder, is left
+    byte for byte, and no temporary is made or left beside it. A link to a folder is refused
+    as a folder is."""
+    write_raw(tmp_path / "v.raw", np.arange(8 * 8 * 8, dtype=np.uint16).reshape(8, 8, 8))
+    other = tmp_path / "other"
+    other.mkdir()
+    target = other / "earlier.gvx"
+    target.write_bytes(b"an earlier file, not a store\n")
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    link = out_dir / "v.gvx"
+    link.symlink_to(target)
+    run([tool("gvx-prefilter"), tmp_path / "v.raw", "-o", link, "--quiet"])
+    assert not link.is_symlink() and link.is_file(), os.lstat(link)
+    np.testing.assert_array_equal(Store(str(link), verify=True).level_array(0),
+                                  np.arange(512, dtype=np.uint16).reshape(8, 8, 8))
+    assert target.read_bytes() == b"an earlier file, not a store\n"
+    assert os.listdir(other) == ["earlier.gvx"] and os.listdir(out_dir) == ["v.gvx"]
+
+    (out_dir / "d.gvx").symlink_to(other)
+    r = subprocess.run([tool("gvx-prefilter"), str(tmp_path / "v.raw"), "-o",
+                        str(out_dir / "d.gvx"), "--quiet"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2 and f"{out_dir / 'd.gvx'}: is a folder" in r.stderr, r.stderr
+    assert (out_dir / "d.gvx").is_symlink() and os.listdir(other) == ["earlier.gvx"]
+
+
 def test_phantom_leaves_nothing_when_interrupted_or_over_the_file_size_limit(tmp_path):
     """gvx-phantom writes its raw volume to a hidden temporary: stopped by SIGINT or by the
     file-size limit (SIGXFSZ) it leaves neither the temporary nor a sidecar, and an earlier
