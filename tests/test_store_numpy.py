@@ -1034,6 +1034,23 @@ def test_payloads_that_are_not_one_brick_are_refused(tmp_path):
         assert python_store_error(bad, True, key).startswith("ValueError"), name
 
 
+@pytest.mark.parametrize("meta", [b"[]", b"7", b'{"a": ' + b"[" * 100000 + b"]" * 100000 + b"}"],
+                         ids=["array", "number", "nested-100000"])
+def test_inspect_describes_a_store_whose_metadata_is_not_a_shallow_object(tmp_path, meta):
+    """Metadata with a valid CRC that is JSON but not an object was 'gvx-inspect: failed
+    (exception)' (exit 1) for the summary and --json, and an object nested 100,000 deep overflowed
+    the stack (nlohmann copies and dumps recursively). Both are described without the metadata,
+    with a warning; --verify checks bricks only and passes."""
+    bad = craft(small_store(tmp_path), tmp_path / "meta.gvx", meta=meta)
+    for args in ([], ["--json"]):
+        r = run([tool("gvx-inspect"), bad, *args], check=False)
+        assert r.returncode == 0, (args, r.returncode, r.stderr[-2000:])
+        assert "metadata is not a JSON object" in r.stderr, (args, r.stderr)
+    j = json.loads(run([tool("gvx-inspect"), bad, "--json"]).stdout)
+    assert j["dims"] == [24, 18, 20] and "a" not in j
+    assert run([tool("gvx-inspect"), bad, "--verify"], check=False).returncode == 0
+
+
 def test_crc32c_equals_the_byte_loop():
     """crc32c (google-crc32c where installed) gives the byte loop's value at every length, and
     the check value of CRC-32C."""

@@ -36,9 +36,43 @@ int Usage(std::FILE* to = stderr) {
   return 2;
 }
 
+// The deepest metadata Describe takes: nlohmann copies and dumps a value recursively, so a
+// crafted store's 100,000 nested arrays overflowed the stack. The writer's is 3 deep.
+constexpr int kMaxMetadataDepth = 64;
+
+// Whether JSON text nests arrays and objects at most `limit` deep (brackets inside strings
+// skipped; an unbalanced text is left to the parser to refuse).
+bool NestsAtMost(const std::string& s, int limit) {
+  int depth = 0;
+  bool in_string = false;
+  for (size_t i = 0; i < s.size(); ++i) {
+    const char c = s[i];
+    if (in_string) {
+      if (c == '\\') ++i;
+      else if (c == '"') in_string = false;
+    } else if (c == '"') {
+      in_string = true;
+    } else if (c == '[' || c == '{') {
+      if (++depth > limit) return false;
+    } else if (c == ']' || c == '}') {
+      --depth;
+    }
+  }
+  return true;
+}
+
 nlohmann::json Describe(const gvx::StoreReader& r) {
-  nlohmann::json meta = nlohmann::json::parse(r.metadata_json(), nullptr, false);
-  if (meta.is_discarded()) meta = nlohmann::json::object();
+  // Metadata that is not a JSON object (not JSON, too deep, an array or a number) is left out,
+  // with a word: the header holds everything the summary needs. An array made `meta["dims"]`
+  // throw ("failed (exception)").
+  nlohmann::json meta;
+  if (NestsAtMost(r.metadata_json(), kMaxMetadataDepth))
+    meta = nlohmann::json::parse(r.metadata_json(), nullptr, false);
+  if (!meta.is_object()) {
+    std::fprintf(stderr, "gvx-inspect: warning: the store's metadata is not a JSON object (nested "
+                 "at most %d deep); described from the header alone\n", kMaxMetadataDepth);
+    meta = nlohmann::json::object();
+  }
   const gvx::PyramidGeometry& p = r.pyramid();
   nlohmann::json j = meta;
   const gvx::VolumeInfo& v = r.info();
