@@ -1093,12 +1093,20 @@ def test_keys_outside_the_pyramid_are_refused(tmp_path):
     (np.uint16, {"offset": 4096}, "is constant but has a payload offset, size, CRC or codec"),
     (np.uint16, {"codec": 2}, "is constant but has a payload offset, size, CRC or codec"),
     (np.uint16, {"flags": 3 | 8}, "has unknown flag bits (flags 11, corrupt store)"),
-    (np.uint16, {"value": 65535.0}, None),
-    (np.float32, {"value": -1e30}, None),
+    (np.uint16, {"min": np.nan}, "has range [nan, 0], not finite with min <= max"),
+    (np.float32, {"max": np.inf}, "has range [0, inf], not finite with min <= max"),
+    (np.uint16, {"min": 1.0}, "has range [1, 0], not finite with min <= max"),
+    (np.uint16, {"value": 5.0}, "is constant with value 5 outside its range"),
+    (np.uint16, {"max": 9.0}, "is marked subtree-constant but is not constant with min == max"),
+    (np.uint16, {"flags": 2}, "is marked subtree-constant but is not constant with min == max"),
+    (np.uint16, {"value": 65535.0, "min": 65535.0, "max": 65535.0}, None),
+    (np.float32, {"value": -1e30, "min": -1e30, "max": -1e30}, None),
 ])
 def test_constant_entries_are_checked_by_both_readers(tmp_path, dtype, fields, error):
     """A constant entry that is not what the writer writes (a value that is not one of the
-    dtype, a payload extent or codec, unknown flag bits), CRCs made to match: gvx-inspect (the
+    dtype, a payload extent or codec, unknown flag bits, a value outside its range, a range
+    that is NaN or reversed, the subtree-constant bit on a brick that varies: renderers skip
+    and stop refining by these without reading a payload), CRCs made to match: gvx-inspect (the
     C++ reader, as the brick store opens stores) refuses the store naming the brick, and the
     Python reader refuses it with verify=True and refuses the brick on reading. Both used to
     fill the brick with the dtype conversion of whatever the value was: NaN as 0, 1e9 as
@@ -1121,7 +1129,7 @@ def test_constant_entries_are_checked_by_both_readers(tmp_path, dtype, fields, e
     assert not (tmp_path / "l0.raw").exists()
     with pytest.raises(ValueError, match=f"{bad}: "):
         Store(str(bad), verify=True)
-    if "value" in fields:
+    if "which is not" in error:
         with pytest.raises(ValueError, match=r"brick \(0, 0, 0, 0\) is constant with value"):
             Store(str(bad)).brick(0, 0, 0, 0)
 

@@ -165,6 +165,18 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
                            " has unknown flag bits (flags " + std::to_string(unsigned(e.flags)) +
                            ", corrupt store)");
+    // Renderers skip empty space and stop refining by the ranges and flags alone, without
+    // reading payloads: a NaN or reversed range, or a subtree-constant flag on a brick that
+    // varies, drew a wrong image without a word. The writer's ranges are finite (it refuses
+    // NaN and infinite voxels), and a subtree-constant brick is constant with min == max.
+    if (!std::isfinite(e.min) || !std::isfinite(e.max) || !(e.min <= e.max))
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " has range [" +
+                           FloatString(e.min) + ", " + FloatString(e.max) +
+                           "], not finite with min <= max (corrupt store)");
+    if ((e.flags & kSubtreeConstant) && (!(e.flags & kConstant) || e.min != e.max))
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
+                           " is marked subtree-constant but is not constant with min == max "
+                           "(corrupt store)");
     if (e.flags & kConstant) {
       // What the writer writes for a constant brick: no payload, and a value of the dtype
       // (it becomes every voxel of the brick).
@@ -177,6 +189,10 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
                              " is constant with value " + FloatString(e.value) +
                              ", which is not a " + DTypeName(DType(h.dtype)) +
                              " value (corrupt store)");
+      if (!(e.min <= e.value && e.value <= e.max))
+        return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
+                             " is constant with value " + FloatString(e.value) +
+                             " outside its range (corrupt store)");
       continue;
     }
     if (e.offset > h.index_offset || e.stored_bytes > h.index_offset - e.offset)

@@ -201,11 +201,11 @@ class Store:
     (a new file renamed onto the name), is not mixed in. Opening always checks the header's
     geometry and that the index and metadata lie inside the file (a damaged or crafted store is
     a ValueError, never a hang or an unbounded allocation). ``verify=True`` also checks the
-    header, index and metadata CRCs and every entry's codec, flags, payload extent and size and
-    constant value on open, and each brick's CRC when it is read (slow in Python). Reading a
-    brick checks its own entry's codec, extent and size first, with or without ``verify``, so
-    that it reads at most one brick's bytes. A brick that does not decode to exactly one brick,
-    or a constant one whose value is not of the dtype, is a ValueError.
+    header, index and metadata CRCs and every entry's codec, flags, range, payload extent and
+    size and constant value on open, and each brick's CRC when it is read (slow in Python).
+    Reading a brick checks its own entry's codec, extent and size first, with or without
+    ``verify``, so that it reads at most one brick's bytes. A brick that does not decode to
+    exactly one brick, or a constant one whose value is not of the dtype, is a ValueError.
 
     ``entries`` is a read-only map of the file's brick index (32 bytes a brick; gigabytes for a
     large volume at brick size 4), not a copy: opening reads the header and the metadata, and
@@ -387,6 +387,18 @@ class Store:
         if np.any(bad):
             raise ValueError(f"{path}: a constant entry has value {float(values[bad][0])!r}, "
                              f"which is not a {self.dtype.name} value")
+        vmin, vmax = entries["min"], entries["max"]
+        with np.errstate(invalid="ignore"):
+            bad = ~(np.isfinite(vmin) & np.isfinite(vmax) & (vmin <= vmax))
+        if np.any(bad):
+            raise ValueError(f"{path}: an entry has range [{vmin[bad][0]}, {vmax[bad][0]}], not "
+                             "finite with min <= max")
+        sub = (flags & SUBTREE_CONSTANT) != 0
+        if np.any(sub & (stored | (vmin != vmax))):
+            raise ValueError(f"{path}: an entry is marked subtree-constant but is not constant "
+                             "with min == max")
+        if np.any((const["value"] < const["min"]) | (const["value"] > const["max"])):
+            raise ValueError(f"{path}: a constant entry has a value outside its range")
         # Compared without overflow: offset + stored_bytes wraps in uint64.
         offset, size = entries["offset"], entries["stored_bytes"].astype(np.uint64)
         end = np.uint64(self.index_offset)
