@@ -948,6 +948,23 @@ HEADER_CASES = {
     "index count 2^40": [(56, "<Q", 1 << 40)],
     "dims 2^32 - 1 (geometry of more than 24 levels)": [(32, "<I", 2**32 - 1)],
 }
+# Header values that become the transfer function's table and the window (CRCs right): both
+# readers took them, and gvx-snap drew a NaN or reversed value range as a black image, exit 0.
+VALUE_CASES = {
+    "value_min nan": [(208, "<d", float("nan"))],
+    "value_max inf": [(216, "<d", float("inf"))],
+    "value range reversed": [(208, "<d", 10.0), (216, "<d", 5.0)],
+    "window_width nan": [(232, "<d", float("nan"))],
+    "rescale_slope -inf": [(248, "<d", float("-inf"))],
+}
+HEADER_CASES.update(VALUE_CASES)
+
+
+@pytest.mark.parametrize("case", sorted(VALUE_CASES))
+def test_inspect_refuses_non_finite_header_values(tmp_path, case):
+    bad = craft(small_store(tmp_path), tmp_path / "bad.gvx", header=VALUE_CASES[case])
+    r = run([tool("gvx-inspect"), bad], check=False)
+    assert r.returncode == 1 and "in header" in r.stderr, (case, r.returncode, r.stderr)
 
 
 @pytest.mark.parametrize("case", sorted(HEADER_CASES))

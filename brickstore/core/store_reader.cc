@@ -113,6 +113,17 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   if (h.header_bytes != kHeaderBytes || !BrickGeometryInBounds(h.brick_size, h.apron) ||
       h.alignment < 8 || h.alignment > (1u << 30) || (h.alignment & (h.alignment - 1)) != 0)
     return Status::Error(path + ": invalid brick geometry or layout in header (corrupt store)");
+  // The value range, window and rescale become the transfer function's table and the display
+  // window: a NaN or a reversed value range made gvx-snap draw a black image, exit 0. The
+  // writer's are finite (it refuses NaN and infinite voxels).
+  for (double x : {h.value_min, h.value_max, h.window_center, h.window_width, h.rescale_slope,
+                   h.rescale_intercept})
+    if (!std::isfinite(x))
+      return Status::Error(path + ": non-finite value range, window or rescale in header "
+                           "(corrupt store)");
+  if (!(h.value_min <= h.value_max))
+    return Status::Error(path + ": value range [" + std::to_string(h.value_min) + ", " +
+                         std::to_string(h.value_max) + "] in header is reversed (corrupt store)");
   // Version 1 has the mean pyramid only (its `variants` bytes are reserved zero).
   const uint32_t variants = h.version == kStoreVersionMeanOnly ? kVariantsMeanOnly : h.variants;
   if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)

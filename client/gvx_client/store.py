@@ -315,6 +315,11 @@ class Store:
                 or 0 in self.dims):
             raise ValueError(f"{path}: invalid brick geometry or layout in header")
         # The geometry before anything is sized from the header.
+        values = (self.value_min, self.value_max, self.window_center, self.window_width,
+                  fields[37], self.rescale_intercept)
+        if not all(np.isfinite(values)) or not self.value_min <= self.value_max:
+            raise ValueError(f"{path}: non-finite or reversed value range, window or rescale "
+                             "in header")
         self.levels, first = _pyramid(self.dims, self.brick_size, path)
         self.bricks_per_variant = first
         if len(self.levels) != self.num_levels or first * self.variants != self.index_count:
