@@ -522,28 +522,47 @@ def test_volume_with_an_apron_beyond_the_cap_is_refused(stores, procs):
             server.stop(0)
 
 
-def _constant_value_nan(v):
-    """Makes the first brick of the inline index constant with the value NaN, with the index's
-    CRC made to match: a well-formed answer that no GVX brick store sends."""
+def _edit_first_entry(**fields):
+    """An edit for _VolumeProxy: the first entry of the inline index gets ``fields`` (a constant
+    one loses its payload extent), with the index's CRC made to match: a well-formed answer that
+    no GVX brick store sends."""
     from gvx_client.store import _ENTRY, crc32c
 
-    entries = np.frombuffer(v.index_entries, dtype=_ENTRY).copy()
-    assert entries.size, "the index is not inline"
-    first = entries[0:1]
-    first["flags"], first["value"] = 1, np.nan
-    first["offset"] = first["stored_bytes"] = first["codec"] = first["crc32c"] = 0
-    entries[0:1] = first
-    v.index_entries = entries.tobytes()
-    v.index_crc32c = crc32c(v.index_entries)
+    def edit(v):
+        entries = np.frombuffer(v.index_entries, dtype=_ENTRY).copy()
+        assert entries.size, "the index is not inline"
+        first = entries[0:1]
+        for k, x in fields.items():
+            first[k] = x
+        if first["flags"][0] & 1:
+            first["offset"] = first["stored_bytes"] = first["codec"] = first["crc32c"] = 0
+        entries[0:1] = first
+        v.index_entries = entries.tobytes()
+        v.index_crc32c = crc32c(v.index_entries)
+
+    return edit
 
 
-def test_volume_with_a_constant_brick_of_no_voxel_value_is_refused(stores, procs):
-    """An index whose CRC matches but whose constant brick holds NaN (for a uint16 volume): the
-    render node refuses the volume, naming why in its log, instead of filling the brick through a
-    conversion whose result is undefined."""
+@pytest.mark.parametrize("edit, reason", [
+    (_edit_first_entry(flags=1, value=np.nan), "is constant with value nan, which is not a uint16 value"),
+    (_edit_first_entry(min=9.0, max=5.0), "has range [9, 5], not finite with min <= max"),
+    (_edit_first_entry(max=np.inf), "not finite with min <= max"),
+    (_edit_first_entry(flags=2), "is marked subtree-constant but is not constant with min == max"),
+    (lambda v: setattr(v, "value_min", float("nan")), "volume has a non-finite value range"),
+    (lambda v: (setattr(v, "value_min", 10.0), setattr(v, "value_max", 5.0)),
+     "volume has a value range [10.000000, 5.000000] reversed"),
+], ids=["constant-nan", "range-reversed", "range-inf", "subtree-flag", "value-min-nan",
+        "value-range-reversed"])
+def test_volume_the_store_reader_would_refuse_is_refused(stores, procs, edit, reason):
+    """What the store reader refuses in a store (EntryProblem, ValueRangeProblem), the render
+    node refuses in a brick store's answer, its CRC right: a constant brick of NaN (for a uint16
+    volume: filled through a conversion whose result is undefined), an entry's range reversed or
+    infinite, the subtree-constant flag on a brick that varies (the renderer skips and stops
+    refining by these), a NaN or reversed value range (a black image). The open is INTERNAL
+    and the node's log says why; before, only the NaN constant was refused."""
     brickstore_proc, node = procs
     bs = brickstore_proc(stores)
-    server, addr = serve_proxy(_VolumeProxy(bs.addr, _constant_value_nan))
+    server, addr = serve_proxy(_VolumeProxy(bs.addr, edit))
     try:
         rn = node(addr)
         rc = render.connect(rn.addr, timeout=30)
@@ -552,7 +571,7 @@ def test_volume_with_a_constant_brick_of_no_voxel_value_is_refused(stores, procs
                 rc.open_session("ct_b")
             assert e.value.code() == grpc.StatusCode.INTERNAL, e.value
             assert "cannot load the volume" in e.value.details(), e.value.details()
-            assert "constant brick whose value is not a voxel value" in rn.stderr(), rn.stderr()
+            assert reason in rn.stderr(), rn.stderr()
         finally:
             rc.close()
     finally:

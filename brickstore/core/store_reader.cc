@@ -47,6 +47,33 @@ std::string FloatString(float v) {
 
 }  // namespace
 
+std::string ValueRangeProblem(double value_min, double value_max, double window_center,
+                              double window_width, double rescale_slope, double rescale_intercept) {
+  for (double x : {value_min, value_max, window_center, window_width, rescale_slope,
+                   rescale_intercept})
+    if (!std::isfinite(x)) return "non-finite value range, window or rescale";
+  if (!(value_min <= value_max))
+    return "value range [" + std::to_string(value_min) + ", " + std::to_string(value_max) +
+           "] reversed";
+  return "";
+}
+
+std::string EntryProblem(const BrickEntry& e, DType dtype) {
+  if (!std::isfinite(e.min) || !std::isfinite(e.max) || !(e.min <= e.max))
+    return "has range [" + FloatString(e.min) + ", " + FloatString(e.max) +
+           "], not finite with min <= max";
+  if ((e.flags & kSubtreeConstant) && (!(e.flags & kConstant) || e.min != e.max))
+    return "is marked subtree-constant but is not constant with min == max";
+  if (e.flags & kConstant) {
+    if (!IsVoxelValue(dtype, e.value))
+      return "is constant with value " + FloatString(e.value) + ", which is not a " +
+             DTypeName(dtype) + " value";
+    if (!(e.min <= e.value && e.value <= e.max))
+      return "is constant with value " + FloatString(e.value) + " outside its range";
+  }
+  return "";
+}
+
 bool IsValidUtf8(const std::string& s) {
   const auto* p = reinterpret_cast<const unsigned char*>(s.data());
   const size_t n = s.size();
@@ -113,17 +140,11 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
   if (h.header_bytes != kHeaderBytes || !BrickGeometryInBounds(h.brick_size, h.apron) ||
       h.alignment < 8 || h.alignment > (1u << 30) || (h.alignment & (h.alignment - 1)) != 0)
     return Status::Error(path + ": invalid brick geometry or layout in header (corrupt store)");
-  // The value range, window and rescale become the transfer function's table and the display
-  // window: a NaN or a reversed value range made gvx-snap draw a black image, exit 0. The
-  // writer's are finite (it refuses NaN and infinite voxels).
-  for (double x : {h.value_min, h.value_max, h.window_center, h.window_width, h.rescale_slope,
-                   h.rescale_intercept})
-    if (!std::isfinite(x))
-      return Status::Error(path + ": non-finite value range, window or rescale in header "
-                           "(corrupt store)");
-  if (!(h.value_min <= h.value_max))
-    return Status::Error(path + ": value range [" + std::to_string(h.value_min) + ", " +
-                         std::to_string(h.value_max) + "] in header is reversed (corrupt store)");
+  // A NaN or a reversed value range made gvx-snap draw a black image, exit 0.
+  if (const std::string p = ValueRangeProblem(h.value_min, h.value_max, h.window_center,
+                                              h.window_width, h.rescale_slope, h.rescale_intercept);
+      !p.empty())
+    return Status::Error(path + ": " + p + " in header (corrupt store)");
   // Version 1 has the mean pyramid only (its `variants` bytes are reserved zero).
   const uint32_t variants = h.version == kStoreVersionMeanOnly ? kVariantsMeanOnly : h.variants;
   if (variants != kVariantsMeanOnly && variants != kVariantsWithExtremes)
@@ -176,34 +197,16 @@ Status StoreReader::Open(const std::string& path, std::unique_ptr<StoreReader>* 
       return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
                            " has unknown flag bits (flags " + std::to_string(unsigned(e.flags)) +
                            ", corrupt store)");
-    // Renderers skip empty space and stop refining by the ranges and flags alone, without
-    // reading payloads: a NaN or reversed range, or a subtree-constant flag on a brick that
-    // varies, drew a wrong image without a word. The writer's ranges are finite (it refuses
-    // NaN and infinite voxels), and a subtree-constant brick is constant with min == max.
-    if (!std::isfinite(e.min) || !std::isfinite(e.max) || !(e.min <= e.max))
-      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " has range [" +
-                           FloatString(e.min) + ", " + FloatString(e.max) +
-                           "], not finite with min <= max (corrupt store)");
-    if ((e.flags & kSubtreeConstant) && (!(e.flags & kConstant) || e.min != e.max))
-      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
-                           " is marked subtree-constant but is not constant with min == max "
-                           "(corrupt store)");
+    // The range, the flags and a constant value, as the renderers read them.
+    if (const std::string p = EntryProblem(e, DType(h.dtype)); !p.empty())
+      return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) + " " + p +
+                           " (corrupt store)");
     if (e.flags & kConstant) {
-      // What the writer writes for a constant brick: no payload, and a value of the dtype
-      // (it becomes every voxel of the brick).
+      // What the writer writes for a constant brick: no payload.
       if (e.offset != 0 || e.stored_bytes != 0 || e.crc32c != 0 || e.codec != 0)
         return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
                              " is constant but has a payload offset, size, CRC or codec "
                              "(corrupt store)");
-      if (!IsVoxelValue(DType(h.dtype), e.value))
-        return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
-                             " is constant with value " + FloatString(e.value) +
-                             ", which is not a " + DTypeName(DType(h.dtype)) +
-                             " value (corrupt store)");
-      if (!(e.min <= e.value && e.value <= e.max))
-        return Status::Error(path + ": " + KeyString(r->pyramid_.KeyOf(i)) +
-                             " is constant with value " + FloatString(e.value) +
-                             " outside its range (corrupt store)");
       continue;
     }
     if (e.offset > h.index_offset || e.stored_bytes > h.index_offset - e.offset)

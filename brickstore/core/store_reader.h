@@ -80,6 +80,20 @@ class StoreReader {
 // GetVolume response.
 bool IsValidUtf8(const std::string& s);
 
+// What the renderers read of a store beyond its CRCs, checked by every reader of an index (the
+// store reader, the render node's remote source): they build the transfer function's table and
+// the window from the header's values, and skip space and stop refining by an entry's range and
+// flags alone, so a NaN or a reversed range draws a wrong image without a word. The writer's
+// are finite (it refuses NaN and infinite voxels). Each returns "" when all is well, else what
+// is wrong, to follow the entry's or the header's name in a message.
+//   ValueRangeProblem: value range, window and rescale finite, the range not reversed.
+//   EntryProblem: a finite range with min <= max; subtree-constant only with constant and
+//   min == max; a constant brick's value one of the dtype (it becomes every voxel of the brick,
+//   through a conversion undefined for a NaN or a value outside an integer dtype) and in range.
+std::string ValueRangeProblem(double value_min, double value_max, double window_center,
+                              double window_width, double rescale_slope, double rescale_intercept);
+std::string EntryProblem(const BrickEntry& e, DType dtype);
+
 // Fills `n` voxels of dtype at dst with `value` (converted to the dtype).
 void FillConstant(DType dtype, float value, void* dst, size_t n);
 

@@ -197,6 +197,13 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   info.window_width = v.window_width();
   info.rescale_slope = v.rescale_slope() != 0 ? v.rescale_slope() : 1.0;
   info.rescale_intercept = v.rescale_intercept();
+  // As the store reader checks a store's header (a NaN or reversed value range draws a black
+  // image without a word).
+  if (const std::string p = ValueRangeProblem(v.value_min(), v.value_max(), v.window_center(),
+                                              v.window_width(), v.rescale_slope(),
+                                              v.rescale_intercept());
+      !p.empty())
+    return Status::Error("volume has a " + p);
   // The store reader's bounds, so that a brick store that is not GVX's cannot make this node
   // size its pool or its fetch buffers from an unbounded brick.
   if (!BrickGeometryInBounds(v.brick_size(), v.apron()))
@@ -299,12 +306,14 @@ Status RemoteBrickSource::Open(BrickStoreConnection* conn, const std::string& vo
   if (crc != v.index_crc32c()) return Status::Error("brick index fails its CRC-32C");
   if (v.decoded_brick_bytes() != r->brick_bytes())
     return Status::Error("decoded brick size does not match the geometry");
-  // The CRC proves the index arrived as sent, not that a GVX brick store sent it: a constant
-  // entry's value becomes every voxel of its brick through FillConstant, whose conversion of a
-  // NaN or of a value outside an integer dtype is undefined behaviour.
-  for (const BrickEntry& e : r->entries_)
-    if ((e.flags & kConstant) && !IsVoxelValue(info.dtype, e.value))
-      return Status::Error("brick index has a constant brick whose value is not a voxel value");
+  // The CRC proves the index arrived as sent, not that a GVX brick store sent it: each entry is
+  // held to what the store reader holds a store's to (EntryProblem): a constant entry's value
+  // becomes every voxel of its brick through FillConstant, whose conversion of a NaN or of a
+  // value outside an integer dtype is undefined behaviour, and the ranges and flags decide what
+  // the renderer skips and refines.
+  for (size_t i = 0; i < r->entries_.size(); ++i)
+    if (const std::string p = EntryProblem(r->entries_[i], info.dtype); !p.empty())
+      return Status::Error("brick index entry " + std::to_string(i) + " " + p);
   pb::VolumeSummary& sm = r->summary_;
   sm.set_volume_id(volume_id);
   for (int a = 0; a < 3; ++a) sm.add_dims(info.dims[a]);
