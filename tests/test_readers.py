@@ -478,26 +478,35 @@ def test_metaimage_detached_mhd(tmp_path):
 # ------------------------------------------------------------------ DICOM
 
 
+def dicom_dataset(sop_class_uid):
+    """A new pydicom Dataset with its file meta (explicit VR little endian) and a fresh SOP
+    instance UID of class ``sop_class_uid``."""
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = sop_class_uid
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SOPClassUID = meta.MediaStorageSOPClassUID
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    return ds
+
+
 def write_series(folder, positions, iop, pixels, *, slope=1.0, intercept=0.0, series_number=3,
                  series_uid=None, description="CHEST 1.0 B31f", modality="CT", spacing=(0.7, 0.6),
                  compress=False, name="Doe^Jane", pid="PID-12345", window=(40, 400), signed=True):
     """Writes one synthetic DICOM slice per position (pixels[k] is rows x cols)."""
-    from pydicom.dataset import Dataset, FileMetaDataset
-    from pydicom.uid import ExplicitVRLittleEndian, RLELossless, generate_uid
+    from pydicom.uid import RLELossless, generate_uid
 
     os.makedirs(folder, exist_ok=True)
     study_uid = "1.2.826.0.1.3680043.8.498.1"
     series_uid = series_uid or generate_uid()
     paths = []
     for k, (pos, px) in enumerate(zip(positions, pixels)):
-        meta = FileMetaDataset()
-        meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2"
-        meta.MediaStorageSOPInstanceUID = generate_uid()
-        meta.TransferSyntaxUID = ExplicitVRLittleEndian
-        ds = Dataset()
-        ds.file_meta = meta
-        ds.SOPClassUID = meta.MediaStorageSOPClassUID
-        ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+        ds = dicom_dataset("1.2.840.10008.5.1.4.1.1.2")
         ds.PatientName = name
         ds.PatientID = pid
         ds.StudyInstanceUID = study_uid
@@ -792,18 +801,11 @@ def write_enhanced_multiframe(path, pixels, *, sbs, where, iop=(1, 0, 0, 0, 1, 0
     """One Enhanced CT file of len(pixels) frames (each rows x cols) with no plane positions;
     PixelSpacing and SpacingBetweenSlices in the PixelMeasuresSequence of the shared functional
     groups (where="shared") or of every frame's (where="per_frame")."""
-    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.dataset import Dataset
     from pydicom.sequence import Sequence
-    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+    from pydicom.uid import generate_uid
 
-    meta = FileMetaDataset()
-    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.2.1"  # Enhanced CT Image Storage
-    meta.MediaStorageSOPInstanceUID = generate_uid()
-    meta.TransferSyntaxUID = ExplicitVRLittleEndian
-    ds = Dataset()
-    ds.file_meta = meta
-    ds.SOPClassUID = meta.MediaStorageSOPClassUID
-    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds = dicom_dataset("1.2.840.10008.5.1.4.1.1.2.1")  # Enhanced CT Image Storage
     ds.StudyInstanceUID = generate_uid()
     ds.SeriesInstanceUID = generate_uid()
     ds.SeriesNumber = 5
