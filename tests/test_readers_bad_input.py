@@ -296,6 +296,29 @@ def test_header_non_numeric_field(tmp_path, case):
     fails(tmp_path, tmp_path / name, name, field, "integer")
 
 
+def nifti2_with_vox_offset(path, vox_offset):
+    nib.save(nib.Nifti2Image(np.zeros((4, 4, 4), np.uint8), np.eye(4)), path)
+    b = bytearray(path.read_bytes())
+    b[168:176] = vox_offset.to_bytes(8, "little", signed=True)  # NIfTI-2 vox_offset, int64
+    path.write_bytes(bytes(b))
+
+
+def test_header_offset_past_the_end_of_any_file(tmp_path):
+    """An offset near 2^63 (NRRD byte skip, MetaImage HeaderSize, NIfTI-2 vox_offset) is a
+    truncated file: offset + voxel bytes overflowed int64 (an UndefinedBehaviorSanitizer abort;
+    without it, 'disagree' with a negative byte count)."""
+    big = 2**63 - 1
+    (tmp_path / "v.raw").write_bytes(bytes(64))
+    (tmp_path / "a.nrrd").write_bytes(b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\n"
+                                      b"encoding: raw\nbyte skip: %d\n\n" % big + bytes(64))
+    (tmp_path / "b.mhd").write_text("NDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+                                    f"HeaderSize = {big}\nElementDataFile = v.raw\n")
+    nifti2_with_vox_offset(tmp_path / "c.nii", big)
+    for name, named in (("a.nrrd", "a.nrrd"), ("b.mhd", "v.raw"), ("c.nii", "c.nii")):
+        msg = fails(tmp_path, tmp_path / name, named, "truncated", "past the end of the file")
+        assert "-922" not in msg, msg
+
+
 def compressed_mha(tmp_path):
     sitk = pytest.importorskip("SimpleITK")
     kji = np.random.default_rng(9).integers(-1000, 2000, size=(20, 30, 40)).astype(np.int16)

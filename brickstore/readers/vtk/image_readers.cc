@@ -88,11 +88,19 @@ Status CheckRawSize(const std::string& path, int64_t offset, int64_t need, const
                     InType t) {
   int64_t size = FileSize(path);
   if (size < 0) return Status::Error(path + ": cannot open the voxel data file");
-  if (size < offset + need)
+  // Compared as differences: an offset from a header (NRRD byte skip, MetaImage HeaderSize,
+  // NIfTI-2 vox_offset) may be near 2^63, and offset + need overflowed.
+  if (offset < 0)
+    return Status::Error(path + ": invalid voxel data offset " + std::to_string(offset));
+  if (offset > size)
+    return Status::Error(path + ": truncated: the voxel data would start at byte " +
+                         std::to_string(offset) + ", past the end of the file (" +
+                         std::to_string(size) + " bytes)");
+  if (size - offset < need)
     return Status::Error(path + ": truncated: the file has " + std::to_string(size) +
                          " bytes but dims " + DimsText(d) + " of " + InTypeName(t) + " need " +
                          std::to_string(offset + need) + " (dims disagree with the file size)");
-  if (size > offset + need)
+  if (size - offset > need)
     return Status::Error(path + ": dims " + DimsText(d) + " of " + InTypeName(t) +
                          " disagree with the file size: " + std::to_string(offset + need) +
                          " bytes expected, the file has " + std::to_string(size));
@@ -593,7 +601,8 @@ Status OpenNrrd(const std::string& path, const InputOptions& opt, std::unique_pt
     return Status::Error(path + ": NRRD \"byte skip\" must be -1 or a byte count, not " +
                          std::to_string(skip));
   } else {
-    off += skip;
+    if (__builtin_add_overflow(off, skip, &off))  // CheckRawSize names a skip past the end
+      off = std::numeric_limits<int64_t>::max();
     GVX_RETURN_IF_ERROR(CheckRawSize(data, off, need, s.info.dims, s.in_type));
   }
   // The voxels are a plain raw block. (VTK 9.1's vtkNrrdReader would flip rows for LAS spaces,
