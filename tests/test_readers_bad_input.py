@@ -319,6 +319,31 @@ def test_header_offset_past_the_end_of_any_file(tmp_path):
         assert "-922" not in msg, msg
 
 
+@pytest.mark.parametrize("vox_offset, gz", [(100, False), (-40, False), (2**63 - 1, True)])
+def test_nifti_data_offset_in_the_header_or_past_any_file(tmp_path, vox_offset, gz):
+    """vox_offset must lie past the header (352 bytes in NIfTI-1, 544 in NIfTI-2) and within a
+    file. 100 read the header's own bytes as voxels (exit 0); -40 with 40 voxel bytes missing
+    matched the file size and failed later with 'read error'; 2^63 - 1 in a .nii.gz overflowed."""
+    import gzip
+
+    p = tmp_path / "o.nii"
+    if gz:
+        nifti2_with_vox_offset(p, vox_offset)
+        (tmp_path / "o.nii.gz").write_bytes(gzip.compress(p.read_bytes()))
+        p.unlink()
+        p = tmp_path / "o.nii.gz"
+    else:
+        # The file holds exactly vox_offset + the voxel bytes, as an uncompressed .nii must:
+        # 100 + 4x7x9 = 352 (the header alone), -40 + 4x4x27 = 392 (the header and 40 bytes).
+        hdr = nib.Nifti1Header()
+        hdr.set_data_shape((4, 7, 9) if vox_offset > 0 else (4, 4, 27))
+        hdr.set_data_dtype(np.uint8)
+        hdr["vox_offset"] = vox_offset
+        p.write_bytes(hdr.binaryblock + bytes(4) + bytes(0 if vox_offset > 0 else 40))
+    fails(tmp_path, p, p.name, f"vox_offset {vox_offset} ",
+          "inside the header" if vox_offset < 352 else "past the end of any file")
+
+
 def compressed_mha(tmp_path):
     sitk = pytest.importorskip("SimpleITK")
     kji = np.random.default_rng(9).integers(-1000, 2000, size=(20, 30, 40)).astype(np.int16)

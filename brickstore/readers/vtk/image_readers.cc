@@ -409,16 +409,28 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
   s.info.dims[2] = uint32_t(d[3]);
   int64_t need = 0;
   GVX_RETURN_IF_ERROR(VoxelBytes(path, s.info.dims, s.in_type, &need));
+  // The voxels of a .nii follow the header and its 4 extension bytes. An offset inside the header
+  // read the header's own bytes as voxels; a negative one, bytes before the file's start.
+  const std::string magic = h->GetMagic();
+  const bool nifti2 = magic.rfind("n+2", 0) == 0 || magic.rfind("ni2", 0) == 0;
+  const int64_t vox_offset = h->GetVoxOffset(), header_end = nifti2 ? 544 : 352;
+  if (vox_offset < header_end)
+    return Status::Error(path + ": vox_offset " + std::to_string(vox_offset) +
+                         " lies inside the header (the voxels start at byte " +
+                         std::to_string(header_end) + " or later)");
   s.read_whole = EndsWithCI(path, ".gz");
   if (!s.read_whole) {
     // An uncompressed .nii: voxels from vox_offset to the end, exactly.
-    GVX_RETURN_IF_ERROR(CheckRawSize(path, h->GetVoxOffset(), need, s.info.dims, s.in_type));
+    GVX_RETURN_IF_ERROR(CheckRawSize(path, vox_offset, need, s.info.dims, s.in_type));
   } else {
+    if (vox_offset > std::numeric_limits<int64_t>::max() - need)  // offset + need overflows
+      return Status::Error(path + ": truncated: vox_offset " + std::to_string(vox_offset) +
+                           " is past the end of any file");
     // .nii.gz: gzip streams cannot seek backwards cheaply, so the whole image is decoded once at
     // open (not out-of-core). The stream is inflated once first, keeping nothing, so that a
     // truncated or damaged file, or one whose header claims more voxels than it holds, is
     // refused before the image's memory is asked for.
-    GVX_RETURN_IF_ERROR(CheckZlibStream(path, 0, -1, int64_t(h->GetVoxOffset()) + need,
+    GVX_RETURN_IF_ERROR(CheckZlibStream(path, 0, -1, vox_offset + need,
                                         s.info.dims, s.in_type, /*members=*/true));
   }
   s.flip_z = reader->GetQFac() < 0;
@@ -455,8 +467,7 @@ Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_p
     s.info.window_center = 0.5 * (h->GetCalMax() + h->GetCalMin());
     s.info.window_width = h->GetCalMax() - h->GetCalMin();
   }
-  std::string magic = h->GetMagic();
-  s.info.source_format = magic.rfind("n+2", 0) == 0 || magic.rfind("ni2", 0) == 0 ? "nifti2" : "nifti1";
+  s.info.source_format = nifti2 ? "nifti2" : "nifti1";
   // descrip is free text that may carry identifiers: it is not copied.
   return VtkVolumeSource::Open(std::move(s), out);
 }
