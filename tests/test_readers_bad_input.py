@@ -15,10 +15,11 @@ nib = pytest.importorskip("nibabel")
 pydicom = pytest.importorskip("pydicom")
 
 
-def fails(tmp_path, src, *words):
+def fails(tmp_path, src, *words, timeout=None):
     outdir = tmp_path / "out"
     outdir.mkdir(exist_ok=True)
-    r = run([tool("gvx-prefilter"), src, "-o", outdir / "x.gvx", "--quiet"], check=False)
+    r = run([tool("gvx-prefilter"), src, "-o", outdir / "x.gvx", "--quiet"], check=False,
+            timeout=timeout)
     assert r.returncode == 1, (r.returncode, r.stderr)  # an error exit, not a crash by signal
     msg = r.stderr
     for w in words:
@@ -158,6 +159,22 @@ def test_dicom_truncated_file(tmp_path):
     with open(paths[2], "r+b") as f:
         f.truncate(size - 20)
     fails(tmp_path, tmp_path / "dcm", "img002.dcm", "truncated")
+
+
+@pytest.mark.parametrize("compress", [False, True])
+def test_dicom_frame_count_beyond_the_pixel_data(tmp_path, compress):
+    """NumberOfFrames = 10^8 in one 6x5 slice: vtk-dicom enumerates every frame when it reads
+    the headers, which took minutes and gigabytes before the pixel data's length was compared
+    with the frames. Each frame needs its bytes (native) or an 8-byte item (encapsulated)."""
+    from pydicom.dataelem import RawDataElement
+    from pydicom.tag import Tag
+
+    paths = dicom(tmp_path, n=1, compress=compress)
+    ds = pydicom.dcmread(paths[0])
+    tag = Tag(0x0028, 0x0008)  # NumberOfFrames, IS, written as is
+    ds[tag] = RawDataElement(tag, "IS", 10, b"100000000 ", 0, False, True)
+    ds.save_as(paths[0])
+    fails(tmp_path, tmp_path / "dcm", "img000.dcm", "100000000", "frames", timeout=120)
 
 
 def test_library_crash_leaves_no_temporary_file(tmp_path):

@@ -366,7 +366,9 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
   vtkStringArray* names = dir->GetFileNamesForSeries(pick);
   for (vtkIdType i = 0; i < names->GetNumberOfValues(); ++i) src->files_.push_back(names->GetValue(i));
 
-  // A file cut short fails here, named, before the series-wide header read below.
+  // A file cut short, or one whose NumberOfFrames its pixel data cannot hold, fails here, named,
+  // before the series-wide header read below: vtk-dicom enumerates every frame there (10^8
+  // frames claimed by a 60-byte slice took minutes and gigabytes).
   for (const std::string& f : src->files_) {
     auto p = vtkSmartPointer<vtkDICOMParser>::New();
     auto one = vtkSmartPointer<vtkDICOMMetaData>::New();
@@ -375,6 +377,28 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     p->Update();
     if (p->GetErrorCode() != 0 || !p->GetPixelDataFound())
       return Status::Error(f + ": truncated or damaged DICOM file (no complete pixel data element)");
+    const int64_t frames = std::max(1, one->Get(DC::NumberOfFrames).AsInt());
+    const int64_t have = p->GetFileSize() - p->GetFileOffset();
+    const unsigned int vl = p->GetPixelDataVL();
+    if (vl != 0xffffffffu) {  // native (uncompressed) pixel data: its length is known
+      const int rows = one->Get(DC::Rows).AsInt(), cols = one->Get(DC::Columns).AsInt();
+      const int bits = one->Get(DC::BitsAllocated).AsInt();
+      const int64_t expect = int64_t(rows) * cols * frames * (bits / 8);
+      if (have < int64_t(vl))
+        return Status::Error(f + ": truncated: the pixel data element declares " +
+                             std::to_string(vl) + " bytes but only " + std::to_string(have) +
+                             " remain in the file");
+      if (int64_t(vl) < expect)
+        return Status::Error(f + ": dims disagree with the file size: " + std::to_string(frames) +
+                             " frames of " + std::to_string(cols) + "x" + std::to_string(rows) +
+                             " " + std::to_string(bits) + "-bit pixels need " +
+                             std::to_string(expect) + " bytes, the pixel data holds " +
+                             std::to_string(vl));
+    } else if (frames > have / 8) {  // encapsulated: an item (8 bytes or more) per frame
+      return Status::Error(f + ": NumberOfFrames " + std::to_string(frames) +
+                           " is more frames than the " + std::to_string(have) +
+                           " bytes of encapsulated pixel data can hold (8 bytes or more each)");
+    }
   }
   // Headers of every file (no pixels yet): vtkDICOMReader parses them and enumerates frames.
   auto info_reader = vtkSmartPointer<vtkDICOMReader>::New();
@@ -411,31 +435,6 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
         md->Get(int(f), DC::PixelRepresentation).AsInt() != rep)
       return Status::Error(src->files_[f] + ": image size or pixel type differs from " +
                            src->files_[0] + " within one series");
-    // Truncation: the parser stops at the pixel data; the rest of the file must hold it.
-    auto p = vtkSmartPointer<vtkDICOMParser>::New();
-    auto one = vtkSmartPointer<vtkDICOMMetaData>::New();
-    p->SetFileName(src->files_[f].c_str());
-    p->SetMetaData(one);
-    p->Update();
-    if (p->GetErrorCode() != 0 || !p->GetPixelDataFound())
-      return Status::Error(src->files_[f] + ": truncated or damaged DICOM file (no complete "
-                                            "pixel data element)");
-    const unsigned int vl = p->GetPixelDataVL();
-    if (vl != 0xffffffffu) {  // native (uncompressed) pixel data: its length is known
-      int frames = std::max(1, one->Get(DC::NumberOfFrames).AsInt());
-      int64_t expect = int64_t(rows) * cols * frames * (bits / 8);
-      int64_t have = p->GetFileSize() - p->GetFileOffset();
-      if (have < int64_t(vl))
-        return Status::Error(src->files_[f] + ": truncated: the pixel data element declares " +
-                             std::to_string(vl) + " bytes but only " + std::to_string(have) +
-                             " remain in the file");
-      if (int64_t(vl) < expect)
-        return Status::Error(src->files_[f] + ": dims disagree with the file size: " +
-                             std::to_string(cols) + "x" + std::to_string(rows) + "x" +
-                             std::to_string(frames) + " of " + std::to_string(bits) +
-                             "-bit pixels need " + std::to_string(expect) +
-                             " bytes, the pixel data holds " + std::to_string(vl));
-    }
   }
 
   // One Image per (file, frame), with its own position, orientation and rescale.
