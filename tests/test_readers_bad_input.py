@@ -361,6 +361,21 @@ def test_nifti_data_offset_in_the_header_or_past_any_file(tmp_path, vox_offset, 
           "inside the header" if vox_offset < 352 else "past the end of any file")
 
 
+@pytest.mark.parametrize("name, text", [
+    ("n.nhdr", b"NRRD0004\ntype: uchar\ndimension: 3\nsizes: 4 4 4\nencoding: raw\n"
+               b"data file: v\0.raw\n\n"),
+    ("m.mhd", b"NDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\nElementDataFile = v\0.raw\n"),
+])
+def test_header_with_a_nul_byte(tmp_path, name, text):
+    """A NUL in a NRRD or MetaImage header line (a damaged header) is refused with the line's
+    number. It cut the data file's name short: 'v' was read instead of 'v\\0.raw' (exit 0), and
+    where no 'v' was there, the message ended at the NUL, the path without the problem."""
+    (tmp_path / "v").write_bytes(bytes(64))
+    (tmp_path / name).write_bytes(text)
+    line = "line 6" if name.endswith("nhdr") else "line 4"
+    fails(tmp_path, tmp_path / name, name, "NUL byte", line)
+
+
 def compressed_mha(tmp_path):
     sitk = pytest.importorskip("SimpleITK")
     kji = np.random.default_rng(9).integers(-1000, 2000, size=(20, 30, 40)).astype(np.int16)

@@ -208,9 +208,14 @@ Status ReadKeyValues(const std::string& path, bool nrrd, std::map<std::string, s
   std::string line;
   int64_t pos = 0;
   bool first = true;
-  while (std::getline(f, line)) {
+  for (int number = 1; std::getline(f, line); ++number) {
     pos += int64_t(line.size()) + 1;
     if (!f.eof() && line.size() > 4096) return Status::Error(path + ": header line too long");
+    // A NUL ends a C string: a file name (or a message) holding one was cut short at it, and
+    // "data file: v<NUL>.raw" read the file v.
+    if (line.find('\0') != std::string::npos)
+      return Status::Error(path + ": header line " + std::to_string(number) +
+                           " holds a NUL byte (a damaged header?)");
     std::string t = Trim(line);
     if (nrrd && first) {
       first = false;
