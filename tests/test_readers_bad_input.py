@@ -177,6 +177,18 @@ def test_dicom_frame_count_beyond_the_pixel_data(tmp_path, compress):
     fails(tmp_path, tmp_path / "dcm", "img000.dcm", "100000000", "frames", timeout=120)
 
 
+def test_dicom_command_element_in_a_file(tmp_path):
+    """A command group element (0000,eeee) has no place in a file's data set (here
+    ImagePositionPatient's group damaged to 0000): vtk-dicom's reader crashed (SIGSEGV) parsing
+    it in any file but the series' first. Refused, with the file and the tag named."""
+    paths = dicom(tmp_path, n=3)
+    b = bytearray(open(paths[2], "rb").read())
+    at = b.find(b"\x20\x00\x32\x00DS")  # (0020,0032) ImagePositionPatient, explicit VR
+    b[at:at + 2] = b"\x00\x00"
+    open(paths[2], "wb").write(bytes(b))
+    fails(tmp_path, tmp_path / "dcm", "img002.dcm", "(0000,0032)", "command")
+
+
 def test_library_crash_leaves_no_temporary_file(tmp_path):
     """A JPEG-LS file whose Basic Offset Table length is damaged makes GDCM assert (SIGABRT)
     while the store is being written: the crash may end the process, but the temporary file

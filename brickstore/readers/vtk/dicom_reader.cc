@@ -377,6 +377,16 @@ Status OpenDicomFolder(const std::string& path, const InputOptions& opt,
     p->Update();
     if (p->GetErrorCode() != 0 || !p->GetPixelDataFound())
       return Status::Error(f + ": truncated or damaged DICOM file (no complete pixel data element)");
+    // Command elements (group 0000) belong to network messages, not to a file's data set;
+    // vtk-dicom 0.8's reader crashed (SIGSEGV) on one in any file of a series but the first.
+    for (auto e = one->Begin(); e != one->End(); ++e)
+      if (e->GetTag().GetGroup() == 0x0000) {
+        char tag[16];
+        std::snprintf(tag, sizeof tag, "(%04X,%04X)", e->GetTag().GetGroup(),
+                      e->GetTag().GetElement());
+        return Status::Error(f + ": damaged DICOM file: a command element " + tag +
+                             " in the data set");
+      }
     const int64_t frames = std::max(1, one->Get(DC::NumberOfFrames).AsInt());
     const int64_t have = p->GetFileSize() - p->GetFileOffset();
     const unsigned int vl = p->GetPixelDataVL();
