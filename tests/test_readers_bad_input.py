@@ -220,6 +220,33 @@ def test_output_folder_is_tried_before_the_input_is_read(tmp_path):
     fails(tmp_path, tmp_path / "no_such_scan.nii", "no_such_scan")
 
 
+# A .nii.gz from the reader fuzzing: truncated, with no NIfTI magic (so VTK took it for Analyze
+# 7.5) and datatype -6426; vtkNIFTIImageReader crashed on it (SIGSEGV/SIGBUS) before any check.
+_NIIGZ_VTK_CRASH = (
+    "H4sIADtpLWsC/6WPa0SEYRSEZ+btoigbpShFq+hG2ShFn0oRG1FEJYooUhFFlKKIIooooogiKlFEsRTRjSKKKKKI"
+    "Ioootsvun1ax9BzHzLn8mTrCLwyCEIiA0Fs/CYDtW/sth8NhHR06LcBlfc0/e7XYo//D5seP+xfnC6GAb/bPHL47"
+    "Ty5fXL/maUvL8rpghCMKcbAjFVnIhYVSlKMKtWhECzrQjT4MYRQTmMYcFrGCDf9jFwc4xQXW7IdHvOAdhqGMYAwT"
+    "mOcMZjOfRSxjBatZzya2spM9HOAwxzjJGc5ziWvcpIt7POYZL3nDez7xlW4GKUyRilWiUpSpHBWoRE5VqkYNala7"
+    "utSrQY1oXFOaf4KWta4t7WhfJzrXlW71oGe9SSbE2Ey0iTdJJt04TJ4pAB800jU9UAIAAA==")
+
+
+def test_nifti_without_its_magic_is_refused_before_vtk_reads_it(tmp_path):
+    """A NIfTI file must start with a NIfTI-1 or NIfTI-2 header size and magic: the fuzzed file
+    above crashed the pre-filter inside VTK, and a .nii whose magic is gone (an Analyze 7.5
+    header) was read by VTK's Analyze rules."""
+    import base64
+
+    (tmp_path / "crash.nii.gz").write_bytes(base64.b64decode("".join(_NIIGZ_VTK_CRASH)))
+    fails(tmp_path, tmp_path / "crash.nii.gz", "crash.nii.gz", "not a NIfTI-1 or NIfTI-2 file")
+    img = nib.Nifti1Image(np.arange(60, dtype=np.int16).reshape(5, 4, 3), np.eye(4))
+    nib.save(img, str(tmp_path / "a.nii"))
+    b = bytearray((tmp_path / "a.nii").read_bytes())
+    assert b[344:348] == b"n+1\0"
+    b[344:348] = bytes(4)
+    (tmp_path / "a.nii").write_bytes(bytes(b))
+    fails(tmp_path, tmp_path / "a.nii", "a.nii", "not a NIfTI-1 or NIfTI-2 file")
+
+
 def test_nifti_truncated(tmp_path):
     p = tmp_path / "t.nii"
     nib.save(nib.Nifti1Image(np.zeros((10, 10, 10), np.int16), np.eye(4)), p)

@@ -383,7 +383,32 @@ Status OpenRawBlock(VtkVolumeSetup* s, const std::string& data, int64_t offset, 
 
 }  // namespace
 
+// The start of a NIfTI file (inflated where it is a .nii.gz: gzread reads a plain file as it
+// is) must be a NIfTI-1 or NIfTI-2 header: sizeof_hdr 348 with the magic "n+1" at byte 344, or
+// 540 with "n+2\0\r\n\032\n" at byte 4, in either byte order. vtkNIFTIImageReader takes a
+// header without them for Analyze 7.5, and a damaged one then crashed it (SIGBUS) before any
+// check of GVX's.
+Status CheckNiftiHeader(const std::string& path) {
+  gzFile g = gzopen(path.c_str(), "rb");
+  if (!g) return Status::Error(path + ": cannot open: " + std::strerror(errno));
+  unsigned char b[544] = {};
+  const int n = gzread(g, b, sizeof b);
+  gzclose(g);
+  auto size_is = [&](uint32_t want) {
+    const uint32_t le = uint32_t(b[0]) | uint32_t(b[1]) << 8 | uint32_t(b[2]) << 16 | uint32_t(b[3]) << 24;
+    const uint32_t be = uint32_t(b[3]) | uint32_t(b[2]) << 8 | uint32_t(b[1]) << 16 | uint32_t(b[0]) << 24;
+    return le == want || be == want;
+  };
+  const bool nifti1 = n >= 348 && size_is(348) && std::memcmp(b + 344, "n+1", 4) == 0;
+  const bool nifti2 = n >= 540 && size_is(540) && std::memcmp(b + 4, "n+2\0\r\n\032\n", 8) == 0;
+  if (!nifti1 && !nifti2)
+    return Status::Error(path + ": not a NIfTI-1 or NIfTI-2 file (no NIfTI header size and "
+                         "magic at its start; Analyze 7.5 headers are not read)");
+  return Status::Ok();
+}
+
 Status OpenNifti(const std::string& path, const InputOptions& opt, std::unique_ptr<SlabSource>* out) {
+  GVX_RETURN_IF_ERROR(CheckNiftiHeader(path));
   auto reader = vtkSmartPointer<vtkNIFTIImageReader>::New();
   if (!reader->CanReadFile(path.c_str()))
     return Status::Error(path + ": not a readable NIfTI-1/NIfTI-2 file (bad or truncated header)");
