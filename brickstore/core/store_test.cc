@@ -379,7 +379,9 @@ class HalfFlat : public SlabSource {
 // The reader opened a store whose constant entry held NaN, an infinity or a value outside its
 // integer dtype (FillConstant's conversion of it is undefined behaviour), a payload extent or
 // CRC, or unknown flag bits: a brick store serves stores it did not write. Each is now refused
-// at open, naming the brick; the writer's own stores, and other values of the dtype, open.
+// at open, naming the brick; the writer's own stores, and other values of the dtype (with the
+// range to match), open. So are a range that is reversed or NaN, a value outside the range and
+// the subtree-constant flag on a range that is not one value.
 TEST(Store, ConstantEntriesMustBeWhatTheWriterWrites) {
   const std::string path = TempPath("const.gvx"), bad = TempPath("const_bad.gvx");
   const float nan = std::numeric_limits<float>::quiet_NaN();
@@ -392,8 +394,8 @@ TEST(Store, ConstantEntriesMustBeWhatTheWriterWrites) {
   };
   const Case cases[] = {
       {DType::kUInt16, "unchanged", [](BrickEntry*) {}, nullptr},
-      {DType::kUInt16, "value 0", [](BrickEntry* e) { e->value = 0; }, nullptr},
-      {DType::kUInt16, "value 65535", [](BrickEntry* e) { e->value = 65535; }, nullptr},
+      {DType::kUInt16, "value 0", [](BrickEntry* e) { e->value = e->min = e->max = 0; }, nullptr},
+      {DType::kUInt16, "value 65535", [](BrickEntry* e) { e->value = e->min = e->max = 65535; }, nullptr},
       {DType::kUInt16, "value NaN", [&](BrickEntry* e) { e->value = nan; },
        "is constant with value nan, which is not a uint16 value"},
       {DType::kUInt16, "value inf", [&](BrickEntry* e) { e->value = -inf; },
@@ -404,13 +406,13 @@ TEST(Store, ConstantEntriesMustBeWhatTheWriterWrites) {
        "is constant with value -1, which is not a uint16 value"},
       {DType::kUInt16, "value 7.5", [](BrickEntry* e) { e->value = 7.5f; },
        "is constant with value 7.5, which is not a uint16 value"},
-      {DType::kUInt8, "value 255", [](BrickEntry* e) { e->value = 255; }, nullptr},
+      {DType::kUInt8, "value 255", [](BrickEntry* e) { e->value = e->min = e->max = 255; }, nullptr},
       {DType::kUInt8, "value 256", [](BrickEntry* e) { e->value = 256; },
        "is constant with value 256, which is not a uint8 value"},
-      {DType::kInt16, "value -32768", [](BrickEntry* e) { e->value = -32768; }, nullptr},
+      {DType::kInt16, "value -32768", [](BrickEntry* e) { e->value = e->min = e->max = -32768; }, nullptr},
       {DType::kInt16, "value -32769", [](BrickEntry* e) { e->value = -32769; },
        "is constant with value -32769, which is not a int16 value"},
-      {DType::kFloat32, "value 1e30", [](BrickEntry* e) { e->value = 1e30f; }, nullptr},
+      {DType::kFloat32, "value 1e30", [](BrickEntry* e) { e->value = e->min = e->max = 1e30f; }, nullptr},
       {DType::kFloat32, "value NaN", [&](BrickEntry* e) { e->value = nan; },
        "is constant with value nan, which is not a float32 value"},
       {DType::kFloat32, "value inf", [&](BrickEntry* e) { e->value = inf; },
@@ -425,6 +427,15 @@ TEST(Store, ConstantEntriesMustBeWhatTheWriterWrites) {
        "is constant but has a payload offset, size, CRC or codec"},
       {DType::kUInt16, "flag bit 2", [](BrickEntry* e) { e->flags |= 4; },
        "has unknown flag bits (flags 7, corrupt store)"},
+      // The range and flags the renderers skip and stop refining by (EntryProblem).
+      {DType::kUInt16, "range reversed", [](BrickEntry* e) { e->min = 9; },
+       "has range [9, 7], not finite with min <= max"},
+      {DType::kFloat32, "range NaN", [&](BrickEntry* e) { e->max = nan; },
+       "has range [7, nan], not finite with min <= max"},
+      {DType::kUInt16, "value outside the range", [](BrickEntry* e) { e->value = 5; },
+       "is constant with value 5 outside its range"},
+      {DType::kUInt16, "subtree-constant, range wide", [](BrickEntry* e) { e->max = 9; },
+       "is marked subtree-constant but is not constant with min == max"},
   };
   for (const Case& c : cases) {
     HalfFlat src(c.dtype, 40, 24, 20);
