@@ -316,7 +316,7 @@ class Store:
             raise ValueError(f"{path}: invalid brick geometry or layout in header")
         # The geometry before anything is sized from the header.
         values = (self.value_min, self.value_max, self.window_center, self.window_width,
-                  fields[37], self.rescale_intercept)
+                  self.rescale_slope, self.rescale_intercept)
         if not all(np.isfinite(values)) or not self.value_min <= self.value_max:
             raise ValueError(f"{path}: non-finite or reversed value range, window or rescale "
                              "in header")
