@@ -126,26 +126,28 @@ void RenderReference(const Renderer& renderer, const DenseVolume& vol, const Vie
     double ow[3] = {ray.origin.x, ray.origin.y, ray.origin.z}, dw[3] = {ray.dir.x, ray.dir.y, ray.dir.z};
     double before = 0;  // far_eye: mm from the camera's eye to the marcher's ray start
     double len = 1;     // far_eye: |direction| with a forward component of 1
-    if (far_eye && ortho) {
-      const double h = P.ortho_half_height;
-      const double sx = (2.0 * (x + 0.5) / view.width - 1.0) * h * aspect;
-      const double sy = (1.0 - 2.0 * (y + 0.5) / view.height) * h;
-      for (int i = 0; i < 3; ++i) {
-        ow[i] = cam.eye[i] + sx * rw[i] + sy * uw[i];
-        dw[i] = fw[i];
+    if (far_eye) {
+      // The pixel's offset in the image plane: mm at the camera's own eye (orthographic), or per
+      // mm along forward (perspective).
+      const double scale = ortho ? double(P.ortho_half_height) : tan_half;
+      const double sx = (2.0 * (x + 0.5) / view.width - 1.0) * scale * aspect;
+      const double sy = (1.0 - 2.0 * (y + 0.5) / view.height) * scale;
+      if (ortho) {
+        for (int i = 0; i < 3; ++i) {
+          ow[i] = cam.eye[i] + sx * rw[i] + sy * uw[i];
+          dw[i] = fw[i];
+        }
+        before = P.eye_shift_mm;
+      } else {
+        double dd[3];
+        for (int i = 0; i < 3; ++i) dd[i] = fw[i] + sx * rw[i] + sy * uw[i];
+        len = std::sqrt(dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]);
+        for (int i = 0; i < 3; ++i) {
+          ow[i] = cam.eye[i];
+          dw[i] = dd[i] / len;
+        }
+        before = P.eye_shift_mm * len;
       }
-      before = P.eye_shift_mm;
-    } else if (far_eye) {
-      const double sx = (2.0 * (x + 0.5) / view.width - 1.0) * tan_half * aspect;
-      const double sy = (1.0 - 2.0 * (y + 0.5) / view.height) * tan_half;
-      double dd[3];
-      for (int i = 0; i < 3; ++i) dd[i] = fw[i] + sx * rw[i] + sy * uw[i];
-      len = std::sqrt(dd[0] * dd[0] + dd[1] * dd[1] + dd[2] * dd[2]);
-      for (int i = 0; i < 3; ++i) {
-        ow[i] = cam.eye[i];
-        dw[i] = dd[i] / len;
-      }
-      before = P.eye_shift_mm * len;
     }
     double oc[3], dc[3];
     inv.Apply(ow, oc);
